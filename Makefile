@@ -1,0 +1,34 @@
+# The two commands of the README: `make test` and `make demo`. Each one creates .venv when
+# it is missing and (re)installs from requirements.lock only when pyproject.toml or the lock
+# changed, so a second run starts within seconds.
+PYTHON ?= python3.11
+VENV := .venv
+STAMP := $(VENV)/.installed
+PY := $(VENV)/bin/python
+
+.PHONY: test test-fast demo bench setup clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml requirements.lock
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest tests -q
+
+# Local iteration: everything but the tests marked slow.
+test-fast: $(STAMP)
+	$(PY) -m pytest tests -q -m "not slow"
+
+demo: $(STAMP)
+	$(PY) -m tau0_jax.demo
+
+bench: $(STAMP)
+	$(PY) experiments/bench/run_all.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,1 @@
+"""Data pipeline: ingest raw logs, label, encode, shard, and load with grain."""

@@ -1,0 +1,49 @@
+"""The `tau0` command. Each subcommand lives in its own module with `add_arguments(parser)`
+and `run(args)`; modules are imported only when their subcommand runs, so `tau0 --help`
+is fast. Add a subcommand by adding one line to `COMMANDS`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "mesh": ("tau0_jax.commands.mesh", "build a model's params on a device mesh and print the shardings"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tau0", description="tau0-jax: the tau0-WM world model in JAX.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Build only the chosen subcommand's parser when one is given (fast --help per command).
+    if argv and argv[0] in COMMANDS:
+        name = argv[0]
+        module = importlib.import_module(COMMANDS[name][0])
+        parser = argparse.ArgumentParser(prog=f"tau0 {name}", description=COMMANDS[name][1])
+        module.add_arguments(parser)
+        args = parser.parse_args(argv[1:])
+        return int(module.run(args) or 0)
+    parser = argparse.ArgumentParser(prog="tau0", description="tau0-jax: the tau0-WM world model in JAX.")
+    parser.add_argument("command", nargs="?", choices=sorted(COMMANDS), help="subcommand")
+    parser.epilog = "commands:\n" + "\n".join(f"  {n:<14} {h}" for n, (_, h) in COMMANDS.items())
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return main([args.command])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

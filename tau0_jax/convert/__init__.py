@@ -1,0 +1,1 @@
+"""tau0_jax.convert"""

@@ -1,0 +1,271 @@
+"""Meshes, the logical-axis rules table, and the helpers that apply it.
+
+Model code names *logical* axes only (`embed`, `mlp`, `heads`, `activation_batch`, ...);
+`LOGICAL_RULES` below is the one table that maps them to the mesh axes `data`, `fsdp` and
+`tensor`. Changing parallelism means changing the mesh or this table, never a model.
+
+- Parameters carry their logical names through `flax.linen.with_logical_partitioning` at
+  their initialiser; `param_shardings` turns an (abstract, boxed) params tree into
+  `NamedSharding`s.
+- Activations are constrained with `constrain(x, names)`, which is a no-op unless a mesh
+  is active (`with use_mesh(mesh): ...`).
+- Global batches are assembled from per-process numpy batches with `global_batch`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import os
+from typing import Any, Iterator, Sequence
+
+import jax
+import numpy as np
+from flax import linen as nn
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from tau0_jax.configs import register
+
+MESH_AXES = ("data", "fsdp", "tensor")
+
+# logical name -> mesh axis (or axes, or None for replicated). First match wins.
+LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
+    # activations
+    ("activation_batch", ("data", "fsdp")),
+    ("activation_length", None),
+    ("activation_embed", None),
+    ("activation_heads", "tensor"),
+    ("activation_mlp", "tensor"),
+    ("activation_kv", None),
+    # parameters
+    ("layers", None),  # the stacked-blocks axis of a layer scan
+    ("embed", "fsdp"),  # model width
+    ("mlp", "tensor"),  # FFN hidden width
+    ("heads", "tensor"),  # attention heads x head_dim, fused
+    ("kv", None),  # per-head dim when kept separate
+    ("text_embed", None),  # text encoder width (4096 for umT5-XXL)
+    ("patch", None),  # flattened patch (pt*ph*pw*C)
+    ("freq", None),  # sinusoid width of the time embedding
+    ("modulation", None),  # the 6 (or 2) AdaLN chunks
+    ("action", None),  # unified action / state width
+    ("conv_in", None),  # VAE conv input channels
+    ("conv_out", "tensor"),  # VAE conv output channels
+    ("conv_kernel", None),
+    ("norm", None),
+)
+
+
+class MeshError(ValueError):
+    pass
+
+
+@register
+class MeshConfig:
+    """Mesh axis sizes. One axis may be -1: it takes the devices the others leave."""
+
+    data: int = 1
+    fsdp: int = -1
+    tensor: int = 1
+
+    def axis_sizes(self, num_devices: int) -> tuple[int, int, int]:
+        sizes = [self.data, self.fsdp, self.tensor]
+        if any(s == 0 or s < -1 for s in sizes):
+            raise MeshError(f"mesh axis sizes must be positive or -1, got data={self.data}, "
+                            f"fsdp={self.fsdp}, tensor={self.tensor}")
+        fill = [i for i, s in enumerate(sizes) if s == -1]
+        if len(fill) > 1:
+            raise MeshError(f"at most one mesh axis may be -1 ({num_devices} devices), got data={self.data}, "
+                            f"fsdp={self.fsdp}, tensor={self.tensor}")
+        known = int(np.prod([s for s in sizes if s != -1]))
+        if fill:
+            if num_devices % known:
+                raise MeshError(
+                    f"mesh data={self.data}, fsdp={self.fsdp}, tensor={self.tensor} does not "
+                    f"divide {num_devices} devices ({num_devices} % {known} != 0)")
+            sizes[fill[0]] = num_devices // known
+        if int(np.prod(sizes)) != num_devices:
+            raise MeshError(
+                f"mesh data={sizes[0]}, fsdp={sizes[1]}, tensor={sizes[2]} needs "
+                f"{int(np.prod(sizes))} devices but there are {num_devices}")
+        return tuple(sizes)  # type: ignore[return-value]
+
+
+def make_mesh(cfg: MeshConfig | None = None, devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """Build the (data, fsdp, tensor) mesh over `devices` (default: all devices)."""
+    cfg = cfg or MeshConfig()
+    devices = list(jax.devices() if devices is None else devices)
+    shape = cfg.axis_sizes(len(devices))
+    try:
+        from jax.experimental import mesh_utils
+
+        arr = mesh_utils.create_device_mesh(shape, devices=devices)
+    except Exception:  # CPU or irregular device sets: plain reshape
+        arr = np.asarray(devices).reshape(shape)
+    return Mesh(arr, MESH_AXES)
+
+
+# ----------------------------------------------------------------------------------------
+# Logical -> mesh
+# ----------------------------------------------------------------------------------------
+
+
+def logical_to_spec(names: Sequence[str | None] | None, rules=LOGICAL_RULES, mesh: Mesh | None = None) -> P:
+    """Map a tuple of logical axis names to a PartitionSpec.
+
+    A mesh axis is used at most once per spec (later dims that want it are replicated), and
+    axes of size 1 are dropped so specs stay readable.
+    """
+    if names is None:
+        return P()
+    table = dict(rules)
+    used: set[str] = set()
+    out = []
+    for name in names:
+        target = table.get(name) if name is not None else None
+        if name is not None and name not in table:
+            raise KeyError(f"logical axis {name!r} has no rule in tau0_jax.sharding.LOGICAL_RULES")
+        axes = (target,) if isinstance(target, str) else tuple(target or ())
+        if mesh is not None:
+            axes = tuple(a for a in axes if mesh.shape[a] > 1)
+        axes = tuple(a for a in axes if a not in used)
+        used.update(axes)
+        out.append(None if not axes else axes[0] if len(axes) == 1 else axes)
+    return P(*out)
+
+
+def logical_specs(boxed_tree: Any) -> Any:
+    """Logical PartitionSpecs (of names) of a tree boxed with `nn.with_logical_partitioning`."""
+    return nn.get_partition_spec(boxed_tree)
+
+
+def _is_spec(x):
+    return isinstance(x, P)
+
+
+def param_shardings(boxed_tree: Any, mesh: Mesh, rules=LOGICAL_RULES) -> Any:
+    """NamedShardings for every leaf of a boxed (possibly abstract) params tree."""
+    specs = logical_specs(boxed_tree)
+    return jax.tree.map(lambda s: NamedSharding(mesh, logical_to_spec(tuple(s), rules, mesh)), specs,
+                        is_leaf=_is_spec)
+
+
+def named_sharding(mesh: Mesh, names: Sequence[str | None], rules=LOGICAL_RULES) -> NamedSharding:
+    return NamedSharding(mesh, logical_to_spec(names, rules, mesh))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+# ----------------------------------------------------------------------------------------
+# Activation constraints
+# ----------------------------------------------------------------------------------------
+
+_ACTIVE: contextvars.ContextVar[tuple[Mesh, Any] | None] = contextvars.ContextVar("tau0_mesh", default=None)
+
+
+@contextlib.contextmanager
+def use_mesh(mesh: Mesh, rules=LOGICAL_RULES) -> Iterator[Mesh]:
+    """Make `constrain` active for code traced inside this block."""
+    token = _ACTIVE.set((mesh, rules))
+    try:
+        yield mesh
+    finally:
+        _ACTIVE.reset(token)
+
+
+def active_mesh() -> Mesh | None:
+    cur = _ACTIVE.get()
+    return None if cur is None else cur[0]
+
+
+def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
+    """`with_sharding_constraint` by logical names; identity when no mesh is active."""
+    cur = _ACTIVE.get()
+    if cur is None:
+        return x
+    mesh, rules = cur
+    if len(names) != x.ndim:
+        raise ValueError(f"constrain: {len(names)} logical names {tuple(names)} for an array of shape {x.shape}")
+    spec = logical_to_spec(names, rules, mesh)
+    # Only shard dims that divide; anything else stays replicated on that dim.
+    fixed = []
+    for dim, axes in zip(x.shape, spec):
+        if axes is None:
+            fixed.append(None)
+            continue
+        size = int(np.prod([mesh.shape[a] for a in ((axes,) if isinstance(axes, str) else axes)]))
+        fixed.append(axes if dim % size == 0 else None)
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, P(*fixed)))
+
+
+# ----------------------------------------------------------------------------------------
+# Batches
+# ----------------------------------------------------------------------------------------
+
+BATCH_AXES = ("data", "fsdp")
+
+
+def batch_sharding(mesh: Mesh, ndim: int) -> NamedSharding:
+    """Leading dim over (data, fsdp), the rest replicated."""
+    axes = tuple(a for a in BATCH_AXES if mesh.shape[a] > 1)
+    lead = None if not axes else axes[0] if len(axes) == 1 else axes
+    return NamedSharding(mesh, P(lead, *([None] * (ndim - 1))))
+
+
+def global_batch(local_batch: Any, mesh: Mesh) -> Any:
+    """Assemble global arrays, batch-sharded over (data, fsdp), from this process's numpy batch.
+
+    Each process passes its own slice (leading dim = global batch / process count).
+    """
+
+    def make(x):
+        x = np.asarray(x)
+        sharding = batch_sharding(mesh, x.ndim)
+        return jax.make_array_from_process_local_data(sharding, x)
+
+    return jax.tree.map(make, local_batch)
+
+
+# ----------------------------------------------------------------------------------------
+# Multi-process
+# ----------------------------------------------------------------------------------------
+
+_DIST_ENV = ("TAU0_COORDINATOR", "TAU0_NUM_PROCESSES", "TAU0_PROCESS_ID")
+
+
+def initialize_distributed() -> bool:
+    """Call `jax.distributed.initialize` when a multi-process environment is configured.
+
+    Recognised: `TAU0_COORDINATOR` (host:port), `TAU0_NUM_PROCESSES`, `TAU0_PROCESS_ID`; or
+    the cluster environments JAX detects itself (SLURM, TPU pods: `JAX_COORDINATOR_ADDRESS`).
+    CPU processes use gloo collectives. Returns True when it initialised, False otherwise.
+    """
+    env = os.environ
+    if all(k in env for k in _DIST_ENV):
+        if int(env["TAU0_NUM_PROCESSES"]) <= 1:
+            return False
+        if jax.config.jax_platforms in (None, "", "cpu") or env.get("JAX_PLATFORMS", "") == "cpu":
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(
+            coordinator_address=env["TAU0_COORDINATOR"],
+            num_processes=int(env["TAU0_NUM_PROCESSES"]),
+            process_id=int(env["TAU0_PROCESS_ID"]),
+        )
+        return True
+    if "JAX_COORDINATOR_ADDRESS" in env or "SLURM_JOB_ID" in env and int(env.get("SLURM_NTASKS", "1")) > 1:
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def describe(mesh: Mesh) -> str:
+    return "Mesh(" + ", ".join(f"{k}={v}" for k, v in mesh.shape.items()) + f"; {mesh.devices.size} devices)"
+
+
+__all__ = [
+    "LOGICAL_RULES", "MESH_AXES", "MeshConfig", "MeshError", "make_mesh", "logical_to_spec",
+    "logical_specs", "param_shardings", "named_sharding", "replicated", "use_mesh",
+    "active_mesh", "constrain", "batch_sharding", "global_batch", "initialize_distributed",
+    "describe",
+]

@@ -1,0 +1,25 @@
+"""Test setup: CPU with two host devices, set before JAX is imported anywhere."""
+
+import os
+
+os.environ["JAX_PLATFORMS"] = "cpu"
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_force_host_platform_device_count" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_default_matmul_precision", "highest")
+
+if jax.device_count() != 2:
+    raise pytest.UsageError(
+        f"tests need exactly 2 host devices, found {jax.device_count()} "
+        f"(XLA_FLAGS={os.environ.get('XLA_FLAGS')!r}); was JAX imported before tests/conftest.py?"
+    )
+
+
+@pytest.fixture(scope="session")
+def devices():
+    return jax.devices()

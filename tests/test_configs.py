@@ -1,0 +1,59 @@
+import pytest
+
+from tau0_jax.configs import ConfigError, WanConfig, apply_overrides, from_dict, register, to_dict
+from tau0_jax.sharding import MeshConfig
+
+
+@register
+class _Outer:
+    video: WanConfig = WanConfig.tiny()
+    mesh: MeshConfig = MeshConfig()
+    name: str = "x"
+    lr: float = 1e-3
+    frozen: tuple[str, ...] = ()
+
+
+def test_nested_override_parses_by_type():
+    cfg = apply_overrides(_Outer(), ["video.num_layers=3", "lr=5e-5", "video.cross_attn_norm=false",
+                                     "mesh.tensor=2", "frozen=(a, b)", "video.patch_size=(1,4,4)"])
+    assert cfg.video.num_layers == 3 and isinstance(cfg.video.num_layers, int)
+    assert cfg.lr == 5e-5
+    assert cfg.video.cross_attn_norm is False
+    assert cfg.mesh.tensor == 2
+    assert cfg.frozen == ("a", "b")
+    assert cfg.video.patch_size == (1, 4, 4)
+    assert _Outer().video.num_layers == WanConfig.tiny().num_layers  # frozen original untouched
+
+
+def test_unknown_key_names_the_key():
+    with pytest.raises(ConfigError, match="video.num_layerz"):
+        apply_overrides(_Outer(), ["video.num_layerz=2"])
+    with pytest.raises(ConfigError, match="nope"):
+        apply_overrides(_Outer(), ["nope=1"])
+
+
+def test_bad_values_raise():
+    with pytest.raises(ConfigError, match="video.num_layers"):
+        apply_overrides(_Outer(), ["video.num_layers=two"])
+    with pytest.raises(ConfigError, match="key=value"):
+        apply_overrides(_Outer(), ["video.num_layers"])
+    with pytest.raises(ConfigError, match="attention"):
+        apply_overrides(_Outer(), ["video.attention=flash3"])
+    with pytest.raises(ConfigError, match="nested config"):
+        apply_overrides(_Outer(), ["video=3"])
+
+
+def test_dict_round_trip():
+    cfg = apply_overrides(_Outer(), ["video.num_layers=5", "frozen=(a,)"])
+    assert from_dict(to_dict(cfg)) == cfg
+
+
+def test_wan_from_diffusers_config():
+    d = {"_class_name": "WanTransformer3DModel", "patch_size": [1, 2, 2], "num_attention_heads": 24,
+         "attention_head_dim": 128, "in_channels": 48, "out_channels": 48, "text_dim": 4096,
+         "freq_dim": 256, "ffn_dim": 14336, "num_layers": 30, "cross_attn_norm": True,
+         "qk_norm": "rms_norm_across_heads", "eps": 1e-6, "image_dim": None, "added_kv_proj_dim": None,
+         "rope_max_seq_len": 1024, "pos_embed_seq_len": None}
+    assert WanConfig.from_diffusers_config(d) == WanConfig.ti2v_5b()
+    with pytest.raises(ConfigError, match="image_dim"):
+        WanConfig.from_diffusers_config({**d, "image_dim": 1280})
