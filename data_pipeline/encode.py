@@ -1,0 +1,153 @@
+"""Frames -> latents: resize each view, encode whole episodes with the causal Wan VAE.
+
+How VAE chunks align with training windows
+------------------------------------------
+Each view of an episode (T_vid = 4n+1 frames) is streamed through the causal VAE in one go:
+frame 0 is encoded alone (latent 0), then every 4 frames give one latent (latent i covers
+frames 4i-3..4i), with the causal feature cache carrying history across chunks. This is
+exactly what the deployed encoder does on the live camera feed, so the "current
+observation" latent i that a training window uses as context carries the same causal
+history it will have on the robot. Latents are stored once per episode; the loader cuts
+windows at latent boundaries: context latents [i-M, i], future latents [i+1, i+H_v], actions
+from control step `latent_step[i]` (schema.py). Caveat, stated honestly: at deployment an
+encoder restarted at time t encodes frame t alone as a "first frame"; we follow the
+streaming convention (DESIGN.md §2), in which only the episode's first latent is a
+single-frame latent.
+
+Batches: episodes are bucketed by (T_vid, H, W); each bucket's clips `[B, T, H, W, 3]` are
+padded to a multiple of the device count and sharded over the mesh's batch axes
+(`sharding.batch_sharding`), so `jit(encode)` runs data-parallel on every device.
+
+Encoders (same interface, `__call__(video uint8 [B, T, H, W, 3]) -> [B, T_lat, H/16, W/16, z]`):
+- `VAEEncoder(cfg, params)`: the Wan2.2 VAE of `tau0_jax.models.vae` (the real path).
+- `PixelPoolEncoder(z_dim)`: a deterministic, parameter-free encoder with the VAE's causal
+  grouping (latent 0 = frame 0, latent i = mean of frames 4i-3..4i), 16x16 mean pooling and
+  channels [r, g, b, luma, r-g, g-b, 0...] scaled to about [-1, 1]. For fast tests only.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Iterable
+
+import numpy as np
+from PIL import Image
+
+from data_pipeline.schema import Episode
+
+SPATIAL = 16
+TEMPORAL = 4
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[T, H, W, 3] uint8 -> [T, size[0], size[1], 3] uint8 (bilinear; no-op when equal)."""
+    h, w = size
+    if frames.shape[1:3] == (h, w):
+        return frames
+    return np.stack([np.asarray(Image.fromarray(f).resize((w, h), Image.BILINEAR)) for f in frames])
+
+
+def to_unit(frames: np.ndarray) -> np.ndarray:
+    """uint8 [0, 255] -> float32 [-1, 1]."""
+    return frames.astype(np.float32) / 127.5 - 1.0
+
+
+class PixelPoolEncoder:
+    """Deterministic pooling encoder with the VAE's shapes and causal grouping (tests only)."""
+
+    def __init__(self, z_dim: int = 8):
+        if z_dim < 1:
+            raise ValueError(f"z_dim must be >= 1, got {z_dim}")
+        self.z_dim = z_dim
+        self.name = f"pixel_pool_z{z_dim}"
+
+    def __call__(self, video: np.ndarray) -> np.ndarray:
+        B, T, H, W, _ = video.shape
+        if (T - 1) % TEMPORAL or H % SPATIAL or W % SPATIAL:
+            raise ValueError(f"video {video.shape}: needs T = 4n+1 and H, W multiples of 16")
+        x = to_unit(video)  # [B, T, H, W, 3]
+        x = x.reshape(B, T, H // SPATIAL, SPATIAL, W // SPATIAL, SPATIAL, 3).mean((3, 5))
+        first = x[:, :1]
+        rest = x[:, 1:].reshape(B, (T - 1) // TEMPORAL, TEMPORAL, H // SPATIAL, W // SPATIAL, 3).mean(2)
+        x = np.concatenate([first, rest], 1)  # [B, T_lat, h, w, 3]
+        r, g, b = x[..., 0], x[..., 1], x[..., 2]
+        chans = [r, g, b, 0.299 * r + 0.587 * g + 0.114 * b, r - g, g - b]
+        z = np.zeros(x.shape[:-1] + (self.z_dim,), np.float32)
+        for i in range(min(self.z_dim, len(chans))):
+            z[..., i] = chans[i]
+        return z
+
+
+class VAEEncoder:
+    """The Wan VAE encoder, jit-compiled, data-parallel over the mesh's batch axes."""
+
+    def __init__(self, cfg, params, mesh=None):
+        import jax
+
+        from tau0_jax import sharding
+        from tau0_jax.models import vae
+
+        self.cfg, self.params = cfg, params
+        self.mesh = mesh if mesh is not None else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1))
+        self.z_dim = cfg.z_dim
+        self.name = f"wan_vae_z{cfg.z_dim}"
+        self._sharding = sharding.batch_sharding(self.mesh, 5)
+        self._encode = jax.jit(lambda p, v: vae.encode(cfg, p, v))
+        self._devices = self.mesh.devices.size
+
+    @classmethod
+    def tiny(cls, seed: int = 0, mesh=None) -> "VAEEncoder":
+        """`VAEConfig.tiny()` with random weights (deterministic in `seed`)."""
+        import jax
+
+        from tau0_jax.configs import VAEConfig
+        from tau0_jax.models import vae
+
+        cfg = VAEConfig.tiny()
+        return cls(cfg, vae.init_params(cfg, jax.random.key(seed)), mesh)
+
+    def __call__(self, video: np.ndarray) -> np.ndarray:
+        import jax
+
+        B = video.shape[0]
+        pad = (-B) % self._devices
+        x = to_unit(video)
+        if pad:
+            x = np.concatenate([x, np.zeros((pad,) + x.shape[1:], x.dtype)])
+        x = jax.device_put(x, self._sharding)
+        return np.asarray(self._encode(self.params, x))[:B]
+
+
+def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[str, tuple[int, int]] | None = None,
+                    batch_size: int = 8, keep_frames: bool = False) -> list[Episode]:
+    """Set `ep.latents` (view -> [T_lat, h, w, z] float32) for every episode, in place.
+
+    view_sizes: optional per-view (H, W) resize before encoding (multiples of 16).
+    Clips with the same (T, H, W) are encoded together in batches of `batch_size`.
+    """
+    episodes = list(episodes)
+    view_sizes = view_sizes or {}
+    buckets: dict[tuple, list[tuple[Episode, str, np.ndarray]]] = defaultdict(list)
+    for ep in episodes:
+        if not ep.frames:
+            raise ValueError(f"episode {ep.episode_id}: no frames to encode")
+        for v in ep.views:
+            f = ep.frames[v]
+            if v in view_sizes:
+                f = resize_frames(f, view_sizes[v])
+            if f.shape[1] % SPATIAL or f.shape[2] % SPATIAL:
+                raise ValueError(f"episode {ep.episode_id} view {v}: frame size {f.shape[1:3]} is not a "
+                                 f"multiple of {SPATIAL}; set view_sizes")
+            buckets[f.shape].append((ep, v, f))
+        ep.latents = {}
+    for shape, items in buckets.items():
+        for k in range(0, len(items), batch_size):
+            chunk = items[k:k + batch_size]
+            z = encoder(np.stack([f for _, _, f in chunk]))
+            for (ep, v, _), zi in zip(chunk, z):
+                ep.latents[v] = np.asarray(zi, np.float32)
+    for ep in episodes:
+        ep.meta["encoder"] = encoder.name
+        if not keep_frames:
+            ep.frames = None
+    return episodes

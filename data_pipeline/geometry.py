@@ -1,0 +1,149 @@
+"""Window geometry: how a training window's latent frames, actions and rewards line up in time.
+
+One object owns the time geometry (DESIGN.md §2). Episodes are stored as
+
+- latents of each view, encoded by running the causal Wan VAE *streaming* over the whole
+  episode: latent 0 covers video frame 0 alone and latent k >= 1 covers video frames
+  4k-3 .. 4k (`frames_per_latent` = 4), so an episode of F video frames has
+  `1 + (F - 1) // 4` latents (an incomplete tail of frames is dropped);
+- state, actions and reward labels on the control clock, `control_steps_per_frame`
+  control steps per video frame (30 Hz control over 20 fps video -> 1.5).
+
+A window is named by its *current* latent c (the latest observation, which ends at video
+frame 4c) and holds
+
+    latent frames   c-M .. c-1 (memory), c (current), c+1 .. c+H_v (future)   T = M+1+H_v
+    actions         control steps t0 .. t0+H_a-1 with t0 = c * steps_per_latent
+    rewards         the same control steps as the actions
+    state           control step t0 (the state observed with the current latent)
+
+where steps_per_latent = frames_per_latent * control_steps_per_frame must be an integer and
+H_a = H_v * steps_per_latent, so that the action chunk spans exactly the future frames:
+action block j (steps t0 + j*spl .. t0 + (j+1)*spl - 1) is what the robot does between
+video frame 4(c+j) and 4(c+j+1), i.e. what produces future latent c+1+j. That block is the
+per-frame action block ACVS conditions each future latent frame on (paper §5, DESIGN §5).
+
+Worked example (DESIGN.md §2): 30 Hz control, 20 fps, 4 frames per latent -> 6 steps per
+latent; H_v = 5 future latents -> H_a = 30 actions, the paper's one-second chunk.
+
+Windows never cross an episode boundary: c >= M, c + H_v <= num_latents - 1, and (when
+the episode has a control-clock stream) t0 + H_a <= num_steps.
+"""
+
+from __future__ import annotations
+
+from tau0_jax.configs import ConfigError, register
+
+__all__ = ["WindowGeometry"]
+
+
+@register
+class WindowGeometry:
+    """Memory/current/future latent frames, the action horizon and the clocks that tie them."""
+
+    memory_frames: int = 1  # M: clean latent frames before the current one (ACVS memory)
+    future_frames: int = 2  # H_v: future latent frames predicted per window
+    action_horizon: int = 8  # H_a: control steps per action chunk
+    control_steps_per_frame: float = 1.0  # control-clock steps per (resampled) video frame
+    frames_per_latent: int = 4  # Wan VAE temporal compression
+
+    def __post_init__(self):
+        for name in ("future_frames", "action_horizon", "frames_per_latent"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"WindowGeometry.{name} must be >= 1, got {getattr(self, name)}")
+        if self.memory_frames < 0:
+            raise ConfigError(f"WindowGeometry.memory_frames must be >= 0, got {self.memory_frames}")
+        if self.control_steps_per_frame <= 0:
+            raise ConfigError("WindowGeometry.control_steps_per_frame must be > 0, "
+                              f"got {self.control_steps_per_frame}")
+        spl = self.frames_per_latent * self.control_steps_per_frame
+        if abs(spl - round(spl)) > 1e-9:
+            raise ConfigError(
+                f"WindowGeometry: frames_per_latent * control_steps_per_frame = "
+                f"{self.frames_per_latent} * {self.control_steps_per_frame} = {spl} is not an "
+                "integer; a latent frame must span a whole number of control steps")
+        if self.action_horizon != self.future_frames * round(spl):
+            raise ConfigError(
+                f"WindowGeometry: action_horizon={self.action_horizon} must equal future_frames * "
+                f"steps_per_latent = {self.future_frames} * {round(spl)} = "
+                f"{self.future_frames * round(spl)} so that the chunk spans the future frames")
+
+    # -- presets ---------------------------------------------------------------------------
+
+    @classmethod
+    def tiny(cls) -> "WindowGeometry":
+        """Tests and benchmarks: 1 memory + 1 current + 2 future latents, 8 actions."""
+        return cls()
+
+    @classmethod
+    def paper_30hz(cls) -> "WindowGeometry":
+        """DESIGN.md's worked example: 30 Hz control, 20 fps video, H_v = 5, H_a = 30.
+
+        The paper does not state M; 2 memory latents (0.4 s) is our choice."""
+        return cls(memory_frames=2, future_frames=5, action_horizon=30, control_steps_per_frame=1.5)
+
+    # -- derived sizes ---------------------------------------------------------------------
+
+    @property
+    def n_context(self) -> int:
+        """Clean context latent frames: memory + current."""
+        return self.memory_frames + 1
+
+    @property
+    def num_frames(self) -> int:
+        """T: latent frames per window."""
+        return self.memory_frames + 1 + self.future_frames
+
+    @property
+    def steps_per_latent(self) -> int:
+        """Control steps spanned by one latent frame (the ACVS action block length)."""
+        return round(self.frames_per_latent * self.control_steps_per_frame)
+
+    # -- the latent <-> video frame <-> control step mapping -------------------------------
+
+    def video_frames_of_latent(self, k: int) -> tuple[int, int]:
+        """First and last video frame (inclusive) that streamed latent k covers."""
+        if k < 0:
+            raise ValueError(f"latent index must be >= 0, got {k}")
+        if k == 0:
+            return 0, 0
+        return self.frames_per_latent * (k - 1) + 1, self.frames_per_latent * k
+
+    def num_latents(self, num_video_frames: int) -> int:
+        """Latents the streaming encoder yields for an episode of that many video frames."""
+        if num_video_frames < 1:
+            return 0
+        return 1 + (num_video_frames - 1) // self.frames_per_latent
+
+    def latent_slice(self, current: int) -> slice:
+        """Latent frames of the window whose current latent is `current` (T of them)."""
+        return slice(current - self.memory_frames, current + self.future_frames + 1)
+
+    def action_start(self, current: int) -> int:
+        """First control step of the chunk: the step at the current latent's last frame."""
+        return current * self.steps_per_latent
+
+    def step_slice(self, current: int) -> slice:
+        """Control steps of the action chunk (and of the reward labels), H_a of them."""
+        t0 = self.action_start(current)
+        return slice(t0, t0 + self.action_horizon)
+
+    def action_block(self, j: int) -> slice:
+        """Steps within the chunk that lead to future latent j (0-based): the ACVS block."""
+        if not 0 <= j < self.future_frames:
+            raise ValueError(f"future frame index {j} outside [0, {self.future_frames})")
+        return slice(j * self.steps_per_latent, (j + 1) * self.steps_per_latent)
+
+    def num_windows(self, num_latents: int, num_steps: int | None = None) -> int:
+        """Valid current latents c = M, M+1, ... of an episode (0 when it is too short).
+
+        `num_steps` is the length of the episode's control-clock stream (None for sources
+        without one, e.g. egocentric video): the chunk must then also fit in it."""
+        last = num_latents - 1 - self.future_frames
+        if num_steps is not None:
+            last = min(last, (num_steps - self.action_horizon) // self.steps_per_latent)
+        return max(0, last - self.memory_frames + 1)
+
+    def current_of_window(self, w: int) -> int:
+        """The current latent of the episode's w-th valid window."""
+        return self.memory_frames + w

@@ -1,0 +1,297 @@
+"""Raw logs -> `Episode`s: MCAP robot/UMI/failure logs through a topic map, MP4 ego clips.
+
+MCAP path (`ingest_mcap`):
+1. Read every mapped topic with the `mcap` reader; decode each channel by its message
+   encoding: `cdr` (ROS 2, mcap-ros2-support), `protobuf` (Foxglove schemas,
+   mcap-protobuf-support) or `json`. A required topic that is absent -> IngestError.
+2. Message times: log time, or the header/`timestamp` stamp with `clock: header`.
+3. Gaps: consecutive samples of any required stream further apart than `gap_tolerance_s`.
+   With `gap_policy: split` the log is cut into the gap-free intervals (each becomes an
+   episode `<stem>-p<k>`; pieces shorter than `min_episode_s` are dropped with a logged
+   reason); with `drop` a log with any gap is skipped.
+4. Each interval [a, b] (common to all streams) gets a video clock a + k / video_fps
+   (k < 4n+1 frames, trimmed) and a control clock a + j / control_hz up to the last frame;
+   every stream takes the sample nearest in time to each tick (exact when clocks agree).
+5. Labels: the sidecar `<stem>.labels.json` if present, else the last message on the
+   annotations topic (a JSON labels document, data_pipeline.topic_maps); the instruction
+   topic fills the instruction when the document has none. Segment times are seconds from
+   the log's first message; they are converted to control steps of each piece and clipped.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from data_pipeline import ego
+from data_pipeline.ego import IngestError
+from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
+from data_pipeline.fields import SOURCES
+from data_pipeline.topic_maps import TopicMap
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class IngestResult:
+    episodes: list[Episode]
+    notes: list[str] = field(default_factory=list)  # dropped pieces and other logged decisions
+
+
+@dataclass
+class _Series:
+    times: np.ndarray  # [N] int64 ns, ascending
+    values: list       # decoded messages (or image bytes)
+
+
+def _decoders():
+    from mcap_protobuf.decoder import DecoderFactory as ProtoFactory
+    from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+    return [Ros2Factory(), ProtoFactory()]
+
+
+def _stamp_ns(msg) -> int | None:
+    hdr = msg.get("timestamp") if isinstance(msg, dict) else getattr(getattr(msg, "header", None), "stamp", None)
+    if hdr is None and not isinstance(msg, dict):
+        ts = getattr(msg, "timestamp", None)  # foxglove protobuf
+        if ts is not None and hasattr(ts, "ToNanoseconds"):
+            return int(ts.ToNanoseconds())
+    if hdr is None:
+        return None
+    sec = hdr["sec"] if isinstance(hdr, dict) else hdr.sec
+    nsec = hdr.get("nanosec", hdr.get("nsec", 0)) if isinstance(hdr, dict) else hdr.nanosec
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
+    """topic -> time-sorted decoded series for every mapped topic present; and the log start."""
+    from mcap.reader import make_reader
+
+    wanted = tm.topics()
+    raw: dict[str, list[tuple[int, object]]] = {}
+    start = None
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None:
+            raise IngestError(f"{path}: MCAP has no summary section (truncated or still being written)")
+        present = {ch.topic for ch in summary.channels.values()}
+        missing = [f"{t} ({wanted[t]})" for t in wanted if t not in present and _required(tm, t)]
+        if missing:
+            raise IngestError(f"{path}: missing mapped topic(s): {', '.join(missing)}")
+        factories = _decoders()
+        decoders: dict[int, object] = {}
+        for schema, channel, message in reader.iter_messages(topics=[t for t in wanted if t in present]):
+            if channel.id not in decoders:
+                decoders[channel.id] = _decoder_for(channel, schema, factories, path)
+            msg = decoders[channel.id](message.data)
+            t = message.log_time
+            if tm.clock == "header" and channel.topic not in (tm.instruction, tm.annotations):
+                stamp = _stamp_ns(msg)
+                if stamp is None:
+                    raise IngestError(f"{path}: topic {channel.topic} has no header stamp (clock: header)")
+                t = stamp
+            start = message.log_time if start is None else min(start, message.log_time)
+            raw.setdefault(channel.topic, []).append((t, msg))
+    series = {}
+    for topic, items in raw.items():
+        items.sort(key=lambda x: x[0])
+        series[topic] = _Series(np.array([t for t, _ in items], np.int64), [m for _, m in items])
+    return series, (start or 0)
+
+
+def _required(tm: TopicMap, topic: str) -> bool:
+    """Cameras and non-optional state/action streams are required; labels topics are not."""
+    return topic in set(tm.cameras.values()) | {s.topic for s in tm.state + tm.actions if not s.optional}
+
+
+def _decoder_for(channel, schema, factories, path):
+    if channel.message_encoding == "json":
+        return lambda data: json.loads(data)
+    for fac in factories:
+        dec = fac.decoder_for(channel.message_encoding, schema)
+        if dec is not None:
+            return dec
+    raise IngestError(f"{path}: topic {channel.topic}: no decoder for message encoding "
+                      f"{channel.message_encoding!r} (schema {getattr(schema, 'name', None)!r})")
+
+
+def decode_image(msg, where: str) -> np.ndarray:
+    data = msg.get("data") if isinstance(msg, dict) else msg.data
+    if isinstance(data, (list, tuple)):
+        data = bytes(data)
+    try:
+        return np.asarray(Image.open(io.BytesIO(bytes(data))).convert("RGB"))
+    except Exception as e:  # PIL raises several types for bad data
+        raise IngestError(f"{where}: cannot decode image ({type(e).__name__}: {e})") from e
+
+
+def _gap_free_intervals(series: list[np.ndarray], tol_ns: int) -> tuple[list[tuple[int, int]], list[str]]:
+    """Intervals [a, b] (ns) covered by every series with no gap > tol; and gap descriptions."""
+    a, b = max(s[0] for s in series), min(s[-1] for s in series)
+    if b <= a:
+        return [], ["streams do not overlap in time"]
+    gaps = []
+    for s in series:
+        d = np.diff(s)
+        for i in np.nonzero(d > tol_ns)[0]:
+            gaps.append((int(s[i]), int(s[i + 1])))
+    gaps.sort()
+    intervals, cur = [], a
+    for g0, g1 in gaps:
+        if g1 <= cur or g0 >= b:
+            continue
+        if g0 > cur:
+            intervals.append((cur, g0))
+        cur = max(cur, g1)
+    if cur < b:
+        intervals.append((cur, b))
+    notes = [f"gap of {(g1 - g0) / 1e9:.3f} s at {(g0 - a) / 1e9:.3f} s" for g0, g1 in gaps]
+    return intervals, notes
+
+
+def _nearest(times: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    idx = np.clip(np.searchsorted(times, grid), 1, len(times) - 1)
+    left, right = times[idx - 1], times[idx]
+    return np.where(grid - left <= right - grid, idx - 1, idx) if len(times) > 1 else np.zeros_like(grid)
+
+
+def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
+    sidecar = path.with_name(path.stem + ".labels.json")
+    doc = {}
+    if sidecar.exists():
+        try:
+            doc = json.loads(sidecar.read_text())
+        except json.JSONDecodeError as e:
+            raise IngestError(f"{sidecar}: invalid labels JSON ({e})") from e
+    elif tm.annotations and tm.annotations in series:
+        msg = series[tm.annotations].values[-1]
+        text = msg.get("data") if isinstance(msg, dict) else msg.data
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise IngestError(f"{path}: annotations topic {tm.annotations}: invalid JSON ({e})") from e
+    if not doc.get("instruction") and tm.instruction and tm.instruction in series:
+        msg = series[tm.instruction].values[-1]
+        doc["instruction"] = msg.get("data") if isinstance(msg, dict) else msg.data
+    if doc.get("outcome", "unknown") not in OUTCOMES:
+        raise IngestError(f"{path}: labels outcome {doc.get('outcome')!r} not in {OUTCOMES}")
+    if doc.get("source", tm.source) not in SOURCES:
+        raise IngestError(f"{path}: labels source {doc.get('source')!r} not in {SOURCES}")
+    return doc
+
+
+def _sample_streams(streams, series, grid, path) -> tuple[np.ndarray, np.ndarray]:
+    values = np.zeros((len(grid), ACTION_DIM), np.float64)
+    mask = np.zeros((len(grid), ACTION_DIM), np.float32)
+    for s in streams:
+        if s.topic not in series:
+            continue  # optional stream absent
+        ser = series[s.topic]
+        idx = _nearest(ser.times, grid)
+        m = s.mask() > 0
+        cache: dict[int, np.ndarray] = {}
+        for j, i in enumerate(idx):
+            if i not in cache:
+                try:
+                    cache[i] = s.read(ser.values[i], f"{path}: topic {s.topic}")
+                except SchemaError as e:
+                    raise IngestError(str(e)) from e
+            values[j, m] = cache[i][m]
+        mask[:, m] = 1.0
+    return values.astype(np.float32), mask
+
+
+def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
+    """One MCAP log -> episodes (see the module docstring). Raises IngestError to skip the file."""
+    path = Path(path)
+    try:
+        series, log_start = read_topics(path, tm)
+    except IngestError:
+        raise
+    except Exception as e:  # the mcap reader raises many types on corrupt input
+        raise IngestError(f"{path}: cannot read MCAP ({type(e).__name__}: {e})") from e
+    required = [t for t in tm.topics() if _required(tm, t) and t in series]
+    empty = [t for t in tm.topics() if _required(tm, t) and t not in series]
+    if empty:
+        raise IngestError(f"{path}: mapped topic(s) without messages: {', '.join(empty)}")
+    doc = _labels_doc(path, tm, series)
+    intervals, gap_notes = _gap_free_intervals([series[t].times for t in required], int(tm.gap_tolerance_s * 1e9))
+    result = IngestResult([])
+    if gap_notes and tm.gap_policy == "drop":
+        raise IngestError(f"{path}: {gap_notes[0]} (gap_policy: drop; {len(gap_notes)} gap(s))")
+    result.notes.extend(f"{path}: {n}, split" for n in gap_notes)
+    for k, (a, b) in enumerate(intervals):
+        n_frames = int(np.floor((b - a) / 1e9 * tm.video_fps + 1e-6)) + 1
+        n_frames = 1 + 4 * ((n_frames - 1) // 4)
+        duration = (n_frames - 1) / tm.video_fps
+        if duration < tm.min_episode_s or n_frames < 5:
+            result.notes.append(f"{path}: piece {k} of {(b - a) / 1e9:.3f} s dropped "
+                                f"(shorter than min_episode_s={tm.min_episode_s})")
+            continue
+        T = int(np.floor(duration * tm.control_hz + 1e-6)) + 1
+        ctrl = a + np.round(np.arange(T) * 1e9 / tm.control_hz).astype(np.int64)
+        vid = a + np.round(np.arange(n_frames) * 1e9 / tm.video_fps).astype(np.int64)
+        frames = {}
+        for view, topic in tm.cameras.items():
+            ser = series[topic]
+            idx = _nearest(ser.times, vid)
+            decoded: dict[int, np.ndarray] = {}
+            for i in idx:
+                if i not in decoded:
+                    decoded[i] = decode_image(ser.values[i], f"{path}: topic {topic} message {i}")
+            shapes = {decoded[i].shape for i in decoded}
+            if len(shapes) > 1:
+                raise IngestError(f"{path}: topic {topic}: image sizes change within the log: {sorted(shapes)}")
+            frames[view] = np.stack([decoded[i] for i in idx])
+        state, state_mask = _sample_streams(tm.state, series, ctrl, path)
+        actions, action_mask = _sample_streams(tm.actions, series, ctrl, path)
+        offset_steps = (a - log_start) / 1e9 * tm.control_hz
+        segments = []
+        for i, d in enumerate(doc.get("segments", [])):
+            try:
+                s0 = int(round(float(d["start_s"]) * tm.control_hz - offset_steps))
+                s1 = int(round(float(d["end_s"]) * tm.control_hz - offset_steps))
+            except (KeyError, TypeError, ValueError) as e:
+                raise IngestError(f"{path}: labels segment {i} malformed ({e!r}); needs start_s, end_s") from e
+            s0, s1 = max(s0, 0), min(s1, T)
+            if s1 > s0:
+                segments.append(Segment(str(d.get("name", f"segment{i}")), s0, s1, float(d.get("progress", 1.0)),
+                                        bool(d.get("success", True))))
+        eid = path.stem if len(intervals) == 1 else f"{path.stem}-p{k}"
+        ep = Episode(
+            episode_id=eid, source=doc.get("source", tm.source), embodiment=tm.embodiment,
+            control_hz=float(tm.control_hz), video_fps=float(tm.video_fps),
+            timestamps=(ctrl - a) / 1e9, state=state, state_mask=state_mask, actions=actions,
+            action_mask=action_mask, views=tuple(v for v in VIEW_NAMES if v in frames),
+            instruction=str(doc.get("instruction", "")), segments=segments,
+            outcome=doc.get("outcome", "unknown"), frames=frames, origin=str(path),
+            meta={"topic_map": tm.name, "log_start_ns": int(log_start), "piece_start_ns": int(a)},
+        )
+        try:
+            ep.validate()
+        except SchemaError as e:
+            raise IngestError(f"{path}: {e}") from e
+        result.episodes.append(ep)
+    if not result.episodes:
+        raise IngestError(f"{path}: no episode left after gap handling ({'; '.join(result.notes) or 'empty'})")
+    return result
+
+
+def ingest_file(path: str | Path, tm: TopicMap | None, video_fps: float = 20.0, control_hz: float = 30.0) -> IngestResult:
+    """Dispatch by suffix: `.mcap` through the topic map, `.mp4` as an egocentric clip."""
+    path = Path(path)
+    if path.suffix == ".mcap":
+        if tm is None:
+            raise IngestError(f"{path}: an MCAP log needs a topic map")
+        return ingest_mcap(path, tm)
+    if path.suffix == ".mp4":
+        return IngestResult([ego.ingest_mp4(path, video_fps, control_hz)])
+    raise IngestError(f"{path}: unsupported file type {path.suffix!r} (expected .mcap or .mp4)")

@@ -1,0 +1,561 @@
+"""The grain loader: windows cut at load time from episode shards, mixed across sources,
+with the per-sample supervision masks of DESIGN.md §2 (fields: data_pipeline.fields).
+
+Pipeline (every stage a grain `MapDataset`, so any position can be computed directly and
+the iterator state is a position, not a buffer):
+
+    per source s with weight w_s > 0:
+        WindowIndex(s)            every valid window (episode, current latent) of s's
+                                  episodes; windows never cross an episode (geometry.py)
+        .shuffle(seed_s)          seed_s derived from (seed, source id)
+        .repeat(num_epochs)       re-seeded per epoch: every epoch of s is a new permutation
+    MapDataset.mix(sources, w)    deterministic weighted interleave (grain's mix): every
+                                  block of positions holds each source in proportion w_s
+    [process_index::process_count]
+    .map(WindowDecoder)           read latents/actions/state/rewards/text, normalise, masks
+    .batch(global_batch_size / process_count, drop_remainder=True)      fixed shapes
+    .to_iter_dataset(threads).mp_prefetch(num_workers)                  worker processes
+    LoaderIterator                per-source counters, bad-record counts, checkpoint state
+
+Multi-host: process p of n takes mixture positions p, p+n, p+2n, ...; its local batch b
+holds positions (b*B_local + i)*n + p, so the n local batches of step b together are
+exactly the global batch b a single process with batch B_global would draw.
+
+Resume: `LoaderIterator.get_state()` is a small JSON dict (grain's position plus the
+counters); save it with orbax through grain's checkpoint handler (`save_args` /
+`restore_args` below). A resumed run with the same config, process count and worker count
+sees exactly the samples the uninterrupted run would have.
+
+Changing the weights on resume is allowed: the run continues at the same global position
+of the *new* mixture, so the proportions follow the new weights from the first resumed
+batch; each source picks up at the position it would have reached had the new weights
+been in force from the start (≈ position × new share), i.e. a source whose share grew
+skips ahead in its shuffled stream and one whose share shrank revisits windows. Nothing
+is lost or duplicated beyond that and it stays deterministic; the change is logged.
+
+Bad records (undecodable, wrong shape, non-finite, clocks inconsistent with the geometry)
+raise `BadRecordError` naming the shard file, record numbers and episode. With
+`on_bad_record="skip"` the sample is replaced, deterministically, by the same window
+position in the next episode of that source, the skip is logged with the same message,
+and counted (`LoaderIterator.bad_records_skipped`, per batch in the `_skipped` field that
+the iterator strips).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import grain
+import numpy as np
+
+from data_pipeline import fields
+from data_pipeline.fields import SOURCE_ID, SOURCES
+from data_pipeline.geometry import WindowGeometry
+from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
+from data_pipeline.schema import EMBODIMENT_ID, SLOTS, SLOT_OFFSET, STATE_DIM, ACTION_DIM, VIEW_NAMES
+from data_pipeline.shards import EpisodeRef, ShardSet
+from tau0_jax.configs import ConfigError, register
+
+__all__ = [
+    "LoaderConfig", "BadRecordError", "WindowIndex", "WindowDecoder", "Loader",
+    "LoaderIterator", "device_slots", "save_args", "restore_args", "ITERATOR_ITEM",
+]
+
+log = logging.getLogger(__name__)
+
+ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax CheckpointManager
+_NORM_EPS = 1e-6
+
+
+@register
+class LoaderConfig:
+    """Everything the loader needs; training configs hold one (`--set data.seed=3`)."""
+
+    shard_dirs: tuple[str, ...] = ()  # finished shard sets (data_pipeline.shards)
+    geometry: WindowGeometry = WindowGeometry()
+    # mixture weights in fields.SOURCES order (robot, umi, ego, failure); () = by hours of
+    # each source present. Weight 0 drops a source; a positive weight needs windows.
+    weights: tuple[float, ...] = ()
+    global_batch_size: int = 8  # split evenly over processes
+    seed: int = 0
+    num_epochs: int | None = None  # per source; None = repeat forever
+    views: tuple[str, ...] = ()  # canvas view order; () = the shard sets' views
+    text_len: int = 16  # text embeddings are truncated / zero-padded to this length
+    umi_action_weight: float = 1.0  # UMI action-target down-weight in (0, 1]
+    normalization: Literal["mean_std", "quantile"] = "mean_std"  # quantile: q01 -> -1, q99 -> 1
+    stats_path: str = ""  # a stats.json to use instead of the shard sets' own
+    num_workers: int = 2  # mp_prefetch worker processes; 0 = decode in this process
+    worker_buffer_size: int = 2  # batches buffered per worker
+    read_threads: int = 2  # decode threads per worker
+    on_bad_record: Literal["raise", "skip"] = "raise"
+    max_skips_per_sample: int = 8  # consecutive bad replacements before giving up
+
+    @classmethod
+    def tiny(cls, shard_dirs: Sequence[str] = ()) -> "LoaderConfig":
+        return cls(shard_dirs=tuple(shard_dirs))
+
+
+class BadRecordError(RuntimeError):
+    """A record the loader cannot turn into a sample; the message names shard and record."""
+
+
+def device_slots(kinds: Sequence[str] = ("ee_pos", "ee_quat", "gripper")) -> np.ndarray:
+    """[37] bool: the unified-vector dims of every `<side>_<kind>` slot (UMI: EE pose + gripper)."""
+    m = np.zeros(ACTION_DIM, bool)
+    for name, width in SLOTS:
+        if any(name.endswith("_" + k) for k in kinds):
+            m[SLOT_OFFSET[name]:SLOT_OFFSET[name] + width] = True
+    return m
+
+
+# ----------------------------------------------------------------------------------------
+# The index of valid windows of one source
+# ----------------------------------------------------------------------------------------
+
+
+class WindowIndex(Sequence):
+    """All valid windows of one source as a random-access sequence of window refs.
+
+    Element i is `(source_id, set_id, episode, current)`: episode `episode` of shard set
+    `set_id` and the window whose current latent is `current`. Memory is O(episodes):
+    windows are located by a binary search over the cumulative window counts.
+    """
+
+    def __init__(self, source: str, episodes: Sequence[tuple[int, int, int]], memory_frames: int):
+        # episodes: (set_id, episode index in the set, number of windows > 0); the w-th
+        # window of an episode has current latent memory_frames + w (geometry.py)
+        self.source_id = SOURCE_ID[source]
+        self.memory_frames = memory_frames
+        self.set_id = np.array([e[0] for e in episodes], np.int64)
+        self.episode = np.array([e[1] for e in episodes], np.int64)
+        counts = np.array([e[2] for e in episodes], np.int64)
+        self.first_window = np.concatenate([[0], np.cumsum(counts)])
+
+    def __len__(self) -> int:
+        return int(self.first_window[-1])
+
+    def __getitem__(self, i):
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(f"window {i} outside [0, {len(self)})")
+        e = int(np.searchsorted(self.first_window, i, side="right")) - 1
+        return (self.source_id, int(self.set_id[e]), int(self.episode[e]),
+                self.memory_frames + i - int(self.first_window[e]))
+
+    def next_episode_window(self, ref: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        """The same window offset in the source's next episode (clipped): the skip fallback."""
+        _, set_id, episode, current = ref
+        e = int(np.flatnonzero((self.set_id == set_id) & (self.episode == episode))[0])
+        nxt = (e + 1) % len(self.episode)
+        count = int(self.first_window[nxt + 1] - self.first_window[nxt])
+        offset = min(current - self.memory_frames, count - 1)
+        return self[int(self.first_window[nxt]) + offset]
+
+
+# ----------------------------------------------------------------------------------------
+# One window -> one sample
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Layout:
+    """Shapes shared by every sample (fixed across the run)."""
+
+    views: tuple[str, ...]
+    latent_shape: tuple[int, int, int]  # (h, w, z) per view
+    text_dim: int
+
+
+class WindowDecoder:
+    """Picklable map: window ref -> sample dict of fields.py (one sample, no batch dim).
+
+    Shard sets are opened lazily in whichever process runs it (mp_prefetch workers)."""
+
+    def __init__(self, cfg: LoaderConfig, layout: _Layout, stats: list[dict],
+                 indexes: dict[int, WindowIndex]):
+        self.cfg = cfg
+        self.layout = layout
+        self.stats = stats  # per shard set: embodiment -> {"action"|"state": (shift, scale)}
+        self.indexes = indexes  # source id -> WindowIndex (for the skip fallback)
+        self.umi_slots = device_slots()
+        self._sets: list[ShardSet] | None = None
+        self._texts: dict[tuple[int, str], np.ndarray] = {}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_sets"], state["_texts"] = None, {}
+        return state
+
+    def _set(self, set_id: int) -> ShardSet:
+        if self._sets is None:
+            self._sets = [ShardSet.open(d) for d in self.cfg.shard_dirs]
+        return self._sets[set_id]
+
+    def __call__(self, ref) -> dict[str, np.ndarray]:
+        skipped = 0
+        while True:
+            try:
+                sample = self.decode(ref)
+                sample["_skipped"] = np.int32(skipped)
+                return sample
+            except BadRecordError as e:
+                if self.cfg.on_bad_record == "raise" or skipped >= self.cfg.max_skips_per_sample:
+                    raise
+                log.warning("skipping bad record: %s", e)
+                skipped += 1
+                ref = self.indexes[ref[0]].next_episode_window(ref)
+
+    def _where(self, set_id: int, ep: EpisodeRef, lat: slice) -> str:
+        recs = [r for r, a, b in ep.records if r == ep.records[0][0] or (a < lat.stop and b > lat.start)]
+        return (f"{Path(self.cfg.shard_dirs[set_id]) / ep.shard} records {recs} "
+                f"(episode {ep.episode_id}, latents [{lat.start}, {lat.stop}))")
+
+    def decode(self, ref) -> dict[str, np.ndarray]:
+        source_id, set_id, episode, current = (int(x) for x in ref)
+        g, lay = self.cfg.geometry, self.layout
+        source = SOURCES[source_id]
+        ss = self._set(set_id)
+        ep_ref = ss.episodes[episode]
+        lat, steps = g.latent_slice(current), g.step_slice(current)
+        where = self._where(set_id, ep_ref, lat)
+        try:
+            ep = ss.read_episode(ep_ref, latent_range=(lat.start, lat.stop))
+            sample = self._assemble(source, ep, current, set_id, where)
+        except BadRecordError:
+            raise
+        except Exception as e:  # any read/shape failure is a bad record: name it
+            raise BadRecordError(f"{where}: {type(e).__name__}: {e}") from e
+        sample["window"] = np.array([source_id, set_id, episode, current], np.int32)
+        return sample
+
+    def _assemble(self, source: str, ep, current: int, set_id: int, where: str) -> dict:
+        """ep holds the window's latents only (read with latent_range = the window)."""
+        g, lay, cfg = self.cfg.geometry, self.layout, self.cfg
+        steps = g.step_slice(current)
+        rule = SOURCE_RULES[source]
+        T, (h, w, z), V = g.num_frames, lay.latent_shape, len(lay.views)
+
+        # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros
+        canvas = np.zeros((T, h, V * w, z), np.float32)
+        present = np.zeros(V, bool)
+        for i, view in enumerate(lay.views):
+            if view not in ep.latents:
+                continue
+            x = ep.latents[view]
+            if x.shape != (T, h, w, z):
+                raise BadRecordError(f"{where}: latents/{view} has shape {x.shape}, expected {(T, h, w, z)}")
+            canvas[:, :, i * w:(i + 1) * w] = x
+            present[i] = True
+        if not np.isfinite(canvas).all():
+            raise BadRecordError(f"{where}: latents are not finite")
+
+        uses_clock = rule.action_input or rule.state or rule.reward
+        H_a = g.action_horizon
+        actions = np.zeros((H_a, ACTION_DIM), np.float32)
+        action_obs = np.zeros((H_a, ACTION_DIM), bool)
+        state = np.zeros(STATE_DIM, np.float32)
+        state_obs = np.zeros(STATE_DIM, bool)
+        rewards = np.zeros(H_a, np.float32)
+        reward_obs = np.zeros(H_a, bool)
+        if uses_clock:
+            if ep.actions.shape[1:] != (ACTION_DIM,) or ep.state.shape[1:] != (STATE_DIM,):
+                raise BadRecordError(f"{where}: actions {ep.actions.shape} / state {ep.state.shape} "
+                                     f"are not [T, {ACTION_DIM}]")
+            if steps.stop > ep.num_steps:
+                raise BadRecordError(f"{where}: action chunk steps [{steps.start}, {steps.stop}) "
+                                     f"beyond the episode's {ep.num_steps} steps")
+            if int(ep.latent_step[current]) != steps.start:
+                raise BadRecordError(f"{where}: latent_step of current latent {current} is "
+                                     f"{int(ep.latent_step[current])}, the geometry says {steps.start}")
+            shift, scale = self._norm(set_id, ep.embodiment, "action", where)
+            actions = ((ep.actions[steps] - shift) / scale).astype(np.float32)
+            action_obs = ep.action_mask[steps] > 0
+            shift, scale = self._norm(set_id, ep.embodiment, "state", where)
+            state = ((ep.state[steps.start] - shift) / scale).astype(np.float32)
+            state_obs = ep.state_mask[steps.start] > 0
+            rewards = ep.rewards[steps].astype(np.float32)
+            reward_obs = ep.reward_mask[steps] > 0
+            for name, x, m in (("actions", actions, action_obs), ("state", state, state_obs),
+                               ("rewards", rewards, reward_obs)):
+                if not np.isfinite(x[m]).all():
+                    raise BadRecordError(f"{where}: observed {name} are not finite")
+
+        text, text_mask = self._text(set_id, ep.text_id)
+        masks = supervision_masks(
+            source, n_context=g.n_context, num_frames=T, view_present=present,
+            state_present=state_obs, action_observed=action_obs, reward_labelled=reward_obs,
+            umi_action_slots=self.umi_slots, umi_state_slots=self.umi_slots,
+            umi_action_weight=cfg.umi_action_weight)
+        sample = {"latents": canvas, "text": text, "text_mask": text_mask, "state": state,
+                  "actions": actions, "rewards": rewards, **masks,
+                  "source": np.int32(SOURCE_ID[source]), "embodiment": np.int32(EMBODIMENT_ID[ep.embodiment])}
+        return zero_unmasked(sample, views=V)
+
+    def _norm(self, set_id: int, embodiment: str, kind: str, where: str) -> tuple[np.ndarray, np.ndarray]:
+        table = self.stats[set_id]
+        if embodiment not in table:
+            raise BadRecordError(f"{where}: no normalisation statistics for embodiment {embodiment!r}")
+        return table[embodiment][kind]
+
+    def _text(self, set_id: int, text_id: str) -> tuple[np.ndarray, np.ndarray]:
+        L, D = self.cfg.text_len, self.layout.text_dim
+        text, mask = np.zeros((L, D), np.float32), np.zeros(L, np.float32)
+        if not text_id:
+            return text, mask
+        key = (set_id, text_id)
+        emb = self._texts.get(key)
+        if emb is None:
+            emb = self._set(set_id).text_embedding(text_id)
+            if emb.ndim != 2 or emb.shape[1] != D:
+                raise BadRecordError(f"text {text_id!r} of {self.cfg.shard_dirs[set_id]}: embedding "
+                                     f"shape {emb.shape}, expected [L, {D}]")
+            if len(self._texts) > 4096:  # bounded per-process cache of distinct instructions
+                self._texts.clear()
+            self._texts[key] = emb
+        n = min(L, emb.shape[0])
+        text[:n], mask[:n] = emb[:n], 1.0
+        return text, mask
+
+
+# ----------------------------------------------------------------------------------------
+# The pipeline
+# ----------------------------------------------------------------------------------------
+
+
+def _stream_seed(seed: int, source_id: int) -> int:
+    return int(np.random.SeedSequence([seed, source_id]).generate_state(1)[0])
+
+
+class Loader:
+    """Builds the grain pipeline of the module docstring for one process.
+
+    Construction reads only the shard sets' index.json / stats.json (no records)."""
+
+    def __init__(self, cfg: LoaderConfig, *, process_index: int = 0, process_count: int = 1):
+        if not cfg.shard_dirs:
+            raise ConfigError("LoaderConfig.shard_dirs is empty")
+        if not 0 <= process_index < process_count:
+            raise ConfigError(f"process_index {process_index} outside [0, {process_count})")
+        if cfg.global_batch_size % process_count:
+            raise ConfigError(f"LoaderConfig.global_batch_size={cfg.global_batch_size} is not divisible "
+                              f"by the process count {process_count}")
+        if cfg.weights and len(cfg.weights) != len(SOURCES):
+            raise ConfigError(f"LoaderConfig.weights needs {len(SOURCES)} values in the order {SOURCES}, "
+                              f"got {cfg.weights}")
+        if any(wt < 0 for wt in cfg.weights):
+            raise ConfigError(f"LoaderConfig.weights must be >= 0, got {cfg.weights}")
+        self.cfg = cfg
+        self.process_index, self.process_count = process_index, process_count
+        self.local_batch_size = cfg.global_batch_size // process_count
+        sets = [ShardSet.open(d) for d in cfg.shard_dirs]
+        self.layout = self._layout(sets)
+        self.stats = self._stats(sets)
+        self.indexes, self.hours = self._index(sets)
+        self.weights = self._weights()
+        self._decoder = WindowDecoder(cfg, self.layout, self._norm_tables(), self.indexes)
+        for s in sets:
+            s.close()
+
+    # -- construction ----------------------------------------------------------------------
+
+    def _layout(self, sets: list[ShardSet]) -> _Layout:
+        cfg = self.cfg
+        shapes = {tuple(s.latent_shape) for s in sets if s.latent_shape}
+        if len(shapes) != 1:
+            raise ConfigError(f"shard sets {cfg.shard_dirs} must share one latent shape, got {sorted(shapes)}")
+        views = cfg.views or tuple(v for v in VIEW_NAMES if any(v in s.views for s in sets))
+        unknown = [v for v in views if v not in VIEW_NAMES]
+        if unknown:
+            raise ConfigError(f"LoaderConfig.views: unknown views {unknown}; known: {VIEW_NAMES}")
+        dims = {int(t["dim"]) for s in sets for t in s.texts.values()}
+        if len(dims) > 1:
+            raise ConfigError(f"shard sets {cfg.shard_dirs} mix text embedding dims {sorted(dims)}")
+        return _Layout(views=tuple(views), latent_shape=shapes.pop(), text_dim=dims.pop() if dims else 0)
+
+    def _stats(self, sets: list[ShardSet]) -> list[dict]:
+        """Raw stats.json per set (or the configured one for every set)."""
+        if self.cfg.stats_path:
+            table = json.loads(Path(self.cfg.stats_path).read_text())
+            return [table] * len(sets)
+        missing = [str(s.directory) for s in sets if s.stats is None]
+        if missing:
+            raise ConfigError(f"shard sets without stats.json: {missing} (run finalize, or set stats_path)")
+        return [s.stats for s in sets]
+
+    def _norm_tables(self) -> list[dict]:
+        """Per set: embodiment -> kind -> (shift, scale); x_normalised = (x - shift) / scale."""
+        out = []
+        for st in self.stats:
+            table = {}
+            for emb, kinds in st["embodiments"].items():
+                table[emb] = {}
+                for kind in ("action", "state"):
+                    s = {k: np.asarray(v, np.float32) for k, v in kinds[kind].items()}
+                    if self.cfg.normalization == "mean_std":
+                        shift, scale = s["mean"], s["std"] + _NORM_EPS
+                    else:
+                        shift, scale = (s["q01"] + s["q99"]) / 2, (s["q99"] - s["q01"]) / 2 + _NORM_EPS
+                    table[emb][kind] = (shift, scale)
+            out.append(table)
+        return out
+
+    def _index(self, sets: list[ShardSet]) -> tuple[dict[int, WindowIndex], dict[str, float]]:
+        g = self.cfg.geometry
+        per_source: dict[str, list[tuple[int, int, int]]] = {s: [] for s in SOURCES}
+        hours = {s: 0.0 for s in SOURCES}
+        for set_id, ss in enumerate(sets):
+            for e, ep in enumerate(ss.episodes):
+                if ep.source not in per_source:
+                    raise ConfigError(f"{ss.directory}: episode {ep.episode_id} has unknown source {ep.source!r}")
+                rule = SOURCE_RULES[ep.source]
+                uses_clock = rule.action_input or rule.state or rule.reward
+                if uses_clock:
+                    ratio = ep.control_hz / ep.video_fps
+                    if abs(ratio - g.control_steps_per_frame) > 1e-6:
+                        raise ConfigError(
+                            f"{ss.directory / ep.shard}: episode {ep.episode_id} has control_hz/video_fps = "
+                            f"{ep.control_hz}/{ep.video_fps} = {ratio:g} but the geometry's "
+                            f"control_steps_per_frame is {g.control_steps_per_frame:g}")
+                n = g.num_windows(ep.num_latents, ep.num_steps if uses_clock else None)
+                hours[ep.source] += ep.duration_s / 3600.0
+                if n > 0:
+                    per_source[ep.source].append((set_id, e, n))
+        indexes = {}
+        for source, eps in per_source.items():
+            if eps:
+                indexes[SOURCE_ID[source]] = WindowIndex(source, eps, g.memory_frames)
+        if not indexes:
+            raise ConfigError(f"no episode in {self.cfg.shard_dirs} is long enough for a window of "
+                              f"{g.num_frames} latents")
+        return indexes, hours
+
+    def _weights(self) -> dict[int, float]:
+        """Source id -> mixture weight, over the sources that take part."""
+        if not self.cfg.weights:
+            w = {sid: self.hours[SOURCES[sid]] for sid in self.indexes}
+            if not any(v > 0 for v in w.values()):
+                w = {sid: 1.0 for sid in self.indexes}
+            return {sid: v for sid, v in w.items() if v > 0}
+        out = {}
+        for sid, wt in enumerate(self.cfg.weights):
+            if wt == 0:
+                continue
+            if sid not in self.indexes:
+                raise ConfigError(f"LoaderConfig.weights gives source {SOURCES[sid]!r} weight {wt} but "
+                                  f"{self.cfg.shard_dirs} have no window of it")
+            out[sid] = float(wt)
+        if not out:
+            raise ConfigError(f"LoaderConfig.weights {self.cfg.weights} select no source")
+        return out
+
+    # -- datasets --------------------------------------------------------------------------
+
+    @property
+    def num_windows(self) -> dict[str, int]:
+        return {SOURCES[sid]: len(idx) for sid, idx in self.indexes.items()}
+
+    def window_refs(self) -> grain.MapDataset:
+        """This process's stream of window refs (source, set, episode, current): no decoding."""
+        streams, weights = [], []
+        for sid, wt in sorted(self.weights.items()):
+            ds = grain.MapDataset.source(self.indexes[sid]).shuffle(seed=_stream_seed(self.cfg.seed, sid))
+            streams.append(ds.repeat(self.cfg.num_epochs))
+            weights.append(wt)
+        mixed = grain.MapDataset.mix(streams, weights) if len(streams) > 1 else streams[0]
+        return mixed[self.process_index::self.process_count]
+
+    def samples(self) -> grain.MapDataset:
+        """This process's stream of decoded samples (fields.py, no batch dim)."""
+        return self.window_refs().map(self._decoder)
+
+    def batches(self) -> grain.MapDataset:
+        """Fixed-shape local batches of `global_batch_size / process_count` samples."""
+        return self.samples().batch(self.local_batch_size, drop_remainder=True)
+
+    def iterator(self) -> "LoaderIterator":
+        """The training iterator (mp_prefetch workers when num_workers > 0)."""
+        cfg = self.cfg
+        ds = self.batches().to_iter_dataset(grain.ReadOptions(num_threads=max(cfg.read_threads, 1),
+                                                              prefetch_buffer_size=max(cfg.read_threads, 1)))
+        if cfg.num_workers > 0:
+            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers,
+                                                             per_worker_buffer_size=cfg.worker_buffer_size))
+        return LoaderIterator(iter(ds), self.weights)
+
+    def batch_shapes(self) -> dict[str, tuple[int, ...]]:
+        """fields.batch_shapes of this process's batches."""
+        g, (h, w, z) = self.cfg.geometry, self.layout.latent_shape
+        return fields.batch_shapes(batch=self.local_batch_size, frames=g.num_frames, height=h, width=w,
+                                   views=len(self.layout.views), channels=z, text_len=self.cfg.text_len,
+                                   text_dim=self.layout.text_dim, state_dim=STATE_DIM,
+                                   action_horizon=g.action_horizon, action_dim=ACTION_DIM)
+
+
+# ----------------------------------------------------------------------------------------
+# The iterator: counters + checkpointable state
+# ----------------------------------------------------------------------------------------
+
+
+class LoaderIterator(grain.DatasetIterator):
+    """Batches of the loader with per-source sample counters; a grain `DatasetIterator`, so
+    grain's orbax checkpoint handler saves and restores it (`save_args` / `restore_args`).
+
+    Counters are this process's: sum them over processes for global numbers."""
+
+    def __init__(self, inner: grain.DatasetIterator, weights: dict[int, float]):
+        super().__init__([inner])
+        self._inner = inner
+        self.weights = {SOURCES[sid]: wt for sid, wt in sorted(weights.items())}
+        self.source_counts = {name: 0 for name in SOURCES}
+        self.bad_records_skipped = 0
+        self.batches = 0
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        batch = next(self._inner)
+        self.bad_records_skipped += int(np.sum(batch.pop("_skipped")))
+        ids, counts = np.unique(batch["source"], return_counts=True)
+        for sid, n in zip(ids.tolist(), counts.tolist()):
+            self.source_counts[SOURCES[sid]] += n
+        self.batches += 1
+        return batch
+
+    def metrics(self) -> dict[str, int]:
+        """Counters for the training log: samples per source, skipped bad records, batches."""
+        out = {f"loader/samples/{k}": v for k, v in self.source_counts.items()}
+        out["loader/bad_records_skipped"] = self.bad_records_skipped
+        out["loader/batches"] = self.batches
+        return out
+
+    def get_state(self) -> dict[str, Any]:
+        return {"pipeline": self._inner.get_state(), "source_counts": dict(self.source_counts),
+                "bad_records_skipped": self.bad_records_skipped, "batches": self.batches,
+                "weights": dict(self.weights)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        if state.get("weights") != self.weights:
+            log.warning("loader mixture weights changed on resume: %s -> %s; continuing at batch %d of the "
+                        "new mixture (see data_pipeline.loader docstring)", state.get("weights"),
+                        self.weights, state.get("batches", 0))
+        self._inner.set_state(state["pipeline"])
+        self.source_counts = {name: int(state["source_counts"].get(name, 0)) for name in SOURCES}
+        self.bad_records_skipped = int(state["bad_records_skipped"])
+        self.batches = int(state["batches"])
+
+    def __str__(self) -> str:
+        return f"LoaderIterator(weights={self.weights})"
+
+
+def save_args(iterator: LoaderIterator):
+    """Orbax save args for the iterator (grain's handler): `manager.save(step,
+    args=ocp.args.Composite(**{ITERATOR_ITEM: save_args(it), ...}))`."""
+    return grain.checkpoint.CheckpointSave(iterator)
+
+
+def restore_args(iterator: LoaderIterator):
+    """Orbax restore args: restores the state into `iterator` (built from the same config)."""
+    return grain.checkpoint.CheckpointRestore(iterator)

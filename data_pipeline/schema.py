@@ -1,0 +1,327 @@
+"""The versioned episode schema and the unified action/state space (DESIGN.md §2).
+
+Schema version 1.
+
+Unified action/state vector
+---------------------------
+Every embodiment's state and commanded action is written into ONE padded vector whose
+dimensions are the named slots below (`SLOTS`, in this order; `ACTION_DIM = STATE_DIM = 37`).
+State and action share the layout: an action slot holds the *commanded* value of the same
+quantity the state slot measures (end-effector pose targets, gripper command, joint targets,
+base velocity, head/waist targets). A per-dimension mask says which dims a sample really has.
+
+| slot            | dims | meaning                                                    |
+|-----------------|------|------------------------------------------------------------|
+| left_ee_pos     | 3    | left (or only) end-effector position x, y, z [m], base frame |
+| left_ee_quat    | 4    | left end-effector orientation quaternion x, y, z, w (w >= 0) |
+| left_gripper    | 1    | left gripper opening in [0, 1] (0 closed, 1 open)          |
+| right_ee_pos    | 3    | right end-effector position                                |
+| right_ee_quat   | 4    | right end-effector orientation (x, y, z, w), w >= 0        |
+| right_gripper   | 1    | right gripper opening in [0, 1]                            |
+| left_joints     | 7    | left arm joint positions [rad]; 6-DoF arms fill the first 6 |
+| right_joints    | 7    | right arm joint positions [rad]                            |
+| base            | 3    | mobile base velocity vx, vy [m/s], wz [rad/s]              |
+| head            | 2    | head pan, tilt [rad]                                       |
+| waist           | 2    | waist pitch, lift                                          |
+
+Quaternions are canonicalised to w >= 0 so that q and -q (the same rotation) map to one value.
+
+Embodiments (`EMBODIMENTS`, index = the `embodiment` id of fields.py) and the dims each fills:
+
+| embodiment  | fills                                                                     |
+|-------------|---------------------------------------------------------------------------|
+| agibot_g01  | both ee pose + gripper, 7+7 joints, head (2), waist (2)                   |
+| arx         | both ee pose + gripper, 6+6 joints (first 6 of each joint slot)           |
+| franka_dual | both ee pose + gripper, 7+7 joints                                        |
+| umi         | left ee pose + left gripper ONLY (a hand-held gripper has nothing else)   |
+| human       | nothing (egocentric video: no robot-compatible state or action)           |
+| synthetic   | left ee pos (x, y) + left gripper: the procedural test scenes; its ee     |
+|             | actions are per-step deltas (`action_kind="delta"`), all others absolute  |
+
+Camera views
+------------
+Views are named from `VIEW_NAMES` (head / left_wrist / right_wrist / ego / side). Each
+episode records which views it has; a shard set's view list is the union of its episodes'
+views in this canonical order, and the loader fills a missing view with zeros + view mask 0.
+
+Episode and time alignment
+--------------------------
+An `Episode` holds control-clock arrays of length `T_ctrl` (timestamps, state, actions,
+masks, rewards) sampled at `control_hz`, and per-view video resampled to `video_fps` on the
+same time origin: video frame k is at `t0 + k / video_fps`, control step j at `t0 + j / control_hz`.
+Video is trimmed to `T_vid = 4n + 1` frames. The causal Wan VAE maps frame 0 alone to latent 0
+and frames 4i-3..4i to latent i (i >= 1), so latent i "ends" at video frame 4i;
+`latent_step[i]` is the control step at (or just before) that frame's time. With the
+worked example of DESIGN.md §2 (30 Hz control, 20 fps video) `latent_step[i] = 6 i`:
+the action chunk that follows the current latent i starts at step 6 i, and each future
+latent frame spans 6 actions.
+
+Subtask segments are half-open control-step ranges [start, end) with a progress breakpoint
+(the task progress reached when the segment succeeds, in [0, 1]) and a success flag.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from data_pipeline.fields import SOURCES
+
+SCHEMA_VERSION = 1
+
+# (slot name, width) in vector order.
+SLOTS: tuple[tuple[str, int], ...] = (
+    ("left_ee_pos", 3),
+    ("left_ee_quat", 4),
+    ("left_gripper", 1),
+    ("right_ee_pos", 3),
+    ("right_ee_quat", 4),
+    ("right_gripper", 1),
+    ("left_joints", 7),
+    ("right_joints", 7),
+    ("base", 3),
+    ("head", 2),
+    ("waist", 2),
+)
+SLOT_WIDTH = dict(SLOTS)
+SLOT_OFFSET: dict[str, int] = {}
+_off = 0
+for _name, _w in SLOTS:
+    SLOT_OFFSET[_name] = _off
+    _off += _w
+ACTION_DIM = STATE_DIM = _off  # 37
+del _off, _name, _w
+
+DIM_NAMES: tuple[str, ...] = tuple(f"{name}[{i}]" for name, w in SLOTS for i in range(w))
+
+VIEW_NAMES: tuple[str, ...] = ("head", "left_wrist", "right_wrist", "ego", "side")
+
+OUTCOMES = ("success", "failure", "unknown")
+
+
+@dataclass(frozen=True)
+class EmbodimentSpec:
+    """Which dims of the unified vector an embodiment provides: slot -> number of leading dims."""
+
+    name: str
+    slots: dict[str, int]
+    description: str = ""
+    # "absolute": pose/joint actions are commanded targets; "delta": per-step commanded change
+    # of the end-effector position (the gripper command is absolute either way).
+    action_kind: str = "absolute"
+
+    def mask(self) -> np.ndarray:
+        """[ACTION_DIM] float32: 1 on the dims this embodiment fills."""
+        m = np.zeros(ACTION_DIM, np.float32)
+        for slot, n in self.slots.items():
+            m[SLOT_OFFSET[slot]:SLOT_OFFSET[slot] + n] = 1.0
+        return m
+
+
+_ARM = {"ee_pos": 3, "ee_quat": 4, "gripper": 1}
+
+
+def _arms(sides=("left", "right"), joints: int | None = 7) -> dict[str, int]:
+    out = {}
+    for s in sides:
+        out.update({f"{s}_{k}": v for k, v in _ARM.items()})
+        if joints:
+            out[f"{s}_joints"] = joints
+    return out
+
+
+EMBODIMENT_SPECS: tuple[EmbodimentSpec, ...] = (
+    EmbodimentSpec("agibot_g01", {**_arms(), "head": 2, "waist": 2},
+                   "AGIBOT G01 humanoid: two 7-DoF arms with grippers, 2-DoF head and waist"),
+    EmbodimentSpec("arx", _arms(joints=6), "ARX dual 6-DoF arms with parallel grippers"),
+    EmbodimentSpec("franka_dual", _arms(), "two Franka Panda 7-DoF arms with Franka hands"),
+    EmbodimentSpec("umi", _arms(("left",), joints=None),
+                   "UMI hand-held gripper: end-effector pose (SLAM) and gripper width only"),
+    EmbodimentSpec("human", {}, "egocentric human video: no state or action"),
+    EmbodimentSpec("synthetic", {"left_ee_pos": 2, "left_gripper": 1},
+                   "procedural 2-D table scenes of data_pipeline.synthetic (clearly synthetic)",
+                   action_kind="delta"),
+)
+EMBODIMENTS: tuple[str, ...] = tuple(e.name for e in EMBODIMENT_SPECS)
+EMBODIMENT_ID = {name: i for i, name in enumerate(EMBODIMENTS)}
+EMBODIMENT = {e.name: e for e in EMBODIMENT_SPECS}
+
+
+class SchemaError(ValueError):
+    """An episode that violates the schema; the message names the episode and the field."""
+
+
+def embodiment_spec(name: str) -> EmbodimentSpec:
+    if name not in EMBODIMENT:
+        raise SchemaError(f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENTS)}")
+    return EMBODIMENT[name]
+
+
+def slot_slice(slot: str, n: int | None = None) -> slice:
+    """The vector slice of `slot` (its first `n` dims when given)."""
+    if slot not in SLOT_OFFSET:
+        raise SchemaError(f"unknown slot {slot!r}; known: {', '.join(SLOT_WIDTH)}")
+    n = SLOT_WIDTH[slot] if n is None else n
+    if not 0 < n <= SLOT_WIDTH[slot]:
+        raise SchemaError(f"slot {slot!r} has {SLOT_WIDTH[slot]} dims, asked for {n}")
+    return slice(SLOT_OFFSET[slot], SLOT_OFFSET[slot] + n)
+
+
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """[..., 4] (x, y, z, w) unit quaternions with w >= 0."""
+    q = np.asarray(q, np.float64)
+    q = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+@dataclass
+class Segment:
+    """A subtask segment: control steps [start, end), progress breakpoint reached at its end."""
+
+    name: str
+    start: int
+    end: int
+    progress: float
+    success: bool = True
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Segment":
+        return cls(str(d["name"]), int(d["start"]), int(d["end"]), float(d["progress"]),
+                   bool(d.get("success", True)))
+
+
+@dataclass
+class Episode:
+    """One episode, before (`frames`) or after (`latents`) encoding. Shapes:
+
+    timestamps [T_ctrl] float64 seconds from the episode start, on the control clock;
+    state, state_mask, actions, action_mask [T_ctrl, 37] float32;
+    rewards, reward_mask [T_ctrl] float32 (filled by data_pipeline.labels at build time);
+    frames: view -> [T_vid, H, W, 3] uint8 (T_vid = 4n + 1, at video_fps);
+    latents: view -> [T_lat, h, w, z] float32 with T_lat = 1 + (T_vid - 1) // 4;
+    latent_step [T_lat] int32: control step aligned with the last video frame of each latent
+    (derived from the clocks; kept for the whole episode when only a latent range is read).
+    """
+
+    episode_id: str
+    source: str
+    embodiment: str
+    control_hz: float
+    video_fps: float
+    timestamps: np.ndarray
+    state: np.ndarray
+    state_mask: np.ndarray
+    actions: np.ndarray
+    action_mask: np.ndarray
+    views: tuple[str, ...]
+    instruction: str = ""
+    segments: list[Segment] = field(default_factory=list)
+    outcome: str = "unknown"
+    frames: dict[str, np.ndarray] | None = None
+    latents: dict[str, np.ndarray] | None = None
+    rewards: np.ndarray | None = None
+    reward_mask: np.ndarray | None = None
+    text_id: str = ""
+    origin: str = ""  # the raw file this episode came from
+    meta: dict[str, Any] = field(default_factory=dict)
+    latent_step: np.ndarray | None = None  # [T_lat] int32, derived from the clocks when None
+
+    def __post_init__(self):
+        if self.latent_step is None and (self.frames or self.latents):
+            n_lat = (1 + (next(iter(self.frames.values())).shape[0] - 1) // 4 if self.frames
+                     else next(iter(self.latents.values())).shape[0])
+            self.latent_step = latent_steps(n_lat, self.control_hz, self.video_fps, self.num_steps)
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.timestamps.shape[0])
+
+    @property
+    def num_latents(self) -> int:
+        """Latent frames of the whole episode (also when only a latent range was read)."""
+        return 0 if self.latent_step is None else int(self.latent_step.shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        if self.frames:
+            return int(next(iter(self.frames.values())).shape[0])
+        return 1 + 4 * (self.num_latents - 1) if self.num_latents else 0
+
+    @property
+    def duration_s(self) -> float:
+        return self.num_steps / self.control_hz
+
+    def view_stack(self, view_names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Latents in the given view order: ([T_lat, V, h, w, z], view_mask [V]); zeros where missing."""
+        if not self.latents:
+            raise SchemaError(f"episode {self.episode_id}: has no latents (not encoded)")
+        ref = next(iter(self.latents.values()))
+        out = np.zeros((ref.shape[0], len(view_names)) + ref.shape[1:], np.float32)
+        mask = np.zeros(len(view_names), np.float32)
+        for i, v in enumerate(view_names):
+            if v in self.latents:
+                out[:, i] = self.latents[v]
+                mask[i] = 1.0
+        return out, mask
+
+    def validate(self) -> None:
+        """Raise SchemaError naming the episode and field on any inconsistency."""
+        eid = self.episode_id
+        if self.source not in SOURCES:
+            raise SchemaError(f"episode {eid}: source {self.source!r} not in {SOURCES}")
+        embodiment_spec(self.embodiment)
+        if self.outcome not in OUTCOMES:
+            raise SchemaError(f"episode {eid}: outcome {self.outcome!r} not in {OUTCOMES}")
+        T = self.num_steps
+        for name, shape in (("state", (T, STATE_DIM)), ("state_mask", (T, STATE_DIM)),
+                            ("actions", (T, ACTION_DIM)), ("action_mask", (T, ACTION_DIM))):
+            got = tuple(np.shape(getattr(self, name)))
+            if got != shape:
+                raise SchemaError(f"episode {eid}: {name} has shape {got}, expected {shape}")
+        for name in ("rewards", "reward_mask"):
+            arr = getattr(self, name)
+            if arr is not None and tuple(arr.shape) != (T,):
+                raise SchemaError(f"episode {eid}: {name} has shape {arr.shape}, expected ({T},)")
+        for v in self.views:
+            if v not in VIEW_NAMES:
+                raise SchemaError(f"episode {eid}: view {v!r} not in {VIEW_NAMES}")
+        if self.frames is not None:
+            if set(self.frames) != set(self.views):
+                raise SchemaError(f"episode {eid}: frames views {sorted(self.frames)} != views {self.views}")
+            lengths = {v: f.shape[0] for v, f in self.frames.items()}
+            for v, f in self.frames.items():
+                if f.ndim != 4 or f.shape[-1] != 3 or f.dtype != np.uint8:
+                    raise SchemaError(f"episode {eid}: frames[{v}] must be uint8 [T, H, W, 3], got "
+                                      f"{f.dtype} {f.shape}")
+            if len(set(lengths.values())) > 1 or (next(iter(lengths.values()), 1) - 1) % 4:
+                raise SchemaError(f"episode {eid}: frame counts {lengths} must be equal and 4n+1")
+        if self.latents is not None:
+            shapes = {v: l.shape for v, l in self.latents.items()}
+            if set(self.latents) != set(self.views):
+                raise SchemaError(f"episode {eid}: latents views {sorted(self.latents)} != views {self.views}")
+            if len({s for s in shapes.values()}) > 1:
+                raise SchemaError(f"episode {eid}: latent shapes differ across views: {shapes}")
+        for s in self.segments:
+            if not (0 <= s.start < s.end <= T):
+                raise SchemaError(f"episode {eid}: segment {s.name!r} [{s.start}, {s.end}) outside [0, {T})")
+        if self.latent_step is not None and self.latent_step.size:
+            last = self.latent_step[-1]
+            if last >= T:
+                raise SchemaError(f"episode {eid}: video ends at control step {last} but there are only {T} steps")
+
+
+def latent_steps(num_latents: int, control_hz: float, video_fps: float, num_steps: int) -> np.ndarray:
+    """[T_lat] int32: control step j = floor(4 i * control_hz / video_fps) of latent i's last frame."""
+    i = np.arange(num_latents)
+    return np.floor(4 * i * control_hz / video_fps + 1e-6).astype(np.int32)
+
+
+def empty_vector(num_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Zero values and zero mask, [T, 37] float32 each."""
+    return np.zeros((num_steps, ACTION_DIM), np.float32), np.zeros((num_steps, ACTION_DIM), np.float32)

@@ -1,0 +1,62 @@
+"""`tau0 plan --config experiments/<name>.py --devices N`: compile the train step ahead of time
+for a mesh of N devices with abstract inputs and print per-device parameter, optimizer-state,
+activation/temporary memory and FLOPs per step.
+
+When this process has fewer than N devices, the plan runs in a subprocess on N simulated CPU
+host devices (XLA_FLAGS=--xla_force_host_platform_device_count=N). The CPU backend's memory
+figure is an estimate of what a TPU/GPU compile of the same program needs (other backends
+fuse, rematerialise and lay out buffers differently); on N real accelerators the figure is
+the real compile's."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+
+_CHILD_ENV = "TAU0_PLAN_CHILD"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.description = ("Compile the train step ahead of time for a mesh of N devices with abstract inputs "
+                     "and print per-device parameter, optimizer-state, activation/temporary memory and "
+                     "FLOPs per step.\n\n" + __doc__.split("\n\n", 1)[1])
+    p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
+    p.add_argument("--devices", type=int, required=True, help="number of devices of the mesh to plan for")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, repeatable")
+
+
+def _spawn(args: argparse.Namespace) -> int:
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={args.devices}"])
+    env["JAX_PLATFORMS"] = "cpu"
+    env[_CHILD_ENV] = "1"
+    cmd = [sys.executable, "-m", "tau0_jax.cli", "plan", "--config", args.config, "--devices", str(args.devices)]
+    for o in args.overrides:
+        cmd += ["--set", o]
+    return subprocess.call(cmd, env=env)
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    if jax.device_count() < args.devices:
+        if os.environ.get(_CHILD_ENV):
+            raise SystemExit(f"tau0 plan: asked for {args.devices} devices but the simulated CPU platform "
+                             f"has {jax.device_count()} (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
+        return _spawn(args)
+
+    from tau0_jax import sharding
+    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.plan import format_report, plan
+
+    cfg = load_experiment(args.config, args.overrides)
+    mesh = sharding.make_mesh(cfg.mesh, jax.devices()[: args.devices])
+    print(f"plan: {cfg.name} (kind={cfg.kind}) on {args.devices} x {jax.devices()[0].platform}", flush=True)
+    for line in format_report(plan(cfg, mesh)):
+        print(line, flush=True)
+    return 0

@@ -1,0 +1,31 @@
+"""`tau0 train --config experiments/<name>.py [--set key=value ...]`: run (or resume) an
+experiment. Multi-host: set TAU0_COORDINATOR / TAU0_NUM_PROCESSES / TAU0_PROCESS_ID (or run
+under SLURM / on a TPU pod slice) and start the same command on every host."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tau0_jax import sharding
+
+    sharding.initialize_distributed()  # before anything touches a JAX backend
+
+    import jax
+
+    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.loop import train
+
+    cfg = load_experiment(args.config, args.overrides)
+    summary = train(cfg)
+    if jax.process_index() == 0:
+        print("summary: " + json.dumps(summary), flush=True)
+    return 0

@@ -1,0 +1,199 @@
+"""Read and write safetensors checkpoint directories, one tensor at a time.
+
+A directory holds either one `*.safetensors` file or shards plus a
+`<name>.safetensors.index.json` (`{"weight_map": {tensor: file}}`), as `save_pretrained`
+writes them. Files are memory-mapped and each tensor is a zero-copy numpy view, so a
+multi-GB checkpoint is never read into host memory as a whole; `place` copies only the
+slices each device needs straight into a `jax.sharding.Sharding`.
+
+The format (https://github.com/huggingface/safetensors): 8-byte little-endian header
+length, a JSON header `{name: {"dtype", "shape", "data_offsets": [begin, end]}, ...,
+"__metadata__": {...}}`, then the raw little-endian tensor bytes. We parse it here rather
+than through `safetensors.numpy` because that one has no bfloat16 / float8 numpy dtypes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import jax
+import ml_dtypes
+import numpy as np
+
+__all__ = ["SafetensorsDir", "place", "read_header", "write_file", "write_dir"]
+
+_DTYPES: dict[str, np.dtype] = {
+    "F64": np.dtype(np.float64), "F32": np.dtype(np.float32), "F16": np.dtype(np.float16),
+    "BF16": np.dtype(ml_dtypes.bfloat16), "F8_E4M3": np.dtype(ml_dtypes.float8_e4m3fn),
+    "F8_E5M2": np.dtype(ml_dtypes.float8_e5m2),
+    "I64": np.dtype(np.int64), "I32": np.dtype(np.int32), "I16": np.dtype(np.int16), "I8": np.dtype(np.int8),
+    "U64": np.dtype(np.uint64), "U32": np.dtype(np.uint32), "U16": np.dtype(np.uint16), "U8": np.dtype(np.uint8),
+    "BOOL": np.dtype(np.bool_),
+}
+_NAMES = {v: k for k, v in _DTYPES.items()}
+
+
+def read_header(path: str | os.PathLike) -> tuple[dict[str, Any], int]:
+    """(header dict without __metadata__, byte offset where the data starts) of one file."""
+    with open(path, "rb") as f:
+        raw = f.read(8)
+        if len(raw) != 8:
+            raise ValueError(f"{path}: not a safetensors file (shorter than 8 bytes)")
+        (n,) = struct.unpack("<Q", raw)
+        try:
+            header = json.loads(f.read(n))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: bad safetensors header ({e})") from None
+    header.pop("__metadata__", None)
+    return header, 8 + n
+
+
+class SafetensorsDir(Mapping[str, np.ndarray]):
+    """A checkpoint directory (or a single .safetensors file) as a lazy name -> array mapping.
+
+    `d[name]` is a read-only memory-mapped numpy view (no copy); iterate with `d.items()`
+    to visit tensors one at a time. `shape(name)` / `dtype(name)` read only the header.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        path = Path(path)
+        if path.is_file():
+            files = [path]
+            self.root = path.parent
+        elif path.is_dir():
+            self.root = path
+            files = sorted(path.glob("*.safetensors"))
+            indexes = sorted(path.glob("*.safetensors.index.json"))
+            if len(indexes) > 1:
+                raise ValueError(f"{path}: several index files {[p.name for p in indexes]}; pass one file")
+            if indexes:
+                weight_map = json.loads(indexes[0].read_text())["weight_map"]
+                names = sorted(set(weight_map.values()))
+                missing = [n for n in names if not (path / n).is_file()]
+                if missing:
+                    raise FileNotFoundError(f"{indexes[0]} names shard files that are missing: {missing}")
+                files = [path / n for n in names]
+        else:
+            raise FileNotFoundError(f"{path}: no such checkpoint file or directory")
+        if not files:
+            raise FileNotFoundError(f"{path}: no *.safetensors files")
+        self._entries: dict[str, tuple[Path, dict, int]] = {}
+        for file in files:
+            header, start = read_header(file)
+            for name, info in header.items():
+                if name in self._entries:
+                    raise ValueError(f"tensor {name!r} appears in both {self._entries[name][0]} and {file}")
+                if info["dtype"] not in _DTYPES:
+                    raise ValueError(f"{file}: tensor {name!r} has unsupported dtype {info['dtype']}")
+                self._entries[name] = (file, info, start)
+        self._maps: dict[Path, np.memmap] = {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._entries:
+            raise KeyError(f"{name!r} is not in the checkpoint {self.root}")
+        file, info, start = self._entries[name]
+        if file not in self._maps:
+            self._maps[file] = np.memmap(file, dtype=np.uint8, mode="r")
+        begin, end = info["data_offsets"]
+        raw = self._maps[file][start + begin:start + end]
+        return raw.view(_DTYPES[info["dtype"]]).reshape(info["shape"])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        return tuple(self._entries[name][1]["shape"])
+
+    def dtype(self, name: str) -> np.dtype:
+        return _DTYPES[self._entries[name][1]["dtype"]]
+
+    def file_of(self, name: str) -> Path:
+        return self._entries[name][0]
+
+
+def place(shape: tuple[int, ...], dtype: Any, sharding: jax.sharding.Sharding | None,
+          read: Callable[[tuple[slice, ...]], np.ndarray]) -> jax.Array:
+    """A jax.Array of `shape`/`dtype` in `sharding` whose device shards come from `read(index)`.
+
+    `read` gets a tuple of slices (one per dim) and returns that block; it is called once
+    per distinct shard, so only the needed slices of a memory-mapped tensor are read.
+    `sharding=None` puts the whole array on the default device.
+    """
+    dtype = np.dtype(dtype)
+
+    def block(index):
+        index = tuple(index) + (slice(None),) * (len(shape) - len(index))
+        out = np.asarray(read(index), dtype=dtype)
+        expected = tuple(len(range(*s.indices(n))) for s, n in zip(index, shape))
+        if out.shape != expected:
+            raise ValueError(f"place: read{index} returned shape {out.shape}, expected {expected}")
+        return out
+
+    if sharding is None:
+        return jax.device_put(block(()))
+    return jax.make_array_from_callback(tuple(shape), sharding, block)
+
+
+def write_file(tensors: Mapping[str, np.ndarray], path: str | os.PathLike,
+               metadata: dict[str, str] | None = None) -> int:
+    """Write one .safetensors file; returns the bytes of tensor data written."""
+    header: dict[str, Any] = {}
+    offset = 0
+    arrays = {}
+    for name in sorted(tensors):
+        arr = np.asarray(tensors[name])
+        if arr.dtype not in _NAMES:
+            raise ValueError(f"tensor {name!r}: dtype {arr.dtype} cannot be stored in safetensors")
+        arrays[name] = arr
+        header[name] = {"dtype": _NAMES[arr.dtype], "shape": list(arr.shape),
+                        "data_offsets": [offset, offset + arr.nbytes]}
+        offset += arr.nbytes
+    if metadata:
+        header["__metadata__"] = dict(metadata)
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)  # data starts 8-aligned
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(blob)))
+        f.write(blob)
+        for name in sorted(arrays):
+            f.write(np.ascontiguousarray(arrays[name]).astype(arrays[name].dtype.newbyteorder("<"), copy=False)
+                    .tobytes())
+    return offset
+
+
+def write_dir(tensors: Mapping[str, np.ndarray], out_dir: str | os.PathLike, *,
+              basename: str = "model", max_shard_bytes: int = 5 * 2**30) -> list[Path]:
+    """Write tensors as `<basename>.safetensors`, or, when they exceed `max_shard_bytes`,
+    as `<basename>-0000i-of-0000n.safetensors` shards plus `<basename>.safetensors.index.json`
+    (the layout `save_pretrained` writes). Returns the written files."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    shards: list[list[str]] = [[]]
+    size = 0
+    for name in sorted(tensors):
+        nbytes = np.asarray(tensors[name]).nbytes
+        if shards[-1] and size + nbytes > max_shard_bytes:
+            shards.append([])
+            size = 0
+        shards[-1].append(name)
+        size += nbytes
+    if len(shards) == 1:
+        path = out / f"{basename}.safetensors"
+        write_file(tensors, path)
+        return [path]
+    files, weight_map, total = [], {}, 0
+    for i, names in enumerate(shards):
+        path = out / f"{basename}-{i + 1:05d}-of-{len(shards):05d}.safetensors"
+        total += write_file({n: tensors[n] for n in names}, path)
+        weight_map.update({n: path.name for n in names})
+        files.append(path)
+    index = out / f"{basename}.safetensors.index.json"
+    index.write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))
+    return files + [index]

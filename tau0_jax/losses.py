@@ -1,0 +1,183 @@
+"""Masked losses and per-source metrics (DESIGN.md §2 "Supervision masks").
+
+A loss term is the mask-weighted mean of a per-element error over its supervision mask:
+
+    term = Σ_i m_i · err_i / Σ_i m_i,         and term = 0 when Σ_i m_i = 0 (never NaN).
+
+Masked-out elements are selected away with `jnp.where` before they are multiplied, so an
+inf/NaN sitting at a masked position cannot leak into the value or the gradient.
+
+Per-source metrics use the same ratio restricted to the samples of one source
+(`data_pipeline.fields.SOURCES`): `"{term}/{source}"`. The overall term is the ratio of the
+batch sums (not the mean of per-source ratios), so it is exactly what the optimiser sees.
+
+    masked_mean(x, mask)                       -> scalar
+    masked_mse(pred, target, mask)             -> scalar
+    per_sample_sums(x, mask)                   -> (num [B], den [B])
+    source_metrics(name, num, den, source)     -> {"name": ., "name/robot": ., ...}
+    masked_mse_term(name, pred, target, mask, source) -> (scalar, metrics)
+    video_term(pred, target, video_mask, source)           -> (scalar, metrics)  canvas latents
+    sample_vam_times(cfg, rng, B, T)           -> (regime [B], u_z [B, T], u_a [B])
+    vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 1)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from data_pipeline.fields import SOURCES, check_batch
+from tau0_jax import flow
+from tau0_jax.configs import VAMConfig
+from tau0_jax.models import canvas
+from tau0_jax.models import vam as vam_model
+
+
+def _broadcast_mask(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Broadcast `mask` to `x`'s shape; a mask of lower rank aligns with x's leading dims."""
+    mask = jnp.asarray(mask, jnp.float32)
+    if mask.ndim < x.ndim:
+        mask = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+    try:
+        return jnp.broadcast_to(mask, x.shape)
+    except ValueError:
+        raise ValueError(f"mask of shape {mask.shape} does not broadcast to values of shape {x.shape}") from None
+
+
+def safe_ratio(num: jax.Array, den: jax.Array) -> jax.Array:
+    """num / den, and 0 where den == 0 (gradient-safe: no 0/0 is ever evaluated)."""
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def per_sample_sums(x: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per-sample masked sums of x [B, ...] and of the mask: (num [B], den [B]), fp32."""
+    x = jnp.asarray(x, jnp.float32)
+    m = _broadcast_mask(x, mask)
+    xm = jnp.where(m > 0, x, 0.0) * m
+    axes = tuple(range(1, x.ndim))
+    return jnp.sum(xm, axis=axes), jnp.sum(m, axis=axes)
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Σ m·x / Σ m over all elements; 0 for an empty mask. `mask` broadcasts to x (leading dims)."""
+    num, den = per_sample_sums(x.reshape((1,) + x.shape), jnp.asarray(mask)[None])
+    return safe_ratio(num[0], den[0])
+
+
+def _masked_square_error(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """(pred − target)² with masked positions selected to 0 *before* squaring (NaN/inf-safe grads)."""
+    diff = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)
+    return jnp.square(jnp.where(_broadcast_mask(diff, mask) > 0, diff, 0.0))
+
+
+def masked_mse(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Masked mean of (pred − target)²; 0 for an empty mask."""
+    return masked_mean(_masked_square_error(pred, target, mask), mask)
+
+
+def source_metrics(name: str, num: jax.Array, den: jax.Array, source: jax.Array,
+                   sources: tuple[str, ...] = SOURCES) -> dict[str, jax.Array]:
+    """The term overall (`name`) and per source (`name/<source>`) from per-sample sums.
+
+    num, den: [B] per-sample masked sums (see `per_sample_sums`); source: [B] int ids.
+    A source with no supervised element in the batch reports 0.
+    """
+    out = {name: safe_ratio(jnp.sum(num), jnp.sum(den))}
+    for i, src in enumerate(sources):
+        sel = (source == i)
+        out[f"{name}/{src}"] = safe_ratio(jnp.sum(jnp.where(sel, num, 0.0)), jnp.sum(jnp.where(sel, den, 0.0)))
+    return out
+
+
+def masked_mse_term(name: str, pred: jax.Array, target: jax.Array, mask: jax.Array,
+                    source: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """One loss term: (masked MSE over the batch, its overall and per-source metrics).
+
+    pred, target: [B, ...]; mask broadcasts to them (leading dims); source: [B].
+    """
+    num, den = per_sample_sums(_masked_square_error(pred, target, mask), mask)
+    metrics = source_metrics(name, num, den, source)
+    metrics[f"{name}/weight"] = jnp.sum(den)
+    return metrics[name], metrics
+
+
+def video_term(pred: jax.Array, target: jax.Array, video_mask: jax.Array, source: jax.Array,
+               name: str = "video") -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Masked video MSE over canvas latents: pred/target [B, T, H, V·W, C], video_mask [B, T, V]
+    (weight per latent frame and view; a missing view's canvas columns carry 0)."""
+    num_views = video_mask.shape[-1]
+    to_views = lambda x: canvas.canvas_to_views(x, num_views)  # [B, V, T, H, W, C]
+    return masked_mse_term(name, to_views(pred), to_views(target), jnp.swapaxes(video_mask, 1, 2), source)
+
+
+# ----------------------------------------------------------------------------------------
+# VAM (paper §4.2, Eq. 1)
+# ----------------------------------------------------------------------------------------
+
+REGIMES = ("independent", "action_only", "clean_future")
+
+
+def sample_vam_times(cfg: VAMConfig, rng: jax.Array, batch_size: int, num_frames: int):
+    """Per-sample training noise levels under the regime mixture of VAMConfig.
+
+    Returns (regime [B] int in REGIMES order, u_z [B, T], u_a [B]): context frames u_z = 0;
+    future frames u_z ~ cfg.video_time (independent), 1 (action-only) or 0 (clean future);
+    u_a ~ cfg.action.time in every regime.
+    """
+    r_regime, r_z, r_a = jax.random.split(rng, 3)
+    regime = jax.random.choice(r_regime, len(REGIMES), (batch_size,), p=jnp.asarray(cfg.regime_probs))
+    u_sampled = flow.sample_time(r_z, (batch_size,), cfg.video_time)
+    u_future = jnp.select([regime == 0, regime == 1], [u_sampled, jnp.ones_like(u_sampled)], 0.0)
+    is_future = jnp.arange(num_frames) >= cfg.n_context
+    u_z = jnp.where(is_future[None, :], u_future[:, None], 0.0)
+    u_a = flow.sample_time(r_a, (batch_size,), cfg.action.time)
+    return regime, u_z, u_a
+
+
+def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L = λ_z·masked_mse(v̂_z, ε_z − z) + λ_a·masked_mse(v̂_a, ε_a − a)   (paper Eq. 1).
+
+    batch: data_pipeline.fields. Missing data is zeroed on input: actions where
+    action_loss_mask = 0 (noise included, so the branch sees exactly 0 there), state where
+    state_mask = 0 (inside the model), canvas columns of absent views (inside the model).
+    The video term covers future frames × present views × video_mask and is masked for
+    clean-future (LAR-regime) samples; the action term is action_loss_mask-weighted.
+    Metrics: loss, video, action (overall and "/<source>"), the regime fractions.
+    """
+    check_batch(batch)
+    latents = batch["latents"]
+    b, t = latents.shape[:2]
+    if t <= cfg.n_context:
+        raise ValueError(f"batch latents {tuple(latents.shape)} have {t} frames; VAMConfig.n_context="
+                         f"{cfg.n_context} leaves no future frame")
+    r_time, r_ez, r_ea = jax.random.split(rng, 3)
+    regime, u_z, u_a = sample_vam_times(cfg, r_time, b, t)
+
+    view_mask = batch["view_mask"]
+    z0 = vam_model.mask_missing_views(latents, view_mask)
+    eps_z = jax.random.normal(r_ez, z0.shape, jnp.float32).astype(z0.dtype)
+    z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
+
+    a_mask = batch["action_loss_mask"]
+    a0 = jnp.where(a_mask > 0, batch["actions"], 0.0)
+    eps_a = jax.random.normal(r_ea, a0.shape, jnp.float32)
+    a_in = jnp.where(a_mask > 0, flow.noise(a0, eps_a, u_a), 0.0)
+
+    v_z, v_a = vam_model.forward(cfg, params, z_in, u_z, batch["text"], a_in, u_a, batch["state"],
+                                 batch["state_mask"], view_mask=view_mask)
+
+    is_future = (jnp.arange(t) >= cfg.n_context).astype(jnp.float32)
+    video_mask = (batch["video_mask"] * is_future[None, :, None] * view_mask[:, None, :]
+                  * (regime != REGIMES.index("clean_future")).astype(jnp.float32)[:, None, None])
+    source = batch["source"]
+    video, metrics = video_term(v_z, flow.velocity_target(z0, eps_z), video_mask, source)
+    action, action_metrics = masked_mse_term("action", v_a, flow.velocity_target(a0, eps_a), a_mask, source)
+    loss = cfg.lambda_z * video + cfg.lambda_a * action
+    metrics.update(action_metrics)
+    metrics["loss"] = loss
+    for i, name in enumerate(REGIMES):
+        metrics[f"regime/{name}"] = jnp.mean((regime == i).astype(jnp.float32))
+    return loss, metrics

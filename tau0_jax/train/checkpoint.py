@@ -1,0 +1,177 @@
+"""Checkpoints of a training run: orbax `CheckpointManager` (async, keep-N) over five items.
+
+    <run_dir>/checkpoints/<step>/
+        params/   the params pytree (orbax PyTree; `init_from` of a later run reads only this)
+        train/    step, rng, skipped and the optimiser-state leaves (flattened: optax states
+                  hold empty NamedTuples that need no files)
+        data/     the loader iterator state, one `process_<i>-of-<n>.json` per process
+        config/   the ExperimentConfig as JSON (tau0_jax.configs.to_dict)
+        stats/    normalisation statistics from the data pipeline (JSON)
+
+Orbax writes each step to a temporary directory and renames it when every item is
+complete, so after a `kill -9` the latest listed step is always a complete checkpoint.
+Arrays are restored straight into their shardings (the restore target carries them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+from etils import epath
+
+from tau0_jax.train.state import TrainState
+
+# ----------------------------------------------------------------------------------------
+# Per-process iterator state (the same file layout as grain's own orbax handler)
+# ----------------------------------------------------------------------------------------
+
+
+def _process_file(directory: epath.Path) -> epath.Path:
+    return directory / f"process_{jax.process_index()}-of-{jax.process_count()}.json"
+
+
+class DataStateHandler(ocp.CheckpointHandler):
+    """Saves/restores this process's iterator state (a JSON-able dict, or bytes)."""
+
+    def save(self, directory: epath.Path, args: "DataStateSave") -> None:
+        state = args.state
+        payload = {"bytes": state.decode()} if isinstance(state, bytes) else {"dict": state}
+        _process_file(directory).write_text(json.dumps(payload, indent=1))
+
+    def restore(self, directory: epath.Path, args: "DataStateRestore | None" = None) -> Any:
+        path = _process_file(directory)
+        if path.exists():
+            payload = json.loads(path.read_text())
+        else:  # written by another process count: usable only if every process saved the same state
+            files = sorted(directory.glob("process_*-of-*.json"))
+            payloads = [json.loads(f.read_text()) for f in files]
+            if not payloads or any(p != payloads[0] for p in payloads):
+                raise FileNotFoundError(
+                    f"{path}: no iterator state for this process, and the states of the processes that "
+                    f"wrote this checkpoint ({[f.name for f in files]}) differ: resume with the same "
+                    f"process count")
+            payload = payloads[0]
+        return payload["bytes"].encode() if "bytes" in payload else payload["dict"]
+
+
+@ocp.args.register_with_handler(DataStateHandler, for_save=True)
+@dataclasses.dataclass
+class DataStateSave(ocp.args.CheckpointArgs):
+    state: Any
+
+
+@ocp.args.register_with_handler(DataStateHandler, for_restore=True)
+@dataclasses.dataclass
+class DataStateRestore(ocp.args.CheckpointArgs):
+    pass
+
+
+# ----------------------------------------------------------------------------------------
+# The run's checkpoint manager
+# ----------------------------------------------------------------------------------------
+
+
+def _train_item(state: TrainState) -> dict:
+    leaves = jax.tree.leaves(state.opt_state)
+    return {"step": state.step, "rng": state.rng, "skipped": state.skipped,
+            "opt_state": {str(i): x for i, x in enumerate(leaves)}}
+
+
+@dataclasses.dataclass
+class Restored:
+    state: TrainState
+    data_state: Any
+    config: dict
+    stats: dict
+    step: int
+
+
+class Checkpointer:
+    """Keep-N async checkpoints of train state + iterator state + config + stats."""
+
+    ITEMS = ("params", "train", "data", "config", "stats")
+
+    def __init__(self, directory: str | os.PathLike, *, keep: int = 3, async_checkpointing: bool = True):
+        self.directory = epath.Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                               enable_async_checkpointing=async_checkpointing)
+        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=self.ITEMS)
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self.manager.all_steps())
+
+    def save(self, state: TrainState, *, data_state: Any, config: dict, stats: dict | None = None,
+             force: bool = True) -> bool:
+        step = int(jax.device_get(state.step))
+        args = ocp.args.Composite(
+            params=ocp.args.StandardSave(state.params),
+            train=ocp.args.StandardSave(_train_item(state)),
+            data=DataStateSave(data_state),
+            config=ocp.args.JsonSave(config),
+            stats=ocp.args.JsonSave(stats or {}),
+        )
+        return self.manager.save(step, args=args, force=force)
+
+    def restore(self, abstract_state: TrainState, step: int | None = None) -> Restored:
+        """Restore into the shardings carried by `abstract_state` (see state.abstract_sharded_state)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
+        out = self.manager.restore(step, args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(abstract_state.params),
+            train=ocp.args.StandardRestore(_train_item(abstract_state)),
+            data=DataStateRestore(),
+            config=ocp.args.JsonRestore(),
+            stats=ocp.args.JsonRestore(),
+        ))
+        train = out["train"]
+        treedef = jax.tree.structure(abstract_state.opt_state)
+        opt_leaves = [train["opt_state"][str(i)] for i in range(treedef.num_leaves)]
+        state = TrainState(step=train["step"], params=out["params"],
+                           opt_state=jax.tree.unflatten(treedef, opt_leaves),
+                           rng=train["rng"], skipped=train["skipped"])
+        return Restored(state=state, data_state=out["data"], config=out["config"],
+                        stats=out["stats"] or {}, step=step)
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def restore_params(path: str | os.PathLike, abstract_params: Any) -> Any:
+    """Params for initialisation from `path`, restored into the shardings of `abstract_params`.
+
+    `path` is one of: a run dir (`<run>/checkpoints/` inside: its latest step), a checkpoints
+    dir, one step dir of it (`.../checkpoints/1000`), or a plain orbax PyTree checkpoint of
+    a params tree (e.g. a converted Wan checkpoint written with `ocp.StandardCheckpointer`).
+    """
+    path = epath.Path(path).absolute()
+    if not path.exists():
+        raise FileNotFoundError(f"init checkpoint {path} does not exist")
+    if (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
+    if (path / "params").is_dir():  # one step of a run
+        path = path / "params"
+    elif any(p.name.isdigit() for p in path.iterdir()):  # a run's checkpoints dir
+        reader = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True))
+        steps = reader.all_steps()
+        reader.close()
+        if not steps:
+            raise FileNotFoundError(f"{path}: no complete checkpoint")
+        path = path / str(max(steps)) / "params"
+    with ocp.StandardCheckpointer() as ckptr:
+        try:
+            return ckptr.restore(path, abstract_params)
+        except (ValueError, KeyError) as e:
+            raise ValueError(f"{path}: parameters do not match the model's: {e}") from e

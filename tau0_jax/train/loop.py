@@ -1,0 +1,122 @@
+"""The training loop: data source -> global arrays -> train step -> metrics / checkpoints.
+
+    summary = train(cfg)        # cfg: ExperimentConfig; call initialize_distributed() first
+
+Start: resume from the latest complete checkpoint in `<run_dir>/checkpoints` when there is
+one (train state and loader iterator state, so the resumed run sees exactly the samples the
+uninterrupted one would), else a fresh sharded state, optionally with all params from an
+earlier run (`train.init_from`) or the video branch from a converted Wan checkpoint
+(`train.init_video_from`). SIGTERM (preemption) saves a checkpoint after the current step
+and returns.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from tau0_jax import configs, sharding
+from tau0_jax.train import tasks
+from tau0_jax.train.checkpoint import Checkpointer, restore_params
+from tau0_jax.train.config import ExperimentConfig
+from tau0_jax.train.data import make_source
+from tau0_jax.train.metrics import MetricsWriter, throughput
+from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
+from tau0_jax.train.step import TrainStep, make_train_step
+
+
+class PreemptionFlag:
+    """Set by SIGTERM; `requested()` agrees across processes (any process -> all stop)."""
+
+    def __init__(self):
+        self.flag = False
+        self._previous = signal.signal(signal.SIGTERM, self._handle)
+
+    def _handle(self, signum, frame):
+        self.flag = True
+
+    def requested(self) -> bool:
+        if jax.process_count() == 1:
+            return self.flag
+        from jax.experimental import multihost_utils
+
+        return bool(np.max(multihost_utils.process_allgather(np.int32(self.flag))))
+
+    def restore(self) -> None:
+        signal.signal(signal.SIGTERM, self._previous)
+
+
+def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpointer, source) -> TrainState:
+    """Resume, or initialise (optionally from earlier params / a Wan checkpoint)."""
+    mesh, tx = train_step.mesh, train_step.tx
+    if cfg.train.resume and ckpt.latest_step() is not None:
+        restored = ckpt.restore(abstract_sharded_state(cfg, tx, mesh))
+        source.set_state(restored.data_state)
+        print(f"resumed from {ckpt.directory}/{restored.step}", flush=True)
+        return restored.state
+    state = init_state(cfg, mesh, tx)
+    abstract = abstract_sharded_state(cfg, tx, mesh).params
+    if cfg.train.init_from:
+        state = replace_params(state, restore_params(cfg.train.init_from, abstract))
+        print(f"params initialised from {cfg.train.init_from}", flush=True)
+    if cfg.train.init_video_from:
+        if not isinstance(abstract, dict) or "video" not in abstract:
+            raise ValueError(f"train.init_video_from is set but kind {cfg.kind!r} has no params['video']")
+        state = replace_params(state, restore_params(cfg.train.init_video_from, abstract["video"]), "video")
+        print(f"video branch initialised from {cfg.train.init_video_from}", flush=True)
+    return state
+
+
+def train(cfg: ExperimentConfig) -> dict[str, Any]:
+    """Run (or continue) the experiment until `cfg.train.steps`; returns a summary dict."""
+    task = tasks.get(cfg.kind)
+    tc = cfg.train
+    mesh = sharding.make_mesh(cfg.mesh)
+    train_step = make_train_step(cfg.kind, cfg, mesh)
+    ckpt = Checkpointer(os.path.join(tc.run_dir, "checkpoints"), keep=tc.keep_checkpoints,
+                        async_checkpointing=tc.async_checkpointing)
+    source = make_source(cfg, jax.process_index(), jax.process_count())
+    stats = source.stats() if hasattr(source, "stats") else {}
+    config_dict = configs.to_dict(cfg)
+    state = initial_state(cfg, train_step, ckpt, source)
+    step = int(jax.device_get(state.step))
+    writer = MetricsWriter(tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard,
+                           progress_bar=tc.progress_bar)
+    preemption = PreemptionFlag()
+    rate = dict(samples_per_step=tc.global_batch, tokens_per_sample=task.tokens_per_sample(cfg.model),
+                train_flops_per_sample=task.train_flops_per_sample(cfg.model),
+                num_devices=mesh.devices.size, peak_flops_per_device=tc.peak_flops_per_device)
+    if jax.process_index() == 0:
+        print(f"{cfg.name}: kind={cfg.kind} {sharding.describe(mesh)} step {step}/{tc.steps} "
+              f"global batch {tc.global_batch} x {tc.micro_batches} micro-batches", flush=True)
+    last_time, last_step, metrics, preempted = None, step, {}, False
+    try:
+        while step < tc.steps:
+            batch = sharding.global_batch(next(source), mesh)
+            state, metrics = train_step(state, batch)
+            step += 1
+            if step % tc.log_every == 0 or step == tc.steps:
+                values = jax.device_get(metrics)
+                now = time.perf_counter()
+                if last_time is not None:  # the first interval includes compilation
+                    values.update(throughput(step_time_s=(now - last_time) / (step - last_step), **rate))
+                last_time, last_step = now, step
+                writer.write(step, values)
+            preempted = preemption.requested()
+            if step % tc.checkpoint_every == 0 or step == tc.steps or preempted:
+                ckpt.save(state, data_state=source.get_state(), config=config_dict, stats=stats)
+            if preempted:
+                print(f"preempted (SIGTERM): checkpoint at step {step} saved", flush=True)
+                break
+    finally:
+        ckpt.close()
+        writer.close()
+        preemption.restore()
+    return {"step": step, "skipped": int(jax.device_get(state.skipped)), "preempted": preempted,
+            "checkpoint_step": ckpt.latest_step(),
+            "metrics": {k: float(v) for k, v in jax.device_get(metrics).items()}}

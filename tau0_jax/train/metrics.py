@@ -1,0 +1,72 @@
+"""Training metrics to stdout, a JSONL file and TensorBoard event files; a tqdm bar when the
+output is a terminal. Only process 0 writes (every process computes the same values).
+
+    writer = MetricsWriter(run_dir, total_steps=..., tensorboard=True, progress_bar=None)
+    writer.write(step, {"loss": 0.3, "video/robot": ...}); writer.close()
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from typing import Any
+
+import jax
+
+
+def throughput(*, step_time_s: float, samples_per_step: int, tokens_per_sample: int,
+               train_flops_per_sample: float, num_devices: int, peak_flops_per_device: float) -> dict:
+    """tokens/s, samples/s, achieved model FLOP/s per device and MFU (analytic model FLOPs)."""
+    out = {"step_time_s": step_time_s,
+           "samples_per_s": samples_per_step / step_time_s,
+           "tokens_per_s": samples_per_step * tokens_per_sample / step_time_s,
+           "model_flops_per_s_per_device": samples_per_step * train_flops_per_sample / step_time_s / num_devices}
+    if peak_flops_per_device > 0:
+        out["mfu"] = out["model_flops_per_s_per_device"] / peak_flops_per_device
+    return out
+
+
+class MetricsWriter:
+    def __init__(self, run_dir: str, *, total_steps: int, tensorboard: bool = True,
+                 progress_bar: bool | None = None, stdout: bool = True):
+        self.primary = jax.process_index() == 0
+        self.stdout = stdout
+        self.jsonl = self.tb = self.bar = None
+        if not self.primary:
+            return
+        os.makedirs(run_dir, exist_ok=True)
+        self.jsonl = open(os.path.join(run_dir, "metrics.jsonl"), "a", buffering=1)
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
+        if progress_bar is None:
+            progress_bar = sys.stdout.isatty()
+        if progress_bar:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total_steps, dynamic_ncols=True)
+
+    def write(self, step: int, metrics: dict[str, Any]) -> None:
+        if not self.primary:
+            return
+        values = {k: float(v) for k, v in metrics.items()}
+        self.jsonl.write(json.dumps({"step": step, **values}) + "\n")
+        if self.tb is not None:
+            for k, v in values.items():
+                if math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
+        if self.bar is not None:
+            self.bar.n = step
+            self.bar.set_postfix(loss=f"{values.get('loss', float('nan')):.4g}", refresh=False)
+            self.bar.refresh()
+        elif self.stdout:
+            shown = {k: v for k, v in values.items() if "/" not in k}  # per-source terms: JSONL/TB only
+            print(f"step {step}: " + " ".join(f"{k}={v:.4g}" for k, v in shown.items()), flush=True)
+
+    def close(self) -> None:
+        for f in (self.jsonl, self.tb, self.bar):
+            if f is not None:
+                f.close()

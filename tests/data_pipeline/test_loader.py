@@ -1,0 +1,335 @@
+"""The grain loader on real ArrayRecord shards written by data_pipeline.shards.
+
+Episodes are hand-made with known values: latent frame k of view i is filled with
+100*i + k, action (t, d) = t + d/100, state (t, d) = -t - d/100, reward t = t/1000, so that
+alignment can be read off the samples.
+"""
+
+import json
+from pathlib import Path
+
+import grain
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
+
+from data_pipeline import fields
+from data_pipeline.geometry import WindowGeometry
+from data_pipeline.loader import (ITERATOR_ITEM, BadRecordError, Loader, LoaderConfig, device_slots,
+                                  restore_args, save_args)
+from data_pipeline.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, slot_slice
+from data_pipeline.shards import WRITER_OPTIONS, ShardSet, encode_record, write_shard_set
+from tau0_jax.configs import ConfigError, apply_overrides, from_dict, to_dict
+
+LAT = (2, 3, 4)  # per-view latent (h, w, z)
+TEXT_DIM = 8
+G = WindowGeometry.tiny()  # M=1, H_v=2, H_a=8, 4 steps per latent, 1 step per frame
+VIEWS = ("head", "left_wrist", "ego")  # union of the episodes' views, canonical order
+VIEW_VALUE = {"head": 0, "left_wrist": 1, "ego": 3}  # latent value offset / 100
+
+
+def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None):
+    T = 4 * (num_latents - 1) + 1  # control steps at the video rate (1 step per frame)
+    t = np.arange(T, dtype=np.float32)[:, None]
+    d = np.arange(ACTION_DIM, dtype=np.float32)[None, :] / 100
+    m = np.tile(EMBODIMENT[embodiment].mask() if mask is None else mask, (T, 1)).astype(np.float32)
+    rewards = np.arange(T, dtype=np.float32) / 1000
+    reward_mask = np.zeros(T, np.float32)
+    if reward_from is not None:
+        reward_mask[reward_from:] = 1
+    latents = {v: np.broadcast_to((100 * VIEW_VALUE[v] + np.arange(num_latents, dtype=np.float32))
+                                  [:, None, None, None], (num_latents,) + LAT).copy() for v in views}
+    return Episode(episode_id=eid, source=source, embodiment=embodiment, control_hz=20.0, video_fps=20.0,
+                   timestamps=np.arange(T) / 20.0, state=(-(t + d)) * m, state_mask=m, actions=(t + d) * m,
+                   action_mask=m, views=tuple(views), instruction=f"task {text_id}", text_id=text_id,
+                   latents=latents, rewards=rewards * reward_mask, reward_mask=reward_mask,
+                   outcome="failure" if source == "failure" else "success")
+
+
+def corpus():
+    umi_mask = EMBODIMENT["umi"].mask().copy()
+    umi_mask[slot_slice("left_joints")] = 1  # a (wrong) claim the loader's UMI rule must ignore
+    eps = [make_episode(f"robot{i}", "robot", "franka_dual", ("head", "left_wrist"), 8 + i,
+                        text_id="t_long", reward_from=4) for i in range(3)]
+    eps += [make_episode(f"umi{i}", "umi", "umi", ("left_wrist",), 8, text_id="t_short", mask=umi_mask)
+            for i in range(2)]
+    eps += [make_episode(f"ego{i}", "ego", "human", ("ego",), 9) for i in range(2)]
+    eps += [make_episode("fail0", "failure", "arx", ("head",), 8, text_id="t_short", reward_from=0)]
+    rng = np.random.default_rng(0)
+    texts = {"t_long": ("a long instruction", rng.normal(size=(20, TEXT_DIM)).astype(np.float32)),
+             "t_short": ("short", rng.normal(size=(3, TEXT_DIM)).astype(np.float32))}
+    return eps, texts
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shards")
+    eps, texts = corpus()
+    write_shard_set(d, eps, texts, episodes_per_shard=2, latents_per_record=4)
+    return d
+
+
+def config(shard_dir, **kw):
+    kw.setdefault("num_workers", 0)
+    kw.setdefault("global_batch_size", 4)
+    kw.setdefault("weights", (0.4, 0.2, 0.3, 0.1))
+    return LoaderConfig(shard_dirs=(str(shard_dir),), geometry=G, **kw)
+
+
+def take(it, n):
+    return [next(it) for _ in range(n)]
+
+
+def test_config_is_a_registered_config(shard_dir):
+    cfg = apply_overrides(config(shard_dir), ["seed=3", "geometry.memory_frames=2", "weights=(1,0,0,1)"])
+    assert cfg.seed == 3 and cfg.geometry.n_context == 3 and cfg.weights == (1.0, 0.0, 0.0, 1.0)
+    assert from_dict(json.loads(json.dumps(to_dict(cfg)))) == cfg
+
+
+def test_batches_have_the_contract_shapes(shard_dir):
+    loader = Loader(config(shard_dir))
+    assert loader.layout.views == VIEWS and loader.layout.text_dim == TEXT_DIM
+    batch = next(loader.iterator())
+    fields.check_batch(batch, loader.batch_shapes())
+    for k in fields.FLOAT_FIELDS:
+        assert batch[k].dtype == np.float32, k
+    for k in fields.INT_FIELDS:
+        assert batch[k].dtype == np.int32, k
+
+
+def _samples_by_source(shard_dir, n=40, **kw):
+    loader = Loader(config(shard_dir, **kw))
+    out = {s: [] for s in fields.SOURCES}
+    for i in range(n):
+        s = loader.samples()[i]
+        out[fields.SOURCES[int(s["source"])]].append(s)
+    assert all(out.values()), {k: len(v) for k, v in out.items()}
+    return out
+
+
+def test_mask_rules_per_source_on_real_shards(shard_dir):
+    by = _samples_by_source(shard_dir, umi_action_weight=0.5)
+    umi_slots = device_slots()
+    franka, umi = EMBODIMENT["franka_dual"].mask() > 0, EMBODIMENT["umi"].mask() > 0
+    nc = G.n_context
+    for s in by["robot"]:
+        assert np.all(s["action_loss_mask"] == franka[None]) and np.all(s["state_mask"] == franka)
+        assert s["reward_mask"].sum() > 0 and s["embodiment"] == EMBODIMENT_ID["franka_dual"]
+        np.testing.assert_array_equal(s["view_mask"], [1, 1, 0])
+        assert np.all(s["video_mask"][:nc] == 0) and np.all(s["video_mask"][nc:] == [1, 1, 0])
+    for s in by["umi"]:
+        # only left EE pose + gripper, down-weighted; the episode's joint claim is ignored
+        assert np.all(s["action_loss_mask"] == 0.5 * umi[None]) and np.all(s["action_mask"] == umi[None])
+        assert not np.any(s["action_mask"][:, ~umi_slots]) and np.all(s["actions"][:, ~umi] == 0)
+        assert s["reward_mask"].sum() == 0
+        np.testing.assert_array_equal(s["view_mask"], [0, 1, 0])
+    for s in by["ego"]:
+        for k in ("action_mask", "action_loss_mask", "state_mask", "reward_mask", "text_mask"):
+            assert s[k].sum() == 0, k
+        assert np.all(s["actions"] == 0) and np.all(s["state"] == 0) and np.all(s["rewards"] == 0)
+        np.testing.assert_array_equal(s["view_mask"], [0, 0, 1])
+        assert s["video_mask"].sum() == G.future_frames
+    arx = EMBODIMENT["arx"].mask() > 0
+    for s in by["failure"]:
+        assert s["action_loss_mask"].sum() == 0  # never a VAM imitation target
+        assert np.all(s["action_mask"] == arx[None]) and np.any(s["actions"] != 0)  # live ACVS input
+        assert np.all(s["reward_mask"] == 1)
+    for s in sum(by.values(), []):  # missing views are zeros in the canvas
+        w = LAT[1]
+        for i, present in enumerate(s["view_mask"]):
+            if not present:
+                assert np.all(s["latents"][:, :, i * w:(i + 1) * w] == 0)
+
+
+def test_text_is_padded_or_truncated_with_mask(shard_dir):
+    by = _samples_by_source(shard_dir)
+    ss = ShardSet.open(shard_dir)
+    long, short = ss.text_embedding("t_long"), ss.text_embedding("t_short")
+    r, u = by["robot"][0], by["umi"][0]
+    np.testing.assert_array_equal(r["text"], long[:16]) and np.testing.assert_array_equal(r["text_mask"], 1)
+    np.testing.assert_array_equal(u["text"][:3], short)
+    assert np.all(u["text"][3:] == 0) and u["text_mask"].tolist() == [1] * 3 + [0] * 13
+
+
+def test_window_alignment_on_a_hand_made_episode(shard_dir):
+    loader = Loader(config(shard_dir, weights=(1, 0, 0, 0)))
+    stats = json.loads((Path(shard_dir) / "stats.json").read_text())["embodiments"]["franka_dual"]
+    mean, std = np.array(stats["action"]["mean"]), np.array(stats["action"]["std"]) + 1e-6
+    smean, sstd = np.array(stats["state"]["mean"]), np.array(stats["state"]["std"]) + 1e-6
+    franka = EMBODIMENT["franka_dual"].mask() > 0
+    d = np.arange(ACTION_DIM) / 100
+    ids = [e.episode_id for e in ShardSet.open(shard_dir).episodes]
+    seen = set()
+    for i in range(len(loader.indexes[0])):
+        s = loader.samples()[i]
+        _, _, episode, c = s["window"].tolist()
+        seen.add((ids[episode], c))
+        n_lat = 8 + int(ids[episode][-1])  # robot{k} has 8 + k latents
+        # latent frames c-M .. c+H_v of the episode: values c-1, c, c+1, c+2 in each present view
+        assert G.memory_frames <= c <= n_lat - 1 - G.future_frames
+        frame_values = s["latents"][:, 0, 0, 0]
+        np.testing.assert_array_equal(frame_values, np.arange(c - 1, c + 3))
+        np.testing.assert_array_equal(s["latents"][:, 0, LAT[1], 0], 100 + np.arange(c - 1, c + 3))
+        # actions: control steps 4c .. 4c+7 (the step of latent c's last frame, then H_a - 1 more)
+        steps = 4 * c + np.arange(G.action_horizon)
+        raw = s["actions"] * std + mean
+        np.testing.assert_allclose(raw[:, franka], (steps[:, None] + d[None])[:, franka], atol=1e-4)
+        np.testing.assert_allclose((s["state"] * sstd + smean)[franka], -(4 * c + d)[franka], atol=1e-4)
+        np.testing.assert_allclose(s["rewards"], np.where(steps >= 4, steps / 1000, 0), atol=1e-7)
+        np.testing.assert_array_equal(s["reward_mask"], (steps >= 4).astype(np.float32))
+        # ACVS block j of the chunk is the 4 steps leading to future latent c+1+j
+        for j in range(G.future_frames):
+            blk = raw[G.action_block(j), 0]
+            np.testing.assert_allclose(blk, 4 * (c + j) + np.arange(4), atol=1e-4)
+    expect = {(f"robot{k}", c) for k in range(3) for c in range(G.memory_frames, 8 + k - G.future_frames)}
+    assert seen == expect  # every valid window, no window crossing the episode end
+
+
+def test_mixture_proportions_over_10000_samples(shard_dir):
+    weights = (0.5, 0.2, 0.25, 0.05)
+    refs = Loader(config(shard_dir, weights=weights)).window_refs()
+    sources = np.array([refs[i][0] for i in range(10_000)])
+    share = np.bincount(sources, minlength=4) / 10_000
+    np.testing.assert_allclose(share, weights, atol=0.02)
+    # the decoded batches carry the same sources, and the iterator counts them
+    it = Loader(config(shard_dir, weights=weights)).iterator()
+    got = np.concatenate([b["source"] for b in take(it, 25)])
+    np.testing.assert_array_equal(got, sources[:100])
+    assert it.metrics()["loader/samples/robot"] == int(np.sum(got == 0))
+
+
+def test_shuffle_is_reseeded_per_epoch(shard_dir):
+    refs = Loader(config(shard_dir, weights=(1, 0, 0, 0))).window_refs()
+    n = len(Loader(config(shard_dir)).indexes[0])
+    first, second = [refs[i] for i in range(n)], [refs[i] for i in range(n, 2 * n)]
+    assert sorted(first) == sorted(second) and first != second
+    other = Loader(config(shard_dir, weights=(1, 0, 0, 0), seed=1)).window_refs()
+    assert [other[i] for i in range(n)] != first
+
+
+def test_orbax_save_restore_gives_identical_batches(shard_dir, tmp_path):
+    cfg = config(shard_dir)
+    it = Loader(cfg).iterator()
+    take(it, 7)
+    with ocp.CheckpointManager(tmp_path / "ckpt",
+                               item_handlers={ITERATOR_ITEM: grain.checkpoint.CheckpointHandler()}) as mngr:
+        mngr.save(7, args=ocp.args.Composite(**{ITERATOR_ITEM: save_args(it)}))
+        mngr.wait_until_finished()
+        after = take(it, 100)
+        resumed = Loader(cfg).iterator()
+        mngr.restore(7, args=ocp.args.Composite(**{ITERATOR_ITEM: restore_args(resumed)}))
+    again = take(resumed, 100)
+    for a, b in zip(after, again):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert resumed.metrics() == it.metrics()
+
+
+def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
+    one = Loader(config(shard_dir, num_epochs=1)).batches()
+    two = [Loader(config(shard_dir, num_epochs=1), process_index=p, process_count=2).batches()
+           for p in range(2)]
+    assert len(two[0]) == len(two[1]) == len(one) > 0
+    all_one, all_two = [], [[], []]
+    for b in range(len(one)):
+        g = [tuple(w) for w in one[b]["window"].tolist()]
+        parts = [[tuple(w) for w in two[p][b]["window"].tolist()] for p in range(2)]
+        assert sorted(parts[0] + parts[1]) == sorted(g)  # step b: local batches = the global batch
+        all_one += g
+        for p in range(2):
+            all_two[p] += parts[p]
+    assert not set(all_two[0]) & set(all_two[1])
+    assert len(set(all_one)) == len(all_one)  # one epoch: every window at most once
+    with pytest.raises(ConfigError, match="not divisible"):
+        Loader(config(shard_dir, global_batch_size=3), process_index=0, process_count=2)
+
+
+def _rewrite_record(shard_dir, tmp_path, new_bytes):
+    """Copy of the shard set in which the first record of robot episode 1 is replaced."""
+    import shutil
+    d = tmp_path / "bad"
+    shutil.copytree(shard_dir, d)
+    ref = next(e for e in ShardSet.open(d).episodes if e.episode_id == "robot1")
+    path = d / ref.shard
+    reader = ArrayRecordReader(str(path))
+    records = reader.read_all()
+    reader.close()
+    target = ref.records[0][0]
+    records[target] = new_bytes(records[target])
+    writer = ArrayRecordWriter(str(path), WRITER_OPTIONS)
+    for r in records:
+        writer.write(r)
+    writer.close()
+    return d, ref, target
+
+
+def _all_robot_samples(loader):
+    it = iter(loader.batches().to_iter_dataset())
+    return it, [next(it) for _ in range(len(loader.indexes[0]))]
+
+
+def test_undecodable_record_raises_naming_shard_and_record(shard_dir, tmp_path):
+    d, ref, rec = _rewrite_record(shard_dir, tmp_path, lambda b: b"not an npz archive")
+    loader = Loader(config(d, weights=(1, 0, 0, 0), global_batch_size=1))
+    with pytest.raises(BadRecordError, match=rf"{ref.shard} records \[{rec}.*episode robot1"):
+        _all_robot_samples(loader)
+
+
+def test_wrong_shape_record_is_skipped_counted_and_logged(shard_dir, tmp_path, caplog):
+    def wrong_shape(data):
+        from data_pipeline.shards import decode_record
+        meta, arrays = decode_record(data)
+        arrays["latents/head"] = arrays["latents/head"][:, :, :2]  # w 3 -> 2
+        return encode_record(meta, arrays)
+
+    d, ref, rec = _rewrite_record(shard_dir, tmp_path, wrong_shape)
+    with pytest.raises(BadRecordError, match=rf"{ref.shard} records \[{rec}.*latents/head has shape"):
+        _all_robot_samples(Loader(config(d, weights=(1, 0, 0, 0), global_batch_size=1)))
+    loader = Loader(config(d, weights=(1, 0, 0, 0), global_batch_size=1, on_bad_record="skip"))
+    n = len(loader.indexes[0])
+    it = loader.iterator()
+    with caplog.at_level("WARNING", logger="data_pipeline.loader"):
+        batches = take(it, n)
+    bad_windows = 8 + 1 - 3  # robot1 has 9 latents -> 6 windows, all in its bad record
+    assert it.bad_records_skipped == bad_windows
+    assert sum("skipping bad record" in r.message and ref.shard in r.message for r in caplog.records) == bad_windows
+    ids = [e.episode_id for e in ShardSet.open(d).episodes]
+    eps = [ids[b["window"][0, 2]] for b in batches]
+    assert "robot1" not in eps and len(eps) == n  # replaced, never silently dropped from the batch
+
+
+
+def test_config_errors_name_the_problem(shard_dir, tmp_path):
+    with pytest.raises(ConfigError, match="control_steps_per_frame"):
+        Loader(config(shard_dir, geometry=WindowGeometry.paper_30hz()))
+    with pytest.raises(ConfigError, match="weights needs 4 values"):
+        Loader(config(shard_dir, weights=(1.0, 1.0)))
+    ego_only = tmp_path / "ego_only"
+    eps, texts = corpus()
+    write_shard_set(ego_only, [e for e in eps if e.source == "ego"], texts)
+    with pytest.raises(ConfigError, match="source 'robot' weight 0.4 but"):
+        Loader(config(ego_only))
+    assert Loader(config(ego_only, weights=())).weights == {fields.SOURCE_ID["ego"]: pytest.approx(
+        2 * 33 / 20 / 3600)}
+
+
+@pytest.mark.slow
+def test_mp_prefetch_workers_match_in_process_and_resume(shard_dir):
+    cfg = config(shard_dir, num_workers=2)
+    ref = Loader(config(shard_dir)).iterator()
+    expected = take(ref, 12)
+    it = Loader(cfg).iterator()
+    got = take(it, 5)
+    state = it.get_state()
+    got += take(it, 7)
+    it.close()
+    for a, b in zip(expected, got):
+        np.testing.assert_array_equal(a["window"], b["window"])
+        np.testing.assert_array_equal(a["latents"], b["latents"])
+    resumed = Loader(cfg).iterator()
+    resumed.set_state(json.loads(json.dumps(state)))
+    for a, b in zip(expected[5:], take(resumed, 7)):
+        np.testing.assert_array_equal(a["window"], b["window"])
+    resumed.close()

@@ -1,0 +1,6 @@
+"""Make tests/train/train_helpers.py importable (pytest runs with --import-mode=importlib)."""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

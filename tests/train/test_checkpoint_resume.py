@@ -1,0 +1,115 @@
+"""Checkpoints: sharded round trip, exact resume after `kill -9`, init from an earlier run."""
+
+import json
+import os
+import signal
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from tau0_jax.train import state as S
+from tau0_jax.train.checkpoint import Checkpointer, restore_params
+from tau0_jax.train.loop import train
+from tau0_jax.train.step import make_train_step
+from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, read_jsonl, replace_train, \
+    subprocess_env, tau0
+
+EXPERIMENT = os.path.join(REPO, "experiments", "mlp_tiny.py")
+
+
+def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
+    cfg = mlp_experiment()
+    mesh = mesh_of(2, fsdp=2)
+    step = make_train_step(cfg.kind, cfg, mesh)
+    state = S.init_state(cfg, mesh, step.tx)
+    state, _ = step(state, put_batch(cfg_batch(cfg), mesh))
+    ckpt = Checkpointer(tmp_path / "ckpt", keep=2)
+    ckpt.save(state, data_state={"next_batch": 1}, config={"name": "t"}, stats={"robot": {"mean": [1.0]}})
+    ckpt.wait()
+    restored = ckpt.restore(S.abstract_sharded_state(cfg, step.tx, mesh))
+    ckpt.close()
+    assert restored.step == 1 and restored.data_state == {"next_batch": 1}
+    assert restored.stats == {"robot": {"mean": [1.0]}} and restored.config == {"name": "t"}
+    jax.tree.map(np.testing.assert_array_equal, host(restored.state), host(state))
+    jax.tree.map(lambda a, b: a.sharding.is_equivalent_to(b.sharding, a.ndim) or pytest.fail("sharding"),
+                 restored.state, state)
+    # a restored state feeds the jitted step directly
+    step(restored.state, put_batch(cfg_batch(cfg), mesh))
+
+
+def cfg_batch(cfg):
+    from tau0_jax.train import tasks
+
+    return tasks.get(cfg.kind).synthetic_batch(cfg.model, np.random.default_rng(0), cfg.train.global_batch)
+
+
+def _train_args(run_dir, steps):
+    return ["train", "--config", EXPERIMENT, "--set", f"train.run_dir={run_dir}", "--set", f"train.steps={steps}",
+            "--set", "optimizer.schedule=constant", "--set", "train.checkpoint_every=5",
+            "--set", "train.log_every=1", "--set", "train.tensorboard=false"]
+
+
+def _run(args, timeout=120):
+    p = tau0(args, env=subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest"))
+    out, _ = p.communicate(timeout=timeout)
+    assert p.returncode == 0, out
+    return out
+
+
+def test_kill_9_then_resume_is_bit_exact(tmp_path):
+    killed, ref = tmp_path / "killed", tmp_path / "ref"
+    p = tau0(_train_args(killed, 100_000), env=subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest"))
+    try:
+        deadline = time.time() + 90
+        while len(read_jsonl(str(killed / "metrics.jsonl"))) < 17:
+            assert p.poll() is None, p.stdout.read()
+            assert time.time() < deadline, "training subprocess did not reach step 17"
+            time.sleep(0.01)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.stdout.close()
+    assert p.returncode == -signal.SIGKILL
+    ckpt = Checkpointer(killed / "checkpoints")
+    resume_step = ckpt.latest_step()
+    ckpt.close()
+    assert resume_step is not None and resume_step >= 10 and resume_step % 5 == 0
+    # The loader state of that checkpoint points at the next sample.
+    data = json.loads((killed / "checkpoints" / str(resume_step) / "data" / "process_0-of-1.json").read_text())
+    assert data["dict"]["next_batch"] == resume_step
+
+    end = resume_step + 10
+    out = _run(_train_args(killed, end))
+    assert f"resumed from {killed / 'checkpoints'}/{resume_step}" in out
+    _run(_train_args(ref, end))
+    resumed, uninterrupted = read_jsonl(str(killed / "metrics.jsonl")), read_jsonl(str(ref / "metrics.jsonl"))
+    for s in range(resume_step + 1, end + 1):
+        assert resumed[s]["loss"] == uninterrupted[s]["loss"], (s, resumed[s], uninterrupted[s])
+    data = json.loads((killed / "checkpoints" / str(end) / "data" / "process_0-of-1.json").read_text())
+    assert data["dict"]["next_batch"] == end
+
+
+def test_init_from_earlier_run_and_mismatch_error(tmp_path):
+    first = replace_train(mlp_experiment(), steps=3, run_dir=str(tmp_path / "a"), checkpoint_every=3,
+                          tensorboard=False, log_every=100)
+    train(first)
+    second = replace_train(first, run_dir=str(tmp_path / "b"), init_from=str(tmp_path / "a"), steps=1)
+    mesh = mesh_of(2, fsdp=2)
+    tx = S.make_tx(second)
+    loaded = restore_params(tmp_path / "a", S.abstract_sharded_state(second, tx, mesh).params)
+    ckpt = Checkpointer(tmp_path / "a" / "checkpoints")
+    saved = ckpt.restore(S.abstract_sharded_state(first, tx, mesh))
+    ckpt.close()
+    jax.tree.map(np.testing.assert_array_equal, host(loaded), host(saved.state.params))
+    assert train(second)["step"] == 1  # fresh optimiser, params from the earlier run
+    import dataclasses
+
+    from tau0_jax.models.mlp import MLPConfig
+
+    wider = dataclasses.replace(second, model=MLPConfig(features=16, hidden=64))
+    with pytest.raises(ValueError, match="do not match"):
+        restore_params(tmp_path / "a", S.abstract_sharded_state(wider, S.make_tx(wider), mesh).params)

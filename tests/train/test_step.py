@@ -1,0 +1,119 @@
+"""The train step: sharded == unsharded, really split, micro-batches == one big batch, NaN skip."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tau0_jax.train import state as S
+from tau0_jax.train import tasks
+from tau0_jax.train.step import make_train_step
+from train_helpers import host, mesh_of, mlp_experiment, put_batch, replace_train
+
+KINDS = ["mlp"]
+
+
+def experiment(kind: str, **train):
+    if kind == "mlp":
+        return mlp_experiment(**train)
+    raise KeyError(kind)
+
+
+def synthetic(cfg, seed=0, batch=None):
+    task = tasks.get(cfg.kind)
+    return task.synthetic_batch(cfg.model, np.random.default_rng(seed), batch or cfg.train.global_batch)
+
+
+def one_step(cfg, mesh, batch):
+    step = make_train_step(cfg.kind, cfg, mesh)
+    state = S.init_state(cfg, mesh, step.tx)
+    new_state, metrics = step(state, put_batch(batch, mesh))
+    return new_state, metrics
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_fsdp_step_equals_unsharded_and_is_split(kind):
+    cfg = experiment(kind)
+    batch = synthetic(cfg)
+    ref, ref_m = one_step(cfg, mesh_of(1), batch)
+    new, m = one_step(cfg, mesh_of(2, fsdp=2), batch)
+    np.testing.assert_allclose(m["loss"], ref_m["loss"], atol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(new.params), host(ref.params))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(new.opt_state), host(ref.opt_state))
+    # Really split: some params and Adam moments hold half of their rows/cols per device.
+    split = lambda x: x.addressable_shards[0].data.size * 2 == x.size  # noqa: E731
+    param_split = [split(x) for x in jax.tree.leaves(new.params)]
+    opt_split = [split(x) for x in jax.tree.leaves(new.opt_state) if x.ndim >= 2]
+    assert any(param_split) and any(opt_split)
+    assert sum(param_split) >= len(param_split) // 2, "most parameters should be fsdp-sharded"
+    assert len(new.params["w1"].sharding.device_set) == 2 if kind == "mlp" else True
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_micro_batches_equal_one_big_batch(kind):
+    cfg = experiment(kind, global_batch=8)
+    batch = synthetic(cfg)
+    mesh = mesh_of(2, fsdp=2)
+    big, big_m = one_step(cfg, mesh, batch)
+    acc, acc_m = one_step(replace_train(cfg, micro_batches=4), mesh, batch)
+    np.testing.assert_allclose(acc_m["loss"], big_m["loss"], atol=1e-6)
+    np.testing.assert_allclose(acc_m["grad_norm"], big_m["grad_norm"], atol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(acc.params), host(big.params))
+
+
+def test_micro_batches_must_divide_batch():
+    cfg = mlp_experiment(global_batch=8, micro_batches=3)
+    with pytest.raises(ValueError, match="micro_batches=3"):
+        one_step(cfg, mesh_of(1), synthetic(cfg))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_nan_step_is_skipped_and_counted(kind):
+    cfg = experiment(kind)
+    mesh = mesh_of(2, fsdp=2)
+    step = make_train_step(cfg.kind, cfg, mesh)
+    state = S.init_state(cfg, mesh, step.tx)
+    before = host(state)
+    bad = synthetic(cfg)
+    first = next(iter(bad))
+    bad[first] = bad[first].copy()
+    bad[first].flat[0] = np.nan
+    state, m = step(state, put_batch(bad, mesh))
+    after = host(state)
+    assert int(after.skipped) == 1 and float(m["step_finite"]) == 0.0 and int(after.step) == 1
+    jax.tree.map(np.testing.assert_array_equal, after.params, before.params)
+    jax.tree.map(np.testing.assert_array_equal, after.opt_state, before.opt_state)
+    state, m = step(state, put_batch(synthetic(cfg, seed=1), mesh))  # training continues
+    final = host(state)
+    assert int(final.skipped) == 1 and float(m["step_finite"]) == 1.0 and int(final.step) == 2
+    changed = jax.tree.map(lambda a, b: not np.array_equal(a, b), final.params, before.params)
+    assert all(jax.tree.leaves(changed))
+
+
+def test_bf16_compute_keeps_fp32_masters():
+    cfg = mlp_experiment()
+    batch = synthetic(cfg)
+    mesh = mesh_of(1)
+    ref, ref_m = one_step(cfg, mesh, batch)
+    bf, bf_m = one_step(replace_train(cfg, compute_dtype="bfloat16"), mesh, batch)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(bf.params))
+    assert float(bf_m["loss"]) != float(ref_m["loss"])  # the forward really ran in bf16
+    np.testing.assert_allclose(bf_m["loss"], ref_m["loss"], rtol=2e-2)
+
+
+def test_state_is_donated():
+    cfg = mlp_experiment()
+    mesh = mesh_of(1)
+    step = make_train_step(cfg.kind, cfg, mesh)
+    state = S.init_state(cfg, mesh, step.tx)
+    w1 = state.params["w1"]
+    step(state, put_batch(synthetic(cfg), mesh))
+    assert w1.is_deleted()
+
+
+def test_unknown_kind_names_the_known_ones():
+    cfg = mlp_experiment()
+    with pytest.raises(KeyError, match="mlp"):
+        make_train_step("nonexistent", dataclasses.replace(cfg), mesh_of(1))

@@ -1,0 +1,77 @@
+"""Shared pieces of the training tests: tiny experiment configs and subprocess helpers."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+
+from tau0_jax import sharding
+from tau0_jax.models.mlp import MLPConfig
+from tau0_jax.train.config import ExperimentConfig, OptimizerConfig, TrainConfig
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+PYTHON = sys.executable
+
+
+def mlp_experiment(**train) -> ExperimentConfig:
+    return ExperimentConfig(
+        kind="mlp", model=MLPConfig(features=16, hidden=32),
+        train=TrainConfig(**{"steps": 10, "global_batch": 8, **train}),
+        optimizer=OptimizerConfig(learning_rate=1e-2, warmup_steps=0, schedule="constant"),
+    )
+
+
+def mesh_of(n_devices: int, fsdp: int = 1, data: int = 1):
+    return sharding.make_mesh(sharding.MeshConfig(data=data, fsdp=fsdp, tensor=1), jax.devices()[:n_devices])
+
+
+def put_batch(batch: dict, mesh) -> dict:
+    return sharding.global_batch({k: np.asarray(v) for k, v in batch.items()}, mesh)
+
+
+def host(tree):
+    return jax.tree.map(lambda x: np.asarray(jax.device_get(x)), tree)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def subprocess_env(devices: int = 1, **extra) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+def tau0(args: list[str], **popen) -> subprocess.Popen:
+    return subprocess.Popen([PYTHON, "-m", "tau0_jax.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **popen)
+
+
+def read_jsonl(path: str) -> dict[int, dict]:
+    """step -> the last record logged for that step."""
+    out: dict[int, dict] = {}
+    if not os.path.exists(path):
+        return out
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                rec = json.loads(line)
+                out[rec["step"]] = rec
+    return out
+
+
+def replace_train(cfg: ExperimentConfig, **kw) -> ExperimentConfig:
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
