@@ -88,7 +88,9 @@ class VAEEncoder:
         from tau0_jax.models import vae
 
         self.cfg, self.params = cfg, params
-        self.mesh = mesh if mesh is not None else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1))
+        # This host's devices only: in a multi-host job every host encodes its own slice.
+        self.mesh = mesh if mesh is not None else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1),
+                                                                     devices=jax.local_devices())
         self.z_dim = cfg.z_dim
         self.name = f"wan_vae_z{cfg.z_dim}"
         self._sharding = sharding.batch_sharding(self.mesh, 5)

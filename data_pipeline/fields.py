@@ -1,7 +1,8 @@
 """The training sample schema: every field the loader emits and the models/losses consume.
 
 This is the one contract between `data_pipeline.loader` and `tau0_jax.train` /
-`tau0_jax.losses`. A batch is a dict of arrays with a leading batch dim B. Masks are float32
+`tau0_jax.losses`. The masks follow the source rules of `data_pipeline.masks` (DESIGN.md §2);
+the time geometry of latents/actions/rewards is `data_pipeline.geometry.WindowGeometry`. A batch is a dict of arrays with a leading batch dim B. Masks are float32
 weights in [0, 1] (a UMI action mask may carry a down-weight < 1); a loss term is the
 mask-weighted mean over its mask, and zero when the mask is empty (never NaN).
 
@@ -26,6 +27,10 @@ frames are clean context (memory frames + the current observation); the rest are
 | reward_mask        | [B, H_a]            | float32 | 1 where a reward label exists                       |
 | source             | [B]                 | int32   | index into SOURCES                                  |
 | embodiment         | [B]                 | int32   | index into the embodiment table of the schema       |
+
+Extra field of `data_pipeline.loader` batches (not in ALL_FIELDS; models ignore it):
+`window` [B, 4] int32 = (source id, shard set, episode index in the set, current latent),
+the provenance of each sample for debugging and per-episode metrics.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ FLOAT_FIELDS = (
 )
 INT_FIELDS = ("source", "embodiment")
 ALL_FIELDS = FLOAT_FIELDS + INT_FIELDS
+LOADER_EXTRA_FIELDS = ("window",)
 
 
 def batch_shapes(*, batch: int, frames: int, height: int, width: int, views: int, channels: int,

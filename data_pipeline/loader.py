@@ -68,6 +68,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+# What reading a broken record raises (ShardError/SchemaError are RuntimeError/ValueError);
+# programming errors (TypeError, AttributeError, ...) are not data errors and propagate.
+_DATA_ERRORS = (RuntimeError, ValueError, KeyError, IndexError, OSError, EOFError)
+
 ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax CheckpointManager
 _NORM_EPS = 1e-6
 
@@ -83,7 +87,7 @@ class LoaderConfig:
     weights: tuple[float, ...] = ()
     global_batch_size: int = 8  # split evenly over processes
     seed: int = 0
-    num_epochs: int | None = None  # per source; None = repeat forever
+    num_epochs: int | None = None  # per source; None = forever (finite: ends when a source runs out)
     views: tuple[str, ...] = ()  # canvas view order; () = the shard sets' views
     text_len: int = 16  # text embeddings are truncated / zero-padded to this length
     umi_action_weight: float = 1.0  # UMI action-target down-weight in (0, 1]
@@ -176,11 +180,10 @@ class WindowDecoder:
 
     Shard sets are opened lazily in whichever process runs it (mp_prefetch workers)."""
 
-    def __init__(self, cfg: LoaderConfig, layout: _Layout, stats: list[dict],
-                 indexes: dict[int, WindowIndex]):
+    def __init__(self, cfg: LoaderConfig, layout: _Layout, norm: dict, indexes: dict[int, WindowIndex]):
         self.cfg = cfg
         self.layout = layout
-        self.stats = stats  # per shard set: embodiment -> {"action"|"state": (shift, scale)}
+        self.norm = norm  # embodiment -> {"action"|"state": (shift, scale)}
         self.indexes = indexes  # source id -> WindowIndex (for the skip fallback)
         self.umi_slots = device_slots()
         self._sets: list[ShardSet] | None = None
@@ -217,18 +220,17 @@ class WindowDecoder:
 
     def decode(self, ref) -> dict[str, np.ndarray]:
         source_id, set_id, episode, current = (int(x) for x in ref)
-        g, lay = self.cfg.geometry, self.layout
         source = SOURCES[source_id]
         ss = self._set(set_id)
         ep_ref = ss.episodes[episode]
-        lat, steps = g.latent_slice(current), g.step_slice(current)
+        lat = self.cfg.geometry.latent_slice(current)
         where = self._where(set_id, ep_ref, lat)
         try:
             ep = ss.read_episode(ep_ref, latent_range=(lat.start, lat.stop))
             sample = self._assemble(source, ep, current, set_id, where)
         except BadRecordError:
             raise
-        except Exception as e:  # any read/shape failure is a bad record: name it
+        except _DATA_ERRORS as e:  # a read/decode/shape failure is a bad record: name it
             raise BadRecordError(f"{where}: {type(e).__name__}: {e}") from e
         sample["window"] = np.array([source_id, set_id, episode, current], np.int32)
         return sample
@@ -272,10 +274,10 @@ class WindowDecoder:
             if int(ep.latent_step[current]) != steps.start:
                 raise BadRecordError(f"{where}: latent_step of current latent {current} is "
                                      f"{int(ep.latent_step[current])}, the geometry says {steps.start}")
-            shift, scale = self._norm(set_id, ep.embodiment, "action", where)
+            shift, scale = self._norm(ep.embodiment, "action", where)
             actions = ((ep.actions[steps] - shift) / scale).astype(np.float32)
             action_obs = ep.action_mask[steps] > 0
-            shift, scale = self._norm(set_id, ep.embodiment, "state", where)
+            shift, scale = self._norm(ep.embodiment, "state", where)
             state = ((ep.state[steps.start] - shift) / scale).astype(np.float32)
             state_obs = ep.state_mask[steps.start] > 0
             rewards = ep.rewards[steps].astype(np.float32)
@@ -296,11 +298,10 @@ class WindowDecoder:
                   "source": np.int32(SOURCE_ID[source]), "embodiment": np.int32(EMBODIMENT_ID[ep.embodiment])}
         return zero_unmasked(sample, views=V)
 
-    def _norm(self, set_id: int, embodiment: str, kind: str, where: str) -> tuple[np.ndarray, np.ndarray]:
-        table = self.stats[set_id]
-        if embodiment not in table:
+    def _norm(self, embodiment: str, kind: str, where: str) -> tuple[np.ndarray, np.ndarray]:
+        if embodiment not in self.norm:
             raise BadRecordError(f"{where}: no normalisation statistics for embodiment {embodiment!r}")
-        return table[embodiment][kind]
+        return self.norm[embodiment][kind]
 
     def _text(self, set_id: int, text_id: str) -> tuple[np.ndarray, np.ndarray]:
         L, D = self.cfg.text_len, self.layout.text_dim
@@ -327,6 +328,15 @@ class WindowDecoder:
 # ----------------------------------------------------------------------------------------
 
 
+def _absl_flags_parsed() -> None:
+    """grain's mp_prefetch reads absl flags (with defaults) when JAX's profiler is loaded;
+    outside an absl app they are unparsed, so mark them parsed (their defaults) once."""
+    from absl import flags
+
+    if not flags.FLAGS.is_parsed():
+        flags.FLAGS.mark_as_parsed()
+
+
 def _stream_seed(seed: int, source_id: int) -> int:
     return int(np.random.SeedSequence([seed, source_id]).generate_state(1)[0])
 
@@ -336,7 +346,13 @@ class Loader:
 
     Construction reads only the shard sets' index.json / stats.json (no records)."""
 
-    def __init__(self, cfg: LoaderConfig, *, process_index: int = 0, process_count: int = 1):
+    def __init__(self, cfg: LoaderConfig, *, process_index: int | None = None,
+                 process_count: int | None = None):
+        """process_index / process_count default to JAX's (jax.process_index(), ...)."""
+        if process_index is None or process_count is None:
+            import jax
+
+            process_index, process_count = jax.process_index(), jax.process_count()
         if not cfg.shard_dirs:
             raise ConfigError("LoaderConfig.shard_dirs is empty")
         if not 0 <= process_index < process_count:
@@ -357,7 +373,7 @@ class Loader:
         self.stats = self._stats(sets)
         self.indexes, self.hours = self._index(sets)
         self.weights = self._weights()
-        self._decoder = WindowDecoder(cfg, self.layout, self._norm_tables(), self.indexes)
+        self._decoder = WindowDecoder(cfg, self.layout, self._norm_table(), self.indexes)
         for s in sets:
             s.close()
 
@@ -377,32 +393,37 @@ class Loader:
             raise ConfigError(f"shard sets {cfg.shard_dirs} mix text embedding dims {sorted(dims)}")
         return _Layout(views=tuple(views), latent_shape=shapes.pop(), text_dim=dims.pop() if dims else 0)
 
-    def _stats(self, sets: list[ShardSet]) -> list[dict]:
-        """Raw stats.json per set (or the configured one for every set)."""
+    def _stats(self, sets: list[ShardSet]) -> dict:
+        """One stats.json-format table for every set: `stats_path`, or the sets' own, which
+        must agree on every embodiment they share (one normalisation per embodiment, the one
+        stored with the checkpoint and used to de-normalise actions at deployment)."""
         if self.cfg.stats_path:
-            table = json.loads(Path(self.cfg.stats_path).read_text())
-            return [table] * len(sets)
+            return json.loads(Path(self.cfg.stats_path).read_text())
         missing = [str(s.directory) for s in sets if s.stats is None]
         if missing:
             raise ConfigError(f"shard sets without stats.json: {missing} (run finalize, or set stats_path)")
-        return [s.stats for s in sets]
+        merged: dict[str, dict] = {}
+        for s in sets:
+            for emb, table in s.stats["embodiments"].items():
+                if emb in merged and merged[emb] != table:
+                    raise ConfigError(f"shard sets {self.cfg.shard_dirs} have different statistics for "
+                                      f"embodiment {emb!r}; set LoaderConfig.stats_path to one table")
+                merged[emb] = table
+        return {**sets[0].stats, "embodiments": merged}
 
-    def _norm_tables(self) -> list[dict]:
-        """Per set: embodiment -> kind -> (shift, scale); x_normalised = (x - shift) / scale."""
-        out = []
-        for st in self.stats:
-            table = {}
-            for emb, kinds in st["embodiments"].items():
-                table[emb] = {}
-                for kind in ("action", "state"):
-                    s = {k: np.asarray(v, np.float32) for k, v in kinds[kind].items()}
-                    if self.cfg.normalization == "mean_std":
-                        shift, scale = s["mean"], s["std"] + _NORM_EPS
-                    else:
-                        shift, scale = (s["q01"] + s["q99"]) / 2, (s["q99"] - s["q01"]) / 2 + _NORM_EPS
-                    table[emb][kind] = (shift, scale)
-            out.append(table)
-        return out
+    def _norm_table(self) -> dict:
+        """embodiment -> "action"|"state" -> (shift, scale); x_normalised = (x - shift) / scale."""
+        table = {}
+        for emb, kinds in self.stats["embodiments"].items():
+            table[emb] = {}
+            for kind in ("action", "state"):
+                s = {k: np.asarray(v, np.float32) for k, v in kinds[kind].items()}
+                if self.cfg.normalization == "mean_std":
+                    shift, scale = s["mean"], s["std"] + _NORM_EPS
+                else:
+                    shift, scale = (s["q01"] + s["q99"]) / 2, (s["q99"] - s["q01"]) / 2 + _NORM_EPS
+                table[emb][kind] = (shift, scale)
+        return table
 
     def _index(self, sets: list[ShardSet]) -> tuple[dict[int, WindowIndex], dict[str, float]]:
         g = self.cfg.geometry
@@ -483,6 +504,7 @@ class Loader:
         ds = self.batches().to_iter_dataset(grain.ReadOptions(num_threads=max(cfg.read_threads, 1),
                                                               prefetch_buffer_size=max(cfg.read_threads, 1)))
         if cfg.num_workers > 0:
+            _absl_flags_parsed()
             ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers,
                                                              per_worker_buffer_size=cfg.worker_buffer_size))
         return LoaderIterator(iter(ds), self.weights)

@@ -322,3 +322,44 @@ def tiny_shard_set(directory, n_robot: int = 2, n_failure: int = 1, n_umi: int =
     encode.encode_episodes(eps, encoder)
     texts = text_lib.TextCache(text_encoder).assign(eps)
     return shards.write_shard_set(directory, eps, texts, episodes_per_shard=episodes_per_shard)
+
+
+def write_raw_corpus(directory, n_robot: int = 4, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2,
+                     seed: int = 0) -> list:
+    """Write SYNTHETIC raw files as real logs: robot episodes alternate ROS 2 and Foxglove MCAP
+    (`robot_ros2/`, `robot_foxglove/`), failures are Foxglove MCAP with `.labels.json` sidecars
+    (`failure/`), UMI is Foxglove MCAP (`umi/`), ego clips are MP4 + JSON (`ego/`). Each MCAP
+    directory holds its `topic_map.yaml`. Returns the raw file paths."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from data_pipeline import ego, mcap_write
+    from data_pipeline.topic_maps import MAP_DIR, load_topic_map
+
+    root = Path(directory)
+    paths = []
+
+    def put(sub: str, map_name: str, ep: Episode, labels_on_topic: bool = True):
+        d = root / sub
+        d.mkdir(parents=True, exist_ok=True)
+        if not (d / "topic_map.yaml").exists():
+            shutil.copy(MAP_DIR / f"{map_name}.yaml", d / "topic_map.yaml")
+        paths.append(mcap_write.episode_to_mcap(ep, d / f"{ep.episode_id}.mcap", load_topic_map(map_name),
+                                                labels_on_topic=labels_on_topic))
+
+    for i in range(n_robot):
+        enc = ("ros2", "foxglove")[i % 2]
+        put(f"robot_{enc}", f"synthetic_{enc}", robot_episode(seed + i))
+    for i in range(n_failure):
+        put("failure", "synthetic_foxglove", robot_episode(seed + 1000 + i, fail=True), labels_on_topic=False)
+    for i in range(n_umi):
+        put("umi", "umi", umi_episode(seed + 2000 + i))
+    for i in range(n_ego):
+        (root / "ego").mkdir(parents=True, exist_ok=True)
+        frames, sidecar = ego_clip(seed + 3000 + i)
+        mp4 = root / "ego" / f"synthetic-ego-{seed + 3000 + i:06d}.mp4"
+        ego.write_mp4(mp4, frames, VIDEO_FPS)
+        mp4.with_suffix(".json").write_text(json.dumps(sidecar, indent=1))
+        paths.append(mp4)
+    return paths

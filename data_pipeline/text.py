@@ -18,6 +18,8 @@ embeddings of two encoders under one id.
 from __future__ import annotations
 
 import hashlib
+import os
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -111,22 +113,39 @@ class UMT5TextEncoder:
 
 
 class TextCache:
-    """Embeds each distinct instruction once, keyed by `text_id(encoder.name, text)`."""
+    """Embeds each distinct instruction once, keyed by `text_id(encoder.name, text)`.
 
-    def __init__(self, encoder):
+    With `cache_dir`, embeddings also persist as `<cache_dir>/<text_id>.npz` (text + embedding),
+    so a resumed or parallel build never re-encodes an instruction another run encoded.
+    """
+
+    def __init__(self, encoder, cache_dir: str | Path | None = None):
         self.encoder = encoder
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.table: dict[str, tuple[str, np.ndarray]] = {}
         self.calls = 0  # texts actually sent to the encoder
+
+    def _load(self, i: str) -> bool:
+        if self.cache_dir is None or not (self.cache_dir / f"{i}.npz").exists():
+            return False
+        with np.load(self.cache_dir / f"{i}.npz", allow_pickle=False) as z:
+            self.table[i] = (str(z["text"]), z["embedding"].astype(np.float32))
+        return True
 
     def get(self, texts: Iterable[str]) -> dict[str, tuple[str, np.ndarray]]:
         texts = list(dict.fromkeys(texts))
         ids = [text_id(self.encoder.name, t) for t in texts]
-        todo = [(i, t) for i, t in zip(ids, texts) if i not in self.table]
+        todo = [(i, t) for i, t in zip(ids, texts) if i not in self.table and not self._load(i)]
         if todo:
             embs = self.encoder.encode([t for _, t in todo])
             self.calls += len(todo)
             for (i, t), e in zip(todo, embs):
                 self.table[i] = (t, np.asarray(e, np.float32))
+                if self.cache_dir is not None:
+                    self.cache_dir.mkdir(parents=True, exist_ok=True)
+                    tmp = self.cache_dir / f"{i}.tmp.npz"
+                    np.savez(tmp, text=np.array(t), embedding=self.table[i][1])
+                    os.replace(tmp, self.cache_dir / f"{i}.npz")
         return {i: self.table[i] for i in ids}
 
     def assign(self, episodes: Iterable[Episode]) -> dict[str, tuple[str, np.ndarray]]:

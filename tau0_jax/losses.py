@@ -19,6 +19,7 @@ batch sums (not the mean of per-source ratios), so it is exactly what the optimi
     video_term(pred, target, video_mask, source)           -> (scalar, metrics)  canvas latents
     sample_vam_times(cfg, rng, B, T)           -> (regime [B], u_z [B, T], u_a [B])
     vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 1)
+    acvs_loss(cfg, params, batch, rng)         -> (loss, metrics)   (paper §5, L_ACVS)
 """
 
 from __future__ import annotations
@@ -30,9 +31,10 @@ import jax.numpy as jnp
 
 from data_pipeline.fields import SOURCES, check_batch
 from tau0_jax import flow
-from tau0_jax.configs import VAMConfig
+from tau0_jax.configs import ACVSConfig, VAMConfig
 from tau0_jax.models import canvas
 from tau0_jax.models import vam as vam_model
+from tau0_jax.models import acvs as acvs_model
 
 
 def _broadcast_mask(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -180,4 +182,53 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     metrics["loss"] = loss
     for i, name in enumerate(REGIMES):
         metrics[f"regime/{name}"] = jnp.mean((regime == i).astype(jnp.float32))
+    return loss, metrics
+
+
+# ----------------------------------------------------------------------------------------
+# ACVS (paper §5, L_ACVS)
+# ----------------------------------------------------------------------------------------
+
+
+def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L = λ_z·masked_mse(g^z(z̃, u_z, c, p, ā), ε_z − z) + λ_r·masked_mse(g^r(r̃, u_r, h), ε_r − r).
+
+    batch: data_pipeline.fields. u_z ~ cfg.video_time (one per sample, on the future frames;
+    context frames stay clean at u = 0) and u_r ~ cfg.reward_time, independently. The
+    actions are a clean condition under `action_mask`; reward labels are zeroed where
+    reward_mask = 0 before noising, so unlabelled values never reach the model. The video
+    term covers future frames × present views × video_mask, the reward term reward_mask;
+    an empty mask contributes 0. Metrics: loss, video, reward (overall and "/<source>").
+    """
+    check_batch(batch)
+    latents = batch["latents"]
+    b, t = latents.shape[:2]
+    if t != cfg.num_frames:
+        raise ValueError(f"batch latents {tuple(latents.shape)} have {t} frames; ACVSConfig takes n_context + "
+                         f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}")
+    r_uz, r_ur, r_ez, r_er = jax.random.split(rng, 4)
+    is_future = jnp.arange(t) >= cfg.n_context
+    u_z = jnp.where(is_future[None, :], flow.sample_time(r_uz, (b,), cfg.video_time)[:, None], 0.0)
+    u_r = flow.sample_time(r_ur, (b,), cfg.reward_time)
+
+    view_mask = batch["view_mask"]
+    z0 = vam_model.mask_missing_views(latents, view_mask)
+    eps_z = jax.random.normal(r_ez, z0.shape, jnp.float32).astype(z0.dtype)
+    z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
+
+    r_mask = batch["reward_mask"]
+    r0 = jnp.where(r_mask > 0, batch["rewards"], 0.0)
+    eps_r = jax.random.normal(r_er, r0.shape, jnp.float32)
+    r_in = flow.noise(r0, eps_r, u_r)
+
+    v_z, v_r = acvs_model.forward(cfg, params, z_in, u_z, batch["text"], batch["actions"], batch["action_mask"],
+                                  r_in, u_r, view_mask=view_mask)
+
+    video_mask = batch["video_mask"] * is_future.astype(jnp.float32)[None, :, None] * view_mask[:, None, :]
+    source = batch["source"]
+    video, metrics = video_term(v_z, flow.velocity_target(z0, eps_z), video_mask, source)
+    reward, reward_metrics = masked_mse_term("reward", v_r, flow.velocity_target(r0, eps_r), r_mask, source)
+    loss = cfg.lambda_z * video + cfg.lambda_r * reward
+    metrics.update(reward_metrics)
+    metrics["loss"] = loss
     return loss, metrics

@@ -124,7 +124,7 @@ def _to_torch(x: np.ndarray, layout: str, cfg: WanConfig) -> np.ndarray:
         return np.ascontiguousarray(x.T)
     if layout == CONV:  # [(pt, ph, pw, C), D] -> [D, C, pt, ph, pw]
         return np.ascontiguousarray(x.reshape(*cfg.patch_size, cfg.in_channels, -1).transpose(4, 3, 0, 1, 2))
-    return np.asarray(x)
+    return np.array(x)  # a writable copy
 
 
 def _numpy(value: Any) -> np.ndarray:

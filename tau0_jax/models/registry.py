@@ -8,6 +8,7 @@ from typing import Any
 
 MODELS: dict[str, tuple[str, str]] = {
     "mlp": ("tau0_jax.models.mlp", "tau0_jax.models.mlp:MLPConfig"),
+    "wan": ("tau0_jax.models.wan", "tau0_jax.configs:WanConfig"),
     "vam": ("tau0_jax.models.vam", "tau0_jax.configs:VAMConfig"),
     "vae": ("tau0_jax.models.vae", "tau0_jax.configs:VAEConfig"),
     "acvs": ("tau0_jax.models.acvs", "tau0_jax.configs:ACVSConfig"),

@@ -375,7 +375,8 @@ def init_boxed(cfg: WanConfig, rng: jax.Array):
 
 
 def init_params(cfg: WanConfig, rng: jax.Array):
-    return P.unbox(init_boxed(cfg, rng))
+    """Plain params (one jit-compiled init; eager flax init compiles op by op)."""
+    return jax.jit(lambda r: P.unbox(init_boxed(cfg, r)))(rng)
 
 
 def _apply(cfg, params, method, *args):

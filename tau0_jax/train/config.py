@@ -92,7 +92,9 @@ class ExperimentConfig:
 
     kind: str = "mlp"
     model: Any = None  # the task's model config (MLPConfig / VAMConfig / ACVSConfig)
-    data: Any = dataclasses.field(default_factory=SyntheticDataConfig)  # or a LoaderConfig
+    data_source: Literal["synthetic", "loader"] = "synthetic"
+    data: Any = None  # data_pipeline.loader.LoaderConfig, used when data_source = "loader"
+    synthetic: SyntheticDataConfig = dataclasses.field(default_factory=SyntheticDataConfig)
     batch: BatchConfig = dataclasses.field(default_factory=BatchConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     optimizer: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
@@ -109,9 +111,16 @@ def load_experiment(path: str, overrides: tuple[str, ...] | list[str] = ()) -> E
 
     if not os.path.isfile(path):
         raise ConfigError(f"experiment file {path!r} does not exist")
+    import sys
+
+    folder = os.path.dirname(os.path.abspath(path))
     spec = importlib.util.spec_from_file_location(f"tau0_experiment_{os.path.basename(path)[:-3]}", path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.path.insert(0, folder)  # an experiment may build on a sibling file (vam_posttrain on vam_pretrain)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
     if not hasattr(module, "config"):
         raise ConfigError(f"experiment file {path!r} defines no config() function")
     cfg = module.config()

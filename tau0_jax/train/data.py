@@ -8,25 +8,26 @@ Every source the loop uses follows one protocol (the one grain's `DatasetIterato
 
 `SyntheticSource` is a deterministic numpy source (global batch n is a pure function of
 (seed, n), sliced per process), used by the MLP task, the tests and shape-only runs.
-`make_source` picks the grain loader (`data_pipeline.loader`) for any other data config.
+`make_source` picks it or the grain loader (`data_pipeline.loader`) by `cfg.data_source`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 
 from tau0_jax.train import tasks
-from tau0_jax.train.config import ExperimentConfig, SyntheticDataConfig
+from tau0_jax.train.config import ExperimentConfig
 
 
 class SyntheticSource:
-    def __init__(self, task: tasks.Task, model_cfg: Any, *, seed: int, global_batch: int,
+    def __init__(self, task: tasks.Task, model_cfg: Any, batch_cfg: Any, *, seed: int, global_batch: int,
                  process_index: int = 0, process_count: int = 1):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} is not divisible by {process_count} processes")
-        self.task, self.model_cfg, self.seed = task, model_cfg, seed
+        self.task, self.model_cfg, self.batch_cfg, self.seed = task, model_cfg, batch_cfg, seed
         self.global_batch = global_batch
         self.local = global_batch // process_count
         self.offset = process_index * self.local
@@ -37,7 +38,7 @@ class SyntheticSource:
 
     def __next__(self) -> dict:
         rng = np.random.default_rng([self.seed, self.next_batch])
-        batch = self.task.synthetic_batch(self.model_cfg, rng, self.global_batch)
+        batch = self.task.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
         self.next_batch += 1
         return {k: v[self.offset:self.offset + self.local] for k, v in batch.items()}
 
@@ -53,13 +54,56 @@ class SyntheticSource:
         return {}
 
 
-def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
-    """The data source of experiment `cfg` for this process."""
-    task = tasks.get(cfg.kind)
-    if isinstance(cfg.data, SyntheticDataConfig):
-        return SyntheticSource(task, cfg.model, seed=cfg.data.seed, global_batch=cfg.train.global_batch,
-                               process_index=process_index, process_count=process_count)
-    from data_pipeline import loader  # the grain loader (Data pipeline II)
+class LoaderSource:
+    """The grain loader (`data_pipeline.loader`) behind the source protocol above."""
 
-    return loader.make_train_iterator(cfg.data, model=cfg.model, global_batch=cfg.train.global_batch,
-                                      process_index=process_index, process_count=process_count)
+    def __init__(self, loader, iterator):
+        self.loader, self.iterator = loader, iterator
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        return next(self.iterator)
+
+    def get_state(self) -> dict:
+        return self.iterator.get_state()
+
+    def set_state(self, state: dict) -> None:
+        self.iterator.set_state(state)
+
+    def stats(self) -> dict:
+        return {"shard_sets": list(self.loader.cfg.shard_dirs), "stats": self.loader.stats}
+
+    def metrics(self) -> dict:
+        return self.iterator.metrics()
+
+
+def check_batch_shapes(expected: dict, got: dict, where: str) -> None:
+    bad = {k: (got.get(k), v) for k, v in expected.items() if tuple(got.get(k) or ()) != tuple(v)}
+    if bad:
+        raise ValueError(f"{where}: batch fields do not match the experiment's model/batch config "
+                         "(loader, expected): " + ", ".join(f"{k}: {g} vs {e}" for k, (g, e) in bad.items()))
+
+
+def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
+    """The data source of experiment `cfg` for this process.
+
+    With a `LoaderConfig`, `train.global_batch` is the batch size (the loader's own
+    `global_batch_size` is replaced by it), and the loader's batch shapes must equal what the
+    model and `cfg.batch` expect (checked here, before anything is compiled)."""
+    task = tasks.get(cfg.kind)
+    if cfg.data_source == "synthetic":
+        return SyntheticSource(task, cfg.model, cfg.batch, seed=cfg.synthetic.seed,
+                               global_batch=cfg.train.global_batch, process_index=process_index,
+                               process_count=process_count)
+    from data_pipeline import loader as grain_loader  # the grain loader (Data pipeline II)
+
+    if not isinstance(cfg.data, grain_loader.LoaderConfig):
+        raise TypeError(f"data_source='loader' needs ExperimentConfig.data to be a data_pipeline.loader."
+                        f"LoaderConfig, got {type(cfg.data).__name__}")
+    data_cfg = dataclasses.replace(cfg.data, global_batch_size=cfg.train.global_batch)
+    ld = grain_loader.Loader(data_cfg, process_index=process_index, process_count=process_count)
+    expected = task.batch_shapes(cfg.model, cfg.batch, cfg.train.global_batch // process_count)
+    check_batch_shapes(expected, ld.batch_shapes(), f"loader over {list(data_cfg.shard_dirs)}")
+    return LoaderSource(ld, ld.iterator())

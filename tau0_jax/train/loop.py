@@ -88,8 +88,8 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
     writer = MetricsWriter(tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard,
                            progress_bar=tc.progress_bar)
     preemption = PreemptionFlag()
-    rate = dict(samples_per_step=tc.global_batch, tokens_per_sample=task.tokens_per_sample(cfg.model),
-                train_flops_per_sample=task.train_flops_per_sample(cfg.model),
+    rate = dict(samples_per_step=tc.global_batch, tokens_per_sample=task.tokens_per_sample(cfg.model, cfg.batch),
+                train_flops_per_sample=task.train_flops_per_sample(cfg.model, cfg.batch),
                 num_devices=mesh.devices.size, peak_flops_per_device=tc.peak_flops_per_device)
     if jax.process_index() == 0:
         print(f"{cfg.name}: kind={cfg.kind} {sharding.describe(mesh)} step {step}/{tc.steps} "
@@ -102,6 +102,8 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
             step += 1
             if step % tc.log_every == 0 or step == tc.steps:
                 values = jax.device_get(metrics)
+                if hasattr(source, "metrics"):
+                    values.update(source.metrics())  # e.g. the loader's per-source sample counts
                 now = time.perf_counter()
                 if last_time is not None:  # the first interval includes compilation
                     values.update(throughput(step_time_s=(now - last_time) / (step - last_step), **rate))

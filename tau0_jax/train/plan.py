@@ -64,8 +64,8 @@ def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
         "temp_bytes": mem.temp_size_in_bytes,
         "code_bytes": mem.generated_code_size_in_bytes,
         "compiled_flops_per_device": float(_cost(compiled).get("flops", float("nan"))),
-        "model_flops_per_device": task.train_flops_per_sample(cfg.model) * cfg.train.global_batch / n,
-        "tokens_per_sample": task.tokens_per_sample(cfg.model),
+        "model_flops_per_device": task.train_flops_per_sample(cfg.model, cfg.batch) * cfg.train.global_batch / n,
+        "tokens_per_sample": task.tokens_per_sample(cfg.model, cfg.batch),
     }
     out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
     return out

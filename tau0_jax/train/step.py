@@ -121,7 +121,7 @@ class TrainStep:
 
     def batch_spec(self) -> dict:
         """Abstract global batch (with shardings) for AOT compilation."""
-        spec = tasks.get(self.cfg.kind).batch_spec(self.cfg.model, self.cfg.train.global_batch)
+        spec = tasks.get(self.cfg.kind).batch_spec(self.cfg.model, self.cfg.batch, self.cfg.train.global_batch)
         return {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=self.batch_shardings[k]) for k, v in spec.items()}
 
     def lower(self, abstract_state: TrainState):
@@ -135,9 +135,12 @@ def make_train_step(kind: str, cfg: ExperimentConfig, mesh: Mesh,
     if kind != cfg.kind:
         cfg = dataclasses.replace(cfg, kind=kind)
     task = tasks.get(kind)
+    if not isinstance(cfg.model, task.config_class):
+        raise TypeError(f"kind {kind!r} trains a {task.config_class.__name__}, but the experiment's model "
+                        f"config is a {type(cfg.model).__name__}")
     tx = tx or make_tx(cfg)
     st_sh = state_shardings(cfg, tx, mesh)
-    spec = task.batch_spec(cfg.model, cfg.train.global_batch)
+    spec = task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch)
     b_sh = {k: sharding.batch_sharding(mesh, len(v.shape)) for k, v in spec.items()}
     rep = sharding.replicated(mesh)
     jitted = jax.jit(_train_step(cfg, tx, mesh), in_shardings=(st_sh, b_sh), out_shardings=(st_sh, rep),

@@ -29,7 +29,8 @@ VIEWS = ("head", "left_wrist", "ego")  # union of the episodes' views, canonical
 VIEW_VALUE = {"head": 0, "left_wrist": 1, "ego": 3}  # latent value offset / 100
 
 
-def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None):
+def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None,
+                 lat=LAT):
     T = 4 * (num_latents - 1) + 1  # control steps at the video rate (1 step per frame)
     t = np.arange(T, dtype=np.float32)[:, None]
     d = np.arange(ACTION_DIM, dtype=np.float32)[None, :] / 100
@@ -39,7 +40,7 @@ def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=N
     if reward_from is not None:
         reward_mask[reward_from:] = 1
     latents = {v: np.broadcast_to((100 * VIEW_VALUE[v] + np.arange(num_latents, dtype=np.float32))
-                                  [:, None, None, None], (num_latents,) + LAT).copy() for v in views}
+                                  [:, None, None, None], (num_latents,) + lat).copy() for v in views}
     return Episode(episode_id=eid, source=source, embodiment=embodiment, control_hz=20.0, video_fps=20.0,
                    timestamps=np.arange(T) / 20.0, state=(-(t + d)) * m, state_mask=m, actions=(t + d) * m,
                    action_mask=m, views=tuple(views), instruction=f"task {text_id}", text_id=text_id,
@@ -70,11 +71,24 @@ def shard_dir(tmp_path_factory):
     return d
 
 
+@pytest.fixture(scope="module")
+def long_dir(tmp_path_factory):
+    """Hundreds of windows per source. (grain's index_shuffle costs ~3 ms per element on a
+    permutation of ~20 windows but ~60 us on ~1000.)"""
+    d = tmp_path_factory.mktemp("long")
+    kinds = (("robot", "franka_dual", 30), ("umi", "umi", 16), ("ego", "human", 24), ("failure", "arx", 14))
+    eps = [make_episode(f"{source}{i:02d}", source, emb, ("head",), 30, lat=(1, 1, 2))
+           for source, emb, n in kinds for i in range(n)]
+    write_shard_set(d, eps, {}, episodes_per_shard=16)
+    return d
+
+
 def config(shard_dir, **kw):
     kw.setdefault("num_workers", 0)
     kw.setdefault("global_batch_size", 4)
     kw.setdefault("weights", (0.4, 0.2, 0.3, 0.1))
-    return LoaderConfig(shard_dirs=(str(shard_dir),), geometry=G, **kw)
+    kw.setdefault("geometry", G)
+    return LoaderConfig(shard_dirs=(str(shard_dir),), **kw)
 
 
 def take(it, n):
@@ -147,7 +161,8 @@ def test_text_is_padded_or_truncated_with_mask(shard_dir):
     ss = ShardSet.open(shard_dir)
     long, short = ss.text_embedding("t_long"), ss.text_embedding("t_short")
     r, u = by["robot"][0], by["umi"][0]
-    np.testing.assert_array_equal(r["text"], long[:16]) and np.testing.assert_array_equal(r["text_mask"], 1)
+    np.testing.assert_array_equal(r["text"], long[:16])  # 20 tokens truncated to text_len 16
+    np.testing.assert_array_equal(r["text_mask"], np.ones(16))
     np.testing.assert_array_equal(u["text"][:3], short)
     assert np.all(u["text"][3:] == 0) and u["text_mask"].tolist() == [1] * 3 + [0] * 13
 
@@ -186,14 +201,14 @@ def test_window_alignment_on_a_hand_made_episode(shard_dir):
     assert seen == expect  # every valid window, no window crossing the episode end
 
 
-def test_mixture_proportions_over_10000_samples(shard_dir):
+def test_mixture_proportions_over_10000_samples(long_dir):
     weights = (0.5, 0.2, 0.25, 0.05)
-    refs = Loader(config(shard_dir, weights=weights)).window_refs()
+    refs = Loader(config(long_dir, weights=weights)).window_refs()
     sources = np.array([refs[i][0] for i in range(10_000)])
     share = np.bincount(sources, minlength=4) / 10_000
     np.testing.assert_allclose(share, weights, atol=0.02)
     # the decoded batches carry the same sources, and the iterator counts them
-    it = Loader(config(shard_dir, weights=weights)).iterator()
+    it = Loader(config(long_dir, weights=weights)).iterator()
     got = np.concatenate([b["source"] for b in take(it, 25)])
     np.testing.assert_array_equal(got, sources[:100])
     assert it.metrics()["loader/samples/robot"] == int(np.sum(got == 0))
@@ -208,15 +223,15 @@ def test_shuffle_is_reseeded_per_epoch(shard_dir):
     assert [other[i] for i in range(n)] != first
 
 
-def test_orbax_save_restore_gives_identical_batches(shard_dir, tmp_path):
-    cfg = config(shard_dir)
+def test_orbax_save_restore_gives_identical_batches(long_dir, tmp_path):
+    cfg = config(long_dir)
     it = Loader(cfg).iterator()
     take(it, 7)
     with ocp.CheckpointManager(tmp_path / "ckpt",
                                item_handlers={ITERATOR_ITEM: grain.checkpoint.CheckpointHandler()}) as mngr:
         mngr.save(7, args=ocp.args.Composite(**{ITERATOR_ITEM: save_args(it)}))
+        after = take(it, 100)  # grain's handler is blocking: the state was taken in save()
         mngr.wait_until_finished()
-        after = take(it, 100)
         resumed = Loader(cfg).iterator()
         mngr.restore(7, args=ocp.args.Composite(**{ITERATOR_ITEM: restore_args(resumed)}))
     again = take(resumed, 100)
@@ -225,6 +240,20 @@ def test_orbax_save_restore_gives_identical_batches(shard_dir, tmp_path):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert resumed.metrics() == it.metrics()
+
+
+def test_changed_weights_on_resume_follow_the_new_mixture(long_dir, caplog):
+    old = Loader(config(long_dir, weights=(0.5, 0.2, 0.25, 0.05))).iterator()
+    take(old, 10)
+    state = json.loads(json.dumps(old.get_state()))
+    new_weights = (0.1, 0.1, 0.1, 0.7)
+    resumed = Loader(config(long_dir, weights=new_weights)).iterator()
+    with caplog.at_level("WARNING", logger="data_pipeline.loader"):
+        resumed.set_state(state)
+    assert any("weights changed on resume" in r.message for r in caplog.records)
+    sources = np.concatenate([b["source"] for b in take(resumed, 50)])
+    np.testing.assert_allclose(np.bincount(sources, minlength=4) / sources.size, new_weights, atol=0.02)
+    assert resumed.metrics()["loader/batches"] == 60  # counters carry over
 
 
 def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
@@ -285,19 +314,22 @@ def test_wrong_shape_record_is_skipped_counted_and_logged(shard_dir, tmp_path, c
         return encode_record(meta, arrays)
 
     d, ref, rec = _rewrite_record(shard_dir, tmp_path, wrong_shape)
-    with pytest.raises(BadRecordError, match=rf"{ref.shard} records \[{rec}.*latents/head has shape"):
+    with pytest.raises(BadRecordError, match=rf"{ref.shard} records \[{rec}.*episode robot1.*dimension"):
         _all_robot_samples(Loader(config(d, weights=(1, 0, 0, 0), global_batch_size=1)))
     loader = Loader(config(d, weights=(1, 0, 0, 0), global_batch_size=1, on_bad_record="skip"))
     n = len(loader.indexes[0])
     it = loader.iterator()
     with caplog.at_level("WARNING", logger="data_pipeline.loader"):
         batches = take(it, n)
-    bad_windows = 8 + 1 - 3  # robot1 has 9 latents -> 6 windows, all in its bad record
+    bad_windows = 4  # robot1's windows c = 1..4 read latents of [0, 4), the rewritten record
     assert it.bad_records_skipped == bad_windows
-    assert sum("skipping bad record" in r.message and ref.shard in r.message for r in caplog.records) == bad_windows
+    logged = {r.message for r in caplog.records if "skipping bad record" in r.message}
+    assert all(ref.shard in m and "episode robot1" in m for m in logged)
+    assert len(logged) >= bad_windows  # (>=: the iterator may have decoded ahead)
     ids = [e.episode_id for e in ShardSet.open(d).episodes]
-    eps = [ids[b["window"][0, 2]] for b in batches]
-    assert "robot1" not in eps and len(eps) == n  # replaced, never silently dropped from the batch
+    drawn = [(ids[b["window"][0, 2]], b["window"][0, 3]) for b in batches]
+    assert len(drawn) == n and not [w for w in drawn if w[0] == "robot1" and w[1] <= 4]
+    assert drawn.count(("robot2", 1)) == 2  # ...replaced by the next episode's window, never dropped
 
 
 
@@ -333,3 +365,18 @@ def test_mp_prefetch_workers_match_in_process_and_resume(shard_dir):
     for a, b in zip(expected[5:], take(resumed, 7)):
         np.testing.assert_array_equal(a["window"], b["window"])
     resumed.close()
+
+
+def test_several_shard_sets_share_one_normalisation(tmp_path):
+    eps, texts = corpus()
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_shard_set(a, [e for e in eps if e.episode_id in ("robot0", "ego0")], texts)
+    write_shard_set(b, [e for e in eps if e.episode_id in ("robot2", "fail0")], texts)
+    cfg = LoaderConfig(shard_dirs=(str(a), str(b)), geometry=G, num_workers=0, global_batch_size=2,
+                       weights=(1, 0, 0, 0))
+    with pytest.raises(ConfigError, match="different statistics for embodiment 'franka_dual'"):
+        Loader(cfg)
+    loader = Loader(LoaderConfig(**{**cfg.__dict__, "stats_path": str(a / "stats.json")}))
+    assert loader.stats == json.loads((a / "stats.json").read_text())
+    sets = {int(loader.samples()[i]["window"][1]) for i in range(len(loader.indexes[0]))}
+    assert sets == {0, 1}

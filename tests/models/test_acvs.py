@@ -17,11 +17,10 @@ CFG = ACVSConfig.tiny()
 H, W_VIEW, VIEWS = 4, 4, 2
 
 
-def _randomize(tree, key, scale=0.3):
+def _randomize(tree, seed, scale=0.3):
     """Every leaf replaced by N(0, scale²) noise (un-zeroes the zero-initialised last layers)."""
-    leaves, treedef = jax.tree.flatten(tree)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree.unflatten(treedef, [scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda x: jnp.asarray(scale * rng.standard_normal(x.shape), x.dtype), tree)
 
 
 def _inputs(key, batch=2, u=0.7):
@@ -39,25 +38,29 @@ def _inputs(key, batch=2, u=0.7):
 
 @pytest.fixture(scope="module")
 def params():
-    return acvs.init_params(CFG, jax.random.key(0))
-
-
-@pytest.fixture(scope="module")
-def random_params(params):
-    """ψ and the reward head randomised (so the action and reward paths are live)."""
-    return dict(params, action_cond=_randomize(params["action_cond"], jax.random.key(7)),
-                reward_head=_randomize(params["reward_head"], jax.random.key(8)))
-
-
-forward = jax.jit(functools.partial(acvs.forward, CFG))
-conditioning = jax.jit(functools.partial(acvs.conditioning, CFG))
+    return jax.jit(functools.partial(acvs.init_params, CFG))(jax.random.key(0))
 
 
 def _live_video(params):
     """Randomise Wan's zero-initialised output head (as loaded Wan weights would be), so the
     velocities compared are not identically 0."""
-    head = dict(params["video"]["head"], head=_randomize(params["video"]["head"]["head"], jax.random.key(9)))
+    head = dict(params["video"]["head"], head=_randomize(params["video"]["head"]["head"], 9))
     return dict(params, video=dict(params["video"], head=head))
+
+
+def _live(params):
+    """Wan's head, ψ and the reward head randomised (so the action and reward paths are live)."""
+    return dict(_live_video(params), action_cond=_randomize(params["action_cond"], 7),
+                reward_head=_randomize(params["reward_head"], 8))
+
+
+@pytest.fixture(scope="module")
+def random_params(params):
+    return _live(params)
+
+
+forward = jax.jit(functools.partial(acvs.forward, CFG))
+conditioning = jax.jit(functools.partial(acvs.conditioning, CFG))
 
 
 def _features(params, latents, u_z, text, actions, mask):
@@ -84,7 +87,7 @@ def test_init_equals_wan_forward(params):
 
 
 def test_context_conditioning_is_action_free_future_is_not(random_params):
-    p = _live_video(random_params)
+    p = random_params
     latents, u_z, text, a1, mask, rewards, u_r = _inputs(jax.random.key(3))
     a2 = a1 + jax.random.normal(jax.random.key(4), a1.shape)
     n = CFG.n_context
@@ -173,9 +176,9 @@ def test_bad_inputs_are_named(params):
 
 
 def test_param_tree_and_registry(params):
-    video = wan.init_params(CFG.video, jax.random.key(0))
+    video = P.abstract_params(wan.init_boxed, CFG.video)
     assert jax.tree.structure(params["video"]) == jax.tree.structure(video)
-    assert jax.tree.map(jnp.shape, params["video"]) == jax.tree.map(jnp.shape, video)
+    assert jax.tree.map(jnp.shape, params["video"]) == jax.tree.map(lambda x: x.shape, video)
     assert set(params) == {"video", "action_cond", "reward_head"}
     assert set(params["action_cond"]) == {"psi_d_0", "psi_d_2", "psi_6d_0", "psi_6d_2"}
     module, cls = registry.get("acvs")

@@ -212,7 +212,8 @@ def test_u_outside_unit_interval(reference, bad_u):
 
 def test_flops_count_matches_xla_cost_analysis():
     """The analytic matmul count is within 10% of XLA's flop count for the same forward."""
-    cfg = dataclasses.replace(CFG, num_layers=2, text_pad="full")
+    # XLA counts a loop body once: one layer. Wide enough that matmuls dominate, as at scale.
+    cfg = dataclasses.replace(CFG, num_layers=1, attention_head_dim=64, ffn_dim=512, text_pad="full")
     params = P.abstract_params(wan.init_boxed, cfg)
     x = jax.ShapeDtypeStruct((1, 3, 8, 8, cfg.in_channels), jnp.float32)
     u = jax.ShapeDtypeStruct((1, 3), jnp.float32)

@@ -42,7 +42,7 @@ def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
 def cfg_batch(cfg):
     from tau0_jax.train import tasks
 
-    return tasks.get(cfg.kind).synthetic_batch(cfg.model, np.random.default_rng(0), cfg.train.global_batch)
+    return tasks.get(cfg.kind).synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch)
 
 
 def _train_args(run_dir, steps):

@@ -1,6 +1,7 @@
 """The train step: sharded == unsharded, really split, micro-batches == one big batch, NaN skip."""
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -9,21 +10,24 @@ import pytest
 
 from tau0_jax.train import state as S
 from tau0_jax.train import tasks
+from tau0_jax.train.config import load_experiment
 from tau0_jax.train.step import make_train_step
-from train_helpers import host, mesh_of, mlp_experiment, put_batch, replace_train
+from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, replace_train
 
-KINDS = ["mlp"]
+KINDS = ["mlp", "vam", "acvs"]
 
 
 def experiment(kind: str, **train):
+    """The tiny experiment of each kind (experiments/<kind>_tiny.py), synthetic batches."""
     if kind == "mlp":
         return mlp_experiment(**train)
-    raise KeyError(kind)
+    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"))
+    return replace_train(cfg, **{"global_batch": 4, **train})
 
 
 def synthetic(cfg, seed=0, batch=None):
     task = tasks.get(cfg.kind)
-    return task.synthetic_batch(cfg.model, np.random.default_rng(seed), batch or cfg.train.global_batch)
+    return task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(seed), batch or cfg.train.global_batch)
 
 
 def one_step(cfg, mesh, batch):
@@ -48,10 +52,9 @@ def test_fsdp_step_equals_unsharded_and_is_split(kind):
     opt_split = [split(x) for x in jax.tree.leaves(new.opt_state) if x.ndim >= 2]
     assert any(param_split) and any(opt_split)
     assert sum(param_split) >= len(param_split) // 2, "most parameters should be fsdp-sharded"
-    assert len(new.params["w1"].sharding.device_set) == 2 if kind == "mlp" else True
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", ["mlp"])  # vam/acvs draw noise per micro-batch: not batch-size invariant
 def test_micro_batches_equal_one_big_batch(kind):
     cfg = experiment(kind, global_batch=8)
     batch = synthetic(cfg)

@@ -1,0 +1,294 @@
+"""The corpus jobs behind `python -m data_pipeline`: ingest, build, finalize, inspect.
+
+Slicing: `num_shards=N, shard_index=i` makes job i take files[i::N] of the sorted input list,
+so N machines (array jobs, or the hosts of a JAX multi-host job) process disjoint slices and
+their outputs merge (ingest: one episodes directory; build: manifests -> index.json).
+
+Resuming: ingest writes a done-record per input file (`_done/<hash>.json`: its episodes, or
+the skip reason) after the episodes; build writes each shard's manifest after the shard. A
+rerun skips what has a record, so an interrupted job finishes without redoing work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("data_pipeline")
+
+
+@dataclass
+class Summary:
+    files_read: int = 0
+    files_already_done: int = 0
+    episodes_written: int = 0
+    files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason"}
+    notes: list[str] = field(default_factory=list)
+    shards_written: int = 0
+    shards_skipped: int = 0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def text(self) -> str:
+        lines = [f"files read: {self.files_read} (already done: {self.files_already_done})",
+                 f"episodes written: {self.episodes_written}",
+                 f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}",
+                 f"files skipped: {len(self.files_skipped)}"]
+        lines += [f"  {s['path']}: {s['reason']}" for s in self.files_skipped]
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def _slice(items: list, num_shards: int, shard_index: int) -> list:
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise ValueError(f"--shard-index {shard_index} must be in [0, --num-shards={num_shards})")
+    return items[shard_index::num_shards]
+
+
+def _progress(iterable, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="file")
+
+
+# ----------------------------------------------------------------------------------------
+# ingest
+# ----------------------------------------------------------------------------------------
+
+
+def find_inputs(inputs: list[str | Path]) -> list[Path]:
+    """Every .mcap / .mp4 under the given files or directories, sorted."""
+    out = set()
+    for x in inputs:
+        p = Path(x)
+        if p.is_dir():
+            out.update(q for q in p.rglob("*") if q.suffix in (".mcap", ".mp4") and q.is_file())
+        elif p.exists():
+            out.add(p)
+        else:
+            raise FileNotFoundError(f"input {p} does not exist")
+    return sorted(out)
+
+
+def _input_key(path: Path) -> str:
+    return hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:10]
+
+
+def _topic_map_for(path: Path, default: str | None):
+    """`topic_map.yaml` next to the log wins over the job's --topic-map."""
+    from data_pipeline.topic_maps import load_topic_map
+
+    local = path.parent / "topic_map.yaml"
+    if local.exists():
+        return load_topic_map(local)
+    return load_topic_map(default) if default else None
+
+
+def _ingest_one(args) -> dict:
+    """Worker: ingest one file, save its episodes, return its done-record."""
+    path, out, topic_map, video_fps, control_hz = args
+    from data_pipeline import episode_files, ingest
+    from data_pipeline.ego import IngestError
+    from data_pipeline.topic_maps import TopicMapError
+
+    path, out = Path(path), Path(out)
+    record = {"input": str(path), "episodes": [], "skipped": None, "notes": []}
+    try:
+        tm = _topic_map_for(path, topic_map) if path.suffix == ".mcap" else None
+        result = ingest.ingest_file(path, tm, video_fps, control_hz)
+        key = _input_key(path)[:6]
+        for ep in result.episodes:
+            ep.episode_id = f"{ep.episode_id}-{key}"
+            episode_files.save_episode(out, ep)
+            record["episodes"].append(f"{ep.source}/{ep.episode_id}")
+        record["notes"] = result.notes
+    except (IngestError, TopicMapError) as e:
+        record["skipped"] = str(e)
+    except Exception as e:  # a bad file must never stop the corpus run; report it
+        record["skipped"] = f"{path}: unexpected {type(e).__name__}: {e}"
+    done = out / "_done" / f"{_input_key(path)}.json"
+    done.parent.mkdir(parents=True, exist_ok=True)
+    tmp = done.with_name(done.name + ".tmp")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, done)
+    return record
+
+
+def run_ingest(inputs: list[str | Path], out: str | Path, *, topic_map: str | None = None, workers: int = 1,
+               num_shards: int = 1, shard_index: int = 0, video_fps: float = 20.0, control_hz: float = 30.0,
+               progress: bool = True) -> Summary:
+    """Raw files -> `<out>/<source>/<episode_id>.npz` (see episode_files)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = _slice(find_inputs(inputs), num_shards, shard_index)
+    summary = Summary()
+    todo = []
+    for f in files:
+        done = out / "_done" / f"{_input_key(f)}.json"
+        if done.exists():
+            summary.files_already_done += 1
+        else:
+            todo.append((str(f), str(out), topic_map, video_fps, control_hz))
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            records = list(_progress(pool.map(_ingest_one, todo), len(todo), "ingest", progress))
+    else:
+        records = [_ingest_one(t) for t in _progress(todo, len(todo), "ingest", progress)]
+    for r in records:
+        summary.files_read += 1
+        if r["skipped"]:
+            log.warning("skipped %s", r["skipped"])
+            summary.files_skipped.append({"path": r["input"], "reason": r["skipped"]})
+        summary.episodes_written += len(r["episodes"])
+        summary.notes.extend(r["notes"])
+    (out / f"ingest-summary-{shard_index:05d}-of-{num_shards:05d}.json").write_text(json.dumps(summary.to_json(), indent=1))
+    return summary
+
+
+# ----------------------------------------------------------------------------------------
+# build
+# ----------------------------------------------------------------------------------------
+
+
+def make_encoder(spec: str):
+    """'pixel-pool[:z]' | 'vae-tiny[:seed]' (random-weight tiny Wan VAE) | 'vae:<params.safetensors|orbax dir>'."""
+    from data_pipeline import encode
+
+    name, _, arg = spec.partition(":")
+    if name == "pixel-pool":
+        return encode.PixelPoolEncoder(int(arg) if arg else 8)
+    if name == "vae-tiny":
+        return encode.VAEEncoder.tiny(int(arg) if arg else 0)
+    raise ValueError(f"unknown encoder {spec!r}: use pixel-pool[:z] or vae-tiny[:seed] "
+                     "(real Wan2.2 weights: construct encode.VAEEncoder(VAEConfig.wan22(), params) in Python)")
+
+
+def make_text_encoder(spec: str):
+    """'hash[:dim]' | 'umt5-tiny[:dim]' (random weights) | 'umt5:<local checkpoint dir>'."""
+    from data_pipeline import text
+
+    name, _, arg = spec.partition(":")
+    if name == "hash":
+        return text.HashTextEncoder(int(arg) if arg else 24)
+    if name == "umt5-tiny":
+        return text.UMT5TextEncoder.tiny_random(int(arg) if arg else 24)
+    if name == "umt5":
+        return text.UMT5TextEncoder.from_pretrained(arg)
+    raise ValueError(f"unknown text encoder {spec!r}: use hash[:dim], umt5-tiny[:dim] or umt5:<dir>")
+
+
+def plan_shards(episode_files: list[Path], episodes_per_shard: int, num_shards: int, shard_index: int) -> list[tuple[str, list[Path]]]:
+    """(shard file name, its episode files) for this slice: per source, consecutive groups."""
+    from data_pipeline.shards import shard_name
+
+    mine = _slice(episode_files, num_shards, shard_index)
+    by_source: dict[str, list[Path]] = {}
+    for f in mine:
+        by_source.setdefault(f.parent.name, []).append(f)
+    plan = []
+    for source, files in sorted(by_source.items()):
+        for k in range(0, len(files), episodes_per_shard):
+            plan.append((shard_name(source, shard_index, num_shards, k // episodes_per_shard),
+                         files[k:k + episodes_per_shard]))
+    return plan
+
+
+def run_build(episodes_dir: str | Path, out: str | Path, *, encoder: str = "vae-tiny", text_encoder: str = "hash",
+              episodes_per_shard: int = 64, latents_per_record: int = 64, num_shards: int = 1, shard_index: int = 0,
+              view_sizes: dict[str, tuple[int, int]] | None = None, encode_batch: int = 8,
+              finalize: bool | None = None, progress: bool = True, max_shards: int | None = None) -> Summary:
+    """Episodes -> labelled, encoded shards (+ index.json and stats.json when finalizing).
+
+    finalize: merge manifests and compute stats at the end (default: when num_shards == 1).
+    max_shards: stop after writing this many shards (to test interruption and resume).
+    """
+    from data_pipeline import encode as encode_lib
+    from data_pipeline import episode_files, labels, shards, text
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = episode_files.list_episode_files(episodes_dir)
+    plan = plan_shards(files, episodes_per_shard, num_shards, shard_index)
+    summary = Summary()
+    enc = txt = None
+    interrupted = False
+    for name, group in _progress(plan, len(plan), "build", progress):
+        path = out / name
+        inputs = sorted(str(Path(f).relative_to(episodes_dir)) for f in group)
+        if shards.is_finished(path):
+            recorded = json.loads(shards.manifest_path(path).read_text()).get("inputs", [])
+            if recorded != inputs:
+                raise shards.ShardError(f"{path}: finished shard was built from other episodes "
+                                        f"({len(recorded)} vs {len(inputs)} now); build into a fresh directory")
+            summary.shards_skipped += 1
+            continue
+        if max_shards is not None and summary.shards_written >= max_shards:
+            interrupted = True
+            break
+        if enc is None:
+            enc, txt = make_encoder(encoder), text.TextCache(make_text_encoder(text_encoder), out / "_text_cache")
+        eps = []
+        for f in group:
+            summary.files_read += 1
+            try:
+                eps.append(episode_files.load_episode(f))
+            except shards.ShardError as e:
+                summary.files_skipped.append({"path": str(f), "reason": str(e)})
+        for ep in eps:
+            labels.label_episode(ep)
+        encode_lib.encode_episodes(eps, enc, view_sizes=view_sizes, batch_size=encode_batch)
+        table = txt.assign(eps)
+        shards.write_shard(path, eps, table, inputs=inputs, latents_per_record=latents_per_record,
+                           encoder_name=txt.encoder.name)
+        summary.shards_written += 1
+        summary.episodes_written += len(eps)
+    if not interrupted and (finalize if finalize is not None else num_shards == 1):
+        shards.finalize(out)
+    return summary
+
+
+# ----------------------------------------------------------------------------------------
+# inspect
+# ----------------------------------------------------------------------------------------
+
+
+def inspect(directory: str | Path) -> dict:
+    """Hours and episodes per source and embodiment, label coverage, texts, bytes on disk."""
+    from data_pipeline.shards import ShardSet
+
+    ss = ShardSet.open(directory)
+    rows: dict[str, dict] = {}
+    for ref in ss.episodes:
+        for key in (f"source={ref.source}", f"embodiment={ref.embodiment}"):
+            r = rows.setdefault(key, {"episodes": 0, "hours": 0.0, "labelled": 0, "latent_frames": 0})
+            r["episodes"] += 1
+            r["hours"] += ref.duration_s / 3600
+            r["labelled"] += int(ref.has_rewards)
+            r["latent_frames"] += ref.num_latents * len(ref.views)
+    disk = sum(p.stat().st_size for p in Path(directory).glob("*.array_record"))
+    lat_frames = sum(r["latent_frames"] for k, r in rows.items() if k.startswith("source="))
+    return {"directory": str(directory), "episodes": len(ss.episodes), "views": list(ss.views),
+            "latent_shape": list(ss.latent_shape or []), "texts": len(ss.texts), "rows": rows,
+            "shard_bytes": disk, "bytes_per_latent_frame_per_view": disk / max(lat_frames, 1),
+            "has_stats": ss.stats is not None}
+
+
+def format_inspect(info: dict) -> str:
+    lines = [f"{info['directory']}: {info['episodes']} episodes, views {info['views']}, latent "
+             f"{info['latent_shape']}, {info['texts']} distinct instructions, "
+             f"{info['shard_bytes'] / 1e6:.2f} MB ({info['bytes_per_latent_frame_per_view']:.0f} B per latent "
+             f"frame per view), stats: {'yes' if info['has_stats'] else 'no'}",
+             f"{'':24}{'episodes':>9}{'hours':>10}{'labelled':>10}"]
+    for k, r in sorted(info["rows"].items()):
+        cov = r["labelled"] / max(r["episodes"], 1)
+        lines.append(f"{k:24}{r['episodes']:>9}{r['hours']:>10.4f}{cov:>9.0%}")
+    return "\n".join(lines)

@@ -1,0 +1,112 @@
+"""Wan DiT forward+backward: our JAX port vs diffusers' WanTransformer3DModel, same CPU, one run.
+
+Config `WanConfig.bench()` (dim 512, 4 layers, 8 heads × 64, ffn 2048, 48 channels), latents
+of 6 frames × 16 × 64 (6·8·32 = 1,536 tokens), 64 text tokens, batch 1, fp32, both with
+random weights (the same ones: ours are converted from the diffusers model). Loss = mean
+squared velocity. Achieved FLOP/s use the analytic count `wan.forward_flops` (fwd+bwd =
+3× forward) against a square fp32 matmul measured in the same run, for JAX and torch.
+
+    .venv/bin/python experiments/bench/bench_wan.py
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _best_of(fn, repeats: int) -> float:
+    fn()  # warm-up (compilation)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
+    """fp32 FLOP/s of an n×n @ n×n matmul in JAX and in torch."""
+    import torch
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    t_jax = _best_of(lambda: mm(a).block_until_ready(), repeats)
+    ta = torch.randn(n, n)
+    t_torch = _best_of(lambda: ta @ ta, repeats)
+    flops = 2.0 * n ** 3
+    return {"jax": flops / t_jax, "torch": flops / t_torch}
+
+
+def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
+    import torch
+    from diffusers import WanTransformer3DModel
+
+    from tau0_jax.configs import WanConfig
+    from tau0_jax.convert import wan as convert
+    from tau0_jax.models import wan
+
+    cfg = dataclasses.replace(WanConfig.bench(), remat="none", text_len=text_tokens)
+    torch.manual_seed(0)
+    model = WanTransformer3DModel(
+        patch_size=cfg.patch_size, num_attention_heads=cfg.num_attention_heads,
+        attention_head_dim=cfg.attention_head_dim, in_channels=cfg.in_channels, out_channels=cfg.out_channels,
+        text_dim=cfg.text_dim, freq_dim=cfg.freq_dim, ffn_dim=cfg.ffn_dim, num_layers=cfg.num_layers).float()
+    params = convert.from_diffusers(model.state_dict(), cfg)
+
+    rng = np.random.default_rng(0)
+    latents = rng.standard_normal((1, frames, height, width, cfg.in_channels)).astype(np.float32)
+    u = np.array([[0.0] + [0.7] * (frames - 1)], np.float32)
+    text = rng.standard_normal((1, text_tokens, cfg.text_dim)).astype(np.float32)
+    tokens = frames * (height // cfg.patch_size[1]) * (width // cfg.patch_size[2])
+
+    loss = lambda p, x, u, c: jnp.mean(wan.forward(cfg, p, x, u, c) ** 2)
+    step = jax.jit(jax.value_and_grad(loss))
+    x, uu, c = jnp.asarray(latents), jnp.asarray(u), jnp.asarray(text)
+    t_jax = _best_of(lambda: jax.block_until_ready(step(params, x, uu, c)), repeats)
+
+    remat_cfg = dataclasses.replace(cfg, remat="full")
+    step_remat = jax.jit(jax.value_and_grad(lambda p, x, u, c: jnp.mean(wan.forward(remat_cfg, p, x, u, c) ** 2)))
+    t_jax_remat = _best_of(lambda: jax.block_until_ready(step_remat(params, x, uu, c)), repeats)
+
+    tx = torch.from_numpy(np.ascontiguousarray(latents.transpose(0, 4, 1, 2, 3)))
+    tokens_per_frame = tokens // frames
+    tt = torch.from_numpy(np.repeat(1000.0 * u, tokens_per_frame, axis=1))
+    tc = torch.from_numpy(text)
+
+    def torch_step():
+        model.zero_grad(set_to_none=True)
+        out = model(tx, tt, tc, return_dict=False)[0]
+        out.pow(2).mean().backward()
+
+    t_torch = _best_of(torch_step, repeats)
+
+    peaks = matmul_peaks()
+    flops = 3.0 * wan.forward_flops(cfg, tokens, text_tokens)
+    result = {
+        "config": f"WanConfig.bench(): dim {cfg.dim}, {cfg.num_layers} layers, {cfg.num_attention_heads} heads, "
+                  f"ffn {cfg.ffn_dim}, {cfg.in_channels} ch; latents [1, {frames}, {height}, {width}, "
+                  f"{cfg.in_channels}] = {tokens} tokens, {text_tokens} text tokens, fp32",
+        "devices": f"{jax.device_count()} x {jax.devices()[0].platform}, torch threads {torch.get_num_threads()}",
+        "jax_fwd_bwd_s": round(t_jax, 4),
+        "jax_fwd_bwd_remat_full_s": round(t_jax_remat, 4),
+        "diffusers_fwd_bwd_s": round(t_torch, 4),
+        "jax_over_diffusers_time_ratio": round(t_jax / t_torch, 3),
+        "analytic_fwd_bwd_gflop": round(flops / 1e9, 2),
+        "jax_achieved_gflops": round(flops / t_jax / 1e9, 1),
+        "diffusers_achieved_gflops": round(flops / t_torch / 1e9, 1),
+        "jax_matmul_peak_gflops": round(peaks["jax"] / 1e9, 1),
+        "torch_matmul_peak_gflops": round(peaks["torch"] / 1e9, 1),
+        "jax_fraction_of_jax_peak": round(flops / t_jax / peaks["jax"], 3),
+        "diffusers_fraction_of_torch_peak": round(flops / t_torch / peaks["torch"], 3),
+    }
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(), indent=1))

@@ -1,0 +1,36 @@
+"""`tau0 convert-vae --in DIR --out DIR`: Wan2.2 VAE weights (a diffusers `vae/` directory,
+a safetensors file, or the original `Wan2.2_VAE.pth`) -> an orbax checkpoint of our params
+plus `config.json`, read one tensor at a time. Load it with
+`tau0_jax.convert.vae.load_params(out_dir)`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--in", dest="src", required=True,
+                   help="diffusers vae dir (config.json + safetensors), a .safetensors file, or Wan2.2_VAE.pth")
+    p.add_argument("--out", required=True, help="output directory (orbax params/ + config.json)")
+    p.add_argument("--format", choices=("auto", "diffusers", "wan"), default="auto",
+                   help="checkpoint naming (auto: from the tensor names)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="VAEConfig override, repeatable (e.g. --set dtype=bfloat16)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from tau0_jax import params as P
+    from tau0_jax.configs import apply_overrides
+    from tau0_jax.convert import vae as convert
+    from tau0_jax.models import vae
+
+    cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
+    total = len(P.flatten(P.abstract_params(vae.init_boxed, cfg)))
+    with tqdm(total=total, desc="convert-vae", unit="tensor") as bar:
+        params, cfg = convert.load_checkpoint(args.src, cfg, None if args.format == "auto" else args.format,
+                                              progress=lambda _: bar.update(1))
+    out = convert.save_params(args.out, params, cfg)
+    print(f"wrote {out} ({P.count(params):,} parameters, VAEConfig z_dim={cfg.z_dim})")
+    return 0

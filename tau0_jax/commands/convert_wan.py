@@ -1,0 +1,58 @@
+"""`tau0 convert-wan`: a Wan2.2 DiT safetensors checkpoint (diffusers or original Wan2.2
+layout, single file or shards + index) -> an orbax checkpoint of our params.
+
+    tau0 convert-wan --from diffusers --in Wan2.2-TI2V-5B-Diffusers/transformer --out ckpt/wan_5b
+    tau0 convert-wan --from wan --in Wan2.2-TI2V-5B --out ckpt/wan_5b --fsdp -1
+
+The config comes from the input's config.json (or `--preset`), plus `--set` overrides.
+Tensors are read one at a time from memory maps and placed straight into their shardings
+on the given mesh. Restore with `tau0_jax.convert.wan.load_params(out_dir, mesh=...)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--from", dest="fmt", choices=("diffusers", "wan"), required=True,
+                   help="checkpoint naming: diffusers WanTransformer3DModel or original Wan2.2 WanModel")
+    p.add_argument("--in", dest="in_dir", required=True, help="directory with *.safetensors (and config.json)")
+    p.add_argument("--out", dest="out_dir", required=True, help="output directory (orbax params + config.json)")
+    p.add_argument("--preset", default=None,
+                   help="WanConfig preset to use instead of the input's config.json (e.g. ti2v_5b)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)")
+    p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size")
+    p.add_argument("--fsdp", type=int, default=1, help="mesh 'fsdp' axis size (-1: all devices)")
+    p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size")
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    from tqdm import tqdm
+
+    from tau0_jax import params as P
+    from tau0_jax import sharding
+    from tau0_jax.configs import WanConfig, apply_overrides
+    from tau0_jax.convert import wan as convert
+    from tau0_jax.models import wan
+
+    if args.preset is not None:
+        cfg = getattr(WanConfig, args.preset)()
+    else:
+        cfg = convert.config_from_checkpoint_dir(args.in_dir, args.fmt)
+    cfg = apply_overrides(cfg, args.overrides)
+    mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor),
+                              jax.devices()[:max(1, args.data * args.fsdp * args.tensor)]
+                              if -1 not in (args.data, args.fsdp, args.tensor) else None)
+    shardings = P.shardings(wan.init_boxed, cfg, mesh)
+    leaves = len(jax.tree.leaves(P.abstract_params(wan.init_boxed, cfg)))
+    print(f"converting {args.fmt} checkpoint {args.in_dir} ({cfg.num_layers} layers, dim {cfg.dim}) "
+          f"on {sharding.describe(mesh)}")
+    with tqdm(total=leaves, unit="param", desc="convert-wan") as bar:
+        params = convert.load_checkpoint_dir(args.in_dir, cfg, args.fmt, shardings,
+                                             progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
+    out = convert.save_params(args.out_dir, params, cfg)
+    print(f"wrote {P.count(params):,} parameters to {out}")
+    return 0

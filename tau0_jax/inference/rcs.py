@@ -1,0 +1,218 @@
+"""Re-denoising Consistency Score (paper §6.1, DESIGN.md §6).
+
+For a context C and candidate action chunks ā⁽ⁱ⁾ (i = 1..N), pick K flow times u_k and
+noises ε_k, re-noise every candidate with the training process (tau0_jax.flow)
+
+    x_ik = (1 − u_k)·ā⁽ⁱ⁾ + u_k·ε_k,
+
+evaluate VAM's action vector field v̂_a(x_ik, u_k | C) and score
+
+    S_RCS⁽ⁱ⁾ = −E⁽ⁱ⁾,   E⁽ⁱ⁾ = (1/K) Σ_k masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − ā⁽ⁱ⁾))².
+
+All candidates (and all contexts of a batch) share the same K times and noises, as
+Diffusion Classifier does, so score differences come from the candidates, not the noise.
+The video branch runs once per context (`tau0_jax.inference.vam.build_cache`: clean
+context, pure-noise future at u_z = 1, the action-only regime) and the N·K evaluations
+are one batched action-branch call against that cache.
+
+Time grid (`grid`): "stratified" (default) draws u_k = F⁻¹((k + U_k)/K), U_k ~ U(0, 1),
+where F is the CDF of the training action-time distribution `cfg.action.time`, so the K
+times cover that distribution evenly; "midpoint" uses F⁻¹((k + ½)/K) (deterministic);
+"iid" draws K plain training times; or pass `times` [K] explicitly.
+
+Masked action dims (action_mask = 0: dims the embodiment lacks) enter as exactly 0, as in
+training (tau0_jax.losses.vam_loss), and are excluded from the error.
+
+    Context(...)                                            the conditioning of one query batch
+    rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
+    rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
+    scores_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask) -> [B, N]
+    rcs_scores(cfg, params, context, candidates, *, K, rng, ...) -> [B, N]    (jit-compiled)
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from tau0_jax import flow
+from tau0_jax.configs import TimeSamplerConfig, VAMConfig
+from tau0_jax.inference import vam as vam_inference
+from tau0_jax.models.vam import ActionKV
+
+__all__ = ["Context", "time_quantile", "rcs_times", "rcs_noise", "future_noise", "scores_from_cache",
+           "rcs_scores", "GRIDS"]
+
+GRIDS = ("stratified", "midpoint", "iid")
+
+
+class Context(NamedTuple):
+    """What VAM conditions on for B queries (a pytree; `None` fields are absent).
+
+    context_latents [B, n_context, H, V·W, C] clean latents (memory + current observation);
+    text [B, L, text_dim]; state, state_mask [B, S]; view_mask [B, V] or None;
+    action_mask [B, H_a, A] or None: 1 on the action dims this embodiment has.
+    """
+
+    context_latents: jax.Array
+    text: jax.Array
+    state: jax.Array
+    state_mask: jax.Array
+    view_mask: jax.Array | None = None
+    action_mask: jax.Array | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.context_latents.shape[0])
+
+
+# ----------------------------------------------------------------------------------------
+# Times and noises shared by every candidate
+# ----------------------------------------------------------------------------------------
+
+
+def _beta_quantile(q: jax.Array, a: float, b: float, iters: int = 60) -> jax.Array:
+    """Inverse of the regularised incomplete beta I_x(a, b) by bisection (monotone in x)."""
+
+    def step(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        below = jax.scipy.special.betainc(a, b, mid) < q
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, iters, step, (jnp.zeros_like(q), jnp.ones_like(q)))
+    return 0.5 * (lo + hi)
+
+
+def time_quantile(q: jax.Array, cfg: TimeSamplerConfig) -> jax.Array:
+    """F⁻¹(q): the flow time at quantile q ∈ [0, 1] of `flow.sample_time(·, cfg)`.
+
+    uniform: u = q; logit_normal: u = sigmoid(m + s·Φ⁻¹(q)); beta: u = 1 − β_max·(1 − x),
+    x = I⁻¹_q(a, b). Every map is increasing, so Wan's shift (also increasing) is applied last.
+    """
+    q = jnp.clip(jnp.asarray(q, jnp.float32), 0.0, 1.0)
+    if cfg.kind == "uniform":
+        u = q
+    elif cfg.kind == "logit_normal":
+        eps = 1e-6  # Φ⁻¹(0) = −∞: keep the endpoints finite
+        u = jax.nn.sigmoid(cfg.logit_mean + cfg.logit_std * jax.scipy.special.ndtri(jnp.clip(q, eps, 1 - eps)))
+    elif cfg.kind == "beta":
+        u = 1.0 - cfg.beta_max * (1.0 - _beta_quantile(q, cfg.beta_a, cfg.beta_b))
+    else:
+        raise ValueError(f"TimeSamplerConfig.kind={cfg.kind!r} is not one of uniform, logit_normal, beta")
+    return flow.shift_time(u, cfg.shift).astype(jnp.float32)
+
+
+def rcs_times(cfg: VAMConfig, rng: jax.Array, K: int, *, grid: str = "stratified",
+              time_cfg: TimeSamplerConfig | None = None) -> jax.Array:
+    """The K shared flow times u [K] (see the module docstring for the grids).
+
+    time_cfg defaults to the training action-time distribution `cfg.action.time`."""
+    if K < 1:
+        raise ValueError(f"RCS needs K >= 1 flow times, got K={K}")
+    time_cfg = cfg.action.time if time_cfg is None else time_cfg
+    k = jnp.arange(K, dtype=jnp.float32)
+    if grid == "stratified":
+        return time_quantile((k + jax.random.uniform(rng, (K,))) / K, time_cfg)
+    if grid == "midpoint":
+        return time_quantile((k + 0.5) / K, time_cfg)
+    if grid == "iid":
+        return flow.sample_time(rng, (K,), time_cfg)
+    raise ValueError(f"RCS time grid {grid!r} is not one of {GRIDS}")
+
+
+def rcs_noise(cfg: VAMConfig, rng: jax.Array, K: int) -> jax.Array:
+    """The K shared action noises ε [K, H_a, A] ~ N(0, I)."""
+    return jax.random.normal(rng, (K, cfg.action.horizon, cfg.action.action_dim), jnp.float32)
+
+
+def future_noise(cfg: VAMConfig, rng: jax.Array, context_latents: jax.Array) -> jax.Array:
+    """Pure-noise future latents [B, H_v, H, W, C] for the action-only cache; one draw shared
+    by every context of the batch (so a context's score does not depend on its batch)."""
+    shape = (1, cfg.future_frames) + tuple(context_latents.shape[2:])
+    eps = jax.random.normal(rng, shape, jnp.float32).astype(context_latents.dtype)
+    return jnp.broadcast_to(eps, (context_latents.shape[0],) + shape[1:])
+
+
+# ----------------------------------------------------------------------------------------
+# Scores
+# ----------------------------------------------------------------------------------------
+
+
+def _check_candidates(cfg: VAMConfig, candidates, batch_size: int) -> None:
+    h, a = cfg.action.horizon, cfg.action.action_dim
+    if candidates.ndim != 4 or candidates.shape[0] != batch_size or tuple(candidates.shape[2:]) != (h, a):
+        raise ValueError(f"candidates must be [B={batch_size}, N, H_a={h}, A={a}], "
+                         f"got shape {tuple(candidates.shape)}")
+
+
+def scores_from_cache(cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask,
+                      action_mask=None) -> jax.Array:
+    """S_RCS [B, N] of candidates [B, N, H_a, A] against a video cache (batch B).
+
+    u [K] and eps [K, H_a, A] are shared by every (context, candidate); action_mask
+    broadcastable to [B, H_a, A] (None: every dim counts). The N·K re-noised chunks go
+    through the action branch as one batch of C = N·K evaluations per context.
+    """
+    _check_candidates(cfg, candidates, cache.k.shape[1])
+    b, n, h, a = candidates.shape
+    K = u.shape[0]
+    if tuple(eps.shape) != (K, h, a):
+        raise ValueError(f"eps must be [K={K}, H_a={h}, A={a}], got {tuple(eps.shape)}")
+    mask = jnp.ones((b, h, a), jnp.float32) if action_mask is None else \
+        jnp.broadcast_to(jnp.asarray(action_mask, jnp.float32), (b, h, a))
+    m = mask[:, None, None]  # [B, 1, 1, H, A]
+    a0 = jnp.where(m > 0, candidates[:, :, None].astype(jnp.float32), 0.0)  # [B, N, 1, H, A]
+    noise = jnp.where(m > 0, eps[None, None], 0.0)  # [B, 1, K, H, A]
+    ue = u[None, None, :, None, None]
+    x = jnp.where(m > 0, (1 - ue) * a0 + ue * noise, 0.0)  # [B, N, K, H, A]: flow.noise per (n, k)
+    u_flat = jnp.broadcast_to(u[None, None, :], (b, n, K)).reshape(b, n * K)
+    v = vam_inference.action_velocity_from_cache(cfg, params, cache, x.reshape(b, n * K, h, a), u_flat,
+                                                 state, state_mask).reshape(b, n, K, h, a)
+    sq = jnp.square(v - flow.velocity_target(a0, noise)) * m  # [B, N, K, H, A]
+    err = jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
+    return -jnp.mean(err, axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "K", "grid", "time_cfg"))
+def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg):
+    r_future, r_time, r_eps = jax.random.split(rng, 3)
+    u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else \
+        jnp.asarray(times, jnp.float32)
+    eps = rcs_noise(cfg, r_eps, K)
+    if cache is None:
+        cache = vam_inference.build_cache(cfg, params, context.context_latents, context.text,
+                                          future_noise=future_noise(cfg, r_future, context.context_latents),
+                                          view_mask=context.view_mask)
+    return scores_from_cache(cfg, params, cache, candidates, u, eps, context.state, context.state_mask,
+                             context.action_mask)
+
+
+def rcs_scores(cfg: VAMConfig, params, context: Context, candidates, *, K: int, rng: jax.Array,
+               times=None, grid: Literal["stratified", "midpoint", "iid"] = "stratified",
+               time_cfg: TimeSamplerConfig | None = None, cache: ActionKV | None = None) -> jax.Array:
+    """S_RCS of every candidate, in ONE jit-compiled call (paper §6.1).
+
+    context: `Context` of B queries; candidates [B, N, H_a, A] (or [N, H_a, A] with B = 1,
+    then the result is [N]); K flow times shared by all candidates (`times` [K] overrides
+    the grid); rng draws the times, the K noises and the pure-noise future of the video
+    pass. `cache`: an action-only cache of this context already built (e.g. the one the
+    candidates were sampled from), which skips the video pass. Returns [B, N] (higher is
+    more consistent).
+    """
+    squeeze = candidates.ndim == 3
+    if squeeze:
+        if context.batch_size != 1:
+            raise ValueError(f"candidates {tuple(candidates.shape)} without a batch dim need a context of "
+                             f"batch 1, got {context.batch_size}")
+        candidates = candidates[None]
+    _check_candidates(cfg, candidates, context.batch_size)
+    if times is not None and tuple(jnp.shape(times)) != (K,):
+        raise ValueError(f"times must be [K={K}], got shape {tuple(jnp.shape(times))}")
+    if grid not in GRIDS:
+        raise ValueError(f"RCS time grid {grid!r} is not one of {GRIDS}")
+    out = _rcs_scores(cfg, params, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg)
+    return out[0] if squeeze else out

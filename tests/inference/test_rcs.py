@@ -1,0 +1,134 @@
+"""RCS: the vectorised scorer equals a per-candidate loop, is permutation-equivariant, and
+its time grid follows the training time distribution."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tau0_jax import flow
+from tau0_jax.configs import TimeSamplerConfig, VAMConfig
+from tau0_jax.inference import rcs
+from tau0_jax.inference import vam as vam_inference
+from tau0_jax.models import vam
+
+B, N, K = 2, 3, 4
+
+
+def make_context(cfg: VAMConfig, rng, batch=B, views=2, h=4, w=4):
+    ks = jax.random.split(rng, 4)
+    a = cfg.action
+    latents = jax.random.normal(ks[0], (batch, cfg.n_context, h, views * w, cfg.video.in_channels))
+    text = jax.random.normal(ks[1], (batch, cfg.video.text_len, cfg.video.text_dim))
+    state = jax.random.normal(ks[2], (batch, a.state_dim))
+    state_mask = jnp.ones((batch, a.state_dim)).at[:, -1].set(0.0)
+    action_mask = jnp.ones((batch, a.horizon, a.action_dim)).at[:, :, -1].set(0.0)
+    return rcs.Context(latents, text, state, state_mask, jnp.ones((batch, views)), action_mask)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = VAMConfig.tiny()
+    params = vam.init_params(cfg, jax.random.key(0))
+    context = make_context(cfg, jax.random.key(1))
+    candidates = jax.random.normal(jax.random.key(2), (B, N, cfg.action.horizon, cfg.action.action_dim))
+    return cfg, params, context, candidates
+
+
+def loop_scores(cfg, params, context, candidates, u, eps, cache):
+    """Reference: one candidate and one time per action-branch call, error in float64 NumPy."""
+    eval_one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(
+        cfg, params, cache, x, uk, context.state, context.state_mask))
+    mask = np.asarray(context.action_mask, np.float64)  # [B, H, A]
+    out = np.zeros(candidates.shape[:2])
+    for n in range(candidates.shape[1]):
+        a0 = np.asarray(candidates[:, n], np.float64) * mask
+        errs = []
+        for k in range(len(u)):
+            e = np.asarray(eps[k], np.float64)[None] * mask
+            x = ((1 - u[k]) * a0 + u[k] * e) * mask
+            v = np.asarray(eval_one(jnp.asarray(x[:, None], jnp.float32), jnp.full((B, 1), u[k])))[:, 0]
+            errs.append(np.sum((v - (e - a0)) ** 2 * mask, axis=(1, 2)) / mask.sum(axis=(1, 2)))
+        out[:, n] = -np.mean(errs, axis=0)
+    return out
+
+
+def test_vectorised_equals_per_candidate_loop(setup):
+    cfg, params, context, candidates = setup
+    rng = jax.random.key(3)
+    got = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng))
+    assert got.shape == (B, N) and np.all(np.isfinite(got))
+    # the same times, noises and future the jitted call draws from rng
+    r_future, r_time, r_eps = jax.random.split(rng, 3)
+    u = np.asarray(rcs.rcs_times(cfg, r_time, K))
+    eps = rcs.rcs_noise(cfg, r_eps, K)
+    cache = vam_inference.build_cache(cfg, params, context.context_latents, context.text,
+                                      future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
+                                      view_mask=context.view_mask)
+    want = loop_scores(cfg, params, context, candidates, u, eps, cache)
+    np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
+    # the score differs between candidates (it is not a constant of the context)
+    assert np.ptp(got, axis=1).min() > 1e-4
+    # a prebuilt cache gives the same scores
+    again = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng, cache=cache)
+    np.testing.assert_allclose(np.asarray(again), got, atol=1e-6, rtol=0)
+
+
+def test_permuting_candidates_permutes_scores(setup):
+    cfg, params, context, candidates = setup
+    rng = jax.random.key(4)
+    base = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng))
+    perm = np.array([2, 0, 1])
+    permuted = np.asarray(rcs.rcs_scores(cfg, params, context, candidates[:, perm], K=K, rng=rng))
+    np.testing.assert_allclose(permuted, base[:, perm], atol=1e-6, rtol=0)
+    # one context without a batch dim
+    one = rcs.Context(*(None if x is None else x[:1] for x in context))
+    single = np.asarray(rcs.rcs_scores(cfg, params, one, candidates[0], K=K, rng=rng))
+    np.testing.assert_allclose(single, base[0], atol=1e-6, rtol=0)
+
+
+def test_masked_dims_do_not_count(setup):
+    cfg, params, context, candidates = setup
+    rng = jax.random.key(5)
+    base = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng)
+    changed = candidates.at[..., -1].add(100.0)  # action_mask is 0 on the last dim
+    np.testing.assert_allclose(np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)),
+                               np.asarray(base), atol=1e-6, rtol=0)
+    changed = candidates.at[..., 0].add(1.0)
+    assert np.abs(np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)) - base).max() > 1e-4
+
+
+def test_explicit_times_and_bad_shapes(setup):
+    cfg, params, context, candidates = setup
+    times = jnp.array([0.1, 0.4, 0.7, 0.9])
+    a = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), times=times)
+    b = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6),
+                       times=times.at[0].set(0.5))
+    assert np.abs(np.asarray(a) - np.asarray(b)).max() > 1e-5
+    with pytest.raises(ValueError, match="candidates must be"):
+        rcs.rcs_scores(cfg, params, context, candidates[..., :-1], K=4, rng=jax.random.key(6))
+    with pytest.raises(ValueError, match="times must be"):
+        rcs.rcs_scores(cfg, params, context, candidates, K=3, rng=jax.random.key(6), times=times)
+    with pytest.raises(ValueError, match="grid"):
+        rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), grid="sobol")
+
+
+@pytest.mark.parametrize("time_cfg", [TimeSamplerConfig(kind="beta"), TimeSamplerConfig(kind="logit_normal", shift=3.0),
+                                      TimeSamplerConfig(kind="uniform")])
+def test_time_quantile_matches_the_training_sampler(time_cfg):
+    draws = np.asarray(flow.sample_time(jax.random.key(0), (200_000,), time_cfg))
+    q = np.linspace(0.02, 0.98, 25)
+    np.testing.assert_allclose(np.asarray(rcs.time_quantile(q, time_cfg)), np.quantile(draws, q), atol=5e-3)
+
+
+def test_stratified_grid_has_one_time_per_stratum():
+    cfg = dataclasses.replace(VAMConfig.tiny())
+    K = 8
+    edges = np.asarray(rcs.time_quantile(np.arange(K + 1) / K, cfg.action.time))
+    for seed in range(3):
+        u = np.asarray(rcs.rcs_times(cfg, jax.random.key(seed), K))
+        assert np.all(u >= edges[:-1] - 1e-6) and np.all(u <= edges[1:] + 1e-6)
+    mid = np.asarray(rcs.rcs_times(cfg, jax.random.key(0), K, grid="midpoint"))
+    np.testing.assert_allclose(mid, np.asarray(rcs.time_quantile((np.arange(K) + 0.5) / K, cfg.action.time)))
