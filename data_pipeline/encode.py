@@ -14,9 +14,11 @@ encoder restarted at time t encodes frame t alone as a "first frame"; we follow 
 streaming convention (DESIGN.md §2), in which only the episode's first latent is a
 single-frame latent.
 
-Batches: episodes are bucketed by (T_vid, H, W); each bucket's clips `[B, T, H, W, 3]` are
-padded to a multiple of the device count and sharded over the mesh's batch axes
-(`sharding.batch_sharding`), so `jit(encode)` runs data-parallel on every device.
+Batches: clips are bucketed by (H, W) and padded at the end to a common length (a causal
+encoder's earlier latents do not depend on later frames); `VAEEncoder` pads the batch to a
+fixed multiple of the device count, shards it over the mesh's batch axes
+(`sharding.batch_sharding`) and streams it in fixed-size chunks, so the encoder runs
+data-parallel on every device with two compiled programs per frame size.
 
 Encoders (same interface, `__call__(video uint8 [B, T, H, W, 3]) -> [B, T_lat, H/16, W/16, z]`):
 - `VAEEncoder(cfg, params)`: the Wan2.2 VAE of `tau0_jax.models.vae` (the real path).
@@ -79,26 +81,34 @@ class PixelPoolEncoder:
 
 
 class VAEEncoder:
-    """The Wan VAE encoder, jit-compiled, data-parallel over the mesh's batch axes."""
+    """The Wan VAE encoder, streaming in fixed-size chunks, data-parallel over the mesh.
 
-    def __init__(self, cfg, params, mesh=None):
+    Every call is padded to the same shapes, so only two programs are ever compiled per
+    (H, W): the first segment (1 + 4c frames) and a continuation segment (4c frames, with the
+    causal feature cache of `vae.encode_stream`), c = `chunk_latents`. The batch is padded to
+    `batch_size` (a multiple of this host's device count) and sharded over the batch axes;
+    time is padded at the END, which cannot change earlier latents of a causal encoder (the
+    padded latents are dropped). The result equals `vae.encode` of each whole clip.
+    """
+
+    def __init__(self, cfg, params, mesh=None, batch_size: int = 8, chunk_latents: int = 4):
         import jax
 
         from tau0_jax import sharding
-        from tau0_jax.models import vae
 
         self.cfg, self.params = cfg, params
         # This host's devices only: in a multi-host job every host encodes its own slice.
         self.mesh = mesh if mesh is not None else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1),
                                                                      devices=jax.local_devices())
+        n_dev = self.mesh.devices.size
+        self.batch_size = -(-batch_size // n_dev) * n_dev
+        self.chunk_latents = chunk_latents
         self.z_dim = cfg.z_dim
         self.name = f"wan_vae_z{cfg.z_dim}"
         self._sharding = sharding.batch_sharding(self.mesh, 5)
-        self._encode = jax.jit(lambda p, v: vae.encode(cfg, p, v))
-        self._devices = self.mesh.devices.size
 
     @classmethod
-    def tiny(cls, seed: int = 0, mesh=None) -> "VAEEncoder":
+    def tiny(cls, seed: int = 0, mesh=None, **kw) -> "VAEEncoder":
         """`VAEConfig.tiny()` with random weights (deterministic in `seed`)."""
         import jax
 
@@ -106,18 +116,39 @@ class VAEEncoder:
         from tau0_jax.models import vae
 
         cfg = VAEConfig.tiny()
-        return cls(cfg, vae.init_params(cfg, jax.random.key(seed)), mesh)
+        return cls(cfg, vae.init_params(cfg, jax.random.key(seed)), mesh, **kw)
 
-    def __call__(self, video: np.ndarray) -> np.ndarray:
+    def _encode_batch(self, x: np.ndarray) -> np.ndarray:
+        """x [batch_size, 1 + 4 c m, H, W, 3] float32 -> latents [batch_size, 1 + c m, h, w, z]."""
         import jax
 
-        B = video.shape[0]
-        pad = (-B) % self._devices
+        from tau0_jax.models import vae
+
+        first = 1 + TEMPORAL * self.chunk_latents
+        step = TEMPORAL * self.chunk_latents
+        z, state = vae.encode_stream(self.cfg, self.params, jax.device_put(x[:, :first], self._sharding))
+        out = [np.asarray(z)]
+        for a in range(first, x.shape[1], step):
+            z, state = vae.encode_stream(self.cfg, self.params, jax.device_put(x[:, a:a + step], self._sharding), state)
+            out.append(np.asarray(z))
+        return np.concatenate(out, 1)
+
+    def __call__(self, video: np.ndarray) -> np.ndarray:
+        B, T = video.shape[:2]
+        if (T - 1) % TEMPORAL:
+            raise ValueError(f"video {video.shape}: needs T = 4n+1 frames")
+        step = TEMPORAL * self.chunk_latents
+        t_pad = 1 + step * max(1, -(-(T - 1) // step))
         x = to_unit(video)
-        if pad:
-            x = np.concatenate([x, np.zeros((pad,) + x.shape[1:], x.dtype)])
-        x = jax.device_put(x, self._sharding)
-        return np.asarray(self._encode(self.params, x))[:B]
+        x = np.concatenate([x, np.zeros((B, t_pad - T) + x.shape[2:], np.float32)], 1)
+        outs = []
+        for b in range(0, B, self.batch_size):
+            xb = x[b:b + self.batch_size]
+            n = xb.shape[0]
+            if n < self.batch_size:
+                xb = np.concatenate([xb, np.zeros((self.batch_size - n,) + xb.shape[1:], np.float32)])
+            outs.append(self._encode_batch(xb)[:n])
+        return np.concatenate(outs)[:, : 1 + (T - 1) // TEMPORAL]
 
 
 def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[str, tuple[int, int]] | None = None,
@@ -125,7 +156,8 @@ def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[st
     """Set `ep.latents` (view -> [T_lat, h, w, z] float32) for every episode, in place.
 
     view_sizes: optional per-view (H, W) resize before encoding (multiples of 16).
-    Clips with the same (T, H, W) are encoded together in batches of `batch_size`.
+    Clips with the same (H, W) are encoded together in batches of `batch_size`, each padded
+    at the end to the longest clip of its batch (exact for the causal encoders here).
     """
     episodes = list(episodes)
     view_sizes = view_sizes or {}
@@ -140,14 +172,19 @@ def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[st
             if f.shape[1] % SPATIAL or f.shape[2] % SPATIAL:
                 raise ValueError(f"episode {ep.episode_id} view {v}: frame size {f.shape[1:3]} is not a "
                                  f"multiple of {SPATIAL}; set view_sizes")
-            buckets[f.shape].append((ep, v, f))
+            buckets[f.shape[1:]].append((ep, v, f))
         ep.latents = {}
     for shape, items in buckets.items():
+        items.sort(key=lambda it: it[2].shape[0])  # similar lengths share a batch
         for k in range(0, len(items), batch_size):
             chunk = items[k:k + batch_size]
-            z = encoder(np.stack([f for _, _, f in chunk]))
-            for (ep, v, _), zi in zip(chunk, z):
-                ep.latents[v] = np.asarray(zi, np.float32)
+            t_max = max(f.shape[0] for _, _, f in chunk)
+            # pad each clip at the end (causal encoder: earlier latents unchanged), then slice
+            video = np.stack([np.concatenate([f, np.zeros((t_max - f.shape[0],) + f.shape[1:], f.dtype)])
+                              for _, _, f in chunk])
+            z = encoder(video)
+            for (ep, v, f), zi in zip(chunk, z):
+                ep.latents[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)
     for ep in episodes:
         ep.meta["encoder"] = encoder.name
         if not keep_frames:

@@ -76,6 +76,12 @@ class WindowGeometry:
         return cls()
 
     @classmethod
+    def tiny_30hz(cls) -> "WindowGeometry":
+        """Tiny windows on 30 Hz control over 20 fps video (data_pipeline.synthetic's clocks):
+        6 steps per latent, H_a = 12."""
+        return cls(memory_frames=1, future_frames=2, action_horizon=12, control_steps_per_frame=1.5)
+
+    @classmethod
     def paper_30hz(cls) -> "WindowGeometry":
         """DESIGN.md's worked example: 30 Hz control, 20 fps video, H_v = 5, H_a = 30.
 

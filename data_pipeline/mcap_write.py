@@ -189,12 +189,13 @@ class McapLogWriter:
 
 
 def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_000_000_000_000,
-                    image_format: str = "png", labels_on_topic: bool = True) -> Path:
+                    image_format: str = "png", labels_on_topic: bool = True, skip=None) -> Path:
     """Write an Episode (with frames) as an MCAP log through `topic_map` (a TopicMap).
 
     Streams are written at their own clocks: video frames at k / video_fps, state and actions
     at j / control_hz, from t0_ns. Labels go to the map's annotation topic as a JSON string
     (seconds from t0), or, with labels_on_topic=False, to a `<path stem>.labels.json` sidecar.
+    `skip(topic, t_seconds) -> bool` drops messages, to make logs with gaps or missing topics.
     """
     from data_pipeline.topic_maps import labels_document
 
@@ -205,11 +206,28 @@ def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_0
             if view not in ep.views:
                 continue
             for k, frame in enumerate(ep.frames[view]):
-                w.image(topic, t0_ns + int(round(k * 1e9 / ep.video_fps)), frame, image_format)
-        for kind, streams, values in (("state", topic_map.state, ep.state), ("action", topic_map.actions, ep.actions)):
+                if not (skip and skip(topic, k / ep.video_fps)):
+                    w.image(topic, t0_ns + int(round(k * 1e9 / ep.video_fps)), frame, image_format)
+        for streams, values in ((topic_map.state, ep.state), (topic_map.actions, ep.actions)):
+            by_topic: dict[str, list] = {}
             for stream in streams:
+                by_topic.setdefault(stream.topic, []).append(stream)
+            for topic, group in by_topic.items():
                 for j in range(ep.num_steps):
-                    stream.write(w, t0_ns + int(round(j * 1e9 / ep.control_hz)), values[j])
+                    if skip and skip(topic, j / ep.control_hz):
+                        continue
+                    t_ns = t0_ns + int(round(j * 1e9 / ep.control_hz))
+                    if len(group) == 1:
+                        group[0].write(w, t_ns, values[j])
+                    else:  # several joint groups on one JointState topic: one message with all names
+                        names, pos = [], []
+                        for st in group:
+                            if st.type != "joint_state":
+                                raise ValueError(f"topic {topic}: only joint_state streams may share a topic")
+                            (sl,) = st.targets()
+                            names += list(st.joints) or [f"{st.slot}_{i}" for i in range(sl.stop - sl.start)]
+                            pos += list(np.asarray(values[j][sl], np.float64) / st.scale)
+                        w.joint_state(topic, t_ns, names, pos)
         doc = labels_document(ep)
         if topic_map.instruction and ep.instruction:
             w.string(topic_map.instruction, t0_ns, ep.instruction)

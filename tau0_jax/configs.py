@@ -345,10 +345,10 @@ class VAEConfig:
 
     @classmethod
     def tiny(cls) -> "VAEConfig":
-        """Tiny widths, same structure and compression (16x spatial, 4x temporal); z_dim 8
-        feeds `WanConfig.tiny()` (in_channels 8). Its latent stats are the first 8 Wan2.2
+        """Tiny widths and one resnet per block (for compile time), same structure and
+        compression (16x spatial, 4x temporal); z_dim 8 feeds `WanConfig.tiny()` (in_channels 8). Its latent stats are the first 8 Wan2.2
         ones, so normalisation is exercised with non-trivial values."""
-        return cls(base_dim=8, decoder_base_dim=16, z_dim=8,
+        return cls(base_dim=8, decoder_base_dim=16, z_dim=8, num_res_blocks=1,
                    latents_mean=WAN22_LATENTS_MEAN[:8], latents_std=WAN22_LATENTS_STD[:8])
 
     @classmethod
@@ -489,7 +489,7 @@ class VAMConfig:
         """The DiT bench config (WanConfig.bench()) with a matching action branch."""
         return cls(video=WanConfig.bench(),
                    action=ActionConfig(num_attention_heads=4, attention_head_dim=64, ffn_dim=1024),
-                   n_context=2, future_frames=5)
+                   n_context=1, future_frames=5)
 
 
 # ----------------------------------------------------------------------------------------

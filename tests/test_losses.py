@@ -2,6 +2,7 @@
 (source rules via masks, missing data cannot leak, sharded == unsharded)."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -114,9 +115,13 @@ def make_batch(sources, seed=0):
     return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
-def loss_and_grads(cfg, params, batch, seed=3):
-    fn = jax.jit(jax.value_and_grad(lambda p, b: losses.vam_loss(cfg, p, b, jax.random.key(seed)), has_aux=True))
-    return fn(params, batch)
+@functools.cache
+def _loss_and_grads_fn(cfg):
+    return jax.jit(jax.value_and_grad(lambda p, b: losses.vam_loss(cfg, p, b, jax.random.key(3)), has_aux=True))
+
+
+def loss_and_grads(cfg, params, batch):
+    return _loss_and_grads_fn(cfg)(params, batch)
 
 
 def _max_abs(tree):

@@ -28,15 +28,9 @@ CFG = WanConfig.tiny()
 
 def _random_params(cfg, seed=0):
     """Every leaf random (no zero-init), so a swapped or dropped tensor cannot hide."""
+    rng = np.random.default_rng(seed)
     abstract = P.abstract_params(wan.init_boxed, cfg)
-    leaves, treedef = jax.tree.flatten(abstract)
-
-    @jax.jit
-    def make(key):
-        keys = jax.random.split(key, len(leaves))
-        return [jax.random.normal(k, a.shape, a.dtype) for k, a in zip(keys, leaves)]
-
-    return jax.tree.unflatten(treedef, make(jax.random.key(seed)))
+    return jax.tree.map(lambda a: rng.standard_normal(a.shape).astype(a.dtype), abstract)
 
 
 @pytest.fixture(scope="module")

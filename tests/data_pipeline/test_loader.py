@@ -380,3 +380,21 @@ def test_several_shard_sets_share_one_normalisation(tmp_path):
     assert loader.stats == json.loads((a / "stats.json").read_text())
     sets = {int(loader.samples()[i]["window"][1]) for i in range(len(loader.indexes[0]))}
     assert sets == {0, 1}
+
+
+def test_loads_data_pipeline_synthetic_shards(tmp_path):
+    """End to end with Data pipeline I's own builder (rendered scenes, pixel-pool encoder,
+    labels, hash text encoder) at 30 Hz / 20 fps."""
+    from data_pipeline import synthetic
+
+    synthetic.tiny_shard_set(tmp_path, n_robot=1)
+    loader = Loader(LoaderConfig(shard_dirs=(str(tmp_path),), geometry=WindowGeometry.tiny_30hz(),
+                                 num_workers=0, global_batch_size=8, weights=(1, 1, 1, 1)))
+    batch = next(loader.iterator())
+    fields.check_batch(batch, loader.batch_shapes())
+    src = batch["source"]
+    assert set(src.tolist()) == {0, 1, 2, 3}
+    loss_dims = batch["action_loss_mask"].sum(1) > 0  # [B, A]
+    assert np.all(loss_dims[src == 1] <= device_slots()) and loss_dims[src == 1].any()
+    assert not loss_dims[(src == 2) | (src == 3)].any()
+    assert batch["reward_mask"][src == 3].sum() > 0 and batch["reward_mask"][src == 2].sum() == 0

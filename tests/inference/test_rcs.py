@@ -31,7 +31,7 @@ def make_context(cfg: VAMConfig, rng, batch=B, views=2, h=4, w=4):
 @pytest.fixture(scope="module")
 def setup():
     cfg = VAMConfig.tiny()
-    params = vam.init_params(cfg, jax.random.key(0))
+    params = jax.jit(vam.init_params, static_argnums=0)(cfg, jax.random.key(0))
     context = make_context(cfg, jax.random.key(1))
     candidates = jax.random.normal(jax.random.key(2), (B, N, cfg.action.horizon, cfg.action.action_dim))
     return cfg, params, context, candidates
@@ -64,9 +64,9 @@ def test_vectorised_equals_per_candidate_loop(setup):
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = np.asarray(rcs.rcs_times(cfg, r_time, K))
     eps = rcs.rcs_noise(cfg, r_eps, K)
-    cache = vam_inference.build_cache(cfg, params, context.context_latents, context.text,
-                                      future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
-                                      view_mask=context.view_mask)
+    cache = jax.jit(lambda c: vam_inference.build_cache(
+        cfg, params, c.context_latents, c.text, future_noise=rcs.future_noise(cfg, r_future, c.context_latents),
+        view_mask=c.view_mask))(context)
     want = loop_scores(cfg, params, context, candidates, u, eps, cache)
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
     # the score differs between candidates (it is not a constant of the context)

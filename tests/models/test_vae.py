@@ -107,7 +107,9 @@ def test_batch_sharded_encode_equals_unsharded(reference):
     with sharding.use_mesh(mesh):
         sharded = fn(params, x)
     assert len(sharded.sharding.device_set) == 2 and sharded.sharding.spec[0] is not None
-    np.testing.assert_allclose(sharded, vae.encode(CFG, params, jnp.asarray(video)), atol=1e-6)
+    # per-example reference: the shape the parity test already compiled
+    unsharded = np.concatenate([vae.encode(CFG, params, jnp.asarray(video[i:i + 1])) for i in range(2)])
+    np.testing.assert_allclose(sharded, unsharded, atol=1e-6)
 
 
 @pytest.mark.parametrize("shape,dtype,scale,match", [

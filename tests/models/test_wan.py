@@ -152,7 +152,8 @@ def test_every_param_has_logical_names():
             assert spec[0] == "layers", name
 
 
-def test_grad_same_under_remat_policies(reference):
+@pytest.mark.parametrize("remat", ["full", pytest.param("dots_saveable", marks=pytest.mark.slow)])
+def test_grad_same_under_remat_policies(reference, remat):
     _, params = reference
     latents, text = _inputs(6, b=1)
     u = jnp.array([[0.0, 0.5, 0.5]])
@@ -163,9 +164,8 @@ def test_grad_same_under_remat_policies(reference):
 
     g_ref = grad("none")
     assert float(jnp.max(jnp.abs(g_ref["blocks"]["self_attn"]["q"]["kernel"]))) > 0
-    for remat in ("full", "dots_saveable"):
-        for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat))):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 MESHES = {"fsdp": sharding.MeshConfig(data=1, fsdp=2, tensor=1),
