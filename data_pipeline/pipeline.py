@@ -139,7 +139,10 @@ def run_ingest(inputs: list[str | Path], out: str | Path, *, topic_map: str | No
         else:
             todo.append((str(f), str(out), topic_map, video_fps, control_hz))
     if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        import multiprocessing
+
+        # spawn: never fork a process that may hold JAX/XLA threads
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             records = list(_progress(pool.map(_ingest_one, todo), len(todo), "ingest", progress))
     else:
         records = [_ingest_one(t) for t in _progress(todo, len(todo), "ingest", progress)]

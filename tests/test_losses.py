@@ -172,7 +172,7 @@ def test_masked_values_change_neither_loss_nor_grads():
 
 def test_all_masks_empty_gives_zero_not_nan():
     params = tiny_params()
-    batch = make_batch(["ego", "failure"])
+    batch = make_batch(["ego", "failure", "ego", "failure"])
     batch["video_mask"] = jnp.zeros_like(batch["video_mask"])
     (loss, m), g = loss_and_grads(CFG, params, batch)
     assert float(loss) == 0.0 and all(np.isfinite(float(v)) for v in m.values())
@@ -191,10 +191,13 @@ def test_regimes():
     indep = np.asarray(r) == 0
     assert np.all(np.asarray(u_z)[~indep & (np.asarray(r) == 2)] == 0)
     assert 0.3 < float(np.asarray(u_z)[indep, -1].mean()) < 0.7 and float(u_a.std()) > 0.1
-    # clean-future regime: no video term, action term still there
+
+
+@pytest.mark.slow
+def test_clean_future_regime_has_no_video_term():
     params = tiny_params()
     cfg = dataclasses.replace(CFG, regime_probs=(0.0, 0.0, 1.0))
-    (loss, m), _ = loss_and_grads(cfg, params, make_batch(["robot", "robot"]))
+    (loss, m), _ = loss_and_grads(cfg, params, make_batch(["robot", "robot", "umi", "ego"]))
     assert float(m["video"]) == 0.0 and float(m["action"]) > 0 and float(m["regime/clean_future"]) == 1.0
 
 
@@ -205,6 +208,7 @@ def test_too_few_frames_raises():
         losses.vam_loss(CFG, tiny_params(), batch, jax.random.key(0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("axes", [dict(data=1, fsdp=2, tensor=1), dict(data=1, fsdp=1, tensor=2)])
 def test_sharded_loss_and_grads_equal_unsharded(axes):
     params = tiny_params()

@@ -111,6 +111,7 @@ MESHES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(MESHES))
 def test_sharded_loss_and_grads_equal_unsharded(params, name):
     batch = _batch()

@@ -14,6 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory (orbax params/ + config.json)")
     p.add_argument("--format", choices=("auto", "diffusers", "wan"), default="auto",
                    help="checkpoint naming (auto: from the tensor names)")
+    p.add_argument("--preset", default=None,
+                   help="VAEConfig preset (wan22, tiny); default: the checkpoint's config.json, else wan22")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="VAEConfig override, repeatable (e.g. --set dtype=bfloat16)")
 
@@ -24,9 +26,12 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax import params as P
     from tau0_jax.configs import apply_overrides
     from tau0_jax.convert import vae as convert
-    from tau0_jax.models import vae
+    from tau0_jax.models import registry, vae
 
-    cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
+    if args.preset is not None:
+        cfg = registry.config("vae", args.preset, tuple(args.overrides))
+    else:
+        cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
     total = len(P.flatten(P.abstract_params(vae.init_boxed, cfg)))
     with tqdm(total=total, desc="convert-vae", unit="tensor") as bar:
         params, cfg = convert.load_checkpoint(args.src, cfg, None if args.format == "auto" else args.format,

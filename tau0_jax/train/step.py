@@ -9,7 +9,8 @@ grads and metrics are averaged over them. For a loss that is a plain mean over s
 equals one step on the whole batch; a masked-mean term is averaged per micro-batch.
 
 A step whose loss or global gradient norm is not finite leaves params and optimiser state
-untouched, still advances `step` (the data moved on) and increments `skipped`.
+untouched, still advances `step` (the data moved on) and increments `skipped`. The learning
+rate schedule follows the applied updates (optax's own count), i.e. `step - skipped`.
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
             opt_state=keep(new_opt, state.opt_state),
             skipped=state.skipped + jnp.where(finite, 0, 1).astype(jnp.int32),
         )
-        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm, "lr": lr_schedule(state.step),
+        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm, "lr": lr_schedule(state.step - state.skipped),
                    "skipped": new_state.skipped, "step_finite": finite.astype(jnp.float32)}
         return new_state, metrics
 

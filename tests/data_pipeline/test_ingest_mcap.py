@@ -83,7 +83,7 @@ def test_gap_splits_the_log(tmp_path):
                                       skip=lambda topic, t: topic == "/synthetic/wrist" and 1.5 < t < 2.0)
     res = ingest.ingest_mcap(path, tm)
     assert [e.episode_id for e in res.episodes] == ["gap-p0", "gap-p1"]
-    assert any("gap of 0.550 s" in n for n in res.notes)
+    assert any("gap of 0.500 s at 1.500 s" in n for n in res.notes)
     first, second = res.episodes
     assert first.num_frames == 29 and second.num_frames == 21  # 4n+1 frames in [0, 1.45] and [2.0, 3.0]
     np.testing.assert_array_equal(second.frames["head"], ep.frames["head"][40:61])

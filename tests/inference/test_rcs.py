@@ -12,26 +12,14 @@ from tau0_jax import flow
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.models import vam
+from inference_helpers import make_context
 
 B, N, K = 2, 3, 4
 
 
-def make_context(cfg: VAMConfig, rng, batch=B, views=2, h=4, w=4):
-    ks = jax.random.split(rng, 4)
-    a = cfg.action
-    latents = jax.random.normal(ks[0], (batch, cfg.n_context, h, views * w, cfg.video.in_channels))
-    text = jax.random.normal(ks[1], (batch, cfg.video.text_len, cfg.video.text_dim))
-    state = jax.random.normal(ks[2], (batch, a.state_dim))
-    state_mask = jnp.ones((batch, a.state_dim)).at[:, -1].set(0.0)
-    action_mask = jnp.ones((batch, a.horizon, a.action_dim)).at[:, :, -1].set(0.0)
-    return rcs.Context(latents, text, state, state_mask, jnp.ones((batch, views)), action_mask)
-
-
 @pytest.fixture(scope="module")
-def setup():
-    cfg = VAMConfig.tiny()
-    params = jax.jit(vam.init_params, static_argnums=0)(cfg, jax.random.key(0))
+def setup(tiny_vam):
+    cfg, params = tiny_vam
     context = make_context(cfg, jax.random.key(1))
     candidates = jax.random.normal(jax.random.key(2), (B, N, cfg.action.horizon, cfg.action.action_dim))
     return cfg, params, context, candidates

@@ -200,3 +200,14 @@ def test_5b_sizes_by_eval_shape():
     additions = counts["action_cond"] + counts["reward_head"]
     assert additions <= 0.05 * counts["video"], additions / counts["video"]
     assert P.count(P.abstract_params(lambda c, r: reward_head.init_boxed(c, r), cfg)) == counts["reward_head"]
+
+
+def test_5b_forward_traces_by_eval_shape():
+    """The 5B graph (segmented scan, 6·D modulation, reward head) traces at a small canvas."""
+    cfg = ACVSConfig.tau0_5b()
+    params = P.abstract_params(acvs.init_boxed, cfg)
+    f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)
+    b, t = 1, cfg.num_frames
+    v_z, v_r = jax.eval_shape(functools.partial(acvs.forward, cfg), params, f32(b, t, 4, 8, 48), f32(b, t),
+                              f32(b, 7, 4096), f32(b, 30, ACTION_DIM), f32(b, 30, ACTION_DIM), f32(b, 30), f32(b))
+    assert v_z.shape == (b, t, 4, 8, 48) and v_r.shape == (b, 30)

@@ -223,3 +223,23 @@ def test_flops_count_matches_xla_cost_analysis():
     cost = cost[0] if isinstance(cost, list) else cost
     analytic = wan.forward_flops(cfg, num_tokens=48, text_tokens=cfg.text_len)
     assert 0.9 < analytic / cost["flops"] < 1.1, (analytic, cost["flops"])
+
+
+@pytest.mark.slow
+def test_5b_grad_aot_compiles_sharded_over_fsdp():
+    """The 5B model's gradient AOT-compiles on fsdp=2 (bf16 compute, nothing allocated) and
+    every device holds half the fp32 params and half the grads."""
+    cfg = dataclasses.replace(WanConfig.ti2v_5b(), dtype="bfloat16")
+    mesh = sharding.make_mesh(MESHES["fsdp"])
+    abstract = P.abstract_params(wan.init_boxed, cfg)
+    shardings = P.shardings(wan.init_boxed, cfg, mesh)
+    target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+    batch = lambda shape: jax.ShapeDtypeStruct(shape, jnp.float32, sharding=sharding.batch_sharding(mesh, len(shape)))
+    args = (target, batch((2, 2, 8, 8, 48)), batch((2, 2)), batch((2, 16, 4096)))
+    loss = lambda p, x, u, c: jnp.mean(wan.forward(cfg, p, x, u, c) ** 2)
+    with sharding.use_mesh(mesh):
+        compiled = jax.jit(jax.grad(loss), out_shardings=shardings).lower(*args).compile()
+    memory = compiled.memory_analysis()
+    half = 4 * 4_999_787_712 / 2
+    assert abs(memory.argument_size_in_bytes - half) / half < 0.01
+    assert abs(memory.output_size_in_bytes - half) / half < 0.01

@@ -113,3 +113,29 @@ def test_init_from_earlier_run_and_mismatch_error(tmp_path):
     wider = dataclasses.replace(second, model=MLPConfig(features=16, hidden=64))
     with pytest.raises(ValueError, match="do not match"):
         restore_params(tmp_path / "a", S.abstract_sharded_state(wider, S.make_tx(wider), mesh).params)
+
+
+def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
+    """`train.init_video_from` loads a checkpoint written by tau0_jax.convert.wan.save_params
+    (what `tau0 convert-wan` writes) into params["video"]; the action branch keeps its init."""
+    from tau0_jax import params as P
+    from tau0_jax.convert import wan as convert
+    from tau0_jax.models import wan
+    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.data import make_source
+    from tau0_jax.train.loop import initial_state
+
+    cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))
+    wan_params = P.init_params(wan.init_boxed, cfg.model.video, jax.random.key(7))
+    convert.save_params(tmp_path / "wan", wan_params, cfg.model.video)
+    cfg = replace_train(cfg, run_dir=str(tmp_path / "run"), init_video_from=str(tmp_path / "wan"))
+    mesh = mesh_of(2, fsdp=2)
+    step = make_train_step(cfg.kind, cfg, mesh)
+    ckpt = Checkpointer(tmp_path / "run" / "checkpoints")
+    state = initial_state(cfg, step, ckpt, make_source(cfg, 0, 1))
+    ckpt.close()
+    jax.tree.map(np.testing.assert_array_equal, host(state.params["video"]), host(wan_params))
+    fresh = S.init_state(cfg, mesh, step.tx)
+    jax.tree.map(np.testing.assert_array_equal, host(state.params["action"]), host(fresh.params["action"]))
+    assert state.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec == \
+        fresh.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec

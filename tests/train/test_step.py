@@ -14,14 +14,15 @@ from tau0_jax.train.config import load_experiment
 from tau0_jax.train.step import make_train_step
 from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, replace_train
 
-KINDS = ["mlp", "vam", "acvs"]
+SLOW = pytest.mark.slow  # vam/acvs: each compiles the tiny model's step (~30 s per test on 2 idle cores)
+KINDS = ["mlp", pytest.param("vam", marks=SLOW), pytest.param("acvs", marks=SLOW)]
 
 
 def experiment(kind: str, **train):
     """The tiny experiment of each kind (experiments/<kind>_tiny.py), synthetic batches."""
     if kind == "mlp":
         return mlp_experiment(**train)
-    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"))
+    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"), ["optimizer.warmup_steps=0"])
     return replace_train(cfg, **{"global_batch": 4, **train})
 
 

@@ -1,0 +1,115 @@
+"""Training throughput on this machine: tokens/s and MFU of the VAM bench config against a
+matmul peak measured in the same run, and the tiny VAM step's samples/s (what the loader
+must keep up with: compare with experiments/bench/bench_loader.py).
+
+    .venv/bin/python experiments/bench/bench_train.py [--steps 3]
+
+`main()` returns the numbers as a dict and prints them as JSON. MFU uses the analytic model
+FLOPs (tau0_jax.train.tasks: 3 x vam.forward_flops) over the measured fp32 matmul FLOP/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+if __name__ == "__main__":
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+    """FLOP/s of a jit-compiled fp32 n x n matmul (best of `repeats`)."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    best = min(_timed(lambda: f(a).block_until_ready()) for _ in range(repeats))
+    return 2 * n ** 3 / best
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def bench_config():
+    """VAMConfig.bench() (Wan dim 512, 4 layers; action width 256) on 3 views of 16x16
+    latents (7 latent frames: 1,344 video + 31 action/state tokens), batch 2, fp32."""
+    from tau0_jax.configs import VAMConfig
+    from tau0_jax.sharding import MeshConfig
+    from tau0_jax.train.config import BatchConfig, ExperimentConfig, OptimizerConfig, TrainConfig
+
+    model = VAMConfig.bench()
+    return ExperimentConfig(name="vam_bench", kind="vam", model=model,
+                            batch=BatchConfig(views=3, latent_height=16, latent_width=16, text_len=64),
+                            train=TrainConfig(steps=100, global_batch=2),
+                            optimizer=OptimizerConfig(warmup_steps=0, schedule="constant"),
+                            mesh=MeshConfig(data=1, fsdp=1, tensor=1))
+
+
+def step_rate(cfg, steps: int) -> dict:
+    """Seconds per train step (after compilation) on one device, with synthetic batches."""
+    from tau0_jax import sharding
+    from tau0_jax.train import state as S
+    from tau0_jax.train import tasks
+    from tau0_jax.train.step import make_train_step
+
+    mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:1])
+    step = make_train_step(cfg.kind, cfg, mesh)
+    state = S.init_state(cfg, mesh, step.tx)
+    task = tasks.get(cfg.kind)
+    batch = sharding.global_batch(task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0),
+                                                       cfg.train.global_batch), mesh)
+    t0 = time.perf_counter()
+    state, m = step(state, batch)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        state, m = step(state, batch)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    step_s = float(np.median(times))
+    return {"compile_and_first_step_s": compile_s, "step_s": step_s,
+            "samples_per_s": cfg.train.global_batch / step_s,
+            "tokens_per_s": cfg.train.global_batch * task.tokens_per_sample(cfg.model, cfg.batch) / step_s,
+            "model_flops_per_s": cfg.train.global_batch * task.train_flops_per_sample(cfg.model, cfg.batch) / step_s}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=3, help="timed steps per config (after compilation)")
+    args = p.parse_args(argv)
+    sys.path.insert(0, os.path.join(REPO, "experiments"))
+    from tau0_jax.train.config import load_experiment
+
+    peak = matmul_peak()
+    bench = step_rate(bench_config(), args.steps)
+    tiny_cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))
+    tiny = step_rate(tiny_cfg, max(args.steps, 5))
+    out = {
+        "device": f"{jax.devices()[0].platform} ({os.cpu_count()} cores)",
+        "matmul_peak_flops": peak,
+        "bench_vam_tokens_per_s": bench["tokens_per_s"],
+        "bench_vam_mfu": bench["model_flops_per_s"] / peak,
+        "bench_vam_step_s": bench["step_s"],
+        "bench_vam_compile_s": bench["compile_and_first_step_s"],
+        "vam_tiny_samples_per_s": tiny["samples_per_s"],
+        "vam_tiny_step_s": tiny["step_s"],
+    }
+    print(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()

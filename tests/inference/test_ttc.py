@@ -1,0 +1,102 @@
+"""TTC (Alg. 1 / 2): the branch is taken exactly when max RCS < γ, and the LAR query is
+conditioned on the chosen ACVS rollout."""
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from tau0_jax.configs import ACVSConfig
+from tau0_jax.inference import rcs, ttc
+
+from inference_helpers import make_context
+
+
+@pytest.fixture(scope="module")
+def models(tiny_vam, tiny_acvs):
+    (vam_cfg, vam_params), (acvs_cfg, acvs_params) = tiny_vam, tiny_acvs
+    context = make_context(vam_cfg, jax.random.key(2), batch=1)
+    return vam_cfg, vam_params, acvs_cfg, acvs_params, context
+
+
+TTC = ttc.TTCConfig(num_candidates=3, rcs_times=2, num_steps=2, acvs_num_steps=2)
+
+
+def test_rcs_branch_returns_the_best_candidate(models):
+    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    rng = jax.random.key(7)
+    action, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)  # γ = −inf, no ACVS needed
+    assert rec.branch == "rcs" and rec.J is None and rec.chosen_rollout is None
+    assert rec.scores.shape == (3,) and rec.best == int(np.argmax(rec.scores))
+    np.testing.assert_array_equal(action, rec.candidates[rec.best])
+    assert action.shape == (vam_cfg.action.horizon, vam_cfg.action.action_dim)
+    assert {"propose", "rcs", "total"} <= set(rec.timings)
+    # the record's scores are RCS of the proposals against the cache they were sampled from
+    r_propose, r_rcs, _, _ = jax.random.split(rng, 4)
+    cands, cache = ttc.propose(vam_cfg, vam_params, context, r_propose, num_candidates=3, num_steps=2)
+    np.testing.assert_array_equal(np.asarray(cands[0]), rec.candidates)
+    want = rcs.rcs_scores(vam_cfg, vam_params, context, cands, K=2, rng=r_rcs, cache=cache)
+    np.testing.assert_allclose(rec.scores, np.asarray(want[0]), atol=1e-6)
+    # masked action dims of the proposals stay exactly 0
+    assert np.all(rec.candidates[..., -1] == 0.0)
+
+
+def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
+    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    rng = jax.random.key(8)
+    _, first = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)
+    best = float(first.scores[first.best])
+    at = dataclasses.replace(TTC, gamma=best)  # best ≥ γ: no ACVS
+    _, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=at, acvs_cfg=acvs_cfg, acvs_params=acvs_params)
+    assert rec.branch == "rcs"
+    above = dataclasses.replace(TTC, gamma=math.nextafter(best, math.inf))  # best < γ: ACVS + LAR
+    with pytest.raises(ValueError, match="needs acvs_cfg"):
+        ttc.select_action(vam_cfg, vam_params, context, rng, ttc=above)
+    action, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=above, acvs_cfg=acvs_cfg,
+                                    acvs_params=acvs_params)
+    assert rec.branch == "lar"
+    np.testing.assert_array_equal(rec.scores, first.scores)
+    assert rec.J.shape == (3,) and rec.rewards.shape == (3, vam_cfg.action.horizon)
+    np.testing.assert_allclose(rec.J, rec.rewards.max(axis=1))
+    assert rec.chosen_rollout == int(np.argmax(rec.J))
+    assert {"propose", "rcs", "acvs", "lar", "total"} <= set(rec.timings)
+    assert rec.rollouts.shape == (3, vam_cfg.future_frames) + tuple(context.context_latents.shape[2:])
+    # the LAR action is the future-conditioned VAM query on rollout j*
+    r_lar = jax.random.split(rng, 4)[3]
+    j = rec.chosen_rollout
+    again = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[j][None], r_lar, num_steps=2)
+    np.testing.assert_allclose(action, np.asarray(again[0]), atol=1e-6)
+    # ... and depends on that rollout: another candidate's rollout or a changed one changes it
+    other = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[(j + 1) % 3][None], r_lar, num_steps=2)
+    changed = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[j][None] + 1.0, r_lar, num_steps=2)
+    for alt in (other, changed):
+        assert np.abs(np.asarray(alt[0]) - action).max() > 1e-4
+    # rollout values agree with the ACVS rollout of the proposals
+    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, context, rec.candidates[None],
+                                      jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2)
+    np.testing.assert_allclose(np.asarray(values[0]), rec.J, atol=1e-6)
+
+
+def test_select_action_rejects_batches_and_mismatched_acvs(models):
+    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    two = make_context(vam_cfg, jax.random.key(3), batch=2)
+    with pytest.raises(ValueError, match="one context"):
+        ttc.select_action(vam_cfg, vam_params, two, jax.random.key(0), ttc=TTC)
+    with pytest.raises(ValueError, match="action_dim"):
+        ttc.acvs_context(vam_cfg, ACVSConfig.tiny(), context)
+
+
+def test_calibrate_gamma():
+    rng = np.random.default_rng(0)
+    scores = rng.normal(size=(1000, 4))
+    for q in (0.1, 0.5, 0.9):
+        gamma = ttc.calibrate_gamma(scores, q)
+        frac_lar = np.mean(scores.max(axis=1) < gamma)
+        assert abs(frac_lar - q) < 0.01
+    assert ttc.calibrate_gamma(scores.max(axis=1), 0.3) == ttc.calibrate_gamma(scores, 0.3)
+    with pytest.raises(ValueError, match="quantile"):
+        ttc.calibrate_gamma(scores, 1.5)
+    with pytest.raises(ValueError, match="non-finite"):
+        ttc.calibrate_gamma(np.array([0.0, np.nan]), 0.5)
