@@ -71,7 +71,8 @@ def _stamp_ns(msg) -> int | None:
 
 
 def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
-    """topic -> time-sorted decoded series for every mapped topic present; and the log start."""
+    """topic -> time-sorted decoded series for every mapped topic present; and the log start
+    (the earliest camera/state/action message time, on the map's clock)."""
     from mcap.reader import make_reader
 
     wanted = tm.topics()
@@ -98,7 +99,8 @@ def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
                 if stamp is None:
                     raise IngestError(f"{path}: topic {channel.topic} has no header stamp (clock: header)")
                 t = stamp
-            start = message.log_time if start is None else min(start, message.log_time)
+            if channel.topic not in (tm.instruction, tm.annotations):  # the log start, on the chosen clock
+                start = t if start is None else min(start, t)
             raw.setdefault(channel.topic, []).append((t, msg))
     series = {}
     for topic, items in raw.items():

@@ -86,10 +86,13 @@ def _stamp(t_ns: int) -> dict:
 class McapLogWriter:
     """One MCAP log file in the chosen encoding. Use as a context manager or call finish()."""
 
-    def __init__(self, path: str | Path, encoding: str = "ros2"):
+    def __init__(self, path: str | Path, encoding: str = "ros2", log_delay=None):
+        """log_delay(topic, t_ns) -> ns added to the log time only (the header/`timestamp`
+        stamp stays t_ns), to simulate recording latency for `clock: header` maps."""
         if encoding not in ENCODINGS:
             raise ValueError(f"{path}: encoding {encoding!r} not in {ENCODINGS}")
         self.path, self.encoding = Path(path), encoding
+        self._delay = log_delay or (lambda topic, t_ns: 0)
         self._file = open(self.path, "wb")
         if encoding == "ros2":
             from mcap_ros2.writer import Writer
@@ -108,7 +111,8 @@ class McapLogWriter:
     def _ros_write(self, topic: str, datatype: str, msg: dict, t_ns: int) -> None:
         if datatype not in self._schemas:
             self._schemas[datatype] = self._ros.register_msgdef(datatype, ROS2_MSGDEFS[datatype])
-        self._ros.write_message(topic, self._schemas[datatype], msg, log_time=t_ns, publish_time=t_ns)
+        log_t = t_ns + self._delay(topic, t_ns)
+        self._ros.write_message(topic, self._schemas[datatype], msg, log_time=log_t, publish_time=log_t)
 
     # -- foxglove --------------------------------------------------------------------------
     def _channel(self, topic: str, schema_key: str, encoding: str, register) -> int:
@@ -125,7 +129,8 @@ class McapLogWriter:
                                               json.dumps(_JSON_SCHEMAS[schema_name]).encode())
 
         ch = self._channel(topic, schema_name, "json", register)
-        self._mcap.add_message(ch, log_time=t_ns, publish_time=t_ns, data=json.dumps(obj).encode())
+        log_t = t_ns + self._delay(topic, t_ns)
+        self._mcap.add_message(ch, log_time=log_t, publish_time=log_t, data=json.dumps(obj).encode())
 
     # -- message kinds ---------------------------------------------------------------------
     def image(self, topic: str, t_ns: int, frame: np.ndarray, fmt: str = "png") -> None:
@@ -141,7 +146,8 @@ class McapLogWriter:
         msg.timestamp.FromNanoseconds(int(t_ns))
         ch = self._channel(topic, "foxglove.CompressedImage", "protobuf",
                            lambda: register_schema(self._mcap, CompressedImage))
-        self._mcap.add_message(ch, log_time=t_ns, publish_time=t_ns, data=msg.SerializeToString())
+        log_t = t_ns + self._delay(topic, t_ns)
+        self._mcap.add_message(ch, log_time=log_t, publish_time=log_t, data=msg.SerializeToString())
 
     def joint_state(self, topic: str, t_ns: int, names: list[str], positions) -> None:
         positions = [float(p) for p in positions]
@@ -189,19 +195,20 @@ class McapLogWriter:
 
 
 def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_000_000_000_000,
-                    image_format: str = "png", labels_on_topic: bool = True, skip=None) -> Path:
+                    image_format: str = "png", labels_on_topic: bool = True, skip=None, log_delay=None) -> Path:
     """Write an Episode (with frames) as an MCAP log through `topic_map` (a TopicMap).
 
     Streams are written at their own clocks: video frames at k / video_fps, state and actions
     at j / control_hz, from t0_ns. Labels go to the map's annotation topic as a JSON string
     (seconds from t0), or, with labels_on_topic=False, to a `<path stem>.labels.json` sidecar.
-    `skip(topic, t_seconds) -> bool` drops messages, to make logs with gaps or missing topics.
+    `skip(topic, t_seconds) -> bool` drops messages, to make logs with gaps or missing topics;
+    `log_delay` is passed to McapLogWriter (recording latency).
     """
     from data_pipeline.topic_maps import labels_document
 
     path = Path(path)
     enc = topic_map.encoding
-    with McapLogWriter(path, enc) as w:
+    with McapLogWriter(path, enc, log_delay) as w:
         for view, topic in topic_map.cameras.items():
             if view not in ep.views:
                 continue

@@ -20,6 +20,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 log = logging.getLogger("data_pipeline")
 
 
@@ -38,9 +40,10 @@ class Summary:
 
     def text(self) -> str:
         lines = [f"files read: {self.files_read} (already done: {self.files_already_done})",
-                 f"episodes written: {self.episodes_written}",
-                 f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}",
-                 f"files skipped: {len(self.files_skipped)}"]
+                 f"episodes written: {self.episodes_written}"]
+        if self.shards_written or self.shards_skipped:
+            lines.append(f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}")
+        lines.append(f"files skipped: {len(self.files_skipped)}")
         lines += [f"  {s['path']}: {s['reason']}" for s in self.files_skipped]
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
@@ -282,14 +285,16 @@ def inspect(directory: str | Path) -> dict:
     return {"directory": str(directory), "episodes": len(ss.episodes), "views": list(ss.views),
             "latent_shape": list(ss.latent_shape or []), "texts": len(ss.texts), "rows": rows,
             "shard_bytes": disk, "bytes_per_latent_frame_per_view": disk / max(lat_frames, 1),
+            "latent_payload_bytes_per_frame_per_view": int(np.prod(ss.latent_shape or (0,))) * 2,
             "has_stats": ss.stats is not None}
 
 
 def format_inspect(info: dict) -> str:
     lines = [f"{info['directory']}: {info['episodes']} episodes, views {info['views']}, latent "
              f"{info['latent_shape']}, {info['texts']} distinct instructions, "
-             f"{info['shard_bytes'] / 1e6:.2f} MB ({info['bytes_per_latent_frame_per_view']:.0f} B per latent "
-             f"frame per view), stats: {'yes' if info['has_stats'] else 'no'}",
+             f"{info['shard_bytes'] / 1e6:.2f} MB ({info['bytes_per_latent_frame_per_view']:.0f} B on disk per "
+             f"latent frame per view, {info['latent_payload_bytes_per_frame_per_view']} B of it latent payload), "
+             f"stats: {'yes' if info['has_stats'] else 'no'}",
              f"{'':24}{'episodes':>9}{'hours':>10}{'labelled':>10}"]
     for k, r in sorted(info["rows"].items()):
         cov = r["labelled"] / max(r["episodes"], 1)

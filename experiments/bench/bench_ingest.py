@@ -60,6 +60,7 @@ def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, e
         pipeline.run_build(tmp / "eps", tmp / "shards", encoder="pixel-pool", progress=False)
         t_build_rest = time.perf_counter() - t0
         info = pipeline.inspect(tmp / "shards")
+        record_bytes = _record_bytes(tmp / "shards")
         lat_frames = sum(r["latent_frames"] for k, r in info["rows"].items() if k.startswith("source="))
         h, w, z = info["latent_shape"]
 
@@ -75,10 +76,24 @@ def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, e
         "end_to_end_frames_per_s": frames / (t_ingest + t_build),
         "shard_bytes": info["shard_bytes"],
         "bytes_on_disk_per_latent_frame_per_view": info["shard_bytes"] / lat_frames,
+        "record_bytes_per_latent_frame_per_view": record_bytes / lat_frames,  # before zstd, no file padding
         "latent_payload_bytes_per_frame_per_view": h * w * z * 2,  # float16
         "latent_shape": [h, w, z],
         "extrapolation": extrapolate(hours, n_eps, frames, t_ingest, t_build, h * w * z * 2),
     }
+
+
+def _record_bytes(directory: Path) -> int:
+    """Sum of the (uncompressed) record sizes: the on-disk size minus ArrayRecord's per-file
+    block rounding, which dominates tiny shards (a file is at least 128 KiB)."""
+    from array_record.python.array_record_module import ArrayRecordReader
+
+    total = 0
+    for p in sorted(directory.glob("*.array_record")):
+        r = ArrayRecordReader(str(p))
+        total += sum(len(x) for x in r.read_all())
+        r.close()
+    return total
 
 
 def extrapolate(hours: float, n_eps: int, frames: int, t_ingest: float, t_build: float, payload: int) -> dict:

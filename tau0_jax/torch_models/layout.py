@@ -32,7 +32,7 @@ from typing import Any
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "COMPONENTS", "WEIGHTS_BASENAME", "DIFFUSERS_BASENAME",
     "ExportFormatError", "read_config", "read_tensors", "tensor_keys", "write_tensors", "load_strict",
-    "load_transformer", "check_transformer_config", "torch_dtype", "DTYPES",
+    "load_transformer", "check_transformer_config", "torch_dtype", "DTYPES", "keep_in_fp32",
 ]
 
 FORMAT = "tau0-torch-export"
@@ -178,10 +178,22 @@ def check_transformer_config(diffusers_config: dict[str, Any], expected: dict[st
                                 + "; ".join(bad))
 
 
+def keep_in_fp32(model, name: str) -> bool:
+    """Whether diffusers keeps parameter `name` in fp32 when loading in another dtype
+    (`_keep_in_fp32_modules`: rope, time_embedder, scale_shift_table, norm1/2/3)."""
+    keep = getattr(model, "_keep_in_fp32_modules", None) or []
+    return any(module in name.split(".") for module in keep)
+
+
 def load_transformer(directory: str | Path, expected: dict[str, Any], dtype):
-    """`WanTransformer3DModel.from_pretrained(directory)` in `dtype` (diffusers keeps its fp32
-    modules: rope, time embedder, modulation tables, norms), after checking its config.json
-    against `expected` (a WanConfig dict) and that its tensors are exactly the model's keys."""
+    """A `WanTransformer3DModel` from a diffusers directory, in `dtype` with diffusers' fp32
+    modules kept in fp32, as `from_pretrained(directory, torch_dtype=dtype)` gives it.
+
+    Built with `from_config` + a strict `load_state_dict` (every tensor of the directory
+    present, none unexpected, shapes equal) after checking config.json against `expected`
+    (a WanConfig dict). `from_pretrained` itself needs `accelerate` for this model class in
+    diffusers 0.43 (its low-memory path), which a robot box may lack; this does not."""
+    import torch
     from diffusers import WanTransformer3DModel
 
     directory = Path(directory)
@@ -189,9 +201,10 @@ def load_transformer(directory: str | Path, expected: dict[str, Any], dtype):
     if not file.is_file():
         raise ExportFormatError(f"{file}: missing")
     check_transformer_config(json.loads(file.read_text()), expected, str(directory))
-    model = WanTransformer3DModel.from_pretrained(str(directory), torch_dtype=dtype)
-    keys, expected_keys = tensor_keys(directory), set(model.state_dict())
-    if keys != expected_keys:
-        raise ExportFormatError(f"{directory}: tensors do not fit WanTransformer3DModel: missing "
-                                f"{sorted(expected_keys - keys)}, unexpected {sorted(keys - expected_keys)}")
+    model = WanTransformer3DModel.from_config(WanTransformer3DModel.load_config(str(directory)))
+    load_strict(model, directory)
+    dtype = torch_dtype(dtype)
+    for name, param in model.named_parameters():
+        if not keep_in_fp32(model, name):
+            param.data = param.data.to(dtype)
     return model.eval()

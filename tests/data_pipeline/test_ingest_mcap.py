@@ -150,3 +150,17 @@ def test_topic_map_validation_names_the_problem():
         topic_map_from_dict({"embodiment": "umi", "cameras": {"left_wrist": "/c"}, "camras": {}})
     with pytest.raises(TopicMapError, match="no such topic map"):
         load_topic_map("nonexistent_robot")
+
+
+def test_header_clock_ignores_recording_latency(tmp_path):
+    """Jittered log times (0-60 ms late, per topic) with exact header stamps: `clock: header`
+    recovers the exact streams; the log-time clock would pick wrong neighbours."""
+    ep, tm = synthetic.robot_episode(12), load_topic_map("synthetic_ros2")
+    assert tm.clock == "header"
+    rng = np.random.default_rng(0)
+    path = mcap_write.episode_to_mcap(ep, tmp_path / "late.mcap", tm,
+                                      log_delay=lambda topic, t: int(rng.integers(0, 60_000_000)))
+    assert_same_episode(ingest.ingest_mcap(path, tm).episodes[0], ep)
+    by_log = topic_map_from_dict({**_as_dict(tm), "clock": "log_time"})
+    got = ingest.ingest_mcap(path, by_log).episodes[0]
+    assert not np.array_equal(got.actions[:got.num_steps], ep.actions[:got.num_steps])
