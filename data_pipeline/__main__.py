@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jax-distributed", action="store_true",
                    help="initialise jax.distributed and use process index/count as shard index/count")
     p.add_argument("--no-finalize", action="store_true", help="do not merge index/stats at the end")
+    p.add_argument("--compile-cache", default=None,
+                   help="persistent XLA compilation cache directory (default: <out>/_xla_cache; 'none' to disable)")
     _slice_args(p)
 
     p = sub.add_parser("finalize", help="merge shard manifests into index.json and compute stats.json")
@@ -78,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("jax").setLevel(logging.WARNING)
     from data_pipeline import pipeline
 
     if args.command == "ingest":
@@ -87,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         print(s.text())
     elif args.command == "build":
         num, idx = args.num_shards, args.shard_index
+        if args.encoder.startswith("vae") and (args.compile_cache or "").lower() != "none":
+            import os
+
+            import jax
+
+            # a resumed or repeated build reuses the VAE programs instead of recompiling them
+            jax.config.update("jax_compilation_cache_dir", args.compile_cache or os.path.join(args.out, "_xla_cache"))
         if args.jax_distributed:
             import jax
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import io
 import json
-import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +34,6 @@ from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, Sche
 from data_pipeline.fields import SOURCES
 from data_pipeline.topic_maps import TopicMap
 
-log = logging.getLogger(__name__)
 
 
 @dataclass

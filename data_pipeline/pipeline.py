@@ -55,12 +55,12 @@ def _slice(items: list, num_shards: int, shard_index: int) -> list:
     return items[shard_index::num_shards]
 
 
-def _progress(iterable, total: int, desc: str, enabled: bool):
+def _progress(iterable, total: int, desc: str, enabled: bool, unit: str = "file"):
     if not enabled:
         return iterable
     from tqdm import tqdm
 
-    return tqdm(iterable, total=total, desc=desc, unit="file")
+    return tqdm(iterable, total=total, desc=desc, unit=unit)
 
 
 # ----------------------------------------------------------------------------------------
@@ -227,7 +227,7 @@ def run_build(episodes_dir: str | Path, out: str | Path, *, encoder: str = "vae-
     summary = Summary()
     enc = txt = None
     interrupted = False
-    for name, group in _progress(plan, len(plan), "build", progress):
+    for name, group in _progress(plan, len(plan), "build", progress, unit="shard"):
         path = out / name
         inputs = sorted(str(Path(f).relative_to(episodes_dir)) for f in group)
         if shards.is_finished(path):

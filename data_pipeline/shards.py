@@ -115,7 +115,8 @@ def shard_name(source: str, shard_index: int, num_shards: int, k: int) -> str:
 # ----------------------------------------------------------------------------------------
 
 
-def _episode_records(ep: Episode, latents_per_record: int, latent_dtype) -> list[bytes]:
+def _episode_records(ep: Episode, latents_per_record: int, latent_dtype) -> tuple[list[bytes], list[tuple[int, int]]]:
+    """The episode's records and the latent range [a, b) each holds."""
     if not ep.latents:
         raise SchemaError(f"episode {ep.episode_id}: cannot shard an episode without latents")
     if ep.rewards is None or ep.reward_mask is None:

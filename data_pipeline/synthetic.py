@@ -250,10 +250,9 @@ def umi_episode(seed: int) -> Episode:
     pose = np.array([[s.gripper[0], s.gripper[1], 0.1] for s in states])
     quat = canonical_quat(np.tile([0.0, 0.0, 0.0, 1.0], (T, 1)))
     opening = np.array([s.opening for s in states])
-    for arr in (state,):
-        arr[:, slot_slice("left_ee_pos")] = pose
-        arr[:, slot_slice("left_ee_quat")] = quat
-        arr[:, slot_slice("left_gripper")] = opening[:, None]
+    state[:, slot_slice("left_ee_pos")] = pose
+    state[:, slot_slice("left_ee_quat")] = quat
+    state[:, slot_slice("left_gripper")] = opening[:, None]
     for sl in ("left_ee_pos", "left_ee_quat", "left_gripper"):
         state_mask[:, slot_slice(sl)] = 1.0
     actions = np.zeros_like(state)  # absolute target = the next pose; the last step holds

@@ -75,10 +75,11 @@ def test_video_term_excludes_a_views_columns():
 # ----------------------------------------------------------------------------------------
 
 
+@functools.cache
 def tiny_params(seed=0):
     """VAM tiny params with a random (not zero-initialised) Wan output head, so the video
     loss depends on the inputs."""
-    params = vam.init_params(CFG, jax.random.key(seed))
+    params = jax.jit(lambda r: vam.init_params(CFG, r))(jax.random.key(seed))
     kernel = params["video"]["head"]["head"]["kernel"]
     params["video"]["head"]["head"]["kernel"] = 0.2 * jax.random.normal(jax.random.key(seed + 1), kernel.shape)
     return params

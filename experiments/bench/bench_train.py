@@ -86,9 +86,54 @@ def step_rate(cfg, steps: int) -> dict:
             "model_flops_per_s": cfg.train.global_batch * task.train_flops_per_sample(cfg.model, cfg.batch) / step_s}
 
 
+def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
+    """Plot loss (and the video/action terms when present) per step from a run's metrics.jsonl."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = {}
+    with open(metrics_jsonl) as f:
+        for line in f:
+            rec = json.loads(line)
+            rows[rec["step"]] = rec  # a resumed run re-logs steps: keep the last
+    steps = sorted(rows)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in ("loss", "video", "action", "reward"):
+        if key in rows[steps[0]]:
+            ax.plot(steps, [rows[s][key] for s in steps], label=key)
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return png
+
+
+def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
+    """Train vam_tiny on the given shard sets for `steps` steps and plot its loss curve."""
+    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.loop import train
+
+    cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"),
+                          ["data_source=loader", f"data.shard_dirs={shard_dirs}", f"train.run_dir={run_dir}",
+                           f"train.steps={steps}", "train.log_every=1", "train.checkpoint_every=100000"])
+    train(cfg)
+    return loss_curve(os.path.join(run_dir, "metrics.jsonl"), png)
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3, help="timed steps per config (after compilation)")
+    p.add_argument("--loss-curve-shards", default="",
+                   help="comma-separated shard sets (e.g. the demo's): also train vam_tiny on them and "
+                        "write its loss curve to --png")
+    p.add_argument("--loss-curve-steps", type=int, default=200)
+    p.add_argument("--png", default="runs/bench_train/vam_tiny_loss.png")
     args = p.parse_args(argv)
     sys.path.insert(0, os.path.join(REPO, "experiments"))
     from tau0_jax.train.config import load_experiment
@@ -107,6 +152,10 @@ def main(argv: list[str] | None = None) -> dict:
         "vam_tiny_samples_per_s": tiny["samples_per_s"],
         "vam_tiny_step_s": tiny["step_s"],
     }
+    if args.loss_curve_shards:
+        os.makedirs(os.path.dirname(os.path.abspath(args.png)), exist_ok=True)
+        out["loss_curve_png"] = demo_loss_curve(args.loss_curve_shards, os.path.join(
+            os.path.dirname(os.path.abspath(args.png)), "vam_tiny_run"), args.loss_curve_steps, args.png)
     print(json.dumps(out, indent=1))
     return out
 

@@ -43,9 +43,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         cfg = convert.config_from_checkpoint_dir(args.in_dir, args.fmt)
     cfg = apply_overrides(cfg, args.overrides)
-    mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor),
-                              jax.devices()[:max(1, args.data * args.fsdp * args.tensor)]
-                              if -1 not in (args.data, args.fsdp, args.tensor) else None)
+    sizes = (args.data, args.fsdp, args.tensor)
+    # a fixed mesh uses the first data·fsdp·tensor devices; one -1 axis takes them all
+    devices = None if -1 in sizes else jax.devices()[:args.data * args.fsdp * args.tensor]
+    mesh = sharding.make_mesh(sharding.MeshConfig(*sizes), devices)
     shardings = P.shardings(wan.init_boxed, cfg, mesh)
     leaves = len(jax.tree.leaves(P.abstract_params(wan.init_boxed, cfg)))
     print(f"converting {args.fmt} checkpoint {args.in_dir} ({cfg.num_layers} layers, dim {cfg.dim}) "

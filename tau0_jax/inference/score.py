@@ -299,6 +299,14 @@ def _check_meta(output: Path, meta: dict) -> None:
         os.replace(tmp, f)
 
 
+def _on_mesh(kind: str, cfg, params, mesh):
+    """params moved to their LOGICAL_RULES shardings on `mesh` (a no-op when already there)."""
+    from tau0_jax import params as P
+    from tau0_jax.train import tasks
+
+    return jax.device_put(params, P.shardings(tasks.get(kind).init_boxed, cfg, mesh))
+
+
 def _pad(batch: dict, size: int) -> dict:
     """Pad the leading dim to `size` by repeating the last context (rows are dropped after)."""
     n = batch["context_id"].shape[0]
@@ -366,6 +374,9 @@ def score(input_path: str | os.PathLike, output: str | os.PathLike, *, vam_cfg: 
         raise ValueError(f"{inp.path}: context_latents {inp.shapes['context_latents']} / candidates "
                          f"{inp.shapes['candidates']} do not match the VAM (n_context={vam_cfg.n_context}, "
                          f"H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim})")
+    vam_params = _on_mesh("vam", vam_cfg, vam_params, mesh)
+    if acvs_cfg is not None:
+        acvs_params = _on_mesh("acvs", acvs_cfg, acvs_params, mesh)
     num_parts = -(-len(inp) // spec.part_size)
     _check_meta(output, {"input": str(Path(input_path).absolute()), "contexts": len(inp),
                          "candidates": inp.num_candidates, "acvs": acvs_cfg is not None, **spec.to_json()})

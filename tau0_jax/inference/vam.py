@@ -193,8 +193,9 @@ def sample_rollout(cfg: VAMConfig, params, context_latents, text, state, state_m
 def query_flops(cfg: VAMConfig, num_video_tokens: int, text_tokens: int, *, num_steps: int, candidates: int = 1,
                 cached: bool = True) -> float:
     """Analytic matmul FLOPs of one action-only query per sample: with the cache one video
-    pass (+ K/V projection) and `num_steps` action evaluations; without it `num_steps` full
-    joint passes (the text K/V counted once either way is < 0.1% and is included per pass)."""
+    pass (+ the action K/V projection) and `num_steps` action evaluations; without it
+    `num_steps` full joint passes. The text K/V projection is counted in every video pass
+    (the samplers compute it once per query; it is < 0.5% of a pass at the bench size)."""
     if cached:
         video = vam_model.forward_flops(cfg, num_video_tokens, text_tokens, candidates=0)
         return video + num_steps * vam_model.action_step_flops(cfg, num_video_tokens, candidates)

@@ -412,16 +412,47 @@ class WanVAE(nn.Module):
 # ----------------------------------------------------------------------------------------
 
 
-def init_boxed(cfg: VAEConfig, rng: jax.Array):
-    """Params boxed with logical axis names (shapes do not depend on the clip size)."""
+def _flax_init(cfg: VAEConfig, rng: jax.Array):
     s = 2 ** (len(cfg.dim_mult) - 1)  # patchified pixels per latent cell
     x = jnp.zeros((1, 1, s, s, cfg.in_channels), _dtype(cfg.dtype))
     z = jnp.zeros((1, 1, 1, 1, cfg.z_dim), _dtype(cfg.dtype))
     return WanVAE(cfg).init(rng, x, z)["params"]
 
 
+def _is_box(x) -> bool:
+    return isinstance(x, nn.Partitioned)
+
+
+def init_boxed(cfg: VAEConfig, rng: jax.Array):
+    """Params boxed with logical axis names (shapes do not depend on the clip size).
+
+    Kernels ~ N(0, 1/fan_in) (fan_in: every axis but the output one), biases 0, RMS-norm
+    gammas 1. The structure comes from tracing the Flax modules (`jax.eval_shape`, nothing
+    computed); all kernels are slices of one normal draw, because XLA:CPU takes minutes to
+    compile ~150 separate threefry draws.
+    """
+    boxed = jax.eval_shape(functools.partial(_flax_init, cfg), rng)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(boxed, is_leaf=_is_box)
+    sizes = [int(np.prod(box.value.shape)) for path, box in flat if path[-1].key == "kernel"]
+    noise = jax.random.normal(rng, (sum(sizes),), jnp.float32)
+    values, offset = [], 0
+    for path, box in flat:
+        shape, dtype = box.value.shape, box.value.dtype
+        if path[-1].key == "kernel":
+            n = int(np.prod(shape))
+            value = noise[offset:offset + n].reshape(shape) / np.sqrt(np.prod(shape[:-1]))
+            offset += n
+        else:
+            value = (jnp.ones if path[-1].key == "gamma" else jnp.zeros)(shape)
+        values.append(box.replace_boxed(value.astype(dtype)))
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
+_init_jit = jax.jit(init_boxed, static_argnums=0)
+
+
 def init_params(cfg: VAEConfig, rng: jax.Array):
-    return P.unbox(init_boxed(cfg, rng))
+    return P.unbox(_init_jit(cfg, rng))
 
 
 # ----------------------------------------------------------------------------------------

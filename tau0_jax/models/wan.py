@@ -31,7 +31,7 @@ cross_attn/{...}, ffn_0, ffn_2} (leading "layers" axis), head/{head, modulation}
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp

@@ -97,7 +97,8 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
     last_time, last_step, metrics, preempted = None, step, {}, False
     try:
         while step < tc.steps:
-            batch = sharding.global_batch(next(source), mesh)
+            local = next(source)  # this process's numpy slice; extra fields (e.g. window ids) are dropped
+            batch = sharding.global_batch({k: local[k] for k in train_step.batch_shardings}, mesh)
             state, metrics = train_step(state, batch)
             step += 1
             if step % tc.log_every == 0 or step == tc.steps:

@@ -83,7 +83,8 @@ def format_report(r: dict[str, Any]) -> list[str]:
         f"batch per device:             {g(r['batch_bytes'])}",
         f"activations/temporaries:      {g(r['temp_bytes'])}",
         f"arguments {g(r['argument_bytes'])}, outputs {g(r['output_bytes'])}, donated aliases {g(r['alias_bytes'])}",
-        f"FLOPs per step per device:    {r['compiled_flops_per_device']:.4g} (XLA cost analysis), "
-        f"{r['model_flops_per_device']:.4g} (analytic model FLOPs)",
+        f"FLOPs per step per device:    {r['model_flops_per_device']:.4g} (analytic model FLOPs); "
+        f"XLA cost analysis {r['compiled_flops_per_device']:.4g} (counts each loop body once: "
+        "the layer and micro-batch scans are not multiplied out)",
         f"per-device peak memory: {r['peak_bytes'] / GiB:.4g} GiB",
     ]

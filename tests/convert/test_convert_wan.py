@@ -1,12 +1,10 @@
 """Wan weights in and out: mapping table, round trips, safetensors directories, CLI."""
 
-import dataclasses
 import json
 import os
 import sys
 
 import jax
-import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 import pytest

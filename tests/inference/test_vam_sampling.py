@@ -20,7 +20,7 @@ A, HA, S = CFG.action.action_dim, CFG.action.horizon, CFG.action.state_dim
 
 @pytest.fixture(scope="module")
 def params():
-    p = vam.init_params(CFG, jax.random.key(0))
+    p = jax.jit(lambda r: vam.init_params(CFG, r))(jax.random.key(0))
     k = p["video"]["head"]["head"]["kernel"]  # Wan zero-initialises its head: make it matter
     p["video"]["head"]["head"]["kernel"] = 0.2 * jax.random.normal(jax.random.key(9), k.shape)
     return p
@@ -114,6 +114,7 @@ def test_rollout_matches_a_stepwise_python_loop(params, query):
     np.testing.assert_array_equal(actions[..., -1], 0.0)
     np.testing.assert_array_equal(future[1, :, :, :W], 0.0)  # sample 1 has no view 0
     # reference: the same Euler steps, one python iteration per step
+    forward = jax.jit(functools.partial(vam.forward, CFG))
     sched = flow.sampling_schedule(STEPS, 2.0)
     z = vam.mask_missing_views(q["future_noise"], q["view_mask"])
     a = q["action_noise"] * action_mask
@@ -121,8 +122,8 @@ def test_rollout_matches_a_stepwise_python_loop(params, query):
         u, u_next = float(sched[k]), float(sched[k + 1])
         latents = jnp.concatenate([q["context_latents"], z], 1)
         u_z = jnp.concatenate([jnp.zeros((B, CFG.n_context)), jnp.full((B, CFG.future_frames), u)], 1)
-        v_z, v_a = vam.forward(CFG, params, latents, u_z, q["text"], a, jnp.full((B,), u), q["state"],
-                               q["state_mask"], view_mask=q["view_mask"])
+        v_z, v_a = forward(params, latents, u_z, q["text"], a, jnp.full((B,), u), q["state"], q["state_mask"],
+                           view_mask=q["view_mask"])
         z = z + (u_next - u) * v_z[:, CFG.n_context:]
         a = (a + (u_next - u) * v_a) * action_mask
     np.testing.assert_allclose(actions, a, atol=1e-5)

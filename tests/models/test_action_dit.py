@@ -15,7 +15,7 @@ LAYERS, DV, B, C, N = 2, 24, 2, 3, 7
 
 @pytest.fixture(scope="module")
 def params():
-    return AD.init_params(CFG, jax.random.key(0), num_layers=LAYERS, context_dim=DV)
+    return jax.jit(lambda r: AD.init_params(CFG, r, num_layers=LAYERS, context_dim=DV))(jax.random.key(0))
 
 
 def inputs(seed=1, b=B, c=C):
@@ -148,7 +148,8 @@ def test_fused_qkv_equals_unfused(params):
 def test_rope_table_is_relative():
     cos, sin = AD.rope_table(CFG)
     assert cos.shape == (CFG.horizon + 1, CFG.attention_head_dim // 2)
-    np.testing.assert_allclose(cos[0], 1.0) and np.testing.assert_allclose(sin[0], 0.0)
+    np.testing.assert_allclose(cos[0], 1.0)
+    np.testing.assert_allclose(sin[0], 0.0)
     r = jax.random.split(jax.random.key(3), 2)
     q = jnp.broadcast_to(jax.random.normal(r[0], (1, 1, 1, CFG.attention_head_dim)), (1, CFG.horizon + 1, 1, 8))
     k = jnp.broadcast_to(jax.random.normal(r[1], (1, 1, 1, CFG.attention_head_dim)), (1, CFG.horizon + 1, 1, 8))

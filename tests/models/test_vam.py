@@ -16,7 +16,7 @@ B, T, H, W, V, L_TEXT = 2, CFG.num_frames, 4, 4, 2, 5
 
 @pytest.fixture(scope="module")
 def params():
-    p = vam.init_params(CFG, jax.random.key(0))
+    p = jax.jit(lambda r: vam.init_params(CFG, r))(jax.random.key(0))
     k = p["video"]["head"]["head"]["kernel"]  # Wan zero-initialises its head: make it matter
     p["video"]["head"]["head"]["kernel"] = 0.2 * jax.random.normal(jax.random.key(9), k.shape)
     return p

@@ -3,7 +3,6 @@ Wan model and converter tests)."""
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import torch

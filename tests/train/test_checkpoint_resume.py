@@ -93,6 +93,28 @@ def test_kill_9_then_resume_is_bit_exact(tmp_path):
     assert data["dict"]["next_batch"] == end
 
 
+def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    run = tmp_path / "run"
+    p = tau0(_train_args(run, 100_000), env=subprocess_env(1))
+    try:
+        deadline = time.time() + 90
+        while len(read_jsonl(str(run / "metrics.jsonl"))) < 7:
+            assert p.poll() is None, p.stdout.read()
+            assert time.time() < deadline
+            time.sleep(0.01)
+        p.send_signal(signal.SIGTERM)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, out
+    last = max(read_jsonl(str(run / "metrics.jsonl")))
+    assert f"preempted (SIGTERM): checkpoint at step {last} saved" in out
+    ckpt = Checkpointer(run / "checkpoints")
+    assert ckpt.latest_step() == last
+    ckpt.close()
+
+
 def test_init_from_earlier_run_and_mismatch_error(tmp_path):
     first = replace_train(mlp_experiment(), steps=3, run_dir=str(tmp_path / "a"), checkpoint_every=3,
                           tensorboard=False, log_every=100)
@@ -115,6 +137,7 @@ def test_init_from_earlier_run_and_mismatch_error(tmp_path):
         restore_params(tmp_path / "a", S.abstract_sharded_state(wider, S.make_tx(wider), mesh).params)
 
 
+@pytest.mark.slow  # compiles the tiny VAM init twice (~40 s CPU)
 def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     """`train.init_video_from` loads a checkpoint written by tau0_jax.convert.wan.save_params
     (what `tau0 convert-wan` writes) into params["video"]; the action branch keeps its init."""
@@ -139,3 +162,52 @@ def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, host(state.params["action"]), host(fresh.params["action"]))
     assert state.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec == \
         fresh.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec
+
+
+@pytest.mark.slow  # three subprocesses that each compile the tiny VAM step (~1 min CPU each)
+def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
+    """The same check with the grain loader over real ArrayRecord shards and the tiny VAM."""
+    from train_helpers import write_tiny_shards
+
+    shards = write_tiny_shards(tmp_path / "shards")
+    experiment = os.path.join(REPO, "experiments", "vam_tiny.py")
+
+    def args(run_dir, steps):
+        return ["train", "--config", experiment, "--set", "data_source=loader", "--set", f"data.shard_dirs={shards}",
+                "--set", f"train.run_dir={run_dir}", "--set", f"train.steps={steps}", "--set",
+                "optimizer.schedule=constant", "--set", "train.checkpoint_every=3", "--set", "train.log_every=1",
+                "--set", "train.tensorboard=false"]
+
+    env = subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest")
+    killed, ref = tmp_path / "killed", tmp_path / "ref"
+    p = tau0(args(killed, 10_000), env=env)
+    try:
+        deadline = time.time() + 400
+        while len(read_jsonl(str(killed / "metrics.jsonl"))) < 8:
+            assert p.poll() is None, p.stdout.read()
+            assert time.time() < deadline, "training subprocess did not reach step 8"
+            time.sleep(0.05)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.stdout.close()
+    ckpt = Checkpointer(killed / "checkpoints")
+    resume = ckpt.latest_step()
+    ckpt.close()
+    assert resume is not None and resume >= 6
+    state = json.loads((killed / "checkpoints" / str(resume) / "data" / "process_0-of-1.json").read_text())
+    assert state["dict"]["batches"] == resume  # the loader's position is the next sample's
+
+    end = resume + 10
+    for a in (args(killed, end), args(ref, end)):
+        q = tau0(a, env=env)
+        out, _ = q.communicate(timeout=400)
+        assert q.returncode == 0, out
+    resumed, uninterrupted = read_jsonl(str(killed / "metrics.jsonl")), read_jsonl(str(ref / "metrics.jsonl"))
+    keys = ["loss", "video", "action", "loader/batches"] + [f"loader/samples/{s}" for s in
+                                                            ("robot", "umi", "ego", "failure")]
+    for s in range(resume + 1, end + 1):
+        for k in keys:
+            assert resumed[s][k] == uninterrupted[s][k], (s, k, resumed[s][k], uninterrupted[s][k])

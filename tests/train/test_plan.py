@@ -34,3 +34,14 @@ def test_plan_help_says_cpu_figure_is_an_estimate():
     p = tau0(["plan", "--help"], env=subprocess_env(1))
     out, _ = p.communicate(timeout=60)
     assert p.returncode == 0 and "estimate of what a TPU/GPU compile" in out.replace("\n", " ")
+
+
+@pytest.mark.slow  # AOT compile of the 5.5 B train step for 64 simulated devices: minutes of CPU
+def test_plan_vam_pretrain_5p5b_on_64_devices():
+    out = _plan("vam_pretrain_5p5b.py", 64, "train.micro_batches=48", timeout=3600)
+    assert "mesh: {'data': 1, 'fsdp': 64, 'tensor': 1} (64 devices)" in out
+    assert "per-device micro-batch 4 samples x 1951 tokens" in out
+    params = float(re.search(r"parameters per device: +([0-9.]+) GiB", out).group(1))
+    # 5.5 B fp32 parameters split 64 ways ≈ 0.37 GiB (a few small replicated tables on top)
+    assert 0.3 < params < 0.45, out
+    assert float(PEAK.search(out).group(1)) > 3 * params

@@ -75,3 +75,33 @@ def read_jsonl(path: str) -> dict[int, dict]:
 
 def replace_train(cfg: ExperimentConfig, **kw) -> ExperimentConfig:
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
+
+
+def write_tiny_shards(directory, *, lat=(4, 4, 8), text_dim: int = 24, seed: int = 0) -> str:
+    """A real ArrayRecord shard set (data_pipeline.shards.write_shard_set) of random episodes
+    sized for the tiny VAM/ACVS: robot (2 views), UMI (wrist only), ego, failure."""
+    from data_pipeline.schema import ACTION_DIM, EMBODIMENT, Episode
+    from data_pipeline.shards import write_shard_set
+
+    rng = np.random.default_rng(seed)
+
+    def episode(eid, source, embodiment, views, num_latents, text_id):
+        T = 4 * (num_latents - 1) + 1  # 1 control step per video frame, 4 frames per latent
+        m = np.tile(EMBODIMENT[embodiment].mask(), (T, 1)).astype(np.float32)
+        reward_mask = np.ones(T, np.float32) if source in ("robot", "failure") else np.zeros(T, np.float32)
+        return Episode(
+            episode_id=eid, source=source, embodiment=embodiment, control_hz=20.0, video_fps=20.0,
+            timestamps=np.arange(T) / 20.0, state=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m,
+            state_mask=m, actions=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m, action_mask=m,
+            views=tuple(views), instruction=f"task {text_id}", text_id=text_id,
+            latents={v: rng.normal(size=(num_latents,) + lat).astype(np.float32) for v in views},
+            rewards=rng.uniform(-1, 1, T).astype(np.float32) * reward_mask, reward_mask=reward_mask,
+            outcome="failure" if source == "failure" else "success")
+
+    eps = [episode(f"robot{i}", "robot", "franka_dual", ("head", "left_wrist"), 8, "pick") for i in range(3)]
+    eps += [episode("umi0", "umi", "umi", ("left_wrist",), 8, "pick")]
+    eps += [episode("ego0", "ego", "human", ("head",), 8, "")]
+    eps += [episode("fail0", "failure", "arx", ("head",), 8, "pick")]
+    texts = {"pick": ("pick up the block", rng.normal(size=(5, text_dim)).astype(np.float32))}
+    write_shard_set(directory, eps, texts, episodes_per_shard=2, latents_per_record=4)
+    return str(directory)

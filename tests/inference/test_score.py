@@ -1,0 +1,160 @@
+"""Offline scoring: input round trip, `tau0 score` on 2 devices == 1 device, resumption
+writes each candidate exactly once, the shard builder, and the plot."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import fill_zero_leaves
+from tau0_jax import cli, configs, sharding
+from tau0_jax.inference import plots, rcs, score, ttc
+from tau0_jax.train.checkpoint import Checkpointer
+from tau0_jax.train.config import load_experiment
+from tau0_jax.train.state import init_state, make_tx, replace_params
+
+C, N, H = 5, 3, 12  # contexts, candidates, horizon (12 = 2 future latents x 6 steps, the demo data's clock)
+
+
+def write_checkpoint(experiment: str, run_dir, seed: int):
+    """A real training checkpoint (tau0_jax.train layout) of a tiny model with random weights."""
+    exp = load_experiment(experiment, [f"train.run_dir={run_dir}"])
+    horizon = "model.action.horizon" if exp.kind == "vam" else "model.action_horizon"
+    exp = configs.apply_overrides(exp, [f"{horizon}={H}"])
+    mesh = sharding.make_mesh(exp.mesh)
+    tx = make_tx(exp)
+    state = init_state(exp, mesh, tx)
+    state = replace_params(state, fill_zero_leaves(state.params, jax.random.key(seed)))
+    ckpt = Checkpointer(run_dir / "checkpoints", async_checkpointing=False)
+    ckpt.save(state, data_state={"next_batch": 0}, config=configs.to_dict(exp))
+    ckpt.close()
+    return exp.model, state.params
+
+
+def random_input(cfg, rng, contexts=C, views=2, h=4, w=4) -> dict:
+    a = cfg.action
+    r = np.random.default_rng(rng)
+    action_mask = np.zeros((contexts, a.horizon, a.action_dim), np.float32)
+    action_mask[..., :3] = 1.0
+    return {
+        "context_latents": r.standard_normal((contexts, cfg.n_context, h, views * w, cfg.video.in_channels)),
+        "text": r.standard_normal((contexts, cfg.video.text_len, cfg.video.text_dim)),
+        "state": r.standard_normal((contexts, a.state_dim)), "state_mask": np.ones((contexts, a.state_dim)),
+        "view_mask": np.ones((contexts, views)), "action_mask": action_mask,
+        "candidates": r.standard_normal((contexts, N, a.horizon, a.action_dim)) * action_mask[:, None],
+        "candidate_kind": np.tile(np.array([0, 1, 2], np.int8), (contexts, 1)),
+        "context_id": np.arange(100, 100 + contexts),
+    }
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("score")
+    vam_cfg, vam_params = write_checkpoint("experiments/vam_tiny.py", root / "vam_run", 20)
+    acvs_cfg, acvs_params = write_checkpoint("experiments/acvs_tiny.py", root / "acvs_run", 21)
+    batch = random_input(vam_cfg, 0)
+    path = score.write_input(root / "input.array_record", batch)
+    return dict(root=root, vam=(vam_cfg, vam_params), acvs=(acvs_cfg, acvs_params), batch=batch, input=path)
+
+
+def test_input_round_trip(setup, tmp_path):
+    batch = setup["batch"]
+    npz = score.write_input(tmp_path / "input.npz", batch)
+    for path in (setup["input"], npz):
+        inp = score.ScoreInput(path)
+        assert len(inp) == C and inp.num_candidates == N
+        got = inp.read(1, 4)
+        for k in score.FIELDS + ("context_id",):
+            np.testing.assert_array_equal(got[k], np.asarray(batch[k])[1:4].astype(got[k].dtype))
+        inp.close()
+    bad = dict(batch, candidates=batch["candidates"][:, :, :-1])
+    with pytest.raises(ValueError, match="do not match the VAM"):
+        score.score(score.write_input(tmp_path / "bad.npz", bad), tmp_path / "out.parquet",
+                    vam_cfg=setup["vam"][0], vam_params=setup["vam"][1])
+    with pytest.raises(ValueError, match="missing arrays"):
+        score.write_input(tmp_path / "x.npz", {k: v for k, v in batch.items() if k != "text"})
+
+
+def test_cli_two_devices_equals_one_device(setup, tmp_path):
+    out2 = tmp_path / "two.parquet"
+    assert cli.main(["score", "--checkpoint", str(setup["root"] / "vam_run"), "--input", str(setup["input"]),
+                     "--output", str(out2), "--acvs", str(setup["root"] / "acvs_run"), "--part-size", "2",
+                     "--batch-size", "2", "--K", "3", "--acvs-steps", "2", "--no-progress"]) == 0
+    two = score.read_table(out2).to_pydict()
+    (vam_cfg, vam_params), (acvs_cfg, acvs_params) = setup["vam"], setup["acvs"]
+    one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
+    out1 = tmp_path / "one.parquet"
+    score.score(setup["input"], out1, vam_cfg=vam_cfg, vam_params=vam_params, acvs_cfg=acvs_cfg,
+                acvs_params=acvs_params, spec=score.ScoreSpec(K=3, part_size=2, acvs_num_steps=2), batch_size=3,
+                mesh=one_device)
+    one = score.read_table(out1).to_pydict()
+    assert list(two) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
+    assert two["context_id"] == one["context_id"] == list(np.repeat(np.arange(100, 100 + C), N))
+    assert two["candidate_id"] == one["candidate_id"] and two["candidate_kind"] == one["candidate_kind"]
+    assert set(two["candidate_kind"]) == {"logged", "sampled", "perturbed"}
+    for col in ("rcs_score", "acvs_value"):
+        np.testing.assert_allclose(two[col], one[col], atol=1e-6, rtol=0)
+    # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
+    b = setup["batch"]
+    ctx = rcs.Context(*(jnp.asarray(b[k], jnp.float32) for k in ("context_latents", "text", "state", "state_mask",
+                                                                  "view_mask", "action_mask")))
+    cands = jnp.asarray(b["candidates"], jnp.float32)
+    want = rcs.rcs_scores(vam_cfg, vam_params, ctx, cands, K=3, rng=jax.random.key(0))
+    np.testing.assert_allclose(np.asarray(two["rcs_score"]).reshape(C, N), np.asarray(want), atol=1e-6, rtol=0)
+    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1),
+                                      vam_cfg=vam_cfg, num_steps=2)
+    np.testing.assert_allclose(np.asarray(two["acvs_value"]).reshape(C, N), np.asarray(values), atol=1e-6, rtol=0)
+    assert np.ptp(np.asarray(two["rcs_score"]).reshape(C, N), axis=1).min() > 1e-5
+    # the plot helper draws the table
+    png = plots.plot_scores(two, tmp_path / "scores.png", max_contexts=3)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 2000
+
+
+def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
+    vam_cfg, vam_params = setup["vam"]
+    spec = score.ScoreSpec(K=2, part_size=2)
+    out = tmp_path / "out.parquet"
+    first = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2,
+                        max_parts=1)  # interrupted after one part
+    assert first == {"parts": 3, "written": 1, "skipped": 0, "rows": 2 * N}
+    (out / ".part-00001.parquet.tmp-0").write_bytes(b"half a part from a killed run")
+    second = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
+    assert second == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
+    table = score.read_table(out).to_pydict()
+    pairs = list(zip(table["context_id"], table["candidate_id"]))
+    assert len(pairs) == len(set(pairs)) == C * N
+    full = tmp_path / "full.parquet"
+    score.score(setup["input"], full, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=4)
+    np.testing.assert_allclose(table["rcs_score"], score.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
+    third = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
+    assert third["written"] == 0 and third["skipped"] == 3
+    with pytest.raises(ValueError, match="different settings"):
+        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=3))
+
+
+def test_build_input_from_shards(setup, tmp_path):
+    from data_pipeline import synthetic
+    from data_pipeline.geometry import WindowGeometry
+
+    vam_cfg, vam_params = setup["vam"]
+    synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=0)
+    exp = load_experiment("experiments/vam_tiny.py")
+    geometry = WindowGeometry(memory_frames=vam_cfg.n_context - 1, future_frames=vam_cfg.future_frames,
+                              action_horizon=H, control_steps_per_frame=1.5)  # 30 Hz control, 20 fps video
+    loader_cfg = dataclasses.replace(exp.data, shard_dirs=(str(tmp_path / "shards"),), weights=(1.0, 0, 0, 0),
+                                     geometry=geometry)
+    path = score.build_input_from_shards(tmp_path / "built.array_record", loader_cfg, vam_cfg=vam_cfg,
+                                         vam_params=vam_params, num_contexts=2, num_sampled=1, num_perturbed=2,
+                                         perturb_scale=0.5, num_steps=2)
+    inp = score.ScoreInput(path)
+    got = inp.read(0, 2)
+    np.testing.assert_array_equal(got["candidate_kind"], [[0, 1, 2, 2]] * 2)
+    logged = got["candidates"][:, 0]
+    mask = got["action_mask"]
+    assert mask.sum() > 0 and np.all(logged[mask == 0] == 0)
+    noise = got["candidates"][:, 2:] - logged[:, None]
+    assert np.all(noise[:, :, mask[0] == 0] == 0) and 0.3 < noise[:, :, mask[0] > 0].std() < 0.7
+    assert np.abs(got["candidates"][:, 1] - logged).max() > 1e-3  # the VAM sample is not the log
+    assert got["context_latents"].shape[1:] == (vam_cfg.n_context, 4, 8, vam_cfg.video.in_channels)
