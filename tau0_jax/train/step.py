@@ -53,7 +53,7 @@ def split_micro_batches(batch: dict, k: int, mesh: Mesh) -> dict:
     return jax.tree.map(split, batch)
 
 
-def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh):
+def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh, param_shardings: Any):
     task = tasks.get(cfg.kind)
     loss_fn = task.loss
     k = cfg.train.micro_batches
@@ -74,14 +74,17 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
             micro = split_micro_batches(batch, k, mesh)
             first = jax.tree.map(lambda x: x[0], micro)
             _, metrics_shape, _ = jax.eval_shape(loss_and_grad, state.params, first, rng)
+            # the fp32 gradient accumulator lives in the params' shardings (never replicated)
+            shard_like_params = lambda g: jax.lax.with_sharding_constraint(g, param_shardings)  # noqa: E731
             zeros = (jnp.zeros((), jnp.float32),
                      jax.tree.map(lambda m: jnp.zeros(m.shape, jnp.float32), metrics_shape),
-                     jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), state.params))
+                     shard_like_params(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), state.params)))
 
             def body(acc, xs):
                 i, mb = xs
                 out = loss_and_grad(state.params, mb, jax.random.fold_in(rng, i))
-                return jax.tree.map(lambda a, b: a + b.astype(jnp.float32), acc, out), None
+                loss_sum, metric_sums, grad_sums = jax.tree.map(lambda a, b: a + b.astype(jnp.float32), acc, out)
+                return (loss_sum, metric_sums, shard_like_params(grad_sums)), None
 
             total, _ = jax.lax.scan(body, zeros, (jnp.arange(k), micro))
             loss, metrics, grads = jax.tree.map(lambda a: a / k, total)
@@ -144,6 +147,6 @@ def make_train_step(kind: str, cfg: ExperimentConfig, mesh: Mesh,
     spec = task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch)
     b_sh = {k: sharding.batch_sharding(mesh, len(v.shape)) for k, v in spec.items()}
     rep = sharding.replicated(mesh)
-    jitted = jax.jit(_train_step(cfg, tx, mesh), in_shardings=(st_sh, b_sh), out_shardings=(st_sh, rep),
+    jitted = jax.jit(_train_step(cfg, tx, mesh, st_sh.params), in_shardings=(st_sh, b_sh), out_shardings=(st_sh, rep),
                      donate_argnums=(0,))
     return TrainStep(cfg=cfg, mesh=mesh, tx=tx, state_shardings=st_sh, batch_shardings=b_sh, jitted=jitted)

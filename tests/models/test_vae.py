@@ -152,3 +152,13 @@ def test_tiny_feeds_tiny_dit():
     assert CFG.z_dim == WanConfig.tiny().in_channels
     assert (CFG.spatial_compression, CFG.temporal_compression) == (16, 4)
     assert (VAEConfig.wan22().spatial_compression, VAEConfig.wan22().temporal_compression) == (16, 4)
+
+
+def test_wan22_shapes_without_allocating():
+    cfg = VAEConfig.wan22()
+    abstract = P.abstract_params(vae.init_boxed, cfg)
+    video = jax.ShapeDtypeStruct((2, 9, 128, 160, 3), jnp.float32)
+    z = jax.eval_shape(lambda p, v: vae.encode(cfg, p, v), abstract, video)
+    assert z.shape == (2, 3, 8, 10, 48)
+    out = jax.eval_shape(lambda p, l: vae.decode(cfg, p, l), abstract, z)
+    assert out.shape == (2, 9, 128, 160, 3)
