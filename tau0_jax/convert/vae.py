@@ -41,7 +41,7 @@ from tau0_jax.models import vae
 __all__ = [
     "ConversionError", "BLOCKS", "LAYERS", "checkpoint_name", "from_state_dict", "to_state_dict",
     "from_diffusers", "to_diffusers", "from_wan", "to_wan", "detect_format", "load_checkpoint",
-    "config_for_checkpoint", "save_params", "load_params",
+    "config_for_checkpoint", "save_params", "load_config", "load_params",
 ]
 
 FORMATS = ("diffusers", "wan")
@@ -271,14 +271,21 @@ def load_checkpoint(path: str | os.PathLike, cfg: VAEConfig | None = None, fmt: 
     return from_state_dict(state_dict, cfg, fmt, shardings, progress), cfg
 
 
+def load_config(ckpt_dir: str | os.PathLike) -> VAEConfig:
+    """The VAEConfig saved next to the params by `save_params` / `tau0 convert-vae`."""
+    return from_dict(json.loads((Path(ckpt_dir) / "config.json").read_text()))
+
+
 def load_params(ckpt_dir: str | os.PathLike, cfg: VAEConfig | None = None, mesh=None):
-    """Restore params written by `save_params` / `tau0 convert-vae` (cfg from its config.json);
-    with a `mesh` every leaf goes straight into its sharding from LOGICAL_RULES."""
+    """Restore params written by `save_params` / `tau0 convert-vae` (cfg defaults to its
+    config.json); with a `mesh` every leaf goes straight into its sharding from LOGICAL_RULES.
+
+        cfg = load_config("ckpt/wan22_vae");  params = load_params("ckpt/wan22_vae", cfg)
+    """
     import orbax.checkpoint as ocp
 
     ckpt = Path(ckpt_dir).absolute()
-    if cfg is None:
-        cfg = from_dict(json.loads((ckpt / "config.json").read_text()))
+    cfg = cfg or load_config(ckpt)
     abstract = P.abstract_params(vae.init_boxed, cfg)
     if mesh is not None:
         shard = P.shardings(vae.init_boxed, cfg, mesh)
@@ -286,4 +293,4 @@ def load_params(ckpt_dir: str | os.PathLike, cfg: VAEConfig | None = None, mesh=
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         shard = jax.tree.map(lambda _: device, abstract)
     target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shard)
-    return ocp.StandardCheckpointer().restore(ckpt / "params", target), cfg
+    return ocp.StandardCheckpointer().restore(ckpt / "params", target)

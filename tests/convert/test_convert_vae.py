@@ -131,8 +131,8 @@ def test_cli_converts_diffusers_dir_and_wan_pth(params, tmp_path):
     model.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in convert.to_diffusers(params, CFG).items()})
     model.save_pretrained(tmp_path / "vae")  # config.json + diffusion_pytorch_model.safetensors
     assert cli_main(["convert-vae", "--in", str(tmp_path / "vae"), "--out", str(tmp_path / "ckpt")]) == 0
-    restored, cfg = convert.load_params(tmp_path / "ckpt")
-    assert cfg == CFG
+    assert convert.load_config(tmp_path / "ckpt") == CFG
+    restored = convert.load_params(tmp_path / "ckpt")
     _assert_same(restored, params)
     assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["z_dim"] == CFG.z_dim
 
@@ -140,4 +140,4 @@ def test_cli_converts_diffusers_dir_and_wan_pth(params, tmp_path):
     torch.save({k: torch.from_numpy(v.copy()) for k, v in convert.to_wan(params, CFG).items()}, tmp_path / "vae.pth")
     argv = ["convert-vae", "--in", str(tmp_path / "vae.pth"), "--out", str(tmp_path / "ckpt2"), "--preset", "tiny"]
     assert cli_main(argv) == 0
-    _assert_same(convert.load_params(tmp_path / "ckpt2")[0], params)
+    _assert_same(convert.load_params(tmp_path / "ckpt2"), params)

@@ -37,10 +37,16 @@ torch.set_num_threads(1)
 
 
 def randomised(params, seed: int):
-    """params + 0.2·N(0, 1) on every leaf: nothing stays at its (often zero) init value."""
-    leaves, treedef = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    return jax.tree.unflatten(treedef, [x + 0.2 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)])
+    """params + 0.2·N(0, 1) on every leaf (numpy fp32): nothing stays at its (often zero) init value."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda x: (np.asarray(x) + 0.2 * rng.standard_normal(x.shape)).astype(np.float32), params)
+
+
+# jit-compiled JAX references (cfg is static: frozen, hashable)
+vam_forward = jax.jit(vam.forward, static_argnums=0)
+acvs_forward = jax.jit(acvs.forward, static_argnums=0)
+wan_forward = jax.jit(wan.forward, static_argnums=0)
+sample_actions = jax.jit(vam_inference.sample_actions, static_argnums=0, static_argnames=("num_steps", "shift"))
 
 
 def close(torch_out, jax_out, tol=1e-4):
@@ -120,7 +126,7 @@ def test_vam_velocities_match_jax(vam_export, inputs):
     assert isinstance(model, Tau0VAM)
     x = inputs
     a = _vam_action_inputs(np.random.default_rng(1))
-    v_z, v_a = vam.forward(VAM_CFG, params, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
+    v_z, v_a = vam_forward(VAM_CFG, params, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
                            a["state_mask"], view_mask=x["view_mask"])
     with torch.no_grad():
         tz, ta = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(a["actions"]), t(a["u_a"]),
@@ -140,7 +146,7 @@ def test_vam_action_only_sampling_matches_jax(vam_export, inputs):
     action_mask[..., -1] = 0  # a dim the embodiment lacks stays 0
     ctx = x["latents"][:, :VAM_CFG.n_context]
     kw = dict(num_steps=4, shift=5.0)
-    ref = vam_inference.sample_actions(VAM_CFG, params, ctx, x["text"], a["state"], a["state_mask"], action_noise,
+    ref = sample_actions(VAM_CFG, params, ctx, x["text"], a["state"], a["state_mask"], action_noise,
                                        future_noise, view_mask=x["view_mask"], action_mask=action_mask, **kw)
     out = model.sample_actions(to_torch_latents(ctx), t(x["text"]), t(a["state"]), t(a["state_mask"]),
                                t(action_noise), to_torch_latents(future_noise), view_mask=t(x["view_mask"]),
@@ -159,7 +165,7 @@ def test_acvs_velocities_match_jax(acvs_export, inputs):
     action_mask = (rng.uniform(size=shape) > 0.2).astype(np.float32)
     rewards = rng.standard_normal((B, ACVS_CFG.action_horizon)).astype(np.float32)
     u_r = rng.uniform(0.05, 1.0, (B,)).astype(np.float32)
-    v_z, v_r = acvs.forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, action_mask, rewards, u_r,
+    v_z, v_r = acvs_forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, action_mask, rewards, u_r,
                             view_mask=x["view_mask"])
     with torch.no_grad():
         tz, tr = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(actions), t(action_mask),
@@ -188,7 +194,7 @@ def test_transformer_dir_is_a_plain_diffusers_model(vam_export, inputs, tmp_path
     hw = H * W // 4  # tokens per latent frame
     with torch.no_grad():
         v = model(to_torch_latents(x["latents"]), t(1000.0 * np.repeat(x["u_z"], hw, axis=1)), t(text)).sample
-    close(to_jax_latents(v), wan.forward(VAM_CFG.video, params["video"], x["latents"], x["u_z"], x["text"]))
+    close(to_jax_latents(v), wan_forward(VAM_CFG.video, params["video"], x["latents"], x["u_z"], x["text"]))
 
 
 def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
@@ -292,7 +298,7 @@ def test_bfloat16_export(vam_export, acvs_export, inputs, tmp_path):
     shape = (B, ACVS_CFG.action_horizon, ACVS_CFG.action_dim)
     actions, mask = rng.standard_normal(shape).astype(np.float32), np.ones(shape, np.float32)
     rewards, u_r = rng.standard_normal((B, ACVS_CFG.action_horizon)).astype(np.float32), np.full((B,), 0.5, np.float32)
-    v_z, v_r = acvs.forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, mask, rewards, u_r)
+    v_z, v_r = acvs_forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, mask, rewards, u_r)
     with torch.no_grad():
         tz, tr = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(actions), t(mask), t(rewards),
                        t(u_r))
@@ -307,7 +313,7 @@ def test_bfloat16_export(vam_export, acvs_export, inputs, tmp_path):
     vmodel = from_pretrained(vout)
     assert all(p.dtype == torch.bfloat16 for p in vmodel.action.parameters())
     a = _vam_action_inputs(rng)
-    v_z, v_a = vam.forward(VAM_CFG, vparams, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
+    v_z, v_a = vam_forward(VAM_CFG, vparams, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
                            a["state_mask"])
     with torch.no_grad():
         _, ta = vmodel(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(a["actions"]), t(a["u_a"]),
@@ -349,11 +355,10 @@ def test_wrong_kind_and_mismatched_config_are_named(vam_export, acvs_export, tmp
 # ----------------------------------------------------------------------------------------
 
 
-def _training_checkpoint(run_dir, kind, model_cfg, params=None, *, config_edit=None, stats=None, data=None):
-    """A checkpoint as the training loop writes it: train state + data state + config + stats."""
+def _train_state(kind, model_cfg, params=None, data=None):
+    """(experiment config dict, train state at step 7) as the training loop holds them."""
     from tau0_jax import sharding
     from tau0_jax.train import state as S
-    from tau0_jax.train.checkpoint import Checkpointer
     from tau0_jax.train.config import ExperimentConfig, TrainConfig
 
     cfg = ExperimentConfig(kind=kind, model=model_cfg, train=TrainConfig(steps=10, global_batch=2),
@@ -362,10 +367,13 @@ def _training_checkpoint(run_dir, kind, model_cfg, params=None, *, config_edit=N
     state = S.init_state(cfg, mesh)
     if params is not None:
         state = S.replace_params(state, jax.device_put(params, jax.tree.map(lambda x: x.sharding, state.params)))
-    state = state.replace(step=state.step + 7)
-    config = to_dict(cfg)
-    if config_edit is not None:
-        config_edit(config)
+    return to_dict(cfg), state.replace(step=state.step + 7)
+
+
+def _save(run_dir, config: dict, state, stats=None):
+    """A checkpoint written by the training code's Checkpointer (train state + data state + config + stats)."""
+    from tau0_jax.train.checkpoint import Checkpointer
+
     ckpt = Checkpointer(run_dir / "checkpoints", async_checkpointing=False)
     ckpt.save(state, data_state={"next_batch": 7}, config=config, stats=stats or {})
     ckpt.close()
@@ -386,8 +394,8 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     from tau0_jax.cli import main
 
     params, _, _ = vam_export
-    run = _training_checkpoint(tmp_path / "run", "vam", VAM_CFG, params, stats=_stats(),
-                               data=LoaderConfig(normalization="quantile"))
+    config, state = _train_state("vam", VAM_CFG, params, data=LoaderConfig(normalization="quantile"))
+    run = _save(tmp_path / "run", config, state, stats=_stats())
     assert main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "out"), "--kind", "vam"]) == 0
     assert "export-torch" in capsys.readouterr().err  # the progress bar
     cfg = layout.read_config(tmp_path / "out", expected_kind="vam")
@@ -402,11 +410,11 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
         main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"])
     from tau0_jax.models.mlp import MLPConfig
 
-    mlp_run = _training_checkpoint(tmp_path / "mlp", "mlp", MLPConfig(features=4, hidden=8))
+    mlp_run = _save(tmp_path / "mlp", *_train_state("mlp", MLPConfig(features=4, hidden=8)))
     with pytest.raises(te.ExportError, match=r"kind 'mlp'; export-torch exports \['vam', 'acvs'\]"):
         main(["export-torch", "--checkpoint", str(mlp_run), "--out", str(tmp_path / "x")])
-    bad = _training_checkpoint(tmp_path / "bad", "vam", VAM_CFG, params,
-                               config_edit=lambda c: c["model"]["action"].update(ffn_dim=48))
+    config["model"]["action"]["ffn_dim"] = 48  # the config no longer describes the params
+    bad = _save(tmp_path / "bad", config, state)
     with pytest.raises(te.ExportError, match=r"(?s)do not match the checkpoint's VAMConfig \(vam\) config.*"
                                              r"action/blocks/ffn_0/bias: checkpoint \(2, 32\) vs config \(2, 48\)"):
         main(["export-torch", "--checkpoint", str(bad / "checkpoints" / "7"), "--out", str(tmp_path / "x")])

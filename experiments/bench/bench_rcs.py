@@ -1,0 +1,137 @@
+"""RCS and TTC costs (paper §6: RCS is a "negligible" overhead, ACVS runs only when needed).
+
+Measured, with random weights (speed does not depend on them), after a warm-up call of
+every jitted function, as the median of `repeats` timed calls:
+
+- candidates_per_s_vectorised / _loop / vectorised_over_loop: N candidates scored by ONE
+  `rcs.rcs_scores` call (N·K evaluations batched against one cache) vs a Python loop of
+  N·K single action-branch calls against the same cache;
+- rcs_over_sampling: RCS (N = 8, K = 4) against the proposals' cache (as TTC runs it) as a
+  fraction of one 8-candidate, 10-step action-only sampling call (`ttc.propose`, which
+  includes its video pass); rcs_with_video_pass_over_sampling: RCS with its own video pass;
+- acvs_share_of_wall_time: over `decisions` TTC decisions on random contexts with γ set
+  to the `quantile` of the best RCS of the same contexts (so ≈ that fraction takes the
+  ACVS + LAR branch), the share of total wall time spent in ACVS rollouts + LAR.
+
+    .venv/bin/python experiments/bench/bench_rcs.py [tiny|bench]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tau0_jax.configs import ACVSConfig, RewardHeadConfig, VAMConfig  # noqa: E402
+from tau0_jax.inference import rcs, ttc  # noqa: E402
+from tau0_jax.inference import vam as vam_inference  # noqa: E402
+from tau0_jax.models import acvs, vam  # noqa: E402
+
+
+def _median_time(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # warm-up / compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _configs(preset: str):
+    vam_cfg = getattr(VAMConfig, preset)()
+    acvs_cfg = ACVSConfig(video=vam_cfg.video, reward=RewardHeadConfig.tiny(), memory_frames=vam_cfg.n_context - 1,
+                          future_frames=vam_cfg.future_frames, action_horizon=vam_cfg.action.horizon,
+                          action_dim=vam_cfg.action.action_dim, psi_d_hidden=64, psi_6d_hidden=64)
+    if preset != "tiny":
+        acvs_cfg = dataclasses.replace(acvs_cfg, reward=RewardHeadConfig(width=64, num_heads=2, ffn_dim=128,
+                                                                         read_blocks=(vam_cfg.video.num_layers - 1,),
+                                                                         freq_dim=32))
+    return vam_cfg, acvs_cfg
+
+
+def _context(cfg: VAMConfig, rng, views=2, h=4, w=4) -> rcs.Context:
+    ks = jax.random.split(rng, 3)
+    a = cfg.action
+    return rcs.Context(jax.random.normal(ks[0], (1, cfg.n_context, h, views * w, cfg.video.in_channels)),
+                       jax.random.normal(ks[1], (1, cfg.video.text_len, cfg.video.text_dim)),
+                       jax.random.normal(ks[2], (1, a.state_dim)), jnp.ones((1, a.state_dim)), jnp.ones((1, views)),
+                       jnp.ones((1, a.horizon, a.action_dim)))
+
+
+def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, repeats: int = 5,
+         decisions: int = 12, quantile: float = 0.25) -> dict:
+    vam_cfg, acvs_cfg = _configs(preset)
+    vam_params = jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0))
+    acvs_params = jax.jit(acvs.init_params, static_argnums=0)(acvs_cfg, jax.random.key(1))
+    context = _context(vam_cfg, jax.random.key(2))
+    rng = jax.random.key(3)
+
+    candidates, cache = ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps)
+    t_sample = _median_time(lambda: ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N,
+                                                num_steps=num_steps), repeats)
+    t_rcs_cached = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng,
+                                                       cache=cache), repeats)
+    t_rcs_full = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng),
+                              repeats)
+
+    # the loop baseline: one (candidate, time) evaluation per call, same cache
+    u = rcs.rcs_times(vam_cfg, rng, K)
+    eps = rcs.rcs_noise(vam_cfg, rng, K)
+    one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(vam_cfg, vam_params, cache, x, uk,
+                                                                         context.state, context.state_mask))
+
+    def loop():
+        out = []
+        for n in range(N):
+            for k in range(K):
+                x = (1 - u[k]) * candidates[:, n:n + 1] + u[k] * eps[k][None, None]
+                v = one(x, jnp.full((1, 1), u[k]))
+                out.append(jnp.mean(jnp.square(v - (eps[k] - candidates[:, n:n + 1]))))
+        return jnp.stack(out)
+
+    t_loop = _median_time(loop, repeats)
+
+    # TTC decisions: γ at the quantile of the best RCS of these contexts
+    contexts = [_context(vam_cfg, jax.random.key(100 + i)) for i in range(decisions)]
+    ttc_cfg = ttc.TTCConfig(num_candidates=N, rcs_times=K, num_steps=num_steps, acvs_num_steps=num_steps)
+    best = []
+    for i, c in enumerate(contexts):
+        _, rec = ttc.select_action(vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg)
+        best.append(rec.scores.max())
+    ttc_cfg = dataclasses.replace(ttc_cfg, gamma=ttc.calibrate_gamma(np.array(best), quantile))
+    ttc.select_action(vam_cfg, vam_params, contexts[int(np.argmin(best))], jax.random.key(0), ttc=ttc_cfg,
+                      acvs_cfg=acvs_cfg, acvs_params=acvs_params)  # compile the ACVS + LAR branch
+    total = branch = 0.0
+    lar = 0
+    for i, c in enumerate(contexts):
+        _, rec = ttc.select_action(vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg, acvs_cfg=acvs_cfg,
+                                   acvs_params=acvs_params)
+        total += rec.timings["total"]
+        branch += rec.timings.get("acvs", 0.0) + rec.timings.get("lar", 0.0)
+        lar += rec.branch == "lar"
+
+    return {
+        "preset": preset, "device": str(jax.devices()[0].platform), "N": N, "K": K, "num_steps": num_steps,
+        "candidates_per_s_vectorised": N / t_rcs_cached,
+        "candidates_per_s_loop": N / t_loop,
+        "vectorised_over_loop": t_loop / t_rcs_cached,
+        "rcs_s": t_rcs_cached, "rcs_with_video_pass_s": t_rcs_full, "sampling_s": t_sample,
+        "rcs_over_sampling": t_rcs_cached / t_sample,
+        "rcs_with_video_pass_over_sampling": t_rcs_full / t_sample,
+        "gamma_quantile": quantile, "decisions": decisions, "lar_decisions": int(lar),
+        "acvs_share_of_wall_time": branch / total,
+    }
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(*sys.argv[1:2]), indent=1))
