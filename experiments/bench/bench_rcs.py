@@ -9,6 +9,8 @@ every jitted function, as the median of `repeats` timed calls:
 - rcs_over_sampling: RCS (N = 8, K = 4) against the proposals' cache (as TTC runs it) as a
   fraction of one 8-candidate, 10-step action-only sampling call (`ttc.propose`, which
   includes its video pass); rcs_with_video_pass_over_sampling: RCS with its own video pass;
+- analytic_5b: the same ratios in matmul FLOPs at the 5.5 B config (3 views of 16x16
+  latents, n_context + H_v = 8 frames), from the models' analytic counts (`analytic`);
 - acvs_share_of_wall_time: over `decisions` TTC decisions on random contexts with γ set
   to the `quantile` of the best RCS of the same contexts (so ≈ that fraction takes the
   ACVS + LAR branch), the share of total wall time spent in ACVS rollouts + LAR.
@@ -66,6 +68,24 @@ def _context(cfg: VAMConfig, rng, views=2, h=4, w=4) -> rcs.Context:
                        jax.random.normal(ks[1], (1, cfg.video.text_len, cfg.video.text_dim)),
                        jax.random.normal(ks[2], (1, a.state_dim)), jnp.ones((1, a.state_dim)), jnp.ones((1, views)),
                        jnp.ones((1, a.horizon, a.action_dim)))
+
+
+def analytic(cfg: VAMConfig, *, N: int = 8, K: int = 4, num_steps: int = 10, views: int = 3,
+             latent_hw: tuple[int, int] = (16, 16)) -> dict:
+    """Matmul-FLOP ratios per decision (tau0_jax.models.vam's analytic counts): RCS against the
+    cached video pass vs one N-candidate `num_steps` action-only sampling call (video pass
+    included), and N ACVS rollouts of `num_steps` full Wan passes vs that sampling call."""
+    from tau0_jax.models import wan
+
+    _, ph, pw = cfg.video.patch_size
+    frames = cfg.n_context + cfg.future_frames
+    tokens = frames * views * (latent_hw[0] // ph) * (latent_hw[1] // pw)
+    text = cfg.video.text_len + 1  # Wan's folded padding key
+    sampling = vam_inference.query_flops(cfg, tokens, text, num_steps=num_steps, candidates=N, cached=True)
+    rcs_flops = vam.action_step_flops(cfg, tokens, candidates=N * K)
+    acvs_flops = N * num_steps * wan.forward_flops(cfg.video, tokens, text)
+    return {"video_tokens": tokens, "rcs_over_sampling_flops": rcs_flops / sampling,
+            "acvs_rollouts_over_sampling_flops": acvs_flops / sampling}
 
 
 def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, repeats: int = 5,
@@ -130,6 +150,7 @@ def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, r
         "rcs_with_video_pass_over_sampling": t_rcs_full / t_sample,
         "gamma_quantile": quantile, "decisions": decisions, "lar_decisions": int(lar),
         "acvs_share_of_wall_time": branch / total,
+        "analytic_5b": analytic(VAMConfig.tau0_5p5b(), N=N, K=K, num_steps=num_steps),
     }
 
 

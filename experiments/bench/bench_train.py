@@ -115,12 +115,12 @@ def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
 
 
 def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
-    """Train vam_tiny on the given shard sets for `steps` steps and plot its loss curve."""
+    """Train vam_tiny on the demo shard sets (experiments/vam_tiny_demo.py) and plot its loss curve."""
     from tau0_jax.train.config import load_experiment
     from tau0_jax.train.loop import train
 
-    cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"),
-                          ["data_source=loader", f"data.shard_dirs={shard_dirs}", f"train.run_dir={run_dir}",
+    cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny_demo.py"),
+                          [f"data.shard_dirs={shard_dirs}", f"train.run_dir={run_dir}",
                            f"train.steps={steps}", "train.log_every=1", "train.checkpoint_every=100000"])
     train(cfg)
     return loss_curve(os.path.join(run_dir, "metrics.jsonl"), png)

@@ -32,7 +32,6 @@ stay unfused). Every function is pure and jit-able; `num_steps` must be static.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from tau0_jax import flow

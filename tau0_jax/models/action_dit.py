@@ -31,7 +31,6 @@ modulation}. At inference `fuse_qkv` replaces self_attn/{q,k,v} by one `qkv` mat
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -91,14 +91,14 @@ def inputs():
 
 @pytest.fixture(scope="module")
 def vam_export(tmp_path_factory):
-    params = randomised(vam.init_params(VAM_CFG, jax.random.key(0)), 1)
+    params = randomised(jax.jit(vam.init_params, static_argnums=0)(VAM_CFG, jax.random.key(0)), 1)
     out = te.export_params(tmp_path_factory.mktemp("vam") / "export", "vam", VAM_CFG, params)
     return params, out, from_pretrained(out)
 
 
 @pytest.fixture(scope="module")
 def acvs_export(tmp_path_factory):
-    init = acvs.init_params(ACVS_CFG, jax.random.key(0))
+    init = jax.jit(acvs.init_params, static_argnums=0)(ACVS_CFG, jax.random.key(0))
     zero_at_init = {k for k, x in P.flatten(init).items() if not np.any(np.asarray(x))}
     assert {"action_cond/psi_d_2/kernel", "action_cond/psi_6d_2/kernel", "reward_head/head/head/kernel"} <= zero_at_init
     params = randomised(init, 2)

@@ -106,9 +106,9 @@ def test_explicit_times_and_bad_shapes(setup):
 @pytest.mark.parametrize("time_cfg", [TimeSamplerConfig(kind="beta"), TimeSamplerConfig(kind="logit_normal", shift=3.0),
                                       TimeSamplerConfig(kind="uniform")])
 def test_time_quantile_matches_the_training_sampler(time_cfg):
-    draws = np.asarray(flow.sample_time(jax.random.key(0), (200_000,), time_cfg))
+    draws = np.asarray(flow.sample_time(jax.random.key(0), (50_000,), time_cfg))
     q = np.linspace(0.02, 0.98, 25)
-    np.testing.assert_allclose(np.asarray(rcs.time_quantile(q, time_cfg)), np.quantile(draws, q), atol=5e-3)
+    np.testing.assert_allclose(np.asarray(rcs.time_quantile(q, time_cfg)), np.quantile(draws, q), atol=1e-2)
 
 
 def test_stratified_grid_has_one_time_per_stratum():

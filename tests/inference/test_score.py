@@ -53,10 +53,9 @@ def random_input(cfg, rng, contexts=C, views=2, h=4, w=4) -> dict:
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("score")
     vam_cfg, vam_params = write_checkpoint("experiments/vam_tiny.py", root / "vam_run", 20)
-    acvs_cfg, acvs_params = write_checkpoint("experiments/acvs_tiny.py", root / "acvs_run", 21)
     batch = random_input(vam_cfg, 0)
     path = score.write_input(root / "input.array_record", batch)
-    return dict(root=root, vam=(vam_cfg, vam_params), acvs=(acvs_cfg, acvs_params), batch=batch, input=path)
+    return dict(root=root, vam=(vam_cfg, vam_params), batch=batch, input=path)
 
 
 def test_input_round_trip(setup, tmp_path):
@@ -80,41 +79,53 @@ def test_input_round_trip(setup, tmp_path):
 def test_cli_two_devices_equals_one_device(setup, tmp_path):
     out2 = tmp_path / "two.parquet"
     assert cli.main(["score", "--checkpoint", str(setup["root"] / "vam_run"), "--input", str(setup["input"]),
-                     "--output", str(out2), "--acvs", str(setup["root"] / "acvs_run"), "--part-size", "2",
-                     "--batch-size", "2", "--K", "3", "--acvs-steps", "2", "--no-progress"]) == 0
+                     "--output", str(out2), "--part-size", "2", "--batch-size", "2", "--K", "3",
+                     "--no-progress"]) == 0
     two = score.read_table(out2).to_pydict()
-    (vam_cfg, vam_params), (acvs_cfg, acvs_params) = setup["vam"], setup["acvs"]
+    vam_cfg, vam_params = setup["vam"]
     one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
     out1 = tmp_path / "one.parquet"
-    score.score(setup["input"], out1, vam_cfg=vam_cfg, vam_params=vam_params, acvs_cfg=acvs_cfg,
-                acvs_params=acvs_params, spec=score.ScoreSpec(K=3, part_size=2, acvs_num_steps=2), batch_size=3,
-                mesh=one_device)
+    score.score(setup["input"], out1, vam_cfg=vam_cfg, vam_params=vam_params,
+                spec=score.ScoreSpec(K=3, part_size=2), batch_size=3, mesh=one_device)
     one = score.read_table(out1).to_pydict()
-    assert list(two) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
+    assert list(two) == ["context_id", "candidate_id", "candidate_kind", "rcs_score"]
     assert two["context_id"] == one["context_id"] == list(np.repeat(np.arange(100, 100 + C), N))
     assert two["candidate_id"] == one["candidate_id"] and two["candidate_kind"] == one["candidate_kind"]
     assert set(two["candidate_kind"]) == {"logged", "sampled", "perturbed"}
-    for col in ("rcs_score", "acvs_value"):
-        np.testing.assert_allclose(two[col], one[col], atol=1e-6, rtol=0)
-    # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
-    b = setup["batch"]
-    ctx = rcs.Context(*(jnp.asarray(b[k], jnp.float32) for k in ("context_latents", "text", "state", "state_mask",
-                                                                  "view_mask", "action_mask")))
-    cands = jnp.asarray(b["candidates"], jnp.float32)
-    want = rcs.rcs_scores(vam_cfg, vam_params, ctx, cands, K=3, rng=jax.random.key(0))
-    np.testing.assert_allclose(np.asarray(two["rcs_score"]).reshape(C, N), np.asarray(want), atol=1e-6, rtol=0)
-    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1),
-                                      vam_cfg=vam_cfg, num_steps=2)
-    np.testing.assert_allclose(np.asarray(two["acvs_value"]).reshape(C, N), np.asarray(values), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(two["rcs_score"], one["rcs_score"], atol=1e-6, rtol=0)
     assert np.ptp(np.asarray(two["rcs_score"]).reshape(C, N), axis=1).min() > 1e-5
     # the plot helper draws the table
     png = plots.plot_scores(two, tmp_path / "scores.png", max_contexts=3)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 2000
 
 
+@pytest.mark.slow
+def test_cli_with_acvs_writes_rcs_and_rollout_values(setup, tmp_path):
+    acvs_cfg, acvs_params = write_checkpoint("experiments/acvs_tiny.py", tmp_path / "acvs_run", 21)
+    out = tmp_path / "acvs.parquet"
+    assert cli.main(["score", "--checkpoint", str(setup["root"] / "vam_run"), "--input", str(setup["input"]),
+                     "--output", str(out), "--acvs", str(tmp_path / "acvs_run"), "--part-size", "2",
+                     "--batch-size", "2", "--K", "3", "--acvs-steps", "2", "--no-progress"]) == 0
+    got = score.read_table(out).to_pydict()
+    assert list(got) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
+    # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
+    vam_cfg, vam_params = setup["vam"]
+    b = setup["batch"]
+    ctx = rcs.Context(*(jnp.asarray(b[k], jnp.float32) for k in ("context_latents", "text", "state", "state_mask",
+                                                                  "view_mask", "action_mask")))
+    cands = jnp.asarray(b["candidates"], jnp.float32)
+    want = rcs.rcs_scores(vam_cfg, vam_params, ctx, cands, K=3, rng=jax.random.key(0))
+    np.testing.assert_allclose(np.asarray(got["rcs_score"]).reshape(C, N), np.asarray(want), atol=1e-6, rtol=0)
+    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1),
+                                      vam_cfg=vam_cfg, num_steps=2)
+    got_values = np.asarray(got["acvs_value"]).reshape(C, N)
+    np.testing.assert_allclose(got_values, np.asarray(values), atol=1e-6, rtol=0)
+    assert np.ptp(got_values, axis=1).min() > 1e-6  # the value depends on the candidate
+
+
 def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
-    spec = score.ScoreSpec(K=2, part_size=2)
+    spec = score.ScoreSpec(K=3, part_size=2)  # batch 2 on 2 devices: the CLI test's compiled program
     out = tmp_path / "out.parquet"
     first = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2,
                         max_parts=1)  # interrupted after one part
@@ -126,12 +137,12 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     pairs = list(zip(table["context_id"], table["candidate_id"]))
     assert len(pairs) == len(set(pairs)) == C * N
     full = tmp_path / "full.parquet"
-    score.score(setup["input"], full, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=4)
+    score.score(setup["input"], full, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
     np.testing.assert_allclose(table["rcs_score"], score.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
     third = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
     assert third["written"] == 0 and third["skipped"] == 3
     with pytest.raises(ValueError, match="different settings"):
-        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=3))
+        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=2))
 
 
 def test_build_input_from_shards(setup, tmp_path):

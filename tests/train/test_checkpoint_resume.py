@@ -77,7 +77,8 @@ def test_kill_9_then_resume_is_bit_exact(tmp_path):
     ckpt = Checkpointer(killed / "checkpoints")
     resume_step = ckpt.latest_step()
     ckpt.close()
-    assert resume_step is not None and resume_step >= 10 and resume_step % 5 == 0
+    # the latest *complete* checkpoint: a later async save may have been cut by the kill
+    assert resume_step is not None and resume_step >= 5 and resume_step % 5 == 0
     # The loader state of that checkpoint points at the next sample.
     data = json.loads((killed / "checkpoints" / str(resume_step) / "data" / "process_0-of-1.json").read_text())
     assert data["dict"]["next_batch"] == resume_step
@@ -196,7 +197,7 @@ def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
     ckpt = Checkpointer(killed / "checkpoints")
     resume = ckpt.latest_step()
     ckpt.close()
-    assert resume is not None and resume >= 6
+    assert resume is not None and resume >= 3 and resume % 3 == 0  # a later async save may be unfinished
     state = json.loads((killed / "checkpoints" / str(resume) / "data" / "process_0-of-1.json").read_text())
     assert state["dict"]["batches"] == resume  # the loader's position is the next sample's
 
