@@ -7,8 +7,8 @@ Stages (the table `STAGES` below; each is one or two subprocesses, printed live)
     corpus        python -m data_pipeline synthetic     SYNTHETIC MCAP (ROS 2 + Foxglove) + MP4 logs
     ingest        python -m data_pipeline ingest        raw logs -> episode files
     shards        python -m data_pipeline build         tiny Wan VAE + hash text -> ArrayRecord shards
-    train-vam     tau0 train (SIGTERM once, resume)      experiments/vam_demo.py
-    train-acvs    tau0 train (SIGTERM once, resume)      experiments/acvs_demo.py
+    train         tau0 train, side by side:             experiments/vam_tiny_demo.py (SIGTERM half-way,
+                                                        then resumed) + experiments/acvs_tiny_demo.py
     score-input   python -m tau0_jax.demo --step ...    held-out windows + candidates (inference.score)
     score         tau0 score                            RCS + ACVS value per candidate -> scores.parquet
     ttc           python -m tau0_jax.demo --step ...    select_action (RCS -> γ -> ACVS -> LAR)
@@ -22,8 +22,8 @@ outputs are removed first), and once a stage is redone every later stage is redo
 `--quick` is the reduced demo the CI test runs (fewer episodes and steps, same stages).
 
 Every subprocess runs on CPU with 2 host devices (JAX_PLATFORMS / XLA_FLAGS are set
-before JAX is imported, here and in the children) and shares one persistent XLA compile
-cache (`<out>/_xla_cache`), so a second invocation of a train run does not recompile.
+before JAX is imported, here and in the children). Stage output goes to the terminal as it
+happens and to `<out>/logs/<stage>.log`.
 """
 
 from __future__ import annotations
@@ -90,13 +90,14 @@ class Demo:
     def __init__(self, out: Path, sizes: Sizes):
         self.out, self.sizes = out, sizes
         self.env = cpu_environment()
-        self.env.update(PYTHONUNBUFFERED="1", TAU0_DEMO="1",
-                        JAX_COMPILATION_CACHE_DIR=str(out / "_xla_cache"),
-                        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
+        # No persistent XLA cache for the JAX children: a resumed `tau0 train` whose sharded step
+        # came from the cache deadlocked in a CPU collective (all-reduce vs all-to-all) here.
+        self.env.update(PYTHONUNBUFFERED="1")
+        self.env.pop("JAX_COMPILATION_CACHE_DIR", None)
         repo = str(Path(__file__).resolve().parent.parent)  # experiments/ and the package, from any cwd
         self.env["PYTHONPATH"] = os.pathsep.join(p for p in (repo, self.env.get("PYTHONPATH")) if p)
         self.repo = Path(repo)
-        self.log = None  # the current stage's log file
+        self.stage = ""  # the current stage: its output goes to logs/<stage>[-<tag>].log
         self.info: dict = {}  # what the current stage records in its completion file
 
     def path(self, *parts: str) -> Path:
@@ -116,27 +117,31 @@ class Demo:
         return [sys.executable, "-m", "tau0_jax.demo", "--step", name, "--out", str(self.out),
                 "--sizes", self.sizes.name]
 
-    def sh(self, argv: list[str], *, on_line: Callable[[str, subprocess.Popen], None] | None = None) -> list[str]:
-        """Run argv, streaming its output live (prefixed) and into the stage log; returns its lines.
-        Raises SystemExit naming the command when it fails."""
+    def sh(self, argv: list[str], *, tag: str = "",
+           on_line: Callable[[str, subprocess.Popen], None] | None = None) -> list[str]:
+        """Run argv, streaming its output live (prefixed, with `tag` when commands run side by
+        side) and into the stage's log; returns its lines. Raises SystemExit naming the command
+        and its log when it fails."""
         shown = " ".join(_short(a, self.repo) for a in argv)
-        print(f"  $ {shown}", flush=True)
-        self.log.write(f"$ {shown}\n")
+        prefix = f"  {tag}| " if tag else "  | "
+        print(f"  {tag}$ {shown}", flush=True)
+        log_path = self.out / "logs" / f"{self.stage}{'-' + tag if tag else ''}.log"
         lines = []
-        proc = subprocess.Popen(argv, cwd=self.repo, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True, bufsize=1)
-        for line in proc.stdout:
-            line = line.rstrip("\n")
-            lines.append(line)
-            self.log.write(line + "\n")
-            print(f"  | {line.split(chr(13))[-1]}", flush=True)
-            if on_line is not None:
-                on_line(line, proc)
-        rc = proc.wait()
+        with open(log_path, "a") as log:
+            log.write(f"$ {shown}\n")
+            proc = subprocess.Popen(argv, cwd=self.repo, env=self.env, stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, text=True, bufsize=1)
+            for line in proc.stdout:
+                line = line.rstrip("\n")
+                lines.append(line)
+                log.write(line + "\n")
+                print(prefix + line.split("\r")[-1], flush=True)
+                if on_line is not None:
+                    on_line(line, proc)
+            rc = proc.wait()
         if rc != 0:
-            self.log.flush()
             raise SystemExit(f"demo: command failed with exit code {rc}: {shown}\n"
-                             f"  (full output: {_short(self.log.name, self.repo)})")
+                             f"  (full output: {_short(str(log_path), self.repo)})")
         return lines
 
 
@@ -188,14 +193,18 @@ def stage_shards(d: Demo) -> None:
 _STEP_LINE = re.compile(r"^step (\d+):")
 
 
-def train_with_interruption(d: Demo, experiment: str, run: str, steps: int) -> None:
-    """`tau0 train` once until half-way, where it gets SIGTERM (a preemption: it saves a
-    checkpoint and exits), then the same command again: it must resume from that checkpoint
-    and continue the step counter to `steps`."""
-    argv = d.tau0() + ["train", "--config", experiment, "--set", f"data.shard_dirs={d.path('shards', 'train')}",
+def train_args(d: Demo, experiment: str, run: str, steps: int) -> list[str]:
+    return d.tau0() + ["train", "--config", experiment, "--set", f"data.shard_dirs={d.path('shards', 'train')}",
                        "--set", f"train.run_dir={d.path(run)}", "--set", f"train.steps={steps}",
                        "--set", f"train.checkpoint_every={d.sizes.checkpoint_every}", "--set", "train.log_every=10",
                        "--set", "train.progress_bar=false"]
+
+
+def train_with_interruption(d: Demo, experiment: str, run: str, steps: int) -> dict:
+    """`tau0 train` once until half-way, where it gets SIGTERM (a preemption: it saves a
+    checkpoint and exits), then the same command again: it must resume from that checkpoint
+    and continue the step counter to `steps`. Returns what happened."""
+    argv = train_args(d, experiment, run, steps)
     half = steps // 2
     sent = {}
 
@@ -203,28 +212,40 @@ def train_with_interruption(d: Demo, experiment: str, run: str, steps: int) -> N
         m = _STEP_LINE.match(line)
         if m and int(m.group(1)) >= half and not sent:
             sent["at_step"] = int(m.group(1))
-            print(f"  >> sending SIGTERM (preemption) after step {m.group(1)}", flush=True)
+            print(f"  {run}>> sending SIGTERM (preemption) after step {m.group(1)}", flush=True)
             proc.send_signal(signal.SIGTERM)
 
-    first = _summary(d.sh(argv, on_line=preempt_half_way))
+    first = _summary(d.sh(argv, tag=run, on_line=preempt_half_way))
     if not first.get("preempted"):
         raise SystemExit(f"demo: {run}: the first run was not interrupted (it finished {first.get('step')} steps "
                          f"before SIGTERM arrived); rerun with --force")
-    print(f"  >> interrupted at step {first['step']} (checkpoint {first['checkpoint_step']}); resuming", flush=True)
-    lines = d.sh(argv)
+    print(f"  {run}>> interrupted at step {first['step']} (checkpoint {first['checkpoint_step']}); resuming",
+          flush=True)
+    lines = d.sh(argv, tag=run)
     second = _summary(lines)
     resumed = [ln for ln in lines if ln.startswith("resumed from")]
     resumed_step = int(resumed[0].rstrip("/").split("/")[-1]) if resumed else None
     if resumed_step != first["checkpoint_step"] or second.get("step") != steps:
         raise SystemExit(f"demo: {run}: resume check failed: first run checkpointed step "
                          f"{first['checkpoint_step']}, second run says {resumed[:1]} and ended at {second.get('step')}")
+    _check_metrics_steps(d, run, steps)
+    print(f"  {run}>> resumed from step {resumed_step}, finished at step {second['step']}", flush=True)
+    return {"sigterm_after_step": sent.get("at_step"), "interrupted_at_step": first["step"],
+            "checkpoint_step": first["checkpoint_step"], "resumed_from_step": resumed_step,
+            "final_step": second["step"], "final_metrics": second.get("metrics", {})}
+
+
+def train_straight(d: Demo, experiment: str, run: str, steps: int) -> dict:
+    summary = _summary(d.sh(train_args(d, experiment, run, steps), tag=run))
+    _check_metrics_steps(d, run, steps)
+    return {"final_step": summary["step"], "checkpoint_step": summary["checkpoint_step"],
+            "final_metrics": summary.get("metrics", {})}
+
+
+def _check_metrics_steps(d: Demo, run: str, steps: int) -> None:
     logged = [json.loads(x)["step"] for x in d.path(run, "metrics.jsonl").read_text().splitlines()]
     if logged != sorted(set(logged)) or logged[-1] != steps:
         raise SystemExit(f"demo: {run}/metrics.jsonl steps are not one increasing sequence ending at {steps}: {logged}")
-    d.info["resume"] = {"sigterm_after_step": sent.get("at_step"), "interrupted_at_step": first["step"],
-                        "checkpoint_step": first["checkpoint_step"], "resumed_from_step": resumed_step,
-                        "final_step": second["step"], "final_metrics": second.get("metrics", {})}
-    print(f"  >> resumed from step {resumed_step}, finished at step {second['step']}", flush=True)
 
 
 def _summary(lines: list[str]) -> dict:
@@ -234,12 +255,23 @@ def _summary(lines: list[str]) -> dict:
     raise SystemExit("demo: tau0 train printed no 'summary:' line")
 
 
-def stage_train_vam(d: Demo) -> None:
-    train_with_interruption(d, "experiments/vam_demo.py", "vam", d.sizes.vam_steps)
+def stage_train(d: Demo) -> None:
+    """VAM (interrupted by SIGTERM half-way, then resumed) and ACVS, side by side: two
+    processes on the two cores (XLA compiles each program on one thread)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        vam = pool.submit(_timed, train_with_interruption, d, "experiments/vam_tiny_demo.py", "vam",
+                          d.sizes.vam_steps)
+        acvs = pool.submit(_timed, train_straight, d, "experiments/acvs_tiny_demo.py", "acvs", d.sizes.acvs_steps)
+        d.info["vam"], d.info["acvs"] = vam.result(), acvs.result()
+    d.info["resume"] = d.info["vam"]
 
 
-def stage_train_acvs(d: Demo) -> None:
-    train_with_interruption(d, "experiments/acvs_demo.py", "acvs", d.sizes.acvs_steps)
+def _timed(fn, *args) -> dict:
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return {**out, "seconds": time.perf_counter() - t0}
 
 
 def stage_score_input(d: Demo) -> None:
@@ -282,8 +314,7 @@ STAGES = (
     Stage("corpus", "write the SYNTHETIC demo corpus (MCAP + MP4)", ("raw",), stage_corpus),
     Stage("ingest", "data_pipeline ingest -> episodes", ("episodes",), stage_ingest),
     Stage("shards", "data_pipeline build (tiny VAE) -> shards", ("shards",), stage_shards),
-    Stage("train-vam", "tau0 train vam_demo, SIGTERM once, resume", ("vam",), stage_train_vam),
-    Stage("train-acvs", "tau0 train acvs_demo, SIGTERM once, resume", ("acvs",), stage_train_acvs),
+    Stage("train", "tau0 train: VAM (SIGTERM once, resumed) + ACVS", ("vam", "acvs"), stage_train),
     Stage("score-input", "held-out contexts + candidates", ("score_input.array_record", "score_input_futures.npz"),
           stage_score_input),
     Stage("score", "tau0 score (RCS + ACVS value)", ("scores.parquet",), stage_score),
@@ -346,8 +377,10 @@ def run_stages(out: Path, sizes: Sizes, *, force: bool = False, only: tuple[str,
             _remove(out / o)
         demo.info = {}
         t0 = time.perf_counter()
-        with open(out / "logs" / f"{stage.name}.log", "w") as demo.log:
-            stage.run(demo)
+        demo.stage = stage.name
+        for old_log in (out / "logs").glob(f"{stage.name}*.log"):
+            old_log.unlink()
+        stage.run(demo)
         seconds = time.perf_counter() - t0
         record = {"stage": stage.name, "what": stage.what, "seconds": seconds, "sizes": sizes.name,
                   "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **demo.info}

@@ -31,11 +31,14 @@ def _mesh():
 def heldout_loader_config(out: Path):
     """The VAM experiment's loader over the held-out shards, normalised with the training
     shards' statistics (what the models were trained with), robot + failure windows only."""
+    from data_pipeline.loader import Loader
     from tau0_jax.train.config import load_experiment
 
-    cfg = load_experiment(str(REPO / "experiments" / "vam_demo.py"))
-    return dataclasses.replace(cfg.data, shard_dirs=(str(out / "shards" / "heldout"),), weights=HELDOUT_WEIGHTS,
-                               stats_path=str(out / "shards" / "train" / "stats.json"), num_workers=0)
+    cfg = load_experiment(str(REPO / "experiments" / "vam_tiny_demo.py"))
+    train = dataclasses.replace(cfg.data, shard_dirs=(str(out / "shards" / "train"),), num_workers=0)
+    views = Loader(train, process_index=0, process_count=1).layout.views  # the canvas the models were trained on
+    return dataclasses.replace(train, shard_dirs=(str(out / "shards" / "heldout"),), weights=HELDOUT_WEIGHTS,
+                               views=views, stats_path=str(out / "shards" / "train" / "stats.json"))
 
 
 def score_input(out: Path, sizes) -> None:

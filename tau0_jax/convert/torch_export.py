@@ -117,11 +117,13 @@ def tree_to_torch(tree) -> dict[str, np.ndarray]:
     return out
 
 
-def tree_from_torch(state_dict: Mapping[str, Any], abstract, dtype, where: str):
+def tree_from_torch(state_dict: Mapping[str, Any], abstract, where: str):
     """Inverse of `tree_to_torch` for a model whose abstract params are `abstract`: checks the
-    complete key set and shapes (ExportError naming `where` and every bad key), casts to `dtype`."""
+    complete key set and shapes (ExportError naming `where` and every bad key), casts each
+    leaf to its abstract dtype."""
     rows = _rule(abstract)
-    num_layers = {p: leaf.shape[0] for p, leaf in P.flatten(abstract).items() if p.startswith("blocks/")}
+    flat = P.flatten(abstract)
+    num_layers = {p: leaf.shape[0] for p, leaf in flat.items() if p.startswith("blocks/")}
     expected = {}
     for path, name, per_block, _, shape in rows:
         for i in range(num_layers[path]) if per_block else [None]:
@@ -131,7 +133,7 @@ def tree_from_torch(state_dict: Mapping[str, Any], abstract, dtype, where: str):
     for path, name, per_block, transpose, _ in rows:
         take = lambda n: (lambda x: x.T if transpose else x)(np.asarray(state_dict[n]))
         x = np.stack([take(name.format(i=i)) for i in range(num_layers[path])]) if per_block else take(name)
-        out[path] = jax.device_put(np.asarray(x, dtype))
+        out[path] = jax.device_put(np.asarray(x, flat[path].dtype))
     return P.unflatten(out)
 
 
@@ -307,7 +309,8 @@ def _normalization(mode: str | None, stats: dict) -> dict | None:
         "mode": mode, "eps": loader._NORM_EPS,
         "formula": "x_normalised = (x - shift) / scale; mean_std: shift = mean, scale = std + eps; "
                    "quantile: shift = (q01 + q99) / 2, scale = (q99 - q01) / 2 + eps "
-                   "(per embodiment, per dim; statistics under stats.stats.embodiments)",
+                   "(per embodiment, per dim; statistics under stats.stats.embodiments; "
+                   "tau0_jax.torch_models.normalization.Normalizer applies it)",
         "stats": stats,
     }
 
@@ -346,7 +349,9 @@ def export_params(out_dir: str | Path, kind: str, cfg, params, *, dtype: str = "
             (target / "config.json").write_text(json.dumps(diffusers_config(wan_configs[comp]), indent=2))
     config = {
         "format": layout.FORMAT, "format_version": layout.FORMAT_VERSION, "kind": kind, "dtype": dtype,
-        "model_config": to_dict(cfg), "components": comps, "action_schema": action_schema(),
+        "model_config": to_dict(cfg), "components": comps,
+        "wan_configs": {comp: to_dict(wcfg) for comp, wcfg in wan_configs.items()},  # what each diffusers dir holds
+        "action_schema": action_schema(),
         "normalization": _normalization(normalization, stats or {}), "source": source or {},
     }
     (out / layout.CONFIG_FILE).write_text(json.dumps(config, indent=1))
@@ -400,11 +405,13 @@ def load_export(path: str | Path, *, kind: str | None = None) -> ExportedModel:
         if not file.is_file():
             raise ExportError(f"{file}: missing")
         layout.check_transformer_config(json.loads(file.read_text()), to_dict(wcfg), str(directory))
+        stored = config.get("wan_configs", {}).get(comp)
+        if stored is not None:
+            layout.check_transformer_config(stored, to_dict(wcfg), f"{path / layout.CONFIG_FILE} wan_configs.{comp}")
         params[_WAN_TREES[comp]] = wan_convert.load_checkpoint_dir(directory, wcfg, "diffusers")
     for comp, tree in _OWN_TREES[kind].items():
         directory = path / comps[comp]
-        params[tree] = tree_from_torch(SafetensorsDir(directory), abstract[tree],
-                                       np.dtype(jax.tree.leaves(abstract[tree])[0].dtype), str(directory))
+        params[tree] = tree_from_torch(SafetensorsDir(directory), abstract[tree], str(directory))
     return ExportedModel(kind=kind, model_config=cfg, params=params, config=config)
 
 

@@ -192,8 +192,15 @@ def build_input_from_shards(path: str | os.PathLike, loader_cfg, *, vam_cfg: VAM
     (shuffled, mixed) sample stream become the contexts. Noise only touches observed dims.
     """
     from data_pipeline.loader import Loader
+    from data_pipeline.schema import ACTION_DIM, STATE_DIM
 
-    n_ctx = vam_cfg.n_context
+    n_ctx, g = vam_cfg.n_context, loader_cfg.geometry
+    if (g.n_context, g.future_frames, g.action_horizon) != (n_ctx, vam_cfg.future_frames, vam_cfg.action.horizon) \
+            or (vam_cfg.action.action_dim, vam_cfg.action.state_dim) != (ACTION_DIM, STATE_DIM):
+        raise ValueError(f"loader geometry (n_context={g.n_context}, H_v={g.future_frames}, H_a={g.action_horizon}, "
+                         f"A={ACTION_DIM}, S={STATE_DIM}) does not match the VAM (n_context={n_ctx}, "
+                         f"H_v={vam_cfg.future_frames}, H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim}, "
+                         f"S={vam_cfg.action.state_dim})")
     samples = Loader(loader_cfg, process_index=0, process_count=1).samples()
     rng = np.random.default_rng(seed)
     key = jax.random.key(seed)

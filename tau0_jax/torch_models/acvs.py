@@ -89,7 +89,7 @@ class Tau0ACVS(nn.Module):
         video = model["video"]
         transformer = layout.load_transformer(path / comps["transformer"], video, dtype)
         reward_dir = path / comps["reward_head"]
-        reward_head = layout.load_transformer(reward_dir, json.loads((reward_dir / "config.json").read_text()), dtype)
+        reward_head = layout.load_transformer(reward_dir, config["wan_configs"]["reward_head"], dtype)
         dim = video["num_attention_heads"] * video["attention_head_dim"]
         if model["action_horizon"] % model["future_frames"]:
             raise layout.ExportFormatError(f"{path / layout.CONFIG_FILE}: action_horizon={model['action_horizon']} "

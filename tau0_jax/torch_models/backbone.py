@@ -101,7 +101,7 @@ def mask_missing_views(latents: torch.Tensor, view_mask: torch.Tensor | None) ->
     if latents.shape[0] != b or latents.shape[-1] % v:
         raise ValueError(f"view_mask [B, V] = {tuple(view_mask.shape)} does not fit latents {tuple(latents.shape)}")
     columns = (view_mask > 0).repeat_interleave(latents.shape[-1] // v, dim=1)  # [B, V·W]
-    return torch.where(columns[:, None, None, None, :], latents, torch.zeros((), dtype=latents.dtype))
+    return torch.where(columns[:, None, None, None, :], latents, 0.0)
 
 
 def key_bias_of_views(view_mask: torch.Tensor | None, grid: Grid) -> torch.Tensor | None:
@@ -112,5 +112,4 @@ def key_bias_of_views(view_mask: torch.Tensor | None, grid: Grid) -> torch.Tenso
     b, v = view_mask.shape
     present = (view_mask > 0).repeat_interleave(wp // v, dim=1)  # [B, Wp]
     present = present[:, None, None, :].expand(b, tp, hp, wp).reshape(b, tp * hp * wp)
-    zero = torch.zeros((), dtype=torch.float32, device=view_mask.device)
-    return torch.where(present, zero, torch.full((), MISSING_KEY_BIAS, device=view_mask.device))
+    return torch.zeros(present.shape, device=view_mask.device).masked_fill(~present, MISSING_KEY_BIAS)

@@ -3,8 +3,9 @@
     OUT/
       tau0_config.json          {"format": "tau0-torch-export", "format_version": 1, "kind": "vam"|"acvs",
                                  "dtype", "model_config" (tau0_jax.configs.to_dict of VAMConfig/ACVSConfig),
-                                 "components" {name: sub-directory}, "action_schema", "normalization",
-                                 "source"}
+                                 "components" {name: sub-directory}, "wan_configs" {component: the WanConfig
+                                 dict of each diffusers directory}, "action_schema", "normalization"
+                                 (tau0_jax.torch_models.normalization), "source" {checkpoint, step}}
       transformer/              diffusers WanTransformer3DModel directory: config.json +
                                 diffusion_pytorch_model.safetensors (or -0000i-of-0000n shards + .index.json)
       action_branch/            VAM only: model.safetensors (or shards + model.safetensors.index.json),

@@ -60,7 +60,7 @@ def euler_sample(velocity_fn, x: torch.Tensor, schedule: torch.Tensor) -> torch.
 
 
 def _mask_actions(x, action_mask):
-    return x if action_mask is None else torch.where(action_mask > 0, x, torch.zeros((), dtype=x.dtype))
+    return x if action_mask is None else torch.where(action_mask > 0, x, 0.0)
 
 
 class Tau0VAM(nn.Module):

@@ -24,10 +24,11 @@ from tau0_jax.convert import safetensors_io as st
 from tau0_jax.convert import torch_export as te
 from tau0_jax.convert import wan as wan_convert
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.models import acvs, vam, wan
+from tau0_jax.models import acvs, reward_head, vam, wan
 from tau0_jax.torch_models import from_pretrained, layout
 from tau0_jax.torch_models.acvs import ActionConditioning, Tau0ACVS
 from tau0_jax.torch_models.action_branch import ActionBranch
+from tau0_jax.torch_models.normalization import Normalizer
 from tau0_jax.torch_models.vam import Tau0VAM
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -383,12 +384,36 @@ def _save(run_dir, config: dict, state, stats=None):
 def _stats():
     from data_pipeline.schema import ACTION_DIM, DIM_NAMES
 
-    table = {k: np.linspace(-1, 1, ACTION_DIM).tolist() for k in ("mean", "q01")}
-    table.update(std=[0.5] * ACTION_DIM, q99=[2.0] * ACTION_DIM, count=[10] * ACTION_DIM)
+    table = dict(mean=np.linspace(-1, 1, ACTION_DIM).tolist(), std=np.linspace(0.1, 2, ACTION_DIM).tolist(),
+                 q01=np.linspace(-3, -1, ACTION_DIM).tolist(), q99=[2.0] * ACTION_DIM, count=[10] * ACTION_DIM)
     return {"shard_sets": ["/data/robot"], "stats": {"schema_version": 1, "dim_names": list(DIM_NAMES),
                                                        "embodiments": {"franka_dual": {"action": table, "state": table}}}}
 
 
+@pytest.mark.parametrize("mode", ["mean_std", "quantile"])
+def test_robot_side_normalisation_matches_the_loader(vam_export, tmp_path, mode):
+    from types import SimpleNamespace
+
+    from data_pipeline.loader import Loader, LoaderConfig
+
+    params, _, _ = vam_export
+    out = te.export_params(tmp_path / "n", "vam", VAM_CFG, params, stats=_stats(), normalization=mode)
+    norm = Normalizer.from_export(out, "franka_dual")
+    # the loader's own table for these statistics (what training normalised with)
+    table = Loader._norm_table(SimpleNamespace(stats=_stats()["stats"], cfg=LoaderConfig(normalization=mode)))
+    x = np.random.default_rng(7).standard_normal((3, 37)).astype(np.float32)
+    for kind in ("action", "state"):
+        shift, scale = table["franka_dual"][kind]
+        np.testing.assert_array_equal(norm.normalize(t(x), kind).numpy(), ((x - shift) / scale).astype(np.float32))
+        torch.testing.assert_close(norm.unnormalize(norm.normalize(t(x), kind), kind), t(x))
+    with pytest.raises(layout.ExportFormatError, match="no statistics for embodiment 'umi'"):
+        Normalizer.from_export(out, "umi")
+    plain = te.export_params(tmp_path / "plain", "vam", VAM_CFG, params)  # synthetic training: none stored
+    with pytest.raises(layout.ExportFormatError, match="no normalisation statistics"):
+        Normalizer.from_export(plain, "franka_dual")
+
+
+@pytest.mark.slow
 def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys):
     from data_pipeline.loader import LoaderConfig
     from tau0_jax.cli import main
@@ -421,3 +446,36 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     wan_dir = wan_convert.save_params(tmp_path / "wan", params["video"], VAM_CFG.video)
     with pytest.raises(te.ExportError, match="converted WanConfig params checkpoint"):
         main(["export-torch", "--checkpoint", str(wan_dir), "--out", str(tmp_path / "x")])
+
+
+@pytest.mark.parametrize("kind", ["vam", "acvs"])
+def test_5b_export_names_and_shapes_fit_the_torch_modules(kind):
+    """At the real sizes (abstract JAX params, PyTorch modules on the meta device: nothing
+    allocated) every exported name and shape is exactly what the PyTorch side loads."""
+    from diffusers import WanTransformer3DModel
+
+    cfg = VAMConfig.tau0_5p5b() if kind == "vam" else ACVSConfig.tau0_5b()
+    abstract = P.abstract_params((vam if kind == "vam" else acvs).init_boxed, cfg)
+    assert P.count(abstract["video"]) == 4_999_787_712
+
+    def expected_of(tree):
+        rows = te._rule(tree)
+        layers = {p: x.shape[0] for p, x in P.flatten(tree).items() if p.startswith("blocks/")}
+        return {name.format(i=i): shape for path, name, per_block, _, shape in rows
+                for i in (range(layers[path]) if per_block else [None])}
+
+    with torch.device("meta"):
+        wan_models = {"transformer": (cfg.video, WanTransformer3DModel.from_config(te.diffusers_config(cfg.video)))}
+        if kind == "vam":
+            a = to_dict(cfg.action)
+            own = {"action": ActionBranch(a, num_layers=cfg.video.num_layers, context_dim=cfg.video.dim)}
+        else:
+            rcfg = reward_head.dit_config(cfg)
+            wan_models["reward_head"] = (rcfg, WanTransformer3DModel.from_config(te.diffusers_config(rcfg)))
+            own = {"action_cond": ActionConditioning(2 * cfg.actions_per_frame * cfg.action_dim, cfg.video.dim,
+                                                     cfg.psi_d_hidden, cfg.psi_6d_hidden)}
+    for comp, (wcfg, model) in wan_models.items():  # the convert.wan table's own key/shape check
+        wan_convert._check_keys(model.state_dict(), wcfg, "diffusers", P.flatten(abstract[te._WAN_TREES[comp]]))
+    for tree, module in own.items():
+        got = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+        assert got == expected_of(abstract[tree])

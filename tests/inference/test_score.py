@@ -15,7 +15,7 @@ from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.config import load_experiment
 from tau0_jax.train.state import init_state, make_tx, replace_params
 
-C, N, H = 5, 3, 12  # contexts, candidates, horizon (12 = 2 future latents x 6 steps, the demo data's clock)
+C, N, H = 5, 3, 12  # contexts, candidates, checkpoint horizon (12 = 2 future latents x 6 steps, the demo clock)
 
 
 def write_checkpoint(experiment: str, run_dir, seed: int):
@@ -50,12 +50,10 @@ def random_input(cfg, rng, contexts=C, views=2, h=4, w=4) -> dict:
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, tiny_vam):
     root = tmp_path_factory.mktemp("score")
-    vam_cfg, vam_params = write_checkpoint("experiments/vam_tiny.py", root / "vam_run", 20)
-    batch = random_input(vam_cfg, 0)
-    path = score.write_input(root / "input.array_record", batch)
-    return dict(root=root, vam=(vam_cfg, vam_params), batch=batch, input=path)
+    batch = random_input(tiny_vam[0], 0)
+    return dict(root=root, vam=tiny_vam, batch=batch, input=score.write_input(root / "input.array_record", batch))
 
 
 def test_input_round_trip(setup, tmp_path):
@@ -76,18 +74,17 @@ def test_input_round_trip(setup, tmp_path):
         score.write_input(tmp_path / "x.npz", {k: v for k, v in batch.items() if k != "text"})
 
 
-def test_cli_two_devices_equals_one_device(setup, tmp_path):
-    out2 = tmp_path / "two.parquet"
-    assert cli.main(["score", "--checkpoint", str(setup["root"] / "vam_run"), "--input", str(setup["input"]),
-                     "--output", str(out2), "--part-size", "2", "--batch-size", "2", "--K", "3",
-                     "--no-progress"]) == 0
-    two = score.read_table(out2).to_pydict()
+def test_two_devices_equals_one_device(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
+    spec = score.ScoreSpec(K=3, part_size=2)
+    two_devices = sharding.make_mesh(sharding.MeshConfig(data=2, fsdp=1, tensor=1))
     one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
-    out1 = tmp_path / "one.parquet"
-    score.score(setup["input"], out1, vam_cfg=vam_cfg, vam_params=vam_params,
-                spec=score.ScoreSpec(K=3, part_size=2), batch_size=3, mesh=one_device)
-    one = score.read_table(out1).to_pydict()
+    score.score(setup["input"], tmp_path / "two.parquet", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec,
+                batch_size=2, mesh=two_devices)
+    score.score(setup["input"], tmp_path / "one.parquet", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec,
+                batch_size=3, mesh=one_device)
+    two = score.read_table(tmp_path / "two.parquet").to_pydict()
+    one = score.read_table(tmp_path / "one.parquet").to_pydict()
     assert list(two) == ["context_id", "candidate_id", "candidate_kind", "rcs_score"]
     assert two["context_id"] == one["context_id"] == list(np.repeat(np.arange(100, 100 + C), N))
     assert two["candidate_id"] == one["candidate_id"] and two["candidate_kind"] == one["candidate_kind"]
@@ -100,17 +97,19 @@ def test_cli_two_devices_equals_one_device(setup, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_with_acvs_writes_rcs_and_rollout_values(setup, tmp_path):
+def test_cli_with_acvs_writes_rcs_and_rollout_values(tmp_path):
+    """`tau0 score` from real training checkpoints (VAM and ACVS), on the 2-device mesh."""
+    vam_cfg, vam_params = write_checkpoint("experiments/vam_tiny.py", tmp_path / "vam_run", 20)
     acvs_cfg, acvs_params = write_checkpoint("experiments/acvs_tiny.py", tmp_path / "acvs_run", 21)
+    b = random_input(vam_cfg, 0)
+    path = score.write_input(tmp_path / "input.npz", b)
     out = tmp_path / "acvs.parquet"
-    assert cli.main(["score", "--checkpoint", str(setup["root"] / "vam_run"), "--input", str(setup["input"]),
+    assert cli.main(["score", "--checkpoint", str(tmp_path / "vam_run"), "--input", str(path),
                      "--output", str(out), "--acvs", str(tmp_path / "acvs_run"), "--part-size", "2",
                      "--batch-size", "2", "--K", "3", "--acvs-steps", "2", "--no-progress"]) == 0
     got = score.read_table(out).to_pydict()
     assert list(got) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
     # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
-    vam_cfg, vam_params = setup["vam"]
-    b = setup["batch"]
     ctx = rcs.Context(*(jnp.asarray(b[k], jnp.float32) for k in ("context_latents", "text", "state", "state_mask",
                                                                   "view_mask", "action_mask")))
     cands = jnp.asarray(b["candidates"], jnp.float32)
@@ -125,7 +124,7 @@ def test_cli_with_acvs_writes_rcs_and_rollout_values(setup, tmp_path):
 
 def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
-    spec = score.ScoreSpec(K=3, part_size=2)  # batch 2 on 2 devices: the CLI test's compiled program
+    spec = score.ScoreSpec(K=3, part_size=2)  # batch 2 on 2 devices: the program compiled above
     out = tmp_path / "out.parquet"
     first = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2,
                         max_parts=1)  # interrupted after one part
@@ -145,13 +144,17 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
         score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=2))
 
 
-def test_build_input_from_shards(setup, tmp_path):
+@pytest.mark.slow
+def test_build_input_from_shards(tmp_path):
     from data_pipeline import synthetic
     from data_pipeline.geometry import WindowGeometry
+    from tau0_jax.models import vam
 
-    vam_cfg, vam_params = setup["vam"]
     synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=0)
-    exp = load_experiment("experiments/vam_tiny.py")
+    exp = load_experiment("experiments/vam_tiny.py", [f"model.action.horizon={H}"])
+    vam_cfg = exp.model
+    vam_params = fill_zero_leaves(jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)),
+                                  jax.random.key(1))
     geometry = WindowGeometry(memory_frames=vam_cfg.n_context - 1, future_frames=vam_cfg.future_frames,
                               action_horizon=H, control_steps_per_frame=1.5)  # 30 Hz control, 20 fps video
     loader_cfg = dataclasses.replace(exp.data, shard_dirs=(str(tmp_path / "shards"),), weights=(1.0, 0, 0, 0),

@@ -93,8 +93,9 @@ def test_nan_step_is_skipped_and_counted(kind):
     final = host(state)
     assert int(final.skipped) == 1 and float(m["step_finite"]) == 1.0 and int(final.step) == 2
     changed = jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), final.params, before.params))
-    # (zero-initialised AdaLN gates leave some leaves with zero first-step gradients in vam/acvs)
-    assert sum(changed) >= len(changed) // 2, f"only {sum(changed)} of {len(changed)} parameters changed"
+    assert any(changed)  # (zero-initialised gates/heads leave some vam/acvs leaves with zero first grads)
+    counts = [int(x) for x in jax.tree.leaves(final.opt_state) if np.ndim(x) == 0]
+    assert counts and all(c == 1 for c in counts), counts  # exactly one update applied
 
 
 def test_bf16_compute_keeps_fp32_masters():

@@ -1,0 +1,291 @@
+"""The demo report: `<out>/REPORT.md` with PNG plots, from the files the demo stages wrote.
+
+    write_report(out) -> Path        (tau0_jax.demo runs it as its last stage)
+
+Plots (matplotlib, Agg backend), under `<out>/plots/`:
+- `loss_<run>.png`: every loss term of a training run (metrics.jsonl) over steps, the
+  total and one line per data source (a source absent from a logged batch logs exactly 0
+  for that batch and is not drawn there);
+- `rcs_scores.png` / `acvs_values.png`: per held-out context, the RCS score (and ACVS
+  value) of each candidate (tau0_jax.inference.plots.plot_scores);
+- `rollout_imagined.png` / `rollout_true.png`: contact sheets (tau0_jax.video_io) of the
+  context + the ACVS rollout that LAR re-queried with, and context + the true future,
+  decoded per view with the tiny VAE that encoded the shards.
+
+Every number in the report is read from an artefact (metrics.jsonl, scores.parquet,
+ttc.json, export_check.json, the stage records), none is typed in.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_report", "read_metrics", "loss_terms", "loss_decrease", "plot_losses", "decode_canvas",
+           "write_rollout_sheets", "SHARD_ENCODER"]
+
+SHARD_ENCODER = "vae-tiny:0"  # the encoder spec the demo's `data_pipeline build` used
+_NOT_LOSSES = ("lr", "grad_norm", "skipped", "step_finite", "step_time_s", "samples_per_s", "tokens_per_s",
+               "model_flops_per_s_per_device", "mfu")
+
+
+# ----------------------------------------------------------------------------------------
+# Training metrics
+# ----------------------------------------------------------------------------------------
+
+
+def read_metrics(run_dir: str | Path) -> list[dict]:
+    """The rows of `<run_dir>/metrics.jsonl` (one per logged step), in file order."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no training metrics (did `tau0 train` run with this run_dir?)")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def loss_terms(rows: list[dict]) -> dict[str, list[str]]:
+    """{term: [sources]}: `loss` plus each loss term ('video', 'action', 'reward', ...) with
+    the sources it is logged for as '<term>/<source>' (counts like '<term>/weight' excluded)."""
+    from data_pipeline.fields import SOURCES
+
+    keys = set().union(*(r.keys() for r in rows)) - {"step"}
+    terms = sorted(k for k in keys if "/" not in k and k not in _NOT_LOSSES and k != "loss")
+    return {"loss": [], **{t: [s for s in SOURCES if f"{t}/{s}" in keys] for t in terms}}
+
+
+def loss_decrease(rows: list[dict], n: int = 3) -> tuple[float, float]:
+    """(mean loss of the first n logged steps, mean of the last n)."""
+    losses = [r["loss"] for r in rows if "loss" in r]
+    if len(losses) < 2 * n:
+        n = max(1, len(losses) // 2)
+    return float(np.mean(losses[:n])), float(np.mean(losses[-n:]))
+
+
+def plot_losses(rows: list[dict], path: str | Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    terms = loss_terms(rows)
+    fig, axes = plt.subplots(1, len(terms), figsize=(3.6 * len(terms), 3.0), squeeze=False)
+    steps = np.array([r["step"] for r in rows])
+    for ax, (term, sources) in zip(axes[0], terms.items()):
+        ax.plot(steps, [r.get(term, np.nan) for r in rows], color="black", lw=1.8, label="all")
+        for s in sources:
+            vals = np.array([r.get(f"{term}/{s}", np.nan) for r in rows], np.float64)
+            vals[vals == 0.0] = np.nan  # the source was not in that batch
+            if np.isfinite(vals).any():
+                ax.plot(steps, vals, lw=1.0, marker=".", ms=3, label=s)
+        ax.set_title(term, fontsize=10)
+        ax.set_xlabel("step", fontsize=8)
+        ax.set_yscale("log")
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=100)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------
+# Decoded rollouts
+# ----------------------------------------------------------------------------------------
+
+
+def decode_canvas(encoder, canvas: np.ndarray, num_views: int) -> np.ndarray:
+    """Latent canvas [T, h, V·w, z] -> decoded video canvas [1 + 4(T-1), 16h, V·16w, 3] in
+    [-1, 1]: each view decoded separately (as it was encoded), then put side by side again."""
+    from tau0_jax.models import vae
+    from tau0_jax.video_io import split_views
+
+    views = split_views(canvas, num_views)  # [V, T, h, w, z]
+    video = np.asarray(vae.decode(encoder.cfg, encoder.params, views.astype(np.float32)))  # [V, F, H, W, 3]
+    v, f, h, w, c = video.shape
+    return video.transpose(1, 2, 0, 3, 4).reshape(f, h, v * w, c)
+
+
+def write_rollout_sheets(npz_path: str | Path, plots: str | Path, encoder_spec: str = SHARD_ENCODER) -> dict[str, Path]:
+    """Contact sheets of the context + imagined future (ACVS rollout j*) and the context +
+    true future of the same held-out window, decoded with the shards' VAE."""
+    from data_pipeline.pipeline import make_encoder
+    from tau0_jax.video_io import write_contact_sheet
+
+    z = np.load(npz_path)
+    context, view_mask = z["context_latents"], z["view_mask"]
+    num_views = int(view_mask.shape[0])
+    encoder = make_encoder(encoder_spec)
+    present = [bool(x) for x in view_mask]
+    out = {}
+    for name, future in (("imagined", z["rollouts"][int(z["chosen"])]), ("true", z["true_future"])):
+        video = decode_canvas(encoder, np.concatenate([context, future], 0), num_views)
+        out[name] = write_contact_sheet(Path(plots) / f"rollout_{name}.png", video, num_views, view_present=present)
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# REPORT.md
+# ----------------------------------------------------------------------------------------
+
+
+def _md_table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(x) for x in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _fmt(x, digits: int = 4) -> str:
+    return "–" if x is None else f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def _records(out: Path) -> dict[str, dict]:
+    from tau0_jax.demo import read_records
+
+    return read_records(out)
+
+
+def _data_section(out: Path) -> list[str]:
+    from data_pipeline import pipeline
+
+    raw = sorted(p for p in (out / "raw").rglob("*") if p.is_file() and p.suffix in (".mcap", ".mp4"))
+    by_dir: dict[str, int] = {}
+    for p in raw:
+        key = str(p.parent.relative_to(out / "raw"))
+        by_dir[key] = by_dir.get(key, 0) + 1
+    lines = ["## 1. Data (SYNTHETIC)", "",
+             "Procedurally rendered table scenes with a scripted gripper policy (`data_pipeline.synthetic`), "
+             "written as real files: MCAP logs in ROS 2 and Foxglove encodings and egocentric MP4s with JSON "
+             "sidecars. **This is synthetic demo data, not robot data.**", "",
+             _md_table(["raw directory", "files"], [[f"`raw/{k}/`", v] for k, v in by_dir.items()]), ""]
+    for split in ("train", "heldout"):
+        d = out / "shards" / split
+        if (d / "index.json").exists():
+            lines += [f"Shards `shards/{split}/`:", "", "```", pipeline.format_inspect(pipeline.inspect(d)), "```", ""]
+    return lines
+
+
+def _training_section(out: Path, records: dict, plots: Path) -> list[str]:
+    lines = ["## 2. Training (interrupted once by SIGTERM, resumed)", ""]
+    rows = []
+    for run, stage in (("vam", "train-vam"), ("acvs", "train-acvs")):
+        metrics = read_metrics(out / run)
+        first, last = loss_decrease(metrics)
+        plot_losses(metrics, plots / f"loss_{run}.png", f"{run.upper()} training losses (metrics.jsonl)")
+        res = records.get(stage, {}).get("resume", {})
+        rows.append([run.upper(), res.get("final_step"), res.get("sigterm_after_step"), res.get("checkpoint_step"),
+                     res.get("resumed_from_step"), _fmt(first), _fmt(last),
+                     "yes" if last < first else "**no**"])
+    lines += [_md_table(["model", "steps", "SIGTERM after step", "checkpoint saved at", "resumed from",
+                         "loss (first 3 logs)", "loss (last 3 logs)", "decreased"], rows), ""]
+    lines += [f"![VAM losses](plots/loss_vam.png)", "", f"![ACVS losses](plots/loss_acvs.png)", ""]
+    return lines
+
+
+def _scores_section(out: Path, plots: Path) -> list[str]:
+    from tau0_jax.inference.plots import plot_scores
+    from tau0_jax.inference.score import read_table
+
+    table = read_table(out / "scores.parquet")
+    cols = table.to_pydict()
+    plot_scores(table, plots / "rcs_scores.png", column="rcs_score")
+    has_value = "acvs_value" in cols
+    if has_value:
+        plot_scores(table, plots / "acvs_values.png", column="acvs_value")
+    kinds = list(dict.fromkeys(cols["candidate_kind"]))
+    rows = []
+    for k in kinds:
+        sel = [i for i, x in enumerate(cols["candidate_kind"]) if x == k]
+        row = [k, len(sel), _fmt(float(np.mean([cols["rcs_score"][i] for i in sel])))]
+        if has_value:
+            row.append(_fmt(float(np.mean([cols["acvs_value"][i] for i in sel]))))
+        rows.append(row)
+    ctx = np.array(cols["context_id"])
+    best_logged = []
+    for c in np.unique(ctx):
+        sel = np.flatnonzero(ctx == c)
+        best_logged.append(cols["candidate_kind"][sel[int(np.argmax(np.array(cols["rcs_score"])[sel]))]] == "logged")
+    lines = ["## 3. Offline scores (`tau0 score` -> `scores.parquet`)", "",
+             f"{len(np.unique(ctx))} held-out windows (robot and failure episodes never trained on), "
+             f"{table.num_rows} candidates: the logged chunk, VAM action-only samples, and the logged chunk "
+             "plus Gaussian noise. RCS = −(re-denoising error), K = 4 shared flow times and noises"
+             + ("; ACVS value = max predicted dense reward of the candidate's rollout." if has_value else "."), "",
+             _md_table(["candidate kind", "rows", "mean RCS"] + (["mean ACVS value"] if has_value else []), rows), "",
+             f"The logged chunk has the best RCS in {sum(best_logged)} of {len(best_logged)} contexts.", "",
+             "![RCS scores](plots/rcs_scores.png)", ""]
+    if has_value:
+        lines += ["![ACVS values](plots/acvs_values.png)", ""]
+    return lines
+
+
+def _ttc_section(out: Path, plots: Path) -> list[str]:
+    ttc = json.loads((out / "ttc.json").read_text())
+    rows = []
+    for d in ttc["decisions"]:
+        t = d["timings_s"]
+        rows.append([d["context_id"], d["label"], d["branch"], _fmt(max(d["rcs"])),
+                     "–" if d["J"] is None else ", ".join(f"{x:.3g}" for x in d["J"]),
+                     _fmt(d["chosen_rollout"]), _fmt(d["mse_to_logged"]["chosen"]),
+                     _fmt(d["mse_to_logged"]["proposals_mean"]),
+                     " / ".join(f"{k} {1e3 * v:.0f}" for k, v in t.items())])
+    lines = ["## 4. Test-time computation (`select_action`)", "",
+             f"γ = {ttc['gamma']:.4g}: the median over held-out contexts of the best VAM-sampled candidate's RCS "
+             "(`calibrate_gamma`), so about half the decisions take the ACVS + LAR branch. N = "
+             f"{len(ttc['decisions'][0]['rcs'])} proposals per decision.", "",
+             _md_table(["context", "γ", "branch", "best RCS", "J (ACVS value per candidate)", "j*",
+                        "MSE to logged: chosen", "MSE to logged: proposals", "time (ms)"], rows), ""]
+    if (out / "ttc_rollouts.npz").exists() and "rollouts" in np.load(out / "ttc_rollouts.npz").files:
+        sheets = write_rollout_sheets(out / "ttc_rollouts.npz", plots)
+        z = np.load(out / "ttc_rollouts.npz")
+        lines += [f"Decoded rollout (context {int(z['context_id'])}): rows are camera views, columns video "
+                  "frames; the first columns decode the clean context latents, the rest the future. The tiny VAE "
+                  "has random weights (no pretrained tiny Wan VAE exists), so frames show its decoding of the "
+                  "latents, not a picture of the scene; compare the imagined and the true future.", "",
+                  f"Imagined (ACVS rollout j* = {int(z['chosen'])}, the LAR condition):", "",
+                  f"![imagined]({sheets['imagined'].relative_to(out)})", "",
+                  "True future of the same window:", "", f"![true]({sheets['true'].relative_to(out)})", ""]
+    return lines
+
+
+def _export_section(out: Path) -> list[str]:
+    check = json.loads((out / "export_check.json").read_text())
+    rows = [[k, _fmt(v["max_abs_err"], 3), _fmt(v["max_abs_ref"], 3), f"{v['rel_err']:.2e}",
+             "yes" if v["reproduced"] else "**no**"] for k, v in check.items() if isinstance(v, dict)]
+    return ["## 5. PyTorch export (`tau0 export-torch` -> `torch/`)", "",
+            f"The same {check['contexts']} held-out inputs through JAX (the training checkpoint) and PyTorch "
+            f"(`tau0_jax.torch_models.from_pretrained`), fp32; reproduced = max error ≤ {check['tolerance_rel']:g} × "
+            "output magnitude.", "",
+            _md_table(["output", "max abs error", "max abs output", "relative", "reproduced"], rows), ""]
+
+
+def _timing_section(records: dict) -> list[str]:
+    rows = [[r["stage"], r["what"], f"{r['seconds']:.1f}", r["finished"]] for r in records.values()]
+    total = sum(r["seconds"] for r in records.values())
+    return ["## 6. Timing per stage", "",
+            _md_table(["stage", "what", "seconds", "finished (UTC)"], rows + [["**total**", "", f"{total:.1f}", ""]]),
+            "", "Wall-clock seconds on this machine (2 CPU devices), without this report stage.", ""]
+
+
+def write_report(out: str | Path) -> Path:
+    """Write `<out>/REPORT.md` and `<out>/plots/*.png` from the demo's artefacts."""
+    out = Path(out)
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    records = _records(out)
+    sizes = json.loads((out / ".demo" / "sizes.json").read_text()) if (out / ".demo" / "sizes.json").exists() else {}
+    lines = ["# tau0-jax demo report", "",
+             f"`python -m tau0_jax.demo` ({sizes.get('name', '?')} sizes) on 2 CPU devices. **All data here is "
+             "SYNTHETIC** and the models are CPU-sized (`experiments/vam_tiny_demo.py`, `experiments/acvs_tiny_demo.py`): the "
+             "numbers show that every stage runs and connects, not model quality.", ""]
+    lines += _data_section(out)
+    lines += _training_section(out, records, plots)
+    lines += _scores_section(out, plots)
+    lines += _ttc_section(out, plots)
+    lines += _export_section(out)
+    lines += _timing_section(records)
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines))
+    return path
