@@ -378,8 +378,8 @@ def run_stages(out: Path, sizes: Sizes, *, force: bool = False, only: tuple[str,
         demo.info = {}
         t0 = time.perf_counter()
         demo.stage = stage.name
-        for old_log in (out / "logs").glob(f"{stage.name}*.log"):
-            old_log.unlink()
+        for old_log in [out / "logs" / f"{stage.name}.log", *(out / "logs").glob(f"{stage.name}-*.log")]:
+            _remove(old_log)
         stage.run(demo)
         seconds = time.perf_counter() - t0
         record = {"stage": stage.name, "what": stage.what, "seconds": seconds, "sizes": sizes.name,

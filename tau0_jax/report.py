@@ -169,18 +169,23 @@ def _data_section(out: Path) -> list[str]:
 
 
 def _training_section(out: Path, records: dict, plots: Path) -> list[str]:
-    lines = ["## 2. Training (interrupted once by SIGTERM, resumed)", ""]
+    lines = ["## 2. Training (`tau0 train`; VAM interrupted once by SIGTERM and resumed)", "",
+             "Both runs side by side on the 2-device mesh (fsdp = 2), loader over `shards/train/`, checkpoints "
+             "under `<run>/checkpoints/`. The VAM run got SIGTERM half-way (a preemption: it saved a checkpoint "
+             "and exited); the same command then resumed from that checkpoint, and its step counter and "
+             "metrics.jsonl continue where it stopped.", ""]
     rows = []
-    for run, stage in (("vam", "train-vam"), ("acvs", "train-acvs")):
+    for run in ("vam", "acvs"):
         metrics = read_metrics(out / run)
         first, last = loss_decrease(metrics)
         plot_losses(metrics, plots / f"loss_{run}.png", f"{run.upper()} training losses (metrics.jsonl)")
-        res = records.get(stage, {}).get("resume", {})
-        rows.append([run.upper(), res.get("final_step"), res.get("sigterm_after_step"), res.get("checkpoint_step"),
-                     res.get("resumed_from_step"), _fmt(first), _fmt(last),
-                     "yes" if last < first else "**no**"])
-    lines += [_md_table(["model", "steps", "SIGTERM after step", "checkpoint saved at", "resumed from",
-                         "loss (first 3 logs)", "loss (last 3 logs)", "decreased"], rows), ""]
+        res = records.get("train", {}).get(run, {})
+        rows.append([run.upper(), res.get("final_step"), _fmt(res.get("sigterm_after_step")),
+                     _fmt(res.get("checkpoint_step") if "resumed_from_step" in res else None),
+                     _fmt(res.get("resumed_from_step")), _fmt(first), _fmt(last),
+                     "yes" if last < first else "**no**", _fmt(res.get("seconds"), 3)])
+    lines += [_md_table(["model", "steps", "SIGTERM after step", "checkpoint at interruption", "resumed from",
+                         "loss (first 3 logs)", "loss (last 3 logs)", "decreased", "seconds"], rows), ""]
     lines += [f"![VAM losses](plots/loss_vam.png)", "", f"![ACVS losses](plots/loss_acvs.png)", ""]
     return lines
 

@@ -50,14 +50,16 @@ def test_quick_demo_end_to_end(tmp_path):
     names = sorted(p.name for p in (out / "shards" / "train").glob("*.array_record"))
     assert {n.split("-")[0] for n in names} == {"robot", "failure", "umi", "ego"}, names
 
-    # training: the loss fell; SIGTERM mid-run, then the step counter continued from the checkpoint
-    for run, stage, steps in (("vam", "train-vam", demo.QUICK.vam_steps), ("acvs", "train-acvs", demo.QUICK.acvs_steps)):
+    # training: the losses fell; VAM got SIGTERM mid-run and the step counter continued from its checkpoint
+    for run, steps in (("vam", demo.QUICK.vam_steps), ("acvs", demo.QUICK.acvs_steps)):
         first, last = report.loss_decrease(report.read_metrics(out / run))
         assert last < first, (run, first, last)
-        res = records[stage]["resume"]
-        assert 0 < res["checkpoint_step"] < steps and res["resumed_from_step"] == res["checkpoint_step"], res
-        assert res["final_step"] == steps
+        assert records["train"][run]["final_step"] == steps
         assert (out / run / "checkpoints" / str(steps)).is_dir()
+    res = records["train"]["vam"]
+    assert 0 < res["checkpoint_step"] < demo.QUICK.vam_steps and res["resumed_from_step"] == res["checkpoint_step"]
+    logged = [json.loads(x)["step"] for x in (out / "vam" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(set(logged)) and res["checkpoint_step"] < logged[-1]
 
     # scores: every candidate scored, finite, and they differ
     table = read_table(out / "scores.parquet").to_pydict()

@@ -175,16 +175,10 @@ def test_acvs_velocities_match_jax(acvs_export, inputs):
     close(tr.numpy(), v_r)
 
 
-def test_transformer_dir_is_a_plain_diffusers_model(vam_export, inputs, tmp_path, monkeypatch):
+def test_transformer_dir_is_a_plain_diffusers_model(vam_export, inputs, tmp_path):
     """OUT/transformer loads with WanTransformer3DModel.from_pretrained (also sharded) and its
     own forward equals wan.forward of params["video"]."""
     from diffusers import WanTransformer3DModel
-    from diffusers.utils import is_accelerate_available
-
-    if not is_accelerate_available():
-        # diffusers 0.43 refuses from_pretrained for classes with _keep_in_fp32_modules without
-        # `accelerate` (not installed here); fp32 loading is the same without that list.
-        monkeypatch.setattr(WanTransformer3DModel, "_keep_in_fp32_modules", None)
     params, _, _ = vam_export
     out = te.export_params(tmp_path / "sharded", "vam", VAM_CFG, params, max_shard_bytes=20_000)
     files = sorted(p.name for p in (out / "transformer").iterdir())
