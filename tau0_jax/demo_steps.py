@@ -52,9 +52,13 @@ def score_input(out: Path, sizes) -> None:
     path = score.build_input_from_shards(out / "score_input.array_record", loader_cfg, vam_cfg=vam_cfg,
                                          vam_params=vam_params, num_contexts=sizes.score_contexts,
                                          num_sampled=sizes.sampled, num_perturbed=sizes.perturbed, seed=0)
-    samples = Loader(loader_cfg, process_index=0, process_count=1).samples()
-    futures = np.stack([samples[i]["latents"][vam_cfg.n_context:] for i in range(sizes.score_contexts)])
-    np.savez(out / "score_input_futures.npz", future_latents=futures)  # [C, H_v, H, V·W, C_z]
+    loader = Loader(loader_cfg, process_index=0, process_count=1)
+    samples = loader.samples()  # the same stream build_input_from_shards read: context i is sample i
+    picked = [samples[i] for i in range(sizes.score_contexts)]
+    np.savez(out / "score_input_futures.npz",
+             future_latents=np.stack([s["latents"][vam_cfg.n_context:] for s in picked]),  # [C, H_v, H, V·W, C_z]
+             windows=np.stack([s["window"] for s in picked]),  # [C, 4] (source id, set, episode, current latent)
+             views=np.array(loader.layout.views))
     print(f"wrote {path}: {sizes.score_contexts} held-out contexts x {1 + sizes.sampled + sizes.perturbed} "
           f"candidates (1 logged, {sizes.sampled} VAM-sampled, {sizes.perturbed} perturbed); jax {jax.__version__}")
 
@@ -82,7 +86,7 @@ def ttc(out: Path, sizes) -> None:
     _, acvs_cfg, acvs_params = score.load_model(out / "acvs", mesh)
     gamma = calibrated_gamma(score.read_table(out / "scores.parquet"))
     inp = score.ScoreInput(out / "score_input.array_record")
-    futures = np.load(out / "score_input_futures.npz")["future_latents"]
+    futures = np.load(out / "score_input_futures.npz")
     print(f"γ = {gamma:.4g} (median best-sampled RCS over {len(inp)} held-out contexts)", flush=True)
     decisions, rollouts = [], {}
 
@@ -105,7 +109,8 @@ def ttc(out: Path, sizes) -> None:
         if rec.rollouts is not None and not rollouts:
             rollouts.update(context_id=d["context_id"], rollouts=rec.rollouts, chosen=rec.chosen_rollout,
                             J=rec.J, rewards=rec.rewards, context_latents=batch["context_latents"][0],
-                            view_mask=batch["view_mask"][0], true_future=futures[c])
+                            view_mask=batch["view_mask"][0], true_future=futures["future_latents"][c],
+                            window=futures["windows"][c], views=futures["views"])
 
     for c in range(min(sizes.ttc_contexts, len(inp))):
         decide(c, gamma, "calibrated γ")

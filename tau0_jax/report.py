@@ -10,7 +10,8 @@ Plots (matplotlib, Agg backend), under `<out>/plots/`:
   value) of each candidate (tau0_jax.inference.plots.plot_scores);
 - `rollout_imagined.png` / `rollout_true.png`: contact sheets (tau0_jax.video_io) of the
   context + the ACVS rollout that LAR re-queried with, and context + the true future,
-  decoded per view with the tiny VAE that encoded the shards.
+  decoded per view with the tiny VAE that encoded the shards; `rollout_scene.png`: the
+  camera frames of the same window.
 
 Every number in the report is read from an artefact (metrics.jsonl, scores.parquet,
 ttc.json, export_check.json, the stage records), none is typed in.
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["write_report", "read_metrics", "loss_terms", "loss_decrease", "plot_losses", "decode_canvas",
-           "write_rollout_sheets", "SHARD_ENCODER"]
+           "write_rollout_sheets", "write_scene_sheet", "SHARD_ENCODER"]
 
 SHARD_ENCODER = "vae-tiny:0"  # the encoder spec the demo's `data_pipeline build` used
 _NOT_LOSSES = ("lr", "grad_norm", "skipped", "step_finite", "step_time_s", "samples_per_s", "tokens_per_s",
@@ -125,6 +126,31 @@ def write_rollout_sheets(npz_path: str | Path, plots: str | Path, encoder_spec: 
         video = decode_canvas(encoder, np.concatenate([context, future], 0), num_views)
         out[name] = write_contact_sheet(Path(plots) / f"rollout_{name}.png", video, num_views, view_present=present)
     return out
+
+
+def write_scene_sheet(out: str | Path, npz_path: str | Path, plots: str | Path) -> Path | None:
+    """Contact sheet of the camera frames (the ingested episode's pixels, not latents) that the
+    rollout's held-out window covers: its context and true future, one row per canvas view."""
+    from data_pipeline.episode_files import load_episode
+    from data_pipeline.shards import ShardSet
+    from tau0_jax.demo_steps import heldout_loader_config
+    from tau0_jax.video_io import write_contact_sheet
+
+    out, z = Path(out), np.load(npz_path)
+    if "window" not in z.files:
+        return None
+    _, _, episode, current = (int(x) for x in z["window"])
+    ref = ShardSet.open(out / "shards" / "heldout").episodes[episode]
+    ep = load_episode(out / "episodes" / "heldout" / ref.source / f"{ref.episode_id}.npz")
+    g = heldout_loader_config(out).geometry
+    first = g.video_frames_of_latent(current - g.memory_frames)[0]
+    last = g.video_frames_of_latent(current + g.future_frames)[1]
+    views = [str(v) for v in z["views"]]
+    size = next(iter(ep.frames.values())).shape[1:3]
+    canvas = np.concatenate([ep.frames[v][first:last + 1] if v in ep.frames else
+                             np.zeros((last + 1 - first, *size, 3), np.uint8) for v in views], axis=2)
+    return write_contact_sheet(Path(plots) / "rollout_scene.png", canvas, len(views),
+                               view_present=[v in ep.frames for v in views])
 
 
 # ----------------------------------------------------------------------------------------
@@ -241,14 +267,23 @@ def _ttc_section(out: Path, plots: Path) -> list[str]:
              "(`calibrate_gamma`), so about half the decisions take the ACVS + LAR branch. N = "
              f"{len(ttc['decisions'][0]['rcs'])} proposals per decision.", "",
              _md_table(["context", "γ", "branch", "best RCS", "J (ACVS value per candidate)", "j*",
-                        "MSE to logged: chosen", "MSE to logged: proposals", "time (ms)"], rows), ""]
+                        "MSE to logged: chosen", "MSE to logged: proposals", "time (ms)"], rows), "",
+             "MSE to logged: mean squared difference (normalised units, observed dims) between the chosen chunk, or "
+             "the average proposal, and the held-out logged chunk. Times are per stage; the first decision's "
+             "include compilation.", ""]
     if (out / "ttc_rollouts.npz").exists() and "rollouts" in np.load(out / "ttc_rollouts.npz").files:
-        sheets = write_rollout_sheets(out / "ttc_rollouts.npz", plots)
         z = np.load(out / "ttc_rollouts.npz")
-        lines += [f"Decoded rollout (context {int(z['context_id'])}): rows are camera views, columns video "
-                  "frames; the first columns decode the clean context latents, the rest the future. The tiny VAE "
-                  "has random weights (no pretrained tiny Wan VAE exists), so frames show its decoding of the "
-                  "latents, not a picture of the scene; compare the imagined and the true future.", "",
+        scene = write_scene_sheet(out, out / "ttc_rollouts.npz", plots)
+        sheets = write_rollout_sheets(out / "ttc_rollouts.npz", plots)
+        lines += [f"The ACVS branch on context {int(z['context_id'])}. Contact sheets: one row per canvas view "
+                  f"({', '.join(str(v) for v in z['views'])}; grey = view absent), one column per video frame, "
+                  "context first, then the future.", ""]
+        if scene is not None:
+            lines += ["Camera frames of the window (the ingested pixels):", "",
+                      f"![scene]({scene.relative_to(out)})", ""]
+        lines += ["Latents decoded with the tiny VAE that encoded the shards. Its weights are random (there is no "
+                  "pretrained tiny Wan VAE), so the decoded frames are not pictures of the scene; compare the "
+                  "imagined future with the true one.", "",
                   f"Imagined (ACVS rollout j* = {int(z['chosen'])}, the LAR condition):", "",
                   f"![imagined]({sheets['imagined'].relative_to(out)})", "",
                   "True future of the same window:", "", f"![true]({sheets['true'].relative_to(out)})", ""]

@@ -87,6 +87,7 @@ def _beta_quantile(q: jax.Array, a: float, b: float, iters: int = 60) -> jax.Arr
     return 0.5 * (lo + hi)
 
 
+@functools.partial(jax.jit, static_argnames=("cfg",))
 def time_quantile(q: jax.Array, cfg: TimeSamplerConfig) -> jax.Array:
     """F⁻¹(q): the flow time at quantile q ∈ [0, 1] of `flow.sample_time(·, cfg)`.
 

@@ -8,7 +8,8 @@ A set of C contexts, each with N candidate chunks (N fixed within a file), as ei
   `__meta__` (UTF-8 JSON: {"kind": "score_context", "schema_version": 1, "context_id": int,
   plus free-form provenance such as "episode_id"}), the encoding of
   `data_pipeline.shards.encode_record`; or
-- `*.npz`: the same arrays with a leading context dim, plus `context_id [C] int64`.
+- `*.npz`: the same arrays with a leading context dim, plus `context_id [C] int64` (read
+  whole into memory: use ArrayRecord for large sets, it is read one batch at a time).
 
 | array            | shape (per context)      | meaning                                              |
 |------------------|--------------------------|------------------------------------------------------|
@@ -127,6 +128,10 @@ class ScoreInput:
         else:
             recs = [self._record(i) for i in range(start, stop)]
             batch = {k: np.stack([r[k] for r in recs]) for k in FIELDS + ("context_id",)}
+        kinds = batch["candidate_kind"]
+        if kinds.size and (kinds.min() < 0 or kinds.max() >= len(KINDS)):
+            raise ValueError(f"{self.path}: contexts [{start}, {stop}) have candidate_kind values outside "
+                             f"[0, {len(KINDS)}) ({KINDS})")
         if hasattr(self, "shapes"):
             bad = {k: (batch[k].shape[1:], s) for k, s in self.shapes.items() if batch[k].shape[1:] != s}
             if bad:
@@ -344,8 +349,7 @@ def _part_table(batch: dict, scores: np.ndarray, values: np.ndarray | None):
     cols = {
         "context_id": pa.array(np.repeat(batch["context_id"].astype(np.int64), n)),
         "candidate_id": pa.array(np.tile(np.arange(n, dtype=np.int32), c)),
-        "candidate_kind": pa.array([KINDS[int(k)] if 0 <= int(k) < len(KINDS) else "given"
-                                    for k in batch["candidate_kind"].reshape(-1)]),
+        "candidate_kind": pa.array([KINDS[int(k)] for k in batch["candidate_kind"].reshape(-1)]),
         "rcs_score": pa.array(scores.reshape(-1)),
     }
     if values is not None:

@@ -1,8 +1,6 @@
 """RCS: the vectorised scorer equals a per-candidate loop, is permutation-equivariant, and
 its time grid follows the training time distribution."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,7 +110,7 @@ def test_time_quantile_matches_the_training_sampler(time_cfg):
 
 
 def test_stratified_grid_has_one_time_per_stratum():
-    cfg = dataclasses.replace(VAMConfig.tiny())
+    cfg = VAMConfig.tiny()
     K = 8
     edges = np.asarray(rcs.time_quantile(np.arange(K + 1) / K, cfg.action.time))
     for seed in range(3):
