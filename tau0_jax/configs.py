@@ -112,31 +112,53 @@ def _coerce(value: str, annotation: Any, key: str) -> Any:
     raise ConfigError(f"{key}: fields of type {annotation} cannot be set from the command line")
 
 
-def _set_path(cfg: Any, path: list[str], value: str, full_key: str) -> Any:
+def _apply_tree(cfg: Any, tree: dict[str, Any], prefix: str) -> Any:
+    """Replace the fields named in `tree` ({name: value string | subtree}) in one
+    `dataclasses.replace` per nested config, so that linked fields checked in
+    `__post_init__` (e.g. a horizon and the frames it must divide into) can change together."""
     if not dataclasses.is_dataclass(cfg):
-        raise ConfigError(f"unknown config key {full_key!r}: {type(cfg).__name__} has no fields")
+        raise ConfigError(f"unknown config key {prefix.rstrip('.')!r}: {type(cfg).__name__} has no fields")
     names = {f.name for f in dataclasses.fields(cfg)}
-    head = path[0]
-    if head not in names:
-        raise ConfigError(
-            f"unknown config key {full_key!r}: {type(cfg).__name__} has no field {head!r} "
-            f"(fields: {', '.join(sorted(names))})"
-        )
-    current = getattr(cfg, head)
-    if len(path) > 1:
-        return dataclasses.replace(cfg, **{head: _set_path(current, path[1:], value, full_key)})
-    if dataclasses.is_dataclass(current):
-        raise ConfigError(f"{full_key!r} is a nested config; set one of its fields instead")
     hints = typing.get_type_hints(type(cfg))
-    return dataclasses.replace(cfg, **{head: _coerce(value, hints[head], full_key)})
+    changes = {}
+    for head, sub in tree.items():
+        key = prefix + head
+        if head not in names:
+            raise ConfigError(
+                f"unknown config key {key!r}: {type(cfg).__name__} has no field {head!r} "
+                f"(fields: {', '.join(sorted(names))})"
+            )
+        current = getattr(cfg, head)
+        if isinstance(sub, dict):
+            changes[head] = _apply_tree(current, sub, key + ".")
+        elif dataclasses.is_dataclass(current):
+            raise ConfigError(f"{key!r} is a nested config; set one of its fields instead")
+        else:
+            changes[head] = _coerce(sub, hints[head], key)
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ConfigError as e:
+        raise ConfigError(f"overrides of {prefix.rstrip('.') or type(cfg).__name__}: {e}") from None
 
 
 def apply_overrides(cfg: Any, overrides: Iterable[str]) -> Any:
-    """Apply `key=value` strings (dotted keys walk nested configs) to a frozen config."""
+    """Apply `key=value` strings (dotted keys walk nested configs) to a frozen config.
+
+    All overrides are applied together (a later one for the same key wins), so fields that
+    are validated against each other can be changed in one command line."""
+    tree: dict[str, Any] = {}
     for text in overrides:
         path, value = parse_override(text)
-        cfg = _set_path(cfg, path, value, ".".join(path))
-    return cfg
+        node = tree
+        for i, part in enumerate(path[:-1]):
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"override {text!r}: {'.'.join(path[:i + 1])!r} was also set to a value")
+            node = nxt
+        if isinstance(node.get(path[-1]), dict):
+            raise ConfigError(f"override {text!r}: {'.'.join(path)!r} is a nested config; set one of its fields")
+        node[path[-1]] = value
+    return _apply_tree(cfg, tree, "") if tree else cfg
 
 
 def to_dict(cfg: Any) -> dict:

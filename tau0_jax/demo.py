@@ -68,14 +68,13 @@ class Sizes:
     score_contexts: int  # held-out windows in scores.parquet
     sampled: int  # VAM-sampled candidates per scored context (plus 1 logged + `perturbed`)
     perturbed: int
-    ttc_contexts: int  # select_action decisions
-    ttc_candidates: int  # N proposals per decision
+    ttc_candidates: int  # N proposals per select_action decision (one decision per scored context)
 
 
 FULL = Sizes("full", (8, 4, 2, 2), (3, 2, 0, 0), vam_steps=300, acvs_steps=300, checkpoint_every=50,
-             score_contexts=16, sampled=3, perturbed=2, ttc_contexts=4, ttc_candidates=4)
+             score_contexts=16, sampled=3, perturbed=2, ttc_candidates=4)
 QUICK = Sizes("quick", (4, 2, 1, 1), (2, 1, 0, 0), vam_steps=80, acvs_steps=80, checkpoint_every=20,
-              score_contexts=8, sampled=2, perturbed=2, ttc_contexts=2, ttc_candidates=4)
+              score_contexts=8, sampled=2, perturbed=2, ttc_candidates=4)
 SIZES = {s.name: s for s in (FULL, QUICK)}
 
 

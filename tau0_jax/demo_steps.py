@@ -3,7 +3,7 @@ each in a fresh interpreter like the CLI stages; see tau0_jax.demo).
 
     score-input   held-out windows -> score_input.array_record (inference.score.build_input_from_shards)
                   + their true future latents (score_input_futures.npz, for the report)
-    ttc           select_action on held-out contexts, γ calibrated on scores.parquet -> ttc.json,
+    ttc           select_action on held-out contexts, γ calibrated on their best RCS -> ttc.json,
                   ttc_rollouts.npz (the ACVS rollouts of the decisions that took that branch)
     export-check  the PyTorch exports against JAX on the same held-out inputs -> export_check.json
     report        REPORT.md + plots (tau0_jax.report)
@@ -63,19 +63,6 @@ def score_input(out: Path, sizes) -> None:
           f"candidates (1 logged, {sizes.sampled} VAM-sampled, {sizes.perturbed} perturbed); jax {jax.__version__}")
 
 
-def calibrated_gamma(table, quantile: float = 0.5) -> float:
-    """γ from the held-out table: the `quantile` of the best VAM-*sampled* candidate's RCS
-    per context, i.e. of what select_action compares with γ (its N proposals are samples)."""
-    from tau0_jax.inference.ttc import calibrate_gamma
-
-    cols = table.to_pydict()
-    best: dict[int, float] = {}
-    for c, k, s in zip(cols["context_id"], cols["candidate_kind"], cols["rcs_score"]):
-        if k == "sampled":
-            best[c] = max(best.get(c, -np.inf), s)
-    return calibrate_gamma(np.array(list(best.values())), quantile)
-
-
 def ttc(out: Path, sizes) -> None:
     import jax
 
@@ -84,13 +71,11 @@ def ttc(out: Path, sizes) -> None:
     mesh = _mesh()
     _, vam_cfg, vam_params = score.load_model(out / "vam", mesh)
     _, acvs_cfg, acvs_params = score.load_model(out / "acvs", mesh)
-    gamma = calibrated_gamma(score.read_table(out / "scores.parquet"))
     inp = score.ScoreInput(out / "score_input.array_record")
     futures = np.load(out / "score_input_futures.npz")
-    print(f"γ = {gamma:.4g} (median best-sampled RCS over {len(inp)} held-out contexts)", flush=True)
     decisions, rollouts = [], {}
 
-    def decide(c: int, g: float, label: str) -> None:
+    def decide(c: int, g: float, label: str) -> float:
         batch = inp.read(c, c + 1)
         cfg = ttc_lib.TTCConfig(num_candidates=sizes.ttc_candidates, gamma=g)
         action, rec = ttc_lib.select_action(vam_cfg, vam_params, score._batch_context(batch),
@@ -111,14 +96,23 @@ def ttc(out: Path, sizes) -> None:
                             J=rec.J, rewards=rec.rewards, context_latents=batch["context_latents"][0],
                             view_mask=batch["view_mask"][0], true_future=futures["future_latents"][c],
                             window=futures["windows"][c], views=futures["views"])
+        return float(rec.scores[rec.best])
 
-    for c in range(min(sizes.ttc_contexts, len(inp))):
+    # γ calibration (paper §6.2): the median of the best RCS that these decisions see. A first
+    # pass with γ = -inf only proposes and scores (each context's rng is fixed, so the second
+    # pass sees the same proposals and scores); then about half the decisions take ACVS + LAR.
+    best = [decide(c, float("-inf"), "calibration") for c in range(len(inp))]
+    gamma = ttc_lib.calibrate_gamma(np.array(best), 0.5)
+    decisions.clear()
+    print(f"γ = {gamma:.4g} (median best RCS over {len(inp)} held-out contexts)", flush=True)
+    for c in range(len(inp)):  # every held-out context: each decision is milliseconds once compiled
         decide(c, gamma, "calibrated γ")
     if not rollouts:  # no decision needed ACVS: show the branch once on context 0 with γ = +inf
         decide(0, float("inf"), "γ = +inf (forced ACVS + LAR)")
     inp.close()
     np.savez(out / "ttc_rollouts.npz", **{k: np.asarray(v) for k, v in rollouts.items()})
-    (out / "ttc.json").write_text(json.dumps({"gamma": gamma, "gamma_quantile": 0.5, "decisions": decisions},
+    (out / "ttc.json").write_text(json.dumps({"gamma": gamma, "gamma_quantile": 0.5, "calibration_best_rcs": best,
+                                              "decisions": decisions},
                                              indent=1))
     print(f"wrote {out / 'ttc.json'} ({len(decisions)} decisions) and {out / 'ttc_rollouts.npz'}")
 

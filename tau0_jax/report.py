@@ -235,6 +235,8 @@ def _scores_section(out: Path, plots: Path) -> list[str]:
             row.append(_fmt(float(np.mean([cols["acvs_value"][i] for i in sel]))))
         rows.append(row)
     ctx = np.array(cols["context_id"])
+    spread = float(np.mean([np.ptp(np.array(cols["acvs_value"])[ctx == c]) for c in np.unique(ctx)])) \
+        if has_value else None
     best_logged = []
     for c in np.unique(ctx):
         sel = np.flatnonzero(ctx == c)
@@ -245,7 +247,11 @@ def _scores_section(out: Path, plots: Path) -> list[str]:
              "plus Gaussian noise. RCS = −(re-denoising error), K = 4 shared flow times and noises"
              + ("; ACVS value = max predicted dense reward of the candidate's rollout." if has_value else "."), "",
              _md_table(["candidate kind", "rows", "mean RCS"] + (["mean ACVS value"] if has_value else []), rows), "",
-             f"The logged chunk has the best RCS in {sum(best_logged)} of {len(best_logged)} contexts.", "",
+             f"The logged chunk has the best RCS in {sum(best_logged)} of {len(best_logged)} contexts."
+             + (f" ACVS value spread over the candidates of a context (max − min, mean over contexts): "
+                f"{_fmt(spread)}, against a spread over contexts of {_fmt(float(np.ptp(cols['acvs_value'])))}: "
+                "values near equal across candidates mean the tiny ACVS has not (yet) learned to tell the "
+                "chunks apart." if has_value else ""), "",
              "![RCS scores](plots/rcs_scores.png)", ""]
     if has_value:
         lines += ["![ACVS values](plots/acvs_values.png)", ""]
@@ -263,9 +269,11 @@ def _ttc_section(out: Path, plots: Path) -> list[str]:
                      _fmt(d["mse_to_logged"]["proposals_mean"]),
                      " / ".join(f"{k} {1e3 * v:.0f}" for k, v in t.items())])
     lines = ["## 4. Test-time computation (`select_action`)", "",
-             f"γ = {ttc['gamma']:.4g}: the median over held-out contexts of the best VAM-sampled candidate's RCS "
-             "(`calibrate_gamma`), so about half the decisions take the ACVS + LAR branch. N = "
-             f"{len(ttc['decisions'][0]['rcs'])} proposals per decision.", "",
+             f"One decision per held-out context. γ = {ttc['gamma']:.4g}: the median over those contexts of the "
+             "best RCS of their proposals (`calibrate_gamma` on a first pass with γ = −∞; each context's rng is "
+             "fixed, so the decisions see the same proposals), so about half take the ACVS + LAR branch; here "
+             f"{sum(d['branch'] == 'lar' for d in ttc['decisions'])} of {len(ttc['decisions'])} did. "
+             f"N = {len(ttc['decisions'][0]['rcs'])} proposals per decision.", "",
              _md_table(["context", "γ", "branch", "best RCS", "J (ACVS value per candidate)", "j*",
                         "MSE to logged: chosen", "MSE to logged: proposals", "time (ms)"], rows), "",
              "MSE to logged: mean squared difference (normalised units, observed dims) between the chosen chunk, or "

@@ -57,3 +57,30 @@ def test_wan_from_diffusers_config():
     assert WanConfig.from_diffusers_config(d) == WanConfig.ti2v_5b()
     with pytest.raises(ConfigError, match="image_dim"):
         WanConfig.from_diffusers_config({**d, "image_dim": 1280})
+
+
+@register
+class _Linked:
+    horizon: int = 4
+    frames: int = 2
+
+    def __post_init__(self):
+        if self.horizon % self.frames:
+            raise ConfigError(f"horizon={self.horizon} does not divide into frames={self.frames}")
+
+
+@register
+class _HasLinked:
+    geo: _Linked = _Linked()
+
+
+def test_linked_fields_change_together():
+    # 4/2 -> 9/3 passes through no invalid intermediate config
+    cfg = apply_overrides(_HasLinked(), ["geo.horizon=9", "geo.frames=3"])
+    assert (cfg.geo.horizon, cfg.geo.frames) == (9, 3)
+    with pytest.raises(ConfigError, match="horizon=9 does not divide into frames=2"):
+        apply_overrides(_HasLinked(), ["geo.horizon=9"])
+
+
+def test_last_override_wins():
+    assert apply_overrides(_Outer(), ["lr=1", "lr=2"]).lr == 2.0

@@ -81,7 +81,7 @@ def test_quick_demo_end_to_end(tmp_path):
 
     # the report and its plots
     text = (out / "REPORT.md").read_text()
-    for png in ("loss_vam", "loss_acvs", "rcs_scores", "acvs_values", "rollout_imagined", "rollout_true"):
+    for png in ("loss_vam", "loss_acvs", "rcs_scores", "acvs_values", "rollout_imagined", "rollout_true", "rollout_scene"):
         data = (out / "plots" / f"{png}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000, png
         assert f"plots/{png}.png" in text
