@@ -17,9 +17,11 @@ Stages (the table `STAGES` below; each is one or two subprocesses, printed live)
     report        python -m tau0_jax.demo --step ...    REPORT.md + PNG plots (tau0_jax.report)
 
 Re-running reuses what is done: a stage is skipped when its completion record
-(`<out>/.demo/<stage>.json`) and its outputs exist; `--force` redoes every stage (its
-outputs are removed first), and once a stage is redone every later stage is redone too.
+(`<out>/.demo/<stage>.json`) and its outputs exist; `--force` redoes the stages that run
+(their outputs are removed first), and once a stage is redone every later stage is redone
+too. `--only a,b` runs just those stages (skipping the done ones unless --force).
 `--quick` is the reduced demo the CI test runs (fewer episodes and steps, same stages).
+Measured on the shared 2-core machine: full 4.7 min (load average ~4) to 6.8 min (~8).
 
 Every subprocess runs on CPU with 2 host devices (JAX_PLATFORMS / XLA_FLAGS are set
 before JAX is imported, here and in the children). Stage output goes to the terminal as it
@@ -411,7 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo", help="run directory (default: runs/demo)")
     p.add_argument("--quick", action="store_true", help="the reduced demo (CI test): fewer episodes and steps")
-    p.add_argument("--force", action="store_true", help="redo every stage (removes its outputs first)")
+    p.add_argument("--force", action="store_true",
+                   help="redo the stages that run (all, or those of --only), removing their outputs first")
     p.add_argument("--only", default="", help=f"comma-separated stages to run (of {', '.join(STAGE_NAMES)})")
     p.add_argument("--list", action="store_true", help="list the stages and whether each is done, then exit")
     p.add_argument("--step", choices=("score-input", "ttc", "export-check", "report"), help=argparse.SUPPRESS)

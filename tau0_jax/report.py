@@ -277,8 +277,11 @@ def _ttc_section(out: Path, plots: Path) -> list[str]:
              _md_table(["context", "γ", "branch", "best RCS", "J (ACVS value per candidate)", "j*",
                         "MSE to logged: chosen", "MSE to logged: proposals", "time (ms)"], rows), "",
              "MSE to logged: mean squared difference (normalised units, observed dims) between the chosen chunk, or "
-             "the average proposal, and the held-out logged chunk. Times are per stage; the first decision's "
-             "include compilation.", ""]
+             "the average proposal, and the held-out logged chunk; over all decisions "
+             f"{_fmt(float(np.mean([d['mse_to_logged']['chosen'] for d in ttc['decisions']])))} for the chosen chunk vs "
+             f"{_fmt(float(np.mean([d['mse_to_logged']['proposals_mean'] for d in ttc['decisions']])))} for a proposal "
+             "on average. Times are per stage; the first decision's (and the first ACVS + LAR's) include "
+             "compilation.", ""]
     if (out / "ttc_rollouts.npz").exists() and "rollouts" in np.load(out / "ttc_rollouts.npz").files:
         z = np.load(out / "ttc_rollouts.npz")
         scene = write_scene_sheet(out, out / "ttc_rollouts.npz", plots)

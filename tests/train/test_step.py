@@ -22,7 +22,12 @@ def experiment(kind: str, **train):
     """The tiny experiment of each kind (experiments/<kind>_tiny.py), synthetic batches."""
     if kind == "mlp":
         return mlp_experiment(**train)
-    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"), ["optimizer.warmup_steps=0"])
+    # Adam's first update is lr·g/(|g| + eps): with eps=1e-8 it is a sign function of every
+    # near-zero gradient, which amplifies float-summation-order differences between meshes
+    # into ±lr jumps. eps=1e-3 keeps the update a smooth function of the gradient, so the
+    # comparison tests the sharding, not the sign of a rounding error.
+    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"),
+                          ["optimizer.warmup_steps=0", "optimizer.eps=1e-3"])
     return replace_train(cfg, **{"global_batch": 4, **train})
 
 
