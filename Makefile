@@ -17,12 +17,15 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
+# Two pytest workers, one file each at a time: XLA compiles single-threaded, so two
+# workers keep both cores busy (each worker has its own 2 host devices).
+PYTEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest tests -q
+	$(PY) -m pytest tests -q -n $(PYTEST_WORKERS) --dist loadfile
 
 # Local iteration: everything but the tests marked slow.
 test-fast: $(STAMP)
-	$(PY) -m pytest tests -q -m "not slow"
+	$(PY) -m pytest tests -q -n $(PYTEST_WORKERS) --dist loadfile -m "not slow"
 
 demo: $(STAMP)
 	$(PY) -m tau0_jax.demo
