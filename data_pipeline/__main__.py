@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="episode files -> encoded, labelled ArrayRecord shards")
     p.add_argument("episodes", help="episodes directory written by ingest")
     p.add_argument("--out", required=True, help="shard set directory")
-    p.add_argument("--encoder", default="vae-tiny", help="vae-tiny[:seed] | pixel-pool[:z]")
+    p.add_argument("--encoder", default="vae-tiny",
+                   help="vae-tiny[:seed] | pixel-pool[:z] | vae:<dir> (a `tau0 convert-vae` output, e.g. Wan2.2)")
     p.add_argument("--text-encoder", default="hash", help="hash[:dim] | umt5-tiny[:dim] | umt5:<dir>")
     p.add_argument("--episodes-per-shard", type=int, default=64)
     p.add_argument("--latents-per-record", type=int, default=64, help="latent frames per record of long episodes")

@@ -166,7 +166,8 @@ def run_ingest(inputs: list[str | Path], out: str | Path, *, topic_map: str | No
 
 
 def make_encoder(spec: str):
-    """'pixel-pool[:z]' | 'vae-tiny[:seed]' (random-weight tiny Wan VAE) | 'vae:<params.safetensors|orbax dir>'."""
+    """'pixel-pool[:z]' | 'vae-tiny[:seed]' (random-weight tiny Wan VAE) | 'vae:<dir>' (a VAE
+    converted by `tau0 convert-vae`: its orbax params + config.json, e.g. the real Wan2.2 VAE)."""
     from data_pipeline import encode
 
     name, _, arg = spec.partition(":")
@@ -174,8 +175,19 @@ def make_encoder(spec: str):
         return encode.PixelPoolEncoder(int(arg) if arg else 8)
     if name == "vae-tiny":
         return encode.VAEEncoder.tiny(int(arg) if arg else 0)
-    raise ValueError(f"unknown encoder {spec!r}: use pixel-pool[:z] or vae-tiny[:seed] "
-                     "(real Wan2.2 weights: construct encode.VAEEncoder(VAEConfig.wan22(), params) in Python)")
+    if name == "vae":
+        import jax
+
+        from tau0_jax.convert import vae as vae_convert
+
+        if not arg or not (Path(arg) / "config.json").is_file():
+            raise ValueError(f"encoder {spec!r}: {arg or '<empty>'} is not a `tau0 convert-vae` output "
+                             "directory (expected config.json and params/ in it)")
+        cfg = vae_convert.load_config(arg)
+        # host copies: the encoder replicates them over the devices it shards the batch on
+        params = jax.tree.map(np.asarray, vae_convert.load_params(arg, cfg))
+        return encode.VAEEncoder(cfg, params)
+    raise ValueError(f"unknown encoder {spec!r}: use pixel-pool[:z], vae-tiny[:seed] or vae:<convert-vae dir>")
 
 
 def make_text_encoder(spec: str):

@@ -6,7 +6,7 @@ u = 1 is pure noise,
     x_u = (1 − u)·x0 + u·ε,        v = dx_u/du = ε − x0,
 
 and sampling integrates from u = 1 to u = 0 with Euler steps x ← x + (u_next − u)·v̂(x, u).
-The paper's Eq. 1 regresses both video latents and action chunks onto v.
+The paper's L_VAM (Eq. 2) regresses both video latents and action chunks onto v.
 
 `u` arguments broadcast against the data from its leading dims: u of shape [B] or [B, T]
 applies to x [B, T, ...] per sample or per (sample, frame).

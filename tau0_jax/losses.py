@@ -18,7 +18,7 @@ batch sums (not the mean of per-source ratios), so it is exactly what the optimi
     masked_mse_term(name, pred, target, mask, source) -> (scalar, metrics)
     video_term(pred, target, video_mask, source)           -> (scalar, metrics)  canvas latents
     sample_vam_times(cfg, rng, B, T)           -> (regime [B], u_z [B, T], u_a [B])
-    vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 1)
+    vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 2, L_VAM)
     acvs_loss(cfg, params, batch, rng)         -> (loss, metrics)   (paper §5, L_ACVS)
 """
 
@@ -116,7 +116,7 @@ def video_term(pred: jax.Array, target: jax.Array, video_mask: jax.Array, source
 
 
 # ----------------------------------------------------------------------------------------
-# VAM (paper §4.2, Eq. 1)
+# VAM (paper §4.3, Eq. 2)
 # ----------------------------------------------------------------------------------------
 
 REGIMES = ("independent", "action_only", "clean_future")
@@ -140,7 +140,7 @@ def sample_vam_times(cfg: VAMConfig, rng: jax.Array, batch_size: int, num_frames
 
 
 def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """L = λ_z·masked_mse(v̂_z, ε_z − z) + λ_a·masked_mse(v̂_a, ε_a − a)   (paper Eq. 1).
+    """L = λ_z·masked_mse(v̂_z, ε_z − z) + λ_a·masked_mse(v̂_a, ε_a − a)   (paper Eq. 2, L_VAM).
 
     batch: data_pipeline.fields. Missing data is zeroed on input: actions where
     action_loss_mask = 0 (noise included, so the branch sees exactly 0 there), state where

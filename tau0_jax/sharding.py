@@ -238,7 +238,8 @@ def initialize_distributed() -> bool:
     """Call `jax.distributed.initialize` when a multi-process environment is configured.
 
     Recognised: `TAU0_COORDINATOR` (host:port), `TAU0_NUM_PROCESSES`, `TAU0_PROCESS_ID`; or
-    the cluster environments JAX detects itself (SLURM, TPU pods: `JAX_COORDINATOR_ADDRESS`).
+    the cluster environments JAX detects itself: multi-task SLURM jobs, multi-host TPU VMs
+    (`TPU_WORKER_HOSTNAMES` with several hosts), or an explicit `JAX_COORDINATOR_ADDRESS`.
     CPU processes use gloo collectives. Returns True when it initialised, False otherwise.
     """
     env = os.environ
@@ -253,7 +254,9 @@ def initialize_distributed() -> bool:
             process_id=int(env["TAU0_PROCESS_ID"]),
         )
         return True
-    if "JAX_COORDINATOR_ADDRESS" in env or "SLURM_JOB_ID" in env and int(env.get("SLURM_NTASKS", "1")) > 1:
+    multi_host_tpu = len([h for h in env.get("TPU_WORKER_HOSTNAMES", "").split(",") if h]) > 1
+    multi_task_slurm = "SLURM_JOB_ID" in env and int(env.get("SLURM_NTASKS", "1")) > 1
+    if "JAX_COORDINATOR_ADDRESS" in env or multi_task_slurm or multi_host_tpu:
         jax.distributed.initialize()
         return True
     return False

@@ -116,6 +116,6 @@ def test_global_batch_is_batch_sharded():
 
 def test_initialize_distributed_noop_without_env(monkeypatch):
     for k in ("TAU0_COORDINATOR", "TAU0_NUM_PROCESSES", "TAU0_PROCESS_ID", "JAX_COORDINATOR_ADDRESS",
-              "SLURM_JOB_ID"):
+              "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES"):
         monkeypatch.delenv(k, raising=False)
     assert sharding.initialize_distributed() is False

@@ -146,7 +146,7 @@ def forward_candidates(cfg: VAMConfig, params, latents, u_z, text, actions_noisy
 
 def forward(cfg: VAMConfig, params, latents, u_z, text, actions_noisy, u_a, state, state_mask, *,
             view_mask=None, text_kv: TextKV | None = None):
-    """(v̂_z [B, T, H, W, C], v̂_a [B, H_a, A]) of paper Eq. 1 in one interleaved pass.
+    """(v̂_z [B, T, H, W, C], v̂_a [B, H_a, A]) of paper Eq. 2, L_VAM in one interleaved pass.
 
     latents [B, T, H, W, C] (W = V·W_view canvas), u_z [B, T] (0 on context frames),
     text [B, L, text_dim], actions_noisy [B, H_a, A], u_a [B], state / state_mask [B, S],

@@ -130,7 +130,7 @@ class Tau0VAM(nn.Module):
         return bb.head(self.transformer, x, e, grid), self.action.output(y, e_a)
 
     def forward(self, latents, u_z, text, actions_noisy, u_a, state, state_mask, *, view_mask=None):
-        """(v̂_z [B, C, T, H, W], v̂_a [B, H_a, A]) of paper Eq. 1 (fp32)."""
+        """(v̂_z [B, C, T, H, W], v̂_a [B, H_a, A]) of paper Eq. 2, L_VAM (fp32)."""
         v_z, v_a = self.forward_candidates(latents, u_z, text, actions_noisy[:, None], u_a[:, None], state,
                                            state_mask, view_mask=view_mask)
         return v_z, v_a[:, 0]

@@ -48,3 +48,21 @@ def test_vae_encoder_streams_exactly_like_whole_clip_encode():
     # the first latent is the first frame encoded alone, as at deployment
     first = np.asarray(vae.encode(cfg, params, encode.to_unit(video[:, :1])))
     np.testing.assert_allclose(z[:, :1], first, rtol=1e-5, atol=1e-5)
+
+
+def test_make_encoder_loads_a_converted_vae_directory(tmp_path):
+    """`--encoder vae:<dir>` uses the weights `tau0 convert-vae` wrote (here: tiny, random)."""
+    from data_pipeline.pipeline import make_encoder
+    from tau0_jax.configs import VAEConfig
+    from tau0_jax.convert import vae as vae_convert
+    from tau0_jax.models import vae
+
+    cfg = VAEConfig.tiny()
+    params = vae.init_params(cfg, jax.random.key(3))
+    vae_convert.save_params(tmp_path / "vae", params, cfg)
+    enc = make_encoder(f"vae:{tmp_path / 'vae'}")
+    video = np.random.default_rng(0).integers(0, 256, (1, 5, 32, 32, 3), dtype=np.uint8)
+    ref = np.asarray(vae.encode(cfg, params, encode.to_unit(video)))
+    np.testing.assert_allclose(enc(video), ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="convert-vae"):
+        make_encoder(f"vae:{tmp_path / 'missing'}")
