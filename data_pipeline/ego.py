@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from data_pipeline.schema import Episode, Segment, empty_vector
+from tau0_jax import video_io
 
 
 class IngestError(RuntimeError):
@@ -27,39 +28,21 @@ class IngestError(RuntimeError):
 
 
 def write_mp4(path: str | Path, frames: np.ndarray, fps: float, crf: int = 10) -> None:
-    """Write [T, H, W, 3] uint8 frames as H.264 MP4 (libx264, yuv420p)."""
-    import av
-    from fractions import Fraction
-
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
-        stream.width, stream.height = frames.shape[2], frames.shape[1]
-        stream.pix_fmt = "yuv420p"
-        stream.options = {"crf": str(crf)}
-        for f in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
+    """Write [T, H, W, 3] uint8 frames as H.264 MP4 (libx264, yuv420p); near-lossless default."""
+    video_io.write_mp4(path, frames, fps, crf=crf)
 
 
 def read_mp4(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(frames [N, H, W, 3] uint8, timestamps [N] seconds from the first frame)."""
+    """(frames [N, H, W, 3] uint8, timestamps [N] seconds from the first frame); a file that
+    cannot be decoded raises IngestError naming it."""
     import av
 
-    frames, times = [], []
     try:
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            for frame in container.decode(stream):
-                frames.append(frame.to_ndarray(format="rgb24"))
-                times.append(float(frame.pts * frame.time_base) if frame.pts is not None else len(times) / float(stream.average_rate))
-    except (av.error.FFmpegError, IndexError, ValueError) as e:
+        return video_io.read_mp4_with_times(path)
+    except (av.error.FFmpegError, IndexError) as e:
         raise IngestError(f"{path}: cannot decode video ({type(e).__name__}: {e})") from e
-    if not frames:
-        raise IngestError(f"{path}: no decodable video frames")
-    t = np.array(times)
-    return np.stack(frames), t - t[0]
+    except ValueError as e:
+        raise IngestError(f"{path}: no decodable video frames ({e})") from e
 
 
 def resample_frames(frames: np.ndarray, times: np.ndarray, fps: float) -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["to_uint8", "write_mp4", "read_mp4", "split_views", "contact_sheet", "write_contact_sheet"]
+__all__ = ["to_uint8", "write_mp4", "read_mp4", "read_mp4_with_times", "split_views", "contact_sheet", "write_contact_sheet"]
 
 
 def to_uint8(video) -> np.ndarray:
@@ -57,13 +57,25 @@ def write_mp4(path: str | Path, video, fps: float = 20.0, crf: int = 18) -> Path
 
 def read_mp4(path: str | Path) -> np.ndarray:
     """All frames of the first video stream as uint8 `[T, H, W, 3]`."""
+    return read_mp4_with_times(path)[0]
+
+
+def read_mp4_with_times(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(frames uint8 `[T, H, W, 3]`, presentation times `[T]` in seconds from the first frame).
+    PyAV's errors propagate (`av.error.FFmpegError`); no frames raises ValueError."""
     import av
 
+    frames, times = [], []
     with av.open(str(path)) as container:
-        frames = [f.to_ndarray(format="rgb24") for f in container.decode(container.streams.video[0])]
+        stream = container.streams.video[0]
+        for frame in container.decode(stream):
+            frames.append(frame.to_ndarray(format="rgb24"))
+            times.append(float(frame.pts * frame.time_base) if frame.pts is not None
+                         else len(times) / float(stream.average_rate))
     if not frames:
         raise ValueError(f"{path}: no video frames")
-    return np.stack(frames)
+    t = np.asarray(times)
+    return np.stack(frames), t - t[0]
 
 
 def split_views(canvas, num_views: int) -> np.ndarray:
