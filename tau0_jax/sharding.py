@@ -56,7 +56,7 @@ LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
 
 
 class MeshError(ValueError):
-    pass
+    """A mesh that cannot be built on the available devices; the message names the sizes."""
 
 
 @register

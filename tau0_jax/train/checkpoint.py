@@ -68,7 +68,7 @@ class DataStateSave(ocp.args.CheckpointArgs):
 @ocp.args.register_with_handler(DataStateHandler, for_restore=True)
 @dataclasses.dataclass
 class DataStateRestore(ocp.args.CheckpointArgs):
-    pass
+    """Restore this process's data-iterator state (no arguments: the file is chosen by process index)."""
 
 
 # ----------------------------------------------------------------------------------------
