@@ -23,3 +23,17 @@ if jax.device_count() != 2:
 @pytest.fixture(scope="session")
 def devices():
     return jax.devices()
+
+
+# Files with the longest tests run first, so that with `pytest -n 2 --dist loadfile` the two
+# workers finish together instead of one starting the end-to-end demo last.
+_HEAVY_FIRST = ("tests/test_demo.py", "tests/train/test_checkpoint_resume.py", "tests/train/test_step.py",
+                "tests/inference/test_rcs_signal.py", "tests/train/test_plan.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        path = item.nodeid.split("::")[0]
+        return _HEAVY_FIRST.index(path) if path in _HEAVY_FIRST else len(_HEAVY_FIRST)
+
+    items.sort(key=rank)  # stable: order within each group is unchanged
