@@ -20,25 +20,10 @@ if __name__ == "__main__":
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from timing import jax_matmul_peak
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-
-def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
-    """FLOP/s of a jit-compiled fp32 n x n matmul (best of `repeats`)."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    best = min(_timed(lambda: f(a).block_until_ready()) for _ in range(repeats))
-    return 2 * n ** 3 / best
-
-
-def _timed(fn) -> float:
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
 
 
 def bench_config():
@@ -138,7 +123,7 @@ def main(argv: list[str] | None = None) -> dict:
     sys.path.insert(0, os.path.join(REPO, "experiments"))
     from tau0_jax.train.config import load_experiment
 
-    peak = matmul_peak()
+    peak = jax_matmul_peak(repeats=5)
     bench = step_rate(bench_config(), args.steps)
     tiny_cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))
     tiny = step_rate(tiny_cfg, max(args.steps, 5))

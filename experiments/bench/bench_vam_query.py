@@ -19,21 +19,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-
-def _best_of(fn, repeats: int) -> float:
-    fn()  # warm-up (compilation)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from timing import best_of
 
 
 def main(repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int = 16, width: int = 64,
@@ -64,8 +54,8 @@ def main(repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int
     out_cached = cached_fn(params, **query)
     out_uncached = uncached_fn(params, **query)
     max_diff = float(jnp.max(jnp.abs(out_cached - out_uncached)))
-    t_cached = _best_of(lambda: jax.block_until_ready(cached_fn(params, **query)), repeats)
-    t_uncached = _best_of(lambda: jax.block_until_ready(uncached_fn(params, **query)), repeats)
+    t_cached = best_of(lambda: jax.block_until_ready(cached_fn(params, **query)), repeats)
+    t_uncached = best_of(lambda: jax.block_until_ready(uncached_fn(params, **query)), repeats)
 
     frames = cfg.num_frames
     tokens = frames * (height // cfg.video.patch_size[1]) * (width // cfg.video.patch_size[2])

@@ -13,34 +13,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-
-def _best_of(fn, repeats: int) -> float:
-    fn()  # warm-up (compilation)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from timing import best_of, jax_matmul_peak
 
 
 def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
     """fp32 FLOP/s of an n×n @ n×n matmul in JAX and in torch."""
     import torch
 
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    mm = jax.jit(lambda x: x @ x)
-    t_jax = _best_of(lambda: mm(a).block_until_ready(), repeats)
     ta = torch.randn(n, n)
-    t_torch = _best_of(lambda: ta @ ta, repeats)
-    flops = 2.0 * n ** 3
-    return {"jax": flops / t_jax, "torch": flops / t_torch}
+    return {"jax": jax_matmul_peak(n, repeats), "torch": 2.0 * n ** 3 / best_of(lambda: ta @ ta, repeats)}
 
 
 def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
@@ -68,11 +53,11 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
     loss = lambda p, x, u, c: jnp.mean(wan.forward(cfg, p, x, u, c) ** 2)
     step = jax.jit(jax.value_and_grad(loss))
     x, uu, c = jnp.asarray(latents), jnp.asarray(u), jnp.asarray(text)
-    t_jax = _best_of(lambda: jax.block_until_ready(step(params, x, uu, c)), repeats)
+    t_jax = best_of(lambda: jax.block_until_ready(step(params, x, uu, c)), repeats)
 
     remat_cfg = dataclasses.replace(cfg, remat="full")
     step_remat = jax.jit(jax.value_and_grad(lambda p, x, u, c: jnp.mean(wan.forward(remat_cfg, p, x, u, c) ** 2)))
-    t_jax_remat = _best_of(lambda: jax.block_until_ready(step_remat(params, x, uu, c)), repeats)
+    t_jax_remat = best_of(lambda: jax.block_until_ready(step_remat(params, x, uu, c)), repeats)
 
     tx = torch.from_numpy(np.ascontiguousarray(latents.transpose(0, 4, 1, 2, 3)))
     tokens_per_frame = tokens // frames
@@ -84,7 +69,7 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
         out = model(tx, tt, tc, return_dict=False)[0]
         out.pow(2).mean().backward()
 
-    t_torch = _best_of(torch_step, repeats)
+    t_torch = best_of(torch_step, repeats)
 
     peaks = matmul_peaks()
     flops = 3.0 * wan.forward_flops(cfg, tokens, text_tokens)

@@ -46,7 +46,7 @@ def load_main(name: str):
         raise FileNotFoundError(f"{path} does not exist (benchmarks: {', '.join(BENCHES)})")
     spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
     module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(REPO))
+    sys.path[:0] = [str(REPO), str(HERE)]  # the package, and the shared bench/timing.py
     spec.loader.exec_module(module)
     return module.main
 
