@@ -6,7 +6,7 @@ VENV := .venv
 STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 
-.PHONY: test test-fast demo bench setup clean
+.PHONY: test test-fast lint format demo bench setup clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,17 @@ test: $(STAMP)
 # Local iteration: everything but the tests marked slow.
 test-fast: $(STAMP)
 	$(PY) -m pytest tests -q -n $(PYTEST_WORKERS) --dist loadfile -m "not slow"
+
+# ruff (format check + lint, rules in pyproject.toml) and pyright (basic mode) on the sources.
+lint: $(STAMP)
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pyright
+
+# Rewrite the sources in ruff's format and apply its safe fixes.
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
 
 demo: $(STAMP)
 	$(PY) -m tau0_jax.demo

@@ -1,11 +1,11 @@
 """`python -m data_pipeline ingest|build|finalize|inspect|synthetic` (see data_pipeline.pipeline).
 
-    python -m data_pipeline synthetic --out raw/ --robot 8 --failure 2 --umi 2 --ego 2
-    python -m data_pipeline ingest raw/ --out episodes/ --topic-map franka_dual --workers 2
-    python -m data_pipeline build episodes/ --out shards/ --encoder vae-tiny --text-encoder hash
-    python -m data_pipeline build episodes/ --out shards/ --num-shards 4 --shard-index 2   # one of 4 jobs
-    python -m data_pipeline finalize shards/        # after all slices: index.json + stats.json
-    python -m data_pipeline inspect shards/
+python -m data_pipeline synthetic --out raw/ --robot 8 --failure 2 --umi 2 --ego 2
+python -m data_pipeline ingest raw/ --out episodes/ --topic-map franka_dual --workers 2
+python -m data_pipeline build episodes/ --out shards/ --encoder vae-tiny --text-encoder hash
+python -m data_pipeline build episodes/ --out shards/ --num-shards 4 --shard-index 2   # one of 4 jobs
+python -m data_pipeline finalize shards/        # after all slices: index.json + stats.json
+python -m data_pipeline inspect shards/
 """
 
 from __future__ import annotations
@@ -32,15 +32,17 @@ def _view_sizes(items):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m data_pipeline", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m data_pipeline", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("ingest", help="raw MCAP/MP4 files -> episode files")
     p.add_argument("inputs", nargs="+", help="files or directories (searched for .mcap and .mp4)")
     p.add_argument("--out", required=True, help="episodes directory")
-    p.add_argument("--topic-map", default=None,
-                   help="topic map YAML or example name (a topic_map.yaml next to a log wins)")
+    p.add_argument(
+        "--topic-map", default=None, help="topic map YAML or example name (a topic_map.yaml next to a log wins)"
+    )
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--video-fps", type=float, default=20.0, help="video clock for MP4 clips")
     p.add_argument("--control-hz", type=float, default=30.0, help="control clock for MP4 clips")
@@ -49,18 +51,27 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("build", help="episode files -> encoded, labelled ArrayRecord shards")
     p.add_argument("episodes", help="episodes directory written by ingest")
     p.add_argument("--out", required=True, help="shard set directory")
-    p.add_argument("--encoder", default="vae-tiny",
-                   help="vae-tiny[:seed] | pixel-pool[:z] | vae:<dir> (a `tau0 convert-vae` output, e.g. Wan2.2)")
+    p.add_argument(
+        "--encoder",
+        default="vae-tiny",
+        help="vae-tiny[:seed] | pixel-pool[:z] | vae:<dir> (a `tau0 convert-vae` output, e.g. Wan2.2)",
+    )
     p.add_argument("--text-encoder", default="hash", help="hash[:dim] | umt5-tiny[:dim] | umt5:<dir>")
     p.add_argument("--episodes-per-shard", type=int, default=64)
     p.add_argument("--latents-per-record", type=int, default=64, help="latent frames per record of long episodes")
     p.add_argument("--encode-batch", type=int, default=8, help="clips per VAE call (padded to the device count)")
     p.add_argument("--view-size", action="append", metavar="VIEW=HxW", help="resize a view before encoding")
-    p.add_argument("--jax-distributed", action="store_true",
-                   help="initialise jax.distributed and use process index/count as shard index/count")
+    p.add_argument(
+        "--jax-distributed",
+        action="store_true",
+        help="initialise jax.distributed and use process index/count as shard index/count",
+    )
     p.add_argument("--no-finalize", action="store_true", help="do not merge index/stats at the end")
-    p.add_argument("--compile-cache", default=None,
-                   help="persistent XLA compilation cache directory (default: <out>/_xla_cache; 'none' to disable)")
+    p.add_argument(
+        "--compile-cache",
+        default=None,
+        help="persistent XLA compilation cache directory (default: <out>/_xla_cache; 'none' to disable)",
+    )
     _slice_args(p)
 
     p = sub.add_parser("finalize", help="merge shard manifests into index.json and compute stats.json")
@@ -85,9 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     from data_pipeline import pipeline
 
     if args.command == "ingest":
-        s = pipeline.run_ingest(args.inputs, args.out, topic_map=args.topic_map, workers=args.workers,
-                                num_shards=args.num_shards, shard_index=args.shard_index, video_fps=args.video_fps,
-                                control_hz=args.control_hz, progress=not args.no_progress)
+        s = pipeline.run_ingest(
+            args.inputs,
+            args.out,
+            topic_map=args.topic_map,
+            workers=args.workers,
+            num_shards=args.num_shards,
+            shard_index=args.shard_index,
+            video_fps=args.video_fps,
+            control_hz=args.control_hz,
+            progress=not args.no_progress,
+        )
         print(s.text())
     elif args.command == "build":
         num, idx = args.num_shards, args.shard_index
@@ -105,11 +124,20 @@ def main(argv: list[str] | None = None) -> int:
 
             sharding.initialize_distributed()
             num, idx = jax.process_count(), jax.process_index()
-        s = pipeline.run_build(args.episodes, args.out, encoder=args.encoder, text_encoder=args.text_encoder,
-                               episodes_per_shard=args.episodes_per_shard, latents_per_record=args.latents_per_record,
-                               num_shards=num, shard_index=idx, view_sizes=_view_sizes(args.view_size),
-                               encode_batch=args.encode_batch, finalize=False if args.no_finalize else None,
-                               progress=not args.no_progress)
+        s = pipeline.run_build(
+            args.episodes,
+            args.out,
+            encoder=args.encoder,
+            text_encoder=args.text_encoder,
+            episodes_per_shard=args.episodes_per_shard,
+            latents_per_record=args.latents_per_record,
+            num_shards=num,
+            shard_index=idx,
+            view_sizes=_view_sizes(args.view_size),
+            encode_batch=args.encode_batch,
+            finalize=False if args.no_finalize else None,
+            progress=not args.no_progress,
+        )
         print(s.text())
         if num > 1 and not args.no_finalize:
             print(f"slice {idx} of {num} done; after all slices run: python -m data_pipeline finalize {args.out}")
@@ -124,8 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "synthetic":
         from data_pipeline import synthetic
 
-        paths = synthetic.write_raw_corpus(args.out, n_robot=args.robot, n_failure=args.failure, n_umi=args.umi,
-                                           n_ego=args.ego, seed=args.seed)
+        paths = synthetic.write_raw_corpus(
+            args.out, n_robot=args.robot, n_failure=args.failure, n_umi=args.umi, n_ego=args.ego, seed=args.seed
+        )
         print(f"wrote {len(paths)} SYNTHETIC raw files under {args.out}")
     return 0
 

@@ -59,17 +59,25 @@ def segments_from_seconds(items: list[dict], control_hz: float, num_steps: int, 
     segs = []
     for i, d in enumerate(items):
         try:
-            start = int(round(float(d["start_s"]) * control_hz))
-            end = min(int(round(float(d["end_s"]) * control_hz)), num_steps)
-            segs.append(Segment(str(d.get("name", f"segment{i}")), start, end, float(d.get("progress", 1.0)),
-                                bool(d.get("success", True))))
+            start = round(float(d["start_s"]) * control_hz)
+            end = min(round(float(d["end_s"]) * control_hz), num_steps)
+            segs.append(
+                Segment(
+                    str(d.get("name", f"segment{i}")),
+                    start,
+                    end,
+                    float(d.get("progress", 1.0)),
+                    bool(d.get("success", True)),
+                )
+            )
         except (KeyError, TypeError, ValueError) as e:
             raise IngestError(f"{where}: segment {i} is malformed ({e!r}); needs start_s, end_s") from e
     return [s for s in segs if s.end > s.start]
 
 
-def episode_from_clip(episode_id: str, frames: np.ndarray, sidecar: dict, video_fps: float,
-                      control_hz: float, origin: str = "") -> Episode:
+def episode_from_clip(
+    episode_id: str, frames: np.ndarray, sidecar: dict, video_fps: float, control_hz: float, origin: str = ""
+) -> Episode:
     """An ego episode from frames already at `video_fps` (4n+1 of them) and a sidecar dict."""
     n = frames.shape[0]
     duration = (n - 1) / video_fps
@@ -77,11 +85,22 @@ def episode_from_clip(episode_id: str, frames: np.ndarray, sidecar: dict, video_
     state, mask = empty_vector(T)
     outcome = sidecar.get("outcome", "unknown")
     return Episode(
-        episode_id=episode_id, source="ego", embodiment="human", control_hz=control_hz, video_fps=video_fps,
-        timestamps=np.arange(T) / control_hz, state=state, state_mask=mask, actions=state.copy(),
-        action_mask=mask.copy(), views=("ego",), instruction=str(sidecar.get("instruction", "")),
+        episode_id=episode_id,
+        source="ego",
+        embodiment="human",
+        control_hz=control_hz,
+        video_fps=video_fps,
+        timestamps=np.arange(T) / control_hz,
+        state=state,
+        state_mask=mask,
+        actions=state.copy(),
+        action_mask=mask.copy(),
+        views=("ego",),
+        instruction=str(sidecar.get("instruction", "")),
         segments=segments_from_seconds(sidecar.get("segments", []), control_hz, T, origin or episode_id),
-        outcome=outcome, frames={"ego": frames}, origin=origin,
+        outcome=outcome,
+        frames={"ego": frames},
+        origin=origin,
         meta={k: v for k, v in sidecar.items() if k in ("synthetic", "seed")},
     )
 

@@ -30,7 +30,7 @@ Encoders (same interface, `__call__(video uint8 [B, T, H, W, 3]) -> [B, T_lat, H
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 from PIL import Image
@@ -98,8 +98,11 @@ class VAEEncoder:
 
         self.cfg, self.params = cfg, params
         # This host's devices only: in a multi-host job every host encodes its own slice.
-        self.mesh = mesh if mesh is not None else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1),
-                                                                     devices=jax.local_devices())
+        self.mesh = (
+            mesh
+            if mesh is not None
+            else sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1), devices=jax.local_devices())
+        )
         n_dev = self.mesh.devices.size
         self.batch_size = -(-batch_size // n_dev) * n_dev
         self.chunk_latents = chunk_latents
@@ -108,7 +111,7 @@ class VAEEncoder:
         self._sharding = sharding.batch_sharding(self.mesh, 5)
 
     @classmethod
-    def tiny(cls, seed: int = 0, mesh=None, **kw) -> "VAEEncoder":
+    def tiny(cls, seed: int = 0, mesh=None, **kw) -> VAEEncoder:
         """`VAEConfig.tiny()` with random weights (deterministic in `seed`)."""
         import jax
 
@@ -129,7 +132,9 @@ class VAEEncoder:
         z, state = vae.encode_stream(self.cfg, self.params, jax.device_put(x[:, :first], self._sharding))
         out = [np.asarray(z)]
         for a in range(first, x.shape[1], step):
-            z, state = vae.encode_stream(self.cfg, self.params, jax.device_put(x[:, a:a + step], self._sharding), state)
+            z, state = vae.encode_stream(
+                self.cfg, self.params, jax.device_put(x[:, a : a + step], self._sharding), state
+            )
             out.append(np.asarray(z))
         return np.concatenate(out, 1)
 
@@ -143,7 +148,7 @@ class VAEEncoder:
         x = np.concatenate([x, np.zeros((B, t_pad - T) + x.shape[2:], np.float32)], 1)
         outs = []
         for b in range(0, B, self.batch_size):
-            xb = x[b:b + self.batch_size]
+            xb = x[b : b + self.batch_size]
             n = xb.shape[0]
             if n < self.batch_size:
                 xb = np.concatenate([xb, np.zeros((self.batch_size - n,) + xb.shape[1:], np.float32)])
@@ -151,8 +156,14 @@ class VAEEncoder:
         return np.concatenate(outs)[:, : 1 + (T - 1) // TEMPORAL]
 
 
-def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[str, tuple[int, int]] | None = None,
-                    batch_size: int = 8, keep_frames: bool = False) -> list[Episode]:
+def encode_episodes(
+    episodes: Iterable[Episode],
+    encoder,
+    *,
+    view_sizes: dict[str, tuple[int, int]] | None = None,
+    batch_size: int = 8,
+    keep_frames: bool = False,
+) -> list[Episode]:
     """Set `ep.latents` (view -> [T_lat, h, w, z] float32) for every episode, in place.
 
     view_sizes: optional per-view (H, W) resize before encoding (multiples of 16).
@@ -170,18 +181,21 @@ def encode_episodes(episodes: Iterable[Episode], encoder, *, view_sizes: dict[st
             if v in view_sizes:
                 f = resize_frames(f, view_sizes[v])
             if f.shape[1] % SPATIAL or f.shape[2] % SPATIAL:
-                raise ValueError(f"episode {ep.episode_id} view {v}: frame size {f.shape[1:3]} is not a "
-                                 f"multiple of {SPATIAL}; set view_sizes")
+                raise ValueError(
+                    f"episode {ep.episode_id} view {v}: frame size {f.shape[1:3]} is not a "
+                    f"multiple of {SPATIAL}; set view_sizes"
+                )
             buckets[f.shape[1:]].append((ep, v, f))
         ep.latents = {}
-    for shape, items in buckets.items():
+    for items in buckets.values():
         items.sort(key=lambda it: it[2].shape[0])  # similar lengths share a batch
         for k in range(0, len(items), batch_size):
-            chunk = items[k:k + batch_size]
+            chunk = items[k : k + batch_size]
             t_max = max(f.shape[0] for _, _, f in chunk)
             # pad each clip at the end (causal encoder: earlier latents unchanged), then slice
-            video = np.stack([np.concatenate([f, np.zeros((t_max - f.shape[0],) + f.shape[1:], f.dtype)])
-                              for _, _, f in chunk])
+            video = np.stack(
+                [np.concatenate([f, np.zeros((t_max - f.shape[0],) + f.shape[1:], f.dtype)]) for _, _, f in chunk]
+            )
             z = encoder(video)
             for (ep, v, f), zi in zip(chunk, z):
                 ep.latents[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)

@@ -23,13 +23,28 @@ def save_episode(directory: str | Path, ep: Episode) -> Path:
     ep.validate()
     path = Path(directory) / ep.source / f"{ep.episode_id}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"schema_version": SCHEMA_VERSION, "episode_id": ep.episode_id, "source": ep.source,
-            "embodiment": ep.embodiment, "control_hz": ep.control_hz, "video_fps": ep.video_fps,
-            "views": list(ep.views), "instruction": ep.instruction, "segments": [s.to_json() for s in ep.segments],
-            "outcome": ep.outcome, "origin": ep.origin, "meta": ep.meta}
-    arrays = {"timestamps": ep.timestamps, "state": ep.state, "state_mask": ep.state_mask.astype(np.uint8),
-              "actions": ep.actions, "action_mask": ep.action_mask.astype(np.uint8),
-              **{f"frames/{v}": ep.frames[v] for v in ep.views}}
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "episode_id": ep.episode_id,
+        "source": ep.source,
+        "embodiment": ep.embodiment,
+        "control_hz": ep.control_hz,
+        "video_fps": ep.video_fps,
+        "views": list(ep.views),
+        "instruction": ep.instruction,
+        "segments": [s.to_json() for s in ep.segments],
+        "outcome": ep.outcome,
+        "origin": ep.origin,
+        "meta": ep.meta,
+    }
+    arrays = {
+        "timestamps": ep.timestamps,
+        "state": ep.state,
+        "state_mask": ep.state_mask.astype(np.uint8),
+        "actions": ep.actions,
+        "action_mask": ep.action_mask.astype(np.uint8),
+        **{f"frames/{v}": ep.frames[v] for v in ep.views},
+    }
     buf = io.BytesIO()
     np.savez_compressed(buf, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
     tmp = path.with_name(path.name + ".tmp")
@@ -48,13 +63,23 @@ def load_episode(path: str | Path) -> Episode:
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise ShardError(f"{path}: schema version {meta.get('schema_version')} != {SCHEMA_VERSION}")
     return Episode(
-        episode_id=meta["episode_id"], source=meta["source"], embodiment=meta["embodiment"],
-        control_hz=meta["control_hz"], video_fps=meta["video_fps"], timestamps=arrays["timestamps"],
-        state=arrays["state"], state_mask=arrays["state_mask"].astype(np.float32), actions=arrays["actions"],
-        action_mask=arrays["action_mask"].astype(np.float32), views=tuple(meta["views"]),
-        instruction=meta["instruction"], segments=[Segment.from_json(s) for s in meta["segments"]],
-        outcome=meta["outcome"], frames={v: arrays[f"frames/{v}"] for v in meta["views"]},
-        origin=meta["origin"], meta=meta["meta"],
+        episode_id=meta["episode_id"],
+        source=meta["source"],
+        embodiment=meta["embodiment"],
+        control_hz=meta["control_hz"],
+        video_fps=meta["video_fps"],
+        timestamps=arrays["timestamps"],
+        state=arrays["state"],
+        state_mask=arrays["state_mask"].astype(np.float32),
+        actions=arrays["actions"],
+        action_mask=arrays["action_mask"].astype(np.float32),
+        views=tuple(meta["views"]),
+        instruction=meta["instruction"],
+        segments=[Segment.from_json(s) for s in meta["segments"]],
+        outcome=meta["outcome"],
+        frames={v: arrays[f"frames/{v}"] for v in meta["views"]},
+        origin=meta["origin"],
+        meta=meta["meta"],
     )
 
 

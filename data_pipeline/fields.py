@@ -39,17 +39,38 @@ SOURCES: tuple[str, ...] = ("robot", "umi", "ego", "failure")
 SOURCE_ID = {name: i for i, name in enumerate(SOURCES)}
 
 FLOAT_FIELDS = (
-    "latents", "view_mask", "video_mask", "text", "text_mask", "state", "state_mask",
-    "actions", "action_mask", "action_loss_mask", "rewards", "reward_mask",
+    "latents",
+    "view_mask",
+    "video_mask",
+    "text",
+    "text_mask",
+    "state",
+    "state_mask",
+    "actions",
+    "action_mask",
+    "action_loss_mask",
+    "rewards",
+    "reward_mask",
 )
 INT_FIELDS = ("source", "embodiment")
 ALL_FIELDS = FLOAT_FIELDS + INT_FIELDS
 LOADER_EXTRA_FIELDS = ("window",)
 
 
-def batch_shapes(*, batch: int, frames: int, height: int, width: int, views: int, channels: int,
-                 text_len: int, text_dim: int, state_dim: int, action_horizon: int,
-                 action_dim: int) -> dict[str, tuple[int, ...]]:
+def batch_shapes(
+    *,
+    batch: int,
+    frames: int,
+    height: int,
+    width: int,
+    views: int,
+    channels: int,
+    text_len: int,
+    text_dim: int,
+    state_dim: int,
+    action_horizon: int,
+    action_dim: int,
+) -> dict[str, tuple[int, ...]]:
     """Shapes of every field for a batch of `batch` samples (width is per view)."""
     B, T, V = batch, frames, views
     return {
@@ -78,5 +99,7 @@ def check_batch(batch: dict, expected: dict[str, tuple[int, ...]] | None = None)
     if expected is not None:
         bad = {k: (tuple(batch[k].shape), v) for k, v in expected.items() if tuple(batch[k].shape) != v}
         if bad:
-            raise ValueError("batch fields with wrong shapes (got, expected): "
-                             + ", ".join(f"{k}: {g} vs {e}" for k, (g, e) in bad.items()))
+            raise ValueError(
+                "batch fields with wrong shapes (got, expected): "
+                + ", ".join(f"{k}: {g} vs {e}" for k, (g, e) in bad.items())
+            )

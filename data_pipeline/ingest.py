@@ -30,10 +30,9 @@ from PIL import Image
 
 from data_pipeline import ego
 from data_pipeline.ego import IngestError
-from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 from data_pipeline.fields import SOURCES
+from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 from data_pipeline.topic_maps import TopicMap
-
 
 
 @dataclass
@@ -45,7 +44,7 @@ class IngestResult:
 @dataclass
 class _Series:
     times: np.ndarray  # [N] int64 ns, ascending
-    values: list       # decoded messages (or image bytes)
+    values: list  # decoded messages (or image bytes)
 
 
 def _decoders():
@@ -119,8 +118,10 @@ def _decoder_for(channel, schema, factories, path):
         dec = fac.decoder_for(channel.message_encoding, schema)
         if dec is not None:
             return dec
-    raise IngestError(f"{path}: topic {channel.topic}: no decoder for message encoding "
-                      f"{channel.message_encoding!r} (schema {getattr(schema, 'name', None)!r})")
+    raise IngestError(
+        f"{path}: topic {channel.topic}: no decoder for message encoding "
+        f"{channel.message_encoding!r} (schema {getattr(schema, 'name', None)!r})"
+    )
 
 
 def decode_image(msg, where: str) -> np.ndarray:
@@ -233,8 +234,9 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
         n_frames = 1 + 4 * ((n_frames - 1) // 4)
         duration = (n_frames - 1) / tm.video_fps
         if duration < tm.min_episode_s or n_frames < 5:
-            result.notes.append(f"{path}: piece {k} of {(b - a) / 1e9:.3f} s dropped "
-                                f"(shorter than min_episode_s={tm.min_episode_s})")
+            result.notes.append(
+                f"{path}: piece {k} of {(b - a) / 1e9:.3f} s dropped (shorter than min_episode_s={tm.min_episode_s})"
+            )
             continue
         T = int(np.floor(duration * tm.control_hz + 1e-6)) + 1
         ctrl = a + np.round(np.arange(T) * 1e9 / tm.control_hz).astype(np.int64)
@@ -257,22 +259,39 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
         segments = []
         for i, d in enumerate(doc.get("segments", [])):
             try:
-                s0 = int(round(float(d["start_s"]) * tm.control_hz - offset_steps))
-                s1 = int(round(float(d["end_s"]) * tm.control_hz - offset_steps))
+                s0 = round(float(d["start_s"]) * tm.control_hz - offset_steps)
+                s1 = round(float(d["end_s"]) * tm.control_hz - offset_steps)
             except (KeyError, TypeError, ValueError) as e:
                 raise IngestError(f"{path}: labels segment {i} malformed ({e!r}); needs start_s, end_s") from e
             s0, s1 = max(s0, 0), min(s1, T)
             if s1 > s0:
-                segments.append(Segment(str(d.get("name", f"segment{i}")), s0, s1, float(d.get("progress", 1.0)),
-                                        bool(d.get("success", True))))
+                segments.append(
+                    Segment(
+                        str(d.get("name", f"segment{i}")),
+                        s0,
+                        s1,
+                        float(d.get("progress", 1.0)),
+                        bool(d.get("success", True)),
+                    )
+                )
         eid = path.stem if len(intervals) == 1 else f"{path.stem}-p{k}"
         ep = Episode(
-            episode_id=eid, source=doc.get("source", tm.source), embodiment=tm.embodiment,
-            control_hz=float(tm.control_hz), video_fps=float(tm.video_fps),
-            timestamps=(ctrl - a) / 1e9, state=state, state_mask=state_mask, actions=actions,
-            action_mask=action_mask, views=tuple(v for v in VIEW_NAMES if v in frames),
-            instruction=str(doc.get("instruction", "")), segments=segments,
-            outcome=doc.get("outcome", "unknown"), frames=frames, origin=str(path),
+            episode_id=eid,
+            source=doc.get("source", tm.source),
+            embodiment=tm.embodiment,
+            control_hz=float(tm.control_hz),
+            video_fps=float(tm.video_fps),
+            timestamps=(ctrl - a) / 1e9,
+            state=state,
+            state_mask=state_mask,
+            actions=actions,
+            action_mask=action_mask,
+            views=tuple(v for v in VIEW_NAMES if v in frames),
+            instruction=str(doc.get("instruction", "")),
+            segments=segments,
+            outcome=doc.get("outcome", "unknown"),
+            frames=frames,
+            origin=str(path),
             meta={"topic_map": tm.name, "log_start_ns": int(log_start), "piece_start_ns": int(a)},
         )
         try:
@@ -285,7 +304,9 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
     return result
 
 
-def ingest_file(path: str | Path, tm: TopicMap | None, video_fps: float = 20.0, control_hz: float = 30.0) -> IngestResult:
+def ingest_file(
+    path: str | Path, tm: TopicMap | None, video_fps: float = 20.0, control_hz: float = 30.0
+) -> IngestResult:
     """Dispatch by suffix: `.mcap` through the topic map, `.mp4` as an egocentric clip."""
     path = Path(path)
     if path.suffix == ".mcap":

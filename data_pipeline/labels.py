@@ -35,8 +35,14 @@ GAMMA = 0.98
 FAILURE_VALUE = 1.0
 
 
-def dense_rewards(segments: list[Segment], num_steps: int, outcome: str = "unknown", *,
-                  gamma: float = GAMMA, failure_value: float = FAILURE_VALUE) -> tuple[np.ndarray, np.ndarray]:
+def dense_rewards(
+    segments: list[Segment],
+    num_steps: int,
+    outcome: str = "unknown",
+    *,
+    gamma: float = GAMMA,
+    failure_value: float = FAILURE_VALUE,
+) -> tuple[np.ndarray, np.ndarray]:
     """(rewards [T] float32, reward_mask [T] float32) from the segments (formula above)."""
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must be in (0, 1], got {gamma}")
@@ -52,7 +58,7 @@ def dense_rewards(segments: list[Segment], num_steps: int, outcome: str = "unkno
     for seg in sorted(segments, key=lambda s: s.start):
         if not 0 <= seg.start < seg.end <= num_steps:
             raise SchemaError(f"segment {seg.name!r} [{seg.start}, {seg.end}) outside [0, {num_steps})")
-        if mask[seg.start:seg.end].any():
+        if mask[seg.start : seg.end].any():
             raise SchemaError(f"segment {seg.name!r} [{seg.start}, {seg.end}) overlaps an earlier segment")
         t = np.arange(seg.start, seg.end)
         if seg.success:

@@ -48,22 +48,29 @@ import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import grain
 import numpy as np
 
 from data_pipeline import fields
 from data_pipeline.fields import SOURCE_ID, SOURCES
-from data_pipeline.geometry import WindowGeometry
 from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
-from data_pipeline.schema import EMBODIMENT_ID, SLOTS, SLOT_OFFSET, STATE_DIM, ACTION_DIM, VIEW_NAMES
+from data_pipeline.schema import ACTION_DIM, EMBODIMENT_ID, SLOT_OFFSET, SLOTS, STATE_DIM, VIEW_NAMES
 from data_pipeline.shards import EpisodeRef, ShardSet
-from tau0_jax.configs import ConfigError, register
+from tau0_jax.configs import ConfigError, LoaderConfig
 
 __all__ = [
-    "LoaderConfig", "BadRecordError", "WindowIndex", "WindowDecoder", "Loader",
-    "LoaderIterator", "device_slots", "save_args", "restore_args", "ITERATOR_ITEM",
+    "ITERATOR_ITEM",
+    "BadRecordError",
+    "Loader",
+    "LoaderConfig",
+    "LoaderIterator",
+    "WindowDecoder",
+    "WindowIndex",
+    "device_slots",
+    "restore_args",
+    "save_args",
 ]
 
 log = logging.getLogger(__name__)
@@ -76,34 +83,6 @@ ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax Chec
 _NORM_EPS = 1e-6
 
 
-@register
-class LoaderConfig:
-    """Everything the loader needs; training configs hold one (`--set data.seed=3`)."""
-
-    shard_dirs: tuple[str, ...] = ()  # finished shard sets (data_pipeline.shards)
-    geometry: WindowGeometry = WindowGeometry()
-    # mixture weights in fields.SOURCES order (robot, umi, ego, failure); () = by hours of
-    # each source present. Weight 0 drops a source; a positive weight needs windows.
-    weights: tuple[float, ...] = ()
-    global_batch_size: int = 8  # split evenly over processes
-    seed: int = 0
-    num_epochs: int | None = None  # per source; None = forever (finite: ends when a source runs out)
-    views: tuple[str, ...] = ()  # canvas view order; () = the shard sets' views
-    text_len: int = 16  # text embeddings are truncated / zero-padded to this length
-    umi_action_weight: float = 1.0  # UMI action-target down-weight in (0, 1]
-    normalization: Literal["mean_std", "quantile"] = "mean_std"  # quantile: q01 -> -1, q99 -> 1
-    stats_path: str = ""  # a stats.json to use instead of the shard sets' own
-    num_workers: int = 2  # mp_prefetch worker processes; 0 = decode in this process
-    worker_buffer_size: int = 2  # batches buffered per worker
-    read_threads: int = 2  # decode threads per worker
-    on_bad_record: Literal["raise", "skip"] = "raise"
-    max_skips_per_sample: int = 8  # consecutive bad replacements before giving up
-
-    @classmethod
-    def tiny(cls, shard_dirs: Sequence[str] = ()) -> "LoaderConfig":
-        return cls(shard_dirs=tuple(shard_dirs))
-
-
 class BadRecordError(RuntimeError):
     """A record the loader cannot turn into a sample; the message names shard and record."""
 
@@ -113,7 +92,7 @@ def device_slots(kinds: Sequence[str] = ("ee_pos", "ee_quat", "gripper")) -> np.
     m = np.zeros(ACTION_DIM, bool)
     for name, width in SLOTS:
         if any(name.endswith("_" + k) for k in kinds):
-            m[SLOT_OFFSET[name]:SLOT_OFFSET[name] + width] = True
+            m[SLOT_OFFSET[name] : SLOT_OFFSET[name] + width] = True
     return m
 
 
@@ -148,8 +127,12 @@ class WindowIndex(Sequence):
         if not 0 <= i < len(self):
             raise IndexError(f"window {i} outside [0, {len(self)})")
         e = int(np.searchsorted(self.first_window, i, side="right")) - 1
-        return (self.source_id, int(self.set_id[e]), int(self.episode[e]),
-                self.memory_frames + i - int(self.first_window[e]))
+        return (
+            self.source_id,
+            int(self.set_id[e]),
+            int(self.episode[e]),
+            self.memory_frames + i - int(self.first_window[e]),
+        )
 
     def next_episode_window(self, ref: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
         """The same window offset in the source's next episode (clipped): the skip fallback."""
@@ -215,8 +198,10 @@ class WindowDecoder:
 
     def _where(self, set_id: int, ep: EpisodeRef, lat: slice) -> str:
         recs = [r for r, a, b in ep.records if r == ep.records[0][0] or (a < lat.stop and b > lat.start)]
-        return (f"{Path(self.cfg.shard_dirs[set_id]) / ep.shard} records {recs} "
-                f"(episode {ep.episode_id}, latents [{lat.start}, {lat.stop}))")
+        return (
+            f"{Path(self.cfg.shard_dirs[set_id]) / ep.shard} records {recs} "
+            f"(episode {ep.episode_id}, latents [{lat.start}, {lat.stop}))"
+        )
 
     def decode(self, ref) -> dict[str, np.ndarray]:
         source_id, set_id, episode, current = (int(x) for x in ref)
@@ -251,7 +236,7 @@ class WindowDecoder:
             x = ep.latents[view]
             if x.shape != (T, h, w, z):
                 raise BadRecordError(f"{where}: latents/{view} has shape {x.shape}, expected {(T, h, w, z)}")
-            canvas[:, :, i * w:(i + 1) * w] = x
+            canvas[:, :, i * w : (i + 1) * w] = x
             present[i] = True
         if not np.isfinite(canvas).all():
             raise BadRecordError(f"{where}: latents are not finite")
@@ -266,14 +251,19 @@ class WindowDecoder:
         reward_obs = np.zeros(H_a, bool)
         if uses_clock:
             if ep.actions.shape[1:] != (ACTION_DIM,) or ep.state.shape[1:] != (STATE_DIM,):
-                raise BadRecordError(f"{where}: actions {ep.actions.shape} / state {ep.state.shape} "
-                                     f"are not [T, {ACTION_DIM}]")
+                raise BadRecordError(
+                    f"{where}: actions {ep.actions.shape} / state {ep.state.shape} are not [T, {ACTION_DIM}]"
+                )
             if steps.stop > ep.num_steps:
-                raise BadRecordError(f"{where}: action chunk steps [{steps.start}, {steps.stop}) "
-                                     f"beyond the episode's {ep.num_steps} steps")
+                raise BadRecordError(
+                    f"{where}: action chunk steps [{steps.start}, {steps.stop}) "
+                    f"beyond the episode's {ep.num_steps} steps"
+                )
             if int(ep.latent_step[current]) != steps.start:
-                raise BadRecordError(f"{where}: latent_step of current latent {current} is "
-                                     f"{int(ep.latent_step[current])}, the geometry says {steps.start}")
+                raise BadRecordError(
+                    f"{where}: latent_step of current latent {current} is "
+                    f"{int(ep.latent_step[current])}, the geometry says {steps.start}"
+                )
             shift, scale = self._norm(ep.embodiment, "action", where)
             actions = ((ep.actions[steps] - shift) / scale).astype(np.float32)
             action_obs = ep.action_mask[steps] > 0
@@ -282,20 +272,38 @@ class WindowDecoder:
             state_obs = ep.state_mask[steps.start] > 0
             rewards = ep.rewards[steps].astype(np.float32)
             reward_obs = ep.reward_mask[steps] > 0
-            for name, x, m in (("actions", actions, action_obs), ("state", state, state_obs),
-                               ("rewards", rewards, reward_obs)):
+            for name, x, m in (
+                ("actions", actions, action_obs),
+                ("state", state, state_obs),
+                ("rewards", rewards, reward_obs),
+            ):
                 if not np.isfinite(x[m]).all():
                     raise BadRecordError(f"{where}: observed {name} are not finite")
 
         text, text_mask = self._text(set_id, ep.text_id)
         masks = supervision_masks(
-            source, n_context=g.n_context, num_frames=T, view_present=present,
-            state_present=state_obs, action_observed=action_obs, reward_labelled=reward_obs,
-            umi_action_slots=self.umi_slots, umi_state_slots=self.umi_slots,
-            umi_action_weight=cfg.umi_action_weight)
-        sample = {"latents": canvas, "text": text, "text_mask": text_mask, "state": state,
-                  "actions": actions, "rewards": rewards, **masks,
-                  "source": np.int32(SOURCE_ID[source]), "embodiment": np.int32(EMBODIMENT_ID[ep.embodiment])}
+            source,
+            n_context=g.n_context,
+            num_frames=T,
+            view_present=present,
+            state_present=state_obs,
+            action_observed=action_obs,
+            reward_labelled=reward_obs,
+            umi_action_slots=self.umi_slots,
+            umi_state_slots=self.umi_slots,
+            umi_action_weight=cfg.umi_action_weight,
+        )
+        sample = {
+            "latents": canvas,
+            "text": text,
+            "text_mask": text_mask,
+            "state": state,
+            "actions": actions,
+            "rewards": rewards,
+            **masks,
+            "source": np.int32(SOURCE_ID[source]),
+            "embodiment": np.int32(EMBODIMENT_ID[ep.embodiment]),
+        }
         return zero_unmasked(sample, views=V)
 
     def _norm(self, embodiment: str, kind: str, where: str) -> tuple[np.ndarray, np.ndarray]:
@@ -313,8 +321,9 @@ class WindowDecoder:
         if emb is None:
             emb = self._set(set_id).text_embedding(text_id)
             if emb.ndim != 2 or emb.shape[1] != D:
-                raise BadRecordError(f"text {text_id!r} of {self.cfg.shard_dirs[set_id]}: embedding "
-                                     f"shape {emb.shape}, expected [L, {D}]")
+                raise BadRecordError(
+                    f"text {text_id!r} of {self.cfg.shard_dirs[set_id]}: embedding shape {emb.shape}, expected [L, {D}]"
+                )
             if len(self._texts) > 4096:  # bounded per-process cache of distinct instructions
                 self._texts.clear()
             self._texts[key] = emb
@@ -346,8 +355,7 @@ class Loader:
 
     Construction reads only the shard sets' index.json / stats.json (no records)."""
 
-    def __init__(self, cfg: LoaderConfig, *, process_index: int | None = None,
-                 process_count: int | None = None):
+    def __init__(self, cfg: LoaderConfig, *, process_index: int | None = None, process_count: int | None = None):
         """process_index / process_count default to JAX's (jax.process_index(), ...)."""
         if process_index is None or process_count is None:
             import jax
@@ -358,11 +366,14 @@ class Loader:
         if not 0 <= process_index < process_count:
             raise ConfigError(f"process_index {process_index} outside [0, {process_count})")
         if cfg.global_batch_size % process_count:
-            raise ConfigError(f"LoaderConfig.global_batch_size={cfg.global_batch_size} is not divisible "
-                              f"by the process count {process_count}")
+            raise ConfigError(
+                f"LoaderConfig.global_batch_size={cfg.global_batch_size} is not divisible "
+                f"by the process count {process_count}"
+            )
         if cfg.weights and len(cfg.weights) != len(SOURCES):
-            raise ConfigError(f"LoaderConfig.weights needs {len(SOURCES)} values in the order {SOURCES}, "
-                              f"got {cfg.weights}")
+            raise ConfigError(
+                f"LoaderConfig.weights needs {len(SOURCES)} values in the order {SOURCES}, got {cfg.weights}"
+            )
         if any(wt < 0 for wt in cfg.weights):
             raise ConfigError(f"LoaderConfig.weights must be >= 0, got {cfg.weights}")
         self.cfg = cfg
@@ -406,8 +417,10 @@ class Loader:
         for s in sets:
             for emb, table in s.stats["embodiments"].items():
                 if emb in merged and merged[emb] != table:
-                    raise ConfigError(f"shard sets {self.cfg.shard_dirs} have different statistics for "
-                                      f"embodiment {emb!r}; set LoaderConfig.stats_path to one table")
+                    raise ConfigError(
+                        f"shard sets {self.cfg.shard_dirs} have different statistics for "
+                        f"embodiment {emb!r}; set LoaderConfig.stats_path to one table"
+                    )
                 merged[emb] = table
         return {**sets[0].stats, "embodiments": merged}
 
@@ -441,7 +454,8 @@ class Loader:
                         raise ConfigError(
                             f"{ss.directory / ep.shard}: episode {ep.episode_id} has control_hz/video_fps = "
                             f"{ep.control_hz}/{ep.video_fps} = {ratio:g} but the geometry's "
-                            f"control_steps_per_frame is {g.control_steps_per_frame:g}")
+                            f"control_steps_per_frame is {g.control_steps_per_frame:g}"
+                        )
                 n = g.num_windows(ep.num_latents, ep.num_steps if uses_clock else None)
                 hours[ep.source] += ep.duration_s / 3600.0
                 if n > 0:
@@ -451,8 +465,9 @@ class Loader:
             if eps:
                 indexes[SOURCE_ID[source]] = WindowIndex(source, eps, g.memory_frames)
         if not indexes:
-            raise ConfigError(f"no episode in {self.cfg.shard_dirs} is long enough for a window of "
-                              f"{g.num_frames} latents")
+            raise ConfigError(
+                f"no episode in {self.cfg.shard_dirs} is long enough for a window of {g.num_frames} latents"
+            )
         return indexes, hours
 
     def _weights(self) -> dict[int, float]:
@@ -467,8 +482,10 @@ class Loader:
             if wt == 0:
                 continue
             if sid not in self.indexes:
-                raise ConfigError(f"LoaderConfig.weights gives source {SOURCES[sid]!r} weight {wt} but "
-                                  f"{self.cfg.shard_dirs} have no window of it")
+                raise ConfigError(
+                    f"LoaderConfig.weights gives source {SOURCES[sid]!r} weight {wt} but "
+                    f"{self.cfg.shard_dirs} have no window of it"
+                )
             out[sid] = float(wt)
         if not out:
             raise ConfigError(f"LoaderConfig.weights {self.cfg.weights} select no source")
@@ -488,7 +505,7 @@ class Loader:
             streams.append(ds.repeat(self.cfg.num_epochs))
             weights.append(wt)
         mixed = grain.MapDataset.mix(streams, weights) if len(streams) > 1 else streams[0]
-        return mixed[self.process_index::self.process_count]
+        return mixed[self.process_index :: self.process_count]
 
     def samples(self) -> grain.MapDataset:
         """This process's stream of decoded samples (fields.py, no batch dim)."""
@@ -498,24 +515,35 @@ class Loader:
         """Fixed-shape local batches of `global_batch_size / process_count` samples."""
         return self.samples().batch(self.local_batch_size, drop_remainder=True)
 
-    def iterator(self) -> "LoaderIterator":
+    def iterator(self) -> LoaderIterator:
         """The training iterator (mp_prefetch workers when num_workers > 0)."""
         cfg = self.cfg
-        ds = self.batches().to_iter_dataset(grain.ReadOptions(num_threads=max(cfg.read_threads, 1),
-                                                              prefetch_buffer_size=max(cfg.read_threads, 1)))
+        ds = self.batches().to_iter_dataset(
+            grain.ReadOptions(num_threads=max(cfg.read_threads, 1), prefetch_buffer_size=max(cfg.read_threads, 1))
+        )
         if cfg.num_workers > 0:
             _absl_flags_parsed()
-            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.num_workers,
-                                                             per_worker_buffer_size=cfg.worker_buffer_size))
+            ds = ds.mp_prefetch(
+                grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size)
+            )
         return LoaderIterator(iter(ds), self.weights)
 
     def batch_shapes(self) -> dict[str, tuple[int, ...]]:
         """fields.batch_shapes of this process's batches."""
         g, (h, w, z) = self.cfg.geometry, self.layout.latent_shape
-        return fields.batch_shapes(batch=self.local_batch_size, frames=g.num_frames, height=h, width=w,
-                                   views=len(self.layout.views), channels=z, text_len=self.cfg.text_len,
-                                   text_dim=self.layout.text_dim, state_dim=STATE_DIM,
-                                   action_horizon=g.action_horizon, action_dim=ACTION_DIM)
+        return fields.batch_shapes(
+            batch=self.local_batch_size,
+            frames=g.num_frames,
+            height=h,
+            width=w,
+            views=len(self.layout.views),
+            channels=z,
+            text_len=self.cfg.text_len,
+            text_dim=self.layout.text_dim,
+            state_dim=STATE_DIM,
+            action_horizon=g.action_horizon,
+            action_dim=ACTION_DIM,
+        )
 
 
 # ----------------------------------------------------------------------------------------
@@ -554,15 +582,23 @@ class LoaderIterator(grain.DatasetIterator):
         return out
 
     def get_state(self) -> dict[str, Any]:
-        return {"pipeline": self._inner.get_state(), "source_counts": dict(self.source_counts),
-                "bad_records_skipped": self.bad_records_skipped, "batches": self.batches,
-                "weights": dict(self.weights)}
+        return {
+            "pipeline": self._inner.get_state(),
+            "source_counts": dict(self.source_counts),
+            "bad_records_skipped": self.bad_records_skipped,
+            "batches": self.batches,
+            "weights": dict(self.weights),
+        }
 
     def set_state(self, state: dict[str, Any]) -> None:
         if state.get("weights") != self.weights:
-            log.warning("loader mixture weights changed on resume: %s -> %s; continuing at batch %d of the "
-                        "new mixture (see data_pipeline.loader docstring)", state.get("weights"),
-                        self.weights, state.get("batches", 0))
+            log.warning(
+                "loader mixture weights changed on resume: %s -> %s; continuing at batch %d of the "
+                "new mixture (see data_pipeline.loader docstring)",
+                state.get("weights"),
+                self.weights,
+                state.get("batches", 0),
+            )
         self._inner.set_state(state["pipeline"])
         self.source_counts = {name: int(state["source_counts"].get(name, 0)) for name in SOURCES}
         self.bad_records_skipped = int(state["bad_records_skipped"])

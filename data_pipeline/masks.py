@@ -26,7 +26,7 @@ import numpy as np
 
 from data_pipeline.fields import SOURCES
 
-__all__ = ["SourceRule", "SOURCE_RULES", "supervision_masks", "zero_unmasked"]
+__all__ = ["SOURCE_RULES", "SourceRule", "supervision_masks", "zero_unmasked"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,19 +43,28 @@ class SourceRule:
 
 SOURCE_RULES: dict[str, SourceRule] = {
     "robot": SourceRule(video=True, action_input=True, action_target=True, state=True, reward=True),
-    "umi": SourceRule(video=True, action_input=True, action_target=True, state=True, reward=False,
-                      device_slots_only=True),
+    "umi": SourceRule(
+        video=True, action_input=True, action_target=True, state=True, reward=False, device_slots_only=True
+    ),
     "ego": SourceRule(video=True, action_input=False, action_target=False, state=False, reward=False),
     "failure": SourceRule(video=True, action_input=True, action_target=False, state=True, reward=True),
 }
 assert tuple(SOURCE_RULES) == SOURCES, "SOURCE_RULES must list fields.SOURCES in order"
 
 
-def supervision_masks(source: str, *, n_context: int, num_frames: int, view_present: np.ndarray,
-                      state_present: np.ndarray, action_observed: np.ndarray,
-                      reward_labelled: np.ndarray, umi_action_slots: np.ndarray,
-                      umi_state_slots: np.ndarray, umi_action_weight: float = 1.0
-                      ) -> dict[str, np.ndarray]:
+def supervision_masks(
+    source: str,
+    *,
+    n_context: int,
+    num_frames: int,
+    view_present: np.ndarray,
+    state_present: np.ndarray,
+    action_observed: np.ndarray,
+    reward_labelled: np.ndarray,
+    umi_action_slots: np.ndarray,
+    umi_state_slots: np.ndarray,
+    umi_action_weight: float = 1.0,
+) -> dict[str, np.ndarray]:
     """The mask fields of fields.py for one sample.
 
     Args (shapes of one sample):

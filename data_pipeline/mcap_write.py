@@ -35,9 +35,13 @@ uint32 nanosec
 
 ROS2_MSGDEFS = {
     "sensor_msgs/msg/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data\n" + _HEADER,
-    "sensor_msgs/msg/JointState": ("std_msgs/Header header\nstring[] name\nfloat64[] position\n"
-                                   "float64[] velocity\nfloat64[] effort\n" + _HEADER),
-    "geometry_msgs/msg/PoseStamped": ("std_msgs/Header header\ngeometry_msgs/Pose pose\n" + _HEADER + """\
+    "sensor_msgs/msg/JointState": (
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n" + _HEADER
+    ),
+    "geometry_msgs/msg/PoseStamped": (
+        "std_msgs/Header header\ngeometry_msgs/Pose pose\n"
+        + _HEADER
+        + """\
 ================================================================================
 MSG: geometry_msgs/Pose
 geometry_msgs/Point position
@@ -53,20 +57,33 @@ float64 x
 float64 y
 float64 z
 float64 w
-"""),
+"""
+    ),
     "std_msgs/msg/String": "string data\n",
 }
 
 _JSON_SCHEMAS = {
-    "tau0.FloatArray": {"type": "object", "properties": {"timestamp": {"type": "object"},
-                                                         "data": {"type": "array", "items": {"type": "number"}}}},
+    "tau0.FloatArray": {
+        "type": "object",
+        "properties": {"timestamp": {"type": "object"}, "data": {"type": "array", "items": {"type": "number"}}},
+    },
     "tau0.String": {"type": "object", "properties": {"data": {"type": "string"}}},
-    "tau0.JointState": {"type": "object", "properties": {"timestamp": {"type": "object"},
-                                                         "name": {"type": "array", "items": {"type": "string"}},
-                                                         "position": {"type": "array", "items": {"type": "number"}}}},
-    "tau0.Pose": {"type": "object", "properties": {"timestamp": {"type": "object"},
-                                                   "position": {"type": "array", "items": {"type": "number"}},
-                                                   "orientation": {"type": "array", "items": {"type": "number"}}}},
+    "tau0.JointState": {
+        "type": "object",
+        "properties": {
+            "timestamp": {"type": "object"},
+            "name": {"type": "array", "items": {"type": "string"}},
+            "position": {"type": "array", "items": {"type": "number"}},
+        },
+    },
+    "tau0.Pose": {
+        "type": "object",
+        "properties": {
+            "timestamp": {"type": "object"},
+            "position": {"type": "array", "items": {"type": "number"}},
+            "orientation": {"type": "array", "items": {"type": "number"}},
+        },
+    },
 }
 
 ENCODINGS = ("ros2", "foxglove")
@@ -119,14 +136,16 @@ class McapLogWriter:
         if topic not in self._channels:
             if schema_key not in self._schema_ids:
                 self._schema_ids[schema_key] = register()
-            self._channels[topic] = self._mcap.register_channel(topic=topic, message_encoding=encoding,
-                                                                schema_id=self._schema_ids[schema_key])
+            self._channels[topic] = self._mcap.register_channel(
+                topic=topic, message_encoding=encoding, schema_id=self._schema_ids[schema_key]
+            )
         return self._channels[topic]
 
     def _json_write(self, topic: str, schema_name: str, obj: dict, t_ns: int) -> None:
         def register():
-            return self._mcap.register_schema(schema_name, "jsonschema",
-                                              json.dumps(_JSON_SCHEMAS[schema_name]).encode())
+            return self._mcap.register_schema(
+                schema_name, "jsonschema", json.dumps(_JSON_SCHEMAS[schema_name]).encode()
+            )
 
         ch = self._channel(topic, schema_name, "json", register)
         log_t = t_ns + self._delay(topic, t_ns)
@@ -136,44 +155,69 @@ class McapLogWriter:
     def image(self, topic: str, t_ns: int, frame: np.ndarray, fmt: str = "png") -> None:
         data = encode_image(frame, fmt)
         if self.encoding == "ros2":
-            self._ros_write(topic, "sensor_msgs/msg/CompressedImage",
-                            {"header": {"stamp": _stamp(t_ns), "frame_id": topic}, "format": fmt, "data": data}, t_ns)
+            self._ros_write(
+                topic,
+                "sensor_msgs/msg/CompressedImage",
+                {"header": {"stamp": _stamp(t_ns), "frame_id": topic}, "format": fmt, "data": data},
+                t_ns,
+            )
             return
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
         from mcap_protobuf.schema import register_schema
 
         msg = CompressedImage(frame_id=topic, data=data, format=fmt)
         msg.timestamp.FromNanoseconds(int(t_ns))
-        ch = self._channel(topic, "foxglove.CompressedImage", "protobuf",
-                           lambda: register_schema(self._mcap, CompressedImage))
+        ch = self._channel(
+            topic, "foxglove.CompressedImage", "protobuf", lambda: register_schema(self._mcap, CompressedImage)
+        )
         log_t = t_ns + self._delay(topic, t_ns)
         self._mcap.add_message(ch, log_time=log_t, publish_time=log_t, data=msg.SerializeToString())
 
     def joint_state(self, topic: str, t_ns: int, names: list[str], positions) -> None:
         positions = [float(p) for p in positions]
         if self.encoding == "ros2":
-            self._ros_write(topic, "sensor_msgs/msg/JointState",
-                            {"header": {"stamp": _stamp(t_ns), "frame_id": ""}, "name": list(names),
-                             "position": positions, "velocity": [], "effort": []}, t_ns)
+            self._ros_write(
+                topic,
+                "sensor_msgs/msg/JointState",
+                {
+                    "header": {"stamp": _stamp(t_ns), "frame_id": ""},
+                    "name": list(names),
+                    "position": positions,
+                    "velocity": [],
+                    "effort": [],
+                },
+                t_ns,
+            )
         else:
-            self._json_write(topic, "tau0.JointState", {"timestamp": _stamp(t_ns), "name": list(names),
-                                                        "position": positions}, t_ns)
+            self._json_write(
+                topic, "tau0.JointState", {"timestamp": _stamp(t_ns), "name": list(names), "position": positions}, t_ns
+            )
 
     def pose(self, topic: str, t_ns: int, position, orientation) -> None:
         p, q = [float(v) for v in position], [float(v) for v in orientation]
         if self.encoding == "ros2":
-            self._ros_write(topic, "geometry_msgs/msg/PoseStamped", {
-                "header": {"stamp": _stamp(t_ns), "frame_id": "base"},
-                "pose": {"position": dict(zip("xyz", p)), "orientation": dict(zip("xyzw", q))}}, t_ns)
+            self._ros_write(
+                topic,
+                "geometry_msgs/msg/PoseStamped",
+                {
+                    "header": {"stamp": _stamp(t_ns), "frame_id": "base"},
+                    "pose": {"position": dict(zip("xyz", p)), "orientation": dict(zip("xyzw", q))},
+                },
+                t_ns,
+            )
         else:
             self._json_write(topic, "tau0.Pose", {"timestamp": _stamp(t_ns), "position": p, "orientation": q}, t_ns)
 
     def array(self, topic: str, t_ns: int, values) -> None:
         """A JSON float array (Foxglove-style logs only; ROS 2 logs use JointState/PoseStamped)."""
         if self.encoding == "ros2":
-            raise ValueError(f"{self.path}: JSON arrays are a Foxglove/JSON encoding; topic {topic} in a ros2 log "
-                             "should be a JointState or PoseStamped")
-        self._json_write(topic, "tau0.FloatArray", {"timestamp": _stamp(t_ns), "data": [float(v) for v in values]}, t_ns)
+            raise ValueError(
+                f"{self.path}: JSON arrays are a Foxglove/JSON encoding; topic {topic} in a ros2 log "
+                "should be a JointState or PoseStamped"
+            )
+        self._json_write(
+            topic, "tau0.FloatArray", {"timestamp": _stamp(t_ns), "data": [float(v) for v in values]}, t_ns
+        )
 
     def string(self, topic: str, t_ns: int, text: str) -> None:
         if self.encoding == "ros2":
@@ -194,8 +238,17 @@ class McapLogWriter:
         self.finish()
 
 
-def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_000_000_000_000,
-                    image_format: str = "png", labels_on_topic: bool = True, skip=None, log_delay=None) -> Path:
+def episode_to_mcap(
+    ep,
+    path: str | Path,
+    topic_map,
+    *,
+    t0_ns: int = 1_700_000_000_000_000_000,
+    image_format: str = "png",
+    labels_on_topic: bool = True,
+    skip=None,
+    log_delay=None,
+) -> Path:
     """Write an Episode (with frames) as an MCAP log through `topic_map` (a TopicMap).
 
     Streams are written at their own clocks: video frames at k / video_fps, state and actions
@@ -214,7 +267,7 @@ def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_0
                 continue
             for k, frame in enumerate(ep.frames[view]):
                 if not (skip and skip(topic, k / ep.video_fps)):
-                    w.image(topic, t0_ns + int(round(k * 1e9 / ep.video_fps)), frame, image_format)
+                    w.image(topic, t0_ns + round(k * 1e9 / ep.video_fps), frame, image_format)
         for streams, values in ((topic_map.state, ep.state), (topic_map.actions, ep.actions)):
             by_topic: dict[str, list] = {}
             for stream in streams:
@@ -223,7 +276,7 @@ def episode_to_mcap(ep, path: str | Path, topic_map, *, t0_ns: int = 1_700_000_0
                 for j in range(ep.num_steps):
                     if skip and skip(topic, j / ep.control_hz):
                         continue
-                    t_ns = t0_ns + int(round(j * 1e9 / ep.control_hz))
+                    t_ns = t0_ns + round(j * 1e9 / ep.control_hz)
                     if len(group) == 1:
                         group[0].write(w, t_ns, values[j])
                     else:  # several joint groups on one JointState topic: one message with all names

@@ -39,8 +39,10 @@ class Summary:
         return dataclasses.asdict(self)
 
     def text(self) -> str:
-        lines = [f"files read: {self.files_read} (already done: {self.files_already_done})",
-                 f"episodes written: {self.episodes_written}"]
+        lines = [
+            f"files read: {self.files_read} (already done: {self.files_already_done})",
+            f"episodes written: {self.episodes_written}",
+        ]
         if self.shards_written or self.shards_skipped:
             lines.append(f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}")
         lines.append(f"files skipped: {len(self.files_skipped)}")
@@ -126,9 +128,18 @@ def _ingest_one(args) -> dict:
     return record
 
 
-def run_ingest(inputs: list[str | Path], out: str | Path, *, topic_map: str | None = None, workers: int = 1,
-               num_shards: int = 1, shard_index: int = 0, video_fps: float = 20.0, control_hz: float = 30.0,
-               progress: bool = True) -> Summary:
+def run_ingest(
+    inputs: list[str | Path],
+    out: str | Path,
+    *,
+    topic_map: str | None = None,
+    workers: int = 1,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    video_fps: float = 20.0,
+    control_hz: float = 30.0,
+    progress: bool = True,
+) -> Summary:
     """Raw files -> `<out>/<source>/<episode_id>.npz` (see episode_files)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -156,7 +167,9 @@ def run_ingest(inputs: list[str | Path], out: str | Path, *, topic_map: str | No
             summary.files_skipped.append({"path": r["input"], "reason": r["skipped"]})
         summary.episodes_written += len(r["episodes"])
         summary.notes.extend(r["notes"])
-    (out / f"ingest-summary-{shard_index:05d}-of-{num_shards:05d}.json").write_text(json.dumps(summary.to_json(), indent=1))
+    (out / f"ingest-summary-{shard_index:05d}-of-{num_shards:05d}.json").write_text(
+        json.dumps(summary.to_json(), indent=1)
+    )
     return summary
 
 
@@ -181,8 +194,10 @@ def make_encoder(spec: str):
         from tau0_jax.convert import vae as vae_convert
 
         if not arg or not (Path(arg) / "config.json").is_file():
-            raise ValueError(f"encoder {spec!r}: {arg or '<empty>'} is not a `tau0 convert-vae` output "
-                             "directory (expected config.json and params/ in it)")
+            raise ValueError(
+                f"encoder {spec!r}: {arg or '<empty>'} is not a `tau0 convert-vae` output "
+                "directory (expected config.json and params/ in it)"
+            )
         cfg = vae_convert.load_config(arg)
         # host copies: the encoder replicates them over the devices it shards the batch on
         params = jax.tree.map(np.asarray, vae_convert.load_params(arg, cfg))
@@ -204,7 +219,9 @@ def make_text_encoder(spec: str):
     raise ValueError(f"unknown text encoder {spec!r}: use hash[:dim], umt5-tiny[:dim] or umt5:<dir>")
 
 
-def plan_shards(episode_files: list[Path], episodes_per_shard: int, num_shards: int, shard_index: int) -> list[tuple[str, list[Path]]]:
+def plan_shards(
+    episode_files: list[Path], episodes_per_shard: int, num_shards: int, shard_index: int
+) -> list[tuple[str, list[Path]]]:
     """(shard file name, its episode files) for this slice: per source, consecutive groups."""
     from data_pipeline.shards import shard_name
 
@@ -215,15 +232,31 @@ def plan_shards(episode_files: list[Path], episodes_per_shard: int, num_shards: 
     plan = []
     for source, files in sorted(by_source.items()):
         for k in range(0, len(files), episodes_per_shard):
-            plan.append((shard_name(source, shard_index, num_shards, k // episodes_per_shard),
-                         files[k:k + episodes_per_shard]))
+            plan.append(
+                (
+                    shard_name(source, shard_index, num_shards, k // episodes_per_shard),
+                    files[k : k + episodes_per_shard],
+                )
+            )
     return plan
 
 
-def run_build(episodes_dir: str | Path, out: str | Path, *, encoder: str = "vae-tiny", text_encoder: str = "hash",
-              episodes_per_shard: int = 64, latents_per_record: int = 64, num_shards: int = 1, shard_index: int = 0,
-              view_sizes: dict[str, tuple[int, int]] | None = None, encode_batch: int = 8,
-              finalize: bool | None = None, progress: bool = True, max_shards: int | None = None) -> Summary:
+def run_build(
+    episodes_dir: str | Path,
+    out: str | Path,
+    *,
+    encoder: str = "vae-tiny",
+    text_encoder: str = "hash",
+    episodes_per_shard: int = 64,
+    latents_per_record: int = 64,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    view_sizes: dict[str, tuple[int, int]] | None = None,
+    encode_batch: int = 8,
+    finalize: bool | None = None,
+    progress: bool = True,
+    max_shards: int | None = None,
+) -> Summary:
     """Episodes -> labelled, encoded shards (+ index.json and stats.json when finalizing).
 
     finalize: merge manifests and compute stats at the end (default: when num_shards == 1).
@@ -245,8 +278,10 @@ def run_build(episodes_dir: str | Path, out: str | Path, *, encoder: str = "vae-
         if shards.is_finished(path):
             recorded = json.loads(shards.manifest_path(path).read_text()).get("inputs", [])
             if recorded != inputs:
-                raise shards.ShardError(f"{path}: finished shard was built from other episodes "
-                                        f"({len(recorded)} vs {len(inputs)} now); build into a fresh directory")
+                raise shards.ShardError(
+                    f"{path}: finished shard was built from other episodes "
+                    f"({len(recorded)} vs {len(inputs)} now); build into a fresh directory"
+                )
             summary.shards_skipped += 1
             continue
         if max_shards is not None and summary.shards_written >= max_shards:
@@ -265,8 +300,9 @@ def run_build(episodes_dir: str | Path, out: str | Path, *, encoder: str = "vae-
             labels.label_episode(ep)
         encode_lib.encode_episodes(eps, enc, view_sizes=view_sizes, batch_size=encode_batch)
         table = txt.assign(eps)
-        shards.write_shard(path, eps, table, inputs=inputs, latents_per_record=latents_per_record,
-                           encoder_name=txt.encoder.name)
+        shards.write_shard(
+            path, eps, table, inputs=inputs, latents_per_record=latents_per_record, encoder_name=txt.encoder.name
+        )
         summary.shards_written += 1
         summary.episodes_written += len(eps)
     if not interrupted and (finalize if finalize is not None else num_shards == 1):
@@ -294,20 +330,31 @@ def inspect(directory: str | Path) -> dict:
             r["latent_frames"] += ref.num_latents * len(ref.views)
     disk = sum(p.stat().st_size for p in Path(directory).glob("*.array_record"))
     lat_frames = sum(r["latent_frames"] for k, r in rows.items() if k.startswith("source="))
-    return {"directory": str(directory), "episodes": len(ss.episodes), "views": list(ss.views),
-            "latent_shape": list(ss.latent_shape or []), "texts": len(ss.texts), "rows": rows,
-            "shard_bytes": disk, "bytes_per_latent_frame_per_view": disk / max(lat_frames, 1),
-            "latent_payload_bytes_per_frame_per_view": int(np.prod(ss.latent_shape or (0,))) * 2,
-            "has_stats": ss.stats is not None}
+    return {
+        "directory": str(directory),
+        "episodes": len(ss.episodes),
+        "views": list(ss.views),
+        "latent_shape": list(ss.latent_shape or []),
+        "texts": len(ss.texts),
+        "rows": rows,
+        "shard_bytes": disk,
+        "bytes_per_latent_frame_per_view": disk / max(lat_frames, 1),
+        "latent_payload_bytes_per_frame_per_view": int(np.prod(ss.latent_shape or (0,))) * 2,
+        "has_stats": ss.stats is not None,
+    }
 
 
 def format_inspect(info: dict) -> str:
-    lines = [f"{info['directory']}: {info['episodes']} episodes, views {info['views']}, latent "
-             f"{info['latent_shape']}, {info['texts']} distinct instructions, "
-             f"{info['shard_bytes'] / 1e6:.2f} MB ({info['bytes_per_latent_frame_per_view']:.0f} B on disk per "
-             f"latent frame per view, {info['latent_payload_bytes_per_frame_per_view']} B of it latent payload), "
-             f"stats: {'yes' if info['has_stats'] else 'no'}",
-             f"{'':24}{'episodes':>9}{'hours':>10}{'labelled':>10}"]
+    lines = [
+        (
+            f"{info['directory']}: {info['episodes']} episodes, views {info['views']}, latent "
+            f"{info['latent_shape']}, {info['texts']} distinct instructions, "
+            f"{info['shard_bytes'] / 1e6:.2f} MB ({info['bytes_per_latent_frame_per_view']:.0f} B on disk per "
+            f"latent frame per view, {info['latent_payload_bytes_per_frame_per_view']} B of it latent payload), "
+            f"stats: {'yes' if info['has_stats'] else 'no'}"
+        ),
+        f"{'':24}{'episodes':>9}{'hours':>10}{'labelled':>10}",
+    ]
     for k, r in sorted(info["rows"].items()):
         cov = r["labelled"] / max(r["episodes"], 1)
         lines.append(f"{k:24}{r['episodes']:>9}{r['hours']:>10.4f}{cov:>9.0%}")

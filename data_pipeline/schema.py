@@ -117,7 +117,7 @@ class EmbodimentSpec:
         """[ACTION_DIM] float32: 1 on the dims this embodiment fills."""
         m = np.zeros(ACTION_DIM, np.float32)
         for slot, n in self.slots.items():
-            m[SLOT_OFFSET[slot]:SLOT_OFFSET[slot] + n] = 1.0
+            m[SLOT_OFFSET[slot] : SLOT_OFFSET[slot] + n] = 1.0
         return m
 
 
@@ -134,16 +134,23 @@ def _arms(sides=("left", "right"), joints: int | None = 7) -> dict[str, int]:
 
 
 EMBODIMENT_SPECS: tuple[EmbodimentSpec, ...] = (
-    EmbodimentSpec("agibot_g01", {**_arms(), "head": 2, "waist": 2},
-                   "AGIBOT G01 humanoid: two 7-DoF arms with grippers, 2-DoF head and waist"),
+    EmbodimentSpec(
+        "agibot_g01",
+        {**_arms(), "head": 2, "waist": 2},
+        "AGIBOT G01 humanoid: two 7-DoF arms with grippers, 2-DoF head and waist",
+    ),
     EmbodimentSpec("arx", _arms(joints=6), "ARX dual 6-DoF arms with parallel grippers"),
     EmbodimentSpec("franka_dual", _arms(), "two Franka Panda 7-DoF arms with Franka hands"),
-    EmbodimentSpec("umi", _arms(("left",), joints=None),
-                   "UMI hand-held gripper: end-effector pose (SLAM) and gripper width only"),
+    EmbodimentSpec(
+        "umi", _arms(("left",), joints=None), "UMI hand-held gripper: end-effector pose (SLAM) and gripper width only"
+    ),
     EmbodimentSpec("human", {}, "egocentric human video: no state or action"),
-    EmbodimentSpec("synthetic", {"left_ee_pos": 2, "left_gripper": 1},
-                   "procedural 2-D table scenes of data_pipeline.synthetic (clearly synthetic)",
-                   action_kind="delta"),
+    EmbodimentSpec(
+        "synthetic",
+        {"left_ee_pos": 2, "left_gripper": 1},
+        "procedural 2-D table scenes of data_pipeline.synthetic (clearly synthetic)",
+        action_kind="delta",
+    ),
 )
 EMBODIMENTS: tuple[str, ...] = tuple(e.name for e in EMBODIMENT_SPECS)
 EMBODIMENT_ID = {name: i for i, name in enumerate(EMBODIMENTS)}
@@ -191,9 +198,8 @@ class Segment:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, d: dict) -> "Segment":
-        return cls(str(d["name"]), int(d["start"]), int(d["end"]), float(d["progress"]),
-                   bool(d.get("success", True)))
+    def from_json(cls, d: dict) -> Segment:
+        return cls(str(d["name"]), int(d["start"]), int(d["end"]), float(d["progress"]), bool(d.get("success", True)))
 
 
 @dataclass
@@ -234,8 +240,11 @@ class Episode:
 
     def __post_init__(self):
         if self.latent_step is None and (self.frames or self.latents):
-            n_lat = (1 + (next(iter(self.frames.values())).shape[0] - 1) // 4 if self.frames
-                     else next(iter(self.latents.values())).shape[0])
+            n_lat = (
+                1 + (next(iter(self.frames.values())).shape[0] - 1) // 4
+                if self.frames
+                else next(iter(self.latents.values())).shape[0]
+            )
             self.latent_step = latent_steps(n_lat, self.control_hz, self.video_fps, self.num_steps)
 
     @property
@@ -279,8 +288,12 @@ class Episode:
         if self.outcome not in OUTCOMES:
             raise SchemaError(f"episode {eid}: outcome {self.outcome!r} not in {OUTCOMES}")
         T = self.num_steps
-        for name, shape in (("state", (T, STATE_DIM)), ("state_mask", (T, STATE_DIM)),
-                            ("actions", (T, ACTION_DIM)), ("action_mask", (T, ACTION_DIM))):
+        for name, shape in (
+            ("state", (T, STATE_DIM)),
+            ("state_mask", (T, STATE_DIM)),
+            ("actions", (T, ACTION_DIM)),
+            ("action_mask", (T, ACTION_DIM)),
+        ):
             got = tuple(np.shape(getattr(self, name)))
             if got != shape:
                 raise SchemaError(f"episode {eid}: {name} has shape {got}, expected {shape}")
@@ -297,8 +310,7 @@ class Episode:
             lengths = {v: f.shape[0] for v, f in self.frames.items()}
             for v, f in self.frames.items():
                 if f.ndim != 4 or f.shape[-1] != 3 or f.dtype != np.uint8:
-                    raise SchemaError(f"episode {eid}: frames[{v}] must be uint8 [T, H, W, 3], got "
-                                      f"{f.dtype} {f.shape}")
+                    raise SchemaError(f"episode {eid}: frames[{v}] must be uint8 [T, H, W, 3], got {f.dtype} {f.shape}")
             if len(set(lengths.values())) > 1 or (next(iter(lengths.values()), 1) - 1) % 4:
                 raise SchemaError(f"episode {eid}: frame counts {lengths} must be equal and 4n+1")
         if self.latents is not None:

@@ -65,9 +65,9 @@ import dataclasses
 import io
 import json
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
@@ -129,31 +129,51 @@ def _episode_records(ep: Episode, latents_per_record: int, latent_dtype) -> tupl
         return {f"latents/{v}": ep.latents[v][a:b].astype(latent_dtype) for v in ep.views}
 
     meta = {
-        "kind": "episode", "schema_version": SCHEMA_VERSION, "episode_id": ep.episode_id,
-        "source": ep.source, "embodiment": ep.embodiment, "control_hz": ep.control_hz,
-        "video_fps": ep.video_fps, "views": list(ep.views), "instruction": ep.instruction,
-        "text_id": ep.text_id, "segments": [s.to_json() for s in ep.segments],
-        "outcome": ep.outcome, "origin": ep.origin, "latent_range": list(ranges[0]),
+        "kind": "episode",
+        "schema_version": SCHEMA_VERSION,
+        "episode_id": ep.episode_id,
+        "source": ep.source,
+        "embodiment": ep.embodiment,
+        "control_hz": ep.control_hz,
+        "video_fps": ep.video_fps,
+        "views": list(ep.views),
+        "instruction": ep.instruction,
+        "text_id": ep.text_id,
+        "segments": [s.to_json() for s in ep.segments],
+        "outcome": ep.outcome,
+        "origin": ep.origin,
+        "latent_range": list(ranges[0]),
         "meta": ep.meta,
     }
     arrays = {
         "timestamps": ep.timestamps.astype(np.float64),
-        "state": ep.state.astype(np.float32), "state_mask": (ep.state_mask > 0).astype(np.uint8),
-        "actions": ep.actions.astype(np.float32), "action_mask": (ep.action_mask > 0).astype(np.uint8),
-        "rewards": ep.rewards.astype(np.float32), "reward_mask": (ep.reward_mask > 0).astype(np.uint8),
+        "state": ep.state.astype(np.float32),
+        "state_mask": (ep.state_mask > 0).astype(np.uint8),
+        "actions": ep.actions.astype(np.float32),
+        "action_mask": (ep.action_mask > 0).astype(np.uint8),
+        "rewards": ep.rewards.astype(np.float32),
+        "reward_mask": (ep.reward_mask > 0).astype(np.uint8),
         "latent_step": ep.latent_step.astype(np.int32),
         **lat(*ranges[0]),
     }
     records = [encode_record(meta, arrays)]
     for a, b in ranges[1:]:
-        records.append(encode_record({"kind": "latents", "episode_id": ep.episode_id,
-                                      "latent_range": [a, b]}, lat(a, b)))
+        records.append(
+            encode_record({"kind": "latents", "episode_id": ep.episode_id, "latent_range": [a, b]}, lat(a, b))
+        )
     return records, ranges
 
 
-def write_shard(path: str | os.PathLike, episodes: Iterable[Episode], texts: dict[str, tuple[str, np.ndarray]],
-                *, inputs: Iterable[str] = (), latents_per_record: int = 64,
-                latent_dtype=np.float16, encoder_name: str = "") -> dict:
+def write_shard(
+    path: str | os.PathLike,
+    episodes: Iterable[Episode],
+    texts: dict[str, tuple[str, np.ndarray]],
+    *,
+    inputs: Iterable[str] = (),
+    latents_per_record: int = 64,
+    latent_dtype=np.float16,
+    encoder_name: str = "",
+) -> dict:
     """Write one shard file and then its manifest (atomically: tmp file + rename).
 
     texts: text_id -> (instruction text, embedding [L, D]) for the episodes' text ids.
@@ -170,8 +190,9 @@ def write_shard(path: str | os.PathLike, episodes: Iterable[Episode], texts: dic
             recs, ranges = _episode_records(ep, latents_per_record, latent_dtype)
             shape = list(next(iter(ep.latents.values())).shape[1:])
             if latent_shape is not None and shape != latent_shape:
-                raise SchemaError(f"episode {ep.episode_id}: latent shape {shape} differs from {latent_shape} "
-                                  f"in shard {path.name}")
+                raise SchemaError(
+                    f"episode {ep.episode_id}: latent shape {shape} differs from {latent_shape} in shard {path.name}"
+                )
             latent_shape = shape
             refs = []
             for rec, (a, b) in zip(recs, ranges):
@@ -179,29 +200,55 @@ def write_shard(path: str | os.PathLike, episodes: Iterable[Episode], texts: dic
                 refs.append([record, a, b])
                 record += 1
             views.update(ep.views)
-            entries.append({
-                "episode_id": ep.episode_id, "source": ep.source, "embodiment": ep.embodiment,
-                "shard": path.name, "records": refs, "num_latents": ep.num_latents,
-                "num_steps": ep.num_steps, "num_frames": ep.num_frames, "views": list(ep.views),
-                "text_id": ep.text_id, "has_rewards": bool(np.any(ep.reward_mask > 0)),
-                "outcome": ep.outcome, "duration_s": ep.duration_s, "control_hz": ep.control_hz,
-                "video_fps": ep.video_fps, "origin": ep.origin,
-            })
+            entries.append(
+                {
+                    "episode_id": ep.episode_id,
+                    "source": ep.source,
+                    "embodiment": ep.embodiment,
+                    "shard": path.name,
+                    "records": refs,
+                    "num_latents": ep.num_latents,
+                    "num_steps": ep.num_steps,
+                    "num_frames": ep.num_frames,
+                    "views": list(ep.views),
+                    "text_id": ep.text_id,
+                    "has_rewards": bool(np.any(ep.reward_mask > 0)),
+                    "outcome": ep.outcome,
+                    "duration_s": ep.duration_s,
+                    "control_hz": ep.control_hz,
+                    "video_fps": ep.video_fps,
+                    "origin": ep.origin,
+                }
+            )
             if ep.text_id and ep.text_id not in used_texts:
                 if ep.text_id not in texts:
                     raise SchemaError(f"episode {ep.episode_id}: text id {ep.text_id} has no embedding")
                 text, emb = texts[ep.text_id]
-                writer.write(encode_record({"kind": "text", "text_id": ep.text_id, "text": text,
-                                            "encoder": encoder_name}, {"embedding": emb.astype(np.float32)}))
-                used_texts[ep.text_id] = {"shard": path.name, "record": record, "length": int(emb.shape[0]),
-                                          "dim": int(emb.shape[1]), "text": text}
+                writer.write(
+                    encode_record(
+                        {"kind": "text", "text_id": ep.text_id, "text": text, "encoder": encoder_name},
+                        {"embedding": emb.astype(np.float32)},
+                    )
+                )
+                used_texts[ep.text_id] = {
+                    "shard": path.name,
+                    "record": record,
+                    "length": int(emb.shape[0]),
+                    "dim": int(emb.shape[1]),
+                    "text": text,
+                }
                 record += 1
     finally:
         writer.close()
     os.replace(tmp, path)
-    manifest = {"schema_version": SCHEMA_VERSION, "views": [v for v in VIEW_NAMES if v in views],
-                "latent_shape": latent_shape, "episodes": entries, "texts": used_texts,
-                "inputs": sorted(inputs)}
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "views": [v for v in VIEW_NAMES if v in views],
+        "latent_shape": latent_shape,
+        "episodes": entries,
+        "texts": used_texts,
+        "inputs": sorted(inputs),
+    }
     _write_json(path.with_name(path.name[: -len(SHARD_SUFFIX)] + MANIFEST_SUFFIX), manifest)
     return manifest
 
@@ -235,8 +282,9 @@ def merge_manifests(manifests: list[dict], where: str = "") -> dict:
             shape = m["latent_shape"]
         for e in m["episodes"]:
             if e["episode_id"] in seen:
-                raise ShardError(f"{where}: episode {e['episode_id']} is in both {seen[e['episode_id']]} "
-                                 f"and {e['shard']}")
+                raise ShardError(
+                    f"{where}: episode {e['episode_id']} is in both {seen[e['episode_id']]} and {e['shard']}"
+                )
             seen[e["episode_id"]] = e["shard"]
             episodes.append(e)
         for k, v in m["texts"].items():
@@ -244,9 +292,14 @@ def merge_manifests(manifests: list[dict], where: str = "") -> dict:
         views.update(m["views"])
         inputs.extend(m.get("inputs", []))
     episodes.sort(key=lambda e: (e["source"], e["episode_id"]))
-    return {"schema_version": SCHEMA_VERSION, "views": [v for v in VIEW_NAMES if v in views],
-            "latent_shape": shape, "episodes": episodes, "texts": dict(sorted(texts.items())),
-            "inputs": sorted(inputs)}
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "views": [v for v in VIEW_NAMES if v in views],
+        "latent_shape": shape,
+        "episodes": episodes,
+        "texts": dict(sorted(texts.items())),
+        "inputs": sorted(inputs),
+    }
 
 
 def read_manifests(directory: str | os.PathLike) -> list[dict]:
@@ -267,14 +320,20 @@ def finalize(directory: str | os.PathLike) -> dict:
     index = merge_manifests(read_manifests(directory), str(directory))
     _write_json(directory / "index.json", index)
     ss = ShardSet(directory, index)
-    _write_json(directory / "stats.json", stats_lib.compute_stats(ss.read_episode(r, latent_range=(0, 0))
-                                                                  for r in ss.episodes))
+    _write_json(
+        directory / "stats.json", stats_lib.compute_stats(ss.read_episode(r, latent_range=(0, 0)) for r in ss.episodes)
+    )
     return index
 
 
-def write_shard_set(directory: str | os.PathLike, episodes: list[Episode],
-                    texts: dict[str, tuple[str, np.ndarray]], *, episodes_per_shard: int = 8,
-                    latents_per_record: int = 64) -> "ShardSet":
+def write_shard_set(
+    directory: str | os.PathLike,
+    episodes: list[Episode],
+    texts: dict[str, tuple[str, np.ndarray]],
+    *,
+    episodes_per_shard: int = 8,
+    latents_per_record: int = 64,
+) -> ShardSet:
     """Write encoded, labelled in-memory episodes as a finished shard set (per source), then
     index.json and stats.json. For tests and small demos; `build` is the corpus path."""
     directory = Path(directory)
@@ -284,8 +343,12 @@ def write_shard_set(directory: str | os.PathLike, episodes: list[Episode],
         by_source.setdefault(ep.source, []).append(ep)
     for source, eps in sorted(by_source.items()):
         for k in range(0, len(eps), episodes_per_shard):
-            write_shard(directory / shard_name(source, 0, 1, k // episodes_per_shard), eps[k:k + episodes_per_shard],
-                        texts, latents_per_record=latents_per_record)
+            write_shard(
+                directory / shard_name(source, 0, 1, k // episodes_per_shard),
+                eps[k : k + episodes_per_shard],
+                texts,
+                latents_per_record=latents_per_record,
+            )
     finalize(directory)
     return ShardSet.open(directory)
 
@@ -315,7 +378,7 @@ class EpisodeRef:
     origin: str = ""
 
     @classmethod
-    def from_json(cls, d: dict) -> "EpisodeRef":
+    def from_json(cls, d: dict) -> EpisodeRef:
         names = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in d.items() if k in names}
         kw["records"] = tuple(tuple(r) for r in d["records"])
@@ -338,7 +401,7 @@ class ShardSet:
         self.stats: dict | None = json.loads(stats_path.read_text()) if stats_path.exists() else None
 
     @classmethod
-    def open(cls, directory: str | os.PathLike) -> "ShardSet":
+    def open(cls, directory: str | os.PathLike) -> ShardSet:
         """Open index.json, or merge the manifests when no index was written yet."""
         directory = Path(directory)
         if not directory.is_dir():
@@ -384,27 +447,42 @@ class ShardSet:
             raise ShardError(f"episode {ref.episode_id}: latent range [{a}, {b}) outside [0, {ref.num_latents})")
         meta, arrays = self._read(ref.shard, ref.records[0][0])
         if meta.get("episode_id") != ref.episode_id:
-            raise ShardError(f"{ref.shard} record {ref.records[0][0]}: holds {meta.get('episode_id')}, "
-                             f"index says {ref.episode_id}")
+            raise ShardError(
+                f"{ref.shard} record {ref.records[0][0]}: holds {meta.get('episode_id')}, index says {ref.episode_id}"
+            )
         parts: dict[str, list[np.ndarray]] = {v: [] for v in ref.views}
         for rec, ra, rb in ref.records:
             if rb <= a or ra >= b:
                 continue
             rec_arrays = arrays if rec == ref.records[0][0] else self._read(ref.shard, rec)[1]
             for v in ref.views:
-                parts[v].append(rec_arrays[f"latents/{v}"][max(a, ra) - ra: min(b, rb) - ra])
+                parts[v].append(rec_arrays[f"latents/{v}"][max(a, ra) - ra : min(b, rb) - ra])
         shape = tuple(self.latent_shape or (0, 0, 0))
-        latents = {v: (np.concatenate(p).astype(np.float32) if p else np.zeros((0,) + shape, np.float32))
-                   for v, p in parts.items()}
+        latents = {
+            v: (np.concatenate(p).astype(np.float32) if p else np.zeros((0,) + shape, np.float32))
+            for v, p in parts.items()
+        }
         ep = Episode(
-            episode_id=ref.episode_id, source=meta["source"], embodiment=meta["embodiment"],
-            control_hz=meta["control_hz"], video_fps=meta["video_fps"], timestamps=arrays["timestamps"],
-            state=arrays["state"], state_mask=arrays["state_mask"].astype(np.float32),
-            actions=arrays["actions"], action_mask=arrays["action_mask"].astype(np.float32),
-            views=tuple(meta["views"]), instruction=meta["instruction"],
-            segments=[Segment.from_json(s) for s in meta["segments"]], outcome=meta["outcome"],
-            latents=latents, rewards=arrays["rewards"], reward_mask=arrays["reward_mask"].astype(np.float32),
-            text_id=meta["text_id"], origin=meta["origin"], meta=dict(meta.get("meta", {})),
+            episode_id=ref.episode_id,
+            source=meta["source"],
+            embodiment=meta["embodiment"],
+            control_hz=meta["control_hz"],
+            video_fps=meta["video_fps"],
+            timestamps=arrays["timestamps"],
+            state=arrays["state"],
+            state_mask=arrays["state_mask"].astype(np.float32),
+            actions=arrays["actions"],
+            action_mask=arrays["action_mask"].astype(np.float32),
+            views=tuple(meta["views"]),
+            instruction=meta["instruction"],
+            segments=[Segment.from_json(s) for s in meta["segments"]],
+            outcome=meta["outcome"],
+            latents=latents,
+            rewards=arrays["rewards"],
+            reward_mask=arrays["reward_mask"].astype(np.float32),
+            text_id=meta["text_id"],
+            origin=meta["origin"],
+            meta=dict(meta.get("meta", {})),
             latent_step=arrays["latent_step"],
         )
         ep.meta["latent_range"] = [a, b]

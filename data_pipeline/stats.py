@@ -10,7 +10,7 @@ embodiment has at most `max_rows` steps and mergeable across machines otherwise.
 from __future__ import annotations
 
 import hashlib
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -55,7 +55,7 @@ class _Accumulator:
         self._trim()
         n = np.maximum(self.count, 1)
         mean = self.sum / n
-        std = np.sqrt(np.maximum(self.sumsq / n - mean ** 2, 0.0))
+        std = np.sqrt(np.maximum(self.sumsq / n - mean**2, 0.0))
         q01, q99 = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
         for d in range(ACTION_DIM):
             vals = self.rows[self.row_masks[:, d], d]
@@ -63,8 +63,13 @@ class _Accumulator:
                 q01[d], q99[d] = np.quantile(vals, [0.01, 0.99])
         empty = self.count == 0
         mean[empty], std[empty] = 0.0, 1.0
-        return {"mean": mean.tolist(), "std": std.tolist(), "q01": q01.tolist(), "q99": q99.tolist(),
-                "count": self.count.astype(int).tolist()}
+        return {
+            "mean": mean.tolist(),
+            "std": std.tolist(),
+            "q01": q01.tolist(),
+            "q99": q99.tolist(),
+            "count": self.count.astype(int).tolist(),
+        }
 
 
 def compute_stats(episodes: Iterable[Episode], max_rows: int = MAX_ROWS) -> dict:
@@ -75,5 +80,8 @@ def compute_stats(episodes: Iterable[Episode], max_rows: int = MAX_ROWS) -> dict
         keys = _row_keys(ep.episode_id, ep.num_steps)
         a["action"].add(ep.actions, ep.action_mask, keys)
         a["state"].add(ep.state, ep.state_mask, keys)
-    return {"schema_version": SCHEMA_VERSION, "dim_names": list(DIM_NAMES),
-            "embodiments": {name: {k: v.result() for k, v in d.items()} for name, d in sorted(acc.items())}}
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "dim_names": list(DIM_NAMES),
+        "embodiments": {name: {k: v.result() for k, v in d.items()} for name, d in sorted(acc.items())},
+    }

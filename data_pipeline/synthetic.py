@@ -74,8 +74,9 @@ def _grid(size: int, center: np.ndarray, zoom: float) -> tuple[np.ndarray, np.nd
     return np.meshgrid(xs, ys, indexing="xy")  # [H, W] each; row = y
 
 
-def render(state: SceneState, view: str, size: int = IMAGE_SIZE, ego_offset: np.ndarray | None = None,
-           hand: bool = False) -> np.ndarray:
+def render(
+    state: SceneState, view: str, size: int = IMAGE_SIZE, ego_offset: np.ndarray | None = None, hand: bool = False
+) -> np.ndarray:
     """[size, size, 3] uint8 image of the scene from `view` (head | left_wrist | ego)."""
     if view == "head":
         x, y = _grid(size, np.array([0.5, 0.5]), 1.0)
@@ -97,9 +98,9 @@ def render(state: SceneState, view: str, size: int = IMAGE_SIZE, ego_offset: np.
         img[inside] = COLORS[color]
     g = state.gripper
     if hand:
-        img[(x - g[0]) ** 2 + (y - g[1]) ** 2 < 0.06 ** 2] = (235, 190, 160)
+        img[(x - g[0]) ** 2 + (y - g[1]) ** 2 < 0.06**2] = (235, 190, 160)
     else:
-        img[(x - g[0]) ** 2 + (y - g[1]) ** 2 < 0.035 ** 2] = (30, 30, 40)
+        img[(x - g[0]) ** 2 + (y - g[1]) ** 2 < 0.035**2] = (30, 30, 40)
         spread = 0.03 + 0.04 * state.opening
         for side in (-1, 1):
             finger = (np.abs(x - (g[0] + side * spread)) < 0.012) & (np.abs(y - g[1]) < 0.03)
@@ -152,9 +153,11 @@ def scripted_rollout(rng: np.random.Generator, fail: bool = False):
         elif name == "place":
             goal, cmd = ZONE_POS[zone], 0.0
         delta = np.clip(goal - s.gripper, -V_MAX, V_MAX)
-        nxt = SceneState(np.clip(s.gripper + delta, 0.0, 1.0),
-                         float(np.clip(s.opening + np.clip(cmd - s.opening, -GRIPPER_RATE, GRIPPER_RATE), 0, 1)),
-                         {k: v.copy() for k, v in s.blocks.items()})
+        nxt = SceneState(
+            np.clip(s.gripper + delta, 0.0, 1.0),
+            float(np.clip(s.opening + np.clip(cmd - s.opening, -GRIPPER_RATE, GRIPPER_RATE), 0, 1)),
+            {k: v.copy() for k, v in s.blocks.items()},
+        )
         if name == "grasp" and nxt.opening == 0.0 and not fail:
             held = True
         if name == "release":
@@ -165,8 +168,12 @@ def scripted_rollout(rng: np.random.Generator, fail: bool = False):
         grips.append(cmd)
         states.append(nxt)
         hold += 1
-        done = {"reach": np.abs(goal - nxt.gripper).max() < 1e-6, "place": np.abs(goal - nxt.gripper).max() < 1e-6,
-                "grasp": hold >= GRASP_STEPS, "release": hold >= GRASP_STEPS}[name]
+        done = {
+            "reach": np.abs(goal - nxt.gripper).max() < 1e-6,
+            "place": np.abs(goal - nxt.gripper).max() < 1e-6,
+            "grasp": hold >= GRASP_STEPS,
+            "release": hold >= GRASP_STEPS,
+        }[name]
         if done:
             phase_ends.append(len(deltas))
             phase, hold = phase + 1, 0
@@ -190,8 +197,11 @@ def _frames_from_states(states: list[SceneState], num_frames: int, views: tuple[
         j = min(int(np.floor(t)), len(states) - 2)
         w = t - j
         a, b = states[j], states[j + 1]
-        s = SceneState((1 - w) * a.gripper + w * b.gripper, (1 - w) * a.opening + w * b.opening,
-                       {c: (1 - w) * a.blocks[c] + w * b.blocks[c] for c in a.blocks})
+        s = SceneState(
+            (1 - w) * a.gripper + w * b.gripper,
+            (1 - w) * a.opening + w * b.opening,
+            {c: (1 - w) * a.blocks[c] + w * b.blocks[c] for c in a.blocks},
+        )
         for v in views:
             out[v][k] = render(s, v, **{key: (val(k) if callable(val) else val) for key, val in kw.items()})
     return out
@@ -232,11 +242,22 @@ def robot_episode(seed: int, fail: bool = False) -> Episode:
     views = ("head", "left_wrist")
     kind = "failure" if fail else "robot"
     return Episode(
-        episode_id=f"synthetic-{kind}-{seed:06d}", source=kind, embodiment="synthetic",
-        control_hz=CONTROL_HZ, video_fps=VIDEO_FPS, timestamps=np.arange(T) / CONTROL_HZ,
-        state=state, state_mask=state_mask, actions=actions, action_mask=action_mask, views=views,
-        instruction=text, segments=_segments(phase_ends, T, fail), outcome="success" if success else "failure",
-        frames=_frames_from_states(states, n_frames, views), meta={"synthetic": True, "seed": seed},
+        episode_id=f"synthetic-{kind}-{seed:06d}",
+        source=kind,
+        embodiment="synthetic",
+        control_hz=CONTROL_HZ,
+        video_fps=VIDEO_FPS,
+        timestamps=np.arange(T) / CONTROL_HZ,
+        state=state,
+        state_mask=state_mask,
+        actions=actions,
+        action_mask=action_mask,
+        views=views,
+        instruction=text,
+        segments=_segments(phase_ends, T, fail),
+        outcome="success" if success else "failure",
+        frames=_frames_from_states(states, n_frames, views),
+        meta={"synthetic": True, "seed": seed},
     )
 
 
@@ -261,11 +282,22 @@ def umi_episode(seed: int) -> Episode:
     actions[:, slot_slice("left_gripper")] = grips[:, None]
     n_frames = int(duration * VIDEO_FPS) + 1
     return Episode(
-        episode_id=f"synthetic-umi-{seed:06d}", source="umi", embodiment="umi", control_hz=CONTROL_HZ,
-        video_fps=VIDEO_FPS, timestamps=np.arange(T) / CONTROL_HZ, state=state, state_mask=state_mask.copy(),
-        actions=actions.astype(np.float32), action_mask=state_mask.copy(), views=("left_wrist",),
-        instruction=text, segments=_segments(phase_ends, T, False), outcome="success",
-        frames=_frames_from_states(states, n_frames, ("left_wrist",)), meta={"synthetic": True, "seed": seed},
+        episode_id=f"synthetic-umi-{seed:06d}",
+        source="umi",
+        embodiment="umi",
+        control_hz=CONTROL_HZ,
+        video_fps=VIDEO_FPS,
+        timestamps=np.arange(T) / CONTROL_HZ,
+        state=state,
+        state_mask=state_mask.copy(),
+        actions=actions.astype(np.float32),
+        action_mask=state_mask.copy(),
+        views=("left_wrist",),
+        instruction=text,
+        segments=_segments(phase_ends, T, False),
+        outcome="success",
+        frames=_frames_from_states(states, n_frames, ("left_wrist",)),
+        meta={"synthetic": True, "seed": seed},
     )
 
 
@@ -277,13 +309,30 @@ def ego_clip(seed: int) -> tuple[np.ndarray, dict]:
     n_frames = int(duration * VIDEO_FPS) + 1
     phase = rng.uniform(0, 2 * np.pi)
     frames = _frames_from_states(
-        states, n_frames, ("ego",), hand=True,
-        ego_offset=lambda k: 0.08 * np.array([np.cos(phase + k / 15), np.sin(phase + k / 15)]))["ego"]
-    segs = [{"name": name, "start_s": (0 if i == 0 else phase_ends[i - 1]) / CONTROL_HZ,
-             "end_s": (phase_ends[i] if i < len(PHASES) - 1 else len(states)) / CONTROL_HZ,
-             "progress": p, "success": True} for i, (name, p) in enumerate(PHASES)]
-    sidecar = {"instruction": text, "segments": segs, "outcome": "success", "fps": VIDEO_FPS,
-               "synthetic": True, "seed": seed}
+        states,
+        n_frames,
+        ("ego",),
+        hand=True,
+        ego_offset=lambda k: 0.08 * np.array([np.cos(phase + k / 15), np.sin(phase + k / 15)]),
+    )["ego"]
+    segs = [
+        {
+            "name": name,
+            "start_s": (0 if i == 0 else phase_ends[i - 1]) / CONTROL_HZ,
+            "end_s": (phase_ends[i] if i < len(PHASES) - 1 else len(states)) / CONTROL_HZ,
+            "progress": p,
+            "success": True,
+        }
+        for i, (name, p) in enumerate(PHASES)
+    ]
+    sidecar = {
+        "instruction": text,
+        "segments": segs,
+        "outcome": "success",
+        "fps": VIDEO_FPS,
+        "synthetic": True,
+        "seed": seed,
+    }
     return frames, sidecar
 
 
@@ -292,11 +341,14 @@ def ego_episode(seed: int) -> Episode:
     from data_pipeline.ego import episode_from_clip
 
     frames, sidecar = ego_clip(seed)
-    return episode_from_clip(f"synthetic-ego-{seed:06d}", frames, sidecar, VIDEO_FPS, CONTROL_HZ,
-                             origin=f"synthetic-ego-{seed:06d}")
+    return episode_from_clip(
+        f"synthetic-ego-{seed:06d}", frames, sidecar, VIDEO_FPS, CONTROL_HZ, origin=f"synthetic-ego-{seed:06d}"
+    )
 
 
-def mixed_episodes(n_robot: int = 2, n_failure: int = 1, n_umi: int = 1, n_ego: int = 1, seed: int = 0) -> list[Episode]:
+def mixed_episodes(
+    n_robot: int = 2, n_failure: int = 1, n_umi: int = 1, n_ego: int = 1, seed: int = 0
+) -> list[Episode]:
     """A small mix of every source (seeds offset by source so ids stay distinct)."""
     eps = [robot_episode(seed + i) for i in range(n_robot)]
     eps += [robot_episode(seed + 1000 + i, fail=True) for i in range(n_failure)]
@@ -305,13 +357,23 @@ def mixed_episodes(n_robot: int = 2, n_failure: int = 1, n_umi: int = 1, n_ego: 
     return eps
 
 
-def tiny_shard_set(directory, n_robot: int = 2, n_failure: int = 1, n_umi: int = 1, n_ego: int = 1,
-                   seed: int = 0, encoder=None, text_encoder=None, episodes_per_shard: int = 8):
+def tiny_shard_set(
+    directory,
+    n_robot: int = 2,
+    n_failure: int = 1,
+    n_umi: int = 1,
+    n_ego: int = 1,
+    seed: int = 0,
+    encoder=None,
+    text_encoder=None,
+    episodes_per_shard: int = 8,
+):
     """Write a small finished shard set (index + stats) from synthetic in-memory episodes and
     return the opened `ShardSet`. Frames are encoded by `encoder` (default: the deterministic
     `encode.PixelPoolEncoder(z_dim=8)`, fast; pass `encode.VAEEncoder.tiny()` for the real
     tiny Wan VAE); text by `text_encoder` (default `text.HashTextEncoder(dim=24)`)."""
-    from data_pipeline import encode, labels, shards, text as text_lib
+    from data_pipeline import encode, labels, shards
+    from data_pipeline import text as text_lib
 
     encoder = encoder if encoder is not None else encode.PixelPoolEncoder(z_dim=8)
     text_encoder = text_encoder if text_encoder is not None else text_lib.HashTextEncoder(dim=24)
@@ -323,8 +385,9 @@ def tiny_shard_set(directory, n_robot: int = 2, n_failure: int = 1, n_umi: int =
     return shards.write_shard_set(directory, eps, texts, episodes_per_shard=episodes_per_shard)
 
 
-def write_raw_corpus(directory, n_robot: int = 4, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2,
-                     seed: int = 0) -> list:
+def write_raw_corpus(
+    directory, n_robot: int = 4, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, seed: int = 0
+) -> list:
     """Write SYNTHETIC raw files as real logs: robot episodes alternate ROS 2 and Foxglove MCAP
     (`robot_ros2/`, `robot_foxglove/`), failures are Foxglove MCAP with `.labels.json` sidecars
     (`failure/`), UMI is Foxglove MCAP (`umi/`), ego clips are MP4 + JSON (`ego/`). Each MCAP
@@ -344,8 +407,11 @@ def write_raw_corpus(directory, n_robot: int = 4, n_failure: int = 2, n_umi: int
         d.mkdir(parents=True, exist_ok=True)
         if not (d / "topic_map.yaml").exists():
             shutil.copy(MAP_DIR / f"{map_name}.yaml", d / "topic_map.yaml")
-        paths.append(mcap_write.episode_to_mcap(ep, d / f"{ep.episode_id}.mcap", load_topic_map(map_name),
-                                                labels_on_topic=labels_on_topic))
+        paths.append(
+            mcap_write.episode_to_mcap(
+                ep, d / f"{ep.episode_id}.mcap", load_topic_map(map_name), labels_on_topic=labels_on_topic
+            )
+        )
 
     for i in range(n_robot):
         enc = ("ros2", "foxglove")[i % 2]

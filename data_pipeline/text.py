@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -50,7 +50,7 @@ class HashTextEncoder:
             tokens = t.lower().split()[: self.max_len] or [""]
             pos = np.arange(len(tokens))[:, None] * freqs[None]
             pe = np.zeros((len(tokens), self.dim))
-            pe[:, 0:2 * (self.dim // 2):2], pe[:, 1:2 * (self.dim // 2):2] = np.sin(pos), np.cos(pos)
+            pe[:, 0 : 2 * (self.dim // 2) : 2], pe[:, 1 : 2 * (self.dim // 2) : 2] = np.sin(pos), np.cos(pos)
             out.append((np.stack([self._token(w) for w in tokens]) + 0.1 * pe).astype(np.float32))
         return out
 
@@ -77,7 +77,7 @@ class UMT5TextEncoder:
         self.name = name
 
     @classmethod
-    def from_pretrained(cls, path: str, max_len: int = 512) -> "UMT5TextEncoder":
+    def from_pretrained(cls, path: str, max_len: int = 512) -> UMT5TextEncoder:
         """A local directory holding a UMT5EncoderModel checkpoint and its tokenizer."""
         from transformers import AutoTokenizer, UMT5EncoderModel
 
@@ -90,14 +90,22 @@ class UMT5TextEncoder:
         return cls(model, tokenize, name=f"umt5:{path.rstrip('/').split('/')[-1]}", max_len=max_len)
 
     @classmethod
-    def tiny_random(cls, d_model: int = 24, seed: int = 0) -> "UMT5TextEncoder":
+    def tiny_random(cls, d_model: int = 24, seed: int = 0) -> UMT5TextEncoder:
         """A 2-layer UMT5 encoder with random weights from a local config (tests)."""
         import torch
         from transformers import UMT5Config, UMT5EncoderModel
 
         torch.manual_seed(seed)
-        cfg = UMT5Config(vocab_size=512, d_model=d_model, d_kv=8, d_ff=48, num_layers=2, num_heads=2,
-                         relative_attention_num_buckets=8, relative_attention_max_distance=32)
+        cfg = UMT5Config(
+            vocab_size=512,
+            d_model=d_model,
+            d_kv=8,
+            d_ff=48,
+            num_layers=2,
+            num_heads=2,
+            relative_attention_num_buckets=8,
+            relative_attention_max_distance=32,
+        )
         return cls(UMT5EncoderModel(cfg), name=f"umt5_tiny_d{d_model}_s{seed}")
 
     def encode(self, texts: list[str]) -> list[np.ndarray]:

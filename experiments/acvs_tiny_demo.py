@@ -8,19 +8,26 @@ H_a = 2 x 6 = 12 actions (ACVS action blocks of 6 steps per future latent); thre
 
 import dataclasses
 
-from tau0_jax.train.config import ExperimentConfig
-
-from acvs_tiny import config as tiny_config  # experiments/ is on sys.path while loading
-from vam_tiny_demo import config as vam_demo_config
+from experiments.acvs_tiny import config as tiny_config
+from experiments.vam_tiny_demo import config as vam_demo_config
+from tau0_jax.configs import ExperimentConfig
 
 
 def config() -> ExperimentConfig:
     cfg, vam = tiny_config(), vam_demo_config()
     geometry = vam.data.geometry  # one geometry for both demo models (TTC needs them to agree)
-    model = dataclasses.replace(cfg.model, memory_frames=geometry.memory_frames,
-                                future_frames=geometry.future_frames, action_horizon=geometry.action_horizon)
+    model = dataclasses.replace(
+        cfg.model,
+        memory_frames=geometry.memory_frames,
+        future_frames=geometry.future_frames,
+        action_horizon=geometry.action_horizon,
+    )
     return dataclasses.replace(
-        cfg, name="acvs_tiny_demo", model=model, data_source="loader",
+        cfg,
+        name="acvs_tiny_demo",
+        model=model,
+        data_source="loader",
         data=dataclasses.replace(cfg.data, geometry=geometry, shard_dirs=vam.data.shard_dirs),
         batch=vam.batch,
-        train=dataclasses.replace(cfg.train, run_dir="runs/acvs_tiny_demo", log_every=1))
+        train=dataclasses.replace(cfg.train, run_dir="runs/acvs_tiny_demo", log_every=1),
+    )

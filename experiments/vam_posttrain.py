@@ -8,10 +8,9 @@ rate; the same 5.5 B model and mesh as pre-training (384 / 256 chips does not di
 
 import dataclasses
 
-from tau0_jax.sharding import MeshConfig
-from tau0_jax.train.config import ExperimentConfig, OptimizerConfig
-
-from vam_pretrain_5p5b import config as pretrain_config  # experiments/ is on sys.path (see below)
+from experiments import pod
+from experiments.vam_pretrain_5p5b import config as pretrain_config
+from tau0_jax.configs import ExperimentConfig, OptimizerConfig
 
 
 def config() -> ExperimentConfig:
@@ -19,11 +18,19 @@ def config() -> ExperimentConfig:
     return dataclasses.replace(
         pre,
         name="vam_posttrain",
-        data=dataclasses.replace(pre.data, shard_dirs=("/data/tau0/shards/posttrain_robot",),
-                                 weights=(1.0, 0.0, 0.0, 0.0)),
-        train=dataclasses.replace(pre.train, steps=10_000, global_batch=384, micro_batches=1,
-                                  run_dir="runs/vam_posttrain", init_from="runs/vam_pretrain_5p5b",
-                                  init_video_from=None, checkpoint_every=500),
+        data=dataclasses.replace(
+            pre.data, shard_dirs=(f"{pod.SHARD_ROOT}/posttrain_robot",), weights=(1.0, 0.0, 0.0, 0.0)
+        ),
+        train=dataclasses.replace(
+            pre.train,
+            steps=10_000,
+            global_batch=384,
+            micro_batches=1,
+            run_dir="runs/vam_posttrain",
+            init_from="runs/vam_pretrain_5p5b",
+            init_video_from=None,
+            checkpoint_every=500,
+        ),
         optimizer=OptimizerConfig(learning_rate=5e-5, warmup_steps=500, schedule="constant"),
-        mesh=MeshConfig(data=-1, fsdp=64, tensor=1),
+        mesh=pod.MESH,
     )

@@ -11,12 +11,30 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "mesh": ("tau0_jax.commands.mesh", "build a model's params on a device mesh and print the shardings"),
-    "convert-wan": ("tau0_jax.commands.convert_wan", "convert a Wan2.2 DiT checkpoint (diffusers or Wan) to orbax params"),
-    "train": ("tau0_jax.commands.train", "train an experiment (experiments/<name>.py), resuming from its latest checkpoint"),
-    "plan": ("tau0_jax.commands.plan", "AOT-compile an experiment's train step for N devices: per-device memory and FLOPs"),
-    "convert-vae": ("tau0_jax.commands.convert_vae", "convert Wan2.2 VAE weights (diffusers or original) to an orbax checkpoint"),
-    "export-torch": ("tau0_jax.commands.export_torch", "export a VAM/ACVS training checkpoint to PyTorch (diffusers backbone + safetensors)"),
-    "score": ("tau0_jax.commands.score", "score candidate action chunks (RCS, optional ACVS value) into Parquet, resumably"),
+    "convert-wan": (
+        "tau0_jax.commands.convert_wan",
+        "convert a Wan2.2 DiT checkpoint (diffusers or Wan) to orbax params",
+    ),
+    "train": (
+        "tau0_jax.commands.train",
+        "train an experiment (experiments/<name>.py), resuming from its latest checkpoint",
+    ),
+    "plan": (
+        "tau0_jax.commands.plan",
+        "AOT-compile an experiment's train step for N devices: per-device memory and FLOPs",
+    ),
+    "convert-vae": (
+        "tau0_jax.commands.convert_vae",
+        "convert Wan2.2 VAE weights (diffusers or original) to an orbax checkpoint",
+    ),
+    "export-torch": (
+        "tau0_jax.commands.export_torch",
+        "export a VAM/ACVS training checkpoint to PyTorch (diffusers backbone + safetensors)",
+    ),
+    "score": (
+        "tau0_jax.commands.score",
+        "score candidate action chunks (RCS, optional ACVS value) into Parquet, resumably",
+    ),
 }
 
 

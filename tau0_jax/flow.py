@@ -14,7 +14,8 @@ applies to x [B, T, ...] per sample or per (sample, frame).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -22,14 +23,13 @@ import numpy as np
 
 from tau0_jax.configs import TimeSamplerConfig
 
-__all__ = ["expand_time", "noise", "velocity_target", "shift_time", "sample_time",
-           "sampling_schedule", "euler_sample"]
+__all__ = ["euler_sample", "expand_time", "noise", "sample_time", "sampling_schedule", "shift_time", "velocity_target"]
 
 
 def expand_time(u: jax.Array, x: jax.Array) -> jax.Array:
     """u [leading dims of x] -> broadcastable to x by appending singleton dims."""
     u = jnp.asarray(u, jnp.float32)
-    if u.ndim > x.ndim or tuple(x.shape[:u.ndim]) != tuple(u.shape):
+    if u.ndim > x.ndim or tuple(x.shape[: u.ndim]) != tuple(u.shape):
         raise ValueError(f"flow time of shape {u.shape} does not match the leading dims of data {x.shape}")
     return u.reshape(u.shape + (1,) * (x.ndim - u.ndim))
 
@@ -80,8 +80,7 @@ def sampling_schedule(num_steps: int, shift: float = 1.0) -> np.ndarray:
     return u.astype(np.float32)
 
 
-def euler_sample(velocity_fn: Callable[[Any, jax.Array], Any], x_init: Any,
-                 schedule: jax.Array | np.ndarray) -> Any:
+def euler_sample(velocity_fn: Callable[[Any, jax.Array], Any], x_init: Any, schedule: jax.Array | np.ndarray) -> Any:
     """Integrate dx/du = v̂(x, u) from schedule[0] to schedule[-1] with Euler steps.
 
     velocity_fn(x, u) -> v with the structure of x (any pytree; u is a scalar);

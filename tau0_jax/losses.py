@@ -20,6 +20,7 @@ batch sums (not the mean of per-source ratios), so it is exactly what the optimi
     sample_vam_times(cfg, rng, B, T)           -> (regime [B], u_z [B, T], u_a [B])
     vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 2, L_VAM)
     acvs_loss(cfg, params, batch, rng)         -> (loss, metrics)   (paper §5, L_ACVS)
+    mlp_regression_loss(cfg, params, batch, rng) -> (loss, metrics)   the test MLP's regression
 """
 
 from __future__ import annotations
@@ -31,10 +32,11 @@ import jax.numpy as jnp
 
 from data_pipeline.fields import SOURCES, check_batch
 from tau0_jax import flow
-from tau0_jax.configs import ACVSConfig, VAMConfig
-from tau0_jax.models import canvas
-from tau0_jax.models import vam as vam_model
+from tau0_jax.configs import ACVSConfig, MLPConfig, VAMConfig
 from tau0_jax.models import acvs as acvs_model
+from tau0_jax.models import canvas
+from tau0_jax.models import mlp as mlp_model
+from tau0_jax.models import vam as vam_model
 
 
 def _broadcast_mask(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -80,8 +82,9 @@ def masked_mse(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array
     return masked_mean(_masked_square_error(pred, target, mask), mask)
 
 
-def source_metrics(name: str, num: jax.Array, den: jax.Array, source: jax.Array,
-                   sources: tuple[str, ...] = SOURCES) -> dict[str, jax.Array]:
+def source_metrics(
+    name: str, num: jax.Array, den: jax.Array, source: jax.Array, sources: tuple[str, ...] = SOURCES
+) -> dict[str, jax.Array]:
     """The term overall (`name`) and per source (`name/<source>`) from per-sample sums.
 
     num, den: [B] per-sample masked sums (see `per_sample_sums`); source: [B] int ids.
@@ -89,13 +92,14 @@ def source_metrics(name: str, num: jax.Array, den: jax.Array, source: jax.Array,
     """
     out = {name: safe_ratio(jnp.sum(num), jnp.sum(den))}
     for i, src in enumerate(sources):
-        sel = (source == i)
+        sel = source == i
         out[f"{name}/{src}"] = safe_ratio(jnp.sum(jnp.where(sel, num, 0.0)), jnp.sum(jnp.where(sel, den, 0.0)))
     return out
 
 
-def masked_mse_term(name: str, pred: jax.Array, target: jax.Array, mask: jax.Array,
-                    source: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+def masked_mse_term(
+    name: str, pred: jax.Array, target: jax.Array, mask: jax.Array, source: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """One loss term: (masked MSE over the batch, its overall and per-source metrics).
 
     pred, target: [B, ...]; mask broadcasts to them (leading dims); source: [B].
@@ -106,8 +110,9 @@ def masked_mse_term(name: str, pred: jax.Array, target: jax.Array, mask: jax.Arr
     return metrics[name], metrics
 
 
-def video_term(pred: jax.Array, target: jax.Array, video_mask: jax.Array, source: jax.Array,
-               name: str = "video") -> tuple[jax.Array, dict[str, jax.Array]]:
+def video_term(
+    pred: jax.Array, target: jax.Array, video_mask: jax.Array, source: jax.Array, name: str = "video"
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Masked video MSE over canvas latents: pred/target [B, T, H, V·W, C], video_mask [B, T, V]
     (weight per latent frame and view; a missing view's canvas columns carry 0)."""
     num_views = video_mask.shape[-1]
@@ -153,8 +158,10 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     latents = batch["latents"]
     b, t = latents.shape[:2]
     if t <= cfg.n_context:
-        raise ValueError(f"batch latents {tuple(latents.shape)} have {t} frames; VAMConfig.n_context="
-                         f"{cfg.n_context} leaves no future frame")
+        raise ValueError(
+            f"batch latents {tuple(latents.shape)} have {t} frames; VAMConfig.n_context="
+            f"{cfg.n_context} leaves no future frame"
+        )
     r_time, r_ez, r_ea = jax.random.split(rng, 3)
     regime, u_z, u_a = sample_vam_times(cfg, r_time, b, t)
 
@@ -168,12 +175,17 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     eps_a = jax.random.normal(r_ea, a0.shape, jnp.float32)
     a_in = jnp.where(a_mask > 0, flow.noise(a0, eps_a, u_a), 0.0)
 
-    v_z, v_a = vam_model.forward(cfg, params, z_in, u_z, batch["text"], a_in, u_a, batch["state"],
-                                 batch["state_mask"], view_mask=view_mask)
+    v_z, v_a = vam_model.forward(
+        cfg, params, z_in, u_z, batch["text"], a_in, u_a, batch["state"], batch["state_mask"], view_mask=view_mask
+    )
 
     is_future = (jnp.arange(t) >= cfg.n_context).astype(jnp.float32)
-    video_mask = (batch["video_mask"] * is_future[None, :, None] * view_mask[:, None, :]
-                  * (regime != REGIMES.index("clean_future")).astype(jnp.float32)[:, None, None])
+    video_mask = (
+        batch["video_mask"]
+        * is_future[None, :, None]
+        * view_mask[:, None, :]
+        * (regime != REGIMES.index("clean_future")).astype(jnp.float32)[:, None, None]
+    )
     source = batch["source"]
     video, metrics = video_term(v_z, flow.velocity_target(z0, eps_z), video_mask, source)
     action, action_metrics = masked_mse_term("action", v_a, flow.velocity_target(a0, eps_a), a_mask, source)
@@ -204,8 +216,10 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     latents = batch["latents"]
     b, t = latents.shape[:2]
     if t != cfg.num_frames:
-        raise ValueError(f"batch latents {tuple(latents.shape)} have {t} frames; ACVSConfig takes n_context + "
-                         f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}")
+        raise ValueError(
+            f"batch latents {tuple(latents.shape)} have {t} frames; ACVSConfig takes n_context + "
+            f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}"
+        )
     r_uz, r_ur, r_ez, r_er = jax.random.split(rng, 4)
     is_future = jnp.arange(t) >= cfg.n_context
     u_z = jnp.where(is_future[None, :], flow.sample_time(r_uz, (b,), cfg.video_time)[:, None], 0.0)
@@ -221,8 +235,9 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     eps_r = jax.random.normal(r_er, r0.shape, jnp.float32)
     r_in = flow.noise(r0, eps_r, u_r)
 
-    v_z, v_r = acvs_model.forward(cfg, params, z_in, u_z, batch["text"], batch["actions"], batch["action_mask"],
-                                  r_in, u_r, view_mask=view_mask)
+    v_z, v_r = acvs_model.forward(
+        cfg, params, z_in, u_z, batch["text"], batch["actions"], batch["action_mask"], r_in, u_r, view_mask=view_mask
+    )
 
     video_mask = batch["video_mask"] * is_future.astype(jnp.float32)[None, :, None] * view_mask[:, None, :]
     source = batch["source"]
@@ -232,3 +247,11 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     metrics.update(reward_metrics)
     metrics["loss"] = loss
     return loss, metrics
+
+
+def mlp_regression_loss(cfg: MLPConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict]:
+    """mean((MLP(x) − y)²) over the batch. `rng` is unused (the loss is deterministic)."""
+    del rng
+    pred = mlp_model.forward(cfg, params, batch["x"])
+    loss = jnp.mean(jnp.square(pred.astype(jnp.float32) - batch["y"]))
+    return loss, {"mse": loss}

@@ -13,7 +13,8 @@ names (`flax.linen.with_logical_partitioning`). Everything else derives from it 
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import numpy as np
@@ -51,8 +52,7 @@ def shardings(init_boxed: InitBoxed, cfg: Any, mesh: Mesh, rules=sharding.LOGICA
     return sharding.param_shardings(abstract_boxed(init_boxed, cfg), mesh, rules)
 
 
-def init_sharded(init_boxed: InitBoxed, cfg: Any, mesh: Mesh, rng: jax.Array,
-                 rules=sharding.LOGICAL_RULES) -> Any:
+def init_sharded(init_boxed: InitBoxed, cfg: Any, mesh: Mesh, rng: jax.Array, rules=sharding.LOGICAL_RULES) -> Any:
     """Initialise params directly into their shardings (never materialised unsharded)."""
     out_shardings = shardings(init_boxed, cfg, mesh, rules)
     fn = jax.jit(lambda r: unbox(init_boxed(cfg, r)), out_shardings=out_shardings)

@@ -17,14 +17,16 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import os
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import jax
 import numpy as np
 from flax import linen as nn
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
-from tau0_jax.configs import register
+from tau0_jax.configs import MeshConfig, MeshError
 
 MESH_AXES = ("data", "fsdp", "tensor")
 
@@ -53,41 +55,6 @@ LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
     ("conv_kernel", None),
     ("norm", None),
 )
-
-
-class MeshError(ValueError):
-    """A mesh that cannot be built on the available devices; the message names the sizes."""
-
-
-@register
-class MeshConfig:
-    """Mesh axis sizes. One axis may be -1: it takes the devices the others leave."""
-
-    data: int = 1
-    fsdp: int = -1
-    tensor: int = 1
-
-    def axis_sizes(self, num_devices: int) -> tuple[int, int, int]:
-        sizes = [self.data, self.fsdp, self.tensor]
-        if any(s == 0 or s < -1 for s in sizes):
-            raise MeshError(f"mesh axis sizes must be positive or -1, got data={self.data}, "
-                            f"fsdp={self.fsdp}, tensor={self.tensor}")
-        fill = [i for i, s in enumerate(sizes) if s == -1]
-        if len(fill) > 1:
-            raise MeshError(f"at most one mesh axis may be -1 ({num_devices} devices), got data={self.data}, "
-                            f"fsdp={self.fsdp}, tensor={self.tensor}")
-        known = int(np.prod([s for s in sizes if s != -1]))
-        if fill:
-            if num_devices % known:
-                raise MeshError(
-                    f"mesh data={self.data}, fsdp={self.fsdp}, tensor={self.tensor} does not "
-                    f"divide {num_devices} devices ({num_devices} % {known} != 0)")
-            sizes[fill[0]] = num_devices // known
-        if int(np.prod(sizes)) != num_devices:
-            raise MeshError(
-                f"mesh data={sizes[0]}, fsdp={sizes[1]}, tensor={sizes[2]} needs "
-                f"{int(np.prod(sizes))} devices but there are {num_devices}")
-        return tuple(sizes)  # type: ignore[return-value]
 
 
 def make_mesh(cfg: MeshConfig | None = None, devices: Sequence[jax.Device] | None = None) -> Mesh:
@@ -145,8 +112,7 @@ def _is_spec(x):
 def param_shardings(boxed_tree: Any, mesh: Mesh, rules=LOGICAL_RULES) -> Any:
     """NamedShardings for every leaf of a boxed (possibly abstract) params tree."""
     specs = logical_specs(boxed_tree)
-    return jax.tree.map(lambda s: NamedSharding(mesh, logical_to_spec(tuple(s), rules, mesh)), specs,
-                        is_leaf=_is_spec)
+    return jax.tree.map(lambda s: NamedSharding(mesh, logical_to_spec(tuple(s), rules, mesh)), specs, is_leaf=_is_spec)
 
 
 def named_sharding(mesh: Mesh, names: Sequence[str | None], rules=LOGICAL_RULES) -> NamedSharding:
@@ -267,8 +233,21 @@ def describe(mesh: Mesh) -> str:
 
 
 __all__ = [
-    "LOGICAL_RULES", "MESH_AXES", "MeshConfig", "MeshError", "make_mesh", "logical_to_spec",
-    "logical_specs", "param_shardings", "named_sharding", "replicated", "use_mesh",
-    "active_mesh", "constrain", "batch_sharding", "global_batch", "initialize_distributed",
+    "LOGICAL_RULES",
+    "MESH_AXES",
+    "MeshConfig",
+    "MeshError",
+    "active_mesh",
+    "batch_sharding",
+    "constrain",
     "describe",
+    "global_batch",
+    "initialize_distributed",
+    "logical_specs",
+    "logical_to_spec",
+    "make_mesh",
+    "named_sharding",
+    "param_shardings",
+    "replicated",
+    "use_mesh",
 ]

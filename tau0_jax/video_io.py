@@ -8,13 +8,21 @@ and one column per frame.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-__all__ = ["to_uint8", "write_mp4", "read_mp4", "read_mp4_with_times", "split_views", "contact_sheet", "write_contact_sheet"]
+__all__ = [
+    "contact_sheet",
+    "read_mp4",
+    "read_mp4_with_times",
+    "split_views",
+    "to_uint8",
+    "write_contact_sheet",
+    "write_mp4",
+]
 
 
 def to_uint8(video) -> np.ndarray:
@@ -40,7 +48,7 @@ def write_mp4(path: str | Path, video, fps: float = 20.0, crf: int = 18) -> Path
 
     frames = to_uint8(video)
     _check_frames(frames, "video")
-    t, h, w, _ = frames.shape
+    _t, h, w, _ = frames.shape
     if h % 2 or w % 2:
         raise ValueError(f"video is {h}x{w} (HxW); H.264 yuv420p needs even height and width")
     path = Path(path)
@@ -70,8 +78,9 @@ def read_mp4_with_times(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         stream = container.streams.video[0]
         for frame in container.decode(stream):
             frames.append(frame.to_ndarray(format="rgb24"))
-            times.append(float(frame.pts * frame.time_base) if frame.pts is not None
-                         else len(times) / float(stream.average_rate))
+            times.append(
+                float(frame.pts * frame.time_base) if frame.pts is not None else len(times) / float(stream.average_rate)
+            )
     if not frames:
         raise ValueError(f"{path}: no video frames")
     t = np.asarray(times)
@@ -90,8 +99,13 @@ def split_views(canvas, num_views: int) -> np.ndarray:
     return x.reshape(t, h, num_views, w, c).transpose(2, 0, 1, 3, 4)
 
 
-def contact_sheet(canvas, num_views: int = 1, frames: Sequence[int] | None = None, gap: int = 2,
-                  view_present: Sequence[bool] | None = None) -> np.ndarray:
+def contact_sheet(
+    canvas,
+    num_views: int = 1,
+    frames: Sequence[int] | None = None,
+    gap: int = 2,
+    view_present: Sequence[bool] | None = None,
+) -> np.ndarray:
     """uint8 image `[V·H + (V-1)·gap, F·W + (F-1)·gap, 3]`: row v, column f is view v at
     frame `frames[f]` (default: all frames). Gaps are white; a view marked absent in
     `view_present` is drawn mid-grey instead of its (zero) pixels."""
@@ -108,7 +122,7 @@ def contact_sheet(canvas, num_views: int = 1, frames: Sequence[int] | None = Non
     for row in range(v):
         for col, f in enumerate(idx):
             y, x = row * (h + gap), col * (w + gap)
-            sheet[y:y + h, x:x + w] = views[row, f] if present[row] else 128
+            sheet[y : y + h, x : x + w] = views[row, f] if present[row] else 128
     return sheet
 
 

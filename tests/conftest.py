@@ -8,8 +8,8 @@ if "xla_force_host_platform_device_count" not in _flags:
     os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
-import jax  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import pytest
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -27,8 +27,13 @@ def devices():
 
 # Files with the longest tests run first, so that with `pytest -n 2 --dist loadfile` the two
 # workers finish together instead of one starting the end-to-end demo last.
-_HEAVY_FIRST = ("tests/test_demo.py", "tests/train/test_checkpoint_resume.py", "tests/train/test_step.py",
-                "tests/inference/test_rcs_signal.py", "tests/train/test_plan.py")
+_HEAVY_FIRST = (
+    "tests/test_demo.py",
+    "tests/train/test_checkpoint_resume.py",
+    "tests/train/test_step.py",
+    "tests/inference/test_rcs_signal.py",
+    "tests/train/test_plan.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):

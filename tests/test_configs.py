@@ -1,7 +1,6 @@
 import pytest
 
-from tau0_jax.configs import ConfigError, WanConfig, apply_overrides, from_dict, register, to_dict
-from tau0_jax.sharding import MeshConfig
+from tau0_jax.configs import ConfigError, MeshConfig, WanConfig, apply_overrides, from_dict, register, to_dict
 
 
 @register
@@ -14,8 +13,17 @@ class _Outer:
 
 
 def test_nested_override_parses_by_type():
-    cfg = apply_overrides(_Outer(), ["video.num_layers=3", "lr=5e-5", "video.cross_attn_norm=false",
-                                     "mesh.tensor=2", "frozen=(a, b)", "video.patch_size=(1,4,4)"])
+    cfg = apply_overrides(
+        _Outer(),
+        [
+            "video.num_layers=3",
+            "lr=5e-5",
+            "video.cross_attn_norm=false",
+            "mesh.tensor=2",
+            "frozen=(a, b)",
+            "video.patch_size=(1,4,4)",
+        ],
+    )
     assert cfg.video.num_layers == 3 and isinstance(cfg.video.num_layers, int)
     assert cfg.lr == 5e-5
     assert cfg.video.cross_attn_norm is False
@@ -49,11 +57,25 @@ def test_dict_round_trip():
 
 
 def test_wan_from_diffusers_config():
-    d = {"_class_name": "WanTransformer3DModel", "patch_size": [1, 2, 2], "num_attention_heads": 24,
-         "attention_head_dim": 128, "in_channels": 48, "out_channels": 48, "text_dim": 4096,
-         "freq_dim": 256, "ffn_dim": 14336, "num_layers": 30, "cross_attn_norm": True,
-         "qk_norm": "rms_norm_across_heads", "eps": 1e-6, "image_dim": None, "added_kv_proj_dim": None,
-         "rope_max_seq_len": 1024, "pos_embed_seq_len": None}
+    d = {
+        "_class_name": "WanTransformer3DModel",
+        "patch_size": [1, 2, 2],
+        "num_attention_heads": 24,
+        "attention_head_dim": 128,
+        "in_channels": 48,
+        "out_channels": 48,
+        "text_dim": 4096,
+        "freq_dim": 256,
+        "ffn_dim": 14336,
+        "num_layers": 30,
+        "cross_attn_norm": True,
+        "qk_norm": "rms_norm_across_heads",
+        "eps": 1e-6,
+        "image_dim": None,
+        "added_kv_proj_dim": None,
+        "rope_max_seq_len": 1024,
+        "pos_embed_seq_len": None,
+    }
     assert WanConfig.from_diffusers_config(d) == WanConfig.ti2v_5b()
     with pytest.raises(ConfigError, match="image_dim"):
         WanConfig.from_diffusers_config({**d, "image_dim": 1280})

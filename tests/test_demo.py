@@ -12,59 +12,64 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tau0_jax import demo
+from tau0_jax.demo import cli, records, report, stages
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def test_stage_table_lists_every_stage_not_done(tmp_path, capsys):
-    assert demo.main(["--list", "--out", str(tmp_path / "d")]) == 0
+    assert cli.main(["--list", "--out", str(tmp_path / "d")]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [ln.split()[0] for ln in lines] == list(demo.STAGE_NAMES)
+    assert [ln.split()[0] for ln in lines] == list(records.STAGE_NAMES)
     assert all(ln.split()[1] == "-" for ln in lines)
     with pytest.raises(SystemExit, match="unknown stages"):
-        demo.main(["--only", "nope", "--out", str(tmp_path / "d")])
+        cli.main(["--only", "nope", "--out", str(tmp_path / "d")])
 
 
 def _run_demo(out: Path) -> tuple[str, float]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-m", "tau0_jax.demo", "--quick", "--out", str(out)], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=1800)
+    res = subprocess.run(
+        [sys.executable, "-m", "tau0_jax.demo", "--quick", "--out", str(out)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
     return res.stdout, time.perf_counter() - t0
 
 
 @pytest.mark.slow
 def test_quick_demo_end_to_end(tmp_path):
-    from tau0_jax import report
     from tau0_jax.inference.score import read_table
 
     out = tmp_path / "demo"
     stdout, seconds = _run_demo(out)
     print(f"quick demo: {seconds:.0f} s")
-    records = demo.read_records(out)
-    assert list(records) == list(demo.STAGE_NAMES), stdout[-3000:]
+    done = records.read_records(out)
+    assert list(done) == list(records.STAGE_NAMES), stdout[-3000:]
 
     # the shards: one set of files per source, the source in the file name
     names = sorted(p.name for p in (out / "shards" / "train").glob("*.array_record"))
     assert {n.split("-")[0] for n in names} == {"robot", "failure", "umi", "ego"}, names
 
     # training: the losses fell; VAM got SIGTERM mid-run and the step counter continued from its checkpoint
-    for run, steps in (("vam", demo.QUICK.vam_steps), ("acvs", demo.QUICK.acvs_steps)):
+    for run, steps in (("vam", records.QUICK.vam_steps), ("acvs", records.QUICK.acvs_steps)):
         first, last = report.loss_decrease(report.read_metrics(out / run))
         assert last < first, (run, first, last)
         assert records["train"][run]["final_step"] == steps
         assert (out / run / "checkpoints" / str(steps)).is_dir()
     res = records["train"]["vam"]
-    assert 0 < res["checkpoint_step"] < demo.QUICK.vam_steps and res["resumed_from_step"] == res["checkpoint_step"]
+    assert 0 < res["checkpoint_step"] < records.QUICK.vam_steps and res["resumed_from_step"] == res["checkpoint_step"]
     logged = [json.loads(x)["step"] for x in (out / "vam" / "metrics.jsonl").read_text().splitlines()]
     assert logged == sorted(set(logged)) and res["checkpoint_step"] < logged[-1]
 
     # scores: every candidate scored, finite, and they differ
     table = read_table(out / "scores.parquet").to_pydict()
-    n_cand = 1 + demo.QUICK.sampled + demo.QUICK.perturbed
-    assert len(table["rcs_score"]) == demo.QUICK.score_contexts * n_cand
+    n_cand = 1 + records.QUICK.sampled + records.QUICK.perturbed
+    assert len(table["rcs_score"]) == records.QUICK.score_contexts * n_cand
     for col in ("rcs_score", "acvs_value"):
         x = np.asarray(table[col])
         assert np.isfinite(x).all() and np.ptp(x) > 0, (col, x)
@@ -81,7 +86,15 @@ def test_quick_demo_end_to_end(tmp_path):
 
     # the report and its plots
     text = (out / "REPORT.md").read_text()
-    for png in ("loss_vam", "loss_acvs", "rcs_scores", "acvs_values", "rollout_imagined", "rollout_true", "rollout_scene"):
+    for png in (
+        "loss_vam",
+        "loss_acvs",
+        "rcs_scores",
+        "acvs_values",
+        "rollout_imagined",
+        "rollout_true",
+        "rollout_scene",
+    ):
         data = (out / "plots" / f"{png}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000, png
         assert f"plots/{png}.png" in text
@@ -89,5 +102,5 @@ def test_quick_demo_end_to_end(tmp_path):
 
     # a second run reuses every stage
     stdout, seconds = _run_demo(out)
-    assert stdout.count("done before, reused") == len(demo.STAGES), stdout
+    assert stdout.count("done before, reused") == len(stages.STAGES), stdout
     assert seconds < 60

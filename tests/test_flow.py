@@ -40,12 +40,15 @@ def test_shift_and_schedule():
         flow.sampling_schedule(0)
 
 
-@pytest.mark.parametrize("cfg,mean", [
-    (TimeSamplerConfig(kind="uniform"), 0.5),
-    (TimeSamplerConfig(kind="logit_normal"), 0.5),
-    # π0: x ~ Beta(1.5, 1) has mean 0.6, u = 1 - 0.999 (1 - x)
-    (TimeSamplerConfig(kind="beta"), 1 - 0.999 * 0.4),
-])
+@pytest.mark.parametrize(
+    "cfg,mean",
+    [
+        (TimeSamplerConfig(kind="uniform"), 0.5),
+        (TimeSamplerConfig(kind="logit_normal"), 0.5),
+        # π0: x ~ Beta(1.5, 1) has mean 0.6, u = 1 - 0.999 (1 - x)
+        (TimeSamplerConfig(kind="beta"), 1 - 0.999 * 0.4),
+    ],
+)
 def test_time_samplers_range_and_mean(cfg, mean):
     u = np.asarray(flow.sample_time(jax.random.key(1), (20000,), cfg))
     assert u.dtype == np.float32 and u.min() >= 0 and u.max() <= 1
@@ -65,8 +68,7 @@ def test_euler_recovers_a_point_mass_exactly():
     x0 = jnp.array([1.5, -2.0, 0.25])
     eps = jnp.array([0.3, 0.7, -1.1])
     for shift in (1.0, 5.0):
-        out = jax.jit(lambda e: flow.euler_sample(lambda x, u: (x - x0) / u, e,
-                                                  flow.sampling_schedule(7, shift)))(eps)
+        out = jax.jit(lambda e: flow.euler_sample(lambda x, u: (x - x0) / u, e, flow.sampling_schedule(7, shift)))(eps)
         np.testing.assert_allclose(out, x0, atol=1e-5)
 
 

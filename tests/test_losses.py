@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from data_pipeline.fields import SOURCE_ID, batch_shapes
-from tau0_jax import losses
+from tau0_jax import losses, sharding
 from tau0_jax import params as P
-from tau0_jax import sharding
 from tau0_jax.configs import VAMConfig
 from tau0_jax.models import vam
 
@@ -30,8 +29,7 @@ def test_masked_mean_matches_numpy_with_weights():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(3, 4, 5)).astype(np.float32)
     m = (rng.uniform(size=(3, 4, 5)) > 0.5) * 0.5  # UMI-style down-weight
-    np.testing.assert_allclose(losses.masked_mean(jnp.asarray(x), jnp.asarray(m)), (x * m).sum() / m.sum(),
-                               rtol=1e-6)
+    np.testing.assert_allclose(losses.masked_mean(jnp.asarray(x), jnp.asarray(m)), (x * m).sum() / m.sum(), rtol=1e-6)
     m2 = (rng.uniform(size=(3, 4)) > 0.3).astype(np.float32)  # lower-rank mask aligns with leading dims
     ref = (x * m2[..., None]).sum() / (m2.sum() * 5)
     np.testing.assert_allclose(losses.masked_mean(jnp.asarray(x), jnp.asarray(m2)), ref, rtol=1e-6)
@@ -65,7 +63,7 @@ def test_video_term_excludes_a_views_columns():
     vmask = np.ones((2, 3, 2), np.float32)
     vmask[0, :, 1] = 0  # sample 0: view 1 missing
     val, _ = losses.video_term(jnp.asarray(pred), jnp.zeros_like(pred), jnp.asarray(vmask), jnp.zeros(2, jnp.int32))
-    sq = pred ** 2
+    sq = pred**2
     ref = (sq[0, :, :, :4].sum() + sq[1].sum()) / (sq[0, :, :, :4].size + sq[1].size)
     np.testing.assert_allclose(val, ref, rtol=1e-5)
 
@@ -89,15 +87,25 @@ def make_batch(sources, seed=0):
     """A batch obeying the source rules of DESIGN.md §2 (robot: video+action+state; umi:
     video + the first two action dims at weight 0.5; ego: video only; failure: video)."""
     a, s = CFG.action, CFG.action
-    shapes = batch_shapes(batch=len(sources), frames=T, height=H, width=W, views=V, channels=CFG.video.in_channels,
-                          text_len=L_TEXT, text_dim=CFG.video.text_dim, state_dim=s.state_dim,
-                          action_horizon=a.horizon, action_dim=a.action_dim)
+    shapes = batch_shapes(
+        batch=len(sources),
+        frames=T,
+        height=H,
+        width=W,
+        views=V,
+        channels=CFG.video.in_channels,
+        text_len=L_TEXT,
+        text_dim=CFG.video.text_dim,
+        state_dim=s.state_dim,
+        action_horizon=a.horizon,
+        action_dim=a.action_dim,
+    )
     rng = np.random.default_rng(seed)
     batch = {k: rng.normal(size=v).astype(np.float32) for k, v in shapes.items()}
     n = len(sources)
     batch["view_mask"] = np.ones((n, V), np.float32)
     batch["video_mask"] = np.ones((n, T, V), np.float32)
-    batch["video_mask"][:, :CFG.n_context] = 0
+    batch["video_mask"][:, : CFG.n_context] = 0
     batch["text_mask"] = np.ones((n, L_TEXT), np.float32)
     batch["state_mask"] = np.ones((n, s.state_dim), np.float32)
     batch["action_mask"] = np.ones((n, a.horizon, a.action_dim), np.float32)
@@ -149,7 +157,7 @@ def test_masked_values_change_neither_loss_nor_grads():
     batch["video_mask"] = batch["video_mask"].at[0, :, 1].set(0.0)
     batch["action_loss_mask"] = batch["action_loss_mask"].at[3, 5:].set(0.0)  # masked steps
     batch["state_mask"] = batch["state_mask"].at[0, 1].set(0.0)
-    (loss, m), g = loss_and_grads(CFG, params, batch)
+    (loss, _m), g = loss_and_grads(CFG, params, batch)
 
     noisy = dict(batch)
     rng = np.random.default_rng(7)
@@ -160,7 +168,7 @@ def test_masked_values_change_neither_loss_nor_grads():
     noisy["actions"] = jnp.where(keep, batch["actions"], junk(batch["actions"].shape))
     st_keep = batch["state_mask"] > 0
     noisy["state"] = jnp.where(st_keep, batch["state"], junk(batch["state"].shape))
-    (loss2, m2), g2 = loss_and_grads(CFG, params, noisy)
+    (loss2, _m2), g2 = loss_and_grads(CFG, params, noisy)
     assert float(loss) > 0
     np.testing.assert_allclose(loss2, loss, rtol=1e-6)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g2, g)
@@ -181,11 +189,12 @@ def test_all_masks_empty_gives_zero_not_nan():
 
 
 def test_regimes():
-    r, u_z, u_a = losses.sample_vam_times(dataclasses.replace(CFG, regime_probs=(0.0, 1.0, 0.0)),
-                                          jax.random.key(0), 64, T)
+    r, u_z, u_a = losses.sample_vam_times(
+        dataclasses.replace(CFG, regime_probs=(0.0, 1.0, 0.0)), jax.random.key(0), 64, T
+    )
     assert np.all(np.asarray(r) == 1)
-    np.testing.assert_array_equal(u_z[:, :CFG.n_context], 0.0)
-    np.testing.assert_array_equal(u_z[:, CFG.n_context:], 1.0)
+    np.testing.assert_array_equal(u_z[:, : CFG.n_context], 0.0)
+    np.testing.assert_array_equal(u_z[:, CFG.n_context :], 1.0)
     r, u_z, u_a = losses.sample_vam_times(CFG, jax.random.key(1), 4000, T)
     frac = np.bincount(np.asarray(r), minlength=3) / 4000
     np.testing.assert_allclose(frac, CFG.regime_probs, atol=0.03)
@@ -198,19 +207,19 @@ def test_regimes():
 def test_clean_future_regime_has_no_video_term():
     params = tiny_params()
     cfg = dataclasses.replace(CFG, regime_probs=(0.0, 0.0, 1.0))
-    (loss, m), _ = loss_and_grads(cfg, params, make_batch(["robot", "robot", "umi", "ego"]))
+    (_loss, m), _ = loss_and_grads(cfg, params, make_batch(["robot", "robot", "umi", "ego"]))
     assert float(m["video"]) == 0.0 and float(m["action"]) > 0 and float(m["regime/clean_future"]) == 1.0
 
 
 def test_too_few_frames_raises():
     batch = make_batch(["robot"])
-    batch["latents"] = batch["latents"][:, :CFG.n_context]
+    batch["latents"] = batch["latents"][:, : CFG.n_context]
     with pytest.raises(ValueError, match="n_context"):
         losses.vam_loss(CFG, tiny_params(), batch, jax.random.key(0))
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("axes", [dict(data=1, fsdp=2, tensor=1), dict(data=1, fsdp=1, tensor=2)])
+@pytest.mark.parametrize("axes", [{"data": 1, "fsdp": 2, "tensor": 1}, {"data": 1, "fsdp": 1, "tensor": 2}])
 def test_sharded_loss_and_grads_equal_unsharded(axes):
     params = tiny_params()
     batch = make_batch(["robot", "umi", "ego", "robot"])

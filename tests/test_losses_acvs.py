@@ -21,15 +21,24 @@ VIEWS = 2
 
 def _batch(seed=0):
     rng = np.random.default_rng(seed)
-    shapes = batch_shapes(batch=2, frames=CFG.num_frames, height=4, width=4, views=VIEWS,
-                          channels=CFG.video.in_channels, text_len=5, text_dim=CFG.video.text_dim, state_dim=4,
-                          action_horizon=CFG.action_horizon, action_dim=CFG.action_dim)
-    out = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items()
-           if k not in ("source", "embodiment")}
+    shapes = batch_shapes(
+        batch=2,
+        frames=CFG.num_frames,
+        height=4,
+        width=4,
+        views=VIEWS,
+        channels=CFG.video.in_channels,
+        text_len=5,
+        text_dim=CFG.video.text_dim,
+        state_dim=4,
+        action_horizon=CFG.action_horizon,
+        action_dim=CFG.action_dim,
+    )
+    out = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items() if k not in ("source", "embodiment")}
     for k in ("view_mask", "text_mask", "state_mask", "action_mask", "action_loss_mask"):
         out[k] = np.ones(shapes[k], np.float32)
     out["video_mask"] = np.ones(shapes["video_mask"], np.float32)
-    out["video_mask"][:, :CFG.n_context] = 0.0
+    out["video_mask"][:, : CFG.n_context] = 0.0
     out["reward_mask"] = (rng.random(shapes["reward_mask"]) > 0.4).astype(np.float32)
     out["reward_mask"][:, 0] = 1.0
     out["source"] = np.array([SOURCE_ID["robot"], SOURCE_ID["failure"]], np.int32)
@@ -47,8 +56,12 @@ def params():
     """Initialised ACVS with Wan's head, ψ and the reward head randomised (all paths live)."""
     p = jax.jit(functools.partial(acvs.init_params, CFG))(jax.random.key(0))
     head = dict(p["video"]["head"], head=_randomize(p["video"]["head"]["head"], 1))
-    return dict(p, video=dict(p["video"], head=head), action_cond=_randomize(p["action_cond"], 2),
-                reward_head=_randomize(p["reward_head"], 3))
+    return dict(
+        p,
+        video=dict(p["video"], head=head),
+        action_cond=_randomize(p["action_cond"], 2),
+        reward_head=_randomize(p["reward_head"], 3),
+    )
 
 
 loss_and_grad = jax.jit(jax.value_and_grad(functools.partial(acvs_loss, CFG), has_aux=True))
@@ -71,8 +84,11 @@ def test_reward_loss_ignores_masked_steps(params):
 
 
 def test_all_masked_batch_gives_zero_not_nan(params):
-    batch = dict(_batch(), reward_mask=np.zeros((2, CFG.action_horizon), np.float32),
-                 video_mask=np.zeros((2, CFG.num_frames, VIEWS), np.float32))
+    batch = dict(
+        _batch(),
+        reward_mask=np.zeros((2, CFG.action_horizon), np.float32),
+        video_mask=np.zeros((2, CFG.num_frames, VIEWS), np.float32),
+    )
     (loss, metrics), grads = loss_and_grad(params, batch, RNG)
     assert float(loss) == 0.0
     for k, v in metrics.items():
@@ -94,15 +110,18 @@ def test_lambda_weighting_and_sources(params):
     np.testing.assert_allclose(float(loss), float(metrics["video"]) + float(metrics["reward"]), rtol=1e-6)
     cfg = dataclasses.replace(CFG, lambda_z=0.5, lambda_r=3.0)
     loss2, metrics2 = jax.jit(functools.partial(acvs_loss, cfg))(params, batch, RNG)
-    np.testing.assert_allclose(float(loss2), 0.5 * float(metrics2["video"]) + 3.0 * float(metrics2["reward"]),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        float(loss2), 0.5 * float(metrics2["video"]) + 3.0 * float(metrics2["reward"]), rtol=1e-6
+    )
     # per source: robot is sample 0, failure sample 1; no umi/ego samples -> 0
     assert float(metrics["reward/umi"]) == 0.0 and float(metrics["video/ego"]) == 0.0
     assert float(metrics["reward/robot"]) > 0 and float(metrics["reward/failure"]) > 0
     w = batch["reward_mask"].sum(1)
-    np.testing.assert_allclose(float(metrics["reward"]),
-                               (w[0] * float(metrics["reward/robot"]) + w[1] * float(metrics["reward/failure"]))
-                               / w.sum(), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(metrics["reward"]),
+        (w[0] * float(metrics["reward/robot"]) + w[1] * float(metrics["reward/failure"])) / w.sum(),
+        rtol=1e-5,
+    )
 
 
 MESHES = {
@@ -127,5 +146,6 @@ def test_sharded_loss_and_grads_equal_unsharded(params, name):
         (loss, metrics), grads = fn(sharded_params, sharding.global_batch(batch, mesh), RNG)
     np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(metrics["reward"]), float(ref_metrics["reward"]), rtol=1e-5, atol=1e-6)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5),
-                 grads, ref_grads)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5), grads, ref_grads
+    )

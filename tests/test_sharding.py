@@ -20,21 +20,27 @@ def test_meshes_build(name):
     assert mesh.shape[name] == 2 and mesh.devices.size == 2
 
 
-@pytest.mark.parametrize("cfg,expected", [
-    (sharding.MeshConfig(data=-1, fsdp=1, tensor=1), (2, 1, 1)),
-    (sharding.MeshConfig(data=1, fsdp=-1, tensor=1), (1, 2, 1)),
-    (sharding.MeshConfig(data=1, fsdp=1, tensor=-1), (1, 1, 2)),
-])
+@pytest.mark.parametrize(
+    "cfg,expected",
+    [
+        (sharding.MeshConfig(data=-1, fsdp=1, tensor=1), (2, 1, 1)),
+        (sharding.MeshConfig(data=1, fsdp=-1, tensor=1), (1, 2, 1)),
+        (sharding.MeshConfig(data=1, fsdp=1, tensor=-1), (1, 1, 2)),
+    ],
+)
 def test_fill_axis(cfg, expected):
     mesh = sharding.make_mesh(cfg)
     assert tuple(mesh.shape.values()) == expected
 
 
-@pytest.mark.parametrize("cfg", [
-    sharding.MeshConfig(data=4, fsdp=1, tensor=1),
-    sharding.MeshConfig(data=3, fsdp=-1, tensor=1),
-    sharding.MeshConfig(data=-1, fsdp=-1, tensor=1),
-])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        sharding.MeshConfig(data=4, fsdp=1, tensor=1),
+        sharding.MeshConfig(data=3, fsdp=-1, tensor=1),
+        sharding.MeshConfig(data=-1, fsdp=-1, tensor=1),
+    ],
+)
 def test_impossible_mesh_raises(cfg):
     with pytest.raises(sharding.MeshError, match=r"data=.*fsdp=.*tensor=.*"):
         sharding.make_mesh(cfg)
@@ -115,7 +121,13 @@ def test_global_batch_is_batch_sharded():
 
 
 def test_initialize_distributed_noop_without_env(monkeypatch):
-    for k in ("TAU0_COORDINATOR", "TAU0_NUM_PROCESSES", "TAU0_PROCESS_ID", "JAX_COORDINATOR_ADDRESS",
-              "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES"):
+    for k in (
+        "TAU0_COORDINATOR",
+        "TAU0_NUM_PROCESSES",
+        "TAU0_PROCESS_ID",
+        "JAX_COORDINATOR_ADDRESS",
+        "SLURM_JOB_ID",
+        "TPU_WORKER_HOSTNAMES",
+    ):
         monkeypatch.delenv(k, raising=False)
     assert sharding.initialize_distributed() is False

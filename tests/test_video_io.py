@@ -45,21 +45,26 @@ def test_mp4_rejects_odd_size_and_bad_shape(tmp_path):
 def test_contact_sheet_lays_out_views_by_frames(tmp_path):
     views, frames, h, w = 3, 4, 8, 10
     # view v, frame f has the constant value 10*v + f (uint8), canvas concatenated along W
-    canvas = np.concatenate([np.full((frames, h, w, 3), 0, np.uint8) + (10 * v + np.arange(frames))[:, None, None, None]
-                             .astype(np.uint8) for v in range(views)], axis=2)
+    canvas = np.concatenate(
+        [
+            np.full((frames, h, w, 3), 0, np.uint8) + (10 * v + np.arange(frames))[:, None, None, None].astype(np.uint8)
+            for v in range(views)
+        ],
+        axis=2,
+    )
     path = video_io.write_contact_sheet(tmp_path / "sheet.png", canvas, views, gap=2)
     sheet = np.asarray(Image.open(path))
     assert sheet.shape == (views * h + (views - 1) * 2, frames * w + (frames - 1) * 2, 3)
     for v in range(views):
         for f in range(frames):
             y, x = v * (h + 2), f * (w + 2)
-            assert np.all(sheet[y:y + h, x:x + w] == 10 * v + f)
-    assert np.all(sheet[h:h + 2] == 255)  # white gap between rows
+            assert np.all(sheet[y : y + h, x : x + w] == 10 * v + f)
+    assert np.all(sheet[h : h + 2] == 255)  # white gap between rows
 
     some = video_io.contact_sheet(canvas, views, frames=[0, -1], view_present=[True, False, True])
     assert some.shape[1] == 2 * w + 2
-    assert np.all(some[h + 2:2 * h + 2, :w] == 128)  # absent view: grey
-    assert np.all(some[:h, w + 2:] == 3)  # last frame of view 0
+    assert np.all(some[h + 2 : 2 * h + 2, :w] == 128)  # absent view: grey
+    assert np.all(some[:h, w + 2 :] == 3)  # last frame of view 0
 
 
 def test_contact_sheet_errors():

@@ -49,8 +49,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from data_pipeline.schema import (ACTION_DIM, SLOT_WIDTH, SchemaError, canonical_quat, embodiment_spec,
-                                  slot_slice)
+from data_pipeline.schema import ACTION_DIM, SLOT_WIDTH, SchemaError, canonical_quat, embodiment_spec, slot_slice
 
 MAP_DIR = Path(__file__).parent
 STREAM_TYPES = ("joint_state", "pose", "json_array")
@@ -118,8 +117,9 @@ class Stream:
                 pos = [pos[names.index(j)] for j in self.joints]
             (s,) = self.targets()
             if len(pos) != s.stop - s.start:
-                raise SchemaError(f"{where}: joint state has {len(pos)} positions, slot {self.slot} "
-                                  f"takes {s.stop - s.start}")
+                raise SchemaError(
+                    f"{where}: joint state has {len(pos)} positions, slot {self.slot} takes {s.stop - s.start}"
+                )
             out[s] = np.asarray(pos, np.float64) * self.scale
             return out
         data = msg if isinstance(msg, list) else _get(msg, "data")
@@ -132,7 +132,7 @@ class Stream:
         k = 0
         for s in targets:
             n = s.stop - s.start
-            out[s] = np.asarray(data[k:k + n], np.float64)
+            out[s] = np.asarray(data[k : k + n], np.float64)
             k += n
         return out
 
@@ -217,8 +217,9 @@ def load_topic_map(path_or_name: str | Path) -> TopicMap:
     if not p.exists() and (MAP_DIR / f"{path_or_name}.yaml").exists():
         p = MAP_DIR / f"{path_or_name}.yaml"
     if not p.exists():
-        raise TopicMapError(f"{path_or_name}: no such topic map (examples: "
-                            f"{', '.join(sorted(q.stem for q in MAP_DIR.glob('*.yaml')))})")
+        raise TopicMapError(
+            f"{path_or_name}: no such topic map (examples: {', '.join(sorted(q.stem for q in MAP_DIR.glob('*.yaml')))})"
+        )
     try:
         d = yaml.safe_load(p.read_text())
     except yaml.YAMLError as e:
@@ -247,8 +248,10 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
     for kind, mask in (("state", tm.state_mask()), ("actions", tm.action_mask())):
         extra = np.nonzero((mask > 0) & (allowed == 0))[0]
         if extra.size:
-            raise TopicMapError(f"{where}: {kind} fill dims {extra.tolist()} that embodiment {tm.embodiment} "
-                                f"does not have (schema.EMBODIMENT_SPECS)")
+            raise TopicMapError(
+                f"{where}: {kind} fill dims {extra.tolist()} that embodiment {tm.embodiment} "
+                f"does not have (schema.EMBODIMENT_SPECS)"
+            )
     if tm.gap_policy not in ("split", "drop"):
         raise TopicMapError(f"{where}: gap_policy {tm.gap_policy!r} not in (split, drop)")
     if tm.clock not in ("log_time", "header"):
@@ -262,6 +265,18 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
 
 def labels_document(ep) -> dict:
     """The labels document (see the module docstring) of an Episode, times in seconds."""
-    return {"instruction": ep.instruction, "outcome": ep.outcome, "source": ep.source,
-            "segments": [{"name": s.name, "start_s": s.start / ep.control_hz, "end_s": s.end / ep.control_hz,
-                          "progress": s.progress, "success": s.success} for s in ep.segments]}
+    return {
+        "instruction": ep.instruction,
+        "outcome": ep.outcome,
+        "source": ep.source,
+        "segments": [
+            {
+                "name": s.name,
+                "start_s": s.start / ep.control_hz,
+                "end_s": s.end / ep.control_hz,
+                "progress": s.progress,
+                "success": s.success,
+            }
+            for s in ep.segments
+        ],
+    }

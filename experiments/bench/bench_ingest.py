@@ -66,12 +66,18 @@ def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, e
 
     t_build = t_build_rest + frames / vae_fps
     return {
-        "episodes": n_eps, "hours": hours, "video_frames_all_views": frames,
+        "episodes": n_eps,
+        "hours": hours,
+        "video_frames_all_views": frames,
         "files_skipped": len(summary.files_skipped),
         "write_raw_s": t_write,
-        "ingest_s": t_ingest, "ingest_episodes_per_s": n_eps / t_ingest, "ingest_frames_per_s": frames / t_ingest,
-        "vae_tiny_compile_s": t_compile, "vae_tiny_frames_per_s": vae_fps,
-        "build_s_excl_vae": t_build_rest, "build_s_with_vae": t_build,
+        "ingest_s": t_ingest,
+        "ingest_episodes_per_s": n_eps / t_ingest,
+        "ingest_frames_per_s": frames / t_ingest,
+        "vae_tiny_compile_s": t_compile,
+        "vae_tiny_frames_per_s": vae_fps,
+        "build_s_excl_vae": t_build_rest,
+        "build_s_with_vae": t_build,
         "end_to_end_episodes_per_s": n_eps / (t_ingest + t_build),
         "end_to_end_frames_per_s": frames / (t_ingest + t_build),
         "shard_bytes": info["shard_bytes"],

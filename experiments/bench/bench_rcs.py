@@ -29,14 +29,14 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from tau0_jax.configs import ACVSConfig, RewardHeadConfig, VAMConfig  # noqa: E402
-from tau0_jax.inference import rcs, ttc  # noqa: E402
-from tau0_jax.inference import vam as vam_inference  # noqa: E402
-from tau0_jax.models import acvs, vam  # noqa: E402
+from tau0_jax.configs import ACVSConfig, RewardHeadConfig, VAMConfig
+from tau0_jax.inference import rcs, ttc
+from tau0_jax.inference import vam as vam_inference
+from tau0_jax.models import acvs, vam
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -51,27 +51,48 @@ def _median_time(fn, repeats: int) -> float:
 
 def _configs(preset: str):
     vam_cfg = getattr(VAMConfig, preset)()
-    acvs_cfg = ACVSConfig(video=vam_cfg.video, reward=RewardHeadConfig.tiny(), memory_frames=vam_cfg.n_context - 1,
-                          future_frames=vam_cfg.future_frames, action_horizon=vam_cfg.action.horizon,
-                          action_dim=vam_cfg.action.action_dim, psi_d_hidden=64, psi_6d_hidden=64)
+    acvs_cfg = ACVSConfig(
+        video=vam_cfg.video,
+        reward=RewardHeadConfig.tiny(),
+        memory_frames=vam_cfg.n_context - 1,
+        future_frames=vam_cfg.future_frames,
+        action_horizon=vam_cfg.action.horizon,
+        action_dim=vam_cfg.action.action_dim,
+        psi_d_hidden=64,
+        psi_6d_hidden=64,
+    )
     if preset != "tiny":
-        acvs_cfg = dataclasses.replace(acvs_cfg, reward=RewardHeadConfig(width=64, num_heads=2, ffn_dim=128,
-                                                                         read_blocks=(vam_cfg.video.num_layers - 1,),
-                                                                         freq_dim=32))
+        acvs_cfg = dataclasses.replace(
+            acvs_cfg,
+            reward=RewardHeadConfig(
+                width=64, num_heads=2, ffn_dim=128, read_blocks=(vam_cfg.video.num_layers - 1,), freq_dim=32
+            ),
+        )
     return vam_cfg, acvs_cfg
 
 
 def _context(cfg: VAMConfig, rng, views=2, h=4, w=4) -> rcs.Context:
     ks = jax.random.split(rng, 3)
     a = cfg.action
-    return rcs.Context(jax.random.normal(ks[0], (1, cfg.n_context, h, views * w, cfg.video.in_channels)),
-                       jax.random.normal(ks[1], (1, cfg.video.text_len, cfg.video.text_dim)),
-                       jax.random.normal(ks[2], (1, a.state_dim)), jnp.ones((1, a.state_dim)), jnp.ones((1, views)),
-                       jnp.ones((1, a.horizon, a.action_dim)))
+    return rcs.Context(
+        jax.random.normal(ks[0], (1, cfg.n_context, h, views * w, cfg.video.in_channels)),
+        jax.random.normal(ks[1], (1, cfg.video.text_len, cfg.video.text_dim)),
+        jax.random.normal(ks[2], (1, a.state_dim)),
+        jnp.ones((1, a.state_dim)),
+        jnp.ones((1, views)),
+        jnp.ones((1, a.horizon, a.action_dim)),
+    )
 
 
-def analytic(cfg: VAMConfig, *, N: int = 8, K: int = 4, num_steps: int = 10, views: int = 3,
-             latent_hw: tuple[int, int] = (16, 16)) -> dict:
+def analytic(
+    cfg: VAMConfig,
+    *,
+    N: int = 8,
+    K: int = 4,
+    num_steps: int = 10,
+    views: int = 3,
+    latent_hw: tuple[int, int] = (16, 16),
+) -> dict:
     """Matmul-FLOP ratios per decision (tau0_jax.models.vam's analytic counts): RCS against the
     cached video pass vs one N-candidate `num_steps` action-only sampling call (video pass
     included), and N ACVS rollouts of `num_steps` full Wan passes vs that sampling call."""
@@ -84,12 +105,23 @@ def analytic(cfg: VAMConfig, *, N: int = 8, K: int = 4, num_steps: int = 10, vie
     sampling = vam_inference.query_flops(cfg, tokens, text, num_steps=num_steps, candidates=N, cached=True)
     rcs_flops = vam.action_step_flops(cfg, tokens, candidates=N * K)
     acvs_flops = N * num_steps * wan.forward_flops(cfg.video, tokens, text)
-    return {"video_tokens": tokens, "rcs_over_sampling_flops": rcs_flops / sampling,
-            "acvs_rollouts_over_sampling_flops": acvs_flops / sampling}
+    return {
+        "video_tokens": tokens,
+        "rcs_over_sampling_flops": rcs_flops / sampling,
+        "acvs_rollouts_over_sampling_flops": acvs_flops / sampling,
+    }
 
 
-def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, repeats: int = 5,
-         decisions: int = 12, quantile: float = 0.25) -> dict:
+def main(
+    preset: str = "tiny",
+    *,
+    N: int = 8,
+    K: int = 4,
+    num_steps: int = 10,
+    repeats: int = 5,
+    decisions: int = 12,
+    quantile: float = 0.25,
+) -> dict:
     vam_cfg, acvs_cfg = _configs(preset)
     vam_params = jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0))
     acvs_params = jax.jit(acvs.init_params, static_argnums=0)(acvs_cfg, jax.random.key(1))
@@ -97,26 +129,30 @@ def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, r
     rng = jax.random.key(3)
 
     candidates, cache = ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps)
-    t_sample = _median_time(lambda: ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N,
-                                                num_steps=num_steps), repeats)
-    t_rcs_cached = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng,
-                                                       cache=cache), repeats)
-    t_rcs_full = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng),
-                              repeats)
+    t_sample = _median_time(
+        lambda: ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps), repeats
+    )
+    t_rcs_cached = _median_time(
+        lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng, cache=cache), repeats
+    )
+    t_rcs_full = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng), repeats)
 
     # the loop baseline: one (candidate, time) evaluation per call, same cache
     u = rcs.rcs_times(vam_cfg, rng, K)
     eps = rcs.rcs_noise(vam_cfg, rng, K)
-    one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(vam_cfg, vam_params, cache, x, uk,
-                                                                         context.state, context.state_mask))
+    one = jax.jit(
+        lambda x, uk: vam_inference.action_velocity_from_cache(
+            vam_cfg, vam_params, cache, x, uk, context.state, context.state_mask
+        )
+    )
 
     def loop():
         out = []
         for n in range(N):
             for k in range(K):
-                x = (1 - u[k]) * candidates[:, n:n + 1] + u[k] * eps[k][None, None]
+                x = (1 - u[k]) * candidates[:, n : n + 1] + u[k] * eps[k][None, None]
                 v = one(x, jnp.full((1, 1), u[k]))
-                out.append(jnp.mean(jnp.square(v - (eps[k] - candidates[:, n:n + 1]))))
+                out.append(jnp.mean(jnp.square(v - (eps[k] - candidates[:, n : n + 1]))))
         return jnp.stack(out)
 
     t_loop = _median_time(loop, repeats)
@@ -129,26 +165,42 @@ def main(preset: str = "tiny", *, N: int = 8, K: int = 4, num_steps: int = 10, r
         _, rec = ttc.select_action(vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg)
         best.append(rec.scores.max())
     ttc_cfg = dataclasses.replace(ttc_cfg, gamma=ttc.calibrate_gamma(np.array(best), quantile))
-    ttc.select_action(vam_cfg, vam_params, contexts[int(np.argmin(best))], jax.random.key(0), ttc=ttc_cfg,
-                      acvs_cfg=acvs_cfg, acvs_params=acvs_params)  # compile the ACVS + LAR branch
+    ttc.select_action(
+        vam_cfg,
+        vam_params,
+        contexts[int(np.argmin(best))],
+        jax.random.key(0),
+        ttc=ttc_cfg,
+        acvs_cfg=acvs_cfg,
+        acvs_params=acvs_params,
+    )  # compile the ACVS + LAR branch
     total = branch = 0.0
     lar = 0
     for i, c in enumerate(contexts):
-        _, rec = ttc.select_action(vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg, acvs_cfg=acvs_cfg,
-                                   acvs_params=acvs_params)
+        _, rec = ttc.select_action(
+            vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg, acvs_cfg=acvs_cfg, acvs_params=acvs_params
+        )
         total += rec.timings["total"]
         branch += rec.timings.get("acvs", 0.0) + rec.timings.get("lar", 0.0)
         lar += rec.branch == "lar"
 
     return {
-        "preset": preset, "device": str(jax.devices()[0].platform), "N": N, "K": K, "num_steps": num_steps,
+        "preset": preset,
+        "device": str(jax.devices()[0].platform),
+        "N": N,
+        "K": K,
+        "num_steps": num_steps,
         "candidates_per_s_vectorised": N / t_rcs_cached,
         "candidates_per_s_loop": N / t_loop,
         "vectorised_over_loop": t_loop / t_rcs_cached,
-        "rcs_s": t_rcs_cached, "rcs_with_video_pass_s": t_rcs_full, "sampling_s": t_sample,
+        "rcs_s": t_rcs_cached,
+        "rcs_with_video_pass_s": t_rcs_full,
+        "sampling_s": t_sample,
         "rcs_over_sampling": t_rcs_cached / t_sample,
         "rcs_with_video_pass_over_sampling": t_rcs_full / t_sample,
-        "gamma_quantile": quantile, "decisions": decisions, "lar_decisions": int(lar),
+        "gamma_quantile": quantile,
+        "decisions": decisions,
+        "lar_decisions": int(lar),
         "acvs_share_of_wall_time": branch / total,
         "analytic_5b": analytic(VAMConfig.tau0_5p5b(), N=N, K=K, num_steps=num_steps),
     }

@@ -29,31 +29,33 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def bench_config():
     """VAMConfig.bench() (Wan dim 512, 4 layers; action width 256) on 3 views of 16x16
     latents (7 latent frames: 1,344 video + 31 action/state tokens), batch 2, fp32."""
-    from tau0_jax.configs import VAMConfig
-    from tau0_jax.sharding import MeshConfig
-    from tau0_jax.train.config import BatchConfig, ExperimentConfig, OptimizerConfig, TrainConfig
+    from tau0_jax.configs import BatchConfig, ExperimentConfig, MeshConfig, OptimizerConfig, TrainConfig, VAMConfig
 
     model = VAMConfig.bench()
-    return ExperimentConfig(name="vam_bench", kind="vam", model=model,
-                            batch=BatchConfig(views=3, latent_height=16, latent_width=16, text_len=64),
-                            train=TrainConfig(steps=100, global_batch=2),
-                            optimizer=OptimizerConfig(warmup_steps=0, schedule="constant"),
-                            mesh=MeshConfig(data=1, fsdp=1, tensor=1))
+    return ExperimentConfig(
+        name="vam_bench",
+        model=model,
+        batch=BatchConfig(views=3, latent_height=16, latent_width=16, text_len=64),
+        train=TrainConfig(steps=100, global_batch=2),
+        optimizer=OptimizerConfig(warmup_steps=0, schedule="constant"),
+        mesh=MeshConfig(data=1, fsdp=1, tensor=1),
+    )
 
 
 def step_rate(cfg, steps: int) -> dict:
     """Seconds per train step (after compilation) on one device, with synthetic batches."""
     from tau0_jax import sharding
+    from tau0_jax.models import registry
     from tau0_jax.train import state as S
-    from tau0_jax.train import tasks
     from tau0_jax.train.step import make_train_step
 
     mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:1])
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
-    task = tasks.get(cfg.kind)
-    batch = sharding.global_batch(task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0),
-                                                       cfg.train.global_batch), mesh)
+    task = registry.trainable(cfg.kind)
+    batch = sharding.global_batch(
+        task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch), mesh
+    )
     t0 = time.perf_counter()
     state, m = step(state, batch)
     jax.block_until_ready(m)
@@ -65,10 +67,13 @@ def step_rate(cfg, steps: int) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     step_s = float(np.median(times))
-    return {"compile_and_first_step_s": compile_s, "step_s": step_s,
-            "samples_per_s": cfg.train.global_batch / step_s,
-            "tokens_per_s": cfg.train.global_batch * task.tokens_per_sample(cfg.model, cfg.batch) / step_s,
-            "model_flops_per_s": cfg.train.global_batch * task.train_flops_per_sample(cfg.model, cfg.batch) / step_s}
+    return {
+        "compile_and_first_step_s": compile_s,
+        "step_s": step_s,
+        "samples_per_s": cfg.train.global_batch / step_s,
+        "tokens_per_s": cfg.train.global_batch * task.tokens_per_sample(cfg.model, cfg.batch) / step_s,
+        "model_flops_per_s": cfg.train.global_batch * task.train_flops_per_sample(cfg.model, cfg.batch) / step_s,
+    }
 
 
 def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
@@ -101,12 +106,19 @@ def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
 
 def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
     """Train vam_tiny on the demo shard sets (experiments/vam_tiny_demo.py) and plot its loss curve."""
-    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.loop import train
 
-    cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny_demo.py"),
-                          [f"data.shard_dirs={shard_dirs}", f"train.run_dir={run_dir}",
-                           f"train.steps={steps}", "train.log_every=1", "train.checkpoint_every=100000"])
+    cfg = load_experiment(
+        os.path.join(REPO, "experiments", "vam_tiny_demo.py"),
+        [
+            f"data.shard_dirs={shard_dirs}",
+            f"train.run_dir={run_dir}",
+            f"train.steps={steps}",
+            "train.log_every=1",
+            "train.checkpoint_every=100000",
+        ],
+    )
     train(cfg)
     return loss_curve(os.path.join(run_dir, "metrics.jsonl"), png)
 
@@ -114,14 +126,17 @@ def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3, help="timed steps per config (after compilation)")
-    p.add_argument("--loss-curve-shards", default="",
-                   help="comma-separated shard sets (e.g. the demo's): also train vam_tiny on them and "
-                        "write its loss curve to --png")
+    p.add_argument(
+        "--loss-curve-shards",
+        default="",
+        help="comma-separated shard sets (e.g. the demo's): also train vam_tiny on them and "
+        "write its loss curve to --png",
+    )
     p.add_argument("--loss-curve-steps", type=int, default=200)
     p.add_argument("--png", default="runs/bench_train/vam_tiny_loss.png")
     args = p.parse_args(argv)
     sys.path.insert(0, os.path.join(REPO, "experiments"))
-    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.experiment import load_experiment
 
     peak = jax_matmul_peak(repeats=5)
     bench = step_rate(bench_config(), args.steps)
@@ -139,8 +154,12 @@ def main(argv: list[str] | None = None) -> dict:
     }
     if args.loss_curve_shards:
         os.makedirs(os.path.dirname(os.path.abspath(args.png)), exist_ok=True)
-        out["loss_curve_png"] = demo_loss_curve(args.loss_curve_shards, os.path.join(
-            os.path.dirname(os.path.abspath(args.png)), "vam_tiny_run"), args.loss_curve_steps, args.png)
+        out["loss_curve_png"] = demo_loss_curve(
+            args.loss_curve_shards,
+            os.path.join(os.path.dirname(os.path.abspath(args.png)), "vam_tiny_run"),
+            args.loss_curve_steps,
+            args.png,
+        )
     print(json.dumps(out, indent=1))
     return out
 

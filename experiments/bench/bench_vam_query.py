@@ -26,8 +26,9 @@ import numpy as np
 from timing import best_of
 
 
-def main(repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int = 16, width: int = 64,
-         text_tokens: int = 64) -> dict:
+def main(
+    repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int = 16, width: int = 64, text_tokens: int = 64
+) -> dict:
     from tau0_jax.configs import VAMConfig
     from tau0_jax.inference import vam as iv
     from tau0_jax.models import vam
@@ -41,14 +42,14 @@ def main(repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int
 
     rng = np.random.default_rng(0)
     c = cfg.video.in_channels
-    query = dict(
-        context_latents=jnp.asarray(rng.standard_normal((1, cfg.n_context, height, width, c)), jnp.float32),
-        text=jnp.asarray(rng.standard_normal((1, text_tokens, cfg.video.text_dim)), jnp.float32),
-        state=jnp.asarray(rng.standard_normal((1, a.state_dim)), jnp.float32),
-        state_mask=jnp.ones((1, a.state_dim), jnp.float32),
-        action_noise=jnp.asarray(rng.standard_normal((1, candidates, a.horizon, a.action_dim)), jnp.float32),
-        future_noise=jnp.asarray(rng.standard_normal((1, cfg.future_frames, height, width, c)), jnp.float32),
-    )
+    query = {
+        "context_latents": jnp.asarray(rng.standard_normal((1, cfg.n_context, height, width, c)), jnp.float32),
+        "text": jnp.asarray(rng.standard_normal((1, text_tokens, cfg.video.text_dim)), jnp.float32),
+        "state": jnp.asarray(rng.standard_normal((1, a.state_dim)), jnp.float32),
+        "state_mask": jnp.ones((1, a.state_dim), jnp.float32),
+        "action_noise": jnp.asarray(rng.standard_normal((1, candidates, a.horizon, a.action_dim)), jnp.float32),
+        "future_noise": jnp.asarray(rng.standard_normal((1, cfg.future_frames, height, width, c)), jnp.float32),
+    }
     cached_fn = jax.jit(functools.partial(iv.sample_actions, cfg, num_steps=num_steps))
     uncached_fn = jax.jit(functools.partial(iv.sample_actions_uncached, cfg, num_steps=num_steps))
     out_cached = cached_fn(params, **query)
@@ -64,8 +65,8 @@ def main(repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int
     f_uncached = iv.query_flops(cfg, tokens, text_keys, num_steps=num_steps, candidates=candidates, cached=False)
     return {
         "config": f"VAMConfig.bench(): video dim {cfg.video.dim}, {cfg.video.num_layers} layers; action dim {a.dim}, "
-                  f"ffn {a.ffn_dim}, H_a {a.horizon}, A {a.action_dim}; latents [1, {frames}, {height}, {width}, {c}] "
-                  f"= {tokens} tokens, {text_tokens} text tokens, {candidates} candidate(s), {num_steps} steps, fp32",
+        f"ffn {a.ffn_dim}, H_a {a.horizon}, A {a.action_dim}; latents [1, {frames}, {height}, {width}, {c}] "
+        f"= {tokens} tokens, {text_tokens} text tokens, {candidates} candidate(s), {num_steps} steps, fp32",
         "devices": f"{jax.device_count()} x {jax.devices()[0].platform} ({jax.devices()[0].device_kind})",
         "cached_query_s": round(t_cached, 4),
         "recompute_video_query_s": round(t_uncached, 4),

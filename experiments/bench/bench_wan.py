@@ -25,7 +25,7 @@ def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
     import torch
 
     ta = torch.randn(n, n)
-    return {"jax": jax_matmul_peak(n, repeats), "torch": 2.0 * n ** 3 / best_of(lambda: ta @ ta, repeats)}
+    return {"jax": jax_matmul_peak(n, repeats), "torch": 2.0 * n**3 / best_of(lambda: ta @ ta, repeats)}
 
 
 def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
@@ -39,9 +39,16 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
     cfg = dataclasses.replace(WanConfig.bench(), remat="none", text_len=text_tokens)
     torch.manual_seed(0)
     model = WanTransformer3DModel(
-        patch_size=cfg.patch_size, num_attention_heads=cfg.num_attention_heads,
-        attention_head_dim=cfg.attention_head_dim, in_channels=cfg.in_channels, out_channels=cfg.out_channels,
-        text_dim=cfg.text_dim, freq_dim=cfg.freq_dim, ffn_dim=cfg.ffn_dim, num_layers=cfg.num_layers).float()
+        patch_size=cfg.patch_size,
+        num_attention_heads=cfg.num_attention_heads,
+        attention_head_dim=cfg.attention_head_dim,
+        in_channels=cfg.in_channels,
+        out_channels=cfg.out_channels,
+        text_dim=cfg.text_dim,
+        freq_dim=cfg.freq_dim,
+        ffn_dim=cfg.ffn_dim,
+        num_layers=cfg.num_layers,
+    ).float()
     params = convert.from_diffusers(model.state_dict(), cfg)
 
     rng = np.random.default_rng(0)
@@ -75,8 +82,8 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
     flops = 3.0 * wan.forward_flops(cfg, tokens, text_tokens)
     result = {
         "config": f"WanConfig.bench(): dim {cfg.dim}, {cfg.num_layers} layers, {cfg.num_attention_heads} heads, "
-                  f"ffn {cfg.ffn_dim}, {cfg.in_channels} ch; latents [1, {frames}, {height}, {width}, "
-                  f"{cfg.in_channels}] = {tokens} tokens, {text_tokens} text tokens, fp32",
+        f"ffn {cfg.ffn_dim}, {cfg.in_channels} ch; latents [1, {frames}, {height}, {width}, "
+        f"{cfg.in_channels}] = {tokens} tokens, {text_tokens} text tokens, fp32",
         "devices": f"{jax.device_count()} x {jax.devices()[0].platform}, torch threads {torch.get_num_threads()}",
         "jax_fwd_bwd_s": round(t_jax, 4),
         "jax_fwd_bwd_remat_full_s": round(t_jax_remat, 4),

@@ -84,51 +84,112 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
     ran = lambda n: n in results and "error" not in results[n]  # failed ones are listed under the table
     rows = []
     if ran("wan"):
-        rows.append(("JAX DiT fwd+bwd speed vs diffusers", _ratio(g("wan", "diffusers_fwd_bwd_s"), g("wan", "jax_fwd_bwd_s")),
-                     "diffusers time / JAX time (>1: JAX faster)",
-                     f"JAX {g('wan', 'jax_fwd_bwd_s')} s, diffusers {g('wan', 'diffusers_fwd_bwd_s')} s, "
-                     f"JAX remat=full {g('wan', 'jax_fwd_bwd_remat_full_s')} s"))
-        rows.append(("JAX DiT achieved / measured peak FLOP/s", g("wan", "jax_fraction_of_jax_peak"),
-                     "analytic fwd+bwd FLOPs/s over a JAX fp32 matmul's FLOP/s",
-                     f"{g('wan', 'jax_achieved_gflops')} of {g('wan', 'jax_matmul_peak_gflops')} GFLOP/s"))
-        rows.append(("diffusers DiT achieved / measured peak FLOP/s", g("wan", "diffusers_fraction_of_torch_peak"),
-                     "analytic fwd+bwd FLOPs/s over a torch fp32 matmul's FLOP/s",
-                     f"{g('wan', 'diffusers_achieved_gflops')} of {g('wan', 'torch_matmul_peak_gflops')} GFLOP/s"))
+        rows.append(
+            (
+                "JAX DiT fwd+bwd speed vs diffusers",
+                _ratio(g("wan", "diffusers_fwd_bwd_s"), g("wan", "jax_fwd_bwd_s")),
+                "diffusers time / JAX time (>1: JAX faster)",
+                (
+                    f"JAX {g('wan', 'jax_fwd_bwd_s')} s, diffusers {g('wan', 'diffusers_fwd_bwd_s')} s, "
+                    f"JAX remat=full {g('wan', 'jax_fwd_bwd_remat_full_s')} s"
+                ),
+            )
+        )
+        rows.append(
+            (
+                "JAX DiT achieved / measured peak FLOP/s",
+                g("wan", "jax_fraction_of_jax_peak"),
+                "analytic fwd+bwd FLOPs/s over a JAX fp32 matmul's FLOP/s",
+                f"{g('wan', 'jax_achieved_gflops')} of {g('wan', 'jax_matmul_peak_gflops')} GFLOP/s",
+            )
+        )
+        rows.append(
+            (
+                "diffusers DiT achieved / measured peak FLOP/s",
+                g("wan", "diffusers_fraction_of_torch_peak"),
+                "analytic fwd+bwd FLOPs/s over a torch fp32 matmul's FLOP/s",
+                f"{g('wan', 'diffusers_achieved_gflops')} of {g('wan', 'torch_matmul_peak_gflops')} GFLOP/s",
+            )
+        )
     if ran("train"):
-        rows.append(("VAM train step MFU (bench config)", g("train", "bench_vam_mfu"),
-                     "analytic train FLOPs/s over the measured matmul peak",
-                     f"{_fmt(g('train', 'bench_vam_tokens_per_s'))} tokens/s, step {_fmt(g('train', 'bench_vam_step_s'))} s"))
+        rows.append(
+            (
+                "VAM train step MFU (bench config)",
+                g("train", "bench_vam_mfu"),
+                "analytic train FLOPs/s over the measured matmul peak",
+                f"{_fmt(g('train', 'bench_vam_tokens_per_s'))} tokens/s, step {_fmt(g('train', 'bench_vam_step_s'))} s",
+            )
+        )
     if ran("vam_query"):
-        rows.append(("action query: K/V cache speed-up", g("vam_query", "speedup_recompute_over_cached"),
-                     "recompute-video-every-step time / cached time",
-                     f"cached {g('vam_query', 'cached_query_s')} s, recompute {g('vam_query', 'recompute_video_query_s')} s,"
-                     f" analytic FLOP ratio {g('vam_query', 'analytic_flop_ratio')}"))
+        rows.append(
+            (
+                "action query: K/V cache speed-up",
+                g("vam_query", "speedup_recompute_over_cached"),
+                "recompute-video-every-step time / cached time",
+                (
+                    f"cached {g('vam_query', 'cached_query_s')} s, recompute {g('vam_query', 'recompute_video_query_s')} s,"
+                    f" analytic FLOP ratio {g('vam_query', 'analytic_flop_ratio')}"
+                ),
+            )
+        )
     if ran("rcs"):
-        rows.append(("RCS: one batched call vs a loop", g("rcs", "vectorised_over_loop"),
-                     "loop of N·K action calls time / one rcs_scores call time",
-                     f"{_fmt(g('rcs', 'candidates_per_s_vectorised'))} vs {_fmt(g('rcs', 'candidates_per_s_loop'))} "
-                     f"candidates/s (N={g('rcs', 'N')}, K={g('rcs', 'K')})"))
-        rows.append(("RCS cost vs action sampling", g("rcs", "rcs_over_sampling"),
-                     "RCS (on the proposals' cache) time / N-candidate sampling time",
-                     f"RCS {_fmt(g('rcs', 'rcs_s'))} s, with its own video pass "
-                     f"{_fmt(g('rcs', 'rcs_with_video_pass_over_sampling'))}x sampling"))
-        rows.append(("TTC: ACVS + LAR share of wall time", g("rcs", "acvs_share_of_wall_time"),
-                     f"at γ = the {g('rcs', 'gamma_quantile')} quantile of best RCS",
-                     f"{g('rcs', 'lar_decisions')} of {g('rcs', 'decisions')} decisions took ACVS + LAR"))
+        rows.append(
+            (
+                "RCS: one batched call vs a loop",
+                g("rcs", "vectorised_over_loop"),
+                "loop of N·K action calls time / one rcs_scores call time",
+                (
+                    f"{_fmt(g('rcs', 'candidates_per_s_vectorised'))} vs {_fmt(g('rcs', 'candidates_per_s_loop'))} "
+                    f"candidates/s (N={g('rcs', 'N')}, K={g('rcs', 'K')})"
+                ),
+            )
+        )
+        rows.append(
+            (
+                "RCS cost vs action sampling",
+                g("rcs", "rcs_over_sampling"),
+                "RCS (on the proposals' cache) time / N-candidate sampling time",
+                (
+                    f"RCS {_fmt(g('rcs', 'rcs_s'))} s, with its own video pass "
+                    f"{_fmt(g('rcs', 'rcs_with_video_pass_over_sampling'))}x sampling"
+                ),
+            )
+        )
+        rows.append(
+            (
+                "TTC: ACVS + LAR share of wall time",
+                g("rcs", "acvs_share_of_wall_time"),
+                f"at γ = the {g('rcs', 'gamma_quantile')} quantile of best RCS",
+                f"{g('rcs', 'lar_decisions')} of {g('rcs', 'decisions')} decisions took ACVS + LAR",
+            )
+        )
     if ran("loader"):
         step = g("train", "vam_tiny_samples_per_s")
-        for key, label in (("in_process_samples_per_s", "in process"), ("mp_prefetch_2_workers_samples_per_s",
-                                                                           "2 mp_prefetch workers")):
-            rows.append((f"loader ({label}) vs tiny VAM step consumption", _ratio(g("loader", key), step),
-                         "loader samples/s / train-step samples/s (>1: the loader keeps up)",
-                         f"{_fmt(g('loader', key))} vs {_fmt(step)} samples/s"))
+        for key, label in (
+            ("in_process_samples_per_s", "in process"),
+            ("mp_prefetch_2_workers_samples_per_s", "2 mp_prefetch workers"),
+        ):
+            rows.append(
+                (
+                    f"loader ({label}) vs tiny VAM step consumption",
+                    _ratio(g("loader", key), step),
+                    "loader samples/s / train-step samples/s (>1: the loader keeps up)",
+                    f"{_fmt(g('loader', key))} vs {_fmt(step)} samples/s",
+                )
+            )
     if ran("ingest"):
-        rows.append(("ingest vs tiny-VAE encode throughput", _ratio(g("ingest", "ingest_frames_per_s"),
-                                                                    g("ingest", "vae_tiny_frames_per_s")),
-                     "ingest video frames/s / tiny-VAE encode frames/s",
-                     f"ingest {_fmt(g('ingest', 'ingest_frames_per_s'))}, VAE {_fmt(g('ingest', 'vae_tiny_frames_per_s'))}, "
-                     f"end to end {_fmt(g('ingest', 'end_to_end_frames_per_s'))} frames/s; "
-                     f"{_fmt(g('ingest', 'bytes_on_disk_per_latent_frame_per_view'))} B per latent frame per view"))
+        rows.append(
+            (
+                "ingest vs tiny-VAE encode throughput",
+                _ratio(g("ingest", "ingest_frames_per_s"), g("ingest", "vae_tiny_frames_per_s")),
+                "ingest video frames/s / tiny-VAE encode frames/s",
+                (
+                    f"ingest {_fmt(g('ingest', 'ingest_frames_per_s'))}, VAE {_fmt(g('ingest', 'vae_tiny_frames_per_s'))}, "
+                    f"end to end {_fmt(g('ingest', 'end_to_end_frames_per_s'))} frames/s; "
+                    f"{_fmt(g('ingest', 'bytes_on_disk_per_latent_frame_per_view'))} B per latent frame per view"
+                ),
+            )
+        )
     return rows
 
 
@@ -142,11 +203,18 @@ def markdown(results: dict) -> str:
     import jax
 
     dev = jax.devices()[0]
-    lines = ["# Benchmarks (experiments/bench/run_all.py)", "",
-             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {jax.device_count()} x {dev.platform} "
-             f"({dev.device_kind}), {os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}; "
-             f"JAX {jax.__version__}. One process, benchmarks run one after another.", "",
-             "| what | ratio | definition | numbers |", "|---|---|---|---|"]
+    lines = [
+        "# Benchmarks (experiments/bench/run_all.py)",
+        "",
+        (
+            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {jax.device_count()} x {dev.platform} "
+            f"({dev.device_kind}), {os.cpu_count()} CPU cores, {platform.processor() or platform.machine()}; "
+            f"JAX {jax.__version__}. One process, benchmarks run one after another."
+        ),
+        "",
+        "| what | ratio | definition | numbers |",
+        "|---|---|---|---|",
+    ]
     for what, ratio, how, numbers in ratio_rows(results):
         lines.append(f"| {what} | {_fmt(ratio, 3)} | {how} | {numbers} |")
     failed = {k: v["error"] for k, v in results.items() if "error" in v}
@@ -159,8 +227,7 @@ def markdown(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                epilog=f"benchmarks: {', '.join(BENCHES)}")
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=f"benchmarks: {', '.join(BENCHES)}")
     p.add_argument("--only", default="", help="comma-separated benchmarks to run (default: all)")
     p.add_argument("--skip", default="", help="comma-separated benchmarks to leave out")
     p.add_argument("--out", default=str(REPO / "runs" / "bench" / "BENCH.md"), help="Markdown table path")

@@ -24,4 +24,4 @@ def jax_matmul_peak(n: int = 2048, repeats: int = 3) -> float:
 
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     mm = jax.jit(lambda x: x @ x)
-    return 2.0 * n ** 3 / best_of(lambda: mm(a).block_until_ready(), repeats)
+    return 2.0 * n**3 / best_of(lambda: mm(a).block_until_ready(), repeats)

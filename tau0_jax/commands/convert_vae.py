@@ -9,15 +9,32 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--in", dest="src", required=True,
-                   help="diffusers vae dir (config.json + safetensors), a .safetensors file, or Wan2.2_VAE.pth")
+    p.add_argument(
+        "--in",
+        dest="src",
+        required=True,
+        help="diffusers vae dir (config.json + safetensors), a .safetensors file, or Wan2.2_VAE.pth",
+    )
     p.add_argument("--out", required=True, help="output directory (orbax params/ + config.json)")
-    p.add_argument("--format", choices=("auto", "diffusers", "wan"), default="auto",
-                   help="checkpoint naming (auto: from the tensor names)")
-    p.add_argument("--preset", default=None,
-                   help="VAEConfig preset (wan22, tiny); default: the checkpoint's config.json, else wan22")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="VAEConfig override, repeatable (e.g. --set dtype=bfloat16)")
+    p.add_argument(
+        "--format",
+        choices=("auto", "diffusers", "wan"),
+        default="auto",
+        help="checkpoint naming (auto: from the tensor names)",
+    )
+    p.add_argument(
+        "--preset",
+        default=None,
+        help="VAEConfig preset (wan22, tiny); default: the checkpoint's config.json, else wan22",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="VAEConfig override, repeatable (e.g. --set dtype=bfloat16)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
         cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
     total = len(P.flatten(P.abstract_params(vae.init_boxed, cfg)))
     with tqdm(total=total, desc="convert-vae", unit="tensor") as bar:
-        params, cfg = convert.load_checkpoint(args.src, cfg, None if args.format == "auto" else args.format,
-                                              progress=lambda _: bar.update(1))
+        params, cfg = convert.load_checkpoint(
+            args.src, cfg, None if args.format == "auto" else args.format, progress=lambda _: bar.update(1)
+        )
     out = convert.save_params(args.out, params, cfg)
     print(f"wrote {out} ({P.count(params):,} parameters, VAEConfig z_dim={cfg.z_dim})")
     return 0

@@ -15,14 +15,26 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--from", dest="fmt", choices=("diffusers", "wan"), required=True,
-                   help="checkpoint naming: diffusers WanTransformer3DModel or original Wan2.2 WanModel")
+    p.add_argument(
+        "--from",
+        dest="fmt",
+        choices=("diffusers", "wan"),
+        required=True,
+        help="checkpoint naming: diffusers WanTransformer3DModel or original Wan2.2 WanModel",
+    )
     p.add_argument("--in", dest="in_dir", required=True, help="directory with *.safetensors (and config.json)")
     p.add_argument("--out", dest="out_dir", required=True, help="output directory (orbax params + config.json)")
-    p.add_argument("--preset", default=None,
-                   help="WanConfig preset to use instead of the input's config.json (e.g. ti2v_5b)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)")
+    p.add_argument(
+        "--preset", default=None, help="WanConfig preset to use instead of the input's config.json (e.g. ti2v_5b)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)",
+    )
     p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size")
     p.add_argument("--fsdp", type=int, default=1, help="mesh 'fsdp' axis size (-1: all devices)")
     p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size")
@@ -45,15 +57,18 @@ def run(args: argparse.Namespace) -> int:
     cfg = apply_overrides(cfg, args.overrides)
     sizes = (args.data, args.fsdp, args.tensor)
     # a fixed mesh uses the first data·fsdp·tensor devices; one -1 axis takes them all
-    devices = None if -1 in sizes else jax.devices()[:args.data * args.fsdp * args.tensor]
+    devices = None if -1 in sizes else jax.devices()[: args.data * args.fsdp * args.tensor]
     mesh = sharding.make_mesh(sharding.MeshConfig(*sizes), devices)
     shardings = P.shardings(wan.init_boxed, cfg, mesh)
     leaves = len(jax.tree.leaves(P.abstract_params(wan.init_boxed, cfg)))
-    print(f"converting {args.fmt} checkpoint {args.in_dir} ({cfg.num_layers} layers, dim {cfg.dim}) "
-          f"on {sharding.describe(mesh)}")
+    print(
+        f"converting {args.fmt} checkpoint {args.in_dir} ({cfg.num_layers} layers, dim {cfg.dim}) "
+        f"on {sharding.describe(mesh)}"
+    )
     with tqdm(total=leaves, unit="param", desc="convert-wan") as bar:
-        params = convert.load_checkpoint_dir(args.in_dir, cfg, args.fmt, shardings,
-                                             progress=lambda name: (bar.set_postfix_str(name), bar.update(1)))
+        params = convert.load_checkpoint_dir(
+            args.in_dir, cfg, args.fmt, shardings, progress=lambda name: (bar.set_postfix_str(name), bar.update(1))
+        )
     out = convert.save_params(args.out_dir, params, cfg)
     print(f"wrote {P.count(params):,} parameters to {out}")
     return 0

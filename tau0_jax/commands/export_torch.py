@@ -30,10 +30,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output directory (created; its components are replaced)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="dtype of the exported tensors")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
-    p.add_argument("--kind", choices=("vam", "acvs"), default=None,
-                   help="fail unless the checkpoint is of this kind")
-    p.add_argument("--max-shard-size", type=_size, default=_size("5GB"),
-                   help="shard a component's safetensors above this size (e.g. 5GB, 200MB)")
+    p.add_argument("--kind", choices=("vam", "acvs"), default=None, help="fail unless the checkpoint is of this kind")
+    p.add_argument(
+        "--max-shard-size",
+        type=_size,
+        default=_size("5GB"),
+        help="shard a component's safetensors above this size (e.g. 5GB, 200MB)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,10 +47,17 @@ def run(args: argparse.Namespace) -> int:
 
     ckpt = torch_export.load_checkpoint(args.checkpoint, step=args.step, kind=args.kind)
     cfg = ckpt.model_config
-    print(f"exporting {ckpt.kind} checkpoint {ckpt.path} (step {ckpt.step}, {P.count(ckpt.params):,} parameters) "
-          f"as {args.dtype}")
+    print(
+        f"exporting {ckpt.kind} checkpoint {ckpt.path} (step {ckpt.step}, {P.count(ckpt.params):,} parameters) "
+        f"as {args.dtype}"
+    )
     with tqdm(total=torch_export.num_tensors(ckpt.kind, cfg), unit="tensor", desc="export-torch") as bar:
-        out = torch_export.export_checkpoint(ckpt, args.out, dtype=args.dtype, max_shard_bytes=args.max_shard_size,
-                                             progress=lambda name: (bar.set_postfix_str(name[-40:]), bar.update(1)))
+        out = torch_export.export_checkpoint(
+            ckpt,
+            args.out,
+            dtype=args.dtype,
+            max_shard_bytes=args.max_shard_size,
+            progress=lambda name: (bar.set_postfix_str(name[-40:]), bar.update(1)),
+        )
     print(f"wrote {out} (load with tau0_jax.torch_models.from_pretrained)")
     return 0

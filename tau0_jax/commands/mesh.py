@@ -12,10 +12,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size (-1: fill)")
     p.add_argument("--fsdp", type=int, default=-1, help="mesh 'fsdp' axis size (-1: fill)")
     p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size (-1: fill)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable (e.g. --set num_layers=2)")
-    p.add_argument("--abstract", action="store_true",
-                   help="only trace shapes (jax.eval_shape): for configs too big to allocate")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, repeatable (e.g. --set num_layers=2)",
+    )
+    p.add_argument(
+        "--abstract", action="store_true", help="only trace shapes (jax.eval_shape): for configs too big to allocate"
+    )
     p.add_argument("--max-rows", type=int, default=40, help="parameters to list (0: all)")
 
 
@@ -26,18 +33,18 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax import sharding
     from tau0_jax.models import registry
 
-    module, _ = registry.get(args.model)
-    cfg = registry.config(args.model, args.preset, tuple(args.overrides))
+    kind = registry.get(args.model)
+    cfg = kind.preset(args.preset, tuple(args.overrides))
     mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor))
     print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}")
     print(f"mesh:    {sharding.describe(mesh)}")
     print(f"model:   {args.model} ({type(cfg).__name__}.{args.preset})")
-    logical = P.flatten(P.logical_axes(module.init_boxed, cfg))
-    shards = P.flatten(P.shardings(module.init_boxed, cfg, mesh))
+    logical = P.flatten(P.logical_axes(kind.init_boxed, cfg))
+    shards = P.flatten(P.shardings(kind.init_boxed, cfg, mesh))
     if args.abstract:
-        tree = P.abstract_params(module.init_boxed, cfg)
+        tree = P.abstract_params(kind.init_boxed, cfg)
     else:
-        tree = P.init_sharded(module.init_boxed, cfg, mesh, jax.random.key(0))
+        tree = P.init_sharded(kind.init_boxed, cfg, mesh, jax.random.key(0))
     flat = P.flatten(tree)
     print(f"{'parameter':<48} {'shape':<22} {'logical axes':<34} mesh spec")
     rows = list(flat.items())
@@ -45,7 +52,6 @@ def run(args: argparse.Namespace) -> int:
         if args.max_rows and i >= args.max_rows:
             print(f"... {len(rows) - i} more")
             break
-        print(f"{name:<48} {str(tuple(leaf.shape)):<22} {str(tuple(logical[name])):<34} "
-              f"{tuple(shards[name].spec)}")
+        print(f"{name:<48} {tuple(leaf.shape)!s:<22} {tuple(logical[name])!s:<34} {tuple(shards[name].spec)}")
     print(f"parameters: {P.count(tree):,}")
     return 0

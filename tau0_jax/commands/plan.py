@@ -20,13 +20,16 @@ _CHILD_ENV = "TAU0_PLAN_CHILD"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.description = ("Compile the train step ahead of time for a mesh of N devices with abstract inputs "
-                     "and print per-device parameter, optimizer-state, activation/temporary memory and "
-                     "FLOPs per step.\n\n" + __doc__.split("\n\n", 1)[1])
+    p.description = (
+        "Compile the train step ahead of time for a mesh of N devices with abstract inputs "
+        "and print per-device parameter, optimizer-state, activation/temporary memory and "
+        "FLOPs per step.\n\n" + __doc__.split("\n\n", 1)[1]
+    )
     p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
     p.add_argument("--devices", type=int, required=True, help="number of devices of the mesh to plan for")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
+    )
 
 
 def _spawn(args: argparse.Namespace) -> int:
@@ -46,12 +49,14 @@ def run(args: argparse.Namespace) -> int:
 
     if jax.device_count() < args.devices:
         if os.environ.get(_CHILD_ENV):
-            raise SystemExit(f"tau0 plan: asked for {args.devices} devices but the simulated CPU platform "
-                             f"has {jax.device_count()} (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
+            raise SystemExit(
+                f"tau0 plan: asked for {args.devices} devices but the simulated CPU platform "
+                f"has {jax.device_count()} (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})"
+            )
         return _spawn(args)
 
     from tau0_jax import sharding
-    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.plan import format_report, plan
 
     cfg = load_experiment(args.config, args.overrides)

@@ -1,5 +1,5 @@
 """`tau0 score --checkpoint DIR --input PATH --output PATH.parquet [--acvs CHECKPOINT]`: score
-every candidate action chunk of an input file (schema: tau0_jax.inference.score) with RCS,
+every candidate action chunk of an input file (schema: tau0_jax.inference.score_input) with RCS,
 and with `--acvs` also its ACVS rollout value. Resumable: rerun the same command and the
 parts already written are skipped. Multi-host: start the same command on every host (see
 `tau0 train`); each process scores its share of the parts on its local devices."""
@@ -29,27 +29,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: the CLI imports this module for `tau0 score --help`,
+    # which should not wait for JAX and the models to load (about 10 s).
     from tau0_jax import sharding
 
     sharding.initialize_distributed()  # before anything touches a JAX backend
 
     import jax
 
-    from tau0_jax.inference import score
+    from tau0_jax.inference import checkpoints, score
 
     mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor), devices=jax.local_devices())
-    kind, vam_cfg, vam_params = score.load_model(args.checkpoint, mesh)
+    kind, vam_cfg, vam_params = checkpoints.load_model(args.checkpoint, mesh)
     if kind != "vam":
         raise SystemExit(f"--checkpoint {args.checkpoint} holds a {kind!r} model; RCS needs a VAM checkpoint")
     acvs_cfg = acvs_params = None
     if args.acvs:
-        kind, acvs_cfg, acvs_params = score.load_model(args.acvs, mesh)
+        kind, acvs_cfg, acvs_params = checkpoints.load_model(args.acvs, mesh)
         if kind != "acvs":
             raise SystemExit(f"--acvs {args.acvs} holds a {kind!r} model, not an ACVS checkpoint")
-    spec = score.ScoreSpec(K=args.K, seed=args.seed, grid=args.grid, part_size=args.part_size,
-                           acvs_num_steps=args.acvs_steps)
-    stats = score.score(args.input, args.output, vam_cfg=vam_cfg, vam_params=vam_params, acvs_cfg=acvs_cfg,
-                        acvs_params=acvs_params, spec=spec, batch_size=args.batch_size, mesh=mesh,
-                        max_parts=args.max_parts, progress=False if args.no_progress else None)
+    spec = score.ScoreSpec(
+        K=args.K, seed=args.seed, grid=args.grid, part_size=args.part_size, acvs_num_steps=args.acvs_steps
+    )
+    stats = score.score(
+        args.input,
+        args.output,
+        vam_cfg=vam_cfg,
+        vam_params=vam_params,
+        acvs_cfg=acvs_cfg,
+        acvs_params=acvs_params,
+        spec=spec,
+        batch_size=args.batch_size,
+        mesh=mesh,
+        max_parts=args.max_parts,
+        progress=False if args.no_progress else None,
+    )
     print("score: " + json.dumps(stats), flush=True)
     return 0

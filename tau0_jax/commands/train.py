@@ -10,8 +10,14 @@ import json
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -21,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
-    from tau0_jax.train.config import load_experiment
+    from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.loop import train
 
     cfg = load_experiment(args.config, args.overrides)

@@ -17,21 +17,31 @@ from __future__ import annotations
 import json
 import os
 import struct
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any
 
 import jax
 import ml_dtypes
 import numpy as np
 
-__all__ = ["SafetensorsDir", "place", "read_header", "write_file", "write_dir"]
+__all__ = ["SafetensorsDir", "place", "read_header", "write_dir", "write_file"]
 
 _DTYPES: dict[str, np.dtype] = {
-    "F64": np.dtype(np.float64), "F32": np.dtype(np.float32), "F16": np.dtype(np.float16),
-    "BF16": np.dtype(ml_dtypes.bfloat16), "F8_E4M3": np.dtype(ml_dtypes.float8_e4m3fn),
+    "F64": np.dtype(np.float64),
+    "F32": np.dtype(np.float32),
+    "F16": np.dtype(np.float16),
+    "BF16": np.dtype(ml_dtypes.bfloat16),
+    "F8_E4M3": np.dtype(ml_dtypes.float8_e4m3fn),
     "F8_E5M2": np.dtype(ml_dtypes.float8_e5m2),
-    "I64": np.dtype(np.int64), "I32": np.dtype(np.int32), "I16": np.dtype(np.int16), "I8": np.dtype(np.int8),
-    "U64": np.dtype(np.uint64), "U32": np.dtype(np.uint32), "U16": np.dtype(np.uint16), "U8": np.dtype(np.uint8),
+    "I64": np.dtype(np.int64),
+    "I32": np.dtype(np.int32),
+    "I16": np.dtype(np.int16),
+    "I8": np.dtype(np.int8),
+    "U64": np.dtype(np.uint64),
+    "U32": np.dtype(np.uint32),
+    "U16": np.dtype(np.uint16),
+    "U8": np.dtype(np.uint8),
     "BOOL": np.dtype(np.bool_),
 }
 _NAMES = {v: k for k, v in _DTYPES.items()}
@@ -99,7 +109,7 @@ class SafetensorsDir(Mapping[str, np.ndarray]):
         if file not in self._maps:
             self._maps[file] = np.memmap(file, dtype=np.uint8, mode="r")
         begin, end = info["data_offsets"]
-        raw = self._maps[file][start + begin:start + end]
+        raw = self._maps[file][start + begin : start + end]
         return raw.view(_DTYPES[info["dtype"]]).reshape(info["shape"])
 
     def __iter__(self) -> Iterator[str]:
@@ -118,8 +128,12 @@ class SafetensorsDir(Mapping[str, np.ndarray]):
         return self._entries[name][0]
 
 
-def place(shape: tuple[int, ...], dtype: Any, sharding: jax.sharding.Sharding | None,
-          read: Callable[[tuple[slice, ...]], np.ndarray]) -> jax.Array:
+def place(
+    shape: tuple[int, ...],
+    dtype: Any,
+    sharding: jax.sharding.Sharding | None,
+    read: Callable[[tuple[slice, ...]], np.ndarray],
+) -> jax.Array:
     """A jax.Array of `shape`/`dtype` in `sharding` whose device shards come from `read(index)`.
 
     `read` gets a tuple of slices (one per dim) and returns that block; it is called once
@@ -141,8 +155,9 @@ def place(shape: tuple[int, ...], dtype: Any, sharding: jax.sharding.Sharding | 
     return jax.make_array_from_callback(tuple(shape), sharding, block)
 
 
-def write_file(tensors: Mapping[str, np.ndarray], path: str | os.PathLike,
-               metadata: dict[str, str] | None = None) -> int:
+def write_file(
+    tensors: Mapping[str, np.ndarray], path: str | os.PathLike, metadata: dict[str, str] | None = None
+) -> int:
     """Write one .safetensors file; returns the bytes of tensor data written."""
     header: dict[str, Any] = {}
     offset = 0
@@ -152,8 +167,11 @@ def write_file(tensors: Mapping[str, np.ndarray], path: str | os.PathLike,
         if arr.dtype not in _NAMES:
             raise ValueError(f"tensor {name!r}: dtype {arr.dtype} cannot be stored in safetensors")
         arrays[name] = arr
-        header[name] = {"dtype": _NAMES[arr.dtype], "shape": list(arr.shape),
-                        "data_offsets": [offset, offset + arr.nbytes]}
+        header[name] = {
+            "dtype": _NAMES[arr.dtype],
+            "shape": list(arr.shape),
+            "data_offsets": [offset, offset + arr.nbytes],
+        }
         offset += arr.nbytes
     if metadata:
         header["__metadata__"] = dict(metadata)
@@ -163,13 +181,19 @@ def write_file(tensors: Mapping[str, np.ndarray], path: str | os.PathLike,
         f.write(struct.pack("<Q", len(blob)))
         f.write(blob)
         for name in sorted(arrays):
-            f.write(np.ascontiguousarray(arrays[name]).astype(arrays[name].dtype.newbyteorder("<"), copy=False)
-                    .tobytes())
+            f.write(
+                np.ascontiguousarray(arrays[name]).astype(arrays[name].dtype.newbyteorder("<"), copy=False).tobytes()
+            )
     return offset
 
 
-def write_dir(tensors: Mapping[str, np.ndarray], out_dir: str | os.PathLike, *,
-              basename: str = "model", max_shard_bytes: int = 5 * 2**30) -> list[Path]:
+def write_dir(
+    tensors: Mapping[str, np.ndarray],
+    out_dir: str | os.PathLike,
+    *,
+    basename: str = "model",
+    max_shard_bytes: int = 5 * 2**30,
+) -> list[Path]:
     """Write tensors as `<basename>.safetensors`, or, when they exceed `max_shard_bytes`,
     as `<basename>-0000i-of-0000n.safetensors` shards plus `<basename>.safetensors.index.json`
     (the layout `save_pretrained` writes). Returns the written files."""

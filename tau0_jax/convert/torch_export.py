@@ -27,8 +27,9 @@ import dataclasses
 import importlib.metadata
 import json
 import shutil
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import jax
 import ml_dtypes
@@ -38,13 +39,25 @@ from tau0_jax import params as P
 from tau0_jax.configs import ConfigError, WanConfig, from_dict, to_dict
 from tau0_jax.convert import wan as wan_convert
 from tau0_jax.convert.safetensors_io import SafetensorsDir, write_dir
-from tau0_jax.models import reward_head
+from tau0_jax.models import registry, reward_head
 from tau0_jax.torch_models import layout
 
 __all__ = [
-    "ExportError", "KINDS", "TrainingCheckpoint", "ExportedModel", "diffusers_config", "tree_to_torch",
-    "tree_from_torch", "state_dicts", "load_checkpoint", "export_params", "export_checkpoint", "load_export",
-    "import_to_orbax", "action_schema", "num_tensors",
+    "KINDS",
+    "ExportError",
+    "ExportedModel",
+    "TrainingCheckpoint",
+    "action_schema",
+    "diffusers_config",
+    "export_checkpoint",
+    "export_params",
+    "import_to_orbax",
+    "load_checkpoint",
+    "load_export",
+    "num_tensors",
+    "state_dicts",
+    "tree_from_torch",
+    "tree_to_torch",
 ]
 
 KINDS = ("vam", "acvs")
@@ -55,12 +68,10 @@ class ExportError(ValueError):
     """A checkpoint or export of the wrong kind, or one whose tensors do not fit its config."""
 
 
-def _task(kind: str):
-    from tau0_jax.train import tasks
-
+def _task(kind: str) -> registry.ModelKind:
     if kind not in KINDS:
         raise ExportError(f"kind {kind!r} cannot be exported to PyTorch; exportable kinds: {list(KINDS)}")
-    return tasks.get(kind)
+    return registry.get(kind)
 
 
 # ----------------------------------------------------------------------------------------
@@ -76,13 +87,24 @@ def diffusers_config(cfg: WanConfig) -> dict:
     except importlib.metadata.PackageNotFoundError:
         version = "0.43.0"
     return {
-        "_class_name": "WanTransformer3DModel", "_diffusers_version": version,
-        "patch_size": list(cfg.patch_size), "num_attention_heads": cfg.num_attention_heads,
-        "attention_head_dim": cfg.attention_head_dim, "in_channels": cfg.in_channels,
-        "out_channels": cfg.out_channels, "text_dim": cfg.text_dim, "freq_dim": cfg.freq_dim,
-        "ffn_dim": cfg.ffn_dim, "num_layers": cfg.num_layers, "cross_attn_norm": cfg.cross_attn_norm,
-        "qk_norm": cfg.qk_norm, "eps": cfg.eps, "image_dim": None, "added_kv_proj_dim": None,
-        "rope_max_seq_len": cfg.rope_max_seq_len, "pos_embed_seq_len": None,
+        "_class_name": "WanTransformer3DModel",
+        "_diffusers_version": version,
+        "patch_size": list(cfg.patch_size),
+        "num_attention_heads": cfg.num_attention_heads,
+        "attention_head_dim": cfg.attention_head_dim,
+        "in_channels": cfg.in_channels,
+        "out_channels": cfg.out_channels,
+        "text_dim": cfg.text_dim,
+        "freq_dim": cfg.freq_dim,
+        "ffn_dim": cfg.ffn_dim,
+        "num_layers": cfg.num_layers,
+        "cross_attn_norm": cfg.cross_attn_norm,
+        "qk_norm": cfg.qk_norm,
+        "eps": cfg.eps,
+        "image_dim": None,
+        "added_kv_proj_dim": None,
+        "rope_max_seq_len": cfg.rope_max_seq_len,
+        "pos_embed_seq_len": None,
     }
 
 
@@ -94,7 +116,8 @@ def _rule(abstract) -> list[tuple[str, str, bool, bool, tuple[int, ...]]]:
         per_block = bool(module) and module[0] == "blocks"
         transpose = last == "kernel"
         parts = (["blocks", "{i}", *module[1:]] if per_block else module) + [
-            "weight" if last in ("kernel", "scale") else last]
+            "weight" if last in ("kernel", "scale") else last
+        ]
         shape = tuple(leaf.shape[1:] if per_block else leaf.shape)
         if transpose and len(shape) != 2:
             raise ExportError(f"{path}: a kernel of shape {shape} is not a 2-D Dense kernel")
@@ -140,8 +163,11 @@ def tree_from_torch(state_dict: Mapping[str, Any], abstract, where: str):
 def _check_names(state_dict: Mapping[str, Any], expected: dict[str, tuple[int, ...]], where: str) -> None:
     missing = sorted(set(expected) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(expected))
-    misshaped = [f"{k}: {tuple(state_dict[k].shape)} (config {expected[k]})"
-                 for k in sorted(set(expected) & set(state_dict)) if tuple(state_dict[k].shape) != expected[k]]
+    misshaped = [
+        f"{k}: {tuple(state_dict[k].shape)} (config {expected[k]})"
+        for k in sorted(set(expected) & set(state_dict))
+        if tuple(state_dict[k].shape) != expected[k]
+    ]
     if missing or unexpected or misshaped:
         parts = [f"{where}: tensors do not fit the model config:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
@@ -165,8 +191,9 @@ _WAN_TREES = {"transformer": "video", "reward_head": "reward_head"}
 def state_dicts(kind: str, cfg, params) -> dict[str, dict[str, np.ndarray]]:
     """component -> {PyTorch name: numpy array}, for the components of `layout.COMPONENTS[kind]`."""
     _task(kind)
-    out = {comp: wan_convert.to_diffusers(params[_WAN_TREES[comp]], wcfg)
-           for comp, wcfg in _wan_configs(kind, cfg).items()}
+    out = {
+        comp: wan_convert.to_diffusers(params[_WAN_TREES[comp]], wcfg) for comp, wcfg in _wan_configs(kind, cfg).items()
+    }
     out.update({comp: tree_to_torch(params[tree]) for comp, tree in _OWN_TREES[kind].items()})
     return {comp: out[comp] for comp in layout.COMPONENTS[kind]}
 
@@ -232,8 +259,11 @@ def _check_params_metadata(params_dir: Path, abstract, kind: str, cfg) -> None:
     wanted = P.flatten(abstract)
     missing = sorted(set(wanted) - set(stored))
     unexpected = sorted(set(stored) - set(wanted))
-    misshaped = [f"{k}: checkpoint {tuple(stored[k].shape)} vs config {tuple(wanted[k].shape)}"
-                 for k in sorted(set(wanted) & set(stored)) if tuple(stored[k].shape) != tuple(wanted[k].shape)]
+    misshaped = [
+        f"{k}: checkpoint {tuple(stored[k].shape)} vs config {tuple(wanted[k].shape)}"
+        for k in sorted(set(wanted) & set(stored))
+        if tuple(stored[k].shape) != tuple(wanted[k].shape)
+    ]
     if missing or unexpected or misshaped:
         parts = [f"{params_dir}: the params do not match the checkpoint's {type(cfg).__name__} ({kind}) config:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
@@ -256,13 +286,16 @@ def load_checkpoint(path: str | Path, *, step: int | None = None, kind: str | No
     if not (step_dir / "config").is_dir():
         if (step_dir / "config.json").is_file():
             cls = json.loads((step_dir / "config.json").read_text()).get("__class__")
-            raise ExportError(f"{step_dir}: this is a converted {cls} params checkpoint (tau0 convert-wan / "
-                              f"convert-vae), not a VAM or ACVS training checkpoint")
+            raise ExportError(
+                f"{step_dir}: this is a converted {cls} params checkpoint (tau0 convert-wan / "
+                f"convert-vae), not a VAM or ACVS training checkpoint"
+            )
         raise ExportError(f"{step_dir}: no config/ item; not a tau0 training checkpoint step")
     reader = ocp.CheckpointManager(step_dir.parent, options=ocp.CheckpointManagerOptions(read_only=True))
     try:
-        items = reader.restore(int(step_dir.name), args=ocp.args.Composite(
-            config=ocp.args.JsonRestore(), stats=ocp.args.JsonRestore()))
+        items = reader.restore(
+            int(step_dir.name), args=ocp.args.Composite(config=ocp.args.JsonRestore(), stats=ocp.args.JsonRestore())
+        )
     finally:
         reader.close()
     config, stats = items["config"], items["stats"] or {}
@@ -274,10 +307,18 @@ def load_checkpoint(path: str | Path, *, step: int | None = None, kind: str | No
     target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device), abstract)
     params = restore_params(step_dir, target)
     data = config.get("data")
-    normalization = data.get("normalization") if config.get("data_source") == "loader" and isinstance(data, dict) \
-        else None
-    return TrainingCheckpoint(kind=kind, model_config=cfg, params=params, stats=stats, normalization=normalization,
-                              step=int(step_dir.name), path=step_dir)
+    normalization = (
+        data.get("normalization") if config.get("data_source") == "loader" and isinstance(data, dict) else None
+    )
+    return TrainingCheckpoint(
+        kind=kind,
+        model_config=cfg,
+        params=params,
+        stats=stats,
+        normalization=normalization,
+        step=int(step_dir.name),
+        path=step_dir,
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -290,12 +331,21 @@ def action_schema() -> dict:
     from data_pipeline import schema
 
     return {
-        "schema_version": schema.SCHEMA_VERSION, "action_dim": schema.ACTION_DIM, "state_dim": schema.STATE_DIM,
+        "schema_version": schema.SCHEMA_VERSION,
+        "action_dim": schema.ACTION_DIM,
+        "state_dim": schema.STATE_DIM,
         "slots": [{"name": n, "offset": schema.SLOT_OFFSET[n], "width": w} for n, w in schema.SLOTS],
-        "dim_names": list(schema.DIM_NAMES), "views": list(schema.VIEW_NAMES),
-        "embodiments": {e.name: {"slots": dict(e.slots), "action_kind": e.action_kind,
-                                 "description": e.description, "mask": e.mask().astype(int).tolist()}
-                        for e in schema.EMBODIMENT_SPECS},
+        "dim_names": list(schema.DIM_NAMES),
+        "views": list(schema.VIEW_NAMES),
+        "embodiments": {
+            e.name: {
+                "slots": dict(e.slots),
+                "action_kind": e.action_kind,
+                "description": e.description,
+                "mask": e.mask().astype(int).tolist(),
+            }
+            for e in schema.EMBODIMENT_SPECS
+        },
     }
 
 
@@ -306,11 +356,12 @@ def _normalization(mode: str | None, stats: dict) -> dict | None:
     from data_pipeline import loader
 
     return {
-        "mode": mode, "eps": loader._NORM_EPS,
+        "mode": mode,
+        "eps": loader._NORM_EPS,
         "formula": "x_normalised = (x - shift) / scale; mean_std: shift = mean, scale = std + eps; "
-                   "quantile: shift = (q01 + q99) / 2, scale = (q99 - q01) / 2 + eps "
-                   "(per embodiment, per dim; statistics under stats.stats.embodiments; "
-                   "tau0_jax.torch_models.normalization.Normalizer applies it)",
+        "quantile: shift = (q01 + q99) / 2, scale = (q99 - q01) / 2 + eps "
+        "(per embodiment, per dim; statistics under stats.stats.embodiments; "
+        "tau0_jax.torch_models.normalization.Normalizer applies it)",
         "stats": stats,
     }
 
@@ -320,9 +371,19 @@ def _clear(directory: Path) -> None:
         shutil.rmtree(directory)
 
 
-def export_params(out_dir: str | Path, kind: str, cfg, params, *, dtype: str = "float32", stats: dict | None = None,
-                  normalization: str | None = None, source: dict | None = None,
-                  max_shard_bytes: int = 5 * 2**30, progress: Callable[[str], None] | None = None) -> Path:
+def export_params(
+    out_dir: str | Path,
+    kind: str,
+    cfg,
+    params,
+    *,
+    dtype: str = "float32",
+    stats: dict | None = None,
+    normalization: str | None = None,
+    source: dict | None = None,
+    max_shard_bytes: int = 5 * 2**30,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
     """Write the export directory (tau0_jax.torch_models.layout) of a VAM/ACVS params tree.
 
     Tensors are cast to `dtype` ("float32" or "bfloat16"); component directories above
@@ -348,30 +409,49 @@ def export_params(out_dir: str | Path, kind: str, cfg, params, *, dtype: str = "
         if comp in wan_configs:
             (target / "config.json").write_text(json.dumps(diffusers_config(wan_configs[comp]), indent=2))
     config = {
-        "format": layout.FORMAT, "format_version": layout.FORMAT_VERSION, "kind": kind, "dtype": dtype,
-        "model_config": to_dict(cfg), "components": comps,
+        "format": layout.FORMAT,
+        "format_version": layout.FORMAT_VERSION,
+        "kind": kind,
+        "dtype": dtype,
+        "model_config": to_dict(cfg),
+        "components": comps,
         "wan_configs": {comp: to_dict(wcfg) for comp, wcfg in wan_configs.items()},  # what each diffusers dir holds
         "action_schema": action_schema(),
-        "normalization": _normalization(normalization, stats or {}), "source": source or {},
+        "normalization": _normalization(normalization, stats or {}),
+        "source": source or {},
     }
     (out / layout.CONFIG_FILE).write_text(json.dumps(config, indent=1))
     return out
 
 
-def export_checkpoint(ckpt: TrainingCheckpoint, out_dir: str | Path, *, dtype: str = "float32",
-                      max_shard_bytes: int = 5 * 2**30, progress: Callable[[str], None] | None = None) -> Path:
+def export_checkpoint(
+    ckpt: TrainingCheckpoint,
+    out_dir: str | Path,
+    *,
+    dtype: str = "float32",
+    max_shard_bytes: int = 5 * 2**30,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
     """`export_params` of a loaded training checkpoint, with its stats and provenance."""
-    return export_params(out_dir, ckpt.kind, ckpt.model_config, ckpt.params, dtype=dtype, stats=ckpt.stats,
-                         normalization=ckpt.normalization, source={"checkpoint": str(ckpt.path), "step": ckpt.step},
-                         max_shard_bytes=max_shard_bytes, progress=progress)
+    return export_params(
+        out_dir,
+        ckpt.kind,
+        ckpt.model_config,
+        ckpt.params,
+        dtype=dtype,
+        stats=ckpt.stats,
+        normalization=ckpt.normalization,
+        source={"checkpoint": str(ckpt.path), "step": ckpt.step},
+        max_shard_bytes=max_shard_bytes,
+        progress=progress,
+    )
 
 
 def num_tensors(kind: str, cfg) -> int:
     """How many tensors an export of this model writes (for progress bars): one per leaf,
     one per layer for stacked block leaves (true of the Wan table and of our rule alike)."""
     abstract = P.abstract_params(_task(kind).init_boxed, cfg)
-    return sum(leaf.shape[0] if path.split("/")[1] == "blocks" else 1
-               for path, leaf in P.flatten(abstract).items())
+    return sum(leaf.shape[0] if path.split("/")[1] == "blocks" else 1 for path, leaf in P.flatten(abstract).items())
 
 
 # ----------------------------------------------------------------------------------------
@@ -423,8 +503,16 @@ def import_to_orbax(export_dir: str | Path, out_dir: str | Path) -> Path:
     exported = load_export(export_dir)
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"kind": exported.kind, "model": to_dict(exported.model_config),
-                                                 "normalization": exported.config.get("normalization")}, indent=1))
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "kind": exported.kind,
+                "model": to_dict(exported.model_config),
+                "normalization": exported.config.get("normalization"),
+            },
+            indent=1,
+        )
+    )
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(out / "params", exported.params, force=True)
     return out

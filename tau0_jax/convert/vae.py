@@ -25,8 +25,9 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -34,14 +35,26 @@ import numpy as np
 from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, from_dict
 from tau0_jax.convert.safetensors_io import SafetensorsDir, place
-from tau0_jax.convert.wan import ConversionError, save_params
-from tau0_jax.convert.wan import _numpy as to_numpy
+from tau0_jax.convert.wan import ConversionError, save_params, to_numpy
 from tau0_jax.models import vae
 
 __all__ = [
-    "ConversionError", "BLOCKS", "LAYERS", "checkpoint_name", "from_state_dict", "to_state_dict",
-    "from_diffusers", "to_diffusers", "from_wan", "to_wan", "detect_format", "load_checkpoint",
-    "config_for_checkpoint", "save_params", "load_config", "load_params",
+    "BLOCKS",
+    "LAYERS",
+    "ConversionError",
+    "checkpoint_name",
+    "config_for_checkpoint",
+    "detect_format",
+    "from_diffusers",
+    "from_state_dict",
+    "from_wan",
+    "load_checkpoint",
+    "load_config",
+    "load_params",
+    "save_params",
+    "to_diffusers",
+    "to_state_dict",
+    "to_wan",
 ]
 
 FORMATS = ("diffusers", "wan")
@@ -56,14 +69,22 @@ BLOCKS: list[tuple[str, str, str]] = [
     (r"(encoder|decoder)/mid_block/resnets_0", r"\1.mid_block.resnets.0", r"\1.middle.0"),
     (r"(encoder|decoder)/mid_block/attentions_0", r"\1.mid_block.attentions.0", r"\1.middle.1"),
     (r"(encoder|decoder)/mid_block/resnets_1", r"\1.mid_block.resnets.1", r"\1.middle.2"),
-    (r"encoder/down_blocks_(\d+)/resnets_(\d+)", r"encoder.down_blocks.\1.resnets.\2",
-     r"encoder.downsamples.\1.downsamples.\2"),
-    (r"encoder/down_blocks_(\d+)/downsampler", r"encoder.down_blocks.\1.downsampler",
-     r"encoder.downsamples.\1.downsamples.{R}"),
-    (r"decoder/up_blocks_(\d+)/resnets_(\d+)", r"decoder.up_blocks.\1.resnets.\2",
-     r"decoder.upsamples.\1.upsamples.\2"),
-    (r"decoder/up_blocks_(\d+)/upsampler", r"decoder.up_blocks.\1.upsampler",
-     r"decoder.upsamples.\1.upsamples.{R+1}"),
+    (
+        r"encoder/down_blocks_(\d+)/resnets_(\d+)",
+        r"encoder.down_blocks.\1.resnets.\2",
+        r"encoder.downsamples.\1.downsamples.\2",
+    ),
+    (
+        r"encoder/down_blocks_(\d+)/downsampler",
+        r"encoder.down_blocks.\1.downsampler",
+        r"encoder.downsamples.\1.downsamples.{R}",
+    ),
+    (
+        r"decoder/up_blocks_(\d+)/resnets_(\d+)",
+        r"decoder.up_blocks.\1.resnets.\2",
+        r"decoder.upsamples.\1.upsamples.\2",
+    ),
+    (r"decoder/up_blocks_(\d+)/upsampler", r"decoder.up_blocks.\1.upsampler", r"decoder.upsamples.\1.upsamples.{R+1}"),
 ]
 
 # Layer inside a block: ours -> (diffusers, Wan2.2).
@@ -94,7 +115,7 @@ def checkpoint_name(path: str, cfg: VAEConfig, fmt: str) -> str:
             continue
         block = m.expand(row[col]).replace("{R}", str(cfg.num_res_blocks))
         block = block.replace("{R+1}", str(cfg.num_res_blocks + 1))
-        rest = path[m.end():].split("/")
+        rest = path[m.end() :].split("/")
         *layers, leaf = rest
         if len(layers) > 1 or leaf not in LEAVES or (layers and layers[0] not in LAYERS):
             break
@@ -145,20 +166,32 @@ def _expected(cfg: VAEConfig, fmt: str, abstract: dict) -> dict[str, tuple[str, 
 def _check_keys(state_dict: Mapping[str, Any], cfg: VAEConfig, fmt: str, expected: dict) -> None:
     missing = sorted(set(expected) - set(state_dict))
     unknown = sorted(set(state_dict) - set(expected))
-    misshaped = [f"{k}: {tuple(state_dict[k].shape)} (expected {expected[k][1]})"
-                 for k in sorted(set(expected) & set(state_dict)) if tuple(state_dict[k].shape) != expected[k][1]]
+    misshaped = [
+        f"{k}: {tuple(state_dict[k].shape)} (expected {expected[k][1]})"
+        for k in sorted(set(expected) & set(state_dict))
+        if tuple(state_dict[k].shape) != expected[k][1]
+    ]
     if missing or unknown or misshaped:
-        parts = [f"{fmt} VAE checkpoint does not fit VAEConfig(base_dim={cfg.base_dim}, "
-                 f"decoder_base_dim={cfg.decoder_base_dim}, z_dim={cfg.z_dim}, dim_mult={cfg.dim_mult}, "
-                 f"num_res_blocks={cfg.num_res_blocks}):"]
+        parts = [
+            (
+                f"{fmt} VAE checkpoint does not fit VAEConfig(base_dim={cfg.base_dim}, "
+                f"decoder_base_dim={cfg.decoder_base_dim}, z_dim={cfg.z_dim}, dim_mult={cfg.dim_mult}, "
+                f"num_res_blocks={cfg.num_res_blocks}):"
+            )
+        ]
         for title, items in (("missing", missing), ("unknown", unknown), ("mis-shaped", misshaped)):
             if items:
                 parts.append(f"  {len(items)} {title}: " + ", ".join(items))
         raise ConversionError("\n".join(parts))
 
 
-def from_state_dict(state_dict: Mapping[str, Any], cfg: VAEConfig, fmt: str, shardings: Any = None,
-                    progress: Callable[[str], None] | None = None):
+def from_state_dict(
+    state_dict: Mapping[str, Any],
+    cfg: VAEConfig,
+    fmt: str,
+    shardings: Any = None,
+    progress: Callable[[str], None] | None = None,
+):
     """Params from a `fmt` ("diffusers" or "wan") state dict, one tensor at a time, each
     placed into `shardings` (a params-shaped tree, e.g. tau0_jax.params.shardings(
     vae.init_boxed, cfg, mesh); None: default device). Leaves are float32 (the master
@@ -169,6 +202,7 @@ def from_state_dict(state_dict: Mapping[str, Any], cfg: VAEConfig, fmt: str, sha
     flat_shardings = P.flatten(shardings) if shardings is not None else {}
     out = {}
     for name, (ours, _) in expected.items():
+
         def read(index, name=name, ours=ours):
             return _to_ours(to_numpy(state_dict[name]), ours)[index]
 
@@ -199,8 +233,10 @@ def to_state_dict(params, cfg: VAEConfig, fmt: str) -> dict[str, np.ndarray]:
     flat = P.flatten(params)
     abstract = P.flatten(P.abstract_params(vae.init_boxed, cfg))
     if set(flat) != set(abstract):
-        raise ConversionError(f"params do not fit {cfg}: missing {sorted(set(abstract) - set(flat))}, "
-                              f"unknown {sorted(set(flat) - set(abstract))}")
+        raise ConversionError(
+            f"params do not fit {cfg}: missing {sorted(set(abstract) - set(flat))}, "
+            f"unknown {sorted(set(flat) - set(abstract))}"
+        )
     return {checkpoint_name(p, cfg, fmt): _to_torch(np.asarray(jax.device_get(x)), p) for p, x in flat.items()}
 
 
@@ -226,8 +262,9 @@ def _open(path: Path) -> Mapping[str, Any]:
             pths = sorted(path.glob("*.pth")) + sorted(path.glob("*.pt"))
             if len(pths) == 1:
                 return _open(pths[0])
-            raise FileNotFoundError(f"{path}: no *.safetensors and not exactly one *.pth file "
-                                    f"(found {[p.name for p in pths]})")
+            raise FileNotFoundError(
+                f"{path}: no *.safetensors and not exactly one *.pth file (found {[p.name for p in pths]})"
+            )
         return SafetensorsDir(path)
     if path.suffix in (".pth", ".pt"):
         import torch
@@ -245,8 +282,10 @@ def detect_format(state_dict: Mapping[str, Any], where: str = "checkpoint") -> s
         return "diffusers"
     if "encoder.conv1.weight" in state_dict:
         return "wan"
-    raise ConversionError(f"{where}: neither diffusers (encoder.conv_in.weight) nor Wan2.2 "
-                          f"(encoder.conv1.weight) VAE names; first keys: {sorted(state_dict)[:5]}")
+    raise ConversionError(
+        f"{where}: neither diffusers (encoder.conv_in.weight) nor Wan2.2 "
+        f"(encoder.conv1.weight) VAE names; first keys: {sorted(state_dict)[:5]}"
+    )
 
 
 def config_for_checkpoint(path: str | os.PathLike, **ours) -> VAEConfig:
@@ -259,8 +298,13 @@ def config_for_checkpoint(path: str | os.PathLike, **ours) -> VAEConfig:
     return VAEConfig(**ours)
 
 
-def load_checkpoint(path: str | os.PathLike, cfg: VAEConfig | None = None, fmt: str | None = None,
-                    shardings: Any = None, progress: Callable[[str], None] | None = None):
+def load_checkpoint(
+    path: str | os.PathLike,
+    cfg: VAEConfig | None = None,
+    fmt: str | None = None,
+    shardings: Any = None,
+    progress: Callable[[str], None] | None = None,
+):
     """(params, cfg) from a checkpoint: a diffusers `vae/` directory (config.json +
     safetensors), a safetensors file, or the original `Wan2.2_VAE.pth`; tensors are read
     one at a time from memory maps. `fmt` defaults to what the names say."""

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import jax
 import ml_dtypes
@@ -30,9 +31,20 @@ from tau0_jax.convert.safetensors_io import SafetensorsDir, place
 from tau0_jax.models import wan
 
 __all__ = [
-    "ConversionError", "TOP", "BLOCK", "from_diffusers", "to_diffusers", "from_wan", "to_wan",
-    "from_state_dict", "to_state_dict", "config_from_checkpoint_dir", "load_checkpoint_dir",
-    "save_params", "load_params",
+    "BLOCK",
+    "TOP",
+    "ConversionError",
+    "config_from_checkpoint_dir",
+    "from_diffusers",
+    "from_state_dict",
+    "from_wan",
+    "load_checkpoint_dir",
+    "load_params",
+    "save_params",
+    "to_diffusers",
+    "to_numpy",
+    "to_state_dict",
+    "to_wan",
 ]
 
 LINEAR, CONV, COPY = "linear", "conv", "copy"
@@ -44,8 +56,10 @@ class ConversionError(ValueError):
 
 
 def _dense(ours: str, diffusers: str, wan_name: str) -> list[tuple[str, str, str, str]]:
-    return [(f"{ours}/kernel", f"{diffusers}.weight", f"{wan_name}.weight", LINEAR),
-            (f"{ours}/bias", f"{diffusers}.bias", f"{wan_name}.bias", COPY)]
+    return [
+        (f"{ours}/kernel", f"{diffusers}.weight", f"{wan_name}.weight", LINEAR),
+        (f"{ours}/bias", f"{diffusers}.bias", f"{wan_name}.bias", COPY),
+    ]
 
 
 def _attention(ours: str, diffusers: str) -> list[tuple[str, str, str, str]]:
@@ -127,7 +141,7 @@ def _to_torch(x: np.ndarray, layout: str, cfg: WanConfig) -> np.ndarray:
     return np.array(x)  # a writable copy
 
 
-def _numpy(value: Any) -> np.ndarray:
+def to_numpy(value: Any) -> np.ndarray:
     """numpy view of a numpy array / memmap / torch tensor (bf16 kept as ml_dtypes.bfloat16)."""
     if isinstance(value, np.ndarray):
         return value
@@ -157,19 +171,31 @@ def _check_keys(state_dict: Mapping[str, Any], cfg: WanConfig, fmt: str, abstrac
             expected[name] = _torch_shape(shape, layout, cfg)
     missing = sorted(set(expected) - set(state_dict))
     unknown = sorted(set(state_dict) - set(expected))
-    misshaped = [f"{k}: {tuple(state_dict[k].shape)} (expected {expected[k]})"
-                 for k in sorted(set(expected) & set(state_dict)) if tuple(state_dict[k].shape) != expected[k]]
+    misshaped = [
+        f"{k}: {tuple(state_dict[k].shape)} (expected {expected[k]})"
+        for k in sorted(set(expected) & set(state_dict))
+        if tuple(state_dict[k].shape) != expected[k]
+    ]
     if missing or unknown or misshaped:
-        parts = [f"{fmt} checkpoint does not fit WanConfig(dim={cfg.dim}, num_layers={cfg.num_layers}, "
-                 f"in_channels={cfg.in_channels}, ffn_dim={cfg.ffn_dim}, text_dim={cfg.text_dim}):"]
+        parts = [
+            (
+                f"{fmt} checkpoint does not fit WanConfig(dim={cfg.dim}, num_layers={cfg.num_layers}, "
+                f"in_channels={cfg.in_channels}, ffn_dim={cfg.ffn_dim}, text_dim={cfg.text_dim}):"
+            )
+        ]
         for title, items in (("missing", missing), ("unknown", unknown), ("mis-shaped", misshaped)):
             if items:
                 parts.append(f"  {len(items)} {title}: " + ", ".join(items))
         raise ConversionError("\n".join(parts))
 
 
-def from_state_dict(state_dict: Mapping[str, Any], cfg: WanConfig, fmt: str, shardings: Any = None,
-                    progress: Callable[[str], None] | None = None):
+def from_state_dict(
+    state_dict: Mapping[str, Any],
+    cfg: WanConfig,
+    fmt: str,
+    shardings: Any = None,
+    progress: Callable[[str], None] | None = None,
+):
     """Params from a `fmt` ("diffusers" or "wan") state dict; each leaf is built from only the
     slices its devices need and placed into `shardings` (a params-shaped tree of Shardings,
     e.g. tau0_jax.params.shardings(wan.init_boxed, cfg, mesh); None: default device).
@@ -181,12 +207,15 @@ def from_state_dict(state_dict: Mapping[str, Any], cfg: WanConfig, fmt: str, sha
     out = {}
     for ours, name, per_block, layout in _rows(cfg, fmt):
         if per_block:
+
             def read(index, name=name, layout=layout):
                 layers = range(cfg.num_layers)[index[0]]
-                return np.stack([_to_ours(_numpy(state_dict[name.format(i=i)]), layout)[index[1:]] for i in layers])
+                return np.stack([_to_ours(to_numpy(state_dict[name.format(i=i)]), layout)[index[1:]] for i in layers])
         else:
+
             def read(index, name=name, layout=layout):
-                return _to_ours(_numpy(state_dict[name]), layout)[index]
+                return _to_ours(to_numpy(state_dict[name]), layout)[index]
+
         out[ours] = place(tuple(abstract[ours].shape), dtype, flat_shardings.get(ours), read)
         if progress is not None:
             progress(ours)
@@ -214,8 +243,10 @@ def to_state_dict(params, cfg: WanConfig, fmt: str) -> dict[str, np.ndarray]:
     rows = _rows(cfg, fmt)
     used = {r[0] for r in rows}
     if set(flat) != used:
-        raise ConversionError(f"params do not fit the mapping table: missing {sorted(used - set(flat))}, "
-                              f"unknown {sorted(set(flat) - used)}")
+        raise ConversionError(
+            f"params do not fit the mapping table: missing {sorted(used - set(flat))}, "
+            f"unknown {sorted(set(flat) - used)}"
+        )
     out = {}
     for ours, name, per_block, layout in rows:
         leaf = np.asarray(jax.device_get(flat[ours]))
@@ -247,12 +278,19 @@ def config_from_wan(d: dict, **ours) -> WanConfig:
     heads = d["num_heads"]
     if d["dim"] % heads:
         raise ValueError(f"Wan config: dim={d['dim']} is not divisible by num_heads={heads}")
-    kwargs = dict(
-        num_attention_heads=heads, attention_head_dim=d["dim"] // heads,
-        in_channels=d.get("in_dim", 48), out_channels=d.get("out_dim", 48), text_dim=d.get("text_dim", 4096),
-        freq_dim=d.get("freq_dim", 256), ffn_dim=d["ffn_dim"], num_layers=d["num_layers"],
-        eps=d.get("eps", 1e-6), text_len=d.get("text_len", 512), cross_attn_norm=d.get("cross_attn_norm", True),
-    )
+    kwargs = {
+        "num_attention_heads": heads,
+        "attention_head_dim": d["dim"] // heads,
+        "in_channels": d.get("in_dim", 48),
+        "out_channels": d.get("out_dim", 48),
+        "text_dim": d.get("text_dim", 4096),
+        "freq_dim": d.get("freq_dim", 256),
+        "ffn_dim": d["ffn_dim"],
+        "num_layers": d["num_layers"],
+        "eps": d.get("eps", 1e-6),
+        "text_len": d.get("text_len", 512),
+        "cross_attn_norm": d.get("cross_attn_norm", True),
+    }
     if "patch_size" in d:
         kwargs["patch_size"] = tuple(d["patch_size"])
     kwargs.update(ours)
@@ -268,8 +306,13 @@ def config_from_checkpoint_dir(path: str | os.PathLike, fmt: str, **ours) -> Wan
     return WanConfig.from_diffusers_config(d, **ours) if fmt == "diffusers" else config_from_wan(d, **ours)
 
 
-def load_checkpoint_dir(path: str | os.PathLike, cfg: WanConfig, fmt: str, shardings: Any = None,
-                        progress: Callable[[str], None] | None = None):
+def load_checkpoint_dir(
+    path: str | os.PathLike,
+    cfg: WanConfig,
+    fmt: str,
+    shardings: Any = None,
+    progress: Callable[[str], None] | None = None,
+):
     """Params from a safetensors checkpoint directory (single file or shards + index), read
     lazily from memory maps and placed leaf by leaf into `shardings`: no full host copy."""
     return from_state_dict(SafetensorsDir(path), cfg, fmt, shardings, progress)

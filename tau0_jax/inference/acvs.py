@@ -38,17 +38,23 @@ __all__ = ["rollout", "rollout_noise", "rollout_value"]
 
 def _check(cfg: ACVSConfig, context_latents, text, candidates, candidate_mask, view_mask) -> None:
     if context_latents.ndim != 4 or context_latents.shape[0] != cfg.n_context:
-        raise ValueError(f"context_latents must be one observation [n_context={cfg.n_context}, H, W, C] "
-                         f"(pass context_latents[b] for a batch), got shape {tuple(context_latents.shape)}")
+        raise ValueError(
+            f"context_latents must be one observation [n_context={cfg.n_context}, H, W, C] "
+            f"(pass context_latents[b] for a batch), got shape {tuple(context_latents.shape)}"
+        )
     if text.ndim != 2 or text.shape[1] != cfg.video.text_dim:
-        raise ValueError(f"text must be one instruction [L, text_dim={cfg.video.text_dim}], "
-                         f"got shape {tuple(text.shape)}")
+        raise ValueError(
+            f"text must be one instruction [L, text_dim={cfg.video.text_dim}], got shape {tuple(text.shape)}"
+        )
     if candidates.ndim != 3 or tuple(candidates.shape[1:]) != (cfg.action_horizon, cfg.action_dim):
-        raise ValueError(f"candidates must be [N, H_a={cfg.action_horizon}, A={cfg.action_dim}], "
-                         f"got shape {tuple(candidates.shape)}")
+        raise ValueError(
+            f"candidates must be [N, H_a={cfg.action_horizon}, A={cfg.action_dim}], got shape {tuple(candidates.shape)}"
+        )
     if tuple(candidate_mask.shape) != tuple(candidates.shape):
-        raise ValueError(f"candidate_mask must have the shape of candidates {tuple(candidates.shape)}, "
-                         f"got {tuple(candidate_mask.shape)}")
+        raise ValueError(
+            f"candidate_mask must have the shape of candidates {tuple(candidates.shape)}, "
+            f"got {tuple(candidate_mask.shape)}"
+        )
     if view_mask is not None and view_mask.ndim != 1:
         raise ValueError(f"view_mask must be [V] for one observation, got shape {tuple(view_mask.shape)}")
 
@@ -58,13 +64,25 @@ def rollout_noise(cfg: ACVSConfig, rng: jax.Array, context_latents):
     rewards [1, H_a]) for context_latents [n_context, H, W, C]."""
     r_z, r_r = jax.random.split(rng)
     _, h, w, c = context_latents.shape
-    return (jax.random.normal(r_z, (1, cfg.future_frames, h, w, c), jnp.float32),
-            jax.random.normal(r_r, (1, cfg.action_horizon), jnp.float32))
+    return (
+        jax.random.normal(r_z, (1, cfg.future_frames, h, w, c), jnp.float32),
+        jax.random.normal(r_r, (1, cfg.action_horizon), jnp.float32),
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "steps"))
-def rollout(cfg: ACVSConfig, params, context_latents, text, candidates, candidate_mask, *, steps: int,
-            rng: jax.Array, view_mask=None):
+def rollout(
+    cfg: ACVSConfig,
+    params,
+    context_latents,
+    text,
+    candidates,
+    candidate_mask,
+    *,
+    steps: int,
+    rng: jax.Array,
+    view_mask=None,
+):
     """Imagined futures and rewards of N candidate chunks for one observation.
 
     context_latents [n_context, H, W, C] (clean canvas latents: M memory frames + current),
@@ -99,9 +117,8 @@ def rollout(cfg: ACVSConfig, params, context_latents, text, candidates, candidat
         e, e0 = acvs_model.condition(cfg, params, many(e), psi_d, psi_6d)
         x_future, _ = wan.patch_embed(vcfg, video, future)
         x = jnp.concatenate([x_context, x_future], axis=1)
-        x, features = acvs_model.backbone(cfg, params, x, e0, None, rope, grid, text_bias=text_bias,
-                                          text_kv=text_kv)
-        v_z = wan.head(vcfg, video, x[:, x_context.shape[1]:], e[:, n_ctx:], future_grid)
+        x, features = acvs_model.backbone(cfg, params, x, e0, None, rope, grid, text_bias=text_bias, text_kv=text_kv)
+        v_z = wan.head(vcfg, video, x[:, x_context.shape[1] :], e[:, n_ctx:], future_grid)
         v_r = reward_head.forward(cfg, params["reward_head"], rewards, jnp.full((n,), u, jnp.float32), features)
         return v_z, v_r
 

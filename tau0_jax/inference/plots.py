@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_scores", "KIND_COLORS"]
+__all__ = ["KIND_COLORS", "plot_scores"]
 
 KIND_COLORS = {"logged": "#2b7bba", "sampled": "#f28e2b", "perturbed": "#9c9c9c", "given": "#59a14f"}
 
@@ -49,7 +49,7 @@ def plot_scores(table, path: str | os.PathLike, *, column: str = "rcs_score", ma
         ax.set_xlabel("candidate", fontsize=8)
         ax.set_ylabel(column, fontsize=8)
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(ids):]:
+    for ax in list(axes.flat)[len(ids) :]:
         ax.axis("off")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for k, c in KIND_COLORS.items() if k in set(kinds.tolist())]
     labels = [k for k in KIND_COLORS if k in set(kinds.tolist())]

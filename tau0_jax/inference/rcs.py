@@ -43,8 +43,16 @@ from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.vam import ActionKV
 
-__all__ = ["Context", "time_quantile", "rcs_times", "rcs_noise", "future_noise", "scores_from_cache",
-           "rcs_scores", "GRIDS"]
+__all__ = [
+    "GRIDS",
+    "Context",
+    "future_noise",
+    "rcs_noise",
+    "rcs_scores",
+    "rcs_times",
+    "scores_from_cache",
+    "time_quantile",
+]
 
 GRIDS = ("stratified", "midpoint", "iid")
 
@@ -107,8 +115,9 @@ def time_quantile(q: jax.Array, cfg: TimeSamplerConfig) -> jax.Array:
     return flow.shift_time(u, cfg.shift).astype(jnp.float32)
 
 
-def rcs_times(cfg: VAMConfig, rng: jax.Array, K: int, *, grid: str = "stratified",
-              time_cfg: TimeSamplerConfig | None = None) -> jax.Array:
+def rcs_times(
+    cfg: VAMConfig, rng: jax.Array, K: int, *, grid: str = "stratified", time_cfg: TimeSamplerConfig | None = None
+) -> jax.Array:
     """The K shared flow times u [K] (see the module docstring for the grids).
 
     time_cfg defaults to the training action-time distribution `cfg.action.time`."""
@@ -146,12 +155,12 @@ def future_noise(cfg: VAMConfig, rng: jax.Array, context_latents: jax.Array) -> 
 def _check_candidates(cfg: VAMConfig, candidates, batch_size: int) -> None:
     h, a = cfg.action.horizon, cfg.action.action_dim
     if candidates.ndim != 4 or candidates.shape[0] != batch_size or tuple(candidates.shape[2:]) != (h, a):
-        raise ValueError(f"candidates must be [B={batch_size}, N, H_a={h}, A={a}], "
-                         f"got shape {tuple(candidates.shape)}")
+        raise ValueError(f"candidates must be [B={batch_size}, N, H_a={h}, A={a}], got shape {tuple(candidates.shape)}")
 
 
-def scores_from_cache(cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask,
-                      action_mask=None) -> jax.Array:
+def scores_from_cache(
+    cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None
+) -> jax.Array:
     """S_RCS [B, N] of candidates [B, N, H_a, A] against a video cache (batch B).
 
     u [K] and eps [K, H_a, A] are shared by every (context, candidate); action_mask
@@ -163,16 +172,20 @@ def scores_from_cache(cfg: VAMConfig, params, cache: ActionKV, candidates, u, ep
     K = u.shape[0]
     if tuple(eps.shape) != (K, h, a):
         raise ValueError(f"eps must be [K={K}, H_a={h}, A={a}], got {tuple(eps.shape)}")
-    mask = jnp.ones((b, h, a), jnp.float32) if action_mask is None else \
-        jnp.broadcast_to(jnp.asarray(action_mask, jnp.float32), (b, h, a))
+    mask = (
+        jnp.ones((b, h, a), jnp.float32)
+        if action_mask is None
+        else jnp.broadcast_to(jnp.asarray(action_mask, jnp.float32), (b, h, a))
+    )
     m = mask[:, None, None]  # [B, 1, 1, H, A]
     a0 = jnp.where(m > 0, candidates[:, :, None].astype(jnp.float32), 0.0)  # [B, N, 1, H, A]
     noise = jnp.where(m > 0, eps[None, None], 0.0)  # [B, 1, K, H, A]
     ue = u[None, None, :, None, None]
     x = jnp.where(m > 0, (1 - ue) * a0 + ue * noise, 0.0)  # [B, N, K, H, A]: flow.noise per (n, k)
     u_flat = jnp.broadcast_to(u[None, None, :], (b, n, K)).reshape(b, n * K)
-    v = vam_inference.action_velocity_from_cache(cfg, params, cache, x.reshape(b, n * K, h, a), u_flat,
-                                                 state, state_mask).reshape(b, n, K, h, a)
+    v = vam_inference.action_velocity_from_cache(
+        cfg, params, cache, x.reshape(b, n * K, h, a), u_flat, state, state_mask
+    ).reshape(b, n, K, h, a)
     sq = jnp.square(v - flow.velocity_target(a0, noise)) * m  # [B, N, K, H, A]
     err = jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
     return -jnp.mean(err, axis=-1)
@@ -181,20 +194,35 @@ def scores_from_cache(cfg: VAMConfig, params, cache: ActionKV, candidates, u, ep
 @functools.partial(jax.jit, static_argnames=("cfg", "K", "grid", "time_cfg"))
 def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg):
     r_future, r_time, r_eps = jax.random.split(rng, 3)
-    u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else \
-        jnp.asarray(times, jnp.float32)
+    u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else jnp.asarray(times, jnp.float32)
     eps = rcs_noise(cfg, r_eps, K)
     if cache is None:
-        cache = vam_inference.build_cache(cfg, params, context.context_latents, context.text,
-                                          future_noise=future_noise(cfg, r_future, context.context_latents),
-                                          view_mask=context.view_mask)
-    return scores_from_cache(cfg, params, cache, candidates, u, eps, context.state, context.state_mask,
-                             context.action_mask)
+        cache = vam_inference.build_cache(
+            cfg,
+            params,
+            context.context_latents,
+            context.text,
+            future_noise=future_noise(cfg, r_future, context.context_latents),
+            view_mask=context.view_mask,
+        )
+    return scores_from_cache(
+        cfg, params, cache, candidates, u, eps, context.state, context.state_mask, context.action_mask
+    )
 
 
-def rcs_scores(cfg: VAMConfig, params, context: Context, candidates, *, K: int, rng: jax.Array,
-               times=None, grid: Literal["stratified", "midpoint", "iid"] = "stratified",
-               time_cfg: TimeSamplerConfig | None = None, cache: ActionKV | None = None) -> jax.Array:
+def rcs_scores(
+    cfg: VAMConfig,
+    params,
+    context: Context,
+    candidates,
+    *,
+    K: int,
+    rng: jax.Array,
+    times=None,
+    grid: Literal["stratified", "midpoint", "iid"] = "stratified",
+    time_cfg: TimeSamplerConfig | None = None,
+    cache: ActionKV | None = None,
+) -> jax.Array:
     """S_RCS of every candidate, in ONE jit-compiled call (paper §6.1).
 
     context: `Context` of B queries; candidates [B, N, H_a, A] (or [N, H_a, A] with B = 1,
@@ -207,8 +235,10 @@ def rcs_scores(cfg: VAMConfig, params, context: Context, candidates, *, K: int, 
     squeeze = candidates.ndim == 3
     if squeeze:
         if context.batch_size != 1:
-            raise ValueError(f"candidates {tuple(candidates.shape)} without a batch dim need a context of "
-                             f"batch 1, got {context.batch_size}")
+            raise ValueError(
+                f"candidates {tuple(candidates.shape)} without a batch dim need a context of "
+                f"batch 1, got {context.batch_size}"
+            )
         candidates = candidates[None]
     _check_candidates(cfg, candidates, context.batch_size)
     if times is not None and tuple(jnp.shape(times)) != (K,):

@@ -31,26 +31,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tau0_jax.configs import ACVSConfig, VAMConfig, register
+from tau0_jax.configs import ACVSConfig, TTCConfig, VAMConfig
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
 
-__all__ = ["TTCConfig", "TTCRecord", "propose", "rollout_values", "rectify", "select_action", "calibrate_gamma",
-           "acvs_context"]
-
-
-@register
-class TTCConfig:
-    """Knobs of one TTC decision. The paper uses N = 4 proposals (§7, TTC ablation)."""
-
-    num_candidates: int = 4  # N
-    rcs_times: int = 4  # K
-    rcs_grid: str = "stratified"
-    gamma: float = float("-inf")  # reliability threshold on max RCS (calibrate_gamma); −inf: never ACVS
-    num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
-    shift: float = 1.0  # VAM sampling schedule shift
-    acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
+__all__ = [
+    "TTCConfig",
+    "TTCRecord",
+    "acvs_context",
+    "calibrate_gamma",
+    "propose",
+    "rectify",
+    "rollout_values",
+    "select_action",
+]
 
 
 @dataclasses.dataclass
@@ -75,20 +70,27 @@ class TTCRecord:
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_candidates", "num_steps", "shift"))
-def propose(cfg: VAMConfig, params, context: Context, rng, *, num_candidates: int, num_steps: int = 10,
-            shift: float = 1.0):
+def propose(
+    cfg: VAMConfig, params, context: Context, rng, *, num_candidates: int, num_steps: int = 10, shift: float = 1.0
+):
     """N proposals per context from action-only sampling, and the video cache they used.
 
     Returns (candidates [B, N, H_a, A], cache): one video pass at u_z = [0 … 0, 1 … 1]."""
     r_future, r_action = jax.random.split(rng)
     b = context.batch_size
-    cache = vam_inference.build_cache(cfg, params, context.context_latents, context.text,
-                                      future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
-                                      view_mask=context.view_mask)
+    cache = vam_inference.build_cache(
+        cfg,
+        params,
+        context.context_latents,
+        context.text,
+        future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
+        view_mask=context.view_mask,
+    )
     noise = jax.random.normal(r_action, (b, num_candidates, cfg.action.horizon, cfg.action.action_dim))
     mask = None if context.action_mask is None else context.action_mask[:, None]
-    candidates = vam_inference.sample_from_cache(cfg, params, cache, noise, context.state, context.state_mask,
-                                                 num_steps=num_steps, shift=shift, action_mask=mask)
+    candidates = vam_inference.sample_from_cache(
+        cfg, params, cache, noise, context.state, context.state_mask, num_steps=num_steps, shift=shift, action_mask=mask
+    )
     return candidates, cache
 
 
@@ -96,19 +98,24 @@ def acvs_context(vam_cfg: VAMConfig, acvs_cfg: ACVSConfig, context: Context) -> 
     """The ACVS context latents: the last `acvs_cfg.n_context` of VAM's context frames
     (both models see memory frames then the current observation, in time order)."""
     if acvs_cfg.n_context > vam_cfg.n_context:
-        raise ValueError(f"ACVS needs {acvs_cfg.n_context} context frames, VAM's context has "
-                         f"{vam_cfg.n_context}; give VAM at least as many memory frames")
+        raise ValueError(
+            f"ACVS needs {acvs_cfg.n_context} context frames, VAM's context has "
+            f"{vam_cfg.n_context}; give VAM at least as many memory frames"
+        )
     if (acvs_cfg.future_frames, acvs_cfg.action_horizon) != (vam_cfg.future_frames, vam_cfg.action.horizon):
-        raise ValueError(f"ACVS (H_v={acvs_cfg.future_frames}, H_a={acvs_cfg.action_horizon}) and VAM "
-                         f"(H_v={vam_cfg.future_frames}, H_a={vam_cfg.action.horizon}) must share the chunk geometry")
+        raise ValueError(
+            f"ACVS (H_v={acvs_cfg.future_frames}, H_a={acvs_cfg.action_horizon}) and VAM "
+            f"(H_v={vam_cfg.future_frames}, H_a={vam_cfg.action.horizon}) must share the chunk geometry"
+        )
     if acvs_cfg.action_dim != vam_cfg.action.action_dim:
         raise ValueError(f"ACVS action_dim={acvs_cfg.action_dim} != VAM action_dim={vam_cfg.action.action_dim}")
-    return context.context_latents[:, vam_cfg.n_context - acvs_cfg.n_context:]
+    return context.context_latents[:, vam_cfg.n_context - acvs_cfg.n_context :]
 
 
 @functools.partial(jax.jit, static_argnames=("vam_cfg", "acvs_cfg", "num_steps"))
-def rollout_values(acvs_cfg: ACVSConfig, acvs_params, context: Context, candidates, rng, *,
-                   vam_cfg: VAMConfig, num_steps: int = 10):
+def rollout_values(
+    acvs_cfg: ACVSConfig, acvs_params, context: Context, candidates, rng, *, vam_cfg: VAMConfig, num_steps: int = 10
+):
     """ACVS rollouts of every candidate: (futures [B, N, H_v, H, W, C], rewards [B, N, H_a],
     J [B, N] = max over the horizon of the predicted reward, paper §6.2).
 
@@ -118,27 +125,41 @@ def rollout_values(acvs_cfg: ACVSConfig, acvs_params, context: Context, candidat
     from tau0_jax.inference import acvs as acvs_inference
 
     ctx = acvs_context(vam_cfg, acvs_cfg, context)
-    mask = jnp.ones_like(candidates) if context.action_mask is None else \
-        jnp.broadcast_to(context.action_mask[:, None], candidates.shape)
+    mask = (
+        jnp.ones_like(candidates)
+        if context.action_mask is None
+        else jnp.broadcast_to(context.action_mask[:, None], candidates.shape)
+    )
 
     def one(latents, text, cands, cand_mask, view_mask):
-        return acvs_inference.rollout(acvs_cfg, acvs_params, latents, text, cands, cand_mask, steps=num_steps,
-                                      rng=rng, view_mask=view_mask)
+        return acvs_inference.rollout(
+            acvs_cfg, acvs_params, latents, text, cands, cand_mask, steps=num_steps, rng=rng, view_mask=view_mask
+        )
 
     futures, rewards = jax.vmap(one)(ctx, context.text, candidates, mask, context.view_mask)
     return futures, rewards, acvs_inference.rollout_value(rewards)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift"))
-def rectify(cfg: VAMConfig, params, context: Context, future_latents, rng, *, num_steps: int = 10,
-            shift: float = 1.0):
+def rectify(cfg: VAMConfig, params, context: Context, future_latents, rng, *, num_steps: int = 10, shift: float = 1.0):
     """LAR (Alg. 2): the refined chunk [B, H_a, A] from a VAM query whose future frames are the
     given clean latents future_latents [B, H_v, H, W, C] (u_z = 0)."""
     noise = jax.random.normal(rng, (context.batch_size, 1, cfg.action.horizon, cfg.action.action_dim))
     mask = None if context.action_mask is None else context.action_mask[:, None]
     out = vam_inference.sample_actions_future_conditioned(
-        cfg, params, context.context_latents, future_latents, context.text, context.state, context.state_mask,
-        noise, num_steps=num_steps, shift=shift, view_mask=context.view_mask, action_mask=mask)
+        cfg,
+        params,
+        context.context_latents,
+        future_latents,
+        context.text,
+        context.state,
+        context.state_mask,
+        noise,
+        num_steps=num_steps,
+        shift=shift,
+        view_mask=context.view_mask,
+        action_mask=mask,
+    )
     return out[:, 0]
 
 
@@ -154,38 +175,96 @@ def _timed(timings: dict, name: str, fn, *args, **kwargs):
     return out
 
 
-def select_action(vam_cfg: VAMConfig, vam_params, context: Context, rng: jax.Array, *, ttc: TTCConfig,
-                  acvs_cfg: ACVSConfig | None = None, acvs_params: Any = None) -> tuple[np.ndarray, TTCRecord]:
+def select_action(
+    vam_cfg: VAMConfig,
+    vam_params,
+    context: Context,
+    rng: jax.Array,
+    *,
+    ttc: TTCConfig,
+    acvs_cfg: ACVSConfig | None = None,
+    acvs_params: Any = None,
+) -> tuple[np.ndarray, TTCRecord]:
     """One TTC decision (Alg. 1) for a context of batch 1. Returns (action [H_a, A], record).
 
     The ACVS + LAR branch runs exactly when max RCS < ttc.gamma; it needs acvs_cfg/acvs_params
     (a ValueError names the missing piece only if the branch is actually needed)."""
     if context.batch_size != 1:
-        raise ValueError(f"select_action decides for one context; got a batch of {context.batch_size} "
-                         "(use rcs.rcs_scores / inference.score for batches)")
+        raise ValueError(
+            f"select_action decides for one context; got a batch of {context.batch_size} "
+            "(use rcs.rcs_scores / inference.score for batches)"
+        )
     r_propose, r_rcs, r_acvs, r_lar = jax.random.split(rng, 4)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    candidates, cache = _timed(timings, "propose", propose, vam_cfg, vam_params, context, r_propose,
-                               num_candidates=ttc.num_candidates, num_steps=ttc.num_steps, shift=ttc.shift)
-    scores = _timed(timings, "rcs", rcs.rcs_scores, vam_cfg, vam_params, context, candidates, K=ttc.rcs_times,
-                    rng=r_rcs, grid=ttc.rcs_grid, cache=cache)
+    candidates, cache = _timed(
+        timings,
+        "propose",
+        propose,
+        vam_cfg,
+        vam_params,
+        context,
+        r_propose,
+        num_candidates=ttc.num_candidates,
+        num_steps=ttc.num_steps,
+        shift=ttc.shift,
+    )
+    scores = _timed(
+        timings,
+        "rcs",
+        rcs.rcs_scores,
+        vam_cfg,
+        vam_params,
+        context,
+        candidates,
+        K=ttc.rcs_times,
+        rng=r_rcs,
+        grid=ttc.rcs_grid,
+        cache=cache,
+    )
     scores = np.asarray(scores[0])
     best = int(np.argmax(scores))
-    record = TTCRecord(branch="rcs", gamma=float(ttc.gamma), candidates=np.asarray(candidates[0]), scores=scores,
-                       best=best, timings=timings)
+    record = TTCRecord(
+        branch="rcs",
+        gamma=float(ttc.gamma),
+        candidates=np.asarray(candidates[0]),
+        scores=scores,
+        best=best,
+        timings=timings,
+    )
     if float(scores[best]) >= float(ttc.gamma):  # compared in float64 (numpy would use float32)
         timings["total"] = time.perf_counter() - t0
         return record.candidates[best], record
     if acvs_cfg is None or acvs_params is None:
-        raise ValueError(f"max RCS {scores[best]:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs "
-                         "acvs_cfg and acvs_params")
-    futures, rewards, values = _timed(timings, "acvs", rollout_values, acvs_cfg, acvs_params, context, candidates,
-                                      r_acvs, vam_cfg=vam_cfg, num_steps=ttc.acvs_num_steps)
+        raise ValueError(
+            f"max RCS {scores[best]:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs acvs_cfg and acvs_params"
+        )
+    futures, rewards, values = _timed(
+        timings,
+        "acvs",
+        rollout_values,
+        acvs_cfg,
+        acvs_params,
+        context,
+        candidates,
+        r_acvs,
+        vam_cfg=vam_cfg,
+        num_steps=ttc.acvs_num_steps,
+    )
     values = np.asarray(values[0])
     j = int(np.argmax(values))
-    action = _timed(timings, "lar", rectify, vam_cfg, vam_params, context, futures[:, j], r_lar,
-                    num_steps=ttc.num_steps, shift=ttc.shift)
+    action = _timed(
+        timings,
+        "lar",
+        rectify,
+        vam_cfg,
+        vam_params,
+        context,
+        futures[:, j],
+        r_lar,
+        num_steps=ttc.num_steps,
+        shift=ttc.shift,
+    )
     timings["total"] = time.perf_counter() - t0
     record.branch, record.J, record.chosen_rollout = "lar", values, j
     record.rewards, record.rollouts = np.asarray(rewards[0]), np.asarray(futures[0])

@@ -40,25 +40,38 @@ from tau0_jax.models import action_dit
 from tau0_jax.models import vam as vam_model
 from tau0_jax.models.vam import ActionKV
 
-__all__ = ["build_cache", "action_velocity_from_cache", "sample_from_cache", "sample_actions",
-           "sample_actions_uncached", "sample_rollout", "sample_actions_future_conditioned", "query_flops"]
+__all__ = [
+    "action_velocity_from_cache",
+    "build_cache",
+    "query_flops",
+    "sample_actions",
+    "sample_actions_future_conditioned",
+    "sample_actions_uncached",
+    "sample_from_cache",
+    "sample_rollout",
+]
 
 
 def _check_context(cfg: VAMConfig, context_latents, future, name: str):
     if context_latents.ndim != 5 or context_latents.shape[1] != cfg.n_context:
-        raise ValueError(f"context_latents must be [B, n_context={cfg.n_context}, H, W, C], "
-                         f"got shape {tuple(context_latents.shape)}")
+        raise ValueError(
+            f"context_latents must be [B, n_context={cfg.n_context}, H, W, C], got shape {tuple(context_latents.shape)}"
+        )
     if future.ndim != 5 or future.shape[0] != context_latents.shape[0] or future.shape[2:] != context_latents.shape[2:]:
-        raise ValueError(f"{name} must be [B, H_v, H, W, C] matching context_latents "
-                         f"{tuple(context_latents.shape)}, got shape {tuple(future.shape)}")
+        raise ValueError(
+            f"{name} must be [B, H_v, H, W, C] matching context_latents "
+            f"{tuple(context_latents.shape)}, got shape {tuple(future.shape)}"
+        )
 
 
 def _joint_latents(cfg: VAMConfig, context_latents, future, u_future):
     """latents [B, n_ctx + H_v, ...] and u_z [B, T]: context at u = 0, the future at u_future."""
     b, hv = future.shape[:2]
     latents = jnp.concatenate([context_latents, future.astype(context_latents.dtype)], axis=1)
-    u_z = jnp.concatenate([jnp.zeros((b, cfg.n_context), jnp.float32),
-                           jnp.broadcast_to(jnp.asarray(u_future, jnp.float32), (b, hv))], axis=1)
+    u_z = jnp.concatenate(
+        [jnp.zeros((b, cfg.n_context), jnp.float32), jnp.broadcast_to(jnp.asarray(u_future, jnp.float32), (b, hv))],
+        axis=1,
+    )
     return latents, u_z
 
 
@@ -66,8 +79,9 @@ def _mask_actions(x, action_mask):
     return x if action_mask is None else jnp.where(action_mask > 0, x, 0.0).astype(x.dtype)
 
 
-def build_cache(cfg: VAMConfig, params, context_latents, text, *, future_noise=None, future_latents=None,
-                view_mask=None) -> ActionKV:
+def build_cache(
+    cfg: VAMConfig, params, context_latents, text, *, future_noise=None, future_latents=None, view_mask=None
+) -> ActionKV:
     """One video pass -> the action branch's per-block cross-attention K/V for the query.
 
     context_latents [B, n_context, H, W, C] clean; exactly one of
@@ -77,8 +91,9 @@ def build_cache(cfg: VAMConfig, params, context_latents, text, *, future_noise=N
     key_bias [B, N] or None).
     """
     if (future_noise is None) == (future_latents is None):
-        raise ValueError("build_cache needs exactly one of future_noise (action-only) or future_latents "
-                         "(future-conditioned)")
+        raise ValueError(
+            "build_cache needs exactly one of future_noise (action-only) or future_latents (future-conditioned)"
+        )
     future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
     _check_context(cfg, context_latents, future, "future_noise" if future_latents is None else "future_latents")
     latents, u_z = _joint_latents(cfg, context_latents, future, u_future)
@@ -89,8 +104,17 @@ def build_cache(cfg: VAMConfig, params, context_latents, text, *, future_noise=N
 def _velocity(cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_noisy, u_a, state, state_mask):
     b, c = actions_noisy.shape[:2]
     u_a = jnp.broadcast_to(jnp.asarray(u_a, jnp.float32), (b, c))
-    return action_dit.forward_from_kv(cfg.action, fused_action_params, (cache.k, cache.v), cache.key_bias,
-                                      actions_noisy, u_a, state, state_mask, fused=True)
+    return action_dit.forward_from_kv(
+        cfg.action,
+        fused_action_params,
+        (cache.k, cache.v),
+        cache.key_bias,
+        actions_noisy,
+        u_a,
+        state,
+        state_mask,
+        fused=True,
+    )
 
 
 def action_velocity_from_cache(cfg: VAMConfig, params, cache: ActionKV, actions_noisy, u_a, state, state_mask):
@@ -105,8 +129,18 @@ def action_velocity_from_cache(cfg: VAMConfig, params, cache: ActionKV, actions_
     return _velocity(cfg, action_dit.fuse_qkv(params["action"]), cache, actions_noisy, u_a, state, state_mask)
 
 
-def sample_from_cache(cfg: VAMConfig, params, cache: ActionKV, action_noise, state, state_mask, *,
-                      num_steps: int = 10, shift: float = 1.0, action_mask=None):
+def sample_from_cache(
+    cfg: VAMConfig,
+    params,
+    cache: ActionKV,
+    action_noise,
+    state,
+    state_mask,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    action_mask=None,
+):
     """Euler-sample action chunks from pure noise against a fixed video cache.
 
     action_noise [B, N, H_a, A] (N candidates per query); action_mask broadcastable to it
@@ -117,33 +151,73 @@ def sample_from_cache(cfg: VAMConfig, params, cache: ActionKV, action_noise, sta
     def velocity(a, u):
         return _velocity(cfg, fused, cache, _mask_actions(a, action_mask), u, state, state_mask)
 
-    out = flow.euler_sample(velocity, _mask_actions(action_noise, action_mask),
-                            flow.sampling_schedule(num_steps, shift))
+    out = flow.euler_sample(
+        velocity, _mask_actions(action_noise, action_mask), flow.sampling_schedule(num_steps, shift)
+    )
     return _mask_actions(out, action_mask)
 
 
-def sample_actions(cfg: VAMConfig, params, context_latents, text, state, state_mask, action_noise, future_noise,
-                   *, num_steps: int = 10, shift: float = 1.0, view_mask=None, action_mask=None):
+def sample_actions(
+    cfg: VAMConfig,
+    params,
+    context_latents,
+    text,
+    state,
+    state_mask,
+    action_noise,
+    future_noise,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    view_mask=None,
+    action_mask=None,
+):
     """(a) Action-only: one video pass (clean context + pure-noise future), then `num_steps`
     action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A]."""
     cache = build_cache(cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask)
-    return sample_from_cache(cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift,
-                             action_mask=action_mask)
+    return sample_from_cache(
+        cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
+    )
 
 
-def sample_actions_future_conditioned(cfg: VAMConfig, params, context_latents, future_latents, text, state,
-                                      state_mask, action_noise, *, num_steps: int = 10, shift: float = 1.0,
-                                      view_mask=None, action_mask=None):
+def sample_actions_future_conditioned(
+    cfg: VAMConfig,
+    params,
+    context_latents,
+    future_latents,
+    text,
+    state,
+    state_mask,
+    action_noise,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    view_mask=None,
+    action_mask=None,
+):
     """(c) Future-conditioned (LAR re-query): future_latents [B, H_v, H, W, C] enter clean
     (u_z = 0, the regime VAM is trained on); returns refined actions [B, N, H_a, A]."""
     cache = build_cache(cfg, params, context_latents, text, future_latents=future_latents, view_mask=view_mask)
-    return sample_from_cache(cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift,
-                             action_mask=action_mask)
+    return sample_from_cache(
+        cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
+    )
 
 
-def sample_actions_uncached(cfg: VAMConfig, params, context_latents, text, state, state_mask, action_noise,
-                            future_noise, *, num_steps: int = 10, shift: float = 1.0, view_mask=None,
-                            action_mask=None):
+def sample_actions_uncached(
+    cfg: VAMConfig,
+    params,
+    context_latents,
+    text,
+    state,
+    state_mask,
+    action_noise,
+    future_noise,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    view_mask=None,
+    action_mask=None,
+):
     """(a) without the cache: the full joint model (`vam.forward_candidates`) at every step,
     future held at pure noise. Same result as `sample_actions`; the benchmark's baseline.
     The text K/V are still computed once."""
@@ -153,18 +227,42 @@ def sample_actions_uncached(cfg: VAMConfig, params, context_latents, text, state
     b, n = action_noise.shape[:2]
 
     def velocity(a, u):
-        _, v_a = vam_model.forward_candidates(cfg, params, latents, u_z, text, _mask_actions(a, action_mask),
-                                              jnp.full((b, n), u, jnp.float32), state, state_mask,
-                                              view_mask=view_mask, text_kv=text_kv)
+        _, v_a = vam_model.forward_candidates(
+            cfg,
+            params,
+            latents,
+            u_z,
+            text,
+            _mask_actions(a, action_mask),
+            jnp.full((b, n), u, jnp.float32),
+            state,
+            state_mask,
+            view_mask=view_mask,
+            text_kv=text_kv,
+        )
         return v_a
 
-    out = flow.euler_sample(velocity, _mask_actions(action_noise, action_mask),
-                            flow.sampling_schedule(num_steps, shift))
+    out = flow.euler_sample(
+        velocity, _mask_actions(action_noise, action_mask), flow.sampling_schedule(num_steps, shift)
+    )
     return _mask_actions(out, action_mask)
 
 
-def sample_rollout(cfg: VAMConfig, params, context_latents, text, state, state_mask, action_noise, future_noise, *,
-                   num_steps: int = 10, shift: float = 1.0, view_mask=None, action_mask=None):
+def sample_rollout(
+    cfg: VAMConfig,
+    params,
+    context_latents,
+    text,
+    state,
+    state_mask,
+    action_noise,
+    future_noise,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    view_mask=None,
+    action_mask=None,
+):
     """(b) Rollout-enabled: future latents and actions denoised jointly, u_z = u_a = u on the
     shared grid, context frames clean at u = 0 and rewritten clean every step.
 
@@ -179,9 +277,19 @@ def sample_rollout(cfg: VAMConfig, params, context_latents, text, state, state_m
     def velocity(x, u):
         future, a = x
         latents, u_z = _joint_latents(cfg, context_latents, future, u)
-        v_z, v_a = vam_model.forward(cfg, params, latents, u_z, text, _mask_actions(a, action_mask),
-                                     jnp.full((b,), u, jnp.float32), state, state_mask,
-                                     view_mask=view_mask, text_kv=text_kv)
+        v_z, v_a = vam_model.forward(
+            cfg,
+            params,
+            latents,
+            u_z,
+            text,
+            _mask_actions(a, action_mask),
+            jnp.full((b,), u, jnp.float32),
+            state,
+            state_mask,
+            view_mask=view_mask,
+            text_kv=text_kv,
+        )
         return v_z[:, nc:], v_a
 
     x0 = (vam_model.mask_missing_views(future_noise, view_mask), _mask_actions(action_noise, action_mask))
@@ -189,8 +297,9 @@ def sample_rollout(cfg: VAMConfig, params, context_latents, text, state, state_m
     return vam_model.mask_missing_views(future, view_mask), _mask_actions(actions, action_mask)
 
 
-def query_flops(cfg: VAMConfig, num_video_tokens: int, text_tokens: int, *, num_steps: int, candidates: int = 1,
-                cached: bool = True) -> float:
+def query_flops(
+    cfg: VAMConfig, num_video_tokens: int, text_tokens: int, *, num_steps: int, candidates: int = 1, cached: bool = True
+) -> float:
     """Analytic matmul FLOPs of one action-only query per sample: with the cache one video
     pass (+ the action K/V projection) and `num_steps` action evaluations; without it
     `num_steps` full joint passes. The text K/V projection is counted in every video pass

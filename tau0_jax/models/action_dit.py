@@ -30,31 +30,48 @@ modulation}. At inference `fuse_qkv` replaces self_attn/{q,k,v} by one `qkv` mat
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import linen as nn
 
 from tau0_jax import params as P
 from tau0_jax.configs import ActionConfig
-from tau0_jax.models.wan import Dense, LayerNorm, RMSNorm, _apply_rope, _layer_norm, _sinusoid, attention
+from tau0_jax.models.layers import (
+    Dense,
+    LayerNorm,
+    RMSNorm,
+    Rope,
+    apply_rope,
+    attention,
+    dtype_of,
+    layer_norm,
+    modulation_init,
+    rope_angles,
+    rope_from_angles,
+    sinusoid,
+)
 from tau0_jax.sharding import constrain
 
-__all__ = ["ActionInputError", "init_boxed", "init_params", "check_inputs", "rope_table", "embed",
-           "block_kv", "block", "head", "forward_from_kv", "fuse_qkv", "MISSING_KEY_BIAS"]
+__all__ = [
+    "MISSING_KEY_BIAS",
+    "ActionInputError",
+    "block",
+    "block_kv",
+    "check_inputs",
+    "embed",
+    "forward_from_kv",
+    "fuse_qkv",
+    "head",
+    "init_boxed",
+    "init_params",
+    "rope_table",
+]
 
-Rope = tuple[jax.Array, jax.Array]
 MISSING_KEY_BIAS = -1e9  # logit bias of an excluded (missing-view) key; finite so no row is all -inf
 
 
 class ActionInputError(ValueError):
     """Action-branch input with the wrong shape or a missing mask; the message names it."""
-
-
-def _dt(name: str):
-    return jnp.dtype(name)
 
 
 # ----------------------------------------------------------------------------------------
@@ -72,7 +89,7 @@ class SelfAttention(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        dense = lambda f, names: Dense(f, names, _dt(cfg.dtype), _dt(cfg.param_dtype))
+        dense = lambda f, names: Dense(f, names, dtype_of(cfg.dtype), dtype_of(cfg.param_dtype))
         if self.fused:
             self.qkv = dense(3 * cfg.dim, ("embed", "heads"))
         else:
@@ -80,20 +97,20 @@ class SelfAttention(nn.Module):
             self.k = dense(cfg.dim, ("embed", "heads"))
             self.v = dense(cfg.dim, ("embed", "heads"))
         self.o = dense(cfg.dim, ("heads", "embed"))
-        self.norm_q = RMSNorm(cfg.eps, _dt(cfg.param_dtype))
-        self.norm_k = RMSNorm(cfg.eps, _dt(cfg.param_dtype))
+        self.norm_q = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
+        self.norm_k = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
 
     def __call__(self, x, rope: Rope):  # x [B, C, S, D]
         cfg = self.cfg
-        dt = _dt(cfg.dtype)
+        dt = dtype_of(cfg.dtype)
         b, c, s, d = x.shape
         if self.fused:
             q, k, v = jnp.split(self.qkv(x), 3, axis=-1)
         else:
             q, k, v = self.q(x), self.k(x), self.v(x)
         heads = lambda t: t.astype(dt).reshape(b * c, s, cfg.num_attention_heads, cfg.attention_head_dim)
-        q = _apply_rope(heads(self.norm_q(q)), rope)
-        k = _apply_rope(heads(self.norm_k(k)), rope)
+        q = apply_rope(heads(self.norm_q(q)), rope)
+        k = apply_rope(heads(self.norm_k(k)), rope)
         out = attention(q, k, heads(v), impl=cfg.attention)  # [B·C, S, H, Dh]
         return self.o(out.reshape(b, c, s, d))
 
@@ -105,28 +122,30 @@ class CrossAttention(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        dense = lambda names: Dense(cfg.dim, names, _dt(cfg.dtype), _dt(cfg.param_dtype))
+        dense = lambda names: Dense(cfg.dim, names, dtype_of(cfg.dtype), dtype_of(cfg.param_dtype))
         self.q = dense(("embed", "heads"))
         self.k = dense(("embed", "heads"))  # input width = the video width
         self.v = dense(("embed", "heads"))
         self.o = dense(("heads", "embed"))
-        self.norm_q = RMSNorm(cfg.eps, _dt(cfg.param_dtype))
-        self.norm_k = RMSNorm(cfg.eps, _dt(cfg.param_dtype))
+        self.norm_q = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
+        self.norm_k = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
 
     def kv(self, hidden):  # hidden [B, N, D_video] -> k, v [B, N, D]
-        dt = _dt(self.cfg.dtype)
+        dt = dtype_of(self.cfg.dtype)
         return self.norm_k(self.k(hidden)).astype(dt), self.v(hidden).astype(dt)
 
     def __call__(self, x, k, v, key_bias=None):  # x [B, C, S, D]; k, v [B, N, D]; key_bias [B, N]
         cfg = self.cfg
-        dt = _dt(cfg.dtype)
+        dt = dtype_of(cfg.dtype)
         b, c, s, d = x.shape
         nh, hd = cfg.num_attention_heads, cfg.attention_head_dim
         q = self.norm_q(self.q(x)).astype(dt).reshape(b, c * s, nh, hd)
-        k = constrain(k.reshape(b, -1, nh, hd), ("activation_batch", "activation_length", "activation_heads",
-                                                 "activation_kv"))
-        v = constrain(v.reshape(b, -1, nh, hd), ("activation_batch", "activation_length", "activation_heads",
-                                                 "activation_kv"))
+        k = constrain(
+            k.reshape(b, -1, nh, hd), ("activation_batch", "activation_length", "activation_heads", "activation_kv")
+        )
+        v = constrain(
+            v.reshape(b, -1, nh, hd), ("activation_batch", "activation_length", "activation_heads", "activation_kv")
+        )
         bias = None if key_bias is None else key_bias[:, None, None, :]  # [B, 1, 1, N]
         out = attention(q, k, v, impl=cfg.attention, bias=bias)  # [B, C·S, H, Dh]
         return self.o(out.reshape(b, c, s, d))
@@ -145,16 +164,16 @@ class ActionBlock(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        pd = _dt(cfg.param_dtype)
-        init = lambda key, shape, dtype: jax.random.normal(key, shape, dtype) / math.sqrt(cfg.dim)
-        self.modulation = self.param("modulation",
-                                     nn.with_logical_partitioning(init, (None, "modulation", "embed")),
-                                     (1, 6, cfg.dim), pd)
+        pd = dtype_of(cfg.param_dtype)
+        init = modulation_init(cfg.dim)
+        self.modulation = self.param(
+            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 6, cfg.dim), pd
+        )
         self.self_attn = SelfAttention(cfg, self.fused)
         self.norm3 = LayerNorm(cfg.eps, affine=True, param_dtype=pd)
         self.cross_attn = CrossAttention(cfg)
-        self.ffn_0 = Dense(cfg.ffn_dim, ("embed", "mlp"), _dt(cfg.dtype), pd)
-        self.ffn_2 = Dense(cfg.dim, ("mlp", "embed"), _dt(cfg.dtype), pd)
+        self.ffn_0 = Dense(cfg.ffn_dim, ("embed", "mlp"), dtype_of(cfg.dtype), pd)
+        self.ffn_2 = Dense(cfg.dim, ("mlp", "embed"), dtype_of(cfg.dtype), pd)
 
     def kv(self, hidden):
         return self.cross_attn.kv(hidden)
@@ -165,16 +184,17 @@ class ActionBlock(nn.Module):
         cfg = self.cfg
         if hidden is not None:
             k, v = self.kv(hidden)
-        dt = _dt(cfg.dtype)
+        dt = dtype_of(cfg.dtype)
         y = y.astype(jnp.float32)  # fp32 residual stream
-        mod = _per_token(self.modulation.astype(jnp.float32)[None, None] + e0.astype(jnp.float32),
-                         y.shape[2] - 1)  # [B, C, S, 6, D]
+        mod = _per_token(
+            self.modulation.astype(jnp.float32)[None, None] + e0.astype(jnp.float32), y.shape[2] - 1
+        )  # [B, C, S, 6, D]
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (mod[..., i, :] for i in range(6))
 
-        h = _layer_norm(y, cfg.eps) * (1 + scale_sa) + shift_sa
+        h = layer_norm(y, cfg.eps) * (1 + scale_sa) + shift_sa
         y = y + gate_sa * self.self_attn(h.astype(dt), rope).astype(jnp.float32)
         y = y + self.cross_attn(self.norm3(y).astype(dt), k, v, key_bias).astype(jnp.float32)
-        h = _layer_norm(y, cfg.eps) * (1 + scale_ff) + shift_ff
+        h = layer_norm(y, cfg.eps) * (1 + scale_ff) + shift_ff
         h = jax.nn.gelu(self.ffn_0(h.astype(dt)), approximate=True)
         return y + gate_ff * self.ffn_2(h).astype(jnp.float32)
 
@@ -187,14 +207,15 @@ class ActionHead(nn.Module):
     @nn.compact
     def __call__(self, y, e):  # y [B, C, H, D] action tokens; e [B, C, D] action time embedding
         cfg = self.cfg
-        pd = _dt(cfg.param_dtype)
-        init = lambda key, shape, dtype: jax.random.normal(key, shape, dtype) / math.sqrt(cfg.dim)
-        modulation = self.param("modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")),
-                                (1, 2, cfg.dim), pd)
+        pd = dtype_of(cfg.param_dtype)
+        init = modulation_init(cfg.dim)
+        modulation = self.param(
+            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 2, cfg.dim), pd
+        )
         mod = modulation.astype(jnp.float32)[None] + e.astype(jnp.float32)[:, :, None]  # [B, C, 2, D]
-        h = _layer_norm(y, cfg.eps) * (1 + mod[:, :, None, 1]) + mod[:, :, None, 0]
-        proj = Dense(cfg.action_dim, ("embed", "action"), _dt(cfg.dtype), pd, name="head")
-        return proj(h.astype(_dt(cfg.dtype))).astype(jnp.float32)
+        h = layer_norm(y, cfg.eps) * (1 + mod[:, :, None, 1]) + mod[:, :, None, 0]
+        proj = Dense(cfg.action_dim, ("embed", "action"), dtype_of(cfg.dtype), pd, name="head")
+        return proj(h.astype(dtype_of(cfg.dtype))).astype(jnp.float32)
 
 
 class ActionDiT(nn.Module):
@@ -206,15 +227,18 @@ class ActionDiT(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        dt, pd, f32 = _dt(cfg.dtype), _dt(cfg.param_dtype), jnp.float32
+        dt, pd, f32 = dtype_of(cfg.dtype), dtype_of(cfg.param_dtype), jnp.float32
         self.action_embedding = Dense(cfg.dim, ("action", "embed"), dt, pd)
         self.state_embedding = Dense(cfg.dim, ("action", "embed"), dt, pd)  # input [state·mask, mask]
         self.time_embedding_0 = Dense(cfg.dim, ("freq", "mlp"), f32, pd, kernel_init=nn.initializers.normal(0.02))
         self.time_embedding_2 = Dense(cfg.dim, ("mlp", "embed"), f32, pd, kernel_init=nn.initializers.normal(0.02))
         self.time_projection_1 = Dense(6 * cfg.dim, ("embed", "mlp"), f32, pd)
         self.blocks = nn.vmap(
-            ActionBlock, variable_axes={"params": 0}, split_rngs={"params": True},
-            in_axes=(None,) * 7, axis_size=self.num_layers,
+            ActionBlock,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=(None,) * 7,
+            axis_size=self.num_layers,
             metadata_params={nn.PARTITION_NAME: "layers"},
         )(cfg)
         self.head = ActionHead(cfg)
@@ -229,15 +253,19 @@ class ActionDiT(nn.Module):
         s_tok = jnp.broadcast_to(self.state_embedding(s_in)[:, None, None], (b, c, 1, cfg.dim))
         y = jnp.concatenate([s_tok.astype(jnp.float32), a_tok.astype(jnp.float32)], axis=2)
         u = jnp.stack([jnp.zeros_like(u_a), u_a], axis=-1).astype(jnp.float32)  # [B, C, 2]
-        e = self.time_embedding_2(jax.nn.silu(self.time_embedding_0(_sinusoid(1000.0 * u, cfg.freq_dim))))
+        e = self.time_embedding_2(jax.nn.silu(self.time_embedding_0(sinusoid(1000.0 * u, cfg.freq_dim))))
         e0 = self.time_projection_1(jax.nn.silu(e)).reshape(b, c, 2, 6, cfg.dim)
         return y, e, e0
 
     def init_all(self):
         """Touch every parameter once with tiny dummy inputs (used only by `init_boxed`)."""
         cfg = self.cfg
-        y, e, e0 = self.embed(jnp.zeros((1, 1, 1, cfg.action_dim)), jnp.zeros((1, 1)),
-                              jnp.zeros((1, cfg.state_dim)), jnp.ones((1, cfg.state_dim)))
+        y, e, e0 = self.embed(
+            jnp.zeros((1, 1, 1, cfg.action_dim)),
+            jnp.zeros((1, 1)),
+            jnp.zeros((1, cfg.state_dim)),
+            jnp.ones((1, cfg.state_dim)),
+        )
         y = self.blocks(y, e0, rope_table(cfg, 2), None, None, None, jnp.zeros((1, 1, self.context_dim)))
         return self.head(y[0][:, :, 1:], e[:, :, 1])
 
@@ -264,8 +292,10 @@ def check_inputs(cfg: ActionConfig, actions_noisy, u_a, state, state_mask) -> No
     """Raise ActionInputError naming the argument for actions [B, C, H, A], u_a [B, C],
     state / state_mask [B, S] that do not match the config."""
     if state_mask is None:
-        raise ActionInputError("state given without state_mask: pass state_mask [B, S] (ones where the "
-                               "embodiment provides the dim, zeros elsewhere)")
+        raise ActionInputError(
+            "state given without state_mask: pass state_mask [B, S] (ones where the "
+            "embodiment provides the dim, zeros elsewhere)"
+        )
     a = tuple(actions_noisy.shape)
     if actions_noisy.ndim != 4:
         raise ActionInputError(f"actions must be [B, C, H_a, A], got shape {a}")
@@ -285,18 +315,16 @@ def rope_table(cfg: ActionConfig, num_tokens: int | None = None) -> Rope:
     """Precomputed 1D RoPE (cos, sin) [S, head_dim/2] for positions 0..S−1 (S = 1 + horizon):
     pair j rotates by pos·θ^(−2j/d) (float64 numpy, static, then fp32)."""
     s = cfg.horizon + 1 if num_tokens is None else num_tokens
-    d = cfg.attention_head_dim
-    freqs = 1.0 / cfg.rope_theta ** (np.arange(0, d, 2, dtype=np.float64) / d)
-    ang = np.arange(s, dtype=np.float64)[:, None] * freqs
-    return jnp.asarray(np.cos(ang), jnp.float32), jnp.asarray(np.sin(ang), jnp.float32)
+    return rope_from_angles(rope_angles(s, cfg.attention_head_dim, cfg.rope_theta))
 
 
 def embed(cfg: ActionConfig, params, actions_noisy, u_a, state, state_mask):
     """Tokens and time embeddings: (y [B, C, 1+H, D], e [B, C, 2, D], e0 [B, C, 2, 6, D]);
     entry 0 of e/e0 is the state token's (u = 0), entry 1 the actions' (u_a)."""
     check_inputs(cfg, actions_noisy, u_a, state, state_mask)
-    return ActionDiT(cfg, 1, 1).apply({"params": _stem(params)}, actions_noisy, u_a, state, state_mask,
-                                      method=ActionDiT.embed)
+    return ActionDiT(cfg, 1, 1).apply(
+        {"params": _stem(params)}, actions_noisy, u_a, state, state_mask, method=ActionDiT.embed
+    )
 
 
 def block_kv(cfg: ActionConfig, block_params, hidden):
@@ -316,8 +344,9 @@ def head(cfg: ActionConfig, params, y, e):
     return ActionHead(cfg).apply({"params": params["head"]}, y[:, :, 1:], e[:, :, 1])
 
 
-def forward_from_kv(cfg: ActionConfig, params, kv, key_bias, actions_noisy, u_a, state, state_mask, *,
-                    fused: bool = False):
+def forward_from_kv(
+    cfg: ActionConfig, params, kv, key_bias, actions_noisy, u_a, state, state_mask, *, fused: bool = False
+):
     """Action velocity from precomputed per-block video K/V.
 
     kv = (k, v), each [L, B, N, D] (one entry per block, see `block_kv`); key_bias [B, N] or

@@ -36,11 +36,20 @@ from flax import linen as nn
 from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError
 from tau0_jax.models import reward_head, wan
+from tau0_jax.models.layers import Dense, dtype_of
 from tau0_jax.models.vam import mask_missing_views
 
 __all__ = [
-    "init_boxed", "init_params", "forward", "action_blocks", "action_embedding", "condition",
-    "conditioning", "backbone", "check_config", "check_inputs",
+    "action_blocks",
+    "action_embedding",
+    "backbone",
+    "check_config",
+    "check_inputs",
+    "condition",
+    "conditioning",
+    "forward",
+    "init_boxed",
+    "init_params",
 ]
 
 
@@ -52,13 +61,13 @@ class ActionConditioning(nn.Module):
     @nn.compact
     def __call__(self, blocks):  # blocks [B, H_v, 2·k·A]
         cfg = self.cfg
-        d, pd = cfg.video.dim, jnp.dtype(cfg.video.param_dtype)
+        d, pd = cfg.video.dim, dtype_of(cfg.video.param_dtype)
         zeros = nn.initializers.zeros
 
         def mlp(hidden, out, prefix):
-            h = wan.Dense(hidden, ("action", "mlp"), jnp.float32, pd, name=f"{prefix}_0")(blocks)
+            h = Dense(hidden, ("action", "mlp"), jnp.float32, pd, name=f"{prefix}_0")(blocks)
             h = jax.nn.gelu(h, approximate=True)
-            return wan.Dense(out, ("mlp", "embed"), jnp.float32, pd, kernel_init=zeros, name=f"{prefix}_2")(h)
+            return Dense(out, ("mlp", "embed"), jnp.float32, pd, kernel_init=zeros, name=f"{prefix}_2")(h)
 
         psi_d = mlp(cfg.psi_d_hidden, d, "psi_d")  # [B, H_v, D]
         psi_6d = mlp(cfg.psi_6d_hidden, 6 * d, "psi_6d").reshape(*blocks.shape[:-1], 6, d)  # [B, H_v, 6, D]
@@ -70,11 +79,14 @@ def check_config(cfg: ACVSConfig) -> None:
     cfg.actions_per_frame  # H_a divisible by H_v
     reward_head.check_read_blocks(cfg)
     if cfg.video.patch_size[0] != 1:
-        raise ConfigError(f"ACVSConfig.video.patch_size={cfg.video.patch_size}: per-latent-frame action "
-                          "conditioning needs a temporal patch of 1")
+        raise ConfigError(
+            f"ACVSConfig.video.patch_size={cfg.video.patch_size}: per-latent-frame action "
+            "conditioning needs a temporal patch of 1"
+        )
     if cfg.memory_frames < 0 or cfg.future_frames < 1:
-        raise ConfigError(f"ACVSConfig: memory_frames={cfg.memory_frames} must be >= 0 and "
-                          f"future_frames={cfg.future_frames} >= 1")
+        raise ConfigError(
+            f"ACVSConfig: memory_frames={cfg.memory_frames} must be >= 0 and future_frames={cfg.future_frames} >= 1"
+        )
 
 
 def _block_features(cfg: ACVSConfig) -> int:
@@ -105,11 +117,13 @@ def init_params(cfg: ACVSConfig, rng: jax.Array):
 def _check_actions(cfg: ACVSConfig, actions, action_mask) -> None:
     expected = (cfg.action_horizon, cfg.action_dim)
     if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
-        raise ValueError(f"actions must be [B, H_a={cfg.action_horizon}, A={cfg.action_dim}], "
-                         f"got shape {tuple(actions.shape)}")
+        raise ValueError(
+            f"actions must be [B, H_a={cfg.action_horizon}, A={cfg.action_dim}], got shape {tuple(actions.shape)}"
+        )
     if tuple(action_mask.shape) != tuple(actions.shape):
-        raise ValueError(f"action_mask must have the shape of actions {tuple(actions.shape)}, "
-                         f"got {tuple(action_mask.shape)}")
+        raise ValueError(
+            f"action_mask must have the shape of actions {tuple(actions.shape)}, got {tuple(action_mask.shape)}"
+        )
 
 
 def action_blocks(cfg: ACVSConfig, actions: jax.Array, action_mask: jax.Array) -> jax.Array:
@@ -140,8 +154,10 @@ def condition(cfg: ACVSConfig, params, e: jax.Array, psi_d: jax.Array, psi_6d: j
     """
     n_ctx = e.shape[1] - cfg.future_frames
     if n_ctx != cfg.n_context:
-        raise ValueError(f"time embedding of shape {tuple(e.shape)} has {e.shape[1]} frames; ACVS takes "
-                         f"n_context + future_frames = {cfg.n_context} + {cfg.future_frames}")
+        raise ValueError(
+            f"time embedding of shape {tuple(e.shape)} has {e.shape[1]} frames; ACVS takes "
+            f"n_context + future_frames = {cfg.n_context} + {cfg.future_frames}"
+        )
     pad = lambda x: jnp.pad(x, ((0, 0), (n_ctx, 0)) + ((0, 0),) * (x.ndim - 2))
     e = e + pad(psi_d)
     e0 = wan.time_projection(cfg.video, params["video"], e) + pad(psi_6d)
@@ -192,7 +208,7 @@ def backbone(cfg: ACVSConfig, params, x, e0, context, rope, grid, *, text_bias=N
         layers = (jax.tree.map(take, blocks), None if text_kv is None else jax.tree.map(take, text_kv))
         x, _ = wan.scan_blocks(vcfg, body, x, layers)
         if emit:
-            features.append(x.astype(jnp.dtype(vcfg.dtype)))
+            features.append(x.astype(dtype_of(vcfg.dtype)))
     return x, jnp.stack(features)
 
 
@@ -201,18 +217,21 @@ def check_inputs(cfg: ACVSConfig, latents, u_z, text, actions, action_mask, rewa
     wan.check_inputs(cfg.video, latents, u_z, text)
     b, t = latents.shape[:2]
     if t != cfg.num_frames:
-        raise ValueError(f"latents {tuple(latents.shape)} have T={t} frames; ACVS takes n_context + "
-                         f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}")
+        raise ValueError(
+            f"latents {tuple(latents.shape)} have T={t} frames; ACVS takes n_context + "
+            f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}"
+        )
     _check_actions(cfg, actions, action_mask)
     if actions.shape[0] != b:
         raise ValueError(f"actions {tuple(actions.shape)} and latents {tuple(latents.shape)} differ in batch")
     if tuple(rewards_noisy.shape) != (b, cfg.action_horizon) or tuple(u_r.shape) != (b,):
-        raise ValueError(f"rewards_noisy must be [B={b}, H_a={cfg.action_horizon}] and u_r [B={b}], "
-                         f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}")
+        raise ValueError(
+            f"rewards_noisy must be [B={b}, H_a={cfg.action_horizon}] and u_r [B={b}], "
+            f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}"
+        )
 
 
-def forward(cfg: ACVSConfig, params, latents, u_z, text, actions, action_mask, rewards_noisy, u_r, *,
-            view_mask=None):
+def forward(cfg: ACVSConfig, params, latents, u_z, text, actions, action_mask, rewards_noisy, u_r, *, view_mask=None):
     """(v̂_z [B, T, H, W, C], v̂_r [B, H_a]), both fp32.
 
     latents [B, T, H, W, C] (context frames clean, future frames noised at u_z [B, T], u = 0

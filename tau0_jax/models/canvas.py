@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["views_to_canvas", "canvas_to_views", "token_view_mask"]
+__all__ = ["canvas_to_views", "token_view_mask", "views_to_canvas"]
 
 
 def views_to_canvas(views):
@@ -23,8 +23,10 @@ def views_to_canvas(views):
 def canvas_to_views(canvas, num_views: int):
     """[B, T, H, V·W, C] -> [B, V, T, H, W, C]."""
     if canvas.ndim != 5 or canvas.shape[3] % num_views:
-        raise ValueError(f"canvas must be [B, T, H, V*W, C] with W divisible by num_views={num_views}, "
-                         f"got shape {tuple(canvas.shape)}")
+        raise ValueError(
+            f"canvas must be [B, T, H, V*W, C] with W divisible by num_views={num_views}, "
+            f"got shape {tuple(canvas.shape)}"
+        )
     b, t, h, vw, c = canvas.shape
     w = vw // num_views
     return canvas.reshape(b, t, h, num_views, w, c).transpose(0, 3, 1, 2, 4, 5)
@@ -35,8 +37,10 @@ def token_view_mask(view_mask, grid: tuple[int, int, int], num_views: int):
     1 where the token's canvas column belongs to a present view (view_mask [B, V])."""
     tp, hp, wp = grid
     if view_mask.ndim != 2 or view_mask.shape[1] != num_views or wp % num_views:
-        raise ValueError(f"view_mask must be [B, V={num_views}] and the token grid width {wp} divisible by "
-                         f"V; got view_mask shape {tuple(view_mask.shape)}, grid {grid}")
+        raise ValueError(
+            f"view_mask must be [B, V={num_views}] and the token grid width {wp} divisible by "
+            f"V; got view_mask shape {tuple(view_mask.shape)}, grid {grid}"
+        )
     column_view = jnp.arange(wp) // (wp // num_views)  # [Wp] view index of each token column
     per_column = view_mask[:, column_view]  # [B, Wp]
     b = view_mask.shape[0]

@@ -9,17 +9,7 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from tau0_jax.configs import register
-
-
-@register
-class MLPConfig:
-    features: int = 16
-    hidden: int = 32
-
-    @classmethod
-    def tiny(cls) -> "MLPConfig":
-        return cls()
+from tau0_jax.configs import MLPConfig
 
 
 class MLP(nn.Module):
@@ -28,12 +18,13 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):  # x: [B, features]
         init = nn.initializers.lecun_normal()
-        w1 = self.param("w1", nn.with_logical_partitioning(init, ("embed", "mlp")),
-                        (self.cfg.features, self.cfg.hidden))
-        b1 = self.param("b1", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("mlp",)),
-                        (self.cfg.hidden,))
-        w2 = self.param("w2", nn.with_logical_partitioning(init, ("mlp", "embed")),
-                        (self.cfg.hidden, self.cfg.features))
+        w1 = self.param(
+            "w1", nn.with_logical_partitioning(init, ("embed", "mlp")), (self.cfg.features, self.cfg.hidden)
+        )
+        b1 = self.param("b1", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("mlp",)), (self.cfg.hidden,))
+        w2 = self.param(
+            "w2", nn.with_logical_partitioning(init, ("mlp", "embed")), (self.cfg.hidden, self.cfg.features)
+        )
         h = jax.nn.gelu(x @ w1 + b1)
         return h @ w2
 

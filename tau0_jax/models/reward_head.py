@@ -21,6 +21,7 @@ shared by all reward layers, while each layer has its own cross-attention K/V pr
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -28,17 +29,20 @@ import jax.numpy as jnp
 from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError, WanConfig
 from tau0_jax.models import wan
+from tau0_jax.models.layers import dtype_of
 
-__all__ = ["dit_config", "check_read_blocks", "init_boxed", "init_params", "forward"]
+__all__ = ["check_read_blocks", "dit_config", "forward", "init_boxed", "init_params"]
 
 
 def check_read_blocks(cfg: ACVSConfig) -> tuple[int, ...]:
     """The video blocks the reward head reads: strictly increasing, within the backbone."""
     blocks = tuple(cfg.reward.read_blocks)
     n = cfg.video.num_layers
-    if not blocks or any(b < 0 or b >= n for b in blocks) or any(a >= b for a, b in zip(blocks, blocks[1:])):
-        raise ConfigError(f"ACVSConfig.reward.read_blocks={blocks} must be a non-empty, strictly "
-                          f"increasing tuple of video block indices in [0, {n}) (video.num_layers={n})")
+    if not blocks or any(b < 0 or b >= n for b in blocks) or any(a >= b for a, b in itertools.pairwise(blocks)):
+        raise ConfigError(
+            f"ACVSConfig.reward.read_blocks={blocks} must be a non-empty, strictly "
+            f"increasing tuple of video block indices in [0, {n}) (video.num_layers={n})"
+        )
     return blocks
 
 
@@ -47,8 +51,7 @@ def dit_config(cfg: ACVSConfig) -> WanConfig:
     input/output channel per reward step; dtype, attention kernel and remat follow the video."""
     r = cfg.reward
     if r.num_heads < 1 or r.width % r.num_heads:
-        raise ConfigError(f"ACVSConfig.reward.width={r.width} must be divisible by "
-                          f"reward.num_heads={r.num_heads}")
+        raise ConfigError(f"ACVSConfig.reward.width={r.width} must be divisible by reward.num_heads={r.num_heads}")
     return dataclasses.replace(
         cfg.video,
         patch_size=(1, 1, 1),
@@ -82,12 +85,20 @@ def forward(cfg: ACVSConfig, params, rewards_noisy: jax.Array, u_r: jax.Array, f
     rcfg = dit_config(cfg)
     b, horizon = rewards_noisy.shape
     if horizon != cfg.action_horizon or tuple(u_r.shape) != (b,):
-        raise ValueError(f"reward head: rewards_noisy must be [B, H_a={cfg.action_horizon}] and u_r [B], "
-                         f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}")
-    if features.ndim != 4 or features.shape[0] != rcfg.num_layers or features.shape[1] != b \
-            or features.shape[3] != cfg.video.dim:
-        raise ValueError(f"reward head: features must be [R={rcfg.num_layers}, B={b}, N, D={cfg.video.dim}], "
-                         f"got {tuple(features.shape)}")
+        raise ValueError(
+            f"reward head: rewards_noisy must be [B, H_a={cfg.action_horizon}] and u_r [B], "
+            f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}"
+        )
+    if (
+        features.ndim != 4
+        or features.shape[0] != rcfg.num_layers
+        or features.shape[1] != b
+        or features.shape[3] != cfg.video.dim
+    ):
+        raise ValueError(
+            f"reward head: features must be [R={rcfg.num_layers}, B={b}, N, D={cfg.video.dim}], "
+            f"got {tuple(features.shape)}"
+        )
     u = jnp.broadcast_to(jnp.asarray(u_r, jnp.float32)[:, None], (b, horizon))  # one u_r per token "frame"
     e = wan.time_embedding(rcfg, params, u)  # [B, H_a, W]
     e0 = wan.time_projection(rcfg, params, e)  # [B, H_a, 6, W]
@@ -95,7 +106,7 @@ def forward(cfg: ACVSConfig, params, rewards_noisy: jax.Array, u_r: jax.Array, f
     rope = wan.rope_tables(rcfg, grid)  # grid = (H_a, 1, 1)
     # [R, B, N, W]: parameter-free standardisation, then the shared adapter MLP
     h = jax.nn.standardize(features.astype(jnp.float32), axis=-1, epsilon=cfg.reward.eps)
-    contexts = wan.text_embedding(rcfg, params, h.astype(jnp.dtype(rcfg.dtype)))
+    contexts = wan.text_embedding(rcfg, params, h.astype(dtype_of(rcfg.dtype)))
 
     def body(x, layer):
         block_params, context = layer

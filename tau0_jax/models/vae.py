@@ -33,7 +33,8 @@ takes normalised latents, undoes the normalisation and clamps the video to [-1, 
 from __future__ import annotations
 
 import functools
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +43,7 @@ from flax import linen as nn
 
 from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig
+from tau0_jax.models.layers import dtype_of
 from tau0_jax.sharding import constrain
 
 CACHE_T = 2  # frames of history a causal conv carries between segments
@@ -54,10 +56,6 @@ _VIDEO_AXES = ("activation_batch", None, None, None, None)
 
 class VAEInputError(ValueError):
     """Bad input to encode/decode; the message names what is wrong."""
-
-
-def _dtype(name: str):
-    return jnp.dtype(name)
 
 
 # ----------------------------------------------------------------------------------------
@@ -113,7 +111,7 @@ def dup_up(x: jax.Array, out_channels: int, factor_t: int, factor_s: int, first:
     x = x.reshape(b, t, h, w, out_channels, ft, fs, fs)
     x = x.transpose(0, 1, 5, 2, 6, 3, 7, 4)  # b t dt h dh w dw out
     x = x.reshape(b, t * ft, h * fs, w * fs, out_channels)
-    return x[:, ft - 1:] if first else x
+    return x[:, ft - 1 :] if first else x
 
 
 def rms_norm(x: jax.Array, gamma: jax.Array) -> jax.Array:
@@ -146,14 +144,16 @@ class CausalConv3d(nn.Module):
     @nn.compact
     def __call__(self, x):  # x: [B, T, H, W, C_in] -> [B, T, H, W, features]
         kt, kh, kw = self.kernel_size
-        kernel = self.param("kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
-                            (kt, kh, kw, x.shape[-1], self.features))
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
-                          (self.features,))
+        kernel = self.param(
+            "kernel",
+            nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
+            (kt, kh, kw, x.shape[-1], self.features),
+        )
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
         if kt > 1:
             cache = self.variable("cache", "frames", jnp.zeros, (x.shape[0], kt - 1, *x.shape[2:]), x.dtype)
             x = jnp.concatenate([cache.value, x], axis=1)
-            cache.value = x[:, -(kt - 1):]
+            cache.value = x[:, -(kt - 1) :]
         pad = [(0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2)]
         return _conv(x, kernel, bias, (1, 1, 1), pad)
 
@@ -168,10 +168,12 @@ class Conv2d(nn.Module):
 
     @nn.compact
     def __call__(self, x):  # x: [B, T, H, W, C]
-        kernel = self.param("kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV2D),
-                            (3, 3, x.shape[-1], self.features))
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
-                          (self.features,))
+        kernel = self.param(
+            "kernel",
+            nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV2D),
+            (3, 3, x.shape[-1], self.features),
+        )
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
         b, t = x.shape[:2]
         y = _conv(x.reshape(b * t, *x.shape[2:]), kernel, bias, (self.stride,) * 2, list(self.padding))
         return y.reshape(b, t, *y.shape[1:])
@@ -184,10 +186,10 @@ class Dense(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        kernel = self.param("kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _DENSE),
-                            (x.shape[-1], self.features))
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
-                          (self.features,))
+        kernel = self.param(
+            "kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _DENSE), (x.shape[-1], self.features)
+        )
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
         return x @ kernel.astype(x.dtype) + bias.astype(x.dtype)
 
 
@@ -206,8 +208,11 @@ class ResidualBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        h = x if x.shape[-1] == self.out_dim else CausalConv3d(self.out_dim, (1, 1, 1), self.dtype,
-                                                              name="conv_shortcut")(x)
+        h = (
+            x
+            if x.shape[-1] == self.out_dim
+            else CausalConv3d(self.out_dim, (1, 1, 1), self.dtype, name="conv_shortcut")(x)
+        )
         x = CausalConv3d(self.out_dim, dtype=self.dtype, name="conv1")(nn.silu(RMSNorm(name="norm1")(x)))
         x = CausalConv3d(self.out_dim, dtype=self.dtype, name="conv2")(nn.silu(RMSNorm(name="norm2")(x)))
         return x + h
@@ -251,10 +256,12 @@ class TemporalConv(nn.Module):
 
     @nn.compact
     def __call__(self, x):  # [B, T, H, W, C] -> [B, (T-3)//stride + 1, H, W, features]
-        kernel = self.param("kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
-                            (3, 1, 1, x.shape[-1], self.features))
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
-                          (self.features,))
+        kernel = self.param(
+            "kernel",
+            nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
+            (3, 1, 1, x.shape[-1], self.features),
+        )
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
         if x.shape[1] < 3:
             return jnp.zeros((x.shape[0], 0, *x.shape[2:4], self.features), x.dtype)
         return _conv(x, kernel, bias, (self.stride, 1, 1), [(0, 0), (0, 0), (0, 0)])
@@ -351,14 +358,20 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x, first: bool):
-        cfg, dt = self.cfg, _dtype(self.cfg.dtype)
+        cfg, dt = self.cfg, dtype_of(self.cfg.dtype)
         dims = [cfg.base_dim * m for m in (1, *cfg.dim_mult)]
         n = len(cfg.dim_mult)
         x = CausalConv3d(dims[0], dtype=dt, name="conv_in")(x)
         for i in range(n):
             down = i < n - 1
-            x = ResidualDownBlock(dims[i + 1], cfg.num_res_blocks, temporal=down and cfg.temperal_downsample[i],
-                                  down=down, dtype=dt, name=f"down_blocks_{i}")(x, first)
+            x = ResidualDownBlock(
+                dims[i + 1],
+                cfg.num_res_blocks,
+                temporal=down and cfg.temperal_downsample[i],
+                down=down,
+                dtype=dt,
+                name=f"down_blocks_{i}",
+            )(x, first)
         x = MidBlock(dt, name="mid_block")(x)
         x = nn.silu(RMSNorm(name="norm_out")(x))
         return CausalConv3d(2 * cfg.z_dim, dtype=dt, name="conv_out")(x)
@@ -371,7 +384,7 @@ class Decoder(nn.Module):
 
     @nn.compact
     def __call__(self, x, first: bool):
-        cfg, dt = self.cfg, _dtype(self.cfg.dtype)
+        cfg, dt = self.cfg, dtype_of(self.cfg.dtype)
         dims = [cfg.decoder_base_dim * m for m in (cfg.dim_mult[-1], *cfg.dim_mult[::-1])]
         temporal_up = cfg.temperal_downsample[::-1]
         n = len(cfg.dim_mult)
@@ -379,8 +392,9 @@ class Decoder(nn.Module):
         x = MidBlock(dt, name="mid_block")(x)
         for i in range(n):
             up = i < n - 1
-            x = ResidualUpBlock(dims[i + 1], cfg.num_res_blocks, temporal=up and temporal_up[i], up=up,
-                                dtype=dt, name=f"up_blocks_{i}")(x, first)
+            x = ResidualUpBlock(
+                dims[i + 1], cfg.num_res_blocks, temporal=up and temporal_up[i], up=up, dtype=dt, name=f"up_blocks_{i}"
+            )(x, first)
         x = nn.silu(RMSNorm(name="norm_out")(x))
         return CausalConv3d(cfg.out_channels, dtype=dt, name="conv_out")(x)
 
@@ -391,7 +405,7 @@ class WanVAE(nn.Module):
     cfg: VAEConfig
 
     def setup(self):
-        dt = _dtype(self.cfg.dtype)
+        dt = dtype_of(self.cfg.dtype)
         self.encoder = Encoder(self.cfg)
         self.quant_conv = CausalConv3d(2 * self.cfg.z_dim, (1, 1, 1), dt)
         self.post_quant_conv = CausalConv3d(self.cfg.z_dim, (1, 1, 1), dt)
@@ -414,8 +428,8 @@ class WanVAE(nn.Module):
 
 def _flax_init(cfg: VAEConfig, rng: jax.Array):
     s = 2 ** (len(cfg.dim_mult) - 1)  # patchified pixels per latent cell
-    x = jnp.zeros((1, 1, s, s, cfg.in_channels), _dtype(cfg.dtype))
-    z = jnp.zeros((1, 1, 1, 1, cfg.z_dim), _dtype(cfg.dtype))
+    x = jnp.zeros((1, 1, s, s, cfg.in_channels), dtype_of(cfg.dtype))
+    z = jnp.zeros((1, 1, 1, 1, cfg.z_dim), dtype_of(cfg.dtype))
     return WanVAE(cfg).init(rng, x, z)["params"]
 
 
@@ -440,7 +454,7 @@ def init_boxed(cfg: VAEConfig, rng: jax.Array):
         shape, dtype = box.value.shape, box.value.dtype
         if path[-1].key == "kernel":
             n = int(np.prod(shape))
-            value = noise[offset:offset + n].reshape(shape) / np.sqrt(np.prod(shape[:-1]))
+            value = noise[offset : offset + n].reshape(shape) / np.sqrt(np.prod(shape[:-1]))
             offset += n
         else:
             value = (jnp.ones if path[-1].key == "gamma" else jnp.zeros)(shape)
@@ -474,8 +488,10 @@ def check_video(cfg: VAEConfig, video: Any, *, first: bool = True) -> None:
         raise VAEInputError(f"video has {ch} channels (shape {shape}); the VAE takes {c} (RGB, channels-last)")
     tc = cfg.temporal_compression
     if first and (t - 1) % tc:
-        raise VAEInputError(f"video has T={t} frames; the Wan VAE needs T = 1 + {tc}k "
-                            f"(e.g. {1 + tc * ((t - 1) // tc)} or {1 + tc * ((t - 1) // tc + 1)})")
+        raise VAEInputError(
+            f"video has T={t} frames; the Wan VAE needs T = 1 + {tc}k "
+            f"(e.g. {1 + tc * ((t - 1) // tc)} or {1 + tc * ((t - 1) // tc + 1)})"
+        )
     if not first and (t == 0 or t % tc):
         raise VAEInputError(f"a continuation segment has T={t} frames; it needs a positive multiple of {tc}")
     s = cfg.spatial_compression
@@ -487,15 +503,18 @@ def check_video(cfg: VAEConfig, video: Any, *, first: bool = True) -> None:
     if not isinstance(video, jax.core.Tracer) and np.prod(shape) > 0:
         peak = float(jnp.max(jnp.abs(jnp.asarray(video))))
         if not np.isfinite(peak) or peak > cfg.max_abs_input:
-            raise VAEInputError(f"video values reach |x| = {peak:.4g}; the VAE expects pixels in [-1, 1] "
-                                f"(limit {cfg.max_abs_input}); was it passed in [0, 255]?")
+            raise VAEInputError(
+                f"video values reach |x| = {peak:.4g}; the VAE expects pixels in [-1, 1] "
+                f"(limit {cfg.max_abs_input}); was it passed in [0, 255]?"
+            )
 
 
 def check_latents(cfg: VAEConfig, latents: Any) -> None:
     shape = tuple(getattr(latents, "shape", ()))
     if len(shape) != 5 or shape[-1] != cfg.z_dim or shape[1] < 1:
-        raise VAEInputError(f"latents must be [B, T', h, w, {cfg.z_dim}] (channels-last) with T' >= 1, "
-                            f"got shape {shape}")
+        raise VAEInputError(
+            f"latents must be [B, T', h, w, {cfg.z_dim}] (channels-last) with T' >= 1, got shape {shape}"
+        )
 
 
 # ----------------------------------------------------------------------------------------
@@ -522,8 +541,7 @@ def _segment_fn(cfg: VAEConfig, params, method):
     model = WanVAE(cfg)
 
     def apply(state, x, first):
-        out, new_state = model.apply({"params": params, **(state or {})}, x, first, method=method,
-                                     mutable=["cache"])
+        out, new_state = model.apply({"params": params, **(state or {})}, x, first, method=method, mutable=["cache"])
         return out, dict(new_state)
 
     return apply
@@ -531,7 +549,7 @@ def _segment_fn(cfg: VAEConfig, params, method):
 
 def _encode_impl(cfg: VAEConfig, params, video, state, chunked: bool):
     apply = _segment_fn(cfg, params, WanVAE.encode_segment)
-    x = patchify(constrain(video.astype(_dtype(cfg.dtype)), _VIDEO_AXES), cfg.patch_size)
+    x = patchify(constrain(video.astype(dtype_of(cfg.dtype)), _VIDEO_AXES), cfg.patch_size)
     tc = cfg.temporal_compression
     if state is None:  # the clip starts here: first frame alone (or, one-shot, the whole clip)
         if not chunked:
@@ -542,6 +560,7 @@ def _encode_impl(cfg: VAEConfig, params, video, state, chunked: bool):
     else:
         h = None
     if x.shape[1]:
+
         def step(carry, chunk):
             out, carry = apply(carry, constrain(chunk, _VIDEO_AXES), False)
             return carry, out
@@ -553,7 +572,7 @@ def _encode_impl(cfg: VAEConfig, params, video, state, chunked: bool):
 
 def _normalise(cfg: VAEConfig, h: jax.Array) -> jax.Array:
     mean, std = _stats(cfg)
-    mu = h[..., :cfg.z_dim].astype(jnp.float32)  # posterior mean; [..., z:] is log-variance
+    mu = h[..., : cfg.z_dim].astype(jnp.float32)  # posterior mean; [..., z:] is log-variance
     return constrain((mu - mean) / std, _VIDEO_AXES)
 
 
@@ -591,13 +610,14 @@ def encode_stream(cfg: VAEConfig, params, frames: jax.Array, state: dict | None 
 @functools.partial(jax.jit, static_argnums=(0, 3))
 def _decode_jit(cfg: VAEConfig, params, latents, chunked: bool):
     mean, std = _stats(cfg)
-    z = constrain((latents.astype(jnp.float32) * std + mean).astype(_dtype(cfg.dtype)), _VIDEO_AXES)
+    z = constrain((latents.astype(jnp.float32) * std + mean).astype(dtype_of(cfg.dtype)), _VIDEO_AXES)
     apply = _segment_fn(cfg, params, WanVAE.decode_segment)
     if not chunked:
         out, _ = apply(None, z, True)
     else:
         out, state = apply(None, z[:, :1], True)
         if z.shape[1] > 1:
+
             def step(carry, frame):
                 y, carry = apply(carry, constrain(frame, _VIDEO_AXES), False)
                 return carry, y

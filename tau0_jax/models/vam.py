@@ -31,9 +31,22 @@ from tau0_jax.configs import VAMConfig
 from tau0_jax.models import action_dit, canvas, wan
 from tau0_jax.models.action_dit import ActionInputError
 
-__all__ = ["ActionInputError", "TextKV", "ActionKV", "init_boxed", "init_params", "forward",
-           "forward_candidates", "text_cache", "video_pass", "mask_missing_views", "key_bias_of_views",
-           "forward_flops", "action_step_flops", "action_kv_flops"]
+__all__ = [
+    "ActionInputError",
+    "ActionKV",
+    "TextKV",
+    "action_kv_flops",
+    "action_step_flops",
+    "forward",
+    "forward_candidates",
+    "forward_flops",
+    "init_boxed",
+    "init_params",
+    "key_bias_of_views",
+    "mask_missing_views",
+    "text_cache",
+    "video_pass",
+]
 
 
 class TextKV(NamedTuple):
@@ -56,8 +69,9 @@ def init_boxed(cfg: VAMConfig, rng: jax.Array):
     r_video, r_action = jax.random.split(rng)
     return {
         "video": wan.init_boxed(cfg.video, r_video),
-        "action": action_dit.init_boxed(cfg.action, r_action, num_layers=cfg.video.num_layers,
-                                        context_dim=cfg.video.dim),
+        "action": action_dit.init_boxed(
+            cfg.action, r_action, num_layers=cfg.video.num_layers, context_dim=cfg.video.dim
+        ),
     }
 
 
@@ -102,8 +116,7 @@ def text_cache(cfg: VAMConfig, params, text) -> TextKV:
 def _check(cfg: VAMConfig, latents, u_z, text, view_mask):
     wan.check_inputs(cfg.video, latents, u_z, text)
     if view_mask is not None and (view_mask.ndim != 2 or view_mask.shape[0] != latents.shape[0]):
-        raise ValueError(f"view_mask must be [B, V] for latents {tuple(latents.shape)}, "
-                         f"got {tuple(view_mask.shape)}")
+        raise ValueError(f"view_mask must be [B, V] for latents {tuple(latents.shape)}, got {tuple(view_mask.shape)}")
 
 
 def _video_stem(cfg: VAMConfig, params, latents, u_z, view_mask):
@@ -114,8 +127,20 @@ def _video_stem(cfg: VAMConfig, params, latents, u_z, view_mask):
     return x, e, e0, grid, wan.rope_tables(cfg.video, grid)
 
 
-def forward_candidates(cfg: VAMConfig, params, latents, u_z, text, actions_noisy, u_a, state, state_mask, *,
-                       view_mask=None, text_kv: TextKV | None = None):
+def forward_candidates(
+    cfg: VAMConfig,
+    params,
+    latents,
+    u_z,
+    text,
+    actions_noisy,
+    u_a,
+    state,
+    state_mask,
+    *,
+    view_mask=None,
+    text_kv: TextKV | None = None,
+):
     """The interleaved joint pass with C action candidates per sample sharing the video.
 
     latents [B, T, H, V·W, C] (context frames clean, u_z = 0), u_z [B, T], text [B, L, Dt],
@@ -139,13 +164,26 @@ def forward_candidates(cfg: VAMConfig, params, latents, u_z, text, actions_noisy
         y = action_dit.block(cfg.action, action_block, y, e0_a, rope_a, k, v, key_bias)
         return (x, y), None
 
-    (x, y), _ = wan.scan_blocks(cfg.video, body, (x, y),
-                                (params["video"]["blocks"], ap["blocks"], text_kv.k, text_kv.v))
+    (x, y), _ = wan.scan_blocks(
+        cfg.video, body, (x, y), (params["video"]["blocks"], ap["blocks"], text_kv.k, text_kv.v)
+    )
     return wan.head(cfg.video, params["video"], x, e, grid), action_dit.head(cfg.action, ap, y, e_a)
 
 
-def forward(cfg: VAMConfig, params, latents, u_z, text, actions_noisy, u_a, state, state_mask, *,
-            view_mask=None, text_kv: TextKV | None = None):
+def forward(
+    cfg: VAMConfig,
+    params,
+    latents,
+    u_z,
+    text,
+    actions_noisy,
+    u_a,
+    state,
+    state_mask,
+    *,
+    view_mask=None,
+    text_kv: TextKV | None = None,
+):
     """(v̂_z [B, T, H, W, C], v̂_a [B, H_a, A]) of paper Eq. 2, L_VAM in one interleaved pass.
 
     latents [B, T, H, W, C] (W = V·W_view canvas), u_z [B, T] (0 on context frames),
@@ -156,13 +194,25 @@ def forward(cfg: VAMConfig, params, latents, u_z, text, actions_noisy, u_a, stat
         raise ActionInputError(f"actions_noisy must be [B, H_a, A], got shape {tuple(actions_noisy.shape)}")
     if u_a.ndim != 1:
         raise ActionInputError(f"u_a must be [B], got shape {tuple(u_a.shape)}")
-    v_z, v_a = forward_candidates(cfg, params, latents, u_z, text, actions_noisy[:, None], u_a[:, None],
-                                  state, state_mask, view_mask=view_mask, text_kv=text_kv)
+    v_z, v_a = forward_candidates(
+        cfg,
+        params,
+        latents,
+        u_z,
+        text,
+        actions_noisy[:, None],
+        u_a[:, None],
+        state,
+        state_mask,
+        view_mask=view_mask,
+        text_kv=text_kv,
+    )
     return v_z, v_a[:, 0]
 
 
-def video_pass(cfg: VAMConfig, params, latents, u_z, text, *, view_mask=None,
-               text_kv: TextKV | None = None) -> tuple[jax.Array, ActionKV]:
+def video_pass(
+    cfg: VAMConfig, params, latents, u_z, text, *, view_mask=None, text_kv: TextKV | None = None
+) -> tuple[jax.Array, ActionKV]:
     """The video branch alone, returning (v̂_z, the per-block action cross-attention K/V).
 
     Same scan as `forward` without the action tokens; block i's K/V are projected from its
@@ -193,9 +243,13 @@ def action_step_flops(cfg: VAMConfig, num_video_tokens: int, candidates: int = 1
     a = cfg.action
     d, f, s, n = a.dim, a.ffn_dim, a.horizon + 1, num_video_tokens
     t = candidates * s
-    per_block = (2 * t * d * 4 * d + candidates * 2 * 2 * s * s * d  # self-attn
-                 + 2 * t * d * 2 * d + 2 * 2 * t * n * d  # cross q, o + attention
-                 + 2 * t * d * f * 2)  # ffn
+    per_block = (
+        2 * t * d * 4 * d
+        + candidates * 2 * 2 * s * s * d  # self-attn
+        + 2 * t * d * 2 * d
+        + 2 * 2 * t * n * d  # cross q, o + attention
+        + 2 * t * d * f * 2
+    )  # ffn
     embed = 2 * candidates * a.horizon * a.action_dim * d + 2 * 2 * a.state_dim * d
     out = 2 * candidates * a.horizon * d * a.action_dim
     return float(cfg.video.num_layers * per_block + embed + out)
@@ -209,5 +263,8 @@ def action_kv_flops(cfg: VAMConfig, num_video_tokens: int) -> float:
 def forward_flops(cfg: VAMConfig, num_video_tokens: int, text_tokens: int, candidates: int = 1) -> float:
     """Matmul FLOPs of one joint forward (video + action K/V + action tokens), per sample;
     `text_tokens` = attended text keys (L + 1 with Wan's folded padding, see wan.text_context)."""
-    return (wan.forward_flops(cfg.video, num_video_tokens, text_tokens)
-            + action_kv_flops(cfg, num_video_tokens) + action_step_flops(cfg, num_video_tokens, candidates))
+    return (
+        wan.forward_flops(cfg.video, num_video_tokens, text_tokens)
+        + action_kv_flops(cfg, num_video_tokens)
+        + action_step_flops(cfg, num_video_tokens, candidates)
+    )

@@ -31,7 +31,6 @@ cross_attn/{...}, ffn_0, ffn_2} (leading "layers" axis), head/{head, modulation}
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -40,133 +39,49 @@ from flax import linen as nn
 
 from tau0_jax import params as P
 from tau0_jax.configs import WanConfig
+from tau0_jax.models.layers import (
+    Dense,
+    LayerNorm,
+    RMSNorm,
+    Rope,
+    apply_rope,
+    attention,
+    dtype_of,
+    layer_norm,
+    modulation_init,
+    rope_angles,
+    rope_from_angles,
+    sinusoid,
+)
 from tau0_jax.sharding import constrain
 
 __all__ = [
-    "init_boxed", "init_params", "forward", "time_embedding", "time_projection", "text_embedding",
-    "text_context", "patch_embed", "rope_tables", "text_kv", "block", "head", "attention",
-    "scan_blocks", "check_inputs", "flops_per_token", "forward_flops",
+    "block",
+    "check_inputs",
+    "flops_per_token",
+    "forward",
+    "forward_flops",
+    "head",
+    "init_boxed",
+    "init_params",
+    "patch_embed",
+    "rope_tables",
+    "scan_blocks",
+    "text_context",
+    "text_embedding",
+    "text_kv",
+    "time_embedding",
+    "time_projection",
 ]
 
 Grid = tuple[int, int, int]
-Rope = tuple[jax.Array, jax.Array]  # (cos, sin), each [N, head_dim // 2]
 
 _BATCH_LEN_EMBED = ("activation_batch", "activation_length", "activation_embed")
-
-
-def _dtype(name: str):
-    return jnp.dtype(name)
-
-
-# ----------------------------------------------------------------------------------------
-# Layers
-# ----------------------------------------------------------------------------------------
-
-
-class Dense(nn.Module):
-    """y = x @ kernel + bias, computed in `dtype` (kernel [in, out] boxed with `names`)."""
-
-    features: int
-    names: tuple[str | None, str | None]
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    kernel_init: Callable = nn.initializers.xavier_uniform()
-
-    @nn.compact
-    def __call__(self, x):
-        kernel = self.param("kernel", nn.with_logical_partitioning(self.kernel_init, self.names),
-                            (x.shape[-1], self.features), self.param_dtype)
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, (self.names[1],)),
-                          (self.features,), self.param_dtype)
-        return jnp.dot(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
-
-
-def _layer_norm(x, eps):
-    """LayerNorm without affine over the last axis, in fp32."""
-    x = x.astype(jnp.float32)
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps)
-
-
-class LayerNorm(nn.Module):
-    """fp32 LayerNorm; with `affine` it has `scale` and `bias` (Wan's norm3)."""
-
-    eps: float
-    affine: bool = False
-    param_dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x):
-        y = _layer_norm(x, self.eps)
-        if self.affine:
-            d = x.shape[-1]
-            scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (d,),
-                               self.param_dtype)
-            bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("norm",)), (d,),
-                              self.param_dtype)
-            y = y * scale.astype(jnp.float32) + bias.astype(jnp.float32)
-        return y
-
-
-class RMSNorm(nn.Module):
-    """fp32 RMSNorm with a `scale`, over the last axis (all heads at once for Wan's q/k)."""
-
-    eps: float
-    param_dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x):
-        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)),
-                           (x.shape[-1],), self.param_dtype)
-        x32 = x.astype(jnp.float32)
-        y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)
-        return y * scale.astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------
 # Attention
 # ----------------------------------------------------------------------------------------
-
-
-def attention(q, k, v, *, impl: str = "xla", bias=None):
-    """Softmax attention, the single place the kernel is chosen.
-
-    q [B, Nq, H, Dh], k/v [B, Nk, H, Dh]; `bias` broadcastable to [B, H, Nq, Nk] is added to
-    the logits (fp32). Returns [B, Nq, H, Dh] in q's dtype.
-    impl "xla": einsum reference with an fp32 softmax; "cudnn": jax.nn.dot_product_attention's
-    cuDNN flash kernel (GPU, bf16/fp16 inputs).
-    """
-    if impl == "xla":
-        scale = 1.0 / math.sqrt(q.shape[-1])
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
-        if bias is not None:
-            logits = logits + bias.astype(jnp.float32)
-        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
-    if impl == "cudnn":
-        if q.dtype not in (jnp.bfloat16, jnp.float16):
-            raise ValueError(f"attention impl 'cudnn' needs bf16/fp16 inputs, got q {q.dtype} {q.shape}; "
-                             "set dtype=bfloat16 or attention=xla")
-        if bias is not None:
-            bias = jnp.broadcast_to(bias, (1, 1, q.shape[1], k.shape[1])).astype(q.dtype)
-        return jax.nn.dot_product_attention(q, k, v, bias=bias, implementation="cudnn")
-    raise ValueError(f"unknown attention impl {impl!r}; expected 'xla' or 'cudnn'")
-
-
-def _apply_rope(x, rope: Rope):
-    """Rotate interleaved channel pairs (x[2i], x[2i+1]) by the token's angles.
-
-    x [B, N, H, Dh]; cos/sin [N, Dh/2]. Same as Wan's complex multiply / diffusers'
-    `apply_rotary_emb` with repeat-interleaved tables.
-    """
-    cos, sin = rope
-    b, n, h, d = x.shape
-    pairs = x.astype(jnp.float32).reshape(b, n, h, d // 2, 2)
-    x1, x2 = pairs[..., 0], pairs[..., 1]
-    c, s = cos[None, :, None, :], sin[None, :, None, :]
-    out = jnp.stack([x1 * c - x2 * s, x1 * s + x2 * c], axis=-1)
-    return out.reshape(b, n, h, d).astype(x.dtype)
 
 
 class Attention(nn.Module):
@@ -176,13 +91,13 @@ class Attention(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        dense = lambda names: Dense(cfg.dim, names, _dtype(cfg.dtype), _dtype(cfg.param_dtype))
+        dense = lambda names: Dense(cfg.dim, names, dtype_of(cfg.dtype), dtype_of(cfg.param_dtype))
         self.q = dense(("embed", "heads"))
         self.k = dense(("embed", "heads"))
         self.v = dense(("embed", "heads"))
         self.o = dense(("heads", "embed"))
-        self.norm_q = RMSNorm(cfg.eps, _dtype(cfg.param_dtype))
-        self.norm_k = RMSNorm(cfg.eps, _dtype(cfg.param_dtype))
+        self.norm_q = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
+        self.norm_k = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
 
     def _heads(self, x):  # [B, N, D] -> [B, N, H, Dh]
         b, n, _ = x.shape
@@ -191,17 +106,17 @@ class Attention(nn.Module):
 
     def kv(self, source):
         """Keys (after norm_k) and values of `source` [B, L, D], both [B, L, D] in cfg.dtype."""
-        dt = _dtype(self.cfg.dtype)
+        dt = dtype_of(self.cfg.dtype)
         return self.norm_k(self.k(source)).astype(dt), self.v(source).astype(dt)
 
     def __call__(self, x, source=None, rope: Rope | None = None, kv=None, bias=None):
         """x [B, N, D] queries; keys/values from `source` (x itself when None) or given `kv`."""
-        dt = _dtype(self.cfg.dtype)
+        dt = dtype_of(self.cfg.dtype)
         q = self.norm_q(self.q(x)).astype(dt)
         k, v = kv if kv is not None else self.kv(x if source is None else source)
         q, k, v = self._heads(q), self._heads(k), self._heads(v)
         if rope is not None:
-            q, k = _apply_rope(q, rope), _apply_rope(k, rope)
+            q, k = apply_rope(q, rope), apply_rope(k, rope)
         out = attention(q, k, v, impl=self.cfg.attention, bias=bias)
         b, n = out.shape[:2]
         return self.o(out.reshape(b, n, self.cfg.dim))
@@ -223,17 +138,17 @@ class WanBlock(nn.Module):
 
     def setup(self):
         cfg = self.cfg
-        pd = _dtype(cfg.param_dtype)
-        init = lambda key, shape, dtype: jax.random.normal(key, shape, dtype) / math.sqrt(cfg.dim)
-        self.modulation = self.param("modulation",
-                                     nn.with_logical_partitioning(init, (None, "modulation", "embed")),
-                                     (1, 6, cfg.dim), pd)
+        pd = dtype_of(cfg.param_dtype)
+        init = modulation_init(cfg.dim)
+        self.modulation = self.param(
+            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 6, cfg.dim), pd
+        )
         self.self_attn = Attention(cfg)
         self.cross_attn = Attention(cfg)
         if cfg.cross_attn_norm:
             self.norm3 = LayerNorm(cfg.eps, affine=True, param_dtype=pd)
-        self.ffn_0 = Dense(cfg.ffn_dim, ("embed", "mlp"), _dtype(cfg.dtype), pd)
-        self.ffn_2 = Dense(cfg.dim, ("mlp", "embed"), _dtype(cfg.dtype), pd)
+        self.ffn_0 = Dense(cfg.ffn_dim, ("embed", "mlp"), dtype_of(cfg.dtype), pd)
+        self.ffn_2 = Dense(cfg.dim, ("mlp", "embed"), dtype_of(cfg.dtype), pd)
 
     def _cross_norm(self, x):
         return self.norm3(x) if self.cfg.cross_attn_norm else x.astype(jnp.float32)
@@ -243,14 +158,14 @@ class WanBlock(nn.Module):
 
     def __call__(self, x, e0, context, rope: Rope, grid: Grid, text_kv=None, text_bias=None):
         cfg = self.cfg
-        dt = _dtype(cfg.dtype)
+        dt = dtype_of(cfg.dtype)
         x = x.astype(jnp.float32)  # the residual stream is fp32
         # [B, Tp, 1, 6, D] modulation per latent frame (never materialised per token)
-        mod = (self.modulation.astype(jnp.float32)[:, None] + e0.astype(jnp.float32)[:, :, None])
+        mod = self.modulation.astype(jnp.float32)[:, None] + e0.astype(jnp.float32)[:, :, None]
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (mod[:, :, :, i] for i in range(6))
         tokens = lambda y: y.reshape(x.shape)  # [B, Tp, Hp·Wp, D] -> [B, N, D]
 
-        h = _per_frame(_layer_norm(x, cfg.eps), grid) * (1 + scale_sa) + shift_sa
+        h = _per_frame(layer_norm(x, cfg.eps), grid) * (1 + scale_sa) + shift_sa
         y = self.self_attn(tokens(h).astype(dt), rope=rope)
         x = x + tokens(_per_frame(y.astype(jnp.float32), grid) * gate_sa)
         x = constrain(x, _BATCH_LEN_EMBED)
@@ -259,10 +174,9 @@ class WanBlock(nn.Module):
         x = x + y.astype(jnp.float32)
         x = constrain(x, _BATCH_LEN_EMBED)
 
-        h = _per_frame(_layer_norm(x, cfg.eps), grid) * (1 + scale_ff) + shift_ff
+        h = _per_frame(layer_norm(x, cfg.eps), grid) * (1 + scale_ff) + shift_ff
         y = self.ffn_0(tokens(h).astype(dt))
-        y = constrain(jax.nn.gelu(y, approximate=True),
-                      ("activation_batch", "activation_length", "activation_mlp"))
+        y = constrain(jax.nn.gelu(y, approximate=True), ("activation_batch", "activation_length", "activation_mlp"))
         y = self.ffn_2(y)
         x = x + tokens(_per_frame(y.astype(jnp.float32), grid) * gate_ff)
         return constrain(x, _BATCH_LEN_EMBED)
@@ -276,18 +190,20 @@ class Head(nn.Module):
     @nn.compact
     def __call__(self, x, e, grid: Grid):
         cfg = self.cfg
-        pd = _dtype(cfg.param_dtype)
-        init = lambda key, shape, dtype: jax.random.normal(key, shape, dtype) / math.sqrt(cfg.dim)
-        modulation = self.param("modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")),
-                                (1, 2, cfg.dim), pd)
+        pd = dtype_of(cfg.param_dtype)
+        init = modulation_init(cfg.dim)
+        modulation = self.param(
+            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 2, cfg.dim), pd
+        )
         mod = modulation.astype(jnp.float32)[:, None] + e.astype(jnp.float32)[:, :, None]  # [B, T, 2, D]
         shift, scale = mod[:, :, None, 0], mod[:, :, None, 1]  # [B, Tp, 1, D]
-        h = _per_frame(_layer_norm(x, cfg.eps), grid) * (1 + scale) + shift
+        h = _per_frame(layer_norm(x, cfg.eps), grid) * (1 + scale) + shift
         out_features = int(np.prod(cfg.patch_size)) * cfg.out_channels
         # Wan zero-initialises the output projection.
-        proj = Dense(out_features, ("embed", "patch"), _dtype(cfg.dtype), pd,
-                     kernel_init=nn.initializers.zeros, name="head")
-        return proj(h.reshape(x.shape).astype(_dtype(cfg.dtype))).astype(jnp.float32)
+        proj = Dense(
+            out_features, ("embed", "patch"), dtype_of(cfg.dtype), pd, kernel_init=nn.initializers.zeros, name="head"
+        )
+        return proj(h.reshape(x.shape).astype(dtype_of(cfg.dtype))).astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------------------
@@ -295,23 +211,14 @@ class Head(nn.Module):
 # ----------------------------------------------------------------------------------------
 
 
-def _sinusoid(positions, dim: int):
-    """Wan's sinusoidal embedding, cos first: [cos(p·f_i), sin(p·f_i)], f_i = 10000^(-i/(dim/2))."""
-    half = dim // 2
-    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / half)
-    angles = positions.astype(jnp.float32)[..., None] * freqs
-    return jnp.concatenate([jnp.cos(angles), jnp.sin(angles)], axis=-1)
-
-
 class Wan(nn.Module):
     cfg: WanConfig
 
     def setup(self):
         cfg = self.cfg
-        dt, pd, f32 = _dtype(cfg.dtype), _dtype(cfg.param_dtype), jnp.float32
+        dt, pd, f32 = dtype_of(cfg.dtype), dtype_of(cfg.param_dtype), jnp.float32
         self.patch_embedding = Dense(cfg.dim, ("patch", "embed"), dt, pd)
-        self.text_embedding_0 = Dense(cfg.dim, ("text_embed", "mlp"), dt, pd,
-                                      kernel_init=nn.initializers.normal(0.02))
+        self.text_embedding_0 = Dense(cfg.dim, ("text_embed", "mlp"), dt, pd, kernel_init=nn.initializers.normal(0.02))
         self.text_embedding_2 = Dense(cfg.dim, ("mlp", "embed"), dt, pd, kernel_init=nn.initializers.normal(0.02))
         self.time_embedding_0 = Dense(cfg.dim, ("freq", "mlp"), f32, pd, kernel_init=nn.initializers.normal(0.02))
         self.time_embedding_2 = Dense(cfg.dim, ("mlp", "embed"), f32, pd, kernel_init=nn.initializers.normal(0.02))
@@ -319,7 +226,7 @@ class Wan(nn.Module):
         self.head = Head(cfg)
 
     def time_embedding(self, u):
-        e = self.time_embedding_0(_sinusoid(1000.0 * u, self.cfg.freq_dim))
+        e = self.time_embedding_0(sinusoid(1000.0 * u, self.cfg.freq_dim))
         return self.time_embedding_2(jax.nn.silu(e))
 
     def time_projection(self, e):
@@ -362,8 +269,11 @@ def _init_blocks(cfg: WanConfig, rng: jax.Array):
     dummy = (jnp.zeros((1, 1, d)), jnp.zeros((1, 1, 6, d)), jnp.zeros((1, 1, d)), rope_tables(cfg, grid), grid)
     one = lambda key: WanBlock(cfg).init(key, *dummy)["params"]
     stacked = jax.vmap(one)(jax.random.split(rng, cfg.num_layers))
-    return jax.tree.map(lambda box: box.add_axis(0, {nn.PARTITION_NAME: "layers"}), stacked,
-                        is_leaf=lambda v: isinstance(v, nn.Partitioned))
+    return jax.tree.map(
+        lambda box: box.add_axis(0, {nn.PARTITION_NAME: "layers"}),
+        stacked,
+        is_leaf=lambda v: isinstance(v, nn.Partitioned),
+    )
 
 
 def init_boxed(cfg: WanConfig, rng: jax.Array):
@@ -408,11 +318,10 @@ def text_context(cfg: WanConfig, params, text):
     padded sequence, at L + 1 keys instead of text_len. `"full"` pads literally.
     Zero rows already inside `text` (batch padding) are pad rows too and stay exact.
     """
-    b, length, _ = text.shape
+    _b, length, _ = text.shape
     n_pad = cfg.text_len - length
     if n_pad < 0:
-        raise ValueError(f"text has {length} tokens (shape {tuple(text.shape)}), more than "
-                         f"cfg.text_len={cfg.text_len}")
+        raise ValueError(f"text has {length} tokens (shape {tuple(text.shape)}), more than cfg.text_len={cfg.text_len}")
     if n_pad == 0:
         return text_embedding(cfg, params, text), None
     if cfg.text_pad == "full":
@@ -445,13 +354,11 @@ def rope_tables(cfg: WanConfig, grid: Grid, theta: float = 10000.0) -> Rope:
     """
     angles = []
     for size, d, axis in zip(grid, rope_split(cfg.attention_head_dim), range(3)):
-        freqs = 1.0 / theta ** (np.arange(0, d, 2, dtype=np.float64) / d)  # [d/2]
-        ang = np.arange(size, dtype=np.float64)[:, None] * freqs  # [size, d/2]
+        ang = rope_angles(size, d, theta)  # [size, d/2]
         shape = [1, 1, 1, d // 2]
         shape[axis] = size
         angles.append(np.broadcast_to(ang.reshape(shape), (*grid, d // 2)))
-    ang = np.concatenate(angles, axis=-1).reshape(int(np.prod(grid)), -1)
-    return jnp.asarray(np.cos(ang), jnp.float32), jnp.asarray(np.sin(ang), jnp.float32)
+    return rope_from_angles(np.concatenate(angles, axis=-1).reshape(int(np.prod(grid)), -1))
 
 
 def block(cfg: WanConfig, block_params, x, e0, context, rope: Rope, grid: Grid, *, text_kv=None, text_bias=None):
@@ -536,7 +443,7 @@ def forward(cfg: WanConfig, params, latents, u, text, *, return_block_hidden: bo
     context, text_bias = text_context(cfg, params, text)
     x, grid = patch_embed(cfg, params, latents)
     rope = rope_tables(cfg, grid)
-    hidden_dtype = _dtype(cfg.dtype)
+    hidden_dtype = dtype_of(cfg.dtype)
 
     def body(x, block_params):
         x = block(cfg, block_params, x, e0, context, rope, grid, text_bias=text_bias)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
-__all__ = ["from_pretrained", "Tau0VAM", "Tau0ACVS", "MODEL_CLASSES"]
+__all__ = ["MODEL_CLASSES", "Tau0ACVS", "Tau0VAM", "from_pretrained"]
 
 # kind (tau0_config.json) -> "module:class"
 MODEL_CLASSES = {"vam": "tau0_jax.torch_models.vam:Tau0VAM", "acvs": "tau0_jax.torch_models.acvs:Tau0ACVS"}

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from diffusers.models.embeddings import get_timestep_embedding
 from torch import nn
 
-__all__ = ["ActionBranch", "RMSNorm", "LayerNorm", "linear", "linear32", "rope_1d", "apply_rope"]
+__all__ = ["ActionBranch", "LayerNorm", "RMSNorm", "apply_rope", "linear", "linear32", "rope_1d"]
 
 
 def linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
@@ -203,8 +203,9 @@ class ActionBranch(nn.Module):
         self.time_embedding_0 = nn.Linear(config["freq_dim"], d)
         self.time_embedding_2 = nn.Linear(d, d)
         self.time_projection_1 = nn.Linear(d, 6 * d)
-        self.blocks = nn.ModuleList(ActionBlock(d, config["ffn_dim"], heads, context_dim, eps)
-                                    for _ in range(num_layers))
+        self.blocks = nn.ModuleList(
+            ActionBlock(d, config["ffn_dim"], heads, context_dim, eps) for _ in range(num_layers)
+        )
         self.head = ActionHead(d, config["action_dim"], eps)
 
     def check_inputs(self, actions, u_a, state, state_mask) -> None:
@@ -212,8 +213,9 @@ class ActionBranch(nn.Module):
         if state_mask is None:
             raise ValueError("state given without state_mask: pass state_mask [B, S]")
         if actions.ndim != 4 or tuple(actions.shape[2:]) != (c["horizon"], c["action_dim"]):
-            raise ValueError(f"actions must be [B, C, H_a={c['horizon']}, A={c['action_dim']}], "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must be [B, C, H_a={c['horizon']}, A={c['action_dim']}], got {tuple(actions.shape)}"
+            )
         b, n = actions.shape[:2]
         if tuple(u_a.shape) != (b, n):
             raise ValueError(f"u_a must be [B, C] = ({b}, {n}), got {tuple(u_a.shape)}")
@@ -231,8 +233,9 @@ class ActionBranch(nn.Module):
         s_tok = linear(self.state_embedding, s_in).float()[:, None, None].expand(b, c, 1, self.dim)
         y = torch.cat([s_tok, a_tok], dim=2)
         u = torch.stack([torch.zeros_like(u_a), u_a], dim=-1).float()  # [B, C, 2]
-        sinusoid = get_timestep_embedding((1000.0 * u).flatten(), self.config["freq_dim"], flip_sin_to_cos=True,
-                                          downscale_freq_shift=0).reshape(b, c, 2, -1)
+        sinusoid = get_timestep_embedding(
+            (1000.0 * u).flatten(), self.config["freq_dim"], flip_sin_to_cos=True, downscale_freq_shift=0
+        ).reshape(b, c, 2, -1)
         e = linear32(self.time_embedding_2, F.silu(linear32(self.time_embedding_0, sinusoid)))
         e0 = linear32(self.time_projection_1, F.silu(e)).reshape(b, c, 2, 6, self.dim)
         return y, e, e0

@@ -32,7 +32,7 @@ from tau0_jax.torch_models import backbone as bb
 from tau0_jax.torch_models import layout
 from tau0_jax.torch_models.action_branch import linear32
 
-__all__ = ["Tau0ACVS", "ActionConditioning", "action_blocks"]
+__all__ = ["ActionConditioning", "Tau0ACVS", "action_blocks"]
 
 
 class ActionConditioning(nn.Module):
@@ -79,8 +79,9 @@ class Tau0ACVS(nn.Module):
         self.reward_head = reward_head
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, dtype: str | torch.dtype | None = None,
-                        device: str | torch.device = "cpu") -> "Tau0ACVS":
+    def from_pretrained(
+        cls, path: str | Path, *, dtype: str | torch.dtype | None = None, device: str | torch.device = "cpu"
+    ) -> Tau0ACVS:
         """Load an export directory of kind "acvs" (strict key checks on every component)."""
         path = Path(path)
         config = layout.read_config(path, expected_kind="acvs")
@@ -92,16 +93,20 @@ class Tau0ACVS(nn.Module):
         reward_head = layout.load_transformer(reward_dir, config["wan_configs"]["reward_head"], dtype)
         dim = video["num_attention_heads"] * video["attention_head_dim"]
         if model["action_horizon"] % model["future_frames"]:
-            raise layout.ExportFormatError(f"{path / layout.CONFIG_FILE}: action_horizon={model['action_horizon']} "
-                                           f"does not divide into future_frames={model['future_frames']}")
+            raise layout.ExportFormatError(
+                f"{path / layout.CONFIG_FILE}: action_horizon={model['action_horizon']} "
+                f"does not divide into future_frames={model['future_frames']}"
+            )
         k = model["action_horizon"] // model["future_frames"]
-        action_cond = ActionConditioning(2 * k * model["action_dim"], dim, model["psi_d_hidden"],
-                                         model["psi_6d_hidden"]).to(dtype)
+        action_cond = ActionConditioning(
+            2 * k * model["action_dim"], dim, model["psi_d_hidden"], model["psi_6d_hidden"]
+        ).to(dtype)
         layout.load_strict(action_cond, path / comps["action_conditioning"])
         if reward_head.config.num_layers != len(model["reward"]["read_blocks"]):
             raise layout.ExportFormatError(
                 f"{reward_dir}/config.json has num_layers={reward_head.config.num_layers}, but "
-                f"reward.read_blocks={model['reward']['read_blocks']} in {layout.CONFIG_FILE} needs one per read block")
+                f"reward.read_blocks={model['reward']['read_blocks']} in {layout.CONFIG_FILE} needs one per read block"
+            )
         return cls(config, transformer, action_cond.eval(), reward_head).to(device)
 
     def save_pretrained(self, path: str | Path) -> Path:
@@ -118,8 +123,9 @@ class Tau0ACVS(nn.Module):
     def conditioning(self, u_z, actions, action_mask):
         """Per-frame (e' [B, T, D], e0' [B, T, 6, D]) with the action terms on the future frames."""
         if actions.ndim != 3 or tuple(actions.shape[1:]) != (self.action_horizon, self.action_dim):
-            raise ValueError(f"actions must be [B, H_a={self.action_horizon}, A={self.action_dim}], "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must be [B, H_a={self.action_horizon}, A={self.action_dim}], got {tuple(actions.shape)}"
+            )
         if action_mask.shape != actions.shape:
             raise ValueError(f"action_mask {tuple(action_mask.shape)} must match actions {tuple(actions.shape)}")
         m = self.transformer
@@ -127,8 +133,10 @@ class Tau0ACVS(nn.Module):
         psi_d, psi_6d = self.action_cond(action_blocks(actions, action_mask, self.future_frames))
         n_ctx = e.shape[1] - self.future_frames
         if n_ctx != self.n_context:
-            raise ValueError(f"u_z {tuple(u_z.shape)} has {e.shape[1]} frames; ACVS takes n_context + "
-                             f"future_frames = {self.n_context} + {self.future_frames}")
+            raise ValueError(
+                f"u_z {tuple(u_z.shape)} has {e.shape[1]} frames; ACVS takes n_context + "
+                f"future_frames = {self.n_context} + {self.future_frames}"
+            )
         pad = lambda x: F.pad(x, (0, 0) * (x.ndim - 2) + (n_ctx, 0))  # zeros on the context frames
         e = e.float() + pad(psi_d)
         return e, bb.time_projection(m, e).float() + pad(psi_6d)
@@ -138,15 +146,19 @@ class Tau0ACVS(nn.Module):
         m = self.reward_head
         b, h = rewards_noisy.shape
         if h != self.action_horizon or tuple(u_r.shape) != (b,):
-            raise ValueError(f"rewards_noisy must be [B, H_a={self.action_horizon}] and u_r [B], "
-                             f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}")
+            raise ValueError(
+                f"rewards_noisy must be [B, H_a={self.action_horizon}] and u_r [B], "
+                f"got {tuple(rewards_noisy.shape)} and {tuple(u_r.shape)}"
+            )
         e = bb.time_embedding(m, u_r.float()[:, None].expand(b, h))  # one u_r per reward token
         e0 = bb.time_projection(m, e)
         lat = rewards_noisy.float()[:, None, :, None, None]  # [B, 1, H_a, 1, 1]
         x, grid = bb.patch_embed(m, lat)
         embedder = m.condition_embedder.text_embedder
-        contexts = [embedder(F.layer_norm(f.float(), (f.shape[-1],), eps=self.reward_eps)
-                             .to(embedder.linear_1.weight.dtype)) for f in features]
+        contexts = [
+            embedder(F.layer_norm(f.float(), (f.shape[-1],), eps=self.reward_eps).to(embedder.linear_1.weight.dtype))
+            for f in features
+        ]
         x = list(bb.run_blocks(m, x, contexts, e0, m.rope(lat), grid))[-1]  # one block per read block
         return bb.head(m, x, e, grid).reshape(b, h)
 
@@ -158,7 +170,9 @@ class Tau0ACVS(nn.Module):
         context = bb.text_context(m, text, self.text_len)
         x, grid = bb.patch_embed(m, latents)
         if grid[0] != u_z.shape[1]:
-            raise ValueError(f"u_z {tuple(u_z.shape)} does not match the {grid[0]} latent frames of {tuple(latents.shape)}")
+            raise ValueError(
+                f"u_z {tuple(u_z.shape)} does not match the {grid[0]} latent frames of {tuple(latents.shape)}"
+            )
         features = []
         for i, x in enumerate(bb.run_blocks(m, x, context, e0, m.rope(latents), grid)):
             if i in self.read_blocks:

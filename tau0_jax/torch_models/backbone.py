@@ -19,12 +19,22 @@ time embedding sees 1000·u as Wan's does.
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import torch
 
-__all__ = ["time_embedding", "time_projection", "text_context", "patch_embed", "per_token", "run_blocks",
-           "head", "mask_missing_views", "key_bias_of_views", "MISSING_KEY_BIAS"]
+__all__ = [
+    "MISSING_KEY_BIAS",
+    "head",
+    "key_bias_of_views",
+    "mask_missing_views",
+    "patch_embed",
+    "per_token",
+    "run_blocks",
+    "text_context",
+    "time_embedding",
+    "time_projection",
+]
 
 MISSING_KEY_BIAS = -1e9  # logit bias of a missing-view key (tau0_jax.models.action_dit.MISSING_KEY_BIAS)
 Grid = tuple[int, int, int]
@@ -48,7 +58,7 @@ def time_projection(m, e: torch.Tensor) -> torch.Tensor:
 def text_context(m, text: torch.Tensor, text_len: int) -> torch.Tensor:
     """text [B, L, text_dim] umT5 embeddings -> context [B, text_len, D]. Wan zero-pads the
     text to `text_len` rows and attends to all of them; so do we."""
-    b, length, _ = text.shape
+    _b, length, _ = text.shape
     if length > text_len:
         raise ValueError(f"text has {length} tokens (shape {tuple(text.shape)}), more than text_len={text_len}")
     embedder = m.condition_embedder.text_embedder

@@ -29,11 +29,24 @@ import json
 from pathlib import Path
 from typing import Any
 
-
 __all__ = [
-    "FORMAT", "FORMAT_VERSION", "CONFIG_FILE", "COMPONENTS", "WEIGHTS_BASENAME", "DIFFUSERS_BASENAME",
-    "ExportFormatError", "read_config", "read_tensors", "tensor_keys", "write_tensors", "load_strict",
-    "load_transformer", "check_transformer_config", "torch_dtype", "DTYPES", "keep_in_fp32",
+    "COMPONENTS",
+    "CONFIG_FILE",
+    "DIFFUSERS_BASENAME",
+    "DTYPES",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "WEIGHTS_BASENAME",
+    "ExportFormatError",
+    "check_transformer_config",
+    "keep_in_fp32",
+    "load_strict",
+    "load_transformer",
+    "read_config",
+    "read_tensors",
+    "tensor_keys",
+    "torch_dtype",
+    "write_tensors",
 ]
 
 FORMAT = "tau0-torch-export"
@@ -44,8 +57,7 @@ DIFFUSERS_BASENAME = "diffusion_pytorch_model"  # what WanTransformer3DModel.fro
 # kind -> {component: sub-directory}
 COMPONENTS: dict[str, dict[str, str]] = {
     "vam": {"transformer": "transformer", "action_branch": "action_branch"},
-    "acvs": {"transformer": "transformer", "action_conditioning": "action_conditioning",
-             "reward_head": "reward_head"},
+    "acvs": {"transformer": "transformer", "action_conditioning": "action_conditioning", "reward_head": "reward_head"},
 }
 DTYPES = ("float32", "bfloat16", "float16")
 
@@ -75,14 +87,17 @@ def read_config(path: str | Path, expected_kind: str | None = None) -> dict:
     if cfg.get("format") != FORMAT:
         raise ExportFormatError(f"{file}: format {cfg.get('format')!r} is not {FORMAT!r}")
     if cfg.get("format_version") != FORMAT_VERSION:
-        raise ExportFormatError(f"{file}: format_version {cfg.get('format_version')!r}; this code reads "
-                                f"version {FORMAT_VERSION}")
+        raise ExportFormatError(
+            f"{file}: format_version {cfg.get('format_version')!r}; this code reads version {FORMAT_VERSION}"
+        )
     kind = cfg.get("kind")
     if kind not in COMPONENTS:
         raise ExportFormatError(f"{file}: kind {kind!r} is not one of {sorted(COMPONENTS)}")
     if expected_kind is not None and kind != expected_kind:
-        raise ExportFormatError(f"{file}: this export holds a {kind!r} model, not a {expected_kind!r} model "
-                                f"(load it with tau0_jax.torch_models.from_pretrained, which picks the class)")
+        raise ExportFormatError(
+            f"{file}: this export holds a {kind!r} model, not a {expected_kind!r} model "
+            f"(load it with tau0_jax.torch_models.from_pretrained, which picks the class)"
+        )
     return cfg
 
 
@@ -99,8 +114,9 @@ def _files(directory: Path) -> list[Path]:
         return files
     files = sorted(directory.glob("*.safetensors"))
     if len(files) != 1:
-        raise ExportFormatError(f"{directory}: expected one *.safetensors file or an index, found "
-                                f"{[f.name for f in files]}")
+        raise ExportFormatError(
+            f"{directory}: expected one *.safetensors file or an index, found {[f.name for f in files]}"
+        )
     return files
 
 
@@ -148,8 +164,11 @@ def load_strict(module, directory: str | Path) -> None:
     expected = module.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
-    misshaped = [f"{k}: {tuple(tensors[k].shape)} (model {tuple(expected[k].shape)})"
-                 for k in sorted(set(expected) & set(tensors)) if tensors[k].shape != expected[k].shape]
+    misshaped = [
+        f"{k}: {tuple(tensors[k].shape)} (model {tuple(expected[k].shape)})"
+        for k in sorted(set(expected) & set(tensors))
+        if tensors[k].shape != expected[k].shape
+    ]
     if missing or unexpected or misshaped:
         parts = [f"{directory}: tensors do not fit {type(module).__name__}:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
@@ -160,8 +179,20 @@ def load_strict(module, directory: str | Path) -> None:
 
 
 # WanConfig field (tau0_config.json) -> diffusers config.json field; both use diffusers' names.
-_WAN_FIELDS = ("patch_size", "num_attention_heads", "attention_head_dim", "in_channels", "out_channels",
-               "text_dim", "freq_dim", "ffn_dim", "num_layers", "cross_attn_norm", "qk_norm", "eps")
+_WAN_FIELDS = (
+    "patch_size",
+    "num_attention_heads",
+    "attention_head_dim",
+    "in_channels",
+    "out_channels",
+    "text_dim",
+    "freq_dim",
+    "ffn_dim",
+    "num_layers",
+    "cross_attn_norm",
+    "qk_norm",
+    "eps",
+)
 
 
 def check_transformer_config(diffusers_config: dict[str, Any], expected: dict[str, Any], where: str) -> None:
@@ -175,8 +206,9 @@ def check_transformer_config(diffusers_config: dict[str, Any], expected: dict[st
         if ours != theirs:
             bad.append(f"{name}: config.json {theirs!r} vs tau0_config.json {ours!r}")
     if bad:
-        raise ExportFormatError(f"{where}/config.json does not match the model config in {CONFIG_FILE}: "
-                                + "; ".join(bad))
+        raise ExportFormatError(
+            f"{where}/config.json does not match the model config in {CONFIG_FILE}: " + "; ".join(bad)
+        )
 
 
 def keep_in_fp32(model, name: str) -> bool:
@@ -194,7 +226,6 @@ def load_transformer(directory: str | Path, expected: dict[str, Any], dtype):
     present, none unexpected, shapes equal) after checking config.json against `expected`
     (a WanConfig dict). `from_pretrained` itself needs `accelerate` for this model class in
     diffusers 0.43 (its low-memory path), which a robot box may lack; this does not."""
-    import torch
     from diffusers import WanTransformer3DModel
 
     directory = Path(directory)

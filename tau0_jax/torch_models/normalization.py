@@ -29,20 +29,24 @@ class Normalizer:
 
     def __init__(self, normalization: dict | None, embodiment: str, where: str = "tau0_config.json"):
         if not normalization:
-            raise ExportFormatError(f"{where}: no normalisation statistics (the model was trained on data "
-                                    "that was not normalised, e.g. synthetic batches)")
+            raise ExportFormatError(
+                f"{where}: no normalisation statistics (the model was trained on data "
+                "that was not normalised, e.g. synthetic batches)"
+            )
         mode, eps = normalization["mode"], float(normalization["eps"])
         tables = normalization["stats"]["stats"]["embodiments"]
         if embodiment not in tables:
-            raise ExportFormatError(f"{where}: no statistics for embodiment {embodiment!r}; "
-                                    f"known: {sorted(tables)}")
+            raise ExportFormatError(f"{where}: no statistics for embodiment {embodiment!r}; known: {sorted(tables)}")
         if mode not in ("mean_std", "quantile"):
             raise ExportFormatError(f"{where}: unknown normalisation mode {mode!r}")
         self.mode, self.embodiment = mode, embodiment
         self.tables: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         for kind in ("action", "state"):
-            s = {k: torch.tensor(v, dtype=torch.float32) for k, v in tables[embodiment][kind].items()
-                 if k in ("mean", "std", "q01", "q99")}
+            s = {
+                k: torch.tensor(v, dtype=torch.float32)
+                for k, v in tables[embodiment][kind].items()
+                if k in ("mean", "std", "q01", "q99")
+            }
             if mode == "mean_std":
                 shift, scale = s["mean"], s["std"] + eps
             else:
@@ -50,7 +54,7 @@ class Normalizer:
             self.tables[kind] = (shift, scale)
 
     @classmethod
-    def from_export(cls, path: str | Path, embodiment: str) -> "Normalizer":
+    def from_export(cls, path: str | Path, embodiment: str) -> Normalizer:
         return cls(read_config(path).get("normalization"), embodiment, str(Path(path) / "tau0_config.json"))
 
     def _table(self, kind: str, x: torch.Tensor):
@@ -58,8 +62,10 @@ class Normalizer:
             raise ValueError(f"kind must be 'action' or 'state', got {kind!r}")
         shift, scale = self.tables[kind]
         if x.shape[-1] != shift.shape[0]:
-            raise ValueError(f"{kind} has {x.shape[-1]} dims (shape {tuple(x.shape)}); the statistics have "
-                             f"{shift.shape[0]} (the unified vector of data_pipeline.schema)")
+            raise ValueError(
+                f"{kind} has {x.shape[-1]} dims (shape {tuple(x.shape)}); the statistics have "
+                f"{shift.shape[0]} (the unified vector of data_pipeline.schema)"
+            )
         return shift.to(x.device), scale.to(x.device)
 
     def normalize(self, x: torch.Tensor, kind: str) -> torch.Tensor:

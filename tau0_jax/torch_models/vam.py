@@ -30,7 +30,7 @@ from tau0_jax.torch_models import backbone as bb
 from tau0_jax.torch_models import layout
 from tau0_jax.torch_models.action_branch import ActionBranch
 
-__all__ = ["Tau0VAM", "ActionKV", "sampling_schedule", "euler_sample"]
+__all__ = ["ActionKV", "Tau0VAM", "euler_sample", "sampling_schedule"]
 
 
 class ActionKV(NamedTuple):
@@ -78,8 +78,9 @@ class Tau0VAM(nn.Module):
     # ------------------------------------------------------------------ loading / saving
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, *, dtype: str | torch.dtype | None = None,
-                        device: str | torch.device = "cpu") -> "Tau0VAM":
+    def from_pretrained(
+        cls, path: str | Path, *, dtype: str | torch.dtype | None = None, device: str | torch.device = "cpu"
+    ) -> Tau0VAM:
         """Load an export directory of kind "vam" (strict: every tensor present, none unexpected)."""
         path = Path(path)
         config = layout.read_config(path, expected_kind="vam")
@@ -87,8 +88,11 @@ class Tau0VAM(nn.Module):
         model = config["model_config"]
         video = model["video"]
         transformer = layout.load_transformer(path / config["components"]["transformer"], video, dtype)
-        action = ActionBranch(model["action"], num_layers=video["num_layers"],
-                              context_dim=video["num_attention_heads"] * video["attention_head_dim"]).to(dtype)
+        action = ActionBranch(
+            model["action"],
+            num_layers=video["num_layers"],
+            context_dim=video["num_attention_heads"] * video["attention_head_dim"],
+        ).to(dtype)
         layout.load_strict(action, path / config["components"]["action_branch"])
         return cls(config, transformer, action.eval()).to(device)
 
@@ -131,14 +135,14 @@ class Tau0VAM(nn.Module):
 
     def forward(self, latents, u_z, text, actions_noisy, u_a, state, state_mask, *, view_mask=None):
         """(v̂_z [B, C, T, H, W], v̂_a [B, H_a, A]) of paper Eq. 2, L_VAM (fp32)."""
-        v_z, v_a = self.forward_candidates(latents, u_z, text, actions_noisy[:, None], u_a[:, None], state,
-                                           state_mask, view_mask=view_mask)
+        v_z, v_a = self.forward_candidates(
+            latents, u_z, text, actions_noisy[:, None], u_a[:, None], state, state_mask, view_mask=view_mask
+        )
         return v_z, v_a[:, 0]
 
     # ------------------------------------------------------------------ action-only sampling
 
-    def build_cache(self, context_latents, text, *, future_noise=None, future_latents=None,
-                    view_mask=None) -> ActionKV:
+    def build_cache(self, context_latents, text, *, future_noise=None, future_latents=None, view_mask=None) -> ActionKV:
         """One video pass over [context (u = 0), future] -> per-block action K/V.
 
         context_latents [B, C, n_context, H, W]; exactly one of future_noise (pure noise at
@@ -148,14 +152,17 @@ class Tau0VAM(nn.Module):
             raise ValueError("build_cache needs exactly one of future_noise or future_latents")
         future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
         if context_latents.ndim != 5 or context_latents.shape[2] != self.n_context:
-            raise ValueError(f"context_latents must be [B, C, n_context={self.n_context}, H, W], "
-                             f"got {tuple(context_latents.shape)}")
+            raise ValueError(
+                f"context_latents must be [B, C, n_context={self.n_context}, H, W], got {tuple(context_latents.shape)}"
+            )
         b, hv = future.shape[0], future.shape[2]
         latents = torch.cat([context_latents, future.to(context_latents.dtype)], dim=2)
         u_z = torch.cat([torch.zeros(b, self.n_context), torch.full((b, hv), u_future)], dim=1).to(latents.device)
-        x, e, e0, context, grid, rope = self._video_stem(latents, u_z, text, view_mask)
-        kv = [block.kv(x) for x, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid),
-                                               self.action.blocks)]
+        x, _e, e0, context, grid, rope = self._video_stem(latents, u_z, text, view_mask)
+        kv = [
+            block.kv(x)
+            for x, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks)
+        ]
         return ActionKV(kv, bb.key_bias_of_views(view_mask, grid))
 
     def action_velocity_from_cache(self, cache: ActionKV, actions_noisy, u_a, state, state_mask):
@@ -167,30 +174,68 @@ class Tau0VAM(nn.Module):
         u_a = u_a.expand(b, n)
         return self.action.forward_from_kv(cache.kv, cache.key_bias, actions_noisy, u_a, state, state_mask)
 
-    def sample_from_cache(self, cache: ActionKV, action_noise, state, state_mask, *, num_steps: int = 10,
-                          shift: float = 1.0, action_mask=None):
+    def sample_from_cache(
+        self,
+        cache: ActionKV,
+        action_noise,
+        state,
+        state_mask,
+        *,
+        num_steps: int = 10,
+        shift: float = 1.0,
+        action_mask=None,
+    ):
         """Euler-sample action chunks [B, N, H_a, A] from pure noise action_noise [B, N, H_a, A]."""
+
         def velocity(a, u):
             return self.action_velocity_from_cache(cache, _mask_actions(a, action_mask), u, state, state_mask)
 
-        out = euler_sample(velocity, _mask_actions(action_noise.float(), action_mask),
-                           sampling_schedule(num_steps, shift).to(action_noise.device))
+        out = euler_sample(
+            velocity,
+            _mask_actions(action_noise.float(), action_mask),
+            sampling_schedule(num_steps, shift).to(action_noise.device),
+        )
         return _mask_actions(out, action_mask)
 
     @torch.no_grad()
-    def sample_actions(self, context_latents, text, state, state_mask, action_noise, future_noise, *,
-                       num_steps: int = 10, shift: float = 1.0, view_mask=None, action_mask=None):
+    def sample_actions(
+        self,
+        context_latents,
+        text,
+        state,
+        state_mask,
+        action_noise,
+        future_noise,
+        *,
+        num_steps: int = 10,
+        shift: float = 1.0,
+        view_mask=None,
+        action_mask=None,
+    ):
         """Action-only deployment (paper §4.3): one cached video pass, then `num_steps` action
         steps. action_noise [B, N, H_a, A], future_noise [B, C, H_v, H, W] -> actions [B, N, H_a, A]."""
         cache = self.build_cache(context_latents, text, future_noise=future_noise, view_mask=view_mask)
-        return self.sample_from_cache(cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift,
-                                      action_mask=action_mask)
+        return self.sample_from_cache(
+            cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
+        )
 
     @torch.no_grad()
-    def sample_actions_future_conditioned(self, context_latents, future_latents, text, state, state_mask,
-                                          action_noise, *, num_steps: int = 10, shift: float = 1.0,
-                                          view_mask=None, action_mask=None):
+    def sample_actions_future_conditioned(
+        self,
+        context_latents,
+        future_latents,
+        text,
+        state,
+        state_mask,
+        action_noise,
+        *,
+        num_steps: int = 10,
+        shift: float = 1.0,
+        view_mask=None,
+        action_mask=None,
+    ):
         """LAR re-query: a clean future [B, C, H_v, H, W] enters at u_z = 0; returns actions [B, N, H_a, A]."""
         cache = self.build_cache(context_latents, text, future_latents=future_latents, view_mask=view_mask)
-        return self.sample_from_cache(cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift,
-                                      action_mask=action_mask)
+        return self.sample_from_cache(
+            cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
+        )

@@ -38,12 +38,12 @@ def _process_file(directory: epath.Path) -> epath.Path:
 class DataStateHandler(ocp.CheckpointHandler):
     """Saves/restores this process's iterator state (a JSON-able dict, or bytes)."""
 
-    def save(self, directory: epath.Path, args: "DataStateSave") -> None:
+    def save(self, directory: epath.Path, args: DataStateSave) -> None:
         state = args.state
         payload = {"bytes": state.decode()} if isinstance(state, bytes) else {"dict": state}
         _process_file(directory).write_text(json.dumps(payload, indent=1))
 
-    def restore(self, directory: epath.Path, args: "DataStateRestore | None" = None) -> Any:
+    def restore(self, directory: epath.Path, args: DataStateRestore | None = None) -> Any:
         path = _process_file(directory)
         if path.exists():
             payload = json.loads(path.read_text())
@@ -54,7 +54,8 @@ class DataStateHandler(ocp.CheckpointHandler):
                 raise FileNotFoundError(
                     f"{path}: no iterator state for this process, and the states of the processes that "
                     f"wrote this checkpoint ({[f.name for f in files]}) differ: resume with the same "
-                    f"process count")
+                    f"process count"
+                )
             payload = payloads[0]
         return payload["bytes"].encode() if "bytes" in payload else payload["dict"]
 
@@ -78,8 +79,12 @@ class DataStateRestore(ocp.args.CheckpointArgs):
 
 def _train_item(state: TrainState) -> dict:
     leaves = jax.tree.leaves(state.opt_state)
-    return {"step": state.step, "rng": state.rng, "skipped": state.skipped,
-            "opt_state": {str(i): x for i, x in enumerate(leaves)}}
+    return {
+        "step": state.step,
+        "rng": state.rng,
+        "skipped": state.skipped,
+        "opt_state": {str(i): x for i, x in enumerate(leaves)},
+    }
 
 
 @dataclasses.dataclass
@@ -98,8 +103,9 @@ class Checkpointer:
 
     def __init__(self, directory: str | os.PathLike, *, keep: int = 3, async_checkpointing: bool = True):
         self.directory = epath.Path(directory).absolute()
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                               enable_async_checkpointing=async_checkpointing)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=async_checkpointing
+        )
         self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=self.ITEMS)
 
     def latest_step(self) -> int | None:
@@ -108,8 +114,9 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self.manager.all_steps())
 
-    def save(self, state: TrainState, *, data_state: Any, config: dict, stats: dict | None = None,
-             force: bool = True) -> bool:
+    def save(
+        self, state: TrainState, *, data_state: Any, config: dict, stats: dict | None = None, force: bool = True
+    ) -> bool:
         step = int(jax.device_get(state.step))
         args = ocp.args.Composite(
             params=ocp.args.StandardSave(state.params),
@@ -125,21 +132,27 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {self.directory}")
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(abstract_state.params),
-            train=ocp.args.StandardRestore(_train_item(abstract_state)),
-            data=DataStateRestore(),
-            config=ocp.args.JsonRestore(),
-            stats=ocp.args.JsonRestore(),
-        ))
+        out = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(abstract_state.params),
+                train=ocp.args.StandardRestore(_train_item(abstract_state)),
+                data=DataStateRestore(),
+                config=ocp.args.JsonRestore(),
+                stats=ocp.args.JsonRestore(),
+            ),
+        )
         train = out["train"]
         treedef = jax.tree.structure(abstract_state.opt_state)
         opt_leaves = [train["opt_state"][str(i)] for i in range(treedef.num_leaves)]
-        state = TrainState(step=train["step"], params=out["params"],
-                           opt_state=jax.tree.unflatten(treedef, opt_leaves),
-                           rng=train["rng"], skipped=train["skipped"])
-        return Restored(state=state, data_state=out["data"], config=out["config"],
-                        stats=out["stats"] or {}, step=step)
+        state = TrainState(
+            step=train["step"],
+            params=out["params"],
+            opt_state=jax.tree.unflatten(treedef, opt_leaves),
+            rng=train["rng"],
+            skipped=train["skipped"],
+        )
+        return Restored(state=state, data_state=out["data"], config=out["config"], stats=out["stats"] or {}, step=step)
 
     def wait(self) -> None:
         self.manager.wait_until_finished()

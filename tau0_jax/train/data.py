@@ -18,13 +18,22 @@ from typing import Any
 
 import numpy as np
 
-from tau0_jax.train import tasks
-from tau0_jax.train.config import ExperimentConfig
+from tau0_jax.configs import ExperimentConfig
+from tau0_jax.models import registry
 
 
 class SyntheticSource:
-    def __init__(self, task: tasks.Task, model_cfg: Any, batch_cfg: Any, *, seed: int, global_batch: int,
-                 process_index: int = 0, process_count: int = 1):
+    def __init__(
+        self,
+        task: registry.ModelKind,
+        model_cfg: Any,
+        batch_cfg: Any,
+        *,
+        seed: int,
+        global_batch: int,
+        process_index: int = 0,
+        process_count: int = 1,
+    ):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} is not divisible by {process_count} processes")
         self.task, self.model_cfg, self.batch_cfg, self.seed = task, model_cfg, batch_cfg, seed
@@ -40,7 +49,7 @@ class SyntheticSource:
         rng = np.random.default_rng([self.seed, self.next_batch])
         batch = self.task.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
         self.next_batch += 1
-        return {k: v[self.offset:self.offset + self.local] for k, v in batch.items()}
+        return {k: v[self.offset : self.offset + self.local] for k, v in batch.items()}
 
     def get_state(self) -> dict:
         return {"next_batch": self.next_batch, "seed": self.seed}
@@ -82,8 +91,10 @@ class LoaderSource:
 def check_batch_shapes(expected: dict, got: dict, where: str) -> None:
     bad = {k: (got.get(k), v) for k, v in expected.items() if tuple(got.get(k) or ()) != tuple(v)}
     if bad:
-        raise ValueError(f"{where}: batch fields do not match the experiment's model/batch config "
-                         "(loader, expected): " + ", ".join(f"{k}: {g} vs {e}" for k, (g, e) in bad.items()))
+        raise ValueError(
+            f"{where}: batch fields do not match the experiment's model/batch config "
+            "(loader, expected): " + ", ".join(f"{k}: {g} vs {e}" for k, (g, e) in bad.items())
+        )
 
 
 def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
@@ -92,16 +103,24 @@ def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
     With a `LoaderConfig`, `train.global_batch` is the batch size (the loader's own
     `global_batch_size` is replaced by it), and the loader's batch shapes must equal what the
     model and `cfg.batch` expect (checked here, before anything is compiled)."""
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     if cfg.data_source == "synthetic":
-        return SyntheticSource(task, cfg.model, cfg.batch, seed=cfg.synthetic.seed,
-                               global_batch=cfg.train.global_batch, process_index=process_index,
-                               process_count=process_count)
+        return SyntheticSource(
+            task,
+            cfg.model,
+            cfg.batch,
+            seed=cfg.synthetic.seed,
+            global_batch=cfg.train.global_batch,
+            process_index=process_index,
+            process_count=process_count,
+        )
     from data_pipeline import loader as grain_loader  # the grain loader (Data pipeline II)
 
     if not isinstance(cfg.data, grain_loader.LoaderConfig):
-        raise TypeError(f"data_source='loader' needs ExperimentConfig.data to be a data_pipeline.loader."
-                        f"LoaderConfig, got {type(cfg.data).__name__}")
+        raise TypeError(
+            f"data_source='loader' needs ExperimentConfig.data to be a data_pipeline.loader."
+            f"LoaderConfig, got {type(cfg.data).__name__}"
+        )
     data_cfg = dataclasses.replace(cfg.data, global_batch_size=cfg.train.global_batch)
     ld = grain_loader.Loader(data_cfg, process_index=process_index, process_count=process_count)
     expected = task.batch_shapes(cfg.model, cfg.batch, cfg.train.global_batch // process_count)

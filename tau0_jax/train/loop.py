@@ -21,9 +21,9 @@ import jax
 import numpy as np
 
 from tau0_jax import configs, sharding
-from tau0_jax.train import tasks
+from tau0_jax.configs import ExperimentConfig
+from tau0_jax.models import registry
 from tau0_jax.train.checkpoint import Checkpointer, restore_params
-from tau0_jax.train.config import ExperimentConfig
 from tau0_jax.train.data import make_source
 from tau0_jax.train.metrics import MetricsWriter, throughput
 from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
@@ -74,26 +74,33 @@ def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpoint
 
 def train(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run (or continue) the experiment until `cfg.train.steps`; returns a summary dict."""
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     tc = cfg.train
     mesh = sharding.make_mesh(cfg.mesh)
-    train_step = make_train_step(cfg.kind, cfg, mesh)
-    ckpt = Checkpointer(os.path.join(tc.run_dir, "checkpoints"), keep=tc.keep_checkpoints,
-                        async_checkpointing=tc.async_checkpointing)
+    train_step = make_train_step(cfg, mesh)
+    ckpt = Checkpointer(
+        os.path.join(tc.run_dir, "checkpoints"), keep=tc.keep_checkpoints, async_checkpointing=tc.async_checkpointing
+    )
     source = make_source(cfg, jax.process_index(), jax.process_count())
     stats = source.stats() if hasattr(source, "stats") else {}
     config_dict = configs.to_dict(cfg)
     state = initial_state(cfg, train_step, ckpt, source)
     step = int(jax.device_get(state.step))
-    writer = MetricsWriter(tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard,
-                           progress_bar=tc.progress_bar)
+    writer = MetricsWriter(tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard, progress_bar=tc.progress_bar)
     preemption = PreemptionFlag()
-    rate = dict(samples_per_step=tc.global_batch, tokens_per_sample=task.tokens_per_sample(cfg.model, cfg.batch),
-                train_flops_per_sample=task.train_flops_per_sample(cfg.model, cfg.batch),
-                num_devices=mesh.devices.size, peak_flops_per_device=tc.peak_flops_per_device)
+    rate = {
+        "samples_per_step": tc.global_batch,
+        "tokens_per_sample": task.tokens_per_sample(cfg.model, cfg.batch),
+        "train_flops_per_sample": task.train_flops_per_sample(cfg.model, cfg.batch),
+        "num_devices": mesh.devices.size,
+        "peak_flops_per_device": tc.peak_flops_per_device,
+    }
     if jax.process_index() == 0:
-        print(f"{cfg.name}: kind={cfg.kind} {sharding.describe(mesh)} step {step}/{tc.steps} "
-              f"global batch {tc.global_batch} x {tc.micro_batches} micro-batches", flush=True)
+        print(
+            f"{cfg.name}: kind={cfg.kind} {sharding.describe(mesh)} step {step}/{tc.steps} "
+            f"global batch {tc.global_batch} x {tc.micro_batches} micro-batches",
+            flush=True,
+        )
     last_time, last_step, metrics, preempted = None, step, {}, False
     try:
         while step < tc.steps:
@@ -120,6 +127,10 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
         ckpt.close()
         writer.close()
         preemption.restore()
-    return {"step": step, "skipped": int(jax.device_get(state.skipped)), "preempted": preempted,
-            "checkpoint_step": ckpt.latest_step(),
-            "metrics": {k: float(v) for k, v in jax.device_get(metrics).items()}}
+    return {
+        "step": step,
+        "skipped": int(jax.device_get(state.skipped)),
+        "preempted": preempted,
+        "checkpoint_step": ckpt.latest_step(),
+        "metrics": {k: float(v) for k, v in jax.device_get(metrics).items()},
+    }

@@ -16,21 +16,37 @@ from typing import Any
 import jax
 
 
-def throughput(*, step_time_s: float, samples_per_step: int, tokens_per_sample: int,
-               train_flops_per_sample: float, num_devices: int, peak_flops_per_device: float) -> dict:
+def throughput(
+    *,
+    step_time_s: float,
+    samples_per_step: int,
+    tokens_per_sample: int,
+    train_flops_per_sample: float,
+    num_devices: int,
+    peak_flops_per_device: float,
+) -> dict:
     """tokens/s, samples/s, achieved model FLOP/s per device and MFU (analytic model FLOPs)."""
-    out = {"step_time_s": step_time_s,
-           "samples_per_s": samples_per_step / step_time_s,
-           "tokens_per_s": samples_per_step * tokens_per_sample / step_time_s,
-           "model_flops_per_s_per_device": samples_per_step * train_flops_per_sample / step_time_s / num_devices}
+    out = {
+        "step_time_s": step_time_s,
+        "samples_per_s": samples_per_step / step_time_s,
+        "tokens_per_s": samples_per_step * tokens_per_sample / step_time_s,
+        "model_flops_per_s_per_device": samples_per_step * train_flops_per_sample / step_time_s / num_devices,
+    }
     if peak_flops_per_device > 0:
         out["mfu"] = out["model_flops_per_s_per_device"] / peak_flops_per_device
     return out
 
 
 class MetricsWriter:
-    def __init__(self, run_dir: str, *, total_steps: int, tensorboard: bool = True,
-                 progress_bar: bool | None = None, stdout: bool = True):
+    def __init__(
+        self,
+        run_dir: str,
+        *,
+        total_steps: int,
+        tensorboard: bool = True,
+        progress_bar: bool | None = None,
+        stdout: bool = True,
+    ):
         self.primary = jax.process_index() == 0
         self.stdout = stdout
         self.jsonl = self.tb = self.bar = None

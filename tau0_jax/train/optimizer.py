@@ -12,12 +12,13 @@ in the train step (`TrainConfig.compute_dtype`), so updates are always applied i
 from __future__ import annotations
 
 import re
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import optax
 
-from tau0_jax.train.config import OptimizerConfig
+from tau0_jax.configs import OptimizerConfig
 
 
 def path_labels(params: Any, fn: Callable[[str], Any]) -> Any:
@@ -44,8 +45,10 @@ def trainable_mask(cfg: OptimizerConfig, params: Any) -> Any:
 
     mask = path_labels(params, trainable)
     if not any(jax.tree.leaves(mask)):
-        raise ValueError(f"optimizer: train_patterns={cfg.train_patterns} / freeze_patterns="
-                         f"{cfg.freeze_patterns} leave no trainable parameter")
+        raise ValueError(
+            f"optimizer: train_patterns={cfg.train_patterns} / freeze_patterns="
+            f"{cfg.freeze_patterns} leave no trainable parameter"
+        )
     return mask
 
 
@@ -61,11 +64,16 @@ def schedule(cfg: OptimizerConfig, total_steps: int) -> optax.Schedule:
             return optax.constant_schedule(cfg.learning_rate)
         return optax.join_schedules(
             [optax.linear_schedule(0.0, cfg.learning_rate, warmup), optax.constant_schedule(cfg.learning_rate)],
-            [warmup])
+            [warmup],
+        )
     decay = cfg.decay_steps or max(total_steps - warmup, 1)
     return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=cfg.learning_rate, warmup_steps=warmup,
-        decay_steps=warmup + decay, end_value=cfg.learning_rate * cfg.end_lr_fraction)
+        init_value=0.0,
+        peak_value=cfg.learning_rate,
+        warmup_steps=warmup,
+        decay_steps=warmup + decay,
+        end_value=cfg.learning_rate * cfg.end_lr_fraction,
+    )
 
 
 def make_optimizer(cfg: OptimizerConfig, params: Any, total_steps: int) -> optax.GradientTransformation:
@@ -74,8 +82,14 @@ def make_optimizer(cfg: OptimizerConfig, params: Any, total_steps: int) -> optax
     Frozen parameters go through `optax.set_to_zero` inside `multi_transform`, so they carry
     no Adam moments at all (the memory of a frozen video branch is just its weights).
     """
-    adamw = optax.adamw(schedule(cfg, total_steps), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                        weight_decay=cfg.weight_decay, mask=decay_mask(cfg, params))
+    adamw = optax.adamw(
+        schedule(cfg, total_steps),
+        b1=cfg.b1,
+        b2=cfg.b2,
+        eps=cfg.eps,
+        weight_decay=cfg.weight_decay,
+        mask=decay_mask(cfg, params),
+    )
     tx = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), adamw) if cfg.clip_norm > 0 else adamw
     labels = jax.tree.map(lambda t: "train" if t else "frozen", trainable_mask(cfg, params))
     if all(label == "train" for label in jax.tree.leaves(labels)):

@@ -15,12 +15,12 @@ import jax
 import numpy as np
 from jax.sharding import Mesh
 
-from tau0_jax.train import tasks
-from tau0_jax.train.config import ExperimentConfig
+from tau0_jax.configs import ExperimentConfig
+from tau0_jax.models import registry
 from tau0_jax.train.state import abstract_sharded_state
 from tau0_jax.train.step import make_train_step
 
-GiB = 1024 ** 3
+GiB = 1024**3
 
 
 def per_device_bytes(tree: Any) -> int:
@@ -40,8 +40,8 @@ def _cost(compiled) -> dict:
 
 
 def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
-    task = tasks.get(cfg.kind)
-    train_step = make_train_step(cfg.kind, cfg, mesh)
+    task = registry.trainable(cfg.kind)
+    train_step = make_train_step(cfg, mesh)
     abstract = abstract_sharded_state(cfg, train_step.tx, mesh)
     compiled = train_step.lower(abstract).compile()
     mem = compiled.memory_analysis()
@@ -72,19 +72,23 @@ def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
 
 
 def format_report(r: dict[str, Any]) -> list[str]:
-    g = lambda b: f"{b / GiB:.4g} GiB" if b >= GiB / 100 else f"{b / 1024 ** 2:.4g} MiB"  # noqa: E731
+    g = lambda b: f"{b / GiB:.4g} GiB" if b >= GiB / 100 else f"{b / 1024**2:.4g} MiB"
     return [
         f"mesh: {r['mesh']} ({r['devices']} devices)",
         f"remat policy: {r['remat']}   compute dtype: {r['compute_dtype'] or 'model default'}",
-        f"global batch {r['global_batch']} = {r['micro_batches']} micro-batches; "
-        f"per-device micro-batch {r['per_device_micro_batch']:g} samples x {r['tokens_per_sample']} tokens",
+        (
+            f"global batch {r['global_batch']} = {r['micro_batches']} micro-batches; "
+            f"per-device micro-batch {r['per_device_micro_batch']:g} samples x {r['tokens_per_sample']} tokens"
+        ),
         f"parameters per device:        {g(r['param_bytes'])}",
         f"optimizer state per device:   {g(r['opt_state_bytes'])}",
         f"batch per device:             {g(r['batch_bytes'])}",
         f"activations/temporaries:      {g(r['temp_bytes'])}",
         f"arguments {g(r['argument_bytes'])}, outputs {g(r['output_bytes'])}, donated aliases {g(r['alias_bytes'])}",
-        f"FLOPs per step per device:    {r['model_flops_per_device']:.4g} (analytic model FLOPs); "
-        f"XLA cost analysis {r['compiled_flops_per_device']:.4g} (counts each loop body once: "
-        "the layer and micro-batch scans are not multiplied out)",
+        (
+            f"FLOPs per step per device:    {r['model_flops_per_device']:.4g} (analytic model FLOPs); "
+            f"XLA cost analysis {r['compiled_flops_per_device']:.4g} (counts each loop body once: "
+            "the layer and micro-batch scans are not multiplied out)"
+        ),
         f"per-device peak memory: {r['peak_bytes'] / GiB:.4g} GiB",
     ]

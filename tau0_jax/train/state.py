@@ -21,8 +21,8 @@ from jax.sharding import Mesh
 
 from tau0_jax import params as P
 from tau0_jax import sharding
-from tau0_jax.train import tasks
-from tau0_jax.train.config import ExperimentConfig
+from tau0_jax.configs import ExperimentConfig
+from tau0_jax.models import registry
 from tau0_jax.train.optimizer import make_optimizer
 
 
@@ -37,19 +37,24 @@ class TrainState:
 
 def make_tx(cfg: ExperimentConfig) -> optax.GradientTransformation:
     """The optimiser for this experiment's params (built on abstract params: nothing allocated)."""
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     abstract = P.abstract_params(task.init_boxed, cfg.model)
     return make_optimizer(cfg.optimizer, abstract, cfg.train.steps)
 
 
 def _init_fn(cfg: ExperimentConfig, tx: optax.GradientTransformation):
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
 
     def init(seed_key: jax.Array) -> TrainState:
         init_key, state_key = jax.random.split(seed_key)
         params = P.unbox(task.init_boxed(cfg.model, init_key))
-        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                          rng=state_key, skipped=jnp.zeros((), jnp.int32))
+        return TrainState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            opt_state=tx.init(params),
+            rng=state_key,
+            skipped=jnp.zeros((), jnp.int32),
+        )
 
     return init
 
@@ -65,20 +70,28 @@ def abstract_state(cfg: ExperimentConfig, tx: optax.GradientTransformation) -> T
 
 def state_shardings(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh) -> TrainState:
     """NamedShardings for every leaf of the train state."""
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     param_sh = P.shardings(task.init_boxed, cfg.model, mesh)
     abstract = abstract_state(cfg, tx)
     rep = sharding.replicated(mesh)
-    opt_sh = optax.tree_map_params(tx, lambda _, s: s, abstract.opt_state, param_sh,
-                                   transform_non_params=lambda _: rep,
-                                   is_leaf=lambda x: isinstance(x, optax.MaskedNode))
+    opt_sh = optax.tree_map_params(
+        tx,
+        lambda _, s: s,
+        abstract.opt_state,
+        param_sh,
+        transform_non_params=lambda _: rep,
+        is_leaf=lambda x: isinstance(x, optax.MaskedNode),
+    )
     return TrainState(step=rep, params=param_sh, opt_state=opt_sh, rng=rep, skipped=rep)
 
 
 def abstract_sharded_state(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh) -> TrainState:
     """ShapeDtypeStructs carrying their shardings: the restore target and AOT-compile input."""
-    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                        abstract_state(cfg, tx), state_shardings(cfg, tx, mesh))
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+        abstract_state(cfg, tx),
+        state_shardings(cfg, tx, mesh),
+    )
 
 
 def init_state(cfg: ExperimentConfig, mesh: Mesh, tx: optax.GradientTransformation | None = None) -> TrainState:

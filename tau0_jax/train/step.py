@@ -1,7 +1,7 @@
 """The train step, the same code for every kind: loss -> grads (accumulated over micro-batches
 with `lax.scan`) -> AdamW update, with non-finite steps skipped.
 
-    make_train_step(kind, cfg, mesh) -> TrainStep;   state, metrics = train_step(state, batch)
+    make_train_step(cfg, mesh) -> TrainStep;   state, metrics = train_step(state, batch)
 
 Gradient accumulation: the global batch [B, ...] is split into k micro-batches of B/k
 (sample j goes to micro-batch j mod k, so each device keeps its own rows and no data moves),
@@ -24,8 +24,8 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from tau0_jax import sharding
-from tau0_jax.train import tasks
-from tau0_jax.train.config import ExperimentConfig
+from tau0_jax.configs import ExperimentConfig
+from tau0_jax.models import registry
 from tau0_jax.train.optimizer import schedule
 from tau0_jax.train.state import TrainState, make_tx, state_shardings
 
@@ -35,8 +35,7 @@ def cast_for_compute(params: Any, dtype: str | None) -> Any:
     if dtype is None:
         return params
     dt = jnp.dtype(dtype)
-    return jax.tree.map(lambda p: p.astype(dt) if p.ndim >= 2 and jnp.issubdtype(p.dtype, jnp.floating) else p,
-                        params)
+    return jax.tree.map(lambda p: p.astype(dt) if p.ndim >= 2 and jnp.issubdtype(p.dtype, jnp.floating) else p, params)
 
 
 def split_micro_batches(batch: dict, k: int, mesh: Mesh) -> dict:
@@ -48,13 +47,14 @@ def split_micro_batches(batch: dict, k: int, mesh: Mesh) -> dict:
         y = x.reshape((x.shape[0] // k, k) + x.shape[1:]).swapaxes(0, 1)
         lead = sharding.batch_sharding(mesh, x.ndim).spec[0]
         return jax.lax.with_sharding_constraint(
-            y, NamedSharding(mesh, PartitionSpec(None, lead, *([None] * (x.ndim - 1)))))
+            y, NamedSharding(mesh, PartitionSpec(None, lead, *([None] * (x.ndim - 1))))
+        )
 
     return jax.tree.map(split, batch)
 
 
 def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh, param_shardings: Any):
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     loss_fn = task.loss
     k = cfg.train.micro_batches
     lr_schedule = schedule(cfg.optimizer, cfg.train.steps)
@@ -75,10 +75,12 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
             first = jax.tree.map(lambda x: x[0], micro)
             _, metrics_shape, _ = jax.eval_shape(loss_and_grad, state.params, first, rng)
             # the fp32 gradient accumulator lives in the params' shardings (never replicated)
-            shard_like_params = lambda g: jax.lax.with_sharding_constraint(g, param_shardings)  # noqa: E731
-            zeros = (jnp.zeros((), jnp.float32),
-                     jax.tree.map(lambda m: jnp.zeros(m.shape, jnp.float32), metrics_shape),
-                     shard_like_params(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), state.params)))
+            shard_like_params = lambda g: jax.lax.with_sharding_constraint(g, param_shardings)
+            zeros = (
+                jnp.zeros((), jnp.float32),
+                jax.tree.map(lambda m: jnp.zeros(m.shape, jnp.float32), metrics_shape),
+                shard_like_params(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), state.params)),
+            )
 
             def body(acc, xs):
                 i, mb = xs
@@ -94,15 +96,21 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
-        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
         new_state = state.replace(
             step=state.step + 1,
             params=keep(new_params, state.params),
             opt_state=keep(new_opt, state.opt_state),
             skipped=state.skipped + jnp.where(finite, 0, 1).astype(jnp.int32),
         )
-        metrics = {**metrics, "loss": loss, "grad_norm": grad_norm, "lr": lr_schedule(state.step - state.skipped),
-                   "skipped": new_state.skipped, "step_finite": finite.astype(jnp.float32)}
+        metrics = {
+            **metrics,
+            "loss": loss,
+            "grad_norm": grad_norm,
+            "lr": lr_schedule(state.step - state.skipped),
+            "skipped": new_state.skipped,
+            "step_finite": finite.astype(jnp.float32),
+        }
         return new_state, metrics
 
     return step
@@ -125,7 +133,7 @@ class TrainStep:
 
     def batch_spec(self) -> dict:
         """Abstract global batch (with shardings) for AOT compilation."""
-        spec = tasks.get(self.cfg.kind).batch_spec(self.cfg.model, self.cfg.batch, self.cfg.train.global_batch)
+        spec = registry.trainable(self.cfg.kind).batch_spec(self.cfg.model, self.cfg.batch, self.cfg.train.global_batch)
         return {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=self.batch_shardings[k]) for k, v in spec.items()}
 
     def lower(self, abstract_state: TrainState):
@@ -133,20 +141,18 @@ class TrainStep:
             return self.jitted.lower(abstract_state, self.batch_spec())
 
 
-def make_train_step(kind: str, cfg: ExperimentConfig, mesh: Mesh,
-                    tx: optax.GradientTransformation | None = None) -> TrainStep:
-    """The jit-compiled step of task `kind` for experiment `cfg` on `mesh`."""
-    if kind != cfg.kind:
-        cfg = dataclasses.replace(cfg, kind=kind)
-    task = tasks.get(kind)
-    if not isinstance(cfg.model, task.config_class):
-        raise TypeError(f"kind {kind!r} trains a {task.config_class.__name__}, but the experiment's model "
-                        f"config is a {type(cfg.model).__name__}")
+def make_train_step(cfg: ExperimentConfig, mesh: Mesh, tx: optax.GradientTransformation | None = None) -> TrainStep:
+    """The jit-compiled step of experiment `cfg` (its model kind, `cfg.kind`) on `mesh`."""
+    task = registry.trainable(cfg.kind)
     tx = tx or make_tx(cfg)
     st_sh = state_shardings(cfg, tx, mesh)
     spec = task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch)
     b_sh = {k: sharding.batch_sharding(mesh, len(v.shape)) for k, v in spec.items()}
     rep = sharding.replicated(mesh)
-    jitted = jax.jit(_train_step(cfg, tx, mesh, st_sh.params), in_shardings=(st_sh, b_sh), out_shardings=(st_sh, rep),
-                     donate_argnums=(0,))
+    jitted = jax.jit(
+        _train_step(cfg, tx, mesh, st_sh.params),
+        in_shardings=(st_sh, b_sh),
+        out_shardings=(st_sh, rep),
+        donate_argnums=(0,),
+    )
     return TrainStep(cfg=cfg, mesh=mesh, tx=tx, state_shardings=st_sh, batch_shardings=b_sh, jitted=jitted)

@@ -17,11 +17,21 @@ CFG = VAEConfig.tiny()
 
 
 def _diffusers_kwargs(cfg):
-    return dict(base_dim=cfg.base_dim, decoder_base_dim=cfg.decoder_base_dim, z_dim=cfg.z_dim,
-                dim_mult=list(cfg.dim_mult), num_res_blocks=cfg.num_res_blocks,
-                temperal_downsample=list(cfg.temperal_downsample), latents_mean=list(cfg.latents_mean),
-                latents_std=list(cfg.latents_std), is_residual=True, in_channels=cfg.in_channels,
-                out_channels=cfg.out_channels, patch_size=cfg.patch_size, scale_factor_spatial=16)
+    return {
+        "base_dim": cfg.base_dim,
+        "decoder_base_dim": cfg.decoder_base_dim,
+        "z_dim": cfg.z_dim,
+        "dim_mult": list(cfg.dim_mult),
+        "num_res_blocks": cfg.num_res_blocks,
+        "temperal_downsample": list(cfg.temperal_downsample),
+        "latents_mean": list(cfg.latents_mean),
+        "latents_std": list(cfg.latents_std),
+        "is_residual": True,
+        "in_channels": cfg.in_channels,
+        "out_channels": cfg.out_channels,
+        "patch_size": cfg.patch_size,
+        "scale_factor_spatial": 16,
+    }
 
 
 @pytest.fixture(scope="module")

@@ -11,15 +11,17 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models"))
-from wan_reference import random_diffusers_model, run_diffusers  # noqa: E402
+from wan_reference import random_diffusers_model, run_diffusers
 
-from tau0_jax import cli  # noqa: E402
-from tau0_jax import params as P  # noqa: E402
-from tau0_jax import sharding  # noqa: E402
-from tau0_jax.configs import WanConfig  # noqa: E402
-from tau0_jax.convert import safetensors_io as st  # noqa: E402
-from tau0_jax.convert import wan as convert  # noqa: E402
-from tau0_jax.models import wan  # noqa: E402
+from tau0_jax import (
+    cli,
+    sharding,
+)
+from tau0_jax import params as P
+from tau0_jax.configs import WanConfig
+from tau0_jax.convert import safetensors_io as st
+from tau0_jax.convert import wan as convert
+from tau0_jax.models import wan
 
 CFG = WanConfig.tiny()
 
@@ -74,8 +76,9 @@ def test_wan_names_agree_with_diffusers_own_converter(model):
     from diffusers.loaders.single_file_utils import convert_wan_transformer_to_diffusers
 
     params = _random_params(CFG, seed=1)
-    via_diffusers = convert_wan_transformer_to_diffusers({k: torch.from_numpy(v)
-                                                          for k, v in convert.to_wan(params, CFG).items()})
+    via_diffusers = convert_wan_transformer_to_diffusers(
+        {k: torch.from_numpy(v) for k, v in convert.to_wan(params, CFG).items()}
+    )
     direct = convert.to_diffusers(params, CFG)
     assert set(via_diffusers) == set(direct)
     for k, v in direct.items():
@@ -149,10 +152,22 @@ def test_cli_converts_wan_checkpoint_into_fsdp_shardings(tmp_path, model):
     reference = convert.from_diffusers(model.state_dict(), CFG)
     src = tmp_path / "wan"
     st.write_dir(convert.to_wan(reference, CFG), src, basename="diffusion_pytorch_model", max_shard_bytes=30_000)
-    (src / "config.json").write_text(json.dumps({
-        "dim": CFG.dim, "num_heads": CFG.num_attention_heads, "in_dim": CFG.in_channels,
-        "out_dim": CFG.out_channels, "ffn_dim": CFG.ffn_dim, "freq_dim": CFG.freq_dim,
-        "num_layers": CFG.num_layers, "eps": CFG.eps, "text_len": CFG.text_len, "text_dim": CFG.text_dim}))
+    (src / "config.json").write_text(
+        json.dumps(
+            {
+                "dim": CFG.dim,
+                "num_heads": CFG.num_attention_heads,
+                "in_dim": CFG.in_channels,
+                "out_dim": CFG.out_channels,
+                "ffn_dim": CFG.ffn_dim,
+                "freq_dim": CFG.freq_dim,
+                "num_layers": CFG.num_layers,
+                "eps": CFG.eps,
+                "text_len": CFG.text_len,
+                "text_dim": CFG.text_dim,
+            }
+        )
+    )
     out = tmp_path / "orbax"
     assert cli.main(["convert-wan", "--from", "wan", "--in", str(src), "--out", str(out), "--fsdp", "2"]) == 0
     mesh = sharding.make_mesh(sharding.MeshConfig(data=1, fsdp=2, tensor=1))

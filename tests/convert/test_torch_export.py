@@ -26,8 +26,8 @@ from tau0_jax.convert import wan as wan_convert
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models import acvs, reward_head, vam, wan
 from tau0_jax.torch_models import from_pretrained, layout
-from tau0_jax.torch_models.acvs import ActionConditioning, Tau0ACVS
 from tau0_jax.torch_models.action_branch import ActionBranch
+from tau0_jax.torch_models.acvs import ActionConditioning, Tau0ACVS
 from tau0_jax.torch_models.normalization import Normalizer
 from tau0_jax.torch_models.vam import Tau0VAM
 
@@ -73,7 +73,8 @@ def bitwise_equal(a, b) -> bool:
     fa, fb = P.flatten(a), P.flatten(b)
     return set(fa) == set(fb) and all(
         np.asarray(fa[k]).dtype == np.asarray(fb[k]).dtype and np.array_equal(np.asarray(fa[k]), np.asarray(fb[k]))
-        for k in fa)
+        for k in fa
+    )
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +82,13 @@ def inputs():
     rng = np.random.default_rng(0)
     c = VAM_CFG.video.in_channels
     u_future = rng.uniform(0.05, 1.0, (B, 2))
-    return dict(
-        latents=rng.standard_normal((B, 4, H, W, c)).astype(np.float32),
-        u_z=np.concatenate([np.zeros((B, 2)), u_future], 1).astype(np.float32),
-        text=rng.standard_normal((B, 5, VAM_CFG.video.text_dim)).astype(np.float32),
-        view_mask=np.array([[1, 1], [1, 0]], np.float32),
-        rng=rng,
-    )
+    return {
+        "latents": rng.standard_normal((B, 4, H, W, c)).astype(np.float32),
+        "u_z": np.concatenate([np.zeros((B, 2)), u_future], 1).astype(np.float32),
+        "text": rng.standard_normal((B, 5, VAM_CFG.video.text_dim)).astype(np.float32),
+        "view_mask": np.array([[1, 1], [1, 0]], np.float32),
+        "rng": rng,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -116,10 +117,12 @@ def acvs_export(tmp_path_factory):
 def _vam_action_inputs(rng, candidates=None):
     a = VAM_CFG.action
     lead = (B,) if candidates is None else (B, candidates)
-    return dict(actions=rng.standard_normal((*lead, a.horizon, a.action_dim)).astype(np.float32),
-                u_a=rng.uniform(0.05, 1.0, lead).astype(np.float32),
-                state=rng.standard_normal((B, a.state_dim)).astype(np.float32),
-                state_mask=np.array([[1, 1, 0, 1], [1, 0, 1, 1]], np.float32))
+    return {
+        "actions": rng.standard_normal((*lead, a.horizon, a.action_dim)).astype(np.float32),
+        "u_a": rng.uniform(0.05, 1.0, lead).astype(np.float32),
+        "state": rng.standard_normal((B, a.state_dim)).astype(np.float32),
+        "state_mask": np.array([[1, 1, 0, 1], [1, 0, 1, 1]], np.float32),
+    }
 
 
 def test_vam_velocities_match_jax(vam_export, inputs):
@@ -127,11 +130,29 @@ def test_vam_velocities_match_jax(vam_export, inputs):
     assert isinstance(model, Tau0VAM)
     x = inputs
     a = _vam_action_inputs(np.random.default_rng(1))
-    v_z, v_a = vam_forward(VAM_CFG, params, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
-                           a["state_mask"], view_mask=x["view_mask"])
+    v_z, v_a = vam_forward(
+        VAM_CFG,
+        params,
+        x["latents"],
+        x["u_z"],
+        x["text"],
+        a["actions"],
+        a["u_a"],
+        a["state"],
+        a["state_mask"],
+        view_mask=x["view_mask"],
+    )
     with torch.no_grad():
-        tz, ta = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(a["actions"]), t(a["u_a"]),
-                       t(a["state"]), t(a["state_mask"]), view_mask=t(x["view_mask"]))
+        tz, ta = model(
+            to_torch_latents(x["latents"]),
+            t(x["u_z"]),
+            t(x["text"]),
+            t(a["actions"]),
+            t(a["u_a"]),
+            t(a["state"]),
+            t(a["state_mask"]),
+            view_mask=t(x["view_mask"]),
+        )
     assert tz.shape == (B, VAM_CFG.video.out_channels, 4, H, W) and ta.dtype == torch.float32
     close(to_jax_latents(tz), v_z)
     close(ta.numpy(), v_a)
@@ -145,13 +166,32 @@ def test_vam_action_only_sampling_matches_jax(vam_export, inputs):
     future_noise = rng.standard_normal((B, 2, H, W, VAM_CFG.video.in_channels)).astype(np.float32)
     action_mask = np.ones_like(action_noise)
     action_mask[..., -1] = 0  # a dim the embodiment lacks stays 0
-    ctx = x["latents"][:, :VAM_CFG.n_context]
-    kw = dict(num_steps=4, shift=5.0)
-    ref = sample_actions(VAM_CFG, params, ctx, x["text"], a["state"], a["state_mask"], action_noise,
-                                       future_noise, view_mask=x["view_mask"], action_mask=action_mask, **kw)
-    out = model.sample_actions(to_torch_latents(ctx), t(x["text"]), t(a["state"]), t(a["state_mask"]),
-                               t(action_noise), to_torch_latents(future_noise), view_mask=t(x["view_mask"]),
-                               action_mask=t(action_mask), **kw)
+    ctx = x["latents"][:, : VAM_CFG.n_context]
+    kw = {"num_steps": 4, "shift": 5.0}
+    ref = sample_actions(
+        VAM_CFG,
+        params,
+        ctx,
+        x["text"],
+        a["state"],
+        a["state_mask"],
+        action_noise,
+        future_noise,
+        view_mask=x["view_mask"],
+        action_mask=action_mask,
+        **kw,
+    )
+    out = model.sample_actions(
+        to_torch_latents(ctx),
+        t(x["text"]),
+        t(a["state"]),
+        t(a["state_mask"]),
+        t(action_noise),
+        to_torch_latents(future_noise),
+        view_mask=t(x["view_mask"]),
+        action_mask=t(action_mask),
+        **kw,
+    )
     assert out.shape == action_noise.shape and np.all(out.numpy()[..., -1] == 0)
     close(out.numpy(), ref)
     assert np.abs(np.asarray(ref) - action_noise).max() > 0.1  # the sampler really moved
@@ -166,11 +206,29 @@ def test_acvs_velocities_match_jax(acvs_export, inputs):
     action_mask = (rng.uniform(size=shape) > 0.2).astype(np.float32)
     rewards = rng.standard_normal((B, ACVS_CFG.action_horizon)).astype(np.float32)
     u_r = rng.uniform(0.05, 1.0, (B,)).astype(np.float32)
-    v_z, v_r = acvs_forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, action_mask, rewards, u_r,
-                            view_mask=x["view_mask"])
+    v_z, v_r = acvs_forward(
+        ACVS_CFG,
+        params,
+        x["latents"],
+        x["u_z"],
+        x["text"],
+        actions,
+        action_mask,
+        rewards,
+        u_r,
+        view_mask=x["view_mask"],
+    )
     with torch.no_grad():
-        tz, tr = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(actions), t(action_mask),
-                       t(rewards), t(u_r), view_mask=t(x["view_mask"]))
+        tz, tr = model(
+            to_torch_latents(x["latents"]),
+            t(x["u_z"]),
+            t(x["text"]),
+            t(actions),
+            t(action_mask),
+            t(rewards),
+            t(u_r),
+            view_mask=t(x["view_mask"]),
+        )
     close(to_jax_latents(tz), v_z)
     close(tr.numpy(), v_r)
 
@@ -179,6 +237,7 @@ def test_transformer_dir_is_a_plain_diffusers_model(vam_export, inputs, tmp_path
     """OUT/transformer loads with WanTransformer3DModel.from_pretrained (also sharded) and its
     own forward equals wan.forward of params["video"]."""
     from diffusers import WanTransformer3DModel
+
     params, _, _ = vam_export
     out = te.export_params(tmp_path / "sharded", "vam", VAM_CFG, params, max_shard_bytes=20_000)
     files = sorted(p.name for p in (out / "transformer").iterdir())
@@ -198,8 +257,14 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
     x = inputs
     a = _vam_action_inputs(np.random.default_rng(4), candidates=2)
     future = np.random.default_rng(5).standard_normal((B, 2, H, W, VAM_CFG.video.in_channels)).astype(np.float32)
-    args = dict(ctx=to_torch_latents(x["latents"][:, :2]), text=t(x["text"]), state=t(a["state"]),
-                state_mask=t(a["state_mask"]), noise=t(a["actions"]), future=to_torch_latents(future))
+    args = {
+        "ctx": to_torch_latents(x["latents"][:, :2]),
+        "text": t(x["text"]),
+        "state": t(a["state"]),
+        "state_mask": t(a["state_mask"]),
+        "noise": t(a["actions"]),
+        "future": to_torch_latents(future),
+    }
     save_file({k: v.contiguous() for k, v in args.items()}, str(tmp_path / "inputs.safetensors"))
     script = (
         "import sys; sys.modules['jax'] = None; sys.modules['flax'] = None\n"
@@ -208,14 +273,17 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
         f"m = from_pretrained({str(out)!r}); i = load_file({str(tmp_path / 'inputs.safetensors')!r})\n"
         "a = m.sample_actions(i['ctx'], i['text'], i['state'], i['state_mask'], i['noise'], i['future'], num_steps=3)\n"
         f"save_file({{'a': a}}, {str(tmp_path / 'out.safetensors')!r})\n"
-        "assert not [k for k in sys.modules if k.split('.')[0] in ('jax', 'flax', 'orbax') and sys.modules[k]]\n")
+        "assert not [k for k in sys.modules if k.split('.')[0] in ('jax', 'flax', 'orbax') and sys.modules[k]]\n"
+    )
     env = {**os.environ, "PYTHONPATH": REPO}
-    res = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     got = load_file(str(tmp_path / "out.safetensors"))["a"]
-    want = model.sample_actions(args["ctx"], args["text"], args["state"], args["state_mask"], args["noise"],
-                                args["future"], num_steps=3)
+    want = model.sample_actions(
+        args["ctx"], args["text"], args["state"], args["state_mask"], args["noise"], args["future"], num_steps=3
+    )
     torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
@@ -250,12 +318,19 @@ def test_torch_loading_is_strict(vam_export, acvs_export, tmp_path):
     v, a = layout.read_config(vout)["model_config"], layout.read_config(aout)["model_config"]
     d = VAM_CFG.video.dim
     modules = {
-        vout / "transformer": WanTransformer3DModel.from_config(WanTransformer3DModel.load_config(vout / "transformer")),
+        vout / "transformer": WanTransformer3DModel.from_config(
+            WanTransformer3DModel.load_config(vout / "transformer")
+        ),
         vout / "action_branch": ActionBranch(v["action"], num_layers=VAM_CFG.video.num_layers, context_dim=d),
         aout / "action_conditioning": ActionConditioning(
-            2 * ACVS_CFG.actions_per_frame * ACVS_CFG.action_dim, ACVS_CFG.video.dim, a["psi_d_hidden"],
-            a["psi_6d_hidden"]),
-        aout / "reward_head": WanTransformer3DModel.from_config(WanTransformer3DModel.load_config(aout / "reward_head")),
+            2 * ACVS_CFG.actions_per_frame * ACVS_CFG.action_dim,
+            ACVS_CFG.video.dim,
+            a["psi_d_hidden"],
+            a["psi_6d_hidden"],
+        ),
+        aout / "reward_head": WanTransformer3DModel.from_config(
+            WanTransformer3DModel.load_config(aout / "reward_head")
+        ),
     }
     for directory, module in modules.items():
         tensors = layout.read_tensors(directory)
@@ -270,8 +345,11 @@ def test_torch_loading_is_strict(vam_export, acvs_export, tmp_path):
     tensors["blocks.0.extra.weight"] = torch.zeros(1)
     del tensors["blocks.1.cross_attn.norm_k.weight"]
     save_file(tensors, str(file))
-    with pytest.raises(layout.ExportFormatError, match=r"(?s)missing: blocks\.1\.cross_attn\.norm_k\.weight.*"
-                                                       r"unexpected: blocks\.0\.extra\.weight"):
+    with pytest.raises(
+        layout.ExportFormatError,
+        match=r"(?s)missing: blocks\.1\.cross_attn\.norm_k\.weight.*"
+        r"unexpected: blocks\.0\.extra\.weight",
+    ):
         from_pretrained(broken)
     with pytest.raises(te.ExportError, match=r"(?s)action_branch.*missing: blocks\.1\.cross_attn\.norm_k\.weight"):
         te.load_export(broken)
@@ -295,8 +373,9 @@ def test_bfloat16_export(vam_export, acvs_export, inputs, tmp_path):
     rewards, u_r = rng.standard_normal((B, ACVS_CFG.action_horizon)).astype(np.float32), np.full((B,), 0.5, np.float32)
     v_z, v_r = acvs_forward(ACVS_CFG, params, x["latents"], x["u_z"], x["text"], actions, mask, rewards, u_r)
     with torch.no_grad():
-        tz, tr = model(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(actions), t(mask), t(rewards),
-                       t(u_r))
+        tz, tr = model(
+            to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(actions), t(mask), t(rewards), t(u_r)
+        )
     err_z, err_r = close(to_jax_latents(tz), v_z, tol=5e-2), close(tr.numpy(), v_r, tol=5e-2)
     assert max(err_z, err_r) > 1e-4  # it really ran in bf16 (fp32 agrees to ~1e-6)
     # bf16 back to JAX: the bf16-rounded values, in the config's fp32 param dtype
@@ -308,11 +387,19 @@ def test_bfloat16_export(vam_export, acvs_export, inputs, tmp_path):
     vmodel = from_pretrained(vout)
     assert all(p.dtype == torch.bfloat16 for p in vmodel.action.parameters())
     a = _vam_action_inputs(rng)
-    v_z, v_a = vam_forward(VAM_CFG, vparams, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"],
-                           a["state_mask"])
+    v_z, v_a = vam_forward(
+        VAM_CFG, vparams, x["latents"], x["u_z"], x["text"], a["actions"], a["u_a"], a["state"], a["state_mask"]
+    )
     with torch.no_grad():
-        _, ta = vmodel(to_torch_latents(x["latents"]), t(x["u_z"]), t(x["text"]), t(a["actions"]), t(a["u_a"]),
-                       t(a["state"]), t(a["state_mask"]))
+        _, ta = vmodel(
+            to_torch_latents(x["latents"]),
+            t(x["u_z"]),
+            t(x["text"]),
+            t(a["actions"]),
+            t(a["u_a"]),
+            t(a["state"]),
+            t(a["state_mask"]),
+        )
     close(ta.numpy(), v_a, tol=5e-2)
 
 
@@ -333,13 +420,18 @@ def test_wrong_kind_and_mismatched_config_are_named(vam_export, acvs_export, tmp
         return d
 
     layers = edited("layers", lambda m: m["video"].update(num_layers=3))
-    with pytest.raises(layout.ExportFormatError, match=r"transformer/config.json does not match.*num_layers: "
-                                                       r"config.json 2 vs tau0_config.json 3"):
+    with pytest.raises(
+        layout.ExportFormatError,
+        match=r"transformer/config.json does not match.*num_layers: "
+        r"config.json 2 vs tau0_config.json 3",
+    ):
         from_pretrained(layers)
     with pytest.raises(layout.ExportFormatError, match="num_layers: config.json 2 vs tau0_config.json 3"):
         te.load_export(layers)
     ffn = edited("ffn", lambda m: m["action"].update(ffn_dim=48))
-    with pytest.raises(layout.ExportFormatError, match=r"mis-shaped: blocks\.0\.ffn_0\.bias: \(32,\) \(model \(48,\)\)"):
+    with pytest.raises(
+        layout.ExportFormatError, match=r"mis-shaped: blocks\.0\.ffn_0\.bias: \(32,\) \(model \(48,\)\)"
+    ):
         from_pretrained(ffn)
     with pytest.raises(te.ExportError, match=r"mis-shaped: blocks\.0\.ffn_0\.bias: \(32,\) \(config \(48,\)\)"):
         te.load_export(ffn)
@@ -353,11 +445,15 @@ def test_wrong_kind_and_mismatched_config_are_named(vam_export, acvs_export, tmp
 def _train_state(kind, model_cfg, params=None, data=None):
     """(experiment config dict, train state at step 7) as the training loop holds them."""
     from tau0_jax import sharding
+    from tau0_jax.configs import ExperimentConfig, TrainConfig
     from tau0_jax.train import state as S
-    from tau0_jax.train.config import ExperimentConfig, TrainConfig
 
-    cfg = ExperimentConfig(kind=kind, model=model_cfg, train=TrainConfig(steps=10, global_batch=2),
-                           **({"data_source": "loader", "data": data} if data is not None else {}))
+    assert model_cfg.kind == kind
+    cfg = ExperimentConfig(
+        model=model_cfg,
+        train=TrainConfig(steps=10, global_batch=2),
+        **({"data_source": "loader", "data": data} if data is not None else {}),
+    )
     mesh = sharding.make_mesh(sharding.MeshConfig(1, 2, 1), jax.devices()[:2])
     state = S.init_state(cfg, mesh)
     if params is not None:
@@ -378,10 +474,21 @@ def _save(run_dir, config: dict, state, stats=None):
 def _stats():
     from data_pipeline.schema import ACTION_DIM, DIM_NAMES
 
-    table = dict(mean=np.linspace(-1, 1, ACTION_DIM).tolist(), std=np.linspace(0.1, 2, ACTION_DIM).tolist(),
-                 q01=np.linspace(-3, -1, ACTION_DIM).tolist(), q99=[2.0] * ACTION_DIM, count=[10] * ACTION_DIM)
-    return {"shard_sets": ["/data/robot"], "stats": {"schema_version": 1, "dim_names": list(DIM_NAMES),
-                                                       "embodiments": {"franka_dual": {"action": table, "state": table}}}}
+    table = {
+        "mean": np.linspace(-1, 1, ACTION_DIM).tolist(),
+        "std": np.linspace(0.1, 2, ACTION_DIM).tolist(),
+        "q01": np.linspace(-3, -1, ACTION_DIM).tolist(),
+        "q99": [2.0] * ACTION_DIM,
+        "count": [10] * ACTION_DIM,
+    }
+    return {
+        "shard_sets": ["/data/robot"],
+        "stats": {
+            "schema_version": 1,
+            "dim_names": list(DIM_NAMES),
+            "embodiments": {"franka_dual": {"action": table, "state": table}},
+        },
+    }
 
 
 @pytest.mark.parametrize("mode", ["mean_std", "quantile"])
@@ -409,8 +516,8 @@ def test_robot_side_normalisation_matches_the_loader(vam_export, tmp_path, mode)
 
 @pytest.mark.slow
 def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys):
-    from data_pipeline.loader import LoaderConfig
     from tau0_jax.cli import main
+    from tau0_jax.configs import LoaderConfig
 
     params, _, _ = vam_export
     config, state = _train_state("vam", VAM_CFG, params, data=LoaderConfig(normalization="quantile"))
@@ -420,22 +527,28 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     cfg = layout.read_config(tmp_path / "out", expected_kind="vam")
     assert cfg["source"]["step"] == 7 and cfg["model_config"] == to_dict(VAM_CFG)
     assert cfg["normalization"]["mode"] == "quantile" and cfg["normalization"]["stats"] == _stats()
-    assert cfg["action_schema"]["embodiments"]["umi"]["slots"] == {"left_ee_pos": 3, "left_ee_quat": 4,
-                                                                   "left_gripper": 1}
+    assert cfg["action_schema"]["embodiments"]["umi"]["slots"] == {
+        "left_ee_pos": 3,
+        "left_ee_quat": 4,
+        "left_gripper": 1,
+    }
     assert bitwise_equal(te.load_export(tmp_path / "out").params, params)
 
     # wrong kinds and mismatched configs, each named
     with pytest.raises(te.ExportError, match="kind 'vam', not the requested 'acvs'"):
         main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"])
-    from tau0_jax.models.mlp import MLPConfig
+    from tau0_jax.configs import MLPConfig
 
     mlp_run = _save(tmp_path / "mlp", *_train_state("mlp", MLPConfig(features=4, hidden=8)))
     with pytest.raises(te.ExportError, match=r"kind 'mlp'; export-torch exports \['vam', 'acvs'\]"):
         main(["export-torch", "--checkpoint", str(mlp_run), "--out", str(tmp_path / "x")])
     config["model"]["action"]["ffn_dim"] = 48  # the config no longer describes the params
     bad = _save(tmp_path / "bad", config, state)
-    with pytest.raises(te.ExportError, match=r"(?s)do not match the checkpoint's VAMConfig \(vam\) config.*"
-                                             r"action/blocks/ffn_0/bias: checkpoint \(2, 32\) vs config \(2, 48\)"):
+    with pytest.raises(
+        te.ExportError,
+        match=r"(?s)do not match the checkpoint's VAMConfig \(vam\) config.*"
+        r"action/blocks/ffn_0/bias: checkpoint \(2, 32\) vs config \(2, 48\)",
+    ):
         main(["export-torch", "--checkpoint", str(bad / "checkpoints" / "7"), "--out", str(tmp_path / "x")])
     wan_dir = wan_convert.save_params(tmp_path / "wan", params["video"], VAM_CFG.video)
     with pytest.raises(te.ExportError, match="converted WanConfig params checkpoint"):
@@ -455,8 +568,11 @@ def test_5b_export_names_and_shapes_fit_the_torch_modules(kind):
     def expected_of(tree):
         rows = te._rule(tree)
         layers = {p: x.shape[0] for p, x in P.flatten(tree).items() if p.startswith("blocks/")}
-        return {name.format(i=i): shape for path, name, per_block, _, shape in rows
-                for i in (range(layers[path]) if per_block else [None])}
+        return {
+            name.format(i=i): shape
+            for path, name, per_block, _, shape in rows
+            for i in (range(layers[path]) if per_block else [None])
+        }
 
     with torch.device("meta"):
         wan_models = {"transformer": (cfg.video, WanTransformer3DModel.from_config(te.diffusers_config(cfg.video)))}
@@ -466,8 +582,11 @@ def test_5b_export_names_and_shapes_fit_the_torch_modules(kind):
         else:
             rcfg = reward_head.dit_config(cfg)
             wan_models["reward_head"] = (rcfg, WanTransformer3DModel.from_config(te.diffusers_config(rcfg)))
-            own = {"action_cond": ActionConditioning(2 * cfg.actions_per_frame * cfg.action_dim, cfg.video.dim,
-                                                     cfg.psi_d_hidden, cfg.psi_6d_hidden)}
+            own = {
+                "action_cond": ActionConditioning(
+                    2 * cfg.actions_per_frame * cfg.action_dim, cfg.video.dim, cfg.psi_d_hidden, cfg.psi_6d_hidden
+                )
+            }
     for comp, (wcfg, model) in wan_models.items():  # the convert.wan table's own key/shape check
         wan_convert._check_keys(model.state_dict(), wcfg, "diffusers", P.flatten(abstract[te._WAN_TREES[comp]]))
     for tree, module in own.items():

@@ -19,9 +19,12 @@ def raw(tmp_path_factory):
     good = next((root / "robot_ros2").glob("*.mcap"))
     data = good.read_bytes()
     (root / "robot_ros2" / "corrupt.mcap").write_bytes(data[: len(data) // 2])
-    mcap_write.episode_to_mcap(synthetic.robot_episode(99), root / "robot_ros2" / "no_gripper.mcap",
-                               load_topic_map("synthetic_ros2"),
-                               skip=lambda topic, t: topic == "/synthetic/gripper_state")
+    mcap_write.episode_to_mcap(
+        synthetic.robot_episode(99),
+        root / "robot_ros2" / "no_gripper.mcap",
+        load_topic_map("synthetic_ros2"),
+        skip=lambda topic, t: topic == "/synthetic/gripper_state",
+    )
     clip = next((root / "ego").glob("*.mp4")).read_bytes()
     (root / "ego" / "truncated.mp4").write_bytes(clip[: len(clip) // 3])
     return root
@@ -84,9 +87,13 @@ def test_stats_match_numpy(episodes, tmp_path):
                 if x.size == 0:
                     assert got == {"mean": 0.0, "std": 1.0, "q01": 0.0, "q99": 0.0, "count": 0}
                     continue
-                np.testing.assert_allclose([got["mean"], got["std"], got["q01"], got["q99"]],
-                                           [x.mean(), x.std(), np.quantile(x, 0.01), np.quantile(x, 0.99)],
-                                           rtol=1e-9, atol=1e-9, err_msg=f"{emb} {kind} dim {d}")
+                np.testing.assert_allclose(
+                    [got["mean"], got["std"], got["q01"], got["q99"]],
+                    [x.mean(), x.std(), np.quantile(x, 0.01), np.quantile(x, 0.99)],
+                    rtol=1e-9,
+                    atol=1e-9,
+                    err_msg=f"{emb} {kind} dim {d}",
+                )
                 assert got["count"] == x.size
 
 
@@ -95,14 +102,32 @@ def test_sliced_builds_merge_to_the_full_index(episodes, tmp_path, capsys):
     pipeline.run_build(episodes, full, encoder="pixel-pool", episodes_per_shard=2, progress=False)
     sliced = tmp_path / "sliced"
     for i in range(2):
-        assert main(["build", str(episodes), "--out", str(sliced), "--encoder", "pixel-pool",
-                     "--num-shards", "2", "--shard-index", str(i), "--no-progress"]) == 0
+        assert (
+            main(
+                [
+                    "build",
+                    str(episodes),
+                    "--out",
+                    str(sliced),
+                    "--encoder",
+                    "pixel-pool",
+                    "--num-shards",
+                    "2",
+                    "--shard-index",
+                    str(i),
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
     assert not (sliced / "index.json").exists()
     assert main(["finalize", str(sliced)]) == 0
     a, b = ShardSet.open(full), ShardSet.open(sliced)
     assert [e.episode_id for e in a.episodes] == [e.episode_id for e in b.episodes]
-    assert {e.shard for e in b.episodes} >= {"robot-00000-of-00002-0000.array_record",
-                                             "robot-00001-of-00002-0000.array_record"}
+    assert {e.shard for e in b.episodes} >= {
+        "robot-00000-of-00002-0000.array_record",
+        "robot-00001-of-00002-0000.array_record",
+    }
     assert json.loads((full / "stats.json").read_text()) == json.loads((sliced / "stats.json").read_text())
     for ra, rb in zip(a.episodes, b.episodes):
         np.testing.assert_array_equal(a.read_episode(ra).latents[ra.views[0]], b.read_episode(rb).latents[rb.views[0]])

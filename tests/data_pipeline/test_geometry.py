@@ -2,9 +2,8 @@
 
 import pytest
 
-from data_pipeline.geometry import WindowGeometry
 from data_pipeline.schema import latent_steps
-from tau0_jax.configs import ConfigError, apply_overrides, from_dict, to_dict
+from tau0_jax.configs import ConfigError, WindowGeometry, apply_overrides, from_dict, to_dict
 
 
 def test_worked_example_of_design():
@@ -28,8 +27,9 @@ def test_streamed_latent_covers_frames():
 @pytest.mark.parametrize("hz,fps", [(30.0, 20.0), (20.0, 20.0), (15.0, 10.0)])
 def test_action_start_matches_schema_latent_step(hz, fps):
     """The chunk starts at the control step of the current latent's last frame (schema.latent_steps)."""
-    g = WindowGeometry(memory_frames=0, future_frames=1, action_horizon=round(4 * hz / fps),
-                       control_steps_per_frame=hz / fps)
+    g = WindowGeometry(
+        memory_frames=0, future_frames=1, action_horizon=round(4 * hz / fps), control_steps_per_frame=hz / fps
+    )
     steps = latent_steps(20, hz, fps, 10_000)
     assert [g.action_start(c) for c in range(20)] == steps.tolist()
 
@@ -48,12 +48,15 @@ def test_window_count_and_bounds():
     assert (st.start, st.stop) == (28, 36)
 
 
-@pytest.mark.parametrize("kw,msg", [
-    (dict(control_steps_per_frame=1.3), "not an integer"),
-    (dict(action_horizon=7), "must equal future_frames"),
-    (dict(future_frames=0), "future_frames must be >= 1"),
-    (dict(memory_frames=-1), "memory_frames must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "kw,msg",
+    [
+        ({"control_steps_per_frame": 1.3}, "not an integer"),
+        ({"action_horizon": 7}, "must equal future_frames"),
+        ({"future_frames": 0}, "future_frames must be >= 1"),
+        ({"memory_frames": -1}, "memory_frames must be >= 0"),
+    ],
+)
 def test_invalid_geometry_is_rejected(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         WindowGeometry(**kw)

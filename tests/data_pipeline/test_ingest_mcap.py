@@ -22,11 +22,14 @@ def assert_same_episode(got, ep):
     assert (got.instruction, got.outcome, got.source) == (ep.instruction, ep.outcome, ep.source)
 
 
-@pytest.mark.parametrize("map_name,make", [
-    ("synthetic_ros2", lambda: synthetic.robot_episode(1)),
-    ("synthetic_foxglove", lambda: synthetic.robot_episode(2, fail=True)),
-    ("umi", lambda: synthetic.umi_episode(3)),
-])
+@pytest.mark.parametrize(
+    "map_name,make",
+    [
+        ("synthetic_ros2", lambda: synthetic.robot_episode(1)),
+        ("synthetic_foxglove", lambda: synthetic.robot_episode(2, fail=True)),
+        ("umi", lambda: synthetic.umi_episode(3)),
+    ],
+)
 def test_round_trip(tmp_path, map_name, make):
     ep, tm = make(), load_topic_map(map_name)
     path = mcap_write.episode_to_mcap(ep, tmp_path / "log.mcap", tm)
@@ -48,10 +51,22 @@ def random_embodiment_episode(embodiment, views, seed=0, T=61, n_frames=41):
                 arr[:, sl] = schema.canonical_quat(arr[:, sl]).astype(np.float32)
     frames = {v: rng.integers(0, 256, (n_frames, 32, 48, 3), dtype=np.uint8) for v in views}
     return schema.Episode(
-        episode_id="e", source="robot", embodiment=embodiment, control_hz=30.0, video_fps=20.0,
-        timestamps=np.arange(T) / 30.0, state=state, state_mask=mask.copy(), actions=actions, action_mask=mask.copy(),
-        views=views, instruction="fold the towel", segments=[schema.Segment("fold", 0, T, 1.0)], outcome="success",
-        frames=frames)
+        episode_id="e",
+        source="robot",
+        embodiment=embodiment,
+        control_hz=30.0,
+        video_fps=20.0,
+        timestamps=np.arange(T) / 30.0,
+        state=state,
+        state_mask=mask.copy(),
+        actions=actions,
+        action_mask=mask.copy(),
+        views=views,
+        instruction="fold the towel",
+        segments=[schema.Segment("fold", 0, T, 1.0)],
+        outcome="success",
+        frames=frames,
+    )
 
 
 @pytest.mark.parametrize("map_name", ["franka_dual", "arx", "agibot_g01"])
@@ -71,7 +86,9 @@ def test_real_embodiment_maps_round_trip(tmp_path, map_name):
 
 def test_umi_masks_only_ee_pose_and_gripper(tmp_path):
     tm = load_topic_map("umi")
-    got = ingest.ingest_mcap(mcap_write.episode_to_mcap(synthetic.umi_episode(5), tmp_path / "u.mcap", tm), tm).episodes[0]
+    got = ingest.ingest_mcap(
+        mcap_write.episode_to_mcap(synthetic.umi_episode(5), tmp_path / "u.mcap", tm), tm
+    ).episodes[0]
     names = {schema.DIM_NAMES[i].split("[")[0] for i in np.nonzero(got.action_mask[0])[0]}
     assert names == {"left_ee_pos", "left_ee_quat", "left_gripper"}
     assert (got.action_mask == got.action_mask[0]).all() and got.source == "umi"
@@ -79,8 +96,9 @@ def test_umi_masks_only_ee_pose_and_gripper(tmp_path):
 
 def test_gap_splits_the_log(tmp_path):
     ep, tm = synthetic.robot_episode(4), load_topic_map("synthetic_foxglove")
-    path = mcap_write.episode_to_mcap(ep, tmp_path / "gap.mcap", tm,
-                                      skip=lambda topic, t: topic == "/synthetic/wrist" and 1.5 < t < 2.0)
+    path = mcap_write.episode_to_mcap(
+        ep, tmp_path / "gap.mcap", tm, skip=lambda topic, t: topic == "/synthetic/wrist" and 1.5 < t < 2.0
+    )
     res = ingest.ingest_mcap(path, tm)
     assert [e.episode_id for e in res.episodes] == ["gap-p0", "gap-p1"]
     assert any("gap of 0.500 s at 1.500 s" in n for n in res.notes)
@@ -108,16 +126,18 @@ def _as_dict(tm):
 
 def test_short_piece_is_dropped_with_reason(tmp_path):
     ep, tm = synthetic.robot_episode(6), load_topic_map("synthetic_ros2")
-    path = mcap_write.episode_to_mcap(ep, tmp_path / "short.mcap", tm,
-                                      skip=lambda topic, t: topic == "/synthetic/ee_state" and 0.5 < t < 1.0)
+    path = mcap_write.episode_to_mcap(
+        ep, tmp_path / "short.mcap", tm, skip=lambda topic, t: topic == "/synthetic/ee_state" and 0.5 < t < 1.0
+    )
     res = ingest.ingest_mcap(path, tm)
     assert len(res.episodes) == 1 and any("dropped" in n and "min_episode_s" in n for n in res.notes)
 
 
 def test_missing_topic_and_corrupt_file_are_reported(tmp_path):
     ep, tm = synthetic.robot_episode(7), load_topic_map("synthetic_ros2")
-    path = mcap_write.episode_to_mcap(ep, tmp_path / "nogrip.mcap", tm,
-                                      skip=lambda topic, t: topic == "/synthetic/gripper_command")
+    path = mcap_write.episode_to_mcap(
+        ep, tmp_path / "nogrip.mcap", tm, skip=lambda topic, t: topic == "/synthetic/gripper_command"
+    )
     with pytest.raises(IngestError, match=r"nogrip.mcap: missing mapped topic\(s\): /synthetic/gripper_command"):
         ingest.ingest_mcap(path, tm)
     good = mcap_write.episode_to_mcap(ep, tmp_path / "good.mcap", tm)
@@ -134,9 +154,16 @@ def test_missing_topic_and_corrupt_file_are_reported(tmp_path):
 def test_sidecar_labels_win_over_the_topic(tmp_path):
     ep, tm = synthetic.robot_episode(8), load_topic_map("synthetic_foxglove")
     path = mcap_write.episode_to_mcap(ep, tmp_path / "s.mcap", tm)
-    (tmp_path / "s.labels.json").write_text(json.dumps({
-        "instruction": "stack the cups", "outcome": "failure", "source": "failure",
-        "segments": [{"name": "try", "start_s": 0.5, "end_s": 1.0, "progress": 0.5, "success": False}]}))
+    (tmp_path / "s.labels.json").write_text(
+        json.dumps(
+            {
+                "instruction": "stack the cups",
+                "outcome": "failure",
+                "source": "failure",
+                "segments": [{"name": "try", "start_s": 0.5, "end_s": 1.0, "progress": 0.5, "success": False}],
+            }
+        )
+    )
     got = ingest.ingest_mcap(path, tm).episodes[0]
     assert (got.instruction, got.outcome, got.source) == ("stack the cups", "failure", "failure")
     assert [(s.start, s.end, s.success) for s in got.segments] == [(15, 30, False)]
@@ -144,8 +171,13 @@ def test_sidecar_labels_win_over_the_topic(tmp_path):
 
 def test_topic_map_validation_names_the_problem():
     with pytest.raises(TopicMapError, match="does not have"):
-        topic_map_from_dict({"embodiment": "umi", "cameras": {"left_wrist": "/c"},
-                             "state": [{"topic": "/j", "type": "joint_state", "slot": "left_joints"}]})
+        topic_map_from_dict(
+            {
+                "embodiment": "umi",
+                "cameras": {"left_wrist": "/c"},
+                "state": [{"topic": "/j", "type": "joint_state", "slot": "left_joints"}],
+            }
+        )
     with pytest.raises(TopicMapError, match="unknown keys"):
         topic_map_from_dict({"embodiment": "umi", "cameras": {"left_wrist": "/c"}, "camras": {}})
     with pytest.raises(TopicMapError, match="no such topic map"):
@@ -158,9 +190,10 @@ def test_header_clock_ignores_recording_latency(tmp_path):
     ep, tm = synthetic.robot_episode(12), load_topic_map("synthetic_ros2")
     assert tm.clock == "header"
     rng = np.random.default_rng(0)
-    path = mcap_write.episode_to_mcap(ep, tmp_path / "late.mcap", tm,
-                                      log_delay=lambda topic, t: int(rng.integers(0, 60_000_000)))
+    path = mcap_write.episode_to_mcap(
+        ep, tmp_path / "late.mcap", tm, log_delay=lambda topic, t: int(rng.integers(0, 60_000_000))
+    )
     assert_same_episode(ingest.ingest_mcap(path, tm).episodes[0], ep)
     by_log = topic_map_from_dict({**_as_dict(tm), "clock": "log_time"})
     got = ingest.ingest_mcap(path, by_log).episodes[0]
-    assert not np.array_equal(got.actions[:got.num_steps], ep.actions[:got.num_steps])
+    assert not np.array_equal(got.actions[: got.num_steps], ep.actions[: got.num_steps])

@@ -20,8 +20,12 @@ def reference(segments, T, gamma, c):
 
 
 def test_matches_reference_with_gap_and_failure():
-    segs = [Segment("reach", 0, 10, 0.3), Segment("grasp", 10, 14, 0.5, success=False),
-            Segment("place", 16, 30, 0.9), Segment("release", 30, 33, 1.0)]
+    segs = [
+        Segment("reach", 0, 10, 0.3),
+        Segment("grasp", 10, 14, 0.5, success=False),
+        Segment("place", 16, 30, 0.9),
+        Segment("release", 30, 33, 1.0),
+    ]
     r, m = dense_rewards(segs, 36, gamma=0.9, failure_value=0.5)
     rr, mm = reference(segs, 36, 0.9, 0.5)
     np.testing.assert_allclose(r, rr, rtol=1e-6)
@@ -29,7 +33,7 @@ def test_matches_reference_with_gap_and_failure():
     assert m[14:16].sum() == 0 and m[33:].sum() == 0  # uncovered steps are unlabelled
     assert np.all(np.diff(r[0:10]) > 0) and r[9] == pytest.approx(0.3)  # rises to the breakpoint
     # after the failed grasp, place starts from the last *successful* breakpoint (0.3)
-    assert r[16] == pytest.approx(0.3 + 0.9 ** 13 * 0.6, rel=1e-6)
+    assert r[16] == pytest.approx(0.3 + 0.9**13 * 0.6, rel=1e-6)
     np.testing.assert_allclose(r[10:14], -0.5)
 
 
@@ -42,8 +46,9 @@ def test_single_frame_segment_gets_its_breakpoint():
 
 
 def test_failure_in_the_first_segment():
-    r, m = dense_rewards([Segment("reach", 0, 5, 0.5, success=False), Segment("grasp", 5, 8, 1.0)], 8,
-                         gamma=1.0, failure_value=2.0)
+    r, m = dense_rewards(
+        [Segment("reach", 0, 5, 0.5, success=False), Segment("grasp", 5, 8, 1.0)], 8, gamma=1.0, failure_value=2.0
+    )
     np.testing.assert_allclose(r[:5], -2.0)
     np.testing.assert_allclose(r[5:], 1.0)  # gamma 1: flat at the end value, baseline still 0
     assert m.sum() == 8
@@ -56,7 +61,7 @@ def test_no_labels_gives_zero_mask_and_outcome_only_episodes():
     np.testing.assert_allclose(r, -1.0)
     np.testing.assert_array_equal(m, 1)
     r, m = dense_rewards([], 10, "success", gamma=0.5)
-    assert r[-1] == pytest.approx(1.0) and r[0] == pytest.approx(0.5 ** 9)
+    assert r[-1] == pytest.approx(1.0) and r[0] == pytest.approx(0.5**9)
 
 
 def test_bad_segments_are_rejected():

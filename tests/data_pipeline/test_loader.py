@@ -5,7 +5,9 @@ Episodes are hand-made with known values: latent frame k of view i is filled wit
 alignment can be read off the samples.
 """
 
+import functools
 import json
+import operator
 from pathlib import Path
 
 import grain
@@ -15,12 +17,18 @@ import pytest
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
 from data_pipeline import fields
-from data_pipeline.geometry import WindowGeometry
-from data_pipeline.loader import (ITERATOR_ITEM, BadRecordError, Loader, LoaderConfig, device_slots,
-                                  restore_args, save_args)
+from data_pipeline.loader import (
+    ITERATOR_ITEM,
+    BadRecordError,
+    Loader,
+    LoaderConfig,
+    device_slots,
+    restore_args,
+    save_args,
+)
 from data_pipeline.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, slot_slice
 from data_pipeline.shards import WRITER_OPTIONS, ShardSet, encode_record, write_shard_set
-from tau0_jax.configs import ConfigError, apply_overrides, from_dict, to_dict
+from tau0_jax.configs import ConfigError, WindowGeometry, apply_overrides, from_dict, to_dict
 
 LAT = (2, 3, 4)  # per-view latent (h, w, z)
 TEXT_DIM = 8
@@ -29,8 +37,7 @@ VIEWS = ("head", "left_wrist", "ego")  # union of the episodes' views, canonical
 VIEW_VALUE = {"head": 0, "left_wrist": 1, "ego": 3}  # latent value offset / 100
 
 
-def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None,
-                 lat=LAT):
+def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None, lat=LAT):
     T = 4 * (num_latents - 1) + 1  # control steps at the video rate (1 step per frame)
     t = np.arange(T, dtype=np.float32)[:, None]
     d = np.arange(ACTION_DIM, dtype=np.float32)[None, :] / 100
@@ -39,27 +46,52 @@ def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=N
     reward_mask = np.zeros(T, np.float32)
     if reward_from is not None:
         reward_mask[reward_from:] = 1
-    latents = {v: np.broadcast_to((100 * VIEW_VALUE[v] + np.arange(num_latents, dtype=np.float32))
-                                  [:, None, None, None], (num_latents,) + lat).copy() for v in views}
-    return Episode(episode_id=eid, source=source, embodiment=embodiment, control_hz=20.0, video_fps=20.0,
-                   timestamps=np.arange(T) / 20.0, state=(-(t + d)) * m, state_mask=m, actions=(t + d) * m,
-                   action_mask=m, views=tuple(views), instruction=f"task {text_id}", text_id=text_id,
-                   latents=latents, rewards=rewards * reward_mask, reward_mask=reward_mask,
-                   outcome="failure" if source == "failure" else "success")
+    latents = {
+        v: np.broadcast_to(
+            (100 * VIEW_VALUE[v] + np.arange(num_latents, dtype=np.float32))[:, None, None, None], (num_latents,) + lat
+        ).copy()
+        for v in views
+    }
+    return Episode(
+        episode_id=eid,
+        source=source,
+        embodiment=embodiment,
+        control_hz=20.0,
+        video_fps=20.0,
+        timestamps=np.arange(T) / 20.0,
+        state=(-(t + d)) * m,
+        state_mask=m,
+        actions=(t + d) * m,
+        action_mask=m,
+        views=tuple(views),
+        instruction=f"task {text_id}",
+        text_id=text_id,
+        latents=latents,
+        rewards=rewards * reward_mask,
+        reward_mask=reward_mask,
+        outcome="failure" if source == "failure" else "success",
+    )
 
 
 def corpus():
     umi_mask = EMBODIMENT["umi"].mask().copy()
     umi_mask[slot_slice("left_joints")] = 1  # a (wrong) claim the loader's UMI rule must ignore
-    eps = [make_episode(f"robot{i}", "robot", "franka_dual", ("head", "left_wrist"), 8 + i,
-                        text_id="t_long", reward_from=4) for i in range(3)]
-    eps += [make_episode(f"umi{i}", "umi", "umi", ("left_wrist",), 8, text_id="t_short", mask=umi_mask)
-            for i in range(2)]
+    eps = [
+        make_episode(
+            f"robot{i}", "robot", "franka_dual", ("head", "left_wrist"), 8 + i, text_id="t_long", reward_from=4
+        )
+        for i in range(3)
+    ]
+    eps += [
+        make_episode(f"umi{i}", "umi", "umi", ("left_wrist",), 8, text_id="t_short", mask=umi_mask) for i in range(2)
+    ]
     eps += [make_episode(f"ego{i}", "ego", "human", ("ego",), 9) for i in range(2)]
     eps += [make_episode("fail0", "failure", "arx", ("head",), 8, text_id="t_short", reward_from=0)]
     rng = np.random.default_rng(0)
-    texts = {"t_long": ("a long instruction", rng.normal(size=(20, TEXT_DIM)).astype(np.float32)),
-             "t_short": ("short", rng.normal(size=(3, TEXT_DIM)).astype(np.float32))}
+    texts = {
+        "t_long": ("a long instruction", rng.normal(size=(20, TEXT_DIM)).astype(np.float32)),
+        "t_short": ("short", rng.normal(size=(3, TEXT_DIM)).astype(np.float32)),
+    }
     return eps, texts
 
 
@@ -77,8 +109,11 @@ def long_dir(tmp_path_factory):
     permutation of ~20 windows but ~60 us on ~1000.)"""
     d = tmp_path_factory.mktemp("long")
     kinds = (("robot", "franka_dual", 30), ("umi", "umi", 16), ("ego", "human", 24), ("failure", "arx", 14))
-    eps = [make_episode(f"{source}{i:02d}", source, emb, ("head",), 30, lat=(1, 1, 2))
-           for source, emb, n in kinds for i in range(n)]
+    eps = [
+        make_episode(f"{source}{i:02d}", source, emb, ("head",), 30, lat=(1, 1, 2))
+        for source, emb, n in kinds
+        for i in range(n)
+    ]
     write_shard_set(d, eps, {}, episodes_per_shard=16)
     return d
 
@@ -149,11 +184,11 @@ def test_mask_rules_per_source_on_real_shards(shard_dir):
         assert s["action_loss_mask"].sum() == 0  # never a VAM imitation target
         assert np.all(s["action_mask"] == arx[None]) and np.any(s["actions"] != 0)  # live ACVS input
         assert np.all(s["reward_mask"] == 1)
-    for s in sum(by.values(), []):  # missing views are zeros in the canvas
+    for s in functools.reduce(operator.iadd, by.values(), []):  # missing views are zeros in the canvas
         w = LAT[1]
         for i, present in enumerate(s["view_mask"]):
             if not present:
-                assert np.all(s["latents"][:, :, i * w:(i + 1) * w] == 0)
+                assert np.all(s["latents"][:, :, i * w : (i + 1) * w] == 0)
 
 
 def test_text_is_padded_or_truncated_with_mask(shard_dir):
@@ -227,8 +262,9 @@ def test_orbax_save_restore_gives_identical_batches(long_dir, tmp_path):
     cfg = config(long_dir)
     it = Loader(cfg).iterator()
     take(it, 7)
-    with ocp.CheckpointManager(tmp_path / "ckpt",
-                               item_handlers={ITERATOR_ITEM: grain.checkpoint.CheckpointHandler()}) as mngr:
+    with ocp.CheckpointManager(
+        tmp_path / "ckpt", item_handlers={ITERATOR_ITEM: grain.checkpoint.CheckpointHandler()}
+    ) as mngr:
         mngr.save(7, args=ocp.args.Composite(**{ITERATOR_ITEM: save_args(it)}))
         after = take(it, 100)  # grain's handler is blocking: the state was taken in save()
         mngr.wait_until_finished()
@@ -258,8 +294,7 @@ def test_changed_weights_on_resume_follow_the_new_mixture(long_dir, caplog):
 
 def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
     one = Loader(config(shard_dir, num_epochs=1)).batches()
-    two = [Loader(config(shard_dir, num_epochs=1), process_index=p, process_count=2).batches()
-           for p in range(2)]
+    two = [Loader(config(shard_dir, num_epochs=1), process_index=p, process_count=2).batches() for p in range(2)]
     assert len(two[0]) == len(two[1]) == len(one) > 0
     all_one, all_two = [], [[], []]
     for b in range(len(one)):
@@ -278,6 +313,7 @@ def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
 def _rewrite_record(shard_dir, tmp_path, new_bytes):
     """Copy of the shard set in which the first record of robot episode 1 is replaced."""
     import shutil
+
     d = tmp_path / "bad"
     shutil.copytree(shard_dir, d)
     ref = next(e for e in ShardSet.open(d).episodes if e.episode_id == "robot1")
@@ -309,6 +345,7 @@ def test_undecodable_record_raises_naming_shard_and_record(shard_dir, tmp_path):
 def test_wrong_shape_record_is_skipped_counted_and_logged(shard_dir, tmp_path, caplog):
     def wrong_shape(data):
         from data_pipeline.shards import decode_record
+
         meta, arrays = decode_record(data)
         arrays["latents/head"] = arrays["latents/head"][:, :, :2]  # w 3 -> 2
         return encode_record(meta, arrays)
@@ -332,7 +369,6 @@ def test_wrong_shape_record_is_skipped_counted_and_logged(shard_dir, tmp_path, c
     assert drawn.count(("robot2", 1)) == 2  # ...replaced by the next episode's window, never dropped
 
 
-
 def test_config_errors_name_the_problem(shard_dir, tmp_path):
     with pytest.raises(ConfigError, match="control_steps_per_frame"):
         Loader(config(shard_dir, geometry=WindowGeometry.paper_30hz()))
@@ -343,8 +379,7 @@ def test_config_errors_name_the_problem(shard_dir, tmp_path):
     write_shard_set(ego_only, [e for e in eps if e.source == "ego"], texts)
     with pytest.raises(ConfigError, match="source 'robot' weight 0.4 but"):
         Loader(config(ego_only))
-    assert Loader(config(ego_only, weights=())).weights == {fields.SOURCE_ID["ego"]: pytest.approx(
-        2 * 33 / 20 / 3600)}
+    assert Loader(config(ego_only, weights=())).weights == {fields.SOURCE_ID["ego"]: pytest.approx(2 * 33 / 20 / 3600)}
 
 
 @pytest.mark.slow
@@ -372,8 +407,9 @@ def test_several_shard_sets_share_one_normalisation(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     write_shard_set(a, [e for e in eps if e.episode_id in ("robot0", "ego0")], texts)
     write_shard_set(b, [e for e in eps if e.episode_id in ("robot2", "fail0")], texts)
-    cfg = LoaderConfig(shard_dirs=(str(a), str(b)), geometry=G, num_workers=0, global_batch_size=2,
-                       weights=(1, 0, 0, 0))
+    cfg = LoaderConfig(
+        shard_dirs=(str(a), str(b)), geometry=G, num_workers=0, global_batch_size=2, weights=(1, 0, 0, 0)
+    )
     with pytest.raises(ConfigError, match="different statistics for embodiment 'franka_dual'"):
         Loader(cfg)
     loader = Loader(LoaderConfig(**{**cfg.__dict__, "stats_path": str(a / "stats.json")}))
@@ -388,8 +424,15 @@ def test_loads_data_pipeline_synthetic_shards(tmp_path):
     from data_pipeline import synthetic
 
     synthetic.tiny_shard_set(tmp_path, n_robot=1)
-    loader = Loader(LoaderConfig(shard_dirs=(str(tmp_path),), geometry=WindowGeometry.tiny_30hz(),
-                                 num_workers=0, global_batch_size=8, weights=(1, 1, 1, 1)))
+    loader = Loader(
+        LoaderConfig(
+            shard_dirs=(str(tmp_path),),
+            geometry=WindowGeometry.tiny_30hz(),
+            num_workers=0,
+            global_batch_size=8,
+            weights=(1, 1, 1, 1),
+        )
+    )
     batch = next(loader.iterator())
     fields.check_batch(batch, loader.batch_shapes())
     src = batch["source"]

@@ -12,10 +12,17 @@ UMI_S = UMI_A.copy()
 
 def _masks(source, weight=1.0, views=(1, 0, 1)):
     return supervision_masks(
-        source, n_context=NC, num_frames=T, view_present=np.array(views),
-        state_present=np.ones(S), action_observed=np.ones((HA, A)),
-        reward_labelled=np.array([1, 1, 1, 0, 0]), umi_action_slots=UMI_A,
-        umi_state_slots=UMI_S, umi_action_weight=weight)
+        source,
+        n_context=NC,
+        num_frames=T,
+        view_present=np.array(views),
+        state_present=np.ones(S),
+        action_observed=np.ones((HA, A)),
+        reward_labelled=np.array([1, 1, 1, 0, 0]),
+        umi_action_slots=UMI_A,
+        umi_state_slots=UMI_S,
+        umi_action_weight=weight,
+    )
 
 
 def test_video_mask_is_future_frames_of_present_views():
@@ -57,10 +64,17 @@ def test_failure_never_a_vam_target_but_live_input_and_reward():
 
 
 def test_rules_never_invent_supervision():
-    m = supervision_masks("robot", n_context=NC, num_frames=T, view_present=np.zeros(V),
-                          state_present=np.zeros(S), action_observed=np.zeros((HA, A)),
-                          reward_labelled=np.zeros(HA), umi_action_slots=UMI_A,
-                          umi_state_slots=UMI_S)
+    m = supervision_masks(
+        "robot",
+        n_context=NC,
+        num_frames=T,
+        view_present=np.zeros(V),
+        state_present=np.zeros(S),
+        action_observed=np.zeros((HA, A)),
+        reward_labelled=np.zeros(HA),
+        umi_action_slots=UMI_A,
+        umi_state_slots=UMI_S,
+    )
     assert all(v.sum() == 0 for v in m.values())
 
 
@@ -74,10 +88,13 @@ def test_bad_arguments():
 def test_zero_unmasked_zeros_missing_views_and_dims():
     rng = np.random.default_rng(0)
     m = _masks("umi")
-    sample = {"latents": rng.normal(size=(T, 2, V * 3, 4)).astype(np.float32),
-              "actions": rng.normal(size=(HA, A)).astype(np.float32),
-              "state": rng.normal(size=(S,)).astype(np.float32),
-              "rewards": rng.normal(size=(HA,)).astype(np.float32), **m}
+    sample = {
+        "latents": rng.normal(size=(T, 2, V * 3, 4)).astype(np.float32),
+        "actions": rng.normal(size=(HA, A)).astype(np.float32),
+        "state": rng.normal(size=(S,)).astype(np.float32),
+        "rewards": rng.normal(size=(HA,)).astype(np.float32),
+        **m,
+    }
     ref = {k: v.copy() for k, v in sample.items()}
     zero_unmasked(sample, views=V)
     assert np.all(sample["latents"][:, :, 3:6] == 0)

@@ -35,8 +35,16 @@ def test_round_trip_every_field(episodes, shard_set):
         assert ref.num_latents == ep.num_latents == 1 + (ep.num_frames - 1) // 4
         assert len(ref.records) == -(-ep.num_latents // 3)
         got = ss.read_episode(ref)
-        for name in ("timestamps", "state", "state_mask", "actions", "action_mask", "rewards", "reward_mask",
-                     "latent_step"):
+        for name in (
+            "timestamps",
+            "state",
+            "state_mask",
+            "actions",
+            "action_mask",
+            "rewards",
+            "reward_mask",
+            "latent_step",
+        ):
             np.testing.assert_array_equal(getattr(got, name), getattr(ep, name), err_msg=name)
         for v in ep.views:  # float16 on disk
             np.testing.assert_allclose(got.latents[v], ep.latents[v], atol=2e-3, rtol=1e-3)
@@ -79,7 +87,9 @@ def test_shard_set_pickles_for_worker_processes(shard_set):
     ss, _ = shard_set
     ss.read_episode(ss.episodes[0])  # opens a reader
     clone = pickle.loads(pickle.dumps(ss))
-    np.testing.assert_array_equal(clone.read_episode(clone.episodes[0]).actions, ss.read_episode(ss.episodes[0]).actions)
+    np.testing.assert_array_equal(
+        clone.read_episode(clone.episodes[0]).actions, ss.read_episode(ss.episodes[0]).actions
+    )
 
 
 def test_manifests_merge_without_index(shard_set, tmp_path):
@@ -120,7 +130,9 @@ def test_unified_slot_table():
     assert schema.ACTION_DIM == 37 and len(schema.DIM_NAMES) == 37
     umi = schema.embodiment_spec("umi").mask()
     on = [schema.DIM_NAMES[i] for i in np.nonzero(umi)[0]]
-    assert on == [f"left_ee_pos[{i}]" for i in range(3)] + [f"left_ee_quat[{i}]" for i in range(4)] + ["left_gripper[0]"]
+    assert on == [f"left_ee_pos[{i}]" for i in range(3)] + [f"left_ee_quat[{i}]" for i in range(4)] + [
+        "left_gripper[0]"
+    ]
     assert schema.embodiment_spec("arx").mask().sum() == 2 * (3 + 4 + 1 + 6)
     assert schema.embodiment_spec("agibot_g01").mask().sum() == 2 * (3 + 4 + 1 + 7) + 4
     assert schema.embodiment_spec("human").mask().sum() == 0

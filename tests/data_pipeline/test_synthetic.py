@@ -31,7 +31,7 @@ def test_reach_actions_point_at_the_named_block():
     color = next(c for c in synthetic.COLORS if c in ep.instruction)
     rgb = np.array(synthetic.COLORS[color])
     img = ep.frames["head"][0]
-    ys, xs = np.nonzero((np.abs(img.astype(int) - rgb).sum(-1) < 10))
+    ys, xs = np.nonzero(np.abs(img.astype(int) - rgb).sum(-1) < 10)
     block = np.array([xs.mean() + 0.5, ys.mean() + 0.5]) / 64
     pos = slot_slice("left_ee_pos", 2)
     expected = np.clip(block - ep.state[0, pos], -synthetic.V_MAX, synthetic.V_MAX)

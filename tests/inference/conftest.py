@@ -6,14 +6,14 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import dataclasses  # noqa: E402
+import dataclasses
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import jax.numpy as jnp
+import pytest
 
-from tau0_jax.configs import ACVSConfig, VAMConfig  # noqa: E402
-from tau0_jax.models import acvs, vam  # noqa: E402
+from tau0_jax.configs import ACVSConfig, VAMConfig
+from tau0_jax.models import acvs, vam
 
 
 def fill_zero_leaves(params, rng, scale=0.2):
@@ -22,8 +22,9 @@ def fill_zero_leaves(params, rng, scale=0.2):
     ignores the video K/V and ACVS ignores the actions, which would make the tests blind."""
     leaves, treedef = jax.tree.flatten(params)
     keys = jax.random.split(rng, len(leaves))
-    leaves = [scale * jax.random.normal(k, x.shape, x.dtype) if not bool(jnp.any(x)) else x
-              for k, x in zip(keys, leaves)]
+    leaves = [
+        scale * jax.random.normal(k, x.shape, x.dtype) if not bool(jnp.any(x)) else x for k, x in zip(keys, leaves)
+    ]
     return jax.tree.unflatten(treedef, leaves)
 
 

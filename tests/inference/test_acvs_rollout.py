@@ -1,6 +1,7 @@
 """ACVS rollouts: equal a plain Euler loop over acvs.forward, deterministic, batched == single."""
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +28,12 @@ def params():
     """ACVS with Wan's output head, ψ and the reward head randomised (all paths live)."""
     p = jax.jit(functools.partial(acvs.init_params, CFG))(jax.random.key(0))
     head = dict(p["video"]["head"], head=_randomize(p["video"]["head"]["head"], 1))
-    return dict(p, video=dict(p["video"], head=head), action_cond=_randomize(p["action_cond"], 2),
-                reward_head=_randomize(p["reward_head"], 3))
+    return dict(
+        p,
+        video=dict(p["video"], head=head),
+        action_cond=_randomize(p["action_cond"], 2),
+        reward_head=_randomize(p["reward_head"], 3),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +60,11 @@ def test_rollout_equals_euler_over_forward(params, query):
     forward = jax.jit(functools.partial(acvs.forward, CFG))
     schedule = flow.sampling_schedule(STEPS, CFG.sampling_shift)
     texts = np.repeat(text[None], N, 0)
-    for u, u_next in zip(schedule[:-1], schedule[1:]):
+    for u, u_next in itertools.pairwise(schedule):
         latents = np.concatenate([np.repeat(context[None], N, 0), z], axis=1)
         u_z = np.concatenate([np.zeros((N, CFG.n_context)), np.full((N, CFG.future_frames), u)], 1).astype(np.float32)
         v_z, v_r = forward(params, latents, u_z, texts, candidates, mask, r, np.full((N,), u, np.float32))
-        z = z + (u_next - u) * np.asarray(v_z)[:, CFG.n_context:]
+        z = z + (u_next - u) * np.asarray(v_z)[:, CFG.n_context :]
         r = r + (u_next - u) * np.asarray(v_r)
     np.testing.assert_allclose(np.asarray(future), z, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(rewards), r, rtol=1e-4, atol=1e-4)
@@ -74,12 +79,12 @@ def test_rollout_deterministic_and_batched_equals_single(params, query):
     again = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS, rng=rng)
     for a, b in zip(out, again):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    other = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS,
-                                   rng=jax.random.key(13))
+    other = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS, rng=jax.random.key(13))
     assert float(jnp.abs(other[0] - out[0]).max()) > 1e-3  # the rng is really used
     for i in range(N):
-        single = acvs_inference.rollout(CFG, params, context, text, candidates[i:i + 1], mask[i:i + 1],
-                                        steps=STEPS, rng=rng)
+        single = acvs_inference.rollout(
+            CFG, params, context, text, candidates[i : i + 1], mask[i : i + 1], steps=STEPS, rng=rng
+        )
         np.testing.assert_allclose(np.asarray(single[0][0]), np.asarray(out[0][i]), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(single[1][0]), np.asarray(out[1][i]), rtol=1e-5, atol=1e-5)
 
@@ -94,7 +99,8 @@ def test_rollout_bad_inputs(params, query):
     with pytest.raises(ValueError, match=r"context_latents must be one observation \[n_context=2"):
         acvs_inference.rollout(CFG, params, context[None], text, candidates, mask, steps=1, rng=jax.random.key(0))
     with pytest.raises(ValueError, match=r"candidates must be \[N, H_a=8, A=3\]"):
-        acvs_inference.rollout(CFG, params, context, text, candidates[:, :4], mask[:, :4], steps=1,
-                               rng=jax.random.key(0))
+        acvs_inference.rollout(
+            CFG, params, context, text, candidates[:, :4], mask[:, :4], steps=1, rng=jax.random.key(0)
+        )
     with pytest.raises(ValueError, match="num_steps must be >= 1"):
         acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=0, rng=jax.random.key(0))

@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from inference_helpers import make_context
 
 from tau0_jax import flow
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
-from inference_helpers import make_context
 
 B, N, K = 2, 3, 4
 
@@ -25,8 +25,11 @@ def setup(tiny_vam):
 
 def loop_scores(cfg, params, context, candidates, u, eps, cache):
     """Reference: one candidate and one time per action-branch call, error in float64 NumPy."""
-    eval_one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(
-        cfg, params, cache, x, uk, context.state, context.state_mask))
+    eval_one = jax.jit(
+        lambda x, uk: vam_inference.action_velocity_from_cache(
+            cfg, params, cache, x, uk, context.state, context.state_mask
+        )
+    )
     mask = np.asarray(context.action_mask, np.float64)  # [B, H, A]
     out = np.zeros(candidates.shape[:2])
     for n in range(candidates.shape[1]):
@@ -50,9 +53,16 @@ def test_vectorised_equals_per_candidate_loop(setup):
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = np.asarray(rcs.rcs_times(cfg, r_time, K))
     eps = rcs.rcs_noise(cfg, r_eps, K)
-    cache = jax.jit(lambda c: vam_inference.build_cache(
-        cfg, params, c.context_latents, c.text, future_noise=rcs.future_noise(cfg, r_future, c.context_latents),
-        view_mask=c.view_mask))(context)
+    cache = jax.jit(
+        lambda c: vam_inference.build_cache(
+            cfg,
+            params,
+            c.context_latents,
+            c.text,
+            future_noise=rcs.future_noise(cfg, r_future, c.context_latents),
+            view_mask=c.view_mask,
+        )
+    )(context)
     want = loop_scores(cfg, params, context, candidates, u, eps, cache)
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
     # the score differs between candidates (it is not a constant of the context)
@@ -80,8 +90,9 @@ def test_masked_dims_do_not_count(setup):
     rng = jax.random.key(5)
     base = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng)
     changed = candidates.at[..., -1].add(100.0)  # action_mask is 0 on the last dim
-    np.testing.assert_allclose(np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)),
-                               np.asarray(base), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(
+        np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)), np.asarray(base), atol=1e-6, rtol=0
+    )
     changed = candidates.at[..., 0].add(1.0)
     assert np.abs(np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)) - base).max() > 1e-4
 
@@ -90,8 +101,7 @@ def test_explicit_times_and_bad_shapes(setup):
     cfg, params, context, candidates = setup
     times = jnp.array([0.1, 0.4, 0.7, 0.9])
     a = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), times=times)
-    b = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6),
-                       times=times.at[0].set(0.5))
+    b = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), times=times.at[0].set(0.5))
     assert np.abs(np.asarray(a) - np.asarray(b)).max() > 1e-5
     with pytest.raises(ValueError, match="candidates must be"):
         rcs.rcs_scores(cfg, params, context, candidates[..., :-1], K=4, rng=jax.random.key(6))
@@ -101,8 +111,14 @@ def test_explicit_times_and_bad_shapes(setup):
         rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), grid="sobol")
 
 
-@pytest.mark.parametrize("time_cfg", [TimeSamplerConfig(kind="beta"), TimeSamplerConfig(kind="logit_normal", shift=3.0),
-                                      TimeSamplerConfig(kind="uniform")])
+@pytest.mark.parametrize(
+    "time_cfg",
+    [
+        TimeSamplerConfig(kind="beta"),
+        TimeSamplerConfig(kind="logit_normal", shift=3.0),
+        TimeSamplerConfig(kind="uniform"),
+    ],
+)
 def test_time_quantile_matches_the_training_sampler(time_cfg):
     draws = np.asarray(flow.sample_time(jax.random.key(0), (50_000,), time_cfg))
     q = np.linspace(0.02, 0.98, 25)

@@ -7,12 +7,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import fill_zero_leaves
+
+from data_pipeline import synthetic
 from tau0_jax import cli, configs, sharding
-from tau0_jax.inference import plots, rcs, score, ttc
+from tau0_jax.configs import WindowGeometry
+from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
+from tau0_jax.models import vam
 from tau0_jax.train.checkpoint import Checkpointer
-from tau0_jax.train.config import load_experiment
+from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.state import init_state, make_tx, replace_params
 
 C, N, H = 5, 3, 12  # contexts, candidates, checkpoint horizon (12 = 2 future latents x 6 steps, the demo clock)
@@ -41,8 +44,10 @@ def random_input(cfg, rng, contexts=C, views=2, h=4, w=4) -> dict:
     return {
         "context_latents": r.standard_normal((contexts, cfg.n_context, h, views * w, cfg.video.in_channels)),
         "text": r.standard_normal((contexts, cfg.video.text_len, cfg.video.text_dim)),
-        "state": r.standard_normal((contexts, a.state_dim)), "state_mask": np.ones((contexts, a.state_dim)),
-        "view_mask": np.ones((contexts, views)), "action_mask": action_mask,
+        "state": r.standard_normal((contexts, a.state_dim)),
+        "state_mask": np.ones((contexts, a.state_dim)),
+        "view_mask": np.ones((contexts, views)),
+        "action_mask": action_mask,
         "candidates": r.standard_normal((contexts, N, a.horizon, a.action_dim)) * action_mask[:, None],
         "candidate_kind": np.tile(np.array([0, 1, 2], np.int8), (contexts, 1)),
         "context_id": np.arange(100, 100 + contexts),
@@ -53,25 +58,34 @@ def random_input(cfg, rng, contexts=C, views=2, h=4, w=4) -> dict:
 def setup(tmp_path_factory, tiny_vam):
     root = tmp_path_factory.mktemp("score")
     batch = random_input(tiny_vam[0], 0)
-    return dict(root=root, vam=tiny_vam, batch=batch, input=score.write_input(root / "input.array_record", batch))
+    return {
+        "root": root,
+        "vam": tiny_vam,
+        "batch": batch,
+        "input": score_input.write_input(root / "input.array_record", batch),
+    }
 
 
 def test_input_round_trip(setup, tmp_path):
     batch = setup["batch"]
-    npz = score.write_input(tmp_path / "input.npz", batch)
+    npz = score_input.write_input(tmp_path / "input.npz", batch)
     for path in (setup["input"], npz):
-        inp = score.ScoreInput(path)
+        inp = score_input.ScoreInput(path)
         assert len(inp) == C and inp.num_candidates == N
         got = inp.read(1, 4)
-        for k in score.FIELDS + ("context_id",):
+        for k in score_input.FIELDS + ("context_id",):
             np.testing.assert_array_equal(got[k], np.asarray(batch[k])[1:4].astype(got[k].dtype))
         inp.close()
     bad = dict(batch, candidates=batch["candidates"][:, :, :-1])
     with pytest.raises(ValueError, match="do not match the VAM"):
-        score.score(score.write_input(tmp_path / "bad.npz", bad), tmp_path / "out.parquet",
-                    vam_cfg=setup["vam"][0], vam_params=setup["vam"][1])
+        score.score(
+            score_input.write_input(tmp_path / "bad.npz", bad),
+            tmp_path / "out.parquet",
+            vam_cfg=setup["vam"][0],
+            vam_params=setup["vam"][1],
+        )
     with pytest.raises(ValueError, match="missing arrays"):
-        score.write_input(tmp_path / "x.npz", {k: v for k, v in batch.items() if k != "text"})
+        score_input.write_input(tmp_path / "x.npz", {k: v for k, v in batch.items() if k != "text"})
 
 
 def test_two_devices_equals_one_device(setup, tmp_path):
@@ -79,12 +93,26 @@ def test_two_devices_equals_one_device(setup, tmp_path):
     spec = score.ScoreSpec(K=3, part_size=2)
     two_devices = sharding.make_mesh(sharding.MeshConfig(data=2, fsdp=1, tensor=1))
     one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
-    score.score(setup["input"], tmp_path / "two.parquet", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec,
-                batch_size=2, mesh=two_devices)
-    score.score(setup["input"], tmp_path / "one.parquet", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec,
-                batch_size=3, mesh=one_device)
-    two = score.read_table(tmp_path / "two.parquet").to_pydict()
-    one = score.read_table(tmp_path / "one.parquet").to_pydict()
+    score.score(
+        setup["input"],
+        tmp_path / "two.parquet",
+        vam_cfg=vam_cfg,
+        vam_params=vam_params,
+        spec=spec,
+        batch_size=2,
+        mesh=two_devices,
+    )
+    score.score(
+        setup["input"],
+        tmp_path / "one.parquet",
+        vam_cfg=vam_cfg,
+        vam_params=vam_params,
+        spec=spec,
+        batch_size=3,
+        mesh=one_device,
+    )
+    two = score_output.read_table(tmp_path / "two.parquet").to_pydict()
+    one = score_output.read_table(tmp_path / "one.parquet").to_pydict()
     assert list(two) == ["context_id", "candidate_id", "candidate_kind", "rcs_score"]
     assert two["context_id"] == one["context_id"] == list(np.repeat(np.arange(100, 100 + C), N))
     assert two["candidate_id"] == one["candidate_id"] and two["candidate_kind"] == one["candidate_kind"]
@@ -102,21 +130,48 @@ def test_cli_with_acvs_writes_rcs_and_rollout_values(tmp_path):
     vam_cfg, vam_params = write_checkpoint("experiments/vam_tiny.py", tmp_path / "vam_run", 20)
     acvs_cfg, acvs_params = write_checkpoint("experiments/acvs_tiny.py", tmp_path / "acvs_run", 21)
     b = random_input(vam_cfg, 0)
-    path = score.write_input(tmp_path / "input.npz", b)
+    path = score_input.write_input(tmp_path / "input.npz", b)
     out = tmp_path / "acvs.parquet"
-    assert cli.main(["score", "--checkpoint", str(tmp_path / "vam_run"), "--input", str(path),
-                     "--output", str(out), "--acvs", str(tmp_path / "acvs_run"), "--part-size", "2",
-                     "--batch-size", "2", "--K", "3", "--acvs-steps", "2", "--no-progress"]) == 0
-    got = score.read_table(out).to_pydict()
+    assert (
+        cli.main(
+            [
+                "score",
+                "--checkpoint",
+                str(tmp_path / "vam_run"),
+                "--input",
+                str(path),
+                "--output",
+                str(out),
+                "--acvs",
+                str(tmp_path / "acvs_run"),
+                "--part-size",
+                "2",
+                "--batch-size",
+                "2",
+                "--K",
+                "3",
+                "--acvs-steps",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    got = score_output.read_table(out).to_pydict()
     assert list(got) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
     # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
-    ctx = rcs.Context(*(jnp.asarray(b[k], jnp.float32) for k in ("context_latents", "text", "state", "state_mask",
-                                                                  "view_mask", "action_mask")))
+    ctx = rcs.Context(
+        *(
+            jnp.asarray(b[k], jnp.float32)
+            for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")
+        )
+    )
     cands = jnp.asarray(b["candidates"], jnp.float32)
     want = rcs.rcs_scores(vam_cfg, vam_params, ctx, cands, K=3, rng=jax.random.key(0))
     np.testing.assert_allclose(np.asarray(got["rcs_score"]).reshape(C, N), np.asarray(want), atol=1e-6, rtol=0)
-    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1),
-                                      vam_cfg=vam_cfg, num_steps=2)
+    _, _, values = ttc.rollout_values(
+        acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1), vam_cfg=vam_cfg, num_steps=2
+    )
     got_values = np.asarray(got["acvs_value"]).reshape(C, N)
     np.testing.assert_allclose(got_values, np.asarray(values), atol=1e-6, rtol=0)
     assert np.ptp(got_values, axis=1).min() > 1e-6  # the value depends on the candidate
@@ -126,18 +181,19 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
     spec = score.ScoreSpec(K=3, part_size=2)  # batch 2 on 2 devices: the program compiled above
     out = tmp_path / "out.parquet"
-    first = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2,
-                        max_parts=1)  # interrupted after one part
+    first = score.score(
+        setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2, max_parts=1
+    )  # interrupted after one part
     assert first == {"parts": 3, "written": 1, "skipped": 0, "rows": 2 * N}
     (out / ".part-00001.parquet.tmp-0").write_bytes(b"half a part from a killed run")
     second = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
     assert second == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
-    table = score.read_table(out).to_pydict()
+    table = score_output.read_table(out).to_pydict()
     pairs = list(zip(table["context_id"], table["candidate_id"]))
     assert len(pairs) == len(set(pairs)) == C * N
     full = tmp_path / "full.parquet"
     score.score(setup["input"], full, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
-    np.testing.assert_allclose(table["rcs_score"], score.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
+    np.testing.assert_allclose(table["rcs_score"], score_output.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
     third = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
     assert third["written"] == 0 and third["skipped"] == 3
     with pytest.raises(ValueError, match="different settings"):
@@ -146,23 +202,33 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
 
 @pytest.mark.slow
 def test_build_input_from_shards(tmp_path):
-    from data_pipeline import synthetic
-    from data_pipeline.geometry import WindowGeometry
-    from tau0_jax.models import vam
-
     synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=0)
     exp = load_experiment("experiments/vam_tiny.py", [f"model.action.horizon={H}"])
     vam_cfg = exp.model
-    vam_params = fill_zero_leaves(jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)),
-                                  jax.random.key(1))
-    geometry = WindowGeometry(memory_frames=vam_cfg.n_context - 1, future_frames=vam_cfg.future_frames,
-                              action_horizon=H, control_steps_per_frame=1.5)  # 30 Hz control, 20 fps video
-    loader_cfg = dataclasses.replace(exp.data, shard_dirs=(str(tmp_path / "shards"),), weights=(1.0, 0, 0, 0),
-                                     geometry=geometry)
-    path = score.build_input_from_shards(tmp_path / "built.array_record", loader_cfg, vam_cfg=vam_cfg,
-                                         vam_params=vam_params, num_contexts=2, num_sampled=1, num_perturbed=2,
-                                         perturb_scale=0.5, num_steps=2)
-    inp = score.ScoreInput(path)
+    vam_params = fill_zero_leaves(
+        jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)), jax.random.key(1)
+    )
+    geometry = WindowGeometry(
+        memory_frames=vam_cfg.n_context - 1,
+        future_frames=vam_cfg.future_frames,
+        action_horizon=H,
+        control_steps_per_frame=1.5,
+    )  # 30 Hz control, 20 fps video
+    loader_cfg = dataclasses.replace(
+        exp.data, shard_dirs=(str(tmp_path / "shards"),), weights=(1.0, 0, 0, 0), geometry=geometry
+    )
+    path = score_shards.build_input_from_shards(
+        tmp_path / "built.array_record",
+        loader_cfg,
+        vam_cfg=vam_cfg,
+        vam_params=vam_params,
+        num_contexts=2,
+        num_sampled=1,
+        num_perturbed=2,
+        perturb_scale=0.5,
+        num_steps=2,
+    )
+    inp = score_input.ScoreInput(path)
     got = inp.read(0, 2)
     np.testing.assert_array_equal(got["candidate_kind"], [[0, 1, 2, 2]] * 2)
     logged = got["candidates"][:, 0]

@@ -7,11 +7,10 @@ import math
 import jax
 import numpy as np
 import pytest
+from inference_helpers import make_context
 
 from tau0_jax.configs import ACVSConfig
 from tau0_jax.inference import rcs, ttc
-
-from inference_helpers import make_context
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +24,7 @@ TTC = ttc.TTCConfig(num_candidates=3, rcs_times=2, num_steps=2, acvs_num_steps=2
 
 
 def test_rcs_branch_returns_the_best_candidate(models):
-    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    vam_cfg, vam_params, _acvs_cfg, _acvs_params, context = models
     rng = jax.random.key(7)
     action, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)  # γ = −inf, no ACVS needed
     assert rec.branch == "rcs" and rec.J is None and rec.chosen_rollout is None
@@ -54,8 +53,9 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
     above = dataclasses.replace(TTC, gamma=math.nextafter(best, math.inf))  # best < γ: ACVS + LAR
     with pytest.raises(ValueError, match="needs acvs_cfg"):
         ttc.select_action(vam_cfg, vam_params, context, rng, ttc=above)
-    action, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=above, acvs_cfg=acvs_cfg,
-                                    acvs_params=acvs_params)
+    action, rec = ttc.select_action(
+        vam_cfg, vam_params, context, rng, ttc=above, acvs_cfg=acvs_cfg, acvs_params=acvs_params
+    )
     assert rec.branch == "lar"
     np.testing.assert_array_equal(rec.scores, first.scores)
     assert rec.J.shape == (3,) and rec.rewards.shape == (3, vam_cfg.action.horizon)
@@ -74,13 +74,14 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
     for alt in (other, changed):
         assert np.abs(np.asarray(alt[0]) - action).max() > 1e-4
     # rollout values agree with the ACVS rollout of the proposals
-    _, _, values = ttc.rollout_values(acvs_cfg, acvs_params, context, rec.candidates[None],
-                                      jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2)
+    _, _, values = ttc.rollout_values(
+        acvs_cfg, acvs_params, context, rec.candidates[None], jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2
+    )
     np.testing.assert_allclose(np.asarray(values[0]), rec.J, atol=1e-6)
 
 
 def test_select_action_rejects_batches_and_mismatched_acvs(models):
-    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    vam_cfg, vam_params, _acvs_cfg, _acvs_params, context = models
     two = make_context(vam_cfg, jax.random.key(3), batch=2)
     with pytest.raises(ValueError, match="one context"):
         ttc.select_action(vam_cfg, vam_params, two, jax.random.key(0), ttc=TTC)

@@ -30,15 +30,15 @@ def params():
 def query():
     r = jax.random.split(jax.random.key(1), 6)
     c = CFG.video.in_channels
-    return dict(
-        context_latents=jax.random.normal(r[0], (B, CFG.n_context, H, V * W, c)),
-        text=jax.random.normal(r[1], (B, L_TEXT, CFG.video.text_dim)),
-        state=jax.random.normal(r[2], (B, S)),
-        state_mask=jnp.ones((B, S)).at[1, -1].set(0.0),
-        action_noise=jax.random.normal(r[3], (B, N, HA, A)),
-        future_noise=jax.random.normal(r[4], (B, CFG.future_frames, H, V * W, c)),
-        view_mask=jnp.array([[1.0, 1.0], [0.0, 1.0]]),
-    )
+    return {
+        "context_latents": jax.random.normal(r[0], (B, CFG.n_context, H, V * W, c)),
+        "text": jax.random.normal(r[1], (B, L_TEXT, CFG.video.text_dim)),
+        "state": jax.random.normal(r[2], (B, S)),
+        "state_mask": jnp.ones((B, S)).at[1, -1].set(0.0),
+        "action_noise": jax.random.normal(r[3], (B, N, HA, A)),
+        "future_noise": jax.random.normal(r[4], (B, CFG.future_frames, H, V * W, c)),
+        "view_mask": jnp.array([[1.0, 1.0], [0.0, 1.0]]),
+    }
 
 
 def jit_sampler(fn, **static):
@@ -58,14 +58,20 @@ def test_candidates_batched_equal_single_calls(params, query):
     sample = jit_sampler(iv.sample_actions)
     batched = sample(params, **query)
     for c in range(N):
-        single = sample(params, **{**query, "action_noise": query["action_noise"][:, c:c + 1]})
-        np.testing.assert_allclose(batched[:, c:c + 1], single, atol=1e-5)
+        single = sample(params, **{**query, "action_noise": query["action_noise"][:, c : c + 1]})
+        np.testing.assert_allclose(batched[:, c : c + 1], single, atol=1e-5)
     assert float(jnp.max(jnp.abs(batched[:, 0] - batched[:, 1]))) > 1e-3
 
 
 def test_cache_is_shared_not_repeated(params, query):
-    cache = iv.build_cache(CFG, params, query["context_latents"], query["text"], future_noise=query["future_noise"],
-                           view_mask=query["view_mask"])
+    cache = iv.build_cache(
+        CFG,
+        params,
+        query["context_latents"],
+        query["text"],
+        future_noise=query["future_noise"],
+        view_mask=query["view_mask"],
+    )
     tokens = CFG.num_frames * (H // 2) * (V * W // 2)
     assert cache.k.shape == (CFG.video.num_layers, B, tokens, CFG.action.dim)  # batch B, not B·N
     assert cache.key_bias.shape == (B, tokens) and float(cache.key_bias[1].min()) < -1e8
@@ -74,29 +80,52 @@ def test_cache_is_shared_not_repeated(params, query):
 def test_action_velocity_from_cache_is_the_models_action_field(params, query):
     """RCS entry point: many (candidate, time) pairs against one cache == vam.forward each."""
     q = query
-    cache = iv.build_cache(CFG, params, q["context_latents"], q["text"], future_noise=q["future_noise"],
-                           view_mask=q["view_mask"])
+    cache = iv.build_cache(
+        CFG, params, q["context_latents"], q["text"], future_noise=q["future_noise"], view_mask=q["view_mask"]
+    )
     u_a = jnp.array([[0.1, 0.5, 0.9], [0.3, 0.3, 0.7]])
-    v = jax.jit(functools.partial(iv.action_velocity_from_cache, CFG))(params, cache, q["action_noise"], u_a,
-                                                                       q["state"], q["state_mask"])
+    v = jax.jit(functools.partial(iv.action_velocity_from_cache, CFG))(
+        params, cache, q["action_noise"], u_a, q["state"], q["state_mask"]
+    )
     latents = jnp.concatenate([q["context_latents"], q["future_noise"]], 1)
     u_z = jnp.concatenate([jnp.zeros((B, CFG.n_context)), jnp.ones((B, CFG.future_frames))], 1)
     for c in range(N):
-        _, ref = vam.forward(CFG, params, latents, u_z, q["text"], q["action_noise"][:, c], u_a[:, c], q["state"],
-                             q["state_mask"], view_mask=q["view_mask"])
+        _, ref = vam.forward(
+            CFG,
+            params,
+            latents,
+            u_z,
+            q["text"],
+            q["action_noise"][:, c],
+            u_a[:, c],
+            q["state"],
+            q["state_mask"],
+            view_mask=q["view_mask"],
+        )
         np.testing.assert_allclose(v[:, c], ref, atol=1e-5)
 
 
 def test_future_conditioned_uses_the_clean_future(params, query):
     q = query
     future = jax.random.normal(jax.random.key(7), q["future_noise"].shape)
-    cache = iv.build_cache(CFG, params, q["context_latents"], q["text"], future_latents=future,
-                           view_mask=q["view_mask"])
+    cache = iv.build_cache(
+        CFG, params, q["context_latents"], q["text"], future_latents=future, view_mask=q["view_mask"]
+    )
     u_a = jnp.full((B, N), 0.4)
     v = iv.action_velocity_from_cache(CFG, params, cache, q["action_noise"], u_a, q["state"], q["state_mask"])
     latents = jnp.concatenate([q["context_latents"], future], 1)
-    _, ref = vam.forward(CFG, params, latents, jnp.zeros((B, CFG.num_frames)), q["text"], q["action_noise"][:, 0],
-                         u_a[:, 0], q["state"], q["state_mask"], view_mask=q["view_mask"])
+    _, ref = vam.forward(
+        CFG,
+        params,
+        latents,
+        jnp.zeros((B, CFG.num_frames)),
+        q["text"],
+        q["action_noise"][:, 0],
+        u_a[:, 0],
+        q["state"],
+        q["state_mask"],
+        view_mask=q["view_mask"],
+    )
     np.testing.assert_allclose(v[:, 0], ref, atol=1e-5)
     sample = jit_sampler(iv.sample_actions_future_conditioned)
     args = {k: q[k] for k in ("context_latents", "text", "state", "state_mask", "action_noise", "view_mask")}
@@ -122,9 +151,10 @@ def test_rollout_matches_a_stepwise_python_loop(params, query):
         u, u_next = float(sched[k]), float(sched[k + 1])
         latents = jnp.concatenate([q["context_latents"], z], 1)
         u_z = jnp.concatenate([jnp.zeros((B, CFG.n_context)), jnp.full((B, CFG.future_frames), u)], 1)
-        v_z, v_a = forward(params, latents, u_z, q["text"], a, jnp.full((B,), u), q["state"], q["state_mask"],
-                           view_mask=q["view_mask"])
-        z = z + (u_next - u) * v_z[:, CFG.n_context:]
+        v_z, v_a = forward(
+            params, latents, u_z, q["text"], a, jnp.full((B,), u), q["state"], q["state_mask"], view_mask=q["view_mask"]
+        )
+        z = z + (u_next - u) * v_z[:, CFG.n_context :]
         a = (a + (u_next - u) * v_a) * action_mask
     np.testing.assert_allclose(actions, a, atol=1e-5)
     np.testing.assert_allclose(future, vam.mask_missing_views(z, q["view_mask"]), atol=1e-5)
@@ -137,5 +167,14 @@ def test_bad_queries_raise(params, query):
     with pytest.raises(ValueError, match="n_context"):
         iv.build_cache(CFG, params, q["context_latents"][:, :1], q["text"], future_noise=q["future_noise"])
     with pytest.raises(vam.ActionInputError, match="action dim"):
-        iv.sample_actions(CFG, params, q["context_latents"], q["text"], q["state"], q["state_mask"],
-                          q["action_noise"][..., :2], q["future_noise"], num_steps=2)
+        iv.sample_actions(
+            CFG,
+            params,
+            q["context_latents"],
+            q["text"],
+            q["state"],
+            q["state_mask"],
+            q["action_noise"][..., :2],
+            q["future_noise"],
+            num_steps=2,
+        )

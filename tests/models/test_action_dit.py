@@ -7,7 +7,7 @@ import pytest
 
 from tau0_jax.configs import ActionConfig
 from tau0_jax.models import action_dit as AD
-from tau0_jax.models.wan import _apply_rope
+from tau0_jax.models.layers import apply_rope
 
 CFG = ActionConfig.tiny()
 LAYERS, DV, B, C, N = 2, 24, 2, 3, 7
@@ -55,7 +55,7 @@ def _ln(x, eps=CFG.eps):
 
 
 def _rms(x, scale, eps=CFG.eps):
-    return x / np.sqrt((x ** 2).mean(-1, keepdims=True) + eps) * scale
+    return x / np.sqrt((x**2).mean(-1, keepdims=True) + eps) * scale
 
 
 def _silu(x):
@@ -63,7 +63,7 @@ def _silu(x):
 
 
 def _gelu_tanh(x):
-    return 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x ** 3)))
+    return 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))
 
 
 def _softmax(x):
@@ -153,7 +153,7 @@ def test_rope_table_is_relative():
     r = jax.random.split(jax.random.key(3), 2)
     q = jnp.broadcast_to(jax.random.normal(r[0], (1, 1, 1, CFG.attention_head_dim)), (1, CFG.horizon + 1, 1, 8))
     k = jnp.broadcast_to(jax.random.normal(r[1], (1, 1, 1, CFG.attention_head_dim)), (1, CFG.horizon + 1, 1, 8))
-    qr, kr = _apply_rope(q, (cos, sin)), _apply_rope(k, (cos, sin))
+    qr, kr = apply_rope(q, (cos, sin)), apply_rope(k, (cos, sin))
     dots = jnp.einsum("bqhd,bkhd->qk", qr, kr)
     np.testing.assert_allclose(dots[1, 3], dots[4, 6], rtol=1e-5)  # depends on i - j only
     np.testing.assert_allclose(dots[5, 2], dots[3, 0], rtol=1e-5)
@@ -183,8 +183,8 @@ def test_candidates_are_independent(params):
     hidden, actions, u_a, state, state_mask = inputs(5)
     full = run(params, hidden, actions, u_a, state, state_mask)
     for c in range(C):
-        one = run(params, hidden, actions[:, c:c + 1], u_a[:, c:c + 1], state, state_mask)
-        np.testing.assert_allclose(full[:, c:c + 1], one, atol=1e-5)
+        one = run(params, hidden, actions[:, c : c + 1], u_a[:, c : c + 1], state, state_mask)
+        np.testing.assert_allclose(full[:, c : c + 1], one, atol=1e-5)
 
 
 def test_bad_inputs_raise_named_errors(params):

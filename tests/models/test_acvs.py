@@ -50,8 +50,11 @@ def _live_video(params):
 
 def _live(params):
     """Wan's head, ψ and the reward head randomised (so the action and reward paths are live)."""
-    return dict(_live_video(params), action_cond=_randomize(params["action_cond"], 7),
-                reward_head=_randomize(params["reward_head"], 8))
+    return dict(
+        _live_video(params),
+        action_cond=_randomize(params["action_cond"], 7),
+        reward_head=_randomize(params["reward_head"], 8),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,7 @@ conditioning = jax.jit(functools.partial(acvs.conditioning, CFG))
 
 
 def _features(params, latents, u_z, text, actions, mask):
-    e, e0 = acvs.conditioning(CFG, params, u_z, actions, mask)
+    _e, e0 = acvs.conditioning(CFG, params, u_z, actions, mask)
     context, bias = wan.text_context(CFG.video, params["video"], text)
     x, grid = wan.patch_embed(CFG.video, params["video"], latents)
     return acvs.backbone(CFG, params, x, e0, context, wan.rope_tables(CFG.video, grid), grid, text_bias=bias)
@@ -75,15 +78,17 @@ def test_init_equals_wan_forward(params):
     latents, u_z, text, actions, mask, rewards, u_r = _inputs(jax.random.key(1))
     v_z, v_r = forward(p, latents, u_z, text, actions, mask, rewards, u_r)
     ref, hidden = jax.jit(functools.partial(wan.forward, CFG.video, return_block_hidden=True))(
-        p["video"], latents, u_z, text)
+        p["video"], latents, u_z, text
+    )
     assert float(jnp.abs(ref).max()) > 1e-3
     # equal up to XLA's fp32 fusion/reassociation (the pieces are the same ops as wan.forward)
     np.testing.assert_allclose(np.asarray(v_z), np.asarray(ref), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(v_r), 0.0)  # zero-initialised reward output
     # the features the reward head reads are the outputs of the configured blocks
     _, feats = jax.jit(lambda q: _features(q, latents, u_z, text, actions, mask))(p)
-    np.testing.assert_allclose(np.asarray(feats), np.asarray(hidden[np.asarray(CFG.reward.read_blocks)]),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(feats), np.asarray(hidden[np.asarray(CFG.reward.read_blocks)]), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_context_conditioning_is_action_free_future_is_not(random_params):
@@ -111,7 +116,7 @@ def test_block_only_drives_its_own_frame(random_params):
     """Changing the actions of block ℓ changes e/e0 of future frame ℓ only."""
     _, u_z, _, a1, mask, _, _ = _inputs(jax.random.key(5))
     k = CFG.actions_per_frame
-    a2 = a1.at[:, k:2 * k].add(1.0)  # block 1
+    a2 = a1.at[:, k : 2 * k].add(1.0)  # block 1
     (e1, e01), (e2, e02) = conditioning(random_params, u_z, a1, mask), conditioning(random_params, u_z, a2, mask)
     n = CFG.n_context
     changed = [bool(jnp.any(e1[:, t] != e2[:, t]) or jnp.any(e01[:, t] != e02[:, t])) for t in range(CFG.num_frames)]
@@ -141,8 +146,8 @@ def test_action_blocks_layout():
     assert blocks.shape == (2, CFG.future_frames, 2 * k * a)
     for ell in range(CFG.future_frames):
         steps = slice(ell * k, (ell + 1) * k)
-        np.testing.assert_array_equal(blocks[:, ell, :k * a], (actions * mask)[:, steps].reshape(2, -1))
-        np.testing.assert_array_equal(blocks[:, ell, k * a:], mask[:, steps].reshape(2, -1))
+        np.testing.assert_array_equal(blocks[:, ell, : k * a], (actions * mask)[:, steps].reshape(2, -1))
+        np.testing.assert_array_equal(blocks[:, ell, k * a :], mask[:, steps].reshape(2, -1))
 
 
 def test_horizon_must_divide_into_future_frames():
@@ -181,8 +186,8 @@ def test_param_tree_and_registry(params):
     assert jax.tree.map(jnp.shape, params["video"]) == jax.tree.map(lambda x: x.shape, video)
     assert set(params) == {"video", "action_cond", "reward_head"}
     assert set(params["action_cond"]) == {"psi_d_0", "psi_d_2", "psi_6d_0", "psi_6d_2"}
-    module, cls = registry.get("acvs")
-    assert module is acvs and cls is ACVSConfig
+    kind = registry.get("acvs")
+    assert kind.init_boxed is acvs.init_boxed and kind.config_class is ACVSConfig and kind.is_trainable
     assert registry.config("acvs", "tiny", ("reward.width=8",)).reward.width == 8
     assert from_dict(to_dict(CFG)) == CFG
 
@@ -208,6 +213,15 @@ def test_5b_forward_traces_by_eval_shape():
     params = P.abstract_params(acvs.init_boxed, cfg)
     f32 = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)
     b, t = 1, cfg.num_frames
-    v_z, v_r = jax.eval_shape(functools.partial(acvs.forward, cfg), params, f32(b, t, 4, 8, 48), f32(b, t),
-                              f32(b, 7, 4096), f32(b, 30, ACTION_DIM), f32(b, 30, ACTION_DIM), f32(b, 30), f32(b))
+    v_z, v_r = jax.eval_shape(
+        functools.partial(acvs.forward, cfg),
+        params,
+        f32(b, t, 4, 8, 48),
+        f32(b, t),
+        f32(b, 7, 4096),
+        f32(b, 30, ACTION_DIM),
+        f32(b, 30, ACTION_DIM),
+        f32(b, 30),
+        f32(b),
+    )
     assert v_z.shape == (b, t, 4, 8, 48) and v_r.shape == (b, 30)

@@ -12,7 +12,7 @@ def test_views_canvas_round_trip_and_layout():
     c = np.asarray(canvas.views_to_canvas(views))
     assert c.shape == (2, 4, 5, 18, 7)
     for v in range(3):  # view v owns columns v*W .. (v+1)*W - 1
-        np.testing.assert_array_equal(c[:, :, :, v * 6:(v + 1) * 6], views[:, v])
+        np.testing.assert_array_equal(c[:, :, :, v * 6 : (v + 1) * 6], views[:, v])
     np.testing.assert_array_equal(np.asarray(canvas.canvas_to_views(c, 3)), views)
 
 

@@ -21,11 +21,19 @@ def diffusers_vae(cfg: VAEConfig, seed: int = 0):
 
     torch.manual_seed(seed)
     model = AutoencoderKLWan(
-        base_dim=cfg.base_dim, decoder_base_dim=cfg.decoder_base_dim, z_dim=cfg.z_dim,
-        dim_mult=list(cfg.dim_mult), num_res_blocks=cfg.num_res_blocks,
-        temperal_downsample=list(cfg.temperal_downsample), latents_mean=list(cfg.latents_mean),
-        latents_std=list(cfg.latents_std), is_residual=True, in_channels=cfg.in_channels,
-        out_channels=cfg.out_channels, patch_size=cfg.patch_size, scale_factor_spatial=16,
+        base_dim=cfg.base_dim,
+        decoder_base_dim=cfg.decoder_base_dim,
+        z_dim=cfg.z_dim,
+        dim_mult=list(cfg.dim_mult),
+        num_res_blocks=cfg.num_res_blocks,
+        temperal_downsample=list(cfg.temperal_downsample),
+        latents_mean=list(cfg.latents_mean),
+        latents_std=list(cfg.latents_std),
+        is_residual=True,
+        in_channels=cfg.in_channels,
+        out_channels=cfg.out_channels,
+        patch_size=cfg.patch_size,
+        scale_factor_spatial=16,
     ).eval()
     with torch.no_grad():
         for name, p in model.named_parameters():
@@ -108,18 +116,21 @@ def test_batch_sharded_encode_equals_unsharded(reference):
         sharded = fn(params, x)
     assert len(sharded.sharding.device_set) == 2 and sharded.sharding.spec[0] is not None
     # per-example reference: the shape the parity test already compiled
-    unsharded = np.concatenate([vae.encode(CFG, params, jnp.asarray(video[i:i + 1])) for i in range(2)])
+    unsharded = np.concatenate([vae.encode(CFG, params, jnp.asarray(video[i : i + 1])) for i in range(2)])
     np.testing.assert_allclose(sharded, unsharded, atol=1e-6)
 
 
-@pytest.mark.parametrize("shape,dtype,scale,match", [
-    ((1, 6, 64, 64, 3), np.float32, 1, "T=6 frames"),
-    ((1, 5, 40, 64, 3), np.float32, 1, "40x64"),
-    ((1, 5, 64, 64, 4), np.float32, 1, "4 channels"),
-    ((5, 64, 64, 3), np.float32, 1, "must be"),
-    ((1, 5, 64, 64, 3), np.float32, 255, "values reach"),
-    ((1, 5, 64, 64, 3), np.uint8, 1, "dtype uint8"),
-])
+@pytest.mark.parametrize(
+    "shape,dtype,scale,match",
+    [
+        ((1, 6, 64, 64, 3), np.float32, 1, "T=6 frames"),
+        ((1, 5, 40, 64, 3), np.float32, 1, "40x64"),
+        ((1, 5, 64, 64, 4), np.float32, 1, "4 channels"),
+        ((5, 64, 64, 3), np.float32, 1, "must be"),
+        ((1, 5, 64, 64, 3), np.float32, 255, "values reach"),
+        ((1, 5, 64, 64, 3), np.uint8, 1, "dtype uint8"),
+    ],
+)
 def test_bad_video_is_rejected(reference, shape, dtype, scale, match):
     _, params = reference
     video = (np.random.default_rng(0).uniform(0, 1, shape) * scale).astype(dtype)
@@ -138,11 +149,19 @@ def test_wan22_param_count_matches_diffusers_meta():
 
     cfg = VAEConfig.wan22()
     with torch.device("meta"):
-        model = AutoencoderKLWan(base_dim=cfg.base_dim, decoder_base_dim=cfg.decoder_base_dim, z_dim=cfg.z_dim,
-                                 is_residual=True, in_channels=12, out_channels=12, patch_size=2,
-                                 temperal_downsample=list(cfg.temperal_downsample),
-                                 latents_mean=list(cfg.latents_mean), latents_std=list(cfg.latents_std),
-                                 scale_factor_spatial=16)
+        model = AutoencoderKLWan(
+            base_dim=cfg.base_dim,
+            decoder_base_dim=cfg.decoder_base_dim,
+            z_dim=cfg.z_dim,
+            is_residual=True,
+            in_channels=12,
+            out_channels=12,
+            patch_size=2,
+            temperal_downsample=list(cfg.temperal_downsample),
+            latents_mean=list(cfg.latents_mean),
+            latents_std=list(cfg.latents_std),
+            scale_factor_spatial=16,
+        )
     theirs = sum(p.numel() for p in model.parameters())
     ours = P.count(P.abstract_params(vae.init_boxed, cfg))
     assert ours == theirs == 704_688_668

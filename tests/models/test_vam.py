@@ -55,11 +55,12 @@ def test_interleaved_pass_equals_video_hidden_then_action_branch(params):
     v_z, v_a = FWD(params, latents, u_z, text, actions, u_a, state, state_mask)
     _, hidden = wan.forward(CFG.video, params["video"], latents, u_z, text, return_block_hidden=True)
     kv = jax.vmap(lambda bp, h: action_dit.block_kv(CFG.action, bp, h))(params["action"]["blocks"], hidden)
-    ref = action_dit.forward_from_kv(CFG.action, params["action"], kv, None, actions[:, None], u_a[:, None],
-                                     state, state_mask)[:, 0]
+    ref = action_dit.forward_from_kv(
+        CFG.action, params["action"], kv, None, actions[:, None], u_a[:, None], state, state_mask
+    )[:, 0]
     np.testing.assert_allclose(v_a, ref, atol=1e-5)
     # one-way coupling: actions never change the video prediction; the video does change actions
-    v_z2, v_a2 = FWD(params, latents, u_z, text, actions + 1.0, u_a, state, state_mask)
+    v_z2, _v_a2 = FWD(params, latents, u_z, text, actions + 1.0, u_a, state, state_mask)
     np.testing.assert_array_equal(v_z2, v_z)
     _, v_a3 = FWD(params, latents.at[:, -1].add(1.0), u_z, text, actions, u_a, state, state_mask)
     assert float(jnp.max(jnp.abs(v_a3 - v_a))) > 1e-4
@@ -92,8 +93,8 @@ def test_bad_inputs_raise_named_errors(params):
 
 
 def test_registry_and_config_roundtrip():
-    module, cls = registry.get("vam")
-    assert module is vam and cls is VAMConfig
+    kind = registry.get("vam")
+    assert kind.init_boxed is vam.init_boxed and kind.config_class is VAMConfig and kind.is_trainable
     cfg = registry.config("vam", "tiny", ("action.horizon=6", "regime_probs=(0.5,0.5,0.0)"))
     assert cfg.action.horizon == 6 and cfg.video == WanConfig.tiny() and cfg.regime_probs == (0.5, 0.5, 0.0)
     with pytest.raises(ValueError, match="regime_probs"):
@@ -107,8 +108,9 @@ def test_preset_parameter_counts():
     assert video == 4_999_787_712  # Wan2.2-TI2V-5B exactly (DESIGN.md §3)
     assert action == 508_997_925
     assert abs(action - 0.5e9) / 0.5e9 < 0.1
-    standalone = P.abstract_params(lambda c, r: action_dit.init_boxed(c, r, num_layers=30, context_dim=3072),
-                                   ActionConfig.tau0_0p5b())
+    standalone = P.abstract_params(
+        lambda c, r: action_dit.init_boxed(c, r, num_layers=30, context_dim=3072), ActionConfig.tau0_0p5b()
+    )
     assert P.count(standalone) == action
     tiny = P.abstract_params(vam.init_boxed, CFG)
     assert jax.tree.leaves(tiny["action"]["blocks"])[0].shape[0] == CFG.video.num_layers  # one per video block

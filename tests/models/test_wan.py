@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from wan_reference import random_diffusers_model, run_diffusers  # noqa: E402
+from wan_reference import random_diffusers_model, run_diffusers
 
-from tau0_jax import params as P  # noqa: E402
-from tau0_jax import sharding  # noqa: E402
-from tau0_jax.configs import WanConfig  # noqa: E402
-from tau0_jax.convert import wan as convert  # noqa: E402
-from tau0_jax.models import canvas, wan  # noqa: E402
+from tau0_jax import params as P
+from tau0_jax import sharding
+from tau0_jax.configs import WanConfig
+from tau0_jax.convert import wan as convert
+from tau0_jax.models import canvas, wan
 
 CFG = WanConfig.tiny()
 
@@ -121,8 +121,7 @@ def test_rope_split_and_sinusoid():
     # token (t=1, h=2, w=3): its first t pair turns by 1 rad, first h pair by 2, first w pair by 3
     tok = 1 * 12 + 2 * 4 + 3
     first_pairs = [0, 4, 6]  # t owns pairs 0..3, h 4..5, w 6..7 (head_dim 16)
-    np.testing.assert_allclose(np.arctan2(sin[tok, first_pairs], cos[tok, first_pairs]), [1.0, 2.0, 3.0],
-                               atol=1e-6)
+    np.testing.assert_allclose(np.arctan2(sin[tok, first_pairs], cos[tok, first_pairs]), [1.0, 2.0, 3.0], atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype", ["bfloat16"])
@@ -168,8 +167,10 @@ def test_grad_same_under_remat_policies(reference, remat):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
-MESHES = {"fsdp": sharding.MeshConfig(data=1, fsdp=2, tensor=1),
-          "tensor": sharding.MeshConfig(data=1, fsdp=1, tensor=2)}
+MESHES = {
+    "fsdp": sharding.MeshConfig(data=1, fsdp=2, tensor=1),
+    "tensor": sharding.MeshConfig(data=1, fsdp=1, tensor=2),
+}
 
 
 @pytest.mark.parametrize("name", list(MESHES))
@@ -189,14 +190,17 @@ def test_sharded_forward_equals_unsharded(reference, name):
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("latent_shape,u_shape,text_shape,match", [
-    ((1, 2, 4, 4, 5), (1, 2), (1, 4, 24), r"\(1, 2, 4, 4, 5\).*5 channels"),
-    ((1, 2, 3, 4, 8), (1, 2), (1, 4, 24), r"\(1, 2, 3, 4, 8\).*divisible"),
-    ((1, 2, 4, 5, 8), (1, 2), (1, 4, 24), r"\(1, 2, 4, 5, 8\).*divisible"),
-    ((1, 2, 4, 4, 8), (1, 3), (1, 4, 24), r"\(1, 3\)"),
-    ((1, 2, 4, 4, 8), (1, 2), (1, 4, 23), r"\(1, 4, 23\)"),
-    ((1, 2, 4, 4, 8), (1, 2), (1, 17, 24), r"\(1, 17, 24\)"),
-])
+@pytest.mark.parametrize(
+    "latent_shape,u_shape,text_shape,match",
+    [
+        ((1, 2, 4, 4, 5), (1, 2), (1, 4, 24), r"\(1, 2, 4, 4, 5\).*5 channels"),
+        ((1, 2, 3, 4, 8), (1, 2), (1, 4, 24), r"\(1, 2, 3, 4, 8\).*divisible"),
+        ((1, 2, 4, 5, 8), (1, 2), (1, 4, 24), r"\(1, 2, 4, 5, 8\).*divisible"),
+        ((1, 2, 4, 4, 8), (1, 3), (1, 4, 24), r"\(1, 3\)"),
+        ((1, 2, 4, 4, 8), (1, 2), (1, 4, 23), r"\(1, 4, 23\)"),
+        ((1, 2, 4, 4, 8), (1, 2), (1, 17, 24), r"\(1, 17, 24\)"),
+    ],
+)
 def test_bad_inputs_name_the_shape(reference, latent_shape, u_shape, text_shape, match):
     _, params = reference
     with pytest.raises(ValueError, match=match):

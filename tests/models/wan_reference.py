@@ -3,7 +3,6 @@ Wan model and converter tests)."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 
@@ -11,11 +10,21 @@ from tau0_jax.configs import WanConfig
 
 
 def diffusers_config(cfg: WanConfig) -> dict:
-    return dict(patch_size=tuple(cfg.patch_size), num_attention_heads=cfg.num_attention_heads,
-                attention_head_dim=cfg.attention_head_dim, in_channels=cfg.in_channels,
-                out_channels=cfg.out_channels, text_dim=cfg.text_dim, freq_dim=cfg.freq_dim, ffn_dim=cfg.ffn_dim,
-                num_layers=cfg.num_layers, cross_attn_norm=cfg.cross_attn_norm, qk_norm=cfg.qk_norm, eps=cfg.eps,
-                rope_max_seq_len=cfg.rope_max_seq_len)
+    return {
+        "patch_size": tuple(cfg.patch_size),
+        "num_attention_heads": cfg.num_attention_heads,
+        "attention_head_dim": cfg.attention_head_dim,
+        "in_channels": cfg.in_channels,
+        "out_channels": cfg.out_channels,
+        "text_dim": cfg.text_dim,
+        "freq_dim": cfg.freq_dim,
+        "ffn_dim": cfg.ffn_dim,
+        "num_layers": cfg.num_layers,
+        "cross_attn_norm": cfg.cross_attn_norm,
+        "qk_norm": cfg.qk_norm,
+        "eps": cfg.eps,
+        "rope_max_seq_len": cfg.rope_max_seq_len,
+    }
 
 
 def random_diffusers_model(cfg: WanConfig, seed: int = 0):
@@ -29,7 +38,7 @@ def random_diffusers_model(cfg: WanConfig, seed: int = 0):
     with torch.no_grad():
         for name, p in model.named_parameters():
             noise = torch.randn(p.shape, generator=gen)
-            if name.endswith("norm_q.weight") or name.endswith("norm_k.weight") or ".norm2." in name:
+            if name.endswith(("norm_q.weight", "norm_k.weight")) or ".norm2." in name:
                 p.copy_(1 + 0.2 * noise)
             elif p.ndim >= 2 and "scale_shift_table" not in name:
                 p.copy_(noise / np.sqrt(np.prod(p.shape[1:])))
@@ -38,11 +47,12 @@ def random_diffusers_model(cfg: WanConfig, seed: int = 0):
     return model
 
 
-def run_diffusers(model, latents: np.ndarray, u: np.ndarray, text: np.ndarray, patch=(1, 2, 2),
-                  per_token: bool = True) -> np.ndarray:
+def run_diffusers(
+    model, latents: np.ndarray, u: np.ndarray, text: np.ndarray, patch=(1, 2, 2), per_token: bool = True
+) -> np.ndarray:
     """Channels-last in and out. `per_token`: timestep [B, seq_len] (Wan2.2 TI2V, as
     pipeline_wan expands it: each token gets its latent frame's 1000·u); else timestep [B]."""
-    b, t, h, w, _ = latents.shape
+    _b, _t, h, w, _ = latents.shape
     x = torch.from_numpy(np.ascontiguousarray(latents.transpose(0, 4, 1, 2, 3)))
     if per_token:
         tokens_per_frame = (h // patch[1]) * (w // patch[2])

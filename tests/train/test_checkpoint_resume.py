@@ -8,13 +8,22 @@ import time
 import jax
 import numpy as np
 import pytest
+from train_helpers import (
+    REPO,
+    host,
+    mesh_of,
+    mlp_experiment,
+    put_batch,
+    read_jsonl,
+    replace_train,
+    subprocess_env,
+    tau0,
+)
 
 from tau0_jax.train import state as S
 from tau0_jax.train.checkpoint import Checkpointer, restore_params
 from tau0_jax.train.loop import train
 from tau0_jax.train.step import make_train_step
-from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, read_jsonl, replace_train, \
-    subprocess_env, tau0
 
 EXPERIMENT = os.path.join(REPO, "experiments", "mlp_tiny.py")
 
@@ -22,7 +31,7 @@ EXPERIMENT = os.path.join(REPO, "experiments", "mlp_tiny.py")
 def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
     cfg = mlp_experiment()
     mesh = mesh_of(2, fsdp=2)
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
     state, _ = step(state, put_batch(cfg_batch(cfg), mesh))
     ckpt = Checkpointer(tmp_path / "ckpt", keep=2)
@@ -33,22 +42,39 @@ def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
     assert restored.step == 1 and restored.data_state == {"next_batch": 1}
     assert restored.stats == {"robot": {"mean": [1.0]}} and restored.config == {"name": "t"}
     jax.tree.map(np.testing.assert_array_equal, host(restored.state), host(state))
-    jax.tree.map(lambda a, b: a.sharding.is_equivalent_to(b.sharding, a.ndim) or pytest.fail("sharding"),
-                 restored.state, state)
+    jax.tree.map(
+        lambda a, b: a.sharding.is_equivalent_to(b.sharding, a.ndim) or pytest.fail("sharding"), restored.state, state
+    )
     # a restored state feeds the jitted step directly
     step(restored.state, put_batch(cfg_batch(cfg), mesh))
 
 
 def cfg_batch(cfg):
-    from tau0_jax.train import tasks
+    from tau0_jax.models import registry
 
-    return tasks.get(cfg.kind).synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch)
+    return registry.trainable(cfg.kind).synthetic_batch(
+        cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch
+    )
 
 
 def _train_args(run_dir, steps):
-    return ["train", "--config", EXPERIMENT, "--set", f"train.run_dir={run_dir}", "--set", f"train.steps={steps}",
-            "--set", "optimizer.schedule=constant", "--set", "train.checkpoint_every=5",
-            "--set", "train.log_every=1", "--set", "train.tensorboard=false"]
+    return [
+        "train",
+        "--config",
+        EXPERIMENT,
+        "--set",
+        f"train.run_dir={run_dir}",
+        "--set",
+        f"train.steps={steps}",
+        "--set",
+        "optimizer.schedule=constant",
+        "--set",
+        "train.checkpoint_every=5",
+        "--set",
+        "train.log_every=1",
+        "--set",
+        "train.tensorboard=false",
+    ]
 
 
 def _run(args, timeout=120):
@@ -117,8 +143,9 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
 
 
 def test_init_from_earlier_run_and_mismatch_error(tmp_path):
-    first = replace_train(mlp_experiment(), steps=3, run_dir=str(tmp_path / "a"), checkpoint_every=3,
-                          tensorboard=False, log_every=100)
+    first = replace_train(
+        mlp_experiment(), steps=3, run_dir=str(tmp_path / "a"), checkpoint_every=3, tensorboard=False, log_every=100
+    )
     train(first)
     second = replace_train(first, run_dir=str(tmp_path / "b"), init_from=str(tmp_path / "a"), steps=1)
     mesh = mesh_of(2, fsdp=2)
@@ -131,7 +158,7 @@ def test_init_from_earlier_run_and_mismatch_error(tmp_path):
     assert train(second)["step"] == 1  # fresh optimiser, params from the earlier run
     import dataclasses
 
-    from tau0_jax.models.mlp import MLPConfig
+    from tau0_jax.configs import MLPConfig
 
     wider = dataclasses.replace(second, model=MLPConfig(features=16, hidden=64))
     with pytest.raises(ValueError, match="do not match"):
@@ -145,8 +172,8 @@ def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     from tau0_jax import params as P
     from tau0_jax.convert import wan as convert
     from tau0_jax.models import wan
-    from tau0_jax.train.config import load_experiment
     from tau0_jax.train.data import make_source
+    from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.loop import initial_state
 
     cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))
@@ -154,15 +181,17 @@ def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     convert.save_params(tmp_path / "wan", wan_params, cfg.model.video)
     cfg = replace_train(cfg, run_dir=str(tmp_path / "run"), init_video_from=str(tmp_path / "wan"))
     mesh = mesh_of(2, fsdp=2)
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     ckpt = Checkpointer(tmp_path / "run" / "checkpoints")
     state = initial_state(cfg, step, ckpt, make_source(cfg, 0, 1))
     ckpt.close()
     jax.tree.map(np.testing.assert_array_equal, host(state.params["video"]), host(wan_params))
     fresh = S.init_state(cfg, mesh, step.tx)
     jax.tree.map(np.testing.assert_array_equal, host(state.params["action"]), host(fresh.params["action"]))
-    assert state.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec == \
-        fresh.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec
+    assert (
+        state.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec
+        == fresh.params["video"]["blocks"]["ffn_0"]["kernel"].sharding.spec
+    )
 
 
 @pytest.mark.slow  # three subprocesses that each compile the tiny VAM step (~1 min CPU each)
@@ -174,10 +203,27 @@ def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
     experiment = os.path.join(REPO, "experiments", "vam_tiny.py")
 
     def args(run_dir, steps):
-        return ["train", "--config", experiment, "--set", "data_source=loader", "--set", f"data.shard_dirs={shards}",
-                "--set", f"train.run_dir={run_dir}", "--set", f"train.steps={steps}", "--set",
-                "optimizer.schedule=constant", "--set", "train.checkpoint_every=3", "--set", "train.log_every=1",
-                "--set", "train.tensorboard=false"]
+        return [
+            "train",
+            "--config",
+            experiment,
+            "--set",
+            "data_source=loader",
+            "--set",
+            f"data.shard_dirs={shards}",
+            "--set",
+            f"train.run_dir={run_dir}",
+            "--set",
+            f"train.steps={steps}",
+            "--set",
+            "optimizer.schedule=constant",
+            "--set",
+            "train.checkpoint_every=3",
+            "--set",
+            "train.log_every=1",
+            "--set",
+            "train.tensorboard=false",
+        ]
 
     env = subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest")
     killed, ref = tmp_path / "killed", tmp_path / "ref"
@@ -207,8 +253,9 @@ def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
         out, _ = q.communicate(timeout=400)
         assert q.returncode == 0, out
     resumed, uninterrupted = read_jsonl(str(killed / "metrics.jsonl")), read_jsonl(str(ref / "metrics.jsonl"))
-    keys = ["loss", "video", "action", "loader/batches"] + [f"loader/samples/{s}" for s in
-                                                            ("robot", "umi", "ego", "failure")]
+    keys = ["loss", "video", "action", "loader/batches"] + [
+        f"loader/samples/{s}" for s in ("robot", "umi", "ego", "failure")
+    ]
     for s in range(resume + 1, end + 1):
         for k in keys:
             assert resumed[s][k] == uninterrupted[s][k], (s, k, resumed[s][k], uninterrupted[s][k])

@@ -5,12 +5,12 @@ import os
 
 import jax
 import numpy as np
+from train_helpers import REPO, free_port, host, mesh_of, read_jsonl, replace_train, subprocess_env, tau0
 
 from tau0_jax.train import state as S
 from tau0_jax.train.checkpoint import Checkpointer
-from tau0_jax.train.config import load_experiment
+from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.loop import train
-from train_helpers import REPO, free_port, host, mesh_of, read_jsonl, replace_train, subprocess_env, tau0
 
 EXPERIMENT = os.path.join(REPO, "experiments", "mlp_tiny.py")
 STEPS = 3
@@ -18,13 +18,27 @@ STEPS = 3
 
 def test_two_processes_train_and_one_process_restores(tmp_path):
     run_dir = tmp_path / "run"
-    overrides = [f"train.run_dir={run_dir}", f"train.steps={STEPS}", f"train.checkpoint_every={STEPS}",
-                 "train.tensorboard=false"]
+    overrides = [
+        f"train.run_dir={run_dir}",
+        f"train.steps={STEPS}",
+        f"train.checkpoint_every={STEPS}",
+        "train.tensorboard=false",
+    ]
     args = ["train", "--config", EXPERIMENT] + [a for o in overrides for a in ("--set", o)]
     port = free_port()
-    procs = [tau0(args, env=subprocess_env(1, TAU0_COORDINATOR=f"127.0.0.1:{port}", TAU0_NUM_PROCESSES=2,
-                                           TAU0_PROCESS_ID=i, JAX_DEFAULT_MATMUL_PRECISION="highest"))
-             for i in range(2)]
+    procs = [
+        tau0(
+            args,
+            env=subprocess_env(
+                1,
+                TAU0_COORDINATOR=f"127.0.0.1:{port}",
+                TAU0_NUM_PROCESSES=2,
+                TAU0_PROCESS_ID=i,
+                JAX_DEFAULT_MATMUL_PRECISION="highest",
+            ),
+        )
+        for i in range(2)
+    ]
     outs = []
     try:
         for p in procs:
@@ -39,7 +53,10 @@ def test_two_processes_train_and_one_process_restores(tmp_path):
     steps = sorted(int(d) for d in os.listdir(run_dir / "checkpoints") if d.isdigit())
     assert steps == [STEPS]
     assert sorted(os.listdir(run_dir / "checkpoints" / str(STEPS) / "data")) == [
-        "commit_success.txt", "process_0-of-2.json", "process_1-of-2.json"]
+        "commit_success.txt",
+        "process_0-of-2.json",
+        "process_1-of-2.json",
+    ]
 
     # One process (this one, two local devices) restores the checkpoint ...
     cfg = load_experiment(EXPERIMENT, overrides)
@@ -55,11 +72,13 @@ def test_two_processes_train_and_one_process_restores(tmp_path):
     ckpt = Checkpointer(tmp_path / "ref" / "checkpoints")
     ref = ckpt.restore(S.abstract_sharded_state(cfg, tx, mesh))
     ckpt.close()
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(restored.state.params),
-                 host(ref.state.params))
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(restored.state.params), host(ref.state.params)
+    )
     two, one = read_jsonl(str(run_dir / "metrics.jsonl")), read_jsonl(str(tmp_path / "ref" / "metrics.jsonl"))
-    np.testing.assert_allclose([two[s]["loss"] for s in range(1, STEPS + 1)],
-                               [one[s]["loss"] for s in range(1, STEPS + 1)], atol=1e-6)
+    np.testing.assert_allclose(
+        [two[s]["loss"] for s in range(1, STEPS + 1)], [one[s]["loss"] for s in range(1, STEPS + 1)], atol=1e-6
+    )
     # The 1-process run continues training from the 2-process checkpoint.
     summary = train(replace_train(cfg, steps=STEPS + 2))
     assert summary["step"] == STEPS + 2 and summary["skipped"] == 0

@@ -9,21 +9,31 @@ import optax
 import pytest
 
 from tau0_jax import params as P
-from tau0_jax.configs import WanConfig
+from tau0_jax.configs import OptimizerConfig, WanConfig
 from tau0_jax.models import mlp, wan
-from tau0_jax.train.config import OptimizerConfig
-from tau0_jax.train.optimizer import decay_mask, make_optimizer, schedule, trainable_mask
+from tau0_jax.train.optimizer import decay_mask, make_optimizer, schedule
 
 
 def test_no_decay_on_wan_norms_biases_modulation():
     params = P.abstract_params(wan.init_boxed, WanConfig.tiny())
     mask = P.flatten(decay_mask(OptimizerConfig(), params))
-    for name in ("blocks/modulation", "head/modulation", "blocks/norm3/scale", "blocks/norm3/bias",
-                 "blocks/self_attn/norm_q/scale", "blocks/cross_attn/norm_k/scale", "blocks/ffn_0/bias",
-                 "head/head/bias"):
+    for name in (
+        "blocks/modulation",
+        "head/modulation",
+        "blocks/norm3/scale",
+        "blocks/norm3/bias",
+        "blocks/self_attn/norm_q/scale",
+        "blocks/cross_attn/norm_k/scale",
+        "blocks/ffn_0/bias",
+        "head/head/bias",
+    ):
         assert mask[name] is False, name
-    for name in ("blocks/self_attn/q/kernel", "blocks/ffn_2/kernel", "patch_embedding/kernel",
-                 "time_projection_1/kernel"):
+    for name in (
+        "blocks/self_attn/q/kernel",
+        "blocks/ffn_2/kernel",
+        "patch_embedding/kernel",
+        "time_projection_1/kernel",
+    ):
         assert mask[name] is True, name
 
 
@@ -43,8 +53,9 @@ def _update(cfg: OptimizerConfig, params, grads, steps=1):
 def test_weight_decay_follows_the_mask():
     params = _params()
     zero = jax.tree.map(jnp.zeros_like, params)
-    cfg = OptimizerConfig(learning_rate=0.1, warmup_steps=0, schedule="constant", weight_decay=0.5,
-                          no_decay_patterns=(r"^b\d",))
+    cfg = OptimizerConfig(
+        learning_rate=0.1, warmup_steps=0, schedule="constant", weight_decay=0.5, no_decay_patterns=(r"^b\d",)
+    )
     new, _ = _update(cfg, params, zero)
     np.testing.assert_array_equal(new["b1"], params["b1"])  # excluded by path
     np.testing.assert_allclose(new["w1"], params["w1"] * (1 - 0.1 * 0.5), rtol=1e-6)  # decoupled decay
@@ -91,8 +102,9 @@ def test_global_norm_clipping():
     params = _params()
     grads = jax.tree.map(lambda p: jnp.full_like(p, 100.0), params)
     n = P.count(params)
-    cfg = OptimizerConfig(learning_rate=1.0, warmup_steps=0, schedule="constant", clip_norm=1.0,
-                          weight_decay=0.0, eps=1e3)
+    cfg = OptimizerConfig(
+        learning_rate=1.0, warmup_steps=0, schedule="constant", clip_norm=1.0, weight_decay=0.0, eps=1e3
+    )
     tx = make_optimizer(cfg, params, 10)
     updates, _ = tx.update(grads, tx.init(params), params)
     g = 100.0 / (100.0 * np.sqrt(n))  # each element after clipping the global norm to 1

@@ -4,10 +4,9 @@ import os
 import re
 
 import pytest
-
 from train_helpers import REPO, subprocess_env, tau0
 
-PEAK = re.compile(r"^per-device peak memory: ([0-9.e+-]+) GiB$", re.M)
+PEAK = re.compile(r"^per-device peak memory: ([0-9.e+-]+) GiB$", re.MULTILINE)
 
 
 def _plan(experiment: str, devices: int, *overrides: str, timeout: int = 120) -> str:

@@ -1,18 +1,17 @@
 """The train step: sharded == unsharded, really split, micro-batches == one big batch, NaN skip."""
 
-import dataclasses
 import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from tau0_jax.train import state as S
-from tau0_jax.train import tasks
-from tau0_jax.train.config import load_experiment
-from tau0_jax.train.step import make_train_step
 from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, replace_train
+
+from tau0_jax.models import registry
+from tau0_jax.train import state as S
+from tau0_jax.train.experiment import load_experiment
+from tau0_jax.train.step import make_train_step
 
 SLOW = pytest.mark.slow  # vam/acvs: each compiles the tiny model's step (~30 s per test on 2 idle cores)
 KINDS = ["mlp", pytest.param("vam", marks=SLOW), pytest.param("acvs", marks=SLOW)]
@@ -26,18 +25,19 @@ def experiment(kind: str, **train):
     # near-zero gradient, which amplifies float-summation-order differences between meshes
     # into ±lr jumps. eps=1e-3 keeps the update a smooth function of the gradient, so the
     # comparison tests the sharding, not the sign of a rounding error.
-    cfg = load_experiment(os.path.join(REPO, "experiments", f"{kind}_tiny.py"),
-                          ["optimizer.warmup_steps=0", "optimizer.eps=1e-3"])
+    cfg = load_experiment(
+        os.path.join(REPO, "experiments", f"{kind}_tiny.py"), ["optimizer.warmup_steps=0", "optimizer.eps=1e-3"]
+    )
     return replace_train(cfg, **{"global_batch": 4, **train})
 
 
 def synthetic(cfg, seed=0, batch=None):
-    task = tasks.get(cfg.kind)
+    task = registry.trainable(cfg.kind)
     return task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(seed), batch or cfg.train.global_batch)
 
 
 def one_step(cfg, mesh, batch):
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
     new_state, metrics = step(state, put_batch(batch, mesh))
     return new_state, metrics
@@ -53,7 +53,7 @@ def test_fsdp_step_equals_unsharded_and_is_split(kind):
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(new.params), host(ref.params))
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(new.opt_state), host(ref.opt_state))
     # Really split: some params and Adam moments hold half of their rows/cols per device.
-    split = lambda x: x.addressable_shards[0].data.size * 2 == x.size  # noqa: E731
+    split = lambda x: x.addressable_shards[0].data.size * 2 == x.size
     param_split = [split(x) for x in jax.tree.leaves(new.params)]
     opt_split = [split(x) for x in jax.tree.leaves(new.opt_state) if x.ndim >= 2]
     assert any(param_split) and any(opt_split)
@@ -82,7 +82,7 @@ def test_micro_batches_must_divide_batch():
 def test_nan_step_is_skipped_and_counted(kind):
     cfg = experiment(kind)
     mesh = mesh_of(2, fsdp=2)
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
     before = host(state)
     bad = synthetic(cfg)
@@ -107,7 +107,7 @@ def test_bf16_compute_keeps_fp32_masters():
     cfg = mlp_experiment()
     batch = synthetic(cfg)
     mesh = mesh_of(1)
-    ref, ref_m = one_step(cfg, mesh, batch)
+    _ref, ref_m = one_step(cfg, mesh, batch)
     bf, bf_m = one_step(replace_train(cfg, compute_dtype="bfloat16"), mesh, batch)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(bf.params))
     assert float(bf_m["loss"]) != float(ref_m["loss"])  # the forward really ran in bf16
@@ -117,7 +117,7 @@ def test_bf16_compute_keeps_fp32_masters():
 def test_state_is_donated():
     cfg = mlp_experiment()
     mesh = mesh_of(1)
-    step = make_train_step(cfg.kind, cfg, mesh)
+    step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
     w1 = state.params["w1"]
     step(state, put_batch(synthetic(cfg), mesh))
@@ -125,6 +125,7 @@ def test_state_is_donated():
 
 
 def test_unknown_kind_names_the_known_ones():
-    cfg = mlp_experiment()
-    with pytest.raises(KeyError, match="mlp"):
-        make_train_step("nonexistent", dataclasses.replace(cfg), mesh_of(1))
+    with pytest.raises(KeyError, match="known: acvs, mlp, vae, vam, wan"):
+        registry.trainable("nonexistent")
+    with pytest.raises(KeyError, match="'wan' is not trainable; trainable kinds: acvs, mlp, vam"):
+        registry.trainable("wan")

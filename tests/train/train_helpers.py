@@ -13,8 +13,7 @@ import jax
 import numpy as np
 
 from tau0_jax import sharding
-from tau0_jax.models.mlp import MLPConfig
-from tau0_jax.train.config import ExperimentConfig, OptimizerConfig, TrainConfig
+from tau0_jax.configs import ExperimentConfig, MLPConfig, OptimizerConfig, TrainConfig
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PYTHON = sys.executable
@@ -22,7 +21,7 @@ PYTHON = sys.executable
 
 def mlp_experiment(**train) -> ExperimentConfig:
     return ExperimentConfig(
-        kind="mlp", model=MLPConfig(features=16, hidden=32),
+        model=MLPConfig(features=16, hidden=32),
         train=TrainConfig(**{"steps": 10, "global_batch": 8, **train}),
         optimizer=OptimizerConfig(learning_rate=1e-2, warmup_steps=0, schedule="constant"),
     )
@@ -56,8 +55,14 @@ def subprocess_env(devices: int = 1, **extra) -> dict:
 
 
 def tau0(args: list[str], **popen) -> subprocess.Popen:
-    return subprocess.Popen([PYTHON, "-m", "tau0_jax.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **popen)
+    return subprocess.Popen(
+        [PYTHON, "-m", "tau0_jax.cli", *args],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **popen,
+    )
 
 
 def read_jsonl(path: str) -> dict[int, dict]:
@@ -90,13 +95,24 @@ def write_tiny_shards(directory, *, lat=(4, 4, 8), text_dim: int = 24, seed: int
         m = np.tile(EMBODIMENT[embodiment].mask(), (T, 1)).astype(np.float32)
         reward_mask = np.ones(T, np.float32) if source in ("robot", "failure") else np.zeros(T, np.float32)
         return Episode(
-            episode_id=eid, source=source, embodiment=embodiment, control_hz=20.0, video_fps=20.0,
-            timestamps=np.arange(T) / 20.0, state=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m,
-            state_mask=m, actions=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m, action_mask=m,
-            views=tuple(views), instruction=f"task {text_id}", text_id=text_id,
+            episode_id=eid,
+            source=source,
+            embodiment=embodiment,
+            control_hz=20.0,
+            video_fps=20.0,
+            timestamps=np.arange(T) / 20.0,
+            state=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m,
+            state_mask=m,
+            actions=rng.normal(size=(T, ACTION_DIM)).astype(np.float32) * m,
+            action_mask=m,
+            views=tuple(views),
+            instruction=f"task {text_id}",
+            text_id=text_id,
             latents={v: rng.normal(size=(num_latents,) + lat).astype(np.float32) for v in views},
-            rewards=rng.uniform(-1, 1, T).astype(np.float32) * reward_mask, reward_mask=reward_mask,
-            outcome="failure" if source == "failure" else "success")
+            rewards=rng.uniform(-1, 1, T).astype(np.float32) * reward_mask,
+            reward_mask=reward_mask,
+            outcome="failure" if source == "failure" else "success",
+        )
 
     eps = [episode(f"robot{i}", "robot", "franka_dual", ("head", "left_wrist"), 8, "pick") for i in range(3)]
     eps += [episode("umi0", "umi", "umi", ("left_wrist",), 8, "pick")]

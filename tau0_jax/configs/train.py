@@ -1,17 +1,56 @@
-"""Training configuration: optimiser, run and experiment configs (frozen, `--set`-able).
-
-An experiment file (`experiments/<name>.py`) defines `config() -> ExperimentConfig`. Every
-field can be overridden on the command line, e.g. `--set train.steps=10` or
-`--set model.video.num_layers=2` (dotted paths walk the nested configs).
-"""
+"""Training configs: mesh, optimiser, batch, run and the experiment that holds them all."""
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import ClassVar, Literal
 
-from tau0_jax.configs import register
-from tau0_jax.sharding import MeshConfig
+import numpy as np
+
+from tau0_jax.configs.base import register
+from tau0_jax.configs.data import LoaderConfig
+from tau0_jax.configs.models import ACVSConfig, MLPConfig, VAMConfig
+
+
+class MeshError(ValueError):
+    """A mesh that cannot be built on the available devices; the message names the sizes."""
+
+
+@register
+class MeshConfig:
+    """Mesh axis sizes. One axis may be -1: it takes the devices the others leave."""
+
+    data: int = 1
+    fsdp: int = -1
+    tensor: int = 1
+
+    def axis_sizes(self, num_devices: int) -> tuple[int, int, int]:
+        sizes = [self.data, self.fsdp, self.tensor]
+        if any(s == 0 or s < -1 for s in sizes):
+            raise MeshError(
+                f"mesh axis sizes must be positive or -1, got data={self.data}, fsdp={self.fsdp}, tensor={self.tensor}"
+            )
+        fill = [i for i, s in enumerate(sizes) if s == -1]
+        if len(fill) > 1:
+            raise MeshError(
+                f"at most one mesh axis may be -1 ({num_devices} devices), got data={self.data}, "
+                f"fsdp={self.fsdp}, tensor={self.tensor}"
+            )
+        known = int(np.prod([s for s in sizes if s != -1]))
+        if fill:
+            if num_devices % known:
+                raise MeshError(
+                    f"mesh data={self.data}, fsdp={self.fsdp}, tensor={self.tensor} does not "
+                    f"divide {num_devices} devices ({num_devices} % {known} != 0)"
+                )
+            sizes[fill[0]] = num_devices // known
+        if int(np.prod(sizes)) != num_devices:
+            raise MeshError(
+                f"mesh data={sizes[0]}, fsdp={sizes[1]}, tensor={sizes[2]} needs "
+                f"{int(np.prod(sizes))} devices but there are {num_devices}"
+            )
+        return tuple(sizes)  # type: ignore[return-value]
+
 
 # Parameters whose path matches one of these get no weight decay: norm scales/biases,
 # every bias, and the AdaLN modulation tables (Wan's `modulation`, `head/modulation`).
@@ -88,12 +127,14 @@ class TrainConfig:
 
 @register
 class ExperimentConfig:
-    """Everything one training run needs. `kind` picks the task (tau0_jax.train.tasks)."""
+    """Everything one training run needs. The model config's class picks the task
+    (`kind`, tau0_jax.models.registry); `kind` is derived, and written to checkpoints."""
 
-    kind: str = "mlp"
-    model: Any = None  # the task's model config (MLPConfig / VAMConfig / ACVSConfig)
+    __derived__: ClassVar[tuple[str, ...]] = ("kind",)
+
+    model: MLPConfig | VAMConfig | ACVSConfig = dataclasses.field(default_factory=MLPConfig)
     data_source: Literal["synthetic", "loader"] = "synthetic"
-    data: Any = None  # data_pipeline.loader.LoaderConfig, used when data_source = "loader"
+    data: LoaderConfig | None = None  # used when data_source = "loader"
     synthetic: SyntheticDataConfig = dataclasses.field(default_factory=SyntheticDataConfig)
     batch: BatchConfig = dataclasses.field(default_factory=BatchConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
@@ -101,29 +142,7 @@ class ExperimentConfig:
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
     name: str = "experiment"
 
-
-def load_experiment(path: str, overrides: tuple[str, ...] | list[str] = ()) -> ExperimentConfig:
-    """Import `experiments/<name>.py`, call its `config()`, apply `key=value` overrides."""
-    import importlib.util
-    import os
-
-    from tau0_jax.configs import ConfigError, apply_overrides
-
-    if not os.path.isfile(path):
-        raise ConfigError(f"experiment file {path!r} does not exist")
-    import sys
-
-    folder = os.path.dirname(os.path.abspath(path))
-    spec = importlib.util.spec_from_file_location(f"tau0_experiment_{os.path.basename(path)[:-3]}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, folder)  # an experiment may build on a sibling file (vam_posttrain on vam_pretrain)
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(folder)
-    if not hasattr(module, "config"):
-        raise ConfigError(f"experiment file {path!r} defines no config() function")
-    cfg = module.config()
-    if not isinstance(cfg, ExperimentConfig):
-        raise ConfigError(f"{path}: config() returned {type(cfg).__name__}, expected ExperimentConfig")
-    return apply_overrides(cfg, overrides)
+    @property
+    def kind(self) -> str:
+        """The training task: "mlp", "vam" or "acvs" (the model config's `kind`)."""
+        return self.model.kind

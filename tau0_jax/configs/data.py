@@ -1,4 +1,8 @@
-"""Window geometry: how a training window's latent frames, actions and rewards line up in time.
+"""Data configs: the window geometry and the loader.
+
+## Window geometry
+
+Window geometry: how a training window's latent frames, actions and rewards line up in time.
 
 One object owns the time geometry (DESIGN.md §2). Episodes are stored as
 
@@ -32,9 +36,11 @@ the episode has a control-clock stream) t0 + H_a <= num_steps.
 
 from __future__ import annotations
 
-from tau0_jax.configs import ConfigError, register
+import dataclasses
+from collections.abc import Sequence
+from typing import Literal
 
-__all__ = ["WindowGeometry"]
+from tau0_jax.configs.base import ConfigError, register
 
 
 @register
@@ -54,35 +60,36 @@ class WindowGeometry:
         if self.memory_frames < 0:
             raise ConfigError(f"WindowGeometry.memory_frames must be >= 0, got {self.memory_frames}")
         if self.control_steps_per_frame <= 0:
-            raise ConfigError("WindowGeometry.control_steps_per_frame must be > 0, "
-                              f"got {self.control_steps_per_frame}")
+            raise ConfigError(f"WindowGeometry.control_steps_per_frame must be > 0, got {self.control_steps_per_frame}")
         spl = self.frames_per_latent * self.control_steps_per_frame
         if abs(spl - round(spl)) > 1e-9:
             raise ConfigError(
                 f"WindowGeometry: frames_per_latent * control_steps_per_frame = "
                 f"{self.frames_per_latent} * {self.control_steps_per_frame} = {spl} is not an "
-                "integer; a latent frame must span a whole number of control steps")
+                "integer; a latent frame must span a whole number of control steps"
+            )
         if self.action_horizon != self.future_frames * round(spl):
             raise ConfigError(
                 f"WindowGeometry: action_horizon={self.action_horizon} must equal future_frames * "
                 f"steps_per_latent = {self.future_frames} * {round(spl)} = "
-                f"{self.future_frames * round(spl)} so that the chunk spans the future frames")
+                f"{self.future_frames * round(spl)} so that the chunk spans the future frames"
+            )
 
     # -- presets ---------------------------------------------------------------------------
 
     @classmethod
-    def tiny(cls) -> "WindowGeometry":
+    def tiny(cls) -> WindowGeometry:
         """Tests and benchmarks: 1 memory + 1 current + 2 future latents, 8 actions."""
         return cls()
 
     @classmethod
-    def tiny_30hz(cls) -> "WindowGeometry":
+    def tiny_30hz(cls) -> WindowGeometry:
         """Tiny windows on 30 Hz control over 20 fps video (data_pipeline.synthetic's clocks):
         6 steps per latent, H_a = 12."""
         return cls(memory_frames=1, future_frames=2, action_horizon=12, control_steps_per_frame=1.5)
 
     @classmethod
-    def paper_30hz(cls) -> "WindowGeometry":
+    def paper_30hz(cls) -> WindowGeometry:
         """DESIGN.md's worked example: 30 Hz control, 20 fps video, H_v = 5, H_a = 30.
 
         The paper does not state M; 2 memory latents (0.4 s) is our choice."""
@@ -153,3 +160,31 @@ class WindowGeometry:
     def current_of_window(self, w: int) -> int:
         """The current latent of the episode's w-th valid window."""
         return self.memory_frames + w
+
+
+@register
+class LoaderConfig:
+    """Everything the loader needs; training configs hold one (`--set data.seed=3`)."""
+
+    shard_dirs: tuple[str, ...] = ()  # finished shard sets (data_pipeline.shards)
+    geometry: WindowGeometry = dataclasses.field(default_factory=WindowGeometry)
+    # mixture weights in fields.SOURCES order (robot, umi, ego, failure); () = by hours of
+    # each source present. Weight 0 drops a source; a positive weight needs windows.
+    weights: tuple[float, ...] = ()
+    global_batch_size: int = 8  # split evenly over processes
+    seed: int = 0
+    num_epochs: int | None = None  # per source; None = forever (finite: ends when a source runs out)
+    views: tuple[str, ...] = ()  # canvas view order; () = the shard sets' views
+    text_len: int = 16  # text embeddings are truncated / zero-padded to this length
+    umi_action_weight: float = 1.0  # UMI action-target down-weight in (0, 1]
+    normalization: Literal["mean_std", "quantile"] = "mean_std"  # quantile: q01 -> -1, q99 -> 1
+    stats_path: str = ""  # a stats.json to use instead of the shard sets' own
+    num_workers: int = 2  # mp_prefetch worker processes; 0 = decode in this process
+    worker_buffer_size: int = 2  # batches buffered per worker
+    read_threads: int = 2  # decode threads per worker
+    on_bad_record: Literal["raise", "skip"] = "raise"
+    max_skips_per_sample: int = 8  # consecutive bad replacements before giving up
+
+    @classmethod
+    def tiny(cls, shard_dirs: Sequence[str] = ()) -> LoaderConfig:
+        return cls(shard_dirs=tuple(shard_dirs))

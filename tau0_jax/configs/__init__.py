@@ -1,0 +1,72 @@
+"""Every config of the project, in one package: frozen dataclasses with named presets.
+
+Presets are classmethods (`WanConfig.tiny()`, `VAMConfig.tau0_5p5b()`, ...). Every CLI
+takes `--set model.video.num_layers=2`: the dotted path walks nested configs and the value
+is parsed by the field's declared type (`base.apply_overrides`).
+
+    base        the machinery: `register`, overrides, `to_dict` / `from_dict`, ConfigError
+    models      WanConfig, VAEConfig, ActionConfig, VAMConfig, RewardHeadConfig, ACVSConfig, MLPConfig
+    data        WindowGeometry (the time geometry of a training window), LoaderConfig
+    train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
+    inference   TTCConfig
+
+Turning a config into parameters, shardings and abstract shapes happens in one place,
+`tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
+of the project.
+"""
+
+from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
+from tau0_jax.configs.data import LoaderConfig, WindowGeometry
+from tau0_jax.configs.inference import TTCConfig
+from tau0_jax.configs.models import (
+    WAN22_LATENTS_MEAN,
+    WAN22_LATENTS_STD,
+    ActionConfig,
+    ACVSConfig,
+    MLPConfig,
+    RewardHeadConfig,
+    TimeSamplerConfig,
+    VAEConfig,
+    VAMConfig,
+    WanConfig,
+)
+from tau0_jax.configs.train import (
+    NO_DECAY_PATTERNS,
+    BatchConfig,
+    ExperimentConfig,
+    MeshConfig,
+    MeshError,
+    OptimizerConfig,
+    SyntheticDataConfig,
+    TrainConfig,
+)
+
+__all__ = [
+    "NO_DECAY_PATTERNS",
+    "WAN22_LATENTS_MEAN",
+    "WAN22_LATENTS_STD",
+    "ACVSConfig",
+    "ActionConfig",
+    "BatchConfig",
+    "ConfigError",
+    "ExperimentConfig",
+    "LoaderConfig",
+    "MLPConfig",
+    "MeshConfig",
+    "MeshError",
+    "OptimizerConfig",
+    "RewardHeadConfig",
+    "SyntheticDataConfig",
+    "TTCConfig",
+    "TimeSamplerConfig",
+    "TrainConfig",
+    "VAEConfig",
+    "VAMConfig",
+    "WanConfig",
+    "WindowGeometry",
+    "apply_overrides",
+    "from_dict",
+    "parse_override",
+    "register",
+    "to_dict",
+]

@@ -1,0 +1,157 @@
+"""The scoring input format: what a `tau0 score` input file holds, and reading and writing it.
+
+Schema (version 1)
+------------------
+A set of C contexts, each with N candidate chunks (N fixed within a file), as either
+
+- `*.array_record`: one record per context, an uncompressed `.npz` archive with an entry
+  `__meta__` (UTF-8 JSON: {"kind": "score_context", "schema_version": 1, "context_id": int,
+  plus free-form provenance such as "episode_id"}), the encoding of
+  `data_pipeline.shards.encode_record`; or
+- `*.npz`: the same arrays with a leading context dim, plus `context_id [C] int64` (read
+  whole into memory: use ArrayRecord for large sets, it is read one batch at a time).
+
+| array            | shape (per context)      | meaning                                              |
+|------------------|--------------------------|------------------------------------------------------|
+| context_latents  | [n_context, H, V·W, Cz]  | clean canvas latents: memory frames, then current    |
+| text             | [L, D_text]              | instruction embedding, zero-padded to the VAM text_len |
+| state, state_mask| [S]                      | normalised state and its mask                        |
+| view_mask        | [V]                      | 1 where the camera view exists                       |
+| action_mask      | [H_a, A]                 | 1 on the action dims of this embodiment              |
+| candidates       | [N, H_a, A]              | normalised candidate chunks                          |
+| candidate_kind   | [N] int8                 | index into KINDS ("logged", "sampled", "perturbed", "given") |
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
+
+from data_pipeline.shards import decode_record, encode_record
+from tau0_jax.inference.rcs import Context
+
+__all__ = ["CONTEXT_FIELDS", "FIELDS", "KINDS", "SCHEMA_VERSION", "ScoreInput", "batch_context", "write_input"]
+
+SCHEMA_VERSION = 1
+KINDS = ("logged", "sampled", "perturbed", "given")
+FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "candidate_kind")
+CONTEXT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")  # -> rcs.Context
+
+
+class ScoreInput:
+    """Random access to an input file: `len(inp)` contexts, `inp.read(a, b)` -> stacked batch
+    dict (FIELDS + context_id [b − a]); validated against the first context's shapes."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise FileNotFoundError(f"score input {self.path} does not exist")
+        if self.path.name.endswith(".npz"):
+            z = np.load(self.path, allow_pickle=False)
+            missing = [k for k in FIELDS + ("context_id",) if k not in z.files]
+            if missing:
+                raise ValueError(f"{self.path}: missing arrays {missing} (see tau0_jax.inference.score_input)")
+            self._arrays = {k: z[k] for k in FIELDS + ("context_id",)}
+            self._reader, self._len = None, int(self._arrays["context_id"].shape[0])
+            if any(v.shape[0] != self._len for v in self._arrays.values()):
+                raise ValueError(
+                    f"{self.path}: arrays differ in their leading (context) dim: "
+                    f"{ {k: v.shape for k, v in self._arrays.items()} }"
+                )
+        elif self.path.name.endswith(".array_record"):
+            self._arrays = None
+            self._reader = ArrayRecordReader(str(self.path), "readahead_buffer_size:0")
+            self._len = int(self._reader.num_records())
+        else:
+            raise ValueError(f"score input {self.path}: expected a .npz or .array_record file")
+        if self._len == 0:
+            raise ValueError(f"score input {self.path} holds no contexts")
+        first = self.read(0, 1)
+        self.shapes = {k: first[k].shape[1:] for k in FIELDS}
+        self.num_candidates = int(self.shapes["candidates"][0])
+
+    def __len__(self) -> int:
+        return self._len
+
+    def _record(self, i: int) -> dict[str, np.ndarray]:
+        meta, arrays = decode_record(self._reader.read([i])[0], f"{self.path} record {i}")
+        if meta.get("kind") != "score_context" or meta.get("schema_version") != SCHEMA_VERSION:
+            raise ValueError(
+                f"{self.path} record {i}: not a score context of schema version {SCHEMA_VERSION} "
+                f"(meta kind={meta.get('kind')!r}, version={meta.get('schema_version')!r})"
+            )
+        missing = [k for k in FIELDS if k not in arrays]
+        if missing:
+            raise ValueError(f"{self.path} record {i}: missing arrays {missing}")
+        arrays["context_id"] = np.int64(meta["context_id"])
+        return arrays
+
+    def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        if not 0 <= start < stop <= self._len:
+            raise IndexError(f"{self.path}: contexts [{start}, {stop}) outside [0, {self._len})")
+        if self._arrays is not None:
+            batch = {k: np.asarray(v[start:stop]) for k, v in self._arrays.items()}
+        else:
+            recs = [self._record(i) for i in range(start, stop)]
+            batch = {k: np.stack([r[k] for r in recs]) for k in FIELDS + ("context_id",)}
+        kinds = batch["candidate_kind"]
+        if kinds.size and (kinds.min() < 0 or kinds.max() >= len(KINDS)):
+            raise ValueError(
+                f"{self.path}: contexts [{start}, {stop}) have candidate_kind values outside "
+                f"[0, {len(KINDS)}) ({KINDS})"
+            )
+        if hasattr(self, "shapes"):  # unset while __init__ reads the first context to set it
+            bad = {k: (batch[k].shape[1:], s) for k, s in self.shapes.items() if batch[k].shape[1:] != s}
+            if bad:
+                raise ValueError(f"{self.path}: contexts [{start}, {stop}) have shapes (got, expected) {bad}")
+        return batch
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+
+
+def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: list[dict] | None = None) -> Path:
+    """Write contexts (a batch dict of FIELDS + context_id [C]) as .array_record or .npz.
+
+    meta: optional per-context provenance dicts stored in the ArrayRecord `__meta__`."""
+    path = Path(path)
+    missing = [k for k in FIELDS + ("context_id",) if k not in batch]
+    if missing:
+        raise ValueError(f"write_input({path}): missing arrays {missing}")
+    c = int(np.shape(batch["context_id"])[0])
+    arrays = {
+        k: np.asarray(batch[k], np.int8 if k == "candidate_kind" else np.int64 if k == "context_id" else np.float32)
+        for k in FIELDS + ("context_id",)
+    }
+    if len(np.unique(arrays["context_id"])) != c:
+        raise ValueError(f"write_input({path}): context_id values are not unique")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    if path.name.endswith(".npz"):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+    elif path.name.endswith(".array_record"):
+        writer = ArrayRecordWriter(str(tmp), "group_size:1")
+        for i in range(c):
+            m = {
+                "kind": "score_context",
+                "schema_version": SCHEMA_VERSION,
+                "context_id": int(arrays["context_id"][i]),
+                **(meta[i] if meta else {}),
+            }
+            writer.write(encode_record(m, {k: arrays[k][i] for k in FIELDS}))
+        writer.close()
+    else:
+        raise ValueError(f"score input {path}: expected a .npz or .array_record file name")
+    os.replace(tmp, path)
+    return path
+
+
+def batch_context(batch: dict, put=jnp.asarray) -> Context:
+    """The rcs.Context of a batch dict (CONTEXT_FIELDS), each array passed through `put`."""
+    return Context(*(put(batch[k]) for k in CONTEXT_FIELDS))

@@ -1,0 +1,90 @@
+"""Build a scoring input (tau0_jax.inference.score_input) from data-pipeline shard sets: per
+window, the logged chunk, chunks sampled from VAM (action-only), and the logged chunk plus
+Gaussian noise."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from data_pipeline.loader import Loader
+from data_pipeline.schema import ACTION_DIM, STATE_DIM
+from tau0_jax.configs import VAMConfig
+from tau0_jax.inference import ttc
+from tau0_jax.inference.score_input import batch_context, write_input
+
+__all__ = ["build_input_from_shards"]
+
+
+def build_input_from_shards(
+    path: str | os.PathLike,
+    loader_cfg,
+    *,
+    vam_cfg: VAMConfig,
+    vam_params,
+    num_contexts: int,
+    num_sampled: int = 2,
+    num_perturbed: int = 2,
+    perturb_scale: float = 1.0,
+    num_steps: int = 10,
+    seed: int = 0,
+    first_context: int = 0,
+) -> Path:
+    """Score input from data-pipeline shards: per window, candidates = [logged chunk,
+    `num_sampled` VAM action-only samples, `num_perturbed` × (logged + perturb_scale·N(0, 1))].
+
+    loader_cfg: a data_pipeline.loader.LoaderConfig whose geometry matches vam_cfg (e.g. the
+    training experiment's, with `shard_dirs` pointing at held-out shards and `weights`
+    choosing the sources); windows `first_context .. first_context + num_contexts − 1` of its
+    (shuffled, mixed) sample stream become the contexts. Noise only touches observed dims.
+    """
+    n_ctx, g = vam_cfg.n_context, loader_cfg.geometry
+    if (g.n_context, g.future_frames, g.action_horizon) != (n_ctx, vam_cfg.future_frames, vam_cfg.action.horizon) or (
+        vam_cfg.action.action_dim,
+        vam_cfg.action.state_dim,
+    ) != (ACTION_DIM, STATE_DIM):
+        raise ValueError(
+            f"loader geometry (n_context={g.n_context}, H_v={g.future_frames}, H_a={g.action_horizon}, "
+            f"A={ACTION_DIM}, S={STATE_DIM}) does not match the VAM (n_context={n_ctx}, "
+            f"H_v={vam_cfg.future_frames}, H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim}, "
+            f"S={vam_cfg.action.state_dim})"
+        )
+    samples = Loader(loader_cfg, process_index=0, process_count=1).samples()
+    rng = np.random.default_rng(seed)
+    key = jax.random.key(seed)
+    rows, meta = [], []
+    for i in range(first_context, first_context + num_contexts):
+        s = samples[i]
+        mask = s["action_mask"].astype(np.float32)
+        logged = np.where(mask > 0, s["actions"], 0.0).astype(np.float32)
+        row = {
+            "context_latents": s["latents"][:n_ctx],
+            "text": s["text"],
+            "state": s["state"],
+            "state_mask": s["state_mask"],
+            "view_mask": s["view_mask"],
+            "action_mask": mask,
+        }
+        perturbed = logged[None] + perturb_scale * rng.standard_normal((num_perturbed,) + logged.shape) * mask
+        sampled = np.zeros((0,) + logged.shape, np.float32)
+        if num_sampled:
+            one = {k: v[None] for k, v in row.items()}
+            sampled, _ = ttc.propose(
+                vam_cfg,
+                vam_params,
+                batch_context(one),
+                jax.random.fold_in(key, i),
+                num_candidates=num_sampled,
+                num_steps=num_steps,
+            )
+            sampled = np.asarray(sampled[0])
+        row["candidates"] = np.concatenate([logged[None], sampled, perturbed.astype(np.float32)])
+        row["candidate_kind"] = np.array([0] + [1] * num_sampled + [2] * num_perturbed, np.int8)
+        row["context_id"] = np.int64(i)
+        rows.append(row)
+        meta.append({"window": [int(x) for x in s["window"]], "source": int(s["source"])})
+    batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+    return write_input(path, batch, meta)

@@ -1,0 +1,34 @@
+"""Experiment files: `experiments/<name>.py` defines `config() -> ExperimentConfig`.
+
+Every field can be overridden on the command line, e.g. `--set train.steps=10` or
+`--set model.video.num_layers=2` (dotted paths walk the nested configs; the config classes
+themselves live in tau0_jax.configs).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+from tau0_jax.configs import ConfigError, ExperimentConfig, apply_overrides
+
+
+def load_experiment(path: str, overrides: tuple[str, ...] | list[str] = ()) -> ExperimentConfig:
+    """Import `experiments/<name>.py`, call its `config()`, apply `key=value` overrides."""
+    if not os.path.isfile(path):
+        raise ConfigError(f"experiment file {path!r} does not exist")
+    folder = os.path.dirname(os.path.abspath(path))
+    spec = importlib.util.spec_from_file_location(f"tau0_experiment_{os.path.basename(path)[:-3]}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, folder)  # an experiment may build on a sibling file (vam_posttrain on vam_pretrain)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
+    if not hasattr(module, "config"):
+        raise ConfigError(f"experiment file {path!r} defines no config() function")
+    cfg = module.config()
+    if not isinstance(cfg, ExperimentConfig):
+        raise ConfigError(f"{path}: config() returned {type(cfg).__name__}, expected ExperimentConfig")
+    return apply_overrides(cfg, overrides)

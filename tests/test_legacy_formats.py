@@ -1,0 +1,59 @@
+"""Files written before the config restructuring still load (tests/fixtures/legacy_v0).
+
+Those configs stored `kind` as a field of ExperimentConfig; it is derived from the model
+config's class now, so a stored `kind` is checked against it instead of being set.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tau0_jax import params as P
+from tau0_jax.configs import ACVSConfig, ConfigError, ExperimentConfig, MLPConfig, VAMConfig, from_dict, to_dict
+from tau0_jax.convert import torch_export
+from tau0_jax.train.experiment import load_experiment
+
+LEGACY = Path(__file__).parent / "fixtures" / "legacy_v0"
+REPO = Path(__file__).parent.parent
+
+
+@pytest.mark.parametrize("name,cls", [("vam_tiny", VAMConfig), ("acvs_tiny", ACVSConfig), ("mlp_tiny", MLPConfig)])
+def test_old_experiment_configs_load_and_equal_todays(name, cls):
+    stored = json.loads((LEGACY / f"{name}_config.json").read_text())
+    assert "kind" in stored  # the old format's redundant field
+    cfg = from_dict(stored)
+    assert isinstance(cfg, ExperimentConfig) and isinstance(cfg.model, cls) and cfg.kind == stored["kind"]
+    assert cfg == load_experiment(str(REPO / "experiments" / f"{name}.py"))
+    assert to_dict(cfg) == stored  # today's writer writes the same JSON, `kind` included
+
+
+def test_a_stored_kind_that_disagrees_is_named():
+    stored = json.loads((LEGACY / "vam_tiny_config.json").read_text())
+    stored["kind"] = "acvs"
+    with pytest.raises(ConfigError, match="stored kind='acvs' disagrees with the config, which gives kind='vam'"):
+        from_dict(stored)
+
+
+def test_old_checkpoint_and_its_export_load():
+    ckpt = torch_export.load_checkpoint(LEGACY / "vam_tiny_run")
+    assert (ckpt.kind, ckpt.step, type(ckpt.model_config)) == ("vam", 1, VAMConfig)
+    exported = torch_export.load_export(LEGACY / "vam_tiny_export", kind="vam")
+    assert exported.model_config == ckpt.model_config
+    a, b = P.flatten(ckpt.params), P.flatten(exported.params)
+    assert set(a) == set(b) and len(a) > 50
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+
+
+def test_old_export_loads_in_torch():
+    torch = pytest.importorskip("torch")
+    from tau0_jax.torch_models import from_pretrained
+
+    model = from_pretrained(LEGACY / "vam_tiny_export")
+    n = sum(p.numel() for p in model.parameters())
+    assert n == P.count(torch_export.load_export(LEGACY / "vam_tiny_export").params)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
