@@ -1,6 +1,6 @@
 """Data pipeline: ingest raw logs, label, encode, shard, and load with grain.
 
-Raw -> shards (issue 7): `schema` (episode schema, unified 37-dim action/state slots),
+Raw -> shards: `schema` (episode schema, unified 37-dim action/state slots),
 `topic_maps` (per-embodiment YAML maps), `mcap_write` (ROS 2 / Foxglove MCAP writer),
 `ingest` (MCAP -> episodes, resampled onto the control clock), `ego` (MP4 + sidecar),
 `labels` (dense rewards, paper §5.3), `text` (umT5 / hash encoders, content-hash cache),
@@ -8,5 +8,6 @@ Raw -> shards (issue 7): `schema` (episode schema, unified 37-dim action/state s
 `episode_files`, `pipeline` + `__main__` (`python -m data_pipeline ingest|build|finalize|inspect`),
 `synthetic` (clearly-labelled procedural scenes for tests and the demo).
 
-Shards -> batches: `loader`, `geometry`, `masks`, with `fields` the batch contract.
+Shards -> batches: `loader` and `masks` (window geometry: `tau0_jax.configs.WindowGeometry`),
+with `fields` the batch contract.
 """

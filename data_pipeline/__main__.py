@@ -13,7 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
+
+import jax
+
+from data_pipeline import pipeline, shards, synthetic
+from tau0_jax import sharding
 
 
 def _slice_args(p):
@@ -93,8 +99,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("jax").setLevel(logging.WARNING)
-    from data_pipeline import pipeline
-
     if args.command == "ingest":
         s = pipeline.run_ingest(
             args.inputs,
@@ -110,18 +114,12 @@ def main(argv: list[str] | None = None) -> int:
         print(s.text())
     elif args.command == "build":
         num, idx = args.num_shards, args.shard_index
+        # JAX is configured here, before the build compiles anything (and before the
+        # distributed runtime starts, which must precede any computation)
         if args.encoder.startswith("vae") and (args.compile_cache or "").lower() != "none":
-            import os
-
-            import jax
-
             # a resumed or repeated build reuses the VAE programs instead of recompiling them
             jax.config.update("jax_compilation_cache_dir", args.compile_cache or os.path.join(args.out, "_xla_cache"))
         if args.jax_distributed:
-            import jax
-
-            from tau0_jax import sharding
-
             sharding.initialize_distributed()
             num, idx = jax.process_count(), jax.process_index()
         s = pipeline.run_build(
@@ -142,16 +140,12 @@ def main(argv: list[str] | None = None) -> int:
         if num > 1 and not args.no_finalize:
             print(f"slice {idx} of {num} done; after all slices run: python -m data_pipeline finalize {args.out}")
     elif args.command == "finalize":
-        from data_pipeline import shards
-
         index = shards.finalize(args.directory)
         print(f"{args.directory}: index.json with {len(index['episodes'])} episodes, stats.json written")
     elif args.command == "inspect":
         info = pipeline.inspect(args.directory)
         print(json.dumps(info, indent=1) if args.json else pipeline.format_inspect(info))
     elif args.command == "synthetic":
-        from data_pipeline import synthetic
-
         paths = synthetic.write_raw_corpus(
             args.out, n_robot=args.robot, n_failure=args.failure, n_umi=args.umi, n_ego=args.ego, seed=args.seed
         )

@@ -35,11 +35,11 @@ def write_mp4(path: str | Path, frames: np.ndarray, fps: float, crf: int = 10) -
 def read_mp4(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(frames [N, H, W, 3] uint8, timestamps [N] seconds from the first frame); a file that
     cannot be decoded raises IngestError naming it."""
-    import av
+    from av.error import FFmpegError  # PyAV (the `data` extra) loads only when a video is read
 
     try:
         return video_io.read_mp4_with_times(path)
-    except (av.error.FFmpegError, IndexError) as e:
+    except (FFmpegError, IndexError) as e:
         raise IngestError(f"{path}: cannot decode video ({type(e).__name__}: {e})") from e
     except ValueError as e:
         raise IngestError(f"{path}: no decodable video frames ({e})") from e

@@ -32,10 +32,14 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterable
 
+import jax
 import numpy as np
 from PIL import Image
 
 from data_pipeline.schema import Episode
+from tau0_jax import sharding
+from tau0_jax.configs import VAEConfig
+from tau0_jax.models import vae
 
 SPATIAL = 16
 TEMPORAL = 4
@@ -46,7 +50,7 @@ def resize_frames(frames: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     h, w = size
     if frames.shape[1:3] == (h, w):
         return frames
-    return np.stack([np.asarray(Image.fromarray(f).resize((w, h), Image.BILINEAR)) for f in frames])
+    return np.stack([np.asarray(Image.fromarray(f).resize((w, h), Image.Resampling.BILINEAR)) for f in frames])
 
 
 def to_unit(frames: np.ndarray) -> np.ndarray:
@@ -92,10 +96,6 @@ class VAEEncoder:
     """
 
     def __init__(self, cfg, params, mesh=None, batch_size: int = 8, chunk_latents: int = 4):
-        import jax
-
-        from tau0_jax import sharding
-
         self.cfg, self.params = cfg, params
         # This host's devices only: in a multi-host job every host encodes its own slice.
         self.mesh = (
@@ -113,20 +113,11 @@ class VAEEncoder:
     @classmethod
     def tiny(cls, seed: int = 0, mesh=None, **kw) -> VAEEncoder:
         """`VAEConfig.tiny()` with random weights (deterministic in `seed`)."""
-        import jax
-
-        from tau0_jax.configs import VAEConfig
-        from tau0_jax.models import vae
-
         cfg = VAEConfig.tiny()
         return cls(cfg, vae.init_params(cfg, jax.random.key(seed)), mesh, **kw)
 
     def _encode_batch(self, x: np.ndarray) -> np.ndarray:
         """x [batch_size, 1 + 4 c m, H, W, 3] float32 -> latents [batch_size, 1 + c m, h, w, z]."""
-        import jax
-
-        from tau0_jax.models import vae
-
         first = 1 + TEMPORAL * self.chunk_latents
         step = TEMPORAL * self.chunk_latents
         z, state = vae.encode_stream(self.cfg, self.params, jax.device_put(x[:, :first], self._sharding))
@@ -172,10 +163,12 @@ def encode_episodes(
     """
     episodes = list(episodes)
     view_sizes = view_sizes or {}
-    buckets: dict[tuple, list[tuple[Episode, str, np.ndarray]]] = defaultdict(list)
+    # frame shape (H, W, 3) -> [(the episode's latents dict to fill, view, frames)]
+    buckets: dict[tuple, list[tuple[dict[str, np.ndarray], str, np.ndarray]]] = defaultdict(list)
     for ep in episodes:
         if not ep.frames:
             raise ValueError(f"episode {ep.episode_id}: no frames to encode")
+        latents: dict[str, np.ndarray] = {}
         for v in ep.views:
             f = ep.frames[v]
             if v in view_sizes:
@@ -185,8 +178,8 @@ def encode_episodes(
                     f"episode {ep.episode_id} view {v}: frame size {f.shape[1:3]} is not a "
                     f"multiple of {SPATIAL}; set view_sizes"
                 )
-            buckets[f.shape[1:]].append((ep, v, f))
-        ep.latents = {}
+            buckets[f.shape[1:]].append((latents, v, f))
+        ep.latents = latents
     for items in buckets.values():
         items.sort(key=lambda it: it[2].shape[0])  # similar lengths share a batch
         for k in range(0, len(items), batch_size):
@@ -197,8 +190,8 @@ def encode_episodes(
                 [np.concatenate([f, np.zeros((t_max - f.shape[0],) + f.shape[1:], f.dtype)]) for _, _, f in chunk]
             )
             z = encoder(video)
-            for (ep, v, f), zi in zip(chunk, z):
-                ep.latents[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)
+            for (target, v, f), zi in zip(chunk, z):
+                target[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)
     for ep in episodes:
         ep.meta["encoder"] = encoder.name
         if not keep_frames:

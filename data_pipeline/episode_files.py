@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipeline.schema import SCHEMA_VERSION, Episode, Segment
+from data_pipeline.schema import SCHEMA_VERSION, Episode, SchemaError, Segment
 from data_pipeline.shards import ShardError
 
 
 def save_episode(directory: str | Path, ep: Episode) -> Path:
     """Write `<directory>/<source>/<episode_id>.npz` atomically; returns the path."""
     ep.validate()
+    if ep.frames is None:
+        raise SchemaError(f"episode {ep.episode_id}: no frames to save (episode files hold ingested video)")
     path = Path(directory) / ep.source / f"{ep.episode_id}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {

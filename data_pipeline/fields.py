@@ -2,31 +2,32 @@
 
 This is the one contract between `data_pipeline.loader` and `tau0_jax.train` /
 `tau0_jax.losses`. The masks follow the source rules of `data_pipeline.masks` (DESIGN.md §2);
-the time geometry of latents/actions/rewards is `data_pipeline.geometry.WindowGeometry`. A batch is a dict of arrays with a leading batch dim B. Masks are float32
-weights in [0, 1] (a UMI action mask may carry a down-weight < 1); a loss term is the
-mask-weighted mean over its mask, and zero when the mask is empty (never NaN).
+the time geometry of latents/actions/rewards is `tau0_jax.configs.WindowGeometry`. A batch is
+a dict of arrays with a leading batch dim B. Masks are float32 weights in [0, 1] (a UMI
+action mask may carry a down-weight < 1); a loss term is the mask-weighted mean over its
+mask, and zero when the mask is empty (never NaN).
 
 Canvas latents: each camera view is VAE-encoded separately and the V views are concatenated
 along W, so `latents` is `[B, T, H, V*W, C]` (DESIGN.md §2). The first `n_context` latent
 frames are clean context (memory frames + the current observation); the rest are the
 `H_v` future frames. A missing view is zeros with `view_mask = 0`.
 
-| field              | shape               | dtype   | meaning                                             |
-|--------------------|---------------------|---------|-----------------------------------------------------|
-| latents            | [B, T, H, V*W, C]   | float32 | canvas latents, context frames first                |
-| view_mask          | [B, V]              | float32 | 1 where the camera view exists                      |
-| video_mask         | [B, T, V]           | float32 | video loss weight per latent frame and view (0 on context frames and missing views) |
-| text               | [B, L, D_text]      | float32 | instruction embedding, zero-padded to L             |
-| text_mask          | [B, L]              | float32 | 1 on real text tokens                               |
-| state              | [B, S]              | float32 | normalised robot state (zeros where absent)         |
-| state_mask         | [B, S]              | float32 | 1 on state dims this embodiment provides            |
-| actions            | [B, H_a, A]         | float32 | normalised action chunk (zeros where absent)        |
-| action_mask        | [B, H_a, A]         | float32 | 1 where the action value is observed (ACVS input validity) |
-| action_loss_mask   | [B, H_a, A]         | float32 | VAM imitation weight: 0 for ego and failure, UMI only on its slots |
-| rewards            | [B, H_a]            | float32 | dense reward labels (paper §5.3)                    |
-| reward_mask        | [B, H_a]            | float32 | 1 where a reward label exists                       |
-| source             | [B]                 | int32   | index into SOURCES                                  |
-| embodiment         | [B]                 | int32   | index into the embodiment table of the schema       |
+| field            | shape             | dtype   | meaning                                                            |
+|------------------|-------------------|---------|--------------------------------------------------------------------|
+| latents          | [B, T, H, V*W, C] | float32 | canvas latents, context frames first                               |
+| view_mask        | [B, V]            | float32 | 1 where the camera view exists                                     |
+| video_mask       | [B, T, V]         | float32 | loss weight per latent frame and view; 0 on context, missing views |
+| text             | [B, L, D_text]    | float32 | instruction embedding, zero-padded to L                            |
+| text_mask        | [B, L]            | float32 | 1 on real text tokens                                              |
+| state            | [B, S]            | float32 | normalised robot state (zeros where absent)                        |
+| state_mask       | [B, S]            | float32 | 1 on state dims this embodiment provides                           |
+| actions          | [B, H_a, A]       | float32 | normalised action chunk (zeros where absent)                       |
+| action_mask      | [B, H_a, A]       | float32 | 1 where the action value is observed (ACVS input validity)         |
+| action_loss_mask | [B, H_a, A]       | float32 | VAM imitation weight: 0 for ego and failure, UMI only on its slots |
+| rewards          | [B, H_a]          | float32 | dense reward labels (paper §5.3)                                   |
+| reward_mask      | [B, H_a]          | float32 | 1 where a reward label exists                                      |
+| source           | [B]               | int32   | index into SOURCES                                                 |
+| embodiment       | [B]               | int32   | index into the embodiment table of the schema                      |
 
 Extra field of `data_pipeline.loader` batches (not in ALL_FIELDS; models ignore it):
 `window` [B, 4] int32 = (source id, shard set, episode index in the set, current latent),

@@ -22,10 +22,13 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from mcap.reader import make_reader
 from PIL import Image
 
 from data_pipeline import ego
@@ -48,6 +51,7 @@ class _Series:
 
 
 def _decoders():
+    # the ROS 2 / protobuf decoders (the `data` extra) load only when an MCAP log is read
     from mcap_protobuf.decoder import DecoderFactory as ProtoFactory
     from mcap_ros2.decoder import DecoderFactory as Ros2Factory
 
@@ -70,8 +74,6 @@ def _stamp_ns(msg) -> int | None:
 def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
     """topic -> time-sorted decoded series for every mapped topic present; and the log start
     (the earliest camera/state/action message time, on the map's clock)."""
-    from mcap.reader import make_reader
-
     wanted = tm.topics()
     raw: dict[str, list[tuple[int, object]]] = {}
     start = None
@@ -85,7 +87,7 @@ def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
         if missing:
             raise IngestError(f"{path}: missing mapped topic(s): {', '.join(missing)}")
         factories = _decoders()
-        decoders: dict[int, object] = {}
+        decoders: dict[int, Callable[[bytes], Any]] = {}
         for schema, channel, message in reader.iter_messages(topics=[t for t in wanted if t in present]):
             if channel.id not in decoders:
                 decoders[channel.id] = _decoder_for(channel, schema, factories, path)
@@ -111,7 +113,7 @@ def _required(tm: TopicMap, topic: str) -> bool:
     return topic in set(tm.cameras.values()) | {s.topic for s in tm.state + tm.actions if not s.optional}
 
 
-def _decoder_for(channel, schema, factories, path):
+def _decoder_for(channel, schema, factories, path) -> Callable[[bytes], Any]:
     if channel.message_encoding == "json":
         return lambda data: json.loads(data)
     for fac in factories:
@@ -126,6 +128,8 @@ def _decoder_for(channel, schema, factories, path):
 
 def decode_image(msg, where: str) -> np.ndarray:
     data = msg.get("data") if isinstance(msg, dict) else msg.data
+    if data is None:
+        raise IngestError(f"{where}: image message has no data")
     if isinstance(data, (list, tuple)):
         data = bytes(data)
     try:
@@ -175,6 +179,8 @@ def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
     elif tm.annotations and tm.annotations in series:
         msg = series[tm.annotations].values[-1]
         text = msg.get("data") if isinstance(msg, dict) else msg.data
+        if text is None:
+            raise IngestError(f"{path}: annotations topic {tm.annotations}: message has no data")
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as e:

@@ -6,7 +6,7 @@ the iterator state is a position, not a buffer):
 
     per source s with weight w_s > 0:
         WindowIndex(s)            every valid window (episode, current latent) of s's
-                                  episodes; windows never cross an episode (geometry.py)
+                                  episodes; windows never cross an episode (WindowGeometry)
         .shuffle(seed_s)          seed_s derived from (seed, source id)
         .repeat(num_epochs)       re-seeded per epoch: every epoch of s is a new permutation
     MapDataset.mix(sources, w)    deterministic weighted interleave (grain's mix): every
@@ -51,7 +51,9 @@ from pathlib import Path
 from typing import Any
 
 import grain
+import jax
 import numpy as np
+from absl import flags
 
 from data_pipeline import fields
 from data_pipeline.fields import SOURCE_ID, SOURCES
@@ -111,7 +113,7 @@ class WindowIndex(Sequence):
 
     def __init__(self, source: str, episodes: Sequence[tuple[int, int, int]], memory_frames: int):
         # episodes: (set_id, episode index in the set, number of windows > 0); the w-th
-        # window of an episode has current latent memory_frames + w (geometry.py)
+        # window of an episode has current latent memory_frames + w (WindowGeometry)
         self.source_id = SOURCE_ID[source]
         self.memory_frames = memory_frames
         self.set_id = np.array([e[0] for e in episodes], np.int64)
@@ -187,7 +189,7 @@ class WindowDecoder:
         while True:
             try:
                 sample = self.decode(ref)
-                sample["_skipped"] = np.int32(skipped)
+                sample["_skipped"] = np.array(skipped, np.int32)
                 return sample
             except BadRecordError as e:
                 if self.cfg.on_bad_record == "raise" or skipped >= self.cfg.max_skips_per_sample:
@@ -340,8 +342,6 @@ class WindowDecoder:
 def _absl_flags_parsed() -> None:
     """grain's mp_prefetch reads absl flags (with defaults) when JAX's profiler is loaded;
     outside an absl app they are unparsed, so mark them parsed (their defaults) once."""
-    from absl import flags
-
     if not flags.FLAGS.is_parsed():
         flags.FLAGS.mark_as_parsed()
 
@@ -358,8 +358,6 @@ class Loader:
     def __init__(self, cfg: LoaderConfig, *, process_index: int | None = None, process_count: int | None = None):
         """process_index / process_count default to JAX's (jax.process_index(), ...)."""
         if process_index is None or process_count is None:
-            import jax
-
             process_index, process_count = jax.process_index(), jax.process_count()
         if not cfg.shard_dirs:
             raise ConfigError("LoaderConfig.shard_dirs is empty")
@@ -402,7 +400,8 @@ class Loader:
         dims = {int(t["dim"]) for s in sets for t in s.texts.values()}
         if len(dims) > 1:
             raise ConfigError(f"shard sets {cfg.shard_dirs} mix text embedding dims {sorted(dims)}")
-        return _Layout(views=tuple(views), latent_shape=shapes.pop(), text_dim=dims.pop() if dims else 0)
+        h, w, z = shapes.pop()
+        return _Layout(views=tuple(views), latent_shape=(h, w, z), text_dim=dims.pop() if dims else 0)
 
     def _stats(self, sets: list[ShardSet]) -> dict:
         """One stats.json-format table for every set: `stats_path`, or the sets' own, which
@@ -410,19 +409,20 @@ class Loader:
         stored with the checkpoint and used to de-normalise actions at deployment)."""
         if self.cfg.stats_path:
             return json.loads(Path(self.cfg.stats_path).read_text())
-        missing = [str(s.directory) for s in sets if s.stats is None]
-        if missing:
+        tables = [s.stats for s in sets if s.stats is not None]
+        if len(tables) < len(sets):
+            missing = [str(s.directory) for s in sets if s.stats is None]
             raise ConfigError(f"shard sets without stats.json: {missing} (run finalize, or set stats_path)")
         merged: dict[str, dict] = {}
-        for s in sets:
-            for emb, table in s.stats["embodiments"].items():
+        for stats in tables:
+            for emb, table in stats["embodiments"].items():
                 if emb in merged and merged[emb] != table:
                     raise ConfigError(
                         f"shard sets {self.cfg.shard_dirs} have different statistics for "
                         f"embodiment {emb!r}; set LoaderConfig.stats_path to one table"
                     )
                 merged[emb] = table
-        return {**sets[0].stats, "embodiments": merged}
+        return {**tables[0], "embodiments": merged}
 
     def _norm_table(self) -> dict:
         """embodiment -> "action"|"state" -> (shift, scale); x_normalised = (x - shift) / scale."""

@@ -21,7 +21,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+from mcap.writer import Writer as McapWriter
 from PIL import Image
+
+from data_pipeline.topic_maps import labels_document
 
 _HEADER = """================================================================================
 MSG: std_msgs/Header
@@ -110,16 +113,15 @@ class McapLogWriter:
             raise ValueError(f"{path}: encoding {encoding!r} not in {ENCODINGS}")
         self.path, self.encoding = Path(path), encoding
         self._delay = log_delay or (lambda topic, t_ns: 0)
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "wb")  # noqa: SIM115 held open until finish() (this class is the context manager)
         if encoding == "ros2":
-            from mcap_ros2.writer import Writer
+            # mcap-ros2-support (the `data` extra) loads only when a ROS 2 log is written
+            from mcap_ros2.writer import Writer as Ros2Writer
 
-            self._ros = Writer(self._file)
+            self._ros = Ros2Writer(self._file)
             self._schemas = {}
         else:
-            from mcap.writer import Writer
-
-            self._mcap = Writer(self._file)
+            self._mcap = McapWriter(self._file)
             self._mcap.start(profile="", library="tau0-jax data_pipeline")
             self._channels: dict[str, int] = {}
             self._schema_ids: dict[str, int] = {}
@@ -162,6 +164,7 @@ class McapLogWriter:
                 t_ns,
             )
             return
+        # the Foxglove protobuf schemas (the `data` extra) load only when a Foxglove log is written
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
         from mcap_protobuf.schema import register_schema
 
@@ -257,8 +260,6 @@ def episode_to_mcap(
     `skip(topic, t_seconds) -> bool` drops messages, to make logs with gaps or missing topics;
     `log_delay` is passed to McapLogWriter (recording latency).
     """
-    from data_pipeline.topic_maps import labels_document
-
     path = Path(path)
     enc = topic_map.encoding
     with McapLogWriter(path, enc, log_delay) as w:

@@ -15,12 +15,21 @@ import dataclasses
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import jax
 import numpy as np
+from tqdm import tqdm
+
+from data_pipeline import encode, episode_files, ingest, labels, shards, text
+from data_pipeline.ego import IngestError
+from data_pipeline.shards import ShardSet, shard_name
+from data_pipeline.topic_maps import TopicMapError, load_topic_map
+from tau0_jax.convert import vae as vae_convert
 
 log = logging.getLogger("data_pipeline")
 
@@ -60,8 +69,6 @@ def _slice(items: list, num_shards: int, shard_index: int) -> list:
 def _progress(iterable, total: int, desc: str, enabled: bool, unit: str = "file"):
     if not enabled:
         return iterable
-    from tqdm import tqdm
-
     return tqdm(iterable, total=total, desc=desc, unit=unit)
 
 
@@ -90,8 +97,6 @@ def _input_key(path: Path) -> str:
 
 def _topic_map_for(path: Path, default: str | None):
     """`topic_map.yaml` next to the log wins over the job's --topic-map."""
-    from data_pipeline.topic_maps import load_topic_map
-
     local = path.parent / "topic_map.yaml"
     if local.exists():
         return load_topic_map(local)
@@ -101,10 +106,6 @@ def _topic_map_for(path: Path, default: str | None):
 def _ingest_one(args) -> dict:
     """Worker: ingest one file, save its episodes, return its done-record."""
     path, out, topic_map, video_fps, control_hz = args
-    from data_pipeline import episode_files, ingest
-    from data_pipeline.ego import IngestError
-    from data_pipeline.topic_maps import TopicMapError
-
     path, out = Path(path), Path(out)
     record = {"input": str(path), "episodes": [], "skipped": None, "notes": []}
     try:
@@ -118,7 +119,7 @@ def _ingest_one(args) -> dict:
         record["notes"] = result.notes
     except (IngestError, TopicMapError) as e:
         record["skipped"] = str(e)
-    except Exception as e:  # a bad file must never stop the corpus run; report it
+    except Exception as e:  # noqa: BLE001 a bad file of any kind must never stop the corpus run; report it
         record["skipped"] = f"{path}: unexpected {type(e).__name__}: {e}"
     done = out / "_done" / f"{_input_key(path)}.json"
     done.parent.mkdir(parents=True, exist_ok=True)
@@ -153,8 +154,6 @@ def run_ingest(
         else:
             todo.append((str(f), str(out), topic_map, video_fps, control_hz))
     if workers > 1 and len(todo) > 1:
-        import multiprocessing
-
         # spawn: never fork a process that may hold JAX/XLA threads
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             records = list(_progress(pool.map(_ingest_one, todo), len(todo), "ingest", progress))
@@ -181,18 +180,12 @@ def run_ingest(
 def make_encoder(spec: str):
     """'pixel-pool[:z]' | 'vae-tiny[:seed]' (random-weight tiny Wan VAE) | 'vae:<dir>' (a VAE
     converted by `tau0 convert-vae`: its orbax params + config.json, e.g. the real Wan2.2 VAE)."""
-    from data_pipeline import encode
-
     name, _, arg = spec.partition(":")
     if name == "pixel-pool":
         return encode.PixelPoolEncoder(int(arg) if arg else 8)
     if name == "vae-tiny":
         return encode.VAEEncoder.tiny(int(arg) if arg else 0)
     if name == "vae":
-        import jax
-
-        from tau0_jax.convert import vae as vae_convert
-
         if not arg or not (Path(arg) / "config.json").is_file():
             raise ValueError(
                 f"encoder {spec!r}: {arg or '<empty>'} is not a `tau0 convert-vae` output "
@@ -207,8 +200,6 @@ def make_encoder(spec: str):
 
 def make_text_encoder(spec: str):
     """'hash[:dim]' | 'umt5-tiny[:dim]' (random weights) | 'umt5:<local checkpoint dir>'."""
-    from data_pipeline import text
-
     name, _, arg = spec.partition(":")
     if name == "hash":
         return text.HashTextEncoder(int(arg) if arg else 24)
@@ -220,12 +211,10 @@ def make_text_encoder(spec: str):
 
 
 def plan_shards(
-    episode_files: list[Path], episodes_per_shard: int, num_shards: int, shard_index: int
+    paths: list[Path], episodes_per_shard: int, num_shards: int, shard_index: int
 ) -> list[tuple[str, list[Path]]]:
     """(shard file name, its episode files) for this slice: per source, consecutive groups."""
-    from data_pipeline.shards import shard_name
-
-    mine = _slice(episode_files, num_shards, shard_index)
+    mine = _slice(paths, num_shards, shard_index)
     by_source: dict[str, list[Path]] = {}
     for f in mine:
         by_source.setdefault(f.parent.name, []).append(f)
@@ -262,9 +251,6 @@ def run_build(
     finalize: merge manifests and compute stats at the end (default: when num_shards == 1).
     max_shards: stop after writing this many shards (to test interruption and resume).
     """
-    from data_pipeline import encode as encode_lib
-    from data_pipeline import episode_files, labels, shards, text
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = episode_files.list_episode_files(episodes_dir)
@@ -287,7 +273,7 @@ def run_build(
         if max_shards is not None and summary.shards_written >= max_shards:
             interrupted = True
             break
-        if enc is None:
+        if enc is None or txt is None:  # built on the first shard to write, not for a finished set
             enc, txt = make_encoder(encoder), text.TextCache(make_text_encoder(text_encoder), out / "_text_cache")
         eps = []
         for f in group:
@@ -298,7 +284,7 @@ def run_build(
                 summary.files_skipped.append({"path": str(f), "reason": str(e)})
         for ep in eps:
             labels.label_episode(ep)
-        encode_lib.encode_episodes(eps, enc, view_sizes=view_sizes, batch_size=encode_batch)
+        encode.encode_episodes(eps, enc, view_sizes=view_sizes, batch_size=encode_batch)
         table = txt.assign(eps)
         shards.write_shard(
             path, eps, table, inputs=inputs, latents_per_record=latents_per_record, encoder_name=txt.encoder.name
@@ -317,8 +303,6 @@ def run_build(
 
 def inspect(directory: str | Path) -> dict:
     """Hours and episodes per source and embodiment, label coverage, texts, bytes on disk."""
-    from data_pipeline.shards import ShardSet
-
     ss = ShardSet.open(directory)
     rows: dict[str, dict] = {}
     for ref in ss.episodes:

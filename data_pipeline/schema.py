@@ -86,7 +86,7 @@ SLOTS: tuple[tuple[str, int], ...] = (
     ("head", 2),
     ("waist", 2),
 )
-SLOT_WIDTH = dict(SLOTS)
+SLOT_WIDTH: dict[str, int] = dict(SLOTS)
 SLOT_OFFSET: dict[str, int] = {}
 _off = 0
 for _name, _w in SLOTS:
@@ -239,13 +239,15 @@ class Episode:
     latent_step: np.ndarray | None = None  # [T_lat] int32, derived from the clocks when None
 
     def __post_init__(self):
-        if self.latent_step is None and (self.frames or self.latents):
-            n_lat = (
-                1 + (next(iter(self.frames.values())).shape[0] - 1) // 4
-                if self.frames
-                else next(iter(self.latents.values())).shape[0]
-            )
-            self.latent_step = latent_steps(n_lat, self.control_hz, self.video_fps, self.num_steps)
+        if self.latent_step is not None:
+            return
+        if self.frames:
+            n_lat = 1 + (next(iter(self.frames.values())).shape[0] - 1) // 4
+        elif self.latents:
+            n_lat = next(iter(self.latents.values())).shape[0]
+        else:
+            return  # neither video nor latents yet: nothing to align
+        self.latent_step = latent_steps(n_lat, self.control_hz, self.video_fps, self.num_steps)
 
     @property
     def num_steps(self) -> int:

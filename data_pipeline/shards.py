@@ -72,6 +72,8 @@ from pathlib import Path
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
+from data_pipeline import stats as stats_lib
+from data_pipeline.npz import read_npz
 from data_pipeline.schema import SCHEMA_VERSION, VIEW_NAMES, Episode, SchemaError, Segment
 
 WRITER_OPTIONS = "group_size:1,zstd:3"
@@ -92,17 +94,19 @@ def encode_record(meta: dict, arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
     payload = {"__meta__": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
     payload.update({k: np.ascontiguousarray(v) for k, v in arrays.items()})
-    np.savez(buf, **payload)
+    np.savez(buf, allow_pickle=False, **payload)
     return buf.getvalue()
 
 
 def decode_record(data: bytes, where: str = "record") -> tuple[dict, dict[str, np.ndarray]]:
+    """(meta, arrays) of one record. Decoded by data_pipeline.npz, which builds no Python AST
+    (np.load does, and that races across threads on CPython 3.11 before 3.11.8), so the
+    loader's read threads can decode in parallel; records of every version read alike."""
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
+        arrays = read_npz(data)
+        meta = json.loads(arrays.pop("__meta__").tobytes().decode())
     except Exception as e:  # a corrupt record is a data error, name it
         raise ShardError(f"{where}: cannot decode record ({type(e).__name__}: {e})") from e
-    meta = json.loads(arrays.pop("__meta__").tobytes().decode())
     return meta, arrays
 
 
@@ -117,16 +121,19 @@ def shard_name(source: str, shard_index: int, num_shards: int, k: int) -> str:
 
 def _episode_records(ep: Episode, latents_per_record: int, latent_dtype) -> tuple[list[bytes], list[tuple[int, int]]]:
     """The episode's records and the latent range [a, b) each holds."""
-    if not ep.latents:
+    latents, rewards, reward_mask, latent_step = ep.latents, ep.rewards, ep.reward_mask, ep.latent_step
+    if not latents:
         raise SchemaError(f"episode {ep.episode_id}: cannot shard an episode without latents")
-    if ep.rewards is None or ep.reward_mask is None:
+    if rewards is None or reward_mask is None:
         raise SchemaError(f"episode {ep.episode_id}: rewards not labelled (data_pipeline.labels)")
+    if latent_step is None:
+        raise SchemaError(f"episode {ep.episode_id}: no latent_step (latents set on an episode without clocks)")
     ep.validate()
     n_lat = ep.num_latents
     ranges = [(a, min(a + latents_per_record, n_lat)) for a in range(0, n_lat, latents_per_record)]
 
     def lat(a, b):
-        return {f"latents/{v}": ep.latents[v][a:b].astype(latent_dtype) for v in ep.views}
+        return {f"latents/{v}": latents[v][a:b].astype(latent_dtype) for v in ep.views}
 
     meta = {
         "kind": "episode",
@@ -151,9 +158,9 @@ def _episode_records(ep: Episode, latents_per_record: int, latent_dtype) -> tupl
         "state_mask": (ep.state_mask > 0).astype(np.uint8),
         "actions": ep.actions.astype(np.float32),
         "action_mask": (ep.action_mask > 0).astype(np.uint8),
-        "rewards": ep.rewards.astype(np.float32),
-        "reward_mask": (ep.reward_mask > 0).astype(np.uint8),
-        "latent_step": ep.latent_step.astype(np.int32),
+        "rewards": rewards.astype(np.float32),
+        "reward_mask": (reward_mask > 0).astype(np.uint8),
+        "latent_step": latent_step.astype(np.int32),
         **lat(*ranges[0]),
     }
     records = [encode_record(meta, arrays)]
@@ -188,6 +195,7 @@ def write_shard(
     try:
         for ep in episodes:
             recs, ranges = _episode_records(ep, latents_per_record, latent_dtype)
+            assert ep.latents and ep.reward_mask is not None  # _episode_records raised otherwise
             shape = list(next(iter(ep.latents.values())).shape[1:])
             if latent_shape is not None and shape != latent_shape:
                 raise SchemaError(
@@ -314,8 +322,6 @@ def read_manifests(directory: str | os.PathLike) -> list[dict]:
 
 def finalize(directory: str | os.PathLike) -> dict:
     """Merge every manifest into index.json and compute stats.json. Returns the index."""
-    from data_pipeline import stats as stats_lib
-
     directory = Path(directory)
     index = merge_manifests(read_manifests(directory), str(directory))
     _write_json(directory / "index.json", index)

@@ -28,11 +28,18 @@ zone", ...). Control runs at 30 Hz and video at 20 fps on the same clock; episod
 
 from __future__ import annotations
 
+import json
+import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from data_pipeline import ego, encode, labels, mcap_write, shards
+from data_pipeline import text as text_lib
 from data_pipeline.schema import Episode, Segment, canonical_quat, empty_vector, slot_slice
+from data_pipeline.topic_maps import MAP_DIR, load_topic_map
 
 CONTROL_HZ = 30.0
 VIDEO_FPS = 20.0
@@ -189,8 +196,16 @@ def _segments(phase_ends: list[int], num_steps: int, fail: bool) -> list[Segment
     return segs
 
 
-def _frames_from_states(states: list[SceneState], num_frames: int, views: tuple[str, ...], **kw) -> dict:
-    """Render each video frame at its time k / VIDEO_FPS, interpolating the step states."""
+def _frames_from_states(
+    states: list[SceneState],
+    num_frames: int,
+    views: tuple[str, ...],
+    *,
+    hand: bool = False,
+    ego_offset: Callable[[int], np.ndarray] | None = None,
+) -> dict:
+    """Render each video frame at its time k / VIDEO_FPS, interpolating the step states
+    (`ego_offset(k)`: the camera offset of frame k)."""
     out = {v: np.empty((num_frames, IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8) for v in views}
     for k in range(num_frames):
         t = k * CONTROL_HZ / VIDEO_FPS
@@ -203,7 +218,7 @@ def _frames_from_states(states: list[SceneState], num_frames: int, views: tuple[
             {c: (1 - w) * a.blocks[c] + w * b.blocks[c] for c in a.blocks},
         )
         for v in views:
-            out[v][k] = render(s, v, **{key: (val(k) if callable(val) else val) for key, val in kw.items()})
+            out[v][k] = render(s, v, ego_offset=None if ego_offset is None else ego_offset(k), hand=hand)
     return out
 
 
@@ -338,10 +353,8 @@ def ego_clip(seed: int) -> tuple[np.ndarray, dict]:
 
 def ego_episode(seed: int) -> Episode:
     """The in-memory episode an ego clip ingests to (for shard-level tests)."""
-    from data_pipeline.ego import episode_from_clip
-
     frames, sidecar = ego_clip(seed)
-    return episode_from_clip(
+    return ego.episode_from_clip(
         f"synthetic-ego-{seed:06d}", frames, sidecar, VIDEO_FPS, CONTROL_HZ, origin=f"synthetic-ego-{seed:06d}"
     )
 
@@ -372,9 +385,6 @@ def tiny_shard_set(
     return the opened `ShardSet`. Frames are encoded by `encoder` (default: the deterministic
     `encode.PixelPoolEncoder(z_dim=8)`, fast; pass `encode.VAEEncoder.tiny()` for the real
     tiny Wan VAE); text by `text_encoder` (default `text.HashTextEncoder(dim=24)`)."""
-    from data_pipeline import encode, labels, shards
-    from data_pipeline import text as text_lib
-
     encoder = encoder if encoder is not None else encode.PixelPoolEncoder(z_dim=8)
     text_encoder = text_encoder if text_encoder is not None else text_lib.HashTextEncoder(dim=24)
     eps = mixed_episodes(n_robot, n_failure, n_umi, n_ego, seed)
@@ -392,13 +402,6 @@ def write_raw_corpus(
     (`robot_ros2/`, `robot_foxglove/`), failures are Foxglove MCAP with `.labels.json` sidecars
     (`failure/`), UMI is Foxglove MCAP (`umi/`), ego clips are MP4 + JSON (`ego/`). Each MCAP
     directory holds its `topic_map.yaml`. Returns the raw file paths."""
-    import json
-    import shutil
-    from pathlib import Path
-
-    from data_pipeline import ego, mcap_write
-    from data_pipeline.topic_maps import MAP_DIR, load_topic_map
-
     root = Path(directory)
     paths = []
 

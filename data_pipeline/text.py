@@ -79,6 +79,7 @@ class UMT5TextEncoder:
     @classmethod
     def from_pretrained(cls, path: str, max_len: int = 512) -> UMT5TextEncoder:
         """A local directory holding a UMT5EncoderModel checkpoint and its tokenizer."""
+        # transformers (the `data` extra) loads only when a umT5 encoder is used
         from transformers import AutoTokenizer, UMT5EncoderModel
 
         tok = AutoTokenizer.from_pretrained(path, local_files_only=True)
@@ -92,6 +93,7 @@ class UMT5TextEncoder:
     @classmethod
     def tiny_random(cls, d_model: int = 24, seed: int = 0) -> UMT5TextEncoder:
         """A 2-layer UMT5 encoder with random weights from a local config (tests)."""
+        # torch and transformers (the `data` extra) load only when a umT5 encoder is used
         import torch
         from transformers import UMT5Config, UMT5EncoderModel
 
@@ -109,7 +111,7 @@ class UMT5TextEncoder:
         return cls(UMT5EncoderModel(cfg), name=f"umt5_tiny_d{d_model}_s{seed}")
 
     def encode(self, texts: list[str]) -> list[np.ndarray]:
-        import torch
+        import torch  # the `data` extra, as in the constructors
 
         out = []
         with torch.no_grad():

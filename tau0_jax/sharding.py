@@ -23,8 +23,8 @@ from typing import Any
 import jax
 import numpy as np
 from flax import linen as nn
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.experimental import mesh_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from tau0_jax.configs import MeshConfig, MeshError
 
@@ -57,16 +57,20 @@ LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
 )
 
 
-def make_mesh(cfg: MeshConfig | None = None, devices: Sequence[jax.Device] | None = None) -> Mesh:
+def make_mesh(
+    cfg: MeshConfig | None = None,
+    devices: Sequence[jax.Device] | None = None,  # pyright: ignore[reportInvalidTypeForm]  # jax.Device aliases a compiled class
+) -> Mesh:
     """Build the (data, fsdp, tensor) mesh over `devices` (default: all devices)."""
     cfg = cfg or MeshConfig()
     devices = list(jax.devices() if devices is None else devices)
     shape = cfg.axis_sizes(len(devices))
+    # An irregular device set falls back to a plain reshape: create_device_mesh raises
+    # NotImplementedError when the shape does not factor into the physical topology, and
+    # AssertionError for a TPU device set with holes or several cores per chip.
     try:
-        from jax.experimental import mesh_utils
-
         arr = mesh_utils.create_device_mesh(shape, devices=devices)
-    except Exception:  # CPU or irregular device sets: plain reshape
+    except (ValueError, NotImplementedError, AssertionError):
         arr = np.asarray(devices).reshape(shape)
     return Mesh(arr, MESH_AXES)
 
@@ -76,14 +80,14 @@ def make_mesh(cfg: MeshConfig | None = None, devices: Sequence[jax.Device] | Non
 # ----------------------------------------------------------------------------------------
 
 
-def logical_to_spec(names: Sequence[str | None] | None, rules=LOGICAL_RULES, mesh: Mesh | None = None) -> P:
+def logical_to_spec(names: Sequence[str | None] | None, rules=LOGICAL_RULES, mesh: Mesh | None = None) -> PartitionSpec:
     """Map a tuple of logical axis names to a PartitionSpec.
 
     A mesh axis is used at most once per spec (later dims that want it are replicated), and
     axes of size 1 are dropped so specs stay readable.
     """
     if names is None:
-        return P()
+        return PartitionSpec()
     table = dict(rules)
     used: set[str] = set()
     out = []
@@ -97,7 +101,7 @@ def logical_to_spec(names: Sequence[str | None] | None, rules=LOGICAL_RULES, mes
         axes = tuple(a for a in axes if a not in used)
         used.update(axes)
         out.append(None if not axes else axes[0] if len(axes) == 1 else axes)
-    return P(*out)
+    return PartitionSpec(*out)
 
 
 def logical_specs(boxed_tree: Any) -> Any:
@@ -106,7 +110,7 @@ def logical_specs(boxed_tree: Any) -> Any:
 
 
 def _is_spec(x):
-    return isinstance(x, P)
+    return isinstance(x, PartitionSpec)
 
 
 def param_shardings(boxed_tree: Any, mesh: Mesh, rules=LOGICAL_RULES) -> Any:
@@ -120,7 +124,7 @@ def named_sharding(mesh: Mesh, names: Sequence[str | None], rules=LOGICAL_RULES)
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P())
+    return NamedSharding(mesh, PartitionSpec())
 
 
 # ----------------------------------------------------------------------------------------
@@ -162,7 +166,7 @@ def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
             continue
         size = int(np.prod([mesh.shape[a] for a in ((axes,) if isinstance(axes, str) else axes)]))
         fixed.append(axes if dim % size == 0 else None)
-    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, P(*fixed)))
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, PartitionSpec(*fixed)))
 
 
 # ----------------------------------------------------------------------------------------
@@ -176,7 +180,7 @@ def batch_sharding(mesh: Mesh, ndim: int) -> NamedSharding:
     """Leading dim over (data, fsdp), the rest replicated."""
     axes = tuple(a for a in BATCH_AXES if mesh.shape[a] > 1)
     lead = None if not axes else axes[0] if len(axes) == 1 else axes
-    return NamedSharding(mesh, P(lead, *([None] * (ndim - 1))))
+    return NamedSharding(mesh, PartitionSpec(lead, *([None] * (ndim - 1))))
 
 
 def global_batch(local_batch: Any, mesh: Mesh) -> Any:
@@ -212,7 +216,7 @@ def initialize_distributed() -> bool:
     if all(k in env for k in _DIST_ENV):
         if int(env["TAU0_NUM_PROCESSES"]) <= 1:
             return False
-        if jax.config.jax_platforms in (None, "", "cpu") or env.get("JAX_PLATFORMS", "") == "cpu":
+        if jax.config.values.get("jax_platforms") in (None, "", "cpu") or env.get("JAX_PLATFORMS", "") == "cpu":
             jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(
             coordinator_address=env["TAU0_COORDINATOR"],

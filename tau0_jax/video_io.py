@@ -44,6 +44,7 @@ def _check_frames(video: np.ndarray, what: str) -> None:
 
 def write_mp4(path: str | Path, video, fps: float = 20.0, crf: int = 18) -> Path:
     """Write `[T, H, W, 3]` frames as an H.264 (libx264, yuv420p) MP4; H and W must be even."""
+    # PyAV is the optional [data] extra: loaded only when a video is written
     import av
 
     frames = to_uint8(video)
@@ -71,6 +72,7 @@ def read_mp4(path: str | Path) -> np.ndarray:
 def read_mp4_with_times(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(frames uint8 `[T, H, W, 3]`, presentation times `[T]` in seconds from the first frame).
     PyAV's errors propagate (`av.error.FFmpegError`); no frames raises ValueError."""
+    # PyAV is the optional [data] extra: loaded only when a video is read
     import av
 
     frames, times = [], []
@@ -78,9 +80,12 @@ def read_mp4_with_times(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         stream = container.streams.video[0]
         for frame in container.decode(stream):
             frames.append(frame.to_ndarray(format="rgb24"))
-            times.append(
-                float(frame.pts * frame.time_base) if frame.pts is not None else len(times) / float(stream.average_rate)
-            )
+            if frame.pts is not None and frame.time_base is not None:
+                times.append(float(frame.pts * frame.time_base))
+            elif stream.average_rate is not None:  # no timestamp: the frame index at the average rate
+                times.append(len(times) / float(stream.average_rate))
+            else:
+                raise ValueError(f"{path}: a frame without a timestamp in a stream without a frame rate")
     if not frames:
         raise ValueError(f"{path}: no video frames")
     t = np.asarray(times)
@@ -128,6 +133,7 @@ def contact_sheet(
 
 def write_contact_sheet(path: str | Path, canvas, num_views: int = 1, **kwargs) -> Path:
     """`contact_sheet(...)` saved as PNG."""
+    # Pillow is the optional [data] extra: loaded only when a sheet is written
     from PIL import Image
 
     path = Path(path)

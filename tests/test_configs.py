@@ -1,6 +1,10 @@
+import re
+
 import pytest
 
+import experiments
 from tau0_jax.configs import ConfigError, MeshConfig, WanConfig, apply_overrides, from_dict, register, to_dict
+from tau0_jax.train.experiment import load_experiment
 
 
 @register
@@ -106,3 +110,18 @@ def test_linked_fields_change_together():
 
 def test_last_override_wins():
     assert apply_overrides(_Outer(), ["lr=1", "lr=2"]).lr == 2.0
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("train.steps=0", "TrainConfig.steps must be >= 1, got 0"),
+        ("train.global_batch=0", "TrainConfig.global_batch must be >= 1, got 0"),
+        ("train.micro_batches=3", "global_batch=4 is not divisible by micro_batches=3"),
+        ("optimizer.learning_rate=-1e-4", "OptimizerConfig.learning_rate must be a finite number >= 0, got -0.0001"),
+        ("optimizer.learning_rate=nan", "OptimizerConfig.learning_rate must be a finite number >= 0, got nan"),
+    ],
+)
+def test_impossible_training_settings_are_refused_at_startup(override, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_experiment(str(experiments.path("vam_tiny.py")), [override])

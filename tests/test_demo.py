@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from tau0_jax.demo import cli, records, report, stages
+from tau0_jax.inference.score_output import read_table
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -33,6 +34,7 @@ def _run_demo(out: Path) -> tuple[str, float]:
         [sys.executable, "-m", "tau0_jax.demo", "--quick", "--out", str(out)],
         cwd=REPO,
         env=env,
+        check=False,  # the return code is asserted below, with the output
         capture_output=True,
         text=True,
         timeout=1800,
@@ -43,8 +45,6 @@ def _run_demo(out: Path) -> tuple[str, float]:
 
 @pytest.mark.slow
 def test_quick_demo_end_to_end(tmp_path):
-    from tau0_jax.inference.score import read_table
-
     out = tmp_path / "demo"
     stdout, seconds = _run_demo(out)
     print(f"quick demo: {seconds:.0f} s")
@@ -59,9 +59,9 @@ def test_quick_demo_end_to_end(tmp_path):
     for run, steps in (("vam", records.QUICK.vam_steps), ("acvs", records.QUICK.acvs_steps)):
         first, last = report.loss_decrease(report.read_metrics(out / run))
         assert last < first, (run, first, last)
-        assert records["train"][run]["final_step"] == steps
+        assert done["train"][run]["final_step"] == steps
         assert (out / run / "checkpoints" / str(steps)).is_dir()
-    res = records["train"]["vam"]
+    res = done["train"]["vam"]
     assert 0 < res["checkpoint_step"] < records.QUICK.vam_steps and res["resumed_from_step"] == res["checkpoint_step"]
     logged = [json.loads(x)["step"] for x in (out / "vam" / "metrics.jsonl").read_text().splitlines()]
     assert logged == sorted(set(logged)) and res["checkpoint_step"] < logged[-1]

@@ -67,8 +67,9 @@ def test_euler_recovers_a_point_mass_exactly():
     the straight path, so any grid lands exactly on x0 (u = 0 is never evaluated)."""
     x0 = jnp.array([1.5, -2.0, 0.25])
     eps = jnp.array([0.3, 0.7, -1.1])
+    sample = jax.jit(lambda e, schedule: flow.euler_sample(lambda x, u: (x - x0) / u, e, schedule))
     for shift in (1.0, 5.0):
-        out = jax.jit(lambda e: flow.euler_sample(lambda x, u: (x - x0) / u, e, flow.sampling_schedule(7, shift)))(eps)
+        out = sample(eps, flow.sampling_schedule(7, shift))
         np.testing.assert_allclose(out, x0, atol=1e-5)
 
 

@@ -24,13 +24,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from array_record.python.array_record_module import ArrayRecordReader
+
+from data_pipeline import encode, episode_files, pipeline, synthetic
 
 CORPUS_HOURS = 27_300
 
 
 def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, encode_clips: int = 8) -> dict:
-    from data_pipeline import encode, episode_files, pipeline, synthetic
-
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
@@ -92,8 +93,6 @@ def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, e
 def _record_bytes(directory: Path) -> int:
     """Sum of the (uncompressed) record sizes: the on-disk size minus ArrayRecord's per-file
     block rounding, which dominates tiny shards (a file is at least 128 KiB)."""
-    from array_record.python.array_record_module import ArrayRecordReader
-
     total = 0
     for p in sorted(directory.glob("*.array_record")):
         r = ArrayRecordReader(str(p))

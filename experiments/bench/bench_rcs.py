@@ -22,12 +22,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import statistics
 import sys
 import time
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +33,7 @@ import numpy as np
 from tau0_jax.configs import ACVSConfig, RewardHeadConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.models import acvs, vam
+from tau0_jax.models import acvs, vam, wan
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -96,8 +93,6 @@ def analytic(
     """Matmul-FLOP ratios per decision (tau0_jax.models.vam's analytic counts): RCS against the
     cached video pass vs one N-candidate `num_steps` action-only sampling call (video pass
     included), and N ACVS rollouts of `num_steps` full Wan passes vs that sampling call."""
-    from tau0_jax.models import wan
-
     _, ph, pw = cfg.video.patch_size
     frames = cfg.n_context + cfg.future_frames
     tokens = frames * views * (latent_hw[0] // ph) * (latent_hw[1] // pw)

@@ -13,15 +13,23 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 if __name__ == "__main__":
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before JAX is imported, below
 
 import jax
 import numpy as np
-from timing import jax_matmul_peak
+from matplotlib.figure import Figure
+
+from experiments.bench.timing import jax_matmul_peak
+from tau0_jax import sharding
+from tau0_jax.configs import BatchConfig, ExperimentConfig, MeshConfig, OptimizerConfig, TrainConfig, VAMConfig
+from tau0_jax.models import registry
+from tau0_jax.train import state as S
+from tau0_jax.train.experiment import load_experiment
+from tau0_jax.train.loop import train
+from tau0_jax.train.step import make_train_step
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -29,8 +37,6 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 def bench_config():
     """VAMConfig.bench() (Wan dim 512, 4 layers; action width 256) on 3 views of 16x16
     latents (7 latent frames: 1,344 video + 31 action/state tokens), batch 2, fp32."""
-    from tau0_jax.configs import BatchConfig, ExperimentConfig, MeshConfig, OptimizerConfig, TrainConfig, VAMConfig
-
     model = VAMConfig.bench()
     return ExperimentConfig(
         name="vam_bench",
@@ -44,11 +50,6 @@ def bench_config():
 
 def step_rate(cfg, steps: int) -> dict:
     """Seconds per train step (after compilation) on one device, with synthetic batches."""
-    from tau0_jax import sharding
-    from tau0_jax.models import registry
-    from tau0_jax.train import state as S
-    from tau0_jax.train.step import make_train_step
-
     mesh = sharding.make_mesh(cfg.mesh, jax.devices()[:1])
     step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
@@ -78,18 +79,14 @@ def step_rate(cfg, steps: int) -> dict:
 
 def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
     """Plot loss (and the video/action terms when present) per step from a run's metrics.jsonl."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = {}
     with open(metrics_jsonl) as f:
         for line in f:
             rec = json.loads(line)
             rows[rec["step"]] = rec  # a resumed run re-logs steps: keep the last
     steps = sorted(rows)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))  # no pyplot: no GUI backend, nothing global to close
+    ax = fig.subplots()
     for key in ("loss", "video", "action", "reward"):
         if key in rows[steps[0]]:
             ax.plot(steps, [rows[s][key] for s in steps], label=key)
@@ -100,15 +97,11 @@ def loss_curve(metrics_jsonl: str, png: str, title: str = "vam_tiny") -> str:
     ax.legend()
     fig.tight_layout()
     fig.savefig(png, dpi=120)
-    plt.close(fig)
     return png
 
 
 def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
     """Train vam_tiny on the demo shard sets (experiments/vam_tiny_demo.py) and plot its loss curve."""
-    from tau0_jax.train.experiment import load_experiment
-    from tau0_jax.train.loop import train
-
     cfg = load_experiment(
         os.path.join(REPO, "experiments", "vam_tiny_demo.py"),
         [
@@ -135,9 +128,6 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--loss-curve-steps", type=int, default=200)
     p.add_argument("--png", default="runs/bench_train/vam_tiny_loss.png")
     args = p.parse_args(argv)
-    sys.path.insert(0, os.path.join(REPO, "experiments"))
-    from tau0_jax.train.experiment import load_experiment
-
     peak = jax_matmul_peak(repeats=5)
     bench = step_rate(bench_config(), args.steps)
     tiny_cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))

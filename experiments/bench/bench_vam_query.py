@@ -23,16 +23,16 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import best_of
+
+from experiments.bench.timing import best_of
+from tau0_jax.configs import VAMConfig
+from tau0_jax.inference import vam as iv
+from tau0_jax.models import vam
 
 
 def main(
     repeats: int = 3, num_steps: int = 10, candidates: int = 1, height: int = 16, width: int = 64, text_tokens: int = 64
 ) -> dict:
-    from tau0_jax.configs import VAMConfig
-    from tau0_jax.inference import vam as iv
-    from tau0_jax.models import vam
-
     base = VAMConfig.bench()
     cfg = dataclasses.replace(base, video=dataclasses.replace(base.video, remat="none", text_len=text_tokens))
     a = cfg.action

@@ -17,24 +17,25 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import best_of, jax_matmul_peak
+
+from experiments.bench.timing import best_of, jax_matmul_peak
+from tau0_jax.configs import WanConfig
+from tau0_jax.convert import wan as convert
+from tau0_jax.models import wan
 
 
 def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
     """fp32 FLOP/s of an n×n @ n×n matmul in JAX and in torch."""
-    import torch
+    import torch  # the `torch` extra: loads only for the diffusers comparison
 
     ta = torch.randn(n, n)
     return {"jax": jax_matmul_peak(n, repeats), "torch": 2.0 * n**3 / best_of(lambda: ta @ ta, repeats)}
 
 
 def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
+    # torch and diffusers (the `torch` extra) load only when this benchmark runs
     import torch
     from diffusers import WanTransformer3DModel
-
-    from tau0_jax.configs import WanConfig
-    from tau0_jax.convert import wan as convert
-    from tau0_jax.models import wan
 
     cfg = dataclasses.replace(WanConfig.bench(), remat="none", text_len=text_tokens)
     torch.manual_seed(0)

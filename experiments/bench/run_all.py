@@ -21,7 +21,7 @@ exits non-zero after the others have run. Defaults: CPU (JAX_PLATFORMS=cpu unles
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import json
 import os
 import platform
@@ -40,15 +40,11 @@ CALLS = {"train": lambda main: main([]), "rcs": lambda main: main("tiny")}
 
 
 def load_main(name: str):
-    """`main` of experiments/bench/bench_<name>.py (imported by path: bench/ is not a package)."""
+    """`main` of experiments/bench/bench_<name>.py, imported as `experiments.bench.bench_<name>`."""
     path = HERE / f"bench_{name}.py"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist (benchmarks: {', '.join(BENCHES)})")
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.path[:0] = [str(REPO), str(HERE)]  # the package, and the shared bench/timing.py
-    spec.loader.exec_module(module)
-    return module.main
+    return importlib.import_module(f"experiments.bench.bench_{name}").main
 
 
 def run_benchmarks(names: list[str]) -> dict[str, dict]:
@@ -61,7 +57,7 @@ def run_benchmarks(names: list[str]) -> dict[str, dict]:
             main = load_main(name)
             out = CALLS.get(name, lambda m: m())(main)
             results[name] = dict(out)
-        except Exception as e:  # keep going: one broken benchmark must not hide the others
+        except Exception as e:  # noqa: BLE001 keep going: one broken benchmark must not hide the others
             traceback.print_exc()
             results[name] = {"error": f"{type(e).__name__}: {e}"}
         results[name]["_seconds"] = time.perf_counter() - t0
@@ -117,7 +113,10 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                 "VAM train step MFU (bench config)",
                 g("train", "bench_vam_mfu"),
                 "analytic train FLOPs/s over the measured matmul peak",
-                f"{_fmt(g('train', 'bench_vam_tokens_per_s'))} tokens/s, step {_fmt(g('train', 'bench_vam_step_s'))} s",
+                (
+                    f"{_fmt(g('train', 'bench_vam_tokens_per_s'))} tokens/s, "
+                    f"step {_fmt(g('train', 'bench_vam_step_s'))} s"
+                ),
             )
         )
     if ran("vam_query"):
@@ -127,8 +126,9 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                 g("vam_query", "speedup_recompute_over_cached"),
                 "recompute-video-every-step time / cached time",
                 (
-                    f"cached {g('vam_query', 'cached_query_s')} s, recompute {g('vam_query', 'recompute_video_query_s')} s,"
-                    f" analytic FLOP ratio {g('vam_query', 'analytic_flop_ratio')}"
+                    f"cached {g('vam_query', 'cached_query_s')} s, "
+                    f"recompute {g('vam_query', 'recompute_video_query_s')} s, "
+                    f"analytic FLOP ratio {g('vam_query', 'analytic_flop_ratio')}"
                 ),
             )
         )
@@ -184,7 +184,8 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                 _ratio(g("ingest", "ingest_frames_per_s"), g("ingest", "vae_tiny_frames_per_s")),
                 "ingest video frames/s / tiny-VAE encode frames/s",
                 (
-                    f"ingest {_fmt(g('ingest', 'ingest_frames_per_s'))}, VAE {_fmt(g('ingest', 'vae_tiny_frames_per_s'))}, "
+                    f"ingest {_fmt(g('ingest', 'ingest_frames_per_s'))}, "
+                    f"VAE {_fmt(g('ingest', 'vae_tiny_frames_per_s'))}, "
                     f"end to end {_fmt(g('ingest', 'end_to_end_frames_per_s'))} frames/s; "
                     f"{_fmt(g('ingest', 'bytes_on_disk_per_latent_frame_per_view'))} B per latent frame per view"
                 ),
@@ -200,7 +201,7 @@ def _fmt(x, digits: int = 4) -> str:
 
 
 def markdown(results: dict) -> str:
-    import jax
+    import jax  # not at the top: JAX must load after JAX_PLATFORMS is set, above
 
     dev = jax.devices()[0]
     lines = [

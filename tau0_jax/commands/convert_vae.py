@@ -38,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
     from tau0_jax import params as P
@@ -51,8 +52,12 @@ def run(args: argparse.Namespace) -> int:
         cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
     total = len(P.flatten(P.abstract_params(vae.init_boxed, cfg)))
     with tqdm(total=total, desc="convert-vae", unit="tensor") as bar:
+
+        def converted(_name: str) -> None:
+            bar.update(1)
+
         params, cfg = convert.load_checkpoint(
-            args.src, cfg, None if args.format == "auto" else args.format, progress=lambda _: bar.update(1)
+            args.src, cfg, None if args.format == "auto" else args.format, progress=converted
         )
     out = convert.save_params(args.out, params, cfg)
     print(f"wrote {out} ({P.count(params):,} parameters, VAEConfig z_dim={cfg.z_dim})")

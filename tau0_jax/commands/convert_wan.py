@@ -41,6 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     import jax
     from tqdm import tqdm
 
@@ -66,9 +67,12 @@ def run(args: argparse.Namespace) -> int:
         f"on {sharding.describe(mesh)}"
     )
     with tqdm(total=leaves, unit="param", desc="convert-wan") as bar:
-        params = convert.load_checkpoint_dir(
-            args.in_dir, cfg, args.fmt, shardings, progress=lambda name: (bar.set_postfix_str(name), bar.update(1))
-        )
+
+        def converted(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+        params = convert.load_checkpoint_dir(args.in_dir, cfg, args.fmt, shardings, progress=converted)
     out = convert.save_params(args.out_dir, params, cfg)
     print(f"wrote {P.count(params):,} parameters to {out}")
     return 0

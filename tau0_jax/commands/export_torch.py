@@ -40,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
     from tau0_jax import params as P
@@ -52,12 +53,13 @@ def run(args: argparse.Namespace) -> int:
         f"as {args.dtype}"
     )
     with tqdm(total=torch_export.num_tensors(ckpt.kind, cfg), unit="tensor", desc="export-torch") as bar:
+
+        def exported(name: str) -> None:
+            bar.set_postfix_str(name[-40:])
+            bar.update(1)
+
         out = torch_export.export_checkpoint(
-            ckpt,
-            args.out,
-            dtype=args.dtype,
-            max_shard_bytes=args.max_shard_size,
-            progress=lambda name: (bar.set_postfix_str(name[-40:]), bar.update(1)),
+            ckpt, args.out, dtype=args.dtype, max_shard_bytes=args.max_shard_size, progress=exported
         )
     print(f"wrote {out} (load with tau0_jax.torch_models.from_pretrained)")
     return 0

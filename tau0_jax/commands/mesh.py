@@ -27,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     import jax
 
     from tau0_jax import params as P

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Compile the train step ahead of time for a mesh of N devices with abstract inputs "
         "and print per-device parameter, optimizer-state, activation/temporary memory and "
-        "FLOPs per step.\n\n" + __doc__.split("\n\n", 1)[1]
+        "FLOPs per step.\n\n" + (__doc__.split("\n\n", 1)[1] if __doc__ else "")
     )
     p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
     p.add_argument("--devices", type=int, required=True, help="number of devices of the mesh to plan for")
@@ -45,6 +45,8 @@ def _spawn(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast, and a plan for more devices than this
+    # process has re-runs in a child whose XLA_FLAGS are set before JAX starts (_spawn)
     import jax
 
     if jax.device_count() < args.devices:
@@ -55,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
             )
         return _spawn(args)
 
+    # the train step and its models load only once this process is the one that plans
     from tau0_jax import sharding
     from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.plan import format_report, plan

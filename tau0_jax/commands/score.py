@@ -35,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     sharding.initialize_distributed()  # before anything touches a JAX backend
 
+    # after initialize_distributed: a JAX backend started before it would see only this host
     import jax
 
     from tau0_jax.inference import checkpoints, score

@@ -21,10 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tau0_jax import sharding
 
     sharding.initialize_distributed()  # before anything touches a JAX backend
 
+    # after initialize_distributed: a JAX backend started before it would see only this host
     import jax
 
     from tau0_jax.train.experiment import load_experiment

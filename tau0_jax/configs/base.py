@@ -107,7 +107,7 @@ def _apply_tree(cfg: Any, tree: dict[str, Any], prefix: str) -> Any:
     """Replace the fields named in `tree` ({name: value string | subtree}) in one
     `dataclasses.replace` per nested config, so that linked fields checked in
     `__post_init__` (e.g. a horizon and the frames it must divide into) can change together."""
-    if not dataclasses.is_dataclass(cfg):
+    if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
         raise ConfigError(f"unknown config key {prefix.rstrip('.')!r}: {type(cfg).__name__} has no fields")
     names = {f.name for f in dataclasses.fields(cfg)}
     hints = typing.get_type_hints(type(cfg))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 from tau0_jax.configs.base import ConfigError, register
 
@@ -262,8 +262,9 @@ class VAEConfig:
     @classmethod
     def tiny(cls) -> VAEConfig:
         """Tiny widths and one resnet per block (for compile time), same structure and
-        compression (16x spatial, 4x temporal); z_dim 8 feeds `WanConfig.tiny()` (in_channels 8). Its latent stats are the first 8 Wan2.2
-        ones, so normalisation is exercised with non-trivial values."""
+        compression (16x spatial, 4x temporal); z_dim 8 feeds `WanConfig.tiny()` (in_channels 8).
+        Its latent stats are the first 8 Wan2.2 ones, so normalisation is exercised with
+        non-trivial values."""
         return cls(
             base_dim=8,
             decoder_base_dim=16,
@@ -292,7 +293,7 @@ class VAEConfig:
                 "attention outside the mid blocks; only [] is supported"
             )
         names = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {
+        kwargs: dict[str, Any] = {
             k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if not k.startswith("_") and k in names
         }
         if kwargs.get("decoder_base_dim") is None:

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import ClassVar, Literal
 
 import numpy as np
 
-from tau0_jax.configs.base import register
+from tau0_jax.configs.base import ConfigError, register
 from tau0_jax.configs.data import LoaderConfig
 from tau0_jax.configs.models import ACVSConfig, MLPConfig, VAMConfig
 
@@ -79,6 +80,16 @@ class OptimizerConfig:
     freeze_patterns: tuple[str, ...] = ()  # matching params are not updated (no optimiser state)
     train_patterns: tuple[str, ...] = ()  # when set, only matching params are trained
 
+    def __post_init__(self):
+        for name in ("learning_rate", "weight_decay", "eps", "clip_norm"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise ConfigError(f"OptimizerConfig.{name} must be a finite number >= 0, got {value}")
+        if self.warmup_steps < 0 or self.decay_steps < 0:
+            raise ConfigError(
+                f"OptimizerConfig: warmup_steps ({self.warmup_steps}) and decay_steps ({self.decay_steps}) must be >= 0"
+            )
+
 
 @register
 class SyntheticDataConfig:
@@ -123,6 +134,15 @@ class TrainConfig:
     tensorboard: bool = True
     progress_bar: bool | None = None  # None: when stdout is a terminal
     peak_flops_per_device: float = 0.0  # for MFU; 0: not reported (e.g. 197e12 TPU v5e bf16)
+
+    def __post_init__(self):
+        for name in ("steps", "global_batch", "micro_batches", "checkpoint_every", "keep_checkpoints", "log_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.global_batch % self.micro_batches:
+            raise ConfigError(
+                f"TrainConfig: global_batch={self.global_batch} is not divisible by micro_batches={self.micro_batches}"
+            )
 
 
 @register

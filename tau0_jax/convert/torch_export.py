@@ -34,13 +34,16 @@ from typing import Any
 import jax
 import ml_dtypes
 import numpy as np
+import orbax.checkpoint as ocp
 
+from data_pipeline import loader, schema
 from tau0_jax import params as P
 from tau0_jax.configs import ConfigError, WanConfig, from_dict, to_dict
 from tau0_jax.convert import wan as wan_convert
 from tau0_jax.convert.safetensors_io import SafetensorsDir, write_dir
 from tau0_jax.models import registry, reward_head
 from tau0_jax.torch_models import layout
+from tau0_jax.train.checkpoint import restore_params
 
 __all__ = [
     "KINDS",
@@ -154,8 +157,11 @@ def tree_from_torch(state_dict: Mapping[str, Any], abstract, where: str):
     _check_names(state_dict, expected, where)
     out = {}
     for path, name, per_block, transpose, _ in rows:
-        take = lambda n: (lambda x: x.T if transpose else x)(np.asarray(state_dict[n]))
-        x = np.stack([take(name.format(i=i)) for i in range(num_layers[path])]) if per_block else take(name)
+        names = [name.format(i=i) for i in range(num_layers[path])] if per_block else [name]
+        arrays = [np.asarray(state_dict[n]) for n in names]
+        if transpose:
+            arrays = [a.T for a in arrays]
+        x = np.stack(arrays) if per_block else arrays[0]
         out[path] = jax.device_put(np.asarray(x, flat[path].dtype))
     return P.unflatten(out)
 
@@ -216,8 +222,6 @@ class TrainingCheckpoint:
 
 def _step_dir(path: Path, step: int | None) -> Path:
     """A run dir, its checkpoints/ dir or one step dir -> the step dir (latest unless `step`)."""
-    import orbax.checkpoint as ocp
-
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     if (path / "checkpoints").is_dir():
@@ -253,9 +257,10 @@ def _model_config(config: dict, where: Path, expected_kind: str | None):
 
 def _check_params_metadata(params_dir: Path, abstract, kind: str, cfg) -> None:
     """Compare the stored array shapes with the config's params before restoring anything."""
-    import orbax.checkpoint as ocp
-
-    stored = P.flatten(ocp.StandardCheckpointer().metadata(params_dir).item_metadata.tree)
+    metadata = ocp.StandardCheckpointer().metadata(params_dir).item_metadata
+    if metadata is None:
+        raise ExportError(f"{params_dir}: the params item has no array metadata")
+    stored = P.flatten(metadata.tree)
     wanted = P.flatten(abstract)
     missing = sorted(set(wanted) - set(stored))
     unexpected = sorted(set(stored) - set(wanted))
@@ -278,10 +283,6 @@ def load_checkpoint(path: str | Path, *, step: int | None = None, kind: str | No
 
     Raises ExportError when the checkpoint is of another kind than `kind` (or not VAM/ACVS
     at all, e.g. a `tau0 convert-wan` output), or when its params do not fit its config."""
-    import orbax.checkpoint as ocp
-
-    from tau0_jax.train.checkpoint import restore_params
-
     step_dir = _step_dir(Path(path).absolute(), step)
     if not (step_dir / "config").is_dir():
         if (step_dir / "config.json").is_file():
@@ -328,8 +329,6 @@ def load_checkpoint(path: str | Path, *, step: int | None = None, kind: str | No
 
 def action_schema() -> dict:
     """The unified action/state vector of data_pipeline.schema, as JSON."""
-    from data_pipeline import schema
-
     return {
         "schema_version": schema.SCHEMA_VERSION,
         "action_dim": schema.ACTION_DIM,
@@ -353,8 +352,6 @@ def _normalization(mode: str | None, stats: dict) -> dict | None:
     """How actions/state were normalised in training (undo it on the robot: x = x_n·scale + shift)."""
     if mode is None or not stats:
         return None
-    from data_pipeline import loader
-
     return {
         "mode": mode,
         "eps": loader._NORM_EPS,
@@ -474,12 +471,12 @@ def load_export(path: str | Path, *, kind: str | None = None) -> ExportedModel:
     layout.ExportFormatError / convert.wan.ConversionError name the file and key)."""
     path = Path(path).absolute()
     config = layout.read_config(path, expected_kind=kind)
-    kind = config["kind"]
+    model_kind: str = config["kind"]
     cfg = from_dict(config["model_config"])
-    abstract = P.abstract_params(_task(kind).init_boxed, cfg)
+    abstract = P.abstract_params(_task(model_kind).init_boxed, cfg)
     comps = config["components"]
     params = {}
-    for comp, wcfg in _wan_configs(kind, cfg).items():
+    for comp, wcfg in _wan_configs(model_kind, cfg).items():
         directory = path / comps[comp]
         file = directory / "config.json"
         if not file.is_file():
@@ -489,17 +486,15 @@ def load_export(path: str | Path, *, kind: str | None = None) -> ExportedModel:
         if stored is not None:
             layout.check_transformer_config(stored, to_dict(wcfg), f"{path / layout.CONFIG_FILE} wan_configs.{comp}")
         params[_WAN_TREES[comp]] = wan_convert.load_checkpoint_dir(directory, wcfg, "diffusers")
-    for comp, tree in _OWN_TREES[kind].items():
+    for comp, tree in _OWN_TREES[model_kind].items():
         directory = path / comps[comp]
         params[tree] = tree_from_torch(SafetensorsDir(directory), abstract[tree], str(directory))
-    return ExportedModel(kind=kind, model_config=cfg, params=params, config=config)
+    return ExportedModel(kind=model_kind, model_config=cfg, params=params, config=config)
 
 
 def import_to_orbax(export_dir: str | Path, out_dir: str | Path) -> Path:
     """An export directory -> `out_dir/params` (orbax) + `out_dir/config.json`; point
     `train.init_from` at `out_dir` to continue training from PyTorch-fine-tuned weights."""
-    import orbax.checkpoint as ocp
-
     exported = load_export(export_dir)
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ from typing import Any
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, from_dict
@@ -267,6 +268,7 @@ def _open(path: Path) -> Mapping[str, Any]:
             )
         return SafetensorsDir(path)
     if path.suffix in (".pth", ".pt"):
+        # torch is the optional [torch] extra: needed only to read the original .pth release
         import torch
 
         # mmap: tensors stay on disk until each one is read.
@@ -326,8 +328,6 @@ def load_params(ckpt_dir: str | os.PathLike, cfg: VAEConfig | None = None, mesh=
 
         cfg = load_config("ckpt/wan22_vae");  params = load_params("ckpt/wan22_vae", cfg)
     """
-    import orbax.checkpoint as ocp
-
     ckpt = Path(ckpt_dir).absolute()
     cfg = cfg or load_config(ckpt)
     abstract = P.abstract_params(vae.init_boxed, cfg)

@@ -24,9 +24,10 @@ from typing import Any
 import jax
 import ml_dtypes
 import numpy as np
+import orbax.checkpoint as ocp
 
 from tau0_jax import params as P
-from tau0_jax.configs import WanConfig, from_dict, to_dict
+from tau0_jax.configs import VAEConfig, WanConfig, from_dict, to_dict
 from tau0_jax.convert.safetensors_io import SafetensorsDir, place
 from tau0_jax.models import wan
 
@@ -146,6 +147,7 @@ def to_numpy(value: Any) -> np.ndarray:
     if isinstance(value, np.ndarray):
         return value
     if type(value).__module__.startswith("torch"):
+        # torch is the optional [torch] extra; a torch tensor here means it is already loaded
         import torch
 
         value = value.detach().cpu()
@@ -318,10 +320,9 @@ def load_checkpoint_dir(
     return from_state_dict(SafetensorsDir(path), cfg, fmt, shardings, progress)
 
 
-def save_params(out_dir: str | os.PathLike, params, cfg: WanConfig) -> Path:
-    """Write `out_dir/params` (orbax StandardCheckpointer) and `out_dir/config.json`."""
-    import orbax.checkpoint as ocp
-
+def save_params(out_dir: str | os.PathLike, params, cfg: WanConfig | VAEConfig) -> Path:
+    """Write `out_dir/params` (orbax StandardCheckpointer) and `out_dir/config.json` (the
+    converted DiT's or VAE's config; `tau0 convert-vae` saves through this too)."""
     out = Path(out_dir).absolute()
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
@@ -340,8 +341,6 @@ def load_params(ckpt_dir: str | os.PathLike, cfg: WanConfig | None = None, mesh=
 
         params = load_params("ckpt/wan_ti2v_5b", mesh=make_mesh(MeshConfig(fsdp=-1)))
     """
-    import orbax.checkpoint as ocp
-
     ckpt = Path(ckpt_dir).absolute()
     if cfg is None:
         cfg = from_dict(json.loads((ckpt / "config.json").read_text()))

@@ -9,7 +9,7 @@ Stages (the table `STAGES` below; each is one or two subprocesses, printed live)
     shards        python -m data_pipeline build         tiny Wan VAE + hash text -> ArrayRecord shards
     train         tau0 train, side by side:             experiments/vam_tiny_demo.py (SIGTERM half-way,
                                                         then resumed) + experiments/acvs_tiny_demo.py
-    score-input   python -m tau0_jax.demo --step ...    held-out windows + candidates (inference.score)
+    score-input   python -m tau0_jax.demo --step ...    held-out windows + candidates (inference.score_shards)
     score         tau0 score                            RCS + ACVS value per candidate -> scores.parquet
     ttc           python -m tau0_jax.demo --step ...    select_action (RCS -> γ -> ACVS -> LAR)
     export        tau0 export-torch                     PyTorch exports of both models

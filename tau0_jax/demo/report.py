@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from data_pipeline import pipeline
@@ -92,10 +93,11 @@ def loss_decrease(rows: list[dict], n: int = 3) -> tuple[float, float]:
 
 
 def plot_losses(rows: list[dict], path: str | Path, title: str) -> Path:
-    # matplotlib's Agg backend must be chosen before pyplot loads
+    # matplotlib loads only when a plot is drawn, and its Agg backend must be chosen before pyplot loads
     import matplotlib
 
     matplotlib.use("Agg")
+    # pyplot only now, after the backend is chosen
     import matplotlib.pyplot as plt
 
     terms = loss_terms(rows)
@@ -131,7 +133,7 @@ def decode_canvas(encoder, canvas: np.ndarray, num_views: int) -> np.ndarray:
     """Latent canvas [T, h, V·w, z] -> decoded video canvas [1 + 4(T-1), 16h, V·16w, 3] in
     [-1, 1]: each view decoded separately (as it was encoded), then put side by side again."""
     views = split_views(canvas, num_views)  # [V, T, h, w, z]
-    video = np.asarray(vae.decode(encoder.cfg, encoder.params, views.astype(np.float32)))  # [V, F, H, W, 3]
+    video = np.asarray(vae.decode(encoder.cfg, encoder.params, jnp.asarray(views, jnp.float32)))  # [V, F, H, W, 3]
     v, f, h, w, c = video.shape
     return video.transpose(1, 2, 0, 3, 4).reshape(f, h, v * w, c)
 
@@ -159,21 +161,23 @@ def write_scene_sheet(out: str | Path, npz_path: str | Path, plots: str | Path) 
         return None
     _, _, episode, current = (int(x) for x in z["window"])
     ref = ShardSet.open(out / "shards" / "heldout").episodes[episode]
-    ep = load_episode(out / "episodes" / "heldout" / ref.source / f"{ref.episode_id}.npz")
+    frames = load_episode(out / "episodes" / "heldout" / ref.source / f"{ref.episode_id}.npz").frames
+    if not frames:  # an episode file without camera frames: nothing to show
+        return None
     g = heldout_loader_config(out).geometry
     first = g.video_frames_of_latent(current - g.memory_frames)[0]
     last = g.video_frames_of_latent(current + g.future_frames)[1]
     views = [str(v) for v in z["views"]]
-    size = next(iter(ep.frames.values())).shape[1:3]
+    size = next(iter(frames.values())).shape[1:3]
     canvas = np.concatenate(
         [
-            ep.frames[v][first : last + 1] if v in ep.frames else np.zeros((last + 1 - first, *size, 3), np.uint8)
+            frames[v][first : last + 1] if v in frames else np.zeros((last + 1 - first, *size, 3), np.uint8)
             for v in views
         ],
         axis=2,
     )
     return write_contact_sheet(
-        Path(plots) / "rollout_scene.png", canvas, len(views), view_present=[v in ep.frames for v in views]
+        Path(plots) / "rollout_scene.png", canvas, len(views), view_present=[v in frames for v in views]
     )
 
 
@@ -464,8 +468,8 @@ def write_report(out: str | Path) -> Path:
         "",
         (
             f"`python -m tau0_jax.demo` ({sizes.get('name', '?')} sizes) on 2 CPU devices. **All data here is "
-            "SYNTHETIC** and the models are CPU-sized (`experiments/vam_tiny_demo.py`, `experiments/acvs_tiny_demo.py`): the "
-            "numbers show that every stage runs and connects, not model quality."
+            "SYNTHETIC** and the models are CPU-sized (`experiments/vam_tiny_demo.py`, "
+            "`experiments/acvs_tiny_demo.py`): the numbers show that every stage runs and connects, not model quality."
         ),
         "",
     ]

@@ -80,6 +80,7 @@ class Demo:
             proc = subprocess.Popen(
                 argv, cwd=self.cwd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
             )
+            assert proc.stdout is not None  # stdout=PIPE
             for line in proc.stdout:
                 line = line.rstrip("\n")
                 lines.append(line)

@@ -1,7 +1,7 @@
 """The demo's steps that have no CLI of their own (run by `python -m tau0_jax.demo --step NAME`,
 each in a fresh interpreter like the CLI stages; see tau0_jax.demo).
 
-    score-input   held-out windows -> score_input.array_record (inference.score.build_input_from_shards)
+    score-input   held-out windows -> score_input.array_record (inference.score_shards)
                   + their true future latents (score_input_futures.npz, for the report)
     ttc           select_action on held-out contexts, γ calibrated on their best RCS -> ttc.json,
                   ttc_rollouts.npz (the ACVS rollouts of the decisions that took that branch)
@@ -52,7 +52,8 @@ def score_input(out: Path, sizes: Sizes) -> None:
     )
     loader = Loader(loader_cfg, process_index=0, process_count=1)
     samples = loader.samples()  # the same stream build_input_from_shards read: context i is sample i
-    picked = [samples[i] for i in range(sizes.score_contexts)]
+    picked = [s for s in (samples[i] for i in range(sizes.score_contexts)) if s is not None]
+    assert len(picked) == sizes.score_contexts  # grain's None marks a filtered-out element; none is filtered
     np.savez(
         out / "score_input_futures.npz",
         future_latents=np.stack([s["latents"][vam_cfg.n_context :] for s in picked]),  # [C, H_v, H, V·W, C_z]
@@ -136,7 +137,7 @@ def ttc(out: Path, sizes: Sizes) -> None:
     if not rollouts:  # no decision needed ACVS: show the branch once on context 0 with γ = +inf
         decide(0, float("inf"), "γ = +inf (forced ACVS + LAR)")
     inp.close()
-    np.savez(out / "ttc_rollouts.npz", **{k: np.asarray(v) for k, v in rollouts.items()})
+    np.savez(out / "ttc_rollouts.npz", allow_pickle=False, **{k: np.asarray(v) for k, v in rollouts.items()})
     (out / "ttc.json").write_text(
         json.dumps(
             {"gamma": gamma, "gamma_quantile": 0.5, "calibration_best_rcs": best, "decisions": decisions}, indent=1

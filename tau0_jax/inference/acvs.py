@@ -23,6 +23,7 @@ the single rollouts of its candidates.
 from __future__ import annotations
 
 import functools
+from typing import cast
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,10 @@ from tau0_jax.models import reward_head, wan
 from tau0_jax.models.vam import mask_missing_views
 
 __all__ = ["rollout", "rollout_noise", "rollout_value"]
+
+# What the model functions return, for `cast`: flax types Module.apply as maybe returning
+# (out, variables), which it does only when called with `mutable`.
+_Arrays = tuple[jax.Array, jax.Array]
 
 
 def _check(cfg: ACVSConfig, context_latents, text, candidates, candidate_mask, view_mask) -> None:
@@ -100,14 +105,18 @@ def rollout(
 
     # once per query
     context, text_bias = wan.text_context(vcfg, video, text[None])  # [1, L', D]
-    k, v = wan.text_kv(vcfg, video, context)  # [layers, 1, L', D]
+    k, v = cast(_Arrays, wan.text_kv(vcfg, video, context))  # [layers, 1, L', D]
     text_kv = (jnp.broadcast_to(k, (k.shape[0], n, *k.shape[2:])), jnp.broadcast_to(v, (v.shape[0], n, *v.shape[2:])))
-    x_context, ctx_grid = wan.patch_embed(vcfg, video, context_latents[None])  # [1, n_ctx·Hp·Wp, D]
+    x_context, (_, hp, wp) = cast(
+        tuple[jax.Array, wan.Grid], wan.patch_embed(vcfg, video, context_latents[None])
+    )  # [1, n_ctx·Hp·Wp, D]
     x_context = many(x_context)
-    grid = (n_ctx + hv, *ctx_grid[1:])
-    future_grid = (hv, *ctx_grid[1:])
+    grid = (n_ctx + hv, hp, wp)
+    future_grid = (hv, hp, wp)
     rope = wan.rope_tables(vcfg, grid)
-    psi_d, psi_6d = acvs_model.action_embedding(cfg, params, candidates, candidate_mask)  # [N, H_v, D], [N, H_v, 6, D]
+    psi_d, psi_6d = cast(
+        _Arrays, acvs_model.action_embedding(cfg, params, candidates, candidate_mask)
+    )  # [N, H_v, D], [N, H_v, 6, D]
     is_future = jnp.arange(n_ctx + hv) >= n_ctx
 
     def velocity(state, u):
@@ -117,7 +126,9 @@ def rollout(
         e, e0 = acvs_model.condition(cfg, params, many(e), psi_d, psi_6d)
         x_future, _ = wan.patch_embed(vcfg, video, future)
         x = jnp.concatenate([x_context, x_future], axis=1)
-        x, features = acvs_model.backbone(cfg, params, x, e0, None, rope, grid, text_bias=text_bias, text_kv=text_kv)
+        x, features = cast(
+            _Arrays, acvs_model.backbone(cfg, params, x, e0, None, rope, grid, text_bias=text_bias, text_kv=text_kv)
+        )
         v_z = wan.head(vcfg, video, x[:, x_context.shape[1] :], e[:, n_ctx:], future_grid)
         v_r = reward_head.forward(cfg, params["reward_head"], rewards, jnp.full((n,), u, jnp.float32), features)
         return v_z, v_r

@@ -9,6 +9,7 @@ from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from etils import epath
 
 from tau0_jax import configs
 from tau0_jax import params as P
@@ -38,8 +39,10 @@ def load_model(path: str | os.PathLike, mesh) -> tuple[str, Any, Any]:
     """(kind, model config, params restored into their shardings on `mesh`) of a training
     checkpoint (tau0_jax.train.checkpoint layout; the config item names the model)."""
     step = step_dir(Path(path).absolute())
-    config = ocp.JsonCheckpointHandler().restore(step / "config")
+    config = ocp.JsonCheckpointHandler().restore(epath.Path(step / "config"))
     kind = config.get("kind")
+    if kind is None:
+        raise KeyError(f"{step / 'config'}: the experiment config names no model kind")
     task = registry.trainable(kind)
     cfg = configs.from_dict(config["model"])
     abstract = P.abstract_params(task.init_boxed, cfg)

@@ -2,7 +2,7 @@
 
     plot_scores(table, path, *, column="rcs_score", max_contexts=8) -> Path
 
-`table`: the scored table (`tau0_jax.inference.score.read_table(...)`, a pyarrow Table, or
+`table`: the scored table (`tau0_jax.inference.score_output.read_table(...)`, a pyarrow Table, or
 its `to_pydict()`), one row per candidate. One panel per context, one bar per candidate,
 coloured by candidate kind (logged / sampled / perturbed / given); the best bar is outlined.
 """
@@ -20,10 +20,13 @@ KIND_COLORS = {"logged": "#2b7bba", "sampled": "#f28e2b", "perturbed": "#9c9c9c"
 
 
 def plot_scores(table, path: str | os.PathLike, *, column: str = "rcs_score", max_contexts: int = 8) -> Path:
+    # matplotlib loads only when a plot is drawn, and its Agg backend must be chosen before pyplot loads
     import matplotlib
 
     matplotlib.use("Agg")
+    # pyplot only now, after the backend is chosen
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     cols = table.to_pydict() if hasattr(table, "to_pydict") else dict(table)
     for k in ("context_id", "candidate_id", column):
@@ -51,7 +54,7 @@ def plot_scores(table, path: str | os.PathLike, *, column: str = "rcs_score", ma
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(ids) :]:
         ax.axis("off")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for k, c in KIND_COLORS.items() if k in set(kinds.tolist())]
+    handles = [Rectangle((0, 0), 1, 1, color=c) for k, c in KIND_COLORS.items() if k in set(kinds.tolist())]
     labels = [k for k in KIND_COLORS if k in set(kinds.tolist())]
     if handles:
         fig.legend(handles, labels, loc="upper right", fontsize=8)

@@ -33,7 +33,7 @@ training (tau0_jax.losses.vam_loss), and are excluded from the error.
 from __future__ import annotations
 
 import functools
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +46,7 @@ from tau0_jax.models.vam import ActionKV
 __all__ = [
     "GRIDS",
     "Context",
+    "TimeGrid",
     "future_noise",
     "rcs_noise",
     "rcs_scores",
@@ -54,7 +55,8 @@ __all__ = [
     "time_quantile",
 ]
 
-GRIDS = ("stratified", "midpoint", "iid")
+TimeGrid = Literal["stratified", "midpoint", "iid"]
+GRIDS: tuple[TimeGrid, ...] = get_args(TimeGrid)
 
 
 class Context(NamedTuple):
@@ -219,7 +221,7 @@ def rcs_scores(
     K: int,
     rng: jax.Array,
     times=None,
-    grid: Literal["stratified", "midpoint", "iid"] = "stratified",
+    grid: TimeGrid = "stratified",
     time_cfg: TimeSamplerConfig | None = None,
     cache: ActionKV | None = None,
 ) -> jax.Array:

@@ -29,6 +29,7 @@ from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference.checkpoints import load_model, params_on_mesh
+from tau0_jax.inference.rcs import TimeGrid
 from tau0_jax.inference.score_input import FIELDS, KINDS, SCHEMA_VERSION, ScoreInput, batch_context, write_input
 from tau0_jax.inference.score_output import check_record, part_path, part_table, read_table, write_part
 from tau0_jax.inference.score_shards import build_input_from_shards
@@ -56,7 +57,7 @@ class ScoreSpec:
 
     K: int = 4
     seed: int = 0
-    grid: str = "stratified"
+    grid: TimeGrid = "stratified"
     part_size: int = 64
     acvs_num_steps: int = 10
 

@@ -78,6 +78,7 @@ class ScoreInput:
         return self._len
 
     def _record(self, i: int) -> dict[str, np.ndarray]:
+        assert self._reader is not None  # an .array_record input (read() reads .npz from self._arrays)
         meta, arrays = decode_record(self._reader.read([i])[0], f"{self.path} record {i}")
         if meta.get("kind") != "score_context" or meta.get("schema_version") != SCHEMA_VERSION:
             raise ValueError(
@@ -87,7 +88,7 @@ class ScoreInput:
         missing = [k for k in FIELDS if k not in arrays]
         if missing:
             raise ValueError(f"{self.path} record {i}: missing arrays {missing}")
-        arrays["context_id"] = np.int64(meta["context_id"])
+        arrays["context_id"] = np.asarray(meta["context_id"], np.int64)
         return arrays
 
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
@@ -134,7 +135,7 @@ def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: lis
     tmp = path.with_name(path.name + ".tmp")
     if path.name.endswith(".npz"):
         with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+            np.savez(f, allow_pickle=False, **arrays)  # numeric arrays only: read back with allow_pickle=False
     elif path.name.endswith(".array_record"):
         writer = ArrayRecordWriter(str(tmp), "group_size:1")
         for i in range(c):

@@ -58,6 +58,7 @@ def build_input_from_shards(
     rows, meta = [], []
     for i in range(first_context, first_context + num_contexts):
         s = samples[i]
+        assert s is not None  # grain gives None for elements a filter dropped; the loader's samples have none
         mask = s["action_mask"].astype(np.float32)
         logged = np.where(mask > 0, s["actions"], 0.0).astype(np.float32)
         row = {

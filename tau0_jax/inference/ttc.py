@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tau0_jax.configs import ACVSConfig, TTCConfig, VAMConfig
+from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
@@ -122,8 +123,6 @@ def rollout_values(
     Per context the N candidates are one `tau0_jax.inference.acvs.rollout` batch (shared
     starting noise); contexts are vmapped with the same rng, so a candidate's value does not
     depend on which batch it was scored in. Schedule shift: ACVSConfig.sampling_shift."""
-    from tau0_jax.inference import acvs as acvs_inference
-
     ctx = acvs_context(vam_cfg, acvs_cfg, context)
     mask = (
         jnp.ones_like(candidates)

@@ -32,6 +32,9 @@ stay unfused). Every function is pure and jit-able; `num_steps` must be static.
 
 from __future__ import annotations
 
+from typing import cast
+
+import jax
 import jax.numpy as jnp
 
 from tau0_jax import flow
@@ -101,23 +104,29 @@ def build_cache(
     return cache
 
 
-def _velocity(cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_noisy, u_a, state, state_mask):
+def _velocity(cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_noisy, u_a, state, state_mask) -> jax.Array:
     b, c = actions_noisy.shape[:2]
     u_a = jnp.broadcast_to(jnp.asarray(u_a, jnp.float32), (b, c))
-    return action_dit.forward_from_kv(
-        cfg.action,
-        fused_action_params,
-        (cache.k, cache.v),
-        cache.key_bias,
-        actions_noisy,
-        u_a,
-        state,
-        state_mask,
-        fused=True,
+    # an array: flax types Module.apply as maybe returning (out, variables), which it does only with `mutable`
+    return cast(
+        jax.Array,
+        action_dit.forward_from_kv(
+            cfg.action,
+            fused_action_params,
+            (cache.k, cache.v),
+            cache.key_bias,
+            actions_noisy,
+            u_a,
+            state,
+            state_mask,
+            fused=True,
+        ),
     )
 
 
-def action_velocity_from_cache(cfg: VAMConfig, params, cache: ActionKV, actions_noisy, u_a, state, state_mask):
+def action_velocity_from_cache(
+    cfg: VAMConfig, params, cache: ActionKV, actions_noisy, u_a, state, state_mask
+) -> jax.Array:
     """The action vector field v̂_a for many (candidate, time, noise) evaluations against one
     cached video pass (what RCS scores, paper §6.1).
 

@@ -41,6 +41,7 @@ from tau0_jax.models.layers import (
     LayerNorm,
     RMSNorm,
     Rope,
+    apply_params,
     apply_rope,
     attention,
     dtype_of,
@@ -167,7 +168,11 @@ class ActionBlock(nn.Module):
         pd = dtype_of(cfg.param_dtype)
         init = modulation_init(cfg.dim)
         self.modulation = self.param(
-            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 6, cfg.dim), pd
+            "modulation",
+            nn.with_logical_partitioning(init, (None, "modulation", "embed")),
+            (1, 6, cfg.dim),
+            pd,
+            unbox=True,
         )
         self.self_attn = SelfAttention(cfg, self.fused)
         self.norm3 = LayerNorm(cfg.eps, affine=True, param_dtype=pd)
@@ -210,7 +215,11 @@ class ActionHead(nn.Module):
         pd = dtype_of(cfg.param_dtype)
         init = modulation_init(cfg.dim)
         modulation = self.param(
-            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 2, cfg.dim), pd
+            "modulation",
+            nn.with_logical_partitioning(init, (None, "modulation", "embed")),
+            (1, 2, cfg.dim),
+            pd,
+            unbox=True,
         )
         mod = modulation.astype(jnp.float32)[None] + e.astype(jnp.float32)[:, :, None]  # [B, C, 2, D]
         h = layer_norm(y, cfg.eps) * (1 + mod[:, :, None, 1]) + mod[:, :, None, 0]
@@ -237,7 +246,8 @@ class ActionDiT(nn.Module):
             ActionBlock,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=(None,) * 7,
+            # flax leaves vmap's in_axes unannotated, so pyright takes its default 0 for the type
+            in_axes=(None,) * 7,  # pyright: ignore[reportArgumentType]
             axis_size=self.num_layers,
             metadata_params={nn.PARTITION_NAME: "layers"},
         )(cfg)
@@ -322,26 +332,26 @@ def embed(cfg: ActionConfig, params, actions_noisy, u_a, state, state_mask):
     """Tokens and time embeddings: (y [B, C, 1+H, D], e [B, C, 2, D], e0 [B, C, 2, 6, D]);
     entry 0 of e/e0 is the state token's (u = 0), entry 1 the actions' (u_a)."""
     check_inputs(cfg, actions_noisy, u_a, state, state_mask)
-    return ActionDiT(cfg, 1, 1).apply(
-        {"params": _stem(params)}, actions_noisy, u_a, state, state_mask, method=ActionDiT.embed
+    return apply_params(
+        ActionDiT(cfg, 1, 1), _stem(params), actions_noisy, u_a, state, state_mask, method=ActionDiT.embed
     )
 
 
 def block_kv(cfg: ActionConfig, block_params, hidden):
     """One block's cross-attention keys (after norm_k) and values of video hidden states
     [B, N, D_video] -> (k, v) [B, N, D]."""
-    return ActionBlock(cfg).apply({"params": block_params}, hidden, method=ActionBlock.kv)
+    return apply_params(ActionBlock(cfg), block_params, hidden, method=ActionBlock.kv)
 
 
 def block(cfg: ActionConfig, block_params, y, e0, rope: Rope, k, v, key_bias=None, *, fused: bool = False):
     """One action block: y [B, C, 1+H, D] -> y (fp32). k, v [B, N, D] from `block_kv`;
     key_bias [B, N] (0 / MISSING_KEY_BIAS) or None. fused=True for `fuse_qkv` params."""
-    return ActionBlock(cfg, fused).apply({"params": block_params}, y, e0, rope, k, v, key_bias)
+    return apply_params(ActionBlock(cfg, fused), block_params, y, e0, rope, k, v, key_bias)
 
 
 def head(cfg: ActionConfig, params, y, e):
     """Drop the state token: y [B, C, 1+H, D], e [B, C, 2, D] -> v̂_a [B, C, H, A] (fp32)."""
-    return ActionHead(cfg).apply({"params": params["head"]}, y[:, :, 1:], e[:, :, 1])
+    return apply_params(ActionHead(cfg), params["head"], y[:, :, 1:], e[:, :, 1])
 
 
 def forward_from_kv(

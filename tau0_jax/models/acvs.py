@@ -36,7 +36,7 @@ from flax import linen as nn
 from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError
 from tau0_jax.models import reward_head, wan
-from tau0_jax.models.layers import Dense, dtype_of
+from tau0_jax.models.layers import Dense, apply_params, dtype_of
 from tau0_jax.models.vam import mask_missing_views
 
 __all__ = [
@@ -76,7 +76,7 @@ class ActionConditioning(nn.Module):
 
 def check_config(cfg: ACVSConfig) -> None:
     """Raise ConfigError for geometry the model cannot take (named numbers in the message)."""
-    cfg.actions_per_frame  # H_a divisible by H_v
+    _ = cfg.actions_per_frame  # raises ConfigError unless H_a divides into H_v frames
     reward_head.check_read_blocks(cfg)
     if cfg.video.patch_size[0] != 1:
         raise ConfigError(
@@ -143,7 +143,7 @@ def action_blocks(cfg: ACVSConfig, actions: jax.Array, action_mask: jax.Array) -
 def action_embedding(cfg: ACVSConfig, params, actions: jax.Array, action_mask: jax.Array):
     """(ψ_D(b) [B, H_v, D], ψ_6D(b) [B, H_v, 6, D]) of the chunk's blocks (independent of u)."""
     blocks = action_blocks(cfg, actions, action_mask)
-    return ActionConditioning(cfg).apply({"params": params["action_cond"]}, blocks)
+    return apply_params(ActionConditioning(cfg), params["action_cond"], blocks)
 
 
 def condition(cfg: ACVSConfig, params, e: jax.Array, psi_d: jax.Array, psi_6d: jax.Array):
@@ -187,6 +187,11 @@ def _segments(cfg: ACVSConfig) -> list[tuple[int, int, bool]]:
     return out
 
 
+def _layer_slice(tree, start: int, stop: int):
+    """Layers [start, stop) of every leaf of a stacked-layers tree ([num_layers, ...] leaves)."""
+    return jax.tree.map(lambda a: a[start:stop], tree)
+
+
 def backbone(cfg: ACVSConfig, params, x, e0, context, rope, grid, *, text_bias=None, text_kv=None):
     """The Wan blocks over tokens x [B, N, D] with per-frame modulation e0 [B, T, 6, D].
 
@@ -204,8 +209,7 @@ def backbone(cfg: ACVSConfig, params, x, e0, context, rope, grid, *, text_bias=N
         return wan.block(vcfg, block_params, x, e0, context, rope, grid, text_kv=kv, text_bias=text_bias), None
 
     for start, stop, emit in _segments(cfg):
-        take = lambda a: a[start:stop]
-        layers = (jax.tree.map(take, blocks), None if text_kv is None else jax.tree.map(take, text_kv))
+        layers = _layer_slice((blocks, text_kv), start, stop)  # text_kv None stays None
         x, _ = wan.scan_blocks(vcfg, body, x, layers)
         if emit:
             features.append(x.astype(dtype_of(vcfg.dtype)))

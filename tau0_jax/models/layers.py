@@ -3,6 +3,7 @@
 What lives here is generic, not tied to one model's geometry:
 
     dtype_of(name)            a config's dtype name ("float32", "bfloat16") -> jnp.dtype
+    apply_params              a module method on plain params (flax `apply` without mutable collections)
     Dense                     y = x @ kernel + bias in a compute dtype, kernel boxed with logical axis names
     layer_norm, LayerNorm     fp32 LayerNorm over the last axis (the module optionally with scale/bias)
     RMSNorm                   fp32 RMSNorm with a `scale` over the last axis
@@ -32,6 +33,7 @@ __all__ = [
     "LayerNorm",
     "RMSNorm",
     "Rope",
+    "apply_params",
     "apply_rope",
     "attention",
     "dtype_of",
@@ -48,6 +50,13 @@ Rope = tuple[jax.Array, jax.Array]  # (cos, sin), each [N, head_dim // 2]
 def dtype_of(name: str):
     """The jnp dtype a config names ("float32", "bfloat16", ...)."""
     return jnp.dtype(name)
+
+
+def apply_params(module: nn.Module, params, *args, method: Callable[..., Any] | None = None) -> Any:
+    """`module.apply({"params": params}, *args, method=method)`: the method's output. With no
+    mutable collections flax returns the output alone; its `apply` annotation also allows the
+    (output, updated variables) pair that `mutable=` gives, so this says which one it is."""
+    return module.apply({"params": params}, *args, method=method)
 
 
 # ----------------------------------------------------------------------------------------
@@ -71,12 +80,14 @@ class Dense(nn.Module):
             nn.with_logical_partitioning(self.kernel_init, self.names),
             (x.shape[-1], self.features),
             self.param_dtype,
+            unbox=True,
         )
         bias = self.param(
             "bias",
             nn.with_logical_partitioning(nn.initializers.zeros, (self.names[1],)),
             (self.features,),
             self.param_dtype,
+            unbox=True,
         )
         return jnp.dot(x.astype(self.dtype), kernel.astype(self.dtype)) + bias.astype(self.dtype)
 
@@ -102,10 +113,18 @@ class LayerNorm(nn.Module):
         if self.affine:
             d = x.shape[-1]
             scale = self.param(
-                "scale", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (d,), self.param_dtype
+                "scale",
+                nn.with_logical_partitioning(nn.initializers.ones, ("norm",)),
+                (d,),
+                self.param_dtype,
+                unbox=True,
             )
             bias = self.param(
-                "bias", nn.with_logical_partitioning(nn.initializers.zeros, ("norm",)), (d,), self.param_dtype
+                "bias",
+                nn.with_logical_partitioning(nn.initializers.zeros, ("norm",)),
+                (d,),
+                self.param_dtype,
+                unbox=True,
             )
             y = y * scale.astype(jnp.float32) + bias.astype(jnp.float32)
         return y
@@ -120,7 +139,11 @@ class RMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x):
         scale = self.param(
-            "scale", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (x.shape[-1],), self.param_dtype
+            "scale",
+            nn.with_logical_partitioning(nn.initializers.ones, ("norm",)),
+            (x.shape[-1],),
+            self.param_dtype,
+            unbox=True,
         )
         x32 = x.astype(jnp.float32)
         y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)

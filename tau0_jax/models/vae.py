@@ -37,6 +37,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
@@ -148,8 +149,11 @@ class CausalConv3d(nn.Module):
             "kernel",
             nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
             (kt, kh, kw, x.shape[-1], self.features),
+            unbox=True,
         )
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
+        bias = self.param(
+            "bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,), unbox=True
+        )
         if kt > 1:
             cache = self.variable("cache", "frames", jnp.zeros, (x.shape[0], kt - 1, *x.shape[2:]), x.dtype)
             x = jnp.concatenate([cache.value, x], axis=1)
@@ -172,8 +176,11 @@ class Conv2d(nn.Module):
             "kernel",
             nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV2D),
             (3, 3, x.shape[-1], self.features),
+            unbox=True,
         )
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
+        bias = self.param(
+            "bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,), unbox=True
+        )
         b, t = x.shape[:2]
         y = _conv(x.reshape(b * t, *x.shape[2:]), kernel, bias, (self.stride,) * 2, list(self.padding))
         return y.reshape(b, t, *y.shape[1:])
@@ -187,16 +194,23 @@ class Dense(nn.Module):
     @nn.compact
     def __call__(self, x):
         kernel = self.param(
-            "kernel", nn.with_logical_partitioning(nn.initializers.lecun_normal(), _DENSE), (x.shape[-1], self.features)
+            "kernel",
+            nn.with_logical_partitioning(nn.initializers.lecun_normal(), _DENSE),
+            (x.shape[-1], self.features),
+            unbox=True,
         )
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
+        bias = self.param(
+            "bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,), unbox=True
+        )
         return x @ kernel.astype(x.dtype) + bias.astype(x.dtype)
 
 
 class RMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x):
-        gamma = self.param("gamma", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (x.shape[-1],))
+        gamma = self.param(
+            "gamma", nn.with_logical_partitioning(nn.initializers.ones, ("norm",)), (x.shape[-1],), unbox=True
+        )
         return rms_norm(x, gamma)
 
 
@@ -260,8 +274,11 @@ class TemporalConv(nn.Module):
             "kernel",
             nn.with_logical_partitioning(nn.initializers.lecun_normal(), _CONV3D),
             (3, 1, 1, x.shape[-1], self.features),
+            unbox=True,
         )
-        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,))
+        bias = self.param(
+            "bias", nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)), (self.features,), unbox=True
+        )
         if x.shape[1] < 3:
             return jnp.zeros((x.shape[0], 0, *x.shape[2:4], self.features), x.dtype)
         return _conv(x, kernel, bias, (self.stride, 1, 1), [(0, 0), (0, 0), (0, 0)])
@@ -479,7 +496,7 @@ def check_video(cfg: VAEConfig, video: Any, *, first: bool = True) -> None:
 
     Shape rules always; the value range only for concrete (non-traced) arrays.
     """
-    shape = tuple(getattr(video, "shape", ()))
+    shape: tuple[int, ...] = tuple(getattr(video, "shape", ()))
     c = cfg.video_channels
     if len(shape) != 5:
         raise VAEInputError(f"video must be [B, T, H, W, {c}] (channels-last), got shape {shape}")
@@ -567,6 +584,8 @@ def _encode_impl(cfg: VAEConfig, params, video, state, chunked: bool):
 
         state, rest = _run_chunks(step, state, x, tc)
         h = rest if h is None else jnp.concatenate([h, rest], axis=1)
+    if h is None:
+        raise VAEInputError(f"a continuation segment has no frames; it needs a positive multiple of {tc}")
     return h, state
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
@@ -44,6 +45,7 @@ from tau0_jax.models.layers import (
     LayerNorm,
     RMSNorm,
     Rope,
+    apply_params,
     apply_rope,
     attention,
     dtype_of,
@@ -141,7 +143,11 @@ class WanBlock(nn.Module):
         pd = dtype_of(cfg.param_dtype)
         init = modulation_init(cfg.dim)
         self.modulation = self.param(
-            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 6, cfg.dim), pd
+            "modulation",
+            nn.with_logical_partitioning(init, (None, "modulation", "embed")),
+            (1, 6, cfg.dim),
+            pd,
+            unbox=True,
         )
         self.self_attn = Attention(cfg)
         self.cross_attn = Attention(cfg)
@@ -193,7 +199,11 @@ class Head(nn.Module):
         pd = dtype_of(cfg.param_dtype)
         init = modulation_init(cfg.dim)
         modulation = self.param(
-            "modulation", nn.with_logical_partitioning(init, (None, "modulation", "embed")), (1, 2, cfg.dim), pd
+            "modulation",
+            nn.with_logical_partitioning(init, (None, "modulation", "embed")),
+            (1, 2, cfg.dim),
+            pd,
+            unbox=True,
         )
         mod = modulation.astype(jnp.float32)[:, None] + e.astype(jnp.float32)[:, :, None]  # [B, T, 2, D]
         shift, scale = mod[:, :, None, 0], mod[:, :, None, 1]  # [B, Tp, 1, D]
@@ -290,7 +300,7 @@ def init_params(cfg: WanConfig, rng: jax.Array):
 
 
 def _apply(cfg, params, method, *args):
-    return Wan(cfg).apply({"params": params}, *args, method=method)
+    return apply_params(Wan(cfg), params, *args, method=method)
 
 
 def time_embedding(cfg: WanConfig, params, u):
@@ -365,7 +375,7 @@ def block(cfg: WanConfig, block_params, x, e0, context, rope: Rope, grid: Grid, 
     """One Wan block. block_params: one layer of params["blocks"]; x [B, N, D]; e0 [B, Tp, 6, D]
     per latent frame; context [B, L, D] (or None when `text_kv` = (k, v) [B, L, D] is given);
     text_bias [L] from `text_context`. Returns x [B, N, D] (fp32)."""
-    return WanBlock(cfg).apply({"params": block_params}, x, e0, context, rope, grid, text_kv, text_bias)
+    return apply_params(WanBlock(cfg), block_params, x, e0, context, rope, grid, text_kv, text_bias)
 
 
 def text_kv(cfg: WanConfig, params, context):
@@ -373,7 +383,7 @@ def text_kv(cfg: WanConfig, params, context):
     [num_layers, B, L, D]. Compute once per text and pass layer i to `block(text_kv=...)`."""
 
     def one(block_params):
-        return WanBlock(cfg).apply({"params": block_params}, context, method=WanBlock.text_kv)
+        return apply_params(WanBlock(cfg), block_params, context, method=WanBlock.text_kv)
 
     return jax.vmap(one)(params["blocks"])
 
@@ -396,7 +406,7 @@ _REMAT_POLICIES = {
 }
 
 
-def scan_blocks(cfg: WanConfig, body, carry, xs):
+def scan_blocks(cfg: WanConfig, body, carry, xs) -> tuple[jax.Array, object]:
     """lax.scan of `body(carry, x) -> (carry, y)` over the leading (layer) axis of `xs`, with
     jax.checkpoint per `cfg.remat` ("none", "full", "nothing_saveable", "dots_saveable")."""
     if cfg.remat != "none":

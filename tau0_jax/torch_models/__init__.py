@@ -14,6 +14,13 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from tau0_jax.torch_models.layout import read_config
+
+if TYPE_CHECKING:  # the model classes (and torch) load on first attribute access, see __getattr__
+    from tau0_jax.torch_models.acvs import Tau0ACVS
+    from tau0_jax.torch_models.vam import Tau0VAM
 
 __all__ = ["MODEL_CLASSES", "Tau0ACVS", "Tau0VAM", "from_pretrained"]
 
@@ -29,8 +36,6 @@ def _class(kind: str):
 def from_pretrained(path: str | Path, **kwargs):
     """The model of an export directory, its class picked by tau0_config.json's `kind`
     (kwargs: dtype, device; see Tau0VAM.from_pretrained)."""
-    from tau0_jax.torch_models.layout import read_config
-
     return _class(read_config(path)["kind"]).from_pretrained(path, **kwargs)
 
 

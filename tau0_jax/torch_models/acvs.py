@@ -102,9 +102,9 @@ class Tau0ACVS(nn.Module):
             2 * k * model["action_dim"], dim, model["psi_d_hidden"], model["psi_6d_hidden"]
         ).to(dtype)
         layout.load_strict(action_cond, path / comps["action_conditioning"])
-        if reward_head.config.num_layers != len(model["reward"]["read_blocks"]):
+        if reward_head.config["num_layers"] != len(model["reward"]["read_blocks"]):
             raise layout.ExportFormatError(
-                f"{reward_dir}/config.json has num_layers={reward_head.config.num_layers}, but "
+                f"{reward_dir}/config.json has num_layers={reward_head.config['num_layers']}, but "
                 f"reward.read_blocks={model['reward']['read_blocks']} in {layout.CONFIG_FILE} needs one per read block"
             )
         return cls(config, transformer, action_cond.eval(), reward_head).to(device)
@@ -174,7 +174,8 @@ class Tau0ACVS(nn.Module):
                 f"u_z {tuple(u_z.shape)} does not match the {grid[0]} latent frames of {tuple(latents.shape)}"
             )
         features = []
-        for i, x in enumerate(bb.run_blocks(m, x, context, e0, m.rope(latents), grid)):
+        h = x  # the last block's output hidden states
+        for i, h in enumerate(bb.run_blocks(m, x, context, e0, m.rope(latents), grid)):
             if i in self.read_blocks:
-                features.append(x)
-        return bb.head(m, x, e, grid), self.reward(rewards_noisy, u_r, features)
+                features.append(h)
+        return bb.head(m, h, e, grid), self.reward(rewards_noisy, u_r, features)

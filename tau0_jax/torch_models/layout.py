@@ -29,6 +29,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from safetensors import safe_open
+
 __all__ = [
     "COMPONENTS",
     "CONFIG_FILE",
@@ -69,6 +71,7 @@ class ExportFormatError(ValueError):
 
 def torch_dtype(name):
     """torch dtype of a dtype name ("float32", "bfloat16", "float16"); a torch.dtype passes through."""
+    # torch loads on first use, so this module's config checks run without it (and JAX-side callers need no torch)
     import torch
 
     if isinstance(name, torch.dtype):
@@ -122,6 +125,7 @@ def _files(directory: Path) -> list[Path]:
 
 def read_tensors(directory: str | Path) -> dict:
     """All tensors of a component directory (one file, or shards + index), as torch tensors."""
+    # safetensors.torch needs torch, which loads on first use
     from safetensors.torch import load_file
 
     directory = Path(directory)
@@ -135,8 +139,6 @@ def read_tensors(directory: str | Path) -> dict:
 
 def tensor_keys(directory: str | Path) -> set[str]:
     """Tensor names of a component directory, read from the headers only."""
-    from safetensors import safe_open
-
     keys: set[str] = set()
     for file in _files(Path(directory)):
         with safe_open(str(file), framework="pt") as f:
@@ -146,6 +148,7 @@ def tensor_keys(directory: str | Path) -> set[str]:
 
 def write_tensors(tensors: dict, directory: str | Path) -> Path:
     """Write one component's torch tensors as `directory/model.safetensors` (save_pretrained)."""
+    # safetensors.torch needs torch, which loads on first use
     from safetensors.torch import save_file
 
     directory = Path(directory)
@@ -226,14 +229,17 @@ def load_transformer(directory: str | Path, expected: dict[str, Any], dtype):
     present, none unexpected, shapes equal) after checking config.json against `expected`
     (a WanConfig dict). `from_pretrained` itself needs `accelerate` for this model class in
     diffusers 0.43 (its low-memory path), which a robot box may lack; this does not."""
-    from diffusers import WanTransformer3DModel
+    # diffusers (with torch) loads on first use, so this module's config checks run without it
+    from diffusers.models.transformers.transformer_wan import WanTransformer3DModel
 
     directory = Path(directory)
     file = directory / "config.json"
     if not file.is_file():
         raise ExportFormatError(f"{file}: missing")
-    check_transformer_config(json.loads(file.read_text()), expected, str(directory))
-    model = WanTransformer3DModel.from_config(WanTransformer3DModel.load_config(str(directory)))
+    config = json.loads(file.read_text())  # what WanTransformer3DModel.load_config(directory) returns
+    check_transformer_config(config, expected, str(directory))
+    model = WanTransformer3DModel.from_config(config)
+    assert isinstance(model, WanTransformer3DModel)  # not the (model, unused kwargs) pair of return_unused_kwargs
     load_strict(model, directory)
     dtype = torch_dtype(dtype)
     for name, param in model.named_parameters():

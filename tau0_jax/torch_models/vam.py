@@ -28,7 +28,7 @@ from torch import nn
 
 from tau0_jax.torch_models import backbone as bb
 from tau0_jax.torch_models import layout
-from tau0_jax.torch_models.action_branch import ActionBranch
+from tau0_jax.torch_models.action_branch import ActionBlock, ActionBranch
 
 __all__ = ["ActionKV", "Tau0VAM", "euler_sample", "sampling_schedule"]
 
@@ -128,10 +128,12 @@ class Tau0VAM(nn.Module):
         key_bias = bb.key_bias_of_views(view_mask, grid)
         y, e_a, e0_a = self.action.embed(actions_noisy, u_a, state, state_mask)
         rope_a = self.action.rope(y.device)
-        for x, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
-            k, v = block.kv(x)
+        h = x  # the last video block's output hidden states
+        for h, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
+            assert isinstance(block, ActionBlock)  # an nn.ModuleList yields its items as plain nn.Module
+            k, v = block.kv(h)
             y = block(y, e0_a, rope_a, k, v, key_bias)
-        return bb.head(self.transformer, x, e, grid), self.action.output(y, e_a)
+        return bb.head(self.transformer, h, e, grid), self.action.output(y, e_a)
 
     def forward(self, latents, u_z, text, actions_noisy, u_a, state, state_mask, *, view_mask=None):
         """(v̂_z [B, C, T, H, W], v̂_a [B, H_a, A]) of paper Eq. 2, L_VAM (fp32)."""
@@ -151,6 +153,7 @@ class Tau0VAM(nn.Module):
         if (future_noise is None) == (future_latents is None):
             raise ValueError("build_cache needs exactly one of future_noise or future_latents")
         future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
+        assert future is not None  # exactly one of the two is given (checked above)
         if context_latents.ndim != 5 or context_latents.shape[2] != self.n_context:
             raise ValueError(
                 f"context_latents must be [B, C, n_context={self.n_context}, H, W], got {tuple(context_latents.shape)}"
@@ -159,10 +162,10 @@ class Tau0VAM(nn.Module):
         latents = torch.cat([context_latents, future.to(context_latents.dtype)], dim=2)
         u_z = torch.cat([torch.zeros(b, self.n_context), torch.full((b, hv), u_future)], dim=1).to(latents.device)
         x, _e, e0, context, grid, rope = self._video_stem(latents, u_z, text, view_mask)
-        kv = [
-            block.kv(x)
-            for x, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks)
-        ]
+        kv = []
+        for h, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
+            assert isinstance(block, ActionBlock)  # an nn.ModuleList yields its items as plain nn.Module
+            kv.append(block.kv(h))
         return ActionKV(kv, bb.key_bias_of_views(view_mask, grid))
 
     def action_velocity_from_cache(self, cache: ActionKV, actions_noisy, u_a, state, state_mask):

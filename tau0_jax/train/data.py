@@ -5,6 +5,7 @@ Every source the loop uses follows one protocol (the one grain's `DatasetIterato
     next(source) -> {field: np.ndarray}   this process's slice of the next global batch
     source.get_state() -> JSON-able dict;  source.set_state(dict)
     source.stats() -> dict                normalisation statistics stored with the checkpoint
+    source.metrics() -> dict              counters to log with the step metrics (may be empty)
 
 `SyntheticSource` is a deterministic numpy source (global batch n is a pure function of
 (seed, n), sliced per process), used by the MLP task, the tests and shape-only runs.
@@ -18,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from tau0_jax.configs import ExperimentConfig
+from data_pipeline.loader import Loader
+from tau0_jax.configs import ConfigError, ExperimentConfig, LoaderConfig
 from tau0_jax.models import registry
 
 
@@ -36,6 +38,9 @@ class SyntheticSource:
     ):
         if global_batch % process_count:
             raise ValueError(f"global batch {global_batch} is not divisible by {process_count} processes")
+        if task.synthetic_batch is None:
+            raise ConfigError(f"model kind {task.name!r} has no synthetic batches")
+        self.synthetic_batch = task.synthetic_batch
         self.task, self.model_cfg, self.batch_cfg, self.seed = task, model_cfg, batch_cfg, seed
         self.global_batch = global_batch
         self.local = global_batch // process_count
@@ -47,7 +52,7 @@ class SyntheticSource:
 
     def __next__(self) -> dict:
         rng = np.random.default_rng([self.seed, self.next_batch])
-        batch = self.task.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
+        batch = self.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
         self.next_batch += 1
         return {k: v[self.offset : self.offset + self.local] for k, v in batch.items()}
 
@@ -60,6 +65,9 @@ class SyntheticSource:
         self.next_batch = int(state["next_batch"])
 
     def stats(self) -> dict:
+        return {}
+
+    def metrics(self) -> dict:
         return {}
 
 
@@ -97,7 +105,10 @@ def check_batch_shapes(expected: dict, got: dict, where: str) -> None:
         )
 
 
-def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
+Source = SyntheticSource | LoaderSource
+
+
+def make_source(cfg: ExperimentConfig, process_index: int, process_count: int) -> Source:
     """The data source of experiment `cfg` for this process.
 
     With a `LoaderConfig`, `train.global_batch` is the batch size (the loader's own
@@ -114,15 +125,15 @@ def make_source(cfg: ExperimentConfig, process_index: int, process_count: int):
             process_index=process_index,
             process_count=process_count,
         )
-    from data_pipeline import loader as grain_loader  # the grain loader (Data pipeline II)
-
-    if not isinstance(cfg.data, grain_loader.LoaderConfig):
+    if not isinstance(cfg.data, LoaderConfig):
         raise TypeError(
             f"data_source='loader' needs ExperimentConfig.data to be a data_pipeline.loader."
             f"LoaderConfig, got {type(cfg.data).__name__}"
         )
     data_cfg = dataclasses.replace(cfg.data, global_batch_size=cfg.train.global_batch)
-    ld = grain_loader.Loader(data_cfg, process_index=process_index, process_count=process_count)
-    expected = task.batch_shapes(cfg.model, cfg.batch, cfg.train.global_batch // process_count)
+    ld = Loader(data_cfg, process_index=process_index, process_count=process_count)
+    expected = {
+        k: v.shape for k, v in task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch // process_count).items()
+    }
     check_batch_shapes(expected, ld.batch_shapes(), f"loader over {list(data_cfg.shard_dirs)}")
     return LoaderSource(ld, ld.iterator())

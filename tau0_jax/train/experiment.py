@@ -20,6 +20,8 @@ def load_experiment(path: str, overrides: tuple[str, ...] | list[str] = ()) -> E
         raise ConfigError(f"experiment file {path!r} does not exist")
     folder = os.path.dirname(os.path.abspath(path))
     spec = importlib.util.spec_from_file_location(f"tau0_experiment_{os.path.basename(path)[:-3]}", path)
+    if spec is None or spec.loader is None:  # not a file name Python can import (no .py suffix)
+        raise ConfigError(f"experiment file {path!r} is not a Python module")
     module = importlib.util.module_from_spec(spec)
     sys.path.insert(0, folder)  # an experiment may build on a sibling file (vam_posttrain on vam_pretrain)
     try:

@@ -19,12 +19,13 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from tau0_jax import configs, sharding
 from tau0_jax.configs import ExperimentConfig
 from tau0_jax.models import registry
 from tau0_jax.train.checkpoint import Checkpointer, restore_params
-from tau0_jax.train.data import make_source
+from tau0_jax.train.data import Source, make_source
 from tau0_jax.train.metrics import MetricsWriter, throughput
 from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
 from tau0_jax.train.step import TrainStep, make_train_step
@@ -43,15 +44,13 @@ class PreemptionFlag:
     def requested(self) -> bool:
         if jax.process_count() == 1:
             return self.flag
-        from jax.experimental import multihost_utils
-
         return bool(np.max(multihost_utils.process_allgather(np.int32(self.flag))))
 
     def restore(self) -> None:
         signal.signal(signal.SIGTERM, self._previous)
 
 
-def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpointer, source) -> TrainState:
+def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpointer, source: Source) -> TrainState:
     """Resume, or initialise (optionally from earlier params / a Wan checkpoint)."""
     mesh, tx = train_step.mesh, train_step.tx
     if cfg.train.resume and ckpt.latest_step() is not None:
@@ -75,6 +74,8 @@ def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpoint
 def train(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run (or continue) the experiment until `cfg.train.steps`; returns a summary dict."""
     task = registry.trainable(cfg.kind)
+    # every trainable kind in tau0_jax.models.registry.KINDS defines both
+    assert task.tokens_per_sample is not None and task.train_flops_per_sample is not None
     tc = cfg.train
     mesh = sharding.make_mesh(cfg.mesh)
     train_step = make_train_step(cfg, mesh)
@@ -82,7 +83,7 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
         os.path.join(tc.run_dir, "checkpoints"), keep=tc.keep_checkpoints, async_checkpointing=tc.async_checkpointing
     )
     source = make_source(cfg, jax.process_index(), jax.process_count())
-    stats = source.stats() if hasattr(source, "stats") else {}
+    stats = source.stats()
     config_dict = configs.to_dict(cfg)
     state = initial_state(cfg, train_step, ckpt, source)
     step = int(jax.device_get(state.step))
@@ -110,8 +111,7 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
             step += 1
             if step % tc.log_every == 0 or step == tc.steps:
                 values = jax.device_get(metrics)
-                if hasattr(source, "metrics"):
-                    values.update(source.metrics())  # e.g. the loader's per-source sample counts
+                values.update(source.metrics())  # e.g. the loader's per-source sample counts
                 now = time.perf_counter()
                 if last_time is not None:  # the first interval includes compilation
                     values.update(throughput(step_time_s=(now - last_time) / (step - last_step), **rate))

@@ -14,6 +14,7 @@ import sys
 from typing import Any
 
 import jax
+from tqdm import tqdm
 
 
 def throughput(
@@ -49,27 +50,29 @@ class MetricsWriter:
     ):
         self.primary = jax.process_index() == 0
         self.stdout = stdout
-        self.jsonl = self.tb = self.bar = None
+        # process 0 only: the JSONL file (opened per write, so every logged line is on disk), TB, the bar
+        self.jsonl_path: str | None = None
+        self.tb = self.bar = None
         if not self.primary:
             return
         os.makedirs(run_dir, exist_ok=True)
-        self.jsonl = open(os.path.join(run_dir, "metrics.jsonl"), "a", buffering=1)
+        self.jsonl_path = os.path.join(run_dir, "metrics.jsonl")
         if tensorboard:
+            # tensorboardX (and the protobuf it loads) only for runs that log to TensorBoard
             from tensorboardX import SummaryWriter
 
             self.tb = SummaryWriter(os.path.join(run_dir, "tensorboard"))
         if progress_bar is None:
             progress_bar = sys.stdout.isatty()
         if progress_bar:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=total_steps, dynamic_ncols=True)
 
     def write(self, step: int, metrics: dict[str, Any]) -> None:
-        if not self.primary:
+        if self.jsonl_path is None:  # not process 0
             return
         values = {k: float(v) for k, v in metrics.items()}
-        self.jsonl.write(json.dumps({"step": step, **values}) + "\n")
+        with open(self.jsonl_path, "a") as f:
+            f.write(json.dumps({"step": step, **values}) + "\n")
         if self.tb is not None:
             for k, v in values.items():
                 if math.isfinite(v):
@@ -83,6 +86,6 @@ class MetricsWriter:
             print(f"step {step}: " + " ".join(f"{k}={v:.4g}" for k, v in shown.items()), flush=True)
 
     def close(self) -> None:
-        for f in (self.jsonl, self.tb, self.bar):
+        for f in (self.tb, self.bar):
             if f is not None:
                 f.close()

@@ -41,6 +41,8 @@ def _cost(compiled) -> dict:
 
 def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
     task = registry.trainable(cfg.kind)
+    # every trainable kind in tau0_jax.models.registry.KINDS defines both
+    assert task.tokens_per_sample is not None and task.train_flops_per_sample is not None
     train_step = make_train_step(cfg, mesh)
     abstract = abstract_sharded_state(cfg, train_step.tx, mesh)
     compiled = train_step.lower(abstract).compile()

@@ -11,6 +11,7 @@ shardings, and each device only ever allocates its own shards.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -82,7 +83,8 @@ def state_shardings(cfg: ExperimentConfig, tx: optax.GradientTransformation, mes
         transform_non_params=lambda _: rep,
         is_leaf=lambda x: isinstance(x, optax.MaskedNode),
     )
-    return TrainState(step=rep, params=param_sh, opt_state=opt_sh, rng=rep, skipped=rep)
+    # the state's own structure with a sharding at every leaf: step, rng and skipped replicated
+    return dataclasses.replace(jax.tree.map(lambda _: rep, abstract), params=param_sh, opt_state=opt_sh)
 
 
 def abstract_sharded_state(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh) -> TrainState:
@@ -112,5 +114,5 @@ def replace_params(state: TrainState, new_params: Any, subtree: str | None = Non
         diff = sorted(set(old_shapes.items()) ^ set(new_shapes.items()))[:6]
         raise ValueError(f"loaded parameters do not match {where} of the model: first differences {diff}")
     if subtree is None:
-        return state.replace(params=new_params)
-    return state.replace(params={**state.params, subtree: new_params})
+        return dataclasses.replace(state, params=new_params)
+    return dataclasses.replace(state, params={**state.params, subtree: new_params})

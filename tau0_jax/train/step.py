@@ -54,8 +54,8 @@ def split_micro_batches(batch: dict, k: int, mesh: Mesh) -> dict:
 
 
 def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: Mesh, param_shardings: Any):
-    task = registry.trainable(cfg.kind)
-    loss_fn = task.loss
+    loss_fn = registry.trainable(cfg.kind).loss
+    assert loss_fn is not None  # registry.trainable returns only kinds with a loss
     k = cfg.train.micro_batches
     lr_schedule = schedule(cfg.optimizer, cfg.train.steps)
 
@@ -97,7 +97,8 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
         updates, new_opt = tx.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
         keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
-        new_state = state.replace(
+        new_state = dataclasses.replace(
+            state,
             step=state.step + 1,
             params=keep(new_params, state.params),
             opt_state=keep(new_opt, state.opt_state),

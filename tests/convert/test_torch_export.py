@@ -1,4 +1,4 @@
-"""PyTorch export of VAM / ACVS (issue 11): JAX and the PyTorch port agree numerically, the
+"""PyTorch export of VAM / ACVS: JAX and the PyTorch port agree numerically, the
 round trip is bit-exact, loading is strict, bf16 exports are bf16, bad inputs are named.
 
 Every parameter of the tiny models is randomised (the zero-initialised ψ_D/ψ_6D and
@@ -277,7 +277,13 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
     )
     env = {**os.environ, "PYTHONPATH": REPO}
     res = subprocess.run(
-        [sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", script],
+        cwd=tmp_path,
+        env=env,
+        check=False,  # the return code is asserted below, with the stderr
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert res.returncode == 0, res.stderr[-3000:]
     got = load_file(str(tmp_path / "out.safetensors"))["a"]

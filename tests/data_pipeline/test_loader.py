@@ -5,6 +5,7 @@ Episodes are hand-made with known values: latent frame k of view i is filled wit
 alignment can be read off the samples.
 """
 
+import ast
 import functools
 import json
 import operator
@@ -441,3 +442,24 @@ def test_loads_data_pipeline_synthetic_shards(tmp_path):
     assert np.all(loss_dims[src == 1] <= device_slots()) and loss_dims[src == 1].any()
     assert not loss_dims[(src == 2) | (src == 3)].any()
     assert batch["reward_mask"][src == 3].sum() > 0 and batch["reward_mask"][src == 2].sum() == 0
+
+
+def test_batches_decode_in_several_read_threads_without_building_an_ast(shard_dir, monkeypatch):
+    """np.load's header parser (ast.literal_eval) races across threads on CPython 3.11 < 3.11.8;
+    with ast.parse failing, a batch decoded by 4 read threads must still equal the reference."""
+    want = take(Loader(config(shard_dir, read_threads=1)).iterator(), 3)
+    threaded = Loader(config(shard_dir, read_threads=4)).iterator()
+
+    def no_ast(*args, **kwargs):
+        raise AssertionError("an AST was built while a record was decoded")
+
+    monkeypatch.setattr(ast, "parse", no_ast)
+    monkeypatch.setattr(ast, "literal_eval", no_ast)
+    try:
+        got = take(threaded, 3)
+    finally:
+        monkeypatch.undo()  # pytest itself needs ast to report a failure
+    for a, b in zip(want, got, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -10,7 +10,7 @@ import pytest
 from data_pipeline import synthetic
 from tau0_jax import sharding
 from tau0_jax.configs import WindowGeometry
-from tau0_jax.inference import score
+from tau0_jax.inference import checkpoints, score, score_output, score_shards
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.loop import train
 
@@ -52,10 +52,10 @@ def test_rcs_prefers_the_logged_chunk_on_held_out_contexts(tmp_path):
     assert summary["step"] == STEPS and np.isfinite(summary["metrics"]["loss"])
 
     mesh = sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1, tensor=1))
-    kind, vam_cfg, params = score.load_model(tmp_path / "run", mesh)
+    kind, vam_cfg, params = checkpoints.load_model(tmp_path / "run", mesh)
     assert kind == "vam"
     loader_cfg = dataclasses.replace(exp.data, shard_dirs=(str(tmp_path / "held_out"),))
-    path = score.build_input_from_shards(
+    path = score_shards.build_input_from_shards(
         tmp_path / "held_out.npz",
         loader_cfg,
         vam_cfg=vam_cfg,
@@ -74,7 +74,7 @@ def test_rcs_prefers_the_logged_chunk_on_held_out_contexts(tmp_path):
         batch_size=HELD_OUT,
         mesh=mesh,
     )
-    table = score.read_table(tmp_path / "scores.parquet").to_pydict()
+    table = score_output.read_table(tmp_path / "scores.parquet").to_pydict()
     s = np.asarray(table["rcs_score"]).reshape(HELD_OUT, 2)  # [logged, perturbed] per context
     assert table["candidate_kind"][:2] == ["logged", "perturbed"]
     wins = np.mean(s[:, 0] > s[:, 1])

@@ -99,7 +99,7 @@ def reference(p, hidden, actions, u_a, state, state_mask, key_bias=None):
     e0 = _dense(p["time_projection_1"], _silu(e)).reshape(b, c, 2, 6, D)
     pos = np.arange(H + 1, dtype=np.float64)
     for i in range(LAYERS):
-        bp = jax.tree.map(lambda x: x[i], p["blocks"])
+        bp = jax.tree.map(lambda x, i=i: x[i], p["blocks"])
         m = bp["modulation"][None, None] + e0  # [B,C,2,6,D]
         m = np.concatenate([m[:, :, :1], np.repeat(m[:, :, 1:], H, axis=2)], 2)  # [B,C,S,6,D]
         sa = bp["self_attn"]

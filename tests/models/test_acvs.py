@@ -153,7 +153,7 @@ def test_action_blocks_layout():
 def test_horizon_must_divide_into_future_frames():
     bad = dataclasses.replace(CFG, action_horizon=7)
     with pytest.raises(ConfigError, match=r"action_horizon=7.*future_frames=2"):
-        bad.actions_per_frame
+        _ = bad.actions_per_frame  # the property raises
     with pytest.raises(ConfigError, match=r"action_horizon=7.*future_frames=2"):
         acvs.init_params(bad, jax.random.key(0))
     # overrides change the geometry freely; the check runs where the model is built

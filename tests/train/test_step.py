@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, replace_train
 
+from tau0_jax.configs import ConfigError
 from tau0_jax.models import registry
 from tau0_jax.train import state as S
 from tau0_jax.train.experiment import load_experiment
@@ -73,9 +74,8 @@ def test_micro_batches_equal_one_big_batch(kind):
 
 
 def test_micro_batches_must_divide_batch():
-    cfg = mlp_experiment(global_batch=8, micro_batches=3)
-    with pytest.raises(ValueError, match="micro_batches=3"):
-        one_step(cfg, mesh_of(1), synthetic(cfg))
+    with pytest.raises(ConfigError, match="global_batch=8 is not divisible by micro_batches=3"):
+        mlp_experiment(global_batch=8, micro_batches=3)
 
 
 @pytest.mark.parametrize("kind", KINDS)
