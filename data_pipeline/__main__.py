@@ -20,6 +20,7 @@ import jax
 
 from data_pipeline import pipeline, shards, synthetic
 from tau0_jax import sharding
+from tau0_jax.errors import add_debug_flag, report_errors
 
 
 def _slice_args(p):
@@ -92,11 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
     for name, default in (("robot", 4), ("failure", 2), ("umi", 2), ("ego", 2)):
         p.add_argument(f"--{name}", type=int, default=default, help=f"number of {name} episodes")
     p.add_argument("--seed", type=int, default=0)
+    for subparser in sub.choices.values():
+        add_debug_flag(subparser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    return report_errors(f"python -m data_pipeline {args.command}", lambda: run(args), debug=args.debug)
+
+
+def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("jax").setLevel(logging.WARNING)
     if args.command == "ingest":

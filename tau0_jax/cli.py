@@ -8,6 +8,8 @@ import argparse
 import importlib
 import sys
 
+from tau0_jax.errors import add_debug_flag, report_errors
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "mesh": ("tau0_jax.commands.mesh", "build a model's params on a device mesh and print the shardings"),
@@ -46,8 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(COMMANDS[name][0])
         parser = argparse.ArgumentParser(prog=f"tau0 {name}", description=COMMANDS[name][1])
         module.add_arguments(parser)
+        add_debug_flag(parser)
         args = parser.parse_args(argv[1:])
-        return int(module.run(args) or 0)
+        return report_errors(f"tau0 {name}", lambda: module.run(args), debug=args.debug)
     parser = argparse.ArgumentParser(prog="tau0", description="tau0-jax: the tau0-WM world model in JAX.")
     parser.add_argument("command", nargs="?", choices=sorted(COMMANDS), help="subcommand")
     parser.epilog = "commands:\n" + "\n".join(f"  {n:<14} {h}" for n, (_, h) in COMMANDS.items())

@@ -23,12 +23,13 @@ PACKAGES = ("tau0_jax", "data_pipeline", "experiments")
 
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # config machinery and every config, the batch and action/state schemas, the supervision
-    # rules, the sharding rules table, the params factory, flow-matching maths, MP4 IO
+    # rules, the sharding rules table, the params factory, flow-matching maths, MP4 IO, CLI error reporting
     (
         "base",
         (
             "tau0_jax",
             "tau0_jax.configs.*",
+            "tau0_jax.errors",
             "tau0_jax.sharding",
             "tau0_jax.params",
             "tau0_jax.flow",

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
+from data_pipeline.npz import NpzError, read_npz
 from data_pipeline.shards import decode_record, encode_record
 from tau0_jax.inference.rcs import Context
 
@@ -51,8 +52,11 @@ class ScoreInput:
         if not self.path.exists():
             raise FileNotFoundError(f"score input {self.path} does not exist")
         if self.path.name.endswith(".npz"):
-            z = np.load(self.path, allow_pickle=False)
-            missing = [k for k in FIELDS + ("context_id",) if k not in z.files]
+            try:
+                z = read_npz(self.path.read_bytes())
+            except NpzError as e:
+                raise ValueError(f"score input {self.path}: {e}") from None
+            missing = [k for k in FIELDS + ("context_id",) if k not in z]
             if missing:
                 raise ValueError(f"{self.path}: missing arrays {missing} (see tau0_jax.inference.score_input)")
             self._arrays = {k: z[k] for k in FIELDS + ("context_id",)}
@@ -64,8 +68,16 @@ class ScoreInput:
                 )
         elif self.path.name.endswith(".array_record"):
             self._arrays = None
-            self._reader = ArrayRecordReader(str(self.path), "readahead_buffer_size:0")
-            self._len = int(self._reader.num_records())
+            try:
+                self._reader = ArrayRecordReader(str(self.path), "readahead_buffer_size:0")
+                self._len = int(self._reader.num_records())
+            except (RuntimeError, ValueError, OSError) as e:
+                raise ValueError(f"score input {self.path}: not a readable ArrayRecord file ({e})") from None
+            if self._len == 0 and self.path.stat().st_size > 0:
+                raise ValueError(
+                    f"score input {self.path}: {self.path.stat().st_size} bytes but no readable record "
+                    "(a truncated or foreign file, not an ArrayRecord of score contexts)"
+                )
         else:
             raise ValueError(f"score input {self.path}: expected a .npz or .array_record file")
         if self._len == 0:

@@ -87,7 +87,9 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
     config_dict = configs.to_dict(cfg)
     state = initial_state(cfg, train_step, ckpt, source)
     step = int(jax.device_get(state.step))
-    writer = MetricsWriter(tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard, progress_bar=tc.progress_bar)
+    writer = MetricsWriter(
+        tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard, progress_bar=tc.progress_bar, start_step=step
+    )
     preemption = PreemptionFlag()
     rate = {
         "samples_per_step": tc.global_batch,

@@ -38,6 +38,22 @@ def throughput(
     return out
 
 
+def drop_rows_after(path: str, step: int) -> int:
+    """Remove the rows of a metrics.jsonl whose step is > `step` (atomically); returns how many."""
+    if not os.path.exists(path):
+        return 0
+    with open(path) as f:
+        lines = [line for line in f if line.strip()]
+    keep = [line for line in lines if json.loads(line)["step"] <= step]
+    if len(keep) == len(lines):
+        return 0
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+    return len(lines) - len(keep)
+
+
 class MetricsWriter:
     def __init__(
         self,
@@ -47,7 +63,12 @@ class MetricsWriter:
         tensorboard: bool = True,
         progress_bar: bool | None = None,
         stdout: bool = True,
+        start_step: int = 0,
     ):
+        """`start_step`: the step the run starts from (0, or the restored checkpoint's step).
+        Rows of an existing metrics.jsonl after it were logged by steps a crash undid; they
+        are logged again as the steps are replayed, so they are removed here: the file keeps
+        one row per step."""
         self.primary = jax.process_index() == 0
         self.stdout = stdout
         # process 0 only: the JSONL file (opened per write, so every logged line is on disk), TB, the bar
@@ -57,6 +78,9 @@ class MetricsWriter:
             return
         os.makedirs(run_dir, exist_ok=True)
         self.jsonl_path = os.path.join(run_dir, "metrics.jsonl")
+        self.dropped = drop_rows_after(self.jsonl_path, start_step)
+        if self.dropped and stdout:
+            print(f"metrics.jsonl: removed {self.dropped} rows after step {start_step} (those steps run again)")
         if tensorboard:
             # tensorboardX (and the protobuf it loads) only for runs that log to TensorBoard
             from tensorboardX import SummaryWriter

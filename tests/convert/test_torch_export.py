@@ -540,14 +540,18 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     }
     assert bitwise_equal(te.load_export(tmp_path / "out").params, params)
 
-    # wrong kinds and mismatched configs, each named
+    # wrong kinds and mismatched configs, each named: one line by default, the exception with --debug
+    capsys.readouterr()
+    assert main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("tau0 export-torch: error: ExportError: ") and "not the requested 'acvs'" in line
     with pytest.raises(te.ExportError, match="kind 'vam', not the requested 'acvs'"):
-        main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"])
+        main(["export-torch", "--debug", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"])
     from tau0_jax.configs import MLPConfig
 
     mlp_run = _save(tmp_path / "mlp", *_train_state("mlp", MLPConfig(features=4, hidden=8)))
     with pytest.raises(te.ExportError, match=r"kind 'mlp'; export-torch exports \['vam', 'acvs'\]"):
-        main(["export-torch", "--checkpoint", str(mlp_run), "--out", str(tmp_path / "x")])
+        main(["export-torch", "--debug", "--checkpoint", str(mlp_run), "--out", str(tmp_path / "x")])
     config["model"]["action"]["ffn_dim"] = 48  # the config no longer describes the params
     bad = _save(tmp_path / "bad", config, state)
     with pytest.raises(
@@ -555,10 +559,10 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
         match=r"(?s)do not match the checkpoint's VAMConfig \(vam\) config.*"
         r"action/blocks/ffn_0/bias: checkpoint \(2, 32\) vs config \(2, 48\)",
     ):
-        main(["export-torch", "--checkpoint", str(bad / "checkpoints" / "7"), "--out", str(tmp_path / "x")])
+        main(["export-torch", "--debug", "--checkpoint", str(bad / "checkpoints" / "7"), "--out", str(tmp_path / "x")])
     wan_dir = wan_convert.save_params(tmp_path / "wan", params["video"], VAM_CFG.video)
     with pytest.raises(te.ExportError, match="converted WanConfig params checkpoint"):
-        main(["export-torch", "--checkpoint", str(wan_dir), "--out", str(tmp_path / "x")])
+        main(["export-torch", "--debug", "--checkpoint", str(wan_dir), "--out", str(tmp_path / "x")])
 
 
 @pytest.mark.parametrize("kind", ["vam", "acvs"])

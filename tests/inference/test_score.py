@@ -2,6 +2,7 @@
 writes each candidate exactly once, the shard builder, and the plot."""
 
 import dataclasses
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -86,6 +87,19 @@ def test_input_round_trip(setup, tmp_path):
         )
     with pytest.raises(ValueError, match="missing arrays"):
         score_input.write_input(tmp_path / "x.npz", {k: v for k, v in batch.items() if k != "text"})
+
+
+def test_malformed_inputs_get_one_named_error(setup, tmp_path):
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "text.npz").write_text("context_id,candidates\n1,2\n")
+    for name in ("empty.npz", "text.npz"):
+        with pytest.raises(ValueError, match=f"score input .*{name}: not an .npz archive"):
+            score_input.ScoreInput(tmp_path / name)
+    data = Path(setup["input"]).read_bytes()
+    for cut in (len(data) // 2, 100):
+        (tmp_path / "cut.array_record").write_bytes(data[:cut])
+        with pytest.raises(ValueError, match=r"cut.array_record: (\d+ bytes but no readable record|not a readable)"):
+            score_input.ScoreInput(tmp_path / "cut.array_record")
 
 
 def test_two_devices_equals_one_device(setup, tmp_path):

@@ -116,6 +116,9 @@ def test_kill_9_then_resume_is_bit_exact(tmp_path):
     resumed, uninterrupted = read_jsonl(str(killed / "metrics.jsonl")), read_jsonl(str(ref / "metrics.jsonl"))
     for s in range(resume_step + 1, end + 1):
         assert resumed[s]["loss"] == uninterrupted[s]["loss"], (s, resumed[s], uninterrupted[s])
+    # the rows of the steps the kill undid were replaced when they ran again, not duplicated
+    logged = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(set(logged)) and logged[-1] == end, logged
     data = json.loads((killed / "checkpoints" / str(end) / "data" / "process_0-of-1.json").read_text())
     assert data["dict"]["next_batch"] == end
 
