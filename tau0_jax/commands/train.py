@@ -18,6 +18,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)",
     )
+    p.add_argument(
+        "--allow-config-change",
+        action="store_true",
+        help="resume even when the config changes what the run computes (model, batch, geometry, seeds, "
+        "optimiser); such changes are refused otherwise",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.train.loop import train
 
     cfg = load_experiment(args.config, args.overrides)
-    summary = train(cfg)
+    summary = train(cfg, allow_config_change=args.allow_config_change)
     if jax.process_index() == 0:
         print("summary: " + json.dumps(summary), flush=True)
     return 0

@@ -27,6 +27,7 @@ from tau0_jax.models import registry
 from tau0_jax.train.checkpoint import Checkpointer, restore_params
 from tau0_jax.train.data import Source, make_source
 from tau0_jax.train.metrics import MetricsWriter, throughput
+from tau0_jax.train.resume_check import check_resume_config
 from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
 from tau0_jax.train.step import TrainStep, make_train_step
 
@@ -50,11 +51,21 @@ class PreemptionFlag:
         signal.signal(signal.SIGTERM, self._previous)
 
 
-def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpointer, source: Source) -> TrainState:
-    """Resume, or initialise (optionally from earlier params / a Wan checkpoint)."""
+def initial_state(
+    cfg: ExperimentConfig,
+    train_step: TrainStep,
+    ckpt: Checkpointer,
+    source: Source,
+    *,
+    allow_config_change: bool = False,
+) -> TrainState:
+    """Resume (after checking what the config changes), or initialise (optionally from
+    earlier params / a Wan checkpoint)."""
     mesh, tx = train_step.mesh, train_step.tx
     if cfg.train.resume and ckpt.latest_step() is not None:
         restored = ckpt.restore(abstract_sharded_state(cfg, tx, mesh))
+        log = print if jax.process_index() == 0 else (lambda *_: None)
+        check_resume_config(restored.config, configs.to_dict(cfg), allow=allow_config_change, log=log)
         source.set_state(restored.data_state)
         print(f"resumed from {ckpt.directory}/{restored.step}", flush=True)
         return restored.state
@@ -71,8 +82,10 @@ def initial_state(cfg: ExperimentConfig, train_step: TrainStep, ckpt: Checkpoint
     return state
 
 
-def train(cfg: ExperimentConfig) -> dict[str, Any]:
-    """Run (or continue) the experiment until `cfg.train.steps`; returns a summary dict."""
+def train(cfg: ExperimentConfig, *, allow_config_change: bool = False) -> dict[str, Any]:
+    """Run (or continue) the experiment until `cfg.train.steps`; returns a summary dict.
+    Resuming with a config that changes what the run computes is refused unless
+    `allow_config_change` (tau0_jax.train.resume_check)."""
     task = registry.trainable(cfg.kind)
     # every trainable kind in tau0_jax.models.registry.KINDS defines both
     assert task.tokens_per_sample is not None and task.train_flops_per_sample is not None
@@ -85,7 +98,7 @@ def train(cfg: ExperimentConfig) -> dict[str, Any]:
     source = make_source(cfg, jax.process_index(), jax.process_count())
     stats = source.stats()
     config_dict = configs.to_dict(cfg)
-    state = initial_state(cfg, train_step, ckpt, source)
+    state = initial_state(cfg, train_step, ckpt, source, allow_config_change=allow_config_change)
     step = int(jax.device_get(state.step))
     writer = MetricsWriter(
         tc.run_dir, total_steps=tc.steps, tensorboard=tc.tensorboard, progress_bar=tc.progress_bar, start_step=step
