@@ -78,7 +78,14 @@ class UMT5TextEncoder:
 
     @classmethod
     def from_pretrained(cls, path: str, max_len: int = 512) -> UMT5TextEncoder:
-        """A local directory holding a UMT5EncoderModel checkpoint and its tokenizer."""
+        """A local directory holding a UMT5EncoderModel checkpoint and its tokenizer. Only local
+        directories are read: anything else (e.g. a hub id like "google/umt5-xxl") fails at
+        once, before transformers could try the network."""
+        if not os.path.isdir(path):
+            raise FileNotFoundError(
+                f"umT5 text encoder {path!r} is not a local directory: only local checkpoint directories are read "
+                "(download the model first, then pass its directory as --text-encoder umt5:<dir>)"
+            )
         # transformers (the `data` extra) loads only when a umT5 encoder is used
         from transformers import AutoTokenizer, UMT5EncoderModel
 

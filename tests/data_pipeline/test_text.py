@@ -1,9 +1,12 @@
 """Text encoders (tiny random umT5 via transformers, hash encoder) and the content-hash cache."""
 
+import socket
+
 import numpy as np
 import pytest
 
 from data_pipeline import synthetic, text
+from data_pipeline.pipeline import make_text_encoder
 
 
 @pytest.fixture(scope="module")
@@ -47,3 +50,14 @@ def test_hash_encoder_is_deterministic_and_ids_depend_on_encoder():
     np.testing.assert_array_equal(x, y)
     assert x.shape == (4, 16)
     assert text.text_id("a", "t") != text.text_id("b", "t")
+
+
+def test_a_hub_id_fails_at_once_without_the_network(monkeypatch):
+    """Only local directories are read: a hub-style id is refused before transformers loads."""
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("a network lookup was attempted")
+
+    monkeypatch.setattr(socket, "getaddrinfo", no_network)
+    with pytest.raises(FileNotFoundError, match="'google/umt5-xxl' is not a local directory"):
+        make_text_encoder("umt5:google/umt5-xxl")
