@@ -41,9 +41,10 @@ Stats (stats.json)
 ------------------
     {"schema_version": 1, "dim_names": [37 names],
      "embodiments": {name: {"action": {"mean": [37], "std": [37], "q01": [37], "q99": [37],
-                                       "count": [37]},
+                                       "count": [37], "nonfinite": [37]},
                             "state": {...same...}}}}
-computed over the steps where the mask is 1; a dim with count 0 has mean 0, std 1,
+computed over the steps where the mask is 1 and the value is finite (`nonfinite` counts
+the NaN/inf values left out); a dim with count 0 has mean 0, std 1,
 q01 = q99 = 0 (the loader leaves masked dims at zero anyway).
 
 Reader API

@@ -5,6 +5,10 @@ mean and std are exact (float64 running sums); q01/q99 are the 1st/99th percenti
 uniform "bottom-k" row sample (each row gets a deterministic pseudo-random key from its
 episode id and step; the k rows with the smallest keys are kept), which is exact while an
 embodiment has at most `max_rows` steps and mergeable across machines otherwise.
+
+Non-finite values (a NaN joint reading, an inf action) are left out of every statistic, as
+if masked, and counted (`nonfinite`); statistics that still come out non-finite (values so
+large that their squares overflow) are refused with `StatsError`, never written.
 """
 
 from __future__ import annotations
@@ -17,6 +21,10 @@ import numpy as np
 from data_pipeline.schema import ACTION_DIM, DIM_NAMES, SCHEMA_VERSION, Episode
 
 MAX_ROWS = 200_000
+
+
+class StatsError(ValueError):
+    """Statistics that cannot be written (non-finite); the message names embodiment and dims."""
 
 
 def _row_keys(episode_id: str, n: int) -> np.ndarray:
@@ -33,9 +41,12 @@ class _Accumulator:
         self.keys = np.zeros(0)
         self.rows = np.zeros((0, ACTION_DIM))
         self.row_masks = np.zeros((0, ACTION_DIM), bool)
+        self.nonfinite = np.zeros(ACTION_DIM, np.int64)  # present values left out as NaN / inf
 
     def add(self, values: np.ndarray, mask: np.ndarray, keys: np.ndarray) -> None:
-        m = mask > 0
+        finite = np.isfinite(values)
+        self.nonfinite += ((mask > 0) & ~finite).sum(0)
+        m = (mask > 0) & finite
         v = np.where(m, values.astype(np.float64), 0.0)
         self.count += m.sum(0)
         self.sum += v.sum(0)
@@ -69,11 +80,20 @@ class _Accumulator:
             "q01": q01.tolist(),
             "q99": q99.tolist(),
             "count": self.count.astype(int).tolist(),
+            "nonfinite": self.nonfinite.astype(int).tolist(),
         }
 
 
 def compute_stats(episodes: Iterable[Episode], max_rows: int = MAX_ROWS) -> dict:
     """The stats.json dict over `episodes` (only their control arrays are read)."""
+    # overflow shows up as a non-finite statistic, which check_finite names: no warnings
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = _accumulate(episodes, max_rows)
+    check_finite(out)
+    return out
+
+
+def _accumulate(episodes: Iterable[Episode], max_rows: int) -> dict:
     acc: dict[str, dict[str, _Accumulator]] = {}
     for ep in episodes:
         a = acc.setdefault(ep.embodiment, {"action": _Accumulator(max_rows), "state": _Accumulator(max_rows)})
@@ -85,3 +105,17 @@ def compute_stats(episodes: Iterable[Episode], max_rows: int = MAX_ROWS) -> dict
         "dim_names": list(DIM_NAMES),
         "embodiments": {name: {k: v.result() for k, v in d.items()} for name, d in sorted(acc.items())},
     }
+
+
+def check_finite(stats: dict) -> None:
+    """Raise StatsError naming every embodiment / stream / statistic / dim that is not finite."""
+    bad = [
+        f"{name}.{stream}.{key}[{DIM_NAMES[d]}]={value}"
+        for name, streams in stats["embodiments"].items()
+        for stream, table in streams.items()
+        for key in ("mean", "std", "q01", "q99")
+        for d, value in enumerate(table[key])
+        if not np.isfinite(value)
+    ]
+    if bad:
+        raise StatsError(f"non-finite normalisation statistics (not written): {', '.join(bad[:12])}")

@@ -1,11 +1,13 @@
 """Shard format and reader API (data_pipeline.shards) on real ArrayRecord files."""
 
+import dataclasses
 import pickle
 
 import numpy as np
 import pytest
 
 from data_pipeline import encode, labels, schema, shards, synthetic, text
+from data_pipeline import stats as stats_lib
 
 
 @pytest.fixture(scope="module")
@@ -139,3 +141,31 @@ def test_unified_slot_table():
     with pytest.raises(schema.SchemaError, match="unknown embodiment"):
         schema.embodiment_spec("spot")
     np.testing.assert_allclose(schema.canonical_quat(np.array([0, 0, 0, -2.0])), [0, 0, 0, 1])
+
+
+def test_stats_leave_non_finite_values_out_and_refuse_non_finite_results(episodes):
+    clean = [dataclasses.replace(ep) for ep in episodes if ep.num_steps]
+    dirty, planted = [], {}
+    for ep in clean:
+        state, actions = ep.state.copy(), ep.actions.copy()
+        for stream, values, mask, step, bad in (
+            ("state", state, ep.state_mask, 3, np.nan),
+            ("action", actions, ep.action_mask, 5, np.inf),
+        ):
+            if mask[step].any():  # a present value: a NaN joint reading, an inf action
+                values[step, np.argmax(mask[step])] = bad
+                planted[ep.embodiment, stream] = planted.get((ep.embodiment, stream), 0) + 1
+        dirty.append(dataclasses.replace(ep, state=state, actions=actions))
+    assert planted
+    want, got = stats_lib.compute_stats(clean), stats_lib.compute_stats(dirty)
+    for name, streams in got["embodiments"].items():
+        for stream in ("state", "action"):
+            table = streams[stream]
+            assert all(np.isfinite(table[k]).all() for k in ("mean", "std", "q01", "q99")), (name, stream)
+            assert sum(table["nonfinite"]) == planted.get((name, stream), 0)
+            # the same as the statistics of the other values: the NaN/inf steps count as masked
+            ref = want["embodiments"][name][stream]
+            assert np.array_equal(np.array(table["count"]) + np.array(table["nonfinite"]), ref["count"])
+    huge = dataclasses.replace(clean[0], actions=np.where(clean[0].action_mask > 0, 1e300, 0.0))
+    with pytest.raises(stats_lib.StatsError, match=r"non-finite normalisation statistics.*\.action\.std\["):
+        stats_lib.compute_stats([huge])
