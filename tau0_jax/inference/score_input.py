@@ -40,6 +40,7 @@ __all__ = ["CONTEXT_FIELDS", "FIELDS", "KINDS", "SCHEMA_VERSION", "ScoreInput", 
 SCHEMA_VERSION = 1
 KINDS = ("logged", "sampled", "perturbed", "given")
 FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "candidate_kind")
+FLOAT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates")
 CONTEXT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")  # -> rcs.Context
 
 
@@ -49,6 +50,7 @@ class ScoreInput:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        self._positions: dict[int, int] = {}  # context_id -> the position it was read at
         if not self.path.exists():
             raise FileNotFoundError(f"score input {self.path} does not exist")
         if self.path.name.endswith(".npz"):
@@ -61,6 +63,7 @@ class ScoreInput:
                 raise ValueError(f"{self.path}: missing arrays {missing} (see tau0_jax.inference.score_input)")
             self._arrays = {k: z[k] for k in FIELDS + ("context_id",)}
             self._reader, self._len = None, int(self._arrays["context_id"].shape[0])
+            self._check_ids(np.asarray(self._arrays["context_id"]), 0)
             if any(v.shape[0] != self._len for v in self._arrays.values()):
                 raise ValueError(
                     f"{self.path}: arrays differ in their leading (context) dim: "
@@ -121,7 +124,21 @@ class ScoreInput:
             bad = {k: (batch[k].shape[1:], s) for k, s in self.shapes.items() if batch[k].shape[1:] != s}
             if bad:
                 raise ValueError(f"{self.path}: contexts [{start}, {stop}) have shapes (got, expected) {bad}")
+        self._check_ids(batch["context_id"], start)
+        for k in FLOAT_FIELDS:
+            finite = np.isfinite(batch[k]).reshape(len(batch[k]), -1).all(1)
+            if not finite.all():
+                ids = batch["context_id"][~finite].tolist()
+                raise ValueError(f"{self.path}: {k} of context_id {ids} holds NaN or inf values")
         return batch
+
+    def _check_ids(self, ids: np.ndarray, start: int) -> None:
+        """A context_id seen at two positions is an error naming both (checked over every
+        context this reader reads; an .npz input is checked whole when it is opened)."""
+        for offset, cid in enumerate(ids.tolist()):
+            first = self._positions.setdefault(cid, start + offset)
+            if first != start + offset:
+                raise ValueError(f"{self.path}: duplicate context_id {cid} (contexts {first} and {start + offset})")
 
     def close(self) -> None:
         if self._reader is not None:

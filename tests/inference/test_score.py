@@ -102,6 +102,20 @@ def test_malformed_inputs_get_one_named_error(setup, tmp_path):
             score_input.ScoreInput(tmp_path / "cut.array_record")
 
 
+def test_duplicate_ids_and_non_finite_values_are_named(setup, tmp_path):
+    batch = {k: np.asarray(v) for k, v in setup["batch"].items()}
+    dup = dict(batch, context_id=np.where(np.arange(C) == 3, batch["context_id"][1], batch["context_id"]))
+    np.savez(tmp_path / "dup.npz", **dup)  # another tool's file: write_input itself refuses duplicates
+    with pytest.raises(ValueError, match=rf"duplicate context_id {int(batch['context_id'][1])} \(contexts 1 and 3\)"):
+        score_input.ScoreInput(tmp_path / "dup.npz")
+    cands = batch["candidates"].copy()
+    cands[2, 1, 0, 0] = np.nan
+    inp = score_input.ScoreInput(score_input.write_input(tmp_path / "nan.array_record", dict(batch, candidates=cands)))
+    with pytest.raises(ValueError, match=rf"candidates of context_id \[{int(batch['context_id'][2])}\] holds NaN"):
+        inp.read(0, C)
+    inp.close()
+
+
 def test_two_devices_equals_one_device(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
     spec = score.ScoreSpec(K=3, part_size=2)
