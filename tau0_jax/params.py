@@ -13,6 +13,7 @@ names (`flax.linen.with_logical_partitioning`). Everything else derives from it 
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from typing import Any
 
@@ -82,3 +83,15 @@ def unflatten(flat: dict[str, Any], sep: str = "/") -> dict:
             node = node.setdefault(p, {})
         node[parts[-1]] = leaf
     return out
+
+
+def fingerprint(tree: Any) -> str:
+    """A short content fingerprint of a params tree: sha256 over each leaf's path, shape,
+    dtype and float64 sum and sum of squares (one reduction per leaf, on device). Two trees
+    with the same fingerprint hold the same values up to a coincidence of both moments."""
+    digest = hashlib.sha256()
+    for name, leaf in flatten(tree).items():
+        x = jax.numpy.asarray(leaf, jax.numpy.float32)
+        moments = np.asarray(jax.device_get(jax.numpy.stack([x.sum(), (x * x).sum()])), np.float64)
+        digest.update(f"{name}:{tuple(leaf.shape)}:{leaf.dtype}:{moments[0]!r}:{moments[1]!r};".encode())
+    return digest.hexdigest()[:16]

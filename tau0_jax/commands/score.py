@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,6 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size")
     p.add_argument("--max-parts", type=int, default=None, help="stop after writing this many parts (rerun to continue)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="when --output was written with other settings, checkpoints or input, start a new table there",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
         mesh=mesh,
         max_parts=args.max_parts,
         progress=False if args.no_progress else None,
+        provenance={
+            "vam_checkpoint": str(checkpoints.step_dir(Path(args.checkpoint).absolute())),
+            "acvs_checkpoint": str(checkpoints.step_dir(Path(args.acvs).absolute())) if args.acvs else None,
+        },
+        overwrite=args.overwrite,
     )
     print("score: " + json.dumps(stats), flush=True)
     return 0

@@ -25,6 +25,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from tau0_jax import params as P
 from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
@@ -110,12 +111,19 @@ def score(
     max_parts: int | None = None,
     progress: bool | None = None,
     on_part: Callable[[int], None] | None = None,
+    provenance: dict | None = None,
+    overwrite: bool = False,
 ) -> dict:
     """Score every candidate of `input_path` into the Parquet dataset `output`.
 
     mesh: default every local device on the batch axes. batch_size is rounded up to a
     multiple of the mesh's batch shards. max_parts: stop after writing that many parts
     (a time-boxed job; rerun to continue). Returns {"parts", "written", "skipped", "rows"}.
+
+    The table's `_score.json` records the settings, the input file's identity (path, size,
+    modification time), a fingerprint of each model's params and `provenance` (e.g. the
+    checkpoint paths); a rerun into the same output resumes only when all of them match
+    (ValueError naming what changed), or starts a new table with `overwrite`.
     """
     output = Path(output)
     inp = ScoreInput(input_path)
@@ -139,15 +147,22 @@ def score(
     if acvs_cfg is not None:
         acvs_params = params_on_mesh("acvs", acvs_cfg, acvs_params, mesh)
     num_parts = -(-len(inp) // spec.part_size)
+    stat = Path(input_path).stat()
     check_record(
         output,
         {
             "input": str(Path(input_path).absolute()),
+            "input_size": stat.st_size,
+            "input_mtime_ns": stat.st_mtime_ns,
+            "vam_params": P.fingerprint(vam_params),
+            "acvs_params": None if acvs_params is None else P.fingerprint(acvs_params),
+            **(provenance or {}),
             "contexts": len(inp),
             "candidates": inp.num_candidates,
             "acvs": acvs_cfg is not None,
             **spec.to_json(),
         },
+        overwrite=overwrite,
     )
     mine = [i for i in range(num_parts) if i % process_count == process_index]
     todo = [i for i in mine if not part_path(output, i).exists()]

@@ -30,19 +30,26 @@ def part_path(output: str | os.PathLike, i: int) -> Path:
     return Path(output) / f"part-{i:05d}.parquet"
 
 
-def check_record(output: Path, record: dict) -> None:
+def check_record(output: Path, record: dict, *, overwrite: bool = False) -> None:
     """Write `record` as the `_score.json` of a new output, or check that an existing output
-    was written with the same settings (ValueError otherwise)."""
+    was written with the same settings, checkpoints and input (ValueError naming what
+    changed otherwise). `overwrite`: a changed record starts a new table (the old parts are
+    removed)."""
     f = output / META_FILE
     if f.exists():
         old = json.loads(f.read_text())
-        diff = {k: (old.get(k), v) for k, v in record.items() if old.get(k) != v}
-        if diff:
+        diff = {k: (old.get(k), record.get(k)) for k in sorted(set(old) | set(record)) if old.get(k) != record.get(k)}
+        if diff and not overwrite:
             raise ValueError(
-                f"{output} was written with different settings (old, new): {diff}; "
-                "use a new output path or the same arguments to resume"
+                f"{output} was written with other settings, checkpoints or input; changed (old, new): {diff}. "
+                "Resume with the same ones, use a new output path, or --overwrite to start a new table"
             )
-    else:
+        if not diff:
+            return
+        for part in output.glob("part-*.parquet"):
+            part.unlink()
+        f.unlink()
+    if not f.exists():
         output.mkdir(parents=True, exist_ok=True)
         tmp = output / (META_FILE + ".tmp")
         tmp.write_text(json.dumps(record, indent=1))

@@ -2,6 +2,7 @@
 writes each candidate exactly once, the shard builder, and the plot."""
 
 import dataclasses
+import os
 from pathlib import Path
 
 import jax
@@ -224,8 +225,18 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     np.testing.assert_allclose(table["rcs_score"], score_output.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
     third = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
     assert third["written"] == 0 and third["skipped"] == 3
-    with pytest.raises(ValueError, match="different settings"):
+    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'K': \(3, 2\)\}"):
         score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=2))
+    # other params (another checkpoint) or a rewritten input: named, and --overwrite starts a new table
+    other = jax.tree.map(lambda x: x * 1.001, vam_params)
+    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'vam_params': \('[0-9a-f]{16}', '[0-9a-f]{16}'\)\}"):
+        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=other, spec=spec)
+    os.utime(setup["input"], ns=(0, 0))
+    with pytest.raises(ValueError, match="'input_mtime_ns'"):
+        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
+    fresh = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=other, spec=spec, batch_size=2, overwrite=True)
+    assert fresh["written"] == 3 and fresh["skipped"] == 0
+    assert len(score_output.read_table(out).to_pydict()["context_id"]) == C * N
 
 
 @pytest.mark.slow
