@@ -11,6 +11,13 @@
 Orbax writes each step to a temporary directory and renames it when every item is
 complete, so after a `kill -9` the latest listed step is always a complete checkpoint.
 Arrays are restored straight into their shardings (the restore target carries them).
+
+A step that is listed but does not restore (a file deleted or truncated afterwards, a lost
+manifest) is reported with its path and moved aside to `<run_dir>/corrupt_checkpoints/`
+(so a later save of the same step cannot collide with it), and the run resumes from the
+newest step that restores (`restore_latest_intact`); with none intact the error names each
+step tried. With async saves at most the steps since the last committed save are lost: a
+save waits for the previous one to commit before it starts (orbax's CheckpointManager).
 """
 
 from __future__ import annotations
@@ -18,11 +25,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+import time
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
 from etils import epath
+from jax.experimental import multihost_utils
 
 from tau0_jax.train.state import TrainState
 
@@ -96,6 +106,10 @@ class Restored:
     step: int
 
 
+class CheckpointError(RuntimeError):
+    """No checkpoint of a run restores; the message names each step tried and why."""
+
+
 class Checkpointer:
     """Keep-N async checkpoints of train state + iterator state + config + stats."""
 
@@ -153,6 +167,31 @@ class Checkpointer:
             skipped=train["skipped"],
         )
         return Restored(state=state, data_state=out["data"], config=out["config"], stats=out["stats"] or {}, step=step)
+
+    def restore_latest_intact(self, abstract_state: TrainState, log=print) -> Restored:
+        """`restore` of the newest step that restores; the broken newer ones are reported and
+        moved aside (by process 0). Raises CheckpointError naming every step tried when
+        none restores."""
+        failures = []
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                return self.restore(abstract_state, step)
+            except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds; each is reported
+                path = self.directory / str(step)
+                failures.append(f"{path}: {type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}")
+                log(f"checkpoint {path} does not restore ({failures[-1].split(': ', 1)[1]}); moving it aside")
+                self._move_aside(step)
+        raise CheckpointError(f"no intact checkpoint in {self.directory}; tried: " + "; ".join(failures))
+
+    def _move_aside(self, step: int) -> None:
+        if jax.process_index() == 0:
+            aside = self.directory.parent / "corrupt_checkpoints"
+            aside.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(self.directory / str(step)), str(aside / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"))
+        if jax.process_count() > 1:
+            # every process moves on only after process 0 moved the step aside
+            multihost_utils.sync_global_devices(f"tau0 checkpoint {step} moved aside")
+        self.manager.reload()
 
     def wait(self) -> None:
         self.manager.wait_until_finished()

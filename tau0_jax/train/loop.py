@@ -63,8 +63,8 @@ def initial_state(
     earlier params / a Wan checkpoint)."""
     mesh, tx = train_step.mesh, train_step.tx
     if cfg.train.resume and ckpt.latest_step() is not None:
-        restored = ckpt.restore(abstract_sharded_state(cfg, tx, mesh))
         log = print if jax.process_index() == 0 else (lambda *_: None)
+        restored = ckpt.restore_latest_intact(abstract_sharded_state(cfg, tx, mesh), log=log)
         check_resume_config(restored.config, configs.to_dict(cfg), allow=allow_config_change, log=log)
         source.set_state(restored.data_state)
         print(f"resumed from {ckpt.directory}/{restored.step}", flush=True)

@@ -6,6 +6,7 @@ import pytest
 from train_helpers import mlp_experiment
 
 from tau0_jax.configs import ConfigError, to_dict
+from tau0_jax.train.checkpoint import CheckpointError
 from tau0_jax.train.loop import train
 from tau0_jax.train.resume_check import check_resume_config, config_changes
 
@@ -43,3 +44,25 @@ def test_resume_refuses_a_changed_optimiser_unless_allowed(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "resume: config optimizer.learning_rate changed from 0.01 to 0.5" in out
     assert train(_with(changed, steps=4))["step"] == 4  # more steps alone: allowed
+
+
+def test_a_corrupted_latest_checkpoint_is_moved_aside_and_the_run_resumes_from_the_previous(tmp_path, capsys):
+    run = tmp_path / "run"
+    cfg = _with(mlp_experiment(steps=4, checkpoint_every=2, log_every=1), run_dir=str(run), tensorboard=False)
+    cfg = _with(cfg, async_checkpointing=False)
+    assert train(cfg)["step"] == 4
+    ckpts = run / "checkpoints"
+    assert sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) == [2, 4]
+    for f in (ckpts / "4" / "params").rglob("manifest.ocdbt"):  # the latest loses its array manifests
+        f.unlink()
+    assert train(_with(cfg, steps=6))["step"] == 6
+    out = capsys.readouterr().out
+    assert f"checkpoint {ckpts / '4'} does not restore" in out and f"resumed from {ckpts}/2" in out
+    (moved,) = (run / "corrupt_checkpoints").iterdir()
+    assert moved.name.startswith("4-")
+    # none intact: the error names every step tried
+    for step in (p for p in ckpts.iterdir() if p.name.isdigit()):
+        for f in (step / "params").rglob("manifest.ocdbt"):
+            f.unlink()
+    with pytest.raises(CheckpointError, match=r"no intact checkpoint in .*tried: .*/6: .*/4: "):
+        train(_with(cfg, steps=8))
