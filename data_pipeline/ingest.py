@@ -42,6 +42,47 @@ from data_pipeline.topic_maps import TopicMap
 class IngestResult:
     episodes: list[Episode]
     notes: list[str] = field(default_factory=list)  # dropped pieces and other logged decisions
+    segments_skipped: list[str] = field(default_factory=list)  # invalid label segments, each named
+
+
+LABEL_KEYS = ("instruction", "outcome", "source", "segments")
+SEGMENT_KEYS = ("name", "start_s", "end_s", "progress", "success")
+
+
+def check_label_keys(doc: dict, where: str) -> None:
+    """Unknown or misspelled keys of a labels document (or of one of its segments) are an
+    IngestError naming the key, as unknown topic-map keys are."""
+    if not isinstance(doc, dict):
+        raise IngestError(f"{where}: a labels document is a JSON object, got {type(doc).__name__}")
+    unknown = sorted(set(doc) - set(LABEL_KEYS))
+    if unknown:
+        raise IngestError(f"{where}: unknown labels key(s) {unknown} (known: {list(LABEL_KEYS)})")
+    segments = doc.get("segments", [])
+    if not isinstance(segments, list):
+        raise IngestError(f"{where}: labels 'segments' must be a list, got {type(segments).__name__}")
+    for i, d in enumerate(segments):
+        if not isinstance(d, dict):
+            raise IngestError(f"{where}: labels segment {i} must be an object, got {d!r}")
+        unknown = sorted(set(d) - set(SEGMENT_KEYS))
+        if unknown:
+            raise IngestError(f"{where}: labels segment {i}: unknown key(s) {unknown} (known: {list(SEGMENT_KEYS)})")
+
+
+def segment_problem(d: dict) -> str | None:
+    """Why a labels segment cannot be used (None when it can): missing or non-numeric bounds,
+    end before start, progress outside [0, 1], a success that is not true/false."""
+    try:
+        start, end = float(d["start_s"]), float(d["end_s"])
+    except (KeyError, TypeError, ValueError):
+        return f"needs numeric start_s and end_s, got start_s={d.get('start_s')!r}, end_s={d.get('end_s')!r}"
+    if not (np.isfinite(start) and np.isfinite(end)) or end < start:
+        return f"end_s={end} is before start_s={start}" if end < start else f"non-finite bounds {start}, {end}"
+    progress = d.get("progress", 1.0)
+    if isinstance(progress, bool) or not isinstance(progress, (int, float)) or not 0.0 <= progress <= 1.0:
+        return f"progress={progress!r} is not a number in [0, 1]"
+    if not isinstance(d.get("success", True), bool):
+        return f"success={d.get('success')!r} is not true or false"
+    return None
 
 
 @dataclass
@@ -188,6 +229,7 @@ def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
     if not doc.get("instruction") and tm.instruction and tm.instruction in series:
         msg = series[tm.instruction].values[-1]
         doc["instruction"] = msg.get("data") if isinstance(msg, dict) else msg.data
+    check_label_keys(doc, str(sidecar if sidecar.exists() else path))
     if doc.get("outcome", "unknown") not in OUTCOMES:
         raise IngestError(f"{path}: labels outcome {doc.get('outcome')!r} not in {OUTCOMES}")
     if doc.get("source", tm.source) not in SOURCES:
@@ -262,25 +304,25 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
         state, state_mask = _sample_streams(tm.state, series, ctrl, path)
         actions, action_mask = _sample_streams(tm.actions, series, ctrl, path)
         offset_steps = (a - log_start) / 1e9 * tm.control_hz
-        segments = []
-        for i, d in enumerate(doc.get("segments", [])):
-            try:
-                s0 = round(float(d["start_s"]) * tm.control_hz - offset_steps)
-                s1 = round(float(d["end_s"]) * tm.control_hz - offset_steps)
-            except (KeyError, TypeError, ValueError) as e:
-                raise IngestError(f"{path}: labels segment {i} malformed ({e!r}); needs start_s, end_s") from e
-            s0, s1 = max(s0, 0), min(s1, T)
-            if s1 > s0:
-                segments.append(
-                    Segment(
-                        str(d.get("name", f"segment{i}")),
-                        s0,
-                        s1,
-                        float(d.get("progress", 1.0)),
-                        bool(d.get("success", True)),
-                    )
-                )
         eid = path.stem if len(intervals) == 1 else f"{path.stem}-p{k}"
+        segments: list[Segment] = []
+        for i, d in enumerate(doc.get("segments", [])):
+            name = str(d.get("name", f"segment{i}"))
+            problem = segment_problem(d)
+            s0 = s1 = 0
+            if problem is None:
+                s0 = max(round(float(d["start_s"]) * tm.control_hz - offset_steps), 0)
+                s1 = min(round(float(d["end_s"]) * tm.control_hz - offset_steps), T)
+                hit = next((s for s in segments if s0 < s.end and s.start < s1), None)
+                if hit is not None:
+                    problem = f"overlaps segment {hit.name!r} (steps {s0}..{s1} vs {hit.start}..{hit.end})"
+            if problem is not None:
+                result.segments_skipped.append(
+                    f"{path}: episode {eid}: labels segment {i} ({name!r}) skipped: {problem}"
+                )
+                continue
+            if s1 > s0:  # a segment outside this piece of the log belongs to another piece
+                segments.append(Segment(name, s0, s1, float(d.get("progress", 1.0)), bool(d.get("success", True))))
         ep = Episode(
             episode_id=eid,
             source=doc.get("source", tm.source),

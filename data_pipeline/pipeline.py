@@ -41,6 +41,7 @@ class Summary:
     episodes_written: int = 0
     files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason"}
     notes: list[str] = field(default_factory=list)
+    segments_skipped: list[str] = field(default_factory=list)  # invalid label segments, each named
     shards_written: int = 0
     shards_skipped: int = 0
 
@@ -56,6 +57,8 @@ class Summary:
             lines.append(f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}")
         lines.append(f"files skipped: {len(self.files_skipped)}")
         lines += [f"  {s['path']}: {s['reason']}" for s in self.files_skipped]
+        lines.append(f"label segments skipped: {len(self.segments_skipped)}")
+        lines += [f"  {s}" for s in self.segments_skipped]
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -107,7 +110,7 @@ def _ingest_one(args) -> dict:
     """Worker: ingest one file, save its episodes, return its done-record."""
     path, out, topic_map, video_fps, control_hz = args
     path, out = Path(path), Path(out)
-    record = {"input": str(path), "episodes": [], "skipped": None, "notes": []}
+    record = {"input": str(path), "episodes": [], "skipped": None, "notes": [], "segments_skipped": []}
     try:
         tm = _topic_map_for(path, topic_map) if path.suffix == ".mcap" else None
         result = ingest.ingest_file(path, tm, video_fps, control_hz)
@@ -117,6 +120,7 @@ def _ingest_one(args) -> dict:
             episode_files.save_episode(out, ep)
             record["episodes"].append(f"{ep.source}/{ep.episode_id}")
         record["notes"] = result.notes
+        record["segments_skipped"] = result.segments_skipped
     except (IngestError, TopicMapError) as e:
         record["skipped"] = str(e)
     except Exception as e:  # noqa: BLE001 a bad file of any kind must never stop the corpus run; report it
@@ -166,6 +170,7 @@ def run_ingest(
             summary.files_skipped.append({"path": r["input"], "reason": r["skipped"]})
         summary.episodes_written += len(r["episodes"])
         summary.notes.extend(r["notes"])
+        summary.segments_skipped.extend(r.get("segments_skipped", []))
     (out / f"ingest-summary-{shard_index:05d}-of-{num_shards:05d}.json").write_text(
         json.dumps(summary.to_json(), indent=1)
     )

@@ -169,6 +169,33 @@ def test_sidecar_labels_win_over_the_topic(tmp_path):
     assert [(s.start, s.end, s.success) for s in got.segments] == [(15, 30, False)]
 
 
+def test_labels_are_validated(tmp_path):
+    ep, tm = synthetic.robot_episode(8), load_topic_map("synthetic_foxglove")
+    path = mcap_write.episode_to_mcap(ep, tmp_path / "s.mcap", tm)
+    sidecar = tmp_path / "s.labels.json"
+    good = {"name": "reach", "start_s": 0.0, "end_s": 0.5, "progress": 0.5, "success": True}
+    for doc, match in [
+        ({"instructoin": "typo"}, r"unknown labels key\(s\) \['instructoin'\]"),
+        ({"segments": [dict(good, sucess=True)]}, r"labels segment 0: unknown key\(s\) \['sucess'\]"),
+    ]:
+        sidecar.write_text(json.dumps(doc))
+        with pytest.raises(IngestError, match=match):
+            ingest.ingest_mcap(path, tm)
+    bad = [
+        dict(good, name="backwards", start_s=1.0, end_s=0.8),
+        dict(good, name="too far", start_s=0.6, end_s=0.9, progress=1.5),
+        dict(good, name="stringly", start_s=0.6, end_s=0.9, success="yes"),
+        dict(good, name="overlap", start_s=0.25, end_s=0.75),
+    ]
+    sidecar.write_text(json.dumps({"segments": [good, *bad, dict(good, name="place", start_s=1.0, end_s=1.2)]}))
+    result = ingest.ingest_mcap(path, tm)
+    assert [s.name for s in result.episodes[0].segments] == ["reach", "place"]  # nothing coerced
+    skipped = result.segments_skipped
+    assert len(skipped) == 4 and all("episode s: labels segment" in s for s in skipped)
+    for s, why in zip(skipped, ["end_s=0.8 is before start_s=1.0", "progress=1.5", "success='yes'", "overlaps"]):
+        assert why in s, s
+
+
 def test_topic_map_validation_names_the_problem():
     with pytest.raises(TopicMapError, match="does not have"):
         topic_map_from_dict(
