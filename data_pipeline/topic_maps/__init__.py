@@ -185,6 +185,32 @@ class TopicMap:
         return out
 
 
+_TYPE_CHECKS = {
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "float": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "dict[str, str]": (
+        lambda v: isinstance(v, dict) and all(isinstance(k, str) and isinstance(x, str) for k, x in v.items()),
+        "a mapping of view name to topic",
+    ),
+    "tuple[str, ...]": (
+        lambda v: isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v),
+        "a list of strings",
+    ),
+    "tuple[Stream, ...]": (lambda v: isinstance(v, (list, tuple)), "a list of streams"),
+}
+
+
+def _check_types(d: dict, cls: type, where: str) -> None:
+    """A value of the wrong type (`control_hz: thirty`, a list for `cameras`) is a
+    TopicMapError naming the key, the value and the type it needs."""
+    for f in dataclasses.fields(cls):
+        if f.name in d and d[f.name] is not None and str(f.type) in _TYPE_CHECKS:
+            ok, needs = _TYPE_CHECKS[str(f.type)]
+            if not ok(d[f.name]):
+                raise TopicMapError(f"{where}: {f.name}: {d[f.name]!r} is not {needs}")
+
+
 def _stream(d: dict, where: str) -> Stream:
     if not isinstance(d, dict) or "topic" not in d or "type" not in d:
         raise TopicMapError(f"{where}: each stream needs 'topic' and 'type', got {d!r}")
@@ -194,6 +220,7 @@ def _stream(d: dict, where: str) -> Stream:
     unknown = set(d) - names
     if unknown:
         raise TopicMapError(f"{where}: stream {d['topic']}: unknown keys {sorted(unknown)}")
+    _check_types(d, Stream, f"{where}: stream {d['topic']}")
     kw = dict(d)
     kw["joints"] = tuple(kw.get("joints", ()))
     kw["layout"] = tuple(kw.get("layout", ()))
@@ -234,6 +261,7 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
     unknown = set(d) - names
     if unknown:
         raise TopicMapError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+    _check_types(d, TopicMap, where)
     kw = dict(d)
     kw["state"] = tuple(_stream(s, f"{where}: state") for s in d.get("state", []) or [])
     kw["actions"] = tuple(_stream(s, f"{where}: actions") for s in d.get("actions", []) or [])

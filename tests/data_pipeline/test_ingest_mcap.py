@@ -209,6 +209,17 @@ def test_topic_map_validation_names_the_problem():
         topic_map_from_dict({"embodiment": "umi", "cameras": {"left_wrist": "/c"}, "camras": {}})
     with pytest.raises(TopicMapError, match="no such topic map"):
         load_topic_map("nonexistent_robot")
+    base = {"embodiment": "umi", "cameras": {"left_wrist": "/c"}}
+    for change, match in [
+        ({"control_hz": "thirty"}, "control_hz: 'thirty' is not a number"),
+        ({"cameras": ["/c"]}, r"cameras: \['/c'\] is not a mapping of view name to topic"),
+        (
+            {"state": [{"topic": "/j", "type": "joint_state", "slot": "left_joints", "scale": "big"}]},
+            "stream /j: scale: 'big' is not a number",
+        ),
+    ]:
+        with pytest.raises(TopicMapError, match=match):
+            topic_map_from_dict({**base, **change}, where="my_robot.yaml")
 
 
 def test_header_clock_ignores_recording_latency(tmp_path):
