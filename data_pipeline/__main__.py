@@ -119,6 +119,9 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
         print(s.text())
+        if s.files_read and len(s.files_skipped) == s.files_read:
+            print(f"every one of the {s.files_read} inputs read was skipped (reasons above)", file=sys.stderr)
+            return 1
     elif args.command == "build":
         num, idx = args.num_shards, args.shard_index
         # JAX is configured here, before the build compiles anything (and before the

@@ -4,14 +4,19 @@ Slicing: `num_shards=N, shard_index=i` makes job i take files[i::N] of the sorte
 so N machines (array jobs, or the hosts of a JAX multi-host job) process disjoint slices and
 their outputs merge (ingest: one episodes directory; build: manifests -> index.json).
 
-Resuming: ingest writes a done-record per input file (`_done/<hash>.json`: its episodes, or
-the skip reason) after the episodes; build writes each shard's manifest after the shard. A
-rerun skips what has a record, so an interrupted job finishes without redoing work.
+Resuming: ingest writes a done-record per input file (`_done/<hash of its path>.json`: its
+episodes, or the skip reason, and the input's identity) after the episodes; build writes each
+shard's manifest after the shard. A rerun skips an input whose record holds the same
+identity (path, size and modification time of the file and of its sidecars, the topic map's
+contents, the ingest options) and was not skipped; a skipped input, or one whose identity
+changed (a fixed log, a corrected topic map), is ingested again and its old episodes are
+replaced. So an interrupted job finishes without redoing work, and a fix is picked up.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import glob
 import hashlib
 import json
 import logging
@@ -38,6 +43,7 @@ log = logging.getLogger("data_pipeline")
 class Summary:
     files_read: int = 0
     files_already_done: int = 0
+    files_redone: int = 0  # skipped before, or changed since: ingested again
     episodes_written: int = 0
     files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason"}
     notes: list[str] = field(default_factory=list)
@@ -50,7 +56,10 @@ class Summary:
 
     def text(self) -> str:
         lines = [
-            f"files read: {self.files_read} (already done: {self.files_already_done})",
+            (
+                f"files read: {self.files_read} (already done: {self.files_already_done}, "
+                f"ingested again after a skip or a change: {self.files_redone})"
+            ),
             f"episodes written: {self.episodes_written}",
         ]
         if self.shards_written or self.shards_skipped:
@@ -106,11 +115,31 @@ def _topic_map_for(path: Path, default: str | None):
     return load_topic_map(default) if default else None
 
 
+def input_identity(path: Path, topic_map: str | None, video_fps: float, control_hz: float) -> str:
+    """What an ingest of `path` depends on, hashed: the file's and its sidecars' (`<stem>.*`)
+    path, size and modification time, the topic map in force (its contents) and the options."""
+    files = sorted(q for q in path.parent.glob(glob.escape(path.stem) + ".*") if q.is_file())
+    try:
+        tm = repr(_topic_map_for(path, topic_map)) if path.suffix == ".mcap" else None
+    except TopicMapError as e:
+        tm = f"invalid topic map: {e}"
+    parts = [(str(q.resolve()), q.stat().st_size, q.stat().st_mtime_ns) for q in files]
+    return hashlib.sha1(json.dumps([parts, tm, video_fps, control_hz]).encode()).hexdigest()
+
+
 def _ingest_one(args) -> dict:
     """Worker: ingest one file, save its episodes, return its done-record."""
     path, out, topic_map, video_fps, control_hz = args
     path, out = Path(path), Path(out)
-    record = {"input": str(path), "episodes": [], "skipped": None, "notes": [], "segments_skipped": []}
+    identity = input_identity(path, topic_map, video_fps, control_hz)
+    record = {
+        "input": str(path),
+        "identity": identity,
+        "episodes": [],
+        "skipped": None,
+        "notes": [],
+        "segments_skipped": [],
+    }
     try:
         tm = _topic_map_for(path, topic_map) if path.suffix == ".mcap" else None
         result = ingest.ingest_file(path, tm, video_fps, control_hz)
@@ -153,10 +182,20 @@ def run_ingest(
     todo = []
     for f in files:
         done = out / "_done" / f"{_input_key(f)}.json"
-        if done.exists():
+        old = json.loads(done.read_text()) if done.exists() else None
+        if (
+            old is not None
+            and not old["skipped"]
+            and old.get("identity") == input_identity(f, topic_map, video_fps, control_hz)
+        ):
             summary.files_already_done += 1
-        else:
-            todo.append((str(f), str(out), topic_map, video_fps, control_hz))
+            continue
+        if old is not None:  # skipped before, or the input changed: ingest again, replacing its episodes
+            for rel in old["episodes"]:
+                (out / f"{rel}.npz").unlink(missing_ok=True)
+            done.unlink()
+            summary.files_redone += 1
+        todo.append((str(f), str(out), topic_map, video_fps, control_hz))
     if workers > 1 and len(todo) > 1:
         # spawn: never fork a process that may hold JAX/XLA threads
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:

@@ -45,9 +45,37 @@ def test_ingest_summary_counts_bad_files(raw, episodes, capsys):
     assert "corrupt.mcap" in reasons["corrupt.mcap"]
     assert "missing mapped topic(s): /synthetic/gripper_state" in reasons["no_gripper.mcap"]
     assert "truncated.mp4" in reasons["truncated.mp4"]
-    # resumable: a second run reads nothing again
+    # resumable: a second run reads only the skipped files again (they may have been fixed)
     again = pipeline.run_ingest([raw], episodes, progress=False)
-    assert again.files_read == 0 and again.files_already_done == 8
+    assert again.files_read == 3 and again.files_already_done == 5 and again.files_redone == 3
+    assert again.episodes_written == 0 and len(again.files_skipped) == 3
+
+
+def test_a_fixed_log_or_a_changed_topic_map_is_ingested_again(raw, tmp_path, capsys):
+    logs, out = tmp_path / "logs", tmp_path / "episodes"
+    shutil.copytree(raw / "robot_ros2", logs)
+    first = pipeline.run_ingest([logs], out, progress=False)
+    assert len(first.files_skipped) == 2  # corrupt.mcap, no_gripper.mcap
+    good = next(p for p in sorted(logs.glob("*.mcap")) if p.name not in ("corrupt.mcap", "no_gripper.mcap"))
+    shutil.copy(good, logs / "corrupt.mcap")  # the user fixes the truncated log
+    second = pipeline.run_ingest([logs], out, progress=False)
+    assert second.files_read == 2 and second.episodes_written == 1 and len(second.files_skipped) == 1
+    before = sorted(p.name for p in (out / "robot").glob("*.npz"))
+    local = logs / "topic_map.yaml"  # the map beside the logs (data_pipeline.synthetic wrote it)
+    local.write_text(local.read_text().replace("gap_tolerance_s: 0.2", "gap_tolerance_s: 0.3"))
+    third = pipeline.run_ingest([logs], out, progress=False)
+    n_logs = len(list(logs.glob("*.mcap")))
+    assert third.files_redone == n_logs and third.files_already_done == 0  # every log's topic map changed
+    assert sorted(p.name for p in (out / "robot").glob("*.npz")) == before  # replaced, not duplicated
+    # every input skipped: a summary line and a non-zero exit
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(logs / "no_gripper.mcap", bad / "only.mcap")
+    assert (
+        main(["ingest", str(bad), "--out", str(tmp_path / "none"), "--topic-map", "synthetic_ros2", "--no-progress"])
+        == 1
+    )
+    assert "every one of the 1 inputs read was skipped" in capsys.readouterr().err
 
 
 def _mtimes(d):
