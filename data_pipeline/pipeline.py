@@ -274,6 +274,30 @@ def plan_shards(
     return plan
 
 
+def build_record(encoder: str, text_encoder: str, view_sizes: dict[str, tuple[int, int]] | None) -> dict:
+    """What encodes a shard set: the encoder specs (a `vae-tiny:<seed>` spec names its seed),
+    for a `vae:<dir>` / `umt5:<dir>` spec the identity of the weight files (path, size and
+    modification time of each), and the pixel size each view is resized to."""
+
+    def files_identity(spec: str) -> list | None:
+        name, _, arg = spec.partition(":")
+        if name not in ("vae", "umt5") or not arg or not Path(arg).is_dir():
+            return None
+        return [
+            [str(q.relative_to(arg)), q.stat().st_size, q.stat().st_mtime_ns]
+            for q in sorted(Path(arg).rglob("*"))
+            if q.is_file()
+        ]
+
+    return {
+        "encoder": encoder,
+        "encoder_files": files_identity(encoder),
+        "text_encoder": text_encoder,
+        "text_encoder_files": files_identity(text_encoder),
+        "view_sizes": {v: list(s) for v, s in sorted((view_sizes or {}).items())},
+    }
+
+
 def run_build(
     episodes_dir: str | Path,
     out: str | Path,
@@ -297,6 +321,7 @@ def run_build(
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    shards.check_build_record(out, build_record(encoder, text_encoder, view_sizes))
     files = episode_files.list_episode_files(episodes_dir)
     plan = plan_shards(files, episodes_per_shard, num_shards, shard_index)
     summary = Summary()

@@ -321,10 +321,35 @@ def read_manifests(directory: str | os.PathLike) -> list[dict]:
     return out
 
 
+BUILD_FILE = "build.json"
+
+
+def check_build_record(directory: str | os.PathLike, record: dict) -> None:
+    """Record what encodes the shards of `directory` (the VAE and text encoder specs, the
+    encoder weights' identity, each view's pixel size) in `build.json`, or check that a
+    rerun into it uses the same: a build that would mix encoders fails naming both."""
+    path = Path(directory) / BUILD_FILE
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != record:
+            changed = {
+                k: (old.get(k), record.get(k)) for k in sorted(set(old) | set(record)) if old.get(k) != record.get(k)
+            }
+            raise ShardError(
+                f"{directory}: its shards were encoded otherwise; changed (built with, asked for now): {changed}. "
+                "Build into a fresh directory: one shard set never mixes encoders"
+            )
+        return
+    _write_json(path, record)
+
+
 def finalize(directory: str | os.PathLike) -> dict:
-    """Merge every manifest into index.json and compute stats.json. Returns the index."""
+    """Merge every manifest into index.json (with the build record of `build.json`, when
+    there is one: what encoded the shards) and compute stats.json. Returns the index."""
     directory = Path(directory)
     index = merge_manifests(read_manifests(directory), str(directory))
+    if (directory / BUILD_FILE).exists():
+        index["build"] = json.loads((directory / BUILD_FILE).read_text())
     _write_json(directory / "index.json", index)
     ss = ShardSet(directory, index)
     _write_json(

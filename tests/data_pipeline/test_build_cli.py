@@ -8,7 +8,7 @@ import pytest
 
 from data_pipeline import mcap_write, pipeline, synthetic
 from data_pipeline.__main__ import main
-from data_pipeline.shards import ShardSet
+from data_pipeline.shards import ShardError, ShardSet
 from data_pipeline.topic_maps import load_topic_map
 
 
@@ -174,3 +174,18 @@ def test_build_rejects_a_changed_episode_list(episodes, tmp_path):
     shutil.copy(src, src.with_name("zz-copy.npz"))
     with pytest.raises(Exception, match="finished shard was built from other episodes"):
         pipeline.run_build(extra, out, encoder="pixel-pool", episodes_per_shard=8, progress=False)
+
+
+def test_a_rebuild_with_another_encoder_fails_naming_both(episodes, tmp_path):
+    out = tmp_path / "x"
+    pipeline.run_build(episodes, out, encoder="pixel-pool", episodes_per_shard=8, progress=False)
+    index = json.loads((out / "index.json").read_text())
+    assert index["build"]["encoder"] == "pixel-pool" and index["build"]["text_encoder"] == "hash"
+    again = pipeline.run_build(episodes, out, encoder="pixel-pool", episodes_per_shard=8, progress=False)
+    assert again.shards_written == 0  # the same encoders: a resumable rerun
+    with pytest.raises(ShardError, match=r"'encoder': \('pixel-pool', 'pixel-pool:16'\).*never mixes encoders"):
+        pipeline.run_build(episodes, out, encoder="pixel-pool:16", episodes_per_shard=8, progress=False)
+    with pytest.raises(ShardError, match=r"'view_sizes': \(\{\}, \{'head': \[32, 32\]\}\)"):
+        pipeline.run_build(
+            episodes, out, encoder="pixel-pool", episodes_per_shard=8, view_sizes={"head": (32, 32)}, progress=False
+        )
