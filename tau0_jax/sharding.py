@@ -66,11 +66,11 @@ def make_mesh(
     devices = list(jax.devices() if devices is None else devices)
     shape = cfg.axis_sizes(len(devices))
     # An irregular device set falls back to a plain reshape: create_device_mesh raises
-    # NotImplementedError when the shape does not factor into the physical topology, and
-    # AssertionError for a TPU device set with holes or several cores per chip.
+    # NotImplementedError when the shape does not factor into the physical topology,
+    # AssertionError for a TPU device set with holes, and other types on other backends.
     try:
         arr = mesh_utils.create_device_mesh(shape, devices=devices)
-    except (ValueError, NotImplementedError, AssertionError):
+    except Exception:  # noqa: BLE001 - any failure of the topology-aware layout means: plain reshape
         arr = np.asarray(devices).reshape(shape)
     return Mesh(arr, MESH_AXES)
 

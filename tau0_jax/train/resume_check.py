@@ -61,8 +61,7 @@ def check_resume_config(saved: dict, new: dict, *, allow: bool = False, log=prin
     changes = config_changes(saved, new)
     for key, old, value in changes:
         log(f"resume: config {key} changed from {old!r} to {value!r}")
-    breaking = [c for c in changes if c[0] not in RESUMABLE and not c[0].endswith("__class__")]
-    breaking += [c for c in changes if c[0].endswith("__class__")]
+    breaking = [c for c in changes if c[0] not in RESUMABLE]
     if breaking and not allow:
         listed = "; ".join(f"{k}: {old!r} -> {value!r}" for k, old, value in breaking)
         raise ConfigError(
