@@ -8,10 +8,13 @@ Our choices where the paper is silent (override any field with --set):
 - micro_batches=12: 12,288 / 256 chips = 48 samples per chip per step, 4 per micro-batch,
   remat "full" (each scanned block recomputed in the backward pass), bf16 compute, fp32 masters.
 - 3 views of 256x320 px -> 16x20 latents per view (canvas 16x60), the paper's 30 Hz window
-  (2 memory + current + 5 future latent frames, 30 actions); text truncated to 64 tokens.
+  (current + 5 future latent frames, 30 actions; ACVS adds 2 memory latents before the
+  current one); text truncated to 64 tokens.
 - 40 K steps (≈ 5 passes over 1-s windows of 27.3 K h), 2 K warmup, cosine to 10 %.
 - peak 459 TFLOP/s per chip (TPU v5p bf16) for MFU; set 989e12 for H100 SXM.
 """
+
+import dataclasses
 
 from tau0_jax.configs import (
     ACVSConfig,
@@ -31,13 +34,20 @@ MESH = MeshConfig(data=-1, fsdp=64, tensor=1)
 BATCH = BatchConfig(views=3, latent_height=16, latent_width=20, text_len=64)
 
 
-def loader(hours: dict[str, float]) -> LoaderConfig:
+def geometry(model: VAMConfig | ACVSConfig) -> WindowGeometry:
+    """The paper's 30 Hz window with the model's memory: VAM sees the current latent only
+    (Eq. 1), ACVS two memory latents before it (Eq. 3; the paper does not state M)."""
+    memory = model.n_context - 1 if isinstance(model, VAMConfig) else model.memory_frames
+    return dataclasses.replace(WindowGeometry.paper_30hz(), memory_frames=memory)
+
+
+def loader(hours: dict[str, float], model: VAMConfig | ACVSConfig) -> LoaderConfig:
     """The corpus mixed by hours, in fields.SOURCES order (robot, umi, ego, failure); a source
     with 0 hours is left out (no shard set, weight 0)."""
     shard_dirs = tuple(f"{SHARD_ROOT}/{source}" for source, h in hours.items() if h > 0)
     return LoaderConfig(
         shard_dirs=shard_dirs,
-        geometry=WindowGeometry.paper_30hz(),
+        geometry=geometry(model),
         weights=tuple(hours.values()),
         text_len=BATCH.text_len,
         num_workers=8,
@@ -53,7 +63,7 @@ def pretrain(name: str, model: VAMConfig | ACVSConfig, hours: dict[str, float]) 
         name=name,
         model=model,
         data_source="loader",
-        data=loader(hours),
+        data=loader(hours, model),
         batch=BATCH,
         train=TrainConfig(
             steps=40_000,

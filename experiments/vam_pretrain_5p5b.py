@@ -3,7 +3,7 @@
 Paper appendix: 27.3 K hours (robot teleoperation 17.8 K h, UMI 6.5 K h, egocentric 3.0 K h;
 rollout/failure windows train ACVS, never a VAM imitation target), global batch 12,288,
 AdamW at 5e-5. The video branch starts from the converted Wan2.2-TI2V-5B checkpoint. Mesh,
-micro-batching, geometry and schedule: experiments.pod (1,920 video + 31 action/state
+micro-batching, geometry and schedule: experiments.pod (1,440 video + 31 action/state
 tokens per sample).
 """
 

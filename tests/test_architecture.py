@@ -50,7 +50,17 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # raw logs -> episodes -> shards -> the grain loader
     ("data", ("data_pipeline.*",)),
     # what runs the models: training, inference and scoring, the PyTorch export
-    ("train/inference/export", ("tau0_jax.train.*", "tau0_jax.inference.*", "tau0_jax.convert.torch_export")),
+    # (the policy API and the simulator evaluation run models too)
+    (
+        "train/inference/export",
+        (
+            "tau0_jax.train.*",
+            "tau0_jax.inference.*",
+            "tau0_jax.convert.torch_export",
+            "tau0_jax.policy.*",
+            "tau0_jax.sim.*",
+        ),
+    ),
     # what a user runs: the CLI and its commands, the demo, experiments and benchmarks
     ("commands", ("tau0_jax.cli", "tau0_jax.commands.*", "tau0_jax.demo.*", "experiments.*")),
 )
