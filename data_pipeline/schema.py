@@ -37,6 +37,8 @@ Embodiments (`EMBODIMENTS`, index = the `embodiment` id of fields.py) and the di
 | human       | nothing (egocentric video: no robot-compatible state or action)           |
 | synthetic   | left ee pos (x, y) + left gripper: the procedural test scenes; its ee     |
 |             | actions are per-step deltas (`action_kind="delta"`), all others absolute  |
+| metaworld_sawyer | left ee pos (x, y, z) + left gripper: Meta-World's simulated Sawyer   |
+|             | (tau0_jax.sim); ee actions are per-step deltas [m] like `synthetic`       |
 
 Camera views
 ------------
@@ -149,6 +151,12 @@ EMBODIMENT_SPECS: tuple[EmbodimentSpec, ...] = (
         "synthetic",
         {"left_ee_pos": 2, "left_gripper": 1},
         "procedural 2-D table scenes of data_pipeline.synthetic (clearly synthetic)",
+        action_kind="delta",
+    ),
+    EmbodimentSpec(
+        "metaworld_sawyer",
+        {"left_ee_pos": 3, "left_gripper": 1},
+        "Meta-World's simulated Sawyer (MuJoCo, tau0_jax.sim): hand position + gripper opening",
         action_kind="delta",
     ),
 )

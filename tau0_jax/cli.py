@@ -37,6 +37,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "tau0_jax.commands.score",
         "score candidate action chunks (RCS, optional ACVS value) into Parquet, resumably",
     ),
+    "sim-demos": ("tau0_jax.commands.sim_demos", "write Meta-World expert / perturbed rollouts as robot MCAP logs"),
+    "eval": ("tau0_jax.commands.eval", "closed-loop evaluation of policy variants in Meta-World"),
 }
 
 

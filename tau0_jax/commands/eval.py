@@ -1,0 +1,62 @@
+"""`tau0 eval --tasks reach-v3,push-v3 --variants random,expert --episodes N --out DIR`:
+closed-loop evaluation in Meta-World. Every variant runs the same N layouts per task,
+executing `--execute` of each chunk's actions before it replans; writes results.json,
+results.md, success.png and one contact sheet per variant (tau0_jax.sim.evaluate,
+docs/inference.md "Simulation"). Variants: random, expert, perturbed (baselines) and vam /
+vam-<mode> with `--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tasks", required=True, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
+    p.add_argument("--variants", default="random,expert", help="comma-separated variants (random, expert, perturbed)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--seed", type=int, default=10_000, help="first layout seed (episode i: seed + i)")
+    p.add_argument("--execute", type=int, default=4, help="actions executed per decision before replanning")
+    p.add_argument("--horizon", type=int, default=8, help="chunk length H of the baseline policies")
+    p.add_argument("--max-steps", type=int, default=150, help="episode cap in control steps")
+    p.add_argument("--cameras", default="head=corner,left_wrist=gripperPOV", help="VIEW=CAMERA,... (MuJoCo cameras)")
+    p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
+    p.add_argument("--control-hz", type=float, default=20.0, help="control clock")
+    p.add_argument("--render-every", type=int, default=2, help="control steps per video frame")
+    p.add_argument("--vam-checkpoint", default=None, help="VAM training checkpoint for the vam variants")
+    p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: `tau0 eval --help` should not load MuJoCo and
+    # Meta-World (the optional `sim` extra)
+    from tau0_jax.sim import evaluate, policies
+
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    variants = {name: policies.make_policy(name, args) for name in names}
+    results = evaluate.evaluate(
+        variants,
+        [t.strip() for t in args.tasks.split(",") if t.strip()],
+        episodes=args.episodes,
+        seed=args.seed,
+        execute=args.execute,
+        max_steps=args.max_steps,
+        cameras=args.cameras,
+        image_size=args.image_size,
+        control_hz=args.control_hz,
+        render_every=args.render_every,
+        out=args.out,
+        sheets=not args.no_sheets,
+        progress=False if args.no_progress else None,
+    )
+    for name, v in results["variants"].items():
+        o, lat = v["overall"], v["latency"]
+        lo, hi = o["ci95"]
+        print(
+            f"eval: {name}: {o['successes']}/{o['episodes']} succeeded ({100 * o['success_rate']:.0f}%, "
+            f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%), decision latency mean {1e3 * (lat['mean_s'] or 0):.1f} ms",
+            flush=True,
+        )
+    print(f"eval: wrote {args.out}/results.json, results.md, success.png ({results['settings']['sheets']})")
+    return 0

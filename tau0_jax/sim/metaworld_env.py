@@ -1,0 +1,444 @@
+"""One Meta-World task as a robot of embodiment `metaworld_sawyer` (data_pipeline.schema).
+
+    sim = MetaWorldSim("push-v3", cameras={"head": "corner", "left_wrist": "gripperPOV"})
+    step = sim.reset(seed=3)               # the layout (object and goal positions) of seed 3
+    images = sim.render()                  # {"head": uint8 [64, 64, 3], "left_wrist": ...}
+    step = sim.step(robot_action)          # [dx, dy, dz (m), gripper opening command in [0, 1]]
+    step.state, step.success               # [x, y, z (m), gripper opening in [0, 1]], info["success"]
+    sim.close()
+
+Robot state and action (`metaworld_sawyer`: `left_ee_pos` (3) + `left_gripper` (1), the
+robot's own order of tau0_jax.policy.robot)
+
+| robot vector | Meta-World | robot = f(Meta-World) |
+|---|---|---|
+| state[0:3] hand x, y, z [m] | obs[0:3] end-effector position, world frame | identity |
+| state[3] gripper opening, 0 closed | obs[3] finger distance / 0.1 m in [0, 1] | identity |
+| action[0:3] hand delta [m / step] | action[0:3] in [-1, 1]; the mocap moves 0.01 m per unit | 0.01 · clip(a, -1, 1) |
+| action[3] opening command [0, 1] | action[3] grip effort in [-1, 1], +1 closes | (1 − effort) / 2 |
+
+So 1 commands "open", 0 "close" and 0.5 "no force" (Meta-World's scripted experts send
+efforts 0 / 0.6 / 1 / −1). Robot deltas beyond ±0.01 m per step are clipped, as Meta-World
+clips its actions. The world frame is Meta-World's (the robot base near the origin).
+
+Clocks: one `step` is one control step of a nominal `control_hz` (default 20 Hz; Meta-World
+itself simulates 5 × 2.5 ms = 12.5 ms per step, the clock here is what logs and policies see).
+Cameras render only when asked; `frame_due(t)` says whether step t is on the video clock
+(every `render_every` control steps, default 2 -> 10 fps).
+
+Cameras: every camera is rendered from ONE `mujoco.Renderer` on the one simulator, with
+shadows, reflections and multisampling off and the offscreen buffer at the image size
+(about 20× faster than MuJoCo's defaults with software OpenGL). A camera whose image "up"
+points down in the world (Meta-World's `corner*` cameras) is turned by 180° so the table is
+at the bottom. Suggested camera -> view (schema.VIEW_NAMES) mapping, `DEFAULT_CAMERAS` first:
+
+| view | camera | sees |
+|---|---|---|
+| head | corner | the table, robot and goal from the front corner |
+| left_wrist | gripperPOV | the gripper's own camera (moves with the hand) |
+| side | corner2 | the table from the other corner |
+
+Goals: most tasks mark the goal with a small site named "goal" (a 0.02 m sphere: 1-2 px at
+64×64). `goal_visibility` projects the goal (obs[36:39]) with each camera's matrix and
+re-renders with the marker hidden to count the pixels it covers; `goal_marker_size` enlarges
+the marker (a site: no physics) for policies that must see it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import pickle
+from typing import Any
+
+import mujoco
+import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
+from metaworld.types import Task
+
+from data_pipeline.schema import VIEW_NAMES
+
+__all__ = [
+    "ACTION_SCALE",
+    "CONTROL_HZ",
+    "DEFAULT_CAMERAS",
+    "EMBODIMENT",
+    "IMAGE_SIZE",
+    "MAX_STEPS",
+    "RENDER_EVERY",
+    "TASKS",
+    "GoalView",
+    "MetaWorldSim",
+    "SimStep",
+    "check_tasks",
+    "env_to_robot_action",
+    "goal_visibility",
+    "instruction_of",
+    "parse_cameras",
+    "project",
+    "rendering_available",
+    "robot_state_of",
+    "robot_to_env_action",
+]
+
+EMBODIMENT = "metaworld_sawyer"
+CONTROL_HZ = 20.0
+RENDER_EVERY = 2
+IMAGE_SIZE = 64
+MAX_STEPS = 150
+ACTION_SCALE = 0.01  # metres per step of a unit Meta-World action (SawyerXYZEnv.action_scale)
+DEFAULT_CAMERAS: dict[str, str] = {"head": "corner", "left_wrist": "gripperPOV"}
+TASKS: tuple[str, ...] = tuple(ALL_V3_ENVIRONMENTS)
+
+_INSTRUCTIONS = {
+    "reach-v3": "reach the red goal point with the gripper",
+    "reach-wall-v3": "reach the goal point behind the wall",
+    "push-v3": "push the puck to the green goal",
+    "push-wall-v3": "push the puck around the wall to the goal",
+    "push-back-v3": "pull the puck back to the goal",
+    "pick-place-v3": "pick up the puck and place it at the blue goal",
+    "drawer-open-v3": "open the drawer",
+    "drawer-close-v3": "close the drawer",
+    "door-open-v3": "open the door",
+    "door-close-v3": "close the door",
+    "button-press-topdown-v3": "press the button from the top",
+    "button-press-v3": "press the button",
+    "window-open-v3": "slide the window open",
+    "window-close-v3": "slide the window closed",
+    "peg-insert-side-v3": "insert the peg into the hole from the side",
+}
+
+
+def instruction_of(task: str) -> str:
+    """The language instruction of a task (a fixed sentence; Meta-World has none of its own)."""
+    return _INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
+
+
+# ----------------------------------------------------------------------------------------
+# The metaworld_sawyer state/action mapping (table in the module docstring)
+# ----------------------------------------------------------------------------------------
+
+
+def robot_state_of(obs: np.ndarray) -> np.ndarray:
+    """Meta-World observation [39] -> robot state [x, y, z, opening] float32."""
+    return np.asarray(obs[:4], np.float32).copy()
+
+
+def env_to_robot_action(action: np.ndarray) -> np.ndarray:
+    """Meta-World action [..., 4] (dx, dy, dz, effort in [-1, 1]) -> robot action [..., 4]
+    (hand delta [m], gripper opening command in [0, 1])."""
+    a = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+    out = np.empty_like(a)
+    out[..., :3] = a[..., :3] * ACTION_SCALE
+    out[..., 3] = (1.0 - a[..., 3]) / 2.0
+    return out.astype(np.float32)
+
+
+def robot_to_env_action(action: np.ndarray) -> np.ndarray:
+    """Robot action [..., 4] -> Meta-World action [..., 4] in [-1, 1] (the inverse, clipped)."""
+    r = np.asarray(action, np.float64)
+    if r.shape[-1] != 4:
+        raise ValueError(f"a {EMBODIMENT} action has 4 dims (dx, dy, dz, gripper), got shape {r.shape}")
+    if not np.isfinite(r).all():
+        raise ValueError(f"{EMBODIMENT} action is not finite: {r.tolist()}")
+    out = np.empty_like(r)
+    out[..., :3] = r[..., :3] / ACTION_SCALE
+    out[..., 3] = 1.0 - 2.0 * r[..., 3]
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def check_tasks(tasks) -> None:
+    """Unknown task names are one error naming them (before any simulator starts)."""
+    bad = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
+    if bad or not tasks:
+        raise ValueError(f"unknown Meta-World task(s) {bad or '(none given)'}; tasks: {', '.join(TASKS)}")
+
+
+def parse_cameras(spec: str | dict[str, str] | None) -> dict[str, str]:
+    """`"head=corner,left_wrist=gripperPOV"` (or a dict) -> {view: camera}, views checked."""
+    if spec is None:
+        return dict(DEFAULT_CAMERAS)
+    if isinstance(spec, str):
+        pairs = [p.split("=", 1) for p in spec.split(",") if p.strip()]
+        if any(len(p) != 2 for p in pairs):
+            raise ValueError(f"cameras {spec!r}: expected VIEW=CAMERA[,VIEW=CAMERA...], e.g. head=corner")
+        spec = {v.strip(): c.strip() for v, c in pairs}
+    bad = [v for v in spec if v not in VIEW_NAMES]
+    if bad or not spec:
+        raise ValueError(f"cameras {spec}: view names must be from {VIEW_NAMES} (at least one)")
+    return dict(spec)
+
+
+# ----------------------------------------------------------------------------------------
+# Rendering and projection
+# ----------------------------------------------------------------------------------------
+
+
+@functools.cache
+def rendering_available() -> tuple[bool, str]:
+    """(True, backend) when MuJoCo renders offscreen here, else (False, the reason). Renders
+    one 16×16 frame of an empty model (once per process)."""
+    backend = f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}"
+    try:
+        empty = mujoco.MjModel.from_xml_string("<mujoco/>")  # pyright: ignore[reportAttributeAccessIssue] - no stubs
+        r = mujoco.Renderer(empty, 16, 16)
+        try:
+            r.render()
+        finally:
+            r.close()
+    except Exception as e:  # noqa: BLE001 - the GL backends raise many types (FatalError, NullFunctionError, ...)
+        return False, (
+            f"{backend}: MuJoCo cannot render offscreen ({type(e).__name__}: {e}); MuJoCo reads MUJOCO_GL when it "
+            "is first imported: set MUJOCO_GL=egl (or osmesa) in the environment"
+        )
+    return True, backend
+
+
+def _camera_id(model, camera: str) -> int:
+    try:
+        return int(model.camera(camera).id)
+    except KeyError:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"no camera {camera!r} in this Meta-World model; cameras: {names}") from None
+
+
+def _upside_down(data, cid: int) -> bool:
+    """The camera's image-up axis (column 1 of cam_xmat) points down in the world."""
+    return bool(data.cam_xmat[cid].reshape(3, 3)[2, 1] < 0)
+
+
+def project(model, data, camera: str, points, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 3] -> (pixel (col, row) [N, 2] float in the image `MetaWorldSim.render`
+    returns, with the 180° turn of upside-down cameras; depth [N] along the view axis, > 0
+    in front of the camera). Pinhole model of MuJoCo's camera: vertical field of view
+    `cam_fovy`, square pixels, principal point at the image centre."""
+    cid = _camera_id(model, camera)
+    p = np.atleast_2d(np.asarray(points, np.float64))
+    rot = data.cam_xmat[cid].reshape(3, 3)  # columns: camera x (right), y (up), z (backwards)
+    cam = (p - data.cam_xpos[cid]) @ rot
+    depth = -cam[:, 2]
+    f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        col = width / 2 + f * cam[:, 0] / depth
+        row = height / 2 - f * cam[:, 1] / depth
+    if _upside_down(data, cid):
+        col, row = width - col, height - row
+    return np.stack([col, row], -1), depth
+
+
+# ----------------------------------------------------------------------------------------
+# The simulator
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SimStep:
+    """The simulator after a reset or a step."""
+
+    t: int  # control steps taken
+    state: np.ndarray  # robot state [4]
+    obs: np.ndarray  # Meta-World's full observation [39] (privileged: object and goal positions)
+    success: bool  # info["success"] of the last step (False after a reset)
+    reward: float = 0.0
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+    env_action: np.ndarray | None = None  # the Meta-World action applied ([4], clipped)
+
+
+class MetaWorldSim:
+    """One Meta-World task with fixed-seed layouts, an episode cap and a shared renderer."""
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        cameras: dict[str, str] | str | None = None,
+        image_size: int = IMAGE_SIZE,
+        control_hz: float = CONTROL_HZ,
+        render_every: int = RENDER_EVERY,
+        max_steps: int = MAX_STEPS,
+        goal_marker_size: float | None = None,
+    ):
+        if task not in ALL_V3_ENVIRONMENTS:
+            raise ValueError(f"unknown Meta-World task {task!r}; tasks: {', '.join(TASKS)}")
+        if render_every < 1 or max_steps < 1 or image_size < 8 or control_hz <= 0:
+            raise ValueError(
+                f"render_every={render_every}, max_steps={max_steps} must be >= 1, image_size={image_size} >= 8, "
+                f"control_hz={control_hz} > 0"
+            )
+        self.task = task
+        self.cameras = parse_cameras(cameras)
+        self.image_size, self.control_hz, self.render_every = int(image_size), float(control_hz), int(render_every)
+        self.max_steps = int(max_steps)
+        self.instruction = instruction_of(task)
+        self.env = ALL_V3_ENVIRONMENTS[task]()  # no render_mode: this class renders (one renderer)
+        if self.env.max_path_length < self.max_steps:
+            raise ValueError(f"max_steps={max_steps} exceeds Meta-World's max_path_length {self.env.max_path_length}")
+        model = self.env.model
+        for cam in self.cameras.values():
+            _camera_id(model, cam)
+        try:
+            self._goal_site = int(model.site("goal").id)
+        except KeyError:
+            self._goal_site = -1  # a task without a goal marker: goal_visibility counts no pixels
+        if goal_marker_size is not None and self._goal_site >= 0:
+            model.site_size[self._goal_site, 0] = goal_marker_size
+        self._renderer = None
+        self.last: SimStep | None = None
+        self.seed: int | None = None
+
+    # -- episodes --------------------------------------------------------------------------
+    def _task_of_seed(self, seed: int) -> Task:
+        """The Meta-World task (object/goal layout) drawn from `seed`, as metaworld.MT1 draws
+        its 50 tasks but for one seed (seconds faster than building MT1)."""
+        env = self.env
+        kwargs = dict(ML1_ARGS_KWARGS[self.task]["kwargs"])
+        kwargs.pop("task_id", None)
+        env._set_task_inner(**kwargs)
+        env._freeze_rand_vec, env.seeded_rand_vec = False, True
+        env._set_task_called = True
+        env.seed(int(seed))
+        env.reset()
+        rand_vec = np.array(env._last_rand_vec)
+        kwargs.update(rand_vec=rand_vec, env_cls=type(env), partially_observable=False)
+        return Task(env_name=self.task, data=pickle.dumps(kwargs))
+
+    def reset(self, seed: int) -> SimStep:
+        """Start an episode on the layout of `seed` (deterministic: the same seed gives the
+        same object and goal positions and the same simulation)."""
+        self.env.set_task(self._task_of_seed(seed))
+        self.env.seed(int(seed))
+        obs, info = self.env.reset()
+        self.seed = int(seed)
+        self.last = SimStep(0, robot_state_of(obs), np.asarray(obs, np.float64), False, 0.0, dict(info))
+        return self.last
+
+    def step(self, robot_action) -> SimStep:
+        """Apply one robot action [4] (see the module docstring) for one control step."""
+        if self.last is None:
+            raise RuntimeError(f"{self.task}: reset() before step()")
+        if self.last.t >= self.max_steps:
+            raise RuntimeError(f"{self.task}: the episode is over ({self.max_steps} steps, max_steps)")
+        a = robot_to_env_action(robot_action)
+        obs, reward, _, _, info = self.env.step(a)
+        self.last = SimStep(
+            self.last.t + 1,
+            robot_state_of(obs),
+            np.asarray(obs, np.float64),
+            bool(info.get("success", False)),
+            float(reward),
+            dict(info),
+            a,
+        )
+        return self.last
+
+    @property
+    def done(self) -> bool:
+        return self.last is not None and self.last.t >= self.max_steps
+
+    def frame_due(self, t: int) -> bool:
+        """Step t is on the video clock (a frame every `render_every` control steps)."""
+        return t % self.render_every == 0
+
+    @property
+    def video_fps(self) -> float:
+        return self.control_hz / self.render_every
+
+    @property
+    def goal(self) -> np.ndarray:
+        """The goal position [3] (world frame) of the current episode."""
+        if self.last is None:
+            raise RuntimeError(f"{self.task}: reset() first")
+        return self.last.obs[36:39].copy()
+
+    # -- rendering -------------------------------------------------------------------------
+    def _get_renderer(self):
+        if self._renderer is None:
+            ok, why = rendering_available()
+            if not ok:
+                raise RuntimeError(f"cannot render Meta-World cameras: {why}")
+            model, s = self.env.model, self.image_size
+            model.vis.quality.shadowsize = 0  # a 4096² shadow map per light is most of the cost
+            model.vis.quality.offsamples = 0
+            model.vis.global_.offwidth = model.vis.global_.offheight = s
+            self._renderer = mujoco.Renderer(model, s, s)
+            flags = mujoco.mjtRndFlag  # pyright: ignore[reportAttributeAccessIssue] - C enums, no stubs
+            self._renderer.scene.flags[flags.mjRND_SHADOW] = 0
+            self._renderer.scene.flags[flags.mjRND_REFLECTION] = 0
+        return self._renderer
+
+    def render_camera(self, camera: str) -> np.ndarray:
+        """One MuJoCo camera, uint8 [S, S, 3], upright."""
+        r = self._get_renderer()
+        cid = _camera_id(self.env.model, camera)
+        r.update_scene(self.env.data, camera=cid)
+        img = r.render()
+        return np.ascontiguousarray(img[::-1, ::-1] if _upside_down(self.env.data, cid) else img)
+
+    def render(self) -> dict[str, np.ndarray]:
+        """Every configured camera of the current simulator state: {view: uint8 [S, S, 3]}."""
+        return {view: self.render_camera(cam) for view, cam in self.cameras.items()}
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.env.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------
+# Is the goal visible?
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class GoalView:
+    """Where one camera sees the goal."""
+
+    view: str
+    camera: str
+    pixel: tuple[float, float]  # projected goal (col, row)
+    depth: float  # metres in front of the camera (< 0: behind it)
+    in_frame: bool  # the projection lies inside the image, in front of the camera
+    marker_pixels: int  # pixels that change when the goal marker is hidden (0: no marker seen)
+    marker_centroid: tuple[float, float] | None  # (col, row) centroid of those pixels
+
+    @property
+    def visible(self) -> bool:
+        return self.in_frame and self.marker_pixels > 0
+
+
+def goal_visibility(sim: MetaWorldSim) -> dict[str, GoalView]:
+    """For each configured camera of the current episode: the goal's projection and whether
+    the goal marker (the "goal" site, when the task has one) renders. The marker is hidden by
+    making it transparent for one extra render per camera, then restored."""
+    if sim.last is None:
+        raise RuntimeError(f"{sim.task}: reset() first")
+    model, data, s = sim.env.model, sim.env.data, sim.image_size
+    out = {}
+    for view, cam in sim.cameras.items():
+        px, depth = project(model, data, cam, sim.goal[None], s, s)
+        col, row = (float(v) for v in px[0])
+        in_frame = bool(depth[0] > 0 and 0 <= col < s and 0 <= row < s)
+        n, centroid = 0, None
+        if sim._goal_site >= 0:
+            shown = sim.render_camera(cam).astype(np.int16)
+            alpha = float(model.site_rgba[sim._goal_site, 3])
+            model.site_rgba[sim._goal_site, 3] = 0.0
+            try:
+                hidden = sim.render_camera(cam).astype(np.int16)
+            finally:
+                model.site_rgba[sim._goal_site, 3] = alpha
+            diff = np.abs(shown - hidden).max(-1) > 8
+            n = int(diff.sum())
+            if n:
+                rows, cols = np.nonzero(diff)
+                centroid = (float(cols.mean() + 0.5), float(rows.mean() + 0.5))
+        out[view] = GoalView(view, cam, (col, row), float(depth[0]), in_frame, n, centroid)
+    return out

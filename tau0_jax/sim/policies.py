@@ -1,0 +1,230 @@
+"""Baseline policies for the simulator, speaking `tau0_jax.policy.api`, and `make_policy`,
+the one factory `tau0 eval` builds its variants with.
+
+| name | policy | images | notes |
+|---|---|---|---|
+| `expert` | `ScriptedExpert`: the task's scripted policy (`metaworld.policies`) | no | privileged state |
+| `random` | `RandomPolicy`: uniform Meta-World actions in [-1, 1]^4, seeded | no | |
+| `perturbed` | `PerturbedExpert`: the expert with a perturbation from an early step | no | makes failures |
+| `vam`, `vam-*` | the trained VAM policy | yes | waiting for tau0_jax.policy.vam_policy |
+
+"Privileged state": the expert reads the simulator's full observation (object and goal
+positions), not the `Observation` it is handed.
+
+Chunks: a policy returns H actions (`horizon`) in the robot's action space (`metaworld_sawyer`:
+hand delta [m] + gripper opening command, tau0_jax.sim.metaworld_env). The scripted expert is
+a per-step feedback law; for a chunk it looks ahead kinematically: action j is the expert's
+action at the observation with the hand moved by actions 0..j-1 (objects assumed still), so
+with replanning every step (`execute=1`) it is exactly Meta-World's expert.
+
+Privileged policies have `attach(sim)`: the closed loop calls it after each `sim.reset(seed)`
+and before `policy.reset(instruction)`.
+
+Perturbations (`PerturbedExpert(kind=...)`), each from an onset step drawn per episode in
+[0, `max_onset`):
+- `offset`: the expert sees its hand shifted by a fixed offset of 8-12 cm (horizontal,
+  pointing away from the robot within ±70°), so it drives the real hand to a point that far
+  short of every target;
+- `noise`: temporally correlated Gaussian noise (Ornstein-Uhlenbeck, σ = `noise_sigma` in
+  Meta-World action units) added to every action;
+- `early_release`: once the expert has closed the gripper for 3 steps it is forced open
+  for the rest of the episode (tasks whose expert never closes it get `offset` instead,
+  from step `max_onset`, noted in the record);
+- `mix` (default): episode seed s gets offset / noise / early_release for s mod 3 = 0 / 1 / 2.
+A perturbation does not guarantee a failure (a late or small one is often recovered from):
+the outcome is always the simulator's info["success"].
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+from metaworld.policies import ENV_POLICY_MAP
+
+from tau0_jax.policy.api import ActionChunk, Observation
+from tau0_jax.sim.metaworld_env import ACTION_SCALE, MetaWorldSim, env_to_robot_action
+
+__all__ = [
+    "BASELINES",
+    "PERTURBATIONS",
+    "VAM_VARIANTS",
+    "PerturbedExpert",
+    "RandomPolicy",
+    "ScriptedExpert",
+    "make_policy",
+]
+
+HORIZON = 8
+PERTURBATIONS = ("offset", "noise", "early_release")
+
+
+class RandomPolicy:
+    """Uniform random Meta-World actions (seeded once: a fixed episode order repeats exactly)."""
+
+    needs_images = False
+
+    def __init__(self, horizon: int = HORIZON, seed: int = 0):
+        self.horizon = int(horizon)
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def infer(self, obs: Observation) -> ActionChunk:
+        t0 = time.perf_counter()
+        env_actions = self.rng.uniform(-1.0, 1.0, size=(self.horizon, 4))
+        return ActionChunk(env_to_robot_action(env_actions), {"timings": {"infer_s": time.perf_counter() - t0}})
+
+
+class ScriptedExpert:
+    """Meta-World's scripted expert of the attached simulator's task (privileged state)."""
+
+    needs_images = False
+
+    def __init__(self, horizon: int = HORIZON):
+        self.horizon = int(horizon)
+        self.sim: MetaWorldSim | None = None
+        self._expert: Any = None
+        self._chunk: tuple[int, list[Any]] | None = None  # (first step, perturbation state before each action)
+        self._state: Any = None
+
+    def attach(self, sim: MetaWorldSim) -> None:
+        if sim.task not in ENV_POLICY_MAP:
+            raise ValueError(f"Meta-World has no scripted policy for {sim.task!r}")
+        self.sim = sim
+        self._expert = ENV_POLICY_MAP[sim.task]()
+
+    def reset(self, instruction: str) -> None:
+        if self.sim is None or self.sim.last is None:
+            raise RuntimeError(f"{type(self).__name__} is privileged: attach(sim) after sim.reset(seed), then reset()")
+        self._chunk, self._state = None, None
+
+    def _expert_action(self, o: np.ndarray) -> np.ndarray:
+        with warnings.catch_warnings():  # "Constant(s) may be too high": the gains saturate by design
+            warnings.simplefilter("ignore", UserWarning)
+            a = self._expert.get_action(o)
+        return np.clip(np.asarray(a, np.float64), -1.0, 1.0)
+
+    def _perturb(self, raw: np.ndarray, o: np.ndarray, t: int, state: Any) -> tuple[np.ndarray, Any]:
+        """The action to send at step t and the perturbation state after it (none here)."""
+        return raw, state
+
+    def infer(self, obs: Observation) -> ActionChunk:
+        t0 = time.perf_counter()
+        if self.sim is None or self.sim.last is None:
+            raise RuntimeError(f"{type(self).__name__}: attach(sim) and sim.reset(seed) first")
+        now = self.sim.last.t
+        if self._chunk is not None:  # the actions of the last chunk that were executed move the state on
+            first, states = self._chunk
+            self._state = states[min(max(now - first, 0), len(states) - 1)]
+        o, state, states, out = self.sim.last.obs.copy(), self._state, [self._state], []
+        for j in range(self.horizon):  # kinematic look-ahead (module docstring)
+            a, state = self._perturb(self._expert_action(o), o, now + j, state)
+            out.append(a)
+            states.append(state)
+            o = o.copy()
+            o[0:3] = o[0:3] + a[:3] * ACTION_SCALE
+        self._chunk = (now, states)
+        return ActionChunk(env_to_robot_action(np.stack(out)), self._record(time.perf_counter() - t0))
+
+    def _record(self, seconds: float) -> dict[str, Any]:
+        return {"timings": {"infer_s": seconds}}
+
+
+class PerturbedExpert(ScriptedExpert):
+    """The scripted expert with one perturbation per episode (module docstring)."""
+
+    def __init__(
+        self,
+        horizon: int = HORIZON,
+        kind: str = "mix",
+        seed: int = 0,
+        max_onset: int = 20,
+        noise_sigma: float = 1.0,
+    ):
+        super().__init__(horizon)
+        if kind not in (*PERTURBATIONS, "mix"):
+            raise ValueError(f"perturbation {kind!r} not in {(*PERTURBATIONS, 'mix')}")
+        self.kind, self.seed, self.max_onset, self.noise_sigma = kind, int(seed), int(max_onset), float(noise_sigma)
+
+    def reset(self, instruction: str) -> None:
+        super().reset(instruction)
+        assert self.sim is not None
+        ep_seed = int(self.sim.seed or 0)
+        rng = np.random.default_rng([self.seed, ep_seed])
+        self.applied = PERTURBATIONS[ep_seed % 3] if self.kind == "mix" else self.kind
+        self.onset = int(rng.integers(0, max(self.max_onset, 1)))
+        # the hand is driven to (target - offset): +y keeps it short of the target (towards the
+        # robot), so its path never sweeps through the target and it never ends out of reach
+        angle = rng.uniform(np.deg2rad(20), np.deg2rad(160))
+        self.offset = rng.uniform(0.08, 0.12) * np.array([np.cos(angle), np.sin(angle), 0.0])
+        self.offset[2] = rng.uniform(-0.01, 0.01)
+        n = self.sim.max_steps + self.horizon
+        eps = rng.normal(0.0, self.noise_sigma * 0.6, (n, 4))  # OU: stationary std = sigma
+        self.noise = np.zeros((n, 4))
+        for t in range(1, n):
+            self.noise[t] = 0.8 * self.noise[t - 1] + eps[t]
+        # early-release state: (consecutive closed steps, released, ever closed)
+        self._state = (0, False, False)
+
+    def _perturb(self, raw, o, t, state):
+        closed_run, released, ever_closed = state
+        ever_closed = ever_closed or raw[3] > 0
+        if t < self.onset:
+            return raw, (closed_run, released, ever_closed)
+        kind = self.applied
+        if kind == "early_release" and not ever_closed and t >= self.max_onset:
+            kind = "offset"  # the expert never closed the gripper: nothing to release
+        if kind == "offset":
+            shifted = o.copy()
+            shifted[0:3] = shifted[0:3] + self.offset
+            return self._expert_action(shifted), (closed_run, released, ever_closed)
+        if kind == "noise":
+            return np.clip(raw + self.noise[t], -1.0, 1.0), (closed_run, released, ever_closed)
+        if not released:
+            closed_run = closed_run + 1 if raw[3] > 0 else 0
+            released = closed_run >= 3
+        a = raw.copy()
+        if released:
+            a[3] = -1.0
+        return a, (closed_run, released, ever_closed)
+
+    def _record(self, seconds: float) -> dict[str, Any]:
+        assert self.sim is not None and self.sim.last is not None
+        t = self.sim.last.t
+        fallback = self.applied == "early_release" and not self._state[2] and t >= self.max_onset
+        return {
+            "timings": {"infer_s": seconds},
+            "perturbation": "offset (early_release fallback)" if fallback else self.applied,
+            "onset": self.onset,
+            "active": t >= self.onset,
+        }
+
+
+BASELINES = ("expert", "random", "perturbed")
+VAM_VARIANTS = ("vam",)  # and any "vam-<mode>" name
+
+
+def make_policy(name: str, args: Any = None):
+    """The policy of one `tau0 eval` variant. `args` (an argparse namespace or None) supplies
+    `horizon`, `seed` and, for VAM variants, `vam_checkpoint`."""
+    horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
+    seed = int(getattr(args, "seed", 0) or 0)
+    if name == "expert":
+        return ScriptedExpert(horizon)
+    if name == "random":
+        return RandomPolicy(horizon, seed)
+    if name == "perturbed":
+        return PerturbedExpert(horizon, seed=seed)
+    if name in VAM_VARIANTS or name.startswith("vam-"):
+        checkpoint = getattr(args, "vam_checkpoint", None)
+        if not checkpoint:
+            raise ValueError(f"variant {name!r} needs --vam-checkpoint PATH (a VAM training checkpoint)")
+        raise NotImplementedError(
+            f"variant {name!r} (checkpoint {checkpoint}): the trained-VAM policy is waiting for "
+            "tau0_jax.policy.vam_policy"
+        )
+    raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES)}, vam, vam-<mode>")

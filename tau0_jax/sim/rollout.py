@@ -1,0 +1,127 @@
+"""The closed loop: one episode of a policy on a `MetaWorldSim`, receding horizon.
+
+At each decision the policy gets an `Observation` (the camera images when it declares
+`needs_images`, else none; the robot state; the time t / control_hz), returns H actions, and
+the first `execute` of them run before it is asked again (the rest are dropped). The loop
+ends when `stop(t, success_step)` says so, at the first success by default, or at the
+simulator's `max_steps`. `video_views` are rendered on the video clock (every
+`render_every` steps) for recording; decision images are rendered only for policies that
+look, and reuse a video frame of the same step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tau0_jax.policy.api import Observation
+from tau0_jax.sim.metaworld_env import MetaWorldSim
+
+__all__ = ["EpisodeRecord", "run_episode", "stop_at_success"]
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """What happened in one episode (robot units; steps on the control clock)."""
+
+    task: str
+    seed: int
+    states: np.ndarray  # [T + 1, 4]: s_0 .. s_T
+    actions: np.ndarray  # [T, 4]: a_t applied at s_t (robot units)
+    env_actions: np.ndarray  # [T, 4]: the Meta-World actions applied (clipped)
+    success_step: int | None  # first t with info["success"] at s_t (None: never)
+    contact_step: int | None  # first t with info near_object or grasp_success (None: never)
+    decisions: list[dict[str, Any]]  # per decision: t, latency_s, record
+    frames: dict[str, list[np.ndarray]]  # view -> frames at frame_steps
+    frame_steps: list[int]
+
+    @property
+    def steps(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def success(self) -> bool:
+        return self.success_step is not None
+
+
+def stop_at_success(t: int, success_step: int | None) -> bool:
+    return success_step is not None
+
+
+def run_episode(
+    sim: MetaWorldSim,
+    policy,
+    seed: int,
+    *,
+    execute: int = 1,
+    stop: Callable[[int, int | None], bool] = stop_at_success,
+    video_views: tuple[str, ...] = (),
+) -> EpisodeRecord:
+    """Run one episode on the layout of `seed` (module docstring)."""
+    if execute < 1:
+        raise ValueError(f"execute must be >= 1, got {execute}")
+    step = sim.reset(seed)
+    if hasattr(policy, "attach"):  # privileged policies read the simulator's full state
+        policy.attach(sim)
+    policy.reset(sim.instruction)
+    looks = bool(getattr(policy, "needs_images", True))
+    states, actions, env_actions = [step.state], [], []
+    frames: dict[str, list[np.ndarray]] = {v: [] for v in video_views}
+    frame_steps: list[int] = []
+    decisions: list[dict[str, Any]] = []
+    success_step = contact_step = None
+    cached: tuple[int, dict[str, np.ndarray]] | None = None
+
+    def video(t: int) -> None:
+        nonlocal cached
+        if video_views and sim.frame_due(t):
+            imgs = {v: sim.render_camera(sim.cameras[v]) for v in video_views}
+            cached = (t, imgs)
+            for v in video_views:
+                frames[v].append(imgs[v])
+            frame_steps.append(t)
+
+    video(0)
+    t = 0
+    while not sim.done and not stop(t, success_step):
+        images: dict[str, np.ndarray] = {}
+        if looks:
+            reuse = cached is not None and cached[0] == t and set(cached[1]) == set(sim.cameras)
+            images = cached[1] if reuse and cached is not None else sim.render()
+        obs = Observation(images=images, state=step.state.copy(), timestamp=t / sim.control_hz)
+        t0 = time.perf_counter()
+        chunk = policy.infer(obs)
+        latency = time.perf_counter() - t0
+        acts = np.asarray(chunk.actions, np.float32)
+        if acts.ndim != 2 or acts.shape[1] != 4 or acts.shape[0] < 1:
+            raise ValueError(f"policy {type(policy).__name__} returned actions of shape {acts.shape}, expected [H, 4]")
+        decisions.append({"t": t, "latency_s": latency, "record": chunk.record})
+        for a in acts[:execute]:
+            step = sim.step(a)
+            t = step.t
+            actions.append(a)
+            env_actions.append(step.env_action)
+            states.append(step.state)
+            if success_step is None and step.success:
+                success_step = t
+            if contact_step is None and (step.info.get("near_object") or step.info.get("grasp_success")):
+                contact_step = t
+            video(t)
+            if sim.done or stop(t, success_step):
+                break
+    return EpisodeRecord(
+        task=sim.task,
+        seed=int(seed),
+        states=np.stack(states).astype(np.float32),
+        actions=np.stack(actions).astype(np.float32) if actions else np.zeros((0, 4), np.float32),
+        env_actions=np.stack(env_actions).astype(np.float32) if env_actions else np.zeros((0, 4), np.float32),
+        success_step=success_step,
+        contact_step=contact_step,
+        decisions=decisions,
+        frames=frames,
+        frame_steps=frame_steps,
+    )

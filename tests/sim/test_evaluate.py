@@ -1,0 +1,160 @@
+"""Closed-loop evaluation: the receding-horizon loop, the report files, the baselines'
+ordering on reach (expert > random), no rendering for policies that never look."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is not installed")
+
+from tau0_jax.policy.api import ActionChunk
+from tau0_jax.sim import evaluate as ev
+from tau0_jax.sim import metaworld_env as mw
+from tau0_jax.sim.policies import PerturbedExpert, RandomPolicy, ScriptedExpert, make_policy
+from tau0_jax.sim.rollout import run_episode
+
+CAN_RENDER, RENDER_NOTE = mw.rendering_available()
+
+
+def test_wilson_interval_known_values():
+    np.testing.assert_allclose(ev.wilson_interval(0, 10), (0.0, 0.27753), atol=1e-4)
+    np.testing.assert_allclose(ev.wilson_interval(5, 10), (0.23659, 0.76341), atol=1e-4)
+    np.testing.assert_allclose(ev.wilson_interval(10, 10), (0.72247, 1.0), atol=1e-4)
+    assert ev.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+class Spy:
+    """Holds still; records what each decision was shown."""
+
+    def __init__(self, needs_images, horizon=8):
+        self.needs_images, self.horizon, self.seen = needs_images, horizon, []
+
+    def reset(self, instruction):
+        self.instruction = instruction
+
+    def infer(self, obs):
+        self.seen.append((obs.timestamp, {v: im.shape for v, im in obs.images.items()}, obs.state.copy()))
+        return ActionChunk(np.tile([0.0, 0.0, 0.0, 0.5], (self.horizon, 1)).astype(np.float32), {})
+
+
+def test_receding_horizon_and_no_images_for_blind_policies(monkeypatch):
+    with mw.MetaWorldSim("reach-v3", max_steps=20) as sim:
+
+        def no_render(*a, **k):
+            raise AssertionError("a policy that never looks was rendered for")
+
+        monkeypatch.setattr(sim, "render_camera", no_render)
+        spy = Spy(needs_images=False)
+        rec = run_episode(sim, spy, 5, execute=3)
+        assert rec.steps == 20 and not rec.success and rec.states.shape == (21, 4)
+        assert [round(t * 20) for t, _, _ in spy.seen] == list(range(0, 20, 3))  # replans every 3 steps
+        assert all(images == {} for _, images, _ in spy.seen) and spy.instruction == sim.instruction
+        np.testing.assert_allclose(spy.seen[1][2], rec.states[3])  # the state after 3 executed actions
+
+
+@pytest.mark.skipif(not CAN_RENDER, reason=f"MuJoCo cannot render here: {RENDER_NOTE}")
+def test_a_looking_policy_gets_every_view():
+    with mw.MetaWorldSim("reach-v3", max_steps=6) as sim:
+        spy = Spy(needs_images=True)
+        run_episode(sim, spy, 5, execute=2, video_views=("head",))
+        assert len(spy.seen) == 3
+        assert all(images == {"head": (64, 64, 3), "left_wrist": (64, 64, 3)} for _, images, _ in spy.seen)
+
+
+def test_perturbed_expert_chunks_are_consistent_with_replanning():
+    """The expert's chunk look-ahead does not advance the perturbation state for actions that
+    were not executed: executing 1 of 8 gives exactly the per-step perturbed expert."""
+    with mw.MetaWorldSim("pick-place-v3", max_steps=60) as sim:
+        a = run_episode(sim, PerturbedExpert(horizon=1, kind="early_release"), 2, execute=1)
+        b = run_episode(sim, PerturbedExpert(horizon=8, kind="early_release"), 2, execute=1)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        released = a.env_actions[:, 3] == -1.0
+        assert released[-1] and not released.all()  # the gripper was forced open part-way
+
+
+def test_make_policy_factory():
+    class Args:
+        horizon, seed, vam_checkpoint = 5, 3, None
+
+    assert isinstance(make_policy("expert", Args), ScriptedExpert) and make_policy("expert", Args).horizon == 5
+    assert isinstance(make_policy("random", Args), RandomPolicy)
+    with pytest.raises(ValueError, match="--vam-checkpoint"):
+        make_policy("vam", Args)
+    Args.vam_checkpoint = "/ckpt"
+    with pytest.raises(NotImplementedError, match="waiting for tau0_jax.policy.vam_policy"):
+        make_policy("vam-ttc", Args)
+    with pytest.raises(ValueError, match="unknown variant 'expret'"):
+        make_policy("expret", Args)
+
+
+def test_evaluate_smoke_expert_beats_random(tmp_path):
+    out = tmp_path / "eval"
+    res = ev.evaluate(
+        {"expert": ScriptedExpert(horizon=4), "random": RandomPolicy(horizon=4, seed=0)},
+        ["reach-v3", "push-v3"],
+        episodes=2,
+        execute=1,
+        max_steps=60,
+        out=out,
+        progress=False,
+    )
+    reach = {v: res["variants"][v]["tasks"]["reach-v3"] for v in ("expert", "random")}
+    assert reach["expert"]["successes"] > reach["random"]["successes"]
+    assert reach["expert"]["mean_time_to_success_s"] < 3.0
+    # the same layouts for every variant
+    for task in ("reach-v3", "push-v3"):
+        seeds = {v: [e["seed"] for e in res["variants"][v]["tasks"][task]["episodes_detail"]] for v in res["variants"]}
+        assert seeds["expert"] == seeds["random"] == [ev.EVAL_SEED, ev.EVAL_SEED + 1]
+    lat = res["variants"]["expert"]["latency"]
+    decisions = sum(e["decisions"] for t in ("reach-v3", "push-v3") for e in seeds_detail(res, "expert", t))
+    assert lat["n"] == decisions > 0 and lat["mean_s"] > 0 and lat["p95_s"] > 0
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["variants"]["expert"]["overall"]["episodes"] == 4
+    md = (out / "results.md").read_text()
+    assert "| expert | reach-v3 |" in md and "95 % CI" in md and "latency p95" in md
+    assert (out / "success.png").stat().st_size > 1000
+    if CAN_RENDER:
+        sheet = np.asarray(Image.open(out / "sheet-expert.png"))
+        assert sheet.shape == (2 * 64 + 2, 8 * 64 + 7 * 2, 3)  # a row per task, 8 frames
+        assert (out / "sheet-random.png").exists()
+    else:
+        assert "skipped" in res["settings"]["sheets"]
+
+
+def seeds_detail(res, variant, task):
+    return res["variants"][variant]["tasks"][task]["episodes_detail"]
+
+
+def test_report_of_all_and_no_successes(tmp_path):
+    """Rates of exactly 0 and 1 (Wilson ends at 0 and 1: no negative error bars)."""
+
+    def rate(k, n):
+        ci = list(ev.wilson_interval(k, n))
+        return {"episodes": n, "successes": k, "success_rate": k / n, "ci95": ci, "mean_time_to_success_s": None}
+
+    lat = {"n": 3, "mean_s": 0.001, "p95_s": 0.002}
+    results = {
+        "settings": {"tasks": ["reach-v3"], "episodes": 30, "seeds": [0, 29], "execute": 4, "max_steps": 150}
+        | {"control_hz": 20.0, "cameras": {"head": "corner"}, "image_size": 64, "sheets": "skipped"},
+        "variants": {
+            "expert": {
+                "needs_images": False,
+                "overall": rate(30, 30),
+                "latency": lat,
+                "tasks": {"reach-v3": rate(30, 30)},
+            },
+            "random": {
+                "needs_images": False,
+                "overall": rate(0, 30),
+                "latency": lat,
+                "tasks": {"reach-v3": rate(0, 30)},
+            },
+        },
+        "seconds": 1.0,
+    }
+    assert results["variants"]["expert"]["overall"]["ci95"][1] == 1.0
+    ev.write_report(results, tmp_path)
+    assert (tmp_path / "success.png").stat().st_size > 1000
+    assert "| expert | reach-v3 | 30/30 (100 %) | [89 %, 100 %] |" in (tmp_path / "results.md").read_text()
