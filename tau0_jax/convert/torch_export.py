@@ -36,9 +36,10 @@ import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
 
-from data_pipeline import loader, schema
+from data_pipeline import canvas, schema
 from tau0_jax import params as P
-from tau0_jax.configs import ConfigError, WanConfig, from_dict, to_dict
+from tau0_jax.configs import ConfigError, VAEConfig, WanConfig, from_dict, to_dict
+from tau0_jax.convert import vae as vae_convert
 from tau0_jax.convert import wan as wan_convert
 from tau0_jax.convert.safetensors_io import SafetensorsDir, write_dir
 from tau0_jax.models import registry, reward_head
@@ -61,6 +62,8 @@ __all__ = [
     "state_dicts",
     "tree_from_torch",
     "tree_to_torch",
+    "vae_diffusers_config",
+    "write_policy_assets",
 ]
 
 KINDS = ("vam", "acvs")
@@ -354,7 +357,7 @@ def _normalization(mode: str | None, stats: dict) -> dict | None:
         return None
     return {
         "mode": mode,
-        "eps": loader._NORM_EPS,
+        "eps": canvas.NORM_EPS,
         "formula": "x_normalised = (x - shift) / scale; mean_std: shift = mean, scale = std + eps; "
         "quantile: shift = (q01 + q99) / 2, scale = (q99 - q01) / 2 + eps "
         "(per embodiment, per dim; statistics under stats.stats.embodiments; "
@@ -442,6 +445,74 @@ def export_checkpoint(
         max_shard_bytes=max_shard_bytes,
         progress=progress,
     )
+
+
+def vae_diffusers_config(cfg: VAEConfig) -> dict:
+    """A diffusers `AutoencoderKLWan` config.json for `cfg` (inverse of VAEConfig.from_diffusers_config)."""
+    try:
+        version = importlib.metadata.version("diffusers")
+    except importlib.metadata.PackageNotFoundError:
+        version = "0.43.0"
+    return {
+        "_class_name": "AutoencoderKLWan",
+        "_diffusers_version": version,
+        "base_dim": cfg.base_dim,
+        "decoder_base_dim": cfg.decoder_base_dim,
+        "z_dim": cfg.z_dim,
+        "dim_mult": list(cfg.dim_mult),
+        "num_res_blocks": cfg.num_res_blocks,
+        "attn_scales": [],
+        "temperal_downsample": list(cfg.temperal_downsample),
+        "dropout": 0.0,
+        "latents_mean": list(cfg.latents_mean),
+        "latents_std": list(cfg.latents_std),
+        "is_residual": True,
+        "in_channels": cfg.in_channels,
+        "out_channels": cfg.out_channels,
+        "patch_size": cfg.patch_size,
+        "scale_factor_spatial": cfg.spatial_compression,
+        "scale_factor_temporal": cfg.temporal_compression,
+    }
+
+
+POLICY_VAE_DIR = "vae"  # policy exports: the camera encoder, a diffusers AutoencoderKLWan directory
+POLICY_TEXT_DIR = "text_embeddings"  # policy exports: cached instruction embeddings, one tensor per text_id
+
+
+def write_policy_assets(
+    out_dir: str | Path,
+    policy: dict,
+    *,
+    vae: tuple[VAEConfig, Any] | None = None,
+    text_embeddings: Mapping[str, np.ndarray] | None = None,
+) -> Path:
+    """Make a VAM export (written by `export_params`) start from pixels: `policy` (a
+    `tau0_jax.policy.PolicySpec.to_json()`) goes into tau0_config.json under "policy", the
+    VAE that encoded the training shards into `vae/` as a diffusers `AutoencoderKLWan`
+    directory (fp32; none for a parameter-free encoder), the instruction embeddings of the
+    training shards into `text_embeddings/model.safetensors` (keys: text ids of policy["texts"]).
+    policy["assets"] names the two directories."""
+    out = Path(out_dir).absolute()
+    config = layout.read_config(out, expected_kind="vam")
+    assets: dict[str, str | None] = {"vae": None, "text_embeddings": None}
+    if vae is not None:
+        vae_cfg, vae_params = vae
+        target = out / POLICY_VAE_DIR
+        _clear(target)
+        tensors = {
+            k: np.ascontiguousarray(v, np.float32) for k, v in vae_convert.to_diffusers(vae_params, vae_cfg).items()
+        }
+        write_dir(tensors, target, basename=layout.DIFFUSERS_BASENAME)
+        (target / "config.json").write_text(json.dumps(vae_diffusers_config(vae_cfg), indent=2))
+        assets["vae"] = POLICY_VAE_DIR
+    if text_embeddings:
+        target = out / POLICY_TEXT_DIR
+        _clear(target)
+        write_dir({k: np.ascontiguousarray(v, np.float32) for k, v in text_embeddings.items()}, target)
+        assets["text_embeddings"] = POLICY_TEXT_DIR
+    config["policy"] = {**policy, "assets": assets}
+    (out / layout.CONFIG_FILE).write_text(json.dumps(config, indent=1))
+    return out
 
 
 def num_tensors(kind: str, cfg) -> int:

@@ -201,6 +201,34 @@ class Tau0VAM(nn.Module):
         return _mask_actions(out, action_mask)
 
     @torch.no_grad()
+    def rcs_scores_from_cache(self, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None):
+        """S_RCS [B, N] of candidates [B, N, H_a, A] against one cache (paper §6.1; the math of
+        tau0_jax.inference.rcs.scores_from_cache): the K flow times u [K] and noises
+        eps [K, H_a, A] are shared by every candidate, x_ik = (1 − u_k)·a_i + u_k·ε_k, and
+        S = −mean_k masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − a_i))². action_mask
+        broadcastable to [B, H_a, A] (None: every dim counts)."""
+        b, n, h, a = candidates.shape
+        k = u.shape[0]
+        if tuple(eps.shape) != (k, h, a):
+            raise ValueError(f"eps must be [K={k}, H_a={h}, A={a}], got {tuple(eps.shape)}")
+        dev = candidates.device
+        mask = (
+            torch.ones(b, h, a, device=dev)
+            if action_mask is None
+            else torch.as_tensor(action_mask, dtype=torch.float32, device=dev).expand(b, h, a)
+        )
+        m = mask[:, None, None]  # [B, 1, 1, H, A]
+        a0 = torch.where(m > 0, candidates[:, :, None].float(), 0.0)  # [B, N, 1, H, A]
+        noise = torch.where(m > 0, eps.float().to(dev)[None, None], 0.0)  # [B, 1, K, H, A]
+        ue = u.float().to(dev)[None, None, :, None, None]
+        x = torch.where(m > 0, (1 - ue) * a0 + ue * noise, 0.0)  # [B, N, K, H, A]
+        u_flat = u.float().to(dev)[None, None, :].expand(b, n, k).reshape(b, n * k)
+        v = self.action_velocity_from_cache(cache, x.reshape(b, n * k, h, a), u_flat, state, state_mask)
+        sq = torch.square(v.float().reshape(b, n, k, h, a) - (noise - a0)) * m
+        err = sq.sum(dim=(-2, -1)) / mask.sum(dim=(-2, -1)).clamp(min=1.0)[:, None, None]
+        return -err.mean(dim=-1)
+
+    @torch.no_grad()
     def sample_actions(
         self,
         context_latents,

@@ -1,0 +1,208 @@
+"""The model side of one policy decision, in JAX (a training checkpoint on a device mesh) or
+in PyTorch (an export). Both take the same NumPy inputs and the same explicit noises, so a
+JAX policy and a PyTorch policy with the same seed return the same chunk.
+
+    propose(inputs, action_noise [N, H_a, A], future_noise [H_v, h, V·w, z]) -> (candidates [N, H_a, A], cache)
+        one video pass over [clean context, pure-noise future] (u_z = [0 … 0, 1 … 1]); every
+        block's action cross-attention K/V cached; N chunks Euler-sampled from that cache
+        (paper §4.3 action-only deployment; tau0_jax.inference.vam.build_cache + sample_from_cache)
+    score(cache, inputs, candidates, u [K], eps [K, H_a, A]) -> S_RCS [N]
+        against the same cache (tau0_jax.inference.rcs.scores_from_cache)
+    rollouts / rectify (JAX only): ACVS rollouts of the candidates and the LAR re-query
+        (tau0_jax.inference.ttc.rollout_values / rectify)
+
+The JAX stages are jit-compiled once per (model config, shapes): a policy compiles on its
+first decision and reuses the programs for every later one.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from tau0_jax import sharding
+from tau0_jax.configs import ACVSConfig, VAMConfig
+from tau0_jax.inference import rcs, ttc
+from tau0_jax.inference import vam as vam_inference
+from tau0_jax.inference.rcs import Context
+
+__all__ = ["Inputs", "JaxBackend", "TorchBackend"]
+
+
+class Inputs(NamedTuple):
+    """One decision's model inputs (NumPy, no batch dim)."""
+
+    context_latents: np.ndarray  # [n, h, V·w, z]: memory + current, n = the longest context a model needs
+    text: np.ndarray  # [L, D] padded
+    state: np.ndarray  # [37] normalised
+    state_mask: np.ndarray  # [37]
+    view_mask: np.ndarray  # [V]
+    action_mask: np.ndarray  # [H_a, 37]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift"))
+def _propose(cfg: VAMConfig, params, ctx: Context, action_noise, future_noise, *, num_steps: int, shift: float):
+    cache = vam_inference.build_cache(
+        cfg, params, ctx.context_latents, ctx.text, future_noise=future_noise, view_mask=ctx.view_mask
+    )
+    mask = None if ctx.action_mask is None else ctx.action_mask[:, None]
+    candidates = vam_inference.sample_from_cache(
+        cfg, params, cache, action_noise, ctx.state, ctx.state_mask, num_steps=num_steps, shift=shift, action_mask=mask
+    )
+    return candidates, cache
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _score(cfg: VAMConfig, params, cache, ctx: Context, candidates, u, eps):
+    return rcs.scores_from_cache(cfg, params, cache, candidates, u, eps, ctx.state, ctx.state_mask, ctx.action_mask)
+
+
+class JaxBackend:
+    """VAM (and ACVS) params on a mesh; inputs replicated, stages traced under `use_mesh`."""
+
+    name = "jax"
+
+    def __init__(
+        self,
+        vam_cfg: VAMConfig,
+        vam_params,
+        mesh,
+        *,
+        acvs_cfg: ACVSConfig | None = None,
+        acvs_params: Any = None,
+        num_steps: int = 10,
+        shift: float = 1.0,
+        acvs_num_steps: int = 10,
+    ):
+        self.cfg, self.params, self.mesh = vam_cfg, vam_params, mesh
+        self.acvs_cfg, self.acvs_params = acvs_cfg, acvs_params
+        self.num_steps, self.shift, self.acvs_num_steps = num_steps, shift, acvs_num_steps
+        self._rep = sharding.replicated(mesh)
+
+    def _put(self, x) -> jax.Array:
+        return jax.device_put(np.asarray(x, np.float32), self._rep)
+
+    def _context(self, inp: Inputs, frames: int) -> Context:
+        return Context(
+            context_latents=self._put(inp.context_latents[-frames:][None]),
+            text=self._put(inp.text[None]),
+            state=self._put(inp.state[None]),
+            state_mask=self._put(inp.state_mask[None]),
+            view_mask=self._put(inp.view_mask[None]),
+            action_mask=self._put(inp.action_mask[None]),
+        )
+
+    def propose(self, inp: Inputs, action_noise: np.ndarray, future_noise: np.ndarray):
+        ctx = self._context(inp, self.cfg.n_context)
+        with sharding.use_mesh(self.mesh):
+            candidates, cache = _propose(
+                self.cfg,
+                self.params,
+                ctx,
+                self._put(action_noise[None]),
+                self._put(future_noise[None]),
+                num_steps=self.num_steps,
+                shift=self.shift,
+            )
+        return np.asarray(candidates[0]), (cache, ctx)
+
+    def score(self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray) -> np.ndarray:
+        cache, ctx = handle
+        with sharding.use_mesh(self.mesh):
+            s = _score(self.cfg, self.params, cache, ctx, self._put(candidates[None]), self._put(u), self._put(eps))
+        return np.asarray(s[0], np.float64)
+
+    def rollouts(self, inp: Inputs, candidates: np.ndarray, seed: int):
+        """(futures [N, H_v, h, V·w, z], rewards [N, H_a], J [N]) of ACVS on the candidates."""
+        assert self.acvs_cfg is not None
+        ctx = self._context(inp, inp.context_latents.shape[0])
+        with sharding.use_mesh(self.mesh):
+            futures, rewards, values = ttc.rollout_values(
+                self.acvs_cfg,
+                self.acvs_params,
+                ctx,
+                self._put(candidates[None]),
+                jax.random.key(seed),
+                vam_cfg=self.cfg,
+                num_steps=self.acvs_num_steps,
+            )
+        return np.asarray(futures[0]), np.asarray(rewards[0]), np.asarray(values[0], np.float64)
+
+    def rectify(self, inp: Inputs, future: np.ndarray, seed: int) -> np.ndarray:
+        """LAR: the chunk [H_a, A] re-sampled with `future` [H_v, h, V·w, z] as a clean condition."""
+        ctx = self._context(inp, self.cfg.n_context)
+        with sharding.use_mesh(self.mesh):
+            out = ttc.rectify(
+                self.cfg,
+                self.params,
+                ctx,
+                self._put(future[None]),
+                jax.random.key(seed),
+                num_steps=self.num_steps,
+                shift=self.shift,
+            )
+        return np.asarray(out[0])
+
+    def compiled_programs(self) -> int:
+        """Programs compiled for the VAM stages so far (a policy compiles once, not per call)."""
+        return _propose._cache_size() + _score._cache_size()  # type: ignore[attr-defined]  # jit's cache counter
+
+
+class TorchBackend:
+    """A `tau0_jax.torch_models.Tau0VAM` of an export (layouts: diffusers' [B, C, T, H, W])."""
+
+    name = "torch"
+
+    def __init__(self, model, *, num_steps: int = 10, shift: float = 1.0, device: str = "cpu"):
+        self.model, self.num_steps, self.shift, self.device = model, num_steps, shift, device
+        self.n_context = model.n_context
+
+    def _t(self, x):
+        # torch is imported by the PyTorch policy only (the model is already a torch module)
+        import torch
+
+        return torch.from_numpy(np.array(x, np.float32)).to(self.device)  # a writable copy
+
+    def _video(self, x: np.ndarray):
+        """[T, h, W, z] -> torch [1, z, T, h, W]."""
+        return self._t(np.moveaxis(x, -1, 0)[None])
+
+    def _inputs(self, inp: Inputs):
+        return (
+            self._video(inp.context_latents[-self.n_context :]),
+            self._t(inp.text[None]),
+            self._t(inp.state[None]),
+            self._t(inp.state_mask[None]),
+            self._t(inp.view_mask[None]),
+            self._t(inp.action_mask[None]),
+        )
+
+    def propose(self, inp: Inputs, action_noise: np.ndarray, future_noise: np.ndarray):
+        import torch  # see _t
+
+        ctx, text, state, state_mask, view_mask, action_mask = self._inputs(inp)
+        with torch.no_grad():
+            cache = self.model.build_cache(ctx, text, future_noise=self._video(future_noise), view_mask=view_mask)
+            out = self.model.sample_from_cache(
+                cache,
+                self._t(action_noise[None]),
+                state,
+                state_mask,
+                num_steps=self.num_steps,
+                shift=self.shift,
+                action_mask=action_mask[:, None],
+            )
+        return out[0].float().cpu().numpy(), (cache, state, state_mask, action_mask)
+
+    def score(self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray) -> np.ndarray:
+        cache, state, state_mask, action_mask = handle
+        s = self.model.rcs_scores_from_cache(
+            cache, self._t(candidates[None]), self._t(u), self._t(eps), state, state_mask, action_mask
+        )
+        return s[0].double().cpu().numpy()
+
+    def compiled_programs(self) -> int:
+        return 0

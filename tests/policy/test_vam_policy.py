@@ -1,0 +1,165 @@
+"""VAMPolicy end to end on the 2-device mesh: a tiny random VAM run on synthetic shards,
+observations replayed from a synthetic episode, chunks out; the PyTorch export policy gives
+the same chunks from the same observations and noise; refusals name what is wrong."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+from policy_helpers import observations
+
+from tau0_jax.configs import TTCConfig
+from tau0_jax.policy import (
+    ActionChunk,
+    Observation,
+    PolicyError,
+    RobotInterface,
+    UnknownCameraError,
+    UnknownEmbodimentError,
+    VAMPolicy,
+    export_policy,
+    observe,
+)
+
+H_A = 12  # vam_tiny_demo: 2 future latents x 6 control steps
+TTC = TTCConfig(num_candidates=2, rcs_times=2, num_steps=4)  # 2 proposals, RCS picks one
+ROBOT = RobotInterface("synthetic")
+
+
+def run_episode(policy, episode, decisions: int = 3, every: int = H_A) -> list[ActionChunk]:
+    """reset, then observe every control step and decide every `every` steps (executing the chunk)."""
+    policy.reset(episode.instruction)
+    chunks = []
+    for j, obs in enumerate(observations(episode, range(every * decisions), ROBOT)):
+        if j % every == 0:
+            chunks.append(policy.infer(obs))
+        else:
+            observe(policy, obs)
+    return chunks
+
+
+@pytest.fixture(scope="module")
+def jax_policy(vam_run):
+    return VAMPolicy.from_checkpoint(vam_run, ttc=TTC, seed=3)
+
+
+@pytest.fixture(scope="module")
+def jax_chunks(jax_policy, episode):
+    return run_episode(jax_policy, episode)
+
+
+@pytest.fixture(scope="module")
+def export_dir(vam_run, tmp_path_factory):
+    return export_policy(vam_run, tmp_path_factory.mktemp("policy_export") / "vam")
+
+
+def test_infer_on_the_mesh(jax_policy, jax_chunks, episode):
+    p = jax_policy
+    assert p.spec.views == ("head", "left_wrist") and p.spec.image_size == (64, 64)
+    assert p.spec.encoder == "pixel-pool:8" and p.spec.text_encoder == "hash"
+    leaf = jax.tree.leaves(p.backend.params)[0]
+    assert p.backend.mesh.devices.size == 2 and len(leaf.sharding.device_set) == 2
+    for i, c in enumerate(jax_chunks):
+        r = c.record
+        assert c.actions.shape == (H_A, ROBOT.dim) and c.actions.dtype == np.float32 and np.isfinite(c.actions).all()
+        assert r["branch"] == "rcs" and r["scores"].shape == (2,) and r["best"] == int(np.argmax(r["scores"]))
+        assert r["candidates"].shape == (2, H_A, 37) and r["backend"] == "jax"
+        # decisions every 12 control steps = every 2 latents; the chunk starts at the current latent
+        assert r["latent"] == 2 * i and r["chunk_start_s"] == pytest.approx(0.4 * i) and r["lag_s"] == pytest.approx(0)
+        assert r["held_frames"] == 0 and r["action_kind"] == "delta" and r["text_source"] == "shards"
+        for stage in ("observe", "encode", "context", "sample", "rcs", "total"):
+            assert r["timings"][stage] >= 0
+        # un-normalised with the checkpoint's statistics, zero off the embodiment's dims
+        shift, scale = p.action_norm
+        cand = r["candidates"][r["best"]]
+        np.testing.assert_allclose(r["unified_actions"][:, ROBOT.mask > 0], (cand * scale + shift)[:, ROBOT.mask > 0])
+        np.testing.assert_array_equal(c.actions, ROBOT.unpack_actions(r["unified_actions"]))
+    r0 = jax_chunks[0].record
+    assert r0["context_latents"] == [0, 0] and r0["episode_start_padding"]  # n_context 2: latent 0 twice
+    assert jax_chunks[1].record["context_latents"] == [1, 2] and not jax_chunks[1].record["episode_start_padding"]
+    assert not np.allclose(jax_chunks[0].actions, jax_chunks[1].actions)
+
+
+def test_compiled_once_and_reproducible(jax_policy, jax_chunks, episode):
+    n = jax_policy.backend.compiled_programs()
+    again = run_episode(jax_policy, episode)  # a second episode: same seed, episode index 1
+    assert jax_policy.backend.compiled_programs() == n  # no recompilation per call or per episode
+    assert jax_policy.episode == 1
+    assert not np.allclose(again[0].actions, jax_chunks[0].actions)  # new episode, new noise
+    twin = VAMPolicy(
+        jax_policy.spec,
+        jax_policy.backend,
+        jax_policy.stream.encoder,
+        jax_policy.texts,
+        vam_n_context=2,
+        action_horizon=H_A,
+        action_dim=37,
+        time_cfg=jax_policy.time_cfg,
+        ttc=TTC,
+        seed=3,
+    )
+    np.testing.assert_array_equal(run_episode(twin, episode)[2].actions, jax_chunks[2].actions)
+
+
+def test_export_policy_matches_jax(jax_chunks, export_dir, episode):
+    """Same observations, same seed -> the PyTorch export policy returns the same chunks."""
+    config = json.loads((export_dir / "tau0_config.json").read_text())
+    assert config["policy"]["assets"] == {"vae": None, "text_embeddings": "text_embeddings"}  # pixel-pool: no VAE
+    torch_policy = VAMPolicy.from_export(export_dir, ttc=TTC, seed=3)
+    torch_chunks = run_episode(torch_policy, episode)
+    for a, b in zip(jax_chunks, torch_chunks):
+        assert b.record["backend"] == "torch" and b.record["text_source"] == "export"
+        ref = np.abs(a.record["candidates"]).max()
+        assert np.abs(a.record["candidates"] - b.record["candidates"]).max() <= 1e-4 * ref
+        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4)
+        assert a.record["best"] == b.record["best"]
+        assert np.abs(a.actions - b.actions).max() <= 1e-4 * np.abs(a.actions).max()
+
+
+def test_refusals(vam_run, jax_policy, export_dir, episode):
+    p = jax_policy
+    obs = next(observations(episode, range(1), ROBOT))
+    with pytest.raises(UnknownEmbodimentError, match=r"did not train on embodiment 'franka_dual'.*\['synthetic'\]"):
+        VAMPolicy(
+            p.spec,
+            p.backend,
+            p.stream.encoder,
+            p.texts,
+            vam_n_context=2,
+            action_horizon=H_A,
+            action_dim=37,
+            time_cfg=p.time_cfg,
+            embodiment="franka_dual",
+        )
+    p.reset(episode.instruction)
+    with pytest.raises(
+        UnknownCameraError, match=r"camera\(s\) \['gripper_cam'\] are not cameras.*'head', 'left_wrist'"
+    ):
+        p.infer(Observation(images={**obs.images, "gripper_cam": obs.images["head"]}, state=obs.state, timestamp=0.0))
+    with pytest.raises(UnknownCameraError, match=r"camera set \['head'\] was never seen in training for synthetic"):
+        p.infer(Observation(images={"head": obs.images["head"]}, state=obs.state, timestamp=0.0))
+    with pytest.raises(ValueError, match=r"state of synthetic must have shape \(3,\)"):
+        p.infer(Observation(images=obs.images, state=np.zeros(7), timestamp=0.0))
+    with pytest.raises(ValueError, match="uint8"):
+        p.infer(
+            Observation(images={v: x.astype(np.float32) for v, x in obs.images.items()}, state=obs.state, timestamp=0)
+        )
+    with pytest.raises(PolicyError, match="gamma=0.0 needs an ACVS run"):
+        VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(gamma=0.0))
+    with pytest.raises(PolicyError, match="ACVS \\+ LAR is not available from a PyTorch export"):
+        VAMPolicy.from_export(export_dir, acvs="runs/acvs")
+
+
+def test_any_image_size_is_resized_as_the_build_did(jax_policy, episode):
+    """A 96x80 camera image is resized to the build's 64x64 (PIL bilinear) before encoding."""
+    from PIL import Image
+
+    p = jax_policy
+    obs = next(observations(episode, range(1), ROBOT))
+    big = {v: np.asarray(Image.fromarray(x).resize((80, 96), Image.Resampling.BILINEAR)) for v, x in obs.images.items()}
+    p.reset(episode.instruction)
+    chunk = p.infer(Observation(images=big, state=obs.state, timestamp=0.0))
+    assert chunk.actions.shape == (H_A, 3) and np.isfinite(chunk.actions).all()
