@@ -6,7 +6,9 @@ the first `execute` of them run before it is asked again (the rest are dropped).
 ends when `stop(t, success_step)` says so, at the first success by default, or at the
 simulator's `max_steps`. `video_views` are rendered on the video clock (every
 `render_every` steps) for recording; decision images are rendered only for policies that
-look, and reuse a video frame of the same step.
+look, and reuse a video frame of the same step. Between decisions a looking policy is handed
+every video frame through `policy.api.observe` (a streaming VAM encodes each one, as the
+shard build encoded every frame of the demonstrations).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from tau0_jax.policy.api import Observation
+from tau0_jax.policy.api import Observation, observe
 from tau0_jax.sim.metaworld_env import MetaWorldSim
 
 __all__ = ["EpisodeRecord", "run_episode", "stop_at_success"]
@@ -85,13 +87,16 @@ def run_episode(
                 frames[v].append(imgs[v])
             frame_steps.append(t)
 
+    def camera_images(t: int) -> dict[str, np.ndarray]:
+        """Every camera at step t, reusing the video frame rendered at this step."""
+        if cached is not None and cached[0] == t and set(cached[1]) == set(sim.cameras):
+            return cached[1]
+        return sim.render()
+
     video(0)
     t = 0
     while not sim.done and not stop(t, success_step):
-        images: dict[str, np.ndarray] = {}
-        if looks:
-            reuse = cached is not None and cached[0] == t and set(cached[1]) == set(sim.cameras)
-            images = cached[1] if reuse and cached is not None else sim.render()
+        images = camera_images(t) if looks else {}
         obs = Observation(images=images, state=step.state.copy(), timestamp=t / sim.control_hz)
         t0 = time.perf_counter()
         chunk = policy.infer(obs)
@@ -100,7 +105,8 @@ def run_episode(
         if acts.ndim != 2 or acts.shape[1] != 4 or acts.shape[0] < 1:
             raise ValueError(f"policy {type(policy).__name__} returned actions of shape {acts.shape}, expected [H, 4]")
         decisions.append({"t": t, "latency_s": latency, "record": chunk.record})
-        for a in acts[:execute]:
+        run = acts[:execute]
+        for i, a in enumerate(run):
             step = sim.step(a)
             t = step.t
             actions.append(a)
@@ -113,6 +119,12 @@ def run_episode(
             video(t)
             if sim.done or stop(t, success_step):
                 break
+            if looks and i < len(run) - 1 and sim.frame_due(t):
+                # a video frame between decisions: a streaming policy encodes it (the next
+                # decision's `infer` hands over the frame at its own step itself)
+                observe(
+                    policy, Observation(images=camera_images(t), state=step.state.copy(), timestamp=t / sim.control_hz)
+                )
     return EpisodeRecord(
         task=sim.task,
         seed=int(seed),

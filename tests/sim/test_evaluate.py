@@ -63,6 +63,26 @@ def test_a_looking_policy_gets_every_view():
         assert all(images == {"head": (64, 64, 3), "left_wrist": (64, 64, 3)} for _, images, _ in spy.seen)
 
 
+@pytest.mark.skipif(not CAN_RENDER, reason=f"MuJoCo cannot render here: {RENDER_NOTE}")
+def test_a_streaming_policy_is_shown_every_video_frame_between_decisions():
+    """execute=4 at a frame every 2 steps: decisions at t = 0, 4, 8 and the frames of t = 2, 6
+    reach the policy through observe (a streaming VAM must encode every video frame)."""
+
+    class Streaming(Spy):
+        def __init__(self):
+            super().__init__(needs_images=True)
+            self.observed = []
+
+        def observe(self, obs):
+            self.observed.append((round(obs.timestamp * 20), sorted(obs.images)))
+
+    with mw.MetaWorldSim("reach-v3", max_steps=10, render_every=2) as sim:
+        spy = Streaming()
+        run_episode(sim, spy, 5, execute=4)
+        assert [round(t * 20) for t, _, _ in spy.seen] == [0, 4, 8]
+        assert spy.observed == [(2, ["head", "left_wrist"]), (6, ["head", "left_wrist"])]
+
+
 def test_perturbed_expert_chunks_are_consistent_with_replanning():
     """The expert's chunk look-ahead does not advance the perturbation state for actions that
     were not executed: executing 1 of 8 gives exactly the per-step perturbed expert."""
