@@ -12,7 +12,11 @@ import argparse
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", required=True, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
-    p.add_argument("--variants", default="random,expert", help="comma-separated variants (random, expert, perturbed)")
+    p.add_argument(
+        "--variants",
+        default="random,expert",
+        help="comma-separated variants: random, expert, perturbed, vam, vam-rcs, vam-rcs-acvs-lar",
+    )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=10_000, help="first layout seed (episode i: seed + i)")
@@ -23,7 +27,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
     p.add_argument("--control-hz", type=float, default=20.0, help="control clock")
     p.add_argument("--render-every", type=int, default=2, help="control steps per video frame")
-    p.add_argument("--vam-checkpoint", default=None, help="VAM training checkpoint for the vam variants")
+    p.add_argument("--vam-checkpoint", default=None, help="VAM training run/checkpoint for the vam variants")
+    p.add_argument("--acvs-checkpoint", default=None, help="ACVS training run/checkpoint (vam-rcs-acvs-lar)")
+    p.add_argument("--num-candidates", type=int, default=4, help="proposals N of the RCS variants")
+    p.add_argument(
+        "--heldout-shards", nargs="+", default=None, help="held-out shard sets that calibrate gamma (vam-rcs-acvs-lar)"
+    )
+    p.add_argument("--gamma-quantile", type=float, default=0.5, help="gamma = this quantile of the held-out best RCS")
     p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

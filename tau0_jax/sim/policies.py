@@ -6,7 +6,9 @@ the one factory `tau0 eval` builds its variants with.
 | `expert` | `ScriptedExpert`: the task's scripted policy (`metaworld.policies`) | no | privileged state |
 | `random` | `RandomPolicy`: uniform Meta-World actions in [-1, 1]^4, seeded | no | |
 | `perturbed` | `PerturbedExpert`: the expert with a perturbation from an early step | no | makes failures |
-| `vam`, `vam-*` | the trained VAM policy | yes | waiting for tau0_jax.policy.vam_policy |
+| `vam` | `VAMPolicy`: plain action-only sampling (N = 1) | yes | `--vam-checkpoint` |
+| `vam-rcs` | best of N by RCS | yes | `--num-candidates` |
+| `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `--acvs-checkpoint`, `--heldout-shards`, `--gamma-quantile` |
 
 "Privileged state": the expert reads the simulator's full observation (object and goal
 positions), not the `Observation` it is handed.
@@ -205,12 +207,19 @@ class PerturbedExpert(ScriptedExpert):
 
 
 BASELINES = ("expert", "random", "perturbed")
-VAM_VARIANTS = ("vam",)  # and any "vam-<mode>" name
+# the trained-VAM variants: name -> (candidates N or None for --num-candidates, ACVS + LAR)
+VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
+    "vam": (1, False),  # plain action-only sampling
+    "vam-rcs": (None, False),  # best of N proposals by RCS
+    "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
+}
 
 
 def make_policy(name: str, args: Any = None):
     """The policy of one `tau0 eval` variant. `args` (an argparse namespace or None) supplies
-    `horizon`, `seed` and, for VAM variants, `vam_checkpoint`."""
+    `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as they need them,
+    `num_candidates`, `acvs_checkpoint`, `heldout_shards` and `gamma_quantile` (γ is
+    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`)."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -219,12 +228,28 @@ def make_policy(name: str, args: Any = None):
         return RandomPolicy(horizon, seed)
     if name == "perturbed":
         return PerturbedExpert(horizon, seed=seed)
-    if name in VAM_VARIANTS or name.startswith("vam-"):
-        checkpoint = getattr(args, "vam_checkpoint", None)
-        if not checkpoint:
-            raise ValueError(f"variant {name!r} needs --vam-checkpoint PATH (a VAM training checkpoint)")
-        raise NotImplementedError(
-            f"variant {name!r} (checkpoint {checkpoint}): the trained-VAM policy is waiting for "
-            "tau0_jax.policy.vam_policy"
-        )
-    raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES)}, vam, vam-<mode>")
+    if name in VAM_VARIANTS:
+        return _vam_policy(name, args, seed)
+    raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES + tuple(VAM_VARIANTS))}")
+
+
+def _vam_policy(name: str, args: Any, seed: int):
+    def need(flag: str) -> Any:
+        value = getattr(args, flag, None)
+        if not value:
+            raise ValueError(f"variant {name!r} needs --{flag.replace('_', '-')}")
+        return value
+
+    checkpoint = need("vam_checkpoint")
+    n, lar = VAM_VARIANTS[name]
+    n = int(n or getattr(args, "num_candidates", 0) or 4)
+    # Imported here, not at the top: the baselines run without loading JAX models
+    from tau0_jax import policy as policy_api
+    from tau0_jax.configs import TTCConfig
+
+    acvs = need("acvs_checkpoint") if lar else None
+    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=TTCConfig(num_candidates=n), seed=seed)
+    if lar:
+        quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
+        pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
+    return pol

@@ -103,7 +103,9 @@ def test_make_policy_factory():
     with pytest.raises(ValueError, match="--vam-checkpoint"):
         make_policy("vam", Args)
     Args.vam_checkpoint = "/ckpt"
-    with pytest.raises(NotImplementedError, match="waiting for tau0_jax.policy.vam_policy"):
+    with pytest.raises(ValueError, match="needs --acvs-checkpoint"):  # named before any checkpoint is read
+        make_policy("vam-rcs-acvs-lar", Args)
+    with pytest.raises(ValueError, match="unknown variant 'vam-ttc'"):
         make_policy("vam-ttc", Args)
     with pytest.raises(ValueError, match="unknown variant 'expret'"):
         make_policy("expret", Args)
