@@ -53,6 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--video-fps", type=float, default=20.0, help="video clock for MP4 clips")
     p.add_argument("--control-hz", type=float, default=30.0, help="control clock for MP4 clips")
+    p.add_argument(
+        "--nonfinite",
+        choices=("mask", "split", "skip"),
+        default="mask",
+        help="NaN/inf state or action samples: mask those steps (default), split the episode around them, "
+        "or skip the episode; each case is named in the summary",
+    )
     _slice_args(p)
 
     p = sub.add_parser("build", help="episode files -> encoded, labelled ArrayRecord shards")
@@ -116,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
             shard_index=args.shard_index,
             video_fps=args.video_fps,
             control_hz=args.control_hz,
+            nonfinite=args.nonfinite,
             progress=not args.no_progress,
         )
         print(s.text())

@@ -16,6 +16,13 @@ MCAP path (`ingest_mcap`):
    annotations topic (a JSON labels document, data_pipeline.topic_maps); the instruction
    topic fills the instruction when the document has none. Segment times are seconds from
    the log's first message; they are converted to control steps of each piece and clipped.
+6. Non-finite samples: a state or action sample holding NaN or inf (after the cast to
+   float32) at a control step is handled by the `nonfinite` option: `mask` (default) zeroes
+   that stream's values and mask dims at those steps, so the episode keeps every other
+   stream and step and nothing non-finite is written; `split` cuts the piece around the
+   affected steps (the parts become episodes as gap pieces do, short ones are dropped);
+   `skip` drops the episode. Each case is reported in `IngestResult.nonfinite`, naming the
+   episode, the stream and the number of control steps.
 """
 
 from __future__ import annotations
@@ -37,12 +44,15 @@ from data_pipeline.fields import SOURCES
 from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 from data_pipeline.topic_maps import TopicMap
 
+NONFINITE_POLICIES = ("mask", "split", "skip")
+
 
 @dataclass
 class IngestResult:
     episodes: list[Episode]
     notes: list[str] = field(default_factory=list)  # dropped pieces and other logged decisions
     segments_skipped: list[str] = field(default_factory=list)  # invalid label segments, each named
+    nonfinite: list[str] = field(default_factory=list)  # NaN/inf state/action steps: episode, stream, steps, action
 
 
 LABEL_KEYS = ("instruction", "outcome", "source", "segments")
@@ -237,9 +247,14 @@ def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
     return doc
 
 
-def _sample_streams(streams, series, grid, path) -> tuple[np.ndarray, np.ndarray]:
+def _sample_streams(streams, series, grid, path) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """(values [T, 37] float32, mask [T, 37], {topic: [T] bool steps whose sample holds NaN/inf}).
+
+    A non-finite sample (also a float64 value that overflows float32) is masked out: the
+    stream's dims at that step get value 0 and mask 0, so nothing non-finite is returned."""
     values = np.zeros((len(grid), ACTION_DIM), np.float64)
     mask = np.zeros((len(grid), ACTION_DIM), np.float32)
+    present = []
     for s in streams:
         if s.topic not in series:
             continue  # optional stream absent
@@ -255,11 +270,64 @@ def _sample_streams(streams, series, grid, path) -> tuple[np.ndarray, np.ndarray
                     raise IngestError(str(e)) from e
             values[j, m] = cache[i][m]
         mask[:, m] = 1.0
-    return values.astype(np.float32), mask
+        present.append((s.topic, m))
+    with np.errstate(over="ignore"):  # a float64 value beyond float32's range becomes inf: caught below
+        out = values.astype(np.float32)
+    bad: dict[str, np.ndarray] = {}
+    for topic, m in present:
+        steps = ~np.isfinite(out[:, m]).all(axis=1)
+        if steps.any():
+            bad[topic] = bad.get(topic, np.zeros(len(grid), bool)) | steps
+            out[np.ix_(steps, m)] = 0.0
+            mask[np.ix_(steps, m)] = 0.0
+    return out, mask, bad
 
 
-def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
-    """One MCAP log -> episodes (see the module docstring). Raises IngestError to skip the file."""
+def _control_grid(a: int, b: int, control_hz: float) -> np.ndarray:
+    """Control ticks a + j / control_hz (ns) up to b."""
+    T = int(np.floor((b - a) / 1e9 * control_hz + 1e-6)) + 1
+    return a + np.round(np.arange(T) * 1e9 / control_hz).astype(np.int64)
+
+
+def _describe_nonfinite(bad: dict[tuple[str, str], np.ndarray], t0_ns: int, grid: np.ndarray) -> str:
+    """`state stream /j: 3 control step(s) with NaN/inf (at 1.200-1.267 s); ...` (seconds from t0)."""
+    parts = []
+    for (kind, topic), steps in sorted(bad.items()):
+        at = (grid[steps] - t0_ns) / 1e9
+        n = int(steps.sum())
+        parts.append(f"{kind} stream {topic}: {n} control step(s) with NaN/inf (at {at.min():.3f}-{at.max():.3f} s)")
+    return "; ".join(parts)
+
+
+def _split_nonfinite(path, tm, series, intervals, log_start, result) -> list[tuple[int, int]]:
+    """`nonfinite: split`: each interval cut around the control steps whose state or action
+    sample holds NaN/inf (the runs of good steps remain), each cut reported."""
+    out = []
+    for a, b in intervals:
+        grid = _control_grid(a, b, tm.control_hz)
+        bad = {("state", t): v for t, v in _sample_streams(tm.state, series, grid, path)[2].items()}
+        bad |= {("action", t): v for t, v in _sample_streams(tm.actions, series, grid, path)[2].items()}
+        if not bad:
+            out.append((a, b))
+            continue
+        any_bad = np.any(list(bad.values()), axis=0)
+        good = np.flatnonzero(~any_bad)
+        runs = np.split(good, np.flatnonzero(np.diff(good) > 1) + 1) if good.size else []
+        pieces = [(int(grid[r[0]]), int(grid[r[-1]])) for r in runs if r.size > 1]
+        result.nonfinite.append(
+            f"{path}: episode {path.stem}: {_describe_nonfinite(bad, log_start, grid)}: "
+            f"split around them ({int(any_bad.sum())} control step(s) cut, {len(pieces)} piece(s) left)"
+        )
+        out += pieces
+    return out
+
+
+def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> IngestResult:
+    """One MCAP log -> episodes (see the module docstring). Raises IngestError to skip the file.
+
+    nonfinite: what to do with NaN/inf state/action samples, one of NONFINITE_POLICIES."""
+    if nonfinite not in NONFINITE_POLICIES:
+        raise ValueError(f"nonfinite={nonfinite!r} is not one of {NONFINITE_POLICIES}")
     path = Path(path)
     try:
         series, log_start = read_topics(path, tm)
@@ -277,6 +345,8 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
     if gap_notes and tm.gap_policy == "drop":
         raise IngestError(f"{path}: {gap_notes[0]} (gap_policy: drop; {len(gap_notes)} gap(s))")
     result.notes.extend(f"{path}: {n}, split" for n in gap_notes)
+    if nonfinite == "split":
+        intervals = _split_nonfinite(path, tm, series, intervals, log_start, result)
     for k, (a, b) in enumerate(intervals):
         n_frames = int(np.floor((b - a) / 1e9 * tm.video_fps + 1e-6)) + 1
         n_frames = 1 + 4 * ((n_frames - 1) // 4)
@@ -289,6 +359,17 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
         T = int(np.floor(duration * tm.control_hz + 1e-6)) + 1
         ctrl = a + np.round(np.arange(T) * 1e9 / tm.control_hz).astype(np.int64)
         vid = a + np.round(np.arange(n_frames) * 1e9 / tm.video_fps).astype(np.int64)
+        state, state_mask, bad_state = _sample_streams(tm.state, series, ctrl, path)
+        actions, action_mask, bad_actions = _sample_streams(tm.actions, series, ctrl, path)
+        eid = path.stem if len(intervals) == 1 else f"{path.stem}-p{k}"
+        bad = {("state", t): v for t, v in bad_state.items()} | {("action", t): v for t, v in bad_actions.items()}
+        if bad:
+            what = _describe_nonfinite(bad, log_start, ctrl)
+            if nonfinite == "skip":
+                result.nonfinite.append(f"{path}: episode {eid}: {what}: episode skipped")
+                continue
+            # mask, or a split piece that still samples a bad message (a clock tie): masked
+            result.nonfinite.append(f"{path}: episode {eid}: {what}: masked (mask 0 and value 0 at those steps)")
         frames = {}
         for view, topic in tm.cameras.items():
             ser = series[topic]
@@ -301,10 +382,7 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
             if len(shapes) > 1:
                 raise IngestError(f"{path}: topic {topic}: image sizes change within the log: {sorted(shapes)}")
             frames[view] = np.stack([decoded[i] for i in idx])
-        state, state_mask = _sample_streams(tm.state, series, ctrl, path)
-        actions, action_mask = _sample_streams(tm.actions, series, ctrl, path)
         offset_steps = (a - log_start) / 1e9 * tm.control_hz
-        eid = path.stem if len(intervals) == 1 else f"{path.stem}-p{k}"
         segments: list[Segment] = []
         for i, d in enumerate(doc.get("segments", [])):
             name = str(d.get("name", f"segment{i}"))
@@ -348,19 +426,26 @@ def ingest_mcap(path: str | Path, tm: TopicMap) -> IngestResult:
             raise IngestError(f"{path}: {e}") from e
         result.episodes.append(ep)
     if not result.episodes:
-        raise IngestError(f"{path}: no episode left after gap handling ({'; '.join(result.notes) or 'empty'})")
+        why = "; ".join(result.notes + result.nonfinite) or "empty"
+        raise IngestError(f"{path}: no episode left after gap and non-finite handling ({why})")
     return result
 
 
 def ingest_file(
-    path: str | Path, tm: TopicMap | None, video_fps: float = 20.0, control_hz: float = 30.0
+    path: str | Path,
+    tm: TopicMap | None,
+    video_fps: float = 20.0,
+    control_hz: float = 30.0,
+    *,
+    nonfinite: str = "mask",
 ) -> IngestResult:
-    """Dispatch by suffix: `.mcap` through the topic map, `.mp4` as an egocentric clip."""
+    """Dispatch by suffix: `.mcap` through the topic map (`nonfinite`: see ingest_mcap),
+    `.mp4` as an egocentric clip (no state or actions)."""
     path = Path(path)
     if path.suffix == ".mcap":
         if tm is None:
             raise IngestError(f"{path}: an MCAP log needs a topic map")
-        return ingest_mcap(path, tm)
+        return ingest_mcap(path, tm, nonfinite=nonfinite)
     if path.suffix == ".mp4":
         return IngestResult([ego.ingest_mp4(path, video_fps, control_hz)])
     raise IngestError(f"{path}: unsupported file type {path.suffix!r} (expected .mcap or .mp4)")

@@ -48,6 +48,7 @@ class Summary:
     files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason"}
     notes: list[str] = field(default_factory=list)
     segments_skipped: list[str] = field(default_factory=list)  # invalid label segments, each named
+    nonfinite: list[str] = field(default_factory=list)  # episodes with NaN/inf state/action steps, each named
     shards_written: int = 0
     shards_skipped: int = 0
 
@@ -68,6 +69,8 @@ class Summary:
         lines += [f"  {s['path']}: {s['reason']}" for s in self.files_skipped]
         lines.append(f"label segments skipped: {len(self.segments_skipped)}")
         lines += [f"  {s}" for s in self.segments_skipped]
+        lines.append(f"episodes with non-finite state/action steps: {len(self.nonfinite)}")
+        lines += [f"  {s}" for s in self.nonfinite]
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -115,7 +118,9 @@ def _topic_map_for(path: Path, default: str | None):
     return load_topic_map(default) if default else None
 
 
-def input_identity(path: Path, topic_map: str | None, video_fps: float, control_hz: float) -> str:
+def input_identity(
+    path: Path, topic_map: str | None, video_fps: float, control_hz: float, nonfinite: str = "mask"
+) -> str:
     """What an ingest of `path` depends on, hashed: the file's and its sidecars' (`<stem>.*`)
     path, size and modification time, the topic map in force (its contents) and the options."""
     files = sorted(q for q in path.parent.glob(glob.escape(path.stem) + ".*") if q.is_file())
@@ -124,14 +129,14 @@ def input_identity(path: Path, topic_map: str | None, video_fps: float, control_
     except TopicMapError as e:
         tm = f"invalid topic map: {e}"
     parts = [(str(q.resolve()), q.stat().st_size, q.stat().st_mtime_ns) for q in files]
-    return hashlib.sha1(json.dumps([parts, tm, video_fps, control_hz]).encode()).hexdigest()
+    return hashlib.sha1(json.dumps([parts, tm, video_fps, control_hz, nonfinite]).encode()).hexdigest()
 
 
 def _ingest_one(args) -> dict:
     """Worker: ingest one file, save its episodes, return its done-record."""
-    path, out, topic_map, video_fps, control_hz = args
+    path, out, topic_map, video_fps, control_hz, nonfinite = args
     path, out = Path(path), Path(out)
-    identity = input_identity(path, topic_map, video_fps, control_hz)
+    identity = input_identity(path, topic_map, video_fps, control_hz, nonfinite)
     record = {
         "input": str(path),
         "identity": identity,
@@ -139,10 +144,11 @@ def _ingest_one(args) -> dict:
         "skipped": None,
         "notes": [],
         "segments_skipped": [],
+        "nonfinite": [],
     }
     try:
         tm = _topic_map_for(path, topic_map) if path.suffix == ".mcap" else None
-        result = ingest.ingest_file(path, tm, video_fps, control_hz)
+        result = ingest.ingest_file(path, tm, video_fps, control_hz, nonfinite=nonfinite)
         key = _input_key(path)[:6]
         for ep in result.episodes:
             ep.episode_id = f"{ep.episode_id}-{key}"
@@ -150,6 +156,7 @@ def _ingest_one(args) -> dict:
             record["episodes"].append(f"{ep.source}/{ep.episode_id}")
         record["notes"] = result.notes
         record["segments_skipped"] = result.segments_skipped
+        record["nonfinite"] = result.nonfinite
     except (IngestError, TopicMapError) as e:
         record["skipped"] = str(e)
     except Exception as e:  # noqa: BLE001 a bad file of any kind must never stop the corpus run; report it
@@ -172,9 +179,15 @@ def run_ingest(
     shard_index: int = 0,
     video_fps: float = 20.0,
     control_hz: float = 30.0,
+    nonfinite: str = "mask",
     progress: bool = True,
 ) -> Summary:
-    """Raw files -> `<out>/<source>/<episode_id>.npz` (see episode_files)."""
+    """Raw files -> `<out>/<source>/<episode_id>.npz` (see episode_files).
+
+    nonfinite: `mask` | `split` | `skip`, what ingest does with NaN/inf state or action
+    samples (data_pipeline.ingest); every affected episode is named in `Summary.nonfinite`."""
+    if nonfinite not in ingest.NONFINITE_POLICIES:
+        raise ValueError(f"nonfinite={nonfinite!r} is not one of {ingest.NONFINITE_POLICIES}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = _slice(find_inputs(inputs), num_shards, shard_index)
@@ -186,7 +199,7 @@ def run_ingest(
         if (
             old is not None
             and not old["skipped"]
-            and old.get("identity") == input_identity(f, topic_map, video_fps, control_hz)
+            and old.get("identity") == input_identity(f, topic_map, video_fps, control_hz, nonfinite)
         ):
             summary.files_already_done += 1
             continue
@@ -195,7 +208,7 @@ def run_ingest(
                 (out / f"{rel}.npz").unlink(missing_ok=True)
             done.unlink()
             summary.files_redone += 1
-        todo.append((str(f), str(out), topic_map, video_fps, control_hz))
+        todo.append((str(f), str(out), topic_map, video_fps, control_hz, nonfinite))
     if workers > 1 and len(todo) > 1:
         # spawn: never fork a process that may hold JAX/XLA threads
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -210,6 +223,7 @@ def run_ingest(
         summary.episodes_written += len(r["episodes"])
         summary.notes.extend(r["notes"])
         summary.segments_skipped.extend(r.get("segments_skipped", []))
+        summary.nonfinite.extend(r.get("nonfinite", []))
     (out / f"ingest-summary-{shard_index:05d}-of-{num_shards:05d}.json").write_text(
         json.dumps(summary.to_json(), indent=1)
     )

@@ -22,10 +22,26 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 
-__all__ = ["SafetensorsDir", "place", "read_header", "write_dir", "write_file"]
+__all__ = [
+    "SafetensorsDir",
+    "SafetensorsError",
+    "count_nonfinite",
+    "is_float_dtype",
+    "place",
+    "read_header",
+    "write_dir",
+    "write_file",
+]
+
+
+class SafetensorsError(ValueError):
+    """A safetensors file that cannot be read as it claims: truncated, or a header whose
+    offsets do not fit its dtypes and shapes. The message names the file and the tensor."""
+
 
 _DTYPES: dict[str, np.dtype] = {
     "F64": np.dtype(np.float64),
@@ -48,18 +64,69 @@ _NAMES = {v: k for k, v in _DTYPES.items()}
 
 
 def read_header(path: str | os.PathLike) -> tuple[dict[str, Any], int]:
-    """(header dict without __metadata__, byte offset where the data starts) of one file."""
+    """(header dict without __metadata__, byte offset where the data starts) of one file.
+
+    Raises SafetensorsError when the file is shorter than its header says or the header is
+    not JSON; the data of each tensor is checked against the file size by SafetensorsDir."""
+    size = os.path.getsize(path)
     with open(path, "rb") as f:
         raw = f.read(8)
         if len(raw) != 8:
-            raise ValueError(f"{path}: not a safetensors file (shorter than 8 bytes)")
+            raise SafetensorsError(f"{path}: not a safetensors file ({size} bytes, shorter than 8)")
         (n,) = struct.unpack("<Q", raw)
+        if 8 + n > size:
+            raise SafetensorsError(
+                f"{path}: truncated or not a safetensors file: the header claims {n} bytes but the file has {size}"
+            )
         try:
             header = json.loads(f.read(n))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path}: bad safetensors header ({e})") from None
+            raise SafetensorsError(f"{path}: bad safetensors header ({e})") from None
+    if not isinstance(header, dict):
+        raise SafetensorsError(f"{path}: bad safetensors header (a JSON {type(header).__name__}, not an object)")
     header.pop("__metadata__", None)
     return header, 8 + n
+
+
+def _check_entries(file: Path, header: dict[str, Any], start: int) -> None:
+    """Every tensor's dtype is known, its byte span fits its dtype and shape, and it lies
+    inside the file; a truncated file names the first tensor it cuts and how many more."""
+    size = file.stat().st_size
+    cut = []
+    for name, info in header.items():
+        try:
+            dtype, shape, (begin, end) = info["dtype"], [int(d) for d in info["shape"]], info["data_offsets"]
+        except (KeyError, TypeError, ValueError):
+            raise SafetensorsError(f"{file}: tensor {name!r}: malformed header entry {info!r}") from None
+        if dtype not in _DTYPES:
+            raise SafetensorsError(f"{file}: tensor {name!r} has unsupported dtype {dtype}")
+        need = int(np.prod(shape, dtype=np.int64)) * _DTYPES[dtype].itemsize
+        if end - begin != need or begin < 0:
+            raise SafetensorsError(
+                f"{file}: tensor {name!r}: data_offsets [{begin}, {end}] hold {end - begin} bytes, "
+                f"but {dtype} {shape} needs {need}"
+            )
+        if start + end > size:
+            cut.append((begin, name, start + end))
+    if cut:
+        cut.sort()
+        _, name, end = cut[0]
+        more = f" (and {len(cut) - 1} more tensor(s) after it)" if len(cut) > 1 else ""
+        raise SafetensorsError(
+            f"{file}: truncated: the file has {size} bytes but tensor {name!r} ends at byte {end}{more}"
+        )
+
+
+def is_float_dtype(dtype: Any) -> bool:
+    """Floating point, bfloat16 and the float8 types included (weights must be one)."""
+    return bool(jnp.issubdtype(np.dtype(dtype), jnp.floating))
+
+
+def count_nonfinite(arr: np.ndarray, chunk: int = 1 << 24) -> int:
+    """How many NaN / inf values a float array holds, read `chunk` elements at a time (a
+    memory-mapped tensor is never copied whole)."""
+    flat = np.asarray(arr).reshape(-1)
+    return sum(int(np.count_nonzero(~np.isfinite(flat[i : i + chunk]))) for i in range(0, flat.size, chunk))
 
 
 class SafetensorsDir(Mapping[str, np.ndarray]):
@@ -94,11 +161,10 @@ class SafetensorsDir(Mapping[str, np.ndarray]):
         self._entries: dict[str, tuple[Path, dict, int]] = {}
         for file in files:
             header, start = read_header(file)
+            _check_entries(file, header, start)
             for name, info in header.items():
                 if name in self._entries:
                     raise ValueError(f"tensor {name!r} appears in both {self._entries[name][0]} and {file}")
-                if info["dtype"] not in _DTYPES:
-                    raise ValueError(f"{file}: tensor {name!r} has unsupported dtype {info['dtype']}")
                 self._entries[name] = (file, info, start)
         self._maps: dict[Path, np.memmap] = {}
 

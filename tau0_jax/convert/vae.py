@@ -36,7 +36,14 @@ import orbax.checkpoint as ocp
 from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, from_dict
 from tau0_jax.convert.safetensors_io import SafetensorsDir, place
-from tau0_jax.convert.wan import ConversionError, save_params, to_numpy
+from tau0_jax.convert.wan import (
+    ConversionError,
+    check_float_dtypes,
+    nonfinite_problem,
+    raise_nonfinite,
+    save_params,
+    to_numpy,
+)
 from tau0_jax.models import vae
 
 __all__ = [
@@ -192,17 +199,26 @@ def from_state_dict(
     fmt: str,
     shardings: Any = None,
     progress: Callable[[str], None] | None = None,
+    source: str = "state dict",
 ):
     """Params from a `fmt` ("diffusers" or "wan") state dict, one tensor at a time, each
     placed into `shardings` (a params-shaped tree, e.g. tau0_jax.params.shardings(
     vae.init_boxed, cfg, mesh); None: default device). Leaves are float32 (the master
-    dtype; `cfg.dtype` is the compute dtype). `progress(path)` is called after each leaf."""
+    dtype; `cfg.dtype` is the compute dtype). `progress(path)` is called after each leaf.
+    Keys that do not fit, non-float tensors and tensors holding NaN / inf are refused with a
+    ConversionError naming them (and their file, or `source`), as in tau0_jax.convert.wan."""
     abstract = P.flatten(P.abstract_params(vae.init_boxed, cfg))
     expected = _expected(cfg, fmt, abstract)
     _check_keys(state_dict, cfg, fmt, expected)
+    check_float_dtypes(state_dict, list(expected), source)
     flat_shardings = P.flatten(shardings) if shardings is not None else {}
     out = {}
+    bad: list[str] = []
     for name, (ours, _) in expected.items():
+        problem = nonfinite_problem(state_dict, name, source)
+        if problem is not None or bad:
+            bad += [problem] if problem is not None else []
+            continue  # refused below; the remaining tensors are only scanned, to name them all
 
         def read(index, name=name, ours=ours):
             return _to_ours(to_numpy(state_dict[name]), ours)[index]
@@ -211,6 +227,7 @@ def from_state_dict(
         out[ours] = place(tuple(leaf.shape), leaf.dtype, flat_shardings.get(ours), read)
         if progress is not None:
             progress(ours)
+    raise_nonfinite(bad)
     return P.unflatten(out)
 
 
@@ -272,7 +289,10 @@ def _open(path: Path) -> Mapping[str, Any]:
         import torch
 
         # mmap: tensors stay on disk until each one is read.
-        sd = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+        try:
+            sd = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+        except (RuntimeError, EOFError, OSError, ValueError) as e:  # a truncated or foreign file
+            raise ConversionError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from e
         if not isinstance(sd, Mapping):
             raise ConversionError(f"{path}: expected a state dict, got {type(sd).__name__}")
         return sd
@@ -314,7 +334,7 @@ def load_checkpoint(
     state_dict = _open(path)
     fmt = fmt or detect_format(state_dict, str(path))
     cfg = cfg or config_for_checkpoint(path)
-    return from_state_dict(state_dict, cfg, fmt, shardings, progress), cfg
+    return from_state_dict(state_dict, cfg, fmt, shardings, progress, source=str(path)), cfg
 
 
 def load_config(ckpt_dir: str | os.PathLike) -> VAEConfig:

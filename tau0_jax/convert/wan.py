@@ -28,19 +28,22 @@ import orbax.checkpoint as ocp
 
 from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, WanConfig, from_dict, to_dict
-from tau0_jax.convert.safetensors_io import SafetensorsDir, place
+from tau0_jax.convert.safetensors_io import SafetensorsDir, count_nonfinite, is_float_dtype, place
 from tau0_jax.models import wan
 
 __all__ = [
     "BLOCK",
     "TOP",
     "ConversionError",
+    "check_float_dtypes",
     "config_from_checkpoint_dir",
     "from_diffusers",
     "from_state_dict",
     "from_wan",
     "load_checkpoint_dir",
     "load_params",
+    "nonfinite_problem",
+    "raise_nonfinite",
     "save_params",
     "to_diffusers",
     "to_numpy",
@@ -53,7 +56,43 @@ FORMATS = ("diffusers", "wan")
 
 
 class ConversionError(ValueError):
-    """Unknown, missing or mis-shaped checkpoint keys (all of them in one message)."""
+    """Unknown, missing or mis-shaped checkpoint keys (all of them in one message), weights
+    that are not floats, or weights that hold NaN / inf (each named with its file)."""
+
+
+def _source(state_dict: Mapping[str, Any], name: str, default: str) -> str:
+    """The file a tensor comes from (a SafetensorsDir knows it), else `default`."""
+    file_of = getattr(state_dict, "file_of", None)
+    return str(file_of(name)) if callable(file_of) else default
+
+
+def _listing(title: str, problems: list[str], limit: int = 8) -> str:
+    more = f"; and {len(problems) - limit} more" if len(problems) > limit else ""
+    return f"{title} ({len(problems)}, not converted): " + "; ".join(problems[:limit]) + more
+
+
+def check_float_dtypes(state_dict: Mapping[str, Any], names, source: str = "state dict") -> None:
+    """ConversionError (one line) naming every tensor of `names` whose dtype is not a float type."""
+    bad = []
+    for name in names:
+        dtype = to_numpy(state_dict[name]).dtype
+        if not is_float_dtype(dtype):
+            bad.append(f"{_source(state_dict, name, source)}: tensor {name!r} has dtype {dtype}")
+    if bad:
+        raise ConversionError(_listing("weights that are not floating point", bad))
+
+
+def nonfinite_problem(state_dict: Mapping[str, Any], name: str, source: str = "state dict") -> str | None:
+    """`<file>: tensor 'x' holds N NaN/inf value(s) of M` when it does, else None."""
+    x = to_numpy(state_dict[name])
+    n = count_nonfinite(x)
+    return f"{_source(state_dict, name, source)}: tensor {name!r} holds {n} NaN/inf value(s) of {x.size}" if n else None
+
+
+def raise_nonfinite(problems: list[str]) -> None:
+    """ConversionError (one line) listing the `nonfinite_problem`s found, if any."""
+    if problems:
+        raise ConversionError(_listing("weights with NaN or inf values", problems))
 
 
 def _dense(ours: str, diffusers: str, wan_name: str) -> list[tuple[str, str, str, str]]:
@@ -197,17 +236,33 @@ def from_state_dict(
     fmt: str,
     shardings: Any = None,
     progress: Callable[[str], None] | None = None,
+    source: str = "state dict",
 ):
     """Params from a `fmt` ("diffusers" or "wan") state dict; each leaf is built from only the
     slices its devices need and placed into `shardings` (a params-shaped tree of Shardings,
     e.g. tau0_jax.params.shardings(wan.init_boxed, cfg, mesh); None: default device).
-    Leaves are cast to cfg.param_dtype. `progress(path)` is called after each leaf."""
+    Leaves are cast to cfg.param_dtype. `progress(path)` is called after each leaf.
+
+    Refused with a ConversionError: keys that do not fit the config, tensors that are not
+    floating point, tensors holding NaN / inf (each tensor is scanned before it is placed;
+    every bad one is named with its file, or `source` for a plain state dict)."""
     abstract = P.flatten(P.abstract_params(wan.init_boxed, cfg))
     _check_keys(state_dict, cfg, fmt, abstract)
+    rows = _rows(cfg, fmt)
+    check_float_dtypes(
+        state_dict,
+        [n.format(i=i) for _, n, per_block, _ in rows for i in (range(cfg.num_layers) if per_block else [0])],
+        source,
+    )
     flat_shardings = P.flatten(shardings) if shardings is not None else {}
     dtype = np.dtype(cfg.param_dtype)
     out = {}
-    for ours, name, per_block, layout in _rows(cfg, fmt):
+    bad: list[str] = []
+    for ours, name, per_block, layout in rows:
+        names = [name.format(i=i) for i in range(cfg.num_layers)] if per_block else [name]
+        bad += [p for n in names if (p := nonfinite_problem(state_dict, n, source)) is not None]
+        if bad:
+            continue  # refused below; the remaining tensors are only scanned, to name them all
         if per_block:
 
             def read(index, name=name, layout=layout):
@@ -221,6 +276,7 @@ def from_state_dict(
         out[ours] = place(tuple(abstract[ours].shape), dtype, flat_shardings.get(ours), read)
         if progress is not None:
             progress(ours)
+    raise_nonfinite(bad)
     return P.unflatten(out)
 
 

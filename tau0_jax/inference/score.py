@@ -10,8 +10,10 @@ Data parallel: each batch of contexts is sharded over the mesh's (data, fsdp) ax
 several processes, process p scores parts p, p + P, p + 2P, … on its local devices.
 Resumable: parts are written atomically and existing parts are skipped, so an interrupted
 run restarted with the same arguments writes each candidate exactly once. Every context gets
-the same K times and noises (one rng for the whole run), so the table does not depend on
-batch size, mesh or process count.
+the same K times and noises (one rng for the whole run, no batch dimension), so no random
+draw depends on batch size, mesh or process count; the scores themselves agree across
+batch sizes and meshes up to float32 reassociation in the batched matmuls, not bit for bit
+(docs/scoring.md, "Batch size, mesh and bit-exactness").
 """
 
 from __future__ import annotations

@@ -16,8 +16,15 @@ A step that is listed but does not restore (a file deleted or truncated afterwar
 manifest) is reported with its path and moved aside to `<run_dir>/corrupt_checkpoints/`
 (so a later save of the same step cannot collide with it), and the run resumes from the
 newest step that restores (`restore_latest_intact`); with none intact the error names each
-step tried. With async saves at most the steps since the last committed save are lost: a
-save waits for the previous one to commit before it starts (orbax's CheckpointManager).
+step tried.
+
+Async saves: `save` returns once the arrays are copied off the devices and the files are
+written in the background. At most one save is in flight: `save` first waits for the
+previous one to commit (explicitly, not relying on orbax doing so), so the steps a crash can
+lose are bounded (docs/training.md#checkpoints: fewer than 2 x checkpoint_every). Each
+commit is reported, by process 0, as `checkpoint <step> committed in <s> s (<s> s blocking
+training)` as soon as it happens (a watcher thread waits for it), and recorded in
+`Checkpointer.commits`.
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ import dataclasses
 import json
 import os
 import shutil
+import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -110,17 +119,39 @@ class CheckpointError(RuntimeError):
     """No checkpoint of a run restores; the message names each step tried and why."""
 
 
+def _print(message: str) -> None:
+    print(message, flush=True)
+
+
 class Checkpointer:
-    """Keep-N async checkpoints of train state + iterator state + config + stats."""
+    """Keep-N async checkpoints of train state + iterator state + config + stats.
+
+    At most one save is in flight; each commit is reported through `log` (process 0) and
+    appended to `commits` as {"step", "seconds" (save call to commit), "blocking_s" (the
+    part the training loop waited in `save`), "waited_s" (waiting for the previous save)}."""
 
     ITEMS = ("params", "train", "data", "config", "stats")
 
-    def __init__(self, directory: str | os.PathLike, *, keep: int = 3, async_checkpointing: bool = True):
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        *,
+        keep: int = 3,
+        async_checkpointing: bool = True,
+        log: Callable[[str], None] = _print,
+    ):
         self.directory = epath.Path(directory).absolute()
+        self.async_checkpointing = async_checkpointing
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, enable_async_checkpointing=async_checkpointing
         )
         self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=self.ITEMS)
+        self.log = log
+        self.commits: list[dict] = []
+        self.max_in_flight = 0  # the most saves ever in flight at once (1 by construction)
+        self._in_flight = 0
+        self._lock = threading.Lock()
+        self._watcher: threading.Thread | None = None
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
@@ -139,7 +170,55 @@ class Checkpointer:
             config=ocp.args.JsonSave(config),
             stats=ocp.args.JsonSave(stats or {}),
         )
-        return self.manager.save(step, args=args, force=force)
+        waited = time.perf_counter()
+        self.wait()  # the previous save commits before this one starts: at most one in flight
+        start = time.perf_counter()
+        waited = start - waited
+        with self._lock:
+            self._in_flight += 1
+            self.max_in_flight = max(self.max_in_flight, self._in_flight)
+        try:
+            saved = self.manager.save(step, args=args, force=force)
+        except BaseException:
+            with self._lock:
+                self._in_flight -= 1
+            raise
+        blocking = time.perf_counter() - start
+        if not saved:
+            with self._lock:
+                self._in_flight -= 1
+        elif self.async_checkpointing:
+            self._watcher = threading.Thread(
+                target=self._watch, args=(step, start, blocking, waited), name=f"tau0 checkpoint {step}", daemon=True
+            )
+            self._watcher.start()
+        else:
+            self._committed(step, start, blocking, waited)
+        return saved
+
+    def _watch(self, step: int, start: float, blocking: float, waited: float) -> None:
+        """Watcher thread: wait for the save to commit, then report it. A failed save is
+        reported here and raised again by the next `wait` / `save` / `close` (orbax keeps it)."""
+        try:
+            self.manager.wait_until_finished()  # orbax lets several threads wait on one save
+        except BaseException as e:  # noqa: BLE001 - re-raised in the training thread by its next wait
+            with self._lock:
+                self._in_flight -= 1
+            if jax.process_index() == 0:
+                self.log(f"checkpoint {step} did not commit: {type(e).__name__}: {e}")
+            return
+        self._committed(step, start, blocking, waited)
+
+    def _committed(self, step: int, start: float, blocking: float, waited: float) -> None:
+        seconds = time.perf_counter() - start
+        with self._lock:
+            self._in_flight -= 1
+            self.commits.append({"step": step, "seconds": seconds, "blocking_s": blocking, "waited_s": waited})
+        if jax.process_index() == 0:
+            self.log(
+                f"checkpoint {step} committed in {seconds:.2f} s ({blocking:.2f} s blocking training"
+                + (f", after waiting {waited:.2f} s for the previous save)" if waited >= 0.01 else ")")
+            )
 
     def restore(self, abstract_state: TrainState, step: int | None = None) -> Restored:
         """Restore into the shardings carried by `abstract_state` (see state.abstract_sharded_state)."""
@@ -194,10 +273,14 @@ class Checkpointer:
         self.manager.reload()
 
     def wait(self) -> None:
+        """Block until the save in flight (if any) has committed and been reported."""
         self.manager.wait_until_finished()
+        if self._watcher is not None:
+            self._watcher.join()
+            self._watcher = None
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
 
 

@@ -151,3 +151,43 @@ def test_cli_converts_diffusers_dir_and_wan_pth(params, tmp_path):
     argv = ["convert-vae", "--in", str(tmp_path / "vae.pth"), "--out", str(tmp_path / "ckpt2"), "--preset", "tiny"]
     assert cli_main(argv) == 0
     _assert_same(convert.load_params(tmp_path / "ckpt2"), params)
+
+
+def _cli_error(capsys, src, tmp_path) -> str:
+    assert cli_main(["convert-vae", "--in", str(src), "--out", str(tmp_path / "out"), "--preset", "tiny"]) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(lines) == 1, lines  # one line, no traceback
+    return lines[0]
+
+
+def test_truncated_non_finite_and_non_float_checkpoints_are_named(params, tmp_path, capsys):
+    from safetensors.numpy import save_file
+
+    from tau0_jax.convert import safetensors_io as st
+
+    sd = convert.to_diffusers(params, CFG)
+    file = tmp_path / "vae.safetensors"
+    save_file(sd, str(file))
+    header, _ = st.read_header(file)
+    last = max(header, key=lambda k: header[k]["data_offsets"][1])
+    file.write_bytes(file.read_bytes()[:-10])
+    assert f"SafetensorsError: {file}: truncated: " in (line := _cli_error(capsys, file, tmp_path))
+    assert f"tensor '{last}' ends at byte" in line
+
+    bad = dict(sd, **{"decoder.conv_in.bias": sd["decoder.conv_in.bias"].copy()})
+    bad["decoder.conv_in.bias"][:2] = [np.nan, -np.inf]
+    save_file(bad, str(file))
+    line = _cli_error(capsys, file, tmp_path)
+    n = sd["decoder.conv_in.bias"].size
+    assert f"ConversionError: weights with NaN or inf values (1, not converted): {file}: " in line
+    assert f"tensor 'decoder.conv_in.bias' holds 2 NaN/inf value(s) of {n}" in line
+
+    save_file(dict(sd, **{"encoder.conv_in.bias": sd["encoder.conv_in.bias"].astype(np.int32)}), str(file))
+    line = _cli_error(capsys, file, tmp_path)
+    assert f"{file}: tensor 'encoder.conv_in.bias' has dtype int32" in line
+
+    # the original release's .pth: truncated, it is a named error too (not torch's traceback)
+    pth = tmp_path / "vae.pth"
+    torch.save({k: torch.from_numpy(v.copy()) for k, v in convert.to_wan(params, CFG).items()}, pth)
+    pth.write_bytes(pth.read_bytes()[:1000])
+    assert f"ConversionError: {pth}: not a readable torch checkpoint" in _cli_error(capsys, pth, tmp_path)

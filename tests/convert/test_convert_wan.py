@@ -178,3 +178,69 @@ def test_cli_converts_wan_checkpoint_into_fsdp_shardings(tmp_path, model):
     for path, leaf in P.flatten(reference).items():
         assert np.array_equal(np.asarray(P.flatten(params)[path]), np.asarray(leaf)), path
     _assert_same_outputs(params, model)
+
+
+def _write_with_safetensors(tmp_path, state: dict):
+    """A checkpoint dir written by the real `safetensors` library (not our writer)."""
+    from safetensors.numpy import save_file
+
+    src = tmp_path / "transformer"
+    src.mkdir()
+    save_file({k: np.ascontiguousarray(v) for k, v in state.items()}, str(src / "model.safetensors"))
+    return src
+
+
+def _cli_error(capsys, src, tmp_path) -> str:
+    argv = ["convert-wan", "--from", "diffusers", "--in", str(src), "--out", str(tmp_path / "out"), "--preset", "tiny"]
+    assert cli.main(argv) == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(lines) == 1, lines  # one line, no traceback
+    return lines[0]
+
+
+def test_truncated_safetensors_names_file_and_tensor(tmp_path, capsys):
+    src = _write_with_safetensors(tmp_path, convert.to_diffusers(_random_params(CFG), CFG))
+    file = src / "model.safetensors"
+    header, _ = st.read_header(file)
+    last = max(header, key=lambda k: header[k]["data_offsets"][1])  # the tensor stored last
+    data = file.read_bytes()
+    file.write_bytes(data[:-100])
+    with pytest.raises(st.SafetensorsError, match=rf"model.safetensors: truncated: .* tensor '{last}' ends at byte"):
+        st.SafetensorsDir(src)
+    line = _cli_error(capsys, src, tmp_path)
+    assert f"SafetensorsError: {file}: truncated: the file has {len(data) - 100} bytes but tensor '{last}'" in line
+    file.write_bytes(data[:20])  # cut inside the header
+    assert "truncated or not a safetensors file: the header claims" in _cli_error(capsys, src, tmp_path)
+
+
+def test_non_finite_weights_are_refused_with_file_tensor_and_count(tmp_path, capsys):
+    state = convert.to_diffusers(_random_params(CFG), CFG)
+    state["blocks.1.ffn.net.0.proj.weight"].reshape(-1)[[0, 5, 9]] = np.nan
+    state["proj_out.bias"][2] = np.inf
+    with pytest.raises(convert.ConversionError) as info:
+        convert.from_diffusers(state, CFG)
+    msg = str(info.value)
+    assert "weights with NaN or inf values (2, not converted)" in msg and "\n" not in msg
+    size = state["blocks.1.ffn.net.0.proj.weight"].size
+    assert f"state dict: tensor 'blocks.1.ffn.net.0.proj.weight' holds 3 NaN/inf value(s) of {size}" in msg
+    assert "tensor 'proj_out.bias' holds 1 NaN/inf value(s)" in msg
+    src = _write_with_safetensors(tmp_path, state)
+    line = _cli_error(capsys, src, tmp_path)
+    assert f"ConversionError: weights with NaN or inf values (2, not converted): {src / 'model.safetensors'}: " in line
+    assert "'blocks.1.ffn.net.0.proj.weight' holds 3 NaN/inf" in line and "'proj_out.bias' holds 1" in line
+    # bf16 weights are scanned too
+    half = {k: v.astype(ml_dtypes.bfloat16) for k, v in state.items()}
+    with pytest.raises(convert.ConversionError, match="'proj_out.bias' holds 1 NaN/inf"):
+        convert.from_diffusers(half, CFG)
+
+
+def test_non_float_weights_are_refused_with_tensor_and_dtype(tmp_path, capsys):
+    state = convert.to_diffusers(_random_params(CFG), CFG)
+    state["scale_shift_table"] = state["scale_shift_table"].astype(np.int64)
+    state["blocks.0.attn1.norm_q.weight"] = state["blocks.0.attn1.norm_q.weight"] > 0
+    src = _write_with_safetensors(tmp_path, state)
+    line = _cli_error(capsys, src, tmp_path)
+    assert "ConversionError: weights that are not floating point (2, not converted): " in line
+    assert (
+        "tensor 'scale_shift_table' has dtype int64" in line and "'blocks.0.attn1.norm_q.weight' has dtype bool" in line
+    )

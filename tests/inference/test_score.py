@@ -14,6 +14,7 @@ from conftest import fill_zero_leaves
 from data_pipeline import synthetic
 from tau0_jax import cli, configs, sharding
 from tau0_jax.configs import WindowGeometry
+from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
 from tau0_jax.models import vam
 from tau0_jax.train.checkpoint import Checkpointer
@@ -21,6 +22,9 @@ from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.state import init_state, make_tx, replace_params
 
 C, N, H = 5, 3, 12  # contexts, candidates, checkpoint horizon (12 = 2 future latents x 6 steps, the demo clock)
+# scores across batch sizes / meshes differ by float32 reassociation only: measured at most
+# 9.5e-7 absolute, 2.7e-7 relative (a few ulp) on CPU; docs/scoring.md
+BATCH_RTOL = 1e-5
 
 
 def write_checkpoint(experiment: str, run_dir, seed: int):
@@ -146,11 +150,45 @@ def test_two_devices_equals_one_device(setup, tmp_path):
     assert two["context_id"] == one["context_id"] == list(np.repeat(np.arange(100, 100 + C), N))
     assert two["candidate_id"] == one["candidate_id"] and two["candidate_kind"] == one["candidate_kind"]
     assert set(two["candidate_kind"]) == {"logged", "sampled", "perturbed"}
-    np.testing.assert_allclose(two["rcs_score"], one["rcs_score"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(two["rcs_score"], one["rcs_score"], rtol=BATCH_RTOL, atol=0)  # batch 2 vs 3
     assert np.ptp(np.asarray(two["rcs_score"]).reshape(C, N), axis=1).min() > 1e-5
     # the plot helper draws the table
     png = plots.plot_scores(two, tmp_path / "scores.png", max_contexts=3)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 2000
+
+
+@pytest.mark.slow  # compiles the scorer for batch 1 (~40-90 s on 2 shared CPU cores)
+def test_batch_size_changes_scores_only_by_rounding(setup, tmp_path):
+    """Batch sizes 1 and 3 (C=5: the last batch of 3 is padded) on one device give the same
+    table up to float32 reassociation in the batched matmuls (docs/scoring.md)."""
+    vam_cfg, vam_params = setup["vam"]
+    spec = score.ScoreSpec(K=3, part_size=2)
+    one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
+    tables = {}
+    for bs in (1, 3):
+        out = tmp_path / f"bs{bs}.parquet"
+        score.score(
+            setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=bs, mesh=one_device
+        )
+        tables[bs] = score_output.read_table(out).to_pydict()
+    assert tables[1]["context_id"] == tables[3]["context_id"] and tables[1]["candidate_id"] == tables[3]["candidate_id"]
+    np.testing.assert_allclose(tables[3]["rcs_score"], tables[1]["rcs_score"], rtol=BATCH_RTOL, atol=0)
+
+
+def test_every_random_draw_is_the_same_for_every_context_in_any_batch(setup):
+    """RCS times and noises, the future noise of the action-only cache and the ACVS rollout
+    noise are keyed by the run's seed alone: a context sees the same draws whatever batch,
+    place in it or padding it is scored with."""
+    vam_cfg = setup["vam"][0]
+    key = jax.random.key(0)
+    latents = jnp.asarray(setup["batch"]["context_latents"], jnp.float32)
+    alone, batched = rcs.future_noise(vam_cfg, key, latents[3:4]), rcs.future_noise(vam_cfg, key, latents)
+    assert all(np.array_equal(np.asarray(batched[i]), np.asarray(alone[0])) for i in range(C))
+    assert rcs.rcs_noise(vam_cfg, key, 3).shape == (3, vam_cfg.action.horizon, vam_cfg.action.action_dim)
+    acvs_cfg = configs.ACVSConfig.tiny()
+    z3, r3 = acvs_inference.rollout_noise(acvs_cfg, key, latents[3])
+    z0, r0 = acvs_inference.rollout_noise(acvs_cfg, key, latents[0])
+    assert np.array_equal(np.asarray(z3), np.asarray(z0)) and np.array_equal(np.asarray(r3), np.asarray(r0))
 
 
 @pytest.mark.slow

@@ -262,3 +262,44 @@ def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
     for s in range(resume + 1, end + 1):
         for k in keys:
             assert resumed[s][k] == uninterrupted[s][k], (s, k, resumed[s][k], uninterrupted[s][k])
+
+
+def test_async_saves_report_each_commit_and_never_overlap(tmp_path, monkeypatch, capsys):
+    """A tiny run saving every step asynchronously: every save is reported when it commits
+    (with its time), and each save starts only after the previous one committed."""
+    from tau0_jax.train import loop
+
+    made = []
+
+    class Recording(Checkpointer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+            self.busy_at_save = []  # was a save still in flight when orbax was asked for the next?
+            orbax_save = self.manager.save
+
+            def save(step, *a, **k):
+                self.busy_at_save.append(self.manager.is_saving_in_progress())
+                return orbax_save(step, *a, **k)
+
+            self.manager.save = save
+
+    monkeypatch.setattr(loop, "Checkpointer", Recording)
+    cfg = replace_train(
+        mlp_experiment(),
+        steps=6,
+        run_dir=str(tmp_path / "run"),
+        checkpoint_every=1,
+        async_checkpointing=True,
+        tensorboard=False,
+        log_every=100,
+        progress_bar=False,
+    )
+    assert train(cfg)["checkpoint_step"] == 6
+    out = capsys.readouterr().out
+    (ckpt,) = made
+    assert [c["step"] for c in ckpt.commits] == [1, 2, 3, 4, 5, 6]
+    for c in ckpt.commits:
+        assert f"checkpoint {c['step']} committed in {c['seconds']:.2f} s ({c['blocking_s']:.2f} s blocking" in out
+        assert 0 <= c["blocking_s"] <= c["seconds"]
+    assert ckpt.busy_at_save == [False] * 6 and ckpt.max_in_flight == 1
