@@ -4,7 +4,7 @@ Same corpus as VAM pre-training plus the rollout/failure windows, which supervis
 (dense, negative) reward; egocentric clips supervise video only (DESIGN.md §2 source rules).
 Global batch 12,288, AdamW 5e-5 (paper appendix). The paper gives no failure-data hours: the
 failure weight 2.0 K h-equivalents is our choice. Mesh, micro-batching and geometry as in
-vam_pretrain_5p5b (experiments.pod: M = 2 memory frames, H_v = 5, H_a = 30 in 5 action
+vam_pretrain_5p5b (experiments.pod: M = 2 memory frames where VAM has none, H_v = 5, H_a = 30 in 5 action
 blocks of 6).
 """
 

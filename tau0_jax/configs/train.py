@@ -129,7 +129,7 @@ class TrainConfig:
     async_checkpointing: bool = True
     resume: bool = True  # continue from the latest complete checkpoint in run_dir
     init_from: str | None = None  # earlier VAM/ACVS run dir or checkpoint step dir: all params
-    init_video_from: str | None = None  # converted Wan orbax checkpoint -> params["video"]
+    init_video_from: str | None = None  # converted Wan checkpoint or a VAM/ACVS run -> params["video"]
     log_every: int = 10
     tensorboard: bool = True
     progress_bar: bool | None = None  # None: when stdout is a terminal

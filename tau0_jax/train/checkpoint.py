@@ -284,6 +284,25 @@ class Checkpointer:
         self.manager.close()
 
 
+def _params_dir(path: str | os.PathLike) -> tuple[epath.Path, bool]:
+    """(the orbax params directory `path` names, whether it is a training run's params)."""
+    path = epath.Path(path).absolute()
+    if not path.exists():
+        raise FileNotFoundError(f"init checkpoint {path} does not exist")
+    if (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
+    if (path / "params").is_dir():  # one step of a run
+        return path / "params", True
+    if any(p.name.isdigit() for p in path.iterdir()):  # a run's checkpoints dir
+        reader = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True))
+        steps = reader.all_steps()
+        reader.close()
+        if not steps:
+            raise FileNotFoundError(f"{path}: no complete checkpoint")
+        return path / str(max(steps)) / "params", True
+    return path, False
+
+
 def restore_params(path: str | os.PathLike, abstract_params: Any) -> Any:
     """Params for initialisation from `path`, restored into the shardings of `abstract_params`.
 
@@ -291,22 +310,31 @@ def restore_params(path: str | os.PathLike, abstract_params: Any) -> Any:
     dir, one step dir of it (`.../checkpoints/1000`), or a plain orbax PyTree checkpoint of
     a params tree (e.g. a converted Wan checkpoint written with `ocp.StandardCheckpointer`).
     """
-    path = epath.Path(path).absolute()
-    if not path.exists():
-        raise FileNotFoundError(f"init checkpoint {path} does not exist")
-    if (path / "checkpoints").is_dir():
-        path = path / "checkpoints"
-    if (path / "params").is_dir():  # one step of a run
-        path = path / "params"
-    elif any(p.name.isdigit() for p in path.iterdir()):  # a run's checkpoints dir
-        reader = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True))
-        steps = reader.all_steps()
-        reader.close()
-        if not steps:
-            raise FileNotFoundError(f"{path}: no complete checkpoint")
-        path = path / str(max(steps)) / "params"
+    path, _ = _params_dir(path)
     with ocp.StandardCheckpointer() as ckptr:
         try:
             return ckptr.restore(path, abstract_params)
         except (ValueError, KeyError) as e:
             raise ValueError(f"{path}: parameters do not match the model's: {e}") from e
+
+
+def restore_video_params(path: str | os.PathLike, abstract_video: Any) -> Any:
+    """The video branch for `train.init_video_from`: from a converted Wan checkpoint (a plain
+    params tree) or from a VAM/ACVS training run (or one of its steps), whose `params["video"]`
+    alone is read (orbax partial restore), so ACVS can start from the VAM backbone (the
+    paper's shared backbone) without reading the action branch."""
+    path, is_run = _params_dir(path)
+    if not is_run:
+        return restore_params(path, abstract_video)
+    restore_args = ocp.checkpoint_utils.construct_restore_args(abstract_video)
+    with ocp.PyTreeCheckpointer() as ckptr:
+        try:
+            tree = ckptr.restore(
+                path,
+                args=ocp.args.PyTreeRestore(
+                    item={"video": abstract_video}, restore_args={"video": restore_args}, partial_restore=True
+                ),
+            )
+        except (ValueError, KeyError) as e:
+            raise ValueError(f"{path}: its params['video'] do not match the model's video branch: {e}") from e
+    return tree["video"]

@@ -1,0 +1,32 @@
+"""Every launch config in experiments/ builds, and its loader window matches its model
+(VAM: the current latent only, paper Eq. 1; ACVS: its memory, Eq. 3)."""
+
+import importlib
+from pathlib import Path
+
+import pytest
+
+from tau0_jax.configs import ACVSConfig, VAMConfig
+
+NAMES = sorted(
+    p.stem for p in (Path(__file__).resolve().parent.parent / "experiments").glob("*.py") if p.stem != "__init__"
+)
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if n not in ("pod", "eval_metaworld")])
+def test_experiment_config_builds_and_its_window_fits_the_model(name):
+    module = importlib.import_module(f"experiments.{name}")
+    cfg = module.config()
+    assert cfg.name
+    if cfg.data is not None and isinstance(cfg.model, VAMConfig | ACVSConfig):
+        g = cfg.data.geometry
+        assert g.n_context == cfg.model.n_context, name
+        assert g.future_frames == cfg.model.future_frames, name
+
+
+def test_paper_pairing_in_the_pod_experiments():
+    vam = importlib.import_module("experiments.vam_pretrain_5p5b").config()
+    acvs = importlib.import_module("experiments.acvs_pretrain_5b").config()
+    post = importlib.import_module("experiments.acvs_posttrain").config()
+    assert vam.model.n_context == 1 and acvs.model.n_context == 3
+    assert post.train.init_video_from == "runs/vam_posttrain"
