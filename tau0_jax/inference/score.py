@@ -82,7 +82,9 @@ def _score_batch(vam_cfg, vam_params, acvs_cfg, acvs_params, batch: dict, mesh, 
     candidates = put(batch["candidates"].astype(np.float32))
     key = jax.random.key(spec.seed)
     with sharding.use_mesh(mesh):
-        scores = rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=spec.K, rng=key, grid=spec.grid)
+        scores = rcs.rcs_scores(
+            vam_cfg, vam_params, ttc.vam_context(vam_cfg, context), candidates, K=spec.K, rng=key, grid=spec.grid
+        )
         values = None
         if acvs_cfg is not None:
             _, _, values = ttc.rollout_values(
@@ -135,15 +137,17 @@ def score(
         mesh = sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1, tensor=1), devices=jax.local_devices())
     shards = int(np.prod([mesh.shape[a] for a in sharding.BATCH_AXES]))
     batch_size = -(-max(batch_size, 1) // shards) * shards
-    expect_ctx = (vam_cfg.n_context,)
-    if inp.shapes["context_latents"][:1] != expect_ctx or inp.shapes["candidates"][1:] != (
+    # the contexts may carry ACVS's longer memory; each model reads its last n_context frames
+    need_ctx = max(vam_cfg.n_context, 0 if acvs_cfg is None else acvs_cfg.n_context)
+    if inp.shapes["context_latents"][0] < need_ctx or inp.shapes["candidates"][1:] != (
         vam_cfg.action.horizon,
         vam_cfg.action.action_dim,
     ):
+        acvs_note = "" if acvs_cfg is None else f", ACVS n_context={acvs_cfg.n_context}"
         raise ValueError(
             f"{inp.path}: context_latents {inp.shapes['context_latents']} / candidates "
-            f"{inp.shapes['candidates']} do not match the VAM (n_context={vam_cfg.n_context}, "
-            f"H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim})"
+            f"{inp.shapes['candidates']} do not match the models (VAM n_context={vam_cfg.n_context}{acvs_note}: "
+            f"at least {need_ctx} context frames; H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim})"
         )
     vam_params = params_on_mesh("vam", vam_cfg, vam_params, mesh)
     if acvs_cfg is not None:

@@ -38,17 +38,30 @@ def build_input_from_shards(
 
     loader_cfg: a data_pipeline.loader.LoaderConfig whose geometry matches vam_cfg (e.g. the
     training experiment's, with `shard_dirs` pointing at held-out shards and `weights`
-    choosing the sources); windows `first_context .. first_context + num_contexts − 1` of its
+    choosing the sources); its memory may be longer than VAM's (give ACVS's geometry when
+    ACVS scores the input too: the contexts then carry ACVS's memory, and VAM reads the last
+    `vam_cfg.n_context` frames of each); windows `first_context .. first_context + num_contexts − 1` of its
     (shuffled, mixed) sample stream become the contexts. Noise only touches observed dims.
     """
-    n_ctx, g = vam_cfg.n_context, loader_cfg.geometry
-    if (g.n_context, g.future_frames, g.action_horizon) != (n_ctx, vam_cfg.future_frames, vam_cfg.action.horizon) or (
-        vam_cfg.action.action_dim,
-        vam_cfg.action.state_dim,
-    ) != (ACTION_DIM, STATE_DIM):
+    g = loader_cfg.geometry
+    # the window may hold more memory than VAM reads (ACVS's, paper Eq. 3): VAM takes the last frames
+    n_ctx = g.n_context
+    if (
+        n_ctx < vam_cfg.n_context
+        or (g.future_frames, g.action_horizon)
+        != (
+            vam_cfg.future_frames,
+            vam_cfg.action.horizon,
+        )
+        or (
+            vam_cfg.action.action_dim,
+            vam_cfg.action.state_dim,
+        )
+        != (ACTION_DIM, STATE_DIM)
+    ):
         raise ValueError(
             f"loader geometry (n_context={g.n_context}, H_v={g.future_frames}, H_a={g.action_horizon}, "
-            f"A={ACTION_DIM}, S={STATE_DIM}) does not match the VAM (n_context={n_ctx}, "
+            f"A={ACTION_DIM}, S={STATE_DIM}) does not match the VAM (n_context={vam_cfg.n_context} or more, "
             f"H_v={vam_cfg.future_frames}, H_a={vam_cfg.action.horizon}, A={vam_cfg.action.action_dim}, "
             f"S={vam_cfg.action.state_dim})"
         )
@@ -76,7 +89,7 @@ def build_input_from_shards(
             sampled, _ = ttc.propose(
                 vam_cfg,
                 vam_params,
-                batch_context(one),
+                ttc.vam_context(vam_cfg, batch_context(one)),
                 jax.random.fold_in(key, i),
                 num_candidates=num_sampled,
                 num_steps=num_steps,

@@ -46,6 +46,7 @@ __all__ = [
     "rectify",
     "rollout_values",
     "select_action",
+    "vam_context",
 ]
 
 
@@ -95,13 +96,30 @@ def propose(
     return candidates, cache
 
 
+def vam_context(vam_cfg: VAMConfig, context: Context) -> Context:
+    """The context VAM conditions on: the last `vam_cfg.n_context` of the given context frames.
+
+    A decision's context holds as many frames as the longer-memory model needs: with the
+    paper's pairing VAM sees the current observation only (Eq. 1, F_θ(o_t, p, s_t)) and ACVS
+    its memory o_{t−M:t} too (Eq. 3), so VAM takes the last frame of ACVS's memory."""
+    n = context.context_latents.shape[1]
+    if n < vam_cfg.n_context:
+        raise ValueError(f"VAM needs {vam_cfg.n_context} context frames, the context has {n}")
+    if n == vam_cfg.n_context:
+        return context
+    return context._replace(context_latents=context.context_latents[:, n - vam_cfg.n_context :])
+
+
 def acvs_context(vam_cfg: VAMConfig, acvs_cfg: ACVSConfig, context: Context) -> jax.Array:
-    """The ACVS context latents: the last `acvs_cfg.n_context` of VAM's context frames
-    (both models see memory frames then the current observation, in time order)."""
-    if acvs_cfg.n_context > vam_cfg.n_context:
+    """The ACVS context latents: the last `acvs_cfg.n_context` of the decision's context frames
+    (both models see memory frames then the current observation, in time order; the context
+    may be longer than VAM's own, see `vam_context`)."""
+    n = context.context_latents.shape[1]
+    if acvs_cfg.n_context > n:
         raise ValueError(
-            f"ACVS needs {acvs_cfg.n_context} context frames, VAM's context has "
-            f"{vam_cfg.n_context}; give VAM at least as many memory frames"
+            f"ACVS needs {acvs_cfg.n_context} context frames (memory {acvs_cfg.memory_frames} + current), "
+            f"the context has {n}; give the decision ACVS's memory (VAM takes the last "
+            f"{vam_cfg.n_context} of them)"
         )
     if (acvs_cfg.future_frames, acvs_cfg.action_horizon) != (vam_cfg.future_frames, vam_cfg.action.horizon):
         raise ValueError(
@@ -110,7 +128,7 @@ def acvs_context(vam_cfg: VAMConfig, acvs_cfg: ACVSConfig, context: Context) -> 
         )
     if acvs_cfg.action_dim != vam_cfg.action.action_dim:
         raise ValueError(f"ACVS action_dim={acvs_cfg.action_dim} != VAM action_dim={vam_cfg.action.action_dim}")
-    return context.context_latents[:, vam_cfg.n_context - acvs_cfg.n_context :]
+    return context.context_latents[:, n - acvs_cfg.n_context :]
 
 
 @functools.partial(jax.jit, static_argnames=("vam_cfg", "acvs_cfg", "num_steps"))
@@ -194,6 +212,7 @@ def select_action(
             "(use rcs.rcs_scores / inference.score for batches)"
         )
     r_propose, r_rcs, r_acvs, r_lar = jax.random.split(rng, 4)
+    full_context, context = context, vam_context(vam_cfg, context)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     candidates, cache = _timed(
@@ -244,7 +263,7 @@ def select_action(
         rollout_values,
         acvs_cfg,
         acvs_params,
-        context,
+        full_context,
         candidates,
         r_acvs,
         vam_cfg=vam_cfg,

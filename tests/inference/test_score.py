@@ -83,7 +83,7 @@ def test_input_round_trip(setup, tmp_path):
             np.testing.assert_array_equal(got[k], np.asarray(batch[k])[1:4].astype(got[k].dtype))
         inp.close()
     bad = dict(batch, candidates=batch["candidates"][:, :, :-1])
-    with pytest.raises(ValueError, match="do not match the VAM"):
+    with pytest.raises(ValueError, match="do not match the models"):
         score.score(
             score_input.write_input(tmp_path / "bad.npz", bad),
             tmp_path / "out.parquet",
@@ -315,3 +315,40 @@ def test_build_input_from_shards(tmp_path):
     assert np.all(noise[:, :, mask[0] == 0] == 0) and 0.3 < noise[:, :, mask[0] > 0].std() < 0.7
     assert np.abs(got["candidates"][:, 1] - logged).max() > 1e-3  # the VAM sample is not the log
     assert got["context_latents"].shape[1:] == (vam_cfg.n_context, 4, 8, vam_cfg.video.in_channels)
+
+
+def test_contexts_may_carry_acvs_memory_that_vam_does_not_read(setup, tiny_acvs, tmp_path):
+    """#17: with VAM on the current latent and ACVS on its memory, one input holds ACVS's
+    frames; VAM's scores equal those of an input holding VAM's frames only."""
+    vam_cfg, vam_params = setup["vam"]
+    acvs_cfg, acvs_params = tiny_acvs
+    long_acvs = dataclasses.replace(acvs_cfg, memory_frames=vam_cfg.n_context)  # one frame more than VAM
+    batch = setup["batch"]
+    older = np.random.default_rng(5).standard_normal(batch["context_latents"][:, :1].shape)
+    longer = dict(batch, context_latents=np.concatenate([older, batch["context_latents"]], axis=1))
+    path = score_input.write_input(tmp_path / "long.npz", longer)
+    spec = score.ScoreSpec(K=2, part_size=8, acvs_num_steps=2)
+    score.score(setup["input"], tmp_path / "short", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=5)
+    score.score(
+        path,
+        tmp_path / "long",
+        vam_cfg=vam_cfg,
+        vam_params=vam_params,
+        acvs_cfg=long_acvs,
+        acvs_params=acvs_params,
+        spec=spec,
+        batch_size=5,
+    )
+    short, long = (score_output.read_table(tmp_path / n).to_pydict() for n in ("short", "long"))
+    np.testing.assert_array_equal(short["rcs_score"], long["rcs_score"])
+    assert np.all(np.isfinite(long["acvs_value"]))
+    with pytest.raises(ValueError, match="ACVS n_context=3: at least 3 context frames"):
+        score.score(
+            setup["input"],
+            tmp_path / "x",
+            vam_cfg=vam_cfg,
+            vam_params=vam_params,
+            acvs_cfg=long_acvs,
+            acvs_params=acvs_params,
+            spec=spec,
+        )

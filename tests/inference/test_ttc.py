@@ -5,6 +5,7 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from inference_helpers import make_context
@@ -101,3 +102,30 @@ def test_calibrate_gamma():
         ttc.calibrate_gamma(scores, 1.5)
     with pytest.raises(ValueError, match="non-finite"):
         ttc.calibrate_gamma(np.array([0.0, np.nan]), 0.5)
+
+
+def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):
+    """Paper pairing (#17): VAM conditions on the current observation, ACVS on its memory too;
+    one decision context holds ACVS's frames and VAM takes the last of them."""
+    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    long_acvs = dataclasses.replace(acvs_cfg, memory_frames=vam_cfg.n_context)  # one frame more than VAM
+    older = context.context_latents[:, :1] + 0.5
+    longer = context._replace(context_latents=jnp.concatenate([older, context.context_latents], axis=1))
+    rng = jax.random.key(8)
+    _, plain = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)
+    _, rec = ttc.select_action(vam_cfg, vam_params, longer, rng, ttc=TTC)
+    np.testing.assert_array_equal(rec.candidates, plain.candidates)  # VAM never saw the older frame
+    np.testing.assert_array_equal(rec.scores, plain.scores)
+    lar = dataclasses.replace(TTC, gamma=math.inf)
+    _, rec = ttc.select_action(vam_cfg, vam_params, longer, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params)
+    assert rec.branch == "lar" and rec.J.shape == (3,)
+    # ACVS did read the older frame: its rollouts change with it
+    changed = longer._replace(context_latents=longer.context_latents.at[:, 0].add(1.0))
+    _, other = ttc.select_action(
+        vam_cfg, vam_params, changed, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params
+    )
+    assert np.abs(other.rollouts - rec.rollouts).max() > 1e-5
+    with pytest.raises(ValueError, match="ACVS needs 3 context frames"):
+        ttc.select_action(vam_cfg, vam_params, context, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params)
+    with pytest.raises(ValueError, match="VAM needs 2 context frames"):
+        ttc.vam_context(vam_cfg, context._replace(context_latents=context.context_latents[:, 1:]))
