@@ -1,0 +1,124 @@
+"""experiments/eval_metaworld.py without the simulator or training: the stage runner's
+records and resume rules, the diagnostics of recorded decisions, the table and its paste
+into a README (the benchmark itself is run by hand: `python -m experiments.eval_metaworld`)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments import eval_metaworld as em
+
+
+def _stages(calls: list[str]):
+    def make(name: str, output: str):
+        def run(b: em.Bench) -> None:
+            calls.append(name)
+            p = b.path(output)
+            n = int(p.read_text()) + 1 if p.exists() else 1  # a resuming stage continues what is there
+            p.write_text(str(n))
+            b.info["n"] = n
+
+        return run
+
+    return (
+        em.Stage("demos", "first", ("a.txt",), make("demos", "a.txt")),
+        em.Stage("train", "second, resumes", ("b.txt",), make("train", "b.txt"), resumes=True),
+        em.Stage("report", "third", ("c.txt",), make("report", "c.txt")),
+    )
+
+
+def test_stages_are_recorded_skipped_and_redone(tmp_path, capsys):
+    calls: list[str] = []
+    stages = _stages(calls)
+    records = em.run_stages(tmp_path, em.QUICK, stages=stages)
+    assert calls == ["demos", "train", "report"] and set(records) == {"demos", "train", "report"}
+    assert all(r["seconds"] >= 0 and r["sizes"] == "quick" for r in records.values())
+
+    calls.clear()
+    em.run_stages(tmp_path, em.QUICK, stages=stages)  # everything done: nothing runs
+    assert calls == []
+
+    # an interrupted resuming stage (no record, partial output) continues; later stages redo
+    em.record_path(tmp_path, "train").unlink()
+    calls.clear()
+    records = em.run_stages(tmp_path, em.QUICK, stages=stages)
+    assert calls == ["train", "report"] and records["train"]["n"] == 2 and records["report"]["n"] == 1
+
+    # a redone earlier stage cleans the later ones (their inputs changed), resuming or not
+    calls.clear()
+    records = em.run_stages(tmp_path, em.QUICK, stages=stages, only=("demos", "train"), force=True)
+    assert calls == ["demos", "train"] and records["train"]["n"] == 1
+
+    with pytest.raises(SystemExit, match="holds a 'quick' run"):
+        em.run_stages(tmp_path, em.FULL, stages=stages)
+
+
+def _bench_dir(tmp_path):
+    """An out dir as the eval stage leaves it, for one scored variant (2 tasks x 3 episodes)."""
+    tasks, episodes = ("reach-v3", "drawer-open-v3"), 3
+    sizes = dict(json.loads(json.dumps(em.QUICK.__dict__)), tasks=list(tasks), episodes=episodes)
+    (tmp_path / ".bench").mkdir(parents=True)
+    (tmp_path / ".bench" / "sizes.json").write_text(json.dumps(sizes))
+    decisions, detail = {}, {}
+    for ti, task in enumerate(tasks):
+        decisions[task], detail[task] = [], []
+        for e in range(episodes):
+            level = ti * episodes + e  # episode mean best S_RCS grows with the index
+            ep = [
+                {"branch": "lar" if k == 0 else "rcs", "best": 1, "scores": [0.1, 0.2 + level, 0.0, 0.1]}
+                | ({"J": [0.5, 0.7, 0.6, 0.4 + level]} if k == 0 else {})
+                for k in range(2)
+            ]
+            decisions[task].append(ep)
+            detail[task].append({"success": level >= 3, "latency_s": [0.2, 0.3]})
+    rate = {"episodes": 3, "successes": 1, "success_rate": 1 / 3, "ci95": [0.06, 0.79]}
+    results = {
+        "seconds": 1.0,
+        "variants": {
+            "vam-rcs-acvs-lar": {
+                "overall": {**rate, "episodes": 6, "successes": 3, "success_rate": 0.5},
+                "latency": {"n": 12, "mean_s": 0.25, "p95_s": 0.4},
+                "tasks": {t: {**rate, "episodes_detail": detail[t]} for t in tasks},
+            }
+        },
+    }
+    d = tmp_path / "eval" / "vam-rcs-acvs-lar"
+    d.mkdir(parents=True)
+    (d / "decisions.json").write_text(json.dumps(decisions))
+    (d / "results.json").write_text(json.dumps(results))
+    (d / "status.json").write_text(json.dumps({"built_by": "test", "acvs": True}))
+    return decisions, results
+
+
+def test_diagnostics_of_recorded_decisions(tmp_path):
+    decisions, results = _bench_dir(tmp_path)
+    dg = em.diagnostics_of(decisions, results)
+    assert dg["decisions"] == 12 and dg["lar_decisions"] == 6 and dg["lar_rate"] == 0.5
+    assert dg["rcs"]["chosen_mean"] > dg["rcs"]["rejected_mean"]
+    assert dg["rcs"]["rejected_mean"] == pytest.approx(0.2 / 3)
+    assert dg["acvs_value"]["decisions"] == 6 and dg["acvs_value"]["spread_across_contexts"] > 0
+    bins = dg["success_by_best_rcs"]
+    assert [b["episodes"] for b in bins] == [2, 2, 2] and [b["successes"] for b in bins] == [0, 1, 2]
+    assert bins[0]["best_rcs_to"] < bins[2]["best_rcs_from"]
+
+
+def test_report_and_readme_paste(tmp_path):
+    _bench_dir(tmp_path)
+    b = em.Bench(tmp_path, em.QUICK)
+    em.stage_diagnostics(b)
+    em.stage_report(b)
+    table = (tmp_path / "BENCHMARK.md").read_text()
+    assert "| VAM + RCS + ACVS + LAR | 1/3 (33 %)" in table and "6/12 (50 %)" in table
+    assert "| VAM + CFG | — | — | not available until #19 lands" in table
+    assert "| random actions | — | — | not evaluated" in table
+    readme = tmp_path / "README.md"
+    readme.write_text("# Experiments\n\ntext\n")
+    em.paste_into_readme(tmp_path, readme)  # appended
+    readme.write_text(readme.read_text() + "\n## Later\n\nkept\n")
+    em.paste_into_readme(tmp_path, readme)  # replaces the first, up to the next section
+    text = readme.read_text()
+    assert text.count(em.README_HEADING) == 1 and text.index(em.README_HEADING) < text.index("## Later")
+    assert "python -m experiments.eval_metaworld --out runs/eval_metaworld --quick" in text
+    assert text.endswith("## Later\n\nkept\n")
