@@ -28,6 +28,17 @@ frames are clean context (memory frames + the current observation); the rest are
 | reward_mask      | [B, H_a]          | float32 | 1 where a reward label exists                                      |
 | source           | [B]               | int32   | index into SOURCES                                                 |
 | embodiment       | [B]               | int32   | index into the embodiment table of the schema                      |
+| sample_id        | [B, 2]            | int32   | (global batch index, position in the global batch): the sample's   |
+|                  |                   |         | place in the run's sample stream (see below)                       |
+
+`sample_id` keys each sample's training randomness (`tau0_jax.losses.sample_keys`: noise
+and flow times are `fold_in(step key, sample_id)`), so the draws of a sample do not depend
+on how many processes assemble the batch or how micro-batches split it. Batch b of a run
+holds the mixture positions b·B_global … (b+1)·B_global − 1; sample_id is (b, position −
+b·B_global), two int32 words so neither overflows before 2^31 steps or a 2^31-sample
+batch. The loader and `tau0_jax.train.data.SyntheticSource` write it; a batch without it
+(hand-made batches, old inputs) is still accepted by `check_batch` and the losses fall back
+to the sample's index in the array (documented there), but the train step requires it.
 
 Extra field of `data_pipeline.loader` batches (not in ALL_FIELDS; models ignore it):
 `window` [B, 4] int32 = (source id, shard set, episode index in the set, current latent),
@@ -35,6 +46,8 @@ the provenance of each sample for debugging and per-episode metrics.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 SOURCES: tuple[str, ...] = ("robot", "umi", "ego", "failure")
 SOURCE_ID = {name: i for i, name in enumerate(SOURCES)}
@@ -53,9 +66,18 @@ FLOAT_FIELDS = (
     "rewards",
     "reward_mask",
 )
-INT_FIELDS = ("source", "embodiment")
+INT_FIELDS = ("source", "embodiment", "sample_id")
 ALL_FIELDS = FLOAT_FIELDS + INT_FIELDS
+OPTIONAL_FIELDS = ("sample_id",)  # only training needs it (see the module docstring)
 LOADER_EXTRA_FIELDS = ("window",)
+
+
+def sample_ids(batch_index: int, positions) -> np.ndarray:
+    """[n, 2] int32 sample ids (batch_index, position) for positions [n] of global batch `batch_index`."""
+    positions = np.asarray(positions, np.int64)
+    if not 0 <= batch_index < 2**31 or positions.size and not (0 <= positions.min() and positions.max() < 2**31):
+        raise ValueError(f"sample id ({batch_index}, {positions}) does not fit two int32 words")
+    return np.stack([np.full(positions.shape, batch_index, np.int64), positions], axis=-1).astype(np.int32)
 
 
 def batch_shapes(
@@ -89,16 +111,17 @@ def batch_shapes(
         "reward_mask": (B, action_horizon),
         "source": (B,),
         "embodiment": (B,),
+        "sample_id": (B, 2),
     }
 
 
 def check_batch(batch: dict, expected: dict[str, tuple[int, ...]] | None = None) -> None:
     """Raise a ValueError naming the field when a batch is missing a field or mis-shaped."""
-    missing = [k for k in ALL_FIELDS if k not in batch]
+    missing = [k for k in ALL_FIELDS if k not in batch and k not in OPTIONAL_FIELDS]
     if missing:
         raise ValueError(f"batch is missing fields {missing}")
     if expected is not None:
-        bad = {k: (tuple(batch[k].shape), v) for k, v in expected.items() if tuple(batch[k].shape) != v}
+        bad = {k: (tuple(batch[k].shape), v) for k, v in expected.items() if k in batch and tuple(batch[k].shape) != v}
         if bad:
             raise ValueError(
                 "batch fields with wrong shapes (got, expected): "

@@ -13,13 +13,20 @@ the iterator state is a position, not a buffer):
                                   block of positions holds each source in proportion w_s
     [process_index::process_count]
     .map(WindowDecoder)           read latents/actions/state/rewards/text, normalise, masks
+    .map_with_index(_SampleId)    sample_id = (global batch, position in it)
     .batch(global_batch_size / process_count, drop_remainder=True)      fixed shapes
     .to_iter_dataset(threads).mp_prefetch(num_workers)                  worker processes
     LoaderIterator                per-source counters, bad-record counts, checkpoint state
 
 Multi-host: process p of n takes mixture positions p, p+n, p+2n, ...; its local batch b
 holds positions (b*B_local + i)*n + p, so the n local batches of step b together are
-exactly the global batch b a single process with batch B_global would draw.
+exactly the global batch b a single process with batch B_global would draw. Every sample
+carries `sample_id` = (b, i*n + p), its position in that global batch (fields.py), which
+keys its training noise, so the n-process run computes what the 1-process run does.
+
+Workers: with `num_workers > 0` the batches are decoded in grain mp_prefetch worker
+processes, each of which exits within a second of its parent's death (`exit_with_parent`),
+so a killed training process leaves no orphaned workers.
 
 Resume: `LoaderIterator.get_state()` is a small JSON dict (grain's position plus the
 counters); save it with orbax through grain's checkpoint handler (`save_args` /
@@ -46,6 +53,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import multiprocessing
+import os
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -56,6 +67,7 @@ import numpy as np
 from absl import flags
 
 from data_pipeline import fields
+from data_pipeline.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
 from data_pipeline.fields import SOURCE_ID, SOURCES
 from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
 from data_pipeline.schema import ACTION_DIM, EMBODIMENT_ID, SLOT_OFFSET, SLOTS, STATE_DIM, VIEW_NAMES
@@ -71,6 +83,7 @@ __all__ = [
     "WindowDecoder",
     "WindowIndex",
     "device_slots",
+    "exit_with_parent",
     "restore_args",
     "save_args",
 ]
@@ -82,7 +95,7 @@ log = logging.getLogger(__name__)
 _DATA_ERRORS = (RuntimeError, ValueError, KeyError, IndexError, OSError, EOFError)
 
 ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax CheckpointManager
-_NORM_EPS = 1e-6
+_NORM_EPS = NORM_EPS  # data_pipeline.canvas owns normalisation (shared with tau0_jax.policy)
 
 
 class BadRecordError(RuntimeError):
@@ -229,19 +242,11 @@ class WindowDecoder:
         rule = SOURCE_RULES[source]
         T, (h, w, z), V = g.num_frames, lay.latent_shape, len(lay.views)
 
-        # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros
-        canvas = np.zeros((T, h, V * w, z), np.float32)
-        present = np.zeros(V, bool)
-        for i, view in enumerate(lay.views):
-            if view not in ep.latents:
-                continue
-            x = ep.latents[view]
-            if x.shape != (T, h, w, z):
-                raise BadRecordError(f"{where}: latents/{view} has shape {x.shape}, expected {(T, h, w, z)}")
-            canvas[:, :, i * w : (i + 1) * w] = x
-            present[i] = True
-        if not np.isfinite(canvas).all():
-            raise BadRecordError(f"{where}: latents are not finite")
+        # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros (data_pipeline.canvas)
+        try:
+            canvas, present = assemble_canvas(ep.latents, lay.views, (T, h, w, z))
+        except ValueError as e:
+            raise BadRecordError(f"{where}: {e}") from e
 
         uses_clock = rule.action_input or rule.state or rule.reward
         H_a = g.action_horizon
@@ -267,10 +272,10 @@ class WindowDecoder:
                     f"{int(ep.latent_step[current])}, the geometry says {steps.start}"
                 )
             shift, scale = self._norm(ep.embodiment, "action", where)
-            actions = ((ep.actions[steps] - shift) / scale).astype(np.float32)
+            actions = normalize(ep.actions[steps], shift, scale)
             action_obs = ep.action_mask[steps] > 0
             shift, scale = self._norm(ep.embodiment, "state", where)
-            state = ((ep.state[steps.start] - shift) / scale).astype(np.float32)
+            state = normalize(ep.state[steps.start], shift, scale)
             state_obs = ep.state_mask[steps.start] > 0
             rewards = ep.rewards[steps].astype(np.float32)
             reward_obs = ep.reward_mask[steps] > 0
@@ -315,9 +320,8 @@ class WindowDecoder:
 
     def _text(self, set_id: int, text_id: str) -> tuple[np.ndarray, np.ndarray]:
         L, D = self.cfg.text_len, self.layout.text_dim
-        text, mask = np.zeros((L, D), np.float32), np.zeros(L, np.float32)
         if not text_id:
-            return text, mask
+            return pad_text(None, L, D)
         key = (set_id, text_id)
         emb = self._texts.get(key)
         if emb is None:
@@ -329,9 +333,7 @@ class WindowDecoder:
             if len(self._texts) > 4096:  # bounded per-process cache of distinct instructions
                 self._texts.clear()
             self._texts[key] = emb
-        n = min(L, emb.shape[0])
-        text[:n], mask[:n] = emb[:n], 1.0
-        return text, mask
+        return pad_text(emb, L, D)  # data_pipeline.canvas, shared with the policy
 
 
 # ----------------------------------------------------------------------------------------
@@ -344,6 +346,42 @@ def _absl_flags_parsed() -> None:
     outside an absl app they are unparsed, so mark them parsed (their defaults) once."""
     if not flags.FLAGS.is_parsed():
         flags.FLAGS.mark_as_parsed()
+
+
+class _SampleId:
+    """Picklable `map_with_index`: element k of process p's stream (of n) is mixture position
+    m = k·n + p, i.e. position i·n + p of global batch b, where (b, i) = divmod(k, B_local)."""
+
+    def __init__(self, process_index: int, process_count: int, local_batch_size: int):
+        self.p, self.n, self.local = process_index, process_count, local_batch_size
+
+    def __call__(self, k: int, sample: dict) -> dict:
+        b, i = divmod(int(k), self.local)
+        sample["sample_id"] = fields.sample_ids(b, [i * self.n + self.p])[0]
+        return sample
+
+
+_PARENT_POLL_S = 0.5
+
+
+def exit_with_parent(worker_index: int = 0, worker_count: int = 1) -> None:
+    """`worker_init_fn` of the mp_prefetch workers: a daemon thread ends the worker (os._exit)
+    within `_PARENT_POLL_S` of its parent's death, so a `kill -9` of the training process
+    leaves no orphaned workers holding memory and open shards.
+
+    It polls `os.getppid()` (an orphan is re-parented, so its parent pid changes) rather than
+    using Linux's PR_SET_PDEATHSIG, which fires when the parent *thread* that started the
+    worker exits (grain starts workers from pool threads), and works on every POSIX system."""
+    del worker_index, worker_count
+    parent = multiprocessing.parent_process()
+    ppid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(_PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="tau0-exit-with-parent", daemon=True).start()
 
 
 def _stream_seed(seed: int, source_id: int) -> int:
@@ -426,17 +464,7 @@ class Loader:
 
     def _norm_table(self) -> dict:
         """embodiment -> "action"|"state" -> (shift, scale); x_normalised = (x - shift) / scale."""
-        table = {}
-        for emb, kinds in self.stats["embodiments"].items():
-            table[emb] = {}
-            for kind in ("action", "state"):
-                s = {k: np.asarray(v, np.float32) for k, v in kinds[kind].items()}
-                if self.cfg.normalization == "mean_std":
-                    shift, scale = s["mean"], s["std"] + _NORM_EPS
-                else:
-                    shift, scale = (s["q01"] + s["q99"]) / 2, (s["q99"] - s["q01"]) / 2 + _NORM_EPS
-                table[emb][kind] = (shift, scale)
-        return table
+        return norm_table(self.stats, self.cfg.normalization)  # data_pipeline.canvas, shared with the policy
 
     def _index(self, sets: list[ShardSet]) -> tuple[dict[int, WindowIndex], dict[str, float]]:
         g = self.cfg.geometry
@@ -508,8 +536,10 @@ class Loader:
         return mixed[self.process_index :: self.process_count]
 
     def samples(self) -> grain.MapDataset:
-        """This process's stream of decoded samples (fields.py, no batch dim)."""
-        return self.window_refs().map(self._decoder)
+        """This process's stream of decoded samples (fields.py, no batch dim), each with its
+        `sample_id` (fields.py: the sample's global batch and position in it)."""
+        ids = _SampleId(self.process_index, self.process_count, self.local_batch_size)
+        return self.window_refs().map(self._decoder).map_with_index(ids)
 
     def batches(self) -> grain.MapDataset:
         """Fixed-shape local batches of `global_batch_size / process_count` samples."""
@@ -524,7 +554,10 @@ class Loader:
         if cfg.num_workers > 0:
             _absl_flags_parsed()
             ds = ds.mp_prefetch(
-                grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size)
+                grain.MultiprocessingOptions(
+                    num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size
+                ),
+                worker_init_fn=exit_with_parent,
             )
         return LoaderIterator(iter(ds), self.weights)
 

@@ -11,13 +11,19 @@ Per-source metrics use the same ratio restricted to the samples of one source
 (`data_pipeline.fields.SOURCES`): `"{term}/{source}"`. The overall term is the ratio of the
 batch sums (not the mean of per-source ratios), so it is exactly what the optimiser sees.
 
+Randomness is per sample: every noise level and noise tensor of sample i is drawn from
+fold_in(rng, sample_id_i) (`sample_keys`; `sample_id` in data_pipeline.fields), never from
+one draw over the [B] array, so a sample's draws do not depend on where in the assembled
+batch it sits (process count, micro-batch split).
+
     masked_mean(x, mask)                       -> scalar
     masked_mse(pred, target, mask)             -> scalar
     per_sample_sums(x, mask)                   -> (num [B], den [B])
     source_metrics(name, num, den, source)     -> {"name": ., "name/robot": ., ...}
     masked_mse_term(name, pred, target, mask, source) -> (scalar, metrics)
     video_term(pred, target, video_mask, source)           -> (scalar, metrics)  canvas latents
-    sample_vam_times(cfg, rng, B, T)           -> (regime [B], u_z [B, T], u_a [B])
+    sample_keys(rng, batch)                    -> [B] keys, fold_in(rng, sample_id) per sample
+    sample_vam_times(cfg, keys [B], T)         -> (regime [B], u_z [B, T], u_a [B])
     vam_loss(cfg, params, batch, rng)          -> (loss, metrics)   (paper Eq. 2, L_VAM)
     acvs_loss(cfg, params, batch, rng)         -> (loss, metrics)   (paper §5, L_ACVS)
     mlp_regression_loss(cfg, params, batch, rng) -> (loss, metrics)   the test MLP's regression
@@ -105,6 +111,13 @@ def masked_mse_term(
     pred, target: [B, ...]; mask broadcasts to them (leading dims); source: [B].
     """
     num, den = per_sample_sums(_masked_square_error(pred, target, mask), mask)
+    return term_from_sums(name, num, den, source)
+
+
+def term_from_sums(
+    name: str, num: jax.Array, den: jax.Array, source: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """A loss term from per-sample sums [B]: (Σ num / Σ den, its per-source metrics and weight)."""
     metrics = source_metrics(name, num, den, source)
     metrics[f"{name}/weight"] = jnp.sum(den)
     return metrics[name], metrics
@@ -124,24 +137,59 @@ def video_term(
 # VAM (paper §4.3, Eq. 2)
 # ----------------------------------------------------------------------------------------
 
-REGIMES = ("independent", "action_only", "clean_future")
+REGIMES = ("independent", "action_only", "clean_future", "tied")
 
 
-def sample_vam_times(cfg: VAMConfig, rng: jax.Array, batch_size: int, num_frames: int):
+def sample_keys(rng: jax.Array, batch: dict) -> jax.Array:
+    """One PRNG key per sample: fold_in(fold_in(rng, b), i) for sample_id (b, i) [B, 2].
+
+    Keyed by the sample's place in the run's sample stream (data_pipeline.fields), a
+    sample's noise and flow times are the same whatever the process count or micro-batch
+    split. A batch without `sample_id` (hand-made batches, old inputs; the train step
+    requires it) falls back to (0, index in this array): deterministic, but dependent on
+    the array's layout."""
+    ids = batch.get("sample_id")
+    if ids is None:
+        b = batch["latents"].shape[0]
+        ids = jnp.stack([jnp.zeros(b, jnp.int32), jnp.arange(b, dtype=jnp.int32)], axis=-1)
+    ids = jax.lax.bitcast_convert_type(jnp.asarray(ids, jnp.int32), jnp.uint32)
+    if ids.ndim != 2 or ids.shape[1] != 2:
+        raise ValueError(f"sample_id has shape {tuple(ids.shape)}, expected [B, 2]")
+    return jax.vmap(lambda w: jax.random.fold_in(jax.random.fold_in(rng, w[0]), w[1]))(ids)
+
+
+def _regime_probs(cfg: VAMConfig) -> jax.Array:
+    """regime_probs over REGIMES; a 3-entry config (before the tied regime) has tied = 0."""
+    p = tuple(cfg.regime_probs) + (0.0,) * (len(REGIMES) - len(cfg.regime_probs))
+    return jnp.asarray(p, jnp.float32)
+
+
+def sample_vam_times(cfg: VAMConfig, keys: jax.Array, num_frames: int):
     """Per-sample training noise levels under the regime mixture of VAMConfig.
 
-    Returns (regime [B] int in REGIMES order, u_z [B, T], u_a [B]): context frames u_z = 0;
-    future frames u_z ~ cfg.video_time (independent), 1 (action-only) or 0 (clean future);
-    u_a ~ cfg.action.time in every regime.
+    keys: [B] per-sample keys (`sample_keys`). Returns (regime [B] int in REGIMES order,
+    u_z [B, T], u_a [B]): context frames u_z = 0; u_a ~ cfg.action.time in every regime;
+    future frames u_z ~ cfg.video_time (independent), 1 (action-only), 0 (clean future) or
+    u_a (tied: video and actions at one noise level, as `inference.vam.sample_rollout`
+    denoises them).
     """
-    r_regime, r_z, r_a = jax.random.split(rng, 3)
-    regime = jax.random.choice(r_regime, len(REGIMES), (batch_size,), p=jnp.asarray(cfg.regime_probs))
-    u_sampled = flow.sample_time(r_z, (batch_size,), cfg.video_time)
-    u_future = jnp.select([regime == 0, regime == 1], [u_sampled, jnp.ones_like(u_sampled)], 0.0)
+    probs = _regime_probs(cfg)
     is_future = jnp.arange(num_frames) >= cfg.n_context
-    u_z = jnp.where(is_future[None, :], u_future[:, None], 0.0)
-    u_a = flow.sample_time(r_a, (batch_size,), cfg.action.time)
-    return regime, u_z, u_a
+
+    def one(key):
+        r_regime, r_z, r_a = jax.random.split(key, 3)
+        regime = jax.random.choice(r_regime, len(REGIMES), (), p=probs)
+        u_sampled = flow.sample_time(r_z, (), cfg.video_time)
+        u_a = flow.sample_time(r_a, (), cfg.action.time)
+        u_future = jnp.select([regime == 0, regime == 1, regime == 3], [u_sampled, jnp.ones_like(u_sampled), u_a], 0.0)
+        return regime, jnp.where(is_future, u_future, 0.0), u_a
+
+    return jax.vmap(one)(keys)
+
+
+def _normal_per_sample(keys: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """[B, *shape] standard normals, sample i drawn from keys[i] alone."""
+    return jax.vmap(lambda k: jax.random.normal(k, shape, jnp.float32))(keys)
 
 
 def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -152,27 +200,31 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     state_mask = 0 (inside the model), canvas columns of absent views (inside the model).
     The video term covers future frames × present views × video_mask and is masked for
     clean-future (LAR-regime) samples; the action term is action_loss_mask-weighted.
-    Metrics: loss, video, action (overall and "/<source>"), the regime fractions.
+    Each sample's regime, times and noise come from its own key (`sample_keys`).
+    Metrics: loss, video, action (overall and "/<source>"), the regime fractions
+    "regime/<r>", and the action term per regime, "action_loss/<r>" (masked mean over that
+    regime's samples, 0 when it has none) with its weight "action_loss/<r>/weight" (the sum
+    of action_loss_mask over them), so Σ_r weight_r·action_loss_r / Σ_r weight_r = action.
     """
     check_batch(batch)
     latents = batch["latents"]
-    b, t = latents.shape[:2]
+    t = latents.shape[1]
     if t <= cfg.n_context:
         raise ValueError(
             f"batch latents {tuple(latents.shape)} have {t} frames; VAMConfig.n_context="
             f"{cfg.n_context} leaves no future frame"
         )
-    r_time, r_ez, r_ea = jax.random.split(rng, 3)
-    regime, u_z, u_a = sample_vam_times(cfg, r_time, b, t)
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(sample_keys(rng, batch))  # [B, 3]
+    regime, u_z, u_a = sample_vam_times(cfg, keys[:, 0], t)
 
     view_mask = batch["view_mask"]
     z0 = vam_model.mask_missing_views(latents, view_mask)
-    eps_z = jax.random.normal(r_ez, z0.shape, jnp.float32).astype(z0.dtype)
+    eps_z = _normal_per_sample(keys[:, 1], z0.shape[1:]).astype(z0.dtype)
     z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
 
     a_mask = batch["action_loss_mask"]
     a0 = jnp.where(a_mask > 0, batch["actions"], 0.0)
-    eps_a = jax.random.normal(r_ea, a0.shape, jnp.float32)
+    eps_a = _normal_per_sample(keys[:, 2], a0.shape[1:])
     a_in = jnp.where(a_mask > 0, flow.noise(a0, eps_a, u_a), 0.0)
 
     v_z, v_a = vam_model.forward(
@@ -188,12 +240,17 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     )
     source = batch["source"]
     video, metrics = video_term(v_z, flow.velocity_target(z0, eps_z), video_mask, source)
-    action, action_metrics = masked_mse_term("action", v_a, flow.velocity_target(a0, eps_a), a_mask, source)
+    num_a, den_a = per_sample_sums(_masked_square_error(v_a, flow.velocity_target(a0, eps_a), a_mask), a_mask)
+    action, action_metrics = term_from_sums("action", num_a, den_a, source)
     loss = cfg.lambda_z * video + cfg.lambda_a * action
     metrics.update(action_metrics)
     metrics["loss"] = loss
     for i, name in enumerate(REGIMES):
-        metrics[f"regime/{name}"] = jnp.mean((regime == i).astype(jnp.float32))
+        sel = regime == i
+        weight = jnp.sum(jnp.where(sel, den_a, 0.0))
+        metrics[f"regime/{name}"] = jnp.mean(sel.astype(jnp.float32))
+        metrics[f"action_loss/{name}"] = safe_ratio(jnp.sum(jnp.where(sel, num_a, 0.0)), weight)
+        metrics[f"action_loss/{name}/weight"] = weight
     return loss, metrics
 
 
@@ -205,7 +262,8 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
 def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L = λ_z·masked_mse(g^z(z̃, u_z, c, p, ā), ε_z − z) + λ_r·masked_mse(g^r(r̃, u_r, h), ε_r − r).
 
-    batch: data_pipeline.fields. u_z ~ cfg.video_time (one per sample, on the future frames;
+    batch: data_pipeline.fields; each sample's times and noise come from its own key
+    (`sample_keys`). u_z ~ cfg.video_time (one per sample, on the future frames;
     context frames stay clean at u = 0) and u_r ~ cfg.reward_time, independently. The
     actions are a clean condition under `action_mask`; reward labels are zeroed where
     reward_mask = 0 before noising, so unlabelled values never reach the model. The video
@@ -214,25 +272,26 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     """
     check_batch(batch)
     latents = batch["latents"]
-    b, t = latents.shape[:2]
+    t = latents.shape[1]
     if t != cfg.num_frames:
         raise ValueError(
             f"batch latents {tuple(latents.shape)} have {t} frames; ACVSConfig takes n_context + "
             f"future_frames = {cfg.n_context} + {cfg.future_frames} = {cfg.num_frames}"
         )
-    r_uz, r_ur, r_ez, r_er = jax.random.split(rng, 4)
+    keys = jax.vmap(lambda k: jax.random.split(k, 4))(sample_keys(rng, batch))  # [B, 4]
     is_future = jnp.arange(t) >= cfg.n_context
-    u_z = jnp.where(is_future[None, :], flow.sample_time(r_uz, (b,), cfg.video_time)[:, None], 0.0)
-    u_r = flow.sample_time(r_ur, (b,), cfg.reward_time)
+    draw_time = lambda ks, time_cfg: jax.vmap(lambda k: flow.sample_time(k, (), time_cfg))(ks)
+    u_z = jnp.where(is_future[None, :], draw_time(keys[:, 0], cfg.video_time)[:, None], 0.0)
+    u_r = draw_time(keys[:, 1], cfg.reward_time)
 
     view_mask = batch["view_mask"]
     z0 = vam_model.mask_missing_views(latents, view_mask)
-    eps_z = jax.random.normal(r_ez, z0.shape, jnp.float32).astype(z0.dtype)
+    eps_z = _normal_per_sample(keys[:, 2], z0.shape[1:]).astype(z0.dtype)
     z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
 
     r_mask = batch["reward_mask"]
     r0 = jnp.where(r_mask > 0, batch["rewards"], 0.0)
-    eps_r = jax.random.normal(r_er, r0.shape, jnp.float32)
+    eps_r = _normal_per_sample(keys[:, 3], r0.shape[1:])
     r_in = flow.noise(r0, eps_r, u_r)
 
     v_z, v_r = acvs_model.forward(

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_pipeline.fields import SOURCE_ID, batch_shapes
+from data_pipeline.fields import SOURCE_ID, batch_shapes, sample_ids
 from tau0_jax import losses, sharding
 from tau0_jax import params as P
 from tau0_jax.configs import VAMConfig
@@ -121,6 +121,7 @@ def make_batch(sources, seed=0):
             batch["state_mask"][i] = 0
     batch["source"] = np.array([SOURCE_ID[s] for s in sources], np.int32)
     batch["embodiment"] = np.zeros(n, np.int32)
+    batch["sample_id"] = sample_ids(0, np.arange(n))
     return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
@@ -188,19 +189,83 @@ def test_all_masks_empty_gives_zero_not_nan():
     assert _max_abs(g) == 0.0
 
 
+def _keys(n, seed=0):
+    return jax.random.split(jax.random.key(seed), n)
+
+
 def test_regimes():
-    r, u_z, u_a = losses.sample_vam_times(
-        dataclasses.replace(CFG, regime_probs=(0.0, 1.0, 0.0)), jax.random.key(0), 64, T
-    )
+    r, u_z, u_a = losses.sample_vam_times(dataclasses.replace(CFG, regime_probs=(0.0, 1.0, 0.0)), _keys(64), T)
     assert np.all(np.asarray(r) == 1)
     np.testing.assert_array_equal(u_z[:, : CFG.n_context], 0.0)
     np.testing.assert_array_equal(u_z[:, CFG.n_context :], 1.0)
-    r, u_z, u_a = losses.sample_vam_times(CFG, jax.random.key(1), 4000, T)
-    frac = np.bincount(np.asarray(r), minlength=3) / 4000
-    np.testing.assert_allclose(frac, CFG.regime_probs, atol=0.03)
-    indep = np.asarray(r) == 0
-    assert np.all(np.asarray(u_z)[~indep & (np.asarray(r) == 2)] == 0)
-    assert 0.3 < float(np.asarray(u_z)[indep, -1].mean()) < 0.7 and float(u_a.std()) > 0.1
+    probs = (0.6, 0.1, 0.1, 0.2)
+    r, u_z, u_a = losses.sample_vam_times(dataclasses.replace(CFG, regime_probs=probs), _keys(4000, 1), T)
+    r, u_z, u_a = np.asarray(r), np.asarray(u_z), np.asarray(u_a)
+    np.testing.assert_allclose(np.bincount(r, minlength=4) / 4000, probs, atol=0.03)
+    indep = r == 0
+    assert np.all(u_z[r == 2] == 0)
+    assert 0.3 < float(u_z[indep, -1].mean()) < 0.7 and float(u_a.std()) > 0.1
+    # tied: the future frames at the action's noise level, as inference.vam.sample_rollout runs
+    tied = r == 3
+    np.testing.assert_array_equal(u_z[tied, CFG.n_context :], np.repeat(u_a[tied, None], CFG.future_frames, 1))
+    np.testing.assert_array_equal(u_z[:, : CFG.n_context], 0.0)
+
+
+def test_a_three_entry_regime_mixture_has_no_tied_samples():
+    """Configs written before the tied regime (3 probabilities) load and never draw it."""
+    cfg = dataclasses.replace(CFG, regime_probs=(0.5, 0.25, 0.25))
+    r = np.asarray(losses.sample_vam_times(cfg, _keys(2000, 2), T)[0])
+    assert set(np.unique(r)) == {0, 1, 2}
+
+
+def test_draws_follow_the_sample_id_not_the_array_position():
+    """Per-sample keys: a permuted / split batch gives each sample the draws it had before;
+    another step key or sample id gives other draws; no sample_id = (0, index)."""
+    rng = jax.random.key(11)
+    ids = sample_ids(7, np.arange(8))
+    keys = lambda i: losses.sample_keys(rng, {"sample_id": jnp.asarray(i)})
+    draws = lambda i: losses.sample_vam_times(dataclasses.replace(CFG, regime_probs=(0.4, 0.2, 0.2, 0.2)), keys(i), T)
+    full = [np.asarray(x) for x in draws(ids)]
+    perm = np.array([5, 0, 7, 2, 1, 6, 3, 4])
+    for part in (perm, perm[:3], np.arange(1, 8, 2)):  # a permutation, a process's share, micro-batch 1 of 2
+        for a, b in zip(draws(ids[part]), full):
+            np.testing.assert_array_equal(np.asarray(a), b[part])
+    other = sample_ids(8, np.arange(8))
+    assert not np.array_equal(np.asarray(draws(other)[2]), full[2])
+    b = {"latents": jnp.zeros((3, T, H, V * W, 1))}
+    np.testing.assert_array_equal(
+        jax.random.key_data(losses.sample_keys(rng, b)), jax.random.key_data(keys(sample_ids(0, np.arange(3))))
+    )
+
+
+def test_vam_loss_is_the_same_for_a_sample_wherever_it_sits():
+    """The loss of a batch does not change when its samples are reordered (each sample keeps
+    its sample_id): the old whole-batch draws paired noise with array positions."""
+    params = tiny_params()
+    batch = make_batch(["robot", "umi", "ego", "robot"])
+    batch["sample_id"] = jnp.asarray(sample_ids(3, [9, 2, 4, 0]))
+    cfg = dataclasses.replace(CFG, regime_probs=(0.4, 0.2, 0.2, 0.2))
+    (loss, m), _ = loss_and_grads(cfg, params, batch)
+    perm = np.array([2, 0, 3, 1])
+    (loss_p, m_p), _ = loss_and_grads(cfg, params, {k: v[perm] for k, v in batch.items()})
+    np.testing.assert_allclose(loss_p, loss, rtol=1e-6)
+    for k in m:
+        np.testing.assert_allclose(m_p[k], m[k], rtol=1e-5, atol=1e-7, err_msg=k)
+
+
+def test_action_loss_per_regime_recombines_into_the_action_term():
+    params = tiny_params()
+    cfg = dataclasses.replace(CFG, regime_probs=(0.25, 0.25, 0.25, 0.25))
+    batch = make_batch(["robot", "umi", "robot", "robot", "ego", "robot", "umi", "robot"], seed=1)
+    (_loss, m), _ = loss_and_grads(cfg, params, batch)
+    m = {k: float(v) for k, v in m.items()}
+    weights = [m[f"action_loss/{r}/weight"] for r in losses.REGIMES]
+    per = [m[f"action_loss/{r}"] for r in losses.REGIMES]
+    assert np.isclose(sum(weights), m["action/weight"])
+    np.testing.assert_allclose(np.dot(weights, per) / sum(weights), m["action"], rtol=1e-5)
+    for r, w, x in zip(losses.REGIMES, weights, per):
+        assert (w == 0) == (x == 0), r  # a regime without samples reports 0, not NaN
+    assert sum(m[f"regime/{r}"] for r in losses.REGIMES) == pytest.approx(1.0)
 
 
 @pytest.mark.slow
@@ -209,6 +274,8 @@ def test_clean_future_regime_has_no_video_term():
     cfg = dataclasses.replace(CFG, regime_probs=(0.0, 0.0, 1.0))
     (_loss, m), _ = loss_and_grads(cfg, params, make_batch(["robot", "robot", "umi", "ego"]))
     assert float(m["video"]) == 0.0 and float(m["action"]) > 0 and float(m["regime/clean_future"]) == 1.0
+    assert float(m["action_loss/clean_future"]) == pytest.approx(float(m["action"]))
+    assert float(m["action_loss/independent"]) == 0.0 and float(m["action_loss/independent/weight"]) == 0.0
 
 
 def test_too_few_frames_raises():

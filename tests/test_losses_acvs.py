@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_pipeline.fields import SOURCE_ID, batch_shapes
+from data_pipeline import fields
+from data_pipeline.fields import SOURCE_ID, batch_shapes, sample_ids
 from tau0_jax import params as P
 from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig
@@ -34,7 +35,7 @@ def _batch(seed=0):
         action_horizon=CFG.action_horizon,
         action_dim=CFG.action_dim,
     )
-    out = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items() if k not in ("source", "embodiment")}
+    out = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items() if k not in fields.INT_FIELDS}
     for k in ("view_mask", "text_mask", "state_mask", "action_mask", "action_loss_mask"):
         out[k] = np.ones(shapes[k], np.float32)
     out["video_mask"] = np.ones(shapes["video_mask"], np.float32)
@@ -43,6 +44,7 @@ def _batch(seed=0):
     out["reward_mask"][:, 0] = 1.0
     out["source"] = np.array([SOURCE_ID["robot"], SOURCE_ID["failure"]], np.int32)
     out["embodiment"] = np.zeros(shapes["embodiment"], np.int32)
+    out["sample_id"] = sample_ids(0, np.arange(2))
     return out
 
 
@@ -122,6 +124,21 @@ def test_lambda_weighting_and_sources(params):
         (w[0] * float(metrics["reward/robot"]) + w[1] * float(metrics["reward/failure"])) / w.sum(),
         rtol=1e-5,
     )
+
+
+def test_each_sample_draws_from_its_own_sample_id(params):
+    """Swapping the two samples (each keeps its sample_id) leaves the loss unchanged; giving
+    them other ids changes it: the noise follows the sample, not its place in the array."""
+    batch = _batch()
+    batch["sample_id"] = sample_ids(4, [3, 1])
+    loss, metrics = jax.jit(functools.partial(acvs_loss, CFG))(params, batch, RNG)
+    swapped = {k: v[::-1] for k, v in batch.items()}
+    loss_s, metrics_s = jax.jit(functools.partial(acvs_loss, CFG))(params, swapped, RNG)
+    np.testing.assert_allclose(float(loss_s), float(loss), rtol=1e-6)
+    for k in ("video/robot", "reward/failure"):
+        np.testing.assert_allclose(float(metrics_s[k]), float(metrics[k]), rtol=1e-5)
+    other = dict(batch, sample_id=sample_ids(5, [3, 1]))
+    assert float(jax.jit(functools.partial(acvs_loss, CFG))(params, other, RNG)[0]) != pytest.approx(float(loss))
 
 
 MESHES = {

@@ -379,8 +379,14 @@ class VAMConfig:
     Training noise regimes (per sample, probabilities `regime_probs`, summing to 1):
       0 independent: u_z ~ video_time, u_a ~ action.time;
       1 action-only deployment: u_z = 1 (pure-noise future), u_a ~ action.time;
-      2 clean future (LAR re-query): u_z = 0 on the future too, its video term masked.
+      2 clean future (LAR re-query): u_z = 0 on the future too, its video term masked;
+      3 tied (rollout deployment, `inference.vam.sample_rollout`): u_z = u_a ~ action.time
+        on the future frames.
     The first `n_context` latent frames are clean context (u = 0) in every regime.
+    `regime_probs` has 4 entries in that order, or 3 (configs written before the tied
+    regime; tied then has probability 0, and the config round-trips unchanged). The default
+    keeps those 3, so existing runs resume unchanged; a run that deploys rollouts sets e.g.
+    `regime_probs=(0.7,0.1,0.1,0.1)`.
     """
 
     kind: ClassVar[str] = "vam"  # the training task (tau0_jax.models.registry)
@@ -389,20 +395,20 @@ class VAMConfig:
     action: ActionConfig = dataclasses.field(default_factory=ActionConfig.tau0_0p5b)
     n_context: int = 3  # clean context latent frames (memory + current)
     future_frames: int = 5  # H_v
-    regime_probs: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    regime_probs: tuple[float, ...] = (0.8, 0.1, 0.1)  # independent, u_z=1, u_z=0[, tied]
     video_time: TimeSamplerConfig = dataclasses.field(default_factory=lambda: TimeSamplerConfig(kind="logit_normal"))
     lambda_z: float = 1.0
     lambda_a: float = 1.0
 
     def __post_init__(self):
         if (
-            len(self.regime_probs) != 3
+            len(self.regime_probs) not in (3, 4)
             or any(p < 0 for p in self.regime_probs)
             or abs(sum(self.regime_probs) - 1.0) > 1e-6
         ):
             raise ConfigError(
-                f"VAMConfig.regime_probs must be 3 non-negative numbers summing to 1 "
-                f"(independent, u_z=1, u_z=0), got {self.regime_probs}"
+                f"VAMConfig.regime_probs must be 4 (or, as before the tied regime, 3) non-negative "
+                f"numbers summing to 1 (independent, u_z=1, u_z=0, tied u_z=u_a), got {self.regime_probs}"
             )
         if self.n_context < 1 or self.future_frames < 1:
             raise ConfigError(
@@ -415,8 +421,10 @@ class VAMConfig:
 
     @classmethod
     def tau0_5p5b(cls) -> VAMConfig:
-        """Wan2.2-TI2V-5B + the 0.5 B action branch; M = 2 memory + current, H_v = 5, H_a = 30."""
-        return cls()
+        """Wan2.2-TI2V-5B + the 0.5 B action branch conditioned on the current observation
+        only (paper Eq. 1, F_θ(o_t, p, s_t): one clean context latent), H_v = 5, H_a = 30.
+        Memory frames stay an option (`n_context` > 1); ACVS keeps its memory (Eq. 3)."""
+        return cls(n_context=1)
 
     @classmethod
     def tiny(cls) -> VAMConfig:

@@ -149,6 +149,7 @@ def _fields_synthetic(cfg: VAMConfig | ACVSConfig, b: BatchConfig, rng: np.rando
     out["text_mask"] = np.ones(shapes["text_mask"], np.float32)
     out["source"] = (np.arange(batch_size) % len(fields.SOURCES)).astype(np.int32)
     out["embodiment"] = np.zeros(batch_size, np.int32)
+    out["sample_id"] = fields.sample_ids(0, np.arange(batch_size))  # SyntheticSource sets the batch index
     H, A, S = g["action_horizon"], g["action_dim"], g["state_dim"]
     masks = [
         supervision_masks(

@@ -5,7 +5,9 @@ Every source the loop uses follows one protocol (the one grain's `DatasetIterato
     next(source) -> {field: np.ndarray}   this process's slice of the next global batch
     source.get_state() -> JSON-able dict;  source.set_state(dict)
     source.stats() -> dict                normalisation statistics stored with the checkpoint
-    source.metrics() -> dict              counters to log with the step metrics (may be empty)
+    source.metrics() -> dict              this process's counters to log with the step metrics
+                                          (may be empty); those named by SUMMED_COUNTERS are
+                                          summed over processes before logging (train.loop)
 
 `SyntheticSource` is a deterministic numpy source (global batch n is a pure function of
 (seed, n), sliced per process), used by the MLP task, the tests and shape-only runs.
@@ -19,9 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from data_pipeline import fields
 from data_pipeline.loader import Loader
 from tau0_jax.configs import ConfigError, ExperimentConfig, LoaderConfig
 from tau0_jax.models import registry
+
+# counters of `metrics()` that add up over processes (prefixes); the loop logs their totals
+SUMMED_COUNTERS = ("loader/samples/", "loader/bad_records_skipped")
 
 
 class SyntheticSource:
@@ -53,6 +59,8 @@ class SyntheticSource:
     def __next__(self) -> dict:
         rng = np.random.default_rng([self.seed, self.next_batch])
         batch = self.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
+        if "sample_id" in batch:  # fields batches: (global batch index, position), data_pipeline.fields
+            batch["sample_id"] = fields.sample_ids(self.next_batch, np.arange(self.global_batch))
         self.next_batch += 1
         return {k: v[self.offset : self.offset + self.local] for k, v in batch.items()}
 

@@ -24,9 +24,9 @@ from jax.experimental import multihost_utils
 from tau0_jax import configs, sharding
 from tau0_jax.configs import ExperimentConfig
 from tau0_jax.models import registry
-from tau0_jax.train.checkpoint import Checkpointer, restore_params
-from tau0_jax.train.data import Source, make_source
-from tau0_jax.train.metrics import MetricsWriter, throughput
+from tau0_jax.train.checkpoint import Checkpointer, restore_params, restore_video_params
+from tau0_jax.train.data import SUMMED_COUNTERS, Source, make_source
+from tau0_jax.train.metrics import MetricsWriter, sum_over_processes, throughput
 from tau0_jax.train.resume_check import check_resume_config
 from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
 from tau0_jax.train.step import TrainStep, make_train_step
@@ -49,6 +49,16 @@ class PreemptionFlag:
 
     def restore(self) -> None:
         signal.signal(signal.SIGTERM, self._previous)
+
+
+def source_counters(source: Source) -> dict[str, Any]:
+    """The source's counters for the log, totals over processes: every process counts its
+    own slice, so the additive counters (`SUMMED_COUNTERS` of tau0_jax.train.data) are summed
+    (a collective: every process calls this at the same step); the rest (e.g.
+    `loader/batches`, the same on every process) are process 0's."""
+    local = source.metrics()
+    summed = {k: v for k, v in local.items() if k.startswith(SUMMED_COUNTERS)}
+    return {**local, **sum_over_processes(summed)}
 
 
 def initial_state(
@@ -77,7 +87,7 @@ def initial_state(
     if cfg.train.init_video_from:
         if not isinstance(abstract, dict) or "video" not in abstract:
             raise ValueError(f"train.init_video_from is set but kind {cfg.kind!r} has no params['video']")
-        state = replace_params(state, restore_params(cfg.train.init_video_from, abstract["video"]), "video")
+        state = replace_params(state, restore_video_params(cfg.train.init_video_from, abstract["video"]), "video")
         print(f"video branch initialised from {cfg.train.init_video_from}", flush=True)
     return state
 
@@ -126,7 +136,7 @@ def train(cfg: ExperimentConfig, *, allow_config_change: bool = False) -> dict[s
             step += 1
             if step % tc.log_every == 0 or step == tc.steps:
                 values = jax.device_get(metrics)
-                values.update(source.metrics())  # e.g. the loader's per-source sample counts
+                values.update(source_counters(source))  # e.g. the loader's per-source sample counts
                 now = time.perf_counter()
                 if last_time is not None:  # the first interval includes compilation
                     values.update(throughput(step_time_s=(now - last_time) / (step - last_step), **rate))

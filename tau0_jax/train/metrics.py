@@ -1,5 +1,6 @@
 """Training metrics to stdout, a JSONL file and TensorBoard event files; a tqdm bar when the
-output is a terminal. Only process 0 writes (every process computes the same values).
+output is a terminal. Only process 0 writes (every process computes the same values, but
+for per-process counters such as the loader's, which the loop sums first: `sum_over_processes`).
 
     writer = MetricsWriter(run_dir, total_steps=..., tensorboard=True, progress_bar=None)
     writer.write(step, {"loss": 0.3, "video/robot": ...}); writer.close()
@@ -14,6 +15,8 @@ import sys
 from typing import Any
 
 import jax
+import numpy as np
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 
@@ -36,6 +39,24 @@ def throughput(
     if peak_flops_per_device > 0:
         out["mfu"] = out["model_flops_per_s_per_device"] / peak_flops_per_device
     return out
+
+
+_DIGIT = 1 << 30  # counters travel as base-2^30 int32 digits (JAX arrays are 32-bit by default)
+
+
+def sum_over_processes(counters: dict[str, int]) -> dict[str, int]:
+    """Integer counters summed over all processes (a collective: every process calls it with
+    the same keys); exact for totals below 2^60. One process: returned unchanged."""
+    if jax.process_count() == 1 or not counters:
+        return dict(counters)
+    keys = sorted(counters)
+    values = np.asarray([int(counters[k]) for k in keys], np.int64)
+    if (values < 0).any():
+        raise ValueError(f"sum_over_processes takes non-negative counters, got {dict(zip(keys, values.tolist()))}")
+    digits = np.stack([values // _DIGIT, values % _DIGIT]).astype(np.int32)
+    gathered = np.asarray(multihost_utils.process_allgather(digits)).astype(np.int64)  # [P, 2, K]
+    total = gathered[:, 0].sum(0) * _DIGIT + gathered[:, 1].sum(0)
+    return {k: int(v) for k, v in zip(keys, total)}
 
 
 def drop_rows_after(path: str, step: int) -> int:

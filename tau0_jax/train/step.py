@@ -6,7 +6,11 @@ with `lax.scan`) -> AdamW update, with non-finite steps skipped.
 Gradient accumulation: the global batch [B, ...] is split into k micro-batches of B/k
 (sample j goes to micro-batch j mod k, so each device keeps its own rows and no data moves),
 grads and metrics are averaged over them. For a loss that is a plain mean over samples this
-equals one step on the whole batch; a masked-mean term is averaged per micro-batch.
+equals one step on the whole batch; a masked-mean term is averaged per micro-batch. Every
+micro-batch gets the step's key, fold_in(state.rng, step): the losses draw each sample's
+noise from fold_in(key, sample_id) (tau0_jax.losses.sample_keys), so the draws do not
+depend on the split (nor on how many processes assembled the batch). A batch lacking a
+field of the batch spec (`sample_id` included) raises `MissingBatchFieldError`.
 
 A step whose loss or global gradient norm is not finite leaves params and optimiser state
 untouched, still advances `step` (the data moved on) and increments `skipped`. The learning
@@ -82,13 +86,13 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
                 shard_like_params(jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), state.params)),
             )
 
-            def body(acc, xs):
-                i, mb = xs
-                out = loss_and_grad(state.params, mb, jax.random.fold_in(rng, i))
+            def body(acc, mb):
+                # every micro-batch gets the step's key: the losses key each sample by its sample_id
+                out = loss_and_grad(state.params, mb, rng)
                 loss_sum, metric_sums, grad_sums = jax.tree.map(lambda a, b: a + b.astype(jnp.float32), acc, out)
                 return (loss_sum, metric_sums, shard_like_params(grad_sums)), None
 
-            total, _ = jax.lax.scan(body, zeros, (jnp.arange(k), micro))
+            total, _ = jax.lax.scan(body, zeros, micro)
             loss, metrics, grads = jax.tree.map(lambda a: a / k, total)
             grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, state.params)
 
@@ -117,6 +121,10 @@ def _train_step(cfg: ExperimentConfig, tx: optax.GradientTransformation, mesh: M
     return step
 
 
+class MissingBatchFieldError(ValueError):
+    """A train batch lacks a field of the kind's batch spec (e.g. `sample_id`)."""
+
+
 @dataclasses.dataclass
 class TrainStep:
     """A jit-compiled train step with explicit shardings; the input state is donated."""
@@ -129,6 +137,15 @@ class TrainStep:
     jitted: Any
 
     def __call__(self, state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+        missing = sorted(set(self.batch_shardings) - set(batch))
+        if missing:
+            hint = (
+                " (sample_id keys each sample's noise: data_pipeline.fields; the loader and the "
+                "synthetic source write it)"
+                if "sample_id" in missing
+                else ""
+            )
+            raise MissingBatchFieldError(f"train batch of kind {self.cfg.kind!r} lacks fields {missing}{hint}")
         with sharding.use_mesh(self.mesh):
             return self.jitted(state, batch)
 

@@ -307,6 +307,14 @@ def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
             all_two[p] += parts[p]
     assert not set(all_two[0]) & set(all_two[1])
     assert len(set(all_one)) == len(all_one)  # one epoch: every window at most once
+    # sample_id: (global batch, position in it), the same for a sample whatever the process count
+    for b in range(len(one)):
+        ids = {tuple(w): tuple(i) for w, i in zip(one[b]["window"].tolist(), one[b]["sample_id"].tolist())}
+        assert sorted(ids.values()) == [(b, i) for i in range(4)]
+        for p in range(2):
+            for w, i in zip(two[p][b]["window"].tolist(), two[p][b]["sample_id"].tolist()):
+                assert ids[tuple(w)] == tuple(i)
+                assert i[1] % 2 == p  # position i·n + p
     with pytest.raises(ConfigError, match="not divisible"):
         Loader(config(shard_dir, global_batch_size=3), process_index=0, process_count=2)
 
@@ -395,12 +403,76 @@ def test_mp_prefetch_workers_match_in_process_and_resume(shard_dir):
     it.close()
     for a, b in zip(expected, got):
         np.testing.assert_array_equal(a["window"], b["window"])
+        np.testing.assert_array_equal(a["sample_id"], b["sample_id"])
         np.testing.assert_array_equal(a["latents"], b["latents"])
     resumed = Loader(cfg).iterator()
     resumed.set_state(json.loads(json.dumps(state)))
     for a, b in zip(expected[5:], take(resumed, 7)):
         np.testing.assert_array_equal(a["window"], b["window"])
     resumed.close()
+
+
+_WORKER_SCRIPT = """
+import json, sys, time
+from data_pipeline.loader import Loader, LoaderConfig
+from tau0_jax.configs import WindowGeometry
+cfg = LoaderConfig(shard_dirs=(sys.argv[1],), geometry=WindowGeometry.tiny(), num_workers=2,
+                   global_batch_size=4, weights=(0.4, 0.2, 0.3, 0.1))
+it = Loader(cfg, process_index=0, process_count=1).iterator()
+next(it); next(it)
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+def _gone(pid: int) -> bool:
+    psutil = pytest.importorskip("psutil")
+    try:
+        return psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def test_mp_prefetch_workers_exit_when_the_parent_is_killed(shard_dir):
+    """kill -9 of a process iterating the loader with 2 worker processes: the workers (they
+    poll their parent, loader.exit_with_parent) are gone within 10 s, not orphaned."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    psutil = pytest.importorskip("psutil")
+    repo = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=repo + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen(
+        [sys.executable, "-c", _WORKER_SCRIPT, str(shard_dir)],
+        cwd=repo,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        assert line.strip() == "ready", line + p.stdout.read()
+        workers = [c.pid for c in psutil.Process(p.pid).children(recursive=True)]
+        assert len(workers) >= 2  # the two mp_prefetch workers (and multiprocessing's helpers)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+        deadline = time.time() + 10
+        while not all(_gone(w) for w in workers) and time.time() < deadline:
+            time.sleep(0.1)
+        left = [w for w in workers if not _gone(w)]
+        for w in left:  # clean up before failing
+            os.kill(w, signal.SIGKILL)
+        assert not left, f"worker processes {left} outlived their killed parent by 10 s"
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if p.stdout is not None:
+            p.stdout.close()
 
 
 def test_several_shard_sets_share_one_normalisation(tmp_path):

@@ -1,5 +1,6 @@
 """The train step: sharded == unsharded, really split, micro-batches == one big batch, NaN skip."""
 
+import dataclasses
 import os
 
 import jax
@@ -12,7 +13,7 @@ from tau0_jax.configs import ConfigError
 from tau0_jax.models import registry
 from tau0_jax.train import state as S
 from tau0_jax.train.experiment import load_experiment
-from tau0_jax.train.step import make_train_step
+from tau0_jax.train.step import MissingBatchFieldError, make_train_step
 
 SLOW = pytest.mark.slow  # vam/acvs: each compiles the tiny model's step (~30 s per test on 2 idle cores)
 KINDS = ["mlp", pytest.param("vam", marks=SLOW), pytest.param("acvs", marks=SLOW)]
@@ -61,7 +62,7 @@ def test_fsdp_step_equals_unsharded_and_is_split(kind):
     assert sum(param_split) >= len(param_split) // 2, "most parameters should be fsdp-sharded"
 
 
-@pytest.mark.parametrize("kind", ["mlp"])  # vam/acvs draw noise per micro-batch: not batch-size invariant
+@pytest.mark.parametrize("kind", ["mlp"])  # vam: test_vam_micro_batches_draw_the_same_noise_as_one_big_batch
 def test_micro_batches_equal_one_big_batch(kind):
     cfg = experiment(kind, global_batch=8)
     batch = synthetic(cfg)
@@ -71,6 +72,34 @@ def test_micro_batches_equal_one_big_batch(kind):
     np.testing.assert_allclose(acc_m["loss"], big_m["loss"], atol=1e-6)
     np.testing.assert_allclose(acc_m["grad_norm"], big_m["grad_norm"], atol=1e-6)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(acc.params), host(big.params))
+
+
+@SLOW
+def test_vam_micro_batches_draw_the_same_noise_as_one_big_batch():
+    """Each sample's noise is keyed by its sample_id, not by its micro-batch: with equal mask
+    weights in every micro-batch (all robot samples, one regime), 2 micro-batches give the
+    loss, gradient and update of one big batch (the old per-micro-batch keys did not)."""
+    cfg = experiment("vam", global_batch=8)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, regime_probs=(1.0, 0.0, 0.0, 0.0)))
+    batch = synthetic(cfg)
+    for k in ("view_mask", "video_mask", "state_mask", "action_mask", "action_loss_mask", "reward_mask", "source"):
+        batch[k] = np.repeat(batch[k][:1], 8, axis=0)  # every sample gets sample 0's (robot) masks
+    mesh = mesh_of(2, fsdp=2)
+    big, big_m = one_step(cfg, mesh, batch)
+    acc, acc_m = one_step(replace_train(cfg, micro_batches=2), mesh, batch)
+    np.testing.assert_allclose(acc_m["loss"], big_m["loss"], rtol=1e-5)
+    np.testing.assert_allclose(acc_m["action"], big_m["action"], rtol=1e-5)
+    np.testing.assert_allclose(acc_m["grad_norm"], big_m["grad_norm"], rtol=1e-4)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(acc.params), host(big.params))
+
+
+def test_a_batch_without_sample_id_is_refused_naming_it():
+    cfg = experiment("vam")
+    step = make_train_step(cfg, mesh_of(2, fsdp=2))
+    batch = synthetic(cfg)
+    del batch["sample_id"]
+    with pytest.raises(MissingBatchFieldError, match=r"lacks fields \['sample_id'\].*keys each sample's noise"):
+        step(None, batch)  # type: ignore[arg-type]  # refused before the state is used
 
 
 def test_micro_batches_must_divide_batch():
