@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -57,8 +58,10 @@ from pathlib import Path
 from typing import Any
 
 import experiments
-from tau0_jax.demo.records import cpu_environment
+from tau0_jax.demo import stage_runner
+from tau0_jax.demo.stage_runner import Context, Stage
 
+RECORD_DIR = ".bench"  # the completion records: <out>/.bench/<stage>.json
 STAGE_NAMES = ("demos", "shards", "train", "eval", "diagnostics", "report")
 EVAL_SEED = 10_000  # tau0_jax.sim.evaluate.EVAL_SEED: layouts disjoint from the demonstrations'
 HELDOUT_SEED = 500  # held-out expert layouts (train: 0.., perturbed: 1000..)
@@ -151,32 +154,12 @@ SIZES = {s.name: s for s in (FULL, QUICK)}
 # ----------------------------------------------------------------------------------------
 
 
-def record_path(out: Path, name: str) -> Path:
-    return out / ".bench" / f"{name}.json"
+record_path = functools.partial(stage_runner.record_path, record_dir=RECORD_DIR)  # (out, name) -> Path
+read_records = functools.partial(stage_runner.read_records, names=STAGE_NAMES, record_dir=RECORD_DIR)  # (out)
 
 
-def read_records(out: Path) -> dict[str, dict]:
-    return {n: json.loads(record_path(out, n).read_text()) for n in STAGE_NAMES if record_path(out, n).exists()}
-
-
-class Bench:
+class Bench(Context):
     """The run directory, the sizes and the subprocess runner every stage uses."""
-
-    def __init__(self, out: Path, sizes: Sizes):
-        self.out, self.sizes = out, sizes
-        self.env = cpu_environment()
-        self.env.update(PYTHONUNBUFFERED="1")
-        self.env.pop("JAX_COMPILATION_CACHE_DIR", None)  # see tau0_jax.demo.stages.Demo
-        self.stage = ""
-        self.info: dict[str, Any] = {}
-
-    def path(self, *parts: str) -> Path:
-        return self.out.joinpath(*parts)
-
-    @staticmethod
-    def tau0() -> list[str]:
-        script = Path(sys.executable).with_name("tau0")
-        return [str(script)] if script.exists() else [sys.executable, "-m", "tau0_jax.cli"]
 
     def step(self, name: str, *extra: str) -> list[str]:
         base = [sys.executable, "-m", "experiments.eval_metaworld", "--step", name, "--out", str(self.out)]
@@ -686,15 +669,6 @@ def paste_into_readme(out: Path, readme: Path | None = None) -> Path:
 # ----------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class Stage:
-    name: str
-    what: str
-    outputs: tuple[str, ...]  # under --out; all must exist for the stage to count as done
-    run: Callable[[Bench], None]
-    resumes: bool = False  # an unfinished run keeps its outputs (and continues them) unless forced
-
-
 STAGES = (
     Stage("demos", "tau0 sim-demos: expert + perturbed + held-out", ("raw",), stage_demos),
     Stage("shards", "data_pipeline ingest + build (vae-tiny, hash)", ("episodes", "shards"), stage_shards),
@@ -707,61 +681,26 @@ assert tuple(s.name for s in STAGES) == STAGE_NAMES
 
 
 def is_done(out: Path, stage: Stage) -> bool:
-    return record_path(out, stage.name).exists() and all((out / o).exists() for o in stage.outputs)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir():
-        shutil.rmtree(path)
-    elif path.exists():
-        path.unlink()
+    return stage_runner.is_done(out, stage, RECORD_DIR)
 
 
 def run_stages(
     out: Path, sizes: Sizes, *, only: tuple[str, ...] = (), force: bool = False, stages: tuple[Stage, ...] = STAGES
 ) -> dict[str, dict]:
     """Run the stages not done yet (module docstring); returns the records of every stage done."""
-    out.mkdir(parents=True, exist_ok=True)
-    sizes_file = out / ".bench" / "sizes.json"
-    if sizes_file.exists() and json.loads(sizes_file.read_text())["name"] != sizes.name and not force:
-        old = json.loads(sizes_file.read_text())["name"]
-        raise SystemExit(f"eval_metaworld: {out} holds a {old!r} run, this is {sizes.name!r}: --force or another --out")
-    sizes_file.parent.mkdir(parents=True, exist_ok=True)
-    sizes_file.write_text(json.dumps(dataclasses.asdict(sizes)))
-    (out / "logs").mkdir(exist_ok=True)
-    bench = Bench(out, sizes)
-    redo_rest = force
-    for i, stage in enumerate(stages, 1):
-        head = f"[bench {i}/{len(stages)}] {stage.name:<11} {stage.what}"
-        if only and stage.name not in only:
-            continue
-        if not redo_rest and is_done(out, stage):
-            print(f"{head}: done before, reused", flush=True)
-            continue
-        clean = redo_rest or not stage.resumes  # inputs changed, or nothing to continue
-        redo_rest = True  # a redone stage invalidates every later one
-        print(head + ("" if clean else " (continuing what an earlier run left)"), flush=True)
-        _remove(record_path(out, stage.name))
-        if clean:
-            for o in stage.outputs:
-                _remove(out / o)
-            for log in (out / "logs").glob(f"{stage.name}*.log"):
-                log.unlink()
-        bench.stage, bench.info = stage.name, {}
-        t0 = time.perf_counter()
-        stage.run(bench)
-        seconds = time.perf_counter() - t0
-        record = {
-            "stage": stage.name,
-            "what": stage.what,
-            "seconds": round(seconds, 1),
-            "sizes": sizes.name,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **bench.info,
-        }
-        record_path(out, stage.name).write_text(json.dumps(record, indent=1))
-        print(f"[bench] {stage.name} done in {seconds:.1f} s", flush=True)
-    return read_records(out)
+    return stage_runner.run_stages(
+        out,
+        sizes,
+        stages,
+        Bench,
+        record_dir=RECORD_DIR,
+        label="bench",
+        program="eval_metaworld",
+        name_width=11,
+        force=force,
+        only=only,
+        seconds_digits=1,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -783,10 +722,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    os.environ.update(cpu_environment())  # before anything imports JAX
-    args = build_parser().parse_args(argv)
-    out = Path(args.out).absolute()
-    sizes = SIZES[args.sizes] if args.sizes else (QUICK if args.quick else FULL)
+    args, out, sizes = stage_runner.parse_command_line(build_parser(), argv, SIZES, QUICK, FULL)
     if args.step == "eval":
         step_eval(out, sizes, args.variant)
         return 0
@@ -799,10 +735,7 @@ def main(argv: list[str] | None = None) -> int:
             done = f"done {records[s.name]['seconds']:.0f} s" if is_done(out, s) else "-"
             print(f"{s.name:<12} {done:<12} {s.what}")
         return 0
-    only = tuple(x for x in args.stages.split(",") if x)
-    unknown = [x for x in only if x not in STAGE_NAMES]
-    if unknown:
-        raise SystemExit(f"eval_metaworld: unknown stages {unknown}; stages: {', '.join(STAGE_NAMES)}")
+    only = stage_runner.parse_only(args.stages, STAGE_NAMES, "eval_metaworld")
     t0 = time.perf_counter()
     records = run_stages(out, sizes, only=only, force=args.force)
     total = sum(r["seconds"] for r in records.values())

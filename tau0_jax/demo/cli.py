@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
-from pathlib import Path
 
 import tau0_jax.demo as demo_package
-from tau0_jax.demo.records import FULL, QUICK, SIZES, STAGE_NAMES, cpu_environment
+from tau0_jax.demo.records import FULL, QUICK, SIZES, STAGE_NAMES
+from tau0_jax.demo.stage_runner import parse_command_line, parse_only
 from tau0_jax.demo.stages import STAGES, is_done, run_stages, where_everything_is
 
 # the steps that run inside `python -m tau0_jax.demo --step NAME` (tau0_jax.demo.steps.STEPS)
@@ -35,10 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    os.environ.update(cpu_environment())  # before anything imports JAX
-    args = build_parser().parse_args(argv)
-    out = Path(args.out).absolute()
-    sizes = SIZES[args.sizes] if args.sizes else (QUICK if args.quick else FULL)
+    args, out, sizes = parse_command_line(build_parser(), argv, SIZES, QUICK, FULL)
     if args.step:
         # The in-process steps import JAX: only now, after the CPU environment above is set.
         from tau0_jax.demo.steps import STEPS
@@ -49,10 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         for s in STAGES:
             print(f"{s.name:<13} {'done' if is_done(out, s) else '-':<5} {s.what}")
         return 0
-    only = tuple(x for x in args.only.split(",") if x)
-    unknown = [x for x in only if x not in STAGE_NAMES]
-    if unknown:
-        raise SystemExit(f"demo: unknown stages {unknown}; stages: {', '.join(STAGE_NAMES)}")
+    only = parse_only(args.only, STAGE_NAMES, "demo")
     print(f"tau0-jax demo ({sizes.name}) into {out} — SYNTHETIC data, 2 CPU devices", flush=True)
     run_stages(out, sizes, force=args.force, only=only)
     print("where everything is:\n" + where_everything_is(out), flush=True)

@@ -1,4 +1,4 @@
-"""What the demo stages share: the sizes, the CPU environment, and the completion records.
+"""What the demo stages share: the sizes and the completion records.
 
 Each stage that finishes writes `<out>/.demo/<stage>.json` (its record: seconds taken, what
 it produced); `read_records` reads them back for the report and for `--list`.
@@ -7,22 +7,14 @@ it produced); `read_records` reads them back for the report and for `--list`.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 from pathlib import Path
+
+from tau0_jax.demo import stage_runner
+
+RECORD_DIR = ".demo"  # the completion records: <out>/.demo/<stage>.json
 
 # The stages in order (tau0_jax.demo.stages.STAGES defines them).
 STAGE_NAMES = ("corpus", "ingest", "shards", "train", "score-input", "score", "ttc", "export", "export-check", "report")
-
-
-def cpu_environment(env: dict | None = None) -> dict:
-    """`env` (default os.environ) with the 2-device CPU platform set, for this process or a child."""
-    env = dict(os.environ if env is None else env)
-    env["JAX_PLATFORMS"] = "cpu"
-    flags = env.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        env["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
-    return env
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,14 +59,9 @@ SIZES = {s.name: s for s in (FULL, QUICK)}
 
 
 def record_path(out: Path, name: str) -> Path:
-    return out / ".demo" / f"{name}.json"
+    return stage_runner.record_path(out, name, RECORD_DIR)
 
 
 def read_records(out: Path) -> dict[str, dict]:
     """Completion records of the stages done so far (name -> record), in stage order."""
-    records = {}
-    for name in STAGE_NAMES:
-        f = record_path(out, name)
-        if f.exists():
-            records[name] = json.loads(f.read_text())
-    return records
+    return stage_runner.read_records(out, STAGE_NAMES, RECORD_DIR)

@@ -3,11 +3,9 @@ skips the stages already done (see tau0_jax.demo for the list)."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -17,35 +15,21 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import experiments
-from tau0_jax.demo.records import STAGE_NAMES, Sizes, cpu_environment, read_records, record_path
+from tau0_jax.demo import stage_runner
+from tau0_jax.demo.records import RECORD_DIR, STAGE_NAMES, Sizes
+from tau0_jax.demo.stage_runner import Context, Stage
 
 # ----------------------------------------------------------------------------------------
 # Running one stage's commands
 # ----------------------------------------------------------------------------------------
 
 
-class Demo:
+class Demo(Context):
     """The run directory, the sizes and the subprocess runner that every stage uses."""
 
     def __init__(self, out: Path, sizes: Sizes):
-        self.out, self.sizes = out, sizes
-        self.env = cpu_environment()
-        # No persistent XLA cache for the JAX children: a resumed `tau0 train` whose sharded step
-        # came from the cache deadlocked in a CPU collective (all-reduce vs all-to-all) here.
-        self.env.update(PYTHONUNBUFFERED="1")
-        self.env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        super().__init__(out, sizes)
         self.cwd = Path.cwd()  # commands run where the demo was started; every path they get is absolute
-        self.stage = ""  # the current stage: its output goes to logs/<stage>[-<tag>].log
-        self.info: dict = {}  # what the current stage records in its completion file
-
-    def path(self, *parts: str) -> Path:
-        return self.out.joinpath(*parts)
-
-    @staticmethod
-    def tau0() -> list[str]:
-        """The `tau0` console script next to this interpreter (what a user types), else `-m`."""
-        script = Path(sys.executable).with_name("tau0")
-        return [str(script)] if script.exists() else [sys.executable, "-m", "tau0_jax.cli"]
 
     def python(self, *args: str) -> list[str]:
         return [sys.executable, *args]
@@ -354,14 +338,6 @@ def stage_report(d: Demo) -> None:
     d.sh(d.step("report"))
 
 
-@dataclasses.dataclass(frozen=True)
-class Stage:
-    name: str
-    what: str
-    outputs: tuple[str, ...]  # paths under --out; all must exist for the stage to count as done
-    run: Callable[[Demo], None]
-
-
 STAGES = (
     Stage("corpus", "write the SYNTHETIC demo corpus (MCAP + MP4)", ("raw",), stage_corpus),
     Stage("ingest", "data_pipeline ingest -> episodes", ("episodes",), stage_ingest),
@@ -383,60 +359,23 @@ assert tuple(s.name for s in STAGES) == STAGE_NAMES, "records.STAGE_NAMES lists 
 
 
 def is_done(out: Path, stage: Stage) -> bool:
-    return record_path(out, stage.name).exists() and all((out / o).exists() for o in stage.outputs)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir():
-        shutil.rmtree(path)
-    elif path.exists():
-        path.unlink()
+    return stage_runner.is_done(out, stage, RECORD_DIR)
 
 
 def run_stages(out: Path, sizes: Sizes, *, force: bool = False, only: tuple[str, ...] = ()) -> dict[str, dict]:
-    out.mkdir(parents=True, exist_ok=True)
-    sizes_file = out / ".demo" / "sizes.json"
-    if sizes_file.exists() and json.loads(sizes_file.read_text())["name"] != sizes.name and not force:
-        old = json.loads(sizes_file.read_text())["name"]
-        raise SystemExit(
-            f"demo: {out} holds a {old!r} demo; this is a {sizes.name!r} one: use --force or another --out"
-        )
-    sizes_file.parent.mkdir(parents=True, exist_ok=True)
-    sizes_file.write_text(json.dumps(dataclasses.asdict(sizes)))
-    (out / "logs").mkdir(exist_ok=True)
-    demo = Demo(out, sizes)
-    redo_rest = force
     t_all = time.perf_counter()
-    for i, stage in enumerate(STAGES, 1):
-        head = f"[demo {i:>2}/{len(STAGES)}] {stage.name:<13} {stage.what}"
-        if only and stage.name not in only:
-            continue
-        if not redo_rest and is_done(out, stage):
-            print(f"{head}: done before, reused ({record_path(out, stage.name).relative_to(out)})", flush=True)
-            continue
-        redo_rest = True  # a redone stage invalidates everything after it
-        print(f"{head}", flush=True)
-        _remove(record_path(out, stage.name))
-        for o in stage.outputs:
-            _remove(out / o)
-        demo.info = {}
-        t0 = time.perf_counter()
-        demo.stage = stage.name
-        for old_log in [out / "logs" / f"{stage.name}.log", *(out / "logs").glob(f"{stage.name}-*.log")]:
-            _remove(old_log)
-        stage.run(demo)
-        seconds = time.perf_counter() - t0
-        record = {
-            "stage": stage.name,
-            "what": stage.what,
-            "seconds": seconds,
-            "sizes": sizes.name,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **demo.info,
-        }
-        record_path(out, stage.name).write_text(json.dumps(record, indent=1))
-        print(f"[demo] {stage.name} done in {seconds:.1f} s", flush=True)
-    records = read_records(out)
+    records = stage_runner.run_stages(
+        out,
+        sizes,
+        STAGES,
+        Demo,
+        record_dir=RECORD_DIR,
+        label="demo",
+        program="demo",
+        name_width=13,
+        force=force,
+        only=only,
+    )
     print(
         f"\n[demo] finished in {time.perf_counter() - t_all:.1f} s this run "
         f"({sum(r['seconds'] for r in records.values()):.1f} s of stage time in all)\n",
