@@ -39,7 +39,7 @@ def test_plan_help_says_cpu_figure_is_an_estimate():
 def test_plan_vam_pretrain_5p5b_on_64_devices():
     out = _plan("vam_pretrain_5p5b.py", 64, "train.micro_batches=48", timeout=3600)
     assert "mesh: {'data': 1, 'fsdp': 64, 'tensor': 1} (64 devices)" in out
-    assert "per-device micro-batch 4 samples x 1951 tokens" in out
+    assert "per-device micro-batch 4 samples x 1471 tokens" in out  # 6 latent frames x 240 + 31 (paper Eq. 1)
     params = float(re.search(r"parameters per device: +([0-9.]+) GiB", out).group(1))
     # 5.5 B fp32 parameters split 64 ways ≈ 0.37 GiB (a few small replicated tables on top)
     assert 0.3 < params < 0.45, out
