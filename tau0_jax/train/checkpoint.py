@@ -291,8 +291,9 @@ def _params_dir(path: str | os.PathLike) -> tuple[epath.Path, bool]:
         raise FileNotFoundError(f"init checkpoint {path} does not exist")
     if (path / "checkpoints").is_dir():
         path = path / "checkpoints"
-    if (path / "params").is_dir():  # one step of a run
-        return path / "params", True
+    if (path / "params").is_dir():  # one step of a run (config/ and stats/ items beside it), or
+        # what `tau0 convert-wan` writes (params/ + config.json): a plain params tree
+        return path / "params", (path / "config").is_dir() or (path / "stats").is_dir()
     if any(p.name.isdigit() for p in path.iterdir()):  # a run's checkpoints dir
         reader = ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(read_only=True))
         steps = reader.all_steps()
