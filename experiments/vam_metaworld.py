@@ -8,6 +8,8 @@ left_wrist = gripperPOV) of 4x4 latents (64x64 images, the tiny VAE's 16x compre
 
 Deployment samples proposals action-only (u_z = 1, paper §4.3) and the LAR re-query uses a
 clean future (u_z = 0), so those two regimes get more weight than vam_tiny's default.
+Condition dropout (text 0.1, state 0.1 per sample) trains the unconditional field that
+classifier-free guidance (`--guidance cfg`) needs.
 """
 
 import dataclasses
@@ -26,6 +28,8 @@ def config() -> ExperimentConfig:
         cfg.model,
         action=dataclasses.replace(cfg.model.action, horizon=ACTION_HORIZON),
         regime_probs=(0.5, 0.3, 0.2),
+        text_dropout=0.1,
+        state_dropout=0.1,
     )
     geometry = WindowGeometry(
         memory_frames=model.n_context - 1,

@@ -187,6 +187,29 @@ def sample_vam_times(cfg: VAMConfig, keys: jax.Array, num_frames: int):
     return jax.vmap(one)(keys)
 
 
+DROPOUT_STREAM = 7  # fold_in constant of the condition-dropout draws (apart from split(key, 3))
+
+
+def drop_conditions(cfg: VAMConfig, keys: jax.Array, batch: dict) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Condition dropout for CFG (VAMConfig.text_dropout / state_dropout).
+
+    keys: [B] per-sample keys (`sample_keys`); the draws use fold_in(key, DROPOUT_STREAM), so
+    enabling dropout leaves every regime, time and noise draw unchanged. Returns (text,
+    state_mask, text_dropped [B] bool, state_dropped [B] bool): a dropped text is all zeros
+    (the zero-length text), a dropped state has state_mask = 0.
+    """
+    text, state_mask = batch["text"], batch["state_mask"]
+    b = text.shape[0]
+    if cfg.text_dropout == 0.0 and cfg.state_dropout == 0.0:
+        no = jnp.zeros((b,), bool)
+        return text, state_mask, no, no
+    u = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, DROPOUT_STREAM), (2,)))(keys)  # [B, 2]
+    text_dropped, state_dropped = u[:, 0] < cfg.text_dropout, u[:, 1] < cfg.state_dropout
+    text = jnp.where(text_dropped[:, None, None], jnp.zeros_like(text), text)
+    state_mask = jnp.where(state_dropped[:, None], jnp.zeros_like(state_mask), state_mask)
+    return text, state_mask, text_dropped, state_dropped
+
+
 def _normal_per_sample(keys: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     """[B, *shape] standard normals, sample i drawn from keys[i] alone."""
     return jax.vmap(lambda k: jax.random.normal(k, shape, jnp.float32))(keys)
@@ -204,7 +227,8 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     Metrics: loss, video, action (overall and "/<source>"), the regime fractions
     "regime/<r>", and the action term per regime, "action_loss/<r>" (masked mean over that
     regime's samples, 0 when it has none) with its weight "action_loss/<r>/weight" (the sum
-    of action_loss_mask over them), so Σ_r weight_r·action_loss_r / Σ_r weight_r = action.
+    of action_loss_mask over them), so Σ_r weight_r·action_loss_r / Σ_r weight_r = action;
+    with condition dropout on, the dropped fractions "dropout/text" and "dropout/state".
     """
     check_batch(batch)
     latents = batch["latents"]
@@ -214,8 +238,10 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
             f"batch latents {tuple(latents.shape)} have {t} frames; VAMConfig.n_context="
             f"{cfg.n_context} leaves no future frame"
         )
-    keys = jax.vmap(lambda k: jax.random.split(k, 3))(sample_keys(rng, batch))  # [B, 3]
+    per_sample = sample_keys(rng, batch)
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(per_sample)  # [B, 3]
     regime, u_z, u_a = sample_vam_times(cfg, keys[:, 0], t)
+    text, state_mask, text_dropped, state_dropped = drop_conditions(cfg, per_sample, batch)
 
     view_mask = batch["view_mask"]
     z0 = vam_model.mask_missing_views(latents, view_mask)
@@ -228,7 +254,7 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     a_in = jnp.where(a_mask > 0, flow.noise(a0, eps_a, u_a), 0.0)
 
     v_z, v_a = vam_model.forward(
-        cfg, params, z_in, u_z, batch["text"], a_in, u_a, batch["state"], batch["state_mask"], view_mask=view_mask
+        cfg, params, z_in, u_z, text, a_in, u_a, batch["state"], state_mask, view_mask=view_mask
     )
 
     is_future = (jnp.arange(t) >= cfg.n_context).astype(jnp.float32)
@@ -251,6 +277,9 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
         metrics[f"regime/{name}"] = jnp.mean(sel.astype(jnp.float32))
         metrics[f"action_loss/{name}"] = safe_ratio(jnp.sum(jnp.where(sel, num_a, 0.0)), weight)
         metrics[f"action_loss/{name}/weight"] = weight
+    if cfg.text_dropout > 0 or cfg.state_dropout > 0:
+        metrics["dropout/text"] = jnp.mean(text_dropped.astype(jnp.float32))
+        metrics["dropout/state"] = jnp.mean(state_dropped.astype(jnp.float32))
     return loss, metrics
 
 

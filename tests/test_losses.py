@@ -304,3 +304,50 @@ def test_sharded_loss_and_grads_equal_unsharded(axes):
     np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
     np.testing.assert_allclose(m["action/robot"], ref_m["action/robot"], rtol=1e-5)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), g, ref_g)
+
+
+# ----------------------------------------------------------------------------------------
+# condition dropout (CFG)
+# ----------------------------------------------------------------------------------------
+
+
+def test_condition_dropout_frequencies_match_p_and_leave_the_other_draws_alone():
+    cfg = dataclasses.replace(CFG, text_dropout=0.2, state_dropout=0.35)
+    n = 600
+    batch = {
+        "text": jnp.ones((n, L_TEXT, 3)),
+        "state_mask": jnp.ones((n, 4)),
+        "sample_id": jnp.asarray(sample_ids(5, np.arange(n))),
+    }
+    keys = losses.sample_keys(jax.random.key(0), batch)
+    text, state_mask, td, sd = (np.asarray(x) for x in losses.drop_conditions(cfg, keys, batch))
+    for dropped, p in ((td, 0.2), (sd, 0.35)):
+        assert abs(dropped.mean() - p) < 4 * np.sqrt(p * (1 - p) / n), (dropped.mean(), p)  # 4 σ binomial
+    assert abs(np.mean(td & sd) - 0.2 * 0.35) < 4 * np.sqrt(0.07 * 0.93 / n)  # independent
+    assert np.all(text[td] == 0) and np.all(text[~td] == 1)
+    assert np.all(state_mask[sd] == 0) and np.all(state_mask[~sd] == 1)
+    off = losses.drop_conditions(CFG, keys, batch)  # both 0: untouched
+    assert off[0] is batch["text"] and not np.any(np.asarray(off[2]))
+
+
+def test_a_dropped_sample_is_trained_on_the_unconditional_inputs():
+    """With dropout p ≈ 1 the loss equals the loss without dropout on a batch whose text is
+    all zeros (the zero-length text) and whose state_mask is 0; the regime/noise draws are
+    the same either way."""
+    params = tiny_params()
+    batch = make_batch(["robot", "umi", "robot", "ego"], seed=2)
+    cfg = dataclasses.replace(CFG, text_dropout=0.999999, state_dropout=0.999999)
+    (loss, m), _ = loss_and_grads(cfg, params, batch)
+    assert float(m["dropout/text"]) == 1.0 and float(m["dropout/state"]) == 1.0
+    uncond = dict(batch, text=jnp.zeros_like(batch["text"]), state_mask=jnp.zeros_like(batch["state_mask"]))
+    (ref, _), _ = loss_and_grads(CFG, params, uncond)
+    np.testing.assert_allclose(loss, ref, rtol=1e-6)
+    (plain, _), _ = loss_and_grads(CFG, params, batch)
+    assert abs(float(plain) - float(ref)) > 1e-6  # the conditions matter in this batch
+
+
+def test_condition_dropout_outside_0_1_is_refused():
+    from tau0_jax.configs.base import ConfigError
+
+    with pytest.raises(ConfigError, match="text_dropout"):
+        dataclasses.replace(CFG, text_dropout=1.0)

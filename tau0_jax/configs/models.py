@@ -387,6 +387,15 @@ class VAMConfig:
     regime; tied then has probability 0, and the config round-trips unchanged). The default
     keeps those 3, so existing runs resume unchanged; a run that deploys rollouts sets e.g.
     `regime_probs=(0.7,0.1,0.1,0.1)`.
+
+    Condition dropout (for classifier-free guidance, `inference.guidance`): per sample and
+    independently, the text is replaced by the unconditional text with probability
+    `text_dropout` and the state token by the unconditional state with `state_dropout`.
+    The unconditional text is the zero-length text: every row of the padded embedding is
+    zero, as Wan's padding makes the rows after the last token (it is not umT5("") and not
+    Wan's negative prompt). The unconditional state is state_mask = 0 everywhere (the
+    action branch then sees zeros and an all-zero mask). Both 0 (off) by default; a
+    checkpoint trained with both 0 refuses CFG.
     """
 
     kind: ClassVar[str] = "vam"  # the training task (tau0_jax.models.registry)
@@ -399,8 +408,13 @@ class VAMConfig:
     video_time: TimeSamplerConfig = dataclasses.field(default_factory=lambda: TimeSamplerConfig(kind="logit_normal"))
     lambda_z: float = 1.0
     lambda_a: float = 1.0
+    text_dropout: float = 0.0  # P(text -> the zero-length text) per sample (CFG)
+    state_dropout: float = 0.0  # P(state -> no state, state_mask = 0) per sample (CFG)
 
     def __post_init__(self):
+        for name in ("text_dropout", "state_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"VAMConfig.{name} must be in [0, 1), got {getattr(self, name)}")
         if (
             len(self.regime_probs) not in (3, 4)
             or any(p < 0 for p in self.regime_probs)
