@@ -25,15 +25,16 @@ train's own resume) and an interrupted `eval` keeps the variants it finished. `-
 redoes the stages that run, and a redone stage redoes every later one.
 
 Sizes (`FULL`): reach-v3 + drawer-open-v3, 25 expert demonstrations + 12 perturbed rollouts +
-4 held-out episodes per task; VAM 3,000 / ACVS 2,000 steps at batch 8 (≈ 40 min side by side);
+4 held-out episodes per task; VAM 8,000 (small widths) / ACVS 3,000 steps at batch 16 (≈ 40 min side by side);
 20 episodes per task and variant of at most 150 steps, variants one at a time (≈ 25 min):
 ≈ 80 min in all on 2 shared cores (experiments/README.md has the per-stage table). `--quick`:
 3 + 2 + 1 episodes per task, 20 training steps, 2 episodes of ≤ 40 steps per variant (the
 machinery check, ≈ 15 min).
 
 Variants (Table II rows; `VARIANTS`): random, expert (Meta-World's scripted policy, privileged),
-vam (one sample, no TTC), vam-cfg and vam-acg (not implemented: reported as "not available
-until #19 lands"), vam-rcs (best of N = 4 by S_RCS), vam-rcs-acvs-lar (RCS, then below γ ACVS
+vam (one sample, no TTC), vam-cfg (state CFG, w from a sweep) and vam-acg (ACG, λ from a
+sweep; each sweep point runs `sweep_episodes` per task on layouts SWEEP_SEED + i, not the
+table's), vam-rcs (best of N = 4 by S_RCS), vam-rcs-acvs-lar (RCS, then below γ ACVS
 rollouts of the 4 candidates and the LAR re-query; γ = the median best S_RCS of held-out
 windows, `VAMPolicy.calibrate_gamma`). Every variant plans H = 16 actions (two latents) and
 executes 8 (one latent, 0.4 s) before replanning.
@@ -81,17 +82,19 @@ class Variant:
     name: str
     row: str  # the Table II row
     pending: str = ""  # why it cannot run (then it is reported, not run)
+    guidance: str = ""  # "cfg" / "acg": its scale is chosen by a sweep on separate seeds (`sweep_scales`)
 
 
 VARIANTS = (
     Variant("random", "random actions"),
     Variant("expert", "scripted expert (privileged state)"),
     Variant("vam", "VAM, no TTC (1 sample)"),
-    Variant("vam-cfg", "VAM + CFG", pending="not available until #19 lands"),
-    Variant("vam-acg", "VAM + ACG", pending="not available until #19 lands"),
+    Variant("vam-cfg", "VAM + CFG (state, 1 sample)", guidance="cfg"),
+    Variant("vam-acg", "VAM + ACG (1 sample)", guidance="acg"),
     Variant("vam-rcs", "VAM + RCS (best of N = 4)"),
     Variant("vam-rcs-acvs-lar", "VAM + RCS + ACVS + LAR"),
 )
+SWEEP_SEED = 20_000  # the guidance-scale sweep's layouts: disjoint from the evaluation's (EVAL_SEED)
 VARIANT = {v.name: v for v in VARIANTS}
 
 
@@ -113,6 +116,9 @@ class Sizes:
     candidates: int  # N of the RCS variants
     gamma_quantile: float  # γ = this quantile of held-out best S_RCS
     eval_workers: int  # variants evaluated side by side
+    sweep_episodes: int = 4  # per task and scale of the guidance sweep (layouts SWEEP_SEED + i)
+    cfg_scales: tuple[float, ...] = (1.5, 3.0)  # CFG w tried (1 = plain)
+    acg_scales: tuple[float, ...] = (1.0, 3.0)  # ACG λ tried (0 = plain; the ACG authors use 3)
 
 
 FULL = Sizes(
@@ -121,9 +127,9 @@ FULL = Sizes(
     demos=25,
     perturbed=12,
     heldout=4,
-    vam_steps=3000,
-    acvs_steps=2000,
-    global_batch=8,
+    vam_steps=8000,
+    acvs_steps=3000,
+    global_batch=16,
     checkpoint_every=250,
     episodes=20,
     max_steps=150,
@@ -145,6 +151,9 @@ QUICK = dataclasses.replace(
     episodes=2,
     max_steps=40,
     eval_workers=2,
+    sweep_episodes=1,
+    cfg_scales=(2.0,),
+    acg_scales=(1.0,),
 )
 SIZES = {s.name: s for s in (FULL, QUICK)}
 
@@ -296,12 +305,36 @@ def stage_eval(b: Bench) -> None:
     b.info["reused"] = [v.name for v in runnable if v not in todo]
 
     def one(v: Variant) -> dict:
-        b.sh(b.step("eval", "--variant", v.name), tag=v.name)
+        scale = [] if not v.guidance else ["--scale", repr(sweep(b, v))]
+        b.sh(b.step("eval", "--variant", v.name, *scale), tag=v.name)
         return json.loads(b.path("eval", v.name, "status.json").read_text())
 
     with ThreadPoolExecutor(max(1, b.sizes.eval_workers)) as pool:
         b.info["variants"] = dict(zip([v.name for v in todo], pool.map(lambda v: _timed(one, v), todo)))
     b.info["pending"] = {v.name: v.pending for v in VARIANTS if v.pending}
+
+
+def sweep_scales(sizes: Sizes, kind: str) -> tuple[float, ...]:
+    return sizes.cfg_scales if kind == "cfg" else sizes.acg_scales
+
+
+def sweep(b: Bench, v: Variant) -> float:
+    """The guidance scale of variant `v`: each candidate scale runs `sweep_episodes` per task on
+    layouts SWEEP_SEED + i (not the table's); the highest success rate wins, ties to the
+    earlier (smaller) scale. Resumable: eval/sweep/<kind>-<scale>/results.json per point,
+    eval/sweep/<kind>.json the choice."""
+    points = {}
+    for scale in sweep_scales(b.sizes, v.guidance):
+        d = b.path("eval", "sweep", f"{v.guidance}-{scale:g}")
+        if not (d / "results.json").exists():
+            b.sh(b.step("eval", "--variant", v.name, "--scale", repr(scale), "--sweep"), tag=f"sweep-{v.guidance}")
+        o = json.loads((d / "results.json").read_text())["variants"][v.name]["overall"]
+        points[scale] = {"success_rate": o["success_rate"], "successes": o["successes"], "episodes": o["episodes"]}
+    chosen = max(points, key=lambda x: (points[x]["success_rate"], -x))
+    record = {"kind": v.guidance, "seed": SWEEP_SEED, "points": {f"{k:g}": p for k, p in points.items()}}
+    record["chosen"] = chosen
+    b.path("eval", "sweep", f"{v.guidance}.json").write_text(json.dumps(record, indent=1))
+    return chosen
 
 
 class Recorded:
@@ -346,7 +379,7 @@ def decision_scalars(record: dict) -> dict:
     return out
 
 
-def _policy_args(out: Path, sizes: Sizes) -> argparse.Namespace:
+def _policy_args(out: Path, sizes: Sizes, scale: float | None = None) -> argparse.Namespace:
     """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings)."""
     return argparse.Namespace(
         horizon=sizes.horizon,
@@ -356,50 +389,59 @@ def _policy_args(out: Path, sizes: Sizes) -> argparse.Namespace:
         num_candidates=sizes.candidates,
         gamma_quantile=sizes.gamma_quantile,
         heldout_shards=[str(out / "shards" / "heldout")],
+        guidance_scale=scale,
+        cfg_condition="state",
     )
 
 
-def build_variant(name: str, out: Path, sizes: Sizes) -> tuple[Any, dict]:
+def build_variant(name: str, out: Path, sizes: Sizes, scale: float | None = None) -> tuple[Any, dict]:
     """The policy of variant `name` (`make_policy`, as `tau0 eval` builds it) and what it runs with."""
     # imported in the eval step only: JAX and MuJoCo load after main() set the CPU environment
+    from tau0_jax.inference import guidance as guidance_lib
     from tau0_jax.sim.policies import make_policy
 
-    policy = make_policy(name, _policy_args(out, sizes))
+    policy = make_policy(name, _policy_args(out, sizes, scale))
     ttc = getattr(policy, "ttc", None)  # a VAMPolicy's TTC settings (γ calibrated on held-out windows)
     info: dict[str, Any] = {"built_by": "tau0_jax.sim.policies.make_policy"}
     if ttc is not None:
         info.update(num_candidates=ttc.num_candidates, rcs_times=ttc.rcs_times, gamma=float(ttc.gamma))
         info["acvs"] = bool(getattr(policy, "has_acvs", False))
+        info["guidance"] = guidance_lib.describe(ttc.guidance)
     return policy, info
 
 
-def step_eval(out: Path, sizes: Sizes, name: str) -> None:
+def step_eval(out: Path, sizes: Sizes, name: str, scale: float | None = None, is_sweep: bool = False) -> None:
     """One variant on every task (fresh interpreter): eval/<name>/ results.json (tau0_jax.sim.evaluate),
-    decisions.json (per episode, per decision: branch, S_RCS of every candidate, ACVS values), status.json."""
+    decisions.json (per episode, per decision: branch, S_RCS of every candidate, ACVS values), status.json.
+    With `is_sweep`: one point of the guidance sweep, eval/sweep/<kind>-<scale>/ on the sweep's layouts."""
     # imported in the eval step only: JAX and MuJoCo load after main() set the CPU environment
     from tau0_jax.sim import evaluate
 
-    d = out / "eval" / name
+    if is_sweep:
+        d = out / "eval" / "sweep" / f"{VARIANT[name].guidance}-{scale:g}"
+    else:
+        d = out / "eval" / name
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
     t0 = time.perf_counter()
-    policy, info = build_variant(name, out, sizes)
+    policy, info = build_variant(name, out, sizes, scale)
     info["build_s"] = round(time.perf_counter() - t0, 1)
     rec = Recorded(policy)
     t1 = time.perf_counter()
+    episodes = sizes.sweep_episodes if is_sweep else sizes.episodes
     results = evaluate.evaluate(
         {name: rec},
         list(sizes.tasks),
-        episodes=sizes.episodes,
-        seed=EVAL_SEED,
+        episodes=episodes,
+        seed=SWEEP_SEED if is_sweep else EVAL_SEED,
         execute=sizes.execute,
         max_steps=sizes.max_steps,
         out=d / "report",
         progress=False,
     )
     info["eval_s"] = round(time.perf_counter() - t1, 1)
-    per_task = [rec.episodes[i * sizes.episodes : (i + 1) * sizes.episodes] for i in range(len(sizes.tasks))]
+    per_task = [rec.episodes[i * episodes : (i + 1) * episodes] for i in range(len(sizes.tasks))]
     (d / "decisions.json").write_text(json.dumps(dict(zip(sizes.tasks, per_task))))
     (d / "status.json").write_text(json.dumps(info, indent=1))
     shutil.copy(d / "report" / "results.json", d / "results.json")  # last: marks the variant done
@@ -717,6 +759,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paste-readme", action="store_true", help="paste BENCHMARK.md's table into experiments/README.md")
     p.add_argument("--step", choices=("eval",), help=argparse.SUPPRESS)
     p.add_argument("--variant", help=argparse.SUPPRESS)
+    p.add_argument("--scale", type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--sweep", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--sizes", choices=sorted(SIZES), help=argparse.SUPPRESS)
     return p
 
@@ -724,7 +768,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args, out, sizes = stage_runner.parse_command_line(build_parser(), argv, SIZES, QUICK, FULL)
     if args.step == "eval":
-        step_eval(out, sizes, args.variant)
+        step_eval(out, sizes, args.variant, args.scale, args.sweep)
         return 0
     if args.paste_readme:
         print(f"eval_metaworld: pasted the table into {paste_into_readme(out)}")

@@ -1,4 +1,4 @@
-"""vam_tiny on Meta-World demonstrations (`tau0 sim-demos` -> `python -m data_pipeline
+"""vam_tiny's structure at "small" widths on Meta-World demonstrations (`tau0 sim-demos` -> `python -m data_pipeline
 ingest|build`, experiments/eval_metaworld.py): 20 Hz control over 10 fps video
 (`render_every` 2), so control_steps_per_frame = 2.0, a latent frame spans 4 x 2 = 8 control
 steps and H_a = H_v x 8 = 16 (docs/data.md "Window geometry"); two views (head = corner,
@@ -26,7 +26,14 @@ def config() -> ExperimentConfig:
     assert isinstance(cfg.model, VAMConfig) and cfg.data is not None  # vam_tiny's
     model = dataclasses.replace(
         cfg.model,
-        action=dataclasses.replace(cfg.model.action, horizon=ACTION_HORIZON),
+        # "small" widths: vam_tiny's (video 32 wide, action 16) could not learn goal-directed
+        # reaching (5 % at 3,000 steps, docs/inference.md); 4x the widths, 2x the depth
+        video=dataclasses.replace(
+            cfg.model.video, num_attention_heads=4, attention_head_dim=32, ffn_dim=512, num_layers=4
+        ),
+        action=dataclasses.replace(
+            cfg.model.action, horizon=ACTION_HORIZON, num_attention_heads=4, attention_head_dim=16, ffn_dim=256
+        ),
         regime_probs=(0.5, 0.3, 0.2),
         text_dropout=0.1,
         state_dropout=0.1,

@@ -3,7 +3,8 @@ closed-loop evaluation in Meta-World. Every variant runs the same N layouts per 
 executing `--execute` of each chunk's actions before it replans; writes results.json,
 results.md, success.png and one contact sheet per variant (tau0_jax.sim.evaluate,
 docs/inference.md "Simulation"). Variants: random, expert, perturbed (baselines) and vam /
-vam-<mode> with `--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy)."""
+vam-<mode> with `--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy); `--guidance
+cfg|acg --guidance-scale X` guides the VAM proposals (vam-cfg / vam-acg are `vam` with it)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--variants",
         default="random,expert",
-        help="comma-separated variants: random, expert, perturbed, vam, vam-rcs, vam-rcs-acvs-lar",
+        help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar",
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
@@ -34,6 +35,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--heldout-shards", nargs="+", default=None, help="held-out shard sets that calibrate gamma (vam-rcs-acvs-lar)"
     )
     p.add_argument("--gamma-quantile", type=float, default=0.5, help="gamma = this quantile of the held-out best RCS")
+    p.add_argument(
+        "--guidance",
+        choices=("none", "cfg", "acg"),
+        default="none",
+        help="guidance of the VAM proposals (vam, vam-rcs, vam-rcs-acvs-lar); vam-cfg / vam-acg imply cfg / acg",
+    )
+    p.add_argument(
+        "--guidance-scale",
+        type=float,
+        default=None,
+        help="CFG w (1 = plain; default 1.5) or ACG lambda (0 = plain; default 1.0)",
+    )
+    p.add_argument(
+        "--cfg-condition",
+        choices=("text", "state", "both"),
+        default="state",
+        help="what CFG's unconditional field drops (the model must be trained with that dropout)",
+    )
+    p.add_argument(
+        "--acg-layers", default="", help="comma-separated action blocks ACG perturbs (default: the middle third)"
+    )
     p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -8,7 +8,7 @@ is parsed by the field's declared type (`base.apply_overrides`).
     models      WanConfig, VAEConfig, ActionConfig, VAMConfig, RewardHeadConfig, ACVSConfig, MLPConfig
     data        WindowGeometry (the time geometry of a training window), LoaderConfig
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
-    inference   TTCConfig
+    inference   GuidanceConfig, TTCConfig
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
 `tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
@@ -17,7 +17,7 @@ of the project.
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
 from tau0_jax.configs.data import LoaderConfig, WindowGeometry
-from tau0_jax.configs.inference import TTCConfig
+from tau0_jax.configs.inference import GuidanceConfig, TTCConfig
 from tau0_jax.configs.models import (
     WAN22_LATENTS_MEAN,
     WAN22_LATENTS_STD,
@@ -50,6 +50,7 @@ __all__ = [
     "BatchConfig",
     "ConfigError",
     "ExperimentConfig",
+    "GuidanceConfig",
     "LoaderConfig",
     "MLPConfig",
     "MeshConfig",

@@ -1,8 +1,56 @@
-"""Inference configs: test-time computation."""
+"""Inference configs: generation-time guidance and test-time computation."""
 
 from __future__ import annotations
 
-from tau0_jax.configs.base import register
+import dataclasses
+from typing import Literal
+
+from tau0_jax.configs.base import ConfigError, register
+
+
+@register
+class GuidanceConfig:
+    """How VAM's action field is guided while candidates are sampled (`tau0_jax.inference.guidance`).
+
+    kind "none": the plain field v.
+    kind "cfg" (classifier-free guidance, Ho & Salimans 2022): v = v_u + w·(v_c − v_u), with
+      v_u the field without `condition` ("text": the zero-length text; "state": no state;
+      "both"); `scale` = w, 1 = the plain field. Needs a model trained with condition
+      dropout of that condition (VAMConfig.text_dropout / state_dropout).
+    kind "acg" (action coherence guidance, Park et al. 2025): v = v + λ·(v − v_ic), v_ic the
+      field with the action self-attention map replaced by the identity in `layers`
+      (0-based action blocks; () = the middle third); `scale` = λ, 0 = the plain field.
+      Training-free.
+    RCS always scores with the plain field.
+    """
+
+    kind: Literal["none", "cfg", "acg"] = "none"
+    scale: float = 1.0  # cfg: w (1 = plain); acg: λ (0 = plain)
+    condition: Literal["text", "state", "both"] = "state"  # cfg: what the unconditional field drops
+    layers: tuple[int, ...] = ()  # acg: blocks with identity self-attention; () = the middle third
+
+    def __post_init__(self):
+        if self.kind == "none" and self.scale != 1.0:
+            raise ConfigError(f"GuidanceConfig: kind 'none' takes no scale (got {self.scale}); pick cfg or acg")
+        if any(i < 0 for i in self.layers):
+            raise ConfigError(f"GuidanceConfig.layers must be block indices >= 0, got {self.layers}")
+
+    @property
+    def is_plain(self) -> bool:
+        """True when the guided field equals the plain one (no extra evaluation is made)."""
+        return (
+            self.kind == "none"
+            or (self.kind == "cfg" and self.scale == 1.0)
+            or (self.kind == "acg" and self.scale == 0.0)
+        )
+
+    @classmethod
+    def cfg(cls, scale: float, condition: Literal["text", "state", "both"] = "state") -> GuidanceConfig:
+        return cls(kind="cfg", scale=scale, condition=condition)
+
+    @classmethod
+    def acg(cls, scale: float, layers: tuple[int, ...] = ()) -> GuidanceConfig:
+        return cls(kind="acg", scale=scale, layers=layers)
 
 
 @register
@@ -16,3 +64,4 @@ class TTCConfig:
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
+    guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)  # of the proposals (not RCS)

@@ -31,8 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tau0_jax.configs import ACVSConfig, TTCConfig, VAMConfig
+from tau0_jax.configs import ACVSConfig, GuidanceConfig, TTCConfig, VAMConfig
 from tau0_jax.inference import acvs as acvs_inference
+from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
@@ -71,29 +72,49 @@ class TTCRecord:
 # ----------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_candidates", "num_steps", "shift"))
+@functools.partial(jax.jit, static_argnames=("cfg", "num_candidates", "num_steps", "shift", "guidance"))
 def propose(
-    cfg: VAMConfig, params, context: Context, rng, *, num_candidates: int, num_steps: int = 10, shift: float = 1.0
+    cfg: VAMConfig,
+    params,
+    context: Context,
+    rng,
+    *,
+    num_candidates: int,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    guidance: GuidanceConfig | None = None,
 ):
     """N proposals per context from action-only sampling, and the video cache they used.
 
-    Returns (candidates [B, N, H_a, A], cache): one video pass at u_z = [0 … 0, 1 … 1]."""
+    Returns (candidates [B, N, H_a, A], cache): one video pass at u_z = [0 … 0, 1 … 1].
+    `guidance` (TTCConfig.guidance: CFG / ACG) guides the proposals; the returned cache is
+    the plain conditional one, so RCS scores with the unguided field."""
     r_future, r_action = jax.random.split(rng)
     b = context.batch_size
-    cache = vam_inference.build_cache(
+    cache = vam_inference.build_guided_cache(
         cfg,
         params,
         context.context_latents,
         context.text,
         future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
         view_mask=context.view_mask,
+        guidance=guidance,
     )
     noise = jax.random.normal(r_action, (b, num_candidates, cfg.action.horizon, cfg.action.action_dim))
     mask = None if context.action_mask is None else context.action_mask[:, None]
     candidates = vam_inference.sample_from_cache(
-        cfg, params, cache, noise, context.state, context.state_mask, num_steps=num_steps, shift=shift, action_mask=mask
+        cfg,
+        params,
+        cache,
+        noise,
+        context.state,
+        context.state_mask,
+        num_steps=num_steps,
+        shift=shift,
+        action_mask=mask,
+        guidance=guidance,
     )
-    return candidates, cache
+    return candidates, guidance_lib.plain_cache(cache)
 
 
 def vam_context(vam_cfg: VAMConfig, context: Context) -> Context:
@@ -226,6 +247,7 @@ def select_action(
         num_candidates=ttc.num_candidates,
         num_steps=ttc.num_steps,
         shift=ttc.shift,
+        guidance=None if ttc.guidance.is_plain else ttc.guidance,
     )
     scores = _timed(
         timings,

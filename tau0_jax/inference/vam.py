@@ -21,9 +21,10 @@ stay unfused). Every function is pure and jit-able; `num_steps` must be static.
 
     build_cache(cfg, params, context_latents, text, *, future_noise=None, future_latents=None,
                 view_mask=None) -> ActionKV
+    build_guided_cache(..., guidance=) -> GuidedCache  (text CFG: conditional + zero-length text)
     action_velocity_from_cache(cfg, params, cache, actions_noisy, u_a, state, state_mask) -> v̂_a
     sample_from_cache(cfg, params, cache, action_noise, state, state_mask, *, num_steps, shift,
-                      action_mask) -> actions
+                      action_mask, guidance=None) -> actions   (guidance: CFG / ACG per step)
     sample_actions(...)                    (a)
     sample_actions_uncached(...)           (a) without the cache: the reference / baseline
     sample_rollout(...)                    (b) -> (future latents, actions)
@@ -38,14 +39,18 @@ import jax
 import jax.numpy as jnp
 
 from tau0_jax import flow
-from tau0_jax.configs import VAMConfig
+from tau0_jax.configs import GuidanceConfig, VAMConfig
+from tau0_jax.inference import guidance as guidance_lib
+from tau0_jax.inference.guidance import GuidedCache
 from tau0_jax.models import action_dit
 from tau0_jax.models import vam as vam_model
 from tau0_jax.models.vam import ActionKV
 
 __all__ = [
+    "GuidedCache",
     "action_velocity_from_cache",
     "build_cache",
+    "build_guided_cache",
     "query_flops",
     "sample_actions",
     "sample_actions_future_conditioned",
@@ -104,7 +109,23 @@ def build_cache(
     return cache
 
 
-def _velocity(cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_noisy, u_a, state, state_mask) -> jax.Array:
+def build_guided_cache(
+    cfg: VAMConfig, params, context_latents, text, *, future_noise, view_mask=None, guidance: GuidanceConfig | None
+) -> GuidedCache:
+    """`build_cache` (action-only) for guided sampling: text CFG runs the conditional and the
+    zero-length-text video passes as one batched call (batch 2B); otherwise the plain cache."""
+    guidance_lib.check(cfg, guidance)
+    ctx, txt, fut, vm, doubled = guidance_lib.guided_context(guidance, context_latents, text, future_noise, view_mask)
+    return GuidedCache(build_cache(cfg, params, ctx, txt, future_noise=fut, view_mask=vm), doubled)
+
+
+def _as_guided(cache: ActionKV | GuidedCache) -> GuidedCache:
+    return cache if isinstance(cache, GuidedCache) else GuidedCache(cache, False)
+
+
+def _velocity(
+    cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_noisy, u_a, state, state_mask, identity=None
+) -> jax.Array:
     b, c = actions_noisy.shape[:2]
     u_a = jnp.broadcast_to(jnp.asarray(u_a, jnp.float32), (b, c))
     # an array: flax types Module.apply as maybe returning (out, variables), which it does only with `mutable`
@@ -120,6 +141,7 @@ def _velocity(cfg: VAMConfig, fused_action_params, cache: ActionKV, actions_nois
             state,
             state_mask,
             fused=True,
+            identity=identity,
         ),
     )
 
@@ -141,7 +163,7 @@ def action_velocity_from_cache(
 def sample_from_cache(
     cfg: VAMConfig,
     params,
-    cache: ActionKV,
+    cache: ActionKV | GuidedCache,
     action_noise,
     state,
     state_mask,
@@ -149,16 +171,31 @@ def sample_from_cache(
     num_steps: int = 10,
     shift: float = 1.0,
     action_mask=None,
+    guidance: GuidanceConfig | None = None,
 ):
     """Euler-sample action chunks from pure noise against a fixed video cache.
 
     action_noise [B, N, H_a, A] (N candidates per query); action_mask broadcastable to it
     (dims the embodiment lacks stay 0, as in training); returns actions [B, N, H_a, A].
+    `guidance` (CFG / ACG, `tau0_jax.inference.guidance`) guides every step's field; text
+    CFG needs the cache of `build_guided_cache`. A plain guidance is the unguided path.
     """
     fused = action_dit.fuse_qkv(params["action"])  # once per query, outside the step loop
+    guided = _as_guided(cache)
 
     def velocity(a, u):
-        return _velocity(cfg, fused, cache, _mask_actions(a, action_mask), u, state, state_mask)
+        a = _mask_actions(a, action_mask)
+        if guidance is None or guidance.is_plain:
+            return _velocity(cfg, fused, guided.cache, a, u, state, state_mask)
+        return guidance_lib.guided_velocity(
+            lambda kv, a2, s2, m2, ident: _velocity(cfg, fused, kv, a2, u, s2, m2, ident),
+            cfg,
+            guidance,
+            guided,
+            a,
+            state,
+            state_mask,
+        )
 
     out = flow.euler_sample(
         velocity, _mask_actions(action_noise, action_mask), flow.sampling_schedule(num_steps, shift)
@@ -180,12 +217,25 @@ def sample_actions(
     shift: float = 1.0,
     view_mask=None,
     action_mask=None,
+    guidance: GuidanceConfig | None = None,
 ):
     """(a) Action-only: one video pass (clean context + pure-noise future), then `num_steps`
-    action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A]."""
-    cache = build_cache(cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask)
+    action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A].
+    `guidance`: CFG / ACG of every step (text CFG batches a second video pass in)."""
+    cache = build_guided_cache(
+        cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask, guidance=guidance
+    )
     return sample_from_cache(
-        cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
+        cfg,
+        params,
+        cache,
+        action_noise,
+        state,
+        state_mask,
+        num_steps=num_steps,
+        shift=shift,
+        action_mask=action_mask,
+        guidance=guidance,
     )
 
 
@@ -271,34 +321,45 @@ def sample_rollout(
     shift: float = 1.0,
     view_mask=None,
     action_mask=None,
+    guidance: GuidanceConfig | None = None,
 ):
     """(b) Rollout-enabled: future latents and actions denoised jointly, u_z = u_a = u on the
     shared grid, context frames clean at u = 0 and rewritten clean every step.
 
     action_noise [B, H_a, A], future_noise [B, H_v, H, W, C] -> (future [B, H_v, H, W, C],
-    actions [B, H_a, A]). Decode the future with the Wan VAE to see it.
+    actions [B, H_a, A]). Decode the future with the Wan VAE to see it. `guidance`: CFG / ACG
+    of every step (`guidance.rollout_inputs`: text CFG doubles the batch and guides the
+    video too; state CFG and ACG add a second action candidate to the one video pass).
     """
     _check_context(cfg, context_latents, future_noise, "future_noise")
-    text_kv = vam_model.text_cache(cfg, params, text)
-    b = action_noise.shape[0]
+    guidance_lib.check(cfg, guidance)
     nc = cfg.n_context
+    text_g = guidance_lib.guided_context(guidance, context_latents, text, future_noise, view_mask)[1]
+    text_kv = vam_model.text_cache(cfg, params, text_g)  # once per query (both texts with text CFG)
 
     def velocity(x, u):
         future, a = x
         latents, u_z = _joint_latents(cfg, context_latents, future, u)
-        v_z, v_a = vam_model.forward(
+        latents, text_b, a_b, s_b, m_b, vm_b, identity, combine = guidance_lib.rollout_inputs(
+            cfg, guidance, latents, text, _mask_actions(a, action_mask), state, state_mask, view_mask
+        )
+        if latents.shape[0] != u_z.shape[0]:
+            u_z = jnp.concatenate([u_z, u_z], axis=0)
+        v_z, v_a = vam_model.forward_candidates(
             cfg,
             params,
             latents,
             u_z,
-            text,
-            _mask_actions(a, action_mask),
-            jnp.full((b,), u, jnp.float32),
-            state,
-            state_mask,
-            view_mask=view_mask,
+            text_b,
+            a_b,
+            jnp.full(a_b.shape[:2], u, jnp.float32),
+            s_b,
+            m_b,
+            view_mask=vm_b,
             text_kv=text_kv,
+            identity=identity,
         )
+        v_z, v_a = combine(v_z, v_a)
         return v_z[:, nc:], v_a
 
     x0 = (vam_model.mask_missing_views(future_noise, view_mask), _mask_actions(action_noise, action_mask))

@@ -101,7 +101,9 @@ class SelfAttention(nn.Module):
         self.norm_q = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
         self.norm_k = RMSNorm(cfg.eps, dtype_of(cfg.param_dtype))
 
-    def __call__(self, x, rope: Rope):  # x [B, C, S, D]
+    def __call__(self, x, rope: Rope, identity=None):  # x [B, C, S, D]; identity [C] or None
+        """identity [C] (1 = yes): those candidates' attention map is the identity, each token
+        attending only to itself, so their output is o(v) (ACG's incoherent field)."""
         cfg = self.cfg
         dt = dtype_of(cfg.dtype)
         b, c, s, d = x.shape
@@ -112,8 +114,10 @@ class SelfAttention(nn.Module):
         heads = lambda t: t.astype(dt).reshape(b * c, s, cfg.num_attention_heads, cfg.attention_head_dim)
         q = apply_rope(heads(self.norm_q(q)), rope)
         k = apply_rope(heads(self.norm_k(k)), rope)
-        out = attention(q, k, heads(v), impl=cfg.attention)  # [B·C, S, H, Dh]
-        return self.o(out.reshape(b, c, s, d))
+        out = attention(q, k, heads(v), impl=cfg.attention).reshape(b, c, s, d)  # [B, C, S, D]
+        if identity is not None:
+            out = jnp.where(identity[None, :, None, None] > 0, v.astype(out.dtype), out)
+        return self.o(out)
 
 
 class CrossAttention(nn.Module):
@@ -183,9 +187,10 @@ class ActionBlock(nn.Module):
     def kv(self, hidden):
         return self.cross_attn.kv(hidden)
 
-    def __call__(self, y, e0, rope: Rope, k, v, key_bias=None, hidden=None):
+    def __call__(self, y, e0, rope: Rope, k, v, key_bias=None, hidden=None, identity=None):
         """y [B, C, S, D] (S = 1 + H); e0 [B, C, 2, 6, D] (state, action); k, v [B, N, D]
-        (or None with `hidden` [B, N, D_video], the video block output they come from)."""
+        (or None with `hidden` [B, N, D_video], the video block output they come from);
+        identity [C] or None: candidates whose self-attention map is the identity (ACG)."""
         cfg = self.cfg
         if hidden is not None:
             k, v = self.kv(hidden)
@@ -197,7 +202,7 @@ class ActionBlock(nn.Module):
         shift_sa, scale_sa, gate_sa, shift_ff, scale_ff, gate_ff = (mod[..., i, :] for i in range(6))
 
         h = layer_norm(y, cfg.eps) * (1 + scale_sa) + shift_sa
-        y = y + gate_sa * self.self_attn(h.astype(dt), rope).astype(jnp.float32)
+        y = y + gate_sa * self.self_attn(h.astype(dt), rope, identity).astype(jnp.float32)
         y = y + self.cross_attn(self.norm3(y).astype(dt), k, v, key_bias).astype(jnp.float32)
         h = layer_norm(y, cfg.eps) * (1 + scale_ff) + shift_ff
         h = jax.nn.gelu(self.ffn_0(h.astype(dt)), approximate=True)
@@ -260,7 +265,8 @@ class ActionDiT(nn.Module):
         a_tok = self.action_embedding(actions)  # [B, C, H, D]
         present = state_mask > 0
         s_in = jnp.concatenate([jnp.where(present, state, 0.0), state_mask.astype(jnp.float32)], axis=-1)
-        s_tok = jnp.broadcast_to(self.state_embedding(s_in)[:, None, None], (b, c, 1, cfg.dim))
+        s_emb = self.state_embedding(s_in)  # [B, D], or [B, C, D] for a state per candidate
+        s_tok = jnp.broadcast_to(s_emb[:, None, None] if s_emb.ndim == 2 else s_emb[:, :, None], (b, c, 1, cfg.dim))
         y = jnp.concatenate([s_tok.astype(jnp.float32), a_tok.astype(jnp.float32)], axis=2)
         u = jnp.stack([jnp.zeros_like(u_a), u_a], axis=-1).astype(jnp.float32)  # [B, C, 2]
         e = self.time_embedding_2(jax.nn.silu(self.time_embedding_0(sinusoid(1000.0 * u, cfg.freq_dim))))
@@ -317,8 +323,11 @@ def check_inputs(cfg: ActionConfig, actions_noisy, u_a, state, state_mask) -> No
     if tuple(u_a.shape) != (b, c):
         raise ActionInputError(f"u_a must be [B, C] = ({b}, {c}) for actions {a}, got {tuple(u_a.shape)}")
     for name, x in (("state", state), ("state_mask", state_mask)):
-        if tuple(x.shape) != (b, cfg.state_dim):
-            raise ActionInputError(f"{name} must be [B, S] = ({b}, {cfg.state_dim}), got {tuple(x.shape)}")
+        if tuple(x.shape) not in ((b, cfg.state_dim), (b, c, cfg.state_dim)):
+            raise ActionInputError(
+                f"{name} must be [B, S] = ({b}, {cfg.state_dim}) (or [B, C, S] = ({b}, {c}, {cfg.state_dim}), "
+                f"one per candidate), got {tuple(x.shape)}"
+            )
 
 
 def rope_table(cfg: ActionConfig, num_tokens: int | None = None) -> Rope:
@@ -343,10 +352,13 @@ def block_kv(cfg: ActionConfig, block_params, hidden):
     return apply_params(ActionBlock(cfg), block_params, hidden, method=ActionBlock.kv)
 
 
-def block(cfg: ActionConfig, block_params, y, e0, rope: Rope, k, v, key_bias=None, *, fused: bool = False):
+def block(
+    cfg: ActionConfig, block_params, y, e0, rope: Rope, k, v, key_bias=None, *, fused: bool = False, identity=None
+):
     """One action block: y [B, C, 1+H, D] -> y (fp32). k, v [B, N, D] from `block_kv`;
-    key_bias [B, N] (0 / MISSING_KEY_BIAS) or None. fused=True for `fuse_qkv` params."""
-    return apply_params(ActionBlock(cfg, fused), block_params, y, e0, rope, k, v, key_bias)
+    key_bias [B, N] (0 / MISSING_KEY_BIAS) or None. fused=True for `fuse_qkv` params;
+    identity [C] or None: candidates with an identity self-attention map (ACG)."""
+    return apply_params(ActionBlock(cfg, fused), block_params, y, e0, rope, k, v, key_bias, None, identity)
 
 
 def head(cfg: ActionConfig, params, y, e):
@@ -355,22 +367,42 @@ def head(cfg: ActionConfig, params, y, e):
 
 
 def forward_from_kv(
-    cfg: ActionConfig, params, kv, key_bias, actions_noisy, u_a, state, state_mask, *, fused: bool = False
+    cfg: ActionConfig,
+    params,
+    kv,
+    key_bias,
+    actions_noisy,
+    u_a,
+    state,
+    state_mask,
+    *,
+    fused: bool = False,
+    identity=None,
 ):
     """Action velocity from precomputed per-block video K/V.
 
     kv = (k, v), each [L, B, N, D] (one entry per block, see `block_kv`); key_bias [B, N] or
-    None; actions_noisy [B, C, H, A]; u_a [B, C]; state, state_mask [B, S].
-    Returns v̂_a [B, C, H, A]. A lax.scan over the blocks.
+    None; actions_noisy [B, C, H, A]; u_a [B, C]; state, state_mask [B, S] (or [B, C, S]);
+    identity [L, C] or None: per block, the candidates whose self-attention map is the
+    identity (ACG's incoherent field). Returns v̂_a [B, C, H, A]. A lax.scan over the blocks.
     """
     y, e, e0 = embed(cfg, params, actions_noisy, u_a, state, state_mask)
     rope = rope_table(cfg)
 
-    def body(y, xs):
-        bp, k, v = xs
-        return block(cfg, bp, y, e0, rope, k, v, key_bias, fused=fused), None
+    if identity is None:
 
-    y, _ = jax.lax.scan(body, y, (params["blocks"], kv[0], kv[1]))
+        def body(y, xs):
+            bp, k, v = xs
+            return block(cfg, bp, y, e0, rope, k, v, key_bias, fused=fused), None
+
+        y, _ = jax.lax.scan(body, y, (params["blocks"], kv[0], kv[1]))
+    else:
+
+        def body_identity(y, xs):
+            bp, k, v, ident = xs
+            return block(cfg, bp, y, e0, rope, k, v, key_bias, fused=fused, identity=ident), None
+
+        y, _ = jax.lax.scan(body_identity, y, (params["blocks"], kv[0], kv[1], jnp.asarray(identity, jnp.float32)))
     return head(cfg, params, y, e)
 
 

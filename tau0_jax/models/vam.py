@@ -140,12 +140,15 @@ def forward_candidates(
     *,
     view_mask=None,
     text_kv: TextKV | None = None,
+    identity=None,
 ):
     """The interleaved joint pass with C action candidates per sample sharing the video.
 
     latents [B, T, H, V·W, C] (context frames clean, u_z = 0), u_z [B, T], text [B, L, Dt],
-    actions_noisy [B, C, H_a, A], u_a [B, C], state / state_mask [B, S], view_mask [B, V].
-    Returns (v̂_z [B, T, H, V·W, C], v̂_a [B, C, H_a, A]), fp32. `text_kv` skips the text side.
+    actions_noisy [B, C, H_a, A], u_a [B, C], state / state_mask [B, S] (or [B, C, S]),
+    view_mask [B, V]; identity [L, C] or None: per block, candidates whose action
+    self-attention map is the identity (ACG). Returns (v̂_z [B, T, H, V·W, C],
+    v̂_a [B, C, H_a, A]), fp32. `text_kv` skips the text side.
     """
     _check(cfg, latents, u_z, text, view_mask)
     action_dit.check_inputs(cfg.action, actions_noisy, u_a, state, state_mask)
@@ -158,15 +161,17 @@ def forward_candidates(
 
     def body(carry, xs):
         x, y = carry
-        video_block, action_block, tk, tv = xs
+        video_block, action_block, tk, tv = xs[:4]
+        ident = xs[4] if identity is not None else None
         x = wan.block(cfg.video, video_block, x, e0, None, rope, grid, text_kv=(tk, tv), text_bias=text_kv.bias)
         k, v = action_dit.block_kv(cfg.action, action_block, x)
-        y = action_dit.block(cfg.action, action_block, y, e0_a, rope_a, k, v, key_bias)
+        y = action_dit.block(cfg.action, action_block, y, e0_a, rope_a, k, v, key_bias, identity=ident)
         return (x, y), None
 
-    (x, y), _ = wan.scan_blocks(
-        cfg.video, body, (x, y), (params["video"]["blocks"], ap["blocks"], text_kv.k, text_kv.v)
-    )
+    xs = (params["video"]["blocks"], ap["blocks"], text_kv.k, text_kv.v)
+    if identity is not None:
+        xs = (*xs, jnp.asarray(identity, jnp.float32))
+    (x, y), _ = wan.scan_blocks(cfg.video, body, (x, y), xs)
     return wan.head(cfg.video, params["video"], x, e, grid), action_dit.head(cfg.action, ap, y, e_a)
 
 

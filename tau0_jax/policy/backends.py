@@ -5,7 +5,9 @@ JAX policy and a PyTorch policy with the same seed return the same chunk.
     propose(inputs, action_noise [N, H_a, A], future_noise [H_v, h, V·w, z]) -> (candidates [N, H_a, A], cache)
         one video pass over [clean context, pure-noise future] (u_z = [0 … 0, 1 … 1]); every
         block's action cross-attention K/V cached; N chunks Euler-sampled from that cache
-        (paper §4.3 action-only deployment; tau0_jax.inference.vam.build_cache + sample_from_cache)
+        (paper §4.3 action-only deployment; tau0_jax.inference.vam.build_cache + sample_from_cache),
+        guided by CFG / ACG when the JAX backend has a `guidance` (the cache returned for RCS
+        is the plain conditional one: RCS scores with the unguided field)
     score(cache, inputs, candidates, u [K], eps [K, H_a, A]) -> S_RCS [N]
         against the same cache (tau0_jax.inference.rcs.scores_from_cache)
     rollouts / rectify (JAX only): ACVS rollouts of the candidates and the LAR re-query
@@ -24,7 +26,8 @@ import jax
 import numpy as np
 
 from tau0_jax import sharding
-from tau0_jax.configs import ACVSConfig, VAMConfig
+from tau0_jax.configs import ACVSConfig, GuidanceConfig, VAMConfig
+from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
@@ -43,16 +46,42 @@ class Inputs(NamedTuple):
     action_mask: np.ndarray  # [H_a, 37]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift"))
-def _propose(cfg: VAMConfig, params, ctx: Context, action_noise, future_noise, *, num_steps: int, shift: float):
-    cache = vam_inference.build_cache(
-        cfg, params, ctx.context_latents, ctx.text, future_noise=future_noise, view_mask=ctx.view_mask
+@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift", "guidance"))
+def _propose(
+    cfg: VAMConfig,
+    params,
+    ctx: Context,
+    action_noise,
+    future_noise,
+    *,
+    num_steps: int,
+    shift: float,
+    guidance: GuidanceConfig | None = None,
+):
+    """Candidates (guided by `guidance`) and the plain conditional cache RCS scores against."""
+    cache = vam_inference.build_guided_cache(
+        cfg,
+        params,
+        ctx.context_latents,
+        ctx.text,
+        future_noise=future_noise,
+        view_mask=ctx.view_mask,
+        guidance=guidance,
     )
     mask = None if ctx.action_mask is None else ctx.action_mask[:, None]
     candidates = vam_inference.sample_from_cache(
-        cfg, params, cache, action_noise, ctx.state, ctx.state_mask, num_steps=num_steps, shift=shift, action_mask=mask
+        cfg,
+        params,
+        cache,
+        action_noise,
+        ctx.state,
+        ctx.state_mask,
+        num_steps=num_steps,
+        shift=shift,
+        action_mask=mask,
+        guidance=guidance,
     )
-    return candidates, cache
+    return candidates, guidance_lib.plain_cache(cache)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -76,7 +105,10 @@ class JaxBackend:
         num_steps: int = 10,
         shift: float = 1.0,
         acvs_num_steps: int = 10,
+        guidance: GuidanceConfig | None = None,
     ):
+        guidance_lib.check(vam_cfg, guidance)
+        self.guidance = None if guidance is None or guidance.is_plain else guidance
         self.cfg, self.params, self.mesh = vam_cfg, vam_params, mesh
         self.acvs_cfg, self.acvs_params = acvs_cfg, acvs_params
         self.num_steps, self.shift, self.acvs_num_steps = num_steps, shift, acvs_num_steps
@@ -106,6 +138,7 @@ class JaxBackend:
                 self._put(future_noise[None]),
                 num_steps=self.num_steps,
                 shift=self.shift,
+                guidance=self.guidance,
             )
         return np.asarray(candidates[0]), (cache, ctx)
 

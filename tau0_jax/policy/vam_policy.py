@@ -52,6 +52,7 @@ from data_pipeline.schema import EMBODIMENT_ID
 from data_pipeline.shards import ShardSet
 from tau0_jax import sharding
 from tau0_jax.configs import LoaderConfig, MeshConfig, TTCConfig, from_dict
+from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import ttc as ttc_lib
 from tau0_jax.inference.checkpoints import load_model
@@ -198,6 +199,7 @@ class VAMPolicy:
             num_steps=cfg_ttc.num_steps,
             shift=cfg_ttc.shift,
             acvs_num_steps=cfg_ttc.acvs_num_steps,
+            guidance=cfg_ttc.guidance,
         )
         sets = [ShardSet.open(d) for d in (shard_dirs or _shard_dirs(vam))]
         return cls(
@@ -248,6 +250,11 @@ class VAMPolicy:
                 "ACVS + LAR is not available from a PyTorch export: tau0_jax.torch_models.acvs implements the "
                 "ACVS forward pass but no rollout sampler. Use RCS selection (TTCConfig(num_candidates=N), "
                 "gamma=-inf) here, or VAMPolicy.from_checkpoint(vam, acvs=...) in JAX"
+            )
+        if ttc is not None and not ttc.guidance.is_plain:
+            raise PolicyError(
+                f"guidance {guidance_lib.describe(ttc.guidance)} is not available from a PyTorch export (its "
+                "sampler has no guided field): use VAMPolicy.from_checkpoint in JAX, or guidance none"
             )
         if not config.get("policy"):
             raise PolicyError(
@@ -435,6 +442,7 @@ class VAMPolicy:
             held_frames=self.clock.held,
             action_kind=self.robot.action_kind,
             text_source=self._text_source,
+            guidance=guidance_lib.describe(self.ttc.guidance),
         )
         self.decision += 1
         return ActionChunk(actions=actions, record=record)

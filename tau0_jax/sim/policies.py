@@ -56,6 +56,7 @@ __all__ = [
     "PerturbedExpert",
     "RandomPolicy",
     "ScriptedExpert",
+    "guidance_of",
     "make_policy",
 ]
 
@@ -210,16 +211,36 @@ BASELINES = ("expert", "random", "perturbed")
 # the trained-VAM variants: name -> (candidates N or None for --num-candidates, ACVS + LAR)
 VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam": (1, False),  # plain action-only sampling
+    "vam-cfg": (1, False),  # one sample, classifier-free guidance
+    "vam-acg": (1, False),  # one sample, action coherence guidance
     "vam-rcs": (None, False),  # best of N proposals by RCS
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
 }
+DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
+
+
+def guidance_of(name: str, args: Any):
+    """The GuidanceConfig of a VAM variant: vam-cfg / vam-acg imply their kind; otherwise
+    `--guidance` (default none). Scale, CFG condition and ACG layers from the flags."""
+    from tau0_jax.configs import GuidanceConfig
+
+    kind = {"vam-cfg": "cfg", "vam-acg": "acg"}.get(name) or getattr(args, "guidance", None) or "none"
+    if kind == "none":
+        return GuidanceConfig()
+    scale = getattr(args, "guidance_scale", None)
+    scale = DEFAULT_SCALES[kind] if scale is None else float(scale)
+    if kind == "cfg":
+        return GuidanceConfig.cfg(scale, getattr(args, "cfg_condition", None) or "state")
+    layers = tuple(int(x) for x in str(getattr(args, "acg_layers", "") or "").split(",") if x.strip())
+    return GuidanceConfig.acg(scale, layers)
 
 
 def make_policy(name: str, args: Any = None):
     """The policy of one `tau0 eval` variant. `args` (an argparse namespace or None) supplies
     `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as they need them,
     `num_candidates`, `acvs_checkpoint`, `heldout_shards` and `gamma_quantile` (γ is
-    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`)."""
+    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`), and the guidance flags
+    (`guidance_of`)."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -248,7 +269,8 @@ def _vam_policy(name: str, args: Any, seed: int):
     from tau0_jax.configs import TTCConfig
 
     acvs = need("acvs_checkpoint") if lar else None
-    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=TTCConfig(num_candidates=n), seed=seed)
+    ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
+    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed)
     if lar:
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
