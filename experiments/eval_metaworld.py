@@ -597,10 +597,16 @@ def collect(out: Path) -> dict:
                 eval_seconds=res["seconds"],
             )
         rows[v.name] = row
+    sweeps = {}
+    for kind in ("cfg", "acg"):
+        f = out / "eval" / "sweep" / f"{kind}.json"
+        if f.exists():
+            sweeps[kind] = json.loads(f.read_text())
     return {
         "sizes": sizes,
         "eval_seeds": [EVAL_SEED, EVAL_SEED + sizes["episodes"] - 1],
         "variants": rows,
+        "guidance_sweeps": sweeps,
         "stages": {n: {"seconds": r["seconds"], "finished": r["finished"]} for n, r in records.items()},
         "records": records,
     }
@@ -672,6 +678,13 @@ def markdown_table(bench: dict) -> str:
                 f" {_num(rc['gap_mean'], digits=4)} | {_num(jv.get('spread_across_candidates'), digits=4)} |"
                 f" {_num(jv.get('spread_across_contexts'), digits=4)} | {bins or '—'} |"
             )
+    for kind, sw in bench.get("guidance_sweeps", {}).items():
+        name = {"cfg": "CFG w (state)", "acg": "ACG λ"}[kind]
+        points = ", ".join(f"{k}: {p['successes']}/{p['episodes']}" for k, p in sw["points"].items())
+        lines += [
+            "",
+            f"Guidance sweep, {name}, on layouts {sw['seed']}.. (not the table's): {points}; chosen {sw['chosen']:g}.",
+        ]
     times = ", ".join(f"{n} {r['seconds'] / 60:.1f} min" for n, r in bench["stages"].items())
     lines += ["", f"Stage wall times (2 shared CPU cores): {times}."]
     return "\n".join(lines)

@@ -104,14 +104,36 @@ def test_diagnostics_of_recorded_decisions(tmp_path):
     assert bins[0]["best_rcs_to"] < bins[2]["best_rcs_from"]
 
 
+def _sweep_point(out, kind, scale, successes, episodes=2):
+    d = out / "eval" / "sweep" / f"{kind}-{scale:g}"
+    d.mkdir(parents=True)
+    name = {"cfg": "vam-cfg", "acg": "vam-acg"}[kind]
+    overall = {"successes": successes, "episodes": episodes, "success_rate": successes / episodes}
+    (d / "results.json").write_text(json.dumps({"variants": {name: {"overall": overall}}}))
+
+
+def test_guidance_sweep_picks_the_best_scale_ties_to_the_smaller(tmp_path):
+    sizes = em.dataclasses.replace(em.QUICK, cfg_scales=(1.5, 3.0, 5.0), acg_scales=(1.0, 3.0))
+    b = em.Bench(tmp_path, sizes)
+    for scale, k in ((1.5, 1), (3.0, 2), (5.0, 2)):
+        _sweep_point(tmp_path, "cfg", scale, k)
+    assert em.sweep(b, em.VARIANT["vam-cfg"]) == 3.0  # 2/2 at 3 and 5: the smaller
+    rec = json.loads((tmp_path / "eval" / "sweep" / "cfg.json").read_text())
+    assert rec["chosen"] == 3.0 and rec["seed"] == em.SWEEP_SEED and rec["points"]["1.5"]["successes"] == 1
+
+
 def test_report_and_readme_paste(tmp_path):
     _bench_dir(tmp_path)
-    b = em.Bench(tmp_path, em.QUICK)
+    b = em.Bench(tmp_path, em.dataclasses.replace(em.QUICK, acg_scales=(1.0, 3.0)))
+    _sweep_point(tmp_path, "acg", 1.0, 0)
+    _sweep_point(tmp_path, "acg", 3.0, 2)
+    em.sweep(b, em.VARIANT["vam-acg"])
     em.stage_diagnostics(b)
     em.stage_report(b)
     table = (tmp_path / "BENCHMARK.md").read_text()
     assert "| VAM + RCS + ACVS + LAR | 1/3 (33 %)" in table and "6/12 (50 %)" in table
-    assert "| VAM + CFG | — | — | not available until #19 lands" in table
+    assert "| VAM + CFG (state, 1 sample) | — | — | not evaluated" in table
+    assert "Guidance sweep, ACG λ, on layouts 20000.. (not the table's): 1: 0/2, 3: 2/2; chosen 3." in table
     assert "| random actions | — | — | not evaluated" in table
     readme = tmp_path / "README.md"
     readme.write_text("# Experiments\n\ntext\n")

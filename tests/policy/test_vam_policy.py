@@ -4,6 +4,7 @@ the same chunks from the same observations and noise; refusals name what is wron
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -11,7 +12,8 @@ import numpy as np
 import pytest
 from policy_helpers import observations
 
-from tau0_jax.configs import TTCConfig
+from tau0_jax.configs import GuidanceConfig, TTCConfig
+from tau0_jax.inference.guidance import GuidanceError
 from tau0_jax.policy import (
     ActionChunk,
     Observation,
@@ -151,6 +153,22 @@ def test_refusals(vam_run, jax_policy, export_dir, episode):
         VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(gamma=0.0))
     with pytest.raises(PolicyError, match="ACVS \\+ LAR is not available from a PyTorch export"):
         VAMPolicy.from_export(export_dir, acvs="runs/acvs")
+    with pytest.raises(GuidanceError, match="trained without dropping state"):
+        VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(num_candidates=1, guidance=GuidanceConfig.cfg(2.0)))
+    with pytest.raises(PolicyError, match=r"guidance acg\(λ=1.*not available from a PyTorch export"):
+        VAMPolicy.from_export(export_dir, ttc=TTCConfig(num_candidates=1, guidance=GuidanceConfig.acg(1.0)))
+
+
+def test_acg_guides_the_policy_and_keeps_rcs_plain(vam_run, jax_policy, jax_chunks, episode):
+    """ACG (training-free) on the same run: the same noises give other proposals; RCS still
+    scores with the plain field (the score of a candidate does not depend on the guidance)."""
+    ttc = dataclasses.replace(TTC, guidance=GuidanceConfig.acg(2.0))
+    guided = VAMPolicy.from_checkpoint(vam_run, ttc=ttc, seed=3)
+    chunk = run_episode(guided, episode, decisions=1)[0]
+    plain = jax_chunks[0]
+    assert chunk.record["guidance"].startswith("acg(λ=2") and plain.record["guidance"] == "none"
+    assert np.max(np.abs(chunk.record["candidates"] - plain.record["candidates"])) > 1e-4
+    assert np.all(np.isfinite(chunk.actions))
 
 
 def test_any_image_size_is_resized_as_the_build_did(jax_policy, episode):
