@@ -66,11 +66,11 @@ import jax
 import numpy as np
 from absl import flags
 
-from data_pipeline import fields
+from data_pipeline import fields, labels
 from data_pipeline.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
 from data_pipeline.fields import SOURCE_ID, SOURCES
 from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
-from data_pipeline.schema import ACTION_DIM, EMBODIMENT_ID, SLOT_OFFSET, SLOTS, STATE_DIM, VIEW_NAMES
+from data_pipeline.schema import ACTION_DIM, EMBODIMENT_ID, SLOT_OFFSET, SLOTS, STATE_DIM, VIEW_NAMES, SchemaError
 from data_pipeline.shards import EpisodeRef, ShardSet
 from tau0_jax.configs import ConfigError, LoaderConfig
 
@@ -277,8 +277,17 @@ class WindowDecoder:
             shift, scale = self._norm(ep.embodiment, "state", where)
             state = normalize(ep.state[steps.start], shift, scale)
             state_obs = ep.state_mask[steps.start] > 0
-            rewards = ep.rewards[steps].astype(np.float32)
-            reward_obs = ep.reward_mask[steps] > 0
+            if rule.reward:  # labels at load time, from the stored segments (cfg.rewards: the label shape)
+                try:
+                    all_rewards, all_mask = labels.labels_for(
+                        ep,
+                        discount_per_second=cfg.rewards.discount_per_second,
+                        failure_value=cfg.rewards.failure_value,
+                        baseline=cfg.rewards.baseline,
+                    )
+                except (ValueError, SchemaError) as e:
+                    raise BadRecordError(f"{where}: reward labels: {e}") from e
+                rewards, reward_obs = all_rewards[steps], all_mask[steps] > 0
             for name, x, m in (
                 ("actions", actions, action_obs),
                 ("state", state, state_obs),

@@ -685,13 +685,20 @@ def markdown_table(bench: dict) -> str:
             "",
             f"Guidance sweep, {name}, on layouts {sw['seed']}.. (not the table's): {points}; chosen {sw['chosen']:g}.",
         ]
+    if bench.get("reward_curve"):
+        lines += ["", f"Reward labels of one training episode under two label shapes: ![]({bench['reward_curve']})"]
     times = ", ".join(f"{n} {r['seconds'] / 60:.1f} min" for n, r in bench["stages"].items())
     lines += ["", f"Stage wall times (2 shared CPU cores): {times}."]
     return "\n".join(lines)
 
 
 def stage_report(b: Bench) -> None:
+    from tau0_jax.demo.report import labelled_episode, plot_reward_curves
+
     bench = collect(b.out)
+    ep = labelled_episode(b.path("shards", "train")) if b.path("shards", "train").exists() else None
+    if ep is not None:  # the labels the ACVS reward head trained on (LoaderConfig.rewards at load time)
+        bench["reward_curve"] = str(plot_reward_curves(ep, b.path("reward_curves.png")).relative_to(b.out))
     b.path("benchmark.json").write_text(json.dumps(bench, indent=1))
     b.path("BENCHMARK.md").write_text(
         f"# Simulation benchmark (paper Table II)\n\n```\n{COMMAND}{' --quick' if b.sizes.name == 'quick' else ''}\n"

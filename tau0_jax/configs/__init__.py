@@ -6,7 +6,8 @@ is parsed by the field's declared type (`base.apply_overrides`).
 
     base        the machinery: `register`, overrides, `to_dict` / `from_dict`, ConfigError
     models      WanConfig, VAEConfig, ActionConfig, VAMConfig, RewardHeadConfig, ACVSConfig, MLPConfig
-    data        WindowGeometry (the time geometry of a training window), LoaderConfig
+    data        WindowGeometry (the time geometry of a training window), LoaderConfig,
+                RewardLabelConfig (the reward label shape, applied at load time)
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
     inference   GuidanceConfig, TTCConfig
 
@@ -16,7 +17,7 @@ of the project.
 """
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
-from tau0_jax.configs.data import LoaderConfig, WindowGeometry
+from tau0_jax.configs.data import LoaderConfig, RewardLabelConfig, WindowGeometry
 from tau0_jax.configs.inference import GuidanceConfig, TTCConfig
 from tau0_jax.configs.models import (
     WAN22_LATENTS_MEAN,
@@ -57,6 +58,7 @@ __all__ = [
     "MeshError",
     "OptimizerConfig",
     "RewardHeadConfig",
+    "RewardLabelConfig",
     "SyntheticDataConfig",
     "TTCConfig",
     "TimeSamplerConfig",

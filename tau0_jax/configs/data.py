@@ -163,6 +163,30 @@ class WindowGeometry:
 
 
 @register
+class RewardLabelConfig:
+    """The dense reward label shape (data_pipeline.labels), applied by the loader to the
+    subtask segments the shards store, so changing it needs no rebuild.
+
+    A successful segment k labels step t with b_k + γ^(e_k − 1 − t)·(p_k − b_k), γ =
+    discount_per_second^(1 / control_hz); a failed one with −failure_value; b_1 = baseline.
+    The default equals γ = 0.98 per step at 30 Hz."""
+
+    discount_per_second: float = 0.98**30
+    failure_value: float = 1.0  # c > 0: the label of a failed segment is −c
+    baseline: float = 0.0  # the task progress before the first segment, in [0, 1)
+
+    def __post_init__(self):
+        if not 0.0 < self.discount_per_second <= 1.0:
+            raise ConfigError(
+                f"RewardLabelConfig.discount_per_second must be in (0, 1], got {self.discount_per_second}"
+            )
+        if self.failure_value <= 0:
+            raise ConfigError(f"RewardLabelConfig.failure_value must be > 0, got {self.failure_value}")
+        if not 0.0 <= self.baseline < 1.0:
+            raise ConfigError(f"RewardLabelConfig.baseline must be in [0, 1), got {self.baseline}")
+
+
+@register
 class LoaderConfig:
     """Everything the loader needs; training configs hold one (`--set data.seed=3`)."""
 
@@ -184,6 +208,7 @@ class LoaderConfig:
     read_threads: int = 2  # decode threads per worker
     on_bad_record: Literal["raise", "skip"] = "raise"
     max_skips_per_sample: int = 8  # consecutive bad replacements before giving up
+    rewards: RewardLabelConfig = dataclasses.field(default_factory=RewardLabelConfig)  # label shape, at load time
 
     @classmethod
     def tiny(cls, shard_dirs: Sequence[str] = ()) -> LoaderConfig:

@@ -25,7 +25,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from data_pipeline import pipeline
+from data_pipeline import labels, pipeline
 from data_pipeline.episode_files import load_episode
 from data_pipeline.fields import SOURCES
 from data_pipeline.pipeline import make_encoder
@@ -273,6 +273,76 @@ def _training_section(out: Path, records: dict, plots: Path) -> list[str]:
     return lines
 
 
+REWARD_SHAPES = {  # the label shapes the report compares (LoaderConfig.rewards)
+    "default (0.545 / s)": {},
+    "short horizon (0.05 / s, failure 2, baseline 0.1)": {
+        "discount_per_second": 0.05,
+        "failure_value": 2.0,
+        "baseline": 0.1,
+    },
+}
+
+
+def labelled_episode(shard_dir: Path):
+    """The episode (of the first 50) with the most subtask segments, successful ones first
+    (None if none has segments)."""
+    shards = ShardSet.open(shard_dir)
+    best, key = None, (0, 0)
+    for ref in shards.episodes[:50]:
+        ep = shards.read_episode(ref, latent_range=(0, 1))
+        k = (sum(s.success for s in ep.segments), len(ep.segments))
+        if ep.segments and k > key:
+            best, key = ep, k
+    return best
+
+
+def plot_reward_curves(ep, path: str | Path) -> Path:
+    """One episode's dense reward labels under each of REWARD_SHAPES, over control time."""
+    import matplotlib  # as in plot_losses: Agg before pyplot
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(ep.num_steps) / ep.control_hz
+    fig, ax = plt.subplots(figsize=(7.0, 3.0))
+    for name, shape in REWARD_SHAPES.items():
+        r, m = labels.labels_for(ep, **shape)
+        ax.plot(t, np.where(m > 0, r, np.nan), lw=1.5, label=name)
+    for seg in ep.segments:
+        ax.axvline(seg.end / ep.control_hz, color="grey", lw=0.6, ls=":")
+    ax.set_xlabel("time [s]", fontsize=8)
+    ax.set_ylabel("reward label", fontsize=8)
+    ax.set_title(f"{ep.episode_id} ({ep.source}, {ep.outcome}): {len(ep.segments)} segments", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _reward_section(out: Path, plots: Path) -> list[str]:
+    ep = labelled_episode(out / "shards" / "train") if (out / "shards" / "train").exists() else None
+    if ep is None:
+        return []
+    plot_reward_curves(ep, plots / "reward_curves.png")
+    return [
+        "### Reward labels (computed by the loader from the stored segments)",
+        "",
+        (
+            "A successful segment k labels step t with b_k + γ^(e_k − 1 − t)·(p_k − b_k) (γ = discount per "
+            "second^(1 / control Hz), b_k the progress reached before it, b_1 = the baseline); a failed one "
+            "with −(failure value). The shape is `LoaderConfig.rewards` (data_pipeline.labels): the two curves "
+            "below come from the same shards, no rebuild."
+        ),
+        "",
+        "![reward labels](plots/reward_curves.png)",
+        "",
+    ]
+
+
 def _scores_section(out: Path, plots: Path) -> list[str]:
     table = read_table(out / "scores.parquet")
     cols = table.to_pydict()
@@ -474,6 +544,7 @@ def write_report(out: str | Path) -> Path:
         "",
     ]
     lines += _data_section(out)
+    lines += _reward_section(out, plots)
     lines += _training_section(out, records, plots)
     lines += _scores_section(out, plots)
     lines += _ttc_section(out, plots)

@@ -18,6 +18,7 @@ import pytest
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
 from data_pipeline import fields
+from data_pipeline.labels import dense_rewards, labels_for, step_discount
 from data_pipeline.loader import (
     ITERATOR_ITEM,
     BadRecordError,
@@ -27,15 +28,16 @@ from data_pipeline.loader import (
     restore_args,
     save_args,
 )
-from data_pipeline.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, slot_slice
+from data_pipeline.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, Segment, slot_slice
 from data_pipeline.shards import WRITER_OPTIONS, ShardSet, encode_record, write_shard_set
-from tau0_jax.configs import ConfigError, WindowGeometry, apply_overrides, from_dict, to_dict
+from tau0_jax.configs import ConfigError, RewardLabelConfig, WindowGeometry, apply_overrides, from_dict, to_dict
 
 LAT = (2, 3, 4)  # per-view latent (h, w, z)
 TEXT_DIM = 8
 G = WindowGeometry.tiny()  # M=1, H_v=2, H_a=8, 4 steps per latent, 1 step per frame
 VIEWS = ("head", "left_wrist", "ego")  # union of the episodes' views, canonical order
 VIEW_VALUE = {"head": 0, "left_wrist": 1, "ego": 3}  # latent value offset / 100
+STEP_GAMMA = step_discount(RewardLabelConfig().discount_per_second, 20.0)  # the default shape at 20 Hz
 
 
 def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=None, reward_from=None, lat=LAT):
@@ -43,10 +45,11 @@ def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=N
     t = np.arange(T, dtype=np.float32)[:, None]
     d = np.arange(ACTION_DIM, dtype=np.float32)[None, :] / 100
     m = np.tile(EMBODIMENT[embodiment].mask() if mask is None else mask, (T, 1)).astype(np.float32)
-    rewards = np.arange(T, dtype=np.float32) / 1000
-    reward_mask = np.zeros(T, np.float32)
-    if reward_from is not None:
-        reward_mask[reward_from:] = 1
+    # one labelled segment [reward_from, T) (a failed one in a failure episode): the loader
+    # computes the labels from it (LoaderConfig.rewards); the stored arrays are the build's
+    segments = [] if reward_from is None else [Segment("task", reward_from, T, 1.0, source != "failure")]
+    outcome = "failure" if source == "failure" else ("success" if reward_from is not None else "unknown")
+    rewards, reward_mask = dense_rewards(segments, T, outcome, gamma=STEP_GAMMA)
     latents = {
         v: np.broadcast_to(
             (100 * VIEW_VALUE[v] + np.arange(num_latents, dtype=np.float32))[:, None, None, None], (num_latents,) + lat
@@ -68,9 +71,10 @@ def make_episode(eid, source, embodiment, views, num_latents, text_id="", mask=N
         instruction=f"task {text_id}",
         text_id=text_id,
         latents=latents,
-        rewards=rewards * reward_mask,
+        rewards=rewards,
         reward_mask=reward_mask,
-        outcome="failure" if source == "failure" else "success",
+        segments=segments,
+        outcome=outcome,
     )
 
 
@@ -227,7 +231,8 @@ def test_window_alignment_on_a_hand_made_episode(shard_dir):
         raw = s["actions"] * std + mean
         np.testing.assert_allclose(raw[:, franka], (steps[:, None] + d[None])[:, franka], atol=1e-4)
         np.testing.assert_allclose((s["state"] * sstd + smean)[franka], -(4 * c + d)[franka], atol=1e-4)
-        np.testing.assert_allclose(s["rewards"], np.where(steps >= 4, steps / 1000, 0), atol=1e-7)
+        end = 4 * (n_lat - 1)  # the segment's last step
+        np.testing.assert_allclose(s["rewards"], np.where(steps >= 4, STEP_GAMMA ** (end - steps), 0), rtol=1e-6)
         np.testing.assert_array_equal(s["reward_mask"], (steps >= 4).astype(np.float32))
         # ACVS block j of the chunk is the 4 steps leading to future latent c+1+j
         for j in range(G.future_frames):
@@ -535,3 +540,42 @@ def test_batches_decode_in_several_read_threads_without_building_an_ast(shard_di
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_two_label_shapes_give_two_reward_curves_from_the_same_shards(shard_dir):
+    """The label shape is a loader setting: the same shards, two LoaderConfig.rewards, two
+    curves, each equal to data_pipeline.labels on the stored segments."""
+    ss = ShardSet.open(shard_dir)
+    index = [e.episode_id for e in ss.episodes].index("robot2")
+    ep = ss.read_episode(ss.episodes[index])
+    curves = {}
+    for name, shape in (
+        ("default", RewardLabelConfig()),
+        ("short", RewardLabelConfig(discount_per_second=0.05, failure_value=2.0, baseline=0.2)),
+    ):
+        loader = Loader(config(shard_dir, weights=(1, 0, 0, 0), rewards=shape))
+        samples = [loader.samples()[i] for i in range(len(loader.indexes[0]))]
+        curve = {}
+        for s in samples:
+            _, _, episode, c = s["window"].tolist()
+            if episode == index:
+                for k, step in enumerate(4 * c + np.arange(G.action_horizon)):
+                    if s["reward_mask"][k] > 0:
+                        curve[int(step)] = float(s["rewards"][k])
+        ref, mask = labels_for(
+            ep,
+            discount_per_second=shape.discount_per_second,
+            failure_value=shape.failure_value,
+            baseline=shape.baseline,
+        )
+        assert curve and all(mask[t] > 0 and abs(ref[t] - v) < 1e-6 for t, v in curve.items()), name
+        curves[name] = curve
+    steps = sorted(curves["default"])
+    assert steps == sorted(curves["short"])
+    assert all(curves["short"][t] < curves["default"][t] for t in steps[:-1])  # faster discount: lower early
+    g = step_discount(0.05, 20.0)  # consecutive labels: (r_t − b) = γ·(r_{t+1} − b)
+    a, b = steps[-2], steps[-1]
+    assert curves["short"][a] - 0.2 == pytest.approx(g * (curves["short"][b] - 0.2), rel=1e-5)
+    assert curves["short"][steps[0]] >= 0.2  # the baseline
+    with pytest.raises(ConfigError, match="discount_per_second"):
+        RewardLabelConfig(discount_per_second=0.0)
