@@ -168,9 +168,28 @@ class WindowIndex(Sequence):
 class _Layout:
     """Shapes shared by every sample (fixed across the run)."""
 
-    views: tuple[str, ...]
+    views: tuple[str, ...]  # canvas slots, in canvas order
     latent_shape: tuple[int, int, int]  # (h, w, z) per view
     text_dim: int
+    slots: dict[str, str] = dataclasses.field(default_factory=dict)  # shard view -> slot (identity if absent)
+
+    def slot(self, view: str) -> str:
+        return self.slots.get(view, view)
+
+
+def view_slot_map(cfg: LoaderConfig) -> dict[str, str]:
+    """LoaderConfig.view_slots ("VIEW=SLOT", ...) as {view: slot}; ConfigError naming a bad entry."""
+    out: dict[str, str] = {}
+    for entry in cfg.view_slots:
+        view, sep, slot = (x.strip() for x in entry.partition("="))
+        if not sep or view not in VIEW_NAMES or slot not in VIEW_NAMES:
+            raise ConfigError(
+                f"LoaderConfig.view_slots entry {entry!r} is not VIEW=SLOT with both in {list(VIEW_NAMES)}"
+            )
+        if view in out:
+            raise ConfigError(f"LoaderConfig.view_slots maps {view!r} twice ({cfg.view_slots})")
+        out[view] = slot
+    return out
 
 
 class WindowDecoder:
@@ -244,7 +263,8 @@ class WindowDecoder:
 
         # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros (data_pipeline.canvas)
         try:
-            canvas, present = assemble_canvas(ep.latents, lay.views, (T, h, w, z))
+            by_slot = {lay.slot(v): x for v, x in ep.latents.items()}  # e.g. an ego clip in the head slot
+            canvas, present = assemble_canvas(by_slot, lay.views, (T, h, w, z))
         except ValueError as e:
             raise BadRecordError(f"{where}: {e}") from e
 
@@ -440,15 +460,58 @@ class Loader:
         shapes = {tuple(s.latent_shape) for s in sets if s.latent_shape}
         if len(shapes) != 1:
             raise ConfigError(f"shard sets {cfg.shard_dirs} must share one latent shape, got {sorted(shapes)}")
-        views = cfg.views or tuple(v for v in VIEW_NAMES if any(v in s.views for s in sets))
+        slots = view_slot_map(cfg)
+        slot = lambda v: slots.get(v, v)
+        union = {slot(v) for s in sets for v in s.views}
+        views = cfg.views or tuple(v for v in VIEW_NAMES if v in union)
         unknown = [v for v in views if v not in VIEW_NAMES]
         if unknown:
             raise ConfigError(f"LoaderConfig.views: unknown views {unknown}; known: {VIEW_NAMES}")
+        described = "; ".join(
+            f"{s.directory}: {', '.join(f'{v}->{slot(v)}' if slot(v) != v else v for v in s.views)}" for s in sets
+        )
+        dropped = sorted(union - set(views), key=VIEW_NAMES.index)
+        if dropped:
+            raise ConfigError(
+                f"LoaderConfig.views {list(views)} leaves out canvas slot(s) {dropped} that the shard sets fill "
+                f"(their views -> slots: {described}); add them to LoaderConfig.views or map them with "
+                f"LoaderConfig.view_slots"
+            )
+        empty = [v for v in views if v not in union]
+        if empty:
+            log.warning(
+                "loader: LoaderConfig.views %s include %s, which no shard set fills (%s): those canvas "
+                "columns are zeros with view_mask 0",
+                list(views),
+                empty,
+                described,
+            )
+        for s in sets:  # two cameras of one episode must not land in one slot
+            for ref in s.episodes:
+                taken = [slot(v) for v in ref.views]
+                if len(set(taken)) < len(taken):
+                    raise ConfigError(
+                        f"{s.directory}: episode {ref.episode_id} has views {list(ref.views)}, which "
+                        f"LoaderConfig.view_slots {list(cfg.view_slots)} puts into one canvas slot"
+                    )
         dims = {int(t["dim"]) for s in sets for t in s.texts.values()}
         if len(dims) > 1:
             raise ConfigError(f"shard sets {cfg.shard_dirs} mix text embedding dims {sorted(dims)}")
         h, w, z = shapes.pop()
-        return _Layout(views=tuple(views), latent_shape=(h, w, z), text_dim=dims.pop() if dims else 0)
+        return _Layout(views=tuple(views), latent_shape=(h, w, z), text_dim=dims.pop() if dims else 0, slots=slots)
+
+    def describe_views(self) -> str:
+        """Each shard set's views and the canvas slots they fill (for error messages)."""
+        sets = [ShardSet.open(d) for d in self.cfg.shard_dirs]
+        try:
+            return "; ".join(
+                f"{s.directory}: "
+                + ", ".join(f"{v}->{self.layout.slot(v)}" if self.layout.slot(v) != v else v for v in s.views)
+                for s in sets
+            )
+        finally:
+            for s in sets:
+                s.close()
 
     def _stats(self, sets: list[ShardSet]) -> dict:
         """One stats.json-format table for every set: `stats_path`, or the sets' own, which

@@ -1,7 +1,7 @@
 """acvs_tiny on the demo shards (`python -m data_pipeline synthetic|ingest|build`), with the
 same window geometry and canvas as vam_tiny_demo.py: 30 Hz control over 20 fps video, so
-H_a = 2 x 6 = 12 actions (ACVS action blocks of 6 steps per future latent); three views
-(head, left_wrist, ego) of 4x4 latents.
+H_a = 2 x 6 = 12 actions (ACVS action blocks of 6 steps per future latent); two canvas
+views (head, left_wrist; the ego clips fill the head slot) of 4x4 latents.
 
     tau0 train --config experiments/acvs_tiny_demo.py --set data.shard_dirs=shards/demo
 """

@@ -198,7 +198,10 @@ class LoaderConfig:
     global_batch_size: int = 8  # split evenly over processes
     seed: int = 0
     num_epochs: int | None = None  # per source; None = forever (finite: ends when a source runs out)
-    views: tuple[str, ...] = ()  # canvas view order; () = the shard sets' views
+    views: tuple[str, ...] = ()  # canvas view order (slot names); () = the shard sets' views after view_slots
+    # shard view -> canvas slot, "VIEW=SLOT": an egocentric clip fills the robot head camera's
+    # slot (the camera it resembles at deployment), not a column of its own
+    view_slots: tuple[str, ...] = ("ego=head",)
     text_len: int = 16  # text embeddings are truncated / zero-padded to this length
     umi_action_weight: float = 1.0  # UMI action-target down-weight in (0, 1]
     normalization: Literal["mean_std", "quantile"] = "mean_std"  # quantile: q01 -> -1, q99 -> 1

@@ -140,6 +140,12 @@ def make_source(cfg: ExperimentConfig, process_index: int, process_count: int) -
         )
     data_cfg = dataclasses.replace(cfg.data, global_batch_size=cfg.train.global_batch)
     ld = Loader(data_cfg, process_index=process_index, process_count=process_count)
+    if len(ld.layout.views) != cfg.batch.views:
+        raise ConfigError(
+            f"the loader's canvas has {len(ld.layout.views)} views {list(ld.layout.views)} (shard set views -> "
+            f"slots: {ld.describe_views()}) but batch.views = {cfg.batch.views}: set --set "
+            f"batch.views={len(ld.layout.views)}, or choose the slots with data.views / data.view_slots"
+        )
     expected = {
         k: v.shape for k, v in task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch // process_count).items()
     }

@@ -6,6 +6,7 @@ alignment can be read off the samples.
 """
 
 import ast
+import dataclasses
 import functools
 import json
 import operator
@@ -35,7 +36,7 @@ from tau0_jax.configs import ConfigError, RewardLabelConfig, WindowGeometry, app
 LAT = (2, 3, 4)  # per-view latent (h, w, z)
 TEXT_DIM = 8
 G = WindowGeometry.tiny()  # M=1, H_v=2, H_a=8, 4 steps per latent, 1 step per frame
-VIEWS = ("head", "left_wrist", "ego")  # union of the episodes' views, canonical order
+VIEWS = ("head", "left_wrist")  # the canvas: the episodes' views, ego clips in the head slot (view_slots)
 VIEW_VALUE = {"head": 0, "left_wrist": 1, "ego": 3}  # latent value offset / 100
 STEP_GAMMA = step_discount(RewardLabelConfig().discount_per_second, 20.0)  # the default shape at 20 Hz
 
@@ -170,19 +171,20 @@ def test_mask_rules_per_source_on_real_shards(shard_dir):
     for s in by["robot"]:
         assert np.all(s["action_loss_mask"] == franka[None]) and np.all(s["state_mask"] == franka)
         assert s["reward_mask"].sum() > 0 and s["embodiment"] == EMBODIMENT_ID["franka_dual"]
-        np.testing.assert_array_equal(s["view_mask"], [1, 1, 0])
-        assert np.all(s["video_mask"][:nc] == 0) and np.all(s["video_mask"][nc:] == [1, 1, 0])
+        np.testing.assert_array_equal(s["view_mask"], [1, 1])
+        assert np.all(s["video_mask"][:nc] == 0) and np.all(s["video_mask"][nc:] == [1, 1])
     for s in by["umi"]:
         # only left EE pose + gripper, down-weighted; the episode's joint claim is ignored
         assert np.all(s["action_loss_mask"] == 0.5 * umi[None]) and np.all(s["action_mask"] == umi[None])
         assert not np.any(s["action_mask"][:, ~umi_slots]) and np.all(s["actions"][:, ~umi] == 0)
         assert s["reward_mask"].sum() == 0
-        np.testing.assert_array_equal(s["view_mask"], [0, 1, 0])
+        np.testing.assert_array_equal(s["view_mask"], [0, 1])
     for s in by["ego"]:
         for k in ("action_mask", "action_loss_mask", "state_mask", "reward_mask", "text_mask"):
             assert s[k].sum() == 0, k
         assert np.all(s["actions"] == 0) and np.all(s["state"] == 0) and np.all(s["rewards"] == 0)
-        np.testing.assert_array_equal(s["view_mask"], [0, 0, 1])
+        np.testing.assert_array_equal(s["view_mask"], [1, 0])  # the ego clip fills the head slot
+        assert np.all(s["latents"][:, :, : LAT[1]] >= 100 * VIEW_VALUE["ego"])  # its own latents, not a head's
         assert s["video_mask"].sum() == G.future_frames
     arx = EMBODIMENT["arx"].mask() > 0
     for s in by["failure"]:
@@ -579,3 +581,60 @@ def test_two_label_shapes_give_two_reward_curves_from_the_same_shards(shard_dir)
     assert curves["short"][steps[0]] >= 0.2  # the baseline
     with pytest.raises(ConfigError, match="discount_per_second"):
         RewardLabelConfig(discount_per_second=0.0)
+
+
+def _pod_like_sets(tmp_path):
+    """A mixture like the pod's: robot shards with three cameras, UMI with one wrist camera,
+    ego clips, each its own shard set."""
+    robot = [
+        make_episode(f"r{i}", "robot", "franka_dual", ("head", "left_wrist", "right_wrist"), 8, reward_from=4)
+        for i in range(2)
+    ]
+    umi = [make_episode(f"u{i}", "umi", "umi", ("left_wrist",), 8) for i in range(2)]
+    ego = [make_episode(f"e{i}", "ego", "human", ("ego",), 8) for i in range(2)]
+    dirs = []
+    for name, eps in (("robot", robot), ("umi", umi), ("ego", ego)):
+        d = tmp_path / name
+        write_shard_set(d, eps, {}, episodes_per_shard=2)
+        dirs.append(str(d))
+    return tuple(dirs)
+
+
+VIEW_VALUE["right_wrist"] = 2
+
+
+def test_pod_like_mixture_fills_three_slots_with_ego_in_the_head_slot(tmp_path):
+    dirs = _pod_like_sets(tmp_path)
+    loader = Loader(LoaderConfig(shard_dirs=dirs, num_workers=0, global_batch_size=4, weights=(1, 1, 1, 0), geometry=G))
+    assert loader.layout.views == ("head", "left_wrist", "right_wrist")
+    by = {s: [] for s in fields.SOURCES}
+    for i in range(30):
+        x = loader.samples()[i]
+        by[fields.SOURCES[int(x["source"])]].append(x)
+    w = LAT[1]
+    for x in by["robot"]:
+        np.testing.assert_array_equal(x["view_mask"], [1, 1, 1])
+    for x in by["umi"]:
+        np.testing.assert_array_equal(x["view_mask"], [0, 1, 0])
+    for x in by["ego"]:
+        np.testing.assert_array_equal(x["view_mask"], [1, 0, 0])
+        assert np.all(x["latents"][:, :, :w] >= 300) and np.all(x["latents"][:, :, w:] == 0)
+    assert all(by[s] for s in ("robot", "umi", "ego"))
+    # without the alias the ego clip gets a column of its own, empty at deployment
+    plain = Loader(dataclasses.replace(loader.cfg, view_slots=()))
+    assert plain.layout.views == ("head", "left_wrist", "right_wrist", "ego")
+
+
+def test_view_union_mismatch_names_the_shard_sets_and_their_views(tmp_path):
+    dirs = _pod_like_sets(tmp_path)
+    cfg = LoaderConfig(shard_dirs=dirs, num_workers=0, geometry=G, views=("head", "left_wrist"))
+    with pytest.raises(ConfigError, match=r"leaves out canvas slot\(s\) \['right_wrist'\]") as e:
+        Loader(cfg)
+    msg = str(e.value)
+    assert f"{dirs[0]}: head, left_wrist, right_wrist" in msg and f"{dirs[2]}: ego->head" in msg
+    with pytest.raises(ConfigError, match="not VIEW=SLOT"):
+        Loader(dataclasses.replace(cfg, views=(), view_slots=("ego:head",)))
+    both = tmp_path / "both"
+    write_shard_set(both, [make_episode("x", "robot", "franka_dual", ("head", "ego"), 8)], {})
+    with pytest.raises(ConfigError, match=r"episode x has views \['head', 'ego'\].*one canvas slot"):
+        Loader(LoaderConfig(shard_dirs=(str(both),), num_workers=0, geometry=G))

@@ -3,6 +3,7 @@
 import os
 
 import numpy as np
+import pytest
 from train_helpers import REPO
 
 from tau0_jax.models import registry
@@ -24,3 +25,20 @@ def test_synthetic_sample_ids_are_global_batch_and_position_in_every_process():
         assert full["sample_id"].dtype == np.int32
         np.testing.assert_array_equal(np.concatenate([q["sample_id"] for q in parts]), full["sample_id"])
         np.testing.assert_array_equal(np.concatenate([q["latents"] for q in parts]), full["latents"])
+
+
+def test_tau0_train_refuses_a_batch_views_count_the_shards_do_not_fill(tmp_path):
+    """The synthetic mix (robots: head + left_wrist; ego clips in the head slot) fills 2 canvas
+    views; an experiment declaring batch.views = 3 is refused before anything compiles, with
+    the shard set's views in the message."""
+    from data_pipeline import synthetic
+    from tau0_jax.configs import ConfigError
+    from tau0_jax.train.data import make_source
+
+    synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=1)
+    cfg = load_experiment(
+        os.path.join(REPO, "experiments", "vam_tiny_demo.py"),
+        [f"data.shard_dirs={tmp_path / 'shards'}", "data.num_workers=0", "batch.views=3"],
+    )
+    with pytest.raises(ConfigError, match=r"canvas has 2 views \['head', 'left_wrist'\].*ego->head.*batch.views = 3"):
+        make_source(cfg, 0, 1)
