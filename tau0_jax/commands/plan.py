@@ -65,6 +65,30 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_experiment(args.config, args.overrides)
     mesh = sharding.make_mesh(cfg.mesh, jax.devices()[: args.devices])
     print(f"plan: {cfg.name} (kind={cfg.kind}) on {args.devices} x {jax.devices()[0].platform}", flush=True)
+    print(f"plan: {check_views(cfg)}", flush=True)
     for line in format_report(plan(cfg, mesh)):
         print(line, flush=True)
     return 0
+
+
+def check_views(cfg) -> str:
+    """The canvas check of `tau0 train` (the shard sets' view slots vs batch.views) when the
+    experiment's shards are here; skipped (and said so) when they are not: the plan itself
+    needs only abstract shapes."""
+    from pathlib import Path
+
+    from tau0_jax.configs import LoaderConfig
+
+    if cfg.data_source != "loader" or not isinstance(cfg.data, LoaderConfig):
+        return "canvas: synthetic data, no shard views to check"
+    missing = [d for d in cfg.data.shard_dirs if not (Path(d) / "index.json").exists()]
+    if missing or not cfg.data.shard_dirs:
+        return f"canvas check skipped: shard sets not here ({', '.join(missing) or 'none configured'})"
+    import dataclasses
+
+    from data_pipeline.loader import Loader
+    from tau0_jax.train.data import check_canvas
+
+    ld = Loader(dataclasses.replace(cfg.data, num_workers=0), process_index=0, process_count=1)
+    check_canvas(ld, cfg.batch.views)
+    return f"canvas: {list(ld.layout.views)} from {ld.describe_views()}"

@@ -116,6 +116,17 @@ def check_batch_shapes(expected: dict, got: dict, where: str) -> None:
 Source = SyntheticSource | LoaderSource
 
 
+def check_canvas(ld: Loader, batch_views: int) -> None:
+    """The loader's canvas slots (the shard sets' views after LoaderConfig.view_slots) must be
+    the experiment's batch.views; ConfigError naming every shard set's views otherwise."""
+    if len(ld.layout.views) != batch_views:
+        raise ConfigError(
+            f"the loader's canvas has {len(ld.layout.views)} views {list(ld.layout.views)} (shard set views -> "
+            f"slots: {ld.describe_views()}) but batch.views = {batch_views}: set --set "
+            f"batch.views={len(ld.layout.views)}, or choose the slots with data.views / data.view_slots"
+        )
+
+
 def make_source(cfg: ExperimentConfig, process_index: int, process_count: int) -> Source:
     """The data source of experiment `cfg` for this process.
 
@@ -140,12 +151,7 @@ def make_source(cfg: ExperimentConfig, process_index: int, process_count: int) -
         )
     data_cfg = dataclasses.replace(cfg.data, global_batch_size=cfg.train.global_batch)
     ld = Loader(data_cfg, process_index=process_index, process_count=process_count)
-    if len(ld.layout.views) != cfg.batch.views:
-        raise ConfigError(
-            f"the loader's canvas has {len(ld.layout.views)} views {list(ld.layout.views)} (shard set views -> "
-            f"slots: {ld.describe_views()}) but batch.views = {cfg.batch.views}: set --set "
-            f"batch.views={len(ld.layout.views)}, or choose the slots with data.views / data.view_slots"
-        )
+    check_canvas(ld, cfg.batch.views)
     expected = {
         k: v.shape for k, v in task.batch_spec(cfg.model, cfg.batch, cfg.train.global_batch // process_count).items()
     }

@@ -1,5 +1,6 @@
 """Training data sources: the synthetic source's sample ids follow the global batch."""
 
+import dataclasses
 import os
 
 import numpy as np
@@ -42,3 +43,12 @@ def test_tau0_train_refuses_a_batch_views_count_the_shards_do_not_fill(tmp_path)
     )
     with pytest.raises(ConfigError, match=r"canvas has 2 views \['head', 'left_wrist'\].*ego->head.*batch.views = 3"):
         make_source(cfg, 0, 1)
+    # tau0 plan runs the same check when the shards are here, and skips it (saying so) when not
+    from tau0_jax.commands.plan import check_views
+
+    with pytest.raises(ConfigError, match="batch.views = 3"):
+        check_views(cfg)
+    ok = dataclasses.replace(cfg, batch=dataclasses.replace(cfg.batch, views=2))
+    assert check_views(ok).startswith("canvas: ['head', 'left_wrist'] from ")
+    absent = dataclasses.replace(ok, data=dataclasses.replace(ok.data, shard_dirs=(str(tmp_path / "nowhere"),)))
+    assert check_views(absent).startswith("canvas check skipped: shard sets not here")
