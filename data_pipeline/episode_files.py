@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipeline.schema import SCHEMA_VERSION, Episode, SchemaError, Segment
+from data_pipeline.schema import SCHEMA_VERSION, EmbodimentSpec, Episode, SchemaError, Segment, register_embodiment
 from data_pipeline.shards import ShardError
 
 
@@ -64,6 +64,12 @@ def load_episode(path: str | Path) -> Episode:
     meta = json.loads(arrays.pop("__meta__").tobytes().decode())
     if meta.get("schema_version") != SCHEMA_VERSION:
         raise ShardError(f"{path}: schema version {meta.get('schema_version')} != {SCHEMA_VERSION}")
+    declared = (meta.get("meta") or {}).get("embodiment_spec")
+    if declared:  # an embodiment its topic map declared: known to this process from here on
+        try:
+            register_embodiment(EmbodimentSpec.from_json(declared, str(path)), str(path))
+        except SchemaError as e:
+            raise ShardError(str(e)) from e
     return Episode(
         episode_id=meta["episode_id"],
         source=meta["source"],

@@ -56,7 +56,7 @@ class IngestResult:
 
 
 LABEL_KEYS = ("instruction", "outcome", "source", "segments")
-SEGMENT_KEYS = ("name", "start_s", "end_s", "progress", "success")
+SEGMENT_KEYS = ("name", "start_s", "end_s", "start_step", "end_step", "progress", "success")
 
 
 def check_label_keys(doc: dict, where: str) -> None:
@@ -78,15 +78,27 @@ def check_label_keys(doc: dict, where: str) -> None:
             raise IngestError(f"{where}: labels segment {i}: unknown key(s) {unknown} (known: {list(SEGMENT_KEYS)})")
 
 
+def segment_bounds(d: dict, control_hz: float) -> tuple[float, float]:
+    """A labels segment's [start, end) in control steps of the log: from start_step/end_step,
+    or start_s/end_s (seconds from the log's first message) times control_hz."""
+    if "start_step" in d or "end_step" in d:
+        return float(d["start_step"]), float(d["end_step"])
+    return float(d["start_s"]) * control_hz, float(d["end_s"]) * control_hz
+
+
 def segment_problem(d: dict) -> str | None:
-    """Why a labels segment cannot be used (None when it can): missing or non-numeric bounds,
-    end before start, progress outside [0, 1], a success that is not true/false."""
+    """Why a labels segment cannot be used (None when it can): missing, mixed or non-numeric
+    bounds, end before start, progress outside [0, 1], a success that is not true/false."""
+    steps, seconds = ("start_step" in d or "end_step" in d), ("start_s" in d or "end_s" in d)
+    if steps and seconds:
+        return "gives both seconds (start_s/end_s) and control steps (start_step/end_step): one of the two"
+    keys = ("start_step", "end_step") if steps else ("start_s", "end_s")
     try:
-        start, end = float(d["start_s"]), float(d["end_s"])
+        start, end = float(d[keys[0]]), float(d[keys[1]])
     except (KeyError, TypeError, ValueError):
-        return f"needs numeric start_s and end_s, got start_s={d.get('start_s')!r}, end_s={d.get('end_s')!r}"
+        return f"needs numeric {keys[0]} and {keys[1]}, got {keys[0]}={d.get(keys[0])!r}, {keys[1]}={d.get(keys[1])!r}"
     if not (np.isfinite(start) and np.isfinite(end)) or end < start:
-        return f"end_s={end} is before start_s={start}" if end < start else f"non-finite bounds {start}, {end}"
+        return f"{keys[1]}={end} is before {keys[0]}={start}" if end < start else f"non-finite bounds {start}, {end}"
     progress = d.get("progress", 1.0)
     if isinstance(progress, bool) or not isinstance(progress, (int, float)) or not 0.0 <= progress <= 1.0:
         return f"progress={progress!r} is not a number in [0, 1]"
@@ -389,8 +401,9 @@ def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> I
             problem = segment_problem(d)
             s0 = s1 = 0
             if problem is None:
-                s0 = max(round(float(d["start_s"]) * tm.control_hz - offset_steps), 0)
-                s1 = min(round(float(d["end_s"]) * tm.control_hz - offset_steps), T)
+                start, end = segment_bounds(d, tm.control_hz)
+                s0 = max(round(start - offset_steps), 0)
+                s1 = min(round(end - offset_steps), T)
                 hit = next((s for s in segments if s0 < s.end and s.start < s1), None)
                 if hit is not None:
                     problem = f"overlaps segment {hit.name!r} (steps {s0}..{s1} vs {hit.start}..{hit.end})"
@@ -418,7 +431,12 @@ def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> I
             outcome=doc.get("outcome", "unknown"),
             frames=frames,
             origin=str(path),
-            meta={"topic_map": tm.name, "log_start_ns": int(log_start), "piece_start_ns": int(a)},
+            meta={
+                "topic_map": tm.name,
+                "log_start_ns": int(log_start),
+                "piece_start_ns": int(a),
+                **({"embodiment_spec": tm.declared} if tm.declared else {}),
+            },
         )
         try:
             ep.validate()

@@ -70,7 +70,16 @@ from data_pipeline import fields, labels
 from data_pipeline.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
 from data_pipeline.fields import SOURCE_ID, SOURCES
 from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
-from data_pipeline.schema import ACTION_DIM, EMBODIMENT_ID, SLOT_OFFSET, SLOTS, STATE_DIM, VIEW_NAMES, SchemaError
+from data_pipeline.schema import (
+    ACTION_DIM,
+    EMBODIMENT_ID,
+    SLOT_OFFSET,
+    SLOTS,
+    STATE_DIM,
+    VIEW_NAMES,
+    SchemaError,
+    embodiment_table,
+)
 from data_pipeline.shards import EpisodeRef, ShardSet
 from tau0_jax.configs import ConfigError, LoaderConfig
 
@@ -444,7 +453,8 @@ class Loader:
         self.cfg = cfg
         self.process_index, self.process_count = process_index, process_count
         self.local_batch_size = cfg.global_batch_size // process_count
-        sets = [ShardSet.open(d) for d in cfg.shard_dirs]
+        sets = [ShardSet.open(d) for d in cfg.shard_dirs]  # registers their declared embodiments
+        self.embodiments = embodiment_table(ref.embodiment for s in sets for ref in s.episodes)
         self.layout = self._layout(sets)
         self.stats = self._stats(sets)
         self.indexes, self.hours = self._index(sets)

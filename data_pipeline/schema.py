@@ -65,6 +65,7 @@ Subtask segments are half-open control-step ranges [start, end) with a progress 
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -104,6 +105,10 @@ VIEW_NAMES: tuple[str, ...] = ("head", "left_wrist", "right_wrist", "ego", "side
 OUTCOMES = ("success", "failure", "unknown")
 
 
+ACTION_KINDS = ("absolute", "delta")
+DECLARED_ID_BASE = 1000  # ids of embodiments declared in topic maps start here (built-ins: 0..)
+
+
 @dataclass(frozen=True)
 class EmbodimentSpec:
     """Which dims of the unified vector an embodiment provides: slot -> number of leading dims."""
@@ -114,6 +119,8 @@ class EmbodimentSpec:
     # "absolute": pose/joint actions are commanded targets; "delta": per-step commanded change
     # of the end-effector position (the gripper command is absolute either way).
     action_kind: str = "absolute"
+    units: dict[str, str] = field(default_factory=dict)  # slot -> unit, as declared (documentation)
+    id: int | None = None  # stable integer id; None: built in (its EMBODIMENT_SPECS index) or derived
 
     def mask(self) -> np.ndarray:
         """[ACTION_DIM] float32: 1 on the dims this embodiment fills."""
@@ -121,6 +128,55 @@ class EmbodimentSpec:
         for slot, n in self.slots.items():
             m[SLOT_OFFSET[slot] : SLOT_OFFSET[slot] + n] = 1.0
         return m
+
+    def to_json(self) -> dict:
+        return {
+            "name": self.name,
+            "id": embodiment_id(self.name) if self.name in EMBODIMENT else self.id,
+            "slots": dict(self.slots),
+            "action_kind": self.action_kind,
+            "units": dict(self.units),
+            "description": self.description,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict, where: str = "embodiment") -> EmbodimentSpec:
+        """A declared embodiment ({name, slots: {slot: n}, action_kind, units, description,
+        id}); SchemaError naming the key for a bad one."""
+        if not isinstance(d, dict) or not isinstance(d.get("name"), str) or not d["name"]:
+            raise SchemaError(f"{where}: an embodiment declaration needs a 'name'")
+        known = {"name", "id", "slots", "action_kind", "units", "description"}
+        if set(d) - known:
+            raise SchemaError(f"{where}: unknown embodiment keys {sorted(set(d) - known)} (known: {sorted(known)})")
+        slots = d.get("slots")
+        if not isinstance(slots, dict):
+            raise SchemaError(f"{where}: embodiment {d['name']!r} needs 'slots': {{slot: number of dims}}")
+        for slot, n in slots.items():
+            if slot not in SLOT_WIDTH:
+                raise SchemaError(
+                    f"{where}: embodiment {d['name']!r}: unknown slot {slot!r}; known: {list(SLOT_WIDTH)}"
+                )
+            if isinstance(n, bool) or not isinstance(n, int) or not 0 < n <= SLOT_WIDTH[slot]:
+                raise SchemaError(
+                    f"{where}: embodiment {d['name']!r}: slot {slot!r} takes 1..{SLOT_WIDTH[slot]} dims, got {n!r}"
+                )
+        kind = d.get("action_kind", "absolute")
+        if kind not in ACTION_KINDS:
+            raise SchemaError(f"{where}: embodiment {d['name']!r}: action_kind {kind!r} not in {ACTION_KINDS}")
+        units = d.get("units", {}) or {}
+        if not isinstance(units, dict) or any(u not in slots for u in units):
+            raise SchemaError(f"{where}: embodiment {d['name']!r}: 'units' must map its slots to unit strings")
+        ident = d.get("id")
+        if ident is not None and (isinstance(ident, bool) or not isinstance(ident, int) or ident < DECLARED_ID_BASE):
+            raise SchemaError(f"{where}: embodiment {d['name']!r}: id must be an integer >= {DECLARED_ID_BASE}")
+        return cls(
+            d["name"],
+            {k: int(v) for k, v in slots.items()},
+            str(d.get("description", "")),
+            kind,
+            {k: str(v) for k, v in units.items()},
+            ident,
+        )
 
 
 _ARM = {"ee_pos": 3, "ee_quat": 4, "gripper": 1}
@@ -160,9 +216,12 @@ EMBODIMENT_SPECS: tuple[EmbodimentSpec, ...] = (
         action_kind="delta",
     ),
 )
-EMBODIMENTS: tuple[str, ...] = tuple(e.name for e in EMBODIMENT_SPECS)
-EMBODIMENT_ID = {name: i for i, name in enumerate(EMBODIMENTS)}
-EMBODIMENT = {e.name: e for e in EMBODIMENT_SPECS}
+EMBODIMENTS: tuple[str, ...] = tuple(e.name for e in EMBODIMENT_SPECS)  # the built-in ones
+# Every embodiment this process knows: the built-ins, then those declared in topic maps and
+# registered (`register_embodiment`) by ingest, by opening a shard set or by loading a
+# checkpoint (each carries its embodiment table). name -> spec / stable id.
+EMBODIMENT: dict[str, EmbodimentSpec] = {e.name: e for e in EMBODIMENT_SPECS}
+EMBODIMENT_ID: dict[str, int] = {name: i for i, name in enumerate(EMBODIMENTS)}
 
 
 class SchemaError(ValueError):
@@ -171,8 +230,65 @@ class SchemaError(ValueError):
 
 def embodiment_spec(name: str) -> EmbodimentSpec:
     if name not in EMBODIMENT:
-        raise SchemaError(f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENTS)}")
+        raise SchemaError(
+            f"unknown embodiment {name!r}; known: {', '.join(EMBODIMENT)} (declare a new one in its topic map)"
+        )
     return EMBODIMENT[name]
+
+
+def embodiment_id(name: str) -> int:
+    embodiment_spec(name)
+    return EMBODIMENT_ID[name]
+
+
+def _derived_id(name: str) -> int:
+    """A declared embodiment's id when the declaration gives none: stable across runs and
+    machines (crc32 of the name), in [DECLARED_ID_BASE, DECLARED_ID_BASE + 10^6)."""
+    return DECLARED_ID_BASE + zlib.crc32(name.encode()) % 1_000_000
+
+
+def register_embodiment(spec: EmbodimentSpec, where: str = "") -> EmbodimentSpec:
+    """Make a declared embodiment known to this process (idempotent). SchemaError when the
+    name is built in with other slots, already declared differently, or its id is taken."""
+    at = f"{where}: " if where else ""
+    ident = spec.id if spec.id is not None else _derived_id(spec.name)
+    spec = dataclasses.replace(spec, id=ident)
+    known = EMBODIMENT.get(spec.name)
+    if known is not None:
+        if spec.name in EMBODIMENTS:
+            if dict(known.slots) != dict(spec.slots) or known.action_kind != spec.action_kind:
+                raise SchemaError(
+                    f"{at}embodiment {spec.name!r} is built in with slots {known.slots} ({known.action_kind}); "
+                    f"a declaration may not change it: declare a new name"
+                )
+            return known
+        if (known.slots, known.action_kind, known.id) != (spec.slots, spec.action_kind, spec.id):
+            raise SchemaError(
+                f"{at}embodiment {spec.name!r} is declared twice, differently: {known.to_json()} vs {spec.to_json()}"
+            )
+        return known
+    taken = [n for n, i in EMBODIMENT_ID.items() if i == ident]
+    if taken:
+        raise SchemaError(f"{at}embodiment {spec.name!r}: id {ident} is already {taken[0]!r}; give it another id")
+    EMBODIMENT[spec.name] = spec
+    EMBODIMENT_ID[spec.name] = ident
+    return spec
+
+
+def embodiment_table(names) -> dict[str, dict]:
+    """The table a shard set / checkpoint records: name -> {id, slots, action_kind, units, description}."""
+    return {n: embodiment_spec(n).to_json() for n in sorted(set(names))}
+
+
+def register_table(table: dict | None, where: str = "") -> None:
+    """Register the declared embodiments of a recorded table (built-ins are checked to agree)."""
+    for name, d in (table or {}).items():
+        d = dict(d)
+        ident = d.pop("id", None)
+        spec = EmbodimentSpec.from_json({**d, "name": name, **({} if name in EMBODIMENTS else {"id": ident})}, where)
+        if name in EMBODIMENTS and ident is not None and ident != EMBODIMENT_ID[name]:
+            raise SchemaError(f"{where}: embodiment {name!r} has id {ident} here but {EMBODIMENT_ID[name]} built in")
+        register_embodiment(spec, where)
 
 
 def slot_slice(slot: str, n: int | None = None) -> slice:

@@ -31,6 +31,7 @@ training windows are cut at load time and never duplicated on disk.
 Index (index.json and each manifest)
 ------------------------------------
     {"schema_version": 1, "views": [...], "latent_shape": [h, w, z],
+     "embodiments": {name: {"id", "slots", "action_kind", "units", "description"}},  # stable ids
      "episodes": [{"episode_id", "source", "embodiment", "shard", "records": [[record, a, b], ...],
                    "num_latents", "num_steps", "num_frames", "views", "text_id", "has_rewards",
                    "outcome", "duration_s", "control_hz", "video_fps", "origin"}, ...],
@@ -75,7 +76,15 @@ from array_record.python.array_record_module import ArrayRecordReader, ArrayReco
 
 from data_pipeline import stats as stats_lib
 from data_pipeline.npz import read_npz
-from data_pipeline.schema import SCHEMA_VERSION, VIEW_NAMES, Episode, SchemaError, Segment
+from data_pipeline.schema import (
+    SCHEMA_VERSION,
+    VIEW_NAMES,
+    Episode,
+    SchemaError,
+    Segment,
+    embodiment_table,
+    register_table,
+)
 
 WRITER_OPTIONS = "group_size:1,zstd:3"
 SHARD_SUFFIX = ".array_record"
@@ -254,6 +263,7 @@ def write_shard(
         "schema_version": SCHEMA_VERSION,
         "views": [v for v in VIEW_NAMES if v in views],
         "latent_shape": latent_shape,
+        "embodiments": embodiment_table(e["embodiment"] for e in entries),
         "episodes": entries,
         "texts": used_texts,
         "inputs": sorted(inputs),
@@ -282,6 +292,7 @@ def merge_manifests(manifests: list[dict], where: str = "") -> dict:
     """One index from several manifests; duplicate episode ids are an error, texts dedup."""
     episodes, texts, views, inputs, shape = [], {}, set(), [], None
     seen: dict[str, str] = {}
+    table: dict[str, dict] = {}
     for m in manifests:
         if m.get("schema_version") != SCHEMA_VERSION:
             raise ShardError(f"{where}: manifest schema version {m.get('schema_version')} != {SCHEMA_VERSION}")
@@ -298,6 +309,11 @@ def merge_manifests(manifests: list[dict], where: str = "") -> dict:
             episodes.append(e)
         for k, v in m["texts"].items():
             texts.setdefault(k, v)
+        for name, spec in (m.get("embodiments") or {}).items():
+            if table.setdefault(name, spec) != spec:
+                raise ShardError(
+                    f"{where}: embodiment {name!r} is recorded differently across shards: {table[name]} vs {spec}"
+                )
         views.update(m["views"])
         inputs.extend(m.get("inputs", []))
     episodes.sort(key=lambda e: (e["source"], e["episode_id"]))
@@ -305,6 +321,7 @@ def merge_manifests(manifests: list[dict], where: str = "") -> dict:
         "schema_version": SCHEMA_VERSION,
         "views": [v for v in VIEW_NAMES if v in views],
         "latent_shape": shape,
+        "embodiments": dict(sorted(table.items())),
         "episodes": episodes,
         "texts": dict(sorted(texts.items())),
         "inputs": sorted(inputs),
@@ -424,6 +441,9 @@ class ShardSet:
     def __init__(self, directory: str | os.PathLike, index: dict):
         self.directory = Path(directory)
         self.index = index
+        # the set's embodiment table: declared embodiments become known to this process
+        register_table(index.get("embodiments"), str(self.directory / "index.json"))
+        self.embodiments: dict[str, dict] = index.get("embodiments") or {}
         self.episodes: list[EpisodeRef] = [EpisodeRef.from_json(e) for e in index["episodes"]]
         self.views: tuple[str, ...] = tuple(index["views"])
         self.latent_shape: tuple[int, ...] | None = tuple(index["latent_shape"]) if index["latent_shape"] else None

@@ -4,7 +4,10 @@ A topic map is a small YAML file (examples next to this module, one per embodime
 `agibot_g01.yaml`, `arx.yaml`, `franka_dual.yaml`, `umi.yaml`, and the synthetic scenes'
 `synthetic_ros2.yaml` / `synthetic_foxglove.yaml`). Keys:
 
-    embodiment: franka_dual        # schema.EMBODIMENTS
+    embodiment: franka_dual        # schema.EMBODIMENTS, or a declaration of a new one:
+                                   #   {name: my_sawyer, slots: {left_ee_pos: 3, left_gripper: 1},
+                                   #    action_kind: delta, units: {left_ee_pos: m}, id: 1234}
+                                   # (id optional: crc32 of the name; schema.register_embodiment)
     source: robot                  # robot | umi | failure (a labels doc may override per episode)
     encoding: ros2                 # ros2 | foxglove: what the logs use (the writer needs it; the
                                    # reader decodes each channel by its own message encoding)
@@ -25,7 +28,9 @@ A topic map is a small YAML file (examples next to this module, one per embodime
     annotations: /task/annotations # a labels document as a JSON string       (optional)
 
 Stream types: `joint_state` (sensor_msgs/JointState or JSON {name, position}; `joints`
-selects and orders names, `scale` multiplies, e.g. gripper width [m] -> opening [0, 1]);
+selects and orders names; `scale` and `offset` map each value to value * scale + offset,
+e.g. gripper width [m] -> opening [0, 1], or an effort in [-1, 1] -> an opening in [0, 1]
+with scale 0.5, offset 0.5; json_array streams take them too);
 `pose` (geometry_msgs/PoseStamped or JSON {position, orientation}; fills <arm>_ee_pos and
 <arm>_ee_quat, quaternion canonicalised to w >= 0); `json_array` (JSON {"data": [...]} or a
 bare list; `layout` lists the slots it fills in order, "slot:n" for the first n dims).
@@ -38,6 +43,7 @@ Labels document (on the annotations topic, or a sidecar `<log stem>.labels.json`
      "source": "failure",                            # optional override of the map's source
      "segments": [{"name": "reach", "start_s": 0.0, "end_s": 1.1, "progress": 0.3,
                    "success": true}, ...]}           # seconds from the log's first message
+                   # or {"start_step": 0, "end_step": 33, ...}: control steps of the episode
 """
 
 from __future__ import annotations
@@ -49,7 +55,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from data_pipeline.schema import ACTION_DIM, SLOT_WIDTH, SchemaError, canonical_quat, embodiment_spec, slot_slice
+from data_pipeline.schema import (
+    ACTION_DIM,
+    SLOT_WIDTH,
+    EmbodimentSpec,
+    SchemaError,
+    canonical_quat,
+    embodiment_spec,
+    register_embodiment,
+    slot_slice,
+)
 
 MAP_DIR = Path(__file__).parent
 STREAM_TYPES = ("joint_state", "pose", "json_array")
@@ -73,7 +88,8 @@ class Stream:
     slot: str = ""
     arm: str = ""
     joints: tuple[str, ...] = ()
-    scale: float = 1.0
+    scale: float = 1.0  # affine map of the values (joint_state, json_array): value * scale + offset
+    offset: float = 0.0
     layout: tuple[str, ...] = ()
     optional: bool = False
 
@@ -120,7 +136,7 @@ class Stream:
                 raise SchemaError(
                     f"{where}: joint state has {len(pos)} positions, slot {self.slot} takes {s.stop - s.start}"
                 )
-            out[s] = np.asarray(pos, np.float64) * self.scale
+            out[s] = np.asarray(pos, np.float64) * self.scale + self.offset
             return out
         data = msg if isinstance(msg, list) else _get(msg, "data")
         if data is None:
@@ -132,7 +148,7 @@ class Stream:
         k = 0
         for s in targets:
             n = s.stop - s.start
-            out[s] = np.asarray(data[k : k + n], np.float64)
+            out[s] = np.asarray(data[k : k + n], np.float64) * self.scale + self.offset
             k += n
         return out
 
@@ -144,14 +160,18 @@ class Stream:
         elif self.type == "joint_state":
             (s,) = self.targets()
             names = list(self.joints) or [f"{self.slot}_{i}" for i in range(s.stop - s.start)]
-            writer.joint_state(self.topic, t_ns, names, np.asarray(values[s], np.float64) / self.scale)
+            writer.joint_state(self.topic, t_ns, names, self._raw(values[s]))
         else:
-            writer.array(self.topic, t_ns, np.concatenate([values[s] for s in self.targets()]))
+            writer.array(self.topic, t_ns, self._raw(np.concatenate([values[s] for s in self.targets()])))
+
+    def _raw(self, values) -> np.ndarray:
+        """The message values of unified-vector values (the inverse of the affine map)."""
+        return (np.asarray(values, np.float64) - self.offset) / self.scale
 
 
 @dataclass(frozen=True)
 class TopicMap:
-    embodiment: str
+    embodiment: str  # a built-in name, or (in the YAML) a declaration {name, slots, action_kind, units, id}
     source: str = "robot"
     encoding: str = "ros2"
     control_hz: float = 30.0
@@ -166,6 +186,7 @@ class TopicMap:
     instruction: str = ""
     annotations: str = ""
     name: str = ""
+    declared: dict = field(default_factory=dict)  # the embodiment declaration (EmbodimentSpec.to_json), if any
 
     def state_mask(self) -> np.ndarray:
         return np.clip(sum((s.mask() for s in self.state), np.zeros(ACTION_DIM, np.float32)), 0, 1)
@@ -257,6 +278,12 @@ def load_topic_map(path_or_name: str | Path) -> TopicMap:
 def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
     if not isinstance(d, dict) or "embodiment" not in d:
         raise TopicMapError(f"{where}: needs an 'embodiment' key")
+    if isinstance(d["embodiment"], dict):  # a declaration: a robot the schema does not list
+        try:
+            spec = register_embodiment(EmbodimentSpec.from_json(d["embodiment"], where), where)
+        except SchemaError as e:
+            raise TopicMapError(str(e)) from e
+        d = {**d, "embodiment": spec.name, "declared": spec.to_json()}
     names = {f.name for f in dataclasses.fields(TopicMap)}
     unknown = set(d) - names
     if unknown:

@@ -339,14 +339,8 @@ def action_schema() -> dict:
         "slots": [{"name": n, "offset": schema.SLOT_OFFSET[n], "width": w} for n, w in schema.SLOTS],
         "dim_names": list(schema.DIM_NAMES),
         "views": list(schema.VIEW_NAMES),
-        "embodiments": {
-            e.name: {
-                "slots": dict(e.slots),
-                "action_kind": e.action_kind,
-                "description": e.description,
-                "mask": e.mask().astype(int).tolist(),
-            }
-            for e in schema.EMBODIMENT_SPECS
+        "embodiments": {  # built in and declared (schema.register_embodiment): every one this process knows
+            e.name: {**e.to_json(), "mask": e.mask().astype(int).tolist()} for e in schema.EMBODIMENT.values()
         },
     }
 

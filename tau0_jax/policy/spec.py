@@ -32,6 +32,7 @@ from etils import epath
 
 from data_pipeline.loader import Loader
 from data_pipeline.masks import SOURCE_RULES
+from data_pipeline.schema import register_table
 from data_pipeline.shards import ShardSet
 from tau0_jax.configs import LoaderConfig, WindowGeometry, from_dict, to_dict
 from tau0_jax.inference.checkpoints import step_dir
@@ -161,6 +162,7 @@ def spec_from_checkpoint(
             f"{step}: the shard sets the run trained on are not here: {missing}; pass shard_dirs= "
             "(their index.json/stats.json are enough: the camera set, latent shape, encoders and clocks)"
         )
+    register_table(stats.get("embodiments"), f"{step}: stats")  # the checkpoint's embodiment table
     table = stats.get("stats") or {}
     if not table.get("embodiments"):
         raise SpecError(f"{step}: the checkpoint's stats item has no normalisation statistics")

@@ -48,7 +48,7 @@ from data_pipeline.fields import SOURCES
 from data_pipeline.loader import Loader
 from data_pipeline.masks import SOURCE_RULES
 from data_pipeline.pipeline import make_text_encoder
-from data_pipeline.schema import EMBODIMENT_ID
+from data_pipeline.schema import EMBODIMENT_ID, register_table
 from data_pipeline.shards import ShardSet
 from tau0_jax import sharding
 from tau0_jax.configs import LoaderConfig, MeshConfig, TTCConfig, from_dict
@@ -261,6 +261,11 @@ class VAMPolicy:
                 f"{directory / layout.CONFIG_FILE}: no 'policy' section: this export cannot start from pixels "
                 "(made by `tau0 export-torch`); export with tau0_jax.policy.export_policy"
             )
+        # the export's embodiments, declared ones included (the robot interface reads them)
+        exported = config.get("action_schema", {}).get("embodiments", {})
+        register_table(
+            {k: {x: v[x] for x in v if x != "mask"} for k, v in exported.items()}, str(directory / layout.CONFIG_FILE)
+        )
         policy_cfg = dict(config["policy"])
         assets = policy_cfg.pop("assets", {})
         spec = PolicySpec.from_json(policy_cfg)

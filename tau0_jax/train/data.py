@@ -98,7 +98,13 @@ class LoaderSource:
         self.iterator.set_state(state)
 
     def stats(self) -> dict:
-        return {"shard_sets": list(self.loader.cfg.shard_dirs), "stats": self.loader.stats}
+        """What a checkpoint records of its data: the shard sets, their normalisation statistics
+        and their embodiment table (stable ids; declared embodiments included)."""
+        return {
+            "shard_sets": list(self.loader.cfg.shard_dirs),
+            "stats": self.loader.stats,
+            "embodiments": self.loader.embodiments,
+        }
 
     def metrics(self) -> dict:
         return self.iterator.metrics()
