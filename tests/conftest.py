@@ -5,7 +5,12 @@ import os
 os.environ["JAX_PLATFORMS"] = "cpu"
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:
-    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
+    _flags = (_flags + " --xla_force_host_platform_device_count=2").strip()
+if "xla_backend_optimization_level" not in _flags:
+    # the tests compile far more than they run (tiny models): LLVM at -O0 halves the compile
+    # time of a tiny VAM step; subprocesses inherit it (train_helpers.subprocess_env)
+    _flags += " --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = _flags
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import jax

@@ -43,7 +43,7 @@ def topic_map_yaml(path: Path) -> Path:
 
 
 def run(args, **kw):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")  # conftest's XLA_FLAGS: 2 devices, -O0
     p = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=900, check=False, **kw)
     assert p.returncode == 0, f"{args}\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
     return p.stdout
