@@ -32,7 +32,7 @@ from data_pipeline.pipeline import make_encoder
 from data_pipeline.shards import ShardSet
 from tau0_jax.demo.heldout import heldout_loader_config
 from tau0_jax.demo.records import read_records
-from tau0_jax.inference.plots import plot_scores
+from tau0_jax.inference.plots import plot_scores, save_png
 from tau0_jax.inference.score_output import read_table
 from tau0_jax.models import vae
 from tau0_jax.video_io import split_views, write_contact_sheet
@@ -116,12 +116,7 @@ def plot_losses(rows: list[dict], path: str | Path, title: str) -> Path:
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", dpi=100)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 # ----------------------------------------------------------------------------------------
@@ -315,12 +310,7 @@ def plot_reward_curves(ep, path: str | Path) -> Path:
     ax.set_title(f"{ep.episode_id} ({ep.source}, {ep.outcome}): {len(ep.segments)} segments", fontsize=9)
     ax.legend(fontsize=7)
     ax.tick_params(labelsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", dpi=100)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def _reward_section(out: Path, plots: Path) -> list[str]:

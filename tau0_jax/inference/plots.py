@@ -58,6 +58,13 @@ def plot_scores(table, path: str | os.PathLike, *, column: str = "rcs_score", ma
     labels = [k for k in KIND_COLORS if k in set(kinds.tolist())]
     if handles:
         fig.legend(handles, labels, loc="upper right", fontsize=8)
+    return save_png(fig, path)
+
+
+def save_png(fig, path: str | os.PathLike) -> Path:
+    """tight_layout, write `path` (parents made) as a 100-dpi PNG, close the figure."""
+    import matplotlib.pyplot as plt  # the caller chose the backend before making `fig`
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,6 @@ import numpy as np
 
 from tau0_jax.configs import ACVSConfig, GuidanceConfig, TTCConfig, VAMConfig
 from tau0_jax.inference import acvs as acvs_inference
-from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
@@ -91,30 +90,22 @@ def propose(
     the plain conditional one, so RCS scores with the unguided field."""
     r_future, r_action = jax.random.split(rng)
     b = context.batch_size
-    cache = vam_inference.build_guided_cache(
+    noise = jax.random.normal(r_action, (b, num_candidates, cfg.action.horizon, cfg.action.action_dim))
+    return vam_inference.sample_proposals(
         cfg,
         params,
         context.context_latents,
         context.text,
-        future_noise=rcs.future_noise(cfg, r_future, context.context_latents),
-        view_mask=context.view_mask,
-        guidance=guidance,
-    )
-    noise = jax.random.normal(r_action, (b, num_candidates, cfg.action.horizon, cfg.action.action_dim))
-    mask = None if context.action_mask is None else context.action_mask[:, None]
-    candidates = vam_inference.sample_from_cache(
-        cfg,
-        params,
-        cache,
-        noise,
         context.state,
         context.state_mask,
+        noise,
+        rcs.future_noise(cfg, r_future, context.context_latents),
         num_steps=num_steps,
         shift=shift,
-        action_mask=mask,
+        view_mask=context.view_mask,
+        action_mask=None if context.action_mask is None else context.action_mask[:, None],
         guidance=guidance,
     )
-    return candidates, guidance_lib.plain_cache(cache)
 
 
 def vam_context(vam_cfg: VAMConfig, context: Context) -> Context:

@@ -26,6 +26,7 @@ stay unfused). Every function is pure and jit-able; `num_steps` must be static.
     sample_from_cache(cfg, params, cache, action_noise, state, state_mask, *, num_steps, shift,
                       action_mask, guidance=None) -> actions   (guidance: CFG / ACG per step)
     sample_actions(...)                    (a)
+    sample_proposals(...)                  (a), also returning the (plain) cache for RCS
     sample_actions_uncached(...)           (a) without the cache: the reference / baseline
     sample_rollout(...)                    (b) -> (future latents, actions)
     sample_actions_future_conditioned(...) (c)
@@ -56,6 +57,7 @@ __all__ = [
     "sample_actions_future_conditioned",
     "sample_actions_uncached",
     "sample_from_cache",
+    "sample_proposals",
     "sample_rollout",
 ]
 
@@ -203,6 +205,43 @@ def sample_from_cache(
     return _mask_actions(out, action_mask)
 
 
+def sample_proposals(
+    cfg: VAMConfig,
+    params,
+    context_latents,
+    text,
+    state,
+    state_mask,
+    action_noise,
+    future_noise,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    view_mask=None,
+    action_mask=None,
+    guidance: GuidanceConfig | None = None,
+) -> tuple[jax.Array, ActionKV]:
+    """(a) keeping the cache: (actions [B, N, H_a, A], the plain conditional cache they were
+    sampled against, what RCS scores with). `guidance`: CFG / ACG of every step (text CFG
+    batches a second video pass in; the cache returned is still the conditional one)."""
+    cache = build_guided_cache(
+        cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask, guidance=guidance
+    )
+    actions = sample_from_cache(
+        cfg,
+        params,
+        cache,
+        action_noise,
+        state,
+        state_mask,
+        num_steps=num_steps,
+        shift=shift,
+        action_mask=action_mask,
+        guidance=guidance,
+    )
+    return actions, guidance_lib.plain_cache(cache)
+
+
 def sample_actions(
     cfg: VAMConfig,
     params,
@@ -222,21 +261,21 @@ def sample_actions(
     """(a) Action-only: one video pass (clean context + pure-noise future), then `num_steps`
     action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A].
     `guidance`: CFG / ACG of every step (text CFG batches a second video pass in)."""
-    cache = build_guided_cache(
-        cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask, guidance=guidance
-    )
-    return sample_from_cache(
+    return sample_proposals(
         cfg,
         params,
-        cache,
-        action_noise,
+        context_latents,
+        text,
         state,
         state_mask,
+        action_noise,
+        future_noise,
         num_steps=num_steps,
         shift=shift,
+        view_mask=view_mask,
         action_mask=action_mask,
         guidance=guidance,
-    )
+    )[0]
 
 
 def sample_actions_future_conditioned(

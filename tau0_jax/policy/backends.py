@@ -59,29 +59,21 @@ def _propose(
     guidance: GuidanceConfig | None = None,
 ):
     """Candidates (guided by `guidance`) and the plain conditional cache RCS scores against."""
-    cache = vam_inference.build_guided_cache(
+    return vam_inference.sample_proposals(
         cfg,
         params,
         ctx.context_latents,
         ctx.text,
-        future_noise=future_noise,
-        view_mask=ctx.view_mask,
-        guidance=guidance,
-    )
-    mask = None if ctx.action_mask is None else ctx.action_mask[:, None]
-    candidates = vam_inference.sample_from_cache(
-        cfg,
-        params,
-        cache,
-        action_noise,
         ctx.state,
         ctx.state_mask,
+        action_noise,
+        future_noise,
         num_steps=num_steps,
         shift=shift,
-        action_mask=mask,
+        view_mask=ctx.view_mask,
+        action_mask=None if ctx.action_mask is None else ctx.action_mask[:, None],
         guidance=guidance,
     )
-    return candidates, guidance_lib.plain_cache(cache)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
