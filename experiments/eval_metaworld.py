@@ -693,6 +693,7 @@ def markdown_table(bench: dict) -> str:
 
 
 def stage_report(b: Bench) -> None:
+    # the report code (matplotlib) loads only when the report stage runs
     from tau0_jax.demo.report import labelled_episode, plot_reward_curves
 
     bench = collect(b.out)
@@ -714,6 +715,7 @@ def paste_into_readme(out: Path, readme: Path | None = None) -> Path:
     sizes = json.loads((out / ".bench" / "sizes.json").read_text())
     bench = json.loads((out / "benchmark.json").read_text())
     cmd = COMMAND + (" --quick" if sizes["name"] == "quick" else "")
+    bench = {k: v for k, v in bench.items() if k != "reward_curve"}  # a run-directory image: BENCHMARK.md only
     section = f"{README_HEADING}\n\n{README_INTRO}\n```\n{cmd}\n```\n\n{markdown_table(bench)}\n"
     text = readme.read_text()
     if README_HEADING in text:

@@ -11,9 +11,11 @@ the real compile's."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 _CHILD_ENV = "TAU0_PLAN_CHILD"
 
@@ -75,8 +77,7 @@ def check_views(cfg) -> str:
     """The canvas check of `tau0 train` (the shard sets' view slots vs batch.views) when the
     experiment's shards are here; skipped (and said so) when they are not: the plan itself
     needs only abstract shapes."""
-    from pathlib import Path
-
+    # the config and loader modules load only when a plan runs (`tau0 plan --help` stays fast)
     from tau0_jax.configs import LoaderConfig
 
     if cfg.data_source != "loader" or not isinstance(cfg.data, LoaderConfig):
@@ -84,8 +85,7 @@ def check_views(cfg) -> str:
     missing = [d for d in cfg.data.shard_dirs if not (Path(d) / "index.json").exists()]
     if missing or not cfg.data.shard_dirs:
         return f"canvas check skipped: shard sets not here ({', '.join(missing) or 'none configured'})"
-    import dataclasses
-
+    # the loader (grain, array_record) loads only when the shards are here to check
     from data_pipeline.loader import Loader
     from tau0_jax.train.data import check_canvas
 

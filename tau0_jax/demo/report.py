@@ -293,9 +293,11 @@ def labelled_episode(shard_dir: Path):
 
 def plot_reward_curves(ep, path: str | Path) -> Path:
     """One episode's dense reward labels under each of REWARD_SHAPES, over control time."""
-    import matplotlib  # as in plot_losses: Agg before pyplot
+    # matplotlib loads only when a plot is drawn, and its Agg backend must be chosen before pyplot loads
+    import matplotlib
 
     matplotlib.use("Agg")
+    # pyplot only now, after the backend is chosen
     import matplotlib.pyplot as plt
 
     t = np.arange(ep.num_steps) / ep.control_hz

@@ -222,6 +222,7 @@ DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
 def guidance_of(name: str, args: Any):
     """The GuidanceConfig of a VAM variant: vam-cfg / vam-acg imply their kind; otherwise
     `--guidance` (default none). Scale, CFG condition and ACG layers from the flags."""
+    # imported here, not at the top: the baselines run without loading the JAX side
     from tau0_jax.configs import GuidanceConfig
 
     kind = {"vam-cfg": "cfg", "vam-acg": "acg"}.get(name) or getattr(args, "guidance", None) or "none"
