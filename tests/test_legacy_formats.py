@@ -21,6 +21,28 @@ LEGACY = Path(__file__).parent / "fixtures" / "legacy_v0"
 REPO = Path(__file__).parent.parent
 
 
+# fields added since the legacy files were written: they load with their defaults and are
+# the only keys today's writer adds
+ADDED = {
+    "vam_tiny": {"data.view_slots", "data.rewards", "model.text_dropout", "model.state_dropout"},
+    "acvs_tiny": {"data.view_slots", "data.rewards"},
+    "mlp_tiny": set(),
+}
+
+
+def _added_keys(stored, written, prefix=""):
+    """Key paths `written` has beyond `stored`; asserts every stored value is written unchanged."""
+    if not isinstance(stored, dict):
+        assert written == stored, prefix
+        return set()
+    assert isinstance(written, dict), prefix
+    extra = {prefix + k for k in written if k not in stored}
+    for k, v in stored.items():
+        assert k in written, prefix + k
+        extra |= _added_keys(v, written[k], f"{prefix}{k}.")
+    return extra
+
+
 @pytest.mark.parametrize("name,cls", [("vam_tiny", VAMConfig), ("acvs_tiny", ACVSConfig), ("mlp_tiny", MLPConfig)])
 def test_old_experiment_configs_load_and_equal_todays(name, cls):
     stored = json.loads((LEGACY / f"{name}_config.json").read_text())
@@ -28,7 +50,8 @@ def test_old_experiment_configs_load_and_equal_todays(name, cls):
     cfg = from_dict(stored)
     assert isinstance(cfg, ExperimentConfig) and isinstance(cfg.model, cls) and cfg.kind == stored["kind"]
     assert cfg == load_experiment(str(REPO / "experiments" / f"{name}.py"))
-    assert to_dict(cfg) == stored  # today's writer writes the same JSON, `kind` included
+    # today's writer writes the same JSON, `kind` included, plus only the fields added since
+    assert _added_keys(stored, to_dict(cfg)) == ADDED[name]
 
 
 def test_a_stored_kind_that_disagrees_is_named():
