@@ -181,6 +181,7 @@ class _Layout:
     latent_shape: tuple[int, int, int]  # (h, w, z) per view
     text_dim: int
     slots: dict[str, str] = dataclasses.field(default_factory=dict)  # shard view -> slot (identity if absent)
+    described: str = ""  # each shard set's views -> slots, for error messages
 
     def slot(self, view: str) -> str:
         return self.slots.get(view, view)
@@ -508,20 +509,17 @@ class Loader:
         if len(dims) > 1:
             raise ConfigError(f"shard sets {cfg.shard_dirs} mix text embedding dims {sorted(dims)}")
         h, w, z = shapes.pop()
-        return _Layout(views=tuple(views), latent_shape=(h, w, z), text_dim=dims.pop() if dims else 0, slots=slots)
+        return _Layout(
+            views=tuple(views),
+            latent_shape=(h, w, z),
+            text_dim=dims.pop() if dims else 0,
+            slots=slots,
+            described=described,
+        )
 
     def describe_views(self) -> str:
         """Each shard set's views and the canvas slots they fill (for error messages)."""
-        sets = [ShardSet.open(d) for d in self.cfg.shard_dirs]
-        try:
-            return "; ".join(
-                f"{s.directory}: "
-                + ", ".join(f"{v}->{self.layout.slot(v)}" if self.layout.slot(v) != v else v for v in s.views)
-                for s in sets
-            )
-        finally:
-            for s in sets:
-                s.close()
+        return self.layout.described
 
     def _stats(self, sets: list[ShardSet]) -> dict:
         """One stats.json-format table for every set: `stats_path`, or the sets' own, which

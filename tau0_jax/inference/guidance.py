@@ -141,7 +141,7 @@ def _twice_optional(x: jax.Array | None, axis: int) -> jax.Array | None:
     return None if x is None else _twice(x, axis)
 
 
-def guided_inputs(cfg: VAMConfig, g: GuidanceConfig | None, gc: GuidedCache, actions, state, state_mask):
+def guided_inputs(cfg: VAMConfig, g: GuidanceConfig | None, actions, state, state_mask):
     """The one batched evaluation a guided step makes: (actions, state, state_mask, identity,
     split) where split(v) -> (v_c, v_other). Plain guidance returns the inputs unchanged and
     split = None."""
@@ -180,13 +180,18 @@ def guided_velocity(evaluate, cfg: VAMConfig, g: GuidanceConfig | None, gc: Guid
     """The guided action field from `evaluate(cache, actions, state, state_mask, identity)` (one
     action-branch call against an ActionKV). actions [B, C, H_a, A] -> v̂ [B, C, H_a, A]."""
     _check_cache(gc, g)
-    a2, s2, m2, identity, split = guided_inputs(cfg, g, gc, actions, state, state_mask)
+    a2, s2, m2, identity, split = guided_inputs(cfg, g, actions, state, state_mask)
     v = evaluate(gc.cache, a2, s2, m2, identity)
     if split is None:
         return v
     assert g is not None
     v_c, v_other = split(v)
     return guided_pair(g, v_c, v_other)
+
+
+def guided_text(g: GuidanceConfig | None, text):
+    """text [B, L, D], or with text CFG [2B, L, D]: the conditional rows, then the zero-length text."""
+    return jnp.concatenate([text, unconditional_text(text)], axis=0) if drops_text(g) else text
 
 
 def guided_context(g: GuidanceConfig | None, context_latents, text, future, view_mask):
@@ -196,16 +201,16 @@ def guided_context(g: GuidanceConfig | None, context_latents, text, future, view
         return context_latents, text, future, view_mask, False
     return (
         _twice(context_latents, 0),
-        jnp.concatenate([text, unconditional_text(text)], axis=0),
+        guided_text(g, text),
         _twice(future, 0),
         _twice_optional(view_mask, 0),
         True,
     )
 
 
-def rollout_inputs(cfg: VAMConfig, g: GuidanceConfig | None, latents, text, actions, state, state_mask, view_mask):
+def rollout_inputs(cfg: VAMConfig, g: GuidanceConfig | None, latents, u_z, text, actions, state, state_mask, view_mask):
     """Joint rollout mode (`inference.vam.sample_rollout`): the one forward a guided step
-    makes, as (latents, text, actions [B', C', H_a, A], state, state_mask, view_mask,
+    makes, as (latents, u_z, text, actions [B', C', H_a, A], state, state_mask, view_mask,
     identity, combine) with combine(v_z, v_a) -> (v̂_z [B, ...], v̂_a [B, H_a, A]).
 
     Text CFG doubles the batch (the video itself is guided too: its field depends on the
@@ -214,7 +219,7 @@ def rollout_inputs(cfg: VAMConfig, g: GuidanceConfig | None, latents, text, acti
     b = actions.shape[0]
     a = actions[:, None]  # [B, 1, H_a, A]
     if g is None or g.is_plain:
-        return latents, text, a, state, state_mask, view_mask, None, lambda v_z, v_a: (v_z, v_a[:, 0])
+        return latents, u_z, text, a, state, state_mask, view_mask, None, lambda v_z, v_a: (v_z, v_a[:, 0])
     if drops_text(g):
         mask_u = jnp.zeros_like(state_mask) if drops_state(g) else state_mask
 
@@ -223,7 +228,8 @@ def rollout_inputs(cfg: VAMConfig, g: GuidanceConfig | None, latents, text, acti
 
         return (
             _twice(latents, 0),
-            jnp.concatenate([text, unconditional_text(text)], axis=0),
+            _twice(u_z, 0),
+            guided_text(g, text),
             _twice(a, 0),
             _twice(state, 0),
             jnp.concatenate([state_mask, mask_u], axis=0),
@@ -231,24 +237,14 @@ def rollout_inputs(cfg: VAMConfig, g: GuidanceConfig | None, latents, text, acti
             None,
             combine_text,
         )
-    empty = GuidedCache(ActionKV(jnp.zeros((0,)), jnp.zeros((0,)), None), False)
-    a2, s2, m2, identity, split = guided_inputs(cfg, g, empty, a, state, state_mask)
+    a2, s2, m2, identity, split = guided_inputs(cfg, g, a, state, state_mask)
     assert split is not None
 
     def combine(v_z, v_a):
         v_c, v_other = split(v_a)
         return v_z, guided_pair(g, v_c, v_other)[:, 0]
 
-    return latents, text, a2, s2, m2, view_mask, identity, combine
-
-
-def extra_evaluations(g: GuidanceConfig | None) -> str:
-    """What a decision pays for the guidance (for the latency record)."""
-    if g is None or g.is_plain:
-        return "none"
-    if drops_text(g):
-        return "a second video pass (batched) and 2x the action evaluations"
-    return "2x the action evaluations on the one cache"
+    return latents, u_z, text, a2, s2, m2, view_mask, identity, combine
 
 
 def describe(g: GuidanceConfig | None) -> str:

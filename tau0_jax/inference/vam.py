@@ -185,16 +185,13 @@ def sample_from_cache(
     fused = action_dit.fuse_qkv(params["action"])  # once per query, outside the step loop
     guided = _as_guided(cache)
 
-    def velocity(a, u):
-        a = _mask_actions(a, action_mask)
-        if guidance is None or guidance.is_plain:
-            return _velocity(cfg, fused, guided.cache, a, u, state, state_mask)
+    def velocity(a, u):  # a plain guidance is one unguided evaluation (guidance.guided_inputs)
         return guidance_lib.guided_velocity(
             lambda kv, a2, s2, m2, ident: _velocity(cfg, fused, kv, a2, u, s2, m2, ident),
             cfg,
             guidance,
             guided,
-            a,
+            _mask_actions(a, action_mask),
             state,
             state_mask,
         )
@@ -373,17 +370,14 @@ def sample_rollout(
     _check_context(cfg, context_latents, future_noise, "future_noise")
     guidance_lib.check(cfg, guidance)
     nc = cfg.n_context
-    text_g = guidance_lib.guided_context(guidance, context_latents, text, future_noise, view_mask)[1]
-    text_kv = vam_model.text_cache(cfg, params, text_g)  # once per query (both texts with text CFG)
+    text_kv = vam_model.text_cache(cfg, params, guidance_lib.guided_text(guidance, text))  # once per query
 
     def velocity(x, u):
         future, a = x
         latents, u_z = _joint_latents(cfg, context_latents, future, u)
-        latents, text_b, a_b, s_b, m_b, vm_b, identity, combine = guidance_lib.rollout_inputs(
-            cfg, guidance, latents, text, _mask_actions(a, action_mask), state, state_mask, view_mask
+        latents, u_z, text_b, a_b, s_b, m_b, vm_b, identity, combine = guidance_lib.rollout_inputs(
+            cfg, guidance, latents, u_z, text, _mask_actions(a, action_mask), state, state_mask, view_mask
         )
-        if latents.shape[0] != u_z.shape[0]:
-            u_z = jnp.concatenate([u_z, u_z], axis=0)
         v_z, v_a = vam_model.forward_candidates(
             cfg,
             params,
