@@ -17,6 +17,9 @@ host devices):
                  on the same layouts (seed 10000 + i) for every variant; every decision's record kept
     diagnostics  per decision RCS of the chosen vs the rejected proposals, ACVS value spread
                  across candidates vs across contexts, success rate binned by best RCS
+    regimes      the training-regime comparison (issue #17): VAM trained again, side by side, with
+                 `REGIME_ARMS`' noise-regime mixes (VAMConfig.regime_probs), each evaluated as the
+                 `vam` variant on the table's layouts; per-regime action losses beside the success
     report       benchmark.json + BENCHMARK.md (Table II, latencies, LAR rate, diagnostics, stage times)
 
 Resumable: a finished stage writes `<out>/.bench/<stage>.json` (its seconds, what it made)
@@ -59,11 +62,12 @@ from pathlib import Path
 from typing import Any
 
 import experiments
+from experiments import vam_metaworld
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
 
 RECORD_DIR = ".bench"  # the completion records: <out>/.bench/<stage>.json
-STAGE_NAMES = ("demos", "shards", "train", "eval", "diagnostics", "report")
+STAGE_NAMES = ("demos", "shards", "train", "eval", "diagnostics", "regimes", "report")
 EVAL_SEED = 10_000  # tau0_jax.sim.evaluate.EVAL_SEED: layouts disjoint from the demonstrations'
 HELDOUT_SEED = 500  # held-out expert layouts (train: 0.., perturbed: 1000..)
 README_HEADING = "## Simulation benchmark (paper Table II)"
@@ -96,6 +100,27 @@ VARIANTS = (
 )
 SWEEP_SEED = 20_000  # the guidance-scale sweep's layouts: disjoint from the evaluation's (EVAL_SEED)
 VARIANT = {v.name: v for v in VARIANTS}
+
+
+@dataclasses.dataclass(frozen=True)
+class RegimeArm:
+    """One VAM training mix of the regime comparison (regime_probs: independent, u_z=1, u_z=0, tied)."""
+
+    name: str
+    row: str
+    regime_probs: tuple[float, ...]
+
+
+# Deployment runs the action branch against a pure-noise future (u_z = 1: proposals, RCS), both
+# branches on one schedule (tied: rollouts) and against a clean future (u_z = 0: LAR). The arms:
+# VAMConfig's default mix, and one that gives u_z = 1 half the samples (and the tied regime a
+# tenth). The table's own VAM (experiments/vam_metaworld.py) is a third point.
+REGIME_ARMS = (
+    RegimeArm("independent-0.8", "independent 0.8 / u_z=1 0.1 / clean 0.1 (VAMConfig default)", (0.8, 0.1, 0.1)),
+    RegimeArm("action-only-0.5", "independent 0.3 / u_z=1 0.5 / clean 0.1 / tied 0.1", (0.3, 0.5, 0.1, 0.1)),
+)
+REGIME_ARM = {a.name: a for a in REGIME_ARMS}
+LOSS_TAIL = 50  # the per-regime losses reported: mean of the last LOSS_TAIL logged steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,16 +284,18 @@ def _small(info: dict) -> dict:
 _SUMMARY = re.compile(r"^summary: (.*)$")
 
 
-def train_run(b: Bench, experiment: str, run: str, steps: int) -> dict:
-    """`tau0 train` until `steps` (a rerun after an interruption resumes from the last checkpoint)."""
+def train_run(b: Bench, experiment: str, run: str, steps: int, *sets: str) -> dict:
+    """`tau0 train` until `steps` (a rerun after an interruption resumes from the last checkpoint);
+    `sets`: more `--set key=value` overrides."""
     lines = b.sh(
         b.tau0()
         + ["train", "--config", str(experiments.path(experiment))]
         + ["--set", f"data.shard_dirs={b.path('shards', 'train')}", "--set", f"train.run_dir={b.path(run)}"]
         + ["--set", f"train.steps={steps}", "--set", f"train.global_batch={b.sizes.global_batch}"]
         + ["--set", f"train.checkpoint_every={b.sizes.checkpoint_every}", "--set", "train.log_every=10"]
-        + ["--set", "train.progress_bar=false"],
-        tag=run,
+        + ["--set", "train.progress_bar=false"]
+        + [a for kv in sets for a in ("--set", kv)],
+        tag=run.replace("/", "-"),
     )
     summary = next((json.loads(m.group(1)) for ln in reversed(lines) if (m := _SUMMARY.match(ln))), {})
     if summary.get("step") != steps:
@@ -379,12 +406,13 @@ def decision_scalars(record: dict) -> dict:
     return out
 
 
-def _policy_args(out: Path, sizes: Sizes, scale: float | None = None) -> argparse.Namespace:
-    """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings)."""
+def _policy_args(out: Path, sizes: Sizes, scale: float | None = None, vam: str = "vam") -> argparse.Namespace:
+    """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings);
+    `vam`: the VAM run under `out`."""
     return argparse.Namespace(
         horizon=sizes.horizon,
         seed=0,
-        vam_checkpoint=str(out / "vam"),
+        vam_checkpoint=str(out / vam),
         acvs_checkpoint=str(out / "acvs"),
         num_candidates=sizes.candidates,
         gamma_quantile=sizes.gamma_quantile,
@@ -394,13 +422,13 @@ def _policy_args(out: Path, sizes: Sizes, scale: float | None = None) -> argpars
     )
 
 
-def build_variant(name: str, out: Path, sizes: Sizes, scale: float | None = None) -> tuple[Any, dict]:
+def build_variant(name: str, out: Path, sizes: Sizes, scale: float | None = None, vam: str = "vam") -> tuple[Any, dict]:
     """The policy of variant `name` (`make_policy`, as `tau0 eval` builds it) and what it runs with."""
     # imported in the eval step only: JAX and MuJoCo load after main() set the CPU environment
     from tau0_jax.inference import guidance as guidance_lib
     from tau0_jax.sim.policies import make_policy
 
-    policy = make_policy(name, _policy_args(out, sizes, scale))
+    policy = make_policy(name, _policy_args(out, sizes, scale, vam))
     ttc = getattr(policy, "ttc", None)  # a VAMPolicy's TTC settings (γ calibrated on held-out windows)
     info: dict[str, Any] = {"built_by": "tau0_jax.sim.policies.make_policy"}
     if ttc is not None:
@@ -410,22 +438,29 @@ def build_variant(name: str, out: Path, sizes: Sizes, scale: float | None = None
     return policy, info
 
 
-def step_eval(out: Path, sizes: Sizes, name: str, scale: float | None = None, is_sweep: bool = False) -> None:
+def step_eval(
+    out: Path, sizes: Sizes, name: str, scale: float | None = None, is_sweep: bool = False, arm: str | None = None
+) -> None:
     """One variant on every task (fresh interpreter): eval/<name>/ results.json (tau0_jax.sim.evaluate),
     decisions.json (per episode, per decision: branch, S_RCS of every candidate, ACVS values), status.json.
-    With `is_sweep`: one point of the guidance sweep, eval/sweep/<kind>-<scale>/ on the sweep's layouts."""
+    With `is_sweep`: one point of the guidance sweep, eval/sweep/<kind>-<scale>/ on the sweep's layouts.
+    With `arm`: the VAM of that regime arm (regimes/<arm>), into eval/regimes/<arm>/."""
     # imported in the eval step only: JAX and MuJoCo load after main() set the CPU environment
     from tau0_jax.sim import evaluate
 
+    vam = "vam"
     if is_sweep:
         d = out / "eval" / "sweep" / f"{VARIANT[name].guidance}-{scale:g}"
+    elif arm is not None:
+        d, vam = out / "eval" / "regimes" / arm, f"regimes/{REGIME_ARM[arm].name}"
     else:
         d = out / "eval" / name
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)
     t0 = time.perf_counter()
-    policy, info = build_variant(name, out, sizes, scale)
+    policy, info = build_variant(name, out, sizes, scale, vam)
+    info["vam"] = vam
     info["build_s"] = round(time.perf_counter() - t0, 1)
     rec = Recorded(policy)
     t1 = time.perf_counter()
@@ -546,7 +581,67 @@ def stage_diagnostics(b: Bench) -> None:
 
 
 # ----------------------------------------------------------------------------------------
-# Stage 6: the report (JSON + Markdown) and pasting it into experiments/README.md
+# Stage 6: the training-regime comparison
+# ----------------------------------------------------------------------------------------
+
+
+def regime_losses(metrics_path: Path, tail: int = LOSS_TAIL) -> dict:
+    """Per-regime action loss (`action_loss/<regime>`, weighted by its `/weight`) over the last
+    `tail` logged steps, and the regime fractions, from a run's metrics.jsonl."""
+    rows = [json.loads(x) for x in metrics_path.read_text().splitlines()]
+    rows = [r for r in rows if "loss" in r][-tail:]
+    out: dict[str, Any] = {"steps": [rows[0]["step"], rows[-1]["step"]] if rows else None}
+    for regime in ("independent", "action_only", "clean_future", "tied"):
+        w = sum(r.get(f"action_loss/{regime}/weight", 0.0) for r in rows)
+        num = sum(r.get(f"action_loss/{regime}", 0.0) * r.get(f"action_loss/{regime}/weight", 0.0) for r in rows)
+        out[regime] = num / w if w else None
+        out[f"fraction/{regime}"] = _mean([r.get(f"regime/{regime}", 0.0) for r in rows])
+    return out
+
+
+def stage_regimes(b: Bench) -> None:
+    """Train `REGIME_ARMS` side by side (vam_metaworld.py, only regime_probs changed; same seed, data,
+    steps), then evaluate each as the `vam` variant (one sample, no TTC) on the table's layouts."""
+    s = b.sizes
+
+    def train(arm: RegimeArm) -> dict:
+        probs = ",".join(f"{p:g}" for p in arm.regime_probs)
+        return train_run(b, "vam_metaworld.py", f"regimes/{arm.name}", s.vam_steps, f"model.regime_probs={probs}")
+
+    with ThreadPoolExecutor(2) as pool:
+        trained = dict(zip([a.name for a in REGIME_ARMS], pool.map(lambda a: _timed(train, a), REGIME_ARMS)))
+    b.info["train"] = {k: {x: v[x] for x in ("steps", "resumed_from", "seconds")} for k, v in trained.items()}
+    for arm in REGIME_ARMS:  # one at a time, as the table's variants (latencies not skewed)
+        if not b.path("eval", "regimes", arm.name, "results.json").exists():
+            b.sh(b.step("eval", "--variant", "vam", "--arm", arm.name), tag=arm.name)
+
+
+def regime_rows(out: Path, tasks: list[str]) -> list[dict]:
+    """The comparison's rows: the table's own VAM, then each arm (those trained and evaluated)."""
+    table_probs = vam_metaworld.config().model.regime_probs  # type: ignore[union-attr]
+    runs = [("vam", "eval/vam", "experiments/vam_metaworld.py (the table's VAM)", table_probs)]
+    runs += [(f"regimes/{a.name}", f"eval/regimes/{a.name}", a.row, a.regime_probs) for a in REGIME_ARMS]
+    rows = []
+    for run, ev, row, probs in runs:
+        metrics, results = out / run / "metrics.jsonl", out / ev / "results.json"
+        if not (metrics.exists() and results.exists()):
+            continue
+        r = json.loads(results.read_text())["variants"]["vam"]
+        rows.append(
+            {
+                "run": run,
+                "row": row,
+                "regime_probs": list(probs),
+                "tasks": {t: {k: x for k, x in r["tasks"][t].items() if k != "episodes_detail"} for t in tasks},
+                "overall": r["overall"],
+                "losses": regime_losses(metrics),
+            }
+        )
+    return rows
+
+
+# ----------------------------------------------------------------------------------------
+# Stage 7: the report (JSON + Markdown) and pasting it into experiments/README.md
 # ----------------------------------------------------------------------------------------
 
 
@@ -607,6 +702,7 @@ def collect(out: Path) -> dict:
         "eval_seeds": [EVAL_SEED, EVAL_SEED + sizes["episodes"] - 1],
         "variants": rows,
         "guidance_sweeps": sweeps,
+        "regimes": regime_rows(out, sizes["tasks"]),
         "stages": {n: {"seconds": r["seconds"], "finished": r["finished"]} for n, r in records.items()},
         "records": records,
     }
@@ -685,6 +781,25 @@ def markdown_table(bench: dict) -> str:
             "",
             f"Guidance sweep, {name}, on layouts {sw['seed']}.. (not the table's): {points}; chosen {sw['chosen']:g}.",
         ]
+    if bench.get("regimes"):
+        lines += [
+            "",
+            (
+                "Training regime mix (VAM trained with only `regime_probs` changed, evaluated as the `vam` row on"
+                f" the same layouts). Action loss per regime: mean of the last {LOSS_TAIL} logged steps."
+            ),
+            "",
+            "| VAM training mix | " + " | ".join(tasks) + " | all | action loss: independent / u_z=1 / clean / tied |",
+            "|---|" + "---|" * len(tasks) + "---|---|",
+        ]
+        for r in bench["regimes"]:
+            cells = " | ".join(
+                f"{x['successes']}/{x['episodes']} [{_pct(x['ci95'][0])}, {_pct(x['ci95'][1])}]"
+                for x in (*(r["tasks"][t] for t in tasks), r["overall"])
+            )
+            ls = r["losses"]
+            loss = " / ".join(_num(ls.get(k), digits=3) for k in ("independent", "action_only", "clean_future", "tied"))
+            lines.append(f"| {r['row']} | {cells} | {loss} |")
     if bench.get("reward_curve"):
         lines += ["", f"Reward labels of one training episode under two label shapes: ![]({bench['reward_curve']})"]
     times = ", ".join(f"{n} {r['seconds'] / 60:.1f} min" for n, r in bench["stages"].items())
@@ -739,6 +854,7 @@ STAGES = (
     Stage("train", "tau0 train: VAM + ACVS side by side", ("vam", "acvs"), stage_train, resumes=True),
     Stage("eval", "closed loop per variant (tau0_jax.sim.evaluate)", ("eval",), stage_eval, resumes=True),
     Stage("diagnostics", "RCS / ACVS diagnostics", ("diagnostics.json",), stage_diagnostics),
+    Stage("regimes", "VAM regime-mix arms: train + evaluate", ("regimes", "eval/regimes"), stage_regimes, resumes=True),
     Stage("report", "benchmark.json + BENCHMARK.md", ("benchmark.json", "BENCHMARK.md"), stage_report),
 )
 assert tuple(s.name for s in STAGES) == STAGE_NAMES
@@ -783,6 +899,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", help=argparse.SUPPRESS)
     p.add_argument("--scale", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--sweep", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--arm", choices=sorted(REGIME_ARM), help=argparse.SUPPRESS)
     p.add_argument("--sizes", choices=sorted(SIZES), help=argparse.SUPPRESS)
     return p
 
@@ -790,7 +907,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args, out, sizes = stage_runner.parse_command_line(build_parser(), argv, SIZES, QUICK, FULL)
     if args.step == "eval":
-        step_eval(out, sizes, args.variant, args.scale, args.sweep)
+        step_eval(out, sizes, args.variant, args.scale, args.sweep, args.arm)
         return 0
     if args.paste_readme:
         print(f"eval_metaworld: pasted the table into {paste_into_readme(out)}")
