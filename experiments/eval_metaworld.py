@@ -144,6 +144,7 @@ class Sizes:
     sweep_episodes: int = 4  # per task and scale of the guidance sweep (layouts SWEEP_SEED + i)
     cfg_scales: tuple[float, ...] = (1.5, 3.0)  # CFG w tried (1 = plain)
     acg_scales: tuple[float, ...] = (1.0, 3.0)  # ACG λ tried (0 = plain; the ACG authors use 3)
+    regime_steps: int = 4000  # training steps of each regime arm (both arms side by side: half the table's)
 
 
 FULL = Sizes(
@@ -179,6 +180,7 @@ QUICK = dataclasses.replace(
     sweep_episodes=1,
     cfg_scales=(2.0,),
     acg_scales=(1.0,),
+    regime_steps=20,
 )
 SIZES = {s.name: s for s in (FULL, QUICK)}
 
@@ -606,7 +608,7 @@ def stage_regimes(b: Bench) -> None:
 
     def train(arm: RegimeArm) -> dict:
         probs = ",".join(f"{p:g}" for p in arm.regime_probs)
-        return train_run(b, "vam_metaworld.py", f"regimes/{arm.name}", s.vam_steps, f"model.regime_probs={probs}")
+        return train_run(b, "vam_metaworld.py", f"regimes/{arm.name}", s.regime_steps, f"model.regime_probs={probs}")
 
     with ThreadPoolExecutor(2) as pool:
         trained = dict(zip([a.name for a in REGIME_ARMS], pool.map(lambda a: _timed(train, a), REGIME_ARMS)))
@@ -635,6 +637,7 @@ def regime_rows(out: Path, tasks: list[str]) -> list[dict]:
                 "tasks": {t: {k: x for k, x in r["tasks"][t].items() if k != "episodes_detail"} for t in tasks},
                 "overall": r["overall"],
                 "losses": regime_losses(metrics),
+                "steps": json.loads(metrics.read_text().splitlines()[-1]).get("step"),
             }
         )
     return rows
@@ -799,7 +802,7 @@ def markdown_table(bench: dict) -> str:
             )
             ls = r["losses"]
             loss = " / ".join(_num(ls.get(k), digits=3) for k in ("independent", "action_only", "clean_future", "tied"))
-            lines.append(f"| {r['row']} | {cells} | {loss} |")
+            lines.append(f"| {r['row']} | {r['steps']} | {cells} | {loss} |")
     if bench.get("reward_curve"):
         lines += ["", f"Reward labels of one training episode under two label shapes: ![]({bench['reward_curve']})"]
     times = ", ".join(f"{n} {r['seconds'] / 60:.1f} min" for n, r in bench["stages"].items())
