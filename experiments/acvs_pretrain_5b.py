@@ -18,7 +18,10 @@ HOURS = {"robot": 17.8e3, "umi": 6.5e3, "ego": 3.0e3, "failure": 2.0e3}  # field
 
 def model() -> ACVSConfig:
     base = ACVSConfig.tau0_5b()
-    return dataclasses.replace(base, video=dataclasses.replace(base.video, dtype="bfloat16", remat="full"))
+    # attention "auto" as in vam_pretrain_5p5b: Pallas on TPU, cuDNN on GPU, blockwise on CPU at this length
+    return dataclasses.replace(
+        base, video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", attention="auto")
+    )
 
 
 def config() -> ExperimentConfig:

@@ -19,8 +19,10 @@ def model() -> VAMConfig:
     base = VAMConfig.tau0_5p5b()
     return dataclasses.replace(
         base,
-        video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", text_len=512),
-        action=dataclasses.replace(base.action, dtype="bfloat16"),
+        # attention "auto": the Pallas flash kernel on TPU, cuDNN on GPU, blockwise on CPU at this
+        # length (tau0_jax.models.attention): no [B, H, N, N] logits held (experiments/README.md)
+        video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", text_len=512, attention="auto"),
+        action=dataclasses.replace(base.action, dtype="bfloat16", attention="auto"),
     )
 
 

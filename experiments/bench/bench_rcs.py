@@ -1,7 +1,8 @@
 """RCS and TTC costs (paper §6: RCS is a "negligible" overhead, ACVS runs only when needed).
 
 Measured, with random weights (speed does not depend on them), after a warm-up call of
-every jitted function, as the median of `repeats` timed calls:
+every jitted function, as the median of `repeats` timed calls (and, for RCS and sampling,
+also the fastest call: rcs_over_sampling_best):
 
 - candidates_per_s_vectorised / _loop / vectorised_over_loop: N candidates scored by ONE
   `rcs.rcs_scores` call (N·K evaluations batched against one cache) vs a Python loop of
@@ -10,12 +11,20 @@ every jitted function, as the median of `repeats` timed calls:
   fraction of one 8-candidate, 10-step action-only sampling call (`ttc.propose`, which
   includes its video pass); rcs_with_video_pass_over_sampling: RCS with its own video pass;
 - analytic_5b: the same ratios in matmul FLOPs at the 5.5 B config (3 views of 16x16
-  latents, n_context + H_v = 8 frames), from the models' analytic counts (`analytic`);
+  latents, n_context + H_v = 6 frames: 1,152 tokens), from the models' analytic counts (`analytic`);
 - acvs_share_of_wall_time: over `decisions` TTC decisions on random contexts with γ set
   to the `quantile` of the best RCS of the same contexts (so ≈ that fraction takes the
-  ACVS + LAR branch), the share of total wall time spent in ACVS rollouts + LAR.
+  ACVS + LAR branch), the share of total wall time spent in ACVS rollouts + LAR
+  (`decisions=0` leaves this part out).
 
-    .venv/bin/python experiments/bench/bench_rcs.py [tiny|bench]
+Presets (`PRESETS`): tiny = VAMConfig.tiny() on 2 views of 4x4 latents (4 frames: 32 video
+tokens); bench = VAMConfig.bench() (the DiT bench's Wan dim 512, 4 layers; action width
+256, H_a = 30, A = S = 37) on the canvas of bench_wan / bench_vam_query: 1 context + 5
+future latent frames x 16 x 64 (4 views of 16x16 latents), 6·8·32 = 1,536 video tokens,
+64 text tokens. `make bench` runs both (run_all: "rcs" and "rcs_1536", the latter with
+`decisions=0`: at 1,536 tokens N ACVS rollouts of full Wan passes per decision take minutes).
+
+    .venv/bin/python experiments/bench/bench_rcs.py [tiny|bench] [decisions]
 """
 
 from __future__ import annotations
@@ -36,14 +45,26 @@ from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models import acvs, vam, wan
 
 
-def _median_time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> list[float]:
+    """Seconds of `repeats` calls after a warm-up (compiling) call."""
     jax.block_until_ready(fn())  # warm-up / compile
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+# preset -> (views, latent height, latent width per view) of the context canvas
+PRESETS = {"tiny": (2, 4, 4), "bench": (4, 16, 16)}
+
+
+def video_tokens(cfg: VAMConfig, preset: str) -> int:
+    """Video tokens of one query at the preset's canvas (context + future latent frames)."""
+    views, h, w = PRESETS[preset]
+    _, ph, pw = cfg.video.patch_size
+    return cfg.num_frames * views * (h // ph) * (w // pw)
 
 
 def _configs(preset: str):
@@ -118,19 +139,22 @@ def main(
     quantile: float = 0.25,
 ) -> dict:
     vam_cfg, acvs_cfg = _configs(preset)
+    views, h, w = PRESETS[preset]
     vam_params = jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0))
-    acvs_params = jax.jit(acvs.init_params, static_argnums=0)(acvs_cfg, jax.random.key(1))
-    context = _context(vam_cfg, jax.random.key(2))
+    context = _context(vam_cfg, jax.random.key(2), views, h, w)
     rng = jax.random.key(3)
 
     candidates, cache = ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps)
-    t_sample = _median_time(
+    ts_sample = _times(
         lambda: ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps), repeats
     )
-    t_rcs_cached = _median_time(
+    ts_rcs = _times(
         lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng, cache=cache), repeats
     )
-    t_rcs_full = _median_time(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng), repeats)
+    t_sample, t_rcs_cached = statistics.median(ts_sample), statistics.median(ts_rcs)
+    t_rcs_full = statistics.median(
+        _times(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng), repeats)
+    )
 
     # the loop baseline: one (candidate, time) evaluation per call, same cache
     u = rcs.rcs_times(vam_cfg, rng, K)
@@ -150,10 +174,42 @@ def main(
                 out.append(jnp.mean(jnp.square(v - (eps[k] - candidates[:, n : n + 1]))))
         return jnp.stack(out)
 
-    t_loop = _median_time(loop, repeats)
+    t_loop = statistics.median(_times(loop, repeats))
 
+    out = {
+        "preset": preset,
+        "device": str(jax.devices()[0].platform),
+        "video_tokens": video_tokens(vam_cfg, preset),
+        "canvas": f"{vam_cfg.num_frames} latent frames x {views} views x {h}x{w} latents",
+        "N": N,
+        "K": K,
+        "num_steps": num_steps,
+        "repeats": repeats,
+        "candidates_per_s_vectorised": N / t_rcs_cached,
+        "candidates_per_s_loop": N / t_loop,
+        "vectorised_over_loop": t_loop / t_rcs_cached,
+        "rcs_s": t_rcs_cached,
+        "rcs_with_video_pass_s": t_rcs_full,
+        "sampling_s": t_sample,
+        "rcs_over_sampling": t_rcs_cached / t_sample,
+        # fastest call over fastest call: the least disturbed by other jobs on a shared machine
+        "rcs_best_s": min(ts_rcs),
+        "sampling_best_s": min(ts_sample),
+        "rcs_over_sampling_best": min(ts_rcs) / min(ts_sample),
+        "rcs_with_video_pass_over_sampling": t_rcs_full / t_sample,
+        "analytic": analytic(vam_cfg, N=N, K=K, num_steps=num_steps, views=views, latent_hw=(h, w)),
+        "analytic_5b": analytic(VAMConfig.tau0_5p5b(), N=N, K=K, num_steps=num_steps),
+    }
+    if decisions > 0:
+        out.update(_ttc_share(vam_cfg, acvs_cfg, vam_params, (views, h, w), N, K, num_steps, decisions, quantile))
+    return out
+
+
+def _ttc_share(vam_cfg, acvs_cfg, vam_params, canvas, N, K, num_steps, decisions, quantile) -> dict:
+    """acvs_share_of_wall_time over `decisions` TTC decisions (module docstring)."""
+    acvs_params = jax.jit(acvs.init_params, static_argnums=0)(acvs_cfg, jax.random.key(1))
     # TTC decisions: γ at the quantile of the best RCS of these contexts
-    contexts = [_context(vam_cfg, jax.random.key(100 + i)) for i in range(decisions)]
+    contexts = [_context(vam_cfg, jax.random.key(100 + i), *canvas) for i in range(decisions)]
     ttc_cfg = ttc.TTCConfig(num_candidates=N, rcs_times=K, num_steps=num_steps, acvs_num_steps=num_steps)
     best = []
     for i, c in enumerate(contexts):
@@ -180,26 +236,13 @@ def main(
         lar += rec.branch == "lar"
 
     return {
-        "preset": preset,
-        "device": str(jax.devices()[0].platform),
-        "N": N,
-        "K": K,
-        "num_steps": num_steps,
-        "candidates_per_s_vectorised": N / t_rcs_cached,
-        "candidates_per_s_loop": N / t_loop,
-        "vectorised_over_loop": t_loop / t_rcs_cached,
-        "rcs_s": t_rcs_cached,
-        "rcs_with_video_pass_s": t_rcs_full,
-        "sampling_s": t_sample,
-        "rcs_over_sampling": t_rcs_cached / t_sample,
-        "rcs_with_video_pass_over_sampling": t_rcs_full / t_sample,
         "gamma_quantile": quantile,
         "decisions": decisions,
         "lar_decisions": int(lar),
         "acvs_share_of_wall_time": branch / total,
-        "analytic_5b": analytic(VAMConfig.tau0_5p5b(), N=N, K=K, num_steps=num_steps),
     }
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(*sys.argv[1:2]), indent=1))
+    args = sys.argv[1:3]
+    print(json.dumps(main(*args[:1], **({"decisions": int(args[1])} if len(args) > 1 else {})), indent=1))

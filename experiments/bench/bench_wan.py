@@ -6,6 +6,12 @@ random weights (the same ones: ours are converted from the diffusers model). Los
 squared velocity. Achieved FLOP/s use the analytic count `wan.forward_flops` (fwd+bwd =
 3× forward) against a square fp32 matmul measured in the same run, for JAX and torch.
 
+Attention (tau0_jax.models.attention): the JAX step is timed with the einsum attention (`xla`,
+today's default on CPU) and with `blockwise` (the memory-efficient kernel: the pod's),
+`blockwise_over_einsum_time_ratio` < 1 meaning the blockwise step is faster; and where the
+time goes: the self-attention's fwd+bwd alone ([1, N, H, Dh], both kernels) times the
+layer count, as a share of the step.
+
     .venv/bin/python experiments/bench/bench_wan.py
 """
 
@@ -30,6 +36,16 @@ def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
 
     ta = torch.randn(n, n)
     return {"jax": jax_matmul_peak(n, repeats), "torch": 2.0 * n**3 / best_of(lambda: ta @ ta, repeats)}
+
+
+def attention_fwd_bwd_s(cfg: WanConfig, tokens: int, impl: str, repeats: int) -> float:
+    """Best time of one self-attention's forward + backward at the step's shape [1, N, H, Dh]."""
+    from tau0_jax.models.attention import attention  # the kernel alone, as the DiT calls it
+
+    r = jax.random.split(jax.random.key(0), 3)
+    q, k, v = (jax.random.normal(x, (1, tokens, cfg.num_attention_heads, cfg.attention_head_dim)) for x in r)
+    f = jax.jit(jax.value_and_grad(lambda q, k, v: jnp.sum(attention(q, k, v, impl=impl) ** 2), (0, 1, 2)))
+    return best_of(lambda: jax.block_until_ready(f(q, k, v)), repeats)
 
 
 def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
@@ -63,6 +79,13 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
     x, uu, c = jnp.asarray(latents), jnp.asarray(u), jnp.asarray(text)
     t_jax = best_of(lambda: jax.block_until_ready(step(params, x, uu, c)), repeats)
 
+    blockwise_cfg = dataclasses.replace(cfg, attention="blockwise")
+    step_blockwise = jax.jit(
+        jax.value_and_grad(lambda p, x, u, c: jnp.mean(wan.forward(blockwise_cfg, p, x, u, c) ** 2))
+    )
+    t_jax_blockwise = best_of(lambda: jax.block_until_ready(step_blockwise(params, x, uu, c)), repeats)
+    t_attention = {impl: attention_fwd_bwd_s(cfg, tokens, impl, repeats) for impl in ("xla", "blockwise")}
+
     remat_cfg = dataclasses.replace(cfg, remat="full")
     step_remat = jax.jit(jax.value_and_grad(lambda p, x, u, c: jnp.mean(wan.forward(remat_cfg, p, x, u, c) ** 2)))
     t_jax_remat = best_of(lambda: jax.block_until_ready(step_remat(params, x, uu, c)), repeats)
@@ -88,6 +111,11 @@ def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, t
         "devices": f"{jax.device_count()} x {jax.devices()[0].platform}, torch threads {torch.get_num_threads()}",
         "jax_fwd_bwd_s": round(t_jax, 4),
         "jax_fwd_bwd_remat_full_s": round(t_jax_remat, 4),
+        "jax_fwd_bwd_blockwise_s": round(t_jax_blockwise, 4),
+        "blockwise_over_einsum_time_ratio": round(t_jax_blockwise / t_jax, 3),
+        "self_attention_fwd_bwd_s": {k: round(v, 4) for k, v in t_attention.items()},
+        "self_attention_share_of_step": round(cfg.num_layers * t_attention["xla"] / t_jax, 3),
+        "self_attention_share_of_step_blockwise": round(cfg.num_layers * t_attention["blockwise"] / t_jax_blockwise, 3),
         "diffusers_fwd_bwd_s": round(t_torch, 4),
         "jax_over_diffusers_time_ratio": round(t_jax / t_torch, 3),
         "analytic_fwd_bwd_gflop": round(flops / 1e9, 2),

@@ -10,7 +10,9 @@ process, one after the other on the same devices, then prints one Markdown table
     achieved vs measured peak FLOP/s        bench_wan, bench_train   analytic FLOPs / matmul peak
     action-query K/V cache speed-up         bench_vam_query  recompute-video time / cached time
     RCS vectorised vs loop, RCS vs sampling bench_rcs        one batched call vs N·K calls; RCS / sampling
+    RCS vs sampling at 1,536 tokens         bench_rcs (rcs_1536: the "bench" preset)   goal ≤ 0.5
     loader vs train-step consumption        bench_loader, bench_train   samples/s over samples/s
+    loader at the paper window vs the pod   bench_loader (paper)   loader per host / pod step demand per host, goal ≥ 5
     ingest / encode throughput              bench_ingest     frames/s
 
 and saves it (with every raw number as JSON) as `--out` (default runs/bench/BENCH.md, JSON
@@ -34,17 +36,29 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")  # before JAX is imported (by the 
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
-BENCHES = ("wan", "vam_query", "rcs", "loader", "train", "ingest")
-# how each benchmark's main() is called (the rest use their defaults)
-CALLS = {"train": lambda main: main([]), "rcs": lambda main: main("tiny")}
+BENCHES = ("wan", "vam_query", "rcs", "rcs_1536", "loader", "train", "ingest")
+# benchmarks that run another one's main() (with their own CALLS entry): name -> bench_<module>.py
+MODULES = {"rcs_1536": "rcs"}
+# how each benchmark's main() is called (the rest use their defaults). rcs_1536: the bench_wan /
+# bench_vam_query video size (1,536 tokens) without the TTC decisions (minutes of ACVS rollouts there)
+CALLS = {
+    "train": lambda main: main([]),
+    "rcs": lambda main: main("tiny"),
+    "rcs_1536": lambda main: main("bench", decisions=0, repeats=3),
+}
+GOAL_LOADER_OVER_POD = 5.0  # issue #20: the loader must supply >= 5x what the pod step consumes per host
+GOAL_DIT_PEAK = 0.6  # issue #20: the DiT fwd+bwd at >= 0.6 of the measured matmul peak on CPU
+GOAL_RCS_OVER_SAMPLING = 0.5  # issue #20: RCS at most half of one N-candidate sampling call
 
 
 def load_main(name: str):
-    """`main` of experiments/bench/bench_<name>.py, imported as `experiments.bench.bench_<name>`."""
-    path = HERE / f"bench_{name}.py"
+    """`main` of experiments/bench/bench_<module>.py (module = MODULES.get(name, name)), imported
+    as `experiments.bench.bench_<module>`."""
+    module = MODULES.get(name, name)
+    path = HERE / f"bench_{module}.py"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist (benchmarks: {', '.join(BENCHES)})")
-    return importlib.import_module(f"experiments.bench.bench_{name}").main
+    return importlib.import_module(f"experiments.bench.bench_{module}").main
 
 
 def run_benchmarks(names: list[str]) -> dict[str, dict]:
@@ -74,6 +88,15 @@ def _ratio(a, b):
     return None if a is None or b is None or b == 0 else a / b
 
 
+def _goal(value, goal: float, at_least: bool) -> str:
+    """'goal ≥ 5: met' / 'goal ≤ 0.5: not met' (or 'not measured')."""
+    sign = "≥" if at_least else "≤"
+    if value is None:
+        return f"goal {sign} {goal:g}: not measured"
+    met = value >= goal if at_least else value <= goal
+    return f"goal {sign} {goal:g}: {'met' if met else 'NOT met'}"
+
+
 def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
     """(what, ratio, how it is defined, the numbers behind it) for each benchmark that ran."""
     g = lambda n, k: _get(results, n, k)
@@ -91,12 +114,32 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                 ),
             )
         )
+        peak = g("wan", "jax_fraction_of_jax_peak")
+        share = g("wan", "self_attention_share_of_step")
         rows.append(
             (
-                "JAX DiT achieved / measured peak FLOP/s",
-                g("wan", "jax_fraction_of_jax_peak"),
+                f"JAX DiT achieved / measured peak FLOP/s (goal ≥ {GOAL_DIT_PEAK:g})",
+                peak,
                 "analytic fwd+bwd FLOPs/s over a JAX fp32 matmul's FLOP/s",
-                f"{g('wan', 'jax_achieved_gflops')} of {g('wan', 'jax_matmul_peak_gflops')} GFLOP/s",
+                (
+                    f"{_goal(peak, GOAL_DIT_PEAK, at_least=True)}; {g('wan', 'jax_achieved_gflops')} of "
+                    f"{g('wan', 'jax_matmul_peak_gflops')} GFLOP/s; where the time goes: the self-attention's "
+                    f"fwd+bwd alone is {_fmt(share, 3)} of the step (einsum), "
+                    f"{_fmt(g('wan', 'self_attention_share_of_step_blockwise'), 3)} (blockwise)"
+                ),
+            )
+        )
+        ratio = g("wan", "blockwise_over_einsum_time_ratio")
+        rows.append(
+            (
+                "JAX DiT fwd+bwd, blockwise vs einsum attention (goal ≤ 1)",
+                ratio,
+                "step time with attention=blockwise / with attention=xla (<1: blockwise faster)",
+                (
+                    f"{_goal(ratio, 1.0, at_least=False)}; blockwise {g('wan', 'jax_fwd_bwd_blockwise_s')} s, "
+                    f"einsum {g('wan', 'jax_fwd_bwd_s')} s; self-attention fwd+bwd alone "
+                    f"{g('wan', 'self_attention_fwd_bwd_s')} s"
+                ),
             )
         )
         rows.append(
@@ -155,6 +198,32 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                 ),
             )
         )
+    if ran("rcs_1536"):
+        ratio = g("rcs_1536", "rcs_over_sampling_best")  # fastest over fastest, as bench_wan / bench_vam_query
+        analytic = g("rcs_1536", "analytic") or {}
+        tokens = g("rcs_1536", "video_tokens")
+        tokens = f"{tokens:,}" if isinstance(tokens, int) else _fmt(tokens)
+        rows.append(
+            (
+                f"RCS vs sampling at {tokens} tokens (goal ≤ {GOAL_RCS_OVER_SAMPLING:g})",
+                ratio,
+                (
+                    f"RCS (N={g('rcs_1536', 'N')}, K={g('rcs_1536', 'K')}, on the proposals' cache) time / "
+                    f"{g('rcs_1536', 'N')}-candidate {g('rcs_1536', 'num_steps')}-step sampling time, "
+                    f"fastest of {g('rcs_1536', 'repeats')} calls each, VAMConfig.bench()"
+                ),
+                (
+                    f"{_goal(ratio, GOAL_RCS_OVER_SAMPLING, at_least=False)}; "
+                    f"RCS {_fmt(g('rcs_1536', 'rcs_best_s'))} s, "
+                    f"sampling {_fmt(g('rcs_1536', 'sampling_best_s'))} s ({g('rcs_1536', 'canvas')}); medians "
+                    f"{_fmt(g('rcs_1536', 'rcs_s'))} / {_fmt(g('rcs_1536', 'sampling_s'))} s = "
+                    f"{_fmt(g('rcs_1536', 'rcs_over_sampling'), 3)}; "
+                    f"analytic FLOP ratio {_fmt(analytic.get('rcs_over_sampling_flops'))}; with its own video pass "
+                    f"{_fmt(g('rcs_1536', 'rcs_with_video_pass_over_sampling'))}x sampling"
+                ),
+            )
+        )
+    if ran("rcs"):
         rows.append(
             (
                 "TTC: ACVS + LAR share of wall time",
@@ -175,6 +244,28 @@ def ratio_rows(results: dict) -> list[tuple[str, float | None, str, str]]:
                     _ratio(g("loader", key), step),
                     "loader samples/s / train-step samples/s (>1: the loader keeps up)",
                     f"{_fmt(g('loader', key))} vs {_fmt(step)} samples/s",
+                )
+            )
+        if g("loader", "paper_samples_per_s_per_core") is not None:
+            ratio = g("loader", "loader_over_demand_pod_workers")
+            workers = g("loader", "pod_loader_workers")
+            rows.append(
+                (
+                    f"loader at the paper window vs pod per-host demand (goal ≥ {GOAL_LOADER_OVER_POD:g})",
+                    ratio,
+                    (
+                        f"loader samples/s per host ({workers} worker cores x samples per CPU-second of one core) / "
+                        f"the pod step's samples/s per host ({g('loader', 'pod_demand_assumes')})"
+                    ),
+                    (
+                        f"{_goal(ratio, GOAL_LOADER_OVER_POD, at_least=True)} with {workers} cores "
+                        f"({_goal(g('loader', 'loader_over_demand_1_core'), GOAL_LOADER_OVER_POD, at_least=True)} "
+                        f"with 1 core: {_fmt(g('loader', 'loader_over_demand_1_core'), 3)}); "
+                        f"{_fmt(g('loader', 'paper_samples_per_s_per_core'))} samples/s per core vs "
+                        f"{_fmt(g('loader', 'pod_demand_samples_per_s_per_host'))} per host "
+                        f"({g('loader', 'pod_demand_experiment')}); loader cores per host for the goal: "
+                        f"{g('loader', 'loader_cores_for_goal')}; window: {g('loader', 'paper_window')}"
+                    ),
                 )
             )
     if ran("ingest"):
@@ -228,7 +319,9 @@ def markdown(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=f"benchmarks: {', '.join(BENCHES)}")
+    p = argparse.ArgumentParser(
+        description=(__doc__ or "").split("\n\n")[0], epilog=f"benchmarks: {', '.join(BENCHES)}"
+    )
     p.add_argument("--only", default="", help="comma-separated benchmarks to run (default: all)")
     p.add_argument("--skip", default="", help="comma-separated benchmarks to leave out")
     p.add_argument("--out", default=str(REPO / "runs" / "bench" / "BENCH.md"), help="Markdown table path")

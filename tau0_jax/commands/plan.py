@@ -30,6 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
     p.add_argument("--devices", type=int, required=True, help="number of devices of the mesh to plan for")
     p.add_argument(
+        "--no-split",
+        action="store_true",
+        help="skip the memory split (two more compiles: attention xla vs blockwise, half the layers)",
+    )
+    p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
     )
 
@@ -41,6 +46,7 @@ def _spawn(args: argparse.Namespace) -> int:
     env["JAX_PLATFORMS"] = "cpu"
     env[_CHILD_ENV] = "1"
     cmd = [sys.executable, "-m", "tau0_jax.cli", "plan", "--config", args.config, "--devices", str(args.devices)]
+    cmd += ["--no-split"] if args.no_split else []
     for o in args.overrides:
         cmd += ["--set", o]
     return subprocess.call(cmd, env=env)
@@ -62,14 +68,18 @@ def run(args: argparse.Namespace) -> int:
     # the train step and its models load only once this process is the one that plans
     from tau0_jax import sharding
     from tau0_jax.train.experiment import load_experiment
-    from tau0_jax.train.plan import format_report, plan
+    from tau0_jax.train.plan import format_report, format_split, memory_split, plan
 
     cfg = load_experiment(args.config, args.overrides)
     mesh = sharding.make_mesh(cfg.mesh, jax.devices()[: args.devices])
     print(f"plan: {cfg.name} (kind={cfg.kind}) on {args.devices} x {jax.devices()[0].platform}", flush=True)
     print(f"plan: {check_views(cfg)}", flush=True)
-    for line in format_report(plan(cfg, mesh)):
+    report = plan(cfg, mesh)
+    for line in format_report(report):
         print(line, flush=True)
+    if not args.no_split:
+        for line in format_split(memory_split(cfg, mesh, report)):
+            print(line, flush=True)
     return 0
 
 

@@ -33,7 +33,7 @@ class WanConfig:
     text_len: int = 512  # text is zero-padded to this length, as Wan does
     dtype: str = "float32"  # compute dtype; norms, softmax and time embedding stay fp32
     param_dtype: str = "float32"  # master weights
-    attention: Literal["xla", "cudnn"] = "xla"
+    attention: Literal["xla", "blockwise", "cudnn", "pallas", "auto"] = "xla"  # tau0_jax.models.attention
     remat: Literal["none", "full", "dots_saveable", "nothing_saveable"] = "full"
     # text padding to text_len: "one_key" = real keys + one pad key with logit + log(#pads)
     # (exactly Wan's full padded attention, cheaper); "full" = pad literally.
@@ -354,7 +354,7 @@ class ActionConfig:
     )  # π0's Beta(1.5, 1)
     dtype: str = "float32"  # compute dtype; norms, softmax and time embedding stay fp32
     param_dtype: str = "float32"
-    attention: Literal["xla", "cudnn"] = "xla"
+    attention: Literal["xla", "blockwise", "cudnn", "pallas", "auto"] = "xla"  # tau0_jax.models.attention
 
     @property
     def dim(self) -> int:

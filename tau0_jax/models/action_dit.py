@@ -36,6 +36,7 @@ from flax import linen as nn
 
 from tau0_jax import params as P
 from tau0_jax.configs import ActionConfig
+from tau0_jax.models.attention import attention
 from tau0_jax.models.layers import (
     Dense,
     LayerNorm,
@@ -43,7 +44,6 @@ from tau0_jax.models.layers import (
     Rope,
     apply_params,
     apply_rope,
-    attention,
     dtype_of,
     layer_norm,
     modulation_init,

@@ -7,7 +7,6 @@ What lives here is generic, not tied to one model's geometry:
     Dense                     y = x @ kernel + bias in a compute dtype, kernel boxed with logical axis names
     layer_norm, LayerNorm     fp32 LayerNorm over the last axis (the module optionally with scale/bias)
     RMSNorm                   fp32 RMSNorm with a `scale` over the last axis
-    attention                 softmax attention, the one place the kernel ("xla" / "cudnn") is chosen
     Rope, apply_rope          (cos, sin) tables and the rotation of interleaved channel pairs
     rope_angles, rope_from_angles   1D RoPE angles pos·θ^(−2j/d) (float64 numpy) and their fp32 tables
     sinusoid                  Wan's cos-first sinusoidal embedding of flow times
@@ -35,7 +34,6 @@ __all__ = [
     "Rope",
     "apply_params",
     "apply_rope",
-    "attention",
     "dtype_of",
     "layer_norm",
     "modulation_init",
@@ -156,35 +154,8 @@ def modulation_init(dim: int) -> Callable:
 
 
 # ----------------------------------------------------------------------------------------
-# Attention and RoPE
+# RoPE
 # ----------------------------------------------------------------------------------------
-
-
-def attention(q, k, v, *, impl: str = "xla", bias=None):
-    """Softmax attention, the single place the kernel is chosen.
-
-    q [B, Nq, H, Dh], k/v [B, Nk, H, Dh]; `bias` broadcastable to [B, H, Nq, Nk] is added to
-    the logits (fp32). Returns [B, Nq, H, Dh] in q's dtype.
-    impl "xla": einsum reference with an fp32 softmax; "cudnn": jax.nn.dot_product_attention's
-    cuDNN flash kernel (GPU, bf16/fp16 inputs).
-    """
-    if impl == "xla":
-        scale = 1.0 / math.sqrt(q.shape[-1])
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
-        if bias is not None:
-            logits = logits + bias.astype(jnp.float32)
-        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
-    if impl == "cudnn":
-        if q.dtype not in (jnp.bfloat16, jnp.float16):
-            raise ValueError(
-                f"attention impl 'cudnn' needs bf16/fp16 inputs, got q {q.dtype} {q.shape}; "
-                "set dtype=bfloat16 or attention=xla"
-            )
-        if bias is not None:
-            bias = jnp.broadcast_to(bias, (1, 1, q.shape[1], k.shape[1])).astype(q.dtype)
-        return jax.nn.dot_product_attention(q, k, v, bias=bias, implementation="cudnn")
-    raise ValueError(f"unknown attention impl {impl!r}; expected 'xla' or 'cudnn'")
 
 
 def apply_rope(x, rope: Rope):

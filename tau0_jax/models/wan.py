@@ -40,6 +40,7 @@ from flax import linen as nn
 
 from tau0_jax import params as P
 from tau0_jax.configs import WanConfig
+from tau0_jax.models.attention import attention
 from tau0_jax.models.layers import (
     Dense,
     LayerNorm,
@@ -47,7 +48,6 @@ from tau0_jax.models.layers import (
     Rope,
     apply_params,
     apply_rope,
-    attention,
     dtype_of,
     layer_norm,
     modulation_init,

@@ -1,14 +1,24 @@
 """Ahead-of-time plan of a train step: compile it for a mesh with abstract inputs (nothing is
 allocated) and read per-device memory and FLOPs from the compiled executable.
 
-    report = plan(cfg, mesh)   # dict; format_report(report) -> printable lines
+    report = plan(cfg, mesh)             # dict; format_report(report) -> printable lines
+    split = memory_split(cfg, mesh)      # where the activation memory goes; format_split(split)
 
 Peak memory per device = arguments + outputs − donated aliases + temporaries, from
 `compiled.memory_analysis()` (the state is donated, so its outputs alias its inputs).
+
+The split compiles the step twice more. Attention logits and probabilities: the temporaries
+with the einsum attention (`xla`) minus those with `blockwise` (which holds one tile). Stored
+per layer: the temporaries' growth per layer between the model and one with half its
+layers (blockwise), i.e. what a layer keeps for the backward pass under remat (its input,
+the residual stream) plus its parameter gradients (measured apart from the parameters'
+bytes). The rest is the constant part: one layer's recomputed temporaries in the backward
+pass, the embeddings, the loss and the optimizer update.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -73,8 +83,12 @@ def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
     return out
 
 
+def _size(b: float) -> str:
+    return f"{b / GiB:.4g} GiB" if abs(b) >= GiB / 100 else f"{b / 1024**2:.4g} MiB"
+
+
 def format_report(r: dict[str, Any]) -> list[str]:
-    g = lambda b: f"{b / GiB:.4g} GiB" if b >= GiB / 100 else f"{b / 1024**2:.4g} MiB"
+    g = _size
     return [
         f"mesh: {r['mesh']} ({r['devices']} devices)",
         f"remat policy: {r['remat']}   compute dtype: {r['compute_dtype'] or 'model default'}",
@@ -93,4 +107,85 @@ def format_report(r: dict[str, Any]) -> list[str]:
             "the layer and micro-batch scans are not multiplied out)"
         ),
         f"per-device peak memory: {r['peak_bytes'] / GiB:.4g} GiB",
+    ]
+
+
+def replace_everywhere(cfg: Any, field: str, value: Any) -> Any:
+    """`cfg` with every nested config's `field` (e.g. each branch's `attention`) set to `value`."""
+    if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+        return cfg
+    changes = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name == field:
+            changes[f.name] = value
+        elif dataclasses.is_dataclass(v):
+            changes[f.name] = replace_everywhere(v, field, value)
+    return dataclasses.replace(cfg, **changes)
+
+
+def _find(cfg: Any, field: str) -> list:
+    """Every value of `field` in the nested configs of `cfg`."""
+    if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+        return []
+    out = []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out += [v] if f.name == field else _find(v, field)
+    return out
+
+
+def memory_split(cfg: ExperimentConfig, mesh: Mesh, report: dict | None = None) -> dict[str, Any]:
+    """Where the per-device activation memory goes (module docstring), from three compiles:
+    the model with attention `xla` and `blockwise`, and with `blockwise` and half its layers.
+    `report`: `plan(cfg, mesh)` if already made (reused when its attention is one of the two)."""
+    impls = set(_find(cfg.model, "attention"))
+    layers = _find(cfg.model, "num_layers")
+    if not impls or not layers:
+        return {"skipped": f"{type(cfg.model).__name__} has no attention layers to split"}
+    num_layers = max(layers)
+    with_impl = lambda impl: dataclasses.replace(cfg, model=replace_everywhere(cfg.model, "attention", impl))
+    plans = {  # the given report stands for the impl it was compiled with
+        impl: report if report is not None and impls == {impl} else plan(with_impl(impl), mesh)
+        for impl in ("xla", "blockwise")
+    }
+    half = max(1, num_layers // 2)
+    fewer = plan(
+        dataclasses.replace(cfg, model=replace_everywhere(with_impl("blockwise").model, "num_layers", half)),
+        mesh,
+    )
+    bw = plans["blockwise"]
+    per_layer = (bw["temp_bytes"] - fewer["temp_bytes"]) / (num_layers - half) if num_layers > half else 0.0
+    grads_per_layer = (bw["param_bytes"] - fewer["param_bytes"]) / (num_layers - half) if num_layers > half else 0.0
+    stored = per_layer * num_layers
+    return {
+        "num_layers": num_layers,
+        "peak_bytes": {impl: p["peak_bytes"] for impl, p in plans.items()},
+        "temp_bytes": {impl: p["temp_bytes"] for impl, p in plans.items()},
+        "attention_bytes": plans["xla"]["temp_bytes"] - bw["temp_bytes"],
+        "stored_per_layer_bytes": per_layer,
+        "stored_bytes": stored,
+        "stored_param_grad_bytes": grads_per_layer * num_layers,
+        "stored_residual_bytes": stored - grads_per_layer * num_layers,
+        "rest_bytes": bw["temp_bytes"] - stored,
+    }
+
+
+def format_split(s: dict[str, Any]) -> list[str]:
+    if "skipped" in s:
+        return [f"memory split: skipped ({s['skipped']})"]
+    g = _size
+    n = s["num_layers"]
+    return [
+        "memory split of the activations/temporaries per device (three compiles; tau0_jax.train.plan):",
+        f"  attention logits/probabilities (xla minus blockwise): {g(s['attention_bytes'])}",
+        (
+            f"  stored for the backward pass, {n} layers x {g(s['stored_per_layer_bytes'])}: {g(s['stored_bytes'])}"
+            f" (residual stream {g(s['stored_residual_bytes'])}, parameter gradients {g(s['stored_param_grad_bytes'])})"
+        ),
+        f"  the rest (one layer's recompute, embeddings, loss, update): {g(s['rest_bytes'])}",
+        (
+            f"per-device peak memory by attention: xla {s['peak_bytes']['xla'] / GiB:.4g} GiB,"
+            f" blockwise {s['peak_bytes']['blockwise'] / GiB:.4g} GiB"
+        ),
     ]

@@ -25,7 +25,7 @@ def test_plan_mlp_on_4_simulated_devices():
     # w1 [16, 64] and w2 [64, 16] split 4 ways over fsdp, b1 [64] replicated: (256+256+64) fp32 values
     assert "parameters per device:        0.002197 MiB" in out, out
     assert "optimizer state per device:   0.004402 MiB" in out, out  # Adam mu+nu + 2 int32 counts
-    assert out.strip().splitlines()[-1].startswith("per-device peak memory:")
+    assert "memory split: skipped (MLPConfig has no attention layers to split)" in out
     assert float(PEAK.search(out).group(1)) > 0
 
 
