@@ -24,8 +24,14 @@ REPO = Path(__file__).parent.parent
 # fields added since the legacy files were written: they load with their defaults and are
 # the only keys today's writer adds
 ADDED = {
-    "vam_tiny": {"data.view_slots", "data.rewards", "model.text_dropout", "model.state_dropout"},
-    "acvs_tiny": {"data.view_slots", "data.rewards"},
+    "vam_tiny": {
+        "data.view_slots",
+        "data.rewards",
+        "model.text_dropout",
+        "model.state_dropout",
+        "model.video.remat_group",
+    },
+    "acvs_tiny": {"data.view_slots", "data.rewards", "model.video.remat_group"},
     "mlp_tiny": set(),
 }
 

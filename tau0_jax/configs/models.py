@@ -35,9 +35,21 @@ class WanConfig:
     param_dtype: str = "float32"  # master weights
     attention: Literal["xla", "blockwise", "cudnn", "pallas", "auto"] = "xla"  # tau0_jax.models.attention
     remat: Literal["none", "full", "dots_saveable", "nothing_saveable"] = "full"
+    # two-level remat (`wan.scan_blocks`): with G > 1 the layer scan runs as num_layers / G
+    # checkpointed groups of G checkpointed layers, so the backward pass keeps num_layers / G + G
+    # layer inputs instead of num_layers, for one more forward pass of each group
+    remat_group: int = 1
     # text padding to text_len: "one_key" = real keys + one pad key with logit + log(#pads)
     # (exactly Wan's full padded attention, cheaper); "full" = pad literally.
     text_pad: Literal["full", "one_key"] = "one_key"
+
+    def __post_init__(self):
+        if self.remat_group < 1 or self.num_layers % self.remat_group:
+            raise ConfigError(
+                f"WanConfig.remat_group={self.remat_group} must be >= 1 and divide num_layers={self.num_layers}"
+            )
+        if self.remat_group > 1 and self.remat == "none":
+            raise ConfigError(f"WanConfig.remat_group={self.remat_group} needs a remat policy, got remat='none'")
 
     @property
     def dim(self) -> int:

@@ -30,6 +30,7 @@ cross_attn/{...}, ffn_0, ffn_2} (leading "layers" axis), head/{head, modulation}
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -408,12 +409,30 @@ _REMAT_POLICIES = {
 
 def scan_blocks(cfg: WanConfig, body, carry, xs) -> tuple[jax.Array, object]:
     """lax.scan of `body(carry, x) -> (carry, y)` over the leading (layer) axis of `xs`, with
-    jax.checkpoint per `cfg.remat` ("none", "full", "nothing_saveable", "dots_saveable")."""
-    if cfg.remat != "none":
-        if cfg.remat not in _REMAT_POLICIES:
-            raise ValueError(f"unknown remat policy {cfg.remat!r}; expected none or {sorted(_REMAT_POLICIES)}")
-        body = jax.checkpoint(body, policy=_REMAT_POLICIES[cfg.remat], prevent_cse=False)
-    return jax.lax.scan(body, carry, xs)
+    jax.checkpoint per `cfg.remat` ("none", "full", "nothing_saveable", "dots_saveable").
+
+    `cfg.remat_group` G > 1: two levels. The L layers run as L / G checkpointed groups, each a
+    scan of G checkpointed layers. The backward pass stores the L / G group inputs; it
+    recomputes one group's forward (storing its G layer inputs), then each layer's, so it keeps
+    L / G + G layer inputs instead of L (11 instead of 30 at L = 30, G = 5). Segments of
+    other lengths (ACVS splits the scan at its read blocks) use the largest G' <= G dividing them."""
+    if cfg.remat == "none":
+        return jax.lax.scan(body, carry, xs)
+    if cfg.remat not in _REMAT_POLICIES:
+        raise ValueError(f"unknown remat policy {cfg.remat!r}; expected none or {sorted(_REMAT_POLICIES)}")
+    layer = jax.checkpoint(body, policy=_REMAT_POLICIES[cfg.remat], prevent_cse=False)
+    n = jax.tree.leaves(xs)[0].shape[0]
+    group = max(g for g in range(1, min(cfg.remat_group, n) + 1) if n % g == 0)
+    if group == 1:
+        return jax.lax.scan(layer, carry, xs)
+
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def one_group(c, xg):  # xg: G layers' slices
+        return jax.lax.scan(layer, c, xg)
+
+    grouped = jax.tree.map(lambda x: x.reshape(n // group, group, *x.shape[1:]), xs)
+    carry, ys = jax.lax.scan(one_group, carry, grouped)
+    return carry, jax.tree.map(lambda y: y.reshape(n, *y.shape[2:]), ys)
 
 
 def check_inputs(cfg: WanConfig, latents, u, text) -> None:

@@ -135,25 +135,35 @@ def _find(cfg: Any, field: str) -> list:
     return out
 
 
+def with_layers(cfg: ExperimentConfig, n: int) -> ExperimentConfig:
+    """`cfg` with an n-layer video DiT (and action branch, one block per video block); the
+    remat group and an ACVS reward head's read blocks scaled to fit."""
+    video = cfg.model.video  # type: ignore[union-attr]
+    group = max(g for g in range(1, min(video.remat_group, n) + 1) if n % g == 0)
+    changes: dict[str, Any] = {"video": dataclasses.replace(video, num_layers=n, remat_group=group)}
+    reward = getattr(cfg.model, "reward", None)
+    if reward is not None:
+        blocks = tuple(sorted({b * n // video.num_layers for b in reward.read_blocks}))
+        changes["reward"] = dataclasses.replace(reward, read_blocks=blocks)
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **changes))
+
+
 def memory_split(cfg: ExperimentConfig, mesh: Mesh, report: dict | None = None) -> dict[str, Any]:
     """Where the per-device activation memory goes (module docstring), from three compiles:
     the model with attention `xla` and `blockwise`, and with `blockwise` and half its layers.
     `report`: `plan(cfg, mesh)` if already made (reused when its attention is one of the two)."""
     impls = set(_find(cfg.model, "attention"))
-    layers = _find(cfg.model, "num_layers")
-    if not impls or not layers:
-        return {"skipped": f"{type(cfg.model).__name__} has no attention layers to split"}
-    num_layers = max(layers)
+    video = getattr(cfg.model, "video", None)
+    if not impls or video is None:
+        return {"skipped": f"{type(cfg.model).__name__} has no video DiT layers to split"}
+    num_layers = video.num_layers
     with_impl = lambda impl: dataclasses.replace(cfg, model=replace_everywhere(cfg.model, "attention", impl))
     plans = {  # the given report stands for the impl it was compiled with
         impl: report if report is not None and impls == {impl} else plan(with_impl(impl), mesh)
         for impl in ("xla", "blockwise")
     }
     half = max(1, num_layers // 2)
-    fewer = plan(
-        dataclasses.replace(cfg, model=replace_everywhere(with_impl("blockwise").model, "num_layers", half)),
-        mesh,
-    )
+    fewer = plan(with_layers(with_impl("blockwise"), half), mesh)
     bw = plans["blockwise"]
     per_layer = (bw["temp_bytes"] - fewer["temp_bytes"]) / (num_layers - half) if num_layers > half else 0.0
     grads_per_layer = (bw["param_bytes"] - fewer["param_bytes"]) / (num_layers - half) if num_layers > half else 0.0

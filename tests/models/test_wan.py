@@ -15,6 +15,7 @@ from wan_reference import random_diffusers_model, run_diffusers
 from tau0_jax import params as P
 from tau0_jax import sharding
 from tau0_jax.configs import WanConfig
+from tau0_jax.configs.base import ConfigError
 from tau0_jax.convert import wan as convert
 from tau0_jax.models import canvas, wan
 
@@ -136,6 +137,13 @@ def test_bf16_close_to_fp32(reference, dtype):
     assert 0 < rel < 0.05
 
 
+def test_remat_group_must_divide_the_layers_and_needs_remat():
+    with pytest.raises(ConfigError, match=r"remat_group=4 must be >= 1 and divide num_layers=30"):
+        dataclasses.replace(WanConfig.ti2v_5b(), remat_group=4)
+    with pytest.raises(ConfigError, match="needs a remat policy"):
+        dataclasses.replace(WanConfig.ti2v_5b(), remat="none", remat_group=5)
+
+
 def test_5b_parameter_count():
     abstract = P.abstract_params(wan.init_boxed, WanConfig.ti2v_5b())
     assert P.count(abstract) == 4_999_787_712
@@ -151,19 +159,21 @@ def test_every_param_has_logical_names():
             assert spec[0] == "layers", name
 
 
-@pytest.mark.parametrize("remat", ["full", pytest.param("dots_saveable", marks=pytest.mark.slow)])
-def test_grad_same_under_remat_policies(reference, remat):
+@pytest.mark.parametrize(
+    "remat,group", [("full", 1), ("full", 2), pytest.param("dots_saveable", 1, marks=pytest.mark.slow)]
+)
+def test_grad_same_under_remat_policies(reference, remat, group):
     _, params = reference
     latents, text = _inputs(6, b=1)
     u = jnp.array([[0.0, 0.5, 0.5]])
 
-    def grad(remat):
-        c = dataclasses.replace(CFG, remat=remat)
+    def grad(remat, group=1):
+        c = dataclasses.replace(CFG, remat=remat, remat_group=group)
         return jax.jit(jax.grad(lambda p: jnp.mean(wan.forward(c, p, latents, u, text) ** 2)))(params)
 
     g_ref = grad("none")
     assert float(jnp.max(jnp.abs(g_ref["blocks"]["self_attn"]["q"]["kernel"]))) > 0
-    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat))):
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat, group))):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
