@@ -40,7 +40,7 @@ AUTO_BLOCKWISE_LOGITS = 1024 * 1024  # Nq·Nk from which `auto` on CPU goes bloc
 _PAD_BIAS = -1e30  # logit of a padded key: exp(_PAD_BIAS - max) is exactly 0 in fp32
 
 
-def attention(q, k, v, *, impl: str = "xla", bias=None, block_q: int = BLOCK_Q, block_k: int = BLOCK_K):
+def attention(q, k, v, *, impl: str = "xla", bias=None, block_q: int = BLOCK_Q, block_k: int = BLOCK_K) -> jax.Array:
     """Softmax attention with kernel `impl` (module docstring). q [B, Nq, H, Dh], k/v [B, Nk, H, Dh];
     `bias` broadcastable to [B, H, Nq, Nk] is added to the fp32 logits. Returns [B, Nq, H, Dh]
     in q's dtype."""
@@ -132,11 +132,12 @@ def _unblock(x, axis: int, n: int):
     return jax.lax.slice_in_dim(x.reshape(shape), 0, n, axis=axis)
 
 
-def blockwise_attention(q, k, v, bias=None, *, block_q: int = BLOCK_Q, block_k: int = BLOCK_K):
+def blockwise_attention(q, k, v, bias=None, *, block_q: int = BLOCK_Q, block_k: int = BLOCK_K) -> jax.Array:
     """Attention equal to `einsum_attention` (fp32 statistics), one [B, H, block_q, block_k]
     tile at a time; `bias` broadcastable to [B, H, 1, Nk] (`key_bias`)."""
     kb = key_bias(bias, q.shape, k.shape)
-    return _blockwise(q, k, v, kb, balanced_block(q.shape[1], block_q), balanced_block(k.shape[1], block_k))
+    out = _blockwise(q, k, v, kb, balanced_block(q.shape[1], block_q), balanced_block(k.shape[1], block_k))
+    return out  # type: ignore[return-value]  # custom_vjp erases the return type
 
 
 def balanced_block(n: int, most: int) -> int:
