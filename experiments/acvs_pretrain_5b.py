@@ -20,7 +20,7 @@ def model() -> ACVSConfig:
     base = ACVSConfig.tau0_5b()
     # attention "auto" as in vam_pretrain_5p5b: Pallas on TPU, cuDNN on GPU, blockwise on CPU at this length
     return dataclasses.replace(
-        base, video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", attention="auto")
+        base, video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", remat_group=5, attention="auto")
     )
 
 

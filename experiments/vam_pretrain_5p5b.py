@@ -21,7 +21,10 @@ def model() -> VAMConfig:
         base,
         # attention "auto": the Pallas flash kernel on TPU, cuDNN on GPU, blockwise on CPU at this
         # length (tau0_jax.models.attention): no [B, H, N, N] logits held (experiments/README.md)
-        video=dataclasses.replace(base.video, dtype="bfloat16", remat="full", text_len=512, attention="auto"),
+        # remat_group 5: two-level remat, 11 stored layer inputs instead of 30 (wan.scan_blocks)
+        video=dataclasses.replace(
+            base.video, dtype="bfloat16", remat="full", remat_group=5, text_len=512, attention="auto"
+        ),
         action=dataclasses.replace(base.action, dtype="bfloat16", attention="auto"),
     )
 
