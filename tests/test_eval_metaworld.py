@@ -144,3 +144,37 @@ def test_report_and_readme_paste(tmp_path):
     assert text.count(em.README_HEADING) == 1 and text.index(em.README_HEADING) < text.index("## Later")
     assert "python -m experiments.eval_metaworld --out runs/eval_metaworld --quick" in text
     assert text.endswith("## Later\n\nkept\n")
+
+
+def test_regime_arms_report_losses_per_regime_and_success(tmp_path):
+    """The regimes stage's rows: one per arm trained and evaluated (the table's VAM first when
+    it is there), per-regime action losses weighted by their sample counts."""
+    _bench_dir(tmp_path)
+    arm = em.REGIME_ARMS[1]
+    run = tmp_path / "regimes" / arm.name
+    run.mkdir(parents=True)
+    rows = [
+        {"step": 10, "loss": 1.0, "action_loss/action_only": 0.4, "action_loss/action_only/weight": 3.0}
+        | {"action_loss/independent": 2.0, "action_loss/independent/weight": 1.0, "regime/action_only": 0.75},
+        {"step": 20, "loss": 0.5, "action_loss/action_only": 0.2, "action_loss/action_only/weight": 1.0}
+        | {"action_loss/independent": 1.0, "action_loss/independent/weight": 0.0, "regime/action_only": 0.25},
+    ]
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    rate = {"episodes": 3, "successes": 2, "success_rate": 2 / 3, "ci95": [0.2, 0.94]}
+    tasks = ("reach-v3", "drawer-open-v3")
+    res = {
+        "variants": {"vam": {"overall": {**rate, "episodes": 6, "successes": 4}, "tasks": dict.fromkeys(tasks, rate)}}
+    }
+    d = tmp_path / "eval" / "regimes" / arm.name
+    d.mkdir(parents=True)
+    (d / "results.json").write_text(json.dumps(res))
+    out = em.regime_rows(tmp_path, list(tasks))
+    assert [r["run"] for r in out] == [f"regimes/{arm.name}"]  # the table's VAM was not evaluated here
+    losses = out[0]["losses"]
+    assert losses["action_only"] == pytest.approx((0.4 * 3 + 0.2 * 1) / 4)
+    assert losses["independent"] == pytest.approx(2.0) and losses["tied"] is None
+    assert losses["fraction/action_only"] == pytest.approx(0.5) and out[0]["steps"] == 20
+    table = em.markdown_table(em.collect(tmp_path))
+    assert (
+        f"| {arm.row} | 20 | 2/3 [20 %, 94 %] | 2/3 [20 %, 94 %] | 4/6 [20 %, 94 %] | 2.000 / 0.350 / — / — |" in table
+    )
