@@ -120,7 +120,7 @@ REGIME_ARMS = (
     RegimeArm("action-only-0.5", "independent 0.3 / u_z=1 0.5 / clean 0.1 / tied 0.1", (0.3, 0.5, 0.1, 0.1)),
 )
 REGIME_ARM = {a.name: a for a in REGIME_ARMS}
-LOSS_TAIL = 50  # the per-regime losses reported: mean of the last LOSS_TAIL logged steps
+LOSS_TAIL = 0.25  # the per-regime losses reported: over the last quarter of the logged steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -587,11 +587,14 @@ def stage_diagnostics(b: Bench) -> None:
 # ----------------------------------------------------------------------------------------
 
 
-def regime_losses(metrics_path: Path, tail: int = LOSS_TAIL) -> dict:
+def regime_losses(metrics_path: Path, tail: float = LOSS_TAIL) -> dict:
     """Per-regime action loss (`action_loss/<regime>`, weighted by its `/weight`) over the last
-    `tail` logged steps, and the regime fractions, from a run's metrics.jsonl."""
+    `tail` fraction of the logged steps, and the regime fractions, from a run's metrics.jsonl
+    (each logged step is one batch of 16: a quarter of the run keeps the rarer regimes' means
+    from resting on a few dozen samples)."""
     rows = [json.loads(x) for x in metrics_path.read_text().splitlines()]
-    rows = [r for r in rows if "loss" in r][-tail:]
+    rows = [r for r in rows if "loss" in r]
+    rows = rows[-max(1, round(len(rows) * tail)) :]
     out: dict[str, Any] = {"steps": [rows[0]["step"], rows[-1]["step"]] if rows else None}
     for regime in ("independent", "action_only", "clean_future", "tied"):
         w = sum(r.get(f"action_loss/{regime}/weight", 0.0) for r in rows)
@@ -789,11 +792,13 @@ def markdown_table(bench: dict) -> str:
             "",
             (
                 "Training regime mix (VAM trained with only `regime_probs` changed, evaluated as the `vam` row on"
-                f" the same layouts). Action loss per regime: mean of the last {LOSS_TAIL} logged steps."
+                f" the same layouts). Action loss per regime: over the last {LOSS_TAIL:.0%} of the logged steps."
             ),
             "",
-            "| VAM training mix | " + " | ".join(tasks) + " | all | action loss: independent / u_z=1 / clean / tied |",
-            "|---|" + "---|" * len(tasks) + "---|---|",
+            "| VAM training mix | steps | "
+            + " | ".join(tasks)
+            + " | all | action loss: independent / u_z=1 / clean / tied |",
+            "|---|---|" + "---|" * len(tasks) + "---|---|",
         ]
         for r in bench["regimes"]:
             cells = " | ".join(

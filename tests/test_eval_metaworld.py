@@ -171,10 +171,12 @@ def test_regime_arms_report_losses_per_regime_and_success(tmp_path):
     out = em.regime_rows(tmp_path, list(tasks))
     assert [r["run"] for r in out] == [f"regimes/{arm.name}"]  # the table's VAM was not evaluated here
     losses = out[0]["losses"]
-    assert losses["action_only"] == pytest.approx((0.4 * 3 + 0.2 * 1) / 4)
-    assert losses["independent"] == pytest.approx(2.0) and losses["tied"] is None
-    assert losses["fraction/action_only"] == pytest.approx(0.5) and out[0]["steps"] == 20
+    assert losses["action_only"] == pytest.approx(0.2)  # the last quarter of 2 logged steps: the last
+    full = em.regime_losses(run / "metrics.jsonl", tail=1.0)
+    assert full["action_only"] == pytest.approx((0.4 * 3 + 0.2 * 1) / 4)  # weighted by the sample counts
+    assert full["independent"] == pytest.approx(2.0) and full["tied"] is None
+    assert full["fraction/action_only"] == pytest.approx(0.5) and out[0]["steps"] == 20
     table = em.markdown_table(em.collect(tmp_path))
-    assert (
-        f"| {arm.row} | 20 | 2/3 [20 %, 94 %] | 2/3 [20 %, 94 %] | 4/6 [20 %, 94 %] | 2.000 / 0.350 / — / — |" in table
-    )
+    assert "| VAM training mix | steps | reach-v3 | drawer-open-v3 | all |" in table
+    row = f"| {arm.row} | 20 | 2/3 [20 %, 94 %] | 2/3 [20 %, 94 %] | 4/6 [20 %, 94 %] | — / 0.200 / — / — |"
+    assert row in table

@@ -449,8 +449,14 @@ class VAMConfig:
     def tau0_5p5b(cls) -> VAMConfig:
         """Wan2.2-TI2V-5B + the 0.5 B action branch conditioned on the current observation
         only (paper Eq. 1, F_θ(o_t, p, s_t): one clean context latent), H_v = 5, H_a = 30.
-        Memory frames stay an option (`n_context` > 1); ACVS keeps its memory (Eq. 3)."""
-        return cls(n_context=1)
+        Memory frames stay an option (`n_context` > 1); ACVS keeps its memory (Eq. 3).
+
+        Regimes (independent 0.3, u_z = 1 0.5, clean future 0.1, tied 0.1): half the samples
+        train the action-only regime that proposals and RCS run, a tenth the tied one of
+        rollouts. In the closed-loop comparison (experiments/README.md, "Training regime
+        mix") this mix scored 19/40 against the class default's 17/40 (drawer-open 16/20 vs
+        11/20), nominally better, not separated at 40 episodes."""
+        return cls(n_context=1, regime_probs=(0.3, 0.5, 0.1, 0.1))
 
     @classmethod
     def tiny(cls) -> VAMConfig:
