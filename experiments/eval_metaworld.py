@@ -453,8 +453,8 @@ def step_eval(
     vam = "vam"
     if is_sweep:
         d = out / "eval" / "sweep" / f"{VARIANT[name].guidance}-{scale:g}"
-    elif arm is not None:
-        d, vam = out / "eval" / "regimes" / arm, f"regimes/{REGIME_ARM[arm].name}"
+    elif arm is not None:  # one of REGIME_ARM (the --arm flag's choices)
+        d, vam = out / "eval" / "regimes" / arm, f"regimes/{arm}"
     else:
         d = out / "eval" / name
     if d.exists():

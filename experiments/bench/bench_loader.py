@@ -48,7 +48,7 @@ from data_pipeline.schema import EMBODIMENT, Episode, Segment
 from data_pipeline.shards import write_shard_set
 from experiments import acvs_pretrain_5b, pod, vam_pretrain_5p5b
 from tau0_jax.configs import ExperimentConfig, WindowGeometry
-from tau0_jax.models import registry
+from tau0_jax.train import plan
 
 LATENT = (4, 4, 8)
 SOURCES = (
@@ -59,22 +59,36 @@ SOURCES = (
 )
 
 
-def random_episode(rng, eid, source, embodiment, views, num_latents=60, text_id="t0") -> Episode:
-    T = 4 * (num_latents - 1) + 1
+def random_episode(
+    rng,
+    eid,
+    source,
+    embodiment,
+    views,
+    num_latents=60,
+    text_id="t0",
+    *,
+    hz: float = 20.0,
+    fps: float = 20.0,
+    latent: tuple[int, ...] = LATENT,
+) -> Episode:
+    """A random encoded episode: `hz` control over `fps` video, latents [num_latents, *latent]
+    per view, stored rewards in [0, 1)."""
+    T = round(hz / fps * 4 * (num_latents - 1)) + 1  # control steps up to the last latent
     m = np.tile(EMBODIMENT[embodiment].mask(), (T, 1))
     return Episode(
         episode_id=eid,
         source=source,
         embodiment=embodiment,
-        control_hz=20.0,
-        video_fps=20.0,
-        timestamps=np.arange(T) / 20.0,
+        control_hz=hz,
+        video_fps=fps,
+        timestamps=np.arange(T) / hz,
         state=rng.normal(size=m.shape).astype(np.float32) * m,
         state_mask=m,
         actions=rng.normal(size=m.shape).astype(np.float32) * m,
         action_mask=m,
-        views=views,
-        latents={v: rng.normal(size=(num_latents,) + LATENT).astype(np.float32) for v in views},
+        views=tuple(views),
+        latents={v: rng.standard_normal((num_latents, *latent), np.float32) for v in views},
         rewards=rng.uniform(0, 1, T).astype(np.float32),
         reward_mask=np.ones(T, np.float32),
         text_id=text_id if source != "ego" else "",
@@ -94,16 +108,19 @@ def build(directory) -> None:
 
 
 def rate(cfg: LoaderConfig, warmup: int = 3, batches: int = 40) -> dict:
+    """Samples/s of `Loader.iterator()` after `warmup` batches, samples per CPU-second of this
+    process (all its threads: with num_workers=0 every cycle the loader spent) and start-up."""
     t0 = time.perf_counter()
-    it = Loader(cfg).iterator()
+    it = Loader(cfg, process_index=0, process_count=1).iterator()
     for _ in range(warmup):
         next(it)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     for _ in range(batches):
         next(it)
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     it.close()
-    return {"samples_per_s": batches * cfg.global_batch_size / (t2 - t1), "startup_s": t1 - t0}
+    n = batches * cfg.global_batch_size
+    return {"samples_per_s": n / (t2 - t1), "samples_per_cpu_s": n / (c2 - c1), "startup_s": t1 - t0}
 
 
 def tiny(global_batch_size: int = 8, batches: int = 40) -> dict:
@@ -169,10 +186,7 @@ def pod_demand(
     (It does not depend on `devices` at a fixed chips-per-host: demand per host = chips per
     host x mfu x peak / FLOPs per sample.)"""
     acc = ACCELERATORS[accelerator]
-    task = registry.trainable(cfg.kind)
-    assert task.train_flops_per_sample is not None  # every trainable task has its analytic count
-    flops_per_sample = task.train_flops_per_sample(cfg.model, cfg.batch)
-    flops_per_device = flops_per_sample * cfg.train.global_batch / devices  # tau0_jax.train.plan's model FLOPs
+    flops_per_device = plan.model_flops_per_device(cfg, devices)  # what `tau0 plan` reports
     step_s = flops_per_device / (mfu * acc["peak_bf16_flops"])
     hosts = devices / acc["chips_per_host"]
     return {
@@ -181,7 +195,7 @@ def pod_demand(
         "devices": devices,
         "hosts": hosts,
         "mfu": mfu,
-        "train_flops_per_sample": flops_per_sample,
+        "train_flops_per_sample": flops_per_device * devices / cfg.train.global_batch,
         "model_flops_per_device_per_step": flops_per_device,
         "projected_step_s": step_s,
         "samples_per_s_per_host": cfg.train.global_batch / hosts / step_s,
@@ -189,35 +203,26 @@ def pod_demand(
 
 
 def paper_episode(rng, eid: str, source: str, embodiment: str, views, num_latents: int, text_id: str) -> Episode:
-    """A random encoded episode at the paper's sizes: 30 Hz control over 20 fps video, latents
-    [num_latents, 16, 20, 48] per view, three subtask segments (the last one failed for a
-    failure rollout), so the loader's reward labels have work to do."""
-    T = round(PAPER_HZ / PAPER_FPS * 4 * (num_latents - 1)) + 1  # control steps up to the last latent
-    m = np.tile(EMBODIMENT[embodiment].mask(), (T, 1))
+    """A random encoded episode at the paper's sizes (30 Hz control over 20 fps video, latents
+    [num_latents, 16, 20, 48] per view) labelled by three subtask segments instead of stored
+    rewards (the last one failed for a failure rollout), so the loader's reward labels have
+    work to do."""
+    ep = random_episode(
+        rng, eid, source, embodiment, views, num_latents, text_id, hz=PAPER_HZ, fps=PAPER_FPS, latent=PAPER_LATENT
+    )
+    T = ep.num_steps
     cuts = np.linspace(0, T, 4).astype(int)
     failed = source == "failure"
     segments = [
         Segment(f"sub{k}", int(cuts[k]), int(cuts[k + 1]), (k + 1) / 3, success=not (failed and k == 2))
         for k in range(3)
     ]
-    return Episode(
-        episode_id=eid,
-        source=source,
-        embodiment=embodiment,
-        control_hz=PAPER_HZ,
-        video_fps=PAPER_FPS,
-        timestamps=np.arange(T) / PAPER_HZ,
-        state=rng.normal(size=m.shape).astype(np.float32) * m,
-        state_mask=m,
-        actions=rng.normal(size=m.shape).astype(np.float32) * m,
-        action_mask=m,
-        views=tuple(views),
-        latents={v: rng.standard_normal((num_latents,) + PAPER_LATENT, np.float32) for v in views},
+    return dataclasses.replace(
+        ep,
         rewards=np.zeros(T, np.float32),
         reward_mask=np.zeros(T, np.float32),
         segments=segments,
         outcome="failure" if failed else "success",
-        text_id=text_id if source != "ego" else "",
         instruction=f"instruction {text_id}",
     )
 
@@ -260,21 +265,6 @@ def pod_loader(cfg: ExperimentConfig, root, **changes) -> LoaderConfig:
     return dataclasses.replace(cfg.data, shard_dirs=dirs, **changes)
 
 
-def cpu_rate(cfg: LoaderConfig, warmup: int = 2, batches: int = 10) -> dict:
-    """Like `rate`, plus samples per CPU-second of this process (all its threads; with
-    num_workers=0 that is every cycle the loader spent)."""
-    it = Loader(cfg, process_index=0, process_count=1).iterator()
-    for _ in range(warmup):
-        next(it)
-    t1, c1 = time.perf_counter(), time.process_time()
-    for _ in range(batches):
-        next(it)
-    t2, c2 = time.perf_counter(), time.process_time()
-    it.close()
-    n = batches * cfg.global_batch_size
-    return {"samples_per_s": n / (t2 - t1), "samples_per_cpu_s": n / (c2 - c1)}
-
-
 def paper(batch: int = 16, batches: int = 12, workers: int = 2, worker_batches: int = 8) -> dict:
     """The paper window's loader rate (module docstring) against the pod's per-host demand."""
     acvs_cfg, vam_cfg = acvs_pretrain_5b.config(), vam_pretrain_5p5b.config()
@@ -288,9 +278,12 @@ def paper(batch: int = 16, batches: int = 12, workers: int = 2, worker_batches: 
     with tempfile.TemporaryDirectory() as d:
         built = build_paper(d)
         build_s = time.perf_counter() - t0
-        one = cpu_rate(pod_loader(acvs_cfg, d, global_batch_size=batch, num_workers=0, read_threads=1), batches=batches)
+        one = rate(
+            pod_loader(acvs_cfg, d, global_batch_size=batch, num_workers=0, read_threads=1), warmup=2, batches=batches
+        )
         mp = rate(
             pod_loader(acvs_cfg, d, global_batch_size=batch, num_workers=workers, read_threads=1),
+            warmup=2,
             batches=worker_batches,
         )
     per_core = one["samples_per_cpu_s"]

@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-split",
         action="store_true",
-        help="skip the memory split (two more compiles: attention xla vs blockwise, half the layers)",
+        help="skip the memory split (two or three more compiles: attention xla and blockwise, half the layers)",
     )
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"

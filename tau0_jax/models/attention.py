@@ -13,8 +13,8 @@ Implementations (`IMPLS`; every model config's `attention` field takes one):
     cudnn      jax.nn.dot_product_attention's cuDNN flash kernel (GPU, bf16/fp16)
     pallas     the Pallas TPU flash kernel (jax.experimental.pallas.ops.tpu.flash_attention);
                sequence padding is masked with segment ids. A call with a bias goes to
-               `blockwise`: the kernel's `ab` is a dense [B, H, Nq, Nk] array, as large as
-               the logits the kernel exists to avoid.
+               `blockwise` (`resolve`): the kernel's `ab` is a dense [B, H, Nq, Nk] array, as
+               large as the logits the kernel exists to avoid.
     auto       per backend and size (`resolve`): TPU -> pallas, GPU -> cudnn (bf16/fp16 inputs;
                else blockwise), CPU -> xla below AUTO_BLOCKWISE_LOGITS logits per (batch, head),
                blockwise from there (the pod's 1,471-token self-attention; `tau0 plan` on CPU)
@@ -44,7 +44,7 @@ def attention(q, k, v, *, impl: str = "xla", bias=None, block_q: int = BLOCK_Q, 
     """Softmax attention with kernel `impl` (module docstring). q [B, Nq, H, Dh], k/v [B, Nk, H, Dh];
     `bias` broadcastable to [B, H, Nq, Nk] is added to the fp32 logits. Returns [B, Nq, H, Dh]
     in q's dtype."""
-    impl = resolve(impl, q.dtype, nq=q.shape[1], nk=k.shape[1])
+    impl = resolve(impl, q.dtype, nq=q.shape[1], nk=k.shape[1], has_bias=bias is not None)
     if impl == "xla":
         return einsum_attention(q, k, v, bias)
     if impl == "blockwise":
@@ -52,25 +52,29 @@ def attention(q, k, v, *, impl: str = "xla", bias=None, block_q: int = BLOCK_Q, 
     if impl == "cudnn":
         return cudnn_attention(q, k, v, bias)
     if impl == "pallas":
-        if bias is not None:  # the kernel's `ab` is dense [B, H, Nq, Nk] (module docstring)
-            return blockwise_attention(q, k, v, bias, block_q=block_q, block_k=block_k)
         return pallas_attention(q, k, v)
     raise AssertionError(impl)  # resolve() returned an unknown name
 
 
-def resolve(impl: str, dtype=jnp.float32, backend: str | None = None, *, nq: int = 0, nk: int = 0) -> str:
+def resolve(
+    impl: str, dtype=jnp.float32, backend: str | None = None, *, nq: int = 0, nk: int = 0, has_bias: bool = False
+) -> str:
     """The implementation `impl` runs as: itself, or for "auto" the one for `backend`
-    (default: JAX's default backend), the input dtype and the Nq x Nk logits."""
+    (default: JAX's default backend), the input dtype and the Nq x Nk logits. A biased call
+    never runs `pallas` (its `ab` is a dense [B, H, Nq, Nk] array): it runs `blockwise`."""
     if impl not in IMPLS:
         raise ValueError(f"unknown attention impl {impl!r}; expected one of {', '.join(IMPLS)}")
-    if impl != "auto":
-        return impl
-    backend = backend or jax.default_backend()
+    if impl == "auto":
+        impl = _auto(dtype, backend or jax.default_backend(), nq * nk)
+    return "blockwise" if impl == "pallas" and has_bias else impl
+
+
+def _auto(dtype, backend: str, logits: int) -> str:
     if backend == "tpu":
         return "pallas"
     if backend in ("gpu", "cuda", "rocm"):
         return "cudnn" if jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) else "blockwise"
-    return "blockwise" if nq * nk >= AUTO_BLOCKWISE_LOGITS else "xla"
+    return "blockwise" if logits >= AUTO_BLOCKWISE_LOGITS else "xla"
 
 
 # ----------------------------------------------------------------------------------------
@@ -93,6 +97,11 @@ def einsum_attention(q, k, v, bias=None):
 # ----------------------------------------------------------------------------------------
 
 
+def _rank4(bias):
+    """A bias of rank <= 4 as rank 4, leading axes of 1 added: [Nk] -> [1, 1, 1, Nk]."""
+    return bias.reshape((1,) * (4 - bias.ndim) + tuple(bias.shape))
+
+
 def key_bias(bias, q_shape, k_shape):
     """A bias broadcastable to [B, H, 1, Nk] as fp32 [B', H', Nk] (B' in {1, B}, H' in {1, H});
     zeros when None. Raises naming the shape when the bias varies along queries."""
@@ -100,7 +109,7 @@ def key_bias(bias, q_shape, k_shape):
     nk = k_shape[1]
     if bias is None:
         return jnp.zeros((1, 1, nk), jnp.float32)
-    shape = (1,) * (4 - bias.ndim) + tuple(bias.shape)
+    shape = (1,) * (4 - bias.ndim) + tuple(bias.shape)  # as _rank4 gives it, checked before reshaping
     ok = bias.ndim <= 4 and shape[0] in (1, b) and shape[1] in (1, h) and shape[2] == 1 and shape[3] in (1, nk)
     if not ok:
         raise ValueError(
@@ -108,7 +117,7 @@ def key_bias(bias, q_shape, k_shape):
             f"(key biases: text padding, missing-view masks), got {tuple(bias.shape)} for q {tuple(q_shape)}; "
             "use impl='xla' for a bias that varies along queries"
         )
-    full = jnp.broadcast_to(bias.reshape(shape).astype(jnp.float32), (shape[0], shape[1], 1, nk))
+    full = jnp.broadcast_to(_rank4(bias).astype(jnp.float32), (shape[0], shape[1], 1, nk))
     return full[:, :, 0, :]
 
 
@@ -248,8 +257,8 @@ _blockwise.defvjp(_blockwise_fwd, _blockwise_bwd)
 def cudnn_bias(bias, nq: int, nk: int):
     """A bias for the cuDNN kernel, which needs rank 4 with the full [Nq, Nk] trailing dims and
     takes batch and head dims of 1 or full: [B?, H?, Nq?, Nk?] -> [B', H', Nq, Nk]."""
-    shape = (1,) * (4 - bias.ndim) + tuple(bias.shape)
-    return jnp.broadcast_to(bias.reshape(shape), (shape[0], shape[1], nq, nk))
+    bias = _rank4(bias)
+    return jnp.broadcast_to(bias, (bias.shape[0], bias.shape[1], nq, nk))
 
 
 def cudnn_attention(q, k, v, bias=None):
@@ -274,13 +283,12 @@ def cudnn_attention(q, k, v, bias=None):
 def pad_to_even(q, k, v, bias):
     """q, k, v and a key bias padded to even Nq / Nk (`cudnn_attention`); the padded key gets
     the bias _PAD_BIAS (no weight), the padded query row is zeros (cut off by the caller)."""
-    shape = (1,) * (4 - bias.ndim) + tuple(bias.shape)
-    bias = bias.reshape(shape)
+    bias = _rank4(bias)
     nk = k.shape[1]
     if nk % 2:
         widths = ((0, 0), (0, 1), (0, 0), (0, 0))
         k, v = jnp.pad(k, widths), jnp.pad(v, widths)
-        bias = jnp.broadcast_to(bias, (*shape[:3], nk))
+        bias = jnp.broadcast_to(bias, (*bias.shape[:3], nk))
         bias = jnp.pad(bias, ((0, 0), (0, 0), (0, 0), (0, 1)), constant_values=_PAD_BIAS)
     if q.shape[1] % 2:
         q = jnp.pad(q, ((0, 0), (0, 1), (0, 0), (0, 0)))

@@ -407,6 +407,11 @@ _REMAT_POLICIES = {
 }
 
 
+def remat_group_for(num_layers: int, most: int) -> int:
+    """The remat group of a scan over `num_layers`: the largest G <= `most` dividing it."""
+    return max(g for g in range(1, min(most, num_layers) + 1) if num_layers % g == 0)
+
+
 def scan_blocks(cfg: WanConfig, body, carry, xs) -> tuple[jax.Array, object]:
     """lax.scan of `body(carry, x) -> (carry, y)` over the leading (layer) axis of `xs`, with
     jax.checkpoint per `cfg.remat` ("none", "full", "nothing_saveable", "dots_saveable").
@@ -422,7 +427,7 @@ def scan_blocks(cfg: WanConfig, body, carry, xs) -> tuple[jax.Array, object]:
         raise ValueError(f"unknown remat policy {cfg.remat!r}; expected none or {sorted(_REMAT_POLICIES)}")
     layer = jax.checkpoint(body, policy=_REMAT_POLICIES[cfg.remat], prevent_cse=False)
     n = jax.tree.leaves(xs)[0].shape[0]
-    group = max(g for g in range(1, min(cfg.remat_group, n) + 1) if n % g == 0)
+    group = remat_group_for(n, cfg.remat_group)
     if group == 1:
         return jax.lax.scan(layer, carry, xs)
 

@@ -7,7 +7,8 @@ allocated) and read per-device memory and FLOPs from the compiled executable.
 Peak memory per device = arguments + outputs − donated aliases + temporaries, from
 `compiled.memory_analysis()` (the state is donated, so its outputs alias its inputs).
 
-The split compiles the step twice more. Attention logits and probabilities: the temporaries
+The split compiles the step two more times (three when the experiment's attention is neither
+`xla` nor `blockwise`, e.g. `auto`). Attention logits and probabilities: the temporaries
 with the einsum attention (`xla`) minus those with `blockwise` (which holds one tile). Stored
 per layer: the temporaries' growth per layer between the model and one with half its
 layers (blockwise), i.e. what a layer keeps for the backward pass under remat (its input,
@@ -26,7 +27,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from tau0_jax.configs import ExperimentConfig
-from tau0_jax.models import registry
+from tau0_jax.models import registry, wan
 from tau0_jax.train.state import abstract_sharded_state
 from tau0_jax.train.step import make_train_step
 
@@ -47,6 +48,13 @@ def _cost(compiled) -> dict:
     if isinstance(cost, (list, tuple)):
         cost = cost[0] if cost else {}
     return dict(cost or {})
+
+
+def model_flops_per_device(cfg: ExperimentConfig, devices: int) -> float:
+    """Analytic model FLOPs of one train step (forward + backward, no remat recompute) per device."""
+    task = registry.trainable(cfg.kind)
+    assert task.train_flops_per_sample is not None  # every trainable kind defines it
+    return task.train_flops_per_sample(cfg.model, cfg.batch) * cfg.train.global_batch / devices
 
 
 def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
@@ -76,7 +84,7 @@ def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
         "temp_bytes": mem.temp_size_in_bytes,
         "code_bytes": mem.generated_code_size_in_bytes,
         "compiled_flops_per_device": float(_cost(compiled).get("flops", float("nan"))),
-        "model_flops_per_device": task.train_flops_per_sample(cfg.model, cfg.batch) * cfg.train.global_batch / n,
+        "model_flops_per_device": model_flops_per_device(cfg, n),
         "tokens_per_sample": task.tokens_per_sample(cfg.model, cfg.batch),
     }
     out["peak_bytes"] = out["argument_bytes"] + out["output_bytes"] - out["alias_bytes"] + out["temp_bytes"]
@@ -139,7 +147,7 @@ def with_layers(cfg: ExperimentConfig, n: int) -> ExperimentConfig:
     """`cfg` with an n-layer video DiT (and action branch, one block per video block); the
     remat group and an ACVS reward head's read blocks scaled to fit."""
     video = cfg.model.video  # type: ignore[union-attr]
-    group = max(g for g in range(1, min(video.remat_group, n) + 1) if n % g == 0)
+    group = wan.remat_group_for(n, video.remat_group)
     changes: dict[str, Any] = {"video": dataclasses.replace(video, num_layers=n, remat_group=group)}
     reward = getattr(cfg.model, "reward", None)
     if reward is not None:
@@ -149,7 +157,7 @@ def with_layers(cfg: ExperimentConfig, n: int) -> ExperimentConfig:
 
 
 def memory_split(cfg: ExperimentConfig, mesh: Mesh, report: dict | None = None) -> dict[str, Any]:
-    """Where the per-device activation memory goes (module docstring), from three compiles:
+    """Where the per-device activation memory goes (module docstring), from the compiles of
     the model with attention `xla` and `blockwise`, and with `blockwise` and half its layers.
     `report`: `plan(cfg, mesh)` if already made (reused when its attention is one of the two)."""
     impls = set(_find(cfg.model, "attention"))
@@ -165,8 +173,9 @@ def memory_split(cfg: ExperimentConfig, mesh: Mesh, report: dict | None = None) 
     half = max(1, num_layers // 2)
     fewer = plan(with_layers(with_impl("blockwise"), half), mesh)
     bw = plans["blockwise"]
-    per_layer = (bw["temp_bytes"] - fewer["temp_bytes"]) / (num_layers - half) if num_layers > half else 0.0
-    grads_per_layer = (bw["param_bytes"] - fewer["param_bytes"]) / (num_layers - half) if num_layers > half else 0.0
+    removed = num_layers - half  # 0 for a 1-layer model: nothing measured per layer
+    per_layer = (bw["temp_bytes"] - fewer["temp_bytes"]) / removed if removed else 0.0
+    grads_per_layer = (bw["param_bytes"] - fewer["param_bytes"]) / removed if removed else 0.0
     stored = per_layer * num_layers
     return {
         "num_layers": num_layers,
@@ -187,7 +196,7 @@ def format_split(s: dict[str, Any]) -> list[str]:
     g = _size
     n = s["num_layers"]
     return [
-        "memory split of the activations/temporaries per device (three compiles; tau0_jax.train.plan):",
+        "memory split of the activations/temporaries per device (tau0_jax.train.plan.memory_split):",
         f"  attention logits/probabilities (xla minus blockwise): {g(s['attention_bytes'])}",
         (
             f"  stored for the backward pass, {n} layers x {g(s['stored_per_layer_bytes'])}: {g(s['stored_bytes'])}"

@@ -60,7 +60,7 @@ def test_paper_shards_feed_the_pod_loader_at_its_window(tmp_path):
     assert batch["text"].shape == (4, 64, 4096)
     assert batch["actions"].shape == (4, 30, 37)
 
-    r = bench_loader.cpu_rate(loader_cfg, warmup=0, batches=1)
+    r = bench_loader.rate(loader_cfg, warmup=0, batches=1)
     assert r["samples_per_s"] > 0 and r["samples_per_cpu_s"] > 0
 
 

@@ -167,6 +167,8 @@ def test_auto_picks_per_backend_and_unknown_names_fail():
     assert A.resolve("auto", jnp.bfloat16, "gpu") == "cudnn"
     assert A.resolve("auto", jnp.float32, "gpu") == "blockwise"
     assert A.resolve("blockwise", jnp.float32, "tpu") == "blockwise"
+    assert A.resolve("auto", jnp.bfloat16, "tpu", has_bias=True) == "blockwise"  # pallas takes no bias
+    assert A.resolve("pallas", jnp.bfloat16, "tpu", has_bias=True) == "blockwise"
     with pytest.raises(ValueError, match="unknown attention impl 'flash'"):
         A.attention(*_qkv()[:3], impl="flash")
 
