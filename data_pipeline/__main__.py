@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--topic-map", default=None, help="topic map YAML or example name (a topic_map.yaml next to a log wins)"
     )
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument(
+        "--workers", type=int, default=1, help="parallel worker processes (they exit when this command dies)"
+    )
     p.add_argument("--video-fps", type=float, default=20.0, help="video clock for MP4 clips")
     p.add_argument("--control-hz", type=float, default=30.0, help="control clock for MP4 clips")
     p.add_argument(
@@ -59,6 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="mask",
         help="NaN/inf state or action samples: mask those steps (default), split the episode around them, "
         "or skip the episode; each case is named in the summary",
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit with code 1 when any input is skipped (a truncated or corrupt file, a missing topic, bad "
+        "labels, ...); by default only a run whose every input is skipped exits 1",
     )
     _slice_args(p)
 
@@ -129,6 +137,10 @@ def run(args: argparse.Namespace) -> int:
         print(s.text())
         if s.files_read and len(s.files_skipped) == s.files_read:
             print(f"every one of the {s.files_read} inputs read was skipped (reasons above)", file=sys.stderr)
+            return 1
+        if args.strict and s.files_skipped:
+            n, verb = len(s.files_skipped), "was" if len(s.files_skipped) == 1 else "were"
+            print(f"--strict: {n} of the {s.files_read} inputs read {verb} skipped (reasons above)", file=sys.stderr)
             return 1
     elif args.command == "build":
         num, idx = args.num_shards, args.shard_index

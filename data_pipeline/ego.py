@@ -27,6 +27,11 @@ class IngestError(RuntimeError):
     """A raw file that cannot be ingested; the message names the file and the reason."""
 
 
+class CorruptFileError(IngestError):
+    """A raw file that is truncated or corrupt; the message names the file and the byte where
+    reading stopped. Ingest counts these apart from the other skipped files."""
+
+
 def write_mp4(path: str | Path, frames: np.ndarray, fps: float, crf: int = 10) -> None:
     """Write [T, H, W, 3] uint8 frames as H.264 MP4 (libx264, yuv420p); near-lossless default."""
     video_io.write_mp4(path, frames, fps, crf=crf)

@@ -30,7 +30,7 @@ Encoders (same interface, `__call__(video uint8 [B, T, H, W, 3]) -> [B, T_lat, H
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import jax
 import numpy as np
@@ -154,17 +154,20 @@ def encode_episodes(
     view_sizes: dict[str, tuple[int, int]] | None = None,
     batch_size: int = 8,
     keep_frames: bool = False,
+    on_episode: Callable[[Episode], object] | None = None,
 ) -> list[Episode]:
     """Set `ep.latents` (view -> [T_lat, h, w, z] float32) for every episode, in place.
 
     view_sizes: optional per-view (H, W) resize before encoding (multiples of 16).
     Clips with the same (H, W) are encoded together in batches of `batch_size`, each padded
     at the end to the longest clip of its batch (exact for the causal encoders here).
+    on_episode: called with each episode once all its views are encoded (progress).
     """
     episodes = list(episodes)
     view_sizes = view_sizes or {}
     # frame shape (H, W, 3) -> [(the episode's latents dict to fill, view, frames)]
     buckets: dict[tuple, list[tuple[dict[str, np.ndarray], str, np.ndarray]]] = defaultdict(list)
+    views_left: dict[int, tuple[Episode, list[str]]] = {}  # id of a latents dict -> its episode, views to encode
     for ep in episodes:
         if not ep.frames:
             raise ValueError(f"episode {ep.episode_id}: no frames to encode")
@@ -180,6 +183,7 @@ def encode_episodes(
                 )
             buckets[f.shape[1:]].append((latents, v, f))
         ep.latents = latents
+        views_left[id(latents)] = (ep, list(ep.views))
     for items in buckets.values():
         items.sort(key=lambda it: it[2].shape[0])  # similar lengths share a batch
         for k in range(0, len(items), batch_size):
@@ -192,6 +196,10 @@ def encode_episodes(
             z = encoder(video)
             for (target, v, f), zi in zip(chunk, z):
                 target[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)
+                ep, left = views_left[id(target)]
+                left.remove(v)
+                if not left and on_episode is not None:
+                    on_episode(ep)
     for ep in episodes:
         ep.meta["encoder"] = encoder.name
         if not keep_frames:

@@ -12,10 +12,14 @@ MCAP path (`ingest_mcap`):
 4. Each interval [a, b] (common to all streams) gets a video clock a + k / video_fps
    (k < 4n+1 frames, trimmed) and a control clock a + j / control_hz up to the last frame;
    every stream takes the sample nearest in time to each tick (exact when clocks agree).
+   A file whose records cannot be read to the end is a CorruptFileError naming the byte
+   where reading stopped (`check_records`).
 5. Labels: the sidecar `<stem>.labels.json` if present, else the last message on the
-   annotations topic (a JSON labels document, data_pipeline.topic_maps); the instruction
-   topic fills the instruction when the document has none. Segment times are seconds from
-   the log's first message; they are converted to control steps of each piece and clipped.
+   annotations topic (a JSON labels document, data_pipeline.topic_maps), its keys renamed
+   or left out by the map's `labels:` mapping (`map_labels`); the instruction topic fills
+   the instruction when the document has none. Segment times are seconds from the log's
+   first message; they are converted to control steps of each piece and clipped. A segment
+   that is invalid, empty or shorter than one control step is skipped and named.
 6. Non-finite samples: a state or action sample holding NaN or inf (after the cast to
    float32) at a control step is handled by the `nonfinite` option: `mask` (default) zeroes
    that stream's values and mask dims at those steps, so the episode keeps every other
@@ -36,13 +40,14 @@ from typing import Any
 
 import numpy as np
 from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 from PIL import Image
 
 from data_pipeline import ego
-from data_pipeline.ego import IngestError
+from data_pipeline.ego import CorruptFileError, IngestError
 from data_pipeline.fields import SOURCES
 from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
-from data_pipeline.topic_maps import TopicMap
+from data_pipeline.topic_maps import LABEL_KEYS, SEGMENT_KEYS, LabelMapping, TopicMap
 
 NONFINITE_POLICIES = ("mask", "split", "skip")
 
@@ -55,8 +60,37 @@ class IngestResult:
     nonfinite: list[str] = field(default_factory=list)  # NaN/inf state/action steps: episode, stream, steps, action
 
 
-LABEL_KEYS = ("instruction", "outcome", "source", "segments")
-SEGMENT_KEYS = ("name", "start_s", "end_s", "start_step", "end_step", "progress", "success")
+_MAPPING_HINT = "a topic map's `labels:` mapping renames or ignores keys of another tool's labels"
+
+
+def map_labels(doc, mapping: LabelMapping, where: str):
+    """A labels document with its keys renamed or left out by the topic map's mapping
+    (theirs -> ours, in the document and in each segment); other keys are kept as they are,
+    for `check_label_keys`. Two keys that end up as one (`task` renamed to `instruction`
+    next to an `instruction`) are an IngestError naming both."""
+    if not isinstance(doc, dict):
+        return doc
+
+    def rename(d: dict[str, Any], renames: dict[str, str], ignore: tuple[str, ...], what: str) -> dict:
+        out: dict = {}
+        origin: dict[str, str] = {}
+        for theirs, value in d.items():
+            if theirs in ignore:
+                continue
+            ours = renames.get(theirs, theirs)
+            if ours in out:
+                raise IngestError(f"{where}: {what}: keys {origin[ours]!r} and {theirs!r} both give {ours!r}")
+            out[ours], origin[ours] = value, theirs
+        return out
+
+    out = rename(doc, mapping.keys, mapping.ignore, "labels")
+    if isinstance(out.get("segments"), list):
+        renames = mapping.segment_renames()
+        out["segments"] = [
+            rename(d, renames, mapping.segment_ignore, f"labels segment {i}") if isinstance(d, dict) else d
+            for i, d in enumerate(out["segments"])
+        ]
+    return out
 
 
 def check_label_keys(doc: dict, where: str) -> None:
@@ -66,7 +100,7 @@ def check_label_keys(doc: dict, where: str) -> None:
         raise IngestError(f"{where}: a labels document is a JSON object, got {type(doc).__name__}")
     unknown = sorted(set(doc) - set(LABEL_KEYS))
     if unknown:
-        raise IngestError(f"{where}: unknown labels key(s) {unknown} (known: {list(LABEL_KEYS)})")
+        raise IngestError(f"{where}: unknown labels key(s) {unknown} (known: {list(LABEL_KEYS)}; {_MAPPING_HINT})")
     segments = doc.get("segments", [])
     if not isinstance(segments, list):
         raise IngestError(f"{where}: labels 'segments' must be a list, got {type(segments).__name__}")
@@ -75,7 +109,9 @@ def check_label_keys(doc: dict, where: str) -> None:
             raise IngestError(f"{where}: labels segment {i} must be an object, got {d!r}")
         unknown = sorted(set(d) - set(SEGMENT_KEYS))
         if unknown:
-            raise IngestError(f"{where}: labels segment {i}: unknown key(s) {unknown} (known: {list(SEGMENT_KEYS)})")
+            raise IngestError(
+                f"{where}: labels segment {i}: unknown key(s) {unknown} (known: {list(SEGMENT_KEYS)}; {_MAPPING_HINT})"
+            )
 
 
 def segment_bounds(d: dict, control_hz: float) -> tuple[float, float]:
@@ -88,7 +124,8 @@ def segment_bounds(d: dict, control_hz: float) -> tuple[float, float]:
 
 def segment_problem(d: dict) -> str | None:
     """Why a labels segment cannot be used (None when it can): missing, mixed or non-numeric
-    bounds, end before start, progress outside [0, 1], a success that is not true/false."""
+    bounds, end before or equal to start, progress outside [0, 1], a success that is not
+    true/false."""
     steps, seconds = ("start_step" in d or "end_step" in d), ("start_s" in d or "end_s" in d)
     if steps and seconds:
         return "gives both seconds (start_s/end_s) and control steps (start_step/end_step): one of the two"
@@ -99,6 +136,8 @@ def segment_problem(d: dict) -> str | None:
         return f"needs numeric {keys[0]} and {keys[1]}, got {keys[0]}={d.get(keys[0])!r}, {keys[1]}={d.get(keys[1])!r}"
     if not (np.isfinite(start) and np.isfinite(end)) or end < start:
         return f"{keys[1]}={end} is before {keys[0]}={start}" if end < start else f"non-finite bounds {start}, {end}"
+    if end == start:
+        return f"{keys[1]}={end} equals {keys[0]}={start}: an empty segment (a segment covers [start, end))"
     progress = d.get("progress", 1.0)
     if isinstance(progress, bool) or not isinstance(progress, (int, float)) or not 0.0 <= progress <= 1.0:
         return f"progress={progress!r} is not a number in [0, 1]"
@@ -134,6 +173,24 @@ def _stamp_ns(msg) -> int | None:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
+def check_records(path: Path) -> None:
+    """Read an MCAP file's records from its start, CRCs checked: a file whose records stop
+    before its end (cut off, or overwritten) raises CorruptFileError naming the byte where
+    reading stopped, the end of the last complete record."""
+    size = path.stat().st_size
+    offset = 0
+    with open(path, "rb") as f:
+        try:
+            for _ in StreamReader(f, skip_magic=False, validate_crcs=True).records:
+                offset = f.tell()
+        except Exception as e:  # the mcap reader raises many types on corrupt input
+            why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+            raise CorruptFileError(
+                f"{path}: truncated or corrupt MCAP: reading stopped at byte {offset} of {size} "
+                f"(the record there is cut off or unreadable: {why})"
+            ) from e
+
+
 def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
     """topic -> time-sorted decoded series for every mapped topic present; and the log start
     (the earliest camera/state/action message time, on the map's clock)."""
@@ -144,7 +201,8 @@ def read_topics(path: Path, tm: TopicMap) -> tuple[dict[str, _Series], int]:
         reader = make_reader(f)
         summary = reader.get_summary()
         if summary is None:
-            raise IngestError(f"{path}: MCAP has no summary section (truncated or still being written)")
+            check_records(path)
+            raise IngestError(f"{path}: MCAP has no summary section (still being written?)")
         present = {ch.topic for ch in summary.channels.values()}
         missing = [f"{t} ({wanted[t]})" for t in wanted if t not in present and _required(tm, t)]
         if missing:
@@ -248,10 +306,12 @@ def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
             doc = json.loads(text)
         except json.JSONDecodeError as e:
             raise IngestError(f"{path}: annotations topic {tm.annotations}: invalid JSON ({e})") from e
+    where = str(sidecar if sidecar.exists() else path)
+    doc = map_labels(doc, tm.labels, where)
     if not doc.get("instruction") and tm.instruction and tm.instruction in series:
         msg = series[tm.instruction].values[-1]
         doc["instruction"] = msg.get("data") if isinstance(msg, dict) else msg.data
-    check_label_keys(doc, str(sidecar if sidecar.exists() else path))
+    check_label_keys(doc, where)
     if doc.get("outcome", "unknown") not in OUTCOMES:
         raise IngestError(f"{path}: labels outcome {doc.get('outcome')!r} not in {OUTCOMES}")
     if doc.get("source", tm.source) not in SOURCES:
@@ -346,6 +406,7 @@ def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> I
     except IngestError:
         raise
     except Exception as e:  # the mcap reader raises many types on corrupt input
+        check_records(path)  # a truncated or corrupt file: named with the byte where reading stopped
         raise IngestError(f"{path}: cannot read MCAP ({type(e).__name__}: {e})") from e
     required = [t for t in tm.topics() if _required(tm, t) and t in series]
     empty = [t for t in tm.topics() if _required(tm, t) and t not in series]
@@ -402,10 +463,15 @@ def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> I
             s0 = s1 = 0
             if problem is None:
                 start, end = segment_bounds(d, tm.control_hz)
-                s0 = max(round(start - offset_steps), 0)
-                s1 = min(round(end - offset_steps), T)
+                r0, r1 = round(start - offset_steps), round(end - offset_steps)
+                s0, s1 = max(r0, 0), min(r1, T)
                 hit = next((s for s in segments if s0 < s.end and s.start < s1), None)
-                if hit is not None:
+                if r1 <= r0:
+                    problem = (
+                        f"shorter than one control step at {tm.control_hz:g} Hz "
+                        f"(control steps {start:.3f}..{end:.3f} of the log round to none)"
+                    )
+                elif hit is not None:
                     problem = f"overlaps segment {hit.name!r} (steps {s0}..{s1} vs {hit.start}..{hit.end})"
             if problem is not None:
                 result.segments_skipped.append(

@@ -25,8 +25,9 @@ carries `sample_id` = (b, i*n + p), its position in that global batch (fields.py
 keys its training noise, so the n-process run computes what the 1-process run does.
 
 Workers: with `num_workers > 0` the batches are decoded in grain mp_prefetch worker
-processes, each of which exits within a second of its parent's death (`exit_with_parent`),
-so a killed training process leaves no orphaned workers.
+processes, each of which exits within a second of its parent's death
+(`data_pipeline.processes.exit_with_parent`), so a killed training process leaves no
+orphaned workers.
 
 Resume: `LoaderIterator.get_state()` is a small JSON dict (grain's position plus the
 counters); save it with orbax through grain's checkpoint handler (`save_args` /
@@ -53,10 +54,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import multiprocessing
-import os
-import threading
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -70,6 +67,7 @@ from data_pipeline import fields, labels
 from data_pipeline.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
 from data_pipeline.fields import SOURCE_ID, SOURCES
 from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
+from data_pipeline.processes import exit_with_parent
 from data_pipeline.schema import (
     ACTION_DIM,
     EMBODIMENT_ID,
@@ -398,29 +396,6 @@ class _SampleId:
         b, i = divmod(int(k), self.local)
         sample["sample_id"] = fields.sample_ids(b, [i * self.n + self.p])[0]
         return sample
-
-
-_PARENT_POLL_S = 0.5
-
-
-def exit_with_parent(worker_index: int = 0, worker_count: int = 1) -> None:
-    """`worker_init_fn` of the mp_prefetch workers: a daemon thread ends the worker (os._exit)
-    within `_PARENT_POLL_S` of its parent's death, so a `kill -9` of the training process
-    leaves no orphaned workers holding memory and open shards.
-
-    It polls `os.getppid()` (an orphan is re-parented, so its parent pid changes) rather than
-    using Linux's PR_SET_PDEATHSIG, which fires when the parent *thread* that started the
-    worker exits (grain starts workers from pool threads), and works on every POSIX system."""
-    del worker_index, worker_count
-    parent = multiprocessing.parent_process()
-    ppid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == ppid:
-            time.sleep(_PARENT_POLL_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="tau0-exit-with-parent", daemon=True).start()
 
 
 def _stream_seed(seed: int, source_id: int) -> int:

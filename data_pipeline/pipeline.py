@@ -30,8 +30,9 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from data_pipeline import encode, episode_files, ingest, labels, shards, text
-from data_pipeline.ego import IngestError
+from data_pipeline import encode, episode_files, ingest, labels, shards, stats, text
+from data_pipeline.ego import CorruptFileError, IngestError
+from data_pipeline.processes import exit_with_parent
 from data_pipeline.shards import ShardSet, shard_name
 from data_pipeline.topic_maps import TopicMapError, load_topic_map
 from tau0_jax.convert import vae as vae_convert
@@ -45,7 +46,7 @@ class Summary:
     files_already_done: int = 0
     files_redone: int = 0  # skipped before, or changed since: ingested again
     episodes_written: int = 0
-    files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason"}
+    files_skipped: list[dict] = field(default_factory=list)  # {"path", "reason", "corrupt": truncated or corrupt}
     notes: list[str] = field(default_factory=list)
     segments_skipped: list[str] = field(default_factory=list)  # invalid label segments, each named
     nonfinite: list[str] = field(default_factory=list)  # episodes with NaN/inf state/action steps, each named
@@ -65,7 +66,10 @@ class Summary:
         ]
         if self.shards_written or self.shards_skipped:
             lines.append(f"shards written: {self.shards_written}, finished shards skipped: {self.shards_skipped}")
-        lines.append(f"files skipped: {len(self.files_skipped)}")
+        corrupt = sum(bool(s.get("corrupt")) for s in self.files_skipped)
+        lines.append(
+            f"files skipped: {len(self.files_skipped)}" + (f" (truncated or corrupt: {corrupt})" if corrupt else "")
+        )
         lines += [f"  {s['path']}: {s['reason']}" for s in self.files_skipped]
         lines.append(f"label segments skipped: {len(self.segments_skipped)}")
         lines += [f"  {s}" for s in self.segments_skipped]
@@ -118,6 +122,17 @@ def _topic_map_for(path: Path, default: str | None):
     return load_topic_map(default) if default else None
 
 
+def check_topic_maps(files: list[Path], default: str | None) -> None:
+    """Load each topic map the job may use (`default`, the --topic-map, and every
+    `topic_map.yaml` beside an MCAP input) once, before any input is read: a bad map is one
+    TopicMapError naming the map and the key, not the same skip reason for every log."""
+    if default:
+        load_topic_map(default)
+    for directory in sorted({f.parent for f in files if f.suffix == ".mcap"}):
+        if (directory / "topic_map.yaml").exists():
+            load_topic_map(directory / "topic_map.yaml")
+
+
 def input_identity(
     path: Path, topic_map: str | None, video_fps: float, control_hz: float, nonfinite: str = "mask"
 ) -> str:
@@ -142,6 +157,7 @@ def _ingest_one(args) -> dict:
         "identity": identity,
         "episodes": [],
         "skipped": None,
+        "corrupt": False,  # skipped as a truncated or corrupt file
         "notes": [],
         "segments_skipped": [],
         "nonfinite": [],
@@ -157,6 +173,8 @@ def _ingest_one(args) -> dict:
         record["notes"] = result.notes
         record["segments_skipped"] = result.segments_skipped
         record["nonfinite"] = result.nonfinite
+    except CorruptFileError as e:
+        record["skipped"], record["corrupt"] = str(e), True
     except (IngestError, TopicMapError) as e:
         record["skipped"] = str(e)
     except Exception as e:  # noqa: BLE001 a bad file of any kind must never stop the corpus run; report it
@@ -185,12 +203,15 @@ def run_ingest(
     """Raw files -> `<out>/<source>/<episode_id>.npz` (see episode_files).
 
     nonfinite: `mask` | `split` | `skip`, what ingest does with NaN/inf state or action
-    samples (data_pipeline.ingest); every affected episode is named in `Summary.nonfinite`."""
+    samples (data_pipeline.ingest); every affected episode is named in `Summary.nonfinite`.
+    The topic maps are checked first (`check_topic_maps`): a bad one raises TopicMapError
+    before any input is read."""
     if nonfinite not in ingest.NONFINITE_POLICIES:
         raise ValueError(f"nonfinite={nonfinite!r} is not one of {ingest.NONFINITE_POLICIES}")
+    files = _slice(find_inputs(inputs), num_shards, shard_index)
+    check_topic_maps(files, topic_map)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    files = _slice(find_inputs(inputs), num_shards, shard_index)
     summary = Summary()
     todo = []
     for f in files:
@@ -210,8 +231,10 @@ def run_ingest(
             summary.files_redone += 1
         todo.append((str(f), str(out), topic_map, video_fps, control_hz, nonfinite))
     if workers > 1 and len(todo) > 1:
-        # spawn: never fork a process that may hold JAX/XLA threads
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        # spawn: never fork a process that may hold JAX/XLA threads; the workers exit when
+        # this process dies (kill -9 included) instead of ingesting on as orphans
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=exit_with_parent) as pool:
             records = list(_progress(pool.map(_ingest_one, todo), len(todo), "ingest", progress))
     else:
         records = [_ingest_one(t) for t in _progress(todo, len(todo), "ingest", progress)]
@@ -219,7 +242,9 @@ def run_ingest(
         summary.files_read += 1
         if r["skipped"]:
             log.warning("skipped %s", r["skipped"])
-            summary.files_skipped.append({"path": r["input"], "reason": r["skipped"]})
+            summary.files_skipped.append(
+                {"path": r["input"], "reason": r["skipped"], "corrupt": r.get("corrupt", False)}
+            )
         summary.episodes_written += len(r["episodes"])
         summary.notes.extend(r["notes"])
         summary.segments_skipped.extend(r.get("segments_skipped", []))
@@ -332,6 +357,9 @@ def run_build(
 
     finalize: merge manifests and compute stats at the end (default: when num_shards == 1).
     max_shards: stop after writing this many shards (to test interruption and resume).
+    progress: a bar counting episodes (those of finished shards at once, the others as
+    each is encoded). Every episode whose state or actions hold values that stats.json
+    leaves out as non-finite (`stats.describe_nonfinite`) is named in `Summary.nonfinite`.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -341,7 +369,8 @@ def run_build(
     summary = Summary()
     enc = txt = None
     interrupted = False
-    for name, group in _progress(plan, len(plan), "build", progress, unit="shard"):
+    bar = tqdm(total=sum(len(group) for _, group in plan), desc="build", unit="episode", disable=not progress)
+    for name, group in plan:
         path = out / name
         inputs = sorted(str(Path(f).relative_to(episodes_dir)) for f in group)
         if shards.is_finished(path):
@@ -352,6 +381,7 @@ def run_build(
                     f"({len(recorded)} vs {len(inputs)} now); build into a fresh directory"
                 )
             summary.shards_skipped += 1
+            bar.update(len(group))
             continue
         if max_shards is not None and summary.shards_written >= max_shards:
             interrupted = True
@@ -362,18 +392,30 @@ def run_build(
         for f in group:
             summary.files_read += 1
             try:
-                eps.append(episode_files.load_episode(f))
+                ep = episode_files.load_episode(f)
             except shards.ShardError as e:
                 summary.files_skipped.append({"path": str(f), "reason": str(e)})
+                bar.update(1)
+                continue
+            eps.append(ep)
+            what = stats.describe_nonfinite(ep)
+            if what:
+                summary.nonfinite.append(
+                    f"{f}: episode {ep.episode_id}: {what}: left out of stats.json (counted in its `nonfinite`); "
+                    "the loader refuses the windows that read them"
+                )
         for ep in eps:
             labels.label_episode(ep)
-        encode.encode_episodes(eps, enc, view_sizes=view_sizes, batch_size=encode_batch)
+        encode.encode_episodes(
+            eps, enc, view_sizes=view_sizes, batch_size=encode_batch, on_episode=lambda _: bar.update(1)
+        )
         table = txt.assign(eps)
         shards.write_shard(
             path, eps, table, inputs=inputs, latents_per_record=latents_per_record, encoder_name=txt.encoder.name
         )
         summary.shards_written += 1
         summary.episodes_written += len(eps)
+    bar.close()
     if not interrupted and (finalize if finalize is not None else num_shards == 1):
         shards.finalize(out)
     return summary

@@ -7,8 +7,9 @@ episode id and step; the k rows with the smallest keys are kept), which is exact
 embodiment has at most `max_rows` steps and mergeable across machines otherwise.
 
 Non-finite values (a NaN joint reading, an inf action) are left out of every statistic, as
-if masked, and counted (`nonfinite`); statistics that still come out non-finite (values so
-large that their squares overflow) are refused with `StatsError`, never written.
+if masked, and counted (`nonfinite`; `nonfinite_values` is the rule, `describe_nonfinite`
+names them per episode for the build summary); statistics that still come out non-finite
+(values so large that their squares overflow) are refused with `StatsError`, never written.
 """
 
 from __future__ import annotations
@@ -25,6 +26,26 @@ MAX_ROWS = 200_000
 
 class StatsError(ValueError):
     """Statistics that cannot be written (non-finite); the message names embodiment and dims."""
+
+
+def nonfinite_values(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """[T, D] bool: the present values (mask > 0) that are NaN or inf, which every statistic
+    leaves out and `nonfinite` counts."""
+    return (mask > 0) & ~np.isfinite(values)
+
+
+def describe_nonfinite(ep: Episode) -> str | None:
+    """The values of an episode that the statistics leave out as non-finite, per stream, e.g.
+    `state: 3 NaN/inf value(s) at 2 control step(s) in left_ee_pos[0]`; None when there are none."""
+    parts = []
+    for stream, values, mask in (("state", ep.state, ep.state_mask), ("action", ep.actions, ep.action_mask)):
+        bad = nonfinite_values(values, mask)
+        if bad.any():
+            dims = ", ".join(DIM_NAMES[d] for d in np.flatnonzero(bad.any(0)))
+            parts.append(
+                f"{stream}: {int(bad.sum())} NaN/inf value(s) at {int(bad.any(1).sum())} control step(s) in {dims}"
+            )
+    return "; ".join(parts) or None
 
 
 def _row_keys(episode_id: str, n: int) -> np.ndarray:
@@ -44,9 +65,9 @@ class _Accumulator:
         self.nonfinite = np.zeros(ACTION_DIM, np.int64)  # present values left out as NaN / inf
 
     def add(self, values: np.ndarray, mask: np.ndarray, keys: np.ndarray) -> None:
-        finite = np.isfinite(values)
-        self.nonfinite += ((mask > 0) & ~finite).sum(0)
-        m = (mask > 0) & finite
+        bad = nonfinite_values(values, mask)
+        self.nonfinite += bad.sum(0)
+        m = (mask > 0) & ~bad
         v = np.where(m, values.astype(np.float64), 0.0)
         self.count += m.sum(0)
         self.sum += v.sum(0)

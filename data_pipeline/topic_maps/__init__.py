@@ -26,6 +26,12 @@ A topic map is a small YAML file (examples next to this module, one per embodime
     actions: [... same stream kinds, commanded values ...]
     instruction: /task/instruction # std_msgs/String or JSON {"data": str}   (optional)
     annotations: /task/annotations # a labels document as a JSON string       (optional)
+    labels:                        # labels documents written by another tool (optional):
+      keys: {task: instruction}    #   document key renames, theirs: ours
+      segment_keys: {label: name}  #   segment key renames, theirs: ours (name, progress, success)
+      segment_bounds: {start: start, end: end, unit: seconds}   # their bound keys; seconds | steps
+      ignore: [control_hz]         #   document keys left out
+      segment_ignore: [score]      #   segment keys left out
 
 Stream types: `joint_state` (sensor_msgs/JointState or JSON {name, position}; `joints`
 selects and orders names; `scale` and `offset` map each value to value * scale + offset,
@@ -44,6 +50,9 @@ Labels document (on the annotations topic, or a sidecar `<log stem>.labels.json`
      "segments": [{"name": "reach", "start_s": 0.0, "end_s": 1.1, "progress": 0.3,
                    "success": true}, ...]}           # seconds from the log's first message
                    # or {"start_step": 0, "end_step": 33, ...}: control steps of the episode
+
+Any other key is an error, unless the map's `labels:` mapping renames or ignores it
+(`LabelMapping`; the mapping applies to the sidecar and to the annotations topic alike).
 """
 
 from __future__ import annotations
@@ -58,6 +67,7 @@ import yaml
 from data_pipeline.schema import (
     ACTION_DIM,
     SLOT_WIDTH,
+    VIEW_NAMES,
     EmbodimentSpec,
     SchemaError,
     canonical_quat,
@@ -68,6 +78,9 @@ from data_pipeline.schema import (
 
 MAP_DIR = Path(__file__).parent
 STREAM_TYPES = ("joint_state", "pose", "json_array")
+LABEL_KEYS = ("instruction", "outcome", "source", "segments")  # of a labels document
+SEGMENT_KEYS = ("name", "start_s", "end_s", "start_step", "end_step", "progress", "success")  # of one segment
+SEGMENT_BOUND_KEYS = {"seconds": ("start_s", "end_s"), "steps": ("start_step", "end_step")}
 
 
 class TopicMapError(ValueError):
@@ -170,6 +183,28 @@ class Stream:
 
 
 @dataclass(frozen=True)
+class LabelMapping:
+    """How to read labels documents written by another tool: their keys -> ours. Every key
+    of theirs is renamed (`keys` in the document, `segment_keys` and `segment_bounds` in each
+    segment), left out (`ignore`, `segment_ignore`) or kept as it is, then the document is
+    checked as a native one (an unknown key stays an error)."""
+
+    keys: dict[str, str] = field(default_factory=dict)  # document level, theirs -> one of LABEL_KEYS
+    segment_keys: dict[str, str] = field(default_factory=dict)  # segment level -> name | progress | success
+    segment_bounds: dict[str, str] = field(default_factory=dict)  # {start: key, end: key, unit: seconds|steps}
+    ignore: tuple[str, ...] = ()  # document keys left out
+    segment_ignore: tuple[str, ...] = ()  # segment keys left out
+
+    def segment_renames(self) -> dict[str, str]:
+        """Their segment key -> ours, the bounds included."""
+        out = dict(self.segment_keys)
+        if self.segment_bounds:
+            ours = SEGMENT_BOUND_KEYS[self.segment_bounds["unit"]]
+            out[self.segment_bounds["start"]], out[self.segment_bounds["end"]] = ours
+        return out
+
+
+@dataclass(frozen=True)
 class TopicMap:
     embodiment: str  # a built-in name, or (in the YAML) a declaration {name, slots, action_kind, units, id}
     source: str = "robot"
@@ -185,6 +220,7 @@ class TopicMap:
     actions: tuple[Stream, ...] = ()
     instruction: str = ""
     annotations: str = ""
+    labels: LabelMapping = field(default_factory=LabelMapping)  # foreign labels documents (LabelMapping)
     name: str = ""
     declared: dict = field(default_factory=dict)  # the embodiment declaration (EmbodimentSpec.to_json), if any
 
@@ -248,9 +284,11 @@ def _stream(d: dict, where: str) -> Stream:
     s = Stream(**kw)
     try:
         if s.type == "pose" and s.arm not in ("left", "right"):
-            raise TopicMapError(f"{where}: pose stream {s.topic} needs arm: left|right")
+            raise TopicMapError(f"{where}: pose stream {s.topic}: arm {s.arm!r} is not left or right")
         if s.type == "joint_state" and s.slot not in SLOT_WIDTH:
-            raise TopicMapError(f"{where}: joint_state stream {s.topic} needs a slot from {list(SLOT_WIDTH)}")
+            raise TopicMapError(
+                f"{where}: joint_state stream {s.topic}: slot {s.slot!r} is not one of {list(SLOT_WIDTH)}"
+            )
         if s.type == "json_array" and not s.layout:
             raise TopicMapError(f"{where}: json_array stream {s.topic} needs a layout")
         s.targets()
@@ -293,6 +331,7 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
     kw["state"] = tuple(_stream(s, f"{where}: state") for s in d.get("state", []) or [])
     kw["actions"] = tuple(_stream(s, f"{where}: actions") for s in d.get("actions", []) or [])
     kw["cameras"] = dict(d.get("cameras", {}) or {})
+    kw["labels"] = _label_mapping(d.get("labels") or {}, f"{where}: labels")
     kw.setdefault("name", Path(where).stem)
     tm = TopicMap(**kw)
     try:
@@ -315,7 +354,73 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
         raise TopicMapError(f"{where}: encoding {tm.encoding!r} not in (ros2, foxglove)")
     if not tm.cameras:
         raise TopicMapError(f"{where}: needs at least one camera")
+    wrong = [v for v in tm.cameras if v not in VIEW_NAMES]
+    if wrong:
+        raise TopicMapError(
+            f"{where}: cameras: {', '.join(map(repr, wrong))} is not a view slot (view slots: {', '.join(VIEW_NAMES)})"
+        )
     return tm
+
+
+def _label_mapping(d, where: str) -> LabelMapping:
+    """The `labels:` mapping of a topic map, checked: every error names the key at fault."""
+    if not isinstance(d, dict):
+        raise TopicMapError(f"{where}: must be a mapping, got {d!r}")
+    names = [f.name for f in dataclasses.fields(LabelMapping)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise TopicMapError(f"{where}: unknown key(s) {unknown} (known: {names})")
+    for key in ("keys", "segment_keys", "segment_bounds"):
+        value = d.get(key) or {}
+        if not (isinstance(value, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in value.items())):
+            raise TopicMapError(f"{where}.{key}: {value!r} is not a mapping of key names")
+    for key in ("ignore", "segment_ignore"):
+        value = d.get(key) or []
+        if not (isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)):
+            raise TopicMapError(f"{where}.{key}: {value!r} is not a list of key names")
+    mapping = LabelMapping(
+        keys=dict(d.get("keys") or {}),
+        segment_keys=dict(d.get("segment_keys") or {}),
+        segment_bounds=dict(d.get("segment_bounds") or {}),
+        ignore=tuple(d.get("ignore") or ()),
+        segment_ignore=tuple(d.get("segment_ignore") or ()),
+    )
+    for theirs, ours in mapping.keys.items():
+        if ours not in LABEL_KEYS:
+            raise TopicMapError(f"{where}.keys: {theirs}: {ours!r} is not a labels key (one of {list(LABEL_KEYS)})")
+    renamable = ("name", "progress", "success")
+    for theirs, ours in mapping.segment_keys.items():
+        if ours not in renamable:
+            raise TopicMapError(
+                f"{where}.segment_keys: {theirs}: {ours!r} is not one of {list(renamable)} "
+                "(the start and end of a segment are given by segment_bounds)"
+            )
+    bounds = mapping.segment_bounds
+    if bounds:
+        if set(bounds) != {"start", "end", "unit"}:
+            raise TopicMapError(f"{where}.segment_bounds: needs exactly start, end and unit, got {sorted(bounds)}")
+        if bounds["unit"] not in SEGMENT_BOUND_KEYS:
+            raise TopicMapError(
+                f"{where}.segment_bounds.unit: {bounds['unit']!r} is not one of {list(SEGMENT_BOUND_KEYS)}"
+            )
+        if bounds["start"] == bounds["end"]:
+            raise TopicMapError(f"{where}.segment_bounds: start and end are both {bounds['start']!r}")
+        twice = sorted({bounds["start"], bounds["end"]} & set(mapping.segment_keys))
+        if twice:
+            raise TopicMapError(f"{where}: {twice} renamed by both segment_keys and segment_bounds")
+    for level, renames, ignore in (
+        ("keys", mapping.keys, mapping.ignore),
+        ("segment_keys", mapping.segment_renames(), mapping.segment_ignore),
+    ):
+        both = sorted(set(renames) & set(ignore))
+        if both:
+            raise TopicMapError(f"{where}: {both} both renamed and ignored (one or the other)")
+        targets: dict[str, str] = {}
+        for theirs, ours in renames.items():
+            if ours in targets:
+                raise TopicMapError(f"{where}.{level}: {targets[ours]!r} and {theirs!r} both rename to {ours!r}")
+            targets[ours] = theirs
+    return mapping
 
 
 def labels_document(ep) -> dict:
