@@ -30,9 +30,10 @@ ADDED = {
         "model.text_dropout",
         "model.state_dropout",
         "model.video.remat_group",
+        "train.restart_from_scratch",
     },
-    "acvs_tiny": {"data.view_slots", "data.rewards", "model.video.remat_group"},
-    "mlp_tiny": set(),
+    "acvs_tiny": {"data.view_slots", "data.rewards", "model.video.remat_group", "train.restart_from_scratch"},
+    "mlp_tiny": {"train.restart_from_scratch"},
 }
 
 

@@ -22,7 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--allow-config-change",
         action="store_true",
         help="resume even when the config changes what the run computes (model, batch, geometry, seeds, "
-        "optimiser); such changes are refused otherwise",
+        "optimiser) or the shard sets were rebuilt otherwise; such changes are refused otherwise. A parameter "
+        "shape change never resumes",
     )
 
 

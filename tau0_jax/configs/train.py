@@ -128,6 +128,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     async_checkpointing: bool = True
     resume: bool = True  # continue from the latest complete checkpoint in run_dir
+    # with no checkpoint left in run_dir but steps moved aside to corrupt_checkpoints/ (they did
+    # not restore): start again from step 0 instead of refusing to
+    restart_from_scratch: bool = False
     init_from: str | None = None  # earlier VAM/ACVS run dir or checkpoint step dir: all params
     init_video_from: str | None = None  # converted Wan checkpoint or a VAM/ACVS run -> params["video"]
     log_every: int = 10

@@ -40,7 +40,8 @@ __all__ = [
 
 class SafetensorsError(ValueError):
     """A safetensors file that cannot be read as it claims: truncated, or a header whose
-    offsets do not fit its dtypes and shapes. The message names the file and the tensor."""
+    offsets do not fit its dtypes and shapes (the message names the file and the tensor), or
+    a shard index that is truncated or malformed (the message names the index file)."""
 
 
 _DTYPES: dict[str, np.dtype] = {
@@ -129,6 +130,20 @@ def count_nonfinite(arr: np.ndarray, chunk: int = 1 << 24) -> int:
     return sum(int(np.count_nonzero(~np.isfinite(flat[i : i + chunk]))) for i in range(0, flat.size, chunk))
 
 
+def _read_weight_map(index: Path) -> dict[str, str]:
+    """The `weight_map` (tensor -> shard file) of a `*.safetensors.index.json`; a truncated or
+    malformed index is a SafetensorsError naming it."""
+    try:
+        weight_map = json.loads(index.read_text())["weight_map"]
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SafetensorsError(f"{index}: truncated or not a safetensors index (not JSON: {e})") from None
+    except (KeyError, TypeError):
+        raise SafetensorsError(f'{index}: not a safetensors index (no "weight_map" object)') from None
+    if not isinstance(weight_map, dict) or not all(isinstance(v, str) for v in weight_map.values()):
+        raise SafetensorsError(f'{index}: not a safetensors index ("weight_map" is not an object of file names)')
+    return weight_map
+
+
 class SafetensorsDir(Mapping[str, np.ndarray]):
     """A checkpoint directory (or a single .safetensors file) as a lazy name -> array mapping.
 
@@ -148,7 +163,7 @@ class SafetensorsDir(Mapping[str, np.ndarray]):
             if len(indexes) > 1:
                 raise ValueError(f"{path}: several index files {[p.name for p in indexes]}; pass one file")
             if indexes:
-                weight_map = json.loads(indexes[0].read_text())["weight_map"]
+                weight_map = _read_weight_map(indexes[0])
                 names = sorted(set(weight_map.values()))
                 missing = [n for n in names if not (path / n).is_file()]
                 if missing:

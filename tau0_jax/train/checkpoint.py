@@ -12,11 +12,16 @@ Orbax writes each step to a temporary directory and renames it when every item i
 complete, so after a `kill -9` the latest listed step is always a complete checkpoint.
 Arrays are restored straight into their shardings (the restore target carries them).
 
+Resuming (`restore_latest_intact`) first reads what the newest step records without
+restoring any array (`read_saved`: the config and stats items, the shape and dtype of every
+stored array), so a step that cannot or must not continue this run is refused with a
+ConfigError and nothing moved: arrays of other shapes (`check_array_shapes`; no flag
+resumes those), or whatever the caller's `check` refuses (a changed config, rebuilt shards).
 A step that is listed but does not restore (a file deleted or truncated afterwards, a lost
-manifest) is reported with its path and moved aside to `<run_dir>/corrupt_checkpoints/`
-(so a later save of the same step cannot collide with it), and the run resumes from the
-newest step that restores (`restore_latest_intact`); with none intact the error names each
-step tried.
+manifest, a loader state that does not apply to the data source) is reported with its path
+and moved aside to `<run_dir>/corrupt_checkpoints/` (so a later save of the same step cannot
+collide with it), and the run resumes from the newest step that restores; with none intact
+the error names each step tried.
 
 Async saves: `save` returns once the arrays are copied off the devices and the files are
 written in the background. At most one save is in flight: `save` first waits for the
@@ -39,10 +44,13 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
 from jax.experimental import multihost_utils
 
+from tau0_jax import params as P
+from tau0_jax.configs import ConfigError
 from tau0_jax.train.state import TrainState
 
 # ----------------------------------------------------------------------------------------
@@ -115,8 +123,78 @@ class Restored:
     step: int
 
 
+@dataclasses.dataclass
+class SavedStep:
+    """What one checkpoint step records of its run, read without restoring any array."""
+
+    step: int
+    path: epath.Path
+    config: dict  # the ExperimentConfig as JSON
+    stats: dict  # the data source's stats() (normalisation statistics, shard build records)
+    params: dict[str, tuple[tuple[int, ...], str]]  # '/'-joined parameter path -> (shape, dtype)
+    opt_state: list[tuple[tuple[int, ...], str]]  # (shape, dtype) of each optimiser-state leaf, in order
+
+
+# how one step's restore went (`Checkpointer._try_restore`), ordered: the worst over processes wins
+_INTACT, _DATA_STATE_DOES_NOT_APPLY, _BROKEN = 0, 1, 2
+
+
 class CheckpointError(RuntimeError):
     """No checkpoint of a run restores; the message names each step tried and why."""
+
+
+def _describe(e: BaseException) -> str:
+    """`Type: first line of the message` (orbax and tensorstore messages run long)."""
+    text = str(e).splitlines()[0][:300] if str(e) else ""
+    return f"{type(e).__name__}: {text}"
+
+
+def _shape_dtype(tree: Any) -> dict[str, tuple[tuple[int, ...], str]]:
+    """'/'-joined path -> (shape, dtype) of every array leaf (abstract arrays or orbax metadata)."""
+    return {k: (tuple(v.shape), str(v.dtype)) for k, v in P.flatten(tree).items()}
+
+
+def check_array_shapes(saved: SavedStep, abstract_state: TrainState, log: Callable[[str], None] = print) -> None:
+    """Refuse, with a ConfigError naming each parameter (its shape in the checkpoint and
+    now), a checkpoint whose parameters or optimiser state have other shapes than
+    `abstract_state`, or parameters it lacks or has in excess: orbax restores an array only
+    into its stored shape, so no flag (not --allow-config-change) resumes such a run.
+    Parameters stored in another dtype are logged: orbax casts them on restore."""
+    now = _shape_dtype(abstract_state.params)
+    problems = []
+    for name in sorted(set(saved.params) | set(now)):
+        old, new = saved.params.get(name), now.get(name)
+        if old is None:
+            problems.append(f"{name}: not in the checkpoint, {new[0] if new else None} now")
+        elif new is None:
+            problems.append(f"{name}: {old[0]} in the checkpoint, not in the model now")
+        elif old[0] != new[0]:
+            problems.append(f"{name}: {old[0]} in the checkpoint, {new[0]} now")
+    opt_now = [(tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(abstract_state.opt_state)]
+    if not problems and len(opt_now) != len(saved.opt_state):
+        problems.append(
+            f"optimiser state: {len(saved.opt_state)} arrays in the checkpoint, {len(opt_now)} now "
+            "(optimizer.freeze_patterns / train_patterns decide which parameters have Adam moments)"
+        )
+    elif not problems:
+        problems += [
+            f"optimiser state array {i}: {old[0]} in the checkpoint, {new[0]} now"
+            for i, (old, new) in enumerate(zip(saved.opt_state, opt_now))
+            if old[0] != new[0]
+        ]
+    if problems:
+        shown = "; ".join(problems[:10]) + (f"; and {len(problems) - 10} more" if len(problems) > 10 else "")
+        raise ConfigError(
+            f"{saved.path} holds arrays of other shapes than this run's model and optimiser (checkpoint, now): "
+            f"{shown}. A shape change cannot resume, not even with --allow-config-change: undo the change, "
+            "or train the new shapes in a new train.run_dir"
+        )
+    casts = [f"{k}: {saved.params[k][1]} -> {v[1]}" for k, v in now.items() if saved.params[k][1] != v[1]]
+    if casts:
+        log(
+            f"resume: {len(casts)} parameter(s) of {saved.path} are stored in another dtype and cast on restore "
+            f"({'; '.join(casts[:3])}{'; ...' if len(casts) > 3 else ''})"
+        )
 
 
 def _print(message: str) -> None:
@@ -247,26 +325,137 @@ class Checkpointer:
         )
         return Restored(state=state, data_state=out["data"], config=out["config"], stats=out["stats"] or {}, step=step)
 
-    def restore_latest_intact(self, abstract_state: TrainState, log=print) -> Restored:
-        """`restore` of the newest step that restores; the broken newer ones are reported and
-        moved aside (by process 0). Raises CheckpointError naming every step tried when
+    def read_saved(self, step: int) -> SavedStep:
+        """What `step` records, without restoring an array: its config and stats items and the
+        shape and dtype of every stored array (orbax's array metadata)."""
+        path = self.directory / str(step)
+        items = self.manager.restore(
+            step, args=ocp.args.Composite(config=ocp.args.JsonRestore(), stats=ocp.args.JsonRestore())
+        )
+        handler = ocp.StandardCheckpointHandler()
+        try:
+            params = _shape_dtype(handler.metadata(path / "params").tree)
+            train = handler.metadata(path / "train").tree
+        finally:
+            handler.close()
+        opt_state = _shape_dtype(train["opt_state"])
+        return SavedStep(
+            step=step,
+            path=path,
+            config=items["config"],
+            stats=items["stats"] or {},
+            params=params,
+            opt_state=[opt_state[str(i)] for i in range(len(opt_state))],
+        )
+
+    def restore_latest_intact(
+        self,
+        abstract_state: TrainState,
+        log: Callable[[str], None] = print,
+        *,
+        check: Callable[[SavedStep], None] | None = None,
+        validate: Callable[[Restored], None] | None = None,
+    ) -> Restored:
+        """`restore` of the newest step that restores. Each step, newest first:
+
+        1. `read_saved(step)`; a step that cannot be read is broken;
+        2. refuse what cannot or must not resume this run, before anything is restored and
+           with nothing moved: `check_array_shapes`, then `check(saved)` (ConfigError);
+        3. `restore`, then `validate(restored)` (the loop applies the loader state to its data
+           source there): an error other than a ConfigError marks the step broken.
+
+        Broken steps are reported and moved aside to `corrupt_checkpoints/` (by process 0). A
+        step whose loader state does not apply is moved aside only once an older step's does:
+        when none applies, the data source and the checkpoints disagree (a data config
+        change), and those steps stay. Raises CheckpointError naming every step tried when
         none restores."""
-        failures = []
+        failures: list[str] = []
+        unapplied: list[int] = []  # steps whose loader state did not apply, not moved aside yet
         for step in sorted(self.all_steps(), reverse=True):
-            try:
-                return self.restore(abstract_state, step)
-            except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds; each is reported
-                path = self.directory / str(step)
-                failures.append(f"{path}: {type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}")
-                log(f"checkpoint {path} does not restore ({failures[-1].split(': ', 1)[1]}); moving it aside")
+            path = self.directory / str(step)
+            restored, failure, outcome = self._try_restore(step, abstract_state, log, check, validate)
+            outcome = self._worst_over_processes(outcome)  # every process decides alike
+            if outcome == _INTACT and restored is not None:
+                for earlier in unapplied:
+                    log(
+                        f"checkpoint {self.directory / str(earlier)}: moving it aside (its loader state does not apply)"
+                    )
+                    self._move_aside(earlier)
+                return restored
+            failure = failure or "it does not restore on another process (see that process's output)"
+            failures.append(f"{path}: {failure}")
+            if outcome == _DATA_STATE_DOES_NOT_APPLY:
+                log(f"checkpoint {path} does not restore ({failure}); trying the previous step")
+                unapplied.append(step)
+            else:
+                log(f"checkpoint {path} does not restore ({failure}); moving it aside")
                 self._move_aside(step)
-        raise CheckpointError(f"no intact checkpoint in {self.directory}; tried: " + "; ".join(failures))
+        kept = (
+            f". Steps {unapplied} stay in {self.directory}: their loader states do not apply to this run's "
+            "data source (has the data config changed?)"
+            if unapplied
+            else ""
+        )
+        moved = (
+            f". The unrestorable steps are in {self.aside_directory}: a rerun refuses to start again from "
+            "step 0 unless --set train.restart_from_scratch=true"
+            if len(unapplied) < len(failures)
+            else ""
+        )
+        raise CheckpointError(f"no intact checkpoint in {self.directory}; tried: " + "; ".join(failures) + kept + moved)
+
+    def _try_restore(
+        self,
+        step: int,
+        abstract_state: TrainState,
+        log: Callable[[str], None],
+        check: Callable[[SavedStep], None] | None,
+        validate: Callable[[Restored], None] | None,
+    ) -> tuple[Restored | None, str | None, int]:
+        """(restored, None, _INTACT), or (None, why it does not restore, _BROKEN or
+        _DATA_STATE_DOES_NOT_APPLY); the refusals of `check_array_shapes` / `check` raise."""
+        try:
+            saved = self.read_saved(step)
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many kinds; each is reported
+            return None, _describe(e), _BROKEN
+        check_array_shapes(saved, abstract_state, log)
+        if check is not None:
+            check(saved)
+        try:
+            restored = self.restore(abstract_state, step)
+        except Exception as e:  # noqa: BLE001
+            return None, _describe(e), _BROKEN
+        if validate is not None:
+            try:
+                validate(restored)
+            except ConfigError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a loader state that parses but does not apply
+                why = f"its loader state {self._data_file(step)} does not apply: {_describe(e)}"
+                return None, why, _DATA_STATE_DOES_NOT_APPLY
+        return restored, None, _INTACT
+
+    @staticmethod
+    def _worst_over_processes(outcome: int) -> int:
+        if jax.process_count() == 1:
+            return outcome
+        return int(np.max(multihost_utils.process_allgather(np.int32(outcome))))
+
+    def _data_file(self, step: int) -> epath.Path:
+        """The loader-state file of this process in `step` (the data/ item when it has none)."""
+        data = self.directory / str(step) / "data"
+        return _process_file(data) if _process_file(data).exists() else data
+
+    @property
+    def aside_directory(self) -> epath.Path:
+        """Where steps that do not restore are moved: `<run_dir>/corrupt_checkpoints/`."""
+        return self.directory.parent / "corrupt_checkpoints"
 
     def _move_aside(self, step: int) -> None:
         if jax.process_index() == 0:
-            aside = self.directory.parent / "corrupt_checkpoints"
-            aside.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(self.directory / str(step)), str(aside / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"))
+            self.aside_directory.mkdir(parents=True, exist_ok=True)
+            target = self.aside_directory / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
+            shutil.move(str(self.directory / str(step)), str(target))
         if jax.process_count() > 1:
             # every process moves on only after process 0 moved the step aside
             multihost_utils.sync_global_devices(f"tau0 checkpoint {step} moved aside")

@@ -17,11 +17,13 @@ Every source the loop uses follows one protocol (the one grain's `DatasetIterato
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from data_pipeline import fields
+from data_pipeline import fields, shards
 from data_pipeline.loader import Loader
 from tau0_jax.configs import ConfigError, ExperimentConfig, LoaderConfig
 from tau0_jax.models import registry
@@ -68,9 +70,18 @@ class SyntheticSource:
         return {"next_batch": self.next_batch, "seed": self.seed}
 
     def set_state(self, state: dict) -> None:
+        """Continue at `state["next_batch"]`; a state without a batch index >= 0 is an error (a
+        broken checkpoint), another seed a ConfigError (another run's stream)."""
+        batch = state.get("next_batch") if isinstance(state, dict) else None
+        if not isinstance(batch, int) or isinstance(batch, bool) or batch < 0:
+            raise ValueError(f"synthetic data state {state!r} has no next_batch index >= 0")
         if state.get("seed", self.seed) != self.seed:
-            raise ValueError(f"data state was saved with seed {state['seed']}, this run uses {self.seed}")
-        self.next_batch = int(state["next_batch"])
+            raise ConfigError(
+                f"the data state was saved with synthetic.seed={state['seed']}, this run uses {self.seed}: "
+                "the synthetic stream of another seed is another run (resume with the saved seed, or use a new "
+                "train.run_dir)"
+            )
+        self.next_batch = batch
 
     def stats(self) -> dict:
         return {}
@@ -98,16 +109,31 @@ class LoaderSource:
         self.iterator.set_state(state)
 
     def stats(self) -> dict:
-        """What a checkpoint records of its data: the shard sets, their normalisation statistics
-        and their embodiment table (stable ids; declared embodiments included)."""
+        """What a checkpoint records of its data: the shard sets, their normalisation statistics,
+        their embodiment table (stable ids; declared embodiments included) and, per shard set,
+        its build record (what encoded it, `build.json`; None when it has none), which a
+        resumed run compares (train.resume_check.check_shard_builds)."""
         return {
             "shard_sets": list(self.loader.cfg.shard_dirs),
             "stats": self.loader.stats,
             "embodiments": self.loader.embodiments,
+            "builds": {d: read_build_record(d) for d in self.loader.cfg.shard_dirs},
         }
 
     def metrics(self) -> dict:
         return self.iterator.metrics()
+
+
+def read_build_record(shard_dir: str) -> dict | None:
+    """The build record of a shard set (`<dir>/build.json`, also carried in its index.json as
+    "build": data_pipeline.shards), or None for shards built without one."""
+    path = Path(shard_dir) / shards.BUILD_FILE
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise shards.ShardError(f"{path}: not a readable build record ({e})") from None
 
 
 def check_batch_shapes(expected: dict, got: dict, where: str) -> None:

@@ -24,10 +24,10 @@ from jax.experimental import multihost_utils
 from tau0_jax import configs, sharding
 from tau0_jax.configs import ExperimentConfig
 from tau0_jax.models import registry
-from tau0_jax.train.checkpoint import Checkpointer, restore_params, restore_video_params
+from tau0_jax.train.checkpoint import Checkpointer, CheckpointError, SavedStep, restore_params, restore_video_params
 from tau0_jax.train.data import SUMMED_COUNTERS, Source, make_source
 from tau0_jax.train.metrics import MetricsWriter, sum_over_processes, throughput
-from tau0_jax.train.resume_check import check_resume_config
+from tau0_jax.train.resume_check import check_resume_config, check_shard_builds
 from tau0_jax.train.state import TrainState, abstract_sharded_state, init_state, replace_params
 from tau0_jax.train.step import TrainStep, make_train_step
 
@@ -69,16 +69,28 @@ def initial_state(
     *,
     allow_config_change: bool = False,
 ) -> TrainState:
-    """Resume (after checking what the config changes), or initialise (optionally from
-    earlier params / a Wan checkpoint)."""
+    """Resume (after checking what the config and the data change), or initialise
+    (optionally from earlier params / a Wan checkpoint)."""
     mesh, tx = train_step.mesh, train_step.tx
+    log = print if jax.process_index() == 0 else (lambda *_: None)
     if cfg.train.resume and ckpt.latest_step() is not None:
-        log = print if jax.process_index() == 0 else (lambda *_: None)
-        restored = ckpt.restore_latest_intact(abstract_sharded_state(cfg, tx, mesh), log=log)
-        check_resume_config(restored.config, configs.to_dict(cfg), allow=allow_config_change, log=log)
-        source.set_state(restored.data_state)
+        config_dict, stats = configs.to_dict(cfg), source.stats()
+
+        def refuse_changes(saved: SavedStep) -> None:
+            """Before anything is restored: what the run computes, and the data it reads."""
+            check_resume_config(saved.config, config_dict, allow=allow_config_change, log=log)
+            check_shard_builds(saved.stats, stats, allow=allow_config_change, log=log, where=str(saved.path))
+
+        restored = ckpt.restore_latest_intact(
+            abstract_sharded_state(cfg, tx, mesh),
+            log=log,
+            check=refuse_changes,
+            validate=lambda r: source.set_state(r.data_state),  # a loader state that does not apply: broken
+        )
         print(f"resumed from {ckpt.directory}/{restored.step}", flush=True)
         return restored.state
+    if cfg.train.resume:
+        refuse_restart_over_moved_aside(cfg, ckpt, log)
     state = init_state(cfg, mesh, tx)
     abstract = abstract_sharded_state(cfg, tx, mesh).params
     if cfg.train.init_from:
@@ -90,6 +102,24 @@ def initial_state(
         state = replace_params(state, restore_video_params(cfg.train.init_video_from, abstract["video"]), "video")
         print(f"video branch initialised from {cfg.train.init_video_from}", flush=True)
     return state
+
+
+def refuse_restart_over_moved_aside(cfg: ExperimentConfig, ckpt: Checkpointer, log) -> None:
+    """A run dir with no checkpoint left but steps moved aside to corrupt_checkpoints/ (none
+    of them restored) is a run, not a new one: starting it again from step 0 would replace
+    its metrics and its checkpoints. CheckpointError unless `train.restart_from_scratch`."""
+    aside = ckpt.aside_directory
+    moved = sorted(p.name for p in aside.iterdir()) if aside.is_dir() else []
+    if not moved:
+        return
+    if not cfg.train.restart_from_scratch:
+        raise CheckpointError(
+            f"{ckpt.directory} has no checkpoint left, and {aside} holds the steps moved aside because they "
+            f"did not restore ({', '.join(moved)}): refusing to start this run again from step 0. Repair one "
+            "and move it back into checkpoints/, or start over with --set train.restart_from_scratch=true "
+            "(or train in a new train.run_dir)"
+        )
+    log(f"starting again from step 0 (train.restart_from_scratch): {aside} keeps {', '.join(moved)}")
 
 
 def train(cfg: ExperimentConfig, *, allow_config_change: bool = False) -> dict[str, Any]:
@@ -128,11 +158,21 @@ def train(cfg: ExperimentConfig, *, allow_config_change: bool = False) -> dict[s
             flush=True,
         )
     last_time, last_step, metrics, preempted = None, step, {}, False
+    say = print if jax.process_index() == 0 else (lambda *_, **__: None)
+    first_call = True  # it compiles the step: minutes of silence for a large model otherwise
     try:
         while step < tc.steps:
             local = next(source)  # this process's numpy slice; extra fields (e.g. window ids) are dropped
             batch = sharding.global_batch({k: local[k] for k in train_step.batch_shardings}, mesh)
-            state, metrics = train_step(state, batch)
+            if first_call:
+                say("compiling the train step...", flush=True)
+                started = time.perf_counter()
+                state, metrics = train_step(state, batch)
+                jax.block_until_ready(metrics)
+                say(f"compiled the train step in {time.perf_counter() - started:.1f} s", flush=True)
+                first_call = False
+            else:
+                state, metrics = train_step(state, batch)
             step += 1
             if step % tc.log_every == 0 or step == tc.steps:
                 values = jax.device_get(metrics)

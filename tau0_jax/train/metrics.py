@@ -59,20 +59,52 @@ def sum_over_processes(counters: dict[str, int]) -> dict[str, int]:
     return {k: int(v) for k, v in zip(keys, total)}
 
 
-def drop_rows_after(path: str, step: int) -> int:
-    """Remove the rows of a metrics.jsonl whose step is > `step` (atomically); returns how many."""
+class MetricsFileError(ValueError):
+    """A metrics.jsonl line in the middle of the file that is not a logged row; the message
+    names the file and the line."""
+
+
+def read_rows(path: str, log=print) -> list[tuple[int, str]]:
+    """(step, line) of every row of a metrics.jsonl. A last line that does not parse was cut
+    by a crash during its write: it is dropped with a message naming the file and the bytes.
+    Any other line that does not parse is a MetricsFileError naming the file and line number."""
+    with open(path, encoding="utf-8") as f:
+        lines = [(n, line) for n, line in enumerate(f, 1) if line.strip()]
+    rows = []
+    for i, (n, line) in enumerate(lines):
+        try:
+            row = json.loads(line)
+            rows.append((int(row["step"]), line if line.endswith("\n") else line + "\n"))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            if i == len(lines) - 1 and isinstance(e, json.JSONDecodeError):
+                log(
+                    f"{path}: dropped its last line, {len(line.encode())} bytes cut short by a crash during the "
+                    f"write: {line[:60]!r}{'...' if len(line) > 60 else ''}"
+                )
+                break
+            why = (
+                f"not JSON: {e.msg} at character {e.pos}" if isinstance(e, json.JSONDecodeError) else f"no step: {e!r}"
+            )
+            raise MetricsFileError(f"{path}: line {n} is not a logged row ({why}); fix or delete that line") from None
+    return rows
+
+
+def drop_rows_after(path: str, step: int, log=print) -> int:
+    """Remove the rows of a metrics.jsonl whose step is > `step`, and a last line cut short
+    (`read_rows`), atomically; returns how many rows were removed."""
     if not os.path.exists(path):
         return 0
-    with open(path) as f:
-        lines = [line for line in f if line.strip()]
-    keep = [line for line in lines if json.loads(line)["step"] <= step]
-    if len(keep) == len(lines):
-        return 0
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.writelines(keep)
-    os.replace(tmp, path)
-    return len(lines) - len(keep)
+    with open(path, encoding="utf-8") as f:
+        original = f.read()
+    rows = read_rows(path, log=log)
+    keep = [line for s, line in rows if s <= step]
+    text = "".join(keep)
+    if text != original:
+        tmp = path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return len(rows) - len(keep)
 
 
 class MetricsWriter:
