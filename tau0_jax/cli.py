@@ -37,6 +37,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "tau0_jax.commands.score",
         "score candidate action chunks (RCS, optional ACVS value) into Parquet, resumably",
     ),
+    "score-input": (
+        "tau0_jax.commands.score_input",
+        "build a `tau0 score` input from held-out shards: logged, VAM-sampled and perturbed chunks",
+    ),
     "sim-demos": ("tau0_jax.commands.sim_demos", "write Meta-World expert / perturbed rollouts as robot MCAP logs"),
     "eval": ("tau0_jax.commands.eval", "closed-loop evaluation of policy variants in Meta-World"),
 }

@@ -1,14 +1,20 @@
 """`tau0 eval --tasks reach-v3,push-v3 --variants random,expert --episodes N --out DIR`:
 closed-loop evaluation in Meta-World. Every variant runs the same N layouts per task,
-executing `--execute` of each chunk's actions before it replans; writes results.json,
-results.md, success.png and one contact sheet per variant (tau0_jax.sim.evaluate,
-docs/inference.md "Simulation"). Variants: random, expert, perturbed (baselines) and vam /
-vam-<mode> with `--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy); `--guidance
-cfg|acg --guidance-scale X` guides the VAM proposals (vam-cfg / vam-acg are `vam` with it)."""
+executing `--execute` of each chunk's actions before it replans (the privileged expert and
+perturbed rows replan every step); writes results.json, results.md, success.png and one
+contact sheet per variant (tau0_jax.sim.evaluate, docs/inference.md "Simulation").
+Variants: random, expert, perturbed (baselines) and vam / vam-<mode> with
+`--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy); `--guidance cfg|acg
+--guidance-scale X` guides the VAM proposals (vam-cfg / vam-acg are `vam` with it).
+Defaults for --execute / --horizon are the benchmark's (experiments/eval_metaworld.py), and
+the command prints what each variant executes of how long a chunk."""
 
 from __future__ import annotations
 
 import argparse
+import time
+
+from tau0_jax.sim import EXECUTE, HORIZON
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,8 +27,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=10_000, help="first layout seed (episode i: seed + i)")
-    p.add_argument("--execute", type=int, default=4, help="actions executed per decision before replanning")
-    p.add_argument("--horizon", type=int, default=8, help="chunk length H of the baseline policies")
+    p.add_argument(
+        "--execute",
+        type=int,
+        default=EXECUTE,
+        help=f"actions executed per decision before replanning (default {EXECUTE}, the benchmark's); "
+        "the privileged expert and perturbed rows replan every step",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=HORIZON,
+        help=f"chunk length H of the baseline policies (default {HORIZON}, the benchmark's; a VAM's is its model's)",
+    )
     p.add_argument("--max-steps", type=int, default=150, help="episode cap in control steps")
     p.add_argument("--cameras", default="head=corner,left_wrist=gripperPOV", help="VIEW=CAMERA,... (MuJoCo cameras)")
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
@@ -62,11 +79,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `tau0 eval --help` should not load MuJoCo and
-    # Meta-World (the optional `sim` extra)
+    # Meta-World
     from tau0_jax.sim import evaluate, policies
 
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    variants = {name: policies.make_policy(name, args) for name in names}
+    variants = {name: _build(name, args, policies) for name in names}
     results = evaluate.evaluate(
         variants,
         [t.strip() for t in args.tasks.split(",") if t.strip()],
@@ -82,13 +99,32 @@ def run(args: argparse.Namespace) -> int:
         sheets=not args.no_sheets,
         progress=False if args.no_progress else None,
     )
-    for name, v in results["variants"].items():
-        o, lat = v["overall"], v["latency"]
-        lo, hi = o["ci95"]
-        print(
-            f"eval: {name}: {o['successes']}/{o['episodes']} succeeded ({100 * o['success_rate']:.0f}%, "
-            f"95% CI {100 * lo:.0f}-{100 * hi:.0f}%), decision latency mean {1e3 * (lat['mean_s'] or 0):.1f} ms",
-            flush=True,
-        )
+    for line in evaluate.summary(results):
+        print(line, flush=True)
     print(f"eval: wrote {args.out}/results.json, results.md, success.png ({results['settings']['sheets']})")
     return 0
+
+
+def _build(name: str, args: argparse.Namespace, policies):
+    """One variant's policy; the VAM variants say what they load and, when they calibrate γ
+    (which compiles the proposal and RCS programs), what they found."""
+    if name not in policies.VAM_VARIANTS:
+        return policies.make_policy(name, args)
+    if policies.VAM_VARIANTS[name][1]:  # ACVS + LAR: γ is calibrated on --heldout-shards
+        print(
+            f"eval: {name}: loading the checkpoints, calibrating γ (compiles the proposal and RCS programs) …",
+            flush=True,
+        )
+    else:
+        print(f"eval: {name}: loading the checkpoint …", flush=True)
+    t0 = time.perf_counter()
+    policy = policies.make_policy(name, args)
+    found = ""
+    cal = getattr(policy, "gamma_calibration", None)
+    if cal is not None:
+        found = (
+            f"; γ = {cal['gamma']:.4g}, the {cal['quantile']:g} quantile of the best S_RCS of {cal['windows']} "
+            f"held-out windows of {', '.join(cal['shard_dirs'])}"
+        )
+    print(f"eval: {name}: ready in {time.perf_counter() - t0:.1f} s{found}", flush=True)
+    return policy

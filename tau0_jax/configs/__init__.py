@@ -9,7 +9,7 @@ is parsed by the field's declared type (`base.apply_overrides`).
     data        WindowGeometry (the time geometry of a training window), LoaderConfig,
                 RewardLabelConfig (the reward label shape, applied at load time)
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
-    inference   GuidanceConfig, TTCConfig
+    inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`)
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
 `tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
@@ -18,7 +18,7 @@ of the project.
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
 from tau0_jax.configs.data import LoaderConfig, RewardLabelConfig, WindowGeometry
-from tau0_jax.configs.inference import GuidanceConfig, TTCConfig
+from tau0_jax.configs.inference import GuidanceConfig, ScoreInputConfig, TTCConfig
 from tau0_jax.configs.models import (
     WAN22_LATENTS_MEAN,
     WAN22_LATENTS_STD,
@@ -59,6 +59,7 @@ __all__ = [
     "OptimizerConfig",
     "RewardHeadConfig",
     "RewardLabelConfig",
+    "ScoreInputConfig",
     "SyntheticDataConfig",
     "TTCConfig",
     "TimeSamplerConfig",

@@ -1,4 +1,5 @@
-"""Inference configs: generation-time guidance and test-time computation."""
+"""Inference configs: generation-time guidance, test-time computation, and what a
+`tau0 score` input built from shards holds."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import dataclasses
 from typing import Literal
 
 from tau0_jax.configs.base import ConfigError, register
+from tau0_jax.configs.train import MeshConfig
 
 
 @register
@@ -65,3 +67,44 @@ class TTCConfig:
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
     guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)  # of the proposals (not RCS)
+
+
+def _help(default, text: str):
+    """A field with its `--help` text (`tau0 score-input` lists every field with it)."""
+    return dataclasses.field(default=default, metadata={"help": text})
+
+
+@register
+class ScoreInputConfig:
+    """What `tau0 score-input` builds from held-out shards (every field is a `--set key=value`):
+    per window, the logged chunk, `num_sampled` VAM action-only proposals and `num_perturbed`
+    noisy copies of the logged chunk (`tau0_jax.inference.score_shards.build_input_from_shards`)."""
+
+    num_contexts: int = _help(16, "windows to build (first_context .. first_context + num_contexts - 1)")
+    first_context: int = _help(0, "first window of the held-out stream (shuffled by seed, mixed by weights)")
+    num_sampled: int = _help(2, "VAM action-only proposals per window (candidate kind 'sampled')")
+    num_perturbed: int = _help(2, "copies of the logged chunk plus perturb_scale * N(0, 1) on its observed dims")
+    perturb_scale: float = _help(1.0, "noise scale of the perturbed copies, in normalised action units")
+    num_steps: int = _help(10, "VAM sampling steps of the proposals")
+    seed: int = _help(0, "the window order and every noise draw")
+    weights: tuple[float, ...] = _help(
+        (), "source weights (robot, umi, ego, failure); () = the sources that log actions, by their windows"
+    )
+    memory_frames: int | None = _help(
+        None, "memory latents per context; None = the VAM's own (set ACVS's to score the input with --acvs)"
+    )
+    mesh: MeshConfig = dataclasses.field(
+        default_factory=MeshConfig, metadata={"help": "device mesh the VAM samples on (default: params fsdp-sharded)"}
+    )
+
+    def __post_init__(self):
+        for name in ("num_contexts", "num_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ScoreInputConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("first_context", "num_sampled", "num_perturbed"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"ScoreInputConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.perturb_scale < 0:
+            raise ConfigError(f"ScoreInputConfig.perturb_scale must be >= 0, got {self.perturb_scale}")
+        if self.memory_frames is not None and self.memory_frames < 0:
+            raise ConfigError(f"ScoreInputConfig.memory_frames must be >= 0 or None, got {self.memory_frames}")

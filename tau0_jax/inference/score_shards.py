@@ -1,6 +1,6 @@
 """Build a scoring input (tau0_jax.inference.score_input) from data-pipeline shard sets: per
 window, the logged chunk, chunks sampled from VAM (action-only), and the logged chunk plus
-Gaussian noise."""
+Gaussian noise. `tau0 score-input` is the command (tau0_jax.commands.score_input)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,28 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from data_pipeline.fields import SOURCES
 from data_pipeline.loader import Loader
+from data_pipeline.masks import SOURCE_RULES
 from data_pipeline.schema import ACTION_DIM, STATE_DIM
 from tau0_jax.configs import VAMConfig
 from tau0_jax.inference import ttc
 from tau0_jax.inference.score_input import batch_context, write_input
 
-__all__ = ["build_input_from_shards"]
+__all__ = ["action_source_weights", "build_input_from_shards"]
+
+
+def action_source_weights(loader_cfg) -> tuple[float, ...]:
+    """Loader weights (fields.SOURCES order) over every source whose windows log actions (a
+    chunk to score: robot, umi and failure, not ego), each weighted by its number of windows
+    in the shard sets, so a one-epoch stream runs through (nearly) all of them."""
+    present = Loader(loader_cfg, process_index=0, process_count=1).num_windows
+    weights = tuple(float(present.get(s, 0)) if SOURCE_RULES[s].action_input else 0.0 for s in SOURCES)
+    if not any(weights):
+        raise ValueError(
+            f"{list(loader_cfg.shard_dirs)}: no windows of a source that logs actions (windows per source: {present})"
+        )
+    return weights
 
 
 def build_input_from_shards(
@@ -66,6 +81,12 @@ def build_input_from_shards(
             f"S={vam_cfg.action.state_dim})"
         )
     samples = Loader(loader_cfg, process_index=0, process_count=1).samples()
+    if first_context + num_contexts > len(samples):
+        raise ValueError(
+            f"{list(loader_cfg.shard_dirs)}: windows {first_context} .. {first_context + num_contexts - 1} asked for, "
+            f"but the sample stream (weights {loader_cfg.weights or 'by hours'}, num_epochs {loader_cfg.num_epochs}) "
+            f"holds {len(samples)}"
+        )
     rng = np.random.default_rng(seed)
     key = jax.random.key(seed)
     rows, meta = [], []

@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-from tau0_jax.policy.api import ActionChunk, Observation, Policy, observe
+from tau0_jax.policy.api import ActionChunk, Observation, Policy, compiled_programs, observe
 
 if TYPE_CHECKING:  # loaded on first attribute access, see __getattr__
     from tau0_jax.policy.export import export_policy
@@ -49,6 +49,7 @@ __all__ = [
     "UnknownCameraError",
     "UnknownEmbodimentError",
     "VAMPolicy",
+    "compiled_programs",
     "context_indices",
     "export_policy",
     "from_checkpoint",

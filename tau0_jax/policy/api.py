@@ -4,6 +4,7 @@ the simulator's scripted experts, random actions), so `tau0 eval` drives them th
     policy.reset(instruction)          start an episode (clears streaming/memory state)
     policy.infer(obs) -> ActionChunk   one decision: H actions in the robot's own action space
     observe(policy, obs)               between decisions: policy.observe(obs) where it has one
+    compiled_programs(policy)          JIT programs it compiled so far (None: it compiles none)
 
 An `Observation` is what a robot (or simulator) hands over at one decision point: each
 camera's uint8 RGB image [H, W, 3] keyed by the checkpoint's view names, the robot's state
@@ -46,3 +47,12 @@ def observe(policy: Policy, obs: Observation) -> None:
     fn = getattr(policy, "observe", None)
     if fn is not None:
         fn(obs)
+
+
+def compiled_programs(policy: Policy) -> int | None:
+    """How many JIT programs `policy` has compiled so far, or None for a policy that compiles
+    none. Policies that run jit-compiled JAX stages (`VAMPolicy`) define
+    `compiled_programs()`; a decision during which the count grows paid for compilation, so
+    an evaluation loop reports it apart from the warm decisions."""
+    fn = getattr(policy, "compiled_programs", None)
+    return None if fn is None else int(fn())

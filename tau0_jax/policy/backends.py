@@ -14,7 +14,8 @@ JAX policy and a PyTorch policy with the same seed return the same chunk.
         (tau0_jax.inference.ttc.rollout_values / rectify)
 
 The JAX stages are jit-compiled once per (model config, shapes): a policy compiles on its
-first decision and reuses the programs for every later one.
+first decision (the ACVS and LAR stages on the first decision that takes that branch) and
+reuses the programs for every later one; `compiled_programs()` counts them.
 """
 
 from __future__ import annotations
@@ -172,8 +173,11 @@ class JaxBackend:
         return np.asarray(out[0])
 
     def compiled_programs(self) -> int:
-        """Programs compiled for the VAM stages so far (a policy compiles once, not per call)."""
-        return _propose._cache_size() + _score._cache_size()  # type: ignore[attr-defined]  # jit's cache counter
+        """Programs compiled for the decision stages so far: proposals, RCS, ACVS rollouts and
+        the LAR query (each compiles on its first call for a config and shapes, not per call).
+        The counters are jit's caches, shared by every backend in the process."""
+        stages = (_propose, _score, ttc.rollout_values, ttc.rectify)
+        return sum(stage._cache_size() for stage in stages)  # type: ignore[attr-defined]  # jit's cache counter
 
 
 class TorchBackend:

@@ -10,7 +10,8 @@ Video (`make_stream_encoder(spec, ...)`, the specs of `data_pipeline.pipeline.ma
 
 `JaxVAEStream` runs `tau0_jax.models.vae.encode_stream` (the causal feature cache carried
 between calls) with the views as the batch, sharded over the mesh's batch axes, two
-compiled programs per image size (the first frame, then 4 frames). `TorchVAEStream` does
+compiled programs per image size (the first frame, then 4 frames; `compiled_programs()`
+counts them). The other encoders compile nothing. `TorchVAEStream` does
 the same with diffusers' `AutoencoderKLWan` (`tau0_jax.torch_models.vae`).
 
 Text: `make_text_encoder(spec)` of the data pipeline (hash / umt5-tiny / umt5:<dir>).
@@ -93,6 +94,10 @@ class JaxVAEStream:
         if self.state is None:
             raise RuntimeError("JaxVAEStream.step before start")
         return self._run(frames, False)
+
+    def compiled_programs(self) -> int:
+        """Encoder programs compiled so far (jit's cache of `vae.encode_stream`, process-wide)."""
+        return vae._encode_jit._cache_size()  # type: ignore[attr-defined]  # jit's cache counter
 
 
 class TorchVAEStream:

@@ -18,12 +18,18 @@ record (stored in a policy export's tau0_config.json under "policy"):
 and the rest from the shard sets the run trained on (`LoaderConfig.shard_dirs`, or the
 `shard_dirs=` given, e.g. a copy on the robot). A run trained on synthetic batches has none
 of this and is refused.
+
+`heldout_loader_config(spec, shard_dirs)` reads other (held-out) shard sets the way the
+checkpoint's training read its own: what γ calibration and `tau0 score-input` read.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Sequence
+import json
+import tempfile
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +43,7 @@ from data_pipeline.shards import ShardSet
 from tau0_jax.configs import LoaderConfig, WindowGeometry, from_dict, to_dict
 from tau0_jax.inference.checkpoints import step_dir
 
-__all__ = ["PolicySpec", "SpecError", "read_checkpoint_items", "spec_from_checkpoint"]
+__all__ = ["PolicySpec", "SpecError", "heldout_loader_config", "read_checkpoint_items", "spec_from_checkpoint"]
 
 SPATIAL = 16  # pixels per latent cell (Wan VAE and pixel-pool alike)
 
@@ -193,3 +199,38 @@ def spec_from_checkpoint(
         texts=texts,
         build=dict(rec),
     )
+
+
+@contextlib.contextmanager
+def heldout_loader_config(
+    spec: PolicySpec,
+    shard_dirs: Sequence[str],
+    *,
+    memory_frames: int | None = None,
+    weights: tuple[float, ...] = (),
+    seed: int = 0,
+) -> Iterator[LoaderConfig]:
+    """A `LoaderConfig` over `shard_dirs` that reads windows as the checkpoint's training did:
+    its normalisation statistics (written to a temporary stats.json that lives as long as
+    the `with` block), canvas views, text length, normalisation mode and window geometry, the
+    memory extended to `memory_frames` (None: the training geometry's); one epoch, batch 1,
+    decoded in this process. `weights` / `seed`: the loader's source mixture and shuffle."""
+    geometry = spec.geometry
+    if memory_frames is not None:
+        geometry = dataclasses.replace(geometry, memory_frames=memory_frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        stats_path = Path(tmp) / "stats.json"
+        stats_path.write_text(json.dumps(spec.stats))
+        yield LoaderConfig(
+            shard_dirs=tuple(str(d) for d in shard_dirs),
+            geometry=geometry,
+            weights=tuple(weights),
+            global_batch_size=1,
+            seed=seed,
+            num_epochs=1,
+            views=spec.views,
+            text_len=spec.text_len,
+            normalization=spec.normalization,  # type: ignore[arg-type]  # a PolicySpec holds a valid mode
+            stats_path=str(stats_path),
+            num_workers=0,
+        )

@@ -29,13 +29,16 @@ PyTorch policies with one seed return the same chunk.
 γ: `calibrate_gamma(heldout_shards, quantile)` runs steps 3–4 on held-out windows (normalised
 with the checkpoint's statistics) and sets γ to the `quantile` of their best S_RCS
 (`ttc.calibrate_gamma`); about that fraction of decisions then takes ACVS + LAR.
+`gamma_calibration` records how (None while γ was not calibrated).
+
+Compilation: the JAX stages compile on their first call (the first decision; ACVS + LAR on
+the first decision below γ); `compiled_programs()` counts the programs compiled so far, so
+a caller can tell a decision that compiled from a warm one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,7 +54,7 @@ from data_pipeline.pipeline import make_text_encoder
 from data_pipeline.schema import EMBODIMENT_ID, register_table
 from data_pipeline.shards import ShardSet
 from tau0_jax import sharding
-from tau0_jax.configs import LoaderConfig, MeshConfig, TTCConfig, from_dict
+from tau0_jax.configs import MeshConfig, TTCConfig, from_dict
 from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import ttc as ttc_lib
@@ -60,7 +63,13 @@ from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.policy.backends import Inputs, JaxBackend, TorchBackend
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
 from tau0_jax.policy.robot import RobotInterface, UnknownEmbodimentError
-from tau0_jax.policy.spec import PolicySpec, SpecError, read_checkpoint_items, spec_from_checkpoint
+from tau0_jax.policy.spec import (
+    PolicySpec,
+    SpecError,
+    heldout_loader_config,
+    read_checkpoint_items,
+    spec_from_checkpoint,
+)
 from tau0_jax.policy.streaming import FrameClock, LatentStream, prepare_image
 
 __all__ = ["PolicyError", "UnknownCameraError", "UnknownEmbodimentError", "VAMPolicy"]
@@ -147,6 +156,18 @@ class VAMPolicy:
         self._text: np.ndarray | None = None
         self._text_cache: dict[str, tuple[np.ndarray, str]] = {}
         self._observe_s = {"observe": 0.0, "encode": 0.0}
+        self.gamma_calibration: dict[str, Any] | None = None  # set by calibrate_gamma
+
+    @property
+    def horizon(self) -> int:
+        """H: actions per chunk (the model's action horizon)."""
+        return self.action_horizon
+
+    def compiled_programs(self) -> int:
+        """JIT programs compiled so far by the decision stages and the video encoder (jit's
+        caches, shared by every policy in the process; the PyTorch backend compiles none)."""
+        encoder = getattr(self.stream.encoder, "compiled_programs", None)
+        return self.backend.compiled_programs() + (encoder() if encoder is not None else 0)
 
     # ------------------------------------------------------------------ construction
 
@@ -462,23 +483,10 @@ class VAMPolicy:
         the training loader with the checkpoint's statistics, views and geometry, the context
         extended to the policy's n latents), run this policy's proposal + RCS stage with
         NumPy noise seeded by (seed, window) and take the best S_RCS; γ = its `quantile`
-        (`ttc.calibrate_gamma`). Sets `self.ttc.gamma`; returns (γ, the best scores)."""
-        g = self.spec.geometry
-        geometry = dataclasses.replace(g, memory_frames=self.n_keep - 1)
-        with tempfile.TemporaryDirectory() as tmp:
-            stats_path = Path(tmp) / "stats.json"
-            stats_path.write_text(json.dumps(self.spec.stats))
-            cfg = LoaderConfig(
-                shard_dirs=tuple(str(d) for d in shard_dirs),
-                geometry=geometry,
-                global_batch_size=1,
-                num_epochs=1,
-                views=self.spec.views,
-                text_len=self.spec.text_len,
-                normalization=self.spec.normalization,  # type: ignore[arg-type]  # a PolicySpec holds a valid mode
-                stats_path=str(stats_path),
-                num_workers=0,
-            )
+        (`ttc.calibrate_gamma`). Sets `self.ttc.gamma` and `self.gamma_calibration` (how: the
+        shard sets, quantile, windows, seed and the best scores' range); returns (γ, the best
+        scores)."""
+        with heldout_loader_config(self.spec, shard_dirs, memory_frames=self.n_keep - 1) as cfg:
             samples = Loader(cfg, process_index=0, process_count=1).samples()
             best, emb_id = [], EMBODIMENT_ID[self.embodiment]
             action_mask = np.broadcast_to(self.robot.mask, (self.action_horizon, self.action_dim)).astype(np.float32)
@@ -506,6 +514,15 @@ class VAMPolicy:
             raise PolicyError(f"{list(shard_dirs)}: no action-supervised window of {self.embodiment} to calibrate on")
         gamma = ttc_lib.calibrate_gamma(np.array(best), quantile)
         self.ttc = dataclasses.replace(self.ttc, gamma=gamma)
+        self.gamma_calibration = {
+            "gamma": gamma,
+            "method": "quantile of the best S_RCS of held-out windows (VAMPolicy.calibrate_gamma)",
+            "quantile": float(quantile),
+            "shard_dirs": [str(d) for d in shard_dirs],
+            "windows": len(best),
+            "seed": int(seed),
+            "best_rcs": {"min": float(np.min(best)), "median": float(np.median(best)), "max": float(np.max(best))},
+        }
         return gamma, np.array(best)
 
     def _propose_and_score_always(self, inp: Inputs, rng: np.random.Generator):

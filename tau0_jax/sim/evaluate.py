@@ -4,11 +4,21 @@
                        episodes=10, out="runs/eval")
 
 Protocol: receding horizon (tau0_jax.sim.rollout): a policy returns H actions, the first
-`execute` run, then it replans. Episode i of a task uses layout seed `seed + i` (default
-seed 10000: layouts disjoint from `tau0 sim-demos`' training layouts), the same for every
-variant. An episode ends at the first success (info["success"]) or after `max_steps`.
-Recorded per episode: success, steps, time to success (steps / control_hz), decisions and
-their latency (wall time of `policy.infer`, plus any `record["timings"]` entries).
+`execute` run, then it replans; the privileged baselines (expert, perturbed) replan every
+step whatever `execute` is (`rollout.execute_of`). Defaults: the benchmark's 8 of 16
+(`tau0_jax.sim.EXECUTE`, `HORIZON`). Episode i of a task uses layout seed `seed + i`
+(default seed 10000: layouts disjoint from `tau0 sim-demos`' training layouts), the same
+for every variant. An episode ends at the first success (info["success"]) or after
+`max_steps`. Recorded per episode: success, steps, time to success (steps / control_hz),
+decisions, their latency (wall time of `policy.infer`, plus any `record["timings"]`
+entries) and the JIT programs compiled during each.
+
+Latency summaries are warm: a decision during which the policy compiled a program (its
+first, and for TTC the first that takes ACVS + LAR) is left out of mean / p95 and counted
+under `compile` (decisions, programs, their wall time) instead. `log` gets a line before a
+compiling variant's first decision and one for every decision that compiled, with its time.
+For policies whose decisions record a TTC branch (`VAMPolicy`): γ, how it was set
+(`gamma_calibration`) and the fraction of decisions that took the LAR branch.
 
 Variants that do not look (`needs_images = False`: random, scripted experts) are never
 rendered for their decisions; the contact sheet renders the first episode of each task
@@ -16,8 +26,9 @@ on the video clock for every variant (`sheets=False` skips it, and it is skipped
 note when no OpenGL context opens).
 
 Outputs in `out`:
-- `results.json`: settings, per variant: per task and overall success rate with its 95 %
-  Wilson interval, mean time to success, latency mean / p95; every episode;
+- `results.json`: settings, per variant: execute / horizon, per task and overall success
+  rate with its 95 % Wilson interval, mean time to success, warm latency mean / p95, compile,
+  γ and branch counts (`ttc`); every episode;
 - `results.md`: the same as tables;
 - `success.png`: success rate per task and variant with the Wilson intervals;
 - `sheet-<variant>.png`: one row per task (its first episode, first camera view), frames
@@ -27,14 +38,17 @@ Outputs in `out`:
 from __future__ import annotations
 
 import json
-import math
 import time
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tau0_jax import video_io
+from tau0_jax.policy.api import compiled_programs
+from tau0_jax.sim import EXECUTE
 from tau0_jax.sim.metaworld_env import (
     CONTROL_HZ,
     IMAGE_SIZE,
@@ -45,24 +59,13 @@ from tau0_jax.sim.metaworld_env import (
     parse_cameras,
     rendering_available,
 )
-from tau0_jax.sim.rollout import run_episode
+from tau0_jax.sim.rollout import execute_of, run_episode
+from tau0_jax.sim.stats import wilson_interval
 
-__all__ = ["EVAL_SEED", "evaluate", "markdown", "plot_success", "wilson_interval", "write_report"]
+__all__ = ["EVAL_SEED", "evaluate", "markdown", "plot_success", "summary", "wilson_interval", "write_report"]
 
 EVAL_SEED = 10_000
 SHEET_FRAMES = 8
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95 % for the default z)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
-    return (0.0 if successes == 0 else lo), (1.0 if successes == n else hi)  # exact ends, no rounding
 
 
 def _latency(values: list[float]) -> dict[str, float | int | None]:
@@ -70,6 +73,84 @@ def _latency(values: list[float]) -> dict[str, float | int | None]:
         return {"n": 0, "mean_s": None, "p95_s": None}
     v = np.asarray(values, np.float64)
     return {"n": int(v.size), "mean_s": float(v.mean()), "p95_s": float(np.percentile(v, 95))}
+
+
+def _compile(decisions: list[dict[str, Any]]) -> dict[str, Any]:
+    """The decisions during which a JIT program compiled: how many, the programs, their wall time."""
+    cold = [d for d in decisions if d["compiled"]]
+    return {
+        "decisions": len(cold),
+        "programs": int(sum(d["compiled"] for d in cold)),
+        "seconds": float(sum(d["latency_s"] for d in cold)),
+    }
+
+
+def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """γ and the branches taken, for a policy whose decision records name a TTC branch
+    (`VAMPolicy`: "sample", "rcs" or "lar"); None for the others."""
+    branches = Counter(str(r["branch"]) for r in records if r.get("branch") is not None)
+    if not branches:
+        return None
+    n = sum(branches.values())
+    gammas = sorted({float(r["gamma"]) for r in records if r.get("gamma") is not None})
+    calibration = getattr(policy, "gamma_calibration", None)
+    if len(gammas) != 1:
+        gamma, source = None, f"changed during the run: {gammas}" if gammas else "not recorded"
+    elif gammas[0] == float("-inf"):
+        gamma, source = None, "−inf: the ACVS + LAR branch is never taken"
+    elif calibration is not None and calibration.get("gamma") == gammas[0]:
+        gamma, source = gammas[0], "calibrated"
+    else:
+        gamma, source, calibration = gammas[0], "given (not calibrated here)", None
+    return {
+        "decisions": n,
+        "branches": dict(sorted(branches.items())),
+        "lar_decisions": branches.get("lar", 0),
+        "lar_rate": branches.get("lar", 0) / n,
+        "gamma": gamma,
+        "gamma_source": source,
+        "gamma_calibration": calibration,
+    }
+
+
+def _say(line: str) -> None:
+    """A log line above the progress bar."""
+    # tqdm's write keeps an active progress bar below the line
+    from tqdm.auto import tqdm
+
+    tqdm.write(line)
+
+
+def _compile_notes(log: Callable[[str], None], name: str, where: str, first_episode: bool):
+    """The `on_decision` callback of a compiling variant's episode: says how long each
+    decision that compiled took (and, on the variant's first decision, when none did)."""
+    count = [0]
+
+    def note(d: dict[str, Any]) -> None:
+        j = count[0]
+        count[0] += 1
+        branch = d["record"].get("branch")
+        at = f"{where}, decision {j}" + (f", branch {branch}" if branch else "")
+        if d["compiled"]:
+            log(f"eval: {name}: compiled {d['compiled']} program(s) in {d['latency_s']:.1f} s ({at})")
+        elif first_episode and j == 0:
+            log(f"eval: {name}: nothing left to compile (compiled earlier); first decision {d['latency_s']:.2f} s")
+
+    return note
+
+
+def _replans_every_step(policy: Any) -> bool:
+    """The policy fixes its own execute to 1 (the privileged baselines, tau0_jax.sim.policies)."""
+    return getattr(policy, "execute", None) == 1
+
+
+def _receding_horizon(executes: dict[str, int], horizons: dict[str, int | None], policies: dict[str, Any]) -> str:
+    """One line: what each variant executes of how long a chunk."""
+    parts = []
+    for name, k in executes.items():
+        own = " (privileged: replans every step)" if _replans_every_step(policies[name]) else ""
+        parts.append(f"{name} {k}/{horizons[name] if horizons[name] is not None else '?'}{own}")
+    return "eval: actions executed per decision / chunk length H: " + ", ".join(parts)
 
 
 def _rate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
@@ -91,7 +172,7 @@ def evaluate(
     *,
     episodes: int = 10,
     seed: int = EVAL_SEED,
-    execute: int = 4,
+    execute: int = EXECUTE,
     max_steps: int = MAX_STEPS,
     cameras: dict[str, str] | str | None = None,
     image_size: int = IMAGE_SIZE,
@@ -100,8 +181,10 @@ def evaluate(
     out: str | Path | None = None,
     sheets: bool = True,
     progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run every variant on every task (module docstring); write the report when `out` is set."""
+    """Run every variant on every task (module docstring); write the report when `out` is set.
+    `log` receives the progress lines (default: printed above the progress bar)."""
     # tqdm draws the progress bar only; loaded with the command that shows it
     from tqdm.auto import tqdm
 
@@ -116,8 +199,14 @@ def evaluate(
     looking = [n for n, p in policies.items() if getattr(p, "needs_images", True)]
     if looking and not can_render:
         raise RuntimeError(f"variants {looking} look at images, but {render_note}")
+    say = log if log is not None else _say
     first_view = next(iter(cams))
+    executes = {n: execute_of(p, execute) for n, p in policies.items()}
+    horizons = {n: getattr(p, "horizon", None) for n, p in policies.items()}
+    say(_receding_horizon(executes, horizons, policies))
+    compiling = {n for n, p in policies.items() if compiled_programs(p) is not None}
     per: dict[str, dict[str, list[dict[str, Any]]]] = {v: {t: [] for t in tasks} for v in policies}
+    decisions: dict[str, list[dict[str, Any]]] = {v: [] for v in policies}  # every decision, in order
     sheet_frames: dict[str, dict[str, list[np.ndarray]]] = {v: {} for v in policies}
     bar = tqdm(total=len(policies) * len(tasks) * episodes, desc="eval", unit="episode", disable=progress is False)
     t_start = time.perf_counter()
@@ -134,7 +223,14 @@ def evaluate(
                 for name, policy in policies.items():
                     for i in range(episodes):
                         views = (first_view,) if sheets and i == 0 else ()
-                        rec = run_episode(sim, policy, seed + i, execute=execute, video_views=views)
+                        notes = None
+                        if name in compiling:
+                            first = not decisions[name]
+                            if first:
+                                say(f"eval: {name}: first decision ({task}): compiling its programs not compiled yet …")
+                            notes = _compile_notes(say, name, f"{task} episode {i}", first)
+                        rec = run_episode(sim, policy, seed + i, execute=execute, video_views=views, on_decision=notes)
+                        decisions[name].extend(rec.decisions)
                         if views:
                             sheet_frames[name][task] = rec.frames[first_view]
                         timings: dict[str, list[float]] = {}
@@ -154,6 +250,7 @@ def evaluate(
                                 else rec.success_step / control_hz,
                                 "decisions": len(rec.decisions),
                                 "latency_s": [d["latency_s"] for d in rec.decisions],
+                                "compiled": [d["compiled"] for d in rec.decisions],
                                 "timings": timings,
                             }
                         )
@@ -167,7 +264,7 @@ def evaluate(
             "episodes": episodes,
             "seeds": [seed, seed + episodes - 1],
             "execute": execute,
-            "horizon": {n: getattr(p, "horizon", None) for n, p in policies.items()},
+            "horizon": horizons,
             "max_steps": max_steps,
             "control_hz": control_hz,
             "video_fps": control_hz / render_every,
@@ -180,12 +277,22 @@ def evaluate(
     }
     for name, policy in policies.items():
         all_eps = [e for t in tasks for e in per[name][t]]
-        timing_keys = sorted({k for e in all_eps for k in e["timings"]})
+        warm = [d for d in decisions[name] if not d["compiled"]]
+        warm_timings: dict[str, list[float]] = {}
+        for d in warm:
+            for key, val in (d["record"].get("timings") or {}).items():
+                if isinstance(val, (int, float)):
+                    warm_timings.setdefault(key, []).append(float(val))
         results["variants"][name] = {
             "needs_images": bool(getattr(policy, "needs_images", True)),
+            "execute": executes[name],
+            "horizon": horizons[name],
+            "replans_every_step": _replans_every_step(policy),
             "overall": _rate(all_eps),
-            "latency": _latency([x for e in all_eps for x in e["latency_s"]]),
-            "timings": {k: _latency([x for e in all_eps for x in e["timings"].get(k, [])]) for k in timing_keys},
+            "latency": _latency([d["latency_s"] for d in warm]),
+            "compile": _compile(decisions[name]),
+            "timings": {k: _latency(v) for k, v in sorted(warm_timings.items())},
+            "ttc": _ttc(policy, [d["record"] for d in decisions[name]]),
             "tasks": {t: {**_rate(per[name][t]), "episodes_detail": per[name][t]} for t in tasks},
         }
     if out is not None:
@@ -197,37 +304,118 @@ def _fmt(x: float | None, scale: float = 1.0, digits: int = 2) -> str:
     return "—" if x is None else f"{x * scale:.{digits}f}"
 
 
+def _gamma(ttc: dict[str, Any] | None) -> str:
+    if ttc is None:
+        return "—"
+    if ttc["gamma"] is None:
+        return ttc["gamma_source"]
+    return f"{ttc['gamma']:.4g} ({ttc['gamma_source']})"
+
+
+def _lar(ttc: dict[str, Any] | None) -> str:
+    if ttc is None:
+        return "—"
+    return f"{ttc['lar_decisions']}/{ttc['decisions']} ({100 * ttc['lar_rate']:.0f} %)"
+
+
+def _compiled(c: dict[str, Any]) -> str:
+    return "—" if not c["decisions"] else f"{c['decisions']} decision(s), {c['seconds']:.1f} s"
+
+
+def _calibration_line(name: str, ttc: dict[str, Any] | None) -> str | None:
+    cal = None if ttc is None else ttc["gamma_calibration"]
+    if cal is None:
+        return None
+    rcs = cal["best_rcs"]
+    return (
+        f"γ of {name} = {cal['gamma']:.4g}: the {cal['quantile']:g} quantile of the best S_RCS of {cal['windows']}"
+        f" held-out windows of {', '.join(cal['shard_dirs'])} (seed {cal['seed']}; best S_RCS"
+        f" {rcs['min']:.4g} … {rcs['max']:.4g})."
+    )
+
+
 def markdown(results: dict[str, Any]) -> str:
     s = results["settings"]
+    variants = results["variants"]
+    own = [n for n, v in variants.items() if v["replans_every_step"]]
+    replan_note = f" ({', '.join(own)}: every step, see below)" if own else ""
     lines = [
         "# Closed-loop evaluation (Meta-World)",
         "",
         (
             f"Tasks {', '.join(s['tasks'])}; {s['episodes']} episodes per task (layout seeds"
             f" {s['seeds'][0]}..{s['seeds'][1]}, shared by every variant); execute {s['execute']} actions per"
-            f" decision; at most {s['max_steps']} steps at {s['control_hz']:g} Hz; cameras {s['cameras']} at"
-            f" {s['image_size']}×{s['image_size']}."
+            f" decision{replan_note}; at most {s['max_steps']} steps at {s['control_hz']:g} Hz; cameras"
+            f" {s['cameras']} at {s['image_size']}×{s['image_size']}."
         ),
         "",
         "| variant | task | success | 95 % CI (Wilson) | mean time to success [s] |",
         "|---|---|---|---|---|",
     ]
-    for name, v in results["variants"].items():
+    for name, v in variants.items():
         for task, r in list(v["tasks"].items()) + [("**all**", v["overall"])]:
             lo, hi = r["ci95"]
             lines.append(
                 f"| {name} | {task} | {r['successes']}/{r['episodes']} ({_fmt(r['success_rate'], 100, 0)} %) |"
                 f" [{100 * lo:.0f} %, {100 * hi:.0f} %] | {_fmt(r['mean_time_to_success_s'])} |"
             )
-    lines += ["", "| variant | looks | decisions | latency mean [ms] | latency p95 [ms] |", "|---|---|---|---|---|"]
-    for name, v in results["variants"].items():
+    lines += [
+        "",
+        "| variant | looks | execute / H | warm decisions | latency mean [ms] | latency p95 [ms] | compile | γ | LAR |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, v in variants.items():
         lat = v["latency"]
+        replans = " (replans every step)" if v["replans_every_step"] else ""
         lines.append(
-            f"| {name} | {'yes' if v['needs_images'] else 'no'} | {lat['n']} | {_fmt(lat['mean_s'], 1e3)} |"
-            f" {_fmt(lat['p95_s'], 1e3)} |"
+            f"| {name} | {'yes' if v['needs_images'] else 'no'} | {v['execute']} / {v['horizon'] or '—'}{replans} |"
+            f" {lat['n']} | {_fmt(lat['mean_s'], 1e3)} | {_fmt(lat['p95_s'], 1e3)} | {_compiled(v['compile'])} |"
+            f" {_gamma(v['ttc'])} | {_lar(v['ttc'])} |"
         )
-    lines += ["", f"Contact sheets: {s['sheets']}. Wall time {results['seconds']} s.", ""]
+    notes = [
+        (
+            "Latency: wall time of `policy.infer` over the warm decisions (no JIT program compiled during them);"
+            " compile: the decisions during which one did, with their total wall time. LAR: decisions that took"
+            " the ACVS + LAR branch (best S_RCS < γ)."
+        )
+    ]
+    if own:
+        notes.append(
+            f"Privileged rows ({', '.join(own)}) replan every step (execute 1) whatever the other rows execute:"
+            " their chunk look-ahead holds the objects still."
+        )
+    notes += [line for name, v in variants.items() if (line := _calibration_line(name, v["ttc"]))]
+    notes.append(f"Contact sheets: {s['sheets']}. Wall time {results['seconds']} s.")
+    for note in notes:
+        lines += ["", note]
+    lines.append("")
     return "\n".join(lines)
+
+
+def summary(results: dict[str, Any]) -> list[str]:
+    """The console lines of a run: per variant its successes, warm latency and compile time,
+    and for TTC variants γ and the LAR rate."""
+    lines = []
+    for name, v in results["variants"].items():
+        o, lat, c = v["overall"], v["latency"], v["compile"]
+        lo, hi = o["ci95"]
+        compile_note = f"; compile {c['seconds']:.1f} s ({c['decisions']} decision(s))" if c["decisions"] else ""
+        lines.append(
+            f"eval: {name}: {o['successes']}/{o['episodes']} succeeded ({100 * o['success_rate']:.0f}%, 95% CI"
+            f" {100 * lo:.0f}-{100 * hi:.0f}%); warm decision latency mean {_fmt(lat['mean_s'], 1e3, 1)} ms,"
+            f" p95 {_fmt(lat['p95_s'], 1e3, 1)} ms ({lat['n']} decisions){compile_note}"
+        )
+        ttc = v["ttc"]
+        if ttc is not None:
+            cal = ttc["gamma_calibration"]
+            gamma = (
+                f"{cal['gamma']:.4g}, calibrated: the {cal['quantile']:g} quantile of the best S_RCS of"
+                f" {cal['windows']} held-out windows"
+                if cal
+                else _gamma(ttc)
+            )
+            lines.append(f"eval: {name}: γ = {gamma}; LAR branch on {_lar(ttc)} of the decisions")
+    return lines
 
 
 def plot_success(results: dict[str, Any], path: str | Path) -> Path:

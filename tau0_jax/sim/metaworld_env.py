@@ -5,6 +5,9 @@
     images = sim.render()                  # {"head": uint8 [64, 64, 3], "left_wrist": ...}
     step = sim.step(robot_action)          # [dx, dy, dz (m), gripper opening command in [0, 1]]
     step.state, step.success               # [x, y, z (m), gripper opening in [0, 1]], info["success"]
+    snap = sim.snapshot()                  # the exact simulator state now (a small immutable object)
+    ...                                    # step ahead: try a candidate chunk of actions
+    sim.restore(snap)                      # back to `snap`: the same actions replay bit for bit
     sim.close()
 
 Robot state and action (`metaworld_sawyer`: `left_ee_pos` (3) + `left_gripper` (1), the
@@ -38,6 +41,18 @@ at the bottom. Suggested camera -> view (schema.VIEW_NAMES) mapping, `DEFAULT_CA
 | left_wrist | gripperPOV | the gripper's own camera (moves with the hand) |
 | side | corner2 | the table from the other corner |
 
+Snapshots: `snapshot()` copies MuJoCo's integration state (`mj_getState` with
+`mjSTATE_INTEGRATION`: time, qpos, qvel, act, the warm-start accelerations, ctrl, applied
+forces, the mocap pose, ...) and the Python-side state that Meta-World's `step` reads and
+writes (its step counter, the previous observation it frame-stacks, the last stable
+observation, the simulation-exception flag) plus this wrapper's last `SimStep`. `restore`
+writes them back and re-runs `mj_forward`, so that observations, rewards, successes and
+rendered frames after a restore equal those of the first pass exactly. Meta-World's own
+`get_env_state` (qpos and qvel only) misses the mocap and the warm start and does not replay.
+A snapshot belongs to one layout: it restores into a simulator of the same task reset to the
+same seed (the layout lives in the MuJoCo model and in the env's Python attributes, which
+a snapshot does not copy).
+
 Goals: most tasks mark the goal with a small site named "goal" (a 0.02 m sphere: 1-2 px at
 64×64). `goal_visibility` projects the goal (obs[36:39]) with each camera's matrix and
 re-renders with the marker hidden to count the pixels it covers; `goal_marker_size` enlarges
@@ -46,6 +61,7 @@ the marker (a site: no physics) for policies that must see it.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -70,6 +86,7 @@ __all__ = [
     "TASKS",
     "GoalView",
     "MetaWorldSim",
+    "SimSnapshot",
     "SimStep",
     "check_tasks",
     "env_to_robot_action",
@@ -245,6 +262,64 @@ class SimStep:
     env_action: np.ndarray | None = None  # the Meta-World action applied ([4], clipped)
 
 
+# MuJoCo's integration state: everything mj_step reads (time, qpos, qvel, act, warm start,
+# ctrl, applied forces, equality flags, mocap pose, userdata, plugin state)
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # pyright: ignore[reportAttributeAccessIssue] - C enums, no stubs
+
+
+def _get_physics(model, data) -> np.ndarray:
+    """MjData's integration state as a read-only float64 vector [mj_stateSize]."""
+    out = np.empty(mujoco.mj_stateSize(model, _STATE_SPEC), np.float64)  # pyright: ignore[reportAttributeAccessIssue]
+    mujoco.mj_getState(model, data, out, _STATE_SPEC)  # pyright: ignore[reportAttributeAccessIssue]
+    out.flags.writeable = False
+    return out
+
+
+def _set_physics(model, data, physics: np.ndarray) -> None:
+    """Write an integration state back and recompute what derives from it (mj_forward:
+    positions, contacts, cameras), as Meta-World's `step` leaves MjData after each step.
+
+    mj_forward's constraint solver starts from the warm-start accelerations and overwrites
+    them with its solution, which differs from the saved one by rounding (~1e-14); the next
+    mj_step would start from that and drift. So the state is written again after the
+    forward pass: the derived quantities stay, the warm start is the saved one."""
+    size = mujoco.mj_stateSize(model, _STATE_SPEC)  # pyright: ignore[reportAttributeAccessIssue]
+    if physics.shape != (size,):
+        raise ValueError(f"snapshot physics has shape {physics.shape}, this model's integration state is ({size},)")
+    state = np.array(physics)
+    mujoco.mj_setState(model, data, state, _STATE_SPEC)  # pyright: ignore[reportAttributeAccessIssue]
+    mujoco.mj_forward(model, data)  # pyright: ignore[reportAttributeAccessIssue]
+    mujoco.mj_setState(model, data, state, _STATE_SPEC)  # pyright: ignore[reportAttributeAccessIssue]
+
+
+def _frozen(a) -> np.ndarray | None:
+    """A read-only float64 copy of `a` (None stays None)."""
+    if a is None:
+        return None
+    out = np.array(a, np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSnapshot:
+    """The exact state of a `MetaWorldSim` between two steps (`MetaWorldSim.snapshot`).
+
+    Every array is a read-only copy; `MetaWorldSim.restore` copies again, so one snapshot
+    can be restored any number of times. The layout (object and goal positions, in the MuJoCo
+    model and the env's attributes) is not copied: `task` and `seed` name it, and `restore`
+    refuses a simulator on another task or layout."""
+
+    task: str
+    seed: int
+    physics: np.ndarray  # mj_getState(mjSTATE_INTEGRATION) [mj_stateSize]: time, qpos, qvel, act, ...
+    path_length: int  # env.curr_path_length: Meta-World's step counter (it refuses steps past max_path_length)
+    prev_obs: np.ndarray  # env._prev_obs [18]: the observation that the next one frame-stacks
+    last_stable_obs: np.ndarray | None  # env._last_stable_obs [39]: returned again after a simulation exception
+    saw_sim_exception: bool  # env._did_see_sim_exception
+    last: SimStep  # the wrapper's last step (t, obs, success, reward, info, env_action)
+
+
 class MetaWorldSim:
     """One Meta-World task with fixed-seed layouts, an episode cap and a shared renderer."""
 
@@ -335,6 +410,44 @@ class MetaWorldSim:
     @property
     def done(self) -> bool:
         return self.last is not None and self.last.t >= self.max_steps
+
+    # -- snapshots -------------------------------------------------------------------------
+    def snapshot(self) -> SimSnapshot:
+        """The exact simulator state now: `restore` brings it back, and the same actions
+        then give the same observations, rewards, successes and frames, bit for bit."""
+        if self.last is None or self.seed is None:
+            raise RuntimeError(f"{self.task}: reset() before snapshot()")
+        env = self.env
+        prev_obs = _frozen(env._prev_obs)
+        assert prev_obs is not None  # set by every reset
+        return SimSnapshot(
+            task=self.task,
+            seed=self.seed,
+            physics=_get_physics(env.model, env.data),
+            path_length=int(env.curr_path_length),
+            prev_obs=prev_obs,
+            last_stable_obs=_frozen(env._last_stable_obs),
+            saw_sim_exception=bool(env._did_see_sim_exception),
+            last=copy.deepcopy(self.last),
+        )
+
+    def restore(self, snapshot: SimSnapshot) -> SimStep:
+        """Put the simulator back into `snapshot`'s state (taken by `snapshot()` on this or
+        another simulator of the same task, reset to the same seed); returns the restored
+        last step."""
+        if snapshot.task != self.task or snapshot.seed != self.seed:
+            raise ValueError(
+                f"a snapshot of {snapshot.task} seed {snapshot.seed} cannot restore {self.task} seed {self.seed}: "
+                f"reset({snapshot.seed}) on a {snapshot.task} simulator first (the layout is not in the snapshot)"
+            )
+        env = self.env
+        _set_physics(env.model, env.data, snapshot.physics)
+        env.curr_path_length = snapshot.path_length
+        env._prev_obs = np.array(snapshot.prev_obs)
+        env._last_stable_obs = None if snapshot.last_stable_obs is None else np.array(snapshot.last_stable_obs)
+        env._did_see_sim_exception = snapshot.saw_sim_exception
+        self.last = copy.deepcopy(snapshot.last)
+        return self.last
 
     def frame_due(self, t: int) -> bool:
         """Step t is on the video clock (a frame every `render_every` control steps)."""

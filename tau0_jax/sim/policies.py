@@ -3,9 +3,9 @@ the one factory `tau0 eval` builds its variants with.
 
 | name | policy | images | notes |
 |---|---|---|---|
-| `expert` | `ScriptedExpert`: the task's scripted policy (`metaworld.policies`) | no | privileged state |
+| `expert` | `ScriptedExpert`: the task's scripted policy (`metaworld.policies`) | no | privileged; replans every step |
 | `random` | `RandomPolicy`: uniform Meta-World actions in [-1, 1]^4, seeded | no | |
-| `perturbed` | `PerturbedExpert`: the expert with a perturbation from an early step | no | makes failures |
+| `perturbed` | `PerturbedExpert`: the expert, perturbed from an early step | no | failures; replans every step |
 | `vam` | `VAMPolicy`: plain action-only sampling (N = 1) | yes | `--vam-checkpoint` |
 | `vam-rcs` | best of N by RCS | yes | `--num-candidates` |
 | `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `--acvs-checkpoint`, `--heldout-shards`, `--gamma-quantile` |
@@ -17,7 +17,11 @@ Chunks: a policy returns H actions (`horizon`) in the robot's action space (`met
 hand delta [m] + gripper opening command, tau0_jax.sim.metaworld_env). The scripted expert is
 a per-step feedback law; for a chunk it looks ahead kinematically: action j is the expert's
 action at the observation with the hand moved by actions 0..j-1 (objects assumed still), so
-with replanning every step (`execute=1`) it is exactly Meta-World's expert.
+with replanning every step it is exactly Meta-World's expert. The privileged policies
+(expert, perturbed) therefore set `execute = 1`: the evaluation loop replans them every
+step whatever it executes of the other policies' chunks. Executing more of a look-ahead
+chunk breaks tasks where the hand moves an object it then follows (door-open-v3: 0/10 at
+execute 4 of 8, 10/10 replanning every step).
 
 Privileged policies have `attach(sim)`: the closed loop calls it after each `sim.reset(seed)`
 and before `policy.reset(instruction)`.
@@ -47,6 +51,7 @@ import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 
 from tau0_jax.policy.api import ActionChunk, Observation
+from tau0_jax.sim import HORIZON
 from tau0_jax.sim.metaworld_env import ACTION_SCALE, MetaWorldSim, env_to_robot_action
 
 __all__ = [
@@ -60,7 +65,6 @@ __all__ = [
     "make_policy",
 ]
 
-HORIZON = 8
 PERTURBATIONS = ("offset", "noise", "early_release")
 
 
@@ -86,6 +90,7 @@ class ScriptedExpert:
     """Meta-World's scripted expert of the attached simulator's task (privileged state)."""
 
     needs_images = False
+    execute = 1  # replanned every step: the chunk's look-ahead holds the objects still (module docstring)
 
     def __init__(self, horizon: int = HORIZON):
         self.horizon = int(horizon)

@@ -2,13 +2,20 @@
 
 At each decision the policy gets an `Observation` (the camera images when it declares
 `needs_images`, else none; the robot state; the time t / control_hz), returns H actions, and
-the first `execute` of them run before it is asked again (the rest are dropped). The loop
+the first `execute` of them run before it is asked again (the rest are dropped); a policy
+that fixes its own `execute` (the privileged baselines replan every step: `execute_of`)
+runs that many instead. The loop
 ends when `stop(t, success_step)` says so, at the first success by default, or at the
 simulator's `max_steps`. `video_views` are rendered on the video clock (every
 `render_every` steps) for recording; decision images are rendered only for policies that
 look, and reuse a video frame of the same step. Between decisions a looking policy is handed
 every video frame through `policy.api.observe` (a streaming VAM encodes each one, as the
 shard build encoded every frame of the demonstrations).
+
+Each decision is recorded with its latency (wall time of `policy.infer`) and the number of
+JIT programs the policy compiled during it (`policy.api.compiled_programs`; 0 for policies
+that compile nothing), so that compilation can be reported apart from warm decisions.
+`on_decision(entry)` is called with each decision's entry as soon as it is made.
 """
 
 from __future__ import annotations
@@ -20,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from tau0_jax.policy.api import Observation, observe
+from tau0_jax.policy.api import Observation, compiled_programs, observe
 from tau0_jax.sim.metaworld_env import MetaWorldSim
 
-__all__ = ["EpisodeRecord", "run_episode", "stop_at_success"]
+__all__ = ["EpisodeRecord", "execute_of", "run_episode", "stop_at_success"]
 
 
 @dataclasses.dataclass
@@ -37,7 +44,7 @@ class EpisodeRecord:
     env_actions: np.ndarray  # [T, 4]: the Meta-World actions applied (clipped)
     success_step: int | None  # first t with info["success"] at s_t (None: never)
     contact_step: int | None  # first t with info near_object or grasp_success (None: never)
-    decisions: list[dict[str, Any]]  # per decision: t, latency_s, record
+    decisions: list[dict[str, Any]]  # per decision: t, latency_s, compiled (programs), record
     frames: dict[str, list[np.ndarray]]  # view -> frames at frame_steps
     frame_steps: list[int]
 
@@ -54,6 +61,13 @@ def stop_at_success(t: int, success_step: int | None) -> bool:
     return success_step is not None
 
 
+def execute_of(policy, execute: int) -> int:
+    """Actions of each chunk the loop runs for `policy`: its own `execute` where it fixes one
+    (the privileged baselines: 1, tau0_jax.sim.policies), else `execute`."""
+    own = getattr(policy, "execute", None)
+    return int(execute if own is None else own)
+
+
 def run_episode(
     sim: MetaWorldSim,
     policy,
@@ -62,8 +76,10 @@ def run_episode(
     execute: int = 1,
     stop: Callable[[int, int | None], bool] = stop_at_success,
     video_views: tuple[str, ...] = (),
+    on_decision: Callable[[dict[str, Any]], None] | None = None,
 ) -> EpisodeRecord:
     """Run one episode on the layout of `seed` (module docstring)."""
+    execute = execute_of(policy, execute)
     if execute < 1:
         raise ValueError(f"execute must be >= 1, got {execute}")
     step = sim.reset(seed)
@@ -98,13 +114,17 @@ def run_episode(
     while not sim.done and not stop(t, success_step):
         images = camera_images(t) if looks else {}
         obs = Observation(images=images, state=step.state.copy(), timestamp=t / sim.control_hz)
+        programs = compiled_programs(policy)
         t0 = time.perf_counter()
         chunk = policy.infer(obs)
         latency = time.perf_counter() - t0
+        compiled = 0 if programs is None else (compiled_programs(policy) or 0) - programs
         acts = np.asarray(chunk.actions, np.float32)
         if acts.ndim != 2 or acts.shape[1] != 4 or acts.shape[0] < 1:
             raise ValueError(f"policy {type(policy).__name__} returned actions of shape {acts.shape}, expected [H, 4]")
-        decisions.append({"t": t, "latency_s": latency, "record": chunk.record})
+        decisions.append({"t": t, "latency_s": latency, "compiled": compiled, "record": chunk.record})
+        if on_decision is not None:
+            on_decision(decisions[-1])
         run = acts[:execute]
         for i, a in enumerate(run):
             step = sim.step(a)

@@ -25,15 +25,19 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
     assert policy.ttc.gamma == gamma == pytest.approx(float(np.quantile(best, 0.5)))
     _, best_again = policy.calibrate_gamma([shard_dir], quantile=0.5, num_windows=6, seed=0)
     np.testing.assert_array_equal(best_again, best)  # a fixed seed per window: a deterministic procedure
+    assert policy.gamma_calibration is not None and policy.gamma_calibration["windows"] == 6
 
     policy.ttc = dataclasses.replace(policy.ttc, gamma=float("inf"))  # every decision takes ACVS + LAR
     policy.reset(episode.instruction)
-    chunks = []
+    chunks, compiled = [], []
     for j, obs in enumerate(observations(episode, range(25), ROBOT)):
         if j % 12 == 0:
+            n = policy.compiled_programs()
             chunks.append(policy.infer(obs))
+            compiled.append(policy.compiled_programs() - n)
         else:
             observe(policy, obs)
+    assert compiled[0] >= 2 and compiled[1:] == [0, 0]  # the ACVS rollouts and the LAR query, counted once
     for i, c in enumerate(chunks):
         r = c.record
         assert r["branch"] == "lar" and r["J"].shape == (2,) and r["rewards"].shape == (2, 12)

@@ -86,9 +86,10 @@ def test_infer_on_the_mesh(jax_policy, jax_chunks, episode):
 
 
 def test_compiled_once_and_reproducible(jax_policy, jax_chunks, episode):
-    n = jax_policy.backend.compiled_programs()
+    n = jax_policy.compiled_programs()
+    assert n >= 2 and n == jax_policy.backend.compiled_programs()  # proposals + RCS; pixel-pool compiles none
     again = run_episode(jax_policy, episode)  # a second episode: same seed, episode index 1
-    assert jax_policy.backend.compiled_programs() == n  # no recompilation per call or per episode
+    assert jax_policy.compiled_programs() == n  # no recompilation per call or per episode
     assert jax_policy.episode == 1
     assert not np.allclose(again[0].actions, jax_chunks[0].actions)  # new episode, new noise
     twin = VAMPolicy(
@@ -181,3 +182,28 @@ def test_any_image_size_is_resized_as_the_build_did(jax_policy, episode):
     p.reset(episode.instruction)
     chunk = p.infer(Observation(images=big, state=obs.state, timestamp=0.0))
     assert chunk.actions.shape == (H_A, 3) and np.isfinite(chunk.actions).all()
+
+
+def test_gamma_calibration_is_recorded(jax_policy, shard_dir):
+    """calibrate_gamma says how γ was set (a twin of the module's policy: same compiled programs)."""
+    p = jax_policy
+    twin = VAMPolicy(
+        p.spec,
+        p.backend,
+        p.stream.encoder,
+        p.texts,
+        vam_n_context=2,
+        action_horizon=H_A,
+        action_dim=37,
+        time_cfg=p.time_cfg,
+        ttc=TTC,
+        seed=3,
+    )
+    assert twin.gamma_calibration is None and twin.horizon == H_A
+    n = twin.compiled_programs()
+    gamma, best = twin.calibrate_gamma([shard_dir], quantile=0.25, num_windows=3, seed=1)
+    assert twin.compiled_programs() == n  # the decision's programs serve the held-out windows
+    cal = twin.gamma_calibration
+    assert cal is not None and cal["gamma"] == gamma == twin.ttc.gamma and cal["quantile"] == 0.25
+    assert cal["windows"] == 3 and cal["shard_dirs"] == [str(shard_dir)] and cal["seed"] == 1
+    assert cal["best_rcs"]["min"] == pytest.approx(best.min()) and cal["best_rcs"]["max"] == pytest.approx(best.max())

@@ -1,7 +1,10 @@
 """Closed-loop evaluation: the receding-horizon loop, the report files, the baselines'
-ordering on reach (expert > random), no rendering for policies that never look."""
+ordering on reach (expert > random), no rendering for policies that never look; the
+privileged rows replanning every step at the defaults; warm latency apart from compilation;
+γ and the LAR rate."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -9,6 +12,8 @@ from PIL import Image
 
 pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is not installed")
 
+from experiments.eval_metaworld import FULL
+from tau0_jax import cli
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw
@@ -157,22 +162,16 @@ def test_report_of_all_and_no_successes(tmp_path):
         return {"episodes": n, "successes": k, "success_rate": k / n, "ci95": ci, "mean_time_to_success_s": None}
 
     lat = {"n": 3, "mean_s": 0.001, "p95_s": 0.002}
+    row = {"needs_images": False, "horizon": 16, "latency": lat, "ttc": None}
+    row |= {"compile": {"decisions": 0, "programs": 0, "seconds": 0.0}}
     results = {
         "settings": {"tasks": ["reach-v3"], "episodes": 30, "seeds": [0, 29], "execute": 4, "max_steps": 150}
         | {"control_hz": 20.0, "cameras": {"head": "corner"}, "image_size": 64, "sheets": "skipped"},
         "variants": {
-            "expert": {
-                "needs_images": False,
-                "overall": rate(30, 30),
-                "latency": lat,
-                "tasks": {"reach-v3": rate(30, 30)},
-            },
-            "random": {
-                "needs_images": False,
-                "overall": rate(0, 30),
-                "latency": lat,
-                "tasks": {"reach-v3": rate(0, 30)},
-            },
+            "expert": row
+            | {"execute": 1, "replans_every_step": True, "overall": rate(30, 30), "tasks": {"reach-v3": rate(30, 30)}},
+            "random": row
+            | {"execute": 4, "replans_every_step": False, "overall": rate(0, 30), "tasks": {"reach-v3": rate(0, 30)}},
         },
         "seconds": 1.0,
     }
@@ -180,3 +179,114 @@ def test_report_of_all_and_no_successes(tmp_path):
     ev.write_report(results, tmp_path)
     assert (tmp_path / "success.png").stat().st_size > 1000
     assert "| expert | reach-v3 | 30/30 (100 %) | [89 %, 100 %] |" in (tmp_path / "results.md").read_text()
+
+
+def test_privileged_rows_replan_every_step_at_the_default_execute(tmp_path, capsys):
+    """The expert succeeds on every benchmark task and on door-open-v3 (0/10 when it executed
+    4 of 8 actions per decision) at `tau0 eval`'s defaults, which are the benchmark's 8 of 16;
+    the command prints what each row executes, and the table says the expert replans every step."""
+    tasks = [*FULL.tasks, "door-open-v3"]
+    out = tmp_path / "expert"
+    argv = ["eval", "--tasks", ",".join(tasks), "--variants", "expert", "--episodes", "2", "--no-sheets"]
+    assert cli.main(argv + ["--no-progress", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert (
+        "eval: actions executed per decision / chunk length H: expert 1/16 (privileged: replans every step)" in printed
+    )
+    res = json.loads((out / "results.json").read_text())
+    assert res["settings"]["execute"] == FULL.execute == 8 and res["settings"]["horizon"]["expert"] == FULL.horizon
+    expert = res["variants"]["expert"]
+    assert expert["execute"] == 1 and expert["replans_every_step"]
+    assert {t: r["successes"] for t, r in expert["tasks"].items()} == dict.fromkeys(tasks, 2)
+    md = (out / "results.md").read_text()
+    assert "| expert | no | 1 / 16 (replans every step) |" in md and "Privileged rows (expert) replan every step" in md
+
+    # a model-style row executes the default 8 of its 16
+    assert (
+        cli.main(
+            ["eval", "--tasks", "reach-v3", "--variants", "random", "--episodes", "1", "--max-steps", "16"]
+            + ["--no-sheets", "--no-progress", "--out", str(tmp_path / "random")]
+        )
+        == 0
+    )
+    assert "chunk length H: random 8/16\n" in capsys.readouterr().out
+
+
+class CompilingTTC:
+    """A blind stand-in for a TTC policy: its JIT cache grows on its first decision and on the
+    first that takes the LAR branch (every third), which are slow; records γ and the branch."""
+
+    needs_images, horizon, compile_s = False, 4, 0.2
+
+    def __init__(self):
+        self.programs, self.decisions, self.took_lar = 0, 0, False
+        self.gamma_calibration = {
+            "gamma": -0.5,
+            "method": "test",
+            "quantile": 0.5,
+            "shard_dirs": ["held/out"],
+            "windows": 6,
+            "seed": 0,
+            "best_rcs": {"min": -1.0, "median": -0.5, "max": -0.1},
+        }
+
+    def compiled_programs(self):
+        return self.programs
+
+    def reset(self, instruction):
+        pass
+
+    def infer(self, obs):
+        branch = "lar" if self.decisions % 3 == 2 else "rcs"
+        if self.decisions == 0 or (branch == "lar" and not self.took_lar):
+            self.programs += 2
+            time.sleep(self.compile_s)
+        self.took_lar |= branch == "lar"
+        self.decisions += 1
+        actions = np.tile([0.0, 0.0, 0.0, 0.5], (self.horizon, 1)).astype(np.float32)
+        return ActionChunk(actions, {"branch": branch, "gamma": -0.5, "timings": {"total": 0.001}})
+
+
+def test_warm_latency_compile_gamma_and_lar_rate(tmp_path):
+    lines = []
+    res = ev.evaluate(
+        {"ttc": CompilingTTC()},
+        ["reach-v3"],
+        episodes=2,
+        execute=2,
+        max_steps=12,
+        out=tmp_path,
+        sheets=False,
+        progress=False,
+        log=lines.append,
+    )
+    v = res["variants"]["ttc"]
+    assert [e["compiled"] for e in v["tasks"]["reach-v3"]["episodes_detail"]] == [[2, 0, 2, 0, 0, 0], [0] * 6]
+    # the two decisions that compiled are left out of the latency summary and reported apart
+    assert v["latency"]["n"] == 10 and v["latency"]["p95_s"] < CompilingTTC.compile_s
+    assert v["compile"]["decisions"] == 2 and v["compile"]["programs"] == 4
+    assert v["compile"]["seconds"] >= 2 * CompilingTTC.compile_s and v["timings"]["total"]["n"] == 10
+    ttc = v["ttc"]
+    assert ttc["branches"] == {"lar": 4, "rcs": 8} and ttc["lar_rate"] == pytest.approx(4 / 12)
+    assert ttc["gamma"] == -0.5 and ttc["gamma_source"] == "calibrated" and ttc["gamma_calibration"]["windows"] == 6
+    assert json.loads((tmp_path / "results.json").read_text())["variants"]["ttc"]["ttc"] == ttc
+
+    # the log: "compiling …" before the first decision, then each compiling decision and its time
+    assert lines[1] == "eval: ttc: first decision (reach-v3): compiling its programs not compiled yet …"
+    assert lines[2].startswith("eval: ttc: compiled 2 program(s) in ") and lines[2].endswith(
+        "s (reach-v3 episode 0, decision 0, branch rcs)"
+    )
+    assert lines[3].endswith("(reach-v3 episode 0, decision 2, branch lar)") and len(lines) == 4
+
+    md = (tmp_path / "results.md").read_text()
+    assert (
+        "| ttc | no | 2 / 4 | 10 |" in md and "| 2 decision(s), " in md and "| -0.5 (calibrated) | 4/12 (33 %) |" in md
+    )
+    assert "γ of ttc = -0.5: the 0.5 quantile of the best S_RCS of 6 held-out windows of held/out (seed 0" in md
+    summary = ev.summary(res)
+    assert summary[0].startswith("eval: ttc: 0/2 succeeded") and "(10 decisions); compile " in summary[0]
+    assert summary[0].endswith(" s (2 decision(s))")
+    assert summary[1] == (
+        "eval: ttc: γ = -0.5, calibrated: the 0.5 quantile of the best S_RCS of 6 held-out windows; "
+        "LAR branch on 4/12 (33 %) of the decisions"
+    )
