@@ -17,15 +17,17 @@ $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-# Two pytest workers, one file each at a time: XLA compiles single-threaded, so two
-# workers keep both cores busy (each worker has its own 2 host devices).
+# Two pytest workers: XLA compiles single-threaded, so two workers keep both cores busy (each
+# worker has its own 2 host devices). Work goes out in groups (a file, or one long test),
+# longest first (tests/conftest.py); the 25 slowest calls are listed at the end of every run.
 PYTEST_WORKERS ?= 2
+PYTEST_ARGS := tests -q -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=25
 test: $(STAMP)
-	$(PY) -m pytest tests -q -n $(PYTEST_WORKERS) --dist loadfile
+	$(PY) -m pytest $(PYTEST_ARGS)
 
 # Local iteration: everything but the tests marked slow.
 test-fast: $(STAMP)
-	$(PY) -m pytest tests -q -n $(PYTEST_WORKERS) --dist loadfile -m "not slow"
+	$(PY) -m pytest $(PYTEST_ARGS) -m "not slow"
 
 # ruff (format check + lint, rules in pyproject.toml) and pyright (basic mode) on the sources.
 lint: $(STAMP)
@@ -45,4 +47,4 @@ bench: $(STAMP)
 	$(PY) experiments/bench/run_all.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .test-cache

@@ -16,7 +16,9 @@ import ml_dtypes
 import numpy as np
 import pytest
 import torch
+from numerics import assert_fp32_close
 from safetensors.torch import load_file, save_file
+from tiny_models import nonzero_params
 
 from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, VAMConfig, to_dict
@@ -35,12 +37,6 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 VAM_CFG, ACVS_CFG = VAMConfig.tiny(), ACVSConfig.tiny()
 B, H, W = 2, 4, 8  # 2 views of 4x4 latents side by side
 torch.set_num_threads(1)
-
-
-def randomised(params, seed: int):
-    """params + 0.2·N(0, 1) on every leaf (numpy fp32): nothing stays at its (often zero) init value."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda x: (np.asarray(x) + 0.2 * rng.standard_normal(x.shape)).astype(np.float32), params)
 
 
 # jit-compiled JAX references (cfg is static: frozen, hashable)
@@ -93,7 +89,7 @@ def inputs():
 
 @pytest.fixture(scope="module")
 def vam_export(tmp_path_factory):
-    params = randomised(jax.jit(vam.init_params, static_argnums=0)(VAM_CFG, jax.random.key(0)), 1)
+    params = nonzero_params(jax.jit(vam.init_params, static_argnums=0)(VAM_CFG, jax.random.key(0)), 1)
     out = te.export_params(tmp_path_factory.mktemp("vam") / "export", "vam", VAM_CFG, params)
     return params, out, from_pretrained(out)
 
@@ -103,7 +99,7 @@ def acvs_export(tmp_path_factory):
     init = jax.jit(acvs.init_params, static_argnums=0)(ACVS_CFG, jax.random.key(0))
     zero_at_init = {k for k, x in P.flatten(init).items() if not np.any(np.asarray(x))}
     assert {"action_cond/psi_d_2/kernel", "action_cond/psi_6d_2/kernel", "reward_head/head/head/kernel"} <= zero_at_init
-    params = randomised(init, 2)
+    params = nonzero_params(init, 2)
     assert all(np.all(np.asarray(x) != 0) for x in jax.tree.leaves(params))
     out = te.export_params(tmp_path_factory.mktemp("acvs") / "export", "acvs", ACVS_CFG, params)
     return params, out, from_pretrained(out)
@@ -290,7 +286,9 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
     want = model.sample_actions(
         args["ctx"], args["text"], args["state"], args["state_mask"], args["noise"], args["future"], num_steps=3
     )
-    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # another interpreter may pick other thread counts and kernels, so torch's CPU reductions
+    # associate differently: depth = the widest contraction (64) x 2 layers x 3 sampler steps
+    assert_fp32_close(got.numpy(), want.numpy(), depth=64 * 2 * 3)
 
 
 # ----------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_models import nonzero_params
 
 from tau0_jax import flow
 from tau0_jax.configs import ACVSConfig
@@ -18,21 +19,16 @@ STEPS = 3
 N = 3
 
 
-def _randomize(tree, seed, scale=0.3):
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda x: jnp.asarray(scale * rng.standard_normal(x.shape), x.dtype), tree)
-
-
 @pytest.fixture(scope="module")
 def params():
     """ACVS with Wan's output head, ψ and the reward head randomised (all paths live)."""
     p = jax.jit(functools.partial(acvs.init_params, CFG))(jax.random.key(0))
-    head = dict(p["video"]["head"], head=_randomize(p["video"]["head"]["head"], 1))
+    head = dict(p["video"]["head"], head=nonzero_params(p["video"]["head"]["head"], 1))
     return dict(
         p,
         video=dict(p["video"], head=head),
-        action_cond=_randomize(p["action_cond"], 2),
-        reward_head=_randomize(p["reward_head"], 3),
+        action_cond=nonzero_params(p["action_cond"], 2),
+        reward_head=nonzero_params(p["reward_head"], 3),
     )
 
 

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from inference_helpers import make_context
+from numerics import assert_fp32_close
 
 from tau0_jax.configs import GuidanceConfig
 from tau0_jax.inference import guidance as G
@@ -110,7 +111,9 @@ def test_cfg_batched_evaluation_equals_two_separate_evaluations(model, query, co
     v_u = _plain_field(cfg, params, text_u, mask_u, query, a, u)
     ref = v_u + 2.5 * (v_c - v_u)
     assert float(jnp.max(jnp.abs(v_c - v_u))) > 1e-3  # the condition matters
-    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-6, atol=1e-6 * float(jnp.max(jnp.abs(ref))))
+    # batched and separate evaluations associate the DiT's sums differently: depth = the widest
+    # contraction (video FFN 64) x 2 layers; the guided combination -1.5 v_u + 2.5 v_c has gain 4
+    assert_fp32_close(got, ref, depth=64 * 2, gain=4.0)
 
 
 def test_zero_length_text_is_wan_padding(model, query):

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fill_zero_leaves
+from tiny_models import nonzero_params
 
 from data_pipeline import synthetic
 from tau0_jax import cli, configs, sharding
@@ -35,7 +35,7 @@ def write_checkpoint(experiment: str, run_dir, seed: int):
     mesh = sharding.make_mesh(exp.mesh)
     tx = make_tx(exp)
     state = init_state(exp, mesh, tx)
-    state = replace_params(state, fill_zero_leaves(state.params, jax.random.key(seed)))
+    state = replace_params(state, nonzero_params(state.params, seed))
     ckpt = Checkpointer(run_dir / "checkpoints", async_checkpointing=False)
     ckpt.save(state, data_state={"next_batch": 0}, config=configs.to_dict(exp))
     ckpt.close()
@@ -282,9 +282,7 @@ def test_build_input_from_shards(tmp_path):
     synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=0)
     exp = load_experiment("experiments/vam_tiny.py", [f"model.action.horizon={H}"])
     vam_cfg = exp.model
-    vam_params = fill_zero_leaves(
-        jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)), jax.random.key(1)
-    )
+    vam_params = nonzero_params(jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)), 1)
     geometry = WindowGeometry(
         memory_frames=vam_cfg.n_context - 1,
         future_frames=vam_cfg.future_frames,

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_models import nonzero_params
 
 from data_pipeline.schema import ACTION_DIM
 from tau0_jax import params as P
@@ -15,12 +16,6 @@ from tau0_jax.models import acvs, registry, reward_head, wan
 
 CFG = ACVSConfig.tiny()
 H, W_VIEW, VIEWS = 4, 4, 2
-
-
-def _randomize(tree, seed, scale=0.3):
-    """Every leaf replaced by N(0, scale²) noise (un-zeroes the zero-initialised last layers)."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda x: jnp.asarray(scale * rng.standard_normal(x.shape), x.dtype), tree)
 
 
 def _inputs(key, batch=2, u=0.7):
@@ -44,7 +39,7 @@ def params():
 def _live_video(params):
     """Randomise Wan's zero-initialised output head (as loaded Wan weights would be), so the
     velocities compared are not identically 0."""
-    head = dict(params["video"]["head"], head=_randomize(params["video"]["head"]["head"], 9))
+    head = dict(params["video"]["head"], head=nonzero_params(params["video"]["head"]["head"], 9))
     return dict(params, video=dict(params["video"], head=head))
 
 
@@ -52,8 +47,8 @@ def _live(params):
     """Wan's head, ψ and the reward head randomised (so the action and reward paths are live)."""
     return dict(
         _live_video(params),
-        action_cond=_randomize(params["action_cond"], 7),
-        reward_head=_randomize(params["reward_head"], 8),
+        action_cond=nonzero_params(params["action_cond"], 7),
+        reward_head=nonzero_params(params["reward_head"], 8),
     )
 
 
