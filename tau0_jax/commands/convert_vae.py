@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 
+from tau0_jax.commands.options import add_set_option
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -27,14 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="VAEConfig preset (wan22, tiny); default: the checkpoint's config.json, else wan22",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="VAEConfig override, repeatable (e.g. --set dtype=bfloat16)",
-    )
+    add_set_option(p, "VAEConfig override, repeatable (e.g. --set dtype=bfloat16)")
 
 
 def run(args: argparse.Namespace) -> int:

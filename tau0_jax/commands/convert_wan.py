@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 
+from tau0_jax.commands.options import add_set_option
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -27,14 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset", default=None, help="WanConfig preset to use instead of the input's config.json (e.g. ti2v_5b)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)",
-    )
+    add_set_option(p, "WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)")
     p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size")
     p.add_argument("--fsdp", type=int, default=1, help="mesh 'fsdp' axis size (-1: all devices)")
     p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size")

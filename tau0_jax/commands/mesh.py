@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from tau0_jax.commands.options import add_set_option
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="mlp", help="registered model name (tau0_jax.models.registry)")
@@ -12,14 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size (-1: fill)")
     p.add_argument("--fsdp", type=int, default=-1, help="mesh 'fsdp' axis size (-1: fill)")
     p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size (-1: fill)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, repeatable (e.g. --set num_layers=2)",
-    )
+    add_set_option(p, "config override, repeatable (e.g. --set num_layers=2)")
     p.add_argument(
         "--abstract", action="store_true", help="only trace shapes (jax.eval_shape): for configs too big to allocate"
     )

@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tau0_jax.commands.options import add_set_option
+
 _CHILD_ENV = "TAU0_PLAN_CHILD"
 
 
@@ -34,9 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the memory split (two or three more compiles: attention xla and blockwise, half the layers)",
     )
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
-    )
+    add_set_option(p, "config override, repeatable")
 
 
 def _spawn(args: argparse.Namespace) -> int:

@@ -15,6 +15,8 @@ import argparse
 import dataclasses
 import time
 
+from tau0_jax.commands.options import add_set_option
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     # the config module is light (dataclasses only): --help lists its fields without loading JAX
@@ -28,13 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--shards", nargs="+", required=True, help="held-out shard sets (data_pipeline build directories)")
     p.add_argument("--output", required=True, help="the score input to write (PATH.array_record or PATH.npz)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a ScoreInputConfig field, repeatable (e.g. --set num_contexts=64 --set num_sampled=4); see below",
+    add_set_option(
+        p, "a ScoreInputConfig field, repeatable (e.g. --set num_contexts=64 --set num_sampled=4); see below"
     )
     default = ScoreInputConfig()
     rows = [

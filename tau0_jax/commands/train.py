@@ -7,17 +7,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from tau0_jax.commands.options import add_set_option
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="experiment file defining config() -> ExperimentConfig")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)",
-    )
+    add_set_option(p, "config override, repeatable (e.g. --set train.steps=10 --set model.video.num_layers=2)")
     p.add_argument(
         "--allow-config-change",
         action="store_true",
