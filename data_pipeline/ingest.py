@@ -20,6 +20,8 @@ MCAP path (`ingest_mcap`):
    the instruction when the document has none. Segment times are seconds from the log's
    first message; they are converted to control steps of each piece and clipped. A segment
    that is invalid, empty or shorter than one control step is skipped and named.
+   The optional `demonstrator` (a non-empty string: an operator, a scripted policy) goes
+   to the episode's `meta["demonstrator"]`.
 6. Non-finite samples: a state or action sample holding NaN or inf (after the cast to
    float32) at a control step is handled by the `nonfinite` option: `mask` (default) zeroes
    that stream's values and mask dims at those steps, so the episode keeps every other
@@ -316,6 +318,9 @@ def _labels_doc(path: Path, tm: TopicMap, series: dict[str, _Series]) -> dict:
         raise IngestError(f"{path}: labels outcome {doc.get('outcome')!r} not in {OUTCOMES}")
     if doc.get("source", tm.source) not in SOURCES:
         raise IngestError(f"{path}: labels source {doc.get('source')!r} not in {SOURCES}")
+    who = doc.get("demonstrator")
+    if "demonstrator" in doc and not (isinstance(who, str) and who.strip()):
+        raise IngestError(f"{where}: labels demonstrator {who!r} is not a non-empty string")
     return doc
 
 
@@ -502,6 +507,7 @@ def ingest_mcap(path: str | Path, tm: TopicMap, *, nonfinite: str = "mask") -> I
                 "log_start_ns": int(log_start),
                 "piece_start_ns": int(a),
                 **({"embodiment_spec": tm.declared} if tm.declared else {}),
+                **({"demonstrator": doc["demonstrator"]} if "demonstrator" in doc else {}),
             },
         )
         try:

@@ -47,6 +47,7 @@ Labels document (on the annotations topic, or a sidecar `<log stem>.labels.json`
 
     {"instruction": "...", "outcome": "success" | "failure" | "unknown",
      "source": "failure",                            # optional override of the map's source
+     "demonstrator": "operator-3",                   # optional: who or what made the episode
      "segments": [{"name": "reach", "start_s": 0.0, "end_s": 1.1, "progress": 0.3,
                    "success": true}, ...]}           # seconds from the log's first message
                    # or {"start_step": 0, "end_step": 33, ...}: control steps of the episode
@@ -78,7 +79,7 @@ from data_pipeline.schema import (
 
 MAP_DIR = Path(__file__).parent
 STREAM_TYPES = ("joint_state", "pose", "json_array")
-LABEL_KEYS = ("instruction", "outcome", "source", "segments")  # of a labels document
+LABEL_KEYS = ("instruction", "outcome", "source", "segments", "demonstrator")  # of a labels document
 SEGMENT_KEYS = ("name", "start_s", "end_s", "start_step", "end_step", "progress", "success")  # of one segment
 SEGMENT_BOUND_KEYS = {"seconds": ("start_s", "end_s"), "steps": ("start_step", "end_step")}
 
@@ -424,8 +425,9 @@ def _label_mapping(d, where: str) -> LabelMapping:
 
 
 def labels_document(ep) -> dict:
-    """The labels document (see the module docstring) of an Episode, times in seconds."""
-    return {
+    """The labels document (see the module docstring) of an Episode, times in seconds; its
+    `demonstrator` (who or what made the episode) is `ep.meta["demonstrator"]` when set."""
+    doc = {
         "instruction": ep.instruction,
         "outcome": ep.outcome,
         "source": ep.source,
@@ -440,3 +442,6 @@ def labels_document(ep) -> dict:
             for s in ep.segments
         ],
     }
+    if ep.meta.get("demonstrator"):
+        doc["demonstrator"] = str(ep.meta["demonstrator"])
+    return doc

@@ -1,16 +1,23 @@
-"""Simulated demonstrations as robot logs: Meta-World rollouts of the scripted expert and of
-the perturbed expert, written exactly as a robot's logs are (ROS 2 MCAP through
-`data_pipeline.mcap_write`, a `topic_map.yaml` beside them, a `<log>.labels.json` sidecar),
-so `python -m data_pipeline ingest` / `build` read them like any other robot's.
+"""Simulated demonstrations as robot logs: Meta-World rollouts of demonstrators (the scripted
+expert and the habits of tau0_jax.sim.demonstrators) and of the perturbed expert, written
+exactly as a robot's logs are (ROS 2 MCAP through `data_pipeline.mcap_write`, a
+`topic_map.yaml` beside them, a `<log>.labels.json` sidecar), so `python -m data_pipeline
+ingest` / `build` read them like any other robot's.
 
-    DIR/expert/metaworld-<task>-expert-s<seed>.mcap       + .labels.json, topic_map.yaml
-    DIR/perturbed/metaworld-<task>-perturbed-s<seed>.mcap + .labels.json, topic_map.yaml
-    DIR/sim-demos-summary.json                            every episode: seed, outcome, steps, perturbation
+    DIR/<demonstrator>/metaworld-<task>-<demonstrator>-s<seed>.mcap  + .labels.json, topic_map.yaml
+    DIR/perturbed/metaworld-<task>-perturbed-s<seed>.mcap            + .labels.json, topic_map.yaml
+    DIR/sim-demos-summary.json     every episode: seed, demonstrator, outcome, steps, perturbation
 
-Seeds: expert episode i of a task uses layout seed `seed + i`, perturbed episode j uses
-`seed + 1000 + j` (`tau0 eval` draws its layouts from 10000 on, so they are held out).
-Every rollout replans at each control step (the expert is exact). Perturbed episode j gets
-perturbation offset / noise / early_release for j mod 3 = 0 / 1 / 2 (`perturbation="mix"`).
+Seeds: demonstration i of a task uses layout seed `seed + i` and the demonstrator
+`demonstrators[i mod len(demonstrators)]` (default: the expert alone, in DIR/expert/);
+perturbed episode j uses `seed + 1000 + j` (`tau0 eval` draws its layouts from 10000 on, so
+they are held out). Every rollout replans at each control step (the expert is exact).
+Perturbed episode j gets perturbation offset / noise / early_release for j mod 3 = 0 / 1 / 2
+(`perturbation="mix"`).
+
+Who made an episode: the labels document's `demonstrator` (the demonstrator's name, or
+`perturbed`), which ingest keeps as the episode's `meta["demonstrator"]`; the summary rows
+have it and the habits drawn (speed, via-point, pauses).
 
 Length: an episode runs until `hold_steps` after the first success (info["success"]) or
 `max_steps`, and is cut at the last video frame that makes the clip 4n + 1 frames long (the
@@ -40,6 +47,7 @@ import yaml
 from data_pipeline import mcap_write
 from data_pipeline.schema import VIEW_NAMES, Episode, Segment, empty_vector, slot_slice
 from data_pipeline.topic_maps import topic_map_from_dict
+from tau0_jax.sim.demonstrators import DemonstratorPolicy, parse_demonstrators
 from tau0_jax.sim.metaworld_env import (
     CONTROL_HZ,
     EMBODIMENT,
@@ -50,10 +58,12 @@ from tau0_jax.sim.metaworld_env import (
     check_tasks,
     parse_cameras,
 )
-from tau0_jax.sim.policies import PERTURBATIONS, PerturbedExpert, ScriptedExpert
+from tau0_jax.sim.policies import PERTURBATIONS, PerturbedExpert
 from tau0_jax.sim.rollout import EpisodeRecord, run_episode
 
 __all__ = ["PERTURBED_SEED_OFFSET", "episode_of", "segments_of", "topic_map_dict", "write_demos"]
+
+PERTURBED = "perturbed"  # the demonstrator label (and directory) of the perturbed expert's episodes
 
 PERTURBED_SEED_OFFSET = 1000
 HOLD_STEPS = 10
@@ -171,11 +181,15 @@ def write_demos(
     max_steps: int = MAX_STEPS,
     hold_steps: int = HOLD_STEPS,
     perturbation: str = "mix",
+    demonstrators: str | list[str] = "expert",
+    goal_marker_size: float | None = None,
     image_format: str = "png",
     progress: bool | None = None,
 ) -> dict[str, Any]:
-    """Roll out `episodes` expert and `perturbed` perturbed-expert episodes per task and write
-    them as logs under `out` (module docstring). Returns the summary (also written as JSON)."""
+    """Roll out `episodes` demonstrations (by `demonstrators` in turn: a name, a comma list or
+    `mix`, tau0_jax.sim.demonstrators) and `perturbed` perturbed-expert episodes per task and
+    write them as logs under `out` (module docstring). Returns the summary (also written as
+    JSON)."""
     # tqdm draws the progress bar only; loaded with the command that shows it
     from tqdm.auto import tqdm
 
@@ -184,6 +198,7 @@ def write_demos(
     if max(episodes, perturbed) > PERTURBED_SEED_OFFSET:
         raise ValueError(f"at most {PERTURBED_SEED_OFFSET} episodes of each kind per task (seed ranges)")
     check_tasks(tasks)
+    names = parse_demonstrators(demonstrators)
     cams = parse_cameras(cameras)
     out = Path(out)
     stride = 4 * render_every
@@ -193,12 +208,13 @@ def write_demos(
     def stop(t: int, success_step: int | None) -> bool:  # hold, then end one step past a 4n+1-th frame
         return success_step is not None and t - 1 >= success_step + hold_steps and (t - 1) % stride == 0
 
-    # (task, kind, layout seed, perturbation): "mix" cycles offset / noise / early_release
-    jobs = [(task, "expert", seed + i, "") for task in tasks for i in range(episodes)]
+    # (task, kind: a demonstrator or "perturbed", layout seed, perturbation): demonstrations
+    # cycle through `names`, perturbation "mix" through offset / noise / early_release
+    jobs = [(task, names[i % len(names)], seed + i, "") for task in tasks for i in range(episodes)]
     jobs += [
         (
             task,
-            "perturbed",
+            PERTURBED,
             seed + PERTURBED_SEED_OFFSET + j,
             PERTURBATIONS[j % 3] if perturbation == "mix" else perturbation,
         )
@@ -222,15 +238,17 @@ def write_demos(
                         control_hz=control_hz,
                         render_every=render_every,
                         max_steps=max_steps,
+                        goal_marker_size=goal_marker_size,
                     )
                 }
             sim = sims[task]
-            policy = ScriptedExpert(horizon=1) if kind == "expert" else PerturbedExpert(1, how, seed=seed)
+            policy = PerturbedExpert(1, how, seed=seed) if kind == PERTURBED else DemonstratorPolicy(kind, seed=seed)
             rec = run_episode(sim, policy, ep_seed, execute=1, stop=stop, video_views=tuple(cams))
             if rec.steps < stride + 1:
                 raise RuntimeError(f"{task} seed {ep_seed}: {rec.steps} steps, too short for one latent frame")
             info = dict(rec.decisions[-1]["record"]) if rec.decisions else {}
             info.pop("timings", None)
+            info["demonstrator"] = kind
             eid = f"metaworld-{task.removesuffix('-v3')}-{kind}-s{ep_seed:05d}"
             ep = episode_of(rec, sim, eid, {"kind": kind, **info})
             d = out / kind
@@ -269,6 +287,8 @@ def write_demos(
             "video_fps": control_hz / render_every,
             "image_size": image_size,
             "max_steps": max_steps,
+            "demonstrators": list(names),
+            "goal_marker_size": goal_marker_size,
             "episodes": rows,
         }
     )
@@ -278,10 +298,19 @@ def write_demos(
 
 
 def _summary(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    demos = [r for r in rows if r["kind"] != PERTURBED]
     expert = [r for r in rows if r["kind"] == "expert"]
-    pert = [r for r in rows if r["kind"] == "perturbed"]
+    pert = [r for r in rows if r["kind"] == PERTURBED]
     failed = sum(not r["sim_success"] for r in pert)
+    by: dict[str, dict[str, int]] = {}
+    for r in demos:
+        d = by.setdefault(r["kind"], {"episodes": 0, "successes": 0})
+        d["episodes"] += 1
+        d["successes"] += bool(r["sim_success"])
     return {
+        "demo_episodes": len(demos),
+        "demo_successes": sum(r["sim_success"] for r in demos),
+        "by_demonstrator": by,
         "expert_episodes": len(expert),
         "expert_successes": sum(r["sim_success"] for r in expert),
         "perturbed_episodes": len(pert),
@@ -293,11 +322,14 @@ def _summary(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
 
 def summary_line(summary: dict[str, Any]) -> str:
     s = summary
-    line = (
-        f"sim-demos: {s['expert_episodes']} expert episodes ({s['expert_successes']} succeeded), "
-        f"{s['perturbed_episodes']} perturbed"
-    )
+    by = s["by_demonstrator"]
+    if set(by) <= {"expert"}:
+        line = f"sim-demos: {s['expert_episodes']} expert episodes ({s['expert_successes']} succeeded)"
+    else:
+        each = ", ".join(f"{name} {d['successes']}/{d['episodes']}" for name, d in by.items())
+        line = f"sim-demos: {s['demo_episodes']} demonstrations ({s['demo_successes']} succeeded: {each})"
+    line += f", {s['perturbed_episodes']} perturbed"
     if s["perturbed_episodes"]:
         line += f" ({s['perturbed_failures']} truly failed = {100 * s['perturbed_failure_rate']:.0f}%)"
-    line += f"; {s['expert_episodes'] + s['perturbed_episodes']} logs in {s['out']} in {s['seconds']} s"
+    line += f"; {s['demo_episodes'] + s['perturbed_episodes']} logs in {s['out']} in {s['seconds']} s"
     return line

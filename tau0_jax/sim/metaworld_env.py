@@ -53,10 +53,14 @@ A snapshot belongs to one layout: it restores into a simulator of the same task 
 same seed (the layout lives in the MuJoCo model and in the env's Python attributes, which
 a snapshot does not copy).
 
-Goals: most tasks mark the goal with a small site named "goal" (a 0.02 m sphere: 1-2 px at
-64×64). `goal_visibility` projects the goal (obs[36:39]) with each camera's matrix and
-re-renders with the marker hidden to count the pixels it covers; `goal_marker_size` enlarges
-the marker (a site: no physics) for policies that must see it.
+Goals: most tasks mark the goal with a small site named "goal" (a 0.02 m sphere: 2-4 px at
+64×64). `goal_visibility` projects the goal (obs[36:39]) with each camera's matrix and counts,
+in one segmentation render per camera, the pixels of the marker and of the task's object
+(`object_body`); the target is the marker, or the object where a task has no goal site.
+`Region` says how those pixels fall on the latent grid (the rule: a latent cell at least
+half covered), `visibility_table` measures it over layouts and marker sizes (`tau0
+sim-demos --check-visibility`). `goal_marker_size` enlarges the marker (a site: no physics)
+for policies that must see it.
 """
 
 from __future__ import annotations
@@ -81,22 +85,27 @@ __all__ = [
     "DEFAULT_CAMERAS",
     "EMBODIMENT",
     "IMAGE_SIZE",
+    "LATENT_CELL",
     "MAX_STEPS",
     "RENDER_EVERY",
     "TASKS",
     "GoalView",
     "MetaWorldSim",
+    "Region",
     "SimSnapshot",
     "SimStep",
     "check_tasks",
     "env_to_robot_action",
+    "format_visibility",
     "goal_visibility",
     "instruction_of",
+    "object_body",
     "parse_cameras",
     "project",
     "rendering_available",
     "robot_state_of",
     "robot_to_env_action",
+    "visibility_table",
 ]
 
 EMBODIMENT = "metaworld_sawyer"
@@ -355,7 +364,7 @@ class MetaWorldSim:
         try:
             self._goal_site = int(model.site("goal").id)
         except KeyError:
-            self._goal_site = -1  # a task without a goal marker: goal_visibility counts no pixels
+            self._goal_site = -1  # a task without a goal marker: goal_visibility counts its object
         if goal_marker_size is not None and self._goal_site >= 0:
             model.site_size[self._goal_site, 0] = goal_marker_size
         self._renderer = None
@@ -509,49 +518,190 @@ class MetaWorldSim:
 # Is the goal visible?
 # ----------------------------------------------------------------------------------------
 
+LATENT_CELL = 16  # pixels per latent cell side: the benchmark's tiny VAE (16× spatial, 64 px -> 4×4 latents)
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)  # pyright: ignore[reportAttributeAccessIssue] - C enums, no stubs
+_SITE = int(mujoco.mjtObj.mjOBJ_SITE)  # pyright: ignore[reportAttributeAccessIssue]
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """Where one thing lies in one camera image, and how it falls on the latent grid: the
+    image cut into aligned `cell` × `cell` pixel cells (the pixels one latent summarises)."""
+
+    pixels: int  # pixels where it is the nearest surface
+    centroid: tuple[float, float] | None  # (col, row) of those pixels (None: not seen)
+    cell: int  # the cell side in pixels
+    cell_pixels: int  # the most of its pixels inside one cell
+    cells: int  # cells at least half covered by it
+
+    @property
+    def covers_cell(self) -> bool:
+        """The rule: at least one latent cell is at least half this thing's pixels."""
+        return self.cells > 0
+
+    @classmethod
+    def of(cls, mask: np.ndarray, cell: int) -> Region:
+        h, w = mask.shape
+        if cell < 1 or h % cell or w % cell:
+            raise ValueError(f"latent cell {cell} px does not tile a {h}×{w} image")
+        n = int(mask.sum())
+        centroid = None
+        if n:
+            rows, cols = np.nonzero(mask)
+            centroid = (float(cols.mean() + 0.5), float(rows.mean() + 0.5))
+        per_cell = mask.reshape(h // cell, cell, w // cell, cell).sum((1, 3))
+        return cls(n, centroid, cell, int(per_cell.max()), int((per_cell * 2 >= cell * cell).sum()))
+
 
 @dataclasses.dataclass
 class GoalView:
-    """Where one camera sees the goal."""
+    """Where one camera sees the goal and the task's object."""
 
     view: str
     camera: str
     pixel: tuple[float, float]  # projected goal (col, row)
     depth: float  # metres in front of the camera (< 0: behind it)
     in_frame: bool  # the projection lies inside the image, in front of the camera
-    marker_pixels: int  # pixels that change when the goal marker is hidden (0: no marker seen)
-    marker_centroid: tuple[float, float] | None  # (col, row) centroid of those pixels
+    marker: Region | None  # the goal marker (the "goal" site); None: the task has none
+    object: Region  # the task's object: every geom of `object_body`
+    object_body: str  # the body of the geom nearest Meta-World's object position obs[4:7]
+
+    @property
+    def target(self) -> Region:
+        """What shows the goal: the marker, or the object for tasks without one."""
+        return self.marker if self.marker is not None else self.object
+
+    @property
+    def target_name(self) -> str:
+        return "goal marker" if self.marker is not None else f"object {self.object_body}"
+
+    @property
+    def marker_pixels(self) -> int:
+        return 0 if self.marker is None else self.marker.pixels
+
+    @property
+    def marker_centroid(self) -> tuple[float, float] | None:
+        return None if self.marker is None else self.marker.centroid
 
     @property
     def visible(self) -> bool:
-        return self.in_frame and self.marker_pixels > 0
+        """The target renders (a marker also projects into the frame)."""
+        return self.target.pixels > 0 and (self.marker is None or self.in_frame)
 
 
-def goal_visibility(sim: MetaWorldSim) -> dict[str, GoalView]:
-    """For each configured camera of the current episode: the goal's projection and whether
-    the goal marker (the "goal" site, when the task has one) renders. The marker is hidden by
-    making it transparent for one extra render per camera, then restored."""
+def object_body(sim: MetaWorldSim) -> int:
+    """The body id of the task's object: the body of the geom nearest obs[4:7] (Meta-World's
+    object position: the puck, the drawer handle, the button, the door handle, ...)."""
+    if sim.last is None:
+        raise RuntimeError(f"{sim.task}: reset() first")
+    data = sim.env.data
+    nearest = int(np.argmin(np.linalg.norm(data.geom_xpos - sim.last.obs[4:7], axis=1)))
+    return int(sim.env.model.geom_bodyid[nearest])
+
+
+def _segmentation(sim: MetaWorldSim, camera: str) -> np.ndarray:
+    """MuJoCo's segmentation render of one camera: int32 [S, S, 2] (object id, object type)
+    of the nearest surface per pixel, -1 for none, upright as `render_camera`."""
+    r = sim._get_renderer()
+    cid = _camera_id(sim.env.model, camera)
+    r.update_scene(sim.env.data, camera=cid)
+    r.enable_segmentation_rendering()
+    try:
+        seg = r.render()
+    finally:
+        r.disable_segmentation_rendering()
+    return np.ascontiguousarray(seg[::-1, ::-1] if _upside_down(sim.env.data, cid) else seg)
+
+
+def goal_visibility(sim: MetaWorldSim, cell: int = LATENT_CELL) -> dict[str, GoalView]:
+    """For each configured camera of the current episode: the goal's projection, and the
+    pixels of the goal marker (the "goal" site, when the task has one) and of the task's
+    object (`object_body`), from one segmentation render per camera; `cell`: the latent
+    cell side in pixels (`Region`)."""
     if sim.last is None:
         raise RuntimeError(f"{sim.task}: reset() first")
     model, data, s = sim.env.model, sim.env.data, sim.image_size
+    body = object_body(sim)
+    object_geoms = np.flatnonzero(model.geom_bodyid == body)
     out = {}
     for view, cam in sim.cameras.items():
         px, depth = project(model, data, cam, sim.goal[None], s, s)
         col, row = (float(v) for v in px[0])
         in_frame = bool(depth[0] > 0 and 0 <= col < s and 0 <= row < s)
-        n, centroid = 0, None
+        seg = _segmentation(sim, cam)
+        ids, types = seg[..., 0], seg[..., 1]
+        marker = None
         if sim._goal_site >= 0:
-            shown = sim.render_camera(cam).astype(np.int16)
-            alpha = float(model.site_rgba[sim._goal_site, 3])
-            model.site_rgba[sim._goal_site, 3] = 0.0
-            try:
-                hidden = sim.render_camera(cam).astype(np.int16)
-            finally:
-                model.site_rgba[sim._goal_site, 3] = alpha
-            diff = np.abs(shown - hidden).max(-1) > 8
-            n = int(diff.sum())
-            if n:
-                rows, cols = np.nonzero(diff)
-                centroid = (float(cols.mean() + 0.5), float(rows.mean() + 0.5))
-        out[view] = GoalView(view, cam, (col, row), float(depth[0]), in_frame, n, centroid)
+            marker = Region.of((types == _SITE) & (ids == sim._goal_site), cell)
+        obj = Region.of((types == _GEOM) & np.isin(ids, object_geoms), cell)
+        out[view] = GoalView(view, cam, (col, row), float(depth[0]), in_frame, marker, obj, model.body(body).name)
     return out
+
+
+def visibility_table(
+    tasks: list[str],
+    cameras: dict[str, str] | str | None = None,
+    marker_sizes: tuple[float | None, ...] = (None,),
+    layouts: int = 5,
+    seed: int = 0,
+    cells: tuple[int, ...] = (4, LATENT_CELL),
+    image_size: int = IMAGE_SIZE,
+) -> list[dict[str, Any]]:
+    """Rows of the goal-visibility check: per task, camera and goal-marker size (None:
+    Meta-World's; one row for a task without a marker), the target (`GoalView.target`) and
+    the object at reset on the layouts `seed`, `seed + 1`, ...: mean pixels, layouts where the
+    goal projects into the frame, and per cell size the layouts where the target covers a
+    latent cell (`Region.covers_cell`) and the most target pixels in one cell."""
+    check_tasks(tasks)
+    rows = []
+    for task in tasks:
+        for size in marker_sizes:
+            with MetaWorldSim(task, cameras=cameras, image_size=image_size, goal_marker_size=size) as sim:
+                has_site = sim._goal_site >= 0
+                views: dict[str, list[dict[int, GoalView]]] = {v: [] for v in sim.cameras}
+                for layout in range(seed, seed + layouts):
+                    sim.reset(layout)
+                    by_cell = {c: goal_visibility(sim, c) for c in cells}
+                    for v in sim.cameras:
+                        views[v].append({c: by_cell[c][v] for c in cells})
+                for v, seen in views.items():
+                    first = seen[0][cells[0]]
+                    row: dict[str, Any] = {
+                        "task": task,
+                        "view": v,
+                        "camera": first.camera,
+                        "marker_size": (size if size is not None else _default_marker_size(sim)) if has_site else None,
+                        "target": first.target_name,
+                        "layouts": layouts,
+                        "in_frame": sum(g[cells[0]].in_frame for g in seen),
+                        "target_pixels": float(np.mean([g[cells[0]].target.pixels for g in seen])),
+                        "object_pixels": float(np.mean([g[cells[0]].object.pixels for g in seen])),
+                    }
+                    for c in cells:
+                        row[f"covers_{c}"] = sum(g[c].target.covers_cell for g in seen)
+                        row[f"cell_pixels_{c}"] = max(g[c].target.cell_pixels for g in seen)
+                        row[f"object_covers_{c}"] = sum(g[c].object.covers_cell for g in seen)
+                    rows.append(row)
+            if not has_site:
+                break  # no marker: its size changes nothing
+    return rows
+
+
+def _default_marker_size(sim: MetaWorldSim) -> float:
+    return round(float(sim.env.model.site_size[sim._goal_site, 0]), 4)
+
+
+def format_visibility(rows: list[dict[str, Any]]) -> str:
+    """The visibility rows as a Markdown table (`visibility_table`)."""
+    cells = sorted(int(k.removeprefix("covers_")) for k in rows[0] if k.startswith("covers_")) if rows else []
+    head = ["task", "view=camera", "marker", "target", "px", "in frame"]
+    head += [f"covers {c}×{c} (max px)" for c in cells] + ["object px"] + [f"object covers {c}×{c}" for c in cells]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        n = r["layouts"]
+        cols = [r["task"], f"{r['view']}={r['camera']}", "-" if r["marker_size"] is None else f"{r['marker_size']:g}"]
+        cols += [r["target"], f"{r['target_pixels']:.1f}", f"{r['in_frame']}/{n}"]
+        cols += [f"{r[f'covers_{c}']}/{n} ({r[f'cell_pixels_{c}']})" for c in cells]
+        cols += [f"{r['object_pixels']:.0f}"] + [f"{r[f'object_covers_{c}']}/{n}" for c in cells]
+        lines.append("| " + " | ".join(cols) + " |")
+    return "\n".join(lines)

@@ -123,3 +123,28 @@ def test_empty_segments_are_skipped_and_named(log, tmp_path, capsys):
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "label segments skipped: 2\n" in out and f"  {first}\n" in out
+
+
+def test_the_demonstrator_goes_from_the_labels_to_the_episode_meta(tmp_path):
+    """Written from `meta["demonstrator"]` (sidecar and annotations topic alike), read back
+    into the episode's meta; a foreign key renames to it; a bad value is named."""
+    ep, tm = synthetic.robot_episode(8), load_topic_map("synthetic_ros2")
+    ep.meta["demonstrator"] = "operator-3"
+    for on_topic in (True, False):
+        d = tmp_path / ("topic" if on_topic else "sidecar")
+        d.mkdir()
+        path = mcap_write.episode_to_mcap(ep, d / "s.mcap", tm, labels_on_topic=on_topic)
+        assert (d / "s.labels.json").exists() is not on_topic
+        (got,) = ingest.ingest_mcap(path, tm).episodes
+        assert got.meta["demonstrator"] == "operator-3"
+    (plain,) = _ingest(tmp_path / "sidecar" / "s.mcap", tmp_path, NATIVE, tm).episodes
+    assert "demonstrator" not in plain.meta
+    mapped = tmp_path / "op_robot.yaml"
+    mapped.write_text((MAP_DIR / "synthetic_ros2.yaml").read_text() + "labels:\n  keys: {operator: demonstrator}\n")
+    (got,) = _ingest(
+        tmp_path / "sidecar" / "s.mcap", tmp_path, dict(NATIVE, operator="ana"), load_topic_map(mapped)
+    ).episodes
+    assert got.meta["demonstrator"] == "ana"
+    for bad in ("", 3, None):
+        with pytest.raises(IngestError, match=rf"labels demonstrator {bad!r} is not a non-empty string"):
+            _ingest(tmp_path / "sidecar" / "s.mcap", tmp_path, dict(NATIVE, demonstrator=bad), tm)

@@ -120,3 +120,55 @@ def test_goal_marker_size_makes_a_small_goal_bigger():
         small.reset(1)
         big.reset(1)
         assert mw.goal_visibility(big)["head"].marker_pixels > 2 * mw.goal_visibility(small)["head"].marker_pixels
+
+
+def test_a_region_falls_on_the_latent_grid_by_the_half_cell_rule():
+    mask = np.zeros((16, 16), bool)
+    mask[4:8, 4:8] = True  # one aligned 4×4 cell, full
+    r = mw.Region.of(mask, 4)
+    assert (r.pixels, r.cell_pixels, r.cells, r.covers_cell, r.centroid) == (16, 16, 1, True, (6.0, 6.0))
+    assert not mw.Region.of(mask, 16).covers_cell  # 16 of 256 pixels of the one 16×16 cell
+    mask[:] = False
+    mask[2:6, 2:6] = True  # 16 pixels across four cells, 4 in each
+    assert (mw.Region.of(mask, 4).cell_pixels, mw.Region.of(mask, 4).cells) == (4, 0)
+    mask[:] = False
+    mask[0:2, 0:4] = True  # half a cell covers it
+    assert mw.Region.of(mask, 4).cells == 1
+    with pytest.raises(ValueError, match="latent cell 5 px does not tile a 16×16 image"):
+        mw.Region.of(mask, 5)
+
+
+@needs_render
+def test_the_goal_is_the_marker_or_else_the_object():
+    """reach-v3 has a goal site: its pixels are those that change when the marker is hidden.
+    button-press-topdown-v3 has none: the button (the geoms nearest obs[4:7]) is counted,
+    where the camera matrix projects it; the visibility table has one row per view for it."""
+    with mw.MetaWorldSim("reach-v3") as sim:
+        sim.reset(1)
+        head = mw.goal_visibility(sim)["head"]
+        assert head.target is head.marker and head.target_name == "goal marker" and head.object_body == "obj"
+        model, site = sim.env.model, sim._goal_site
+        shown, alpha = sim.render_camera("corner").astype(int), float(model.site_rgba[site, 3])
+        model.site_rgba[site, 3] = 0.0
+        hidden = sim.render_camera("corner").astype(int)
+        model.site_rgba[site, 3] = alpha
+        assert head.marker_pixels == int((np.abs(shown - hidden).max(-1) > 8).sum()) > 0
+    with mw.MetaWorldSim("button-press-topdown-v3") as sim:
+        sim.reset(1)
+        head = mw.goal_visibility(sim, cell=4)["head"]
+        assert head.marker is None and head.target is head.object and head.target_name == "object button"
+        assert head.visible and head.target.pixels > 5 and head.target.centroid is not None
+        px, _ = mw.project(sim.env.model, sim.env.data, "corner", sim.last.obs[4:7], 64, 64)
+        assert np.hypot(*np.subtract(head.target.centroid, px[0])) < 3.0, (head.target, px)
+    rows = mw.visibility_table(["reach-v3", "button-press-topdown-v3"], marker_sizes=(None, 0.08), layouts=1)
+    assert [(r["task"], r["view"], r["marker_size"]) for r in rows] == [
+        ("reach-v3", "head", 0.02),
+        ("reach-v3", "left_wrist", 0.02),
+        ("reach-v3", "head", 0.08),
+        ("reach-v3", "left_wrist", 0.08),
+        ("button-press-topdown-v3", "head", None),
+        ("button-press-topdown-v3", "left_wrist", None),
+    ]
+    big = rows[2]
+    assert big["covers_4"] == 1 and big["covers_16"] == 0 and big["target_pixels"] > 16
+    assert "| reach-v3 | head=corner | 0.08 | goal marker |" in mw.format_visibility(rows)

@@ -65,8 +65,12 @@ def demos(tmp_path_factory):
 def test_sim_demos_writes_logs_with_labels(demos, capsys):
     summary = json.loads((demos / "sim-demos-summary.json").read_text())
     assert (summary["expert_episodes"], summary["perturbed_episodes"]) == (1, 1)
+    assert summary["demonstrators"] == ["expert"] and summary["by_demonstrator"] == {
+        "expert": {"episodes": 1, "successes": 1}
+    }
     expert, perturbed = summary["episodes"]
-    assert expert["kind"] == "expert" and expert["sim_success"] and expert["outcome"] == "success"
+    assert expert["kind"] == "expert" == expert["demonstrator"] and expert["sim_success"]
+    assert expert["outcome"] == "success"
     assert perturbed["perturbation"] == "offset" and not perturbed["sim_success"] and perturbed["outcome"] == "failure"
     assert summary["perturbed_failure_rate"] == 1.0
     for kind in ("expert", "perturbed"):
@@ -74,6 +78,7 @@ def test_sim_demos_writes_logs_with_labels(demos, capsys):
         (log,) = (demos / kind).glob("*.mcap")
         doc = json.loads(log.with_name(log.stem + ".labels.json").read_text())
         assert doc["outcome"] == {"expert": "success", "perturbed": "failure"}[kind]
+        assert doc["demonstrator"] == kind  # the expert's, or the perturbed expert's
         assert doc["instruction"] == mw.instruction_of("reach-v3")
 
 
@@ -95,7 +100,7 @@ def test_ingest_and_build_read_them_like_robot_logs(demos, tmp_path):
         assert np.flatnonzero(ep.state_mask[0]).tolist() == [0, 1, 2, 7] == np.flatnonzero(ep.action_mask[0]).tolist()
     ex = got[by_kind["expert"]["episode_id"]]
     s = by_kind["expert"]["success_step"]
-    assert (ex.source, ex.outcome) == ("robot", "success")
+    assert (ex.source, ex.outcome, ex.meta["demonstrator"]) == ("robot", "success", "expert")
     assert [(g.name, g.start, g.end, g.success) for g in ex.segments] == [
         ("reach", 0, s + 1, True),
         ("hold", s + 1, ex.num_steps, True),
