@@ -7,7 +7,10 @@ Variants: random, expert, perturbed (baselines) and vam / vam-<mode> with
 `--vam-checkpoint PATH` (tau0_jax.sim.policies.make_policy); `--guidance cfg|acg
 --guidance-scale X` guides the VAM proposals (vam-cfg / vam-acg are `vam` with it).
 Defaults for --execute / --horizon are the benchmark's (experiments/eval_metaworld.py), and
-the command prints what each variant executes of how long a chunk."""
+the command prints what each variant executes of how long a chunk. `--oracle` tries every
+candidate chunk of every VAM decision from a snapshot of the simulator first and reports how
+well S_RCS, ACVS J, LAR and the gate track the true outcomes (tau0_jax.sim.oracle); the
+`vam-oracle` row needs it. With a `vam` row the others get the exact McNemar test against it."""
 
 from __future__ import annotations
 
@@ -22,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--variants",
         default="random,expert",
-        help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar",
+        help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar, "
+        "vam-oracle (needs --oracle)",
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
@@ -73,6 +77,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--acg-layers", default="", help="comma-separated action blocks ACG perturbs (default: the middle third)"
     )
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="at every decision of the VAM variants, try each candidate chunk (the N proposals, the LAR chunk, "
+        "the chosen one) from a snapshot of the simulator for --execute steps, record its true outcome (success, "
+        "max reward; whether the scripted expert can still finish) and restore; report the oracle diagnostics "
+        "(tau0_jax.sim.oracle) and run the vam-oracle row (the best proposal by true outcome)",
+    )
     p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -98,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         sheets=not args.no_sheets,
         progress=False if args.no_progress else None,
+        oracle=args.oracle,
     )
     for line in evaluate.summary(results):
         print(line, flush=True)

@@ -23,8 +23,26 @@ One decision (`infer`):
 `ActionChunk.actions[i]` is the action of the control step at `record["chunk_start_s"] +
 i / control_hz`: the chunk starts at the time of the current latent's last video frame,
 as in training (`WindowGeometry.action_start`); `record["lag_s"]` is how long before the
-observation that was. Noise is drawn from NumPy (`seed`, episode, decision), so the JAX and
-PyTorch policies with one seed return the same chunk.
+observation that was.
+
+Noise (`noises(key)`, key = (`seed`, episode, decision)) is drawn from NumPy, so the JAX and
+PyTorch policies with one seed return the same chunk. The key seeds independent streams
+(NumPy `SeedSequence` spawn keys): the future noise, one stream per candidate's action noise,
+the RCS times and noise, the ACVS / LAR seed. No draw depends on N: candidate 0 of N
+proposals has the plain (N = 1) sample's noises bit for bit, and every N scores with the
+same RCS re-noising.
+
+The record of a decision (`ActionChunk.record`), besides timings and clocks:
+
+| key | content |
+|---|---|
+| `branch` | "sample" (N = 1, no ACVS), "rcs" (the RCS pick) or "lar" (ACVS + LAR ran) |
+| `candidates` | [N, H_a, 37] the proposals in model units (normalised unified vectors) |
+| `candidate_actions` | [N, H_a, D_robot] the proposals in robot units: what each would execute |
+| `scores`, `best` | S_RCS [N] (None without RCS) and the RCS pick argmax S_RCS before LAR (0 without scores) |
+| `J`, `rewards`, `chosen_rollout` | on "lar": ACVS J [N], predicted rewards [N, H_a], argmax J |
+| `lar_actions` | on "lar": the LAR chunk [H_a, D_robot] in robot units (the chunk returned) |
+| `unified_actions` | [H_a, 37] the returned chunk, un-normalised unified vector |
 
 γ: `calibrate_gamma(heldout_shards, quantile)` runs steps 3–4 on held-out windows (normalised
 with the checkpoint's statistics) and sets γ to the `quantile` of their best S_RCS
@@ -42,7 +60,7 @@ import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -72,7 +90,7 @@ from tau0_jax.policy.spec import (
 )
 from tau0_jax.policy.streaming import FrameClock, LatentStream, prepare_image
 
-__all__ = ["PolicyError", "UnknownCameraError", "UnknownEmbodimentError", "VAMPolicy"]
+__all__ = ["Noises", "PolicyError", "UnknownCameraError", "UnknownEmbodimentError", "VAMPolicy"]
 
 
 class PolicyError(ValueError):
@@ -81,6 +99,24 @@ class PolicyError(ValueError):
 
 class UnknownCameraError(PolicyError):
     """A camera (or camera set) the checkpoint did not train on."""
+
+
+class Noises(NamedTuple):
+    """The random numbers of one decision (`VAMPolicy.noises`)."""
+
+    action: np.ndarray  # [N, H_a, A]: candidate i's initial action noise (stream ACTION, i)
+    future: np.ndarray  # [H_v, h, V·w, z]: the pure-noise future of the video pass
+    u: np.ndarray  # [K]: the RCS re-noising times
+    eps: np.ndarray  # [K, H_a, A]: the RCS re-noising noise, shared by the candidates
+    seed: int  # the ACVS rollouts' key (seed) and the LAR query's (seed + 1)
+
+
+# a decision's independent noise streams (NumPy SeedSequence spawn keys (stream, index))
+_FUTURE, _ACTION, _RCS, _ROLLOUT = range(4)
+
+
+def _stream(key: Sequence[int], stream: int, index: int = 0) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(k) for k in key], spawn_key=(stream, index)))
 
 
 def _timed(timings: dict, name: str, fn, *args, **kwargs):
@@ -396,10 +432,15 @@ class VAMPolicy:
             idx,
         )
 
-    def _noises(self, rng: np.random.Generator, shape: tuple[int, ...]):
+    def noises(self, key: Sequence[int]) -> Noises:
+        """The noises of the decision with `key` (module docstring): a decision's key is
+        (seed, episode, decision), a γ-calibration window's (seed, window)."""
         N, K, H, A = self.ttc.num_candidates, self.ttc.rcs_times, self.action_horizon, self.action_dim
-        action_noise = rng.standard_normal((N, H, A)).astype(np.float32)
-        future_noise = rng.standard_normal((self.spec.geometry.future_frames,) + shape).astype(np.float32)
+        h, w, z = self.spec.latent_shape
+        future_shape = (self.spec.geometry.future_frames, h, len(self.spec.views) * w, z)
+        future = _stream(key, _FUTURE).standard_normal(future_shape).astype(np.float32)
+        action = np.stack([_stream(key, _ACTION, i).standard_normal((H, A)) for i in range(N)]).astype(np.float32)
+        rng = _stream(key, _RCS)
         k = np.arange(K)
         grid = self.ttc.rcs_grid
         if grid == "stratified":
@@ -412,15 +453,20 @@ class VAMPolicy:
             raise PolicyError(f"TTCConfig.rcs_grid {grid!r} is not one of {rcs.GRIDS}")
         u = np.asarray(rcs.time_quantile(q.astype(np.float32), self.time_cfg), np.float32)
         eps = rng.standard_normal((K, H, A)).astype(np.float32)
-        return action_noise, future_noise, u, eps, int(rng.integers(2**31))
+        return Noises(action, future, u, eps, int(_stream(key, _ROLLOUT).integers(2**31)))
 
-    def _propose_and_score(self, inp: Inputs, rng: np.random.Generator, timings: dict):
-        action_noise, future_noise, u, eps, seed = self._noises(rng, inp.context_latents.shape[1:])
-        candidates, cache = _timed(timings, "sample", self.backend.propose, inp, action_noise, future_noise)
+    def _propose_and_score(self, inp: Inputs, noises: Noises, timings: dict):
+        candidates, cache = _timed(timings, "sample", self.backend.propose, inp, noises.action, noises.future)
         scores = None
         if self.ttc.num_candidates > 1 or self.has_acvs:
-            scores = _timed(timings, "rcs", self.backend.score, cache, inp, candidates, u, eps)
-        return candidates, scores, seed
+            scores = _timed(timings, "rcs", self.backend.score, cache, inp, candidates, noises.u, noises.eps)
+        return candidates, scores
+
+    def _to_robot(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Model-unit chunks [..., H_a, 37] -> (un-normalised unified [..., H_a, 37] float32, zero off
+        the embodiment's dims; the robot's own actions [..., H_a, D_robot])."""
+        unified = np.where(self.robot.mask > 0, canvas.unnormalize(chunk, *self.action_norm), 0.0).astype(np.float32)
+        return unified, self.robot.unpack_actions(unified)
 
     def infer(self, obs: Observation) -> ActionChunk:
         """One decision (module docstring): the chunk [H_a, D_robot] in the robot's action space."""
@@ -429,21 +475,23 @@ class VAMPolicy:
         self.observe(obs)
         timings = dict(self._observe_s)
         inp, idx = _timed(timings, "context", self._inputs, obs)
-        rng = np.random.default_rng([self.seed, self.episode, self.decision])
-        candidates, scores, seed = self._propose_and_score(inp, rng, timings)
+        noises = self.noises((self.seed, self.episode, self.decision))
+        candidates, scores = self._propose_and_score(inp, noises, timings)
         best = 0 if scores is None else int(np.argmax(scores))
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}
         if self.has_acvs and scores is not None and float(scores[best]) < float(self.ttc.gamma):
             assert isinstance(self.backend, JaxBackend)
-            futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, seed)
+            futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)
             j = int(np.argmax(values))
-            chosen = _timed(timings, "lar", self.backend.rectify, inp, futures[j], seed + 1)
+            chosen = _timed(timings, "lar", self.backend.rectify, inp, futures[j], noises.seed + 1)
             branch = "lar"
             record.update(J=values, rewards=rewards, chosen_rollout=j)
         t_out = time.perf_counter()
-        unified = np.where(self.robot.mask > 0, canvas.unnormalize(chosen, *self.action_norm), 0.0)
-        actions = self.robot.unpack_actions(unified)
+        unified, actions = self._to_robot(chosen)
+        _, candidate_actions = self._to_robot(candidates)
+        if branch == "lar":
+            record["lar_actions"] = actions
         timings["output"] = time.perf_counter() - t_out
         timings["total"] = time.perf_counter() - t0
         current = idx[-1]
@@ -454,7 +502,8 @@ class VAMPolicy:
             best=best,
             gamma=float(self.ttc.gamma),
             candidates=candidates,
-            unified_actions=unified.astype(np.float32),
+            candidate_actions=candidate_actions,
+            unified_actions=unified,
             timings=timings,
             backend=self.backend.name,
             episode=self.episode,
@@ -508,7 +557,7 @@ class VAMPolicy:
                     view_mask=s["view_mask"],
                     action_mask=action_mask,
                 )
-                _, scores = self._propose_and_score_always(inp, np.random.default_rng([seed, i]))
+                _, scores = self._propose_and_score_always(inp, self.noises((seed, i)))
                 best.append(float(np.max(scores)))
         if not best:
             raise PolicyError(f"{list(shard_dirs)}: no action-supervised window of {self.embodiment} to calibrate on")
@@ -525,10 +574,9 @@ class VAMPolicy:
         }
         return gamma, np.array(best)
 
-    def _propose_and_score_always(self, inp: Inputs, rng: np.random.Generator):
-        action_noise, future_noise, u, eps, _ = self._noises(rng, inp.context_latents.shape[1:])
-        candidates, cache = self.backend.propose(inp, action_noise, future_noise)
-        return candidates, self.backend.score(cache, inp, candidates, u, eps)
+    def _propose_and_score_always(self, inp: Inputs, noises: Noises):
+        candidates, cache = self.backend.propose(inp, noises.action, noises.future)
+        return candidates, self.backend.score(cache, inp, candidates, noises.u, noises.eps)
 
 
 def _shard_dirs(run: str | Path) -> list[str]:

@@ -20,6 +20,17 @@ compiling variant's first decision and one for every decision that compiled, wit
 For policies whose decisions record a TTC branch (`VAMPolicy`): γ, how it was set
 (`gamma_calibration`) and the fraction of decisions that took the LAR branch.
 
+`oracle=True` (`tau0 eval --oracle`, tau0_jax.sim.oracle): at every decision of a policy
+that records its candidates (the VAM variants), before it executes, every candidate chunk is
+tried from a snapshot of the simulator for the same `execute` steps without rendering, its
+true outcome recorded, and the simulator restored; the `vam-oracle` row then executes the
+best proposal. Recorded per decision (episode detail `oracle`) and summarised per variant
+(`oracle`: outcome ties, Spearman and top-1 agreement of S_RCS and ACVS J with the outcome,
+regret, the LAR chunk against the proposals, the gate's AUROC, proposal diversity).
+
+With a `vam` row, every other row gets the exact McNemar test against it (`mcnemar_vs_vam`:
+episodes paired by task and layout seed), per task and overall.
+
 Variants that do not look (`needs_images = False`: random, scripted experts) are never
 rendered for their decisions; the contact sheet renders the first episode of each task
 on the video clock for every variant (`sheets=False` skips it, and it is skipped with a
@@ -28,7 +39,8 @@ note when no OpenGL context opens).
 Outputs in `out`:
 - `results.json`: settings, per variant: execute / horizon, per task and overall success
   rate with its 95 % Wilson interval, mean time to success, warm latency mean / p95, compile,
-  γ and branch counts (`ttc`); every episode;
+  γ and branch counts (`ttc`), the McNemar test against `vam` and the oracle diagnostics
+  when run; every episode (with `oracle=True` every decision's candidate outcomes);
 - `results.md`: the same as tables;
 - `success.png`: success rate per task and variant with the Wilson intervals;
 - `sheet-<variant>.png`: one row per task (its first episode, first camera view), frames
@@ -37,6 +49,7 @@ Outputs in `out`:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import Counter
@@ -59,13 +72,15 @@ from tau0_jax.sim.metaworld_env import (
     parse_cameras,
     rendering_available,
 )
+from tau0_jax.sim.oracle import LARGE_REGRET, Oracle, diagnostics
 from tau0_jax.sim.rollout import execute_of, run_episode
-from tau0_jax.sim.stats import wilson_interval
+from tau0_jax.sim.stats import mcnemar_exact, wilson_interval
 
 __all__ = ["EVAL_SEED", "evaluate", "markdown", "plot_success", "summary", "wilson_interval", "write_report"]
 
 EVAL_SEED = 10_000
 SHEET_FRAMES = 8
+BASELINE = "vam"  # the row every other is tested against (McNemar)
 
 
 def _latency(values: list[float]) -> dict[str, float | int | None]:
@@ -166,6 +181,19 @@ def _rate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _mcnemar(per: dict[str, dict[str, list[dict[str, Any]]]], name: str, tasks: list[str]) -> dict[str, Any]:
+    """The exact McNemar test of `name` against BASELINE, episodes paired by (task, layout seed):
+    b10 counts the pairs only `name` succeeded on, b01 those only BASELINE did."""
+
+    def test(task_list: list[str]) -> dict[str, Any]:
+        a = {(t, e["seed"]): e["success"] for t in task_list for e in per[name][t]}
+        b = {(t, e["seed"]): e["success"] for t in task_list for e in per[BASELINE][t]}
+        pairs = sorted(a.keys() & b.keys())
+        return dataclasses.asdict(mcnemar_exact([a[k] for k in pairs], [b[k] for k in pairs]))
+
+    return {"against": BASELINE, "overall": test(tasks), "tasks": {t: test([t]) for t in tasks}}
+
+
 def evaluate(
     policies: dict[str, Any],
     tasks: list[str],
@@ -182,9 +210,11 @@ def evaluate(
     sheets: bool = True,
     progress: bool | None = None,
     log: Callable[[str], None] | None = None,
+    oracle: bool = False,
 ) -> dict[str, Any]:
     """Run every variant on every task (module docstring); write the report when `out` is set.
-    `log` receives the progress lines (default: printed above the progress bar)."""
+    `log` receives the progress lines (default: printed above the progress bar). `oracle`:
+    try every candidate of every decision first (tau0_jax.sim.oracle)."""
     # tqdm draws the progress bar only; loaded with the command that shows it
     from tqdm.auto import tqdm
 
@@ -193,6 +223,9 @@ def evaluate(
             f"evaluate needs variants, tasks and episodes >= 1 (got {list(policies)}, {tasks}, {episodes})"
         )
     check_tasks(tasks)
+    choosing = [n for n, p in policies.items() if getattr(p, "choose_by_oracle", False)]
+    if choosing and not oracle:
+        raise ValueError(f"variants {choosing} execute the oracle's choice: evaluate with oracle=True (--oracle)")
     cams = parse_cameras(cameras)
     can_render, render_note = rendering_available()
     sheets = sheets and can_render
@@ -229,7 +262,10 @@ def evaluate(
                             if first:
                                 say(f"eval: {name}: first decision ({task}): compiling its programs not compiled yet …")
                             notes = _compile_notes(say, name, f"{task} episode {i}", first)
-                        rec = run_episode(sim, policy, seed + i, execute=execute, video_views=views, on_decision=notes)
+                        trial = Oracle(choose=name in choosing) if oracle else None
+                        rec = run_episode(
+                            sim, policy, seed + i, execute=execute, video_views=views, on_decision=notes, oracle=trial
+                        )
                         decisions[name].extend(rec.decisions)
                         if views:
                             sheet_frames[name][task] = rec.frames[first_view]
@@ -238,22 +274,21 @@ def evaluate(
                             for key, val in (d["record"].get("timings") or {}).items():
                                 if isinstance(val, (int, float)):
                                     timings.setdefault(key, []).append(float(val))
-                        per[name][task].append(
-                            {
-                                "episode": i,
-                                "seed": seed + i,
-                                "success": rec.success,
-                                "steps": rec.steps,
-                                "success_step": rec.success_step,
-                                "time_to_success_s": None
-                                if rec.success_step is None
-                                else rec.success_step / control_hz,
-                                "decisions": len(rec.decisions),
-                                "latency_s": [d["latency_s"] for d in rec.decisions],
-                                "compiled": [d["compiled"] for d in rec.decisions],
-                                "timings": timings,
-                            }
-                        )
+                        detail: dict[str, Any] = {
+                            "episode": i,
+                            "seed": seed + i,
+                            "success": rec.success,
+                            "steps": rec.steps,
+                            "success_step": rec.success_step,
+                            "time_to_success_s": None if rec.success_step is None else rec.success_step / control_hz,
+                            "decisions": len(rec.decisions),
+                            "latency_s": [d["latency_s"] for d in rec.decisions],
+                            "compiled": [d["compiled"] for d in rec.decisions],
+                            "timings": timings,
+                        }
+                        if oracle:  # every decision's candidates and their outcomes
+                            detail["oracle"] = [d["oracle"].to_json() for d in rec.decisions if "oracle" in d]
+                        per[name][task].append(detail)
                         bar.update(1)
                         bar.set_postfix_str(f"{task} {name} {'ok' if rec.success else 'fail'}")
     finally:
@@ -271,6 +306,7 @@ def evaluate(
             "cameras": cams,
             "image_size": image_size,
             "sheets": "written" if sheets else f"skipped ({render_note if not can_render else 'sheets=False'})",
+            "oracle": oracle,
         },
         "variants": {},
         "seconds": round(time.perf_counter() - t_start, 1),
@@ -293,6 +329,8 @@ def evaluate(
             "compile": _compile(decisions[name]),
             "timings": {k: _latency(v) for k, v in sorted(warm_timings.items())},
             "ttc": _ttc(policy, [d["record"] for d in decisions[name]]),
+            "mcnemar_vs_vam": _mcnemar(per, name, tasks) if BASELINE in policies and name != BASELINE else None,
+            "oracle": diagnostics([d["oracle"] for d in decisions[name] if "oracle" in d]) if oracle else None,
             "tasks": {t: {**_rate(per[name][t]), "episodes_detail": per[name][t]} for t in tasks},
         }
     if out is not None:
@@ -334,9 +372,71 @@ def _calibration_line(name: str, ttc: dict[str, Any] | None) -> str | None:
     )
 
 
+def _mcnemar_cell(test: dict[str, Any] | None, task: str | None) -> str:
+    """A variant's McNemar test against BASELINE on one task (None: overall), as "p (b10:b01)"."""
+    if test is None:
+        return "—"
+    t = test["overall"] if task is None else test["tasks"][task]
+    return f"{t['p_value']:.3g} ({t['b10']}:{t['b01']})"
+
+
+def _oracle_row(name: str, o: dict[str, Any]) -> str:
+    def rank(r: dict[str, Any] | None) -> list[str]:
+        if r is None:
+            return ["—", "—"]
+        return [_fmt(r["spearman"]), f"{_fmt(r['top1'])} ({_fmt(r['top1_chance'])})"]
+
+    reg, lar, gate, lr, div = o["regret"], o["lar"], o["gate"], o["long_run"], o["diversity"]
+    cells = [
+        name,
+        str(o["decisions"]),
+        str(o["proposals"]),
+        f"{o['distinct']['decisions']} ({_fmt(o['distinct']['share'], 100, 0)} %)",
+        *rank(o["rcs"]),
+        *rank(o["acvs"]),
+        _fmt(reg["mean"]),
+        f"{reg['large']} ({_fmt(reg['large_share'], 100, 0)} %)",
+        "—" if lar is None else f"{_fmt(lar['minus_best'])} / {_fmt(lar['minus_mean'])}",
+        "—" if gate is None else _fmt(gate["auroc"]),
+        "—" if gate is None else f"{_fmt(gate['lar_rate'], 100, 0)} %",
+        f"{_fmt(lr['chosen'], 100, 0)} % / {_fmt(lr['best'], 100, 0)} %",
+        f"{_fmt(div['within_rms'], digits=3)} / {_fmt(div['across_rms'], digits=3)}",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _oracle_table(variants: dict[str, Any]) -> list[str]:
+    rows = [_oracle_row(name, v["oracle"]) for name, v in variants.items() if v.get("oracle")]
+    if not rows:
+        return []
+    return [
+        "",
+        'Oracle (every candidate tried from a snapshot, docs/inference.md "The per-decision oracle"):',
+        "",
+        (
+            "| variant | decisions | N | outcomes differ | ρ(S_RCS) | top-1 S_RCS (chance) | ρ(J) | top-1 J (chance) |"
+            " regret mean | large regret | LAR − best / − mean | gate AUROC | LAR rate | long-run chosen / best |"
+            " diversity within / across |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        (
+            "Outcome of a chunk: (success within its executed steps, max dense reward) ranked lexicographically;"
+            " value = max reward + 10 · success. ρ and top-1: within a decision, over the decisions whose"
+            " proposals' outcomes differ (chance: share of best proposals). Regret: value of the best proposal"
+            f" minus the chosen chunk's; large: ≥ {LARGE_REGRET:g}. Gate AUROC: −max S_RCS against a large regret of"
+            " the RCS pick. Long-run: the chunk succeeded or the scripted expert finishes the episode after it."
+            " Diversity: RMS between a decision's proposals (Meta-World action units) / between proposals of"
+            " different decisions of the same task."
+        ),
+    ]
+
+
 def markdown(results: dict[str, Any]) -> str:
     s = results["settings"]
     variants = results["variants"]
+    tested = any(v.get("mcnemar_vs_vam") for v in variants.values())
     own = [n for n, v in variants.items() if v["replans_every_step"]]
     replan_note = f" ({', '.join(own)}: every step, see below)" if own else ""
     lines = [
@@ -349,15 +449,20 @@ def markdown(results: dict[str, Any]) -> str:
             f" {s['cameras']} at {s['image_size']}×{s['image_size']}."
         ),
         "",
-        "| variant | task | success | 95 % CI (Wilson) | mean time to success [s] |",
-        "|---|---|---|---|---|",
+        "| variant | task | success | 95 % CI (Wilson) |"
+        + (f" McNemar p vs {BASELINE} (b10:b01) |" if tested else "")
+        + " mean time to success [s] |",
+        "|---|---|---|---|" + ("---|" if tested else "") + "---|",
     ]
     for name, v in variants.items():
-        for task, r in list(v["tasks"].items()) + [("**all**", v["overall"])]:
+        test = v.get("mcnemar_vs_vam")
+        for task, r in [*v["tasks"].items(), (None, v["overall"])]:
             lo, hi = r["ci95"]
+            p = f" {_mcnemar_cell(test, task)} |" if tested else ""
+            rate = f"{r['successes']}/{r['episodes']} ({_fmt(r['success_rate'], 100, 0)} %)"
             lines.append(
-                f"| {name} | {task} | {r['successes']}/{r['episodes']} ({_fmt(r['success_rate'], 100, 0)} %) |"
-                f" [{100 * lo:.0f} %, {100 * hi:.0f} %] | {_fmt(r['mean_time_to_success_s'])} |"
+                f"| {name} | {task or '**all**'} | {rate} | [{100 * lo:.0f} %, {100 * hi:.0f} %] |{p}"
+                f" {_fmt(r['mean_time_to_success_s'])} |"
             )
     lines += [
         "",
@@ -384,10 +489,16 @@ def markdown(results: dict[str, Any]) -> str:
             f"Privileged rows ({', '.join(own)}) replan every step (execute 1) whatever the other rows execute:"
             " their chunk look-ahead holds the objects still."
         )
+    if tested:
+        notes.append(
+            f"McNemar: the exact two-sided test of each row against {BASELINE} on the same episodes (paired by task"
+            f" and layout seed); b10 = episodes only the row succeeded on, b01 = only {BASELINE}."
+        )
     notes += [line for name, v in variants.items() if (line := _calibration_line(name, v["ttc"]))]
     notes.append(f"Contact sheets: {s['sheets']}. Wall time {results['seconds']} s.")
     for note in notes:
         lines += ["", note]
+    lines += _oracle_table(variants)
     lines.append("")
     return "\n".join(lines)
 
@@ -415,6 +526,18 @@ def summary(results: dict[str, Any]) -> list[str]:
                 else _gamma(ttc)
             )
             lines.append(f"eval: {name}: γ = {gamma}; LAR branch on {_lar(ttc)} of the decisions")
+        o = v.get("oracle")
+        if o:
+            rcs = o["rcs"] or {}
+            lines.append(
+                f"eval: {name}: oracle: outcomes differ in {o['distinct']['decisions']}/{o['decisions']} decisions;"
+                f" regret mean {_fmt(o['regret']['mean'])}, large {o['regret']['large']};"
+                f" top-1 S_RCS {_fmt(rcs.get('top1'))} (chance {_fmt(rcs.get('top1_chance'))})"
+            )
+        test = v.get("mcnemar_vs_vam")
+        if test:
+            t = test["overall"]
+            lines.append(f"eval: {name}: McNemar against {BASELINE}: p = {t['p_value']:.3g} ({t['b10']}:{t['b01']})")
     return lines
 
 

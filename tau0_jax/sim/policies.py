@@ -9,6 +9,7 @@ the one factory `tau0 eval` builds its variants with.
 | `vam` | `VAMPolicy`: plain action-only sampling (N = 1) | yes | `--vam-checkpoint` |
 | `vam-rcs` | best of N by RCS | yes | `--num-candidates` |
 | `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `--acvs-checkpoint`, `--heldout-shards`, `--gamma-quantile` |
+| `vam-oracle` | `OracleChoice`: the best of N proposals by true outcome | yes | `--oracle` (sim.oracle); privileged |
 
 "Privileged state": the expert reads the simulator's full observation (object and goal
 positions), not the `Observation` it is handed.
@@ -58,6 +59,7 @@ __all__ = [
     "BASELINES",
     "PERTURBATIONS",
     "VAM_VARIANTS",
+    "OracleChoice",
     "PerturbedExpert",
     "RandomPolicy",
     "ScriptedExpert",
@@ -212,6 +214,22 @@ class PerturbedExpert(ScriptedExpert):
         }
 
 
+class OracleChoice:
+    """`vam-oracle`: a VAM policy whose chunk the evaluation's oracle replaces by the best of its
+    N proposals by true outcome (`tau0_jax.sim.oracle`, `tau0 eval --oracle`): the ceiling of
+    any selection rule among the proposals. Everything else is the wrapped policy's."""
+
+    choose_by_oracle = True  # tau0_jax.sim.evaluate runs its decisions through Oracle(choose=True)
+
+    def __init__(self, policy: Any):
+        self.policy = policy
+
+    def __getattr__(self, name: str) -> Any:  # reset, infer, observe, horizon, needs_images, ...: the policy's
+        if name == "policy":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
+        return getattr(self.policy, name)
+
+
 BASELINES = ("expert", "random", "perturbed")
 # the trained-VAM variants: name -> (candidates N or None for --num-candidates, ACVS + LAR)
 VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
@@ -220,6 +238,7 @@ VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam-acg": (1, False),  # one sample, action coherence guidance
     "vam-rcs": (None, False),  # best of N proposals by RCS
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
+    "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, --oracle)
 }
 DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
 
@@ -246,7 +265,7 @@ def make_policy(name: str, args: Any = None):
     `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as they need them,
     `num_candidates`, `acvs_checkpoint`, `heldout_shards` and `gamma_quantile` (γ is
     calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`), and the guidance flags
-    (`guidance_of`)."""
+    (`guidance_of`). `vam-oracle` is the `vam-rcs` policy in an `OracleChoice`."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -280,4 +299,4 @@ def _vam_policy(name: str, args: Any, seed: int):
     if lar:
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
-    return pol
+    return OracleChoice(pol) if name == "vam-oracle" else pol

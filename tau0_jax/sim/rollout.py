@@ -15,7 +15,11 @@ shard build encoded every frame of the demonstrations).
 Each decision is recorded with its latency (wall time of `policy.infer`) and the number of
 JIT programs the policy compiled during it (`policy.api.compiled_programs`; 0 for policies
 that compile nothing), so that compilation can be reported apart from warm decisions.
-`on_decision(entry)` is called with each decision's entry as soon as it is made.
+`oracle(sim, entry, actions, execute)` (tau0_jax.sim.oracle.Oracle) is called at each
+decision before any of its actions runs: it may step the simulator but must leave it as it
+found it (snapshot / restore), may add to the entry, and returns the actions to execute.
+`on_decision(entry)` is called with each decision's entry as soon as it is made (after the
+oracle).
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class EpisodeRecord:
     decisions: list[dict[str, Any]]  # per decision: t, latency_s, compiled (programs), record
     frames: dict[str, list[np.ndarray]]  # view -> frames at frame_steps
     frame_steps: list[int]
+    rewards: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # [T]: the reward of a_t
 
     @property
     def steps(self) -> int:
@@ -77,6 +82,7 @@ def run_episode(
     stop: Callable[[int, int | None], bool] = stop_at_success,
     video_views: tuple[str, ...] = (),
     on_decision: Callable[[dict[str, Any]], None] | None = None,
+    oracle: Callable[[MetaWorldSim, dict[str, Any], np.ndarray, int], np.ndarray] | None = None,
 ) -> EpisodeRecord:
     """Run one episode on the layout of `seed` (module docstring)."""
     execute = execute_of(policy, execute)
@@ -87,7 +93,7 @@ def run_episode(
         policy.attach(sim)
     policy.reset(sim.instruction)
     looks = bool(getattr(policy, "needs_images", True))
-    states, actions, env_actions = [step.state], [], []
+    states, actions, env_actions, rewards = [step.state], [], [], []
     frames: dict[str, list[np.ndarray]] = {v: [] for v in video_views}
     frame_steps: list[int] = []
     decisions: list[dict[str, Any]] = []
@@ -123,6 +129,8 @@ def run_episode(
         if acts.ndim != 2 or acts.shape[1] != 4 or acts.shape[0] < 1:
             raise ValueError(f"policy {type(policy).__name__} returned actions of shape {acts.shape}, expected [H, 4]")
         decisions.append({"t": t, "latency_s": latency, "compiled": compiled, "record": chunk.record})
+        if oracle is not None:
+            acts = np.asarray(oracle(sim, decisions[-1], acts, execute), np.float32)
         if on_decision is not None:
             on_decision(decisions[-1])
         run = acts[:execute]
@@ -131,6 +139,7 @@ def run_episode(
             t = step.t
             actions.append(a)
             env_actions.append(step.env_action)
+            rewards.append(step.reward)
             states.append(step.state)
             if success_step is None and step.success:
                 success_step = t
@@ -156,4 +165,5 @@ def run_episode(
         decisions=decisions,
         frames=frames,
         frame_steps=frame_steps,
+        rewards=np.asarray(rewards, np.float64),
     )

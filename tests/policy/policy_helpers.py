@@ -49,8 +49,11 @@ def make_shards(directory, encoder_spec: str, encoder, n_robot: int = 2, n_failu
     return directory
 
 
-def experiment(kind: str, shard_dir, run_dir, memory_frames: int | None = None):
-    """vam_tiny_demo / acvs_tiny_demo on the test shards (2 views of 4x4 latents, 30 Hz / 20 fps)."""
+def experiment(
+    kind: str, shard_dir, run_dir, memory_frames: int | None = None, control_steps_per_frame: float | None = None
+):
+    """vam_tiny_demo / acvs_tiny_demo on the test shards (2 views of 4x4 latents, 30 Hz / 20 fps).
+    `control_steps_per_frame` another clock (a VAM only): Meta-World's 2 gives H_a = 2 x 4 x 2 = 16."""
     # experiments/ is a package at the repo root (on sys.path under pytest's rootdir)
     from experiments.acvs_tiny_demo import config as acvs_config
     from experiments.vam_tiny_demo import config as vam_config
@@ -65,6 +68,15 @@ def experiment(kind: str, shard_dir, run_dir, memory_frames: int | None = None):
             model=dataclasses.replace(cfg.model, memory_frames=memory_frames),
             data=dataclasses.replace(data, geometry=dataclasses.replace(data.geometry, memory_frames=memory_frames)),
         )
+    if control_steps_per_frame is not None:
+        assert kind == "vam" and isinstance(cfg.model, configs.VAMConfig)
+        horizon = round(cfg.model.future_frames * data.geometry.frames_per_latent * control_steps_per_frame)
+        geometry = dataclasses.replace(
+            data.geometry, action_horizon=horizon, control_steps_per_frame=control_steps_per_frame
+        )
+        model = dataclasses.replace(cfg.model, action=dataclasses.replace(cfg.model.action, horizon=horizon))
+        cfg = dataclasses.replace(cfg, model=model)
+        data = dataclasses.replace(data, geometry=geometry)
     return dataclasses.replace(
         cfg,
         data=dataclasses.replace(data, shard_dirs=(str(shard_dir),), num_workers=0),
@@ -73,10 +85,17 @@ def experiment(kind: str, shard_dir, run_dir, memory_frames: int | None = None):
     )
 
 
-def write_run(kind: str, shard_dir, run_dir, seed: int, memory_frames: int | None = None):
+def write_run(
+    kind: str,
+    shard_dir,
+    run_dir,
+    seed: int,
+    memory_frames: int | None = None,
+    control_steps_per_frame: float | None = None,
+):
     """A one-checkpoint run of random-init (zero leaves filled) params with the config and
     stats items `tau0 train` writes for a loader run."""
-    cfg = experiment(kind, shard_dir, run_dir, memory_frames)
+    cfg = experiment(kind, shard_dir, run_dir, memory_frames, control_steps_per_frame)
     task = registry.trainable(kind)
     params = random_params(task, cfg.model, seed)
     assert isinstance(cfg.data, LoaderConfig)

@@ -44,8 +44,10 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
         assert r["chosen_rollout"] == int(np.argmax(r["J"]))
         assert r["timings"]["acvs"] > 0 and r["timings"]["lar"] > 0
         assert c.actions.shape == (12, 3) and np.isfinite(c.actions).all()
-        # LAR re-samples the chunk: it is none of the proposals
+        # LAR re-samples the chunk: it is none of the proposals; recorded in robot units beside them
         assert not any(np.allclose(r["unified_actions"], cand) for cand in r["candidates"])
+        np.testing.assert_array_equal(r["lar_actions"], c.actions)
+        assert r["candidate_actions"].shape == (2, 12, 3) and r["best"] == int(np.argmax(r["scores"]))
     assert chunks[0].record["context_latents"] == [0, 0, 0]  # the first latent fills ACVS's memory too
     assert chunks[1].record["context_latents"] == [0, 1, 2]
     assert chunks[2].record["context_latents"] == [2, 3, 4]

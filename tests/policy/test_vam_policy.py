@@ -10,6 +10,7 @@ import json
 import jax
 import numpy as np
 import pytest
+from numerics import assert_fp32_close
 from policy_helpers import observations
 
 from tau0_jax.configs import GuidanceConfig, TTCConfig
@@ -79,6 +80,9 @@ def test_infer_on_the_mesh(jax_policy, jax_chunks, episode):
         cand = r["candidates"][r["best"]]
         np.testing.assert_allclose(r["unified_actions"][:, ROBOT.mask > 0], (cand * scale + shift)[:, ROBOT.mask > 0])
         np.testing.assert_array_equal(c.actions, ROBOT.unpack_actions(r["unified_actions"]))
+        # every proposal in robot units, the chosen one exactly what is returned; no LAR chunk
+        assert r["candidate_actions"].shape == (2, H_A, ROBOT.dim) and "lar_actions" not in r
+        np.testing.assert_array_equal(r["candidate_actions"][r["best"]], c.actions)
     r0 = jax_chunks[0].record
     assert r0["context_latents"] == [0, 0] and r0["episode_start_padding"]  # n_context 2: latent 0 twice
     assert jax_chunks[1].record["context_latents"] == [1, 2] and not jax_chunks[1].record["episode_start_padding"]
@@ -105,6 +109,44 @@ def test_compiled_once_and_reproducible(jax_policy, jax_chunks, episode):
         seed=3,
     )
     np.testing.assert_array_equal(run_episode(twin, episode)[2].actions, jax_chunks[2].actions)
+
+
+def test_candidate_0_is_the_plain_sample(jax_policy, jax_chunks, episode):
+    """The noise order: every noise stream of a decision is its own (future, candidate i, RCS,
+    ACVS/LAR), so candidate 0 of N = 4 has the plain (N = 1) sample's noises bit for bit and
+    its chunk is the plain chunk (to float32 reassociation: the batch shape differs)."""
+    p = jax_policy
+
+    def twin(n: int) -> VAMPolicy:
+        return VAMPolicy(
+            p.spec,
+            p.backend,
+            p.stream.encoder,
+            p.texts,
+            vam_n_context=2,
+            action_horizon=H_A,
+            action_dim=37,
+            time_cfg=p.time_cfg,
+            ttc=dataclasses.replace(TTC, num_candidates=n),
+            seed=3,
+        )
+
+    plain, four = twin(1), twin(4)
+    for key in [(3, 0, 0), (3, 1, 2), (0, 5)]:
+        a, b = plain.noises(key), four.noises(key)
+        assert a.action.shape == (1, H_A, 37) and b.action.shape == (4, H_A, 37)
+        np.testing.assert_array_equal(b.action[0], a.action[0])
+        for got, want in zip(b[1:4], a[1:4]):  # future, RCS times and noise
+            np.testing.assert_array_equal(got, want)
+        assert b.seed == a.seed
+    assert not np.array_equal(plain.noises((3, 0, 1)).action, plain.noises((3, 0, 0)).action)
+    c1, c4 = (run_episode(x, episode, decisions=1)[0] for x in (plain, four))
+    assert c1.record["branch"] == "sample" and c4.record["branch"] == "rcs"
+    depth = 64 * 2 * 4  # the widest contraction (video FFN 64) x 2 layers x 4 sampler steps
+    for got in (c4.record["candidates"][0], jax_chunks[0].record["candidates"][0]):  # N = 4 and the module's N = 2
+        assert_fp32_close(got, c1.record["candidates"][0], depth=depth)
+    assert_fp32_close(c4.record["candidate_actions"][0], c1.actions, depth=depth)
+    assert np.abs(c4.record["candidates"][1] - c1.record["candidates"][0]).max() > 1e-2  # another noise
 
 
 def test_export_policy_matches_jax(jax_chunks, export_dir, episode):
