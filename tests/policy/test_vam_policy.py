@@ -226,7 +226,7 @@ def test_any_image_size_is_resized_as_the_build_did(jax_policy, episode):
     assert chunk.actions.shape == (H_A, 3) and np.isfinite(chunk.actions).all()
 
 
-def test_gamma_calibration_is_recorded(jax_policy, shard_dir):
+def test_gamma_calibration_is_recorded(jax_policy, shard_dir, episode):
     """calibrate_gamma says how γ was set (a twin of the module's policy: same compiled programs)."""
     p = jax_policy
     twin = VAMPolicy(
@@ -242,6 +242,9 @@ def test_gamma_calibration_is_recorded(jax_policy, shard_dir):
         seed=3,
     )
     assert twin.gamma_calibration is None and twin.horizon == H_A
+    # one decision just before: jit's caches are process-wide and bounded, so what earlier
+    # modules of this worker compiled must not decide what this one finds compiled
+    run_episode(twin, episode, decisions=1)
     n = twin.compiled_programs()
     gamma, best = twin.calibrate_gamma([shard_dir], quantile=0.25, num_windows=3, seed=1)
     assert twin.compiled_programs() == n  # the decision's programs serve the held-out windows
