@@ -106,9 +106,12 @@ def _group(nodeid: str) -> str:
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups off the markers
 def pytest_collection_modifyitems(config, items):
     known = json.loads(DURATIONS_FILE.read_text()) if DURATIONS_FILE.exists() else {}
+    # `-m "not slow"` deselects after this hook: the slow tests' time must not rank their groups
+    skips_slow = "not slow" in (config.option.markexpr or "")
     cost: dict[str, float] = {}
     for item in items:
-        cost[_group(item.nodeid)] = cost.get(_group(item.nodeid), 0.0) + known.get(item.nodeid, 1.0)
+        seconds = 0.0 if skips_slow and item.get_closest_marker("slow") else known.get(item.nodeid, 1.0)
+        cost[_group(item.nodeid)] = cost.get(_group(item.nodeid), 0.0) + seconds
     first_seen = {g: i for i, g in reversed(list(enumerate(_group(it.nodeid) for it in items)))}
     items.sort(key=lambda it: (-cost[_group(it.nodeid)], first_seen[_group(it.nodeid)]))  # stable within a group
     for item in items:
