@@ -42,10 +42,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from metaworld.policies import ENV_POLICY_MAP
 
 from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.sim.metaworld_env import MAX_STEPS, MetaWorldSim, check_tasks, env_to_robot_action
+from tau0_jax.sim.policies import scripted_policy
 from tau0_jax.sim.rollout import run_episode
 
 __all__ = [
@@ -162,10 +162,7 @@ class DemonstratorPolicy:
         self._expert: Any = None
 
     def attach(self, sim: MetaWorldSim) -> None:
-        if sim.task not in ENV_POLICY_MAP:
-            raise ValueError(f"Meta-World has no scripted policy for {sim.task!r}")
-        self.sim = sim
-        self._expert = ENV_POLICY_MAP[sim.task]()
+        self.sim, self._expert = sim, scripted_policy(sim.task)
 
     def reset(self, instruction: str) -> None:
         """Draw this episode's habits (from `(seed, layout seed, name)`)."""

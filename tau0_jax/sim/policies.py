@@ -70,6 +70,13 @@ __all__ = [
 PERTURBATIONS = ("offset", "noise", "early_release")
 
 
+def scripted_policy(task: str) -> Any:
+    """A fresh instance of Meta-World's scripted expert for `task` (ValueError naming it if none)."""
+    if task not in ENV_POLICY_MAP:
+        raise ValueError(f"Meta-World has no scripted policy for {task!r}")
+    return ENV_POLICY_MAP[task]()
+
+
 class RandomPolicy:
     """Uniform random Meta-World actions (seeded once: a fixed episode order repeats exactly)."""
 
@@ -102,10 +109,7 @@ class ScriptedExpert:
         self._state: Any = None
 
     def attach(self, sim: MetaWorldSim) -> None:
-        if sim.task not in ENV_POLICY_MAP:
-            raise ValueError(f"Meta-World has no scripted policy for {sim.task!r}")
-        self.sim = sim
-        self._expert = ENV_POLICY_MAP[sim.task]()
+        self.sim, self._expert = sim, scripted_policy(sim.task)
 
     def reset(self, instruction: str) -> None:
         if self.sim is None or self.sim.last is None:

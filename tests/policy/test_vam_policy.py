@@ -89,6 +89,22 @@ def test_infer_on_the_mesh(jax_policy, jax_chunks, episode):
     assert not np.allclose(jax_chunks[0].actions, jax_chunks[1].actions)
 
 
+def _twin(policy: VAMPolicy, ttc: TTCConfig = TTC) -> VAMPolicy:
+    """A second policy on `policy`'s backend and encoder (the same compiled programs), seed 3."""
+    return VAMPolicy(
+        policy.spec,
+        policy.backend,
+        policy.stream.encoder,
+        policy.texts,
+        vam_n_context=2,
+        action_horizon=H_A,
+        action_dim=37,
+        time_cfg=policy.time_cfg,
+        ttc=ttc,
+        seed=3,
+    )
+
+
 def test_compiled_once_and_reproducible(jax_policy, jax_chunks, episode):
     n = jax_policy.compiled_programs()
     assert n >= 2 and n == jax_policy.backend.compiled_programs()  # proposals + RCS; pixel-pool compiles none
@@ -96,18 +112,7 @@ def test_compiled_once_and_reproducible(jax_policy, jax_chunks, episode):
     assert jax_policy.compiled_programs() == n  # no recompilation per call or per episode
     assert jax_policy.episode == 1
     assert not np.allclose(again[0].actions, jax_chunks[0].actions)  # new episode, new noise
-    twin = VAMPolicy(
-        jax_policy.spec,
-        jax_policy.backend,
-        jax_policy.stream.encoder,
-        jax_policy.texts,
-        vam_n_context=2,
-        action_horizon=H_A,
-        action_dim=37,
-        time_cfg=jax_policy.time_cfg,
-        ttc=TTC,
-        seed=3,
-    )
+    twin = _twin(jax_policy)
     np.testing.assert_array_equal(run_episode(twin, episode)[2].actions, jax_chunks[2].actions)
 
 
@@ -115,23 +120,7 @@ def test_candidate_0_is_the_plain_sample(jax_policy, jax_chunks, episode):
     """The noise order: every noise stream of a decision is its own (future, candidate i, RCS,
     ACVS/LAR), so candidate 0 of N = 4 has the plain (N = 1) sample's noises bit for bit and
     its chunk is the plain chunk (to float32 reassociation: the batch shape differs)."""
-    p = jax_policy
-
-    def twin(n: int) -> VAMPolicy:
-        return VAMPolicy(
-            p.spec,
-            p.backend,
-            p.stream.encoder,
-            p.texts,
-            vam_n_context=2,
-            action_horizon=H_A,
-            action_dim=37,
-            time_cfg=p.time_cfg,
-            ttc=dataclasses.replace(TTC, num_candidates=n),
-            seed=3,
-        )
-
-    plain, four = twin(1), twin(4)
+    plain, four = (_twin(jax_policy, dataclasses.replace(TTC, num_candidates=n)) for n in (1, 4))
     for key in [(3, 0, 0), (3, 1, 2), (0, 5)]:
         a, b = plain.noises(key), four.noises(key)
         assert a.action.shape == (1, H_A, 37) and b.action.shape == (4, H_A, 37)
@@ -228,19 +217,7 @@ def test_any_image_size_is_resized_as_the_build_did(jax_policy, episode):
 
 def test_gamma_calibration_is_recorded(jax_policy, shard_dir, episode):
     """calibrate_gamma says how γ was set (a twin of the module's policy: same compiled programs)."""
-    p = jax_policy
-    twin = VAMPolicy(
-        p.spec,
-        p.backend,
-        p.stream.encoder,
-        p.texts,
-        vam_n_context=2,
-        action_horizon=H_A,
-        action_dim=37,
-        time_cfg=p.time_cfg,
-        ttc=TTC,
-        seed=3,
-    )
+    twin = _twin(jax_policy)
     assert twin.gamma_calibration is None and twin.horizon == H_A
     # one decision just before: jit's caches are process-wide and bounded, so what earlier
     # modules of this worker compiled must not decide what this one finds compiled
