@@ -92,7 +92,7 @@ def _marker_sizes(spec: str | None, several: bool) -> list[float | None]:
 
 def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `tau0 sim-demos --help` should not load MuJoCo and
-    # Meta-World (the optional `sim` extra)
+    # Meta-World
     from tau0_jax.sim import demonstrators, demos, metaworld_env
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
