@@ -873,20 +873,6 @@ def build_variant(
     return policy, info
 
 
-def evaluation_module(cfg: BenchConfig):
-    """tau0_jax.sim.evaluate, its simulators built with the config's goal marker.
-
-    evaluate() builds its MetaWorldSim itself and takes no marker size; a model trained on an
-    enlarged marker must be shown the same one, so the class it builds is bound to the size
-    here (each evaluation is a fresh interpreter, nothing else is affected)."""
-    # imported in the evaluation child only: JAX and MuJoCo load after main() set the CPU environment
-    from tau0_jax.sim import evaluate
-
-    if cfg.goal_marker_size is not None:
-        evaluate.MetaWorldSim = functools.partial(evaluate.MetaWorldSim, goal_marker_size=cfg.goal_marker_size)
-    return evaluate
-
-
 def step_eval(
     out: Path, cfg: BenchConfig, name: str, where: str, scale: float | None = None, arm: str | None = None
 ) -> None:
@@ -903,7 +889,10 @@ def step_eval(
     info.update(vam=plan.vam, where=where, oracle=plan.oracle, build_s=round(time.perf_counter() - t0, 1))
     rec = Recorded(policy)
     t1 = time.perf_counter()
-    results = evaluation_module(cfg).evaluate(
+    # imported in the evaluation child only: JAX and MuJoCo load after main() set the CPU environment
+    from tau0_jax.sim import evaluate
+
+    results = evaluate.evaluate(
         {name: rec},
         plan.tasks,
         episodes=plan.episodes,
@@ -913,6 +902,7 @@ def step_eval(
         out=d / "report",
         progress=False,
         oracle=plan.oracle,
+        goal_marker_size=cfg.goal_marker_size,
     )
     info["eval_s"] = round(time.perf_counter() - t1, 1)
     per_task = [rec.episodes[i * plan.episodes : (i + 1) * plan.episodes] for i in range(len(plan.tasks))]

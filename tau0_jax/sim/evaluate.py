@@ -211,10 +211,12 @@ def evaluate(
     progress: bool | None = None,
     log: Callable[[str], None] | None = None,
     oracle: bool = False,
+    goal_marker_size: float | None = None,
 ) -> dict[str, Any]:
     """Run every variant on every task (module docstring); write the report when `out` is set.
     `log` receives the progress lines (default: printed above the progress bar). `oracle`:
-    try every candidate of every decision first (tau0_jax.sim.oracle)."""
+    try every candidate of every decision first (tau0_jax.sim.oracle). `goal_marker_size`:
+    the goal marker's radius [m] (None: Meta-World's), as the demonstrations were rendered."""
     # tqdm draws the progress bar only; loaded with the command that shows it
     from tqdm.auto import tqdm
 
@@ -252,6 +254,7 @@ def evaluate(
                 control_hz=control_hz,
                 render_every=render_every,
                 max_steps=max_steps,
+                goal_marker_size=goal_marker_size,
             ) as sim:
                 for name, policy in policies.items():
                     for i in range(episodes):
