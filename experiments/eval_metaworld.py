@@ -43,10 +43,11 @@ Config (`BenchConfig`, one frozen dataclass; presets in `PRESETS`; `--set key=va
   rollouts + 4 held-out episodes per task, VAM 8,000 / ACVS 3,000 steps, 20 episodes per task
   and variant, no pilot, no oracle (≈ 80 min, the stage times in experiments/README.md).
 - `headroom`: the TTC rows on tasks where plain VAM neither always fails nor always succeeds:
-  demonstrations by the six demonstrators on the seven `PILOT_CANDIDATES`, the pilot picks 3
+  demonstrations by the six demonstrators on the five `VISIBLE_CANDIDATES` (goal marker 0.08 m),
+  the pilot picks 3
   tasks in [0.2, 0.8], the key rows (plain, RCS, RCS + ACVS + LAR, oracle choice) get 45
   episodes per task (135 per row), CFG / ACG / random / expert 6 per task; every row runs
-  under the oracle. Sized to finish in about 150 min on 2 cores: `estimate_minutes`.
+  under the oracle. Sized to finish in about 100 min on 2 cores: `estimate_minutes`.
 - `quick` (`--quick`): the machinery check (every stage, minutes).
 
 Variants (Table II rows; `VARIANTS`): random, expert (Meta-World's scripted policy,
@@ -107,6 +108,12 @@ PILOT_CANDIDATES = (
     "drawer-open-v3",
     "reach-v3",
 )
+# The candidates whose goal marker or target object covers a whole 16x16-px latent cell of a
+# view (the wrist camera) with a 0.08 m marker, measured by `tau0 sim-demos --check-visibility`
+# (3 layouts: drawer-open 3/3, door-open's door 3/3, push 2/3, pick-place 1/3, reach 1/3;
+# button-press-topdown and window-open 0/3 in either view): docs/inference.md.
+VISIBLE_CANDIDATES = ("door-open-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "reach-v3")
+VISIBLE_MARKER_SIZE = 0.08
 TABLE_FILE = "metaworld_table2.json"  # in <out>, and in experiments/results/ with `publish`
 RESULTS_DIR = experiments.FOLDER / "results"
 README_HEADING = "## Simulation benchmark (paper Table II)"
@@ -120,7 +127,7 @@ experiments/results/README.md) -> diagnostics -> `<out>/BENCHMARK.md`.
 
 Presets: `full`, today's table (≈ 80 min on 2 cores), and `headroom`: three tasks a pilot
 finds in plain VAM's middle band, 135 episodes per key row, every row under the oracle
-(≈ 150 min; `--estimate` prints the minutes per stage). `--set key=value` changes any field of
+(≈ 100 min; `--estimate` prints the minutes per stage). `--set key=value` changes any field of
 `BenchConfig`. Every stage is resumable (a rerun skips the finished ones); `--stages a,b` runs
 some (`regimes`, the training-regime comparison, only when named); `--quick` is the
 minutes-long machinery check; `--paste-readme` rewrites this section from the run in `--out`.
@@ -301,7 +308,8 @@ FULL = BenchConfig(
 HEADROOM = dataclasses.replace(
     FULL,
     name="headroom",
-    tasks=PILOT_CANDIDATES,
+    tasks=VISIBLE_CANDIDATES,
+    goal_marker_size=VISIBLE_MARKER_SIZE,
     demonstrators="mix",
     demos=18,  # 3 by each of the six demonstrators
     perturbed=6,
@@ -315,6 +323,7 @@ HEADROOM = dataclasses.replace(
     oracle=True,
     cfg_scales=(1.5,),  # `full`'s sweeps chose these (flat: experiments/README.md); fixed, no sweep
     acg_scales=(1.0,),
+    eval_workers=2,  # both cores: the rows' latencies are measured beside a neighbour (say so)
 )
 QUICK = dataclasses.replace(
     HEADROOM,
@@ -462,10 +471,10 @@ def estimate_minutes(cfg: BenchConfig) -> dict[str, float]:
     steps of `ORACLE_STEP_S` each) plus one interpreter per row and sweep point.
 
     `full` comes out at 83 min against the 82.4 min its run took (the costs are its own).
-    `headroom`: demos 9.1, shards 10.1 (7 tasks x 26 episodes), train 34.9 (3/4 of `full`'s
-    steps), pilot 3.9 (7 x 5 episodes), table 91.0 (the four key rows 85: 540 episodes of 6.0 s,
-    and 29 min of oracle trials: 14 candidates per decision across the four rows x 16
-    decisions x 58 steps x 1 ms x 135 layouts), diagnostics + report 1.0 -> 150 min. The
+    `headroom`: demos 6.5, shards 7.2 (5 tasks x 26 episodes), train 34.9 (3/4 of `full`'s
+    steps), pilot 2.9 (5 x 5 episodes), table 45.5 (the four key rows: 540 episodes of 6.0 s
+    and the oracle's trials, 14 candidates per decision across the four rows x 16 decisions
+    x 58 steps x 1 ms x 135 layouts, over 2 workers), diagnostics + report 1.0 -> 98 min. The
     costs on a shared machine vary by ±30 %; the oracle's are the least certain (how far the
     expert has to go after a trial chunk)."""
     tasks = len(cfg.tasks)

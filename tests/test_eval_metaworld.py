@@ -27,7 +27,7 @@ def test_headroom_preset_sizes():
     assert h.table_size() == 3 and h.episodes == 45 and h.table_size() * h.episodes == 135  # per key row
     assert all(h.episodes_of(v) == 45 for v in em.VARIANTS if v.key)
     assert all(h.episodes_of(v) < 45 for v in em.VARIANTS if not v.key)  # CFG / ACG / random / expert
-    assert h.tasks == em.PILOT_CANDIDATES and h.pilot_band == (0.2, 0.8)
+    assert h.tasks == em.VISIBLE_CANDIDATES and h.pilot_band == (0.2, 0.8)
     assert h.demonstrators == "mix" and h.oracle and not em.pending_reason(em.VARIANT["vam-oracle"], h)
     assert em.pending_reason(em.VARIANT["vam-oracle"], em.FULL)  # no oracle in today's table
     assert em.FULL.tasks == ("reach-v3", "drawer-open-v3") and em.FULL.episodes == 20 and not em.FULL.pilot_pick
