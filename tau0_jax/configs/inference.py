@@ -60,13 +60,21 @@ class TTCConfig:
     """Knobs of one TTC decision. The paper uses N = 4 proposals (§7, TTC ablation)."""
 
     num_candidates: int = 4  # N
-    rcs_times: int = 4  # K
-    rcs_grid: str = "stratified"
-    gamma: float = float("-inf")  # reliability threshold on max RCS (calibrate_gamma); −inf: never ACVS
+    rcs_times: int = 4  # K, the flow times each candidate is re-noised at (`tau0 score --rcs-times`)
+    rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"
+    rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
+    gate: Literal["best", "margin"] = "best"  # what γ is compared with (tau0_jax.inference.ttc.gate_value)
+    gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
     guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)  # of the proposals (not RCS)
+
+    def __post_init__(self):
+        if self.gate == "margin" and self.num_candidates < 2:
+            raise ConfigError(
+                "TTCConfig.gate='margin' compares the best candidate with the others: num_candidates >= 2"
+            )
 
 
 def _help(default, text: str):

@@ -23,11 +23,20 @@ times cover that distribution evenly; "midpoint" uses F⁻¹((k + ½)/K) (determ
 Masked action dims (action_mask = 0: dims the embodiment lacks) enter as exactly 0, as in
 training (tau0_jax.losses.vam_loss), and are excluded from the error.
 
+Weighting (`weighting`, TTCConfig.rcs_weighting): "velocity" is the paper's estimator, the
+plain mean over the K times of the velocity error e_k. "x0" weights time k by u_k²: the
+velocity field implies a clean chunk x̂₀ = x − u·v̂ and ‖x̂₀ − ā‖² = u²·e_k, so it scores the
+error in action space. The velocity error of a candidate at small u is ≈ ‖a − â₀‖²/u², so
+with "velocity" the smallest sampled time dominates the mean and the draw of that time
+dominates the ranking; "x0" removes the 1/u² (docs/inference.md, "RCS estimator").
+
     Context(...)                                            the conditioning of one query batch
     rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
     rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
-    scores_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask) -> [B, N]
-    rcs_scores(cfg, params, context, candidates, *, K, rng, ...) -> [B, N]    (jit-compiled)
+    time_weights(u, weighting) -> w [K]
+    time_errors_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask) -> e [B, N, K]
+    scores_from_cache(..., weights=None) -> −mean_k w_k·e_k [B, N]
+    rcs_scores(cfg, params, context, candidates, *, K, rng, weighting, ...) -> [B, N]    (jit-compiled)
 """
 
 from __future__ import annotations
@@ -45,18 +54,24 @@ from tau0_jax.models.vam import ActionKV
 
 __all__ = [
     "GRIDS",
+    "WEIGHTINGS",
     "Context",
     "TimeGrid",
+    "Weighting",
     "future_noise",
     "rcs_noise",
     "rcs_scores",
     "rcs_times",
     "scores_from_cache",
+    "time_errors_from_cache",
     "time_quantile",
+    "time_weights",
 ]
 
 TimeGrid = Literal["stratified", "midpoint", "iid"]
 GRIDS: tuple[TimeGrid, ...] = get_args(TimeGrid)
+Weighting = Literal["velocity", "x0"]
+WEIGHTINGS: tuple[Weighting, ...] = get_args(Weighting)
 
 
 class Context(NamedTuple):
@@ -160,10 +175,21 @@ def _check_candidates(cfg: VAMConfig, candidates, batch_size: int) -> None:
         raise ValueError(f"candidates must be [B={batch_size}, N, H_a={h}, A={a}], got shape {tuple(candidates.shape)}")
 
 
-def scores_from_cache(
+def time_weights(u, weighting: str):
+    """The weight of each flow time u [K] in the score (module docstring): ones for
+    "velocity" (the paper's mean), u² for "x0". NumPy in, NumPy out; JAX in, JAX out."""
+    if weighting == "velocity":
+        return u * 0 + 1
+    if weighting == "x0":
+        return u * u
+    raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
+
+
+def time_errors_from_cache(
     cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None
 ) -> jax.Array:
-    """S_RCS [B, N] of candidates [B, N, H_a, A] against a video cache (batch B).
+    """The velocity error e [B, N, K] of candidates [B, N, H_a, A] at each shared flow time,
+    against a video cache (batch B): masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − ā⁽ⁱ⁾))².
 
     u [K] and eps [K, H_a, A] are shared by every (context, candidate); action_mask
     broadcastable to [B, H_a, A] (None: every dim counts). The N·K re-noised chunks go
@@ -189,12 +215,22 @@ def scores_from_cache(
         cfg, params, cache, x.reshape(b, n * K, h, a), u_flat, state, state_mask
     ).reshape(b, n, K, h, a)
     sq = jnp.square(v - flow.velocity_target(a0, noise)) * m  # [B, N, K, H, A]
-    err = jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
+    return jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
+
+
+def scores_from_cache(
+    cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None, weights=None
+) -> jax.Array:
+    """S_RCS [B, N] = −mean_k w_k·e_k of `time_errors_from_cache` (weights [K]: `time_weights`;
+    None: the paper's plain mean)."""
+    err = time_errors_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask)
+    if weights is not None:
+        err = err * jnp.asarray(weights, jnp.float32)
     return -jnp.mean(err, axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "K", "grid", "time_cfg"))
-def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg):
+@functools.partial(jax.jit, static_argnames=("cfg", "K", "grid", "time_cfg", "weighting"))
+def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting):
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else jnp.asarray(times, jnp.float32)
     eps = rcs_noise(cfg, r_eps, K)
@@ -208,7 +244,16 @@ def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *,
             view_mask=context.view_mask,
         )
     return scores_from_cache(
-        cfg, params, cache, candidates, u, eps, context.state, context.state_mask, context.action_mask
+        cfg,
+        params,
+        cache,
+        candidates,
+        u,
+        eps,
+        context.state,
+        context.state_mask,
+        context.action_mask,
+        weights=time_weights(u, weighting),
     )
 
 
@@ -224,6 +269,7 @@ def rcs_scores(
     grid: TimeGrid = "stratified",
     time_cfg: TimeSamplerConfig | None = None,
     cache: ActionKV | None = None,
+    weighting: Weighting = "velocity",
 ) -> jax.Array:
     """S_RCS of every candidate, in ONE jit-compiled call (paper §6.1).
 
@@ -231,8 +277,8 @@ def rcs_scores(
     then the result is [N]); K flow times shared by all candidates (`times` [K] overrides
     the grid); rng draws the times, the K noises and the pure-noise future of the video
     pass. `cache`: an action-only cache of this context already built (e.g. the one the
-    candidates were sampled from), which skips the video pass. Returns [B, N] (higher is
-    more consistent).
+    candidates were sampled from), which skips the video pass. `weighting`: "velocity"
+    (the paper's) or "x0" (module docstring). Returns [B, N] (higher is more consistent).
     """
     squeeze = candidates.ndim == 3
     if squeeze:
@@ -247,5 +293,9 @@ def rcs_scores(
         raise ValueError(f"times must be [K={K}], got shape {tuple(jnp.shape(times))}")
     if grid not in GRIDS:
         raise ValueError(f"RCS time grid {grid!r} is not one of {GRIDS}")
-    out = _rcs_scores(cfg, params, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg)
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
+    out = _rcs_scores(
+        cfg, params, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg, weighting=weighting
+    )
     return out[0] if squeeze else out

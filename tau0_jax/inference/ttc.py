@@ -2,7 +2,9 @@
 
     propose  N action chunks from VAM's action-only sampler (one video pass, cached K/V)
     RCS      score them against that same cache (tau0_jax.inference.rcs)
-    if max RCS ≥ γ: return the best candidate                           (branch "rcs")
+    gate     g = gate_value(S_RCS): the best score ("best", the paper's) or its margin
+             over the other candidates of the decision ("margin")
+    if g ≥ γ: return the best candidate                                 (branch "rcs")
     else:
       ACVS   roll out every candidate: (ẑ⁽ⁱ⁾, r̂⁽ⁱ⁾) = G_φ(o_{t−M:t}, p, ā⁽ⁱ⁾),
              J⁽ⁱ⁾ = max_{0≤q<H_a} r̂⁽ⁱ⁾_{t+q}, j* = argmax J
@@ -17,7 +19,8 @@ call, so the record can time them and the ACVS branch costs nothing when it is n
     select_action(vam_cfg, vam_params, context, rng, *, ttc, acvs_cfg=None, acvs_params=None)
         -> (action [H_a, A], TTCRecord)
     rollout_values(acvs_cfg, acvs_params, context, candidates, rng, ...) -> (futures, rewards, J)
-    calibrate_gamma(scores, quantile) -> γ
+    gate_value(scores, gate) -> g
+    calibrate_gamma(scores, quantile, gate="best") -> γ
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ __all__ = [
     "TTCRecord",
     "acvs_context",
     "calibrate_gamma",
+    "gate_value",
     "propose",
     "rectify",
     "rollout_values",
@@ -59,6 +63,7 @@ class TTCRecord:
     candidates: np.ndarray  # [N, H_a, A] the proposals
     scores: np.ndarray  # [N] RCS
     best: int  # argmax RCS
+    gate_value: float = float("nan")  # what was compared with γ (gate_value)
     J: np.ndarray | None = None  # [N] rollout values
     rewards: np.ndarray | None = None  # [N, H_a] predicted dense rewards
     rollouts: np.ndarray | None = None  # [N, H_v, H, V·W, C] imagined futures ẑ⁽ⁱ⁾
@@ -252,23 +257,26 @@ def select_action(
         rng=r_rcs,
         grid=ttc.rcs_grid,
         cache=cache,
+        weighting=ttc.rcs_weighting,
     )
     scores = np.asarray(scores[0])
     best = int(np.argmax(scores))
+    gate = gate_value(scores, ttc.gate)
     record = TTCRecord(
         branch="rcs",
         gamma=float(ttc.gamma),
         candidates=np.asarray(candidates[0]),
         scores=scores,
         best=best,
+        gate_value=gate,
         timings=timings,
     )
-    if float(scores[best]) >= float(ttc.gamma):  # compared in float64 (numpy would use float32)
+    if gate >= float(ttc.gamma):
         timings["total"] = time.perf_counter() - t0
         return record.candidates[best], record
     if acvs_cfg is None or acvs_params is None:
         raise ValueError(
-            f"max RCS {scores[best]:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs acvs_cfg and acvs_params"
+            f"gate value {gate:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs acvs_cfg and acvs_params"
         )
     futures, rewards, values = _timed(
         timings,
@@ -302,15 +310,41 @@ def select_action(
     return np.asarray(action[0]), record
 
 
-def calibrate_gamma(scores, quantile: float) -> float:
-    """γ from held-out RCS scores: the `quantile` of the per-context best score.
+def gate_value(scores, gate: str = "best") -> float:
+    """What TTC compares with γ for one decision's S_RCS [N] (paper §6.2: ACVS runs "only
+    when the sampled candidates appear unreliable").
 
-    scores [C, N] (C held-out contexts, N candidates each; the best of each row is what TTC
-    compares with γ) or [C] (already the best per context). With γ = calibrate_gamma(s, q),
-    about a fraction q of such decisions take the ACVS + LAR branch."""
+    "best": max S_RCS, the paper's. Its level is mostly a property of the context (how
+    typical the state is of the training data, the task, the phase), so one global γ on it
+    separates contexts more than reliable from unreliable decisions.
+    "margin": max S_RCS minus the mean of the other candidates' scores, in float64. The
+    context's level cancels; a small margin means RCS cannot tell the candidates apart,
+    which is when a second opinion (ACVS) can change the choice (docs/inference.md,
+    "The gate")."""
+    s = np.asarray(scores, np.float64)
+    if s.ndim != 1 or s.size == 0:
+        raise ValueError(f"scores must be one decision's [N], got shape {np.shape(scores)}")
+    best = int(np.argmax(s))
+    if gate == "best":
+        return float(s[best])
+    if gate == "margin":
+        if s.size < 2:
+            raise ValueError("gate 'margin' needs at least 2 candidates")
+        return float(s[best] - (s.sum() - s[best]) / (s.size - 1))
+    raise ValueError(f"gate {gate!r} is not one of best, margin")
+
+
+def calibrate_gamma(scores, quantile: float, gate: str = "best") -> float:
+    """γ from calibration decisions: the `quantile` of their gate values (`gate_value`).
+
+    scores [C, N] (C decisions, N candidates each) or, for gate "best" only, [C] (already
+    the best per decision). With γ = calibrate_gamma(s, q, gate), about a fraction q of
+    such decisions take the ACVS + LAR branch."""
     s = np.asarray(scores, np.float64)
     if s.ndim == 2:
-        s = s.max(axis=1)
+        s = np.array([gate_value(row, gate) for row in s])
+    elif gate != "best":
+        raise ValueError(f"gate {gate!r} needs every candidate's score: scores [contexts, candidates]")
     if s.ndim != 1 or s.size == 0:
         raise ValueError(f"scores must be [contexts, candidates] or [contexts], got shape {np.shape(scores)}")
     if not np.all(np.isfinite(s)):

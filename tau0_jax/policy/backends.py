@@ -78,8 +78,10 @@ def _propose(
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _score(cfg: VAMConfig, params, cache, ctx: Context, candidates, u, eps):
-    return rcs.scores_from_cache(cfg, params, cache, candidates, u, eps, ctx.state, ctx.state_mask, ctx.action_mask)
+def _score(cfg: VAMConfig, params, cache, ctx: Context, candidates, u, eps, weights):
+    return rcs.scores_from_cache(
+        cfg, params, cache, candidates, u, eps, ctx.state, ctx.state_mask, ctx.action_mask, weights=weights
+    )
 
 
 class JaxBackend:
@@ -135,10 +137,13 @@ class JaxBackend:
             )
         return np.asarray(candidates[0]), (cache, ctx)
 
-    def score(self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    def score(
+        self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+    ) -> np.ndarray:
         cache, ctx = handle
+        put = self._put
         with sharding.use_mesh(self.mesh):
-            s = _score(self.cfg, self.params, cache, ctx, self._put(candidates[None]), self._put(u), self._put(eps))
+            s = _score(self.cfg, self.params, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights))
         return np.asarray(s[0], np.float64)
 
     def rollouts(self, inp: Inputs, candidates: np.ndarray, seed: int):
@@ -226,10 +231,12 @@ class TorchBackend:
             )
         return out[0].float().cpu().numpy(), (cache, state, state_mask, action_mask)
 
-    def score(self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    def score(
+        self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+    ) -> np.ndarray:
         cache, state, state_mask, action_mask = handle
         s = self.model.rcs_scores_from_cache(
-            cache, self._t(candidates[None]), self._t(u), self._t(eps), state, state_mask, action_mask
+            cache, self._t(candidates[None]), self._t(u), self._t(eps), state, state_mask, action_mask, self._t(weights)
         )
         return s[0].double().cpu().numpy()
 

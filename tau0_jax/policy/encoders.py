@@ -14,10 +14,17 @@ compiled programs per image size (the first frame, then 4 frames; `compiled_prog
 counts them). The other encoders compile nothing. `TorchVAEStream` does
 the same with diffusers' `AutoencoderKLWan` (`tau0_jax.torch_models.vae`).
 
+`fork()` (the JAX-side streams): a stream of its own (no causal history) on the same weights
+and compiled programs, for a second episode running beside this one (`VAMPolicy.clone`, one
+per connection of `tau0 serve`). `TorchVAEStream` has none: diffusers keeps the causal cache
+inside the model.
+
 Text: `make_text_encoder(spec)` of the data pipeline (hash / umt5-tiny / umt5:<dir>).
 """
 
 from __future__ import annotations
+
+import copy
 
 import jax
 import numpy as np
@@ -39,6 +46,10 @@ class PixelPoolStream:
 
     def reset(self) -> None:
         pass
+
+    def fork(self) -> PixelPoolStream:
+        """This stream: it keeps no state, so episodes can share it."""
+        return self
 
     def start(self, frames: np.ndarray) -> np.ndarray:
         return self.inner(frames)
@@ -75,6 +86,12 @@ class JaxVAEStream:
 
     def reset(self) -> None:
         self.state = None
+
+    def fork(self) -> JaxVAEStream:
+        """A stream with no causal history on this one's (device-resident) weights."""
+        twin = copy.copy(self)
+        twin.reset()
+        return twin
 
     def _run(self, frames: np.ndarray, first: bool) -> np.ndarray:
         b = frames.shape[0]

@@ -40,13 +40,14 @@ The record of a decision (`ActionChunk.record`), besides timings and clocks:
 | `candidates` | [N, H_a, 37] the proposals in model units (normalised unified vectors) |
 | `candidate_actions` | [N, H_a, D_robot] the proposals in robot units: what each would execute |
 | `scores`, `best` | S_RCS [N] (None without RCS) and the RCS pick argmax S_RCS before LAR (0 without scores) |
+| `gate_value` | what γ was compared with (`ttc.gate_value` of TTCConfig.gate; None without RCS) |
 | `J`, `rewards`, `chosen_rollout` | on "lar": ACVS J [N], predicted rewards [N, H_a], argmax J |
 | `lar_actions` | on "lar": the LAR chunk [H_a, D_robot] in robot units (the chunk returned) |
 | `unified_actions` | [H_a, 37] the returned chunk, un-normalised unified vector |
 
 γ: `calibrate_gamma(heldout_shards, quantile)` runs steps 3–4 on held-out windows (normalised
-with the checkpoint's statistics) and sets γ to the `quantile` of their best S_RCS
-(`ttc.calibrate_gamma`); about that fraction of decisions then takes ACVS + LAR.
+with the checkpoint's statistics) and sets γ to the `quantile` of their gate values
+(`ttc.calibrate_gamma`); about that fraction of such decisions then takes ACVS + LAR.
 `gamma_calibration` records how (None while γ was not calibrated).
 
 Compilation: the JAX stages compile on their first call (the first decision; ACVS + LAR on
@@ -204,6 +205,38 @@ class VAMPolicy:
         caches, shared by every policy in the process; the PyTorch backend compiles none)."""
         encoder = getattr(self.stream.encoder, "compiled_programs", None)
         return self.backend.compiled_programs() + (encoder() if encoder is not None else 0)
+
+    def clone(self) -> VAMPolicy:
+        """A policy of its own episodes on this one's model: the same backend (params on
+        the devices, compiled programs), text source and instruction cache, settings (TTC,
+        γ and its calibration, seed, cameras), and a forked video stream; nothing observed
+        yet, episode counter at the start (its first `reset` is episode 0, so its noise keys
+        are a fresh policy's). `tau0 serve` gives each connection one."""
+        fork = getattr(self.stream.encoder, "fork", None)
+        if fork is None:
+            raise PolicyError(
+                f"the {type(self.stream.encoder).__name__} video stream cannot be forked (its causal cache lives "
+                "in the model): build a second policy instead of a clone"
+            )
+        twin = VAMPolicy(
+            self.spec,
+            self.backend,
+            fork(),
+            self.texts,
+            vam_n_context=self.vam_n_context,
+            action_horizon=self.action_horizon,
+            action_dim=self.action_dim,
+            time_cfg=self.time_cfg,
+            embodiment=self.embodiment,
+            robot=self.robot,
+            ttc=self.ttc,
+            acvs_n_context=self.n_keep if self.has_acvs else 0,  # n_keep = max(VAM's, ACVS's) context
+            seed=self.seed,
+            strict_cameras=self.strict_cameras,
+        )
+        twin._text_cache = self._text_cache  # a memo of the text source: shared
+        twin.gamma_calibration = self.gamma_calibration
+        return twin
 
     # ------------------------------------------------------------------ construction
 
@@ -459,8 +492,13 @@ class VAMPolicy:
         candidates, cache = _timed(timings, "sample", self.backend.propose, inp, noises.action, noises.future)
         scores = None
         if self.ttc.num_candidates > 1 or self.has_acvs:
-            scores = _timed(timings, "rcs", self.backend.score, cache, inp, candidates, noises.u, noises.eps)
+            scores = _timed(timings, "rcs", self._score, cache, inp, candidates, noises)
         return candidates, scores
+
+    def _score(self, cache, inp: Inputs, candidates: np.ndarray, noises: Noises) -> np.ndarray:
+        """S_RCS [N] with this policy's estimator (TTCConfig.rcs_weighting, tau0_jax.inference.rcs)."""
+        weights = np.asarray(rcs.time_weights(noises.u, self.ttc.rcs_weighting), np.float32)
+        return self.backend.score(cache, inp, candidates, noises.u, noises.eps, weights)
 
     def _to_robot(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Model-unit chunks [..., H_a, 37] -> (un-normalised unified [..., H_a, 37] float32, zero off
@@ -478,9 +516,10 @@ class VAMPolicy:
         noises = self.noises((self.seed, self.episode, self.decision))
         candidates, scores = self._propose_and_score(inp, noises, timings)
         best = 0 if scores is None else int(np.argmax(scores))
+        gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate)
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}
-        if self.has_acvs and scores is not None and float(scores[best]) < float(self.ttc.gamma):
+        if self.has_acvs and gate is not None and gate < float(self.ttc.gamma):
             assert isinstance(self.backend, JaxBackend)
             futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)
             j = int(np.argmax(values))
@@ -500,6 +539,7 @@ class VAMPolicy:
             branch=branch,
             scores=scores,
             best=best,
+            gate_value=gate,
             gamma=float(self.ttc.gamma),
             candidates=candidates,
             candidate_actions=candidate_actions,
@@ -531,10 +571,13 @@ class VAMPolicy:
         `num_windows` action-supervised windows of this embodiment in `shard_dirs` (read by
         the training loader with the checkpoint's statistics, views and geometry, the context
         extended to the policy's n latents), run this policy's proposal + RCS stage with
-        NumPy noise seeded by (seed, window) and take the best S_RCS; γ = its `quantile`
+        NumPy noise seeded by (seed, window) and take the gate value (`ttc.gate_value` of
+        TTCConfig.gate: the best S_RCS, or its margin over the others); γ = its `quantile`
         (`ttc.calibrate_gamma`). Sets `self.ttc.gamma` and `self.gamma_calibration` (how: the
-        shard sets, quantile, windows, seed and the best scores' range); returns (γ, the best
-        scores)."""
+        shard sets, quantile, windows, seed and the gate values' range); returns (γ, the gate
+        values). Held-out windows are expert states; closed-loop states are the policy's own,
+        so a γ for closed loop is better set from closed-loop decisions (docs/inference.md,
+        "The gate")."""
         with heldout_loader_config(self.spec, shard_dirs, memory_frames=self.n_keep - 1) as cfg:
             samples = Loader(cfg, process_index=0, process_count=1).samples()
             best, emb_id = [], EMBODIMENT_ID[self.embodiment]
@@ -558,25 +601,27 @@ class VAMPolicy:
                     action_mask=action_mask,
                 )
                 _, scores = self._propose_and_score_always(inp, self.noises((seed, i)))
-                best.append(float(np.max(scores)))
+                best.append(ttc_lib.gate_value(scores, self.ttc.gate))
         if not best:
             raise PolicyError(f"{list(shard_dirs)}: no action-supervised window of {self.embodiment} to calibrate on")
         gamma = ttc_lib.calibrate_gamma(np.array(best), quantile)
         self.ttc = dataclasses.replace(self.ttc, gamma=gamma)
         self.gamma_calibration = {
             "gamma": gamma,
-            "method": "quantile of the best S_RCS of held-out windows (VAMPolicy.calibrate_gamma)",
+            "method": f"quantile of the gate value ({self.ttc.gate}) of held-out windows (VAMPolicy.calibrate_gamma)",
             "quantile": float(quantile),
             "shard_dirs": [str(d) for d in shard_dirs],
             "windows": len(best),
             "seed": int(seed),
+            "gate": self.ttc.gate,
+            # the gate values' range (named for the default gate, the best S_RCS)
             "best_rcs": {"min": float(np.min(best)), "median": float(np.median(best)), "max": float(np.max(best))},
         }
         return gamma, np.array(best)
 
     def _propose_and_score_always(self, inp: Inputs, noises: Noises):
         candidates, cache = self.backend.propose(inp, noises.action, noises.future)
-        return candidates, self.backend.score(cache, inp, candidates, noises.u, noises.eps)
+        return candidates, self._score(cache, inp, candidates, noises)
 
 
 def _shard_dirs(run: str | Path) -> list[str]:

@@ -201,12 +201,15 @@ class Tau0VAM(nn.Module):
         return _mask_actions(out, action_mask)
 
     @torch.no_grad()
-    def rcs_scores_from_cache(self, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None):
+    def rcs_scores_from_cache(
+        self, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None, weights=None
+    ):
         """S_RCS [B, N] of candidates [B, N, H_a, A] against one cache (paper §6.1; the math of
         tau0_jax.inference.rcs.scores_from_cache): the K flow times u [K] and noises
         eps [K, H_a, A] are shared by every candidate, x_ik = (1 − u_k)·a_i + u_k·ε_k, and
-        S = −mean_k masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − a_i))². action_mask
-        broadcastable to [B, H_a, A] (None: every dim counts)."""
+        S = −mean_k w_k · masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − a_i))², weights w [K]
+        (None: ones, the paper's mean). action_mask broadcastable to [B, H_a, A] (None:
+        every dim counts)."""
         b, n, h, a = candidates.shape
         k = u.shape[0]
         if tuple(eps.shape) != (k, h, a):
@@ -226,6 +229,8 @@ class Tau0VAM(nn.Module):
         v = self.action_velocity_from_cache(cache, x.reshape(b, n * k, h, a), u_flat, state, state_mask)
         sq = torch.square(v.float().reshape(b, n, k, h, a) - (noise - a0)) * m
         err = sq.sum(dim=(-2, -1)) / mask.sum(dim=(-2, -1)).clamp(min=1.0)[:, None, None]
+        if weights is not None:
+            err = err * torch.as_tensor(weights, dtype=torch.float32, device=dev)
         return -err.mean(dim=-1)
 
     @torch.no_grad()

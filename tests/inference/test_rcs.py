@@ -23,8 +23,9 @@ def setup(tiny_vam):
     return cfg, params, context, candidates
 
 
-def loop_scores(cfg, params, context, candidates, u, eps, cache):
-    """Reference: one candidate and one time per action-branch call, error in float64 NumPy."""
+def loop_scores(cfg, params, context, candidates, u, eps, cache, weights=None):
+    """Reference: one candidate and one time per action-branch call, error in float64 NumPy;
+    time k's error times weights[k] (None: ones)."""
     eval_one = jax.jit(
         lambda x, uk: vam_inference.action_velocity_from_cache(
             cfg, params, cache, x, uk, context.state, context.state_mask
@@ -39,7 +40,8 @@ def loop_scores(cfg, params, context, candidates, u, eps, cache):
             e = np.asarray(eps[k], np.float64)[None] * mask
             x = ((1 - u[k]) * a0 + u[k] * e) * mask
             v = np.asarray(eval_one(jnp.asarray(x[:, None], jnp.float32), jnp.full((B, 1), u[k])))[:, 0]
-            errs.append(np.sum((v - (e - a0)) ** 2 * mask, axis=(1, 2)) / mask.sum(axis=(1, 2)))
+            w = 1.0 if weights is None else float(weights[k])
+            errs.append(w * np.sum((v - (e - a0)) ** 2 * mask, axis=(1, 2)) / mask.sum(axis=(1, 2)))
         out[:, n] = -np.mean(errs, axis=0)
     return out
 
@@ -70,6 +72,27 @@ def test_vectorised_equals_per_candidate_loop(setup):
     # a prebuilt cache gives the same scores
     again = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng, cache=cache)
     np.testing.assert_allclose(np.asarray(again), got, atol=1e-6, rtol=0)
+    # the x0 weighting: time k's error times u_k² (the error of the implied clean chunk)
+    x0 = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng, cache=cache, weighting="x0"))
+    np.testing.assert_allclose(x0, loop_scores(cfg, params, context, candidates, u, eps, cache, u**2), atol=1e-6)
+    assert np.abs(x0 - got).max() > 1e-4
+    # the per-time errors are what both weightings average
+    err = np.asarray(
+        rcs.time_errors_from_cache(
+            cfg, params, cache, candidates, jnp.asarray(u), eps, context.state, context.state_mask, context.action_mask
+        )
+    )
+    assert err.shape == (B, N, K)
+    np.testing.assert_allclose(-err.mean(-1), got, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(-(err * u**2).mean(-1), x0, atol=1e-6, rtol=0)
+
+
+def test_time_weights():
+    u = np.array([0.1, 0.5, 1.0], np.float32)
+    np.testing.assert_array_equal(rcs.time_weights(u, "velocity"), [1, 1, 1])
+    np.testing.assert_allclose(rcs.time_weights(u, "x0"), [0.01, 0.25, 1.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="weighting 'u3'"):
+        rcs.time_weights(u, "u3")
 
 
 def test_permuting_candidates_permutes_scores(setup):

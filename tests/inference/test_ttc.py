@@ -104,6 +104,23 @@ def test_calibrate_gamma():
         ttc.calibrate_gamma(np.array([0.0, np.nan]), 0.5)
 
 
+def test_gate_values_and_their_calibration():
+    s = np.array([-1.0, -0.4, -0.7, -0.9])
+    assert ttc.gate_value(s, "best") == -0.4
+    assert ttc.gate_value(s, "margin") == pytest.approx(-0.4 - (-1.0 - 0.7 - 0.9) / 3)
+    # the margin ignores the context's level: shift every score and it stays
+    assert ttc.gate_value(s + 5.0, "margin") == pytest.approx(ttc.gate_value(s, "margin"))
+    scores = np.stack([s, s + 5.0, s * 2])
+    margins = [ttc.gate_value(r, "margin") for r in scores]
+    assert ttc.calibrate_gamma(scores, 0.5, "margin") == pytest.approx(np.median(margins))
+    with pytest.raises(ValueError, match="every candidate"):
+        ttc.calibrate_gamma(scores.max(axis=1), 0.5, "margin")
+    with pytest.raises(ValueError, match="gate 'worst'"):
+        ttc.gate_value(s, "worst")
+    with pytest.raises(ValueError, match="2 candidates"):
+        ttc.gate_value(s[:1], "margin")
+
+
 def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):
     """Paper pairing (#17): VAM conditions on the current observation, ACVS on its memory too;
     one decision context holds ACVS's frames and VAM takes the last of them."""

@@ -153,6 +153,22 @@ def test_export_policy_matches_jax(jax_chunks, export_dir, episode):
         assert np.abs(a.actions - b.actions).max() <= 1e-4 * np.abs(a.actions).max()
 
 
+def test_x0_weighting_and_margin_gate_agree_across_backends(jax_policy, jax_chunks, export_dir, episode):
+    """TTCConfig.rcs_weighting="x0" re-weights the same per-time errors by u² in both backends
+    (the candidates are the same: the weighting only scores), and the record carries the gate
+    value TTCConfig.gate compares with γ."""
+    ttc = dataclasses.replace(TTC, rcs_weighting="x0", gate="margin")
+    x0 = run_episode(_twin(jax_policy, ttc), episode)
+    torch_x0 = run_episode(VAMPolicy.from_export(export_dir, ttc=ttc, seed=3), episode)
+    for plain, a, b in zip(jax_chunks, x0, torch_x0):
+        np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
+        assert np.abs(a.record["scores"] - plain.record["scores"]).max() > 1e-6
+        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4)
+        s = a.record["scores"]
+        assert a.record["gate_value"] == pytest.approx(s.max() - np.delete(s, np.argmax(s)).mean())
+        assert plain.record["gate_value"] == pytest.approx(plain.record["scores"].max())
+
+
 def test_refusals(vam_run, jax_policy, export_dir, episode):
     p = jax_policy
     obs = next(observations(episode, range(1), ROBOT))
