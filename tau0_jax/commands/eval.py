@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from tau0_jax.commands.options import add_set_option
 from tau0_jax.sim import EXECUTE, HORIZON
 
 
@@ -85,6 +86,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "max reward; whether the scripted expert can still finish) and restore; report the oracle diagnostics "
         "(tau0_jax.sim.oracle) and run the vam-oracle row (the best proposal by true outcome)",
     )
+    add_set_option(
+        p,
+        "a TTCConfig field of the VAM variants (tau0_jax.configs.TTCConfig), e.g. rcs_times=16, "
+        "rcs_weighting=x0, gate=margin, or gamma=-0.05 (a γ calibrated elsewhere, e.g. on closed-loop decisions: "
+        "--heldout-shards is then not needed); repeatable",
+    )
     p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -136,8 +143,11 @@ def _build(name: str, args: argparse.Namespace, policies):
     cal = getattr(policy, "gamma_calibration", None)
     if cal is not None:
         found = (
-            f"; γ = {cal['gamma']:.4g}, the {cal['quantile']:g} quantile of the best S_RCS of {cal['windows']} "
-            f"held-out windows of {', '.join(cal['shard_dirs'])}"
+            f"; γ = {cal['gamma']:.4g}, the {cal['quantile']:g} quantile of the gate value ({cal.get('gate', 'best')}) "
+            f"of {cal['windows']} held-out windows of {', '.join(cal['shard_dirs'])}"
         )
+    ttc = getattr(policy, "ttc", None)
+    if ttc is not None:
+        found += f"; TTC {ttc}"
     print(f"eval: {name}: ready in {time.perf_counter() - t0:.1f} s{found}", flush=True)
     return policy

@@ -65,6 +65,7 @@ class TTCConfig:
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     gate: Literal["best", "margin"] = "best"  # what γ is compared with (tau0_jax.inference.ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
+    rectify: Literal["lar", "select"] = "lar"  # below γ: LAR re-query (the paper's) or execute argmax J ("select")
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)

@@ -16,8 +16,9 @@ One decision (`infer`):
    statistics; the instruction embedding (cached at `reset`) zero-padded to text_len;
 3. sample: N chunks from one cached video pass (action-only, paper §4.3);
 4. rcs (N > 1 or an ACVS run): S_RCS of each against the same cache; i* = argmax;
-5. TTC (an ACVS run, best S_RCS < γ): ACVS rollouts of every candidate, J = max predicted
-   reward, LAR re-query with the best rollout as a clean future (paper §6, Alg. 1 and 2);
+5. TTC (an ACVS run, gate value < γ): ACVS rollouts of every candidate, J = max predicted
+   reward, LAR re-query with the best rollout as a clean future (paper §6, Alg. 1 and 2), or
+   with TTCConfig.rectify = "select" the argmax-J candidate itself;
 6. the chosen chunk un-normalised and unpacked into the robot's own action vector.
 
 `ActionChunk.actions[i]` is the action of the control step at `record["chunk_start_s"] +
@@ -36,7 +37,7 @@ The record of a decision (`ActionChunk.record`), besides timings and clocks:
 
 | key | content |
 |---|---|
-| `branch` | "sample" (N = 1, no ACVS), "rcs" (the RCS pick) or "lar" (ACVS + LAR ran) |
+| `branch` | "sample" (N = 1), "rcs" (the RCS pick), "lar" (ACVS + LAR ran), "acvs-select" (ACVS ran, argmax J run) |
 | `candidates` | [N, H_a, 37] the proposals in model units (normalised unified vectors) |
 | `candidate_actions` | [N, H_a, D_robot] the proposals in robot units: what each would execute |
 | `scores`, `best` | S_RCS [N] (None without RCS) and the RCS pick argmax S_RCS before LAR (0 without scores) |
@@ -523,8 +524,11 @@ class VAMPolicy:
             assert isinstance(self.backend, JaxBackend)
             futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)
             j = int(np.argmax(values))
-            chosen = _timed(timings, "lar", self.backend.rectify, inp, futures[j], noises.seed + 1)
-            branch = "lar"
+            if self.ttc.rectify == "select":  # execute the candidate ACVS values most
+                chosen, branch = candidates[j], "acvs-select"
+            else:
+                chosen = _timed(timings, "lar", self.backend.rectify, inp, futures[j], noises.seed + 1)
+                branch = "lar"
             record.update(J=values, rewards=rewards, chosen_rollout=j)
         t_out = time.perf_counter()
         unified, actions = self._to_robot(chosen)

@@ -74,7 +74,7 @@ from tau0_jax.sim.metaworld_env import (
 )
 from tau0_jax.sim.oracle import LARGE_REGRET, Oracle, diagnostics
 from tau0_jax.sim.rollout import execute_of, run_episode
-from tau0_jax.sim.stats import mcnemar_exact, wilson_interval
+from tau0_jax.stats import mcnemar_exact, wilson_interval
 
 __all__ = ["EVAL_SEED", "evaluate", "markdown", "plot_success", "summary", "wilson_interval", "write_report"]
 
@@ -102,7 +102,8 @@ def _compile(decisions: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
     """γ and the branches taken, for a policy whose decision records name a TTC branch
-    (`VAMPolicy`: "sample", "rcs" or "lar"); None for the others."""
+    (`VAMPolicy`: "sample", "rcs", "lar" or "acvs-select"); None for the others. The LAR
+    rate counts every decision below γ (ACVS ran: "lar" or "acvs-select")."""
     branches = Counter(str(r["branch"]) for r in records if r.get("branch") is not None)
     if not branches:
         return None
@@ -120,8 +121,8 @@ def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
     return {
         "decisions": n,
         "branches": dict(sorted(branches.items())),
-        "lar_decisions": branches.get("lar", 0),
-        "lar_rate": branches.get("lar", 0) / n,
+        "lar_decisions": branches.get("lar", 0) + branches.get("acvs-select", 0),
+        "lar_rate": (branches.get("lar", 0) + branches.get("acvs-select", 0)) / n,
         "gamma": gamma,
         "gamma_source": source,
         "gamma_calibration": calibration,

@@ -56,7 +56,7 @@ import numpy as np
 from tau0_jax.policy.api import Observation
 from tau0_jax.sim.metaworld_env import MetaWorldSim, SimSnapshot, robot_to_env_action
 from tau0_jax.sim.policies import ScriptedExpert
-from tau0_jax.sim.stats import auroc, spearman, top1_agreement
+from tau0_jax.stats import auroc, spearman, top1_agreement
 
 __all__ = ["LARGE_REGRET", "SUCCESS_VALUE", "DecisionOutcomes", "Oracle", "Outcome", "dense_ranks", "diagnostics"]
 
@@ -298,6 +298,12 @@ def _diversity(decisions: Sequence[DecisionOutcomes]) -> dict[str, float | None]
     return {"within_rms": w, "across_rms": across, "ratio": None if w is None or not across else w / across}
 
 
+def _margin(scores: Sequence[float]) -> float:
+    """The best score minus the mean of the others (tau0_jax.inference.ttc.gate_value "margin")."""
+    s = np.asarray(scores, np.float64)
+    return float(s.max() - (s.sum() - s.max()) / (len(s) - 1))
+
+
 def diagnostics(decisions: Sequence[DecisionOutcomes]) -> dict[str, Any] | None:
     """One variant's oracle diagnostics over its decisions (docs/inference.md, "The per-decision
     oracle"); None without decisions. Rank statistics count only the decisions whose
@@ -316,7 +322,11 @@ def diagnostics(decisions: Sequence[DecisionOutcomes]) -> dict[str, Any] | None:
             "large": int(sum(large)),
             # a low best S_RCS should flag a large regret of the RCS pick: the AUROC of −max S_RCS
             "auroc": _finite(auroc([-top for _, _, top in scored], large)),
-            "lar_rate": _share(d.branch == "lar" for d in decisions),
+            # the margin gate (ttc.gate_value "margin"): best S_RCS minus the others' mean
+            "auroc_margin": _finite(auroc([-_margin(d.scores) for d, _, _ in scored], large))
+            if all(len(d.scores) > 1 for d, _, _ in scored)
+            else None,
+            "lar_rate": _share(d.branch in ("lar", "acvs-select") for d in decisions),  # below γ
         }
     lar = None
     if with_lar:

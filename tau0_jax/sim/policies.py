@@ -44,6 +44,7 @@ the outcome is always the simulator's info["success"].
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from typing import Any
@@ -268,8 +269,10 @@ def make_policy(name: str, args: Any = None):
     """The policy of one `tau0 eval` variant. `args` (an argparse namespace or None) supplies
     `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as they need them,
     `num_candidates`, `acvs_checkpoint`, `heldout_shards` and `gamma_quantile` (γ is
-    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`), and the guidance flags
-    (`guidance_of`). `vam-oracle` is the `vam-rcs` policy in an `OracleChoice`."""
+    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`, unless `overrides` sets
+    it), the guidance flags (`guidance_of`) and `overrides` (`--set` of TTCConfig fields:
+    `rcs_times=16`, `rcs_weighting=x0`, `gate=margin`, `gamma=...`). `vam-oracle` is the
+    `vam-rcs` policy in an `OracleChoice`."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -295,12 +298,17 @@ def _vam_policy(name: str, args: Any, seed: int):
     n = int(n or getattr(args, "num_candidates", 0) or 4)
     # Imported here, not at the top: the baselines run without loading JAX models
     from tau0_jax import policy as policy_api
-    from tau0_jax.configs import TTCConfig
+    from tau0_jax.configs import TTCConfig, apply_overrides
 
     acvs = need("acvs_checkpoint") if lar else None
     ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
+    overrides = list(getattr(args, "overrides", None) or [])
+    if overrides:
+        ttc = apply_overrides(ttc, overrides)
+        if not lar:  # only the LAR rows have a gate: the others keep −∞ whatever was set
+            ttc = dataclasses.replace(ttc, gamma=float("-inf"))
     pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed)
-    if lar:
+    if lar and ttc.gamma == float("-inf"):  # γ not given: calibrated on held-out windows
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
     return OracleChoice(pol) if name == "vam-oracle" else pol

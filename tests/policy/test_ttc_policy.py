@@ -52,6 +52,19 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
     assert chunks[1].record["context_latents"] == [0, 1, 2]
     assert chunks[2].record["context_latents"] == [2, 3, 4]
 
+    # rectify "select": below γ the argmax-J proposal itself runs (no LAR query)
+    policy.ttc = dataclasses.replace(policy.ttc, gamma=float("inf"), rectify="select")
+    policy.reset(episode.instruction)
+    c = policy.infer(next(observations(episode, range(1), ROBOT)))
+    r = c.record
+    assert r["branch"] == "acvs-select" and "lar" not in r["timings"] and "lar_actions" not in r
+    np.testing.assert_array_equal(r["candidate_actions"][int(np.argmax(r["J"]))], c.actions)
+    # the margin gate is calibrated the same way, on its own values
+    policy.ttc = dataclasses.replace(policy.ttc, gate="margin", rectify="lar")
+    gamma_m, margins = policy.calibrate_gamma([shard_dir], quantile=0.5, num_windows=6, seed=0)
+    assert gamma_m == pytest.approx(float(np.quantile(margins, 0.5))) and (margins >= 0).all()
+    assert policy.gamma_calibration is not None and policy.gamma_calibration["gate"] == "margin"
+
     policy.ttc = dataclasses.replace(policy.ttc, gamma=float("-inf"))  # never below γ: RCS selection only
     policy.reset(episode.instruction)
     c = policy.infer(next(observations(episode, range(1), ROBOT)))

@@ -168,7 +168,11 @@ def test_diagnostics_of_hand_built_decisions():
     )
     assert out["lar"] == pytest.approx({"decisions": 1, "minus_best": 1.0, "minus_mean": 2.0, "at_least_best": 1.0})
     # the RCS pick's regret is large in C (2), D (16), E (1); −max S_RCS ranks them 2.5 of 6 pairs above A, B
-    assert out["gate"] == pytest.approx({"decisions": 5, "large": 3, "auroc": 2.5 / 6, "lar_rate": 0.2})
+    # margins (best − mean of the others): A 0.15, B 0.3, C 0.25, D 0.75, E 0.2 (E's tie: 0.5 − 0.3);
+    # −margin ranks C above B and E above B: 2 of 6 pairs
+    assert out["gate"] == pytest.approx(
+        {"decisions": 5, "large": 3, "auroc": 2.5 / 6, "auroc_margin": 2 / 6, "lar_rate": 0.2}
+    )
     # within: A 4/3, E 2, the others 0; across: reach A×B 111 ... (81 + 30) / (9 + 27) of the same task
     div = out["diversity"]
     assert div["within_rms"] == pytest.approx(2 / 3) and div["across_rms"] == pytest.approx(111 / 36)

@@ -1,5 +1,8 @@
-"""Statistics for closed-loop benchmarks: paired comparisons of policy variants on the same
-layouts, multiple-comparison corrections, and rank diagnostics of test-time scores.
+"""Statistics for closed-loop benchmarks and offline scoring: paired comparisons of policy
+variants on the same layouts, multiple-comparison corrections, and rank diagnostics of
+test-time scores (the simulator oracle, tau0_jax.sim.oracle, and `tau0 score` with outcomes,
+tau0_jax.inference.score_output.rank_correlation). A base-layer module: numpy only, so every
+layer may use it.
 
     lo, hi = wilson_interval(12, 20)                 # 95 % interval of a success rate
     test = mcnemar_exact(rcs_success, vam_success)   # same layouts, paired boolean arrays

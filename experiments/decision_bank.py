@@ -1,0 +1,480 @@
+"""The decision bank: closed-loop decisions with their simulator oracle, re-scored offline.
+
+    python -m experiments.decision_bank --run runs/eval_metaworld_headroom --out runs/bank
+    python -m experiments.decision_bank --run ... --out runs/bank --set episodes=4   # any BankConfig field
+
+Test-time computation pays only when the scores rank a decision's candidates by outcome.
+Measuring every scorer setting in closed loop would cost a benchmark run each; instead:
+
+1. **collect** (stage `collect`): the RCS policy (N proposals, the benchmark's trained VAM and
+   ACVS of `--run`) acts on *development* layouts (`dev_seed + layout_offset + i`, disjoint
+   from the table's layouts and the pilot's) of the tasks the benchmark's pilot chose, under
+   the per-decision oracle (tau0_jax.sim.oracle): every decision keeps its model inputs (the
+   context latents, text, state and masks), its noises, the N proposals and their true
+   outcomes (`Outcome.value` = max reward over the executed steps + 10 · success).
+   -> `<out>/bank.npz`, `<out>/collect.json`.
+2. **score** (stage `score`): on the bank, every estimator of `estimators()` (K flow times,
+   weighting "velocity" = the paper's or "x0" = u²-weighted, `tau0_jax.inference.rcs`) is
+   drawn `draws` times with independent times and noises; ACVS J (rollout value) once.
+   -> `<out>/bank_scores.npz`.
+3. **report**: per estimator, on the held-out half of the decisions (odd episodes; the even
+   half is where γ is calibrated): redraw agreement (two draws pick the same candidate),
+   ICC of the candidates' scores across draws, within-decision Spearman against the true
+   outcome and top-1 agreement with ties split (`tau0_jax.stats`, over decisions whose
+   outcomes are not all equal), mean regret of the pick and the share of large regrets
+   (`oracle.LARGE_REGRET`); the gate's AUROC for "the RCS pick's regret is large" for the
+   best-score and margin gates (`tau0_jax.inference.ttc.gate_value`) and the LAR rate their
+   calibrated γ gives on the held-out half; the scoring cost per decision.
+   -> `<out>/bank_report.json`, `<out>/BANK.md`.
+
+Stages are resumable: a rerun skips a stage whose output exists (`--force` redoes them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tau0_jax.configs import ConfigError, apply_overrides, register, to_dict
+from tau0_jax.demo import stage_runner
+
+
+@register
+class BankConfig:
+    """What the bank is made of and how it is scored (every field a `--set key=value`)."""
+
+    episodes: int = 8  # per task (development layouts)
+    layout_offset: int = 100  # layouts dev_seed + layout_offset + i: past the pilot's
+    num_candidates: int = 4  # N
+    draws: int = 3  # independent RCS draws per estimator (redraw agreement, ICC)
+    rcs_times: tuple[int, ...] = (4, 16, 32)  # K tried
+    weightings: tuple[str, ...] = ("velocity", "x0")
+    gamma_quantiles: tuple[float, ...] = (0.25, 0.5)  # LAR rates the gate is calibrated for
+    seed: int = 0  # the policy's noise seed (collect) and the score draws' (score)
+
+    def __post_init__(self):
+        if self.episodes < 2:
+            raise ConfigError("episodes: at least 2 per task (even episodes calibrate, odd ones are held out)")
+        if self.draws < 2:
+            raise ConfigError("draws: at least 2 (redraw agreement compares two draws)")
+
+
+# ----------------------------------------------------------------------------------------
+# collect
+# ----------------------------------------------------------------------------------------
+
+
+def _bench_settings(run: Path) -> tuple[dict, list[str]]:
+    """The benchmark run's config (its sizes.json) and the tasks its pilot chose."""
+    sizes = run / ".bench" / "sizes.json"
+    choice = run / "pilot" / "choice.json"
+    for f in (sizes, choice):
+        if not f.exists():
+            raise SystemExit(f"decision_bank: {f} is missing: run the benchmark's stages through `pilot` first")
+    cfg = json.loads(sizes.read_text())
+    return cfg, list(json.loads(choice.read_text())["chosen"])
+
+
+def _policy(run: Path, bench: dict, bank: BankConfig):
+    """The RCS policy with ACVS attached (for J), stashing each decision's inputs and noises."""
+    from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
+    from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
+
+    class BankingPolicy(VAMPolicy):
+        """A VAMPolicy whose records also carry the model inputs and noises of the decision."""
+
+        def _propose_and_score(self, inp, noises, timings):
+            self.banked = (inp, noises)
+            return super()._propose_and_score(inp, noises, timings)
+
+        def infer(self, obs):
+            chunk = super().infer(obs)
+            chunk.record["bank"] = self.banked
+            return chunk
+
+    ttc = TTCConfig(num_candidates=bank.num_candidates)
+    return BankingPolicy.from_checkpoint(str(run / "vam"), acvs=str(run / "acvs"), ttc=ttc, seed=bank.seed)
+
+
+def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage 1 (module docstring): `<out>/bank.npz` and `<out>/collect.json`."""
+    from tau0_jax.sim.metaworld_env import MetaWorldSim  # loaded after main() set the CPU environment
+    from tau0_jax.sim.oracle import Oracle  # loaded after main() set the CPU environment
+    from tau0_jax.sim.rollout import run_episode  # loaded after main() set the CPU environment
+
+    bench, tasks = _bench_settings(run)
+    policy = _policy(run, bench, bank)
+    first = int(bench["dev_seed"]) + bank.layout_offset
+    rows: dict[str, list] = {k: [] for k in FIELDS}
+    episodes = []
+    t0 = time.perf_counter()
+    for ti, task in enumerate(tasks):
+        with MetaWorldSim(task, max_steps=int(bench["max_steps"]), goal_marker_size=bench["goal_marker_size"]) as sim:
+            for i in range(bank.episodes):
+                rec = run_episode(sim, policy, first + i, execute=int(bench["execute"]), oracle=Oracle())
+                for d in rec.decisions:
+                    inp, noises = d["record"]["bank"]
+                    o = d["oracle"]
+                    n = o.num_proposals
+                    rows["context_latents"].append(inp.context_latents)
+                    rows["text"].append(inp.text)
+                    rows["state"].append(inp.state)
+                    rows["state_mask"].append(inp.state_mask)
+                    rows["view_mask"].append(inp.view_mask)
+                    rows["action_mask"].append(inp.action_mask)
+                    rows["action_noise"].append(noises.action)
+                    rows["future_noise"].append(noises.future)
+                    rows["rollout_seed"].append(noises.seed)
+                    rows["candidates"].append(d["record"]["candidates"])
+                    rows["value"].append([x.value for x in o.proposals])
+                    rows["success"].append([x.success for x in o.proposals])
+                    rows["long_run"].append([x.long_run for x in o.proposals])
+                    rows["policy_scores"].append(d["record"]["scores"])
+                    rows["task"].append(ti)
+                    rows["episode"].append(i)
+                    rows["t"].append(d["t"])
+                    assert n == bank.num_candidates
+                episodes.append(
+                    {"task": task, "seed": first + i, "success": rec.success, "decisions": len(rec.decisions)}
+                )
+                print(
+                    f"collect: {task} layout {first + i}: {'success' if rec.success else 'failure'}, "
+                    f"{len(rec.decisions)} decisions ({time.perf_counter() - t0:.0f} s)",
+                    flush=True,
+                )
+    arrays = {k: np.asarray(v) for k, v in rows.items()}
+    _save(out / "bank.npz", arrays)
+    info = {
+        "run": str(run),
+        "tasks": tasks,
+        "layouts": [first, first + bank.episodes - 1],
+        "episodes": episodes,
+        "decisions": len(arrays["t"]),
+        "successes": sum(e["success"] for e in episodes),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "config": to_dict(bank),
+    }
+    (out / "collect.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+FIELDS = (
+    "context_latents",
+    "text",
+    "state",
+    "state_mask",
+    "view_mask",
+    "action_mask",
+    "action_noise",
+    "future_noise",
+    "rollout_seed",
+    "candidates",
+    "value",
+    "success",
+    "long_run",
+    "policy_scores",
+    "task",
+    "episode",
+    "t",
+)
+
+
+def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------
+# score
+# ----------------------------------------------------------------------------------------
+
+
+def estimators(bank: BankConfig) -> list[tuple[int, str]]:
+    """(K, weighting) pairs scored on the bank."""
+    return [(k, w) for k in bank.rcs_times for w in bank.weightings]
+
+
+def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage 2 (module docstring): per decision, per K and draw, the per-time velocity errors
+    [D, draws, N, K] and times [D, draws, K] (both weightings are computed from them), and
+    ACVS J [D, N]. -> `<out>/bank_scores.npz`."""
+    import jax  # loaded after main() set the CPU environment
+
+    from tau0_jax import sharding  # loaded after main() set the CPU environment
+    from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
+    from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
+
+    bench, _ = _bench_settings(run)
+    policy = _policy(run, bench, bank)
+    backend = policy.backend
+    z = dict(np.load(out / "bank.npz"))
+    d_count = len(z["t"])
+    errors_fn = jax.jit(rcs.time_errors_from_cache, static_argnums=0)
+    h, a = policy.action_horizon, policy.action_dim
+    result: dict[str, np.ndarray] = {}
+    seconds: dict[str, float] = {}
+    J = np.zeros(z["value"].shape)
+    errs = {k: np.zeros((d_count, bank.draws, bank.num_candidates, k)) for k in bank.rcs_times}
+    times = {k: np.zeros((d_count, bank.draws, k)) for k in bank.rcs_times}
+    t_start = time.perf_counter()
+    for i in range(d_count):
+        inp = Inputs(
+            context_latents=z["context_latents"][i],
+            text=z["text"][i],
+            state=z["state"][i],
+            state_mask=z["state_mask"][i],
+            view_mask=z["view_mask"][i],
+            action_mask=z["action_mask"][i],
+        )
+        candidates, handle = backend.propose(inp, z["action_noise"][i], z["future_noise"][i])
+        if np.abs(candidates - z["candidates"][i]).max() > 1e-4 * max(1.0, np.abs(candidates).max()):
+            raise RuntimeError(f"decision {i}: re-proposing from the banked inputs and noises gave other candidates")
+        cache, ctx = handle
+        rng = np.random.default_rng([bank.seed, i])
+        for k in bank.rcs_times:
+            for r in range(bank.draws):
+                q = (np.arange(k) + rng.uniform(size=k)) / k  # the stratified grid
+                u = np.asarray(rcs.time_quantile(q.astype(np.float32), policy.time_cfg), np.float32)
+                eps = rng.standard_normal((k, h, a)).astype(np.float32)
+                t0 = time.perf_counter()
+                with sharding.use_mesh(backend.mesh):
+                    e = errors_fn(
+                        backend.cfg, backend.params, cache, z["candidates"][i][None], u, eps,
+                        ctx.state, ctx.state_mask, ctx.action_mask,
+                    )  # fmt: skip
+                errs[k][i, r] = np.asarray(e)[0]
+                seconds[f"K={k}"] = seconds.get(f"K={k}", 0.0) + time.perf_counter() - t0
+                times[k][i, r] = u
+        t0 = time.perf_counter()
+        _, _, J[i] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]))
+        seconds["acvs"] = seconds.get("acvs", 0.0) + time.perf_counter() - t0
+        if i % 50 == 0:
+            print(f"score: decision {i + 1}/{d_count} ({time.perf_counter() - t_start:.0f} s)", flush=True)
+    for k in bank.rcs_times:
+        result[f"errors_K{k}"] = errs[k]
+        result[f"times_K{k}"] = times[k]
+    result["J"] = J
+    _save(out / "bank_scores.npz", result)
+    cost = {key: round(1000 * s / d_count, 2) for key, s in seconds.items()}  # ms per decision
+    (out / "score.json").write_text(json.dumps({"ms_per_decision": cost, "decisions": d_count}, indent=1))
+    return {"ms_per_decision": cost}
+
+
+# ----------------------------------------------------------------------------------------
+# report
+# ----------------------------------------------------------------------------------------
+
+
+def weighted_scores(errors: np.ndarray, times: np.ndarray, weighting: str) -> np.ndarray:
+    """S_RCS [..., N] from per-time errors [..., N, K] and times [..., K] (tau0_jax.inference.rcs)."""
+    from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
+
+    w = rcs.time_weights(times, weighting)[..., None, :]
+    return -(errors * w).mean(-1)
+
+
+def icc(scores: np.ndarray) -> float:
+    """ICC(1) of the candidates' scores across draws, pooled over decisions: scores
+    [D, R, N] (decision, draw, candidate), each decision's mean removed first (the context's
+    level is not what ranks candidates). (MSB − MSW) / (MSB + (R − 1)·MSW), MSB the
+    between-candidate and MSW the within-candidate (between-draw) mean square."""
+    d, r, n = scores.shape
+    s = scores - scores.mean(axis=(1, 2), keepdims=True)
+    cand = s.mean(axis=1)  # [D, N]
+    msb = r * np.sum(cand**2) / (d * (n - 1))
+    msw = np.sum((s - cand[:, None]) ** 2) / (d * n * (r - 1))
+    return float((msb - msw) / (msb + (r - 1) * msw))
+
+
+def rank_summary(scores: np.ndarray, value: np.ndarray) -> dict[str, Any]:
+    """Within-decision rank agreement of `scores` [D, N] with the true `value` [D, N]: mean
+    Spearman and top-1 agreement (ties split) over decisions whose values are not all equal,
+    and the regret of argmax(scores) over every decision."""
+    from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
+    from tau0_jax.stats import spearman, top1_agreement  # loaded after main() set the CPU environment
+
+    distinct = np.ptp(value, axis=1) > 0
+    rho = [spearman(s, v) for s, v in zip(scores[distinct], value[distinct])]
+    rho = [0.0 if np.isnan(x) else x for x in rho]  # a constant score ranks nothing
+    top = [top1_agreement(s, v) for s, v in zip(scores[distinct], value[distinct])]
+    pick = np.argmax(scores, axis=1)
+    regret = value.max(axis=1) - value[np.arange(len(value)), pick]
+    return {
+        "distinct": int(distinct.sum()),
+        "spearman": float(np.mean(rho)) if rho else None,
+        "top1": float(np.mean([t.agreement for t in top])) if top else None,
+        "top1_chance": float(np.mean([t.chance for t in top])) if top else None,
+        "regret": float(regret.mean()),
+        "large_regret_share": float(np.mean(regret >= LARGE_REGRET)),
+    }
+
+
+def gate_summary(scores: np.ndarray, value: np.ndarray, calibrate: np.ndarray, quantiles) -> dict[str, Any]:
+    """Per gate (best, margin): the AUROC of "low gate value" for "the pick's regret is large"
+    on the held-out decisions, and the LAR rate the γ calibrated on `calibrate` [C, N] gives
+    at each quantile."""
+    from tau0_jax.inference.ttc import calibrate_gamma, gate_value  # loaded after main() set the CPU environment
+    from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
+    from tau0_jax.stats import auroc  # loaded after main() set the CPU environment
+
+    pick = np.argmax(scores, axis=1)
+    large = (value.max(axis=1) - value[np.arange(len(value)), pick]) >= LARGE_REGRET
+    out: dict[str, Any] = {"large_regret_share": float(large.mean())}
+    for gate in ("best", "margin"):
+        g = np.array([gate_value(s, gate) for s in scores])
+        rates = {}
+        for q in quantiles:
+            gamma = calibrate_gamma(calibrate, q, gate)
+            rates[str(q)] = {
+                "gamma": gamma,
+                "lar_rate": float(np.mean(g < gamma)),
+                "large_caught": _caught(g, gamma, large),
+            }
+        out[gate] = {"auroc": _nan_none(auroc(-g, large)), "calibrated": rates}
+    return out
+
+
+def _caught(g: np.ndarray, gamma: float, large: np.ndarray) -> float | None:
+    """The share of large-regret decisions that fall below γ (would get ACVS)."""
+    return float(np.mean(g[large] < gamma)) if large.any() else None
+
+
+def _nan_none(x: float) -> float | None:
+    return None if x is None or np.isnan(x) else float(x)
+
+
+def report(out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage 3 (module docstring): `<out>/bank_report.json` and `<out>/BANK.md`."""
+    z = dict(np.load(out / "bank.npz"))
+    sc = dict(np.load(out / "bank_scores.npz"))
+    collected = json.loads((out / "collect.json").read_text())
+    cost = json.loads((out / "score.json").read_text())["ms_per_decision"]
+    value = z["value"]
+    held = z["episode"] % 2 == 1
+    cal = ~held
+    rows = []
+    for k, w in estimators(bank):
+        s = weighted_scores(sc[f"errors_K{k}"], sc[f"times_K{k}"], w)  # [D, R, N]
+        agree = np.mean([np.argmax(s[:, a], 1) == np.argmax(s[:, b], 1) for a in range(bank.draws) for b in range(a)])
+        agree_held = np.mean(
+            [np.argmax(s[held, a], 1) == np.argmax(s[held, b], 1) for a in range(bank.draws) for b in range(a)]
+        )
+        rows.append(
+            {
+                "K": k,
+                "weighting": w,
+                "redraw_agreement": float(agree_held),
+                "redraw_agreement_all": float(agree),
+                "icc": icc(s[held]),
+                "ms_per_decision": cost.get(f"K={k}", 0.0) / bank.draws,
+                **rank_summary(s[held, 0], value[held]),
+                "gate": gate_summary(s[held, 0], value[held], s[cal, 0], bank.gamma_quantiles),
+            }
+        )
+    n = value.shape[1]
+    baselines = {
+        "plain (proposal 0)": rank_summary(np.eye(n)[np.zeros(int(held.sum()), int)], value[held]),
+        "acvs J": rank_summary(sc["J"][held], value[held]),
+        "policy's RCS (K=4, velocity, its own draw)": rank_summary(z["policy_scores"][held], value[held]),
+        "oracle (the best proposal)": rank_summary(value[held], value[held]),
+    }
+    oracle_value = value[held].max(axis=1)
+    rep = {
+        "collect": collected,
+        "held_out_decisions": int(held.sum()),
+        "calibration_decisions": int(cal.sum()),
+        "distinct_share_held": float(np.mean(np.ptp(value[held], axis=1) > 0)),
+        "mean_value_spread_held": float(np.mean(np.ptp(value[held], axis=1))),
+        "oracle_mean_value_held": float(oracle_value.mean()),
+        "estimators": rows,
+        "baselines": baselines,
+        "acvs_ms_per_decision": cost.get("acvs"),
+        "config": to_dict(bank),
+    }
+    (out / "bank_report.json").write_text(json.dumps(rep, indent=1))
+    (out / "BANK.md").write_text(markdown(rep))
+    return rep
+
+
+def _f(x, digits: int = 2) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    """The bank's tables for people (experiments/README.md, "Decision bank")."""
+    c = rep["collect"]
+    q = [str(x) for x in rep["config"]["gamma_quantiles"]]
+    lines = [
+        (
+            f"Bank: {c['decisions']} decisions of the RCS policy (N = {rep['config']['num_candidates']}) on "
+            f"{', '.join(c['tasks'])}, development layouts {c['layouts'][0]}–{c['layouts'][1]} "
+            f"({c['successes']}/{len(c['episodes'])} episodes succeeded); held out (odd episodes): "
+            f"{rep['held_out_decisions']} decisions, of which {rep['distinct_share_held']:.0%} have candidates with "
+            f"unequal outcomes (mean spread {rep['mean_value_spread_held']:.3f} value units). "
+            "Rank statistics over those; regret over all held-out decisions."
+        ),
+        "",
+        "| estimator | redraw agreement | ICC | Spearman vs outcome | top-1 (chance) | regret | large-regret share | "
+        "gate AUROC best / margin | LAR rate at γ q=" + "/".join(q) + " (margin) | ms / decision |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rep["estimators"]:
+        g = r["gate"]
+        rates = "/".join(_f(g["margin"]["calibrated"][x]["lar_rate"]) for x in q)
+        lines.append(
+            f"| K={r['K']} {r['weighting']} | {_f(r['redraw_agreement'])} | {_f(r['icc'])} | {_f(r['spearman'])} | "
+            f"{_f(r['top1'])} ({_f(r['top1_chance'])}) | {_f(r['regret'], 3)} | {_f(r['large_regret_share'])} | "
+            f"{_f(g['best']['auroc'])} / {_f(g['margin']['auroc'])} | {rates} | {_f(r['ms_per_decision'], 1)} |"
+        )
+    for name, b in rep["baselines"].items():
+        lines.append(
+            f"| {name} | – | – | {_f(b['spearman'])} | {_f(b['top1'])} ({_f(b['top1_chance'])}) | "
+            f"{_f(b['regret'], 3)} | {_f(b['large_regret_share'])} | – | – | – |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------
+
+
+STAGES = {"collect": ("bank.npz", collect), "score": ("bank_scores.npz", score)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.update(stage_runner.cpu_environment())  # before anything imports JAX
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--run", required=True, help="a benchmark run directory (experiments.eval_metaworld --out)")
+    p.add_argument("--out", required=True, help="where the bank and its report go")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="a BankConfig field"
+    )
+    p.add_argument("--force", action="store_true", help="redo every stage")
+    args = p.parse_args(argv)
+    try:
+        bank = apply_overrides(BankConfig(), args.overrides)
+    except ConfigError as e:
+        raise SystemExit(f"decision_bank: {e}") from None
+    run, out = Path(args.run), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("decision_bank: " + json.dumps(to_dict(bank)), flush=True)
+    for name, (product, fn) in STAGES.items():
+        if (out / product).exists() and not args.force:
+            print(f"decision_bank: {name}: {out / product} exists, skipped", flush=True)
+            continue
+        print(f"decision_bank: {name} …", flush=True)
+        fn(run, out, bank)
+    report(out, bank)
+    print((out / "BANK.md").read_text(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
