@@ -1,6 +1,6 @@
 # The two commands of the README: `make test` and `make demo`. Each one creates .venv when
-# it is missing and (re)installs from requirements.lock only when pyproject.toml or the lock
-# changed, so a second run starts within seconds.
+# it is missing and (re)installs from requirements.lock and requirements-nodeps.txt only when
+# pyproject.toml or one of them changed, so a second run starts within seconds.
 PYTHON ?= python3.11
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -10,10 +10,13 @@ PY := $(VENV)/bin/python
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml requirements.lock
+# requirements-nodeps.txt: pinned packages whose published metadata conflicts with the lock
+# (openpi-client asks for numpy<2), installed without their dependencies after it.
+$(STAMP): pyproject.toml requirements.lock requirements-nodeps.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements.lock
+	$(PY) -m pip install -q --no-deps -r requirements-nodeps.txt
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 

@@ -43,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "sim-demos": ("tau0_jax.commands.sim_demos", "write Meta-World expert / perturbed rollouts as robot MCAP logs"),
     "eval": ("tau0_jax.commands.eval", "closed-loop evaluation of policy variants in Meta-World"),
+    "serve": ("tau0_jax.commands.serve", "serve a VAM policy to robot clients over openpi's websocket protocol"),
 }
 
 

@@ -23,13 +23,15 @@ PACKAGES = ("tau0_jax", "data_pipeline", "experiments")
 
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # config machinery and every config, the batch and action/state schemas, the supervision
-    # rules, the sharding rules table, the params factory, flow-matching maths, MP4 IO, CLI error reporting
+    # rules, the sharding rules table, the params factory, flow-matching maths, MP4 IO, CLI error
+    # reporting, the numpy-only statistics (rank diagnostics of scoring and of the simulator oracle)
     (
         "base",
         (
             "tau0_jax",
             "tau0_jax.configs.*",
             "tau0_jax.errors",
+            "tau0_jax.stats",
             "tau0_jax.sharding",
             "tau0_jax.params",
             "tau0_jax.flow",
@@ -61,6 +63,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "tau0_jax.sim.*",
         ),
     ),
+    # the policy server: a policy behind openpi's websocket protocol (`tau0 serve`)
+    ("serve", ("tau0_jax.serve.*",)),
     # what a user runs: the CLI and its commands, the demo, experiments and benchmarks
     ("commands", ("tau0_jax.cli", "tau0_jax.commands.*", "tau0_jax.demo.*", "experiments.*")),
 )

@@ -10,6 +10,7 @@ is parsed by the field's declared type (`base.apply_overrides`).
                 RewardLabelConfig (the reward label shape, applied at load time)
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
     inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`)
+    serve       ServeConfig (`tau0 serve`: the policy server and its request mapping)
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
 `tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
@@ -31,6 +32,7 @@ from tau0_jax.configs.models import (
     VAMConfig,
     WanConfig,
 )
+from tau0_jax.configs.serve import ServeConfig
 from tau0_jax.configs.train import (
     NO_DECAY_PATTERNS,
     BatchConfig,
@@ -60,6 +62,7 @@ __all__ = [
     "RewardHeadConfig",
     "RewardLabelConfig",
     "ScoreInputConfig",
+    "ServeConfig",
     "SyntheticDataConfig",
     "TTCConfig",
     "TimeSamplerConfig",

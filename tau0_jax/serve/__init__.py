@@ -1,0 +1,7 @@
+"""Serving a policy to robot computers over openpi's websocket protocol (`tau0 serve`).
+
+    protocol   the msgpack-numpy wire format; the request mapping (ServeConfig) and its checks
+    server     PolicyServer: asyncio websockets server, one policy per connection, one lock
+
+docs/deployment.md describes the protocol and how a robot client connects.
+"""
