@@ -188,7 +188,8 @@ FIELDS = (
 
 def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
+    with open(tmp, "wb") as f:
+        np.savez(f, allow_pickle=False, **arrays)
     os.replace(tmp, path)
 
 
@@ -450,7 +451,7 @@ STAGES = {"collect": ("bank.npz", collect), "score": ("bank_scores.npz", score)}
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.update(stage_runner.cpu_environment())  # before anything imports JAX
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--run", required=True, help="a benchmark run directory (experiments.eval_metaworld --out)")
     p.add_argument("--out", required=True, help="where the bank and its report go")
     p.add_argument(

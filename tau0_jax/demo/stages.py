@@ -299,7 +299,7 @@ def stage_score(d: Demo) -> None:
             str(d.path("score_input.array_record")),
             "--output",
             str(d.path("scores.parquet")),
-            "--K",
+            "--rcs-times",
             "4",
             "--part-size",
             "8",

@@ -10,16 +10,22 @@ Data parallel: each batch of contexts is sharded over the mesh's (data, fsdp) ax
 several processes, process p scores parts p, p + P, p + 2P, … on its local devices.
 Resumable: parts are written atomically and existing parts are skipped, so an interrupted
 run restarted with the same arguments writes each candidate exactly once. Every context gets
-the same K times and noises (one rng for the whole run, no batch dimension), so no random
+the same `rcs_times` (K) flow times and noises (one rng for the whole run, no batch dimension), so no random
 draw depends on batch size, mesh or process count; the scores themselves agree across
 batch sizes and meshes up to float32 reassociation in the batched matmuls, not bit for bit
 (docs/scoring.md, "Batch size, mesh and bit-exactness").
+
+Outcomes: an input that carries each candidate's true `outcome` gets an `outcome` column,
+and the run reports how well each score column ranks the candidates by it
+(score_output.rank_correlation over the whole table written so far, so a resumed run
+reports over every part), written to OUT/rank_correlation.json.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -32,15 +38,25 @@ from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference.checkpoints import load_model, params_on_mesh
-from tau0_jax.inference.rcs import TimeGrid
+from tau0_jax.inference.rcs import TimeGrid, Weighting
 from tau0_jax.inference.score_input import FIELDS, KINDS, SCHEMA_VERSION, ScoreInput, batch_context, write_input
-from tau0_jax.inference.score_output import check_record, part_path, part_table, read_table, write_part
+from tau0_jax.inference.score_output import (
+    RANK_FILE,
+    check_record,
+    part_path,
+    part_table,
+    rank_correlation,
+    read_table,
+    write_part,
+    write_rank_correlation,
+)
 from tau0_jax.inference.score_shards import build_input_from_shards
 
 __all__ = [
     "FIELDS",
     "KINDS",
     # re-exported from score_input, score_shards, score_output and checkpoints
+    "RANK_FILE",
     "SCHEMA_VERSION",
     "ScoreInput",
     "ScoreSpec",
@@ -48,24 +64,54 @@ __all__ = [
     "build_input_from_shards",
     "load_model",
     "part_path",
+    "rank_correlation",
     "read_table",
     "score",
+    "upgrade_record",
     "write_input",
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class ScoreSpec:
-    """What determines the table (stored in `_score.json`; a resumed run must match it)."""
+    """What determines the table (stored in `_score.json`; a resumed run must match it).
 
-    K: int = 4
+    rcs_times: the K flow times each candidate is re-noised at (TTCConfig.rcs_times);
+    weighting: how the K errors are averaged (rcs.WEIGHTINGS, TTCConfig.rcs_weighting).
+    `K=` is the deprecated name of rcs_times in the constructor (DeprecationWarning;
+    removed in the next release); read `spec.rcs_times` (`spec.K` is the InitVar's None)."""
+
+    rcs_times: int = 4
     seed: int = 0
     grid: TimeGrid = "stratified"
     part_size: int = 64
     acvs_num_steps: int = 10
+    weighting: Weighting = "velocity"
+    K: dataclasses.InitVar[int | None] = None  # deprecated alias of rcs_times
+
+    def __post_init__(self, K: int | None) -> None:
+        if K is not None:
+            warnings.warn(
+                "ScoreSpec(K=...) is deprecated: use ScoreSpec(rcs_times=...)", DeprecationWarning, stacklevel=3
+            )
+            if self.rcs_times not in (K, ScoreSpec.__dataclass_fields__["rcs_times"].default):
+                raise ValueError(f"ScoreSpec: K={K} and rcs_times={self.rcs_times} disagree (K is rcs_times' old name)")
+            object.__setattr__(self, "rcs_times", K)
+        if self.weighting not in rcs.WEIGHTINGS:
+            raise ValueError(f"ScoreSpec: RCS weighting {self.weighting!r} is not one of {rcs.WEIGHTINGS}")
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        return dataclasses.asdict(self)  # the fields (rcs_times, ...); the InitVar K is not one
+
+
+def upgrade_record(record: dict) -> dict:
+    """A `_score.json` record of an older release in the current names: "K" is "rcs_times",
+    and a record without "weighting" was scored with the paper's "velocity" weighting."""
+    record = dict(record)
+    if "K" in record and "rcs_times" not in record:
+        record["rcs_times"] = record.pop("K")
+    record.setdefault("weighting", "velocity")
+    return record
 
 
 def _pad(batch: dict, size: int) -> dict:
@@ -83,7 +129,14 @@ def _score_batch(vam_cfg, vam_params, acvs_cfg, acvs_params, batch: dict, mesh, 
     key = jax.random.key(spec.seed)
     with sharding.use_mesh(mesh):
         scores = rcs.rcs_scores(
-            vam_cfg, vam_params, ttc.vam_context(vam_cfg, context), candidates, K=spec.K, rng=key, grid=spec.grid
+            vam_cfg,
+            vam_params,
+            ttc.vam_context(vam_cfg, context),
+            candidates,
+            K=spec.rcs_times,
+            rng=key,
+            grid=spec.grid,
+            weighting=spec.weighting,
         )
         values = None
         if acvs_cfg is not None:
@@ -122,7 +175,10 @@ def score(
 
     mesh: default every local device on the batch axes. batch_size is rounded up to a
     multiple of the mesh's batch shards. max_parts: stop after writing that many parts
-    (a time-boxed job; rerun to continue). Returns {"parts", "written", "skipped", "rows"}.
+    (a time-boxed job; rerun to continue). Returns {"parts", "written", "skipped", "rows"},
+    and when the input carries outcomes also "rank_correlation": score_output.rank_correlation
+    of the whole table written so far (every process's parts that exist when this one
+    finishes), which process 0 writes to OUT/rank_correlation.json.
 
     The table's `_score.json` records the settings, the input file's identity (path, size,
     modification time), a fingerprint of each model's params and `provenance` (e.g. the
@@ -169,7 +225,9 @@ def score(
             **spec.to_json(),
         },
         overwrite=overwrite,
+        upgrade=upgrade_record,
     )
+    has_outcome = inp.has_outcome
     mine = [i for i in range(num_parts) if i % process_count == process_index]
     todo = [i for i in mine if not part_path(output, i).exists()]
     stats = {"parts": len(mine), "written": 0, "skipped": len(mine) - len(todo), "rows": 0}
@@ -203,4 +261,9 @@ def score(
     finally:
         bar.close()
         inp.close()
+    if has_outcome and any(part_path(output, i).exists() for i in range(num_parts)):
+        report = rank_correlation(read_table(output))  # the whole table: a resumed run reports over every part
+        if process_index == 0:
+            write_rank_correlation(output, report)
+        return {**stats, "rank_correlation": report}
     return stats

@@ -20,6 +20,13 @@ A set of C contexts, each with N candidate chunks (N fixed within a file), as ei
 | action_mask      | [H_a, A]                 | 1 on the action dims of this embodiment              |
 | candidates       | [N, H_a, A]              | normalised candidate chunks                          |
 | candidate_kind   | [N] int8                 | index into KINDS ("logged", "sampled", "perturbed", "given") |
+| outcome          | [N] float64, optional    | each candidate's true outcome, higher is better (e.g. the |
+|                  |                          | simulator oracle's value): `tau0 score` then writes an    |
+|                  |                          | `outcome` column and the scores' rank correlation with it |
+
+The optional arrays (OPTIONAL_FIELDS) are in every context of a file or in none: an
+ArrayRecord whose records differ in that is an error naming the record. Float arrays
+(outcome included) holding NaN or inf are an error naming the context_id.
 """
 
 from __future__ import annotations
@@ -35,22 +42,34 @@ from data_pipeline.npz import NpzError, read_npz
 from data_pipeline.shards import decode_record, encode_record
 from tau0_jax.inference.rcs import Context
 
-__all__ = ["CONTEXT_FIELDS", "FIELDS", "KINDS", "SCHEMA_VERSION", "ScoreInput", "batch_context", "write_input"]
+__all__ = [
+    "CONTEXT_FIELDS",
+    "FIELDS",
+    "KINDS",
+    "OPTIONAL_FIELDS",
+    "SCHEMA_VERSION",
+    "ScoreInput",
+    "batch_context",
+    "write_input",
+]
 
 SCHEMA_VERSION = 1
 KINDS = ("logged", "sampled", "perturbed", "given")
 FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "candidate_kind")
-FLOAT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates")
+OPTIONAL_FIELDS = ("outcome",)  # [N] per context, in every context of a file or in none
+FLOAT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "outcome")
 CONTEXT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")  # -> rcs.Context
 
 
 class ScoreInput:
     """Random access to an input file: `len(inp)` contexts, `inp.read(a, b)` -> stacked batch
-    dict (FIELDS + context_id [b − a]); validated against the first context's shapes."""
+    dict (FIELDS + context_id [b − a], and `outcome` when `inp.has_outcome`); validated
+    against the first context's shapes."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self._positions: dict[int, int] = {}  # context_id -> the position it was read at
+        self._optional: tuple[str, ...] | None = None  # an ArrayRecord's optional arrays (record 0 decides)
         if not self.path.exists():
             raise FileNotFoundError(f"score input {self.path} does not exist")
         if self.path.name.endswith(".npz"):
@@ -61,7 +80,7 @@ class ScoreInput:
             missing = [k for k in FIELDS + ("context_id",) if k not in z]
             if missing:
                 raise ValueError(f"{self.path}: missing arrays {missing} (see tau0_jax.inference.score_input)")
-            self._arrays = {k: z[k] for k in FIELDS + ("context_id",)}
+            self._arrays = {k: z[k] for k in FIELDS + OPTIONAL_FIELDS + ("context_id",) if k in z}
             self._reader, self._len = None, int(self._arrays["context_id"].shape[0])
             self._check_ids(np.asarray(self._arrays["context_id"]), 0)
             if any(v.shape[0] != self._len for v in self._arrays.values()):
@@ -86,8 +105,27 @@ class ScoreInput:
         if self._len == 0:
             raise ValueError(f"score input {self.path} holds no contexts")
         first = self.read(0, 1)
-        self.shapes = {k: first[k].shape[1:] for k in FIELDS}
+        self.shapes = {k: first[k].shape[1:] for k in self._fields}
         self.num_candidates = int(self.shapes["candidates"][0])
+        if self.has_outcome and self.shapes["outcome"] != (self.num_candidates,):
+            raise ValueError(
+                f"{self.path}: outcome must be [N={self.num_candidates}] per context, got {self.shapes['outcome']}"
+            )
+
+    @property
+    def has_outcome(self) -> bool:
+        """The contexts carry each candidate's true `outcome` [N]."""
+        return "outcome" in self._fields
+
+    @property
+    def _fields(self) -> tuple[str, ...]:
+        """The arrays of every context: FIELDS, then the optional ones the file holds (the
+        first context decides for an ArrayRecord)."""
+        if self._arrays is not None:
+            return FIELDS + tuple(k for k in OPTIONAL_FIELDS if k in self._arrays)
+        if self._optional is None:
+            self._optional = tuple(k for k in OPTIONAL_FIELDS if k in self._record(0))
+        return FIELDS + self._optional
 
     def __len__(self) -> int:
         return self._len
@@ -103,6 +141,13 @@ class ScoreInput:
         missing = [k for k in FIELDS if k not in arrays]
         if missing:
             raise ValueError(f"{self.path} record {i}: missing arrays {missing}")
+        optional = self._optional  # None while record 0 decides
+        if optional is not None and tuple(k for k in OPTIONAL_FIELDS if k in arrays) != optional:
+            have = [k for k in OPTIONAL_FIELDS if k in arrays]
+            raise ValueError(
+                f"{self.path} record {i}: optional arrays {have}, but record 0 has {list(optional)} "
+                "(an optional array is in every context of a file or in none)"
+            )
         arrays["context_id"] = np.asarray(meta["context_id"], np.int64)
         return arrays
 
@@ -112,8 +157,9 @@ class ScoreInput:
         if self._arrays is not None:
             batch = {k: np.asarray(v[start:stop]) for k, v in self._arrays.items()}
         else:
+            fields = self._fields
             recs = [self._record(i) for i in range(start, stop)]
-            batch = {k: np.stack([r[k] for r in recs]) for k in FIELDS + ("context_id",)}
+            batch = {k: np.stack([r[k] for r in recs]) for k in fields + ("context_id",)}
         kinds = batch["candidate_kind"]
         if kinds.size and (kinds.min() < 0 or kinds.max() >= len(KINDS)):
             raise ValueError(
@@ -125,7 +171,7 @@ class ScoreInput:
             if bad:
                 raise ValueError(f"{self.path}: contexts [{start}, {stop}) have shapes (got, expected) {bad}")
         self._check_ids(batch["context_id"], start)
-        for k in FLOAT_FIELDS:
+        for k in (k for k in FLOAT_FIELDS if k in batch):
             finite = np.isfinite(batch[k]).reshape(len(batch[k]), -1).all(1)
             if not finite.all():
                 ids = batch["context_id"][~finite].tolist()
@@ -146,7 +192,8 @@ class ScoreInput:
 
 
 def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: list[dict] | None = None) -> Path:
-    """Write contexts (a batch dict of FIELDS + context_id [C]) as .array_record or .npz.
+    """Write contexts (a batch dict of FIELDS + context_id [C], optionally `outcome` [C, N])
+    as .array_record or .npz.
 
     meta: optional per-context provenance dicts stored in the ArrayRecord `__meta__`."""
     path = Path(path)
@@ -154,10 +201,14 @@ def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: lis
     if missing:
         raise ValueError(f"write_input({path}): missing arrays {missing}")
     c = int(np.shape(batch["context_id"])[0])
-    arrays = {
-        k: np.asarray(batch[k], np.int8 if k == "candidate_kind" else np.int64 if k == "context_id" else np.float32)
-        for k in FIELDS + ("context_id",)
-    }
+    fields = FIELDS + tuple(k for k in OPTIONAL_FIELDS if k in batch)
+    dtypes = {"candidate_kind": np.int8, "context_id": np.int64, "outcome": np.float64}  # else float32
+    arrays = {k: np.asarray(batch[k], dtypes.get(k, np.float32)) for k in fields + ("context_id",)}
+    if "outcome" in arrays and arrays["outcome"].shape != arrays["candidates"].shape[:2]:
+        raise ValueError(
+            f"write_input({path}): outcome must be [C, N] = {arrays['candidates'].shape[:2]}, "
+            f"got {arrays['outcome'].shape}"
+        )
     if len(np.unique(arrays["context_id"])) != c:
         raise ValueError(f"write_input({path}): context_id values are not unique")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,7 +225,7 @@ def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: lis
                 "context_id": int(arrays["context_id"][i]),
                 **(meta[i] if meta else {}),
             }
-            writer.write(encode_record(m, {k: arrays[k][i] for k in FIELDS}))
+            writer.write(encode_record(m, {k: arrays[k][i] for k in fields}))
         writer.close()
     else:
         raise ValueError(f"score input {path}: expected a .npz or .array_record file name")

@@ -311,8 +311,8 @@ def diagnostics(decisions: Sequence[DecisionOutcomes]) -> dict[str, Any] | None:
     if not decisions:
         return None
     regrets = [d.regret(d.chosen) for d in decisions]
-    # (decision, its RCS pick, its best S_RCS) and (decision, its LAR chunk's outcome)
-    scored = [(d, d.rcs_pick, max(d.scores)) for d in decisions if d.rcs_pick is not None and d.scores]
+    # (decision, its RCS pick, its S_RCS) and (decision, its LAR chunk's outcome)
+    scored = [(d, d.rcs_pick, d.scores) for d in decisions if d.rcs_pick is not None and d.scores]
     with_lar = [(d, d.outcomes[d.lar]) for d in decisions if d.lar is not None]
     gate = None
     if scored:
@@ -321,10 +321,10 @@ def diagnostics(decisions: Sequence[DecisionOutcomes]) -> dict[str, Any] | None:
             "decisions": len(scored),
             "large": int(sum(large)),
             # a low best S_RCS should flag a large regret of the RCS pick: the AUROC of −max S_RCS
-            "auroc": _finite(auroc([-top for _, _, top in scored], large)),
+            "auroc": _finite(auroc([-max(s) for _, _, s in scored], large)),
             # the margin gate (ttc.gate_value "margin"): best S_RCS minus the others' mean
-            "auroc_margin": _finite(auroc([-_margin(d.scores) for d, _, _ in scored], large))
-            if all(len(d.scores) > 1 for d, _, _ in scored)
+            "auroc_margin": _finite(auroc([-_margin(s) for _, _, s in scored], large))
+            if all(len(s) > 1 for _, _, s in scored)
             else None,
             "lar_rate": _share(d.branch in ("lar", "acvs-select") for d in decisions),  # below γ
         }

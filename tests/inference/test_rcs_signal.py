@@ -70,7 +70,7 @@ def test_rcs_prefers_the_logged_chunk_on_held_out_contexts(tmp_path):
         tmp_path / "scores.parquet",
         vam_cfg=vam_cfg,
         vam_params=params,
-        spec=score.ScoreSpec(K=8, part_size=HELD_OUT),
+        spec=score.ScoreSpec(rcs_times=8, part_size=HELD_OUT),
         batch_size=HELD_OUT,
         mesh=mesh,
     )

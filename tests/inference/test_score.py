@@ -1,18 +1,25 @@
 """Offline scoring: input round trip, `tau0 score` on 2 devices == 1 device, resumption
-writes each candidate exactly once, the shard builder, and the plot."""
+writes each candidate exactly once (also from a record of the older release), the shard
+builder, the plot, the deprecated `K` name, the RCS weighting, and outcomes in -> the
+scores' rank correlation out."""
 
+import argparse
 import dataclasses
+import json
+import math
 import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pyarrow as pa
 import pytest
 from tiny_models import nonzero_params
 
 from data_pipeline import synthetic
-from tau0_jax import cli, configs, sharding
+from tau0_jax import cli, configs, sharding, stats
+from tau0_jax.commands import score as score_command
 from tau0_jax.configs import WindowGeometry
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
@@ -123,7 +130,7 @@ def test_duplicate_ids_and_non_finite_values_are_named(setup, tmp_path):
 
 def test_two_devices_equals_one_device(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
-    spec = score.ScoreSpec(K=3, part_size=2)
+    spec = score.ScoreSpec(rcs_times=3, part_size=2)
     two_devices = sharding.make_mesh(sharding.MeshConfig(data=2, fsdp=1, tensor=1))
     one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
     score.score(
@@ -162,7 +169,7 @@ def test_batch_size_changes_scores_only_by_rounding(setup, tmp_path):
     """Batch sizes 1 and 3 (C=5: the last batch of 3 is padded) on one device give the same
     table up to float32 reassociation in the batched matmuls (docs/scoring.md)."""
     vam_cfg, vam_params = setup["vam"]
-    spec = score.ScoreSpec(K=3, part_size=2)
+    spec = score.ScoreSpec(rcs_times=3, part_size=2)
     one_device = sharding.make_mesh(sharding.MeshConfig(1, 1, 1), devices=jax.devices()[:1])
     tables = {}
     for bs in (1, 3):
@@ -215,7 +222,7 @@ def test_cli_with_acvs_writes_rcs_and_rollout_values(tmp_path):
                 "2",
                 "--batch-size",
                 "2",
-                "--K",
+                "--rcs-times",
                 "3",
                 "--acvs-steps",
                 "2",
@@ -246,7 +253,7 @@ def test_cli_with_acvs_writes_rcs_and_rollout_values(tmp_path):
 
 def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     vam_cfg, vam_params = setup["vam"]
-    spec = score.ScoreSpec(K=3, part_size=2)  # batch 2 on 2 devices: the program compiled above
+    spec = score.ScoreSpec(rcs_times=3, part_size=2)  # batch 2 on 2 devices: the program compiled above
     out = tmp_path / "out.parquet"
     first = score.score(
         setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2, max_parts=1
@@ -263,8 +270,10 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     np.testing.assert_allclose(table["rcs_score"], score_output.read_table(full).to_pydict()["rcs_score"], atol=1e-6)
     third = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec)
     assert third["written"] == 0 and third["skipped"] == 3
-    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'K': \(3, 2\)\}"):
-        score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, K=2))
+    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'rcs_times': \(3, 2\)\}"):
+        score.score(
+            setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=dataclasses.replace(spec, rcs_times=2)
+        )
     # other params (another checkpoint) or a rewritten input: named, and --overwrite starts a new table
     other = jax.tree.map(lambda x: x * 1.001, vam_params)
     with pytest.raises(ValueError, match=r"changed \(old, new\): \{'vam_params': \('[0-9a-f]{16}', '[0-9a-f]{16}'\)\}"):
@@ -325,7 +334,7 @@ def test_contexts_may_carry_acvs_memory_that_vam_does_not_read(setup, tiny_acvs,
     older = np.random.default_rng(5).standard_normal(batch["context_latents"][:, :1].shape)
     longer = dict(batch, context_latents=np.concatenate([older, batch["context_latents"]], axis=1))
     path = score_input.write_input(tmp_path / "long.npz", longer)
-    spec = score.ScoreSpec(K=2, part_size=8, acvs_num_steps=2)
+    spec = score.ScoreSpec(rcs_times=2, part_size=8, acvs_num_steps=2)
     score.score(setup["input"], tmp_path / "short", vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=5)
     score.score(
         path,
@@ -350,3 +359,177 @@ def test_contexts_may_carry_acvs_memory_that_vam_does_not_read(setup, tiny_acvs,
             acvs_params=acvs_params,
             spec=spec,
         )
+
+
+# ----------------------------------------------------------------------------------------
+# rcs_times (K's new name), the RCS weighting, and outcomes -> rank correlation. Every run
+# below uses batch 2 on the default (2-device) mesh with rcs_times=3: the program compiled
+# above (the "x0" weighting compiles once more).
+# ----------------------------------------------------------------------------------------
+
+
+def test_the_K_alias_warns_and_gives_the_same_table(setup, tmp_path):
+    vam_cfg, vam_params = setup["vam"]
+    with pytest.warns(DeprecationWarning, match=r"ScoreSpec\(K=\.\.\.\) is deprecated: use ScoreSpec\(rcs_times"):
+        old = score.ScoreSpec(K=3, part_size=2)
+    new = score.ScoreSpec(rcs_times=3, part_size=2)
+    assert old == new and old.to_json() == new.to_json() and "K" not in new.to_json()
+    for name, spec in (("old", old), ("new", new)):
+        score.score(setup["input"], tmp_path / name, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
+    assert score_output.read_table(tmp_path / "old").equals(score_output.read_table(tmp_path / "new"))
+    with pytest.raises(ValueError, match="K=3 and rcs_times=5 disagree"), pytest.warns(DeprecationWarning):
+        score.ScoreSpec(K=3, rcs_times=5)
+    with pytest.raises(ValueError, match="RCS weighting 'u2' is not one of"):
+        score.ScoreSpec(weighting="u2")  # pyright: ignore[reportArgumentType]
+
+
+def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
+    p = argparse.ArgumentParser()
+    score_command.add_arguments(p)
+    base = ["--checkpoint", "c", "--input", "i", "--output", "o"]
+    assert score_command.rcs_times_of(p.parse_args(base)) == 4
+    assert score_command.rcs_times_of(p.parse_args(base + ["--rcs-times", "6"])) == 6
+    assert capsys.readouterr().err == ""
+    assert score_command.rcs_times_of(p.parse_args(base + ["--K", "6"])) == 6
+    assert capsys.readouterr().err == "tau0 score: --K is deprecated, use --rcs-times (--K goes in the next release)\n"
+    with pytest.raises(SystemExit, match="--K 6 and --rcs-times 5 disagree"):
+        score_command.rcs_times_of(p.parse_args(base + ["--K", "6", "--rcs-times", "5"]))
+    assert p.parse_args(base).rcs_weighting == "velocity"
+    assert p.parse_args(base + ["--rcs-weighting", "x0"]).rcs_weighting == "x0"
+
+
+def test_a_record_of_the_old_release_resumes(setup, tmp_path):
+    """A table begun by the release that named rcs_times "K" and had no weighting resumes
+    with the same settings; other settings are named in the new names."""
+    vam_cfg, vam_params = setup["vam"]
+    spec = score.ScoreSpec(rcs_times=3, part_size=2)
+    out = tmp_path / "old.parquet"
+    run = lambda spec, **kw: score.score(
+        setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2, **kw
+    )
+    assert run(spec, max_parts=1)["written"] == 1
+    record = json.loads((out / score_output.META_FILE).read_text())
+    assert record["rcs_times"] == 3 and record["weighting"] == "velocity"
+    record["K"] = record.pop("rcs_times")  # what the old release wrote
+    del record["weighting"]
+    (out / score_output.META_FILE).write_text(json.dumps(record, indent=1))
+    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'rcs_times': \(3, 2\)\}"):
+        run(dataclasses.replace(spec, rcs_times=2))
+    with pytest.raises(ValueError, match=r"changed \(old, new\): \{'weighting': \('velocity', 'x0'\)\}"):
+        run(dataclasses.replace(spec, weighting="x0"))
+    assert run(spec) == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
+    assert score.upgrade_record({"K": 3}) == {"rcs_times": 3, "weighting": "velocity"}
+    assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {"rcs_times": 3, "weighting": "x0"}
+
+
+def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):
+    vam_cfg, vam_params = setup["vam"]
+    tables = {}
+    for w in ("velocity", "x0"):
+        spec = score.ScoreSpec(rcs_times=3, part_size=2, weighting=w)
+        score.score(setup["input"], tmp_path / w, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
+        assert json.loads((tmp_path / w / score_output.META_FILE).read_text())["weighting"] == w
+        tables[w] = np.asarray(score_output.read_table(tmp_path / w)["rcs_score"]).reshape(C, N)
+    # the same K errors, weighted by u² ≤ 1 instead of 1: smaller in magnitude, and another column
+    assert np.all(np.abs(tables["x0"]) < np.abs(tables["velocity"]))
+    assert not np.allclose(tables["x0"], tables["velocity"], rtol=1e-3)
+
+
+def _with_outcome(batch: dict) -> dict:
+    """setup's batch with outcomes: ties within contexts, and context 103's all equal."""
+    outcome = np.array([[0.0, 1.0, 2.0], [5.0, 5.0, 1.0], [2.0, 0.5, 0.25], [3.0, 3.0, 3.0], [1.0, 0.0, 1.0]])
+    return dict(batch, outcome=outcome)
+
+
+def test_outcomes_give_an_outcome_column_and_the_rank_correlation(setup, tmp_path, capsys):
+    vam_cfg, vam_params = setup["vam"]
+    batch = _with_outcome(setup["batch"])
+    path = score_input.write_input(tmp_path / "outcome.array_record", batch)
+    for p in (path, score_input.write_input(tmp_path / "outcome.npz", batch)):
+        inp = score_input.ScoreInput(p)
+        assert inp.has_outcome and inp.read(0, C)["outcome"].dtype == np.float64
+        np.testing.assert_array_equal(inp.read(0, C)["outcome"], batch["outcome"])
+        inp.close()
+    plain = score_input.ScoreInput(setup["input"])
+    assert not plain.has_outcome and "outcome" not in plain.read(0, 1)
+    plain.close()
+    out = tmp_path / "out.parquet"
+    spec = score.ScoreSpec(rcs_times=3, part_size=2)
+    run = lambda **kw: score.score(path, out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2, **kw)
+    first = run(max_parts=1)
+    assert first["rank_correlation"]["contexts"] == 2  # over the table written so far
+    resumed = run()
+    assert resumed["skipped"] == 1 and resumed["rank_correlation"]["contexts"] == C  # a resumed run: every part
+    table = score_output.read_table(out)
+    assert table.column_names == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "outcome"]
+    np.testing.assert_array_equal(np.asarray(table["outcome"]).reshape(C, N), batch["outcome"])
+    report = json.loads((out / score_output.RANK_FILE).read_text())
+    assert report == resumed["rank_correlation"]
+    # by hand, from the table: the contexts whose outcomes differ (all but 103)
+    s, o = np.asarray(table["rcs_score"]).reshape(C, N), batch["outcome"]
+    keep = [i for i in range(C) if len(set(o[i])) > 1]
+    assert keep == [0, 1, 2, 4]
+    rcs_report = report["columns"]["rcs_score"]
+    assert rcs_report["spearman"] == pytest.approx(np.mean([stats.spearman(s[i], o[i]) for i in keep]), abs=1e-12)
+    top1 = np.mean([stats.top1_agreement(s[i], o[i]).agreement for i in keep])
+    assert rcs_report["top1"] == pytest.approx(top1, abs=1e-12)
+    assert (rcs_report["contexts"], rcs_report["chance"], report["distinct_outcome_contexts"]) == (4, 1 / N, 4)
+    assert list(report["columns"]) == ["rcs_score"]  # no ACVS, no acvs_value column
+    # the command prints it
+    score_command._print_rank_correlation(report, out / score_output.RANK_FILE)
+    printed = capsys.readouterr().out
+    assert (
+        "over 4 of 5 contexts whose outcomes differ" in printed
+        and f"rcs_score: Spearman {rcs_report['spearman']:.3f}" in printed
+    )
+
+
+def test_rank_correlation_of_hand_made_tables():
+    """Outcome a monotone function of the score: Spearman 1 and top-1 1. Scores that all tie
+    count as ρ = 0; contexts whose outcomes all tie do not count; score ties split the pick."""
+    score = np.array([[-3.0, -1.0, -2.0, -0.5], [0.1, 0.4, 0.3, 0.2]])
+    table = lambda s, o: pa.table(
+        {
+            "context_id": np.repeat(np.arange(len(s)), s.shape[1]),
+            "candidate_id": np.tile(np.arange(s.shape[1]), len(s)),
+            "rcs_score": s.reshape(-1),
+            "acvs_value": -s.reshape(-1),  # the reverse order
+            "outcome": o.reshape(-1),
+        }
+    )
+    r = score_output.rank_correlation(table(score, np.exp(2 * score) + 1))
+    assert r["columns"]["rcs_score"] == {
+        "spearman": 1.0,
+        "contexts": 2,
+        "top1": 1.0,
+        "chance": 0.25,
+        "top1_chance": 0.25,
+        "constant_score_contexts": 0,
+        "non_finite_contexts": 0,
+    }
+    assert r["columns"]["acvs_value"]["spearman"] == pytest.approx(-1.0) and r["columns"]["acvs_value"]["top1"] == 0
+    flat = np.array([[1.0, 1.0, 1.0, 1.0], [0.1, 0.4, 0.4, 0.2], [0.0, 1.0, 2.0, 3.0]])
+    outcome = np.array([[0.0, 1.0, 2.0, 3.0], [0.0, 2.0, 1.0, 0.0], [7.0, 7.0, 7.0, 7.0]])
+    r = score_output.rank_correlation(table(flat, outcome))["columns"]["rcs_score"]
+    assert r["contexts"] == 2 and r["constant_score_contexts"] == 1  # context 2's outcomes tie: left out
+    assert r["spearman"] == pytest.approx((0.0 + stats.spearman(flat[1], outcome[1])) / 2)
+    assert r["top1"] == pytest.approx((0.25 + 0.5) / 2)  # a 4-way and a 2-way score tie
+    none = score_output.rank_correlation(table(flat[2:], outcome[2:]))
+    assert none["distinct_outcome_contexts"] == 0 and none["columns"]["rcs_score"]["spearman"] is None
+    assert math.isclose(none["columns"]["rcs_score"]["chance"], 0.25)
+
+
+def test_a_nan_outcome_is_refused_naming_the_context(setup, tmp_path):
+    batch = _with_outcome(setup["batch"])
+    batch["outcome"] = batch["outcome"].copy()
+    batch["outcome"][2, 1] = np.nan
+    for name in ("nan.array_record", "nan.npz"):
+        path = score_input.write_input(tmp_path / name, batch)
+        inp = score_input.ScoreInput(path)
+        with pytest.raises(ValueError, match=r"outcome of context_id \[102\] holds NaN or inf values"):
+            inp.read(0, C)
+        inp.close()
+        with pytest.raises(ValueError, match=r"outcome of context_id \[102\] holds NaN"):
+            score.score(path, tmp_path / f"{name}.parquet", vam_cfg=setup["vam"][0], vam_params=setup["vam"][1])
+    with pytest.raises(ValueError, match=r"outcome must be \[C, N\] = \(5, 3\), got \(5, 2\)"):
+        score_input.write_input(tmp_path / "x.npz", dict(batch, outcome=batch["outcome"][:, :2]))
