@@ -252,11 +252,13 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                         ctx.state, ctx.state_mask, ctx.action_mask,
                     )  # fmt: skip
                 errs[k][i, r] = np.asarray(e)[0]
-                seconds[f"K={k}"] = seconds.get(f"K={k}", 0.0) + time.perf_counter() - t0
+                if i > 0:  # decision 0 compiles the programs: timed apart from the warm ones
+                    seconds[f"K={k}"] = seconds.get(f"K={k}", 0.0) + time.perf_counter() - t0
                 times[k][i, r] = u
         t0 = time.perf_counter()
         _, _, J[i] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]))
-        seconds["acvs"] = seconds.get("acvs", 0.0) + time.perf_counter() - t0
+        if i > 0:
+            seconds["acvs"] = seconds.get("acvs", 0.0) + time.perf_counter() - t0
         if i % 50 == 0:
             print(f"score: decision {i + 1}/{d_count} ({time.perf_counter() - t_start:.0f} s)", flush=True)
     for k in bank.rcs_times:
@@ -264,7 +266,7 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         result[f"times_K{k}"] = times[k]
     result["J"] = J
     _save(out / "bank_scores.npz", result)
-    cost = {key: round(1000 * s / d_count, 2) for key, s in seconds.items()}  # ms per decision
+    cost = {key: round(1000 * s / max(d_count - 1, 1), 2) for key, s in seconds.items()}  # ms per warm decision
     (out / "score.json").write_text(json.dumps({"ms_per_decision": cost, "decisions": d_count}, indent=1))
     return {"ms_per_decision": cost}
 
@@ -451,7 +453,9 @@ STAGES = {"collect": ("bank.npz", collect), "score": ("bank_scores.npz", score)}
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.update(stage_runner.cpu_environment())  # before anything imports JAX
-    p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=(__doc__ or "").split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
+    )
     p.add_argument("--run", required=True, help="a benchmark run directory (experiments.eval_metaworld --out)")
     p.add_argument("--out", required=True, help="where the bank and its report go")
     p.add_argument(

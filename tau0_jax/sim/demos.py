@@ -31,7 +31,12 @@ Labels (the labels document of docs/data.md, times in seconds of the log clock):
   near_object or grasp_success; tasks with no object such as reach have no approach), then
   the task segment (the task's name, progress 1.0) to the first success step inclusive, then
   `hold` (progress 1.0) to the end. In a failure the segment in progress at the end, and
-  every later one, is failed: an approach that reached the object keeps progress 0.5.
+  every later one, is failed: an approach that reached the object keeps progress 0.5. The
+  failed part starts where the failure does: in a perturbed rollout the steps of that
+  segment before the perturbation's onset are the expert's own, the same states and actions
+  as in a success, so they form a segment of no progress (progress = the progress before
+  it, succeeded: the label stays at that level) and only the steps from the onset are
+  failed. Step-local, not episode-wide.
 """
 
 from __future__ import annotations
@@ -110,9 +115,13 @@ def _last_logged_step(num_actions: int, render_every: int) -> int:
     return ((num_actions - 1) // (4 * render_every)) * 4 * render_every
 
 
-def segments_of(rec: EpisodeRecord, num_steps: int, task: str, min_approach: int = 1) -> tuple[list[Segment], str]:
+def segments_of(
+    rec: EpisodeRecord, num_steps: int, task: str, min_approach: int = 1, failure_onset: int | None = None
+) -> tuple[list[Segment], str]:
     """(segments, outcome) of an episode cut to `num_steps` control steps (module docstring).
-    A contact earlier than `min_approach` steps (the hand starts at the object) has no approach."""
+    A contact earlier than `min_approach` steps (the hand starts at the object) has no approach.
+    `failure_onset`: the step the failure starts at (a perturbed rollout's onset); in a
+    failure the steps of the failing segment before it are not failed (module docstring)."""
     name = task.removesuffix("-v3")
     s = rec.success_step if rec.success_step is not None and rec.success_step < num_steps else None
     c = rec.contact_step
@@ -121,7 +130,11 @@ def segments_of(rec: EpisodeRecord, num_steps: int, task: str, min_approach: int
     segs = [Segment("approach", 0, c, APPROACH_PROGRESS, True)] if c is not None else []
     start = c or 0
     if s is None:
-        return segs + [Segment(name, start, num_steps, 1.0, False)], "failure"
+        onset = start if failure_onset is None else min(max(int(failure_onset), start), num_steps - 1)
+        if onset > start:  # the expert's own steps before the failure starts: no progress, no failure
+            before = APPROACH_PROGRESS if c is not None else 0.0
+            segs.append(Segment(name, start, onset, before, True))
+        return segs + [Segment(name, onset, num_steps, 1.0, False)], "failure"
     segs.append(Segment(name, start, s + 1, 1.0, True))
     if s + 1 < num_steps:
         segs.append(Segment("hold", s + 1, num_steps, 1.0, True))
@@ -142,7 +155,8 @@ def episode_of(rec: EpisodeRecord, sim: MetaWorldSim, episode_id: str, meta: dic
     if [rec.frame_steps[i] for i in keep] != list(range(0, L + 1, sim.render_every)):
         raise RuntimeError(f"{episode_id}: frames at steps {rec.frame_steps[:8]}... do not cover 0..{L}")
     frames = {v: np.stack([rec.frames[v][i] for i in keep]) for v in rec.frames}
-    segments, outcome = segments_of(rec, T, sim.task, min_approach=4 * sim.render_every)
+    onset = (meta or {}).get("onset") if (meta or {}).get("kind") == PERTURBED else None
+    segments, outcome = segments_of(rec, T, sim.task, min_approach=4 * sim.render_every, failure_onset=onset)
     if rec.success_step is not None and outcome != "success":
         outcome, segments = "unknown", []  # succeeded only after the logged part: no honest label
     ep = Episode(

@@ -12,6 +12,7 @@ pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is 
 from data_pipeline import pipeline
 from data_pipeline.__main__ import main as data_main
 from data_pipeline.episode_files import list_episode_files, load_episode
+from data_pipeline.labels import dense_rewards
 from data_pipeline.schema import slot_slice
 from data_pipeline.shards import ShardSet
 from tau0_jax.cli import main as tau0_main
@@ -46,6 +47,23 @@ def test_segments_follow_the_documented_rules():
     assert outcome == "failure" and [(s.name, s.start, s.end, s.success) for s in segs] == [("reach", 0, 41, False)]
     segs, _ = segments_of(_rec(30, 2), 41, "push-v3", min_approach=8)  # contact at the start: no approach
     assert [s.name for s in segs] == ["push", "hold"]
+    # a failure starts at the perturbation's onset: the expert's own steps before it are not failed
+    segs, outcome = segments_of(_rec(None, None), 41, "reach-v3", failure_onset=15)
+    assert outcome == "failure" and [(s.start, s.end, s.progress, s.success) for s in segs] == [
+        (0, 15, 0.0, True),
+        (15, 41, 1.0, False),
+    ]
+    segs, _ = segments_of(_rec(None, 12), 41, "push-v3", failure_onset=20)  # after the contact
+    assert [(s.name, s.start, s.end, s.progress, s.success) for s in segs] == [
+        ("approach", 0, 12, 0.5, True),
+        ("push", 12, 20, 0.5, True),
+        ("push", 20, 41, 1.0, False),
+    ]
+    segs, _ = segments_of(_rec(None, 12), 41, "push-v3", failure_onset=5)  # before it: the approach held
+    assert [(s.start, s.end, s.success) for s in segs] == [(0, 12, True), (12, 41, False)]
+    # and the labels: 0 before the onset, −1 from it (data_pipeline.labels)
+    r, mask = dense_rewards(segments_of(_rec(None, None), 41, "reach-v3", failure_onset=15)[0], 41, "failure")
+    assert (mask == 1).all() and (r[:15] == 0).all() and (r[15:] == -1).all()
 
 
 @pytest.fixture(scope="module")
