@@ -90,7 +90,7 @@ from tau0_jax.commands.options import add_set_option
 from tau0_jax.configs import ConfigError, apply_overrides
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
-from tau0_jax.stats import holm, mcnemar_exact, wilson_interval
+from tau0_jax.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 
 RECORD_DIR = ".bench"  # the completion records: <out>/.bench/<stage>.json, the config in sizes.json
 STAGE_NAMES = ("demos", "shards", "train", "pilot", "table", "diagnostics", "regimes", "report")
@@ -1261,7 +1261,11 @@ def _success(r: dict) -> str:
 
 def _mcnemar(r: dict) -> str:
     t = r.get("mcnemar")
-    return "—" if t is None else f"{_p(t['p_value'])} ({t['b10']}:{t['b01']})"
+    if t is None:
+        return "—"
+    lo, hi = paired_difference_interval(t["b10"], t["b01"], t["n"])
+    diff = (t["b10"] - t["b01"]) / t["n"] if t["n"] else math.nan
+    return f"{_p(t['p_value'])} ({t['b10']}:{t['b01']}; Δ {100 * diff:+.1f} pt [{100 * lo:+.1f}, {100 * hi:+.1f}])"
 
 
 def _oracle_cells(o: dict) -> list[str]:
@@ -1278,7 +1282,7 @@ def _oracle_cells(o: dict) -> list[str]:
         *rank(o["acvs"]),
         _num(reg["mean"], digits=2),
         f"{reg['large']} ({_pct(reg['large_share'])})",
-        "—" if gate is None else _num(gate["auroc"], digits=2),
+        "—" if gate is None else f"{_num(gate['auroc'], digits=2)} / {_num(gate.get('auroc_margin'), digits=2)}",
         "—" if gate is None else _pct(gate["lar_rate"]),
         "—" if lar is None else f"{_num(lar['minus_best'], digits=2)} / {_num(lar['minus_mean'], digits=2)}",
         f"{_pct(lr['chosen'])} / {_pct(lr['best'])}",
@@ -1339,7 +1343,8 @@ def render_table(table: dict) -> str:
         "",
         (
             "McNemar: the exact two-sided test of each row against plain VAM on the layouts both ran (b10 = episodes"
-            " only the row succeeded on, b01 = only plain VAM); Holm: the p-values adjusted over the compared rows"
+            " only the row succeeded on, b01 = only plain VAM; Δ = the paired difference of success rates with its"
+            " 95 % interval, Agresti–Min adjusted Wald); Holm: the p-values adjusted over the compared rows"
             f" ({', '.join(rows[n]['row'] for n in table['holm_family']) or 'none'}), per column. Latency: wall time"
             " of `policy.infer` per decision; the warm mean leaves out each variant's first episode (JAX compiles)."
             " LAR: decisions that took the ACVS + LAR branch (best S_RCS < γ)."
@@ -1369,14 +1374,15 @@ def render_table(table: dict) -> str:
                 'Oracle (every candidate of every decision tried from an exact snapshot; docs/inference.md, "The'
                 ' per-decision oracle"). ρ and top-1: S_RCS / ACVS J against the true outcome within a decision,'
                 " over the decisions whose proposals' outcomes differ (chance in brackets); regret: value of the best"
-                " proposal minus the chosen chunk's, large ≥ 0.5; gate AUROC: −max S_RCS against a large regret of the"
-                " RCS pick; long-run: the chunk succeeded or the scripted expert finishes after it; diversity: RMS"
+                " proposal minus the chosen chunk's, large ≥ 0.5; gate AUROC: −max S_RCS (best) and −(max S_RCS minus"
+                " the others' mean) (margin) against a large regret of the RCS pick; long-run: the chunk succeeded or"
+                " the scripted expert finishes after it; diversity: RMS"
                 " between a decision's proposals / between decisions."
             ),
             "",
             (
                 "| variant | decisions | outcomes differ | ρ(S_RCS) | top-1 S_RCS | ρ(J) | top-1 J | regret mean |"
-                " large regret | gate AUROC | LAR rate | LAR − best / − mean | long-run chosen / best |"
+                " large regret | gate AUROC best / margin | LAR rate | LAR − best / − mean | long-run chosen / best |"
                 " diversity within / across |"
             ),
             "|---|" + "---|" * 13,

@@ -29,6 +29,7 @@ __all__ = [
     "auroc",
     "holm",
     "mcnemar_exact",
+    "paired_difference_interval",
     "spearman",
     "top1_agreement",
     "wilson_interval",
@@ -81,6 +82,27 @@ class McNemar:
     b01: int  # pairs where a failed and b succeeded
     p_value: float  # two-sided exact binomial p-value (1 without discordant pairs)
     discordance: float  # (b10 + b01) / n: how often the two variants disagree (nan without pairs)
+    difference: float  # (b10 − b01) / n: a's success rate minus b's on the same pairs (nan without pairs)
+    difference_ci95: tuple[float, float]  # its 95 % interval (`paired_difference_interval`)
+
+
+def paired_difference_interval(b10: int, b01: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The 95 % interval of a paired difference of success rates (b10 − b01)/n: the adjusted
+    Wald interval of Agresti & Min (2005, Statistics in Medicine 24:729), which adds ½ to each
+    of the four cells of the paired 2×2 table before the Wald formula,
+
+        d̃ = (b̃10 − b̃01)/ñ,   se = √((b̃10 + b̃01) − (b̃10 − b̃01)²/ñ) / ñ,   ñ = n + 2,
+
+    clipped to [−1, 1]; its coverage is close to nominal for small n where the plain Wald
+    interval's is not. (nan, nan) without pairs."""
+    if n <= 0:
+        return math.nan, math.nan
+    if not (0 <= b10 and 0 <= b01 and b10 + b01 <= n):
+        raise ValueError(f"discordant counts b10={b10}, b01={b01} must be >= 0 and sum to at most n={n}")
+    nt, x, y = n + 2, b10 + 0.5, b01 + 0.5
+    d = (x - y) / nt
+    se = math.sqrt(max((x + y) - (x - y) ** 2 / nt, 0.0)) / nt
+    return max(-1.0, d - z * se), min(1.0, d + z * se)
 
 
 def mcnemar_exact(a_success, b_success) -> McNemar:
@@ -106,7 +128,15 @@ def mcnemar_exact(a_success, b_success) -> McNemar:
         tail = Fraction(sum(math.comb(m, i) for i in range(k + 1)), 2**m)
         p = float(min(Fraction(1), 2 * tail))
     n = int(a.size)
-    return McNemar(n=n, b10=b10, b01=b01, p_value=p, discordance=(m / n) if n else math.nan)
+    return McNemar(
+        n=n,
+        b10=b10,
+        b01=b01,
+        p_value=p,
+        discordance=(m / n) if n else math.nan,
+        difference=((b10 - b01) / n) if n else math.nan,
+        difference_ci95=paired_difference_interval(b10, b01, n),
+    )
 
 
 def holm(pvalues) -> np.ndarray:

@@ -329,18 +329,24 @@ def test_render_table_from_the_json():
     assert header in text
     assert "| VAM, no TTC (1 sample) | 20/45 (44 %) [31 %, 59 %] | 9/45 (20 %) [11 %, 34 %] | 29/90 (32 %)" in text
     assert "| 29/90 (32 %) [23 %, 42 %] | — | — | 200.0 / 300.0 / 210.0 | — |" in text  # the baseline: no test
-    assert "| 34/90 (38 %) [28 %, 48 %] | 0.263 (10:5) | 0.263 | 200.0 / 300.0 / 210.0 | — |" in text
-    assert "| 70/90 (78 %) [68 %, 85 %] | 1e-09 (41:0) | 2e-09 |" in text and "| 100/500 (20 %) |" in text
+    assert (
+        "| 34/90 (38 %) [28 %, 48 %] | 0.263 (10:5; Δ +5.6 pt [-3.0, +13.9]) | 0.263 | 200.0 / 300.0 / 210.0 | — |"
+    ) in text
+    assert (
+        "| 70/90 (78 %) [68 %, 85 %] | 1e-09 (41:0; Δ +45.6 pt [+34.2, +54.9]) | 2e-09 |" in text
+        and "| 100/500 (20 %) |" in text
+    )
     assert "| VAM + CFG (state, 1 sample) | — | — | not evaluated | — | — | — | — |" in text
     # the paired tests per task, Holm-adjusted, with the discordance
     assert (
-        "| VAM + RCS (best of N = 4) | 0.18 (8:3), Holm 0.36 | 1 (2:2), Holm 1 | 0.263 (10:5), Holm 0.263 | 17 % |"
-        in text
+        "| VAM + RCS (best of N = 4) | 0.18 (8:3; Δ +5.6 pt [-1.9, +12.7]), Holm 0.36 | 1 (2:2; Δ +0.0 pt [-4.8,"
+        " +4.8]), Holm 1 | 0.263 (10:5; Δ +5.6 pt [-3.0, +13.9]), Holm 0.263 | 17 % |" in text
     )
     # one oracle-diagnostics row per variant that ran under the oracle
     assert "| variant | decisions | outcomes differ | ρ(S_RCS) | top-1 S_RCS | ρ(J) | top-1 J | regret mean |" in text
     assert (
-        "| VAM + RCS (best of N = 4) | 40 | 30 (75 %) | 0.12 | 0.40 (0.30) | — | — | 0.80 | 9 (22 %) | 0.61 |" in text
+        "| VAM + RCS (best of N = 4) | 40 | 30 (75 %) | 0.12 | 0.40 (0.30) | — | — | 0.80 | 9 (22 %) | 0.61 / — |"
+        in text
     )
     assert "| VAM, no TTC (1 sample) | 40 | 30 (75 %) | — | — | — | — | 0.80 | 9 (22 %) | — | — | — |" in text
     assert text.count("| 50 % / 70 % | 0.120 / 0.400 |") == 3

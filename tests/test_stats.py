@@ -50,6 +50,21 @@ def test_mcnemar_exact_hand_values():
         test.p_value = 0.0  # pyright: ignore[reportAttributeAccessIssue]
 
 
+def test_paired_difference_interval_hand_values():
+    # b10 = 8, b01 = 2 of n = 30: +½ per cell -> 8.5, 2.5 of 32; d = 6/32, se = √(11 − 36/32)/32
+    lo, hi = stats.paired_difference_interval(8, 2, 30)
+    assert lo == pytest.approx(0.1875 - 1.959964 * math.sqrt(9.875) / 32, abs=1e-6)
+    assert hi == pytest.approx(0.1875 + 1.959964 * math.sqrt(9.875) / 32, abs=1e-6)
+    assert (round(lo, 4), round(hi, 4)) == (-0.005, 0.38)
+    test = stats.mcnemar_exact([1] * 8 + [0] * 2 + [1] * 20, [0] * 8 + [1] * 2 + [1] * 20)
+    assert test.difference == pytest.approx(0.2) and test.difference_ci95 == (lo, hi)
+    assert stats.paired_difference_interval(0, 0, 10)[0] < 0 < stats.paired_difference_interval(0, 0, 10)[1]
+    assert stats.paired_difference_interval(5, 0, 5)[1] == 1.0  # clipped
+    assert all(math.isnan(x) for x in stats.paired_difference_interval(0, 0, 0))
+    with pytest.raises(ValueError, match="b10=4, b01=3"):
+        stats.paired_difference_interval(4, 3, 5)
+
+
 def test_mcnemar_rejects_unpaired_or_non_binary_input():
     with pytest.raises(ValueError, match=r"differ in length: a_success \(3,\), b_success \(2,\)"):
         stats.mcnemar_exact([1, 0, 1], [1, 0])
