@@ -1,4 +1,4 @@
-"""Test-time computation (paper §6, Alg. 1 and 2; DESIGN.md §6).
+"""Test-time computation (paper §6, Alg. 1 and 2; docs/inference.md "Test-time computation: Alg. 1 and 2").
 
     propose  N action chunks from VAM's action-only sampler (one video pass, cached K/V)
     RCS      score them against that same cache (tau0_jax.inference.rcs)
@@ -11,6 +11,7 @@
       LAR    re-query VAM with ẑ^{(j*)} as a clean future condition (u_z = 0, the regime
              VAM trains on, tau0_jax.inference.vam.sample_actions_future_conditioned) and
              return the refined chunk                                     (branch "lar")
+             or, with TTCConfig.rectify = "select", return candidate j*  (branch "acvs-select")
 
 One decision is one context (batch 1), as on the robot. Each stage is its own jit-compiled
 call, so the record can time them and the ACVS branch costs nothing when it is not taken.
@@ -292,6 +293,12 @@ def select_action(
     )
     values = np.asarray(values[0])
     j = int(np.argmax(values))
+    record.J, record.chosen_rollout = values, j
+    record.rewards, record.rollouts = np.asarray(rewards[0]), np.asarray(futures[0])
+    if ttc.rectify == "select":  # execute the candidate ACVS values most, no LAR query
+        timings["total"] = time.perf_counter() - t0
+        record.branch = "acvs-select"
+        return record.candidates[j], record
     action = _timed(
         timings,
         "lar",
@@ -305,8 +312,7 @@ def select_action(
         shift=ttc.shift,
     )
     timings["total"] = time.perf_counter() - t0
-    record.branch, record.J, record.chosen_rollout = "lar", values, j
-    record.rewards, record.rollouts = np.asarray(rewards[0]), np.asarray(futures[0])
+    record.branch = "lar"
     return np.asarray(action[0]), record
 
 

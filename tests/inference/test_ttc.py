@@ -79,6 +79,19 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
         acvs_cfg, acvs_params, context, rec.candidates[None], jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2
     )
     np.testing.assert_allclose(np.asarray(values[0]), rec.J, atol=1e-6)
+    # rectify "select": the same rollouts, and candidate j* itself is returned (no LAR query)
+    select = dataclasses.replace(above, rectify="select")
+    picked, srec = ttc.select_action(
+        vam_cfg, vam_params, context, rng, ttc=select, acvs_cfg=acvs_cfg, acvs_params=acvs_params
+    )
+    assert srec.branch == "acvs-select" and "lar" not in srec.timings
+    np.testing.assert_array_equal(srec.J, rec.J)
+    np.testing.assert_array_equal(picked, srec.candidates[srec.chosen_rollout])
+    # the margin gate compares best − mean(others) with γ
+    margin = ttc.gate_value(first.scores, "margin")
+    m_at = dataclasses.replace(TTC, gate="margin", gamma=margin)
+    _, mrec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=m_at)
+    assert mrec.branch == "rcs" and mrec.gate_value == margin
 
 
 def test_select_action_rejects_batches_and_mismatched_acvs(models):
