@@ -28,6 +28,8 @@ Measuring every scorer setting in closed loop would cost a benchmark run each; i
    -> `<out>/bank_report.json`, `<out>/BANK.md`.
 
 Stages are resumable: a rerun skips a stage whose output exists (`--force` redoes them).
+Another ACVS on the same bank: copy bank.npz and collect.json into a new `--out` and run with
+`--set acvs=PATH` (its `score` stage re-scores; the collect stage is skipped).
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ class BankConfig:
     weightings: tuple[str, ...] = ("velocity", "x0")
     gamma_quantiles: tuple[float, ...] = (0.25, 0.5)  # LAR rates the gate is calibrated for
     seed: int = 0  # the policy's noise seed (collect) and the score draws' (score)
+    acvs: str = "acvs"  # the ACVS run whose J is scored: a directory under --run, or a path
 
     def __post_init__(self):
         if self.episodes < 2:
@@ -100,7 +103,7 @@ def _policy(run: Path, bench: dict, bank: BankConfig):
             return chunk
 
     ttc = TTCConfig(num_candidates=bank.num_candidates)
-    return BankingPolicy.from_checkpoint(str(run / "vam"), acvs=str(run / "acvs"), ttc=ttc, seed=bank.seed)
+    return BankingPolicy.from_checkpoint(str(run / "vam"), acvs=str(run / bank.acvs), ttc=ttc, seed=bank.seed)
 
 
 def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
@@ -385,7 +388,7 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
     n = value.shape[1]
     baselines = {
         "plain (proposal 0)": rank_summary(np.eye(n)[np.zeros(int(held.sum()), int)], value[held]),
-        "acvs J": rank_summary(sc["J"][held], value[held]),
+        f"acvs J ({bank.acvs})": rank_summary(sc["J"][held], value[held]),
         "policy's RCS (K=4, velocity, its own draw)": rank_summary(z["policy_scores"][held], value[held]),
         "oracle (the best proposal)": rank_summary(value[held], value[held]),
     }
