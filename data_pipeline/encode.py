@@ -11,7 +11,7 @@ history it will have on the robot. Latents are stored once per episode; the load
 windows at latent boundaries: context latents [i-M, i], future latents [i+1, i+H_v], actions
 from control step `latent_step[i]` (schema.py). Caveat, stated honestly: at deployment an
 encoder restarted at time t encodes frame t alone as a "first frame"; we follow the
-streaming convention (DESIGN.md §2), in which only the episode's first latent is a
+streaming convention (docs/design.md "Time geometry and latent encoding"), in which only the episode's first latent is a
 single-frame latent.
 
 Batches: clips are bucketed by (H, W) and padded at the end to a common length (a causal

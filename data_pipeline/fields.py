@@ -1,16 +1,16 @@
 """The training sample schema: every field the loader emits and the models/losses consume.
 
 This is the one contract between `data_pipeline.loader` and `tau0_jax.train` /
-`tau0_jax.losses`. The masks follow the source rules of `data_pipeline.masks` (DESIGN.md §2);
-the time geometry of latents/actions/rewards is `tau0_jax.configs.WindowGeometry`. A batch is
-a dict of arrays with a leading batch dim B. Masks are float32 weights in [0, 1] (a UMI
-action mask may carry a down-weight < 1); a loss term is the mask-weighted mean over its
-mask, and zero when the mask is empty (never NaN).
+`tau0_jax.losses`. The masks follow the source rules of `data_pipeline.masks` (docs/data.md
+"Supervision masks per source"); the time geometry of latents/actions/rewards is
+`tau0_jax.configs.WindowGeometry`. A batch is a dict of arrays with a leading batch dim B.
+Masks are float32 weights in [0, 1] (a UMI action mask may carry a down-weight < 1); a loss
+term is the mask-weighted mean over its mask, and zero when the mask is empty (never NaN).
 
 Canvas latents: each camera view is VAE-encoded separately and the V views are concatenated
-along W, so `latents` is `[B, T, H, V*W, C]` (DESIGN.md §2). The first `n_context` latent
-frames are clean context (memory frames + the current observation); the rest are the
-`H_v` future frames. A missing view is zeros with `view_mask = 0`.
+along W, so `latents` is `[B, T, H, V*W, C]` (docs/design.md "Multi-view canvas"). The first
+`n_context` latent frames are clean context (memory frames + the current observation); the
+rest are the `H_v` future frames. A missing view is zeros with `view_mask = 0`.
 
 | field            | shape             | dtype   | meaning                                                            |
 |------------------|-------------------|---------|--------------------------------------------------------------------|

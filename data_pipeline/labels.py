@@ -1,4 +1,4 @@
-"""Dense reward labels from subtask segments (paper §5.3, DESIGN.md §5).
+"""Dense reward labels from subtask segments (paper §5.3, docs/data.md "Reward labels").
 
 A task is split into subtask segments k = 1..K, each a half-open control-step range
 [s_k, e_k) with a progress breakpoint p_k in [0, 1] (the task progress once the segment has

@@ -1,5 +1,6 @@
 """The grain loader: windows cut at load time from episode shards, mixed across sources,
-with the per-sample supervision masks of DESIGN.md §2 (fields: data_pipeline.fields).
+with the per-sample supervision masks of docs/data.md ("Supervision masks per source"; fields:
+data_pipeline.fields).
 
 Pipeline (every stage a grain `MapDataset`, so any position can be computed directly and
 the iterator state is a position, not a buffer):

@@ -1,6 +1,6 @@
 """Per-sample supervision masks: which inputs are observed and which losses are active.
 
-The source rules of DESIGN.md §2 (paper §3, "unified supervision"), as one table:
+The source rules (paper §3, "unified supervision"; docs/data.md "Supervision masks per source"), as one table:
 
 | source  | video loss | action input (ACVS) | action target (VAM)         | state input | reward loss     |
 |---------|------------|---------------------|-----------------------------|-------------|-----------------|

@@ -1,4 +1,4 @@
-"""The versioned episode schema and the unified action/state space (DESIGN.md §2).
+"""The versioned episode schema and the unified action/state space (docs/data.md "The unified action/state vector").
 
 Schema version 1.
 
@@ -54,7 +54,8 @@ same time origin: video frame k is at `t0 + k / video_fps`, control step j at `t
 Video is trimmed to `T_vid = 4n + 1` frames. The causal Wan VAE maps frame 0 alone to latent 0
 and frames 4i-3..4i to latent i (i >= 1), so latent i "ends" at video frame 4i;
 `latent_step[i]` is the control step at (or just before) that frame's time. With the
-worked example of DESIGN.md §2 (30 Hz control, 20 fps video) `latent_step[i] = 6 i`:
+worked example of docs/design.md ("Time geometry and latent encoding": 30 Hz control, 20 fps video)
+`latent_step[i] = 6 i`:
 the action chunk that follows the current latent i starts at step 6 i, and each future
 latent frame spans 6 actions.
 

@@ -1,4 +1,4 @@
-"""Instruction embeddings: pluggable encoders and a content-hash cache (DESIGN.md §2 Text).
+"""Instruction embeddings: pluggable encoders and a content-hash cache (docs/design.md "Text embeddings").
 
 An encoder has `name`, `dim` and `encode(texts: list[str]) -> list[np.ndarray [L_i, dim]]`
 (each at its true token length; Wan zero-pads to text_len, the loader does that).

@@ -1,7 +1,7 @@
 """ACVS pre-training, 5 B: the Wan2.2-TI2V-5B backbone + action conditioning + reward head.
 
 Same corpus as VAM pre-training plus the rollout/failure windows, which supervise video and
-(dense, negative) reward; egocentric clips supervise video only (DESIGN.md §2 source rules).
+(dense, negative) reward; egocentric clips supervise video only (docs/data.md "Supervision masks per source").
 Global batch 12,288, AdamW 5e-5 (paper appendix). The paper gives no failure-data hours: the
 failure weight 2.0 K h-equivalents is our choice. Mesh, micro-batching and geometry as in
 vam_pretrain_5p5b (experiments.pod: M = 2 memory frames where VAM has none, H_v = 5, H_a = 30 in 5 action

@@ -1,6 +1,6 @@
 """Rectified-flow matching: noising, velocity targets, time samplers, Euler sampling.
 
-Convention (DESIGN.md §2, Wan's and diffusers'): flow time u ∈ [0, 1], u = 0 is data and
+Convention (docs/design.md "Flow matching", Wan's and diffusers'): flow time u ∈ [0, 1], u = 0 is data and
 u = 1 is pure noise,
 
     x_u = (1 − u)·x0 + u·ε,        v = dx_u/du = ε − x0,

@@ -1,4 +1,4 @@
-"""Masked losses and per-source metrics (DESIGN.md §2 "Supervision masks").
+"""Masked losses and per-source metrics (docs/design.md "Supervision masks and source rules").
 
 A loss term is the mask-weighted mean of a per-element error over its supervision mask:
 

@@ -144,11 +144,6 @@ def use_mesh(mesh: Mesh, rules=LOGICAL_RULES) -> Iterator[Mesh]:
         _ACTIVE.reset(token)
 
 
-def active_mesh() -> Mesh | None:
-    cur = _ACTIVE.get()
-    return None if cur is None else cur[0]
-
-
 def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
     """`with_sharding_constraint` by logical names; identity when no mesh is active."""
     cur = _ACTIVE.get()
@@ -241,7 +236,6 @@ __all__ = [
     "MESH_AXES",
     "MeshConfig",
     "MeshError",
-    "active_mesh",
     "batch_sharding",
     "constrain",
     "describe",

@@ -2,7 +2,7 @@
 
 Videos are `[T, H, W, 3]`, either floats in [-1, 1] (what `tau0_jax.models.vae.decode`
 returns, one batch element) or uint8. A multi-view canvas is `[T, H, V·W, 3]`: the views
-side by side along W (DESIGN.md §2); the contact sheet lays it out with one row per view
+side by side along W (docs/design.md "Multi-view canvas"); the contact sheet lays it out with one row per view
 and one column per frame.
 """
 

@@ -84,7 +84,7 @@ def tiny_params(seed=0):
 
 
 def make_batch(sources, seed=0):
-    """A batch obeying the source rules of DESIGN.md §2 (robot: video+action+state; umi:
+    """A batch obeying the source rules of docs/data.md "Supervision masks per source" (robot: video+action+state; umi:
     video + the first two action dims at weight 0.5; ego: video only; failure: video)."""
     a, s = CFG.action, CFG.action
     shapes = batch_shapes(

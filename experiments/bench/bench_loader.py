@@ -174,7 +174,7 @@ ACCELERATORS = {
 POD_ACCELERATOR = "tpu_v5p"
 POD_DEVICES = 256  # the recommended run (v5p-512: 256 chips, 64 hosts; experiments/README.md)
 POD_MFU = 0.45
-GOAL_LOADER_OVER_DEMAND = 5.0  # issue #20: loader throughput per host >= 5x the pod step's demand
+GOAL_LOADER_OVER_DEMAND = 5.0  # goal: loader throughput per host >= 5x the pod step's demand
 
 
 def pod_demand(

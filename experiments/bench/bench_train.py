@@ -5,7 +5,7 @@ must keep up with: compare with experiments/bench/bench_loader.py).
     .venv/bin/python experiments/bench/bench_train.py [--steps 3]
 
 `main()` returns the numbers as a dict and prints them as JSON. MFU uses the analytic model
-FLOPs (tau0_jax.train.tasks: 3 x vam.forward_flops) over the measured fp32 matmul FLOP/s.
+FLOPs (tau0_jax.models.registry: 3 x vam.forward_flops) over the measured fp32 matmul FLOP/s.
 """
 
 from __future__ import annotations

@@ -91,7 +91,7 @@ PAD_LOGIT = -1e30  # logit of a key added only to fill a block (exp underflows t
 # Vendor dense bf16 peaks (no sparsity), matched against device_kind in this order.
 NOMINAL_BF16_FLOPS = (("H100 PCIe", 756e12), ("H100", 989e12), ("H200", 989e12), ("A100", 312e12))
 PAPER_RTX5090_MS = (220, 180, 140)  # τ0-WM paper, VAM action-query latency on an RTX 5090
-SHARD_VIEW_FRAMES = (4.5e9, 5.9e9)  # view-frames the pretraining shards encode (issue #20)
+SHARD_VIEW_FRAMES = (4.5e9, 5.9e9)  # view-frames the pretraining shards encode (low, high estimate)
 
 
 # ----------------------------------------------------------------------------------------

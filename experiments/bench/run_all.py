@@ -46,9 +46,9 @@ CALLS = {
     "rcs": lambda main: main("tiny"),
     "rcs_1536": lambda main: main("bench", decisions=0, repeats=3),
 }
-GOAL_LOADER_OVER_POD = 5.0  # issue #20: the loader must supply >= 5x what the pod step consumes per host
-GOAL_DIT_PEAK = 0.6  # issue #20: the DiT fwd+bwd at >= 0.6 of the measured matmul peak on CPU
-GOAL_RCS_OVER_SAMPLING = 0.5  # issue #20: RCS at most half of one N-candidate sampling call
+GOAL_LOADER_OVER_POD = 5.0  # goal: the loader must supply >= 5x what the pod step consumes per host
+GOAL_DIT_PEAK = 0.6  # goal: the DiT fwd+bwd at >= 0.6 of the measured matmul peak on CPU
+GOAL_RCS_OVER_SAMPLING = 0.5  # goal: RCS at most half of one N-candidate sampling call
 
 
 def load_main(name: str):

@@ -4,7 +4,7 @@
 
 Window geometry: how a training window's latent frames, actions and rewards line up in time.
 
-One object owns the time geometry (DESIGN.md §2). Episodes are stored as
+One object owns the time geometry (docs/design.md "Time geometry and latent encoding"). Episodes are stored as
 
 - latents of each view, encoded by running the causal Wan VAE *streaming* over the whole
   episode: latent 0 covers video frame 0 alone and latent k >= 1 covers video frames
@@ -25,10 +25,11 @@ where steps_per_latent = frames_per_latent * control_steps_per_frame must be an 
 H_a = H_v * steps_per_latent, so that the action chunk spans exactly the future frames:
 action block j (steps t0 + j*spl .. t0 + (j+1)*spl - 1) is what the robot does between
 video frame 4(c+j) and 4(c+j+1), i.e. what produces future latent c+1+j. That block is the
-per-frame action block ACVS conditions each future latent frame on (paper §5, DESIGN §5).
+per-frame action block ACVS conditions each future latent frame on (paper §5, docs/design.md
+"Action-Conditioned Video Simulator").
 
-Worked example (DESIGN.md §2): 30 Hz control, 20 fps, 4 frames per latent -> 6 steps per
-latent; H_v = 5 future latents -> H_a = 30 actions, the paper's one-second chunk.
+Worked example (docs/design.md "Time geometry and latent encoding"): 30 Hz control, 20 fps, 4 frames per
+latent -> 6 steps per latent; H_v = 5 future latents -> H_a = 30 actions, the paper's one-second chunk.
 
 Windows never cross an episode boundary: c >= M, c + H_v <= num_latents - 1, and (when
 the episode has a control-clock stream) t0 + H_a <= num_steps.
@@ -90,7 +91,7 @@ class WindowGeometry:
 
     @classmethod
     def paper_30hz(cls) -> WindowGeometry:
-        """DESIGN.md's worked example: 30 Hz control, 20 fps video, H_v = 5, H_a = 30.
+        """30 Hz control, 20 fps video, H_v = 5, H_a = 30 (docs/design.md "Time geometry and latent encoding").
 
         The paper does not state M; 2 memory latents (0.4 s) is our choice."""
         return cls(memory_frames=2, future_frames=5, action_horizon=30, control_steps_per_frame=1.5)

@@ -347,7 +347,7 @@ class TimeSamplerConfig:
 
 @register
 class ActionConfig:
-    """The DiT-style action branch: one block per video block (DESIGN.md §4).
+    """The DiT-style action branch: one block per video block (docs/design.md "Video Action Model").
 
     Width = num_attention_heads · attention_head_dim. Tokens: [state, a_1 .. a_H] with 1D
     RoPE positions 0..H (state at 0, flow time u = 0, output dropped)."""
@@ -505,8 +505,8 @@ class ACVSConfig:
     Frames: `n_context = memory_frames + 1` clean context latent frames (M memory frames and
     the current observation) followed by `future_frames` (H_v) noised future latent frames.
     The H_a-step action chunk is cut into H_v blocks of `actions_per_frame = H_a / H_v`
-    consecutive actions, one per future latent frame (DESIGN.md §2 "Time geometry";
-    data_pipeline.geometry.WindowGeometry cuts the training windows the same way).
+    consecutive actions, one per future latent frame (docs/design.md "Time geometry and latent
+    encoding"; tau0_jax.configs.data.WindowGeometry cuts the training windows the same way).
     Training draws u_z (one per sample, on the future frames) and u_r independently.
     """
 

@@ -1,4 +1,4 @@
-"""Re-denoising Consistency Score (paper §6.1, DESIGN.md §6).
+"""Re-denoising Consistency Score (paper §6.1; docs/inference.md "RCS: re-denoising consistency score (paper §6.1)").
 
 For a context C and candidate action chunks ā⁽ⁱ⁾ (i = 1..N), pick K flow times u_k and
 noises ε_k, re-noise every candidate with the training process (tau0_jax.flow)

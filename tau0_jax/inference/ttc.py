@@ -1,4 +1,6 @@
-"""Test-time computation (paper §6, Alg. 1 and 2; docs/inference.md "Test-time computation: Alg. 1 and 2").
+"""Test-time computation (paper §6, Alg. 1 and 2).
+
+User documentation: docs/inference.md ("Test-time computation: Alg. 1 and 2 (paper §6)").
 
     propose  N action chunks from VAM's action-only sampler (one video pass, cached K/V)
     RCS      score them against that same cache (tau0_jax.inference.rcs)

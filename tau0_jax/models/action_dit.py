@@ -1,6 +1,6 @@
 """The VAM action branch: a DiT-style action decoder with one block per Wan video block.
 
-Paper §4 / DESIGN.md §4 (Genie Envisioner's GE-Act is the closest public design). Tokens
+Paper §4 / docs/design.md "Video Action Model" (Genie Envisioner's GE-Act is the closest public design). Tokens
 are [state, a_1 .. a_H] (H = cfg.horizon); the state token sits at flow time u = 0 and its
 output is dropped. Every block, at width D = cfg.dim:
 

@@ -1,4 +1,6 @@
-"""The Action-Conditioned Video Simulator (paper §5, DESIGN.md §5), as pure functions.
+"""The Action-Conditioned Video Simulator (paper §5), as pure functions.
+
+Design: docs/design.md ("Action-Conditioned Video Simulator"); equations: docs/architecture.md.
 
 ACVS = the Wan backbone (no action branch) + the Cosmos-style action conditioning + a
 dense reward head:

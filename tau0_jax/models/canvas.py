@@ -1,4 +1,4 @@
-"""Multi-view canvas (DESIGN.md §2): each camera view is VAE-encoded on its own and the view
+"""Multi-view canvas (docs/design.md "Multi-view canvas"): each camera view is VAE-encoded on its own and the view
 latents are placed side by side along W, so the DiT sees one canvas and its 3D RoPE runs on
 the canvas grid unchanged. A missing view is zeros plus a view mask.
 

@@ -1,4 +1,4 @@
-"""The Video Action Model (paper §4, DESIGN.md §4): Wan video branch + action DiT branch.
+"""The Video Action Model (paper §4, docs/design.md "Video Action Model"): Wan video branch + action DiT branch.
 
     (v̂_z, v̂_a) = forward(latents, u_z, text, ã, u_a, state, state_mask)
 

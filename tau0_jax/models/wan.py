@@ -1,4 +1,4 @@
-"""The Wan2.2-TI2V-5B video DiT (DESIGN.md §3), as pure functions of (config, params, inputs).
+"""The Wan2.2-TI2V-5B video DiT (docs/design.md "Wan2.2-TI2V-5B facts"), as pure functions of (config, params, inputs).
 
 One forward pass, `forward`, is exactly the composition of the pieces below, which the VAM
 and the ACVS compose differently (interleaved action blocks, action-conditioned
@@ -61,7 +61,6 @@ from tau0_jax.sharding import constrain
 __all__ = [
     "block",
     "check_inputs",
-    "flops_per_token",
     "forward",
     "forward_flops",
     "head",
@@ -512,8 +511,3 @@ def forward_flops(cfg: WanConfig, num_tokens: int, text_tokens: int, batch: int 
     embed = 2 * n * patch * cfg.in_channels * d + 2 * lt * (cfg.text_dim * d + d * d)
     out = 2 * n * d * patch * cfg.out_channels
     return float(batch * (cfg.num_layers * per_block + embed + out))
-
-
-def flops_per_token(cfg: WanConfig, num_tokens: int, text_tokens: int) -> float:
-    """Forward matmul FLOPs per video token at sequence length `num_tokens` (see forward_flops)."""
-    return forward_flops(cfg, num_tokens, text_tokens) / num_tokens

@@ -29,8 +29,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-from safetensors import safe_open
-
 __all__ = [
     "COMPONENTS",
     "CONFIG_FILE",
@@ -46,7 +44,6 @@ __all__ = [
     "load_transformer",
     "read_config",
     "read_tensors",
-    "tensor_keys",
     "torch_dtype",
     "write_tensors",
 ]
@@ -135,15 +132,6 @@ def read_tensors(directory: str | Path) -> dict:
     for file in _files(directory):
         out.update(load_file(str(file)))
     return out
-
-
-def tensor_keys(directory: str | Path) -> set[str]:
-    """Tensor names of a component directory, read from the headers only."""
-    keys: set[str] = set()
-    for file in _files(Path(directory)):
-        with safe_open(str(file), framework="pt") as f:
-            keys.update(f.keys())
-    return keys
 
 
 def write_tensors(tensors: dict, directory: str | Path) -> Path:

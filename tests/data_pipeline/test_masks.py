@@ -1,4 +1,4 @@
-"""The source rules of DESIGN.md §2 on hand-made availability patterns."""
+"""The source rules (docs/data.md "Supervision masks per source") on hand-made availability patterns."""
 
 import numpy as np
 import pytest

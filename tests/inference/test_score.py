@@ -325,7 +325,7 @@ def test_build_input_from_shards(tmp_path):
 
 
 def test_contexts_may_carry_acvs_memory_that_vam_does_not_read(setup, tiny_acvs, tmp_path):
-    """#17: with VAM on the current latent and ACVS on its memory, one input holds ACVS's
+    """With VAM on the current latent and ACVS on its memory, one input holds ACVS's
     frames; VAM's scores equal those of an input holding VAM's frames only."""
     vam_cfg, vam_params = setup["vam"]
     acvs_cfg, acvs_params = tiny_acvs

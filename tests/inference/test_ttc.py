@@ -135,7 +135,7 @@ def test_gate_values_and_their_calibration():
 
 
 def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):
-    """Paper pairing (#17): VAM conditions on the current observation, ACVS on its memory too;
+    """The paper's pairing: VAM conditions on the current observation, ACVS on its memory too;
     one decision context holds ACVS's frames and VAM takes the last of them."""
     vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
     long_acvs = dataclasses.replace(acvs_cfg, memory_frames=vam_cfg.n_context)  # one frame more than VAM

@@ -105,7 +105,7 @@ def test_preset_parameter_counts():
     """Exact counts by jax.eval_shape (nothing allocated). Paper: 5.0 B + 0.5 B = 5.5 B."""
     abstract = P.abstract_params(vam.init_boxed, VAMConfig.tau0_5p5b())
     video, action = P.count(abstract["video"]), P.count(abstract["action"])
-    assert video == 4_999_787_712  # Wan2.2-TI2V-5B exactly (DESIGN.md §3)
+    assert video == 4_999_787_712  # Wan2.2-TI2V-5B exactly (docs/design.md "Wan2.2-TI2V-5B facts")
     assert action == 508_997_925
     assert abs(action - 0.5e9) / 0.5e9 < 0.1
     standalone = P.abstract_params(
