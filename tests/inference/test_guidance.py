@@ -125,8 +125,11 @@ def test_zero_length_text_is_wan_padding(model, query):
         cfg, params, query["context_latents"], text, future_noise=query["future_noise"], view_mask=query["view_mask"]
     )
     a, b = build(zero), build(zero[:, :1])
-    np.testing.assert_allclose(np.asarray(a.k), np.asarray(b.k), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(a.v), np.asarray(b.v), rtol=1e-5, atol=1e-6)
+    # the same values summed over another number of zero text keys: float32 reassociation over
+    # the cross-attention's keys and each head's dims, through the video blocks
+    depth = (zero.shape[1] + cfg.video.attention_head_dim) * cfg.video.num_layers
+    assert_fp32_close(a.k, b.k, depth=depth, what="K of the action-query cache")
+    assert_fp32_close(a.v, b.v, depth=depth, what="V of the action-query cache")
     assert float(jnp.max(jnp.abs(build(query["text"]).k - a.k))) > 1e-3
 
 

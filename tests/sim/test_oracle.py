@@ -29,6 +29,7 @@ from tau0_jax.sim.demos import episode_of
 from tau0_jax.sim.oracle import DecisionOutcomes, Oracle, Outcome, dense_ranks, diagnostics
 from tau0_jax.sim.policies import OracleChoice, RandomPolicy, ScriptedExpert
 from tau0_jax.sim.rollout import run_episode
+from tau0_jax.stats import paired_difference_interval
 
 CAN_RENDER, RENDER_NOTE = mw.rendering_available()
 needs_render = pytest.mark.skipif(not CAN_RENDER, reason=f"MuJoCo cannot render here: {RENDER_NOTE}")
@@ -108,7 +109,16 @@ def test_mcnemar_against_the_vam_row_and_the_oracle_row_needs_the_oracle(tmp_pat
     )
     test = res["variants"]["expert"]["mcnemar_vs_vam"]
     assert test["against"] == "vam" and res["variants"]["vam"]["mcnemar_vs_vam"] is None
-    assert test["overall"] == {"n": 2, "b10": 2, "b01": 0, "p_value": 0.5, "discordance": 1.0}
+    lo, hi = paired_difference_interval(2, 0, 2)
+    assert test["overall"] == {
+        "n": 2,
+        "b10": 2,
+        "b01": 0,
+        "p_value": 0.5,
+        "discordance": 1.0,
+        "difference": 1.0,
+        "difference_ci95": (lo, hi),
+    }
     assert test["tasks"]["reach-v3"] == test["overall"] and res["variants"]["expert"]["oracle"] is None
     md = (tmp_path / "results.md").read_text()
     assert "| expert | reach-v3 | 2/2 (100 %) | [34 %, 100 %] | 0.5 (2:0) |" in md and "| vam | **all** |" in md

@@ -125,7 +125,13 @@ def test_ingest_and_build_read_them_like_robot_logs(demos, tmp_path):
     ]
     fail = got[by_kind["perturbed"]["episode_id"]]
     assert (fail.source, fail.outcome) == ("failure", "failure")
-    assert [(g.name, g.start, g.end, g.success) for g in fail.segments] == [("reach", 0, fail.num_steps, False)]
+    # the failed segment starts at the perturbation's onset, drawn in [0, 20) (PerturbedExpert)
+    onset = fail.segments[-1].start
+    assert 0 <= onset < 20
+    before = [("reach", 0, onset, True)] if onset > 0 else []
+    assert [(g.name, g.start, g.end, g.success) for g in fail.segments] == before + [
+        ("reach", onset, fail.num_steps, False)
+    ]
     # the logged states are the simulator's: replay the expert on the same layout, no rendering
     with mw.MetaWorldSim("reach-v3", max_steps=60) as sim:
         rec = run_episode(sim, ScriptedExpert(horizon=1), by_kind["expert"]["seed"], execute=1, stop=lambda t, s: False)
@@ -134,7 +140,7 @@ def test_ingest_and_build_read_them_like_robot_logs(demos, tmp_path):
     np.testing.assert_allclose(ex.state[:, slot_slice("left_gripper")], rec.states[:T, 3:], atol=1e-6)
     np.testing.assert_allclose(ex.actions[:, slot_slice("left_ee_pos")], rec.actions[:T, :3], atol=1e-6)
     assert rec.success_step == s
-    # build: dense rewards from the labels, 1.0 at the success step, -1 on the failure
+    # build: dense rewards from the labels, 1.0 at the success step, -1 on the failure from its onset
     shards = tmp_path / "shards"
     pipeline.run_build(episodes, shards, encoder="pixel-pool", progress=False)
     ss = ShardSet.open(shards)
@@ -143,5 +149,6 @@ def test_ingest_and_build_read_them_like_robot_logs(demos, tmp_path):
     bex, bfail = built[ex.episode_id], built[fail.episode_id]
     assert bex.rewards is not None and bfail.rewards is not None
     assert bex.rewards[s] == pytest.approx(1.0) and bex.rewards[0] < 1.0 and bex.reward_mask.all()
-    np.testing.assert_array_equal(bfail.rewards, -1.0)
+    np.testing.assert_array_equal(bfail.rewards[:onset], 0.0)  # the expert's own steps: no progress
+    np.testing.assert_array_equal(bfail.rewards[onset:], -1.0)  # failed from the onset
     assert "metaworld_sawyer" in ss.stats["embodiments"]
