@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+import experiments
 from tau0_jax.configs import ConfigError, apply_overrides, register, to_dict
 from tau0_jax.demo import stage_runner
 
@@ -61,6 +63,11 @@ class BankConfig:
     gamma_quantiles: tuple[float, ...] = (0.25, 0.5)  # LAR rates the gate is calibrated for
     seed: int = 0  # the policy's noise seed (collect) and the score draws' (score)
     acvs: str = "acvs"  # the ACVS run whose J is scored: a directory under --run, or a path
+    # the counterfactual ACVS (stages branches / train): trained on branches of the calibration episodes
+    branches: bool = True  # collect: branch every calibration decision (tau0_jax.sim.counterfactual)
+    branch_expert: bool = True  # also branch the scripted expert's chunk (a chunk that makes progress)
+    cf_steps: int = 1500  # its training steps (experiments/acvs_metaworld_counterfactual.py)
+    cf_batch: int = 16  # its global batch
 
     def __post_init__(self):
         if self.episodes < 2:
@@ -85,8 +92,9 @@ def _bench_settings(run: Path) -> tuple[dict, list[str]]:
     return cfg, list(json.loads(choice.read_text())["chosen"])
 
 
-def _policy(run: Path, bench: dict, bank: BankConfig):
-    """The RCS policy with ACVS attached (for J), stashing each decision's inputs and noises."""
+def _policy(run: Path, bench: dict, bank: BankConfig, acvs: Path | None = None):
+    """The RCS policy with ACVS attached (for J; `acvs`, else `bank.acvs` under `run`),
+    stashing each decision's inputs and noises."""
     from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
     from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
 
@@ -103,25 +111,44 @@ def _policy(run: Path, bench: dict, bank: BankConfig):
             return chunk
 
     ttc = TTCConfig(num_candidates=bank.num_candidates)
-    return BankingPolicy.from_checkpoint(str(run / "vam"), acvs=str(run / bank.acvs), ttc=ttc, seed=bank.seed)
+    acvs = run / bank.acvs if acvs is None else acvs
+    return BankingPolicy.from_checkpoint(str(run / "vam"), acvs=str(acvs), ttc=ttc, seed=bank.seed)
 
 
 def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     """Stage 1 (module docstring): `<out>/bank.npz` and `<out>/collect.json`."""
+    from tau0_jax.sim.counterfactual import Brancher, proposal_chunks, write_branches  # after the CPU environment
     from tau0_jax.sim.metaworld_env import MetaWorldSim  # loaded after main() set the CPU environment
     from tau0_jax.sim.oracle import Oracle  # loaded after main() set the CPU environment
+    from tau0_jax.sim.policies import ScriptedExpert  # loaded after main() set the CPU environment
     from tau0_jax.sim.rollout import run_episode  # loaded after main() set the CPU environment
 
     bench, tasks = _bench_settings(run)
     policy = _policy(run, bench, bank)
     first = int(bench["dev_seed"]) + bank.layout_offset
     rows: dict[str, list] = {k: [] for k in FIELDS}
-    episodes = []
+    episodes, branch_rows = [], []
     t0 = time.perf_counter()
     for ti, task in enumerate(tasks):
         with MetaWorldSim(task, max_steps=int(bench["max_steps"]), goal_marker_size=bench["goal_marker_size"]) as sim:
             for i in range(bank.episodes):
-                rec = run_episode(sim, policy, first + i, execute=int(bench["execute"]), oracle=Oracle())
+                oracle = Oracle()
+                branched = bank.branches and i % 2 == 0  # the calibration half only: odd episodes stay held out
+                if branched:
+                    expert = ScriptedExpert(horizon=1) if bank.branch_expert else None
+                    oracle = Brancher(proposal_chunks(expert), steps=policy.action_horizon, then=oracle)
+                rec = run_episode(
+                    sim,
+                    policy,
+                    first + i,
+                    execute=int(bench["execute"]),
+                    oracle=oracle,
+                    video_views=tuple(sim.cameras) if branched else (),
+                )
+                if isinstance(oracle, Brancher):
+                    branch_rows += write_branches(
+                        out / "counterfactual" / task, rec, oracle.branches, sim, oracle.prefix, {"episode": i}
+                    )
                 for d in rec.decisions:
                     inp, noises = d["record"]["bank"]
                     o = d["oracle"]
@@ -161,11 +188,27 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         "episodes": episodes,
         "decisions": len(arrays["t"]),
         "successes": sum(e["success"] for e in episodes),
+        "branches": _branch_summary(branch_rows),
         "seconds": round(time.perf_counter() - t0, 1),
         "config": to_dict(bank),
     }
     (out / "collect.json").write_text(json.dumps(info, indent=1))
+    if branch_rows:
+        (out / "counterfactual" / "branches.json").write_text(json.dumps(branch_rows, indent=0))
     return info
+
+
+def _branch_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """How many branches of each kind were written, how many succeeded, their mean max progress."""
+    kinds: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        k = kinds.setdefault(r["branch"].split(" ")[0], {"branches": 0, "successes": 0, "max_progress": 0.0})
+        k["branches"] += 1
+        k["successes"] += int(r["success"])
+        k["max_progress"] += r["max_progress"]
+    for k in kinds.values():
+        k["max_progress"] = round(k["max_progress"] / k["branches"], 4)
+    return {"branches": len(rows), "by_kind": kinds}
 
 
 FIELDS = (
@@ -194,6 +237,63 @@ def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with open(tmp, "wb") as f:
         np.savez(f, allow_pickle=False, **arrays)
     os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------
+# the counterfactual ACVS: shards of the branches, then training
+# ----------------------------------------------------------------------------------------
+
+CF_RUN = "acvs_counterfactual"  # <out>/acvs_counterfactual: the counterfactual ACVS's run directory
+
+
+def _sh(argv: list[str], log: Path) -> None:
+    """Run argv with its output into `log` (and the last lines on failure)."""
+    print("$ " + " ".join(argv), flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as f:
+        code = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, check=False).returncode
+    if code:
+        tail = "".join(log.read_text().splitlines(keepends=True)[-20:])
+        raise SystemExit(f"decision_bank: {argv[0]} … exited {code}; the end of {log}:\n{tail}")
+
+
+def cf_shards(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage `shards`: the branch logs through `python -m data_pipeline ingest` and `build`, with
+    the benchmark's encoders (so the latents are the ones VAM and the policy see)."""
+    raws = sorted(str(d) for d in (out / "counterfactual").iterdir() if d.is_dir())
+    if not raws:
+        raise SystemExit(f"decision_bank: no branch logs under {out / 'counterfactual'} (collect with branches=true)")
+    py = [sys.executable, "-m", "data_pipeline"]
+    _sh(
+        py + ["ingest", *raws, "--out", str(out / "cf_episodes"), "--workers", "2", "--no-progress"],
+        out / "logs" / "ingest.log",
+    )
+    _sh(
+        py + ["build", str(out / "cf_episodes"), "--out", str(out / "cf_shards"), "--encoder", "vae-tiny:0"]
+        + ["--text-encoder", "hash", "--compile-cache", str(run / "_xla_cache"), "--no-progress"],
+        out / "logs" / "build.log",
+    )  # fmt: skip
+    return json.loads((out / "cf_shards" / "index.json").read_text()).get("build", {})
+
+
+def cf_train(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage `train`: experiments/acvs_metaworld_counterfactual.py on the branch shards, the video
+    branch initialised from the benchmark's VAM, VAM's normalisation statistics."""
+    sets = {
+        "data.shard_dirs": str(out / "cf_shards"),
+        "data.stats_path": str(run / "shards" / "train" / "stats.json"),
+        "train.init_video_from": str(run / "vam"),
+        "train.run_dir": str(out / CF_RUN),
+        "train.steps": bank.cf_steps,
+        "train.global_batch": bank.cf_batch,
+        "train.progress_bar": "false",
+    }
+    argv = [sys.executable, "-m", "tau0_jax.cli", "train", "--config"]
+    argv += [str(experiments.path("acvs_metaworld_counterfactual.py"))]
+    argv += [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
+    _sh(argv, out / "logs" / "train.log")
+    metrics = [json.loads(x) for x in (out / CF_RUN / "metrics.jsonl").read_text().splitlines()]
+    return {"steps": bank.cf_steps, "last": metrics[-1] if metrics else None}
 
 
 # ----------------------------------------------------------------------------------------
@@ -272,6 +372,27 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     cost = {key: round(1000 * s / max(d_count - 1, 1), 2) for key, s in seconds.items()}  # ms per warm decision
     (out / "score.json").write_text(json.dumps({"ms_per_decision": cost, "decisions": d_count}, indent=1))
     return {"ms_per_decision": cost}
+
+
+def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
+    """Stage `score-cf`: J of the counterfactual ACVS on every decision, with the decision's
+    own rollout seed (as `score` scores the benchmark's ACVS). -> `<out>/bank_cf.npz`."""
+    from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
+
+    bench, _ = _bench_settings(run)
+    backend = _policy(run, bench, bank, acvs=out / CF_RUN).backend
+    z = dict(np.load(out / "bank.npz"))
+    J = np.zeros(z["value"].shape)
+    t_start = time.perf_counter()
+    for i in range(len(z["t"])):
+        inp = Inputs(
+            **{k: z[k][i] for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")}
+        )
+        _, _, J[i] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]))
+        if i % 100 == 0:
+            print(f"score-cf: decision {i + 1}/{len(J)} ({time.perf_counter() - t_start:.0f} s)", flush=True)
+    _save(out / "bank_cf.npz", {"J": J})
+    return {"seconds": round(time.perf_counter() - t_start, 1)}
 
 
 # ----------------------------------------------------------------------------------------
@@ -386,9 +507,15 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
             }
         )
     n = value.shape[1]
+    cf_rows = {}
+    if (out / "bank_cf.npz").exists():
+        cf_rows[f"acvs J ({CF_RUN}: counterfactual branches)"] = rank_summary(
+            np.load(out / "bank_cf.npz")["J"][held], value[held]
+        )
     baselines = {
         "plain (proposal 0)": rank_summary(np.eye(n)[np.zeros(int(held.sum()), int)], value[held]),
         f"acvs J ({bank.acvs})": rank_summary(sc["J"][held], value[held]),
+        **cf_rows,
         "policy's RCS (K=4, velocity, its own draw)": rank_summary(z["policy_scores"][held], value[held]),
         "oracle (the best proposal)": rank_summary(value[held], value[held]),
     }
@@ -451,7 +578,14 @@ def markdown(rep: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------------------
 
 
-STAGES = {"collect": ("bank.npz", collect), "score": ("bank_scores.npz", score)}
+STAGES = {
+    "collect": ("bank.npz", collect),
+    "score": ("bank_scores.npz", score),
+    "shards": ("cf_shards/index.json", cf_shards),
+    "train": (f"{CF_RUN}/metrics.jsonl", cf_train),
+    "score-cf": ("bank_cf.npz", score_cf),
+}
+BRANCH_STAGES = ("shards", "train", "score-cf")  # run only when the bank has branches
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -464,7 +598,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="a BankConfig field"
     )
-    p.add_argument("--force", action="store_true", help="redo every stage")
+    p.add_argument("--force", action="store_true", help="redo every stage that runs")
+    p.add_argument(
+        "--stages", default="", help=f"a comma list of the stages to run (of {', '.join(STAGES)}; default all)"
+    )
     args = p.parse_args(argv)
     try:
         bank = apply_overrides(BankConfig(), args.overrides)
@@ -474,6 +611,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print("decision_bank: " + json.dumps(to_dict(bank)), flush=True)
     for name, (product, fn) in STAGES.items():
+        if name in BRANCH_STAGES and not bank.branches:
+            continue
+        if args.stages and name not in args.stages.split(","):
+            continue
         if (out / product).exists() and not args.force:
             print(f"decision_bank: {name}: {out / product} exists, skipped", flush=True)
             continue
