@@ -55,7 +55,10 @@ privileged), vam (one sample, no TTC), vam-cfg (state CFG) and vam-acg (ACG), th
 from a sweep when the config lists several, vam-rcs (best of N by S_RCS), vam-rcs-acvs-lar
 (RCS, then below γ ACVS rollouts of the N candidates and the LAR re-query; γ = the
 `gamma_quantile` quantile of the best S_RCS of held-out windows), vam-oracle (the best of
-the same N proposals by true outcome: the ceiling of any selection rule; needs the oracle).
+the same N proposals by true outcome: the ceiling of any selection rule; needs the oracle),
+vam-acvs-select (ACVS at every decision, the proposal of highest J runs; with the ACVS of
+`select_acvs`, e.g. the counterfactual one of experiments/decision_bank.py; pending without).
+`rows` restricts the table to some variants (a rerun of the final rows).
 Every variant plans H = 16 actions (two latents) and executes `execute` = 8 (one latent,
 0.4 s) before replanning.
 
@@ -163,6 +166,7 @@ VARIANTS = (
     Variant("vam-rcs", "VAM + RCS (best of N = {n})", key=True, compared=True),
     Variant("vam-rcs-acvs-lar", "VAM + RCS + ACVS + LAR", key=True, compared=True),
     Variant("vam-oracle", "VAM + oracle choice of N = {n} (privileged ceiling)", key=True, compared=True),
+    Variant("vam-acvs-select", "VAM + ACVS select (argmax J of N = {n})", key=True, compared=True),
 )
 VARIANT = {v.name: v for v in VARIANTS}
 
@@ -230,6 +234,9 @@ class BenchConfig:
     # the opt-in regimes stage
     regime_steps: int  # training steps of each regime arm (both arms side by side)
     publish: bool  # the table stage also writes experiments/results/metaworld_table2.json
+    # the ACVS-select row and the rows run (defaults: runs recorded without them still load)
+    select_acvs: str = ""  # the ACVS run of vam-acvs-select (a path; "" leaves the row pending)
+    rows: tuple[str, ...] = ()  # the variants the table runs (() = every runnable one)
 
     def __post_init__(self):
         if not self.tasks:
@@ -248,6 +255,9 @@ class BenchConfig:
             )
         if not 1 <= self.execute <= self.horizon:
             raise ConfigError(f"execute={self.execute}: between 1 and horizon={self.horizon}")
+        unknown = [r for r in self.rows if r not in VARIANT]
+        if unknown:
+            raise ConfigError(f"rows: unknown variants {unknown}; known: {', '.join(VARIANT)}")
         if not self.cfg_scales or not self.acg_scales:
             raise ConfigError("cfg_scales / acg_scales: at least one scale each")
         ranges = sorted((first, first + n, name) for name, (first, n) in self.layouts().items() if n > 0)
@@ -402,6 +412,10 @@ def pending_reason(v: Variant, cfg: BenchConfig) -> str:
     """Why variant `v` does not run under `cfg` ("" when it runs)."""
     if v.name == "vam-oracle" and not cfg.oracle:
         return "needs the oracle (--set oracle=true)"
+    if v.name == "vam-acvs-select" and not cfg.select_acvs:
+        return "needs an ACVS run (--set select_acvs=PATH, e.g. experiments/decision_bank.py's counterfactual ACVS)"
+    if cfg.rows and v.name not in cfg.rows:
+        return f"not in this run's rows ({', '.join(cfg.rows)})"
     return ""
 
 
@@ -846,14 +860,16 @@ def decision_scalars(record: dict) -> dict:
     return out
 
 
-def _policy_args(out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam") -> argparse.Namespace:
+def _policy_args(
+    out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam", acvs: str = "acvs"
+) -> argparse.Namespace:
     """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings);
-    `vam`: the VAM run under `out`."""
+    `vam`, `acvs`: the runs under `out` (or absolute paths)."""
     return argparse.Namespace(
         horizon=cfg.horizon,
         seed=0,
         vam_checkpoint=str(out / vam),
-        acvs_checkpoint=str(out / "acvs"),
+        acvs_checkpoint=str(out / acvs),
         num_candidates=cfg.candidates,
         gamma_quantile=cfg.gamma_quantile,
         heldout_shards=[str(out / "shards" / "heldout")],
@@ -870,12 +886,14 @@ def build_variant(
     from tau0_jax.inference import guidance as guidance_lib
     from tau0_jax.sim.policies import make_policy
 
-    policy = make_policy(name, _policy_args(out, cfg, scale, vam))
+    acvs = cfg.select_acvs if name == "vam-acvs-select" else "acvs"
+    policy = make_policy(name, _policy_args(out, cfg, scale, vam, acvs))
     ttc = getattr(policy, "ttc", None)  # a VAMPolicy's TTC settings (γ calibrated on held-out windows)
     info: dict[str, Any] = {"built_by": "tau0_jax.sim.policies.make_policy"}
     if ttc is not None:
         info.update(num_candidates=ttc.num_candidates, rcs_times=ttc.rcs_times, gamma=float(ttc.gamma))
         info["acvs"] = bool(getattr(policy, "has_acvs", False))
+        info["rectify"], info["gate"] = ttc.rectify, ttc.gate
         info["guidance"] = guidance_lib.describe(ttc.guidance)
     if scale is not None:
         info["guidance_scale"] = scale

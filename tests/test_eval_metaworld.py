@@ -13,7 +13,7 @@ import pytest
 
 from experiments import eval_metaworld as em
 
-KEY_ROWS = ("vam", "vam-rcs", "vam-rcs-acvs-lar", "vam-oracle")
+KEY_ROWS = ("vam", "vam-rcs", "vam-rcs-acvs-lar", "vam-oracle", "vam-acvs-select")
 
 
 # ----------------------------------------------------------------------------------------
@@ -31,6 +31,14 @@ def test_headroom_preset_sizes():
     assert h.demonstrators == "mix" and h.oracle and not em.pending_reason(em.VARIANT["vam-oracle"], h)
     assert em.pending_reason(em.VARIANT["vam-oracle"], em.FULL)  # no oracle in today's table
     assert em.FULL.tasks == ("reach-v3", "drawer-open-v3") and em.FULL.episodes == 20 and not em.FULL.pilot_pick
+    # ACVS select runs with the ACVS it is given; `rows` restricts a rerun to some variants
+    select = em.VARIANT["vam-acvs-select"]
+    assert "select_acvs" in em.pending_reason(select, h)
+    final = em.config_from("headroom", ["select_acvs=/runs/cf", "rows=vam,vam-acvs-select"])
+    assert not em.pending_reason(select, final) and not em.pending_reason(em.VARIANT["vam"], final)
+    assert "not in this run's rows" in em.pending_reason(em.VARIANT["vam-rcs"], final)
+    with pytest.raises(SystemExit, match="rows: unknown variants"):
+        em.config_from("headroom", ["rows=vam,vam-ttc"])
 
 
 @pytest.mark.parametrize("cfg", list(em.PRESETS.values()), ids=list(em.PRESETS))

@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--variants",
         default="random,expert",
         help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar, "
-        "vam-oracle (needs --oracle)",
+        "vam-acvs-select (ACVS at every decision, argmax J run), vam-oracle (needs --oracle)",
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
@@ -51,7 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-hz", type=float, default=20.0, help="control clock")
     p.add_argument("--render-every", type=int, default=2, help="control steps per video frame")
     p.add_argument("--vam-checkpoint", default=None, help="VAM training run/checkpoint for the vam variants")
-    p.add_argument("--acvs-checkpoint", default=None, help="ACVS training run/checkpoint (vam-rcs-acvs-lar)")
+    p.add_argument(
+        "--acvs-checkpoint", default=None, help="ACVS training run/checkpoint (vam-rcs-acvs-lar, vam-acvs-select)"
+    )
     p.add_argument("--num-candidates", type=int, default=4, help="proposals N of the RCS variants")
     p.add_argument(
         "--heldout-shards", nargs="+", default=None, help="held-out shard sets that calibrate gamma (vam-rcs-acvs-lar)"
@@ -130,7 +132,9 @@ def _build(name: str, args: argparse.Namespace, policies):
     (which compiles the proposal and RCS programs), what they found."""
     if name not in policies.VAM_VARIANTS:
         return policies.make_policy(name, args)
-    if policies.VAM_VARIANTS[name][1]:  # ACVS + LAR: γ is calibrated on --heldout-shards
+    if name == "vam-acvs-select":
+        print(f"eval: {name}: loading the checkpoints (γ = +∞: ACVS at every decision) …", flush=True)
+    elif policies.VAM_VARIANTS[name][1]:  # ACVS + LAR: γ is calibrated on --heldout-shards
         print(
             f"eval: {name}: loading the checkpoints, calibrating γ (compiles the proposal and RCS programs) …",
             flush=True,

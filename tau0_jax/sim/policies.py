@@ -66,6 +66,7 @@ __all__ = [
     "ScriptedExpert",
     "guidance_of",
     "make_policy",
+    "variant_ttc",
 ]
 
 PERTURBATIONS = ("offset", "noise", "early_release")
@@ -244,7 +245,11 @@ VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam-rcs": (None, False),  # best of N proposals by RCS
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
     "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, --oracle)
+    "vam-acvs-select": (None, True),  # ACVS at every decision, argmax J executed (SELECT_TTC)
 }
+# the TTC settings a variant implies, before `overrides`: vam-acvs-select invokes ACVS at every
+# decision (γ = +∞) and executes the proposal of highest J, no LAR re-query
+SELECT_TTC = ("rectify=select", "gamma=inf")
 DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
 
 
@@ -272,7 +277,7 @@ def make_policy(name: str, args: Any = None):
     calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`, unless `overrides` sets
     it), the guidance flags (`guidance_of`) and `overrides` (`--set` of TTCConfig fields:
     `rcs_times=16`, `rcs_weighting=x0`, `gate=margin`, `gamma=...`). `vam-oracle` is the
-    `vam-rcs` policy in an `OracleChoice`."""
+    `vam-rcs` policy in an `OracleChoice`; `vam-acvs-select` sets `SELECT_TTC` first."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -286,6 +291,24 @@ def make_policy(name: str, args: Any = None):
     raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES + tuple(VAM_VARIANTS))}")
 
 
+def variant_ttc(name: str, args: Any = None):
+    """The TTCConfig of VAM variant `name`: N (its own, else `num_candidates`, else 4), its
+    guidance, the settings it implies (`SELECT_TTC`), then `args.overrides` (`--set`). Rows
+    without ACVS keep γ = −∞ whatever was set."""
+    # Imported here, not at the top: the baselines run without loading the configs
+    from tau0_jax.configs import TTCConfig, apply_overrides
+
+    n, lar = VAM_VARIANTS[name]
+    n = int(n or getattr(args, "num_candidates", 0) or 4)
+    ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
+    overrides = list(SELECT_TTC if name == "vam-acvs-select" else ()) + list(getattr(args, "overrides", None) or [])
+    if overrides:
+        ttc = apply_overrides(ttc, overrides)
+        if not lar:  # only the ACVS rows have a gate: the others keep −∞ whatever was set
+            ttc = dataclasses.replace(ttc, gamma=float("-inf"))
+    return ttc
+
+
 def _vam_policy(name: str, args: Any, seed: int):
     def need(flag: str) -> Any:
         value = getattr(args, flag, None)
@@ -294,19 +317,12 @@ def _vam_policy(name: str, args: Any, seed: int):
         return value
 
     checkpoint = need("vam_checkpoint")
-    n, lar = VAM_VARIANTS[name]
-    n = int(n or getattr(args, "num_candidates", 0) or 4)
+    lar = VAM_VARIANTS[name][1]
     # Imported here, not at the top: the baselines run without loading JAX models
     from tau0_jax import policy as policy_api
-    from tau0_jax.configs import TTCConfig, apply_overrides
 
     acvs = need("acvs_checkpoint") if lar else None
-    ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
-    overrides = list(getattr(args, "overrides", None) or [])
-    if overrides:
-        ttc = apply_overrides(ttc, overrides)
-        if not lar:  # only the LAR rows have a gate: the others keep −∞ whatever was set
-            ttc = dataclasses.replace(ttc, gamma=float("-inf"))
+    ttc = variant_ttc(name, args)
     pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed)
     if lar and ttc.gamma == float("-inf"):  # γ not given: calibrated on held-out windows
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)

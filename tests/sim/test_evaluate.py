@@ -17,7 +17,7 @@ from tau0_jax import cli
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw
-from tau0_jax.sim.policies import PerturbedExpert, RandomPolicy, ScriptedExpert, make_policy
+from tau0_jax.sim.policies import PerturbedExpert, RandomPolicy, ScriptedExpert, make_policy, variant_ttc
 from tau0_jax.sim.rollout import run_episode
 
 CAN_RENDER, RENDER_NOTE = mw.rendering_available()
@@ -110,10 +110,27 @@ def test_make_policy_factory():
     Args.vam_checkpoint = "/ckpt"
     with pytest.raises(ValueError, match="needs --acvs-checkpoint"):  # named before any checkpoint is read
         make_policy("vam-rcs-acvs-lar", Args)
+    with pytest.raises(ValueError, match="needs --acvs-checkpoint"):
+        make_policy("vam-acvs-select", Args)
     with pytest.raises(ValueError, match="unknown variant 'vam-ttc'"):
         make_policy("vam-ttc", Args)
     with pytest.raises(ValueError, match="unknown variant 'expret'"):
         make_policy("expret", Args)
+
+
+def test_variant_ttc_settings():
+    class Args:
+        num_candidates, overrides = 3, []
+
+    select = variant_ttc("vam-acvs-select", Args)
+    assert (select.num_candidates, select.rectify, select.gamma) == (3, "select", float("inf"))
+    Args.overrides = ["gamma=0.25", "rcs_times=8"]  # the user's --set comes after what the variant implies
+    select = variant_ttc("vam-acvs-select", Args)
+    assert (select.rectify, select.gamma, select.rcs_times) == ("select", 0.25, 8)
+    lar = variant_ttc("vam-rcs-acvs-lar", Args)
+    assert (lar.rectify, lar.gamma) == ("lar", 0.25)
+    assert variant_ttc("vam-rcs", Args).gamma == float("-inf")  # no ACVS: no gate, whatever was set
+    assert variant_ttc("vam", Args).num_candidates == 1
 
 
 def test_evaluate_smoke_expert_beats_random(tmp_path):
