@@ -27,6 +27,15 @@ Measuring every scorer setting in closed loop would cost a benchmark run each; i
    calibrated γ gives on the held-out half; the scoring cost per decision.
    -> `<out>/bank_report.json`, `<out>/BANK.md`.
 
+The counterfactual ACVS (`branches=true`, the default): the collect stage also branches every
+decision of the calibration episodes (tau0_jax.sim.counterfactual: each proposal and the
+scripted expert run a whole horizon from the saved state, rendered, written as robot logs
+under `<out>/counterfactual/`); stage `shards` ingests and builds them with the benchmark's
+encoders (labels relative to the decision's progress when `cf_label_gain` > 0,
+`relative_labels`), stage `train` trains experiments/acvs_metaworld_counterfactual.py on them
+(`<out>/acvs_counterfactual`), stage `score-cf` scores its J on every decision
+(`<out>/bank_cf.npz`), and the report adds its row. `--stages a,b` runs only those.
+
 Stages are resumable: a rerun skips a stage whose output exists (`--force` redoes them).
 Another ACVS on the same bank: copy bank.npz and collect.json into a new `--out` and run with
 `--set acvs=PATH` (its `score` stage re-scores; the collect stage is skipped).
@@ -68,12 +77,17 @@ class BankConfig:
     branch_expert: bool = True  # also branch the scripted expert's chunk (a chunk that makes progress)
     cf_steps: int = 1500  # its training steps (experiments/acvs_metaworld_counterfactual.py)
     cf_batch: int = 16  # its global batch
+    # its reward targets: 0 = the branches' own labels (absolute progress); g > 0 = progress
+    # relative to the decision's, 0.5 + g * (p_t - p_decision) clipped to [0, 1] (`relative_labels`)
+    cf_label_gain: float = 0.0
 
     def __post_init__(self):
         if self.episodes < 2:
             raise ConfigError("episodes: at least 2 per task (even episodes calibrate, odd ones are held out)")
         if self.draws < 2:
             raise ConfigError("draws: at least 2 (redraw agreement compares two draws)")
+        if self.cf_label_gain < 0:
+            raise ConfigError(f"cf_label_gain: {self.cf_label_gain} < 0 (0 keeps the absolute labels)")
 
 
 # ----------------------------------------------------------------------------------------
@@ -257,12 +271,52 @@ def _sh(argv: list[str], log: Path) -> None:
         raise SystemExit(f"decision_bank: {argv[0]} … exited {code}; the end of {log}:\n{tail}")
 
 
+PREFIX_STEPS = 16  # a branch log's parent steps before the decision (Brancher's prefix)
+
+
+def relative_labels(segments: list[dict[str, Any]], gain: float, decision: int = PREFIX_STEPS) -> list[dict[str, Any]]:
+    """A branch's one-step progress segments relative to the decision: p'_t = 0.5 + gain ·
+    (p_t − p_{decision−1}), clipped to [0, 1] (p_{decision−1}: the progress of the parent's
+    last step). Within a decision the candidates' outcomes differ by about 1 % of the progress
+    scale while the level differs across decisions by 40 times that (experiments/README.md,
+    counterfactual ACVS); the relative target leaves the reward head the part that depends on
+    the action."""
+    if len(segments) <= decision or any(s.get("name") != "progress" for s in segments):
+        raise ValueError(f"relative_labels: expected one-step progress segments past step {decision}")
+    base = float(segments[decision - 1]["progress"])
+    return [s | {"progress": float(np.clip(0.5 + gain * (s["progress"] - base), 0.0, 1.0))} for s in segments]
+
+
+def relabelled_logs(out: Path, gain: float) -> Path:
+    """`<out>/counterfactual_relative/<task>/`: each branch log's MCAP (linked) with its labels
+    sidecar rewritten by `relative_labels`, and the topic map; returns the folder."""
+    src, dst = out / "counterfactual", out / "counterfactual_relative"
+    for task in sorted(d for d in src.iterdir() if d.is_dir()):
+        (dst / task.name).mkdir(parents=True, exist_ok=True)
+        for f in task.iterdir():
+            target = dst / task.name / f.name
+            if target.exists() or target.is_symlink():
+                target.unlink()
+            if f.name.endswith(".labels.json"):
+                labels = json.loads(f.read_text())
+                try:
+                    labels["segments"] = relative_labels(labels["segments"], gain)
+                except ValueError as e:
+                    raise SystemExit(f"decision_bank: {f}: {e}") from None
+                target.write_text(json.dumps(labels, indent=1))
+            else:
+                target.symlink_to(f.resolve())
+    return dst
+
+
 def cf_shards(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
-    """Stage `shards`: the branch logs through `python -m data_pipeline ingest` and `build`, with
-    the benchmark's encoders (so the latents are the ones VAM and the policy see)."""
-    raws = sorted(str(d) for d in (out / "counterfactual").iterdir() if d.is_dir())
+    """Stage `shards`: the branch logs (relabelled when `cf_label_gain` > 0) through
+    `python -m data_pipeline ingest` and `build`, with the benchmark's encoders (so the
+    latents are the ones VAM and the policy see)."""
+    logs = relabelled_logs(out, bank.cf_label_gain) if bank.cf_label_gain > 0 else out / "counterfactual"
+    raws = sorted(str(d) for d in logs.iterdir() if d.is_dir())
     if not raws:
-        raise SystemExit(f"decision_bank: no branch logs under {out / 'counterfactual'} (collect with branches=true)")
+        raise SystemExit(f"decision_bank: no branch logs under {logs} (collect with branches=true)")
     py = [sys.executable, "-m", "data_pipeline"]
     _sh(
         py + ["ingest", *raws, "--out", str(out / "cf_episodes"), "--workers", "2", "--no-progress"],

@@ -30,3 +30,16 @@ def test_paper_pairing_in_the_pod_experiments():
     post = importlib.import_module("experiments.acvs_posttrain").config()
     assert vam.model.n_context == 1 and acvs.model.n_context == 3
     assert post.train.init_video_from == "runs/vam_posttrain"
+
+
+def test_decision_bank_relative_labels():
+    from experiments.decision_bank import BankConfig, relative_labels
+    from tau0_jax.configs import ConfigError
+
+    segs = [{"name": "progress", "progress": p, "success": True} for p in (0.1, 0.2, 0.3, 0.5, 0.9)]
+    got = [s["progress"] for s in relative_labels(segs, gain=2.0, decision=2)]
+    assert got == pytest.approx([0.3, 0.5, 0.7, 1.0, 1.0])  # 0.5 + 2 (p - 0.2), clipped
+    with pytest.raises(ValueError, match="progress segments"):
+        relative_labels([{"name": "episode", "progress": 1.0}] * 5, gain=2.0, decision=2)
+    with pytest.raises(ConfigError, match="cf_label_gain"):
+        BankConfig(cf_label_gain=-1.0)

@@ -11,6 +11,7 @@ from data_pipeline.__main__ import main as data_main
 from data_pipeline.episode_files import list_episode_files, load_episode
 from data_pipeline.labels import labels_for
 from data_pipeline.schema import slot_slice
+from experiments.decision_bank import relabelled_logs
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.counterfactual import Brancher, progress_labels, proposal_chunks, write_branches
@@ -77,10 +78,11 @@ def test_branching_leaves_the_episode_as_it_was(tmp_path):
         other = next(b for b in brancher.branches if b.t == 16 and b.kind == "proposal 1")
         assert np.abs(other.states[-1] - b.states[-1]).max() > 1e-3
 
-        rows = write_branches(tmp_path / "cf", rec, brancher.branches, sim, brancher.prefix, {"episode": 0})
-    assert len(rows) == 9 and (tmp_path / "cf" / "topic_map.yaml").exists()
+        logs = tmp_path / "counterfactual" / "reach-v3"  # the decision bank's layout
+        rows = write_branches(logs, rec, brancher.branches, sim, brancher.prefix, {"episode": 0})
+    assert len(rows) == 9 and (logs / "topic_map.yaml").exists()
     episodes = tmp_path / "episodes"
-    assert data_main(["ingest", str(tmp_path / "cf"), "--out", str(episodes), "--workers", "1", "--no-progress"]) == 0
+    assert data_main(["ingest", str(logs), "--out", str(episodes), "--workers", "1", "--no-progress"]) == 0
     loaded = {ep.meta["demonstrator"]: ep for ep in map(load_episode, list_episode_files(episodes))}
     assert len(loaded) == 9
     ep = loaded["counterfactual proposal 1 t=16"]
@@ -96,4 +98,13 @@ def test_branching_leaves_the_episode_as_it_was(tmp_path):
     rewards, mask = labels_for(ep)
     want = np.concatenate([progress_labels(rec.rewards[0:16], None), progress_labels(other.rewards, None)])
     np.testing.assert_allclose(rewards[:32], want, atol=1e-6)
+    assert mask[:32].all() and mask[32] == 0
+
+    # the decision bank's relative targets: the same logs, progress relative to the decision's
+    relative = relabelled_logs(tmp_path, gain=2.5) / "reach-v3"
+    episodes = tmp_path / "episodes_relative"
+    assert data_main(["ingest", str(relative), "--out", str(episodes), "--workers", "1", "--no-progress"]) == 0
+    loaded = {ep.meta["demonstrator"]: ep for ep in map(load_episode, list_episode_files(episodes))}
+    rewards, mask = labels_for(loaded["counterfactual proposal 1 t=16"])
+    np.testing.assert_allclose(rewards[:32], np.clip(0.5 + 2.5 * (want - want[15]), 0, 1), atol=1e-6)
     assert mask[:32].all() and mask[32] == 0
