@@ -561,11 +561,11 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
             }
         )
     n = value.shape[1]
-    cf_rows = {}
+    cf_rows, cf_diag = {}, None
     if (out / "bank_cf.npz").exists():
-        cf_rows[f"acvs J ({CF_RUN}: counterfactual branches)"] = rank_summary(
-            np.load(out / "bank_cf.npz")["J"][held], value[held]
-        )
+        j_cf = np.load(out / "bank_cf.npz")["J"]
+        cf_rows[f"acvs J ({CF_RUN}: counterfactual branches)"] = rank_summary(j_cf[held], value[held])
+        cf_diag = counterfactual_diagnostics(out, z, collected, j_cf, sc["J"])
     baselines = {
         "plain (proposal 0)": rank_summary(np.eye(n)[np.zeros(int(held.sum()), int)], value[held]),
         f"acvs J ({bank.acvs})": rank_summary(sc["J"][held], value[held]),
@@ -584,11 +584,62 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
         "estimators": rows,
         "baselines": baselines,
         "acvs_ms_per_decision": cost.get("acvs"),
+        "counterfactual": cf_diag,
         "config": to_dict(bank),
     }
     (out / "bank_report.json").write_text(json.dumps(rep, indent=1))
     (out / "BANK.md").write_text(markdown(rep))
     return rep
+
+
+def _spread(x: np.ndarray) -> dict[str, float]:
+    """The mean within-decision standard deviation of x [D, N] and that of its decision means."""
+    return {"within": float(np.mean(np.std(x, axis=1))), "across": float(np.std(x.mean(axis=1)))}
+
+
+def counterfactual_diagnostics(
+    out: Path, z: dict[str, np.ndarray], collected: dict[str, Any], j_cf: np.ndarray, j_tiny: np.ndarray
+) -> dict[str, Any]:
+    """Where the counterfactual ACVS loses the ranking, measured on the calibration decisions
+    (whose branches it trained on): its J against the outcome there, the spread of J and of
+    the outcome within and across decisions, and the ceiling its targets set, i.e. the
+    within-decision Spearman against the outcome of each proposal's own branch labels (their
+    mean over the branch's steps: what J estimates; their maximum over the executed steps:
+    the oracle's own measure, a consistency check that should be 1) and of J against them."""
+    from tau0_jax.stats import spearman  # loaded after main() set the CPU environment
+
+    value, cal = z["value"], z["episode"] % 2 == 0
+    tasks, first = collected["tasks"], int(collected["layouts"][0])
+    labels, idx = [], []
+    for i in np.flatnonzero(cal):
+        task = tasks[int(z["task"][i])]
+        stem = f"metaworld-{task.removesuffix('-v3')}-cf-s{first + int(z['episode'][i]):05d}-t{int(z['t'][i]):03d}"
+        files = [out / "counterfactual" / task / f"{stem}-proposal{k}.labels.json" for k in range(value.shape[1])]
+        if all(f.exists() for f in files):
+            labels.append([[seg["progress"] for seg in json.loads(f.read_text())["segments"]] for f in files])
+            idx.append(i)
+    lab = np.asarray(labels)  # [B, N, 32]: the parent's 16 steps, then the branch's 16
+    idx = np.asarray(idx, int)
+    execute = int(_bench_settings(Path(collected["run"]))[0]["execute"])  # the steps the oracle's value covers
+
+    def mean_rho(a: np.ndarray, b: np.ndarray) -> float | None:
+        keep = (np.ptp(a, axis=1) > 0) & (np.ptp(b, axis=1) > 0)
+        return float(np.mean([spearman(x, y) for x, y in zip(a[keep], b[keep])])) if keep.any() else None
+
+    branch = lab[:, :, PREFIX_STEPS:] if len(idx) else np.zeros((0, value.shape[1], 0))
+    return {
+        "calibration_decisions_with_branches": len(idx),
+        "J_on_calibration": rank_summary(j_cf[cal], value[cal]),
+        "spread": {"J_counterfactual": _spread(j_cf), "J_tiny": _spread(j_tiny), "value": _spread(value)},
+        "label_ceiling": {
+            "branch_mean_label_vs_value": mean_rho(branch.mean(axis=2), value[idx]) if len(idx) else None,
+            "branch_max_executed_label_vs_value": mean_rho(branch[:, :, :execute].max(axis=2), value[idx])
+            if len(idx)
+            else None,
+            "J_vs_branch_mean_label": mean_rho(j_cf[idx], branch.mean(axis=2)) if len(idx) else None,
+            "branch_mean_label_spread": _spread(branch.mean(axis=2)) if len(idx) else None,
+        },
+    }
 
 
 def _f(x, digits: int = 2) -> str:
@@ -626,6 +677,23 @@ def markdown(rep: dict[str, Any]) -> str:
             f"| {name} | – | – | {_f(b['spearman'])} | {_f(b['top1'])} ({_f(b['top1_chance'])}) | "
             f"{_f(b['regret'], 3)} | {_f(b['large_regret_share'])} | – | – | – |"
         )
+    cf = rep.get("counterfactual")
+    if cf:
+        c, sp, ceil = cf["J_on_calibration"], cf["spread"], cf["label_ceiling"]
+        lines += [
+            "",
+            (
+                f"Counterfactual ACVS, on the {cf['calibration_decisions_with_branches']} calibration decisions whose "
+                f"branches it trained on: J Spearman {_f(c['spearman'])}, top-1 {_f(c['top1'])}; J against its own "
+                f"targets (each proposal's mean branch label) {_f(ceil['J_vs_branch_mean_label'])}. The targets' "
+                f"ceiling: mean branch label vs outcome {_f(ceil['branch_mean_label_vs_value'])}, max label over the "
+                f"executed steps vs outcome {_f(ceil['branch_max_executed_label_vs_value'])} (1 = the branches replay "
+                f"what the oracle ran). Spread within / across decisions: outcome {_f(sp['value']['within'], 3)} / "
+                f"{_f(sp['value']['across'], 3)}, counterfactual J {_f(sp['J_counterfactual']['within'], 4)} / "
+                f"{_f(sp['J_counterfactual']['across'], 4)}, tiny J {_f(sp['J_tiny']['within'], 4)} / "
+                f"{_f(sp['J_tiny']['across'], 4)}."
+            ),
+        ]
     return "\n".join(lines) + "\n"
 
 
