@@ -80,12 +80,15 @@ class BankConfig:
     # its reward targets: 0 = the branches' own labels (absolute progress); g > 0 = progress
     # relative to the decision's, 0.5 + g * (p_t - p_decision) clipped to [0, 1] (`relative_labels`)
     cf_label_gain: float = 0.0
+    cf_draws: int = 1  # its J drawn this many times per decision (rollout seeds seed, seed + 1, …)
 
     def __post_init__(self):
         if self.episodes < 2:
             raise ConfigError("episodes: at least 2 per task (even episodes calibrate, odd ones are held out)")
         if self.draws < 2:
             raise ConfigError("draws: at least 2 (redraw agreement compares two draws)")
+        if self.cf_draws < 1:
+            raise ConfigError(f"cf_draws: {self.cf_draws} < 1")
         if self.cf_label_gain < 0:
             raise ConfigError(f"cf_label_gain: {self.cf_label_gain} < 0 (0 keeps the absolute labels)")
 
@@ -430,22 +433,26 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
 
 def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     """Stage `score-cf`: J of the counterfactual ACVS on every decision, with the decision's
-    own rollout seed (as `score` scores the benchmark's ACVS). -> `<out>/bank_cf.npz`."""
+    own rollout seed (as `score` scores the benchmark's ACVS), and `cf_draws` − 1 more draws
+    with the next seeds. -> `<out>/bank_cf.npz` (`J` [D, N]: the first draw; `J_draws`
+    [D, draws, N])."""
     from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
 
     bench, _ = _bench_settings(run)
     backend = _policy(run, bench, bank, acvs=out / CF_RUN).backend
     z = dict(np.load(out / "bank.npz"))
-    J = np.zeros(z["value"].shape)
+    d_count, n = z["value"].shape
+    J = np.zeros((d_count, bank.cf_draws, n))
     t_start = time.perf_counter()
-    for i in range(len(z["t"])):
+    for i in range(d_count):
         inp = Inputs(
             **{k: z[k][i] for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")}
         )
-        _, _, J[i] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]))
+        for r in range(bank.cf_draws):
+            _, _, J[i, r] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]) + r)
         if i % 100 == 0:
-            print(f"score-cf: decision {i + 1}/{len(J)} ({time.perf_counter() - t_start:.0f} s)", flush=True)
-    _save(out / "bank_cf.npz", {"J": J})
+            print(f"score-cf: decision {i + 1}/{d_count} ({time.perf_counter() - t_start:.0f} s)", flush=True)
+    _save(out / "bank_cf.npz", {"J": J[:, 0], "J_draws": J})
     return {"seconds": round(time.perf_counter() - t_start, 1)}
 
 
@@ -566,6 +573,15 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
         j_cf = np.load(out / "bank_cf.npz")["J"]
         cf_rows[f"acvs J ({CF_RUN}: counterfactual branches)"] = rank_summary(j_cf[held], value[held])
         cf_diag = counterfactual_diagnostics(out, z, collected, j_cf, sc["J"])
+        draws = np.load(out / "bank_cf.npz").get("J_draws")
+        if draws is not None and draws.shape[1] >= 2:
+            r = draws.shape[1]
+            cf_rows[f"acvs J ({CF_RUN}), mean of {r} draws"] = rank_summary(draws[held].mean(axis=1), value[held])
+            cf_diag["J_draws"] = {
+                "draws": r,
+                "redraw_agreement": float(np.mean(np.argmax(draws[held, 0], 1) == np.argmax(draws[held, 1], 1))),
+                "icc": icc(draws[held]),
+            }
     baselines = {
         "plain (proposal 0)": rank_summary(np.eye(n)[np.zeros(int(held.sum()), int)], value[held]),
         f"acvs J ({bank.acvs})": rank_summary(sc["J"][held], value[held]),
@@ -694,6 +710,12 @@ def markdown(rep: dict[str, Any]) -> str:
                 f"{_f(sp['J_tiny']['across'], 4)}."
             ),
         ]
+        if "J_draws" in cf:
+            jd = cf["J_draws"]
+            lines.append(
+                f"Its J over {jd['draws']} rollout draws: redraw agreement {_f(jd['redraw_agreement'])}, "
+                f"ICC {_f(jd['icc'])}."
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -37,10 +37,11 @@ import numpy as np
 import yaml
 
 from data_pipeline import mcap_write
-from data_pipeline.schema import VIEW_NAMES, Episode, Segment, empty_vector, slot_slice
+from data_pipeline.schema import Episode, Segment
 from data_pipeline.topic_maps import topic_map_from_dict
 from tau0_jax.policy.api import Observation
-from tau0_jax.sim.metaworld_env import EMBODIMENT, MetaWorldSim
+from tau0_jax.sim.demos import sawyer_episode, topic_map_dict
+from tau0_jax.sim.metaworld_env import MetaWorldSim
 from tau0_jax.sim.rollout import EpisodeRecord
 
 __all__ = ["Branch", "Brancher", "branch_episode", "progress_labels", "proposal_chunks", "write_branches"]
@@ -182,14 +183,8 @@ def branch_episode(
     if t0 < 0 or t > rec.steps:
         raise ValueError(f"{episode_id}: a branch at step {t} needs {prefix} parent steps before it (of {rec.steps})")
     T = prefix + h + 1  # steps 0 .. prefix + h: an action at each, the last one repeated
-    state, state_mask = empty_vector(T)
-    actions, action_mask = empty_vector(T)
     s = np.concatenate([rec.states[t0:t], branch.states])  # [T, 4]
     a = np.concatenate([rec.actions[t0:t], branch.actions, branch.actions[-1:]])  # [T, 4]
-    pos, grip = slot_slice("left_ee_pos"), slot_slice("left_gripper")
-    state[:, pos], state[:, grip] = s[:, :3], s[:, 3:4]
-    actions[:, pos], actions[:, grip] = a[:, :3], a[:, 3:4]
-    state_mask[:, pos] = state_mask[:, grip] = action_mask[:, pos] = action_mask[:, grip] = 1.0
     step_of = {st: i for i, st in enumerate(rec.frame_steps)}
     before = [st for st in range(t0, t + 1, sim.render_every)]
     missing = [st for st in before if st not in step_of]
@@ -206,36 +201,17 @@ def branch_episode(
         raise ValueError(f"{episode_id}: the parent succeeded at step {rec.success_step}, before the branch at {t}")
     p = np.concatenate([progress_labels(rec.rewards[t0:t], None), progress_labels(branch.rewards, branch.success_step)])
     segments = [Segment("progress", i, i + 1, float(p[i]), True) for i in range(T - 1)]
-    ep = Episode(
-        episode_id=episode_id,
-        source=SOURCE,
-        embodiment=EMBODIMENT,
-        control_hz=sim.control_hz,
-        video_fps=sim.video_fps,
-        timestamps=np.arange(T) / sim.control_hz,
-        state=state,
-        state_mask=state_mask,
-        actions=actions,
-        action_mask=action_mask,
-        views=tuple(v for v in VIEW_NAMES if v in frames),
-        instruction=sim.instruction,
-        segments=segments,
-        outcome="success" if branch.success_step is not None else "unknown",
-        frames=frames,
-        meta={
-            "simulated": True,
-            "task": sim.task,
-            "seed": rec.seed,
-            "kind": "counterfactual",
-            "demonstrator": f"counterfactual {branch.kind} t={t}",  # kept by ingest (docs/data.md)
-            "branch": branch.kind,
-            "t": t,
-            "decision": branch.decision,
-            **(meta or {}),
-        },
-    )
-    ep.validate()
-    return ep
+    outcome = "success" if branch.success_step is not None else "unknown"
+    meta = {
+        "seed": rec.seed,
+        "kind": "counterfactual",
+        "demonstrator": f"counterfactual {branch.kind} t={t}",  # kept by ingest (docs/data.md)
+        "branch": branch.kind,
+        "t": t,
+        "decision": branch.decision,
+        **(meta or {}),
+    }
+    return sawyer_episode(sim, episode_id, SOURCE, s, a, frames, segments, outcome, meta)
 
 
 def write_branches(
@@ -248,8 +224,6 @@ def write_branches(
 ) -> list[dict[str, Any]]:
     """Write each branch of one parent episode as `<out>/<episode id>.mcap` + labels sidecar,
     with the topic map of `tau0 sim-demos` beside them; returns a summary row per branch."""
-    from tau0_jax.sim.demos import topic_map_dict  # the logs' format is sim-demos'
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tm_dict = topic_map_dict(dict(sim.cameras), sim.control_hz, sim.video_fps)

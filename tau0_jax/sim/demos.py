@@ -66,7 +66,7 @@ from tau0_jax.sim.metaworld_env import (
 from tau0_jax.sim.policies import PERTURBATIONS, PerturbedExpert
 from tau0_jax.sim.rollout import EpisodeRecord, run_episode
 
-__all__ = ["PERTURBED_SEED_OFFSET", "episode_of", "segments_of", "topic_map_dict", "write_demos"]
+__all__ = ["PERTURBED_SEED_OFFSET", "episode_of", "sawyer_episode", "segments_of", "topic_map_dict", "write_demos"]
 
 PERTURBED = "perturbed"  # the demonstrator label (and directory) of the perturbed expert's episodes
 
@@ -145,12 +145,6 @@ def episode_of(rec: EpisodeRecord, sim: MetaWorldSim, episode_id: str, meta: dic
     """A data_pipeline Episode (unified 37-dim vectors, frames) of a rollout, cut to 4n+1 frames."""
     L = _last_logged_step(rec.steps, sim.render_every)
     T = L + 1
-    state, state_mask = empty_vector(T)
-    actions, action_mask = empty_vector(T)
-    pos, grip = slot_slice("left_ee_pos"), slot_slice("left_gripper")
-    state[:, pos], state[:, grip] = rec.states[:T, :3], rec.states[:T, 3:4]
-    actions[:, pos], actions[:, grip] = rec.actions[:T, :3], rec.actions[:T, 3:4]
-    state_mask[:, pos] = state_mask[:, grip] = action_mask[:, pos] = action_mask[:, grip] = 1.0
     keep = [i for i, t in enumerate(rec.frame_steps) if t <= L]
     if [rec.frame_steps[i] for i in keep] != list(range(0, L + 1, sim.render_every)):
         raise RuntimeError(f"{episode_id}: frames at steps {rec.frame_steps[:8]}... do not cover 0..{L}")
@@ -159,23 +153,49 @@ def episode_of(rec: EpisodeRecord, sim: MetaWorldSim, episode_id: str, meta: dic
     segments, outcome = segments_of(rec, T, sim.task, min_approach=4 * sim.render_every, failure_onset=onset)
     if rec.success_step is not None and outcome != "success":
         outcome, segments = "unknown", []  # succeeded only after the logged part: no honest label
+    source = "failure" if outcome == "failure" else "robot"
+    meta = {"seed": rec.seed, **(meta or {})}
+    return sawyer_episode(sim, episode_id, source, rec.states[:T], rec.actions[:T], frames, segments, outcome, meta)
+
+
+def sawyer_episode(
+    sim: MetaWorldSim,
+    episode_id: str,
+    source: str,
+    states: np.ndarray,
+    actions: np.ndarray,
+    frames: dict[str, np.ndarray],
+    segments: list[Segment],
+    outcome: str,
+    meta: dict[str, Any],
+) -> Episode:
+    """A validated data_pipeline Episode of the simulated Sawyer at the simulator's clocks:
+    `states` / `actions` [T, 4] (hand position, gripper) packed into the unified vectors
+    (declared slots `left_ee_pos`, `left_gripper`), `frames` view -> [F, H, W, 3]."""
+    T = len(states)
+    state, state_mask = empty_vector(T)
+    action, action_mask = empty_vector(T)
+    pos, grip = slot_slice("left_ee_pos"), slot_slice("left_gripper")
+    state[:, pos], state[:, grip] = states[:, :3], states[:, 3:4]
+    action[:, pos], action[:, grip] = actions[:, :3], actions[:, 3:4]
+    state_mask[:, pos] = state_mask[:, grip] = action_mask[:, pos] = action_mask[:, grip] = 1.0
     ep = Episode(
         episode_id=episode_id,
-        source="failure" if outcome == "failure" else "robot",
+        source=source,
         embodiment=EMBODIMENT,
         control_hz=sim.control_hz,
         video_fps=sim.video_fps,
         timestamps=np.arange(T) / sim.control_hz,
         state=state,
         state_mask=state_mask,
-        actions=actions,
+        actions=action,
         action_mask=action_mask,
         views=tuple(v for v in VIEW_NAMES if v in frames),
         instruction=sim.instruction,
         segments=segments,
         outcome=outcome,
         frames=frames,
-        meta={"simulated": True, "task": sim.task, "seed": rec.seed, **(meta or {})},
+        meta={"simulated": True, "task": sim.task, **meta},
     )
     ep.validate()
     return ep
