@@ -153,7 +153,9 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                 branched = bank.branches and i % 2 == 0  # the calibration half only: odd episodes stay held out
                 if branched:
                     expert = ScriptedExpert(horizon=1) if bank.branch_expert else None
-                    oracle = Brancher(proposal_chunks(expert), steps=policy.action_horizon, then=oracle)
+                    oracle = Brancher(
+                        proposal_chunks(expert), steps=policy.action_horizon, prefix=PREFIX_STEPS, then=oracle
+                    )
                 rec = run_episode(
                     sim,
                     policy,
@@ -164,7 +166,7 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                 )
                 if isinstance(oracle, Brancher):
                     branch_rows += write_branches(
-                        out / "counterfactual" / task, rec, oracle.branches, sim, oracle.prefix, {"episode": i}
+                        out / "counterfactual" / task, rec, oracle.branches, sim, PREFIX_STEPS, {"episode": i}
                     )
                 for d in rec.decisions:
                     inp, noises = d["record"]["bank"]
@@ -274,16 +276,15 @@ def _sh(argv: list[str], log: Path) -> None:
         raise SystemExit(f"decision_bank: {argv[0]} … exited {code}; the end of {log}:\n{tail}")
 
 
-PREFIX_STEPS = 16  # a branch log's parent steps before the decision (Brancher's prefix)
+PREFIX_STEPS = 16  # a branch log's parent steps before the decision (collect's Brancher prefix)
 
 
 def relative_labels(segments: list[dict[str, Any]], gain: float, decision: int = PREFIX_STEPS) -> list[dict[str, Any]]:
     """A branch's one-step progress segments relative to the decision: p'_t = 0.5 + gain ·
     (p_t − p_{decision−1}), clipped to [0, 1] (p_{decision−1}: the progress of the parent's
-    last step). Within a decision the candidates' outcomes differ by about 1 % of the progress
-    scale while the level differs across decisions by 40 times that (experiments/README.md,
-    counterfactual ACVS); the relative target leaves the reward head the part that depends on
-    the action."""
+    last step). Within a decision the candidates' mean labels differ by about 2 % of what
+    separates decisions (experiments/README.md, "Counterfactual ACVS"); the relative target
+    leaves the reward head the part that depends on the action."""
     if len(segments) <= decision or any(s.get("name") != "progress" for s in segments):
         raise ValueError(f"relative_labels: expected one-step progress segments past step {decision}")
     base = float(segments[decision - 1]["progress"])
@@ -301,11 +302,13 @@ def relabelled_logs(out: Path, gain: float) -> Path:
             if target.exists() or target.is_symlink():
                 target.unlink()
             if f.name.endswith(".labels.json"):
-                labels = json.loads(f.read_text())
                 try:
+                    labels = json.loads(f.read_text())
                     labels["segments"] = relative_labels(labels["segments"], gain)
-                except ValueError as e:
-                    raise SystemExit(f"decision_bank: {f}: {e}") from None
+                except (ValueError, KeyError, TypeError) as e:  # JSONDecodeError is a ValueError
+                    raise SystemExit(
+                        f"decision_bank: {f}: not a branch labels file ({type(e).__name__}: {e})"
+                    ) from None
                 target.write_text(json.dumps(labels, indent=1))
             else:
                 target.symlink_to(f.resolve())
@@ -570,10 +573,10 @@ def report(out: Path, bank: BankConfig) -> dict[str, Any]:
     n = value.shape[1]
     cf_rows, cf_diag = {}, None
     if (out / "bank_cf.npz").exists():
-        j_cf = np.load(out / "bank_cf.npz")["J"]
+        cf = dict(np.load(out / "bank_cf.npz"))
+        j_cf, draws = cf["J"], cf.get("J_draws")
         cf_rows[f"acvs J ({CF_RUN}: counterfactual branches)"] = rank_summary(j_cf[held], value[held])
         cf_diag = counterfactual_diagnostics(out, z, collected, j_cf, sc["J"])
-        draws = np.load(out / "bank_cf.npz").get("J_draws")
         if draws is not None and draws.shape[1] >= 2:
             r = draws.shape[1]
             cf_rows[f"acvs J ({CF_RUN}), mean of {r} draws"] = rank_summary(draws[held].mean(axis=1), value[held])
@@ -622,39 +625,42 @@ def counterfactual_diagnostics(
     within-decision Spearman against the outcome of each proposal's own branch labels (their
     mean over the branch's steps: what J estimates; their maximum over the executed steps:
     the oracle's own measure, a consistency check that should be 1) and of J against them."""
+    from tau0_jax.sim.counterfactual import branch_id  # loaded after main() set the CPU environment
     from tau0_jax.stats import spearman  # loaded after main() set the CPU environment
 
     value, cal = z["value"], z["episode"] % 2 == 0
     tasks, first = collected["tasks"], int(collected["layouts"][0])
     labels, idx = [], []
     for i in np.flatnonzero(cal):
-        task = tasks[int(z["task"][i])]
-        stem = f"metaworld-{task.removesuffix('-v3')}-cf-s{first + int(z['episode'][i]):05d}-t{int(z['t'][i]):03d}"
-        files = [out / "counterfactual" / task / f"{stem}-proposal{k}.labels.json" for k in range(value.shape[1])]
+        task, seed, t = tasks[int(z["task"][i])], first + int(z["episode"][i]), int(z["t"][i])
+        files = [
+            out / "counterfactual" / task / f"{branch_id(task, seed, t, f'proposal {k}')}.labels.json"
+            for k in range(value.shape[1])
+        ]
         if all(f.exists() for f in files):
             labels.append([[seg["progress"] for seg in json.loads(f.read_text())["segments"]] for f in files])
             idx.append(i)
-    lab = np.asarray(labels)  # [B, N, 32]: the parent's 16 steps, then the branch's 16
-    idx = np.asarray(idx, int)
     execute = int(_bench_settings(Path(collected["run"]))[0]["execute"])  # the steps the oracle's value covers
 
     def mean_rho(a: np.ndarray, b: np.ndarray) -> float | None:
         keep = (np.ptp(a, axis=1) > 0) & (np.ptp(b, axis=1) > 0)
         return float(np.mean([spearman(x, y) for x, y in zip(a[keep], b[keep])])) if keep.any() else None
 
-    branch = lab[:, :, PREFIX_STEPS:] if len(idx) else np.zeros((0, value.shape[1], 0))
+    ceiling = None
+    if idx:
+        branch = np.asarray(labels)[:, :, PREFIX_STEPS:]  # [B, N, steps]: each proposal's branch labels
+        mean_label, v = branch.mean(axis=2), value[idx]
+        ceiling = {
+            "branch_mean_label_vs_value": mean_rho(mean_label, v),
+            "branch_max_executed_label_vs_value": mean_rho(branch[:, :, :execute].max(axis=2), v),
+            "J_vs_branch_mean_label": mean_rho(j_cf[idx], mean_label),
+            "branch_mean_label_spread": _spread(mean_label),
+        }
     return {
         "calibration_decisions_with_branches": len(idx),
         "J_on_calibration": rank_summary(j_cf[cal], value[cal]),
         "spread": {"J_counterfactual": _spread(j_cf), "J_tiny": _spread(j_tiny), "value": _spread(value)},
-        "label_ceiling": {
-            "branch_mean_label_vs_value": mean_rho(branch.mean(axis=2), value[idx]) if len(idx) else None,
-            "branch_max_executed_label_vs_value": mean_rho(branch[:, :, :execute].max(axis=2), value[idx])
-            if len(idx)
-            else None,
-            "J_vs_branch_mean_label": mean_rho(j_cf[idx], branch.mean(axis=2)) if len(idx) else None,
-            "branch_mean_label_spread": _spread(branch.mean(axis=2)) if len(idx) else None,
-        },
+        "label_ceiling": ceiling,
     }
 
 
@@ -695,16 +701,17 @@ def markdown(rep: dict[str, Any]) -> str:
         )
     cf = rep.get("counterfactual")
     if cf:
-        c, sp, ceil = cf["J_on_calibration"], cf["spread"], cf["label_ceiling"]
+        c, sp, ceil = cf["J_on_calibration"], cf["spread"], cf["label_ceiling"] or {}
         lines += [
             "",
             (
                 f"Counterfactual ACVS, on the {cf['calibration_decisions_with_branches']} calibration decisions whose "
                 f"branches it trained on: J Spearman {_f(c['spearman'])}, top-1 {_f(c['top1'])}; J against its own "
-                f"targets (each proposal's mean branch label) {_f(ceil['J_vs_branch_mean_label'])}. The targets' "
-                f"ceiling: mean branch label vs outcome {_f(ceil['branch_mean_label_vs_value'])}, max label over the "
-                f"executed steps vs outcome {_f(ceil['branch_max_executed_label_vs_value'])} (1 = the branches replay "
-                f"what the oracle ran). Spread within / across decisions: outcome {_f(sp['value']['within'], 3)} / "
+                f"targets (each proposal's mean branch label) {_f(ceil.get('J_vs_branch_mean_label'))}. The targets' "
+                f"ceiling: mean branch label vs outcome {_f(ceil.get('branch_mean_label_vs_value'))}, max label "
+                f"over the executed steps vs outcome {_f(ceil.get('branch_max_executed_label_vs_value'))} (1 = the "
+                f"branches replay what the oracle ran). Spread within / across decisions: outcome "
+                f"{_f(sp['value']['within'], 3)} / "
                 f"{_f(sp['value']['across'], 3)}, counterfactual J {_f(sp['J_counterfactual']['within'], 4)} / "
                 f"{_f(sp['J_counterfactual']['across'], 4)}, tiny J {_f(sp['J_tiny']['within'], 4)} / "
                 f"{_f(sp['J_tiny']['across'], 4)}."

@@ -2,6 +2,7 @@
 (VAM: the current latent only, paper Eq. 1; ACVS: its memory, Eq. 3)."""
 
 import importlib
+import json
 from pathlib import Path
 
 import pytest
@@ -43,3 +44,24 @@ def test_decision_bank_relative_labels():
         relative_labels([{"name": "episode", "progress": 1.0}] * 5, gain=2.0, decision=2)
     with pytest.raises(ConfigError, match="cf_label_gain"):
         BankConfig(cf_label_gain=-1.0)
+
+
+def test_decision_bank_refuses_a_broken_labels_file(tmp_path):
+    from experiments.decision_bank import relabelled_logs
+
+    logs = tmp_path / "counterfactual" / "reach-v3"
+    logs.mkdir(parents=True)
+    segs = [
+        {"name": "progress", "start_s": i / 20, "end_s": (i + 1) / 20, "progress": 0.1, "success": True}
+        for i in range(32)
+    ]
+    (logs / "a.labels.json").write_text(json.dumps({"segments": segs}))
+    (logs / "b.labels.json").write_text(json.dumps({"segments": segs})[:200])  # truncated
+    with pytest.raises(SystemExit, match=r"b\.labels\.json: not a branch labels file \(JSONDecodeError"):
+        relabelled_logs(tmp_path, gain=2.5)
+    (logs / "b.labels.json").write_text(json.dumps({"segment": segs}))  # a typo in the key
+    with pytest.raises(SystemExit, match=r"b\.labels\.json: not a branch labels file \(KeyError"):
+        relabelled_logs(tmp_path, gain=2.5)
+    (logs / "b.labels.json").write_text(json.dumps({"segments": segs}))  # fixed: the rerun goes through
+    out = relabelled_logs(tmp_path, gain=2.5) / "reach-v3"
+    assert [s["progress"] for s in json.loads((out / "b.labels.json").read_text())["segments"]] == [0.5] * 32

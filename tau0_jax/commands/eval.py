@@ -132,13 +132,14 @@ def _build(name: str, args: argparse.Namespace, policies):
     (which compiles the proposal and RCS programs), what they found."""
     if name not in policies.VAM_VARIANTS:
         return policies.make_policy(name, args)
-    if name == "vam-acvs-select":
-        print(f"eval: {name}: loading the checkpoints (γ = +∞: ACVS at every decision) …", flush=True)
-    elif policies.VAM_VARIANTS[name][1]:  # ACVS + LAR: γ is calibrated on --heldout-shards
+    ttc = policies.variant_ttc(name, args)
+    if policies.calibrates_gamma(name, ttc):  # γ is calibrated on --heldout-shards
         print(
             f"eval: {name}: loading the checkpoints, calibrating γ (compiles the proposal and RCS programs) …",
             flush=True,
         )
+    elif policies.VAM_VARIANTS[name][1]:
+        print(f"eval: {name}: loading the checkpoints (γ = {ttc.gamma:g}) …", flush=True)
     else:
         print(f"eval: {name}: loading the checkpoint …", flush=True)
     t0 = time.perf_counter()

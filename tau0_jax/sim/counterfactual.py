@@ -44,10 +44,20 @@ from tau0_jax.sim.demos import sawyer_episode, topic_map_dict
 from tau0_jax.sim.metaworld_env import MetaWorldSim
 from tau0_jax.sim.rollout import EpisodeRecord
 
-__all__ = ["Branch", "Brancher", "branch_episode", "progress_labels", "proposal_chunks", "write_branches"]
+__all__ = [
+    "PREFIX",
+    "Branch",
+    "Brancher",
+    "branch_episode",
+    "branch_id",
+    "progress_labels",
+    "proposal_chunks",
+    "write_branches",
+]
 
 MAX_REWARD = 10.0  # Meta-World's dense rewards lie in [0, MAX_REWARD]
 SOURCE = "failure"  # video and reward supervise; actions are inputs, not imitation targets
+PREFIX = 16  # parent steps before the decision in a branch log: two latent frames at 8 steps each
 
 # what `chunks_of` returns: (kind, chunk) with chunk an array [>= steps, 4] of robot actions
 # or a policy (`infer(Observation) -> chunk`) run closed loop, replanning every step
@@ -107,7 +117,7 @@ class Brancher:
         chunks_of: Callable[[MetaWorldSim, dict[str, Any], np.ndarray], Iterable[Chunk]],
         *,
         steps: int = 16,
-        prefix: int = 16,
+        prefix: int = PREFIX,
         stride: int = 8,
         then: Callable[[MetaWorldSim, dict[str, Any], np.ndarray, int], np.ndarray] | None = None,
     ):
@@ -214,6 +224,12 @@ def branch_episode(
     return sawyer_episode(sim, episode_id, SOURCE, s, a, frames, segments, outcome, meta)
 
 
+def branch_id(task: str, seed: int, t: int, kind: str) -> str:
+    """The episode id (and file stem) of the branch `kind` ("proposal 2", "expert") taken at
+    step `t` of the episode of layout `seed` of `task`."""
+    return f"metaworld-{task.removesuffix('-v3')}-cf-s{seed:05d}-t{t:03d}-{kind.replace(' ', '')}"
+
+
 def write_branches(
     out: str | Path,
     rec: EpisodeRecord,
@@ -236,8 +252,7 @@ def write_branches(
     tm = topic_map_from_dict(tm_dict, str(tm_path))
     rows = []
     for b in branches:
-        tag = b.kind.replace(" ", "")
-        eid = f"metaworld-{sim.task.removesuffix('-v3')}-cf-s{rec.seed:05d}-t{b.t:03d}-{tag}"
+        eid = branch_id(sim.task, rec.seed, b.t, b.kind)
         ep = branch_episode(rec, b, sim, prefix, eid, meta)
         mcap_write.episode_to_mcap(ep, out / f"{eid}.mcap", tm, labels_on_topic=False)
         p = progress_labels(b.rewards, b.success_step)

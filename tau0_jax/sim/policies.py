@@ -60,10 +60,12 @@ __all__ = [
     "BASELINES",
     "PERTURBATIONS",
     "VAM_VARIANTS",
+    "VARIANT_TTC",
     "OracleChoice",
     "PerturbedExpert",
     "RandomPolicy",
     "ScriptedExpert",
+    "calibrates_gamma",
     "guidance_of",
     "make_policy",
     "variant_ttc",
@@ -245,11 +247,11 @@ VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam-rcs": (None, False),  # best of N proposals by RCS
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
     "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, --oracle)
-    "vam-acvs-select": (None, True),  # ACVS at every decision, argmax J executed (SELECT_TTC)
+    "vam-acvs-select": (None, True),  # ACVS at every decision, argmax J executed (VARIANT_TTC)
 }
-# the TTC settings a variant implies, before `overrides`: vam-acvs-select invokes ACVS at every
-# decision (γ = +∞) and executes the proposal of highest J, no LAR re-query
-SELECT_TTC = ("rectify=select", "gamma=inf")
+# the TTC settings a variant implies, applied before `overrides`: vam-acvs-select invokes ACVS
+# at every decision (γ = +∞) and executes the proposal of highest J, no LAR re-query
+VARIANT_TTC: dict[str, tuple[str, ...]] = {"vam-acvs-select": ("rectify=select", "gamma=inf")}
 DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
 
 
@@ -277,7 +279,7 @@ def make_policy(name: str, args: Any = None):
     calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`, unless `overrides` sets
     it), the guidance flags (`guidance_of`) and `overrides` (`--set` of TTCConfig fields:
     `rcs_times=16`, `rcs_weighting=x0`, `gate=margin`, `gamma=...`). `vam-oracle` is the
-    `vam-rcs` policy in an `OracleChoice`; `vam-acvs-select` sets `SELECT_TTC` first."""
+    `vam-rcs` policy in an `OracleChoice`; a variant's `VARIANT_TTC` settings come before `overrides`."""
     horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
     seed = int(getattr(args, "seed", 0) or 0)
     if name == "expert":
@@ -293,7 +295,7 @@ def make_policy(name: str, args: Any = None):
 
 def variant_ttc(name: str, args: Any = None):
     """The TTCConfig of VAM variant `name`: N (its own, else `num_candidates`, else 4), its
-    guidance, the settings it implies (`SELECT_TTC`), then `args.overrides` (`--set`). Rows
+    guidance, the settings it implies (`VARIANT_TTC`), then `args.overrides` (`--set`). Rows
     without ACVS keep γ = −∞ whatever was set."""
     # Imported here, not at the top: the baselines run without loading the configs
     from tau0_jax.configs import TTCConfig, apply_overrides
@@ -301,12 +303,18 @@ def variant_ttc(name: str, args: Any = None):
     n, lar = VAM_VARIANTS[name]
     n = int(n or getattr(args, "num_candidates", 0) or 4)
     ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
-    overrides = list(SELECT_TTC if name == "vam-acvs-select" else ()) + list(getattr(args, "overrides", None) or [])
+    overrides = list(VARIANT_TTC.get(name, ())) + list(getattr(args, "overrides", None) or [])
     if overrides:
         ttc = apply_overrides(ttc, overrides)
         if not lar:  # only the ACVS rows have a gate: the others keep −∞ whatever was set
             ttc = dataclasses.replace(ttc, gamma=float("-inf"))
     return ttc
+
+
+def calibrates_gamma(name: str, ttc: Any) -> bool:
+    """Whether VAM variant `name` with TTC settings `ttc` (`variant_ttc`) calibrates γ on
+    held-out windows: an ACVS row whose γ was not given."""
+    return VAM_VARIANTS[name][1] and ttc.gamma == float("-inf")
 
 
 def _vam_policy(name: str, args: Any, seed: int):
@@ -324,7 +332,7 @@ def _vam_policy(name: str, args: Any, seed: int):
     acvs = need("acvs_checkpoint") if lar else None
     ttc = variant_ttc(name, args)
     pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed)
-    if lar and ttc.gamma == float("-inf"):  # γ not given: calibrated on held-out windows
+    if calibrates_gamma(name, ttc):
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
     return OracleChoice(pol) if name == "vam-oracle" else pol
