@@ -1,5 +1,6 @@
-"""`tau0 serve --checkpoint RUN [--acvs RUN] [--port 0] [--set key=value ...]`: serve a VAM
-policy (`VAMPolicy.from_checkpoint`, optionally with ACVS test-time computation) to robot
+"""`tau0 serve --checkpoint RUN [--acvs RUN] | --export DIR  [--port 0] [--set key=value ...]`:
+serve a VAM policy (`VAMPolicy.from_checkpoint` in JAX, optionally with ACVS test-time
+computation, or `VAMPolicy.from_export` in PyTorch: plain sampling or RCS among N) to robot
 computers over openpi's websocket protocol, so an unmodified
 `openpi_client.websocket_client_policy.WebsocketClientPolicy(host, port)` drives it
 (tau0_jax.serve; the protocol, the request mapping and the figures: docs/deployment.md).
@@ -30,8 +31,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # the config module is light (dataclasses only): --help lists its fields without loading JAX
     from tau0_jax.configs import ServeConfig, TTCConfig
 
-    p.add_argument(
-        "--checkpoint", required=True, help="VAM training run to serve (run dir, its checkpoints/ or one step dir)"
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument(
+        "--checkpoint", default=None, help="VAM training run to serve in JAX (run dir, its checkpoints/ or a step dir)"
+    )
+    which.add_argument(
+        "--export",
+        default=None,
+        help="policy export to serve in PyTorch (tau0_jax.policy.export_policy; on --set torch_device=, default cpu); "
+        "no ACVS",
     )
     p.add_argument(
         "--acvs",
@@ -77,19 +85,36 @@ def run(args: argparse.Namespace) -> int:
     cfg = apply_overrides(base, [*args.overrides, *shorthands])
     if cfg.gamma_shards and args.acvs is None:
         raise ConfigError("gamma_shards calibrates γ of ACVS test-time computation: pass --acvs RUN too")
+    if args.export is not None and (args.acvs is not None or cfg.shard_dirs):
+        raise ConfigError(
+            "--export serves a PyTorch policy export: it takes no --acvs (the export has no ACVS rollout sampler) "
+            "and no shard_dirs (its statistics are in the export)"
+        )
     print(f"serve: config {json.dumps(to_dict(cfg))}", flush=True)
 
     t0 = time.perf_counter()
-    policy = VAMPolicy.from_checkpoint(
-        args.checkpoint,
-        acvs=args.acvs,
-        embodiment=cfg.embodiment,
-        ttc=cfg.ttc,
-        seed=cfg.seed,
-        shard_dirs=list(cfg.shard_dirs) or None,
-        text_encoder=cfg.text_encoder,
-        strict_cameras=cfg.strict_cameras,
-    )
+    if args.export is not None:
+        policy = VAMPolicy.from_export(
+            args.export,
+            embodiment=cfg.embodiment,
+            ttc=cfg.ttc,
+            seed=cfg.seed,
+            device=cfg.torch_device,
+            text_encoder=cfg.text_encoder,
+            strict_cameras=cfg.strict_cameras,
+        )
+    else:
+        policy = VAMPolicy.from_checkpoint(
+            args.checkpoint,
+            acvs=args.acvs,
+            embodiment=cfg.embodiment,
+            ttc=cfg.ttc,
+            seed=cfg.seed,
+            shard_dirs=list(cfg.shard_dirs) or None,
+            text_encoder=cfg.text_encoder,
+            strict_cameras=cfg.strict_cameras,
+        )
+    source = str(args.export if args.export is not None else args.checkpoint)
     if cfg.gamma_shards:
         gamma, _ = policy.calibrate_gamma(list(cfg.gamma_shards), quantile=cfg.gamma_quantile)
         print(f"serve: γ = {gamma:.4g}, the {cfg.gamma_quantile:g} quantile of {list(cfg.gamma_shards)}", flush=True)
@@ -97,7 +122,9 @@ def run(args: argparse.Namespace) -> int:
     metadata = {
         "policy": {
             "kind": "VAMPolicy",
-            "checkpoint": str(args.checkpoint),
+            "backend": "torch" if args.export is not None else "jax",
+            "checkpoint": None if args.checkpoint is None else str(args.checkpoint),
+            "export": None if args.export is None else str(args.export),
             "acvs": None if args.acvs is None else str(args.acvs),
             "embodiment": policy.embodiment,
             "views": list(spec.views),
@@ -115,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     }
     server = PolicyServer(policy.clone, cfg, views=spec.views, state_dim=robot.dim, metadata=metadata)
     print(
-        f"serve: {args.checkpoint}: {policy.embodiment}, views {list(spec.views)} at {spec.image_size[0]}x"
+        f"serve: {source}: {policy.embodiment}, views {list(spec.views)} at {spec.image_size[0]}x"
         f"{spec.image_size[1]}, chunks [{policy.horizon}, {robot.dim}] at {policy.control_hz:g} Hz, "
         f"N = {policy.ttc.num_candidates}{', ACVS' if policy.has_acvs else ''}; loaded in "
         f"{time.perf_counter() - t0:.1f} s",

@@ -70,6 +70,7 @@ class ServeConfig:
         None, "text encoder spec for instructions the shards hold no embedding of, e.g. umt5:<dir>; None = recorded"
     )
     strict_cameras: bool = _help(True, "refuse a camera set the embodiment never had in training")
+    torch_device: str = _help("cpu", "with --export: the torch device the PyTorch policy runs on (cpu, cuda, cuda:1)")
     gamma_shards: tuple[str, ...] = _help(
         (), "with --acvs: held-out shard sets that calibrate γ at start (else ttc.gamma as set)"
     )

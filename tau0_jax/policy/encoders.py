@@ -126,6 +126,10 @@ class TorchVAEStream:
     def reset(self) -> None:
         self.encoder.reset()
 
+    def fork(self) -> TorchVAEStream:
+        """A stream with no causal history on this one's model (one per served connection)."""
+        return TorchVAEStream(self.encoder.fork())
+
     def _run(self, frames: np.ndarray) -> np.ndarray:
         # torch loads only for the PyTorch policy (tau0_jax.policy.vam_policy.from_export)
         import torch

@@ -10,14 +10,19 @@ feature cache, one chunk at a time, so a robot encodes its camera exactly as the
 
     enc = StreamingVAEEncoder.from_pretrained("export_dir/vae")
     enc.reset()                                   # a new episode
+    twin = enc.fork()                             # another stream on the same weights
     z0 = enc.encode(frames[:, :, :1])             # [B, 3, 1, H, W] in [-1, 1] -> [B, z, 1, H/16, W/16]
     z1 = enc.encode(frames[:, :, 1:5])            # the next 4 frames -> the next latent
 
 Returns the normalised posterior mean (mu − latents_mean) / latents_std, as the shards store.
+The causal feature cache is the encoder's own (diffusers' `encoder(x, feat_cache=...)` takes
+it as an argument), not the model's, so several streams (one per robot connection of `tau0
+serve`) share one set of weights.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -70,8 +75,15 @@ class StreamingVAEEncoder:
 
     def reset(self) -> None:
         """Forget the causal history: the next `encode` starts a clip (its first frame alone)."""
-        self.model.clear_cache()
+        self.model.clear_cache()  # sets the encoder's causal-conv count, read here
+        self._feat_map: list = [None] * int(self.model._enc_conv_num)
         self.started = False
+
+    def fork(self) -> StreamingVAEEncoder:
+        """A stream with no causal history on this one's model (the weights are shared)."""
+        twin = copy.copy(self)
+        twin.reset()
+        return twin
 
     @torch.no_grad()
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
@@ -97,8 +109,7 @@ class StreamingVAEEncoder:
         chunks += [x[:, :, a : a + TEMPORAL] for a in range(0, x.shape[2], TEMPORAL)]
         outs = []
         for chunk in chunks:
-            m._enc_conv_idx = [0]
-            outs.append(m.encoder(chunk, feat_cache=m._enc_feat_map, feat_idx=m._enc_conv_idx))
+            outs.append(m.encoder(chunk, feat_cache=self._feat_map, feat_idx=[0]))
         enc = m.quant_conv(torch.cat(outs, 2))
         mu = enc[:, : self.z_dim].float()
         return (mu - self.mean.to(mu.device)) / self.std.to(mu.device)

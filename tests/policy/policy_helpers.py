@@ -17,6 +17,7 @@ from tau0_jax import params as P
 from tau0_jax.configs import LoaderConfig
 from tau0_jax.models import registry
 from tau0_jax.policy import Observation, RobotInterface
+from tau0_jax.policy.streaming import FrameClock, LatentStream
 from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.state import TrainState
 
@@ -128,3 +129,28 @@ def observations(ep: Episode, steps: range, robot: RobotInterface, views=None):
             state=robot.unpack_state(ep.state[j]),
             timestamp=t,
         )
+
+
+def assert_forks_keep_their_own_cache(base, episodes, robot: RobotInterface, steps: range = range(31)) -> None:
+    """Forks of the stream encoder `base` (`fork()`: one per served connection) fed two
+    episodes interleaved give each episode's latents as a fork fed it alone (31 steps at 30 Hz:
+    latents 0..5), and the episodes' latents differ."""
+    feeds = [list(observations(ep, steps, robot)) for ep in episodes]
+
+    def streams():
+        return [(FrameClock(ep.video_fps), LatentStream(base.fork(), keep=1000)) for ep in episodes]
+
+    alone = streams()
+    for (clock, stream), feed in zip(alone, feeds):
+        for obs in feed:
+            stream.add(clock.push(obs.timestamp, obs.images))
+    together = streams()
+    for pair in zip(*feeds):
+        for (clock, stream), obs in zip(together, pair):
+            stream.add(clock.push(obs.timestamp, obs.images))
+    for (_, a), (_, b) in zip(alone, together):
+        assert len(a.latents) == len(b.latents) == 6
+        for la, lb in zip(a.latents, b.latents):
+            for v in la:
+                np.testing.assert_allclose(lb[v], la[v], rtol=1e-6, atol=1e-6 * float(np.abs(la[v]).max()))
+    assert not np.allclose(alone[0][1].latents[-1]["head"], alone[1][1].latents[-1]["head"])

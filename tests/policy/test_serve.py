@@ -11,23 +11,20 @@ run on daemon threads joined with a timeout, raw websocket receives take a timeo
 
 from __future__ import annotations
 
-import os
-import queue
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from policy_helpers import observations
+from policy_helpers import assert_forks_keep_their_own_cache, observations
+from serve_helpers import CALL_TIMEOUT, Server, bounded
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -36,7 +33,6 @@ from tau0_jax import sharding
 from tau0_jax.configs import MeshConfig, TTCConfig
 from tau0_jax.policy import Observation, RobotInterface, VAMPolicy, observe
 from tau0_jax.policy.encoders import make_stream_encoder
-from tau0_jax.policy.streaming import FrameClock, LatentStream
 
 # openpi-client 0.1.2 opens its connection without a context manager, which websockets 17 warns about
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -46,87 +42,9 @@ SEED = 3
 TTC = TTCConfig(num_candidates=2, rcs_times=2, num_steps=4)  # 2 proposals, RCS picks one
 ROBOT = RobotInterface("synthetic")
 CAMERAS = {"observation/image": "head", "observation/wrist_image": "left_wrist"}
-START_TIMEOUT = 600  # s: a cold server imports JAX, loads the run and compiles the warm-up decision
-CALL_TIMEOUT = 120  # s: one request (the first decision of a connection may compile the RCS program)
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 # ------------------------------------------------------------------ helpers
-
-
-class Server:
-    """A `tau0 serve` subprocess; its output lines are collected by a thread."""
-
-    def __init__(self, args: list[str]):
-        env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        env["JAX_DEFAULT_MATMUL_PRECISION"] = "highest"  # as tests/conftest.py sets in process
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tau0_jax.cli", "serve", *args],
-            cwd=REPO,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self._queue: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-        line = self.wait_for(r"serve: listening on (ws://\S+)", START_TIMEOUT)
-        match = re.search(r"ws://([\d.]+):(\d+)", line)
-        assert match, line
-        self.host, self.port = match.group(1), int(match.group(2))
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self._queue.put(line.rstrip("\n"))
-        self._queue.put(None)
-
-    def wait_for(self, pattern: str, timeout: float) -> str:
-        """The first new output line matching `pattern` (fails on timeout or exit)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self._queue.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                pytest.fail(f"no line matching {pattern!r} within {timeout} s; output:\n" + "\n".join(self.lines))
-            if line is None:
-                pytest.fail(
-                    f"tau0 serve exited ({self.proc.poll()}) before {pattern!r}; output:\n" + "\n".join(self.lines)
-                )
-            self.lines.append(line)
-            if re.search(pattern, line):
-                return line
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=30)
-
-
-def bounded(fn: Callable, *args, timeout: float = CALL_TIMEOUT):
-    """fn(*args) on a daemon thread, failing the test if it does not return within `timeout`
-    (openpi-client's calls take no timeout)."""
-    out: dict = {}
-
-    def target():
-        try:
-            out["value"] = fn(*args)
-        except BaseException as e:  # noqa: BLE001 re-raised on the test's thread
-            out["error"] = e
-
-    t = threading.Thread(target=target, daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        pytest.fail(f"{getattr(fn, '__name__', fn)} did not return within {timeout} s")
-    if "error" in out:
-        raise out["error"]
-    return out["value"]
 
 
 def request(obs: Observation, prompt: str, **extra) -> dict:
@@ -335,26 +253,7 @@ def test_forked_vae_streams_keep_their_own_cache(episode):
     """Each connection's `VAMPolicy.clone` forks the video stream: with the causal VAE (its
     feature cache carried between calls) two forks fed interleaved give each one's latents alone."""
     base = make_stream_encoder("vae-tiny:0", sharding.make_mesh(MeshConfig(data=1, fsdp=-1, tensor=1)))
-    episodes = (episode, synthetic.robot_episode(1))
-    feeds = [list(observations(ep, range(31), ROBOT)) for ep in episodes]  # 1 s: latents 0..5
-
-    def streams():
-        return [(FrameClock(ep.video_fps), LatentStream(base.fork(), keep=1000)) for ep in episodes]
-
-    alone = streams()
-    for (clock, stream), feed in zip(alone, feeds):
-        for obs in feed:
-            stream.add(clock.push(obs.timestamp, obs.images))
-    together = streams()
-    for pair in zip(*feeds):
-        for (clock, stream), obs in zip(together, pair):
-            stream.add(clock.push(obs.timestamp, obs.images))
-    for (_, a), (_, b) in zip(alone, together):
-        assert len(a.latents) == len(b.latents) == 6
-        for la, lb in zip(a.latents, b.latents):
-            for v in la:
-                np.testing.assert_allclose(lb[v], la[v], rtol=1e-6, atol=1e-6 * float(np.abs(la[v]).max()))
-    assert not np.allclose(alone[0][1].latents[-1]["head"], alone[1][1].latents[-1]["head"])
+    assert_forks_keep_their_own_cache(base, (episode, synthetic.robot_episode(1)), ROBOT)
 
 
 def test_sigterm_drains_and_exits_0(server, episode):

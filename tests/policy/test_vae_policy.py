@@ -1,17 +1,21 @@
 """The policy on shards encoded by the (tiny, random) Wan VAE: the streamed camera latents
 equal the shards', in JAX and with the export's diffusers AutoencoderKLWan, and the JAX and
-PyTorch policies agree from pixels to chunks."""
+PyTorch policies agree from pixels to chunks; the PyTorch policy is served over the wire
+(`tau0 serve --export`) with a stream of its own per connection."""
 
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import pytest
 import torch
-from policy_helpers import make_shards, observations, write_run
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from policy_helpers import assert_forks_keep_their_own_cache, make_shards, observations, write_run
+from serve_helpers import CALL_TIMEOUT, Server, bounded
 
-from data_pipeline import encode
+from data_pipeline import encode, synthetic
 from data_pipeline.shards import ShardSet
 from tau0_jax import sharding
 from tau0_jax.configs import MeshConfig, TTCConfig
@@ -19,6 +23,9 @@ from tau0_jax.policy import RobotInterface, VAMPolicy, export_policy
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
 from tau0_jax.policy.streaming import FrameClock, LatentStream
 from tau0_jax.torch_models.vae import StreamingVAEEncoder
+
+# openpi-client 0.1.2 opens its connection without a context manager, which websockets 17 warns about
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 ROBOT = RobotInterface("synthetic")
 TTC = TTCConfig(num_candidates=2, rcs_times=2, num_steps=4)
@@ -77,3 +84,64 @@ def test_jax_and_torch_policies_agree_from_pixels(vae_setup, episode):
     for a, b in zip(chunks["jax"], chunks["torch"]):
         assert a.record["best"] == b.record["best"]
         assert np.abs(a.actions - b.actions).max() <= 1e-4 * np.abs(a.actions).max()
+
+
+def test_torch_vae_forks_keep_their_own_cache(vae_setup, episode):
+    """The export's diffusers VAE keeps its causal cache per stream, not in the model, so
+    `VAMPolicy.clone` of a PyTorch policy (one per `tau0 serve --export` connection) works."""
+    torch.set_num_threads(1)
+    base = TorchVAEStream(StreamingVAEEncoder.from_pretrained(vae_setup[2] / "vae"))
+    assert_forks_keep_their_own_cache(base, (episode, synthetic.robot_episode(1)), ROBOT)
+
+
+@pytest.mark.slow
+def test_serve_an_export_over_the_wire(vae_setup, episode):
+    """`tau0 serve --export`: the PyTorch policy behind the protocol; two concurrent
+    connections each get the chunks of an in-process `VAMPolicy.from_export` clone."""
+    export = vae_setup[2]
+    reference = VAMPolicy.from_export(export, ttc=TTC, seed=5)
+    episodes = (episode, synthetic.robot_episode(1))
+    feeds = [list(observations(ep, range(13), ROBOT)) for ep in episodes]  # decisions at steps 0 and 12
+
+    def drive(policy_or_client, ep, feed, wire: bool) -> list[np.ndarray]:
+        if not wire:
+            policy_or_client.reset(ep.instruction)
+        out = []
+        for j, obs in enumerate(feed):
+            if wire:
+                req = {"observation/state": obs.state.astype(np.float32), "observation/timestamp": obs.timestamp}
+                req.update({f"observation/images/{v}": im for v, im in obs.images.items()}, prompt=ep.instruction)
+                reply = policy_or_client.infer(req if j % 12 == 0 else {**req, "observe": True})
+                if j % 12 == 0:
+                    out.append(reply["actions"])
+            elif j % 12 == 0:
+                out.append(policy_or_client.infer(obs).actions)
+            else:
+                policy_or_client.observe(obs)
+        return out
+
+    want = [drive(reference.clone(), ep, feed, wire=False) for ep, feed in zip(episodes, feeds)]
+    server = Server(
+        ["--export", str(export), "--port", "0", "--set", "seed=5", "--set", "ttc.num_candidates=2"]
+        + ["--set", "ttc.rcs_times=2", "--set", "ttc.num_steps=4"]
+    )
+    try:
+        clients = [bounded(WebsocketClientPolicy, server.host, server.port) for _ in episodes]
+        assert clients[0].get_server_metadata()["policy"]["backend"] == "torch"
+        got: dict[int, list[np.ndarray]] = {}
+        threads = [
+            threading.Thread(target=lambda i=i: got.__setitem__(i, drive(clients[i], episodes[i], feeds[i], True)))
+            for i in range(2)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(4 * CALL_TIMEOUT)
+            assert not t.is_alive(), "a client thread did not finish"
+        for i in range(2):
+            for wire, local in zip(got[i], want[i], strict=True):
+                np.testing.assert_allclose(wire, local, rtol=1e-5, atol=1e-5 * float(np.abs(local).max()))
+        assert not np.allclose(want[0][1], want[1][1])
+    finally:
+        server.stop()
+    assert server.proc.returncode == 0
