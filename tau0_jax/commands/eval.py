@@ -10,7 +10,12 @@ Defaults for --execute / --horizon are the benchmark's (experiments/eval_metawor
 the command prints what each variant executes of how long a chunk. `--oracle` tries every
 candidate chunk of every VAM decision from a snapshot of the simulator first and reports how
 well S_RCS, ACVS J, LAR and the gate track the true outcomes (tau0_jax.sim.oracle); the
-`vam-oracle` row needs it. With a `vam` row the others get the exact McNemar test against it."""
+`vam-oracle` row needs it. With a `vam` row the others get the exact McNemar test against it.
+
+`remote` drives a policy served by `tau0 serve` over openpi's websocket protocol
+(tau0_jax.serve.client.RemotePolicy; `--set remote.url=ws://HOST:PORT`, the other
+`remote.*` fields are RemotePolicyConfig's): a server started with `--set seed=S` (S the
+eval's `--seed`) and the row's TTC settings reproduces the in-process `vam` row over the wire."""
 
 from __future__ import annotations
 
@@ -27,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--variants",
         default="random,expert",
         help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar, "
-        "vam-acvs-select (ACVS at every decision, argmax J run), vam-oracle (needs --oracle)",
+        "vam-acvs-select (ACVS at every decision, argmax J run), vam-oracle (needs --oracle), remote (a policy "
+        "served by `tau0 serve`: --set remote.url=ws://HOST:PORT)",
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
     p.add_argument("--out", required=True, help="output directory")
@@ -92,7 +98,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p,
         "a TTCConfig field of the VAM variants (tau0_jax.configs.TTCConfig), e.g. rcs_times=16, "
         "rcs_weighting=x0, gate=margin, or gamma=-0.05 (a γ calibrated elsewhere, e.g. on closed-loop decisions: "
-        "--heldout-shards is then not needed); repeatable",
+        "--heldout-shards is then not needed); `remote.<field>` sets a RemotePolicyConfig field of the remote "
+        "variant (remote.url=ws://HOST:PORT, remote.timeout_s=...); repeatable",
     )
     p.add_argument("--no-sheets", action="store_true", help="no contact sheets (no rendering for non-looking variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -104,7 +111,11 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.sim import evaluate, policies
 
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    variants = {name: _build(name, args, policies) for name in names}
+    remote = [o.removeprefix("remote.") for o in args.overrides if o.startswith("remote.")]
+    args.overrides = [o for o in args.overrides if not o.startswith("remote.")]
+    if remote and "remote" not in names:
+        raise ValueError(f"--set remote.* ({remote}) configures the remote variant: add it to --variants")
+    variants = {name: _remote(remote) if name == "remote" else _build(name, args, policies) for name in names}
     results = evaluate.evaluate(
         variants,
         [t.strip() for t in args.tasks.split(",") if t.strip()],
@@ -125,6 +136,26 @@ def run(args: argparse.Namespace) -> int:
         print(line, flush=True)
     print(f"eval: wrote {args.out}/results.json, results.md, success.png ({results['settings']['sheets']})")
     return 0
+
+
+def _remote(overrides: list[str]):
+    """The remote variant: a connection to the policy server, saying what it serves."""
+    # Imported here, not at the top: the other variants run without the websocket client
+    from tau0_jax.configs import RemotePolicyConfig, apply_overrides
+    from tau0_jax.serve.client import RemotePolicy
+
+    cfg = apply_overrides(RemotePolicyConfig(), overrides)
+    print(f"eval: remote: connecting to {cfg.url} …", flush=True)
+    policy = RemotePolicy(cfg)
+    served = policy.served
+    what = served.get("checkpoint") or served.get("export") or "?"
+    ttc = served.get("ttc") or {}
+    print(
+        f"eval: remote: {cfg.url} serves {what} ({served.get('backend', '?')}; views {served.get('views')}, chunks of "
+        f"{policy.horizon}, N = {ttc.get('num_candidates', '?')}, seed {served.get('seed', '?')})",
+        flush=True,
+    )
+    return policy
 
 
 def _build(name: str, args: argparse.Namespace, policies):

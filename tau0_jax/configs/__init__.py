@@ -10,7 +10,8 @@ is parsed by the field's declared type (`base.apply_overrides`).
                 RewardLabelConfig (the reward label shape, applied at load time)
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
     inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`)
-    serve       ServeConfig (`tau0 serve`: the policy server and its request mapping)
+    serve       ServeConfig (`tau0 serve`: the policy server and its request mapping),
+                RemotePolicyConfig (its client: `tau0 eval --variants remote`)
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
 `tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
@@ -32,7 +33,7 @@ from tau0_jax.configs.models import (
     VAMConfig,
     WanConfig,
 )
-from tau0_jax.configs.serve import ServeConfig
+from tau0_jax.configs.serve import RemotePolicyConfig, ServeConfig
 from tau0_jax.configs.train import (
     NO_DECAY_PATTERNS,
     BatchConfig,
@@ -59,6 +60,7 @@ __all__ = [
     "MeshConfig",
     "MeshError",
     "OptimizerConfig",
+    "RemotePolicyConfig",
     "RewardHeadConfig",
     "RewardLabelConfig",
     "ScoreInputConfig",

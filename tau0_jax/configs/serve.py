@@ -124,3 +124,40 @@ def _camera_pair(entry: str) -> tuple[str, str]:
     if not sep or not key.strip() or not view.strip():
         raise ConfigError(f"ServeConfig.cameras entry {entry!r} is not CLIENT_KEY=VIEW")
     return key.strip(), view.strip()
+
+
+@register
+class RemotePolicyConfig:
+    """The client side of the protocol (`tau0_jax.serve.client.RemotePolicy`; `tau0 eval
+    --variants remote --set remote.url=ws://HOST:PORT`): where the policy server listens and
+    which request keys carry a simulator observation. The defaults are `ServeConfig`'s, so
+    a `tau0 serve` started without a request mapping reads them as they are."""
+
+    url: str = _help("ws://127.0.0.1:8000", "the policy server's address (ws://HOST:PORT, as `tau0 serve` prints)")
+    timeout_s: float = _help(300.0, "longest wait for the connection and for each reply (a first decision compiles)")
+    cameras: tuple[str, ...] = _help(
+        (), "VIEW=REQUEST_KEY pairs: which request key carries each camera view; () = 'observation/images/VIEW'"
+    )
+    state_key: str = _help("observation/state", "request key of the robot state")
+    prompt_key: str = _help("prompt", "request key of the instruction")
+    timestamp_key: str = _help("observation/timestamp", "request key of the observation time (s since the start)")
+    reset_key: str = _help("reset", "request key of the reset flag (sent with an episode's first request)")
+    observe_key: str = _help("observe", "request key of the observe-only flag (frames between decisions)")
+    actions_key: str = _help("actions", "reply key of the action chunk [H, D]")
+
+    def __post_init__(self):
+        if not self.url.startswith(("ws://", "wss://")):
+            raise ConfigError(f"RemotePolicyConfig.url must be ws://HOST:PORT (or wss://), got {self.url!r}")
+        if self.timeout_s <= 0:
+            raise ConfigError(f"RemotePolicyConfig.timeout_s must be > 0, got {self.timeout_s}")
+        self.camera_keys()  # malformed pairs named now
+
+    def camera_keys(self) -> dict[str, str]:
+        """View -> request key of the views `cameras` names (empty: the default pattern)."""
+        out = {}
+        for entry in self.cameras:
+            view, sep, key = entry.partition("=")
+            if not sep or not view.strip() or not key.strip():
+                raise ConfigError(f"RemotePolicyConfig.cameras entry {entry!r} is not VIEW=REQUEST_KEY")
+            out[view.strip()] = key.strip()
+        return out
