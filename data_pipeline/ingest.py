@@ -45,7 +45,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from PIL import Image
 
-from data_pipeline import ego
+from data_pipeline import ego, lerobot
 from data_pipeline.ego import CorruptFileError, IngestError
 from data_pipeline.fields import SOURCES
 from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
@@ -529,9 +529,15 @@ def ingest_file(
     *,
     nonfinite: str = "mask",
 ) -> IngestResult:
-    """Dispatch by suffix: `.mcap` through the topic map (`nonfinite`: see ingest_mcap),
-    `.mp4` as an egocentric clip (no state or actions)."""
+    """Dispatch: a LeRobot episode input (`<root>/#episode-N`, data_pipeline.lerobot) and
+    `.mcap` through the topic map (`nonfinite`: see ingest_mcap), `.mp4` as an egocentric
+    clip (no state or actions)."""
     path = Path(path)
+    if lerobot.is_episode_input(path):
+        if tm is None:
+            raise IngestError(f"{path}: a LeRobot episode needs a topic map of the dataset's features")
+        ep, notes, reports = lerobot.ingest_episode(path, tm, nonfinite=nonfinite)
+        return IngestResult([ep], notes=notes, nonfinite=reports)
     if path.suffix == ".mcap":
         if tm is None:
             raise IngestError(f"{path}: an MCAP log needs a topic map")

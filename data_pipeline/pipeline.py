@@ -30,7 +30,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from data_pipeline import encode, episode_files, ingest, labels, shards, stats, text
+from data_pipeline import encode, episode_files, ingest, labels, lerobot, shards, stats, text
 from data_pipeline.ego import CorruptFileError, IngestError
 from data_pipeline.processes import exit_with_parent
 from data_pipeline.shards import ShardSet, shard_name
@@ -97,17 +97,38 @@ def _progress(iterable, total: int, desc: str, enabled: bool, unit: str = "file"
 
 
 def find_inputs(inputs: list[str | Path]) -> list[Path]:
-    """Every .mcap / .mp4 under the given files or directories, sorted."""
+    """Every .mcap / .mp4 under the given files or directories, and one input per episode of
+    every LeRobot dataset among or under them (`<root>/#episode-000012`, data_pipeline.lerobot;
+    the dataset's own MP4s are its cameras, never ego clips), sorted. A Hub id (`lerobot/pusht`)
+    is refused naming the download step."""
     out = set()
     for x in inputs:
         p = Path(x)
         if p.is_dir():
-            out.update(q for q in p.rglob("*") if q.suffix in (".mcap", ".mp4") and q.is_file())
+            roots = lerobot.find_datasets(p)
+            for root in roots:
+                out.update(lerobot.episode_inputs(root))
+            out.update(
+                q
+                for q in p.rglob("*")
+                if q.suffix in (".mcap", ".mp4") and q.is_file() and not any(q.is_relative_to(r) for r in roots)
+            )
         elif p.exists():
             out.add(p)
+        elif lerobot.looks_like_hub_id(str(x)):
+            raise FileNotFoundError(
+                f"input {x} is not a local path; it looks like a Hugging Face Hub dataset id. Ingest reads local "
+                f"directories only: download it first (huggingface-cli download --repo-type dataset {x} "
+                "--local-dir DIR) and pass DIR"
+            )
         else:
             raise FileNotFoundError(f"input {p} does not exist")
     return sorted(out)
+
+
+def _mapped(path: Path) -> bool:
+    """Whether the input is read through a topic map (an MCAP log, a LeRobot episode)."""
+    return path.suffix == ".mcap" or lerobot.is_episode_input(path)
 
 
 def _input_key(path: Path) -> str:
@@ -131,6 +152,14 @@ def check_topic_maps(files: list[Path], default: str | None) -> None:
     for directory in sorted({f.parent for f in files if f.suffix == ".mcap"}):
         if (directory / "topic_map.yaml").exists():
             load_topic_map(directory / "topic_map.yaml")
+    for root in sorted({lerobot.dataset_root(f) for f in files if lerobot.is_episode_input(f)}):
+        tm = _topic_map_for(root / "#", default)
+        if tm is None:
+            raise TopicMapError(
+                f"{root}: a LeRobot dataset needs a map of its features (--topic-map, or topic_map.yaml in the "
+                "dataset root; data_pipeline.lerobot)"
+            )
+        lerobot.check_map(tm, root)
 
 
 def input_identity(
@@ -138,11 +167,15 @@ def input_identity(
 ) -> str:
     """What an ingest of `path` depends on, hashed: the file's and its sidecars' (`<stem>.*`)
     path, size and modification time, the topic map in force (its contents) and the options."""
-    files = sorted(q for q in path.parent.glob(glob.escape(path.stem) + ".*") if q.is_file())
     try:
-        tm = repr(_topic_map_for(path, topic_map)) if path.suffix == ".mcap" else None
+        loaded = _topic_map_for(path, topic_map) if _mapped(path) else None
+        tm = repr(loaded) if loaded is not None else None
     except TopicMapError as e:
-        tm = f"invalid topic map: {e}"
+        loaded, tm = None, f"invalid topic map: {e}"
+    if lerobot.is_episode_input(path):
+        files = lerobot.episode_files(path, loaded)
+    else:
+        files = sorted(q for q in path.parent.glob(glob.escape(path.stem) + ".*") if q.is_file())
     parts = [(str(q.resolve()), q.stat().st_size, q.stat().st_mtime_ns) for q in files]
     return hashlib.sha1(json.dumps([parts, tm, video_fps, control_hz, nonfinite]).encode()).hexdigest()
 
@@ -163,7 +196,7 @@ def _ingest_one(args) -> dict:
         "nonfinite": [],
     }
     try:
-        tm = _topic_map_for(path, topic_map) if path.suffix == ".mcap" else None
+        tm = _topic_map_for(path, topic_map) if _mapped(path) else None
         result = ingest.ingest_file(path, tm, video_fps, control_hz, nonfinite=nonfinite)
         key = _input_key(path)[:6]
         for ep in result.episodes:

@@ -26,6 +26,8 @@ A topic map is a small YAML file (examples next to this module, one per embodime
     actions: [... same stream kinds, commanded values ...]
     instruction: /task/instruction # std_msgs/String or JSON {"data": str}   (optional)
     annotations: /task/annotations # a labels document as a JSON string       (optional)
+    lerobot: {progress: next.reward, success: next.success}   # LeRobot datasets only: the
+                                   # "topics" are feature keys (data_pipeline.lerobot)
     labels:                        # labels documents written by another tool (optional):
       keys: {task: instruction}    #   document key renames, theirs: ours
       segment_keys: {label: name}  #   segment key renames, theirs: ours (name, progress, success)
@@ -224,6 +226,8 @@ class TopicMap:
     labels: LabelMapping = field(default_factory=LabelMapping)  # foreign labels documents (LabelMapping)
     name: str = ""
     declared: dict = field(default_factory=dict)  # the embodiment declaration (EmbodimentSpec.to_json), if any
+    lerobot: dict = field(default_factory=dict)  # LeRobot datasets: labels from features (data_pipeline.lerobot)
+    given: tuple[str, ...] = ()  # the keys the YAML sets (the others are defaults)
 
     def state_mask(self) -> np.ndarray:
         return np.clip(sum((s.mask() for s in self.state), np.zeros(ACTION_DIM, np.float32)), 0, 1)
@@ -333,6 +337,10 @@ def topic_map_from_dict(d: dict, where: str = "topic map") -> TopicMap:
     kw["actions"] = tuple(_stream(s, f"{where}: actions") for s in d.get("actions", []) or [])
     kw["cameras"] = dict(d.get("cameras", {}) or {})
     kw["labels"] = _label_mapping(d.get("labels") or {}, f"{where}: labels")
+    if not isinstance(d.get("lerobot") or {}, dict):
+        raise TopicMapError(f"{where}: lerobot: {d['lerobot']!r} is not a mapping (progress, success, outcome)")
+    kw["lerobot"] = dict(d.get("lerobot") or {})
+    kw["given"] = tuple(sorted(k for k in d if k not in ("declared", "given")))
     kw.setdefault("name", Path(where).stem)
     tm = TopicMap(**kw)
     try:
