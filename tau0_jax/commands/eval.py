@@ -56,6 +56,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
     p.add_argument("--control-hz", type=float, default=20.0, help="control clock")
     p.add_argument("--render-every", type=int, default=2, help="control steps per video frame")
+    p.add_argument(
+        "--goal-marker-size",
+        type=float,
+        default=None,
+        help="radius [m] of the rendered goal marker (default: Meta-World's 0.02); a VAM trained on demonstrations "
+        "rendered with another size (tau0 sim-demos --goal-marker-size; the headroom benchmark's 0.08) is "
+        "evaluated with that size",
+    )
     p.add_argument("--vam-checkpoint", default=None, help="VAM training run/checkpoint for the vam variants")
     p.add_argument(
         "--acvs-checkpoint", default=None, help="ACVS training run/checkpoint (vam-rcs-acvs-lar, vam-acvs-select)"
@@ -131,7 +139,12 @@ def run(args: argparse.Namespace) -> int:
         sheets=not args.no_sheets,
         progress=False if args.no_progress else None,
         oracle=args.oracle,
+        goal_marker_size=args.goal_marker_size,
     )
+    for policy in variants.values():  # a remote variant's connection closes cleanly
+        close = getattr(policy, "close", None)
+        if callable(close):
+            close()
     for line in evaluate.summary(results):
         print(line, flush=True)
     print(f"eval: wrote {args.out}/results.json, results.md, success.png ({results['settings']['sheets']})")

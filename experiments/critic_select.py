@@ -1,0 +1,295 @@
+"""A learned critic that picks among the VAM's proposals, closed loop on the table's layouts.
+
+`experiments/bank_probe.py` found that a decision's candidates can be ranked by true outcome
+from what the policy sees when the scorer is trained with a *ranking* loss on the decision
+bank (within-decision Spearman ≈ 0.25 on held-out decisions), while the same inputs trained
+with a regression loss, the kind of target the ACVS reward head has, do not rank (≈ 0.04).
+This script takes the probe closed loop:
+
+1. **fit**: the pairwise probe (bank_probe.fit) on the bank's calibration decisions (its even
+   episodes, development layouts), an ensemble of `--seeds` fits; the input set (`state+action`
+   or `+context`) is chosen by the early-stopping split's Spearman, never by the held-out
+   decisions or the table. -> `<out>/critic.npz`, `<out>/fit.json` (held-out statistics).
+2. **table**: the RCS policy (N = 4, as the other test-time rows) wrapped in `CriticChoice`,
+   which executes the proposal the critic ranks first, on the benchmark's table layouts
+   (push, drawer-open and reach, 100 each) with the benchmark's settings and the oracle on
+   (every proposal also tried from a snapshot, for the per-decision diagnostics); the tasks
+   run in `--workers` processes. -> `<out>/table/<task>/results.json`, `decisions.json`.
+3. **report**: paired with the benchmark's `vam` (plain) and `vam-acvs-select` rows on the
+   same layouts: success, Wilson intervals, the exact McNemar test, the paired difference's
+   interval; closed-loop Spearman / top-1 of the critic's and RCS's scores against the
+   oracle's outcomes. -> `<out>/report.json`, printed as Markdown.
+
+    python -m experiments.critic_select --bench runs/eval_metaworld_headroom --bank runs/bank_cf_rel \\
+        --out runs/critic_select --stages fit,table,report
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from experiments import bank_probe
+
+CANDIDATES = 4
+
+
+def fit_stage(bank: Path, out: Path, seeds: int, args) -> dict[str, Any]:
+    from experiments.decision_bank import rank_summary  # loaded after main() set the CPU environment
+
+    z = dict(np.load(bank / "bank.npz"))
+    v = z["value"].astype(np.float32)
+    train, val, held = bank_probe.splits(z)
+    sel = bank_probe.dims(z)
+    tasks = json.loads((bank / "collect.json").read_text())["tasks"]
+    chosen: dict[str, Any] = {}
+    for inputs in ("state+action", "+context"):
+        x = bank_probe.features(z, None, inputs, sel)
+        probes, scores, val_rho = [], [], []
+        for seed in range(seeds):
+            s, probe, _ = bank_probe.fit(x, v, train, val, "pairwise", seed, args)
+            probes.append(probe)
+            scores.append((s - s.mean(1, keepdims=True)) / (s.std() + 1e-9))
+            val_rho.append(rank_summary(s[val], v[val])["spearman"])
+        ensemble = np.mean(scores, 0)
+        row = {
+            "inputs": inputs,
+            "early_stopping_spearman": float(np.mean(val_rho)),
+            "held_out": rank_summary(ensemble[held], v[held]),
+            "probes": probes,
+        }
+        print(
+            f"fit: {inputs}: early-stopping Spearman {row['early_stopping_spearman']:.3f}, held out {row['held_out']}"
+        )
+        if not chosen or row["early_stopping_spearman"] > chosen["early_stopping_spearman"]:
+            chosen = row
+    arrays = {f"{k}_{i}": p[k] for i, p in enumerate(chosen["probes"]) for k in p}
+    arrays |= {"state_dims": sel["state_dims"], "action_dims": sel["action_dims"], "tasks": np.int64(sel["tasks"])}
+    np.savez(out / "critic.npz", **arrays)
+    info = {k: chosen[k] for k in ("inputs", "early_stopping_spearman", "held_out")}
+    info |= {"seeds": seeds, "tasks": tasks, "train": len(train), "early_stopping": len(val), "held": len(held)}
+    (out / "fit.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+class Critic:
+    """The fitted ensemble: scores of one decision's candidates."""
+
+    def __init__(self, out: Path):
+        z = np.load(out / "critic.npz")
+        info = json.loads((out / "fit.json").read_text())
+        self.inputs, self.tasks = info["inputs"], info["tasks"]
+        self.sel = {"state_dims": z["state_dims"], "action_dims": z["action_dims"], "tasks": int(z["tasks"])}
+        self.probes = [{k: z[f"{k}_{i}"] for k in ("w1", "b1", "w2", "mu", "sd")} for i in range(info["seeds"])]
+
+    def __call__(self, task: int, state, context_latents, candidates) -> np.ndarray:
+        d = {"state": state[None], "task": np.array([task]), "context_latents": context_latents[None]}
+        d["candidates"] = np.asarray(candidates)[None]
+        x = bank_probe.features(d, None, self.inputs, self.sel)
+        s = [bank_probe.critic_scores(p, x)[0] for p in self.probes]
+        return np.mean([(a - a.mean()) / (a.std() + 1e-9) for a in s], 0)
+
+
+def critic_policy(bench: Path, critic: Critic):
+    """The RCS policy (N = 4, seed 0, as the benchmark builds its test-time rows) whose
+    decisions execute the proposal the critic ranks first."""
+    from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
+    from tau0_jax.policy.api import ActionChunk  # loaded after main() set the CPU environment
+    from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
+    from tau0_jax.sim.metaworld_env import instruction_of  # loaded after main() set the CPU environment
+
+    task_of = {instruction_of(t): i for i, t in enumerate(critic.tasks)}
+
+    class CriticChoice(VAMPolicy):
+        def _propose_and_score(self, inp, noises, timings):
+            self.inputs = inp
+            return super()._propose_and_score(inp, noises, timings)
+
+        def infer(self, obs):
+            chunk = super().infer(obs)
+            rec, inp = chunk.record, self.inputs
+            t0 = time.perf_counter()
+            s = critic(task_of[str(self.instruction)], inp.state, inp.context_latents, rec["candidates"])
+            best = int(np.argmax(s))
+            rec.update(critic_scores=s, critic_best=best, rcs_best=rec.get("best"), branch="critic")
+            rec.setdefault("timings", {})["critic_s"] = time.perf_counter() - t0
+            return ActionChunk(np.asarray(rec["candidate_actions"][best], np.float32), rec)
+
+    return CriticChoice.from_checkpoint(str(bench / "vam"), ttc=TTCConfig(num_candidates=CANDIDATES), seed=0)
+
+
+def table_task(bench: Path, out: Path, task: str) -> None:
+    """One task of the table (a child process)."""
+    from tau0_jax.sim import evaluate  # loaded after main() set the CPU environment
+
+    cfg = json.loads((bench / ".bench" / "sizes.json").read_text())
+    policy = critic_policy(bench, Critic(out))
+    d = out / "table" / task
+    d.mkdir(parents=True, exist_ok=True)
+    decisions: list[list[dict]] = []
+
+    class Recorder:
+        def __getattr__(self, name):
+            return getattr(policy, name)
+
+        def reset(self, instruction):
+            decisions.append([])
+            policy.reset(instruction)
+
+        def infer(self, obs):
+            chunk = policy.infer(obs)
+            r = chunk.record
+            decisions[-1].append(
+                {"critic": [float(x) for x in r["critic_scores"]], "rcs": [float(x) for x in r["scores"]]}
+                | {"critic_best": r["critic_best"], "rcs_best": r["rcs_best"]}
+            )
+            return chunk
+
+    t0 = time.perf_counter()
+    evaluate.evaluate(
+        {"vam-critic-select": Recorder()},
+        [task],
+        episodes=int(cfg["episodes"]),
+        seed=int(cfg["table_seed"]),
+        execute=int(cfg["execute"]),
+        max_steps=int(cfg["max_steps"]),
+        out=d / "report",
+        progress=False,
+        oracle=bool(cfg["oracle"]),
+        goal_marker_size=cfg["goal_marker_size"],
+    )
+    (d / "decisions.json").write_text(json.dumps(decisions))
+    (d / "results.json").write_text((d / "report" / "results.json").read_text())
+    print(f"table: {task} done in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def table_stage(bench: Path, out: Path, workers: int) -> None:
+    tasks = Critic(out).tasks
+    todo = [t for t in tasks if not (out / "table" / t / "results.json").exists()]
+    procs: list[tuple[str, subprocess.Popen]] = []
+    (out / "logs").mkdir(exist_ok=True)
+    while todo or procs:
+        while todo and len(procs) < workers:
+            task = todo.pop(0)
+            log = open(out / "logs" / f"table-{task}.log", "w")  # noqa: SIM115 closed with the process
+            argv = [sys.executable, "-m", "experiments.critic_select", "--bench", str(bench), "--out", str(out)]
+            procs.append((task, subprocess.Popen([*argv, "--task", task], stdout=log, stderr=subprocess.STDOUT)))
+            print(f"table: {task} started", flush=True)
+        for task, p in list(procs):
+            if p.poll() is not None:
+                procs.remove((task, p))
+                if p.returncode:
+                    raise SystemExit(f"table: {task} failed ({p.returncode}); see {out}/logs/table-{task}.log")
+        time.sleep(5)
+
+
+def report_stage(bench: Path, out: Path) -> dict[str, Any]:
+    # loaded after main() set the CPU environment
+    from tau0_jax.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
+
+    tasks = Critic(out).tasks
+    rows = {}
+    for name, path in (
+        ("vam", bench / "table" / "vam" / "results.json"),
+        ("vam-acvs-select", bench / "table" / "vam-acvs-select" / "results.json"),
+    ):
+        r = json.loads(path.read_text())["variants"][name]
+        rows[name] = {(t, e["seed"]): bool(e["success"]) for t in tasks for e in r["tasks"][t]["episodes_detail"]}
+    critic_row: dict = {}
+    rho = {"critic": [], "rcs": []}
+    top = {"critic": [], "rcs": []}
+    for t in tasks:
+        r = json.loads((out / "table" / t / "results.json").read_text())["variants"]["vam-critic-select"]
+        decisions = json.loads((out / "table" / t / "decisions.json").read_text())
+        for e, decs in zip(r["tasks"][t]["episodes_detail"], decisions, strict=True):
+            critic_row[(t, e["seed"])] = bool(e["success"])
+            for o, d in zip(e.get("oracle") or [], decs, strict=False):
+                value = np.array([x["value"] for x in o["outcomes"][: o["num_proposals"]]], float)
+                if np.ptp(value) == 0:
+                    continue
+                for key in ("critic", "rcs"):
+                    s = np.asarray(d[key], float)
+                    x = spearman(s, value)
+                    rho[key].append(0.0 if np.isnan(x) else x)
+                    top[key].append(top1_agreement(s, value).agreement)
+    rows["vam-critic-select"] = critic_row
+    keys = sorted(rows["vam"].keys() & critic_row.keys())
+    out_rows: dict[str, Any] = {}
+    for name, r in rows.items():
+        k = sum(r[x] for x in keys)
+        lo, hi = wilson_interval(k, len(keys))
+        out_rows[name] = {"successes": k, "episodes": len(keys), "rate": k / len(keys), "ci95": [lo, hi]}
+        out_rows[name]["per_task"] = {t: sum(r[x] for x in keys if x[0] == t) for t in tasks}
+        if name != "vam":
+            a, b = [r[x] for x in keys], [rows["vam"][x] for x in keys]
+            test = mcnemar_exact(a, b)
+            out_rows[name]["mcnemar_vs_vam"] = {"b10": test.b10, "b01": test.b01, "p_value": test.p_value}
+            out_rows[name]["difference_vs_vam"] = {"difference": test.difference, "ci95": test.difference_ci95}
+            for t in tasks:
+                kt = [x for x in keys if x[0] == t]
+                tt = mcnemar_exact([r[x] for x in kt], [rows["vam"][x] for x in kt])
+                out_rows[name].setdefault("per_task_mcnemar", {})[t] = {
+                    "b10": tt.b10,
+                    "b01": tt.b01,
+                    "p_value": tt.p_value,
+                }
+    rep = {
+        "bench": str(bench),
+        "fit": json.loads((out / "fit.json").read_text()),
+        "tasks": tasks,
+        "rows": out_rows,
+        "closed_loop_diagnostics": {
+            k: {"decisions": len(rho[k]), "spearman": float(np.mean(rho[k])), "top1": float(np.mean(top[k]))}
+            for k in rho
+        },
+    }
+    (out / "report.json").write_text(json.dumps(rep, indent=1, default=float))
+    print(json.dumps(rep, indent=1, default=float))
+    return rep
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bench", required=True, help="the headroom benchmark's run directory (vam, table/, .bench/)")
+    p.add_argument("--bank", default=None, help="the decision bank (bank.npz, collect.json): for fit")
+    p.add_argument("--out", required=True)
+    p.add_argument("--stages", default="fit,table,report")
+    p.add_argument("--seeds", type=int, default=3, help="probes in the critic's ensemble")
+    p.add_argument("--workers", type=int, default=2, help="table: tasks run at once")
+    p.add_argument("--task", default=None, help=argparse.SUPPRESS)  # a table child
+    p.add_argument("--hidden", type=int, default=32)
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-3)
+    args = p.parse_args(argv)
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    bench, out = Path(args.bench), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.task:
+        table_task(bench, out, args.task)
+        return 0
+    for stage in [s.strip() for s in args.stages.split(",") if s.strip()]:
+        if stage == "fit":
+            if not args.bank:
+                raise SystemExit("critic_select: fit needs --bank")
+            fit_stage(Path(args.bank), out, args.seeds, args)
+        elif stage == "table":
+            table_stage(bench, out, args.workers)
+        elif stage == "report":
+            report_stage(bench, out)
+        else:
+            raise SystemExit(f"critic_select: unknown stage {stage!r} (fit, table, report)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
