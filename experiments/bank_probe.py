@@ -14,10 +14,11 @@ and measures them on the held-out ones (odd episodes), with the bank's own stati
                             outcomes differ, weighted by the difference (a ranking loss)
              regression     squared error on the outcome (the reward head's kind of target)
 
-A probe is an MLP (one hidden layer of `--hidden` units, weight decay) on z-scored
-features, trained full-batch with Adam; 20 % of the calibration decisions choose the step
-count (early stopping on their Spearman). Each probe is fitted with `--seeds` seeds and
-reported as mean ± sd over seeds. Nothing here changes the bank.
+A probe is the ranking critic's MLP (tau0_jax.inference.critic: one hidden layer of
+`--hidden` units, weight decay, z-scored features, full-batch Adam) with either loss; 20 % of
+the calibration decisions choose the step count (early stopping on their Spearman). Each
+probe is fitted with `--seeds` seeds and reported as mean ± sd over seeds. Nothing here
+changes the bank.
 
     python -m experiments.bank_probe --bank runs/bank_cf --out experiments/results/bank_probe.json
 """
@@ -43,88 +44,21 @@ def dims(z: dict[str, np.ndarray]) -> dict[str, Any]:
     return {
         "state_dims": np.nonzero(z["state_mask"].max(0) > 0)[0],
         "action_dims": np.nonzero(z["action_mask"].max((0, 1)) > 0)[0],
-        "tasks": int(z["task"].max()) + 1,
+        "num_tasks": int(z["task"].max()) + 1,
     }
 
 
 def features(z: dict[str, np.ndarray], cf_j: np.ndarray | None, inputs: str, sel: dict[str, Any]) -> np.ndarray:
-    """[D, N, F] per-candidate features: the decision's shared inputs repeated, the chunk
-    (model units: the normalised unified vectors the policy samples), as `dims` selects."""
-    d, n = z["candidates"].shape[:2]
-    state = z["state"][:, sel["state_dims"]]  # [D, S]
-    chunk = z["candidates"][:, :, :, sel["action_dims"]].reshape(d, n, -1)  # [D, N, H*A]
-    task = np.eye(sel["tasks"])[z["task"]]  # [D, T]
-    shared = [state, task]
-    if inputs in ("+context", "+J"):
-        shared.append(z["context_latents"].reshape(d, -1))
-    shared_f = np.concatenate(shared, 1)[:, None].repeat(n, 1)
-    per = [chunk, chunk - chunk.mean(1, keepdims=True)]  # the chunk and how it differs from its siblings
+    """[D, N, F] per-candidate features (tau0_jax.inference.critic.features), with the
+    counterfactual ACVS's J (centred per decision) appended for `+J`."""
+    from tau0_jax.inference import critic  # loaded after main() set the CPU environment
+
+    context = z["context_latents"] if inputs in ("+context", "+J") else None
+    x = critic.features(z["state"], z["task"], z["candidates"], context, **sel)
     if inputs == "+J":
         assert cf_j is not None
-        per.append((cf_j - cf_j.mean(1, keepdims=True))[..., None])
-    return np.concatenate([shared_f, *per], 2).astype(np.float32)
-
-
-def critic_scores(probe: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
-    """A fitted probe's scores of features x [..., N, F] (numpy: cheap enough per decision)."""
-    h = np.tanh(((x - probe["mu"]) / probe["sd"]) @ probe["w1"] + probe["b1"])
-    return h @ probe["w2"]
-
-
-def fit(
-    x: np.ndarray, v: np.ndarray, train: np.ndarray, val: np.ndarray, loss: str, seed: int, args
-) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
-    """Train a probe on decisions `train`, early-stopped on `val`: (scores [D, N] of every
-    decision, the probe's arrays for `critic_scores`, the step kept)."""
-    import jax  # loaded after main() set the CPU environment
-    import jax.numpy as jnp  # loaded after main() set the CPU environment
-    import optax  # loaded after main() set the CPU environment
-
-    from experiments.decision_bank import rank_summary  # loaded after main() set the CPU environment
-
-    mu, sd = x[train].reshape(-1, x.shape[-1]).mean(0), x[train].reshape(-1, x.shape[-1]).std(0) + 1e-6
-    xs = jnp.asarray((x - mu) / sd)
-    vt = jnp.asarray(v)
-    k1, k2 = jax.random.split(jax.random.key(seed))
-    f, h = x.shape[-1], args.hidden
-    params = {
-        "w1": jax.random.normal(k1, (f, h)) / np.sqrt(f),
-        "b1": jnp.zeros(h),
-        "w2": jax.random.normal(k2, (h,)) / np.sqrt(h),
-    }
-
-    def score(p, xb):
-        return jnp.tanh(xb @ p["w1"] + p["b1"]) @ p["w2"]
-
-    def objective(p, idx):
-        s, val_ = score(p, xs[idx]), vt[idx]
-        if loss == "pairwise":
-            ds = s[:, :, None] - s[:, None, :]
-            dv = val_[:, :, None] - val_[:, None, :]
-            w = jnp.abs(dv) * (dv > 0)
-            data = jnp.sum(w * jax.nn.softplus(-ds)) / jnp.maximum(jnp.sum(w), 1e-9)
-        else:
-            data = jnp.mean((s - (val_ - val_.mean()) / (val_.std() + 1e-9)) ** 2)
-        return data + args.weight_decay * (jnp.sum(p["w1"] ** 2) + jnp.sum(p["w2"] ** 2))
-
-    opt = optax.adam(args.lr)
-    state = opt.init(params)
-
-    @jax.jit
-    def step(p, s):
-        g = jax.grad(objective)(p, jnp.asarray(train))
-        upd, s = opt.update(g, s)
-        return optax.apply_updates(p, upd), s
-
-    best, best_rho, best_step = params, -np.inf, 0
-    for t in range(1, args.steps + 1):
-        params, state = step(params, state)
-        if t % 50 == 0:
-            rho = rank_summary(np.asarray(score(params, xs[val])), v[val])["spearman"] or 0.0
-            if rho > best_rho:
-                best, best_rho, best_step = params, rho, t
-    probe = {k: np.asarray(a) for k, a in best.items()} | {"mu": mu, "sd": sd}
-    return np.array(score(best, xs)), probe, best_step
+        x = np.concatenate([x, (cf_j - cf_j.mean(1, keepdims=True))[..., None].astype(np.float32)], 2)
+    return x
 
 
 def splits(z: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -151,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     from experiments.decision_bank import rank_summary  # loaded after main() set the CPU environment
+    from tau0_jax.configs import CriticConfig  # loaded after main() set the CPU environment
+    from tau0_jax.inference import critic  # loaded after main() set the CPU environment
 
     bank = Path(args.bank)
     z = dict(np.load(bank / "bank.npz"))
@@ -172,9 +108,12 @@ def main(argv: list[str] | None = None) -> int:
         for loss in LOSSES:
             t0 = time.perf_counter()
             summaries, steps = [], []
+            cfg = CriticConfig(
+                loss=loss, hidden=args.hidden, steps=args.steps, lr=args.lr, weight_decay=args.weight_decay
+            )
             for seed in range(args.seeds):
-                s, _, kept = fit(x, v, train, val, loss, seed, args)
-                summaries.append(rank_summary(s[held], v[held]))
+                member, kept, _ = critic.pairwise_fit(cfg, x, v, train, val, seed)
+                summaries.append(rank_summary(critic.member_scores(member, x)[held], v[held]))
                 steps.append(kept)
             row: dict[str, Any] = {"probe": f"{inputs}, {loss}", "seeds": args.seeds, "features": int(x.shape[-1])}
             for key in ("spearman", "top1", "regret"):

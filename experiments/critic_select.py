@@ -9,10 +9,12 @@ This script takes the probe closed loop:
 1. **fit**: the pairwise probe (bank_probe.fit) on the bank's calibration decisions (its even
    episodes, development layouts), an ensemble of `--seeds` fits; the input set (`state+action`
    or `+context`) is chosen by the early-stopping split's Spearman, never by the held-out
-   decisions or the table. -> `<out>/critic.npz`, `<out>/fit.json` (held-out statistics).
-2. **table**: the RCS policy (N = 4, as the other test-time rows) wrapped in `CriticChoice`,
-   which executes the proposal the critic ranks first, on the benchmark's table layouts
-   (push, drawer-open and reach, 100 each) with the benchmark's settings and the oracle on
+   decisions or the table. -> `<out>/critic/` (`Critic.save`), `<out>/fit.json` (held-out
+   statistics).
+2. **table**: the RCS policy (N = 4, as the other test-time rows) with the critic attached
+   (`VAMPolicy.from_checkpoint(critic=)`: it executes the proposal the critic ranks first),
+   on the benchmark's table layouts (push, drawer-open and reach, 100 each) with the
+   benchmark's settings and the oracle on
    (every proposal also tried from a snapshot, for the per-decision diagnostics); the tasks
    run in `--workers` processes. -> `<out>/table/<task>/results.json`, `decisions.json`.
 3. **report**: paired with the benchmark's `vam` (plain) and `vam-acvs-select` rows on the
@@ -43,95 +45,58 @@ CANDIDATES = 4
 
 
 def fit_stage(bank: Path, out: Path, seeds: int, args) -> dict[str, Any]:
+    """Fit the critic (tau0_jax.inference.critic) on the bank's calibration decisions with each
+    input set, keep the one with the higher early-stopping Spearman -> `<out>/critic/`."""
     from experiments.decision_bank import rank_summary  # loaded after main() set the CPU environment
+    from tau0_jax.configs import CriticConfig  # loaded after main() set the CPU environment
+    from tau0_jax.inference.critic import fit_critic  # loaded after main() set the CPU environment
+    from tau0_jax.sim.metaworld_env import instruction_of  # loaded after main() set the CPU environment
 
     z = dict(np.load(bank / "bank.npz"))
     v = z["value"].astype(np.float32)
     train, val, held = bank_probe.splits(z)
-    sel = bank_probe.dims(z)
     tasks = json.loads((bank / "collect.json").read_text())["tasks"]
+    arrays = {k: z[k] for k in ("state", "task", "candidates", "context_latents", "state_mask", "action_mask")}
     chosen: dict[str, Any] = {}
     for inputs in ("state+action", "+context"):
-        x = bank_probe.features(z, None, inputs, sel)
-        probes, scores, val_rho = [], [], []
-        for seed in range(seeds):
-            s, probe, _ = bank_probe.fit(x, v, train, val, "pairwise", seed, args)
-            probes.append(probe)
-            scores.append((s - s.mean(1, keepdims=True)) / (s.std() + 1e-9))
-            val_rho.append(rank_summary(s[val], v[val])["spearman"])
-        ensemble = np.mean(scores, 0)
+        cfg = CriticConfig(
+            inputs=inputs, hidden=args.hidden, steps=args.steps, lr=args.lr, weight_decay=args.weight_decay, seeds=seeds
+        )
+        critic = fit_critic(
+            cfg, **arrays, value=v, instructions=tuple(instruction_of(t) for t in tasks), train=train, val=val
+        )
+        x = critic.features(z["state"], z["task"], z["candidates"], z["context_latents"])
         row = {
             "inputs": inputs,
-            "early_stopping_spearman": float(np.mean(val_rho)),
-            "held_out": rank_summary(ensemble[held], v[held]),
-            "probes": probes,
+            "early_stopping_spearman": critic.fit_info["ensemble_early_stopping_spearman"],
+            "held_out": rank_summary(critic.ensemble_scores(x[held]), v[held]),
+            "critic": critic,
         }
         print(
             f"fit: {inputs}: early-stopping Spearman {row['early_stopping_spearman']:.3f}, held out {row['held_out']}"
         )
         if not chosen or row["early_stopping_spearman"] > chosen["early_stopping_spearman"]:
             chosen = row
-    arrays = {f"{k}_{i}": p[k] for i, p in enumerate(chosen["probes"]) for k in p}
-    arrays |= {"state_dims": sel["state_dims"], "action_dims": sel["action_dims"], "tasks": np.int64(sel["tasks"])}
-    np.savez(out / "critic.npz", **arrays)
+    chosen["critic"].fit_info["held_out"] = chosen["held_out"]
+    chosen["critic"].save(out / "critic")
     info = {k: chosen[k] for k in ("inputs", "early_stopping_spearman", "held_out")}
     info |= {"seeds": seeds, "tasks": tasks, "train": len(train), "early_stopping": len(val), "held": len(held)}
     (out / "fit.json").write_text(json.dumps(info, indent=1))
     return info
 
 
-class Critic:
-    """The fitted ensemble: scores of one decision's candidates."""
-
-    def __init__(self, out: Path):
-        z = np.load(out / "critic.npz")
-        info = json.loads((out / "fit.json").read_text())
-        self.inputs, self.tasks = info["inputs"], info["tasks"]
-        self.sel = {"state_dims": z["state_dims"], "action_dims": z["action_dims"], "tasks": int(z["tasks"])}
-        self.probes = [{k: z[f"{k}_{i}"] for k in ("w1", "b1", "w2", "mu", "sd")} for i in range(info["seeds"])]
-
-    def __call__(self, task: int, state, context_latents, candidates) -> np.ndarray:
-        d = {"state": state[None], "task": np.array([task]), "context_latents": context_latents[None]}
-        d["candidates"] = np.asarray(candidates)[None]
-        x = bank_probe.features(d, None, self.inputs, self.sel)
-        s = [bank_probe.critic_scores(p, x)[0] for p in self.probes]
-        return np.mean([(a - a.mean()) / (a.std() + 1e-9) for a in s], 0)
-
-
-def critic_policy(bench: Path, critic: Critic):
-    """The RCS policy (N = 4, seed 0, as the benchmark builds its test-time rows) whose
-    decisions execute the proposal the critic ranks first."""
-    from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
-    from tau0_jax.policy.api import ActionChunk  # loaded after main() set the CPU environment
-    from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
-    from tau0_jax.sim.metaworld_env import instruction_of  # loaded after main() set the CPU environment
-
-    task_of = {instruction_of(t): i for i, t in enumerate(critic.tasks)}
-
-    class CriticChoice(VAMPolicy):
-        def _propose_and_score(self, inp, noises, timings):
-            self.inputs = inp
-            return super()._propose_and_score(inp, noises, timings)
-
-        def infer(self, obs):
-            chunk = super().infer(obs)
-            rec, inp = chunk.record, self.inputs
-            t0 = time.perf_counter()
-            s = critic(task_of[str(self.instruction)], inp.state, inp.context_latents, rec["candidates"])
-            best = int(np.argmax(s))
-            rec.update(critic_scores=s, critic_best=best, rcs_best=rec.get("best"), branch="critic")
-            rec.setdefault("timings", {})["critic_s"] = time.perf_counter() - t0
-            return ActionChunk(np.asarray(rec["candidate_actions"][best], np.float32), rec)
-
-    return CriticChoice.from_checkpoint(str(bench / "vam"), ttc=TTCConfig(num_candidates=CANDIDATES), seed=0)
-
-
 def table_task(bench: Path, out: Path, task: str) -> None:
     """One task of the table (a child process)."""
+    from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
+    from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
     from tau0_jax.sim import evaluate  # loaded after main() set the CPU environment
 
     cfg = json.loads((bench / ".bench" / "sizes.json").read_text())
-    policy = critic_policy(bench, Critic(out))
+    # the RCS policy's N = 4 proposals with seed 0, as the benchmark builds its test-time rows;
+    # the critic picks (VAMPolicy with critic=)
+    policy = VAMPolicy.from_checkpoint(
+        str(bench / "vam"), ttc=TTCConfig(num_candidates=CANDIDATES), seed=0, critic=out / "critic"
+    )
     d = out / "table" / task
     d.mkdir(parents=True, exist_ok=True)
     decisions: list[list[dict]] = []
@@ -149,7 +114,7 @@ def table_task(bench: Path, out: Path, task: str) -> None:
             r = chunk.record
             decisions[-1].append(
                 {"critic": [float(x) for x in r["critic_scores"]], "rcs": [float(x) for x in r["scores"]]}
-                | {"critic_best": r["critic_best"], "rcs_best": r["rcs_best"]}
+                | {"critic_best": r["critic_best"], "rcs_best": r["best"]}
             )
             return chunk
 
@@ -172,7 +137,7 @@ def table_task(bench: Path, out: Path, task: str) -> None:
 
 
 def table_stage(bench: Path, out: Path, workers: int) -> None:
-    tasks = Critic(out).tasks
+    tasks = json.loads((out / "fit.json").read_text())["tasks"]
     todo = [t for t in tasks if not (out / "table" / t / "results.json").exists()]
     procs: list[tuple[str, subprocess.Popen]] = []
     (out / "logs").mkdir(exist_ok=True)
@@ -195,7 +160,7 @@ def report_stage(bench: Path, out: Path) -> dict[str, Any]:
     # loaded after main() set the CPU environment
     from tau0_jax.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
 
-    tasks = Critic(out).tasks
+    tasks = json.loads((out / "fit.json").read_text())["tasks"]
     rows = {}
     for name, path in (
         ("vam", bench / "table" / "vam" / "results.json"),

@@ -14,7 +14,9 @@ NAMES = sorted(
 )
 
 
-@pytest.mark.parametrize("name", [n for n in NAMES if n not in ("pod", "eval_metaworld", "decision_bank", "bank_probe", "critic_select")])
+@pytest.mark.parametrize(
+    "name", [n for n in NAMES if n not in ("pod", "eval_metaworld", "decision_bank", "bank_probe", "critic_select")]
+)
 def test_experiment_config_builds_and_its_window_fits_the_model(name):
     module = importlib.import_module(f"experiments.{name}")
     cfg = module.config()

@@ -32,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--variants",
         default="random,expert",
         help="comma-separated variants: random, expert, perturbed, vam, vam-cfg, vam-acg, vam-rcs, vam-rcs-acvs-lar, "
-        "vam-acvs-select (ACVS at every decision, argmax J run), vam-oracle (needs --oracle), remote (a policy "
+        "vam-acvs-select (ACVS at every decision, argmax J run), vam-critic-select (the ranking critic's pick, "
+        "--critic-checkpoint), vam-oracle (needs --oracle), remote (a policy "
         "served by `tau0 serve`: --set remote.url=ws://HOST:PORT)",
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and variant")
@@ -67,6 +68,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vam-checkpoint", default=None, help="VAM training run/checkpoint for the vam variants")
     p.add_argument(
         "--acvs-checkpoint", default=None, help="ACVS training run/checkpoint (vam-rcs-acvs-lar, vam-acvs-select)"
+    )
+    p.add_argument(
+        "--critic-checkpoint",
+        default=None,
+        help="ranking critic directory (vam-critic-select; tau0_jax.inference.critic, fitted by "
+        "experiments/critic_select.py on a decision bank)",
     )
     p.add_argument("--num-candidates", type=int, default=4, help="proposals N of the RCS variants")
     p.add_argument(

@@ -9,7 +9,8 @@ is parsed by the field's declared type (`base.apply_overrides`).
     data        WindowGeometry (the time geometry of a training window), LoaderConfig,
                 RewardLabelConfig (the reward label shape, applied at load time)
     train       MeshConfig, OptimizerConfig, BatchConfig, TrainConfig, ExperimentConfig
-    inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`)
+    inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`), CriticConfig
+                (the ranking critic, tau0_jax.inference.critic)
     serve       ServeConfig (`tau0 serve`: the policy server and its request mapping),
                 RemotePolicyConfig (its client: `tau0 eval --variants remote`)
 
@@ -20,7 +21,7 @@ of the project.
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
 from tau0_jax.configs.data import LoaderConfig, RewardLabelConfig, WindowGeometry
-from tau0_jax.configs.inference import GuidanceConfig, ScoreInputConfig, TTCConfig
+from tau0_jax.configs.inference import CriticConfig, GuidanceConfig, ScoreInputConfig, TTCConfig
 from tau0_jax.configs.models import (
     WAN22_LATENTS_MEAN,
     WAN22_LATENTS_STD,
@@ -53,6 +54,7 @@ __all__ = [
     "ActionConfig",
     "BatchConfig",
     "ConfigError",
+    "CriticConfig",
     "ExperimentConfig",
     "GuidanceConfig",
     "LoaderConfig",

@@ -78,6 +78,28 @@ class TTCConfig:
             )
 
 
+@register
+class CriticConfig:
+    """How a ranking critic is fitted (tau0_jax.inference.critic): an MLP on per-candidate
+    features, a pairwise ranking loss over each decision's candidates."""
+
+    inputs: Literal["state+action", "+context"] = "state+action"  # +context: also the clean context latents
+    loss: Literal["pairwise", "regression"] = "pairwise"  # regression: the outcome itself (for comparison)
+    hidden: int = 32  # hidden units
+    steps: int = 1500  # Adam steps (full batch); the step kept is chosen on the early-stopping decisions
+    eval_every: int = 50  # steps between early-stopping evaluations
+    lr: float = 3e-3
+    weight_decay: float = 1e-3  # on the weights
+    seeds: int = 3  # ensemble members
+
+    def __post_init__(self):
+        for name in ("hidden", "steps", "eval_every", "seeds"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"CriticConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.weight_decay < 0:
+            raise ConfigError(f"CriticConfig: lr must be > 0 and weight_decay >= 0, got {self.lr}, {self.weight_decay}")
+
+
 def _help(default, text: str):
     """A field with its `--help` text (`tau0 score-input` lists every field with it)."""
     return dataclasses.field(default=default, metadata={"help": text})

@@ -18,7 +18,9 @@ One decision (`infer`):
 4. rcs (N > 1 or an ACVS run): S_RCS of each against the same cache; i* = argmax;
 5. TTC (an ACVS run, gate value < γ): ACVS rollouts of every candidate, J = max predicted
    reward, LAR re-query with the best rollout as a clean future (paper §6, Alg. 1 and 2), or
-   with TTCConfig.rectify = "select" the argmax-J candidate itself;
+   with TTCConfig.rectify = "select" the argmax-J candidate itself; or, with a ranking
+   critic attached (`critic=`, tau0_jax.inference.critic; not in the paper), the candidate
+   the critic ranks first;
 6. the chosen chunk un-normalised and unpacked into the robot's own action vector.
 
 `ActionChunk.actions[i]` is the action of the control step at `record["chunk_start_s"] +
@@ -37,13 +39,14 @@ The record of a decision (`ActionChunk.record`), besides timings and clocks:
 
 | key | content |
 |---|---|
-| `branch` | "sample" (N = 1), "rcs" (the RCS pick), "lar" (ACVS + LAR ran), "acvs-select" (ACVS ran, argmax J run) |
+| `branch` | "sample" (N = 1), "rcs" (the RCS pick), "lar" (ACVS + LAR ran), "acvs-select" (argmax J run), "critic" |
 | `candidates` | [N, H_a, 37] the proposals in model units (normalised unified vectors) |
 | `candidate_actions` | [N, H_a, D_robot] the proposals in robot units: what each would execute |
 | `scores`, `best` | S_RCS [N] (None without RCS) and the RCS pick argmax S_RCS before LAR (0 without scores) |
 | `gate_value` | what γ was compared with (`ttc.gate_value` of TTCConfig.gate; None without RCS) |
 | `J`, `rewards`, `chosen_rollout` | on "lar": ACVS J [N], predicted rewards [N, H_a], argmax J |
 | `lar_actions` | on "lar": the LAR chunk [H_a, D_robot] in robot units (the chunk returned) |
+| `critic_scores`, `critic_best` | on "critic": the critic's scores [N] and its pick |
 | `unified_actions` | [H_a, 37] the returned chunk, un-normalised unified vector |
 
 γ: `calibrate_gamma(heldout_shards, quantile)` runs steps 3–4 on held-out windows (normalised
@@ -79,6 +82,7 @@ from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import ttc as ttc_lib
 from tau0_jax.inference.checkpoints import load_model
+from tau0_jax.inference.critic import Critic
 from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.policy.backends import Inputs, JaxBackend, TorchBackend
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
@@ -148,6 +152,7 @@ class VAMPolicy:
         acvs_n_context: int = 0,
         seed: int = 0,
         strict_cameras: bool = True,
+        critic: Critic | None = None,
     ):
         """`texts(instruction) -> (embedding [L, D], source)`; see from_checkpoint for the rest."""
         self.spec, self.backend, self.texts = spec, backend, texts
@@ -172,6 +177,12 @@ class VAMPolicy:
             raise PolicyError(f"gamma={self.ttc.gamma} needs an ACVS run (the branch taken below γ rolls out ACVS)")
         if self.ttc.num_candidates < 1 or self.ttc.rcs_times < 1:
             raise PolicyError(f"TTCConfig needs num_candidates >= 1 and rcs_times >= 1, got {self.ttc}")
+        self.critic = critic
+        if critic is not None and (self.has_acvs or self.ttc.num_candidates < 2):
+            raise PolicyError(
+                "a ranking critic picks among the proposals: it needs num_candidates >= 2 and no ACVS run "
+                f"(got N = {self.ttc.num_candidates}, ACVS {'attached' if self.has_acvs else 'none'})"
+            )
         self.vam_n_context, self.n_keep = vam_n_context, max(vam_n_context, acvs_n_context)
         self.action_horizon, self.action_dim, self.time_cfg = action_horizon, action_dim, time_cfg
         if (action_horizon, action_dim) != (spec.geometry.action_horizon, len(self.robot.mask)):
@@ -234,6 +245,7 @@ class VAMPolicy:
             acvs_n_context=self.n_keep if self.has_acvs else 0,  # n_keep = max(VAM's, ACVS's) context
             seed=self.seed,
             strict_cameras=self.strict_cameras,
+            critic=self.critic,
         )
         twin._text_cache = self._text_cache  # a memo of the text source: shared
         twin.gamma_calibration = self.gamma_calibration
@@ -256,10 +268,13 @@ class VAMPolicy:
         encoder: str | None = None,
         text_encoder: str | None = None,
         strict_cameras: bool = True,
+        critic: str | Path | None = None,
     ) -> VAMPolicy:
         """A JAX policy from a VAM training run (run dir, checkpoints/ or step dir) and
         optionally an ACVS run (then TTC; default `TTCConfig()` with γ = −inf until
-        `calibrate_gamma`; without ACVS the default is plain sampling, N = 1).
+        `calibrate_gamma`; without ACVS the default is plain sampling, N = 1) or a ranking
+        critic directory (`Critic.save`; then the critic's pick among N proposals, default
+        N = 4).
 
         mesh: default all devices on the fsdp axis (params sharded, batch 1 replicated).
         shard_dirs / encoder / text_encoder: see `spec_from_checkpoint`. strict_cameras:
@@ -280,6 +295,8 @@ class VAMPolicy:
             _check_same_data(spec, acvs_config, acvs_stats, str(acvs))
             if ttc is None:
                 ttc = TTCConfig()
+        if critic is not None and ttc is None:
+            ttc = TTCConfig()
         cfg_ttc = ttc if ttc is not None else TTCConfig(num_candidates=1)
         backend = JaxBackend(
             vam_cfg,
@@ -308,6 +325,7 @@ class VAMPolicy:
             acvs_n_context=0 if acvs_cfg is None else acvs_cfg.n_context,
             seed=seed,
             strict_cameras=strict_cameras,
+            critic=None if critic is None else Critic.load(critic),
         )
 
     @classmethod
@@ -520,6 +538,14 @@ class VAMPolicy:
         gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate)
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}
+        if self.critic is not None:
+            assert self.instruction is not None  # reset() came first (_inputs checks it)
+            ranked = _timed(
+                timings, "critic", self.critic.scores, self.instruction, inp.state, inp.context_latents, candidates
+            )
+            pick = int(np.argmax(ranked))
+            chosen, branch = candidates[pick], "critic"
+            record.update(critic_scores=ranked, critic_best=pick)
         if self.has_acvs and gate is not None and gate < float(self.ttc.gamma):
             assert isinstance(self.backend, JaxBackend)
             futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)

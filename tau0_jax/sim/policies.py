@@ -10,6 +10,7 @@ the one factory `tau0 eval` builds its variants with.
 | `vam-rcs` | best of N by RCS | yes | `--num-candidates` |
 | `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `--acvs-checkpoint`, `--heldout-shards`, `--gamma-quantile` |
 | `vam-oracle` | `OracleChoice`: the best of N proposals by true outcome | yes | `--oracle` (sim.oracle); privileged |
+| `vam-critic-select` | the ranking critic's pick of N (tau0_jax.inference.critic) | yes | `--critic-checkpoint` |
 
 "Privileged state": the expert reads the simulator's full observation (object and goal
 positions), not the `Observation` it is handed.
@@ -248,6 +249,7 @@ VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
     "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, --oracle)
     "vam-acvs-select": (None, True),  # ACVS at every decision, argmax J executed (VARIANT_TTC)
+    "vam-critic-select": (None, False),  # the ranking critic's pick of N proposals (--critic-checkpoint)
 }
 # the TTC settings a variant implies, applied before `overrides`: vam-acvs-select invokes ACVS
 # at every decision (γ = +∞) and executes the proposal of highest J, no LAR re-query
@@ -330,8 +332,9 @@ def _vam_policy(name: str, args: Any, seed: int):
     from tau0_jax import policy as policy_api
 
     acvs = need("acvs_checkpoint") if lar else None
+    critic = need("critic_checkpoint") if name == "vam-critic-select" else None
     ttc = variant_ttc(name, args)
-    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed)
+    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed, critic=critic)
     if calibrates_gamma(name, ttc):
         quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)

@@ -1,5 +1,6 @@
 """VAMPolicy with an ACVS run: γ calibrated on held-out windows, the ACVS + LAR branch below γ,
-an ACVS memory longer than VAM's context (the policy keeps the longer one)."""
+an ACVS memory longer than VAM's context (the policy keeps the longer one); with a ranking
+critic: the critic's pick."""
 
 from __future__ import annotations
 
@@ -9,10 +10,13 @@ import numpy as np
 import pytest
 from policy_helpers import observations
 
-from tau0_jax.configs import TTCConfig
+from tau0_jax.configs import CriticConfig, TTCConfig
+from tau0_jax.inference.critic import fit_critic
 from tau0_jax.policy import RobotInterface, VAMPolicy, observe
+from tau0_jax.policy.vam_policy import PolicyError
 
 ROBOT = RobotInterface("synthetic")
+TTC_CRITIC = TTCConfig(num_candidates=2, rcs_times=2, num_steps=2)
 
 
 @pytest.mark.slow
@@ -69,3 +73,44 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
     policy.reset(episode.instruction)
     c = policy.infer(next(observations(episode, range(1), ROBOT)))
     assert c.record["branch"] == "rcs" and "acvs" not in c.record["timings"]
+
+
+def test_a_ranking_critic_picks_among_the_proposals(vam_run, acvs_run, episode, tmp_path):
+    """VAMPolicy with `critic=`: the proposal the critic ranks first is executed (branch
+    "critic"); the critic needs N >= 2 and no ACVS run; a clone keeps it."""
+    dims = np.nonzero(ROBOT.mask > 0)[0]
+    rng = np.random.default_rng(0)
+    d = 24
+    state = np.zeros((d, 37), np.float32)
+    state[:, dims] = rng.normal(size=(d, len(dims)))
+    candidates = np.zeros((d, 2, 12, 37), np.float32)
+    candidates[..., dims] = rng.normal(size=(d, 2, 12, len(dims)))
+    mask = np.zeros((d, 37), np.float32)
+    mask[:, dims] = 1
+    critic = fit_critic(
+        CriticConfig(steps=20, eval_every=10, seeds=1),
+        state=state,
+        task=np.zeros(d, np.int64),
+        candidates=candidates,
+        context_latents=np.zeros((d, 1)),
+        state_mask=mask,
+        action_mask=np.broadcast_to(mask[:, None], (d, 12, 37)),
+        value=candidates[..., dims[0]].mean(-1),  # the outcome: the first action dim's mean
+        instructions=(episode.instruction,),
+        train=np.arange(16),
+        val=np.arange(16, d),
+    )
+    critic.save(tmp_path / "critic")
+    policy = VAMPolicy.from_checkpoint(vam_run, ttc=TTC_CRITIC, seed=0, critic=tmp_path / "critic")
+    for p in (policy, policy.clone()):
+        p.reset(episode.instruction)
+        c = p.infer(next(observations(episode, range(1), ROBOT)))
+        r = c.record
+        assert r["branch"] == "critic" and r["critic_scores"].shape == (2,) and r["timings"]["critic"] >= 0
+        assert r["critic_best"] == int(np.argmax(r["critic_scores"]))
+        np.testing.assert_array_equal(c.actions, r["candidate_actions"][r["critic_best"]])
+        assert r["scores"].shape == (2,)  # S_RCS is still recorded beside it
+    with pytest.raises(PolicyError, match="a ranking critic picks among the proposals: it needs num_candidates >= 2"):
+        VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(num_candidates=1), critic=tmp_path / "critic")
+    with pytest.raises(PolicyError, match="and no ACVS run"):
+        VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=TTC_CRITIC, critic=tmp_path / "critic")
