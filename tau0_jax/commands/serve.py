@@ -93,27 +93,18 @@ def run(args: argparse.Namespace) -> int:
     print(f"serve: config {json.dumps(to_dict(cfg))}", flush=True)
 
     t0 = time.perf_counter()
+    common = {
+        "embodiment": cfg.embodiment,
+        "ttc": cfg.ttc,
+        "seed": cfg.seed,
+        "text_encoder": cfg.text_encoder,
+        "strict_cameras": cfg.strict_cameras,
+    }
     if args.export is not None:
-        policy = VAMPolicy.from_export(
-            args.export,
-            embodiment=cfg.embodiment,
-            ttc=cfg.ttc,
-            seed=cfg.seed,
-            device=cfg.torch_device,
-            text_encoder=cfg.text_encoder,
-            strict_cameras=cfg.strict_cameras,
-        )
+        policy = VAMPolicy.from_export(args.export, device=cfg.torch_device, **common)
     else:
-        policy = VAMPolicy.from_checkpoint(
-            args.checkpoint,
-            acvs=args.acvs,
-            embodiment=cfg.embodiment,
-            ttc=cfg.ttc,
-            seed=cfg.seed,
-            shard_dirs=list(cfg.shard_dirs) or None,
-            text_encoder=cfg.text_encoder,
-            strict_cameras=cfg.strict_cameras,
-        )
+        shard_dirs = list(cfg.shard_dirs) or None
+        policy = VAMPolicy.from_checkpoint(args.checkpoint, acvs=args.acvs, shard_dirs=shard_dirs, **common)
     source = str(args.export if args.export is not None else args.checkpoint)
     if cfg.gamma_shards:
         gamma, _ = policy.calibrate_gamma(list(cfg.gamma_shards), quantile=cfg.gamma_quantile)
