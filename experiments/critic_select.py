@@ -8,7 +8,7 @@ This script takes the probe closed loop:
 
 1. **fit**: the pairwise probe (bank_probe.fit) on the bank's calibration decisions (its even
    episodes, development layouts), an ensemble of `--seeds` fits; the input set (`state+action`
-   or `+context`) is chosen by the early-stopping split's Spearman, never by the held-out
+   or `+context`) is chosen by the members' mean early-stopping Spearman, never by the held-out
    decisions or the table. -> `<out>/critic/` (`Critic.save`), `<out>/fit.json` (held-out
    statistics).
 2. **table**: the RCS policy (N = 4, as the other test-time rows) with the critic attached
@@ -68,7 +68,8 @@ def fit_stage(bank: Path, out: Path, seeds: int, args) -> dict[str, Any]:
         x = critic.features(z["state"], z["task"], z["candidates"], z["context_latents"])
         row = {
             "inputs": inputs,
-            "early_stopping_spearman": critic.fit_info["ensemble_early_stopping_spearman"],
+            # the members' mean early-stopping Spearman (what chose the table run's inputs)
+            "early_stopping_spearman": float(np.mean(critic.fit_info["early_stopping_spearman"])),
             "held_out": rank_summary(critic.ensemble_scores(x[held]), v[held]),
             "critic": critic,
         }
