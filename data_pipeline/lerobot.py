@@ -42,6 +42,7 @@ noted. Non-finite state or action values are masked (`nonfinite: mask`) or skip 
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from dataclasses import dataclass
@@ -130,10 +131,24 @@ def read_info(root: Path) -> dict[str, Any]:
     return info
 
 
+def _metadata_identity(root: Path) -> tuple:
+    """(path, size, mtime) of every metadata file: what the episodes table is read from."""
+    files = sorted(q for q in (root / "meta").rglob("*") if q.is_file())
+    return tuple((str(q), q.stat().st_size, q.stat().st_mtime_ns) for q in files)
+
+
 def episodes_table(root: Path, info: dict[str, Any]) -> dict[int, dict[str, Any]]:
-    """episode_index -> its row of the episodes metadata (tasks, length; v3.0: file offsets)."""
+    """episode_index -> its row of the episodes metadata (tasks, length; v3.0: file offsets).
+    Read once per process while the metadata files are unchanged (every episode input of a
+    dataset asks for it)."""
+    return _episodes_table(root, info["codebase_version"], _metadata_identity(root))
+
+
+@functools.lru_cache(maxsize=8)
+def _episodes_table(root: Path, version: str, identity: tuple) -> dict[int, dict[str, Any]]:
+    del identity  # the cache key: a changed metadata file is read again
     rows: list[dict[str, Any]] = []
-    if info["codebase_version"] == "v2.1":
+    if version == "v2.1":
         file = root / "meta" / "episodes.jsonl"
         try:
             rows = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
