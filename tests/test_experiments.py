@@ -15,7 +15,12 @@ NAMES = sorted(
 
 
 @pytest.mark.parametrize(
-    "name", [n for n in NAMES if n not in ("pod", "eval_metaworld", "decision_bank", "bank_probe", "critic_select")]
+    "name",
+    [
+        n
+        for n in NAMES
+        if n not in ("pod", "eval_metaworld", "decision_bank", "bank_probe", "critic_select", "paired_rows")
+    ],
 )
 def test_experiment_config_builds_and_its_window_fits_the_model(name):
     module = importlib.import_module(f"experiments.{name}")

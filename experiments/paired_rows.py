@@ -1,0 +1,93 @@
+"""Pair rows of several `tau0 eval` / benchmark runs by (task, layout seed) against a baseline
+row: successes with Wilson intervals, the exact McNemar test and the paired difference, per
+task and overall, and each row's closed-loop oracle diagnostics when its run had `--oracle`.
+
+    python -m experiments.paired_rows --baseline vam=runs/bench/table/vam/results.json \\
+        --row vam-rcs=runs/rcs_row/push-v3/results.json,runs/rcs_row/drawer-open-v3/results.json \\
+        --out experiments/results/metaworld_rcs_300.json
+
+A row may come from several results files (tasks run in separate processes); only the
+(task, seed) pairs present in both the row and the baseline count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from tau0_jax.stats import mcnemar_exact, wilson_interval
+
+
+def load_row(spec: str) -> tuple[str, dict[tuple[str, int], bool], list[dict[str, Any]]]:
+    """`NAME=FILE[,FILE...]` -> (name, {(task, seed): success}, the files' oracle diagnostics)."""
+    name, sep, files = spec.partition("=")
+    if not sep or not files:
+        raise SystemExit(f"paired_rows: {spec!r} is not NAME=FILE[,FILE...]")
+    outcomes: dict[tuple[str, int], bool] = {}
+    oracle = []
+    for file in files.split(","):
+        variants = json.loads(Path(file).read_text())["variants"]
+        if name not in variants:
+            raise SystemExit(f"paired_rows: {file} has no row {name!r} (rows: {sorted(variants)})")
+        row = variants[name]
+        for task, t in row["tasks"].items():
+            for e in t["episodes_detail"]:
+                outcomes[(task, int(e["seed"]))] = bool(e["success"])
+        if row.get("oracle"):
+            oracle.append({"file": file, **row["oracle"]})
+    return name, outcomes, oracle
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", required=True, help="NAME=FILE[,FILE...]: the row the others are paired with")
+    p.add_argument("--row", action="append", required=True, help="NAME=FILE[,FILE...], repeatable")
+    p.add_argument("--out", default=None, help="write the JSON here")
+    args = p.parse_args(argv)
+    base_name, base, _ = load_row(args.baseline)
+    out: dict[str, Any] = {"baseline": base_name, "rows": {}}
+    for spec in args.row:
+        name, row, oracle = load_row(spec)
+        keys = sorted(row.keys() & base.keys())
+        if not keys:
+            raise SystemExit(f"paired_rows: {name} and {base_name} share no (task, seed)")
+        tasks = sorted({k[0] for k in keys})
+
+        def cell(ks: list[tuple[str, int]], r: dict = row) -> dict[str, Any]:
+            a, b = [r[k] for k in ks], [base[k] for k in ks]
+            test = mcnemar_exact(a, b)
+            lo, hi = wilson_interval(sum(a), len(a))
+            return {
+                "episodes": len(ks),
+                "successes": sum(a),
+                "baseline_successes": sum(b),
+                "ci95": [lo, hi],
+                "difference": test.difference,
+                "difference_ci95": list(test.difference_ci95),
+                "b10": test.b10,
+                "b01": test.b01,
+                "p_value": test.p_value,
+            }
+
+        out["rows"][name] = {
+            "overall": cell(keys),
+            "tasks": {t: cell([k for k in keys if k[0] == t]) for t in tasks},
+            "oracle_diagnostics": oracle,
+        }
+        o = out["rows"][name]["overall"]
+        print(
+            f"{name}: {o['successes']}/{o['episodes']} against {base_name} {o['baseline_successes']}/{o['episodes']}, "
+            f"Δ {100 * o['difference']:+.1f} pt, McNemar p = {o['p_value']:.3g} ({o['b10']}:{o['b01']})"
+        )
+        for t in tasks:
+            c = out["rows"][name]["tasks"][t]
+            print(f"  {t}: {c['successes']} vs {c['baseline_successes']} of {c['episodes']}, p = {c['p_value']:.3g}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
