@@ -36,8 +36,9 @@ resumes per episode, as MCAP logs resume per file). The mapping is a topic map
 The control clock is the dataset's `fps` (one action per frame), so a LeRobot map has no
 `control_hz`; `instruction` and `annotations` do not apply (the instruction is the episode's
 task). A clip is 4n + 1 video frames: the steps after the last such frame are dropped and
-noted. Non-finite state or action values are masked (`nonfinite: mask`) or skip the episode
-(`skip`), each named; `split` is refused for LeRobot episodes.
+noted. A non-finite state or action value masks that stream's dims at those steps
+(`nonfinite: mask`, as for MCAP logs) or skips the episode (`skip`), each named; `split` is
+refused for LeRobot episodes.
 """
 
 from __future__ import annotations
@@ -175,11 +176,12 @@ def episode_inputs(root: Path) -> list[Path]:
 # ------------------------------------------------------------------ the map
 
 
-def check_map(tm: TopicMap, root: Path) -> None:
-    """The map against the dataset: every feature it names exists (cameras are videos, state
-    and action features are vectors, named dims exist), labels keys are known. A
-    TopicMapError names the map, the key and the dataset's features."""
-    info = read_info(root)
+def check_map(tm: TopicMap, root: Path, info: dict[str, Any] | None = None) -> None:
+    """The map against the dataset (`info`: its meta/info.json, read when not given): every
+    feature it names exists (cameras are videos, state and action features are vectors,
+    named dims exist), labels keys are known. A TopicMapError names the map, the key and the
+    dataset's features."""
+    info = read_info(root) if info is None else info
     features: dict[str, Any] = info["features"]
     where = f"{tm.name or 'topic map'} for {root}"
 
@@ -198,18 +200,14 @@ def check_map(tm: TopicMap, root: Path) -> None:
     if tm.instruction or tm.annotations:
         raise TopicMapError(f"{where}: instruction / annotations do not apply to a LeRobot dataset (its tasks are)")
     for view, key in tm.cameras.items():
-        if need(key, f"camera {view}").get("dtype") not in ("video", "image"):
-            raise TopicMapError(
-                f"{where}: camera {view}: feature {key!r} is not a video ({features[key].get('dtype')})"
-            )
-        if features[key].get("dtype") == "image":
+        dtype = need(key, f"camera {view}").get("dtype")
+        if dtype == "image":
             raise TopicMapError(f"{where}: camera {view}: {key!r} is stored as images; only video features are read")
+        if dtype != "video":
+            raise TopicMapError(f"{where}: camera {view}: feature {key!r} is not a video ({dtype})")
     for kind, streams in (("state", tm.state), ("actions", tm.actions)):
         for s in streams:
-            spec = need(s.topic, kind)
-            names = list(spec.get("names") or [])
-            if isinstance(spec.get("names"), dict):  # {"motors": [...]} in some datasets
-                names = [n for group in spec["names"].values() for n in group]
+            names = _names(need(s.topic, kind))
             missing = [j for j in s.joints if j not in names]
             if s.type == "joint_state" and missing:
                 raise TopicMapError(f"{where}: {kind} {s.topic!r}: no dims named {missing} (names: {names})")
@@ -233,7 +231,6 @@ def check_map(tm: TopicMap, root: Path) -> None:
 class _Files:
     data: Path
     videos: dict[str, tuple[Path, float, float]]  # camera feature -> (file, from_s, to_s)
-    rows: tuple[int, int] | None  # v3.0: [from, to) of the global `index` column
 
 
 def _files(root: Path, info: dict[str, Any], row: dict[str, Any], cameras: list[str]) -> _Files:
@@ -245,7 +242,7 @@ def _files(root: Path, info: dict[str, Any], row: dict[str, Any], cameras: list[
             k: (root / info["video_path"].format(episode_chunk=chunk, video_key=k, episode_index=i), 0.0, np.inf)
             for k in cameras
         }
-        return _Files(data, videos, None)
+        return _Files(data, videos)
     data = root / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
     videos = {}
     for k in cameras:
@@ -253,7 +250,7 @@ def _files(root: Path, info: dict[str, Any], row: dict[str, Any], cameras: list[
             video_key=k, chunk_index=row[f"videos/{k}/chunk_index"], file_index=row[f"videos/{k}/file_index"]
         )
         videos[k] = (root / path, float(row[f"videos/{k}/from_timestamp"]), float(row[f"videos/{k}/to_timestamp"]))
-    return _Files(data, videos, (int(row["dataset_from_index"]), int(row["dataset_to_index"])))
+    return _Files(data, videos)
 
 
 def episode_files(path: Path, tm: TopicMap | None) -> list[Path]:
@@ -300,11 +297,12 @@ def _read_stream(s: Stream, values: np.ndarray, names: list[str], where: str) ->
     return out, np.broadcast_to(s.mask(), out.shape)
 
 
-def _names(spec: dict[str, Any], width: int) -> list[str]:
-    names = spec.get("names")
+def _names(spec: dict[str, Any]) -> list[str]:
+    """A vector feature's dim names (a list, or groups {"motors": [...]} in some datasets)."""
+    names = spec.get("names") or []
     if isinstance(names, dict):
-        names = [n for group in names.values() for n in group]
-    return list(names) if names else [f"{i}" for i in range(width)]
+        return [n for group in names.values() for n in group]
+    return list(names)
 
 
 def _read_video(file: Path, start_s: float, end_s: float, fps: float) -> np.ndarray:
@@ -342,7 +340,7 @@ def ingest_episode(path: Path, tm: TopicMap, *, nonfinite: str = "mask") -> tupl
     and what is wrong (a missing video, lengths that disagree, a missing column)."""
     root, i = dataset_root(path), episode_index(path)
     info = read_info(root)
-    check_map(tm, root)
+    check_map(tm, root, info)
     rows = episodes_table(root, info)
     if i not in rows:
         raise IngestError(f"{root}: no episode {i} in the episodes metadata")
@@ -392,21 +390,21 @@ def ingest_episode(path: Path, tm: TopicMap, *, nonfinite: str = "mask") -> tupl
         value, mask = np.zeros((T, ACTION_DIM)), np.zeros((T, ACTION_DIM), np.float32)
         for s in streams:
             raw = _column(table, s.topic, files.data)[:T]
-            v, m = _read_stream(s, raw, _names(info["features"][s.topic], raw.shape[1]), f"{where}: {s.topic}")
+            names = _names(info["features"][s.topic]) or [str(d) for d in range(raw.shape[1])]
+            v, m = _read_stream(s, raw, names, f"{where}: {s.topic}")
+            v, m = v.astype(np.float32), m.copy()
+            bad = ~np.isfinite(v).all(1)  # steps where this stream's dims hold NaN / inf (after the cast)
+            if bad.any():
+                what = f"{where}: {kind} {s.topic!r}: non-finite values at {int(bad.sum())} steps"
+                if nonfinite == "skip":
+                    raise IngestError(f"{what}: episode skipped")
+                if nonfinite != "mask":
+                    raise IngestError(f"{what}; nonfinite={nonfinite!r} needs mask or skip here")
+                v[bad], m[bad] = 0.0, 0.0  # that stream's dims at those steps, as MCAP ingest masks
+                reports.append(f"{what}: masked")
             value += v
             mask = np.maximum(mask, m)
-        value = value.astype(np.float32)
-        bad = ~np.isfinite(value).all(1)
-        if bad.any():
-            if nonfinite == "skip":
-                raise IngestError(f"{where}: {kind}: non-finite values at {int(bad.sum())} steps: episode skipped")
-            if nonfinite != "mask":
-                raise IngestError(
-                    f"{where}: {kind}: non-finite values; nonfinite={nonfinite!r} needs mask or skip here"
-                )
-            value[bad], mask[bad] = 0.0, 0.0
-            reports.append(f"{where}: {kind}: non-finite values at {int(bad.sum())} steps: masked")
-        vectors[kind] = (value, mask)
+        vectors[kind] = (value.astype(np.float32), mask)
 
     labels = tm.lerobot
     outcome = str(labels.get("outcome", "unknown"))

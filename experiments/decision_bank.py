@@ -489,18 +489,17 @@ def rank_summary(scores: np.ndarray, value: np.ndarray) -> dict[str, Any]:
     """Within-decision rank agreement of `scores` [D, N] with the true `value` [D, N]: mean
     Spearman and top-1 agreement (ties split) over decisions whose values are not all equal,
     and the regret of argmax(scores) over every decision."""
+    from tau0_jax.inference.critic import mean_spearman  # loaded after main() set the CPU environment
     from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
-    from tau0_jax.stats import spearman, top1_agreement  # loaded after main() set the CPU environment
+    from tau0_jax.stats import top1_agreement  # loaded after main() set the CPU environment
 
     distinct = np.ptp(value, axis=1) > 0
-    rho = [spearman(s, v) for s, v in zip(scores[distinct], value[distinct])]
-    rho = [0.0 if np.isnan(x) else x for x in rho]  # a constant score ranks nothing
     top = [top1_agreement(s, v) for s, v in zip(scores[distinct], value[distinct])]
     pick = np.argmax(scores, axis=1)
     regret = value.max(axis=1) - value[np.arange(len(value)), pick]
     return {
         "distinct": int(distinct.sum()),
-        "spearman": float(np.mean(rho)) if rho else None,
+        "spearman": mean_spearman(scores, value) if distinct.any() else None,  # a constant score counts 0
         "top1": float(np.mean([t.agreement for t in top])) if top else None,
         "top1_chance": float(np.mean([t.chance for t in top])) if top else None,
         "regret": float(regret.mean()),

@@ -119,11 +119,12 @@ class ServeConfig:
         return out
 
 
-def _camera_pair(entry: str) -> tuple[str, str]:
-    key, sep, view = entry.partition("=")
-    if not sep or not key.strip() or not view.strip():
-        raise ConfigError(f"ServeConfig.cameras entry {entry!r} is not CLIENT_KEY=VIEW")
-    return key.strip(), view.strip()
+def _camera_pair(entry: str, where: str = "ServeConfig.cameras", form: str = "CLIENT_KEY=VIEW") -> tuple[str, str]:
+    """`A=B` of a `cameras` entry, both sides non-empty (ConfigError naming the field and the form)."""
+    a, sep, b = entry.partition("=")
+    if not sep or not a.strip() or not b.strip():
+        raise ConfigError(f"{where} entry {entry!r} is not {form}")
+    return a.strip(), b.strip()
 
 
 @register
@@ -154,10 +155,4 @@ class RemotePolicyConfig:
 
     def camera_keys(self) -> dict[str, str]:
         """View -> request key of the views `cameras` names (empty: the default pattern)."""
-        out = {}
-        for entry in self.cameras:
-            view, sep, key = entry.partition("=")
-            if not sep or not view.strip() or not key.strip():
-                raise ConfigError(f"RemotePolicyConfig.cameras entry {entry!r} is not VIEW=REQUEST_KEY")
-            out[view.strip()] = key.strip()
-        return out
+        return dict(_camera_pair(e, "RemotePolicyConfig.cameras", "VIEW=REQUEST_KEY") for e in self.cameras)

@@ -5,7 +5,8 @@ within a mean absolute error of 3 (of 255; AV1 + yuv420p), states and actions ex
 instructions, outcomes and progress labels from the tasks and feature columns; a rerun skips
 what is done. v3.0 goes on through build and a few training steps. Bad input is named: a
 missing video, a data file whose length disagrees with the video, a feature the map names
-that the dataset lacks, an unsupported version, a Hub id, a map with a control_hz."""
+that the dataset lacks, an unsupported version, a Hub id, a map with a control_hz; a NaN state
+masked on its stream (or the episode skipped), and the fixed file ingested again."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
@@ -169,3 +171,26 @@ def test_bad_maps_versions_and_hub_ids_are_named(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "lerobot/pusht is not a local path; it looks like a Hugging Face Hub dataset id" in err
     assert "huggingface-cli download --repo-type dataset lerobot/pusht --local-dir DIR" in err
+
+
+def test_a_nan_state_is_masked_on_its_stream_or_skips_and_a_fixed_file_is_redone(tmp_path):
+    v21 = _copy("v2.1", tmp_path)
+    data = v21 / "data" / "chunk-000" / "episode_000000.parquet"
+    good = data.read_bytes()
+    table = pq.read_table(data)
+    state = table.column("observation.state").to_pylist()
+    state[3][1] = float("nan")  # shoulder_lift: a left_joints dim
+    k = table.schema.get_field_index("observation.state")
+    pq.write_table(table.set_column(k, table.schema.field(k), pa.array(state, table.schema.field(k).type)), data)
+    s = ingest(v21, tmp_path / "masked")
+    assert s.episodes_written == 3 and s.nonfinite == [
+        f"{v21}: episode 0: state 'observation.state': non-finite values at 1 steps: masked"
+    ]
+    ep = episodes(tmp_path / "masked")[0]
+    assert (ep.state_mask[3, JOINTS] == 0).all() and (ep.state_mask[3, GRIPPER] == 1).all()  # only that stream
+    assert (ep.state[3, JOINTS] == 0).all() and np.isfinite(ep.state).all() and ep.state_mask[2, JOINTS].all()
+    skipped = pipeline.run_ingest([v21], tmp_path / "skip", topic_map="lerobot_so100", nonfinite="skip", progress=False)
+    assert skipped.episodes_written == 2 and skipped.files_skipped[0]["reason"].endswith("episode skipped")
+    data.write_bytes(good)  # the fix: the rerun ingests that episode again, and only it
+    again = pipeline.run_ingest([v21], tmp_path / "skip", topic_map="lerobot_so100", nonfinite="skip", progress=False)
+    assert (again.files_read, again.files_redone, again.files_already_done, again.episodes_written) == (1, 1, 2, 1)
