@@ -19,8 +19,8 @@ import sys
 import jax
 
 from data_pipeline import pipeline, shards, synthetic
-from tau0_jax import sharding
-from tau0_jax.errors import add_debug_flag, report_errors
+from tau0_jax.base.errors import add_debug_flag, report_errors
+from tau0_jax.models import sharding
 
 
 def _slice_args(p):

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipeline.schema import Episode, Segment, empty_vector
-from tau0_jax import video_io
+from tau0_jax.base import video_io
+from tau0_jax.base.schema import Episode, Segment, empty_vector
 
 
 class IngestError(RuntimeError):

@@ -36,10 +36,9 @@ import jax
 import numpy as np
 from PIL import Image
 
-from data_pipeline.schema import Episode
-from tau0_jax import sharding
+from tau0_jax.base.schema import Episode
 from tau0_jax.configs import VAEConfig
-from tau0_jax.models import vae
+from tau0_jax.models import sharding, vae
 
 SPATIAL = 16
 TEMPORAL = 4

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipeline.schema import SCHEMA_VERSION, EmbodimentSpec, Episode, SchemaError, Segment, register_embodiment
 from data_pipeline.shards import ShardError
+from tau0_jax.base.schema import SCHEMA_VERSION, EmbodimentSpec, Episode, SchemaError, Segment, register_embodiment
 
 
 def save_episode(directory: str | Path, ep: Episode) -> Path:

@@ -47,9 +47,9 @@ from PIL import Image
 
 from data_pipeline import ego, lerobot
 from data_pipeline.ego import CorruptFileError, IngestError
-from data_pipeline.fields import SOURCES
-from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 from data_pipeline.topic_maps import LABEL_KEYS, SEGMENT_KEYS, LabelMapping, TopicMap
+from tau0_jax.base.fields import SOURCES
+from tau0_jax.base.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 
 NONFINITE_POLICIES = ("mask", "split", "skip")
 

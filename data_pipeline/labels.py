@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_pipeline.schema import Episode, SchemaError, Segment
+from tau0_jax.base.schema import Episode, SchemaError, Segment
 
 GAMMA = 0.98
 FAILURE_VALUE = 1.0

@@ -56,8 +56,8 @@ import pyarrow.parquet as pq
 
 from data_pipeline import ego
 from data_pipeline.ego import IngestError
-from data_pipeline.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 from data_pipeline.topic_maps import Stream, TopicMap, TopicMapError
+from tau0_jax.base.schema import ACTION_DIM, OUTCOMES, VIEW_NAMES, Episode, SchemaError, Segment
 
 __all__ = [
     "EPISODE_PREFIX",

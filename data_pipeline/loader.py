@@ -1,6 +1,6 @@
 """The grain loader: windows cut at load time from episode shards, mixed across sources,
 with the per-sample supervision masks of docs/data.md ("Supervision masks per source"; fields:
-data_pipeline.fields).
+tau0_jax.base.fields).
 
 Pipeline (every stage a grain `MapDataset`, so any position can be computed directly and
 the iterator state is a position, not a buffer):
@@ -64,12 +64,14 @@ import jax
 import numpy as np
 from absl import flags
 
-from data_pipeline import fields, labels
-from data_pipeline.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
-from data_pipeline.fields import SOURCE_ID, SOURCES
-from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
+from data_pipeline import labels
 from data_pipeline.processes import exit_with_parent
-from data_pipeline.schema import (
+from data_pipeline.shards import EpisodeRef, ShardSet
+from tau0_jax.base import fields
+from tau0_jax.base.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
+from tau0_jax.base.fields import SOURCE_ID, SOURCES
+from tau0_jax.base.masks import SOURCE_RULES, supervision_masks, zero_unmasked
+from tau0_jax.base.schema import (
     ACTION_DIM,
     EMBODIMENT_ID,
     SLOT_OFFSET,
@@ -79,7 +81,6 @@ from data_pipeline.schema import (
     SchemaError,
     embodiment_table,
 )
-from data_pipeline.shards import EpisodeRef, ShardSet
 from tau0_jax.configs import ConfigError, LoaderConfig
 
 __all__ = [
@@ -103,7 +104,7 @@ log = logging.getLogger(__name__)
 _DATA_ERRORS = (RuntimeError, ValueError, KeyError, IndexError, OSError, EOFError)
 
 ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax CheckpointManager
-_NORM_EPS = NORM_EPS  # data_pipeline.canvas owns normalisation (shared with tau0_jax.policy)
+_NORM_EPS = NORM_EPS  # tau0_jax.base.canvas owns normalisation (shared with tau0_jax.policy)
 
 
 class BadRecordError(RuntimeError):
@@ -270,7 +271,7 @@ class WindowDecoder:
         rule = SOURCE_RULES[source]
         T, (h, w, z), V = g.num_frames, lay.latent_shape, len(lay.views)
 
-        # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros (data_pipeline.canvas)
+        # canvas [T, h, V*w, z]; views concatenated along W, missing views zeros (tau0_jax.base.canvas)
         try:
             by_slot = {lay.slot(v): x for v, x in ep.latents.items()}  # e.g. an ego clip in the head slot
             canvas, present = assemble_canvas(by_slot, lay.views, (T, h, w, z))
@@ -371,7 +372,7 @@ class WindowDecoder:
             if len(self._texts) > 4096:  # bounded per-process cache of distinct instructions
                 self._texts.clear()
             self._texts[key] = emb
-        return pad_text(emb, L, D)  # data_pipeline.canvas, shared with the policy
+        return pad_text(emb, L, D)  # tau0_jax.base.canvas, shared with the policy
 
 
 # ----------------------------------------------------------------------------------------
@@ -520,7 +521,7 @@ class Loader:
 
     def _norm_table(self) -> dict:
         """embodiment -> "action"|"state" -> (shift, scale); x_normalised = (x - shift) / scale."""
-        return norm_table(self.stats, self.cfg.normalization)  # data_pipeline.canvas, shared with the policy
+        return norm_table(self.stats, self.cfg.normalization)  # tau0_jax.base.canvas, shared with the policy
 
     def _index(self, sets: list[ShardSet]) -> tuple[dict[int, WindowIndex], dict[str, float]]:
         g = self.cfg.geometry

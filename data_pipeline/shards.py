@@ -76,7 +76,7 @@ from array_record.python.array_record_module import ArrayRecordReader, ArrayReco
 
 from data_pipeline import stats as stats_lib
 from data_pipeline.npz import read_npz
-from data_pipeline.schema import (
+from tau0_jax.base.schema import (
     SCHEMA_VERSION,
     VIEW_NAMES,
     Episode,

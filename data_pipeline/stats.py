@@ -19,7 +19,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from data_pipeline.schema import ACTION_DIM, DIM_NAMES, SCHEMA_VERSION, Episode
+from tau0_jax.base.schema import ACTION_DIM, DIM_NAMES, SCHEMA_VERSION, Episode
 
 MAX_ROWS = 200_000
 

@@ -38,8 +38,8 @@ import numpy as np
 
 from data_pipeline import ego, encode, labels, mcap_write, shards
 from data_pipeline import text as text_lib
-from data_pipeline.schema import Episode, Segment, canonical_quat, empty_vector, slot_slice
 from data_pipeline.topic_maps import MAP_DIR, load_topic_map
+from tau0_jax.base.schema import Episode, Segment, canonical_quat, empty_vector, slot_slice
 
 CONTROL_HZ = 30.0
 VIDEO_FPS = 20.0

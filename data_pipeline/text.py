@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_pipeline.schema import Episode
+from tau0_jax.base.schema import Episode
 
 
 def text_id(encoder_name: str, text: str) -> str:

@@ -20,7 +20,7 @@ Measuring every scorer setting in closed loop would cost a benchmark run each; i
 3. **report**: per estimator, on the held-out half of the decisions (odd episodes; the even
    half is where γ is calibrated): redraw agreement (two draws pick the same candidate),
    ICC of the candidates' scores across draws, within-decision Spearman against the true
-   outcome and top-1 agreement with ties split (`tau0_jax.stats`, over decisions whose
+   outcome and top-1 agreement with ties split (`tau0_jax.base.stats`, over decisions whose
    outcomes are not all equal), mean regret of the pick and the share of large regrets
    (`oracle.LARGE_REGRET`); the gate's AUROC for "the RCS pick's regret is large" for the
    best-score and margin gates (`tau0_jax.inference.ttc.gate_value`) and the LAR rate their
@@ -348,7 +348,7 @@ def cf_train(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         "train.global_batch": bank.cf_batch,
         "train.progress_bar": "false",
     }
-    argv = [sys.executable, "-m", "tau0_jax.cli", "train", "--config"]
+    argv = [sys.executable, "-m", "tau0_jax.commands.cli", "train", "--config"]
     argv += [str(experiments.path("acvs_metaworld_counterfactual.py"))]
     argv += [a for k, v in sets.items() for a in ("--set", f"{k}={v}")]
     _sh(argv, out / "logs" / "train.log")
@@ -372,8 +372,8 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     ACVS J [D, N]. -> `<out>/bank_scores.npz`."""
     import jax  # loaded after main() set the CPU environment
 
-    from tau0_jax import sharding  # loaded after main() set the CPU environment
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
+    from tau0_jax.models import sharding  # loaded after main() set the CPU environment
     from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
 
     bench, _ = _bench_settings(run)
@@ -489,9 +489,9 @@ def rank_summary(scores: np.ndarray, value: np.ndarray) -> dict[str, Any]:
     """Within-decision rank agreement of `scores` [D, N] with the true `value` [D, N]: mean
     Spearman and top-1 agreement (ties split) over decisions whose values are not all equal,
     and the regret of argmax(scores) over every decision."""
+    from tau0_jax.base.stats import top1_agreement  # loaded after main() set the CPU environment
     from tau0_jax.inference.critic import mean_spearman  # loaded after main() set the CPU environment
     from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
-    from tau0_jax.stats import top1_agreement  # loaded after main() set the CPU environment
 
     distinct = np.ptp(value, axis=1) > 0
     top = [top1_agreement(s, v) for s, v in zip(scores[distinct], value[distinct])]
@@ -511,9 +511,9 @@ def gate_summary(scores: np.ndarray, value: np.ndarray, calibrate: np.ndarray, q
     """Per gate (best, margin): the AUROC of "low gate value" for "the pick's regret is large"
     on the held-out decisions, and the LAR rate the γ calibrated on `calibrate` [C, N] gives
     at each quantile."""
+    from tau0_jax.base.stats import auroc  # loaded after main() set the CPU environment
     from tau0_jax.inference.ttc import calibrate_gamma, gate_value  # loaded after main() set the CPU environment
     from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
-    from tau0_jax.stats import auroc  # loaded after main() set the CPU environment
 
     pick = np.argmax(scores, axis=1)
     large = (value.max(axis=1) - value[np.arange(len(value)), pick]) >= LARGE_REGRET
@@ -624,8 +624,8 @@ def counterfactual_diagnostics(
     within-decision Spearman against the outcome of each proposal's own branch labels (their
     mean over the branch's steps: what J estimates; their maximum over the executed steps:
     the oracle's own measure, a consistency check that should be 1) and of J against them."""
+    from tau0_jax.base.stats import spearman  # loaded after main() set the CPU environment
     from tau0_jax.sim.counterfactual import branch_id  # loaded after main() set the CPU environment
-    from tau0_jax.stats import spearman  # loaded after main() set the CPU environment
 
     value, cal = z["value"], z["episode"] % 2 == 0
     tasks, first = collected["tasks"], int(collected["layouts"][0])

@@ -89,11 +89,11 @@ from typing import Any
 
 import experiments
 from experiments import vam_metaworld
+from tau0_jax.base.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 from tau0_jax.commands.options import add_set_option
 from tau0_jax.configs import ConfigError, apply_overrides
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
-from tau0_jax.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 
 RECORD_DIR = ".bench"  # the completion records: <out>/.bench/<stage>.json, the config in sizes.json
 STAGE_NAMES = ("demos", "shards", "train", "pilot", "table", "diagnostics", "regimes", "report")
@@ -953,7 +953,7 @@ def _finite(x: Any) -> Any:
 def paired_test(row: dict, base: dict, tasks: list[str]) -> dict:
     """The exact McNemar test of one variant's results against the baseline's on `tasks`,
     episodes paired by (task, layout seed): b10 = pairs only the row succeeded on, b01 = only
-    the baseline (tau0_jax.stats.mcnemar_exact)."""
+    the baseline (tau0_jax.base.stats.mcnemar_exact)."""
 
     def successes(r: dict) -> dict:
         return {(t, e["seed"]): bool(e["success"]) for t in tasks for e in r["tasks"][t]["episodes_detail"]}

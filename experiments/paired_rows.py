@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tau0_jax.stats import mcnemar_exact, wilson_interval
+from tau0_jax.base.stats import mcnemar_exact, wilson_interval
 
 
 def load_row(spec: str) -> tuple[str, dict[tuple[str, int], bool], list[dict[str, Any]]]:

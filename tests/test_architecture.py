@@ -1,11 +1,13 @@
 """The module graph flows downhill: the layers below, no cycles, no private cross-module names.
 
 `LAYERS` is the one declaration of which part of the code may import which (lowest first);
-docs/architecture.md draws it. A module may import modules of its own layer or of a lower
-one. Every import counts, those inside functions too (`ast.walk` sees them all), and every
-module of `tau0_jax/`, `data_pipeline/` and `experiments/` must belong to a layer, so a new
-module is placed deliberately. A pattern `a.b` names that module; `a.b.*` names it and
-everything below it; the longest matching pattern wins.
+docs/architecture.md draws it. A layer is a set of folders (packages), so the folders are the
+layers. A module may import modules of its own layer or of a lower one, and no two packages
+import each other (in either direction, through any of their modules). Every import counts,
+those inside functions too (`ast.walk` sees them all), and every module of `tau0_jax/`,
+`data_pipeline/` and `experiments/` must belong to a layer, so a new module is placed
+deliberately. A pattern `a.b.*` names the folder `a/b/` and everything below it; the longest
+matching pattern wins.
 """
 
 from __future__ import annotations
@@ -22,51 +24,31 @@ REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("tau0_jax", "data_pipeline", "experiments")
 
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    # config machinery and every config, the batch and action/state schemas, the supervision
-    # rules, the sharding rules table, the params factory, flow-matching maths, MP4 IO, CLI error
-    # reporting, the numpy-only statistics (rank diagnostics of scoring and of the simulator oracle)
-    (
-        "base",
-        (
-            "tau0_jax",
-            "tau0_jax.configs.*",
-            "tau0_jax.errors",
-            "tau0_jax.stats",
-            "tau0_jax.sharding",
-            "tau0_jax.params",
-            "tau0_jax.flow",
-            "tau0_jax.video_io",
-            "data_pipeline",
-            "data_pipeline.fields",
-            "data_pipeline.schema",
-            "data_pipeline.masks",
-        ),
-    ),
-    # pure-function models, their losses and the model registry; the torch-only deployment models
-    ("models", ("tau0_jax.models.*", "tau0_jax.losses", "tau0_jax.torch_models.*")),
+    # the contracts every layer shares, importing nothing else of the project: batch fields,
+    # episode schema, supervision masks, the latent canvas, CLI errors, statistics, MP4 IO
+    ("base", ("tau0_jax", "tau0_jax.base.*")),
+    # config machinery and every registered config
+    ("configs", ("tau0_jax.configs.*",)),
+    # pure-function models with their sharding rules and params factory; the torch-only
+    # deployment models (no JAX)
+    ("models", ("tau0_jax.models.*", "tau0_jax.torch_models.*")),
+    # models turned into trainable objectives: flow maths, losses, batch layouts, FLOPs, registry
+    ("tasks", ("tau0_jax.tasks.*",)),
     # Wan2.2 DiT / VAE weights in (the data pipeline's VAE encoder loads them)
-    (
-        "weights",
-        ("tau0_jax.convert", "tau0_jax.convert.wan", "tau0_jax.convert.vae", "tau0_jax.convert.safetensors_io"),
-    ),
+    ("weights", ("tau0_jax.convert.*",)),
     # raw logs -> episodes -> shards -> the grain loader
     ("data", ("data_pipeline.*",)),
-    # what runs the models: training, inference and scoring, the PyTorch export
-    # (the policy API and the simulator evaluation run models too)
-    (
-        "train/inference/export",
-        (
-            "tau0_jax.train.*",
-            "tau0_jax.inference.*",
-            "tau0_jax.convert.torch_export",
-            "tau0_jax.policy.*",
-            "tau0_jax.sim.*",
-        ),
-    ),
-    # the policy server: a policy behind openpi's websocket protocol (`tau0 serve`)
-    ("serve", ("tau0_jax.serve.*",)),
-    # what a user runs: the CLI and its commands, the demo, experiments and benchmarks
-    ("commands", ("tau0_jax.cli", "tau0_jax.commands.*", "tau0_jax.demo.*", "experiments.*")),
+    ("train", ("tau0_jax.train.*",)),
+    # sampling, RCS, ACVS, test-time computation, scoring; PyTorch out
+    ("inference/export", ("tau0_jax.inference.*", "tau0_jax.export.*")),
+    # the policy API (a model behind observe / act)
+    ("policy", ("tau0_jax.policy.*",)),
+    # the simulator evaluation; the policy server (openpi's websocket protocol)
+    ("sim/serve", ("tau0_jax.sim.*", "tau0_jax.serve.*")),
+    # what a user runs: the CLI and its commands, the demo
+    ("commands", ("tau0_jax.commands.*", "tau0_jax.demo.*")),
+    # experiments and benchmarks import the package; nothing imports them
+    ("experiments", ("experiments.*",)),
 )
 
 
@@ -202,6 +184,50 @@ def _layer(module: str) -> int:
     return -1 if layer is None else layer  # unplaced modules fail test_every_module_has_a_layer
 
 
+def package_of(module: str, root: str = "tau0_jax") -> str:
+    """The folder a module lives in: `<root>.<folder>` or a top-level package."""
+    parts = module.split(".")
+    return ".".join(parts[:2]) if parts[0] == root and len(parts) > 1 else parts[0]
+
+
+def package_edges(imports: list[Import], root: str = "tau0_jax") -> dict[tuple[str, str], list[Import]]:
+    """(importing package, imported package) -> the imports between them."""
+    out: dict[tuple[str, str], list[Import]] = {}
+    for imp in imports:
+        a, b = package_of(imp.source, root), package_of(imp.target, root)
+        if a != b:
+            out.setdefault((a, b), []).append(imp)
+    return out
+
+
+def test_every_layer_is_made_of_whole_folders():
+    """A layer names folders (`pkg.*`) or the root package, never single modules of a folder."""
+    partial = [p for _, patterns in LAYERS for p in patterns if not p.endswith(".*") and p != "tau0_jax"]
+    assert not partial, f"layers that name single modules instead of folders: {partial}"
+    for module in MODULES:
+        assert _layer(module) == _layer(package_of(module) + ".x") or module == "tau0_jax", module
+
+
+def test_no_two_packages_import_each_other():
+    edges = package_edges(IMPORTS)
+    both = [
+        f"{a} <-> {b}: {edges[(a, b)][0].source}:{edges[(a, b)][0].line} -> {edges[(a, b)][0].target}; "
+        f"{edges[(b, a)][0].source}:{edges[(b, a)][0].line} -> {edges[(b, a)][0].target}"
+        for a, b in edges
+        if a < b and (b, a) in edges
+    ]
+    assert not both, "packages that import each other:\n" + "\n".join(both)
+
+
+def test_base_imports_nothing_of_the_project_but_itself():
+    outside = [
+        f"{i.source}:{i.line} imports {i.target}"
+        for i in IMPORTS
+        if package_of(i.source) == "tau0_jax.base" and package_of(i.target) != "tau0_jax.base"
+    ]
+    assert not outside, "\n".join(outside)
+
+
 def test_the_module_graph_has_no_cycles():
     cycles = find_cycles(edges_of(IMPORTS))
     assert not cycles, f"import cycles (counting imports inside functions): {cycles}"
@@ -306,6 +332,25 @@ def test_a_planted_upward_import_and_private_name_are_found(tmp_path):
     assert layer_of("pkg.other", layers) is None  # unplaced modules are reported
 
 
+def test_a_planted_two_way_package_import_is_found(tmp_path):
+    _plant(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a/__init__.py": "",
+            "pkg/a/x.py": "from pkg.b import y\n",
+            "pkg/a/z.py": "def g():\n    return 1\n",
+            "pkg/b/__init__.py": "",
+            "pkg/b/y.py": "def f():\n    from pkg.a.z import g  # the way back, inside a function\n    return g\n",
+        },
+    )
+    edges = package_edges(graph(tmp_path, ("pkg",))[1], root="pkg")
+    assert set(edges) == {("pkg.a", "pkg.b"), ("pkg.b", "pkg.a")}  # no module cycle, but a package one
+    assert find_cycles(edges_of(graph(tmp_path, ("pkg",))[1])) == []
+    _plant(tmp_path, {"pkg/b/y.py": "def f():\n    return 1\n"})
+    assert set(package_edges(graph(tmp_path, ("pkg",))[1], root="pkg")) == {("pkg.a", "pkg.b")}
+
+
 def test_the_real_graph_is_not_empty():
     """Guards the checks above against passing on a graph they failed to read."""
     assert len(MODULES) > 80 and len(IMPORTS) > 300
@@ -315,11 +360,14 @@ def test_the_real_graph_is_not_empty():
 @pytest.mark.parametrize(
     "module,layer",
     [
-        ("tau0_jax.configs.base", "base"),
+        ("tau0_jax.base.fields", "base"),
+        ("tau0_jax.configs.base", "configs"),
         ("tau0_jax.models.wan", "models"),
+        ("tau0_jax.tasks.registry", "tasks"),
         ("data_pipeline.loader", "data"),
-        ("tau0_jax.train.loop", "train/inference/export"),
-        ("experiments.vam_tiny", "commands"),
+        ("tau0_jax.train.loop", "train"),
+        ("tau0_jax.demo.configs", "commands"),
+        ("experiments.vam_tiny", "experiments"),
     ],
 )
 def test_layer_examples(module, layer):

@@ -15,8 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from data_pipeline import mcap_write, schema, synthetic
+from data_pipeline import mcap_write, synthetic
 from data_pipeline.topic_maps import load_topic_map
+from tau0_jax.base import schema
 
 REPO = Path(__file__).resolve().parents[1]
 NAME = "lab_arm"
@@ -92,12 +93,12 @@ def test_a_topic_map_declared_embodiment_ingests_trains_and_scores(tmp_path):
     run_dir = tmp_path / "run"
     cfg = str(REPO / "experiments" / "vam_tiny_demo.py")
     run(
-        [py, "-m", "tau0_jax.cli", "train", "--config", cfg, "--set", f"data.shard_dirs={shards}"]
+        [py, "-m", "tau0_jax.commands.cli", "train", "--config", cfg, "--set", f"data.shard_dirs={shards}"]
         + ["--set", f"train.run_dir={run_dir}", "--set", "train.steps=2", "--set", "train.checkpoint_every=2"]
         + ["--set", "train.progress_bar=false", "--set", "data.num_workers=0"]
     )
-    from tau0_jax import sharding
     from tau0_jax.inference import score
+    from tau0_jax.models import sharding
     from tau0_jax.policy.spec import read_checkpoint_items
     from tau0_jax.train.experiment import load_experiment
 
@@ -112,7 +113,7 @@ def test_a_topic_map_declared_embodiment_ingests_trains_and_scores(tmp_path):
     )
     out = tmp_path / "scores.parquet"
     run(
-        [py, "-m", "tau0_jax.cli", "score", "--checkpoint", str(run_dir), "--input", str(contexts)]
+        [py, "-m", "tau0_jax.commands.cli", "score", "--checkpoint", str(run_dir), "--input", str(contexts)]
         + ["--output", str(out), "--no-progress"]
     )
     table = pq.read_table(out).to_pydict()

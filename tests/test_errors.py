@@ -3,7 +3,7 @@
 import pytest
 
 from data_pipeline.__main__ import main as data_main
-from tau0_jax.cli import main as tau0_main
+from tau0_jax.commands.cli import main as tau0_main
 from tau0_jax.configs import ConfigError
 
 

@@ -1,12 +1,12 @@
-"""tau0_jax.flow: the rectified-flow convention, time samplers and the Euler loop."""
+"""tau0_jax.tasks.flow: the rectified-flow convention, time samplers and the Euler loop."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tau0_jax import flow
 from tau0_jax.configs import TimeSamplerConfig
+from tau0_jax.tasks import flow
 
 
 def test_noise_endpoints_and_velocity_is_the_time_derivative():

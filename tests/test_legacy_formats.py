@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError, ExperimentConfig, MLPConfig, VAMConfig, from_dict, to_dict
-from tau0_jax.convert import torch_export
+from tau0_jax.export import torch_export
+from tau0_jax.models import params as P
 from tau0_jax.train.experiment import load_experiment
 
 LEGACY = Path(__file__).parent / "fixtures" / "legacy_v0"

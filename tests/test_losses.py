@@ -1,4 +1,4 @@
-"""tau0_jax.losses: masked means (empty -> 0, never NaN), per-source metrics, and vam_loss
+"""tau0_jax.tasks.losses: masked means (empty -> 0, never NaN), per-source metrics, and vam_loss
 (source rules via masks, missing data cannot leak, sharded == unsharded)."""
 
 import dataclasses
@@ -9,11 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_pipeline.fields import SOURCE_ID, batch_shapes, sample_ids
-from tau0_jax import losses, sharding
-from tau0_jax import params as P
+from tau0_jax.base.fields import SOURCE_ID, batch_shapes, sample_ids
 from tau0_jax.configs import VAMConfig
-from tau0_jax.models import vam
+from tau0_jax.models import params as P
+from tau0_jax.models import sharding, vam
+from tau0_jax.tasks import losses
 
 CFG = VAMConfig.tiny()
 B, T, H, W, V = 4, CFG.num_frames, 4, 4, 2  # W per view; canvas width V·W

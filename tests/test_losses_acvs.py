@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 from tiny_models import nonzero_params
 
-from data_pipeline import fields
-from data_pipeline.fields import SOURCE_ID, batch_shapes, sample_ids
-from tau0_jax import params as P
-from tau0_jax import sharding
+from tau0_jax.base import fields
+from tau0_jax.base.fields import SOURCE_ID, batch_shapes, sample_ids
 from tau0_jax.configs import ACVSConfig
-from tau0_jax.losses import acvs_loss
-from tau0_jax.models import acvs
+from tau0_jax.models import acvs, sharding
+from tau0_jax.models import params as P
+from tau0_jax.tasks.losses import acvs_loss
 
 CFG = ACVSConfig.tiny()
 VIEWS = 2

@@ -3,9 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tau0_jax import params as P
-from tau0_jax import sharding
-from tau0_jax.models import mlp
+from tau0_jax.models import mlp, sharding
+from tau0_jax.models import params as P
 
 MESHES = {
     "data": sharding.MeshConfig(data=2, fsdp=1, tensor=1),

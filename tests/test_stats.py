@@ -1,4 +1,4 @@
-"""tau0_jax.stats against hand-computed cases (tie rules included) and, where scipy is
+"""tau0_jax.base.stats against hand-computed cases (tie rules included) and, where scipy is
 installed, against scipy on random data."""
 
 import dataclasses
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tau0_jax import stats
+from tau0_jax.base import stats
 
 
 def test_wilson_interval_hand_values_and_the_one_implementation():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tau0_jax import video_io
+from tau0_jax.base import video_io
 from tau0_jax.configs import VAEConfig
 from tau0_jax.models import vae
 

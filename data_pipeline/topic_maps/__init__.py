@@ -67,7 +67,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from data_pipeline.schema import (
+from tau0_jax.base.schema import (
     ACTION_DIM,
     SLOT_WIDTH,
     VIEW_NAMES,

@@ -44,9 +44,9 @@ from pathlib import Path
 import numpy as np
 
 from data_pipeline.loader import Loader, LoaderConfig
-from data_pipeline.schema import EMBODIMENT, Episode, Segment
 from data_pipeline.shards import write_shard_set
 from experiments import acvs_pretrain_5b, pod, vam_pretrain_5p5b
+from tau0_jax.base.schema import EMBODIMENT, Episode, Segment
 from tau0_jax.configs import ExperimentConfig, WindowGeometry
 from tau0_jax.train import plan
 

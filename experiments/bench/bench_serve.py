@@ -46,10 +46,10 @@ from data_pipeline import encode, pipeline, shards, synthetic
 from data_pipeline.loader import Loader
 from experiments.vam_tiny_demo import config as vam_tiny_demo
 from tau0_jax import configs
-from tau0_jax import params as P
 from tau0_jax.configs import LoaderConfig
-from tau0_jax.models import registry
+from tau0_jax.models import params as P
 from tau0_jax.policy import Observation, VAMPolicy
+from tau0_jax.tasks import registry
 from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.state import TrainState
 
@@ -152,7 +152,7 @@ class _ServerProcess:
 
     def __init__(self, run: str):
         env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        cmd = [sys.executable, "-m", "tau0_jax.cli", "serve", "--checkpoint", run, "--port", "0"]
+        cmd = [sys.executable, "-m", "tau0_jax.commands.cli", "serve", "--checkpoint", run, "--port", "0"]
         self.proc = subprocess.Popen(
             cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
         )

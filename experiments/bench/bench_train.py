@@ -5,7 +5,7 @@ must keep up with: compare with experiments/bench/bench_loader.py).
     .venv/bin/python experiments/bench/bench_train.py [--steps 3]
 
 `main()` returns the numbers as a dict and prints them as JSON. MFU uses the analytic model
-FLOPs (tau0_jax.models.registry: 3 x vam.forward_flops) over the measured fp32 matmul FLOP/s.
+FLOPs (tau0_jax.tasks.registry: 3 x vam.forward_flops) over the measured fp32 matmul FLOP/s.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from experiments.bench.timing import jax_matmul_peak
-from tau0_jax import sharding
 from tau0_jax.configs import BatchConfig, ExperimentConfig, MeshConfig, OptimizerConfig, TrainConfig, VAMConfig
-from tau0_jax.models import registry
+from tau0_jax.models import sharding
+from tau0_jax.tasks import registry
 from tau0_jax.train import state as S
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.loop import train

@@ -36,10 +36,11 @@ def run(args: argparse.Namespace) -> int:
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
-    from tau0_jax import params as P
     from tau0_jax.configs import apply_overrides
     from tau0_jax.convert import vae as convert
-    from tau0_jax.models import registry, vae
+    from tau0_jax.models import params as P
+    from tau0_jax.models import vae
+    from tau0_jax.tasks import registry
 
     if args.preset is not None:
         cfg = registry.config("vae", args.preset, tuple(args.overrides))

@@ -40,11 +40,10 @@ def run(args: argparse.Namespace) -> int:
     import jax
     from tqdm import tqdm
 
-    from tau0_jax import params as P
-    from tau0_jax import sharding
     from tau0_jax.configs import WanConfig, apply_overrides
     from tau0_jax.convert import wan as convert
-    from tau0_jax.models import wan
+    from tau0_jax.models import params as P
+    from tau0_jax.models import sharding, wan
 
     if args.preset is not None:
         cfg = getattr(WanConfig, args.preset)()

@@ -8,7 +8,7 @@ diffusers `WanTransformer3DModel` directory, the action branch (VAM) or ψ_D/ψ_
 reward head (ACVS) as safetensors, and `tau0_config.json` with the model config, the
 action/state schema and the normalisation statistics. Load it in PyTorch with
 `tau0_jax.torch_models.from_pretrained(OUT)`; back to JAX with
-`tau0_jax.convert.torch_export.load_export(OUT)` / `import_to_orbax(OUT, DIR)`.
+`tau0_jax.export.torch_export.load_export(OUT)` / `import_to_orbax(OUT, DIR)`.
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
-    from tau0_jax import params as P
-    from tau0_jax.convert import torch_export
+    from tau0_jax.export import torch_export
+    from tau0_jax.models import params as P
 
     ckpt = torch_export.load_checkpoint(args.checkpoint, step=args.step, kind=args.kind)
     cfg = ckpt.model_config

@@ -9,7 +9,7 @@ from tau0_jax.commands.options import add_set_option
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="mlp", help="registered model name (tau0_jax.models.registry)")
+    p.add_argument("--model", default="mlp", help="registered model name (tau0_jax.tasks.registry)")
     p.add_argument("--preset", default="tiny", help="config preset (classmethod of the config)")
     p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size (-1: fill)")
     p.add_argument("--fsdp", type=int, default=-1, help="mesh 'fsdp' axis size (-1: fill)")
@@ -25,9 +25,9 @@ def run(args: argparse.Namespace) -> int:
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     import jax
 
-    from tau0_jax import params as P
-    from tau0_jax import sharding
-    from tau0_jax.models import registry
+    from tau0_jax.models import params as P
+    from tau0_jax.models import sharding
+    from tau0_jax.tasks import registry
 
     kind = registry.get(args.model)
     cfg = kind.preset(args.preset, tuple(args.overrides))

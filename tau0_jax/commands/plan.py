@@ -45,7 +45,16 @@ def _spawn(args: argparse.Namespace) -> int:
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={args.devices}"])
     env["JAX_PLATFORMS"] = "cpu"
     env[_CHILD_ENV] = "1"
-    cmd = [sys.executable, "-m", "tau0_jax.cli", "plan", "--config", args.config, "--devices", str(args.devices)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "tau0_jax.commands.cli",
+        "plan",
+        "--config",
+        args.config,
+        "--devices",
+        str(args.devices),
+    ]
     cmd += ["--no-split"] if args.no_split else []
     for o in args.overrides:
         cmd += ["--set", o]
@@ -66,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         return _spawn(args)
 
     # the train step and its models load only once this process is the one that plans
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
     from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.plan import format_report, format_split, memory_split, plan
 

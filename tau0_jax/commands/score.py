@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     rcs_times = rcs_times_of(args)  # before JAX loads: a bad flag is named at once
     # Imported here, not at the top: the CLI imports this module for `tau0 score --help`,
     # which should not wait for JAX and the models to load (about 10 s).
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
 
     sharding.initialize_distributed()  # before anything touches a JAX backend
 

@@ -46,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `tau0 score-input --help` should not wait for JAX and the models
     import jax
 
-    from tau0_jax import sharding
     from tau0_jax.configs import ScoreInputConfig, apply_overrides
     from tau0_jax.inference import checkpoints, score_shards
+    from tau0_jax.models import sharding
     from tau0_jax.policy.spec import heldout_loader_config, spec_from_checkpoint
 
     cfg = apply_overrides(ScoreInputConfig(), args.overrides)

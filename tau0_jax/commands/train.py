@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
 
     sharding.initialize_distributed()  # before anything touches a JAX backend
 

@@ -15,7 +15,7 @@ is parsed by the field's declared type (`base.apply_overrides`).
                 RemotePolicyConfig (its client: `tau0 eval --variants remote`)
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
-`tau0_jax.params` (openpi's config-as-factory pattern). This package imports nothing else
+`tau0_jax.models.params` (openpi's config-as-factory pattern). This package imports nothing else
 of the project.
 """
 

@@ -5,7 +5,7 @@ Every config is a frozen dataclass declared with `@register`. Presets are classm
 path walks nested dataclasses and the value is parsed by the field's declared type.
 
 Turning a config into parameters, shardings and abstract shapes happens in one place:
-`tau0_jax.params` (openpi's config-as-factory pattern).
+`tau0_jax.models.params` (openpi's config-as-factory pattern).
 """
 
 from __future__ import annotations

@@ -328,7 +328,7 @@ class VAEConfig:
 
 @register
 class TimeSamplerConfig:
-    """Training flow-time sampler (tau0_jax.flow.sample_time). u = 0 data, u = 1 noise.
+    """Training flow-time sampler (tau0_jax.tasks.flow.sample_time). u = 0 data, u = 1 noise.
 
     kind: "uniform" U(0,1); "logit_normal" sigmoid(N(logit_mean, logit_std));
     "beta": π0's Beta(beta_a, beta_b) on the noise side, u = 1 − beta_max·(1 − x),
@@ -356,8 +356,8 @@ class ActionConfig:
     attention_head_dim: int = 64
     ffn_dim: int = 3584
     horizon: int = 30  # H_a: actions per chunk (the paper's deployment chunk)
-    action_dim: int = 37  # A: unified padded action vector (data_pipeline.schema.ACTION_DIM)
-    state_dim: int = 37  # S: unified padded state vector (data_pipeline.schema.STATE_DIM)
+    action_dim: int = 37  # A: unified padded action vector (tau0_jax.base.schema.ACTION_DIM)
+    state_dim: int = 37  # S: unified padded state vector (tau0_jax.base.schema.STATE_DIM)
     freq_dim: int = 256
     eps: float = 1e-6
     rope_theta: float = 10000.0
@@ -410,7 +410,7 @@ class VAMConfig:
     checkpoint trained with both 0 refuses CFG.
     """
 
-    kind: ClassVar[str] = "vam"  # the training task (tau0_jax.models.registry)
+    kind: ClassVar[str] = "vam"  # the training task (tau0_jax.tasks.registry)
 
     video: WanConfig = dataclasses.field(default_factory=WanConfig.ti2v_5b)
     action: ActionConfig = dataclasses.field(default_factory=ActionConfig.tau0_0p5b)
@@ -510,14 +510,14 @@ class ACVSConfig:
     Training draws u_z (one per sample, on the future frames) and u_r independently.
     """
 
-    kind: ClassVar[str] = "acvs"  # the training task (tau0_jax.models.registry)
+    kind: ClassVar[str] = "acvs"  # the training task (tau0_jax.tasks.registry)
 
     video: WanConfig = dataclasses.field(default_factory=WanConfig.ti2v_5b)
     reward: RewardHeadConfig = dataclasses.field(default_factory=RewardHeadConfig)
     memory_frames: int = 2  # M
     future_frames: int = 5  # H_v
     action_horizon: int = 30  # H_a
-    action_dim: int = 37  # A, the unified padded action vector (data_pipeline.schema.ACTION_DIM)
+    action_dim: int = 37  # A, the unified padded action vector (tau0_jax.base.schema.ACTION_DIM)
     psi_d_hidden: int = 3072  # hidden width of ψ_D (block -> D, added to e)
     psi_6d_hidden: int = 3072  # hidden width of ψ_6D (block -> 6D, added to e0)
     lambda_z: float = 1.0
@@ -568,7 +568,7 @@ class ACVSConfig:
 class MLPConfig:
     """The two-layer MLP of tau0_jax.models.mlp (sharding tests, the smallest training task)."""
 
-    kind: ClassVar[str] = "mlp"  # the training task (tau0_jax.models.registry)
+    kind: ClassVar[str] = "mlp"  # the training task (tau0_jax.tasks.registry)
     features: int = 16
     hidden: int = 32
 

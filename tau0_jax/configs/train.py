@@ -151,7 +151,7 @@ class TrainConfig:
 @register
 class ExperimentConfig:
     """Everything one training run needs. The model config's class picks the task
-    (`kind`, tau0_jax.models.registry); `kind` is derived, and written to checkpoints."""
+    (`kind`, tau0_jax.tasks.registry); `kind` is derived, and written to checkpoints."""
 
     __derived__: ClassVar[tuple[str, ...]] = ("kind",)
 

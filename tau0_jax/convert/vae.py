@@ -33,7 +33,6 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, from_dict
 from tau0_jax.convert.safetensors_io import SafetensorsDir, place
 from tau0_jax.convert.wan import (
@@ -44,6 +43,7 @@ from tau0_jax.convert.wan import (
     save_params,
     to_numpy,
 )
+from tau0_jax.models import params as P
 from tau0_jax.models import vae
 
 __all__ = [
@@ -202,7 +202,7 @@ def from_state_dict(
     source: str = "state dict",
 ):
     """Params from a `fmt` ("diffusers" or "wan") state dict, one tensor at a time, each
-    placed into `shardings` (a params-shaped tree, e.g. tau0_jax.params.shardings(
+    placed into `shardings` (a params-shaped tree, e.g. tau0_jax.models.params.shardings(
     vae.init_boxed, cfg, mesh); None: default device). Leaves are float32 (the master
     dtype; `cfg.dtype` is the compute dtype). `progress(path)` is called after each leaf.
     Keys that do not fit, non-float tensors and tensors holding NaN / inf are refused with a

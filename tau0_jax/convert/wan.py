@@ -26,9 +26,9 @@ import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
 
-from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig, WanConfig, from_dict, to_dict
 from tau0_jax.convert.safetensors_io import SafetensorsDir, count_nonfinite, is_float_dtype, place
+from tau0_jax.models import params as P
 from tau0_jax.models import wan
 
 __all__ = [
@@ -240,7 +240,7 @@ def from_state_dict(
 ):
     """Params from a `fmt` ("diffusers" or "wan") state dict; each leaf is built from only the
     slices its devices need and placed into `shardings` (a params-shaped tree of Shardings,
-    e.g. tau0_jax.params.shardings(wan.init_boxed, cfg, mesh); None: default device).
+    e.g. tau0_jax.models.params.shardings(wan.init_boxed, cfg, mesh); None: default device).
     Leaves are cast to cfg.param_dtype. `progress(path)` is called after each leaf.
 
     Refused with a ConversionError: keys that do not fit the config, tensors that are not
@@ -392,7 +392,7 @@ def load_params(ckpt_dir: str | os.PathLike, cfg: WanConfig | None = None, mesh=
     """Restore params written by `save_params` / `tau0 convert-wan`.
 
     cfg defaults to the saved `config.json`; with a `mesh` every leaf is restored straight
-    into its sharding from tau0_jax.sharding.LOGICAL_RULES, otherwise onto the default
+    into its sharding from tau0_jax.models.sharding.LOGICAL_RULES, otherwise onto the default
     device. Example:
 
         params = load_params("ckpt/wan_ti2v_5b", mesh=make_mesh(MeshConfig(fsdp=-1)))

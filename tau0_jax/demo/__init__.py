@@ -7,8 +7,8 @@ Stages (the table `STAGES` below; each is one or two subprocesses, printed live)
     corpus        python -m data_pipeline synthetic     SYNTHETIC MCAP (ROS 2 + Foxglove) + MP4 logs
     ingest        python -m data_pipeline ingest        raw logs -> episode files
     shards        python -m data_pipeline build         tiny Wan VAE + hash text -> ArrayRecord shards
-    train         tau0 train, side by side:             experiments/vam_tiny_demo.py (SIGTERM half-way,
-                                                        then resumed) + experiments/acvs_tiny_demo.py
+    train         tau0 train, side by side:             tau0_jax.demo.configs:vam_tiny_demo (SIGTERM half-way,
+                                                        then resumed) + tau0_jax.demo.configs:acvs_tiny_demo
     score-input   python -m tau0_jax.demo --step ...    held-out windows + candidates (inference.score_shards)
     score         tau0 score                            RCS + ACVS value per candidate -> scores.parquet
     ttc           python -m tau0_jax.demo --step ...    select_action (RCS -> γ -> ACVS -> LAR)

@@ -6,10 +6,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import experiments
 from data_pipeline.loader import Loader
 from tau0_jax.configs import LoaderConfig
-from tau0_jax.train.experiment import load_experiment
+from tau0_jax.demo.configs import vam_tiny_demo
 
 HELDOUT_WEIGHTS = (1.0, 0.0, 0.0, 1.0)  # fields.SOURCES order (robot, umi, ego, failure): sources with actions
 
@@ -17,7 +16,7 @@ HELDOUT_WEIGHTS = (1.0, 0.0, 0.0, 1.0)  # fields.SOURCES order (robot, umi, ego,
 def heldout_loader_config(out: Path) -> LoaderConfig:
     """The VAM experiment's loader over the held-out shards, normalised with the training
     shards' statistics (what the models were trained with), robot + failure windows only."""
-    cfg = load_experiment(str(experiments.path("vam_tiny_demo.py")))
+    cfg = vam_tiny_demo()
     assert cfg.data is not None
     train = dataclasses.replace(cfg.data, shard_dirs=(str(out / "shards" / "train"),), num_workers=0)
     views = Loader(train, process_index=0, process_count=1).layout.views  # the canvas the models were trained on

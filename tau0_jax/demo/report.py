@@ -8,7 +8,7 @@ Plots (matplotlib, Agg backend), under `<out>/plots/`:
   for that batch and is not drawn there);
 - `rcs_scores.png` / `acvs_values.png`: per held-out context, the RCS score (and ACVS
   value) of each candidate (tau0_jax.inference.plots.plot_scores);
-- `rollout_imagined.png` / `rollout_true.png`: contact sheets (tau0_jax.video_io) of the
+- `rollout_imagined.png` / `rollout_true.png`: contact sheets (tau0_jax.base.video_io) of the
   context + the ACVS rollout that LAR re-queried with, and context + the true future,
   decoded per view with the tiny VAE that encoded the shards; `rollout_scene.png`: the
   camera frames of the same window.
@@ -27,15 +27,15 @@ import numpy as np
 
 from data_pipeline import labels, pipeline
 from data_pipeline.episode_files import load_episode
-from data_pipeline.fields import SOURCES
 from data_pipeline.pipeline import make_encoder
 from data_pipeline.shards import ShardSet
+from tau0_jax.base.fields import SOURCES
+from tau0_jax.base.video_io import split_views, write_contact_sheet
 from tau0_jax.demo.heldout import heldout_loader_config
 from tau0_jax.demo.records import read_records
 from tau0_jax.inference.plots import plot_scores, save_png
 from tau0_jax.inference.score_output import read_table
 from tau0_jax.models import vae
-from tau0_jax.video_io import split_views, write_contact_sheet
 
 __all__ = [
     "SHARD_ENCODER",
@@ -530,8 +530,8 @@ def write_report(out: str | Path) -> Path:
         "",
         (
             f"`python -m tau0_jax.demo` ({sizes.get('name', '?')} sizes) on 2 CPU devices. **All data here is "
-            "SYNTHETIC** and the models are CPU-sized (`experiments/vam_tiny_demo.py`, "
-            "`experiments/acvs_tiny_demo.py`): the numbers show that every stage runs and connects, not model quality."
+            "SYNTHETIC** and the models are CPU-sized (`tau0_jax.demo.configs`: `vam_tiny_demo`, "
+            "`acvs_tiny_demo`): the numbers show that every stage runs and connects, not model quality."
         ),
         "",
     ]

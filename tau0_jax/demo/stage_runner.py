@@ -50,7 +50,7 @@ class Context:
     def tau0() -> list[str]:
         """The `tau0` console script next to this interpreter (what a user types), else `-m`."""
         script = Path(sys.executable).with_name("tau0")
-        return [str(script)] if script.exists() else [sys.executable, "-m", "tau0_jax.cli"]
+        return [str(script)] if script.exists() else [sys.executable, "-m", "tau0_jax.commands.cli"]
 
 
 @dataclasses.dataclass(frozen=True)

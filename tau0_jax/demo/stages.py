@@ -14,7 +14,6 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import experiments
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.records import RECORD_DIR, STAGE_NAMES, Sizes
 from tau0_jax.demo.stage_runner import Context, Stage
@@ -267,10 +266,10 @@ def stage_train(d: Demo) -> None:
     processes on the two cores (XLA compiles each program on one thread)."""
     with ThreadPoolExecutor(2) as pool:
         vam = pool.submit(
-            _timed, train_with_interruption, d, str(experiments.path("vam_tiny_demo.py")), "vam", d.sizes.vam_steps
+            _timed, train_with_interruption, d, "tau0_jax.demo.configs:vam_tiny_demo", "vam", d.sizes.vam_steps
         )
         acvs = pool.submit(
-            _timed, train_straight, d, str(experiments.path("acvs_tiny_demo.py")), "acvs", d.sizes.acvs_steps
+            _timed, train_straight, d, "tau0_jax.demo.configs:acvs_tiny_demo", "acvs", d.sizes.acvs_steps
         )
         d.info["vam"], d.info["acvs"] = vam.result(), acvs.result()
     d.info["resume"] = d.info["vam"]

@@ -18,7 +18,6 @@ import jax
 import numpy as np
 
 from data_pipeline.loader import Loader
-from tau0_jax import sharding
 from tau0_jax.configs import MeshConfig, TTCConfig
 from tau0_jax.demo import report as report_lib
 from tau0_jax.demo.heldout import heldout_loader_config
@@ -28,7 +27,7 @@ from tau0_jax.inference import ttc as ttc_lib
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.checkpoints import load_model
 from tau0_jax.inference.score_input import ScoreInput, batch_context
-from tau0_jax.models import acvs
+from tau0_jax.models import acvs, sharding
 
 REL_TOL = 1e-4  # export check: max |torch - jax| <= REL_TOL * max |jax|
 

@@ -28,11 +28,11 @@ from typing import cast
 import jax
 import jax.numpy as jnp
 
-from tau0_jax import flow
 from tau0_jax.configs import ACVSConfig
 from tau0_jax.models import acvs as acvs_model
 from tau0_jax.models import reward_head, wan
 from tau0_jax.models.vam import mask_missing_views
+from tau0_jax.tasks import flow
 
 __all__ = ["rollout", "rollout_noise", "rollout_value"]
 

@@ -12,8 +12,8 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from tau0_jax import configs
-from tau0_jax import params as P
-from tau0_jax.models import registry
+from tau0_jax.models import params as P
+from tau0_jax.tasks import registry
 from tau0_jax.train.checkpoint import restore_params
 
 __all__ = ["load_model", "params_on_mesh", "step_dir"]

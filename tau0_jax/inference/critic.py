@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from tau0_jax.base.stats import spearman
 from tau0_jax.configs import CriticConfig, from_dict, to_dict
-from tau0_jax.stats import spearman
 
 __all__ = ["Critic", "CriticError", "features", "fit_critic", "mean_spearman", "pairwise_fit"]
 

@@ -5,7 +5,7 @@ coherence guidance (`GuidanceConfig`).
          v_c the conditional field, v_u the field without the guided condition: the
          zero-length text (every row of the padded text embedding zero, the rows Wan's own
          padding makes) and/or no state (state_mask = 0), as condition dropout trains it
-         (VAMConfig.text_dropout / state_dropout, `tau0_jax.losses.drop_conditions`).
+         (VAMConfig.text_dropout / state_dropout, `tau0_jax.tasks.losses.drop_conditions`).
     ACG  v = v + λ·(v − v_ic)           (Park et al. 2025, arXiv 2510.22201)
          v_ic the incoherent field: the same action branch with its self-attention map
          replaced by the identity (each action token attends only to itself) in the

@@ -1,7 +1,7 @@
 """Re-denoising Consistency Score (paper §6.1; docs/inference.md "RCS: re-denoising consistency score (paper §6.1)").
 
 For a context C and candidate action chunks ā⁽ⁱ⁾ (i = 1..N), pick K flow times u_k and
-noises ε_k, re-noise every candidate with the training process (tau0_jax.flow)
+noises ε_k, re-noise every candidate with the training process (tau0_jax.tasks.flow)
 
     x_ik = (1 − u_k)·ā⁽ⁱ⁾ + u_k·ε_k,
 
@@ -21,7 +21,7 @@ times cover that distribution evenly; "midpoint" uses F⁻¹((k + ½)/K) (determ
 "iid" draws K plain training times; or pass `times` [K] explicitly.
 
 Masked action dims (action_mask = 0: dims the embodiment lacks) enter as exactly 0, as in
-training (tau0_jax.losses.vam_loss), and are excluded from the error.
+training (tau0_jax.tasks.losses.vam_loss), and are excluded from the error.
 
 Weighting (`weighting`, TTCConfig.rcs_weighting): "velocity" is the paper's estimator, the
 plain mean over the K times of the velocity error e_k. "x0" weights time k by u_k²: the
@@ -47,10 +47,10 @@ from typing import Literal, NamedTuple, get_args
 import jax
 import jax.numpy as jnp
 
-from tau0_jax import flow
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.vam import ActionKV
+from tau0_jax.tasks import flow
 
 __all__ = [
     "GRIDS",

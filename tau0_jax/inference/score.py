@@ -33,8 +33,6 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from tau0_jax import params as P
-from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference.checkpoints import load_model, params_on_mesh
@@ -51,6 +49,8 @@ from tau0_jax.inference.score_output import (
     write_rank_correlation,
 )
 from tau0_jax.inference.score_shards import build_input_from_shards
+from tau0_jax.models import params as P
+from tau0_jax.models import sharding
 
 __all__ = [
     "FIELDS",

@@ -12,7 +12,7 @@ when it holds all its rows.
 `rank_correlation(table)` -> `rank_correlation.json`: per score column, the mean
 within-context Spearman ρ with the outcome over the contexts whose outcomes are not all
 equal (average ranks for ties; a context whose scores all tie counts as ρ = 0), the number
-of those contexts, the top-1 agreement (tau0_jax.stats.top1_agreement: score ties split the
+of those contexts, the top-1 agreement (tau0_jax.base.stats.top1_agreement: score ties split the
 pick, outcome ties widen the best set) and the chance level 1/N (docs/scoring.md).
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tau0_jax import stats
+from tau0_jax.base import stats
 from tau0_jax.inference.score_input import KINDS
 
 __all__ = [
@@ -134,10 +134,10 @@ def rank_correlation(table: pa.Table) -> dict:
 
     Only contexts whose outcomes are not all equal count (`contexts`): there a ranking can
     be right or wrong. Per column: `spearman` the mean over them of the within-context
-    Spearman ρ (tau0_jax.stats.spearman, average ranks for ties; a context whose scores all
+    Spearman ρ (tau0_jax.base.stats.spearman, average ranks for ties; a context whose scores all
     tie counts as 0 and is counted in `constant_score_contexts`; one with a non-finite score
     is left out and counted in `non_finite_contexts`), `top1` the mean top-1 agreement
-    (tau0_jax.stats.top1_agreement), `top1_chance` its mean for a uniformly random pick
+    (tau0_jax.base.stats.top1_agreement), `top1_chance` its mean for a uniformly random pick
     (|best outcomes| / N) and `chance` = 1/N. Means over no context are None."""
     if "outcome" not in table.column_names:
         raise ValueError("the table has no outcome column (the input carried no outcomes)")

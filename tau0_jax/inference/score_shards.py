@@ -10,10 +10,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from data_pipeline.fields import SOURCES
 from data_pipeline.loader import Loader
-from data_pipeline.masks import SOURCE_RULES
-from data_pipeline.schema import ACTION_DIM, STATE_DIM
+from tau0_jax.base.fields import SOURCES
+from tau0_jax.base.masks import SOURCE_RULES
+from tau0_jax.base.schema import ACTION_DIM, STATE_DIM
 from tau0_jax.configs import VAMConfig
 from tau0_jax.inference import ttc
 from tau0_jax.inference.score_input import batch_context, write_input

@@ -1,6 +1,6 @@
 """VAM sampling: action-only (cached video K/V), rollout-enabled, future-conditioned.
 
-Flow convention of `tau0_jax.flow`: integrate from u = 1 (noise) to u = 0 (data) with Euler
+Flow convention of `tau0_jax.tasks.flow`: integrate from u = 1 (noise) to u = 0 (data) with Euler
 steps on the grid `flow.sampling_schedule(num_steps, shift)`.
 
 (a) Action-only deployment (paper §4.3, appendix "Cross-Attention KV Cache"):
@@ -39,13 +39,13 @@ from typing import cast
 import jax
 import jax.numpy as jnp
 
-from tau0_jax import flow
 from tau0_jax.configs import GuidanceConfig, VAMConfig
 from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference.guidance import GuidedCache
 from tau0_jax.models import action_dit
 from tau0_jax.models import vam as vam_model
 from tau0_jax.models.vam import ActionKV
+from tau0_jax.tasks import flow
 
 __all__ = [
     "GuidedCache",

@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from tau0_jax import params as P
 from tau0_jax.configs import ActionConfig
+from tau0_jax.models import params as P
 from tau0_jax.models.attention import attention
 from tau0_jax.models.layers import (
     Dense,
@@ -51,7 +51,7 @@ from tau0_jax.models.layers import (
     rope_from_angles,
     sinusoid,
 )
-from tau0_jax.sharding import constrain
+from tau0_jax.models.sharding import constrain
 
 __all__ = [
     "MISSING_KEY_BIAS",

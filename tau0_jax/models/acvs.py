@@ -35,8 +35,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError
+from tau0_jax.models import params as P
 from tau0_jax.models import reward_head, wan
 from tau0_jax.models.layers import Dense, apply_params, dtype_of
 from tau0_jax.models.vam import mask_missing_views

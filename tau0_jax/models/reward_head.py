@@ -26,8 +26,8 @@ import itertools
 import jax
 import jax.numpy as jnp
 
-from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, ConfigError, WanConfig
+from tau0_jax.models import params as P
 from tau0_jax.models import wan
 from tau0_jax.models.layers import dtype_of
 

@@ -42,10 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from tau0_jax import params as P
 from tau0_jax.configs import VAEConfig
+from tau0_jax.models import params as P
 from tau0_jax.models.layers import dtype_of
-from tau0_jax.sharding import constrain
+from tau0_jax.models.sharding import constrain
 
 CACHE_T = 2  # frames of history a causal conv carries between segments
 

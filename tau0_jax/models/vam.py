@@ -13,7 +13,7 @@ what makes the action-only K/V cache of `tau0_jax.inference.vam` exact.
 
 Missing views: with `view_mask` [B, V] the canvas columns of absent views are zeroed on
 input and excluded as cross-attention keys of the action branch (Wan's own attention is
-left as Wan has it; their video loss is masked in `tau0_jax.losses.vam_loss`).
+left as Wan has it; their video loss is masked in `tau0_jax.tasks.losses.vam_loss`).
 
 Params: {"video": exactly wan.init_params(cfg.video) (Wan weights drop in),
          "action": action_dit.init_params(cfg.action, num_layers=L, context_dim=D_v)}.
@@ -26,9 +26,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from tau0_jax import params as P
 from tau0_jax.configs import VAMConfig
 from tau0_jax.models import action_dit, canvas, wan
+from tau0_jax.models import params as P
 from tau0_jax.models.action_dit import ActionInputError
 
 __all__ = [

@@ -39,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from tau0_jax import params as P
 from tau0_jax.configs import WanConfig
+from tau0_jax.models import params as P
 from tau0_jax.models.attention import attention
 from tau0_jax.models.layers import (
     Dense,
@@ -56,7 +56,7 @@ from tau0_jax.models.layers import (
     rope_from_angles,
     sinusoid,
 )
-from tau0_jax.sharding import constrain
+from tau0_jax.models.sharding import constrain
 
 __all__ = [
     "block",

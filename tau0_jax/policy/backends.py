@@ -26,12 +26,12 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from tau0_jax import sharding
 from tau0_jax.configs import ACVSConfig, GuidanceConfig, VAMConfig
 from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.rcs import Context
+from tau0_jax.models import sharding
 
 __all__ = ["Inputs", "JaxBackend", "TorchBackend"]
 

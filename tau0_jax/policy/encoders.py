@@ -30,10 +30,9 @@ import jax
 import numpy as np
 
 from data_pipeline import encode
-from tau0_jax import sharding
 from tau0_jax.configs import VAEConfig
 from tau0_jax.convert import vae as vae_convert
-from tau0_jax.models import vae
+from tau0_jax.models import sharding, vae
 
 __all__ = ["JaxVAEStream", "PixelPoolStream", "TorchVAEStream", "make_stream_encoder", "vae_weights"]
 

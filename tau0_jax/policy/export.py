@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from data_pipeline.shards import ShardSet
-from tau0_jax.convert import torch_export
+from tau0_jax.export import torch_export
 from tau0_jax.policy.encoders import vae_weights
 from tau0_jax.policy.spec import spec_from_checkpoint
 

@@ -1,4 +1,4 @@
-"""A robot's own state/action vectors <-> the unified 37-dim vector (data_pipeline.schema).
+"""A robot's own state/action vectors <-> the unified 37-dim vector (tau0_jax.base.schema).
 
 A robot speaks in its own order: the slots its embodiment declares
 (`schema.EMBODIMENT_SPECS[...].slots`, in declaration order), each slot's first n dims.
@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from data_pipeline.schema import ACTION_DIM, EMBODIMENTS, SLOT_OFFSET, canonical_quat, embodiment_spec
+from tau0_jax.base.schema import ACTION_DIM, EMBODIMENTS, SLOT_OFFSET, canonical_quat, embodiment_spec
 
 __all__ = ["RobotInterface", "UnknownEmbodimentError"]
 

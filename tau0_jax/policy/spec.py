@@ -37,9 +37,9 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from data_pipeline.loader import Loader
-from data_pipeline.masks import SOURCE_RULES
-from data_pipeline.schema import register_table
 from data_pipeline.shards import ShardSet
+from tau0_jax.base.masks import SOURCE_RULES
+from tau0_jax.base.schema import register_table
 from tau0_jax.configs import LoaderConfig, WindowGeometry, from_dict, to_dict
 from tau0_jax.inference.checkpoints import step_dir
 

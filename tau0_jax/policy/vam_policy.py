@@ -11,7 +11,7 @@ One decision (`infer`):
 1. observe: each camera image resized to the shard build's size, resampled onto the video
    clock, streamed through the build's causal VAE (`tau0_jax.policy.streaming`);
 2. context: the last n latents (n = the longest context VAM or ACVS needs), the first latent
-   repeated before the episode start; the canvas of `data_pipeline.canvas`; the robot state
+   repeated before the episode start; the canvas of `tau0_jax.base.canvas`; the robot state
    packed into the unified vector (`RobotInterface`) and normalised with the checkpoint's
    statistics; the instruction embedding (cached at `reset`) zero-padded to text_len;
 3. sample: N chunks from one cached video pass (action-only, paper §4.3);
@@ -69,20 +69,20 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from data_pipeline import canvas
-from data_pipeline.fields import SOURCES
 from data_pipeline.loader import Loader
-from data_pipeline.masks import SOURCE_RULES
 from data_pipeline.pipeline import make_text_encoder
-from data_pipeline.schema import EMBODIMENT_ID, register_table
 from data_pipeline.shards import ShardSet
-from tau0_jax import sharding
+from tau0_jax.base import canvas
+from tau0_jax.base.fields import SOURCES
+from tau0_jax.base.masks import SOURCE_RULES
+from tau0_jax.base.schema import EMBODIMENT_ID, register_table
 from tau0_jax.configs import MeshConfig, TTCConfig, from_dict
 from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs
 from tau0_jax.inference import ttc as ttc_lib
 from tau0_jax.inference.checkpoints import load_model
 from tau0_jax.inference.critic import Critic
+from tau0_jax.models import sharding
 from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.policy.backends import Inputs, JaxBackend, TorchBackend
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder

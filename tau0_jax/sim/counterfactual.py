@@ -21,7 +21,7 @@ step over its maximum (Meta-World's rewards lie in [0, 10]), and 1 from the firs
 A one-step successful segment labels its step with exactly its progress (data_pipeline.labels),
 so the reward targets are the simulator's progress, step by step; the last logged step (whose
 action no window uses) is not labelled. The source is `failure`: the video and the reward
-supervise, the actions are model inputs and never imitation targets (data_pipeline.masks),
+supervise, the actions are model inputs and never imitation targets (tau0_jax.base.masks),
 because most branches are not good behaviour. Who made a branch survives ingest as the
 episode's `meta["demonstrator"]`: "counterfactual <kind> t=<decision step>".
 """
@@ -37,8 +37,8 @@ import numpy as np
 import yaml
 
 from data_pipeline import mcap_write
-from data_pipeline.schema import Episode, Segment
 from data_pipeline.topic_maps import topic_map_from_dict
+from tau0_jax.base.schema import Episode, Segment
 from tau0_jax.policy.api import Observation
 from tau0_jax.sim.demos import sawyer_episode, topic_map_dict
 from tau0_jax.sim.metaworld_env import MetaWorldSim

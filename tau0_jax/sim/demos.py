@@ -50,8 +50,8 @@ import numpy as np
 import yaml
 
 from data_pipeline import mcap_write
-from data_pipeline.schema import VIEW_NAMES, Episode, Segment, empty_vector, slot_slice
 from data_pipeline.topic_maps import topic_map_from_dict
+from tau0_jax.base.schema import VIEW_NAMES, Episode, Segment, empty_vector, slot_slice
 from tau0_jax.sim.demonstrators import DemonstratorPolicy, parse_demonstrators
 from tau0_jax.sim.metaworld_env import (
     CONTROL_HZ,

@@ -59,7 +59,8 @@ from typing import Any
 
 import numpy as np
 
-from tau0_jax import video_io
+from tau0_jax.base import video_io
+from tau0_jax.base.stats import mcnemar_exact, wilson_interval
 from tau0_jax.policy.api import compiled_programs
 from tau0_jax.sim import EXECUTE
 from tau0_jax.sim.metaworld_env import (
@@ -74,7 +75,6 @@ from tau0_jax.sim.metaworld_env import (
 )
 from tau0_jax.sim.oracle import LARGE_REGRET, Oracle, diagnostics
 from tau0_jax.sim.rollout import execute_of, run_episode
-from tau0_jax.stats import mcnemar_exact, wilson_interval
 
 __all__ = ["EVAL_SEED", "evaluate", "markdown", "plot_success", "summary", "wilson_interval", "write_report"]
 

@@ -1,4 +1,4 @@
-"""One Meta-World task as a robot of embodiment `metaworld_sawyer` (data_pipeline.schema).
+"""One Meta-World task as a robot of embodiment `metaworld_sawyer` (tau0_jax.base.schema).
 
     sim = MetaWorldSim("push-v3", cameras={"head": "corner", "left_wrist": "gripperPOV"})
     step = sim.reset(seed=3)               # the layout (object and goal positions) of seed 3
@@ -77,7 +77,7 @@ import numpy as np
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS, ML1_ARGS_KWARGS
 from metaworld.types import Task
 
-from data_pipeline.schema import VIEW_NAMES
+from tau0_jax.base.schema import VIEW_NAMES
 
 __all__ = [
     "ACTION_SCALE",

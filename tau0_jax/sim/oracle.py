@@ -53,10 +53,10 @@ from typing import Any
 
 import numpy as np
 
+from tau0_jax.base.stats import auroc, spearman, top1_agreement
 from tau0_jax.policy.api import Observation
 from tau0_jax.sim.metaworld_env import MetaWorldSim, SimSnapshot, robot_to_env_action
 from tau0_jax.sim.policies import ScriptedExpert
-from tau0_jax.stats import auroc, spearman, top1_agreement
 
 __all__ = ["LARGE_REGRET", "SUCCESS_VALUE", "DecisionOutcomes", "Oracle", "Outcome", "dense_ranks", "diagnostics"]
 

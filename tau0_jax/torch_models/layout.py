@@ -14,7 +14,7 @@
       reward_head/              ACVS only: the reward head, itself a diffusers WanTransformer3DModel directory
 
 Key names of our own components follow one rule from the JAX params path (see
-`tau0_jax.convert.torch_export`): "/" becomes ".", a Dense `kernel [in, out]` is the torch
+`tau0_jax.export.torch_export`): "/" becomes ".", a Dense `kernel [in, out]` is the torch
 Linear `weight [out, in]`, a norm `scale` is `weight`, stacked block leaves are split into
 `blocks.{i}.`. Example: `blocks/cross_attn/norm_k/scale` of layer 3 is `blocks.3.cross_attn.norm_k.weight`.
 

@@ -1,6 +1,6 @@
 """Action/state normalisation on the robot, from the statistics stored in tau0_config.json.
 
-Training normalised every unified action/state vector (data_pipeline.schema, 37 dims) per
+Training normalised every unified action/state vector (tau0_jax.base.schema, 37 dims) per
 embodiment as the loader does (data_pipeline.loader, `normalization` mode):
 
     x_n = (x − shift) / scale,   mean_std: shift = mean, scale = std + eps
@@ -64,7 +64,7 @@ class Normalizer:
         if x.shape[-1] != shift.shape[0]:
             raise ValueError(
                 f"{kind} has {x.shape[-1]} dims (shape {tuple(x.shape)}); the statistics have "
-                f"{shift.shape[0]} (the unified vector of data_pipeline.schema)"
+                f"{shift.shape[0]} (the unified vector of tau0_jax.base.schema)"
             )
         return shift.to(x.device), scale.to(x.device)
 

@@ -42,7 +42,7 @@ class ActionKV(NamedTuple):
 
 def sampling_schedule(num_steps: int, shift: float = 1.0) -> torch.Tensor:
     """Euler grid [num_steps + 1] from u = 1 to 0: linspace (float64), Wan's shift
-    σ' = s·σ/(1 + (s − 1)·σ), then float32 (tau0_jax.flow.sampling_schedule)."""
+    σ' = s·σ/(1 + (s − 1)·σ), then float32 (tau0_jax.tasks.flow.sampling_schedule)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     u = torch.linspace(1.0, 0.0, num_steps + 1, dtype=torch.float64)
@@ -97,7 +97,7 @@ class Tau0VAM(nn.Module):
         return cls(config, transformer, action.eval()).to(device)
 
     def save_pretrained(self, path: str | Path) -> Path:
-        """Write the same layout (e.g. after fine-tuning in PyTorch; tau0_jax.convert.torch_export
+        """Write the same layout (e.g. after fine-tuning in PyTorch; tau0_jax.export.torch_export
         reads it back into JAX params)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)

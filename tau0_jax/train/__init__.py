@@ -1,5 +1,5 @@
 """tau0_jax.train: sharded training of VAM and ACVS (and the tiny MLP), the same code for every
-model kind (tau0_jax.models.registry).
+model kind (tau0_jax.tasks.registry).
 
 experiment.py  load_experiment: an experiments/<name>.py file -> ExperimentConfig (+ overrides)
 optimizer.py   AdamW + warmup/cosine + clipping; no decay / freezing by parameter path

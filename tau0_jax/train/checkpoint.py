@@ -49,8 +49,8 @@ import orbax.checkpoint as ocp
 from etils import epath
 from jax.experimental import multihost_utils
 
-from tau0_jax import params as P
 from tau0_jax.configs import ConfigError
+from tau0_jax.models import params as P
 from tau0_jax.train.state import TrainState
 
 # ----------------------------------------------------------------------------------------

@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from data_pipeline import fields, shards
+from data_pipeline import shards
 from data_pipeline.loader import Loader
+from tau0_jax.base import fields
 from tau0_jax.configs import ConfigError, ExperimentConfig, LoaderConfig
-from tau0_jax.models import registry
+from tau0_jax.tasks import registry
 
 # counters of `metrics()` that add up over processes (prefixes); the loop logs their totals
 SUMMED_COUNTERS = ("loader/samples/", "loader/bad_records_skipped")
@@ -61,7 +62,7 @@ class SyntheticSource:
     def __next__(self) -> dict:
         rng = np.random.default_rng([self.seed, self.next_batch])
         batch = self.synthetic_batch(self.model_cfg, self.batch_cfg, rng, self.global_batch)
-        if "sample_id" in batch:  # fields batches: (global batch index, position), data_pipeline.fields
+        if "sample_id" in batch:  # fields batches: (global batch index, position), tau0_jax.base.fields
             batch["sample_id"] = fields.sample_ids(self.next_batch, np.arange(self.global_batch))
         self.next_batch += 1
         return {k: v[self.offset : self.offset + self.local] for k, v in batch.items()}

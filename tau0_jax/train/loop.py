@@ -21,9 +21,10 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from tau0_jax import configs, sharding
+from tau0_jax import configs
 from tau0_jax.configs import ExperimentConfig
-from tau0_jax.models import registry
+from tau0_jax.models import sharding
+from tau0_jax.tasks import registry
 from tau0_jax.train.checkpoint import Checkpointer, CheckpointError, SavedStep, restore_params, restore_video_params
 from tau0_jax.train.data import SUMMED_COUNTERS, Source, make_source
 from tau0_jax.train.metrics import MetricsWriter, sum_over_processes, throughput
@@ -127,7 +128,7 @@ def train(cfg: ExperimentConfig, *, allow_config_change: bool = False) -> dict[s
     Resuming with a config that changes what the run computes is refused unless
     `allow_config_change` (tau0_jax.train.resume_check)."""
     task = registry.trainable(cfg.kind)
-    # every trainable kind in tau0_jax.models.registry.KINDS defines both
+    # every trainable kind in tau0_jax.tasks.registry.KINDS defines both
     assert task.tokens_per_sample is not None and task.train_flops_per_sample is not None
     tc = cfg.train
     mesh = sharding.make_mesh(cfg.mesh)

@@ -27,7 +27,8 @@ import numpy as np
 from jax.sharding import Mesh
 
 from tau0_jax.configs import ExperimentConfig
-from tau0_jax.models import registry, wan
+from tau0_jax.models import wan
+from tau0_jax.tasks import registry
 from tau0_jax.train.state import abstract_sharded_state
 from tau0_jax.train.step import make_train_step
 
@@ -59,7 +60,7 @@ def model_flops_per_device(cfg: ExperimentConfig, devices: int) -> float:
 
 def plan(cfg: ExperimentConfig, mesh: Mesh) -> dict[str, Any]:
     task = registry.trainable(cfg.kind)
-    # every trainable kind in tau0_jax.models.registry.KINDS defines both
+    # every trainable kind in tau0_jax.tasks.registry.KINDS defines both
     assert task.tokens_per_sample is not None and task.train_flops_per_sample is not None
     train_step = make_train_step(cfg, mesh)
     abstract = abstract_sharded_state(cfg, train_step.tx, mesh)

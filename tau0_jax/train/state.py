@@ -2,7 +2,7 @@
 
     TrainState(step, params, opt_state, rng, skipped)
 
-Shardings come from the params' logical axis names (tau0_jax.params / sharding.LOGICAL_RULES);
+Shardings come from the params' logical axis names (tau0_jax.models.params / sharding.LOGICAL_RULES);
 optimiser moments follow the sharding of the parameter they belong to; scalars and the rng
 are replicated. `init_state` runs `jax.jit(init, out_shardings=...)` so no array is ever
 materialised unsharded: `jax.eval_shape` gives the structure, the logical rules give the
@@ -20,10 +20,10 @@ import optax
 from flax import struct
 from jax.sharding import Mesh
 
-from tau0_jax import params as P
-from tau0_jax import sharding
 from tau0_jax.configs import ExperimentConfig
-from tau0_jax.models import registry
+from tau0_jax.models import params as P
+from tau0_jax.models import sharding
+from tau0_jax.tasks import registry
 from tau0_jax.train.optimizer import make_optimizer
 
 

@@ -8,7 +8,7 @@ Gradient accumulation: the global batch [B, ...] is split into k micro-batches o
 grads and metrics are averaged over them. For a loss that is a plain mean over samples this
 equals one step on the whole batch; a masked-mean term is averaged per micro-batch. Every
 micro-batch gets the step's key, fold_in(state.rng, step): the losses draw each sample's
-noise from fold_in(key, sample_id) (tau0_jax.losses.sample_keys), so the draws do not
+noise from fold_in(key, sample_id) (tau0_jax.tasks.losses.sample_keys), so the draws do not
 depend on the split (nor on how many processes assembled the batch). A batch lacking a
 field of the batch spec (`sample_id` included) raises `MissingBatchFieldError`.
 
@@ -27,9 +27,9 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from tau0_jax import sharding
 from tau0_jax.configs import ExperimentConfig
-from tau0_jax.models import registry
+from tau0_jax.models import sharding
+from tau0_jax.tasks import registry
 from tau0_jax.train.optimizer import schedule
 from tau0_jax.train.state import TrainState, make_tx, state_shardings
 
@@ -140,7 +140,7 @@ class TrainStep:
         missing = sorted(set(self.batch_shardings) - set(batch))
         if missing:
             hint = (
-                " (sample_id keys each sample's noise: data_pipeline.fields; the loader and the "
+                " (sample_id keys each sample's noise: tau0_jax.base.fields; the loader and the "
                 "synthetic source write it)"
                 if "sample_id" in missing
                 else ""

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from tau0_jax import params as P
-from tau0_jax.cli import main as cli_main
+from tau0_jax.commands.cli import main as cli_main
 from tau0_jax.configs import ConfigError, VAEConfig
 from tau0_jax.convert import vae as convert
+from tau0_jax.models import params as P
 from tau0_jax.models import vae
 
 CFG = VAEConfig.tiny()

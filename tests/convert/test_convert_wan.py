@@ -13,15 +13,12 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models"))
 from wan_reference import random_diffusers_model, run_diffusers
 
-from tau0_jax import (
-    cli,
-    sharding,
-)
-from tau0_jax import params as P
+from tau0_jax.commands import cli
 from tau0_jax.configs import WanConfig
 from tau0_jax.convert import safetensors_io as st
 from tau0_jax.convert import wan as convert
-from tau0_jax.models import wan
+from tau0_jax.models import params as P
+from tau0_jax.models import sharding, wan
 
 CFG = WanConfig.tiny()
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from tau0_jax import cli
+from tau0_jax.commands import cli
 from tau0_jax.convert import safetensors_io as st
 
 

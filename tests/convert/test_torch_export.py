@@ -20,13 +20,13 @@ from numerics import assert_fp32_close
 from safetensors.torch import load_file, save_file
 from tiny_models import nonzero_params
 
-from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, VAMConfig, to_dict
 from tau0_jax.convert import safetensors_io as st
-from tau0_jax.convert import torch_export as te
 from tau0_jax.convert import wan as wan_convert
+from tau0_jax.export import torch_export as te
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models import acvs, reward_head, vam, wan
+from tau0_jax.models import params as P
 from tau0_jax.torch_models import from_pretrained, layout
 from tau0_jax.torch_models.action_branch import ActionBranch
 from tau0_jax.torch_models.acvs import ActionConditioning, Tau0ACVS
@@ -448,8 +448,8 @@ def test_wrong_kind_and_mismatched_config_are_named(vam_export, acvs_export, tmp
 
 def _train_state(kind, model_cfg, params=None, data=None):
     """(experiment config dict, train state at step 7) as the training loop holds them."""
-    from tau0_jax import sharding
     from tau0_jax.configs import ExperimentConfig, TrainConfig
+    from tau0_jax.models import sharding
     from tau0_jax.train import state as S
 
     assert model_cfg.kind == kind
@@ -476,7 +476,7 @@ def _save(run_dir, config: dict, state, stats=None):
 
 
 def _stats():
-    from data_pipeline.schema import ACTION_DIM, DIM_NAMES
+    from tau0_jax.base.schema import ACTION_DIM, DIM_NAMES
 
     table = {
         "mean": np.linspace(-1, 1, ACTION_DIM).tolist(),
@@ -520,7 +520,7 @@ def test_robot_side_normalisation_matches_the_loader(vam_export, tmp_path, mode)
 
 @pytest.mark.slow
 def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys):
-    from tau0_jax.cli import main
+    from tau0_jax.commands.cli import main
     from tau0_jax.configs import LoaderConfig
 
     params, _, _ = vam_export

@@ -4,8 +4,9 @@ refusals, the affine map of a stream, label segments in control steps."""
 import numpy as np
 import pytest
 
-from data_pipeline import ingest, schema
+from data_pipeline import ingest
 from data_pipeline.topic_maps import TopicMapError, topic_map_from_dict
+from tau0_jax.base import schema
 
 
 def _map(embodiment, **gripper):

@@ -2,7 +2,7 @@
 
 import pytest
 
-from data_pipeline.schema import latent_steps
+from tau0_jax.base.schema import latent_steps
 from tau0_jax.configs import ConfigError, WindowGeometry, apply_overrides, from_dict, to_dict
 
 

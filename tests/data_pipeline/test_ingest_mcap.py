@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from data_pipeline import ingest, mcap_write, schema, synthetic
+from data_pipeline import ingest, mcap_write, synthetic
 from data_pipeline.ego import IngestError
 from data_pipeline.topic_maps import TopicMapError, load_topic_map, topic_map_from_dict
+from tau0_jax.base import schema
 
 
 def assert_same_episode(got, ep):

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from data_pipeline import __main__ as dp_cli
-from data_pipeline import ingest, mcap_write, pipeline, schema, synthetic
+from data_pipeline import ingest, mcap_write, pipeline, synthetic
 from data_pipeline.ego import IngestError
 from data_pipeline.topic_maps import load_topic_map
+from tau0_jax.base import schema
 
 POS, GRIP = schema.slot_slice("left_ee_pos", 2), schema.slot_slice("left_gripper")
 

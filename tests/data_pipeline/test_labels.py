@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from data_pipeline.labels import dense_rewards
-from data_pipeline.schema import SchemaError, Segment
+from tau0_jax.base.schema import SchemaError, Segment
 
 
 def reference(segments, T, gamma, c):

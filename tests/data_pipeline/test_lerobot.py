@@ -23,10 +23,11 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from data_pipeline import episode_files, lerobot, pipeline, schema
+from data_pipeline import episode_files, lerobot, pipeline
 from data_pipeline.__main__ import main
 from data_pipeline.ego import IngestError
 from data_pipeline.topic_maps import MAP_DIR, TopicMapError, load_topic_map
+from tau0_jax.base import schema
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURES = REPO / "tests" / "fixtures" / "lerobot"
@@ -115,7 +116,7 @@ def test_the_cli_builds_and_trains_on_a_lerobot_dataset(tmp_path):
     sets += ["train.progress_bar=false", "data.num_workers=0", "data.geometry.control_steps_per_frame=1"]
     sets += ["data.geometry.action_horizon=8", "model.action.horizon=8"]
     cfg = str(REPO / "experiments" / "vam_tiny_demo.py")
-    out = run(["-m", "tau0_jax.cli", "train", "--config", cfg, *[x for s in sets for x in ("--set", s)]])
+    out = run(["-m", "tau0_jax.commands.cli", "train", "--config", cfg, *[x for s in sets for x in ("--set", s)]])
     summary = json.loads(out.split("summary: ", 1)[1].splitlines()[0])
     assert summary["step"] == 2 and summary["skipped"] == 0 and np.isfinite(summary["metrics"]["loss"])
     assert summary["metrics"]["action/robot"] > 0

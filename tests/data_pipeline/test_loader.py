@@ -18,7 +18,6 @@ import orbax.checkpoint as ocp
 import pytest
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
-from data_pipeline import fields
 from data_pipeline.labels import dense_rewards, labels_for, step_discount
 from data_pipeline.loader import (
     ITERATOR_ITEM,
@@ -29,8 +28,9 @@ from data_pipeline.loader import (
     restore_args,
     save_args,
 )
-from data_pipeline.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, Segment, slot_slice
 from data_pipeline.shards import WRITER_OPTIONS, ShardSet, encode_record, write_shard_set
+from tau0_jax.base import fields
+from tau0_jax.base.schema import ACTION_DIM, EMBODIMENT, EMBODIMENT_ID, Episode, Segment, slot_slice
 from tau0_jax.configs import ConfigError, RewardLabelConfig, WindowGeometry, apply_overrides, from_dict, to_dict
 
 LAT = (2, 3, 4)  # per-view latent (h, w, z)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from data_pipeline.masks import SOURCE_RULES, supervision_masks, zero_unmasked
+from tau0_jax.base.masks import SOURCE_RULES, supervision_masks, zero_unmasked
 
 T, NC, V, S, A, HA = 4, 2, 3, 6, 6, 5
 UMI_A = np.array([1, 1, 1, 0, 0, 0], bool)  # ee pose + gripper dims of a toy 6-dim vector

@@ -6,8 +6,9 @@ import pickle
 import numpy as np
 import pytest
 
-from data_pipeline import encode, labels, schema, shards, synthetic, text
+from data_pipeline import encode, labels, shards, synthetic, text
 from data_pipeline import stats as stats_lib
+from tau0_jax.base import schema
 
 
 @pytest.fixture(scope="module")

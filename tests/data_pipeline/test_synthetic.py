@@ -3,7 +3,7 @@
 import numpy as np
 
 from data_pipeline import synthetic
-from data_pipeline.schema import slot_slice
+from tau0_jax.base.schema import slot_slice
 
 
 def dark_centroid(img):

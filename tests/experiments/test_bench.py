@@ -8,7 +8,7 @@ from data_pipeline.loader import Loader
 from experiments import acvs_pretrain_5b, mlp_tiny, vam_pretrain_5p5b
 from experiments.bench import bench_loader, bench_rcs, run_all
 from tau0_jax.configs import VAMConfig
-from tau0_jax.models import registry
+from tau0_jax.tasks import registry
 
 
 def test_pod_demand_matches_a_hand_computation():

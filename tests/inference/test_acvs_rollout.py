@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from tiny_models import nonzero_params
 
-from tau0_jax import flow
 from tau0_jax.configs import ACVSConfig
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.models import acvs
+from tau0_jax.tasks import flow
 
 CFG = ACVSConfig.tiny()
 STEPS = 3

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from inference_helpers import make_context
 
-from tau0_jax import flow
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
+from tau0_jax.tasks import flow
 
 B, N, K = 2, 3, 4
 

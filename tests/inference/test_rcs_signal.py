@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from data_pipeline import synthetic
-from tau0_jax import sharding
 from tau0_jax.configs import WindowGeometry
 from tau0_jax.inference import checkpoints, score, score_output, score_shards
+from tau0_jax.models import sharding
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.loop import train
 

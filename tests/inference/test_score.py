@@ -18,12 +18,14 @@ import pytest
 from tiny_models import nonzero_params
 
 from data_pipeline import synthetic
-from tau0_jax import cli, configs, sharding, stats
+from tau0_jax import configs
+from tau0_jax.base import stats
+from tau0_jax.commands import cli
 from tau0_jax.commands import score as score_command
 from tau0_jax.configs import WindowGeometry
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
-from tau0_jax.models import vam
+from tau0_jax.models import sharding, vam
 from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.state import init_state, make_tx, replace_params

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tau0_jax import flow
 from tau0_jax.configs import VAMConfig
 from tau0_jax.inference import vam as iv
 from tau0_jax.models import vam
+from tau0_jax.tasks import flow
 
 CFG = VAMConfig.tiny()
 B, N, H, W, V, L_TEXT, STEPS = 2, 3, 4, 4, 2, 5, 3

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from tiny_models import nonzero_params
 
-from data_pipeline.schema import ACTION_DIM
-from tau0_jax import params as P
+from tau0_jax.base.schema import ACTION_DIM
 from tau0_jax.configs import ACVSConfig, ConfigError, WanConfig, apply_overrides, from_dict, to_dict
-from tau0_jax.models import acvs, registry, reward_head, wan
+from tau0_jax.models import acvs, reward_head, wan
+from tau0_jax.models import params as P
+from tau0_jax.tasks import registry
 
 CFG = ACVSConfig.tiny()
 H, W_VIEW, VIEWS = 4, 4, 2

@@ -12,10 +12,9 @@ import pytest
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as PS
 
-from tau0_jax import sharding
 from tau0_jax.configs import VAMConfig
 from tau0_jax.models import attention as A
-from tau0_jax.models import vam
+from tau0_jax.models import sharding, vam
 
 B, NQ, NK, H, DH = 4, 37, 45, 2, 8
 RTOL = 1e-5

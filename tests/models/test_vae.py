@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from tau0_jax import params as P
-from tau0_jax import sharding
 from tau0_jax.configs import VAEConfig, WanConfig
 from tau0_jax.convert import vae as convert
-from tau0_jax.models import vae
+from tau0_jax.models import params as P
+from tau0_jax.models import sharding, vae
 
 CFG = VAEConfig.tiny()
 

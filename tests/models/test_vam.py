@@ -6,9 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tau0_jax import params as P
 from tau0_jax.configs import ActionConfig, VAMConfig, WanConfig
-from tau0_jax.models import action_dit, registry, vam, wan
+from tau0_jax.models import action_dit, vam, wan
+from tau0_jax.models import params as P
+from tau0_jax.tasks import registry
 
 CFG = VAMConfig.tiny()
 B, T, H, W, V, L_TEXT = 2, CFG.num_frames, 4, 4, 2, 5

@@ -12,12 +12,11 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from wan_reference import random_diffusers_model, run_diffusers
 
-from tau0_jax import params as P
-from tau0_jax import sharding
 from tau0_jax.configs import WanConfig
 from tau0_jax.configs.base import ConfigError
 from tau0_jax.convert import wan as convert
-from tau0_jax.models import canvas, wan
+from tau0_jax.models import canvas, sharding, wan
+from tau0_jax.models import params as P
 
 CFG = WanConfig.tiny()
 

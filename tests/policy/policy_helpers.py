@@ -11,13 +11,13 @@ import numpy as np
 
 from data_pipeline import pipeline, shards, synthetic
 from data_pipeline.loader import Loader
-from data_pipeline.schema import Episode
 from tau0_jax import configs
-from tau0_jax import params as P
+from tau0_jax.base.schema import Episode
 from tau0_jax.configs import LoaderConfig
-from tau0_jax.models import registry
+from tau0_jax.models import params as P
 from tau0_jax.policy import Observation, RobotInterface
 from tau0_jax.policy.streaming import FrameClock, LatentStream
+from tau0_jax.tasks import registry
 from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.state import TrainState
 

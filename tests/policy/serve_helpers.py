@@ -27,7 +27,7 @@ class Server:
         env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
         env["JAX_DEFAULT_MATMUL_PRECISION"] = "highest"  # as tests/conftest.py sets in process
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tau0_jax.cli", "serve", *args],
+            [sys.executable, "-m", "tau0_jax.commands.cli", "serve", *args],
             cwd=REPO,
             env=env,
             stdout=subprocess.PIPE,

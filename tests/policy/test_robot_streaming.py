@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from policy_helpers import observations
 
-from data_pipeline import canvas, encode
-from data_pipeline.schema import ACTION_DIM, EMBODIMENT_SPECS, SLOT_OFFSET
+from data_pipeline import encode
 from data_pipeline.shards import ShardSet
+from tau0_jax.base import canvas
+from tau0_jax.base.schema import ACTION_DIM, EMBODIMENT_SPECS, SLOT_OFFSET
 from tau0_jax.policy import RobotInterface, UnknownEmbodimentError, context_indices
 from tau0_jax.policy.encoders import PixelPoolStream
 from tau0_jax.policy.streaming import FrameClock, LatentStream

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tau0_jax import cli
+from tau0_jax.commands import cli
 from tau0_jax.inference import score_input, score_output
 
 

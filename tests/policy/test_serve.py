@@ -29,8 +29,8 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from data_pipeline import synthetic
-from tau0_jax import sharding
 from tau0_jax.configs import MeshConfig, TTCConfig
+from tau0_jax.models import sharding
 from tau0_jax.policy import Observation, RobotInterface, VAMPolicy, observe
 from tau0_jax.policy.encoders import make_stream_encoder
 

@@ -17,8 +17,8 @@ from serve_helpers import CALL_TIMEOUT, Server, bounded
 
 from data_pipeline import encode, synthetic
 from data_pipeline.shards import ShardSet
-from tau0_jax import sharding
 from tau0_jax.configs import MeshConfig, TTCConfig
+from tau0_jax.models import sharding
 from tau0_jax.policy import RobotInterface, VAMPolicy, export_policy
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
 from tau0_jax.policy.streaming import FrameClock, LatentStream

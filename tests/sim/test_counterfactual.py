@@ -10,8 +10,8 @@ pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is 
 from data_pipeline.__main__ import main as data_main
 from data_pipeline.episode_files import list_episode_files, load_episode
 from data_pipeline.labels import labels_for
-from data_pipeline.schema import slot_slice
 from experiments.decision_bank import relabelled_logs
+from tau0_jax.base.schema import slot_slice
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.counterfactual import Brancher, progress_labels, proposal_chunks, write_branches

@@ -12,7 +12,7 @@ pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is 
 
 from data_pipeline.__main__ import main as data_main
 from data_pipeline.episode_files import list_episode_files, load_episode
-from tau0_jax.cli import main as tau0_main
+from tau0_jax.commands.cli import main as tau0_main
 from tau0_jax.commands.sim_demos import DEMONSTRATOR_HELP
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.demonstrators import (

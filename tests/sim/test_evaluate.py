@@ -13,7 +13,7 @@ from PIL import Image
 pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is not installed")
 
 from experiments.eval_metaworld import FULL
-from tau0_jax import cli
+from tau0_jax.commands import cli
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw

@@ -6,8 +6,8 @@ import pytest
 
 pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is not installed")
 
-from data_pipeline import schema
 from data_pipeline.topic_maps import load_topic_map, topic_map_from_dict
+from tau0_jax.base import schema
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.demos import topic_map_dict
 

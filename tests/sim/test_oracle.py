@@ -19,14 +19,14 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from sim_helpers import metaworld_vam_run
 
-from tau0_jax import cli
+from tau0_jax.base.stats import paired_difference_interval
+from tau0_jax.commands import cli
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.oracle import DecisionOutcomes, Oracle, Outcome, dense_ranks, diagnostics
 from tau0_jax.sim.policies import OracleChoice, RandomPolicy, ScriptedExpert
 from tau0_jax.sim.rollout import run_episode
-from tau0_jax.stats import paired_difference_interval
 
 CAN_RENDER, RENDER_NOTE = mw.rendering_available()
 needs_render = pytest.mark.skipif(not CAN_RENDER, reason=f"MuJoCo cannot render here: {RENDER_NOTE}")

@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 from serve_helpers import Server
 from sim_helpers import metaworld_vam_run
 
-from tau0_jax import cli
+from tau0_jax.commands import cli
 from tau0_jax.configs import RemotePolicyConfig
 from tau0_jax.policy import Observation, VAMPolicy
 from tau0_jax.serve.client import RemotePolicy, RemotePolicyError

@@ -13,9 +13,9 @@ from data_pipeline import pipeline
 from data_pipeline.__main__ import main as data_main
 from data_pipeline.episode_files import list_episode_files, load_episode
 from data_pipeline.labels import dense_rewards
-from data_pipeline.schema import slot_slice
 from data_pipeline.shards import ShardSet
-from tau0_jax.cli import main as tau0_main
+from tau0_jax.base.schema import slot_slice
+from tau0_jax.commands.cli import main as tau0_main
 from tau0_jax.sim import metaworld_env as mw
 from tau0_jax.sim.demos import segments_of
 from tau0_jax.sim.policies import ScriptedExpert

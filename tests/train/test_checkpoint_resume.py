@@ -50,7 +50,7 @@ def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
 
 
 def cfg_batch(cfg):
-    from tau0_jax.models import registry
+    from tau0_jax.tasks import registry
 
     return registry.trainable(cfg.kind).synthetic_batch(
         cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch
@@ -172,8 +172,8 @@ def test_init_from_earlier_run_and_mismatch_error(tmp_path):
 def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     """`train.init_video_from` loads a checkpoint written by tau0_jax.convert.wan.save_params
     (what `tau0 convert-wan` writes) into params["video"]; the action branch keeps its init."""
-    from tau0_jax import params as P
     from tau0_jax.convert import wan as convert
+    from tau0_jax.models import params as P
     from tau0_jax.models import wan
     from tau0_jax.train.data import make_source
     from tau0_jax.train.experiment import load_experiment

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from train_helpers import REPO
 
-from tau0_jax.models import registry
+from tau0_jax.tasks import registry
 from tau0_jax.train.data import SyntheticSource
 from tau0_jax.train.experiment import load_experiment
 

@@ -9,10 +9,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from tau0_jax import params as P
 from tau0_jax.configs import ACVSConfig, WanConfig
-from tau0_jax.convert import torch_export
+from tau0_jax.export import torch_export
 from tau0_jax.models import acvs
+from tau0_jax.models import params as P
 from tau0_jax.train.checkpoint import restore_video_params
 
 RUN = Path(__file__).resolve().parent.parent / "fixtures" / "legacy_v0" / "vam_tiny_run"

@@ -41,7 +41,7 @@ def test_vam_run_logs_the_action_loss_per_regime(tmp_path):
     regimes; weighted by those weights they recombine into the logged action term."""
     from train_helpers import REPO
 
-    from tau0_jax.losses import REGIMES
+    from tau0_jax.tasks.losses import REGIMES
     from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.loop import train
 

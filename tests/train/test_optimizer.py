@@ -8,9 +8,9 @@ import numpy as np
 import optax
 import pytest
 
-from tau0_jax import params as P
 from tau0_jax.configs import OptimizerConfig, WanConfig
 from tau0_jax.models import mlp, wan
+from tau0_jax.models import params as P
 from tau0_jax.train.optimizer import decay_mask, make_optimizer, schedule
 
 

@@ -210,7 +210,7 @@ def _shards_built_with(directory, encoder: str, view_sizes=None, seed: int = 0):
 
 def _save_zero_checkpoint(cfg, source, stats) -> None:
     """A checkpoint of `cfg`'s abstract state filled with zeros (nothing compiled)."""
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
     from tau0_jax.train import state as S
 
     abstract = S.abstract_sharded_state(cfg, S.make_tx(cfg), sharding.make_mesh(cfg.mesh))
@@ -245,7 +245,7 @@ def test_resuming_on_shards_rebuilt_with_another_encoder_is_refused(tmp_path):
 
 
 def test_a_checkpoint_without_build_records_resumes_and_says_so(tmp_path, capsys):
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
     from tau0_jax.train.data import make_source
     from tau0_jax.train.loop import initial_state
     from tau0_jax.train.step import make_train_step
@@ -266,7 +266,7 @@ def test_a_checkpoint_without_build_records_resumes_and_says_so(tmp_path, capsys
 
 
 def test_rebuilt_shards_resume_with_allow_config_change(tmp_path, capsys):
-    from tau0_jax import sharding
+    from tau0_jax.models import sharding
     from tau0_jax.train.data import make_source
     from tau0_jax.train.loop import initial_state
     from tau0_jax.train.step import make_train_step

@@ -10,7 +10,7 @@ import pytest
 from train_helpers import REPO, host, mesh_of, mlp_experiment, put_batch, replace_train
 
 from tau0_jax.configs import ConfigError
-from tau0_jax.models import registry
+from tau0_jax.tasks import registry
 from tau0_jax.train import state as S
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.step import MissingBatchFieldError, make_train_step

@@ -12,8 +12,8 @@ import sys
 import jax
 import numpy as np
 
-from tau0_jax import sharding
 from tau0_jax.configs import ExperimentConfig, MLPConfig, OptimizerConfig, TrainConfig
+from tau0_jax.models import sharding
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PYTHON = sys.executable
@@ -57,7 +57,7 @@ def subprocess_env(devices: int = 1, **extra) -> dict:
 
 def tau0(args: list[str], **popen) -> subprocess.Popen:
     return subprocess.Popen(
-        [PYTHON, "-m", "tau0_jax.cli", *args],
+        [PYTHON, "-m", "tau0_jax.commands.cli", *args],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -86,8 +86,8 @@ def replace_train(cfg: ExperimentConfig, **kw) -> ExperimentConfig:
 def write_tiny_shards(directory, *, lat=(4, 4, 8), text_dim: int = 24, seed: int = 0) -> str:
     """A real ArrayRecord shard set (data_pipeline.shards.write_shard_set) of random episodes
     sized for the tiny VAM/ACVS: robot (2 views), UMI (wrist only), ego, failure."""
-    from data_pipeline.schema import ACTION_DIM, EMBODIMENT, Episode
     from data_pipeline.shards import write_shard_set
+    from tau0_jax.base.schema import ACTION_DIM, EMBODIMENT, Episode
 
     rng = np.random.default_rng(seed)
 

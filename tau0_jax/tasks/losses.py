@@ -8,11 +8,11 @@ Masked-out elements are selected away with `jnp.where` before they are multiplie
 inf/NaN sitting at a masked position cannot leak into the value or the gradient.
 
 Per-source metrics use the same ratio restricted to the samples of one source
-(`data_pipeline.fields.SOURCES`): `"{term}/{source}"`. The overall term is the ratio of the
+(`tau0_jax.base.fields.SOURCES`): `"{term}/{source}"`. The overall term is the ratio of the
 batch sums (not the mean of per-source ratios), so it is exactly what the optimiser sees.
 
 Randomness is per sample: every noise level and noise tensor of sample i is drawn from
-fold_in(rng, sample_id_i) (`sample_keys`; `sample_id` in data_pipeline.fields), never from
+fold_in(rng, sample_id_i) (`sample_keys`; `sample_id` in tau0_jax.base.fields), never from
 one draw over the [B] array, so a sample's draws do not depend on where in the assembled
 batch it sits (process count, micro-batch split).
 
@@ -36,13 +36,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from data_pipeline.fields import SOURCES, check_batch
-from tau0_jax import flow
+from tau0_jax.base.fields import SOURCES, check_batch
 from tau0_jax.configs import ACVSConfig, MLPConfig, VAMConfig
 from tau0_jax.models import acvs as acvs_model
 from tau0_jax.models import canvas
 from tau0_jax.models import mlp as mlp_model
 from tau0_jax.models import vam as vam_model
+from tau0_jax.tasks import flow
 
 
 def _broadcast_mask(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -143,7 +143,7 @@ REGIMES = ("independent", "action_only", "clean_future", "tied")
 def sample_keys(rng: jax.Array, batch: dict) -> jax.Array:
     """One PRNG key per sample: fold_in(fold_in(rng, b), i) for sample_id (b, i) [B, 2].
 
-    Keyed by the sample's place in the run's sample stream (data_pipeline.fields), a
+    Keyed by the sample's place in the run's sample stream (tau0_jax.base.fields), a
     sample's noise and flow times are the same whatever the process count or micro-batch
     split. A batch without `sample_id` (hand-made batches, old inputs; the train step
     requires it) falls back to (0, index in this array): deterministic, but dependent on
@@ -218,7 +218,7 @@ def _normal_per_sample(keys: jax.Array, shape: tuple[int, ...]) -> jax.Array:
 def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L = λ_z·masked_mse(v̂_z, ε_z − z) + λ_a·masked_mse(v̂_a, ε_a − a)   (paper Eq. 2, L_VAM).
 
-    batch: data_pipeline.fields. Missing data is zeroed on input: actions where
+    batch: tau0_jax.base.fields. Missing data is zeroed on input: actions where
     action_loss_mask = 0 (noise included, so the branch sees exactly 0 there), state where
     state_mask = 0 (inside the model), canvas columns of absent views (inside the model).
     The video term covers future frames × present views × video_mask and is masked for
@@ -291,7 +291,7 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
 def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L = λ_z·masked_mse(g^z(z̃, u_z, c, p, ā), ε_z − z) + λ_r·masked_mse(g^r(r̃, u_r, h), ε_r − r).
 
-    batch: data_pipeline.fields; each sample's times and noise come from its own key
+    batch: tau0_jax.base.fields; each sample's times and noise come from its own key
     (`sample_keys`). u_z ~ cfg.video_time (one per sample, on the future frames;
     context frames stay clean at u = 0) and u_r ~ cfg.reward_time, independently. The
     actions are a clean condition under `action_mask`; reward labels are zeroed where

@@ -1,7 +1,7 @@
 """The training sample schema: every field the loader emits and the models/losses consume.
 
 This is the one contract between `data_pipeline.loader` and `tau0_jax.train` /
-`tau0_jax.losses`. The masks follow the source rules of `data_pipeline.masks` (docs/data.md
+`tau0_jax.tasks.losses`. The masks follow the source rules of `tau0_jax.base.masks` (docs/data.md
 "Supervision masks per source"); the time geometry of latents/actions/rewards is
 `tau0_jax.configs.WindowGeometry`. A batch is a dict of arrays with a leading batch dim B.
 Masks are float32 weights in [0, 1] (a UMI action mask may carry a down-weight < 1); a loss
@@ -31,7 +31,7 @@ rest are the `H_v` future frames. A missing view is zeros with `view_mask = 0`.
 | sample_id        | [B, 2]            | int32   | (global batch index, position in the global batch): the sample's   |
 |                  |                   |         | place in the run's sample stream (see below)                       |
 
-`sample_id` keys each sample's training randomness (`tau0_jax.losses.sample_keys`: noise
+`sample_id` keys each sample's training randomness (`tau0_jax.tasks.losses.sample_keys`: noise
 and flow times are `fold_in(step key, sample_id)`), so the draws of a sample do not depend
 on how many processes assemble the batch or how micro-batches split it. Batch b of a run
 holds the mixture positions b·B_global … (b+1)·B_global − 1; sample_id is (b, position −

@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-from data_pipeline.fields import SOURCES
+from tau0_jax.base.fields import SOURCES
 
 __all__ = ["SOURCE_RULES", "SourceRule", "supervision_masks", "zero_unmasked"]
 

@@ -8,7 +8,7 @@ import argparse
 import importlib
 import sys
 
-from tau0_jax.errors import add_debug_flag, report_errors
+from tau0_jax.base.errors import add_debug_flag, report_errors
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {

@@ -36,13 +36,14 @@ import ml_dtypes
 import numpy as np
 import orbax.checkpoint as ocp
 
-from data_pipeline import canvas, schema
-from tau0_jax import params as P
+from tau0_jax.base import canvas, schema
 from tau0_jax.configs import ConfigError, VAEConfig, WanConfig, from_dict, to_dict
 from tau0_jax.convert import vae as vae_convert
 from tau0_jax.convert import wan as wan_convert
 from tau0_jax.convert.safetensors_io import SafetensorsDir, write_dir
-from tau0_jax.models import registry, reward_head
+from tau0_jax.models import params as P
+from tau0_jax.models import reward_head
+from tau0_jax.tasks import registry
 from tau0_jax.torch_models import layout
 from tau0_jax.train.checkpoint import restore_params
 
@@ -331,7 +332,7 @@ def load_checkpoint(path: str | Path, *, step: int | None = None, kind: str | No
 
 
 def action_schema() -> dict:
-    """The unified action/state vector of data_pipeline.schema, as JSON."""
+    """The unified action/state vector of tau0_jax.base.schema, as JSON."""
     return {
         "schema_version": schema.SCHEMA_VERSION,
         "action_dim": schema.ACTION_DIM,

@@ -94,7 +94,7 @@ def logical_to_spec(names: Sequence[str | None] | None, rules=LOGICAL_RULES, mes
     for name in names:
         target = table.get(name) if name is not None else None
         if name is not None and name not in table:
-            raise KeyError(f"logical axis {name!r} has no rule in tau0_jax.sharding.LOGICAL_RULES")
+            raise KeyError(f"logical axis {name!r} has no rule in tau0_jax.models.sharding.LOGICAL_RULES")
         axes = (target,) if isinstance(target, str) else tuple(target or ())
         if mesh is not None:
             axes = tuple(a for a in axes if mesh.shape[a] > 1)

@@ -22,7 +22,7 @@ import numpy as np
 from flax import linen as nn
 from jax.sharding import Mesh
 
-from tau0_jax import sharding
+from tau0_jax.models import sharding
 
 InitBoxed = Callable[[Any, jax.Array], Any]
 

@@ -72,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from data_pipeline.fields import SOURCES
+from tau0_jax.base.fields import SOURCES
 
 SCHEMA_VERSION = 1
 
