@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from data_pipeline.loader import Loader
+from tau0_jax.base.context import Context
 from tau0_jax.configs import MeshConfig, TTCConfig
 from tau0_jax.demo import report as report_lib
 from tau0_jax.demo.heldout import heldout_loader_config
@@ -28,6 +29,8 @@ from tau0_jax.inference import vam as vam_inference
 from tau0_jax.inference.checkpoints import load_model
 from tau0_jax.inference.score_input import ScoreInput, batch_context
 from tau0_jax.models import acvs, sharding
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
 REL_TOL = 1e-4  # export check: max |torch - jax| <= REL_TOL * max |jax|
 
@@ -77,13 +80,11 @@ def ttc(out: Path, sizes: Sizes) -> None:
         batch = inp.read(c, c + 1)
         cfg = TTCConfig(num_candidates=sizes.ttc_candidates, gamma=g)
         action, rec = ttc_lib.select_action(
-            vam_cfg,
-            vam_params,
+            VAM(vam_cfg, vam_params),
             batch_context(batch),
             jax.random.fold_in(jax.random.key(0), c),
             ttc=cfg,
-            acvs_cfg=acvs_cfg,
-            acvs_params=acvs_params,
+            acvs=ACVS(acvs_cfg, acvs_params),
         )
         mask, logged = batch["action_mask"][0], batch["candidates"][0, 0]  # candidate 0 is the logged chunk
         mse = lambda a: float(((np.asarray(a) - logged) ** 2 * mask).sum() / max(mask.sum(), 1))
@@ -181,31 +182,20 @@ def export_check(out: Path, sizes: Sizes) -> None:
     noise = rng.standard_normal(cands.shape).astype(np.float32)
     future_noise = rng.standard_normal(fut.shape).astype(np.float32)
     kw = {"num_steps": 5, "shift": 1.0}
-    ref = jax.jit(vam_inference.sample_actions, static_argnums=0, static_argnames=("num_steps", "shift"))(
-        vam_cfg,
-        vam_params,
-        b["context_latents"],
-        b["text"],
-        b["state"],
-        b["state_mask"],
-        noise,
-        future_noise,
-        view_mask=b["view_mask"],
-        action_mask=np.broadcast_to(b["action_mask"][:, None], noise.shape),
-        **kw,
+    ctx = batch_context(b)
+    ref = jax.jit(vam_inference.sample_actions, static_argnames=("num_steps", "shift"))(
+        VAM(vam_cfg, vam_params), ctx, noise, future_noise, **kw
     )
     model = from_pretrained(out / "torch" / "vam")
-    got = model.sample_actions(
+    torch_ctx = Context(
         to_torch(b["context_latents"]),
         t(b["text"]),
         t(b["state"]),
         t(b["state_mask"]),
-        t(noise),
-        to_torch(future_noise),
-        view_mask=t(b["view_mask"]),
-        action_mask=t(np.broadcast_to(b["action_mask"][:, None], noise.shape)),
-        **kw,
+        t(b["view_mask"]),
+        t(b["action_mask"]),
     )
+    got = model.sample_actions(torch_ctx, t(noise), to_torch(future_noise), **kw)
     result["vam_sample_actions"] = _rel_err(got.numpy(), ref)
 
     _, acvs_cfg, acvs_params = load_model(out / "acvs", mesh)

@@ -30,32 +30,31 @@ error in action space. The velocity error of a candidate at small u is ≈ ‖a 
 with "velocity" the smallest sampled time dominates the mean and the draw of that time
 dominates the ranking; "x0" removes the 1/u² (docs/inference.md, "RCS estimator").
 
-    Context(...)                                            the conditioning of one query batch
     rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
     rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
     time_weights(u, weighting) -> w [K]
-    time_errors_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask) -> e [B, N, K]
+    time_errors_from_cache(model, cache, ctx, candidates, u, eps) -> e [B, N, K]
     scores_from_cache(..., weights=None) -> −mean_k w_k·e_k [B, N]
-    rcs_scores(cfg, params, context, candidates, *, K, rng, weighting, ...) -> [B, N]    (jit-compiled)
+    rcs_scores(model, context, candidates, *, K, rng, weighting, ...) -> [B, N]    (jit-compiled)
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Literal, NamedTuple, get_args
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.models.vam import ActionKV
+from tau0_jax.models.vam import VAM, ActionKV
 from tau0_jax.tasks import flow
 
 __all__ = [
     "GRIDS",
     "WEIGHTINGS",
-    "Context",
     "TimeGrid",
     "Weighting",
     "future_noise",
@@ -72,26 +71,6 @@ TimeGrid = Literal["stratified", "midpoint", "iid"]
 GRIDS: tuple[TimeGrid, ...] = get_args(TimeGrid)
 Weighting = Literal["velocity", "x0"]
 WEIGHTINGS: tuple[Weighting, ...] = get_args(Weighting)
-
-
-class Context(NamedTuple):
-    """What VAM conditions on for B queries (a pytree; `None` fields are absent).
-
-    context_latents [B, n_context, H, V·W, C] clean latents (memory + current observation);
-    text [B, L, text_dim]; state, state_mask [B, S]; view_mask [B, V] or None;
-    action_mask [B, H_a, A] or None: 1 on the action dims this embodiment has.
-    """
-
-    context_latents: jax.Array
-    text: jax.Array
-    state: jax.Array
-    state_mask: jax.Array
-    view_mask: jax.Array | None = None
-    action_mask: jax.Array | None = None
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.context_latents.shape[0])
 
 
 # ----------------------------------------------------------------------------------------
@@ -185,17 +164,16 @@ def time_weights(u, weighting: str):
     raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
 
 
-def time_errors_from_cache(
-    cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None
-) -> jax.Array:
+def time_errors_from_cache(model: VAM, cache: ActionKV, ctx: Context, candidates, u, eps) -> jax.Array:
     """The velocity error e [B, N, K] of candidates [B, N, H_a, A] at each shared flow time,
     against a video cache (batch B): masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − ā⁽ⁱ⁾))².
 
-    u [K] and eps [K, H_a, A] are shared by every (context, candidate); action_mask
+    u [K] and eps [K, H_a, A] are shared by every (context, candidate); ctx.action_mask
     broadcastable to [B, H_a, A] (None: every dim counts). The N·K re-noised chunks go
     through the action branch as one batch of C = N·K evaluations per context.
     """
-    _check_candidates(cfg, candidates, cache.k.shape[1])
+    _check_candidates(model.cfg, candidates, cache.k.shape[1])
+    action_mask = ctx.action_mask
     b, n, h, a = candidates.shape
     K = u.shape[0]
     if tuple(eps.shape) != (K, h, a):
@@ -211,55 +189,36 @@ def time_errors_from_cache(
     ue = u[None, None, :, None, None]
     x = jnp.where(m > 0, (1 - ue) * a0 + ue * noise, 0.0)  # [B, N, K, H, A]: flow.noise per (n, k)
     u_flat = jnp.broadcast_to(u[None, None, :], (b, n, K)).reshape(b, n * K)
-    v = vam_inference.action_velocity_from_cache(
-        cfg, params, cache, x.reshape(b, n * K, h, a), u_flat, state, state_mask
-    ).reshape(b, n, K, h, a)
+    v = vam_inference.action_velocity_from_cache(model, cache, ctx, x.reshape(b, n * K, h, a), u_flat)
+    v = v.reshape(b, n, K, h, a)
     sq = jnp.square(v - flow.velocity_target(a0, noise)) * m  # [B, N, K, H, A]
     return jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
 
 
-def scores_from_cache(
-    cfg: VAMConfig, params, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None, weights=None
-) -> jax.Array:
+def scores_from_cache(model: VAM, cache: ActionKV, ctx: Context, candidates, u, eps, weights=None) -> jax.Array:
     """S_RCS [B, N] = −mean_k w_k·e_k of `time_errors_from_cache` (weights [K]: `time_weights`;
     None: the paper's plain mean)."""
-    err = time_errors_from_cache(cfg, params, cache, candidates, u, eps, state, state_mask, action_mask)
+    err = time_errors_from_cache(model, cache, ctx, candidates, u, eps)
     if weights is not None:
         err = err * jnp.asarray(weights, jnp.float32)
     return -jnp.mean(err, axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "K", "grid", "time_cfg", "weighting"))
-def _rcs_scores(cfg, params, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting):
+@functools.partial(jax.jit, static_argnames=("K", "grid", "time_cfg", "weighting"))
+def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting):
+    cfg = model.cfg
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else jnp.asarray(times, jnp.float32)
     eps = rcs_noise(cfg, r_eps, K)
     if cache is None:
         cache = vam_inference.build_cache(
-            cfg,
-            params,
-            context.context_latents,
-            context.text,
-            future_noise=future_noise(cfg, r_future, context.context_latents),
-            view_mask=context.view_mask,
+            model, context, future_noise=future_noise(cfg, r_future, context.context_latents)
         )
-    return scores_from_cache(
-        cfg,
-        params,
-        cache,
-        candidates,
-        u,
-        eps,
-        context.state,
-        context.state_mask,
-        context.action_mask,
-        weights=time_weights(u, weighting),
-    )
+    return scores_from_cache(model, cache, context, candidates, u, eps, weights=time_weights(u, weighting))
 
 
 def rcs_scores(
-    cfg: VAMConfig,
-    params,
+    model: VAM,
     context: Context,
     candidates,
     *,
@@ -288,7 +247,7 @@ def rcs_scores(
                 f"batch 1, got {context.batch_size}"
             )
         candidates = candidates[None]
-    _check_candidates(cfg, candidates, context.batch_size)
+    _check_candidates(model.cfg, candidates, context.batch_size)
     if times is not None and tuple(jnp.shape(times)) != (K,):
         raise ValueError(f"times must be [K={K}], got shape {tuple(jnp.shape(times))}")
     if grid not in GRIDS:
@@ -296,6 +255,6 @@ def rcs_scores(
     if weighting not in WEIGHTINGS:
         raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
     out = _rcs_scores(
-        cfg, params, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg, weighting=weighting
+        model, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg, weighting=weighting
     )
     return out[0] if squeeze else out

@@ -51,6 +51,8 @@ from tau0_jax.inference.score_output import (
 from tau0_jax.inference.score_shards import build_input_from_shards
 from tau0_jax.models import params as P
 from tau0_jax.models import sharding
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
 __all__ = [
     "FIELDS",
@@ -129,8 +131,7 @@ def _score_batch(vam_cfg, vam_params, acvs_cfg, acvs_params, batch: dict, mesh, 
     key = jax.random.key(spec.seed)
     with sharding.use_mesh(mesh):
         scores = rcs.rcs_scores(
-            vam_cfg,
-            vam_params,
+            VAM(vam_cfg, vam_params),
             ttc.vam_context(vam_cfg, context),
             candidates,
             K=spec.rcs_times,
@@ -141,8 +142,7 @@ def _score_batch(vam_cfg, vam_params, acvs_cfg, acvs_params, batch: dict, mesh, 
         values = None
         if acvs_cfg is not None:
             _, _, values = ttc.rollout_values(
-                acvs_cfg,
-                acvs_params,
+                ACVS(acvs_cfg, acvs_params),
                 context,
                 candidates,
                 jax.random.fold_in(key, 1),

@@ -40,7 +40,7 @@ from array_record.python.array_record_module import ArrayRecordReader, ArrayReco
 
 from data_pipeline.npz import NpzError, read_npz
 from data_pipeline.shards import decode_record, encode_record
-from tau0_jax.inference.rcs import Context
+from tau0_jax.base.context import Context
 
 __all__ = [
     "CONTEXT_FIELDS",
@@ -58,7 +58,7 @@ KINDS = ("logged", "sampled", "perturbed", "given")
 FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "candidate_kind")
 OPTIONAL_FIELDS = ("outcome",)  # [N] per context, in every context of a file or in none
 FLOAT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask", "candidates", "outcome")
-CONTEXT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")  # -> rcs.Context
+CONTEXT_FIELDS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")  # -> base.Context
 
 
 class ScoreInput:
@@ -234,5 +234,5 @@ def write_input(path: str | os.PathLike, batch: dict[str, np.ndarray], meta: lis
 
 
 def batch_context(batch: dict, put=jnp.asarray) -> Context:
-    """The rcs.Context of a batch dict (CONTEXT_FIELDS), each array passed through `put`."""
+    """The Context of a batch dict (CONTEXT_FIELDS), each array passed through `put`."""
     return Context(*(put(batch[k]) for k in CONTEXT_FIELDS))

@@ -17,6 +17,7 @@ from tau0_jax.base.schema import ACTION_DIM, STATE_DIM
 from tau0_jax.configs import VAMConfig
 from tau0_jax.inference import ttc
 from tau0_jax.inference.score_input import batch_context, write_input
+from tau0_jax.models.vam import VAM
 
 __all__ = ["action_source_weights", "build_input_from_shards"]
 
@@ -108,8 +109,7 @@ def build_input_from_shards(
         if num_sampled:
             one = {k: v[None] for k, v in row.items()}
             sampled, _ = ttc.propose(
-                vam_cfg,
-                vam_params,
+                VAM(vam_cfg, vam_params),
                 ttc.vam_context(vam_cfg, batch_context(one)),
                 jax.random.fold_in(key, i),
                 num_candidates=num_sampled,

@@ -19,9 +19,11 @@ One decision is one context (batch 1), as on the robot. Each stage is its own ji
 call, so the record can time them and the ACVS branch costs nothing when it is not taken.
 
     TTCConfig(...)
-    select_action(vam_cfg, vam_params, context, rng, *, ttc, acvs_cfg=None, acvs_params=None)
-        -> (action [H_a, A], TTCRecord)
-    rollout_values(acvs_cfg, acvs_params, context, candidates, rng, ...) -> (futures, rewards, J)
+    select_action(vam, context, rng, *, ttc, acvs=None) -> (action [H_a, A], TTCRecord)
+    rollout_values(acvs, context, candidates, rng, ...) -> (futures, rewards, J)
+
+`vam` and `acvs` are the models with their params (`tau0_jax.models.vam.VAM`,
+`tau0_jax.models.acvs.ACVS`); `context` is a `tau0_jax.base.Context`.
     gate_value(scores, gate) -> g
     calibrate_gamma(scores, quantile, gate="best") -> γ
 """
@@ -31,17 +33,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import ACVSConfig, GuidanceConfig, TTCConfig, VAMConfig
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.inference.rcs import Context
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
 __all__ = [
     "TTCConfig",
@@ -79,10 +82,9 @@ class TTCRecord:
 # ----------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_candidates", "num_steps", "shift", "guidance"))
+@functools.partial(jax.jit, static_argnames=("num_candidates", "num_steps", "shift", "guidance"))
 def propose(
-    cfg: VAMConfig,
-    params,
+    vam: VAM,
     context: Context,
     rng,
     *,
@@ -97,22 +99,11 @@ def propose(
     `guidance` (TTCConfig.guidance: CFG / ACG) guides the proposals; the returned cache is
     the plain conditional one, so RCS scores with the unguided field."""
     r_future, r_action = jax.random.split(rng)
-    b = context.batch_size
+    cfg, b = vam.cfg, context.batch_size
     noise = jax.random.normal(r_action, (b, num_candidates, cfg.action.horizon, cfg.action.action_dim))
+    future = rcs.future_noise(cfg, r_future, context.context_latents)
     return vam_inference.sample_proposals(
-        cfg,
-        params,
-        context.context_latents,
-        context.text,
-        context.state,
-        context.state_mask,
-        noise,
-        rcs.future_noise(cfg, r_future, context.context_latents),
-        num_steps=num_steps,
-        shift=shift,
-        view_mask=context.view_mask,
-        action_mask=None if context.action_mask is None else context.action_mask[:, None],
-        guidance=guidance,
+        vam, context, noise, future, num_steps=num_steps, shift=shift, guidance=guidance
     )
 
 
@@ -151,16 +142,15 @@ def acvs_context(vam_cfg: VAMConfig, acvs_cfg: ACVSConfig, context: Context) -> 
     return context.context_latents[:, n - acvs_cfg.n_context :]
 
 
-@functools.partial(jax.jit, static_argnames=("vam_cfg", "acvs_cfg", "num_steps"))
-def rollout_values(
-    acvs_cfg: ACVSConfig, acvs_params, context: Context, candidates, rng, *, vam_cfg: VAMConfig, num_steps: int = 10
-):
+@functools.partial(jax.jit, static_argnames=("vam_cfg", "num_steps"))
+def rollout_values(acvs: ACVS, context: Context, candidates, rng, *, vam_cfg: VAMConfig, num_steps: int = 10):
     """ACVS rollouts of every candidate: (futures [B, N, H_v, H, W, C], rewards [B, N, H_a],
     J [B, N] = max over the horizon of the predicted reward, paper §6.2).
 
     Per context the N candidates are one `tau0_jax.inference.acvs.rollout` batch (shared
     starting noise); contexts are vmapped with the same rng, so a candidate's value does not
     depend on which batch it was scored in. Schedule shift: ACVSConfig.sampling_shift."""
+    acvs_cfg = acvs.cfg
     ctx = acvs_context(vam_cfg, acvs_cfg, context)
     mask = (
         jnp.ones_like(candidates)
@@ -170,32 +160,21 @@ def rollout_values(
 
     def one(latents, text, cands, cand_mask, view_mask):
         return acvs_inference.rollout(
-            acvs_cfg, acvs_params, latents, text, cands, cand_mask, steps=num_steps, rng=rng, view_mask=view_mask
+            acvs_cfg, acvs.params, latents, text, cands, cand_mask, steps=num_steps, rng=rng, view_mask=view_mask
         )
 
     futures, rewards = jax.vmap(one)(ctx, context.text, candidates, mask, context.view_mask)
     return futures, rewards, acvs_inference.rollout_value(rewards)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift"))
-def rectify(cfg: VAMConfig, params, context: Context, future_latents, rng, *, num_steps: int = 10, shift: float = 1.0):
+@functools.partial(jax.jit, static_argnames=("num_steps", "shift"))
+def rectify(vam: VAM, context: Context, future_latents, rng, *, num_steps: int = 10, shift: float = 1.0):
     """LAR (Alg. 2): the refined chunk [B, H_a, A] from a VAM query whose future frames are the
     given clean latents future_latents [B, H_v, H, W, C] (u_z = 0)."""
+    cfg = vam.cfg
     noise = jax.random.normal(rng, (context.batch_size, 1, cfg.action.horizon, cfg.action.action_dim))
-    mask = None if context.action_mask is None else context.action_mask[:, None]
     out = vam_inference.sample_actions_future_conditioned(
-        cfg,
-        params,
-        context.context_latents,
-        future_latents,
-        context.text,
-        context.state,
-        context.state_mask,
-        noise,
-        num_steps=num_steps,
-        shift=shift,
-        view_mask=context.view_mask,
-        action_mask=mask,
+        vam, context, noise, future_latents, num_steps=num_steps, shift=shift
     )
     return out[:, 0]
 
@@ -213,25 +192,19 @@ def _timed(timings: dict, name: str, fn, *args, **kwargs):
 
 
 def select_action(
-    vam_cfg: VAMConfig,
-    vam_params,
-    context: Context,
-    rng: jax.Array,
-    *,
-    ttc: TTCConfig,
-    acvs_cfg: ACVSConfig | None = None,
-    acvs_params: Any = None,
+    vam: VAM, context: Context, rng: jax.Array, *, ttc: TTCConfig, acvs: ACVS | None = None
 ) -> tuple[np.ndarray, TTCRecord]:
     """One TTC decision (Alg. 1) for a context of batch 1. Returns (action [H_a, A], record).
 
-    The ACVS + LAR branch runs exactly when max RCS < ttc.gamma; it needs acvs_cfg/acvs_params
-    (a ValueError names the missing piece only if the branch is actually needed)."""
+    The ACVS + LAR branch runs exactly when the gate value < ttc.gamma; it needs `acvs` (a
+    ValueError says so only if the branch is actually needed)."""
     if context.batch_size != 1:
         raise ValueError(
             f"select_action decides for one context; got a batch of {context.batch_size} "
             "(use rcs.rcs_scores / inference.score for batches)"
         )
     r_propose, r_rcs, r_acvs, r_lar = jax.random.split(rng, 4)
+    vam_cfg = vam.cfg
     full_context, context = context, vam_context(vam_cfg, context)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -239,8 +212,7 @@ def select_action(
         timings,
         "propose",
         propose,
-        vam_cfg,
-        vam_params,
+        vam,
         context,
         r_propose,
         num_candidates=ttc.num_candidates,
@@ -252,8 +224,7 @@ def select_action(
         timings,
         "rcs",
         rcs.rcs_scores,
-        vam_cfg,
-        vam_params,
+        vam,
         context,
         candidates,
         K=ttc.rcs_times,
@@ -277,16 +248,13 @@ def select_action(
     if gate >= float(ttc.gamma):
         timings["total"] = time.perf_counter() - t0
         return record.candidates[best], record
-    if acvs_cfg is None or acvs_params is None:
-        raise ValueError(
-            f"gate value {gate:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs acvs_cfg and acvs_params"
-        )
+    if acvs is None:
+        raise ValueError(f"gate value {gate:.4g} < gamma {ttc.gamma:.4g}: the ACVS + LAR branch needs an ACVS (acvs=)")
     futures, rewards, values = _timed(
         timings,
         "acvs",
         rollout_values,
-        acvs_cfg,
-        acvs_params,
+        acvs,
         full_context,
         candidates,
         r_acvs,
@@ -305,8 +273,7 @@ def select_action(
         timings,
         "lar",
         rectify,
-        vam_cfg,
-        vam_params,
+        vam,
         context,
         futures[:, j],
         r_lar,

@@ -1,7 +1,7 @@
 """VAM sampling: action-only (cached video K/V), rollout-enabled, future-conditioned.
 
-Flow convention of `tau0_jax.tasks.flow`: integrate from u = 1 (noise) to u = 0 (data) with Euler
-steps on the grid `flow.sampling_schedule(num_steps, shift)`.
+Flow convention of `tau0_jax.tasks.flow`: integrate from u = 1 (noise) to u = 0 (data) with
+Euler steps on the grid `flow.sampling_schedule(num_steps, shift)`.
 
 (a) Action-only deployment (paper §4.3, appendix "Cross-Attention KV Cache"):
     one video pass over [clean context, pure-noise future] at u_z = [0 … 0, 1 … 1]; every
@@ -19,17 +19,28 @@ The text side (embedding MLP + every block's text K/V) is computed once per quer
 action self-attention runs with fused QKV weights (built once per query; the stored params
 stay unfused). Every function is pure and jit-able; `num_steps` must be static.
 
-    build_cache(cfg, params, context_latents, text, *, future_noise=None, future_latents=None,
-                view_mask=None) -> ActionKV
-    build_guided_cache(..., guidance=) -> GuidedCache  (text CFG: conditional + zero-length text)
-    action_velocity_from_cache(cfg, params, cache, actions_noisy, u_a, state, state_mask) -> v̂_a
-    sample_from_cache(cfg, params, cache, action_noise, state, state_mask, *, num_steps, shift,
-                      action_mask, guidance=None) -> actions   (guidance: CFG / ACG per step)
-    sample_actions(...)                    (a)
-    sample_proposals(...)                  (a), also returning the (plain) cache for RCS
+The model travels as one `tau0_jax.models.vam.VAM` (config + params) and the conditioning
+as one `tau0_jax.base.Context` (context latents, text, state and its mask, view mask, action
+mask [B, H_a, A]: the dims this embodiment lacks stay 0, as in training). The five samplers
+share one signature:
+
+    sampler(model, ctx, action_noise, future, *, num_steps=10, shift=1.0, guidance=None)
+
+    sample_actions(...)                    (a) -> actions [B, N, H_a, A]
+    sample_proposals(...)                  (a) -> (actions, the plain cache RCS scores with)
     sample_actions_uncached(...)           (a) without the cache: the reference / baseline
-    sample_rollout(...)                    (b) -> (future latents, actions)
-    sample_actions_future_conditioned(...) (c)
+    sample_rollout(...)                    (b) -> (future latents, actions [B, H_a, A])
+    sample_actions_future_conditioned(...) (c) `future` is the clean future condition
+
+with action_noise [B, N, H_a, A] ([B, H_a, A] for the rollout), `future` [B, H_v, H, W, C]
+(pure noise, or the clean future of (c)) and `guidance` CFG / ACG of every step
+(`tau0_jax.inference.guidance`; (c) and the uncached reference take only a plain one). The
+pieces they are made of:
+
+    build_cache(model, ctx, *, future_noise=None, future_latents=None) -> ActionKV
+    build_guided_cache(model, ctx, future_noise, guidance) -> GuidedCache   (text CFG: + zero-length text)
+    action_velocity_from_cache(model, cache, ctx, actions_noisy, u_a) -> v̂_a
+    sample_from_cache(model, cache, ctx, action_noise, *, num_steps, shift, guidance=None) -> actions
 """
 
 from __future__ import annotations
@@ -39,15 +50,18 @@ from typing import cast
 import jax
 import jax.numpy as jnp
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import GuidanceConfig, VAMConfig
 from tau0_jax.inference import guidance as guidance_lib
-from tau0_jax.inference.guidance import GuidedCache
+from tau0_jax.inference.guidance import GuidanceError, GuidedCache
 from tau0_jax.models import action_dit
 from tau0_jax.models import vam as vam_model
-from tau0_jax.models.vam import ActionKV
+from tau0_jax.models.vam import VAM, ActionKV
 from tau0_jax.tasks import flow
 
 __all__ = [
+    "VAM",
+    "Context",
     "GuidedCache",
     "action_velocity_from_cache",
     "build_cache",
@@ -85,40 +99,61 @@ def _joint_latents(cfg: VAMConfig, context_latents, future, u_future):
     return latents, u_z
 
 
+def _action_mask(ctx: Context, actions):
+    """ctx.action_mask [B, H_a, A] laid out like `actions` ([B, N, H_a, A] or [B, H_a, A])."""
+    m = ctx.action_mask
+    return None if m is None or m.ndim == actions.ndim else jnp.expand_dims(m, 1)
+
+
 def _mask_actions(x, action_mask):
     return x if action_mask is None else jnp.where(action_mask > 0, x, 0.0).astype(x.dtype)
 
 
-def build_cache(
-    cfg: VAMConfig, params, context_latents, text, *, future_noise=None, future_latents=None, view_mask=None
-) -> ActionKV:
+def _integrate(velocity, action_noise, ctx: Context, num_steps: int, shift: float):
+    """Euler from masked noise along `flow.sampling_schedule`; the lacking dims stay 0 throughout."""
+    mask = _action_mask(ctx, action_noise)
+    out = flow.euler_sample(
+        lambda a, u: velocity(_mask_actions(a, mask), u),
+        _mask_actions(action_noise, mask),
+        flow.sampling_schedule(num_steps, shift),
+    )
+    return _mask_actions(out, mask)
+
+
+def _refuse_guidance(guidance: GuidanceConfig | None, sampler: str) -> None:
+    if guidance is not None and not guidance.is_plain:
+        raise GuidanceError(f"{sampler} takes no guidance (got {guidance_lib.describe(guidance)})")
+
+
+def build_cache(model: VAM, ctx: Context, *, future_noise=None, future_latents=None) -> ActionKV:
     """One video pass -> the action branch's per-block cross-attention K/V for the query.
 
-    context_latents [B, n_context, H, W, C] clean; exactly one of
+    Exactly one of
       future_noise   [B, H_v, H, W, C]: pure-noise future at u_z = 1 (action-only, mode a),
       future_latents [B, H_v, H, W, C]: a clean future condition at u_z = 0 (LAR, mode c).
-    text [B, L, text_dim]; view_mask [B, V] optional. Returns ActionKV (k, v [L, B, N, D_a],
-    key_bias [B, N] or None).
+    Returns ActionKV (k, v [L, B, N, D_a], key_bias [B, N] or None).
     """
     if (future_noise is None) == (future_latents is None):
         raise ValueError(
             "build_cache needs exactly one of future_noise (action-only) or future_latents (future-conditioned)"
         )
     future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
-    _check_context(cfg, context_latents, future, "future_noise" if future_latents is None else "future_latents")
-    latents, u_z = _joint_latents(cfg, context_latents, future, u_future)
-    _, cache = vam_model.video_pass(cfg, params, latents, u_z, text, view_mask=view_mask)
+    cfg = model.cfg
+    _check_context(cfg, ctx.context_latents, future, "future_noise" if future_latents is None else "future_latents")
+    latents, u_z = _joint_latents(cfg, ctx.context_latents, future, u_future)
+    _, cache = vam_model.video_pass(cfg, model.params, latents, u_z, ctx.text, view_mask=ctx.view_mask)
     return cache
 
 
-def build_guided_cache(
-    cfg: VAMConfig, params, context_latents, text, *, future_noise, view_mask=None, guidance: GuidanceConfig | None
-) -> GuidedCache:
+def build_guided_cache(model: VAM, ctx: Context, future_noise, guidance: GuidanceConfig | None) -> GuidedCache:
     """`build_cache` (action-only) for guided sampling: text CFG runs the conditional and the
     zero-length-text video passes as one batched call (batch 2B); otherwise the plain cache."""
-    guidance_lib.check(cfg, guidance)
-    ctx, txt, fut, vm, doubled = guidance_lib.guided_context(guidance, context_latents, text, future_noise, view_mask)
-    return GuidedCache(build_cache(cfg, params, ctx, txt, future_noise=fut, view_mask=vm), doubled)
+    guidance_lib.check(model.cfg, guidance)
+    latents, text, future, view_mask, doubled = guidance_lib.guided_context(
+        guidance, ctx.context_latents, ctx.text, future_noise, ctx.view_mask
+    )
+    doubled_ctx = ctx._replace(context_latents=latents, text=text, view_mask=view_mask)
+    return GuidedCache(build_cache(model, doubled_ctx, future_noise=future), doubled)
 
 
 def _as_guided(cache: ActionKV | GuidedCache) -> GuidedCache:
@@ -148,41 +183,34 @@ def _velocity(
     )
 
 
-def action_velocity_from_cache(
-    cfg: VAMConfig, params, cache: ActionKV, actions_noisy, u_a, state, state_mask
-) -> jax.Array:
+def action_velocity_from_cache(model: VAM, cache: ActionKV, ctx: Context, actions_noisy, u_a) -> jax.Array:
     """The action vector field v̂_a for many (candidate, time, noise) evaluations against one
     cached video pass (what RCS scores, paper §6.1).
 
     cache: from `build_cache` (batch B); actions_noisy [B, C, H_a, A] (C evaluations per
     query, e.g. N candidates × K re-noisings flattened); u_a [B, C], [B, 1] or a scalar;
-    state, state_mask [B, S]. Returns v̂_a [B, C, H_a, A] (fp32). The C evaluations share
-    the cache's K/V (no copy per evaluation).
+    the state and its mask come from ctx. Returns v̂_a [B, C, H_a, A] (fp32). The C
+    evaluations share the cache's K/V (no copy per evaluation).
     """
-    return _velocity(cfg, action_dit.fuse_qkv(params["action"]), cache, actions_noisy, u_a, state, state_mask)
+    fused = action_dit.fuse_qkv(model.params["action"])
+    return _velocity(model.cfg, fused, cache, actions_noisy, u_a, ctx.state, ctx.state_mask)
 
 
 def sample_from_cache(
-    cfg: VAMConfig,
-    params,
+    model: VAM,
     cache: ActionKV | GuidedCache,
+    ctx: Context,
     action_noise,
-    state,
-    state_mask,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    action_mask=None,
     guidance: GuidanceConfig | None = None,
 ):
-    """Euler-sample action chunks from pure noise against a fixed video cache.
-
-    action_noise [B, N, H_a, A] (N candidates per query); action_mask broadcastable to it
-    (dims the embodiment lacks stay 0, as in training); returns actions [B, N, H_a, A].
-    `guidance` (CFG / ACG, `tau0_jax.inference.guidance`) guides every step's field; text
-    CFG needs the cache of `build_guided_cache`. A plain guidance is the unguided path.
-    """
-    fused = action_dit.fuse_qkv(params["action"])  # once per query, outside the step loop
+    """Euler-sample action chunks [B, N, H_a, A] from pure noise action_noise [B, N, H_a, A]
+    against a fixed video cache. `guidance` (CFG / ACG) guides every step's field; text CFG
+    needs the cache of `build_guided_cache`. A plain guidance is the unguided path."""
+    cfg = model.cfg
+    fused = action_dit.fuse_qkv(model.params["action"])  # once per query, outside the step loop
     guided = _as_guided(cache)
 
     def velocity(a, u):  # a plain guidance is one unguided evaluation (guidance.guided_inputs)
@@ -191,213 +219,145 @@ def sample_from_cache(
             cfg,
             guidance,
             guided,
-            _mask_actions(a, action_mask),
-            state,
-            state_mask,
+            a,
+            ctx.state,
+            ctx.state_mask,
         )
 
-    out = flow.euler_sample(
-        velocity, _mask_actions(action_noise, action_mask), flow.sampling_schedule(num_steps, shift)
-    )
-    return _mask_actions(out, action_mask)
+    return _integrate(velocity, action_noise, ctx, num_steps, shift)
 
 
 def sample_proposals(
-    cfg: VAMConfig,
-    params,
-    context_latents,
-    text,
-    state,
-    state_mask,
+    model: VAM,
+    ctx: Context,
     action_noise,
-    future_noise,
+    future,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    view_mask=None,
-    action_mask=None,
     guidance: GuidanceConfig | None = None,
 ) -> tuple[jax.Array, ActionKV]:
     """(a) keeping the cache: (actions [B, N, H_a, A], the plain conditional cache they were
-    sampled against, what RCS scores with). `guidance`: CFG / ACG of every step (text CFG
-    batches a second video pass in; the cache returned is still the conditional one)."""
-    cache = build_guided_cache(
-        cfg, params, context_latents, text, future_noise=future_noise, view_mask=view_mask, guidance=guidance
-    )
-    actions = sample_from_cache(
-        cfg,
-        params,
-        cache,
-        action_noise,
-        state,
-        state_mask,
-        num_steps=num_steps,
-        shift=shift,
-        action_mask=action_mask,
-        guidance=guidance,
-    )
+    sampled against, what RCS scores with). With text CFG a second video pass is batched in;
+    the cache returned is still the conditional one."""
+    cache = build_guided_cache(model, ctx, future, guidance)
+    actions = sample_from_cache(model, cache, ctx, action_noise, num_steps=num_steps, shift=shift, guidance=guidance)
     return actions, guidance_lib.plain_cache(cache)
 
 
 def sample_actions(
-    cfg: VAMConfig,
-    params,
-    context_latents,
-    text,
-    state,
-    state_mask,
+    model: VAM,
+    ctx: Context,
     action_noise,
-    future_noise,
+    future,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    view_mask=None,
-    action_mask=None,
     guidance: GuidanceConfig | None = None,
 ):
     """(a) Action-only: one video pass (clean context + pure-noise future), then `num_steps`
-    action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A].
-    `guidance`: CFG / ACG of every step (text CFG batches a second video pass in)."""
-    return sample_proposals(
-        cfg,
-        params,
-        context_latents,
-        text,
-        state,
-        state_mask,
-        action_noise,
-        future_noise,
-        num_steps=num_steps,
-        shift=shift,
-        view_mask=view_mask,
-        action_mask=action_mask,
-        guidance=guidance,
-    )[0]
+    action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A]."""
+    return sample_proposals(model, ctx, action_noise, future, num_steps=num_steps, shift=shift, guidance=guidance)[0]
 
 
 def sample_actions_future_conditioned(
-    cfg: VAMConfig,
-    params,
-    context_latents,
-    future_latents,
-    text,
-    state,
-    state_mask,
+    model: VAM,
+    ctx: Context,
     action_noise,
+    future,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    view_mask=None,
-    action_mask=None,
+    guidance: GuidanceConfig | None = None,
 ):
-    """(c) Future-conditioned (LAR re-query): future_latents [B, H_v, H, W, C] enter clean
-    (u_z = 0, the regime VAM is trained on); returns refined actions [B, N, H_a, A]."""
-    cache = build_cache(cfg, params, context_latents, text, future_latents=future_latents, view_mask=view_mask)
-    return sample_from_cache(
-        cfg, params, cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
-    )
+    """(c) Future-conditioned (LAR re-query): the clean future [B, H_v, H, W, C] enters at
+    u_z = 0 (the regime VAM is trained on); returns refined actions [B, N, H_a, A]."""
+    _refuse_guidance(guidance, "sample_actions_future_conditioned")
+    cache = build_cache(model, ctx, future_latents=future)
+    return sample_from_cache(model, cache, ctx, action_noise, num_steps=num_steps, shift=shift)
 
 
 def sample_actions_uncached(
-    cfg: VAMConfig,
-    params,
-    context_latents,
-    text,
-    state,
-    state_mask,
+    model: VAM,
+    ctx: Context,
     action_noise,
-    future_noise,
+    future,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    view_mask=None,
-    action_mask=None,
+    guidance: GuidanceConfig | None = None,
 ):
     """(a) without the cache: the full joint model (`vam.forward_candidates`) at every step,
-    future held at pure noise. Same result as `sample_actions`; the benchmark's baseline.
+    the future held at pure noise. Same result as `sample_actions`; the benchmark's baseline.
     The text K/V are still computed once."""
-    _check_context(cfg, context_latents, future_noise, "future_noise")
-    latents, u_z = _joint_latents(cfg, context_latents, future_noise, 1.0)
-    text_kv = vam_model.text_cache(cfg, params, text)
+    _refuse_guidance(guidance, "sample_actions_uncached")
+    cfg, params = model.cfg, model.params
+    _check_context(cfg, ctx.context_latents, future, "future_noise")
+    latents, u_z = _joint_latents(cfg, ctx.context_latents, future, 1.0)
+    text_kv = vam_model.text_cache(cfg, params, ctx.text)
     b, n = action_noise.shape[:2]
 
     def velocity(a, u):
+        u_a = jnp.full((b, n), u, jnp.float32)
         _, v_a = vam_model.forward_candidates(
             cfg,
             params,
             latents,
             u_z,
-            text,
-            _mask_actions(a, action_mask),
-            jnp.full((b, n), u, jnp.float32),
-            state,
-            state_mask,
-            view_mask=view_mask,
+            ctx.text,
+            a,
+            u_a,
+            ctx.state,
+            ctx.state_mask,
+            view_mask=ctx.view_mask,
             text_kv=text_kv,
         )
         return v_a
 
-    out = flow.euler_sample(
-        velocity, _mask_actions(action_noise, action_mask), flow.sampling_schedule(num_steps, shift)
-    )
-    return _mask_actions(out, action_mask)
+    return _integrate(velocity, action_noise, ctx, num_steps, shift)
 
 
 def sample_rollout(
-    cfg: VAMConfig,
-    params,
-    context_latents,
-    text,
-    state,
-    state_mask,
+    model: VAM,
+    ctx: Context,
     action_noise,
-    future_noise,
+    future,
     *,
     num_steps: int = 10,
     shift: float = 1.0,
-    view_mask=None,
-    action_mask=None,
     guidance: GuidanceConfig | None = None,
 ):
     """(b) Rollout-enabled: future latents and actions denoised jointly, u_z = u_a = u on the
     shared grid, context frames clean at u = 0 and rewritten clean every step.
 
-    action_noise [B, H_a, A], future_noise [B, H_v, H, W, C] -> (future [B, H_v, H, W, C],
+    action_noise [B, H_a, A], future (noise) [B, H_v, H, W, C] -> (future [B, H_v, H, W, C],
     actions [B, H_a, A]). Decode the future with the Wan VAE to see it. `guidance`: CFG / ACG
     of every step (`guidance.rollout_inputs`: text CFG doubles the batch and guides the
     video too; state CFG and ACG add a second action candidate to the one video pass).
     """
-    _check_context(cfg, context_latents, future_noise, "future_noise")
+    cfg, params = model.cfg, model.params
+    _check_context(cfg, ctx.context_latents, future, "future_noise")
     guidance_lib.check(cfg, guidance)
     nc = cfg.n_context
-    text_kv = vam_model.text_cache(cfg, params, guidance_lib.guided_text(guidance, text))  # once per query
+    text_kv = vam_model.text_cache(cfg, params, guidance_lib.guided_text(guidance, ctx.text))  # once per query
+    mask = _action_mask(ctx, action_noise)
 
     def velocity(x, u):
-        future, a = x
-        latents, u_z = _joint_latents(cfg, context_latents, future, u)
+        future_u, a = x
+        latents, u_z = _joint_latents(cfg, ctx.context_latents, future_u, u)
         latents, u_z, text_b, a_b, s_b, m_b, vm_b, identity, combine = guidance_lib.rollout_inputs(
-            cfg, guidance, latents, u_z, text, _mask_actions(a, action_mask), state, state_mask, view_mask
+            cfg, guidance, latents, u_z, ctx.text, _mask_actions(a, mask), ctx.state, ctx.state_mask, ctx.view_mask
         )
+        u_a = jnp.full(a_b.shape[:2], u, jnp.float32)
         v_z, v_a = vam_model.forward_candidates(
-            cfg,
-            params,
-            latents,
-            u_z,
-            text_b,
-            a_b,
-            jnp.full(a_b.shape[:2], u, jnp.float32),
-            s_b,
-            m_b,
-            view_mask=vm_b,
-            text_kv=text_kv,
-            identity=identity,
+            cfg, params, latents, u_z, text_b, a_b, u_a, s_b, m_b, view_mask=vm_b, text_kv=text_kv, identity=identity
         )
         v_z, v_a = combine(v_z, v_a)
         return v_z[:, nc:], v_a
 
-    x0 = (vam_model.mask_missing_views(future_noise, view_mask), _mask_actions(action_noise, action_mask))
-    future, actions = flow.euler_sample(velocity, x0, flow.sampling_schedule(num_steps, shift))
-    return vam_model.mask_missing_views(future, view_mask), _mask_actions(actions, action_mask)
+    x0 = (vam_model.mask_missing_views(future, ctx.view_mask), _mask_actions(action_noise, mask))
+    future_0, actions = flow.euler_sample(velocity, x0, flow.sampling_schedule(num_steps, shift))
+    return vam_model.mask_missing_views(future_0, ctx.view_mask), _mask_actions(actions, mask)
 
 
 def query_flops(

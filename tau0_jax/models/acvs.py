@@ -31,9 +31,12 @@ psi_6d_0, psi_6d_2}, "reward_head": a small Wan tree (see reward_head.py)}.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
+from flax import struct
 
 from tau0_jax.configs import ACVSConfig, ConfigError
 from tau0_jax.models import params as P
@@ -42,6 +45,7 @@ from tau0_jax.models.layers import Dense, apply_params, dtype_of
 from tau0_jax.models.vam import mask_missing_views
 
 __all__ = [
+    "ACVS",
     "action_blocks",
     "action_embedding",
     "backbone",
@@ -53,6 +57,15 @@ __all__ = [
     "init_boxed",
     "init_params",
 ]
+
+
+@struct.dataclass
+class ACVS:
+    """An ACVS's config and params, travelling together (a pytree: params are the leaves, the
+    config is static), as `tau0_jax.models.vam.VAM` does for VAM."""
+
+    cfg: ACVSConfig = struct.field(pytree_node=False)
+    params: Any = None
 
 
 class ActionConditioning(nn.Module):

@@ -21,10 +21,11 @@ Params: {"video": exactly wan.init_params(cfg.video) (Wan weights drop in),
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from tau0_jax.configs import VAMConfig
 from tau0_jax.models import action_dit, canvas, wan
@@ -32,6 +33,7 @@ from tau0_jax.models import params as P
 from tau0_jax.models.action_dit import ActionInputError
 
 __all__ = [
+    "VAM",
     "ActionInputError",
     "ActionKV",
     "TextKV",
@@ -47,6 +49,16 @@ __all__ = [
     "text_cache",
     "video_pass",
 ]
+
+
+@struct.dataclass
+class VAM:
+    """A VAM's config and params, which always travel together: a pytree whose leaves are the
+    params and whose static part is the config, so a jitted function of a `VAM` compiles once
+    per config."""
+
+    cfg: VAMConfig = struct.field(pytree_node=False)
+    params: Any = None
 
 
 class TextKV(NamedTuple):

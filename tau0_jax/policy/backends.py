@@ -21,67 +21,50 @@ reuses the programs for every later one; `compiled_programs()` counts them.
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import numpy as np
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import ACVSConfig, GuidanceConfig, VAMConfig
 from tau0_jax.inference import guidance as guidance_lib
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
-from tau0_jax.inference.rcs import Context
 from tau0_jax.models import sharding
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
-__all__ = ["Inputs", "JaxBackend", "TorchBackend"]
-
-
-class Inputs(NamedTuple):
-    """One decision's model inputs (NumPy, no batch dim)."""
-
-    context_latents: np.ndarray  # [n, h, V·w, z]: memory + current, n = the longest context a model needs
-    text: np.ndarray  # [L, D] padded
-    state: np.ndarray  # [37] normalised
-    state_mask: np.ndarray  # [37]
-    view_mask: np.ndarray  # [V]
-    action_mask: np.ndarray  # [H_a, 37]
+__all__ = ["JaxBackend", "TorchBackend", "decision_context"]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "shift", "guidance"))
+def decision_context(
+    context_latents: np.ndarray,
+    text: np.ndarray,
+    state: np.ndarray,
+    state_mask: np.ndarray,
+    view_mask: np.ndarray,
+    action_mask: np.ndarray,
+) -> Context:
+    """One decision's `Context` (NumPy, no batch dim): context_latents [n, h, V·w, z] (memory +
+    current, n = the longest context a model needs), text [L, D] padded, state and state_mask
+    [37] (normalised), view_mask [V], action_mask [H_a, 37]."""
+    return Context(context_latents, text, state, state_mask, view_mask, action_mask)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "shift", "guidance"))
 def _propose(
-    cfg: VAMConfig,
-    params,
-    ctx: Context,
-    action_noise,
-    future_noise,
-    *,
-    num_steps: int,
-    shift: float,
-    guidance: GuidanceConfig | None = None,
+    vam: VAM, ctx: Context, action_noise, future_noise, *, num_steps: int, shift: float, guidance: GuidanceConfig | None
 ):
     """Candidates (guided by `guidance`) and the plain conditional cache RCS scores against."""
     return vam_inference.sample_proposals(
-        cfg,
-        params,
-        ctx.context_latents,
-        ctx.text,
-        ctx.state,
-        ctx.state_mask,
-        action_noise,
-        future_noise,
-        num_steps=num_steps,
-        shift=shift,
-        view_mask=ctx.view_mask,
-        action_mask=None if ctx.action_mask is None else ctx.action_mask[:, None],
-        guidance=guidance,
+        vam, ctx, action_noise, future_noise, num_steps=num_steps, shift=shift, guidance=guidance
     )
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def _score(cfg: VAMConfig, params, cache, ctx: Context, candidates, u, eps, weights):
-    return rcs.scores_from_cache(
-        cfg, params, cache, candidates, u, eps, ctx.state, ctx.state_mask, ctx.action_mask, weights=weights
-    )
+@jax.jit
+def _score(vam: VAM, cache, ctx: Context, candidates, u, eps, weights):
+    return rcs.scores_from_cache(vam, cache, ctx, candidates, u, eps, weights=weights)
 
 
 class JaxBackend:
@@ -104,15 +87,16 @@ class JaxBackend:
     ):
         guidance_lib.check(vam_cfg, guidance)
         self.guidance = None if guidance is None or guidance.is_plain else guidance
-        self.cfg, self.params, self.mesh = vam_cfg, vam_params, mesh
-        self.acvs_cfg, self.acvs_params = acvs_cfg, acvs_params
+        self.cfg, self.mesh = vam_cfg, mesh
+        self.vam = VAM(vam_cfg, vam_params)
+        self.acvs = None if acvs_cfg is None else ACVS(acvs_cfg, acvs_params)
         self.num_steps, self.shift, self.acvs_num_steps = num_steps, shift, acvs_num_steps
         self._rep = sharding.replicated(mesh)
 
     def _put(self, x) -> jax.Array:
         return jax.device_put(np.asarray(x, np.float32), self._rep)
 
-    def _context(self, inp: Inputs, frames: int) -> Context:
+    def _context(self, inp: Context, frames: int) -> Context:
         return Context(
             context_latents=self._put(inp.context_latents[-frames:][None]),
             text=self._put(inp.text[None]),
@@ -122,12 +106,11 @@ class JaxBackend:
             action_mask=self._put(inp.action_mask[None]),
         )
 
-    def propose(self, inp: Inputs, action_noise: np.ndarray, future_noise: np.ndarray):
+    def propose(self, inp: Context, action_noise: np.ndarray, future_noise: np.ndarray):
         ctx = self._context(inp, self.cfg.n_context)
         with sharding.use_mesh(self.mesh):
             candidates, cache = _propose(
-                self.cfg,
-                self.params,
+                self.vam,
                 ctx,
                 self._put(action_noise[None]),
                 self._put(future_noise[None]),
@@ -138,22 +121,21 @@ class JaxBackend:
         return np.asarray(candidates[0]), (cache, ctx)
 
     def score(
-        self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+        self, handle, inp: Context, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
     ) -> np.ndarray:
         cache, ctx = handle
         put = self._put
         with sharding.use_mesh(self.mesh):
-            s = _score(self.cfg, self.params, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights))
+            s = _score(self.vam, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights))
         return np.asarray(s[0], np.float64)
 
-    def rollouts(self, inp: Inputs, candidates: np.ndarray, seed: int):
+    def rollouts(self, inp: Context, candidates: np.ndarray, seed: int):
         """(futures [N, H_v, h, V·w, z], rewards [N, H_a], J [N]) of ACVS on the candidates."""
-        assert self.acvs_cfg is not None
+        assert self.acvs is not None
         ctx = self._context(inp, inp.context_latents.shape[0])
         with sharding.use_mesh(self.mesh):
             futures, rewards, values = ttc.rollout_values(
-                self.acvs_cfg,
-                self.acvs_params,
+                self.acvs,
                 ctx,
                 self._put(candidates[None]),
                 jax.random.key(seed),
@@ -162,13 +144,12 @@ class JaxBackend:
             )
         return np.asarray(futures[0]), np.asarray(rewards[0]), np.asarray(values[0], np.float64)
 
-    def rectify(self, inp: Inputs, future: np.ndarray, seed: int) -> np.ndarray:
+    def rectify(self, inp: Context, future: np.ndarray, seed: int) -> np.ndarray:
         """LAR: the chunk [H_a, A] re-sampled with `future` [H_v, h, V·w, z] as a clean condition."""
         ctx = self._context(inp, self.cfg.n_context)
         with sharding.use_mesh(self.mesh):
             out = ttc.rectify(
-                self.cfg,
-                self.params,
+                self.vam,
                 ctx,
                 self._put(future[None]),
                 jax.random.key(seed),
@@ -204,8 +185,8 @@ class TorchBackend:
         """[T, h, W, z] -> torch [1, z, T, h, W]."""
         return self._t(np.moveaxis(x, -1, 0)[None])
 
-    def _inputs(self, inp: Inputs):
-        return (
+    def _inputs(self, inp: Context) -> Context:
+        return Context(
             self._video(inp.context_latents[-self.n_context :]),
             self._t(inp.text[None]),
             self._t(inp.state[None]),
@@ -214,29 +195,23 @@ class TorchBackend:
             self._t(inp.action_mask[None]),
         )
 
-    def propose(self, inp: Inputs, action_noise: np.ndarray, future_noise: np.ndarray):
+    def propose(self, inp: Context, action_noise: np.ndarray, future_noise: np.ndarray):
         import torch  # see _t
 
-        ctx, text, state, state_mask, view_mask, action_mask = self._inputs(inp)
+        ctx = self._inputs(inp)
         with torch.no_grad():
-            cache = self.model.build_cache(ctx, text, future_noise=self._video(future_noise), view_mask=view_mask)
+            cache = self.model.build_cache(ctx, future_noise=self._video(future_noise))
             out = self.model.sample_from_cache(
-                cache,
-                self._t(action_noise[None]),
-                state,
-                state_mask,
-                num_steps=self.num_steps,
-                shift=self.shift,
-                action_mask=action_mask[:, None],
+                cache, ctx, self._t(action_noise[None]), num_steps=self.num_steps, shift=self.shift
             )
-        return out[0].float().cpu().numpy(), (cache, state, state_mask, action_mask)
+        return out[0].float().cpu().numpy(), (cache, ctx)
 
     def score(
-        self, handle, inp: Inputs, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+        self, handle, inp: Context, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
     ) -> np.ndarray:
-        cache, state, state_mask, action_mask = handle
+        cache, ctx = handle
         s = self.model.rcs_scores_from_cache(
-            cache, self._t(candidates[None]), self._t(u), self._t(eps), state, state_mask, action_mask, self._t(weights)
+            cache, ctx, self._t(candidates[None]), self._t(u), self._t(eps), self._t(weights)
         )
         return s[0].double().cpu().numpy()
 

@@ -73,6 +73,7 @@ from data_pipeline.loader import Loader
 from data_pipeline.pipeline import make_text_encoder
 from data_pipeline.shards import ShardSet
 from tau0_jax.base import canvas
+from tau0_jax.base.context import Context
 from tau0_jax.base.fields import SOURCES
 from tau0_jax.base.masks import SOURCE_RULES
 from tau0_jax.base.schema import EMBODIMENT_ID, register_table
@@ -84,7 +85,7 @@ from tau0_jax.inference.checkpoints import load_model
 from tau0_jax.inference.critic import Critic
 from tau0_jax.models import sharding
 from tau0_jax.policy.api import ActionChunk, Observation
-from tau0_jax.policy.backends import Inputs, JaxBackend, TorchBackend
+from tau0_jax.policy.backends import JaxBackend, TorchBackend, decision_context
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
 from tau0_jax.policy.robot import RobotInterface, UnknownEmbodimentError
 from tau0_jax.policy.spec import (
@@ -463,7 +464,7 @@ class VAMPolicy:
 
     # ------------------------------------------------------------------ one decision
 
-    def _inputs(self, obs: Observation) -> tuple[Inputs, list[int]]:
+    def _inputs(self, obs: Observation) -> tuple[Context, list[int]]:
         latents, idx = self.stream.context(self.n_keep)
         h, w, z = self.spec.latent_shape
         stacked = {v: np.stack([lat[v] for lat in latents]) for v in latents[0]}
@@ -473,7 +474,7 @@ class VAMPolicy:
         action_mask = np.broadcast_to(self.robot.mask, (self.action_horizon, self.action_dim)).astype(np.float32)
         assert self._text is not None
         return (
-            Inputs(
+            decision_context(
                 context_latents=ctx,
                 text=self._text,
                 state=state,
@@ -507,14 +508,14 @@ class VAMPolicy:
         eps = rng.standard_normal((K, H, A)).astype(np.float32)
         return Noises(action, future, u, eps, int(_stream(key, _ROLLOUT).integers(2**31)))
 
-    def _propose_and_score(self, inp: Inputs, noises: Noises, timings: dict):
+    def _propose_and_score(self, inp: Context, noises: Noises, timings: dict):
         candidates, cache = _timed(timings, "sample", self.backend.propose, inp, noises.action, noises.future)
         scores = None
         if self.ttc.num_candidates > 1 or self.has_acvs:
             scores = _timed(timings, "rcs", self._score, cache, inp, candidates, noises)
         return candidates, scores
 
-    def _score(self, cache, inp: Inputs, candidates: np.ndarray, noises: Noises) -> np.ndarray:
+    def _score(self, cache, inp: Context, candidates: np.ndarray, noises: Noises) -> np.ndarray:
         """S_RCS [N] with this policy's estimator (TTCConfig.rcs_weighting, tau0_jax.inference.rcs)."""
         weights = np.asarray(rcs.time_weights(noises.u, self.ttc.rcs_weighting), np.float32)
         return self.backend.score(cache, inp, candidates, noises.u, noises.eps, weights)
@@ -622,7 +623,7 @@ class VAMPolicy:
                     or not SOURCE_RULES[SOURCES[int(s["source"])]].action_target
                 ):
                     continue
-                inp = Inputs(
+                inp = decision_context(
                     context_latents=s["latents"][: self.n_keep],
                     text=s["text"],
                     state=s["state"],
@@ -649,7 +650,7 @@ class VAMPolicy:
         }
         return gamma, np.array(best)
 
-    def _propose_and_score_always(self, inp: Inputs, noises: Noises):
+    def _propose_and_score_always(self, inp: Context, noises: Noises):
         candidates, cache = self.backend.propose(inp, noises.action, noises.future)
         return candidates, self._score(cache, inp, candidates, noises)
 

@@ -3,7 +3,8 @@ safetensors and json only, no JAX, so it runs on a robot's GPU box.
 
     from tau0_jax.torch_models import from_pretrained
     model = from_pretrained("export_dir", device="cuda")     # Tau0VAM or Tau0ACVS, from tau0_config.json
-    actions = model.sample_actions(context_latents, text, state, state_mask, action_noise, future_noise)
+    ctx = Context(context_latents, text, state, state_mask, view_mask, action_mask)  # tau0_jax.base.Context
+    actions = model.sample_actions(ctx, action_noise, future_noise)
 
 Layout of the directory and tensor names: tau0_jax.torch_models.layout. The video backbone
 is a plain diffusers `WanTransformer3DModel` directory (`export_dir/transformer`). The model

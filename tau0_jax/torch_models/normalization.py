@@ -10,7 +10,8 @@ so the robot normalises its state before the model and de-normalises the sampled
 after it. All arithmetic in float32, as the loader's.
 
     norm = Normalizer.from_export("export_dir", "franka_dual")
-    actions = norm.unnormalize(model.sample_actions(..., norm.normalize(state, "state"), ...), "action")
+    ctx = Context(context_latents, text, norm.normalize(state, "state"), state_mask, view_mask, action_mask)
+    actions = norm.unnormalize(model.sample_actions(ctx, action_noise, future_noise), "action")
 """
 
 from __future__ import annotations

@@ -13,8 +13,8 @@ u_a [B] (or [B, N]), state / state_mask [B, S], view_mask [B, V]. Flow conventio
 data, u = 1 noise, x_u = (1 − u)·x0 + u·ε, v = ε − x0, Euler x ← x + (u_next − u)·v̂.
 
     model = Tau0VAM.from_pretrained("export_dir")                  # or tau0_jax.torch_models.from_pretrained
-    actions = model.sample_actions(context_latents, text, state, state_mask, action_noise, future_noise,
-                                   num_steps=10)
+    ctx = Context(context_latents, text, state, state_mask, view_mask, action_mask)   # tau0_jax.base.Context
+    actions = model.sample_actions(ctx, action_noise, future_noise, num_steps=10)
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from tau0_jax.base.context import Context
 from tau0_jax.torch_models import backbone as bb
 from tau0_jax.torch_models import layout
 from tau0_jax.torch_models.action_branch import ActionBlock, ActionBranch
@@ -144,16 +145,17 @@ class Tau0VAM(nn.Module):
 
     # ------------------------------------------------------------------ action-only sampling
 
-    def build_cache(self, context_latents, text, *, future_noise=None, future_latents=None, view_mask=None) -> ActionKV:
+    def build_cache(self, ctx: Context, *, future_noise=None, future_latents=None) -> ActionKV:
         """One video pass over [context (u = 0), future] -> per-block action K/V.
 
-        context_latents [B, C, n_context, H, W]; exactly one of future_noise (pure noise at
+        ctx.context_latents [B, C, n_context, H, W]; exactly one of future_noise (pure noise at
         u = 1, action-only) or future_latents (a clean future at u = 0, the LAR re-query),
         each [B, C, H_v, H, W]."""
         if (future_noise is None) == (future_latents is None):
             raise ValueError("build_cache needs exactly one of future_noise or future_latents")
         future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
         assert future is not None  # exactly one of the two is given (checked above)
+        context_latents = ctx.context_latents
         if context_latents.ndim != 5 or context_latents.shape[2] != self.n_context:
             raise ValueError(
                 f"context_latents must be [B, C, n_context={self.n_context}, H, W], got {tuple(context_latents.shape)}"
@@ -161,55 +163,48 @@ class Tau0VAM(nn.Module):
         b, hv = future.shape[0], future.shape[2]
         latents = torch.cat([context_latents, future.to(context_latents.dtype)], dim=2)
         u_z = torch.cat([torch.zeros(b, self.n_context), torch.full((b, hv), u_future)], dim=1).to(latents.device)
-        x, _e, e0, context, grid, rope = self._video_stem(latents, u_z, text, view_mask)
+        x, _e, e0, context, grid, rope = self._video_stem(latents, u_z, ctx.text, ctx.view_mask)
         kv = []
         for h, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
             assert isinstance(block, ActionBlock)  # an nn.ModuleList yields its items as plain nn.Module
             kv.append(block.kv(h))
-        return ActionKV(kv, bb.key_bias_of_views(view_mask, grid))
+        return ActionKV(kv, bb.key_bias_of_views(ctx.view_mask, grid))
 
-    def action_velocity_from_cache(self, cache: ActionKV, actions_noisy, u_a, state, state_mask):
+    def action_velocity_from_cache(self, cache: ActionKV, ctx: Context, actions_noisy, u_a):
         """v̂_a [B, N, H_a, A] of N evaluations against one cache; u_a [B, N], [B, 1] or a scalar."""
         b, n = actions_noisy.shape[:2]
         u_a = torch.as_tensor(u_a, dtype=torch.float32, device=actions_noisy.device)
         if u_a.ndim not in (0, 2):
             raise ValueError(f"u_a must be a scalar, [B, 1] or [B, N], got shape {tuple(u_a.shape)}")
         u_a = u_a.expand(b, n)
-        return self.action.forward_from_kv(cache.kv, cache.key_bias, actions_noisy, u_a, state, state_mask)
+        return self.action.forward_from_kv(cache.kv, cache.key_bias, actions_noisy, u_a, ctx.state, ctx.state_mask)
 
     def sample_from_cache(
-        self,
-        cache: ActionKV,
-        action_noise,
-        state,
-        state_mask,
-        *,
-        num_steps: int = 10,
-        shift: float = 1.0,
-        action_mask=None,
+        self, cache: ActionKV, ctx: Context, action_noise, *, num_steps: int = 10, shift: float = 1.0
     ):
-        """Euler-sample action chunks [B, N, H_a, A] from pure noise action_noise [B, N, H_a, A]."""
+        """Euler-sample action chunks [B, N, H_a, A] from pure noise action_noise [B, N, H_a, A];
+        the dims ctx.action_mask [B, H_a, A] marks absent stay 0."""
+        mask = None if ctx.action_mask is None else ctx.action_mask[:, None]
 
         def velocity(a, u):
-            return self.action_velocity_from_cache(cache, _mask_actions(a, action_mask), u, state, state_mask)
+            return self.action_velocity_from_cache(cache, ctx, _mask_actions(a, mask), u)
 
         out = euler_sample(
             velocity,
-            _mask_actions(action_noise.float(), action_mask),
+            _mask_actions(action_noise.float(), mask),
             sampling_schedule(num_steps, shift).to(action_noise.device),
         )
-        return _mask_actions(out, action_mask)
+        return _mask_actions(out, mask)
 
     @torch.no_grad()
-    def rcs_scores_from_cache(
-        self, cache: ActionKV, candidates, u, eps, state, state_mask, action_mask=None, weights=None
-    ):
+    def rcs_scores_from_cache(self, cache: ActionKV, ctx: Context, candidates, u, eps, weights=None):
         """S_RCS [B, N] of candidates [B, N, H_a, A] against one cache (paper §6.1; the math of
         tau0_jax.inference.rcs.scores_from_cache): the K flow times u [K] and noises
         eps [K, H_a, A] are shared by every candidate, x_ik = (1 − u_k)·a_i + u_k·ε_k, and
         S = −mean_k w_k · masked_mean_{h,a} (v̂_a(x_ik, u_k) − (ε_k − a_i))², weights w [K]
-        (None: ones, the paper's mean). action_mask broadcastable to [B, H_a, A] (None:
+        (None: ones, the paper's mean). ctx.action_mask broadcastable to [B, H_a, A] (None:
         every dim counts)."""
+        action_mask = ctx.action_mask
         b, n, h, a = candidates.shape
         k = u.shape[0]
         if tuple(eps.shape) != (k, h, a):
@@ -226,7 +221,7 @@ class Tau0VAM(nn.Module):
         ue = u.float().to(dev)[None, None, :, None, None]
         x = torch.where(m > 0, (1 - ue) * a0 + ue * noise, 0.0)  # [B, N, K, H, A]
         u_flat = u.float().to(dev)[None, None, :].expand(b, n, k).reshape(b, n * k)
-        v = self.action_velocity_from_cache(cache, x.reshape(b, n * k, h, a), u_flat, state, state_mask)
+        v = self.action_velocity_from_cache(cache, ctx, x.reshape(b, n * k, h, a), u_flat)
         sq = torch.square(v.float().reshape(b, n, k, h, a) - (noise - a0)) * m
         err = sq.sum(dim=(-2, -1)) / mask.sum(dim=(-2, -1)).clamp(min=1.0)[:, None, None]
         if weights is not None:
@@ -234,44 +229,17 @@ class Tau0VAM(nn.Module):
         return -err.mean(dim=-1)
 
     @torch.no_grad()
-    def sample_actions(
-        self,
-        context_latents,
-        text,
-        state,
-        state_mask,
-        action_noise,
-        future_noise,
-        *,
-        num_steps: int = 10,
-        shift: float = 1.0,
-        view_mask=None,
-        action_mask=None,
-    ):
+    def sample_actions(self, ctx: Context, action_noise, future, *, num_steps: int = 10, shift: float = 1.0):
         """Action-only deployment (paper §4.3): one cached video pass, then `num_steps` action
-        steps. action_noise [B, N, H_a, A], future_noise [B, C, H_v, H, W] -> actions [B, N, H_a, A]."""
-        cache = self.build_cache(context_latents, text, future_noise=future_noise, view_mask=view_mask)
-        return self.sample_from_cache(
-            cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
-        )
+        steps. action_noise [B, N, H_a, A], future (pure noise) [B, C, H_v, H, W] -> actions
+        [B, N, H_a, A]. The signature of tau0_jax.inference.vam's samplers, less the model."""
+        cache = self.build_cache(ctx, future_noise=future)
+        return self.sample_from_cache(cache, ctx, action_noise, num_steps=num_steps, shift=shift)
 
     @torch.no_grad()
     def sample_actions_future_conditioned(
-        self,
-        context_latents,
-        future_latents,
-        text,
-        state,
-        state_mask,
-        action_noise,
-        *,
-        num_steps: int = 10,
-        shift: float = 1.0,
-        view_mask=None,
-        action_mask=None,
+        self, ctx: Context, action_noise, future, *, num_steps: int = 10, shift: float = 1.0
     ):
         """LAR re-query: a clean future [B, C, H_v, H, W] enters at u_z = 0; returns actions [B, N, H_a, A]."""
-        cache = self.build_cache(context_latents, text, future_latents=future_latents, view_mask=view_mask)
-        return self.sample_from_cache(
-            cache, action_noise, state, state_mask, num_steps=num_steps, shift=shift, action_mask=action_mask
-        )
+        cache = self.build_cache(ctx, future_latents=future)
+        return self.sample_from_cache(cache, ctx, action_noise, num_steps=num_steps, shift=shift)
