@@ -374,14 +374,14 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
 
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
     from tau0_jax.models import sharding  # loaded after main() set the CPU environment
-    from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
+    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
     bench, _ = _bench_settings(run)
     policy = _policy(run, bench, bank)
     backend = policy.backend
     z = dict(np.load(out / "bank.npz"))
     d_count = len(z["t"])
-    errors_fn = jax.jit(rcs.time_errors_from_cache, static_argnums=0)
+    errors_fn = jax.jit(rcs.time_errors_from_cache)
     h, a = policy.action_horizon, policy.action_dim
     result: dict[str, np.ndarray] = {}
     seconds: dict[str, float] = {}
@@ -390,7 +390,7 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     times = {k: np.zeros((d_count, bank.draws, k)) for k in bank.rcs_times}
     t_start = time.perf_counter()
     for i in range(d_count):
-        inp = Inputs(
+        inp = decision_context(
             context_latents=z["context_latents"][i],
             text=z["text"][i],
             state=z["state"][i],
@@ -410,10 +410,7 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                 eps = rng.standard_normal((k, h, a)).astype(np.float32)
                 t0 = time.perf_counter()
                 with sharding.use_mesh(backend.mesh):
-                    e = errors_fn(
-                        backend.cfg, backend.params, cache, z["candidates"][i][None], u, eps,
-                        ctx.state, ctx.state_mask, ctx.action_mask,
-                    )  # fmt: skip
+                    e = errors_fn(backend.vam, cache, ctx, z["candidates"][i][None], u, eps)
                 errs[k][i, r] = np.asarray(e)[0]
                 if i > 0:  # decision 0 compiles the programs: timed apart from the warm ones
                     seconds[f"K={k}"] = seconds.get(f"K={k}", 0.0) + time.perf_counter() - t0
@@ -439,7 +436,8 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     own rollout seed (as `score` scores the benchmark's ACVS), and `cf_draws` − 1 more draws
     with the next seeds. -> `<out>/bank_cf.npz` (`J` [D, N]: the first draw; `J_draws`
     [D, draws, N])."""
-    from tau0_jax.policy.backends import Inputs  # loaded after main() set the CPU environment
+
+    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
     bench, _ = _bench_settings(run)
     backend = _policy(run, bench, bank, acvs=out / CF_RUN).backend
@@ -448,7 +446,7 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     J = np.zeros((d_count, bank.cf_draws, n))
     t_start = time.perf_counter()
     for i in range(d_count):
-        inp = Inputs(
+        inp = decision_context(
             **{k: z[k][i] for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")}
         )
         for r in range(bank.cf_draws):

@@ -39,10 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import ACVSConfig, RewardHeadConfig, VAMConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models import acvs, vam, wan
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
 
 def _times(fn, repeats: int) -> list[float]:
@@ -89,10 +92,10 @@ def _configs(preset: str):
     return vam_cfg, acvs_cfg
 
 
-def _context(cfg: VAMConfig, rng, views=2, h=4, w=4) -> rcs.Context:
+def _context(cfg: VAMConfig, rng, views=2, h=4, w=4) -> Context:
     ks = jax.random.split(rng, 3)
     a = cfg.action
-    return rcs.Context(
+    return Context(
         jax.random.normal(ks[0], (1, cfg.n_context, h, views * w, cfg.video.in_channels)),
         jax.random.normal(ks[1], (1, cfg.video.text_len, cfg.video.text_dim)),
         jax.random.normal(ks[2], (1, a.state_dim)),
@@ -144,26 +147,17 @@ def main(
     context = _context(vam_cfg, jax.random.key(2), views, h, w)
     rng = jax.random.key(3)
 
-    candidates, cache = ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps)
-    ts_sample = _times(
-        lambda: ttc.propose(vam_cfg, vam_params, context, rng, num_candidates=N, num_steps=num_steps), repeats
-    )
-    ts_rcs = _times(
-        lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng, cache=cache), repeats
-    )
+    model = VAM(vam_cfg, vam_params)
+    candidates, cache = ttc.propose(model, context, rng, num_candidates=N, num_steps=num_steps)
+    ts_sample = _times(lambda: ttc.propose(model, context, rng, num_candidates=N, num_steps=num_steps), repeats)
+    ts_rcs = _times(lambda: rcs.rcs_scores(model, context, candidates, K=K, rng=rng, cache=cache), repeats)
     t_sample, t_rcs_cached = statistics.median(ts_sample), statistics.median(ts_rcs)
-    t_rcs_full = statistics.median(
-        _times(lambda: rcs.rcs_scores(vam_cfg, vam_params, context, candidates, K=K, rng=rng), repeats)
-    )
+    t_rcs_full = statistics.median(_times(lambda: rcs.rcs_scores(model, context, candidates, K=K, rng=rng), repeats))
 
     # the loop baseline: one (candidate, time) evaluation per call, same cache
     u = rcs.rcs_times(vam_cfg, rng, K)
     eps = rcs.rcs_noise(vam_cfg, rng, K)
-    one = jax.jit(
-        lambda x, uk: vam_inference.action_velocity_from_cache(
-            vam_cfg, vam_params, cache, x, uk, context.state, context.state_mask
-        )
-    )
+    one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(model, cache, context, x, uk))
 
     def loop():
         out = []
@@ -208,29 +202,22 @@ def main(
 def _ttc_share(vam_cfg, acvs_cfg, vam_params, canvas, N, K, num_steps, decisions, quantile) -> dict:
     """acvs_share_of_wall_time over `decisions` TTC decisions (module docstring)."""
     acvs_params = jax.jit(acvs.init_params, static_argnums=0)(acvs_cfg, jax.random.key(1))
+    vam_model, acvs_model = VAM(vam_cfg, vam_params), ACVS(acvs_cfg, acvs_params)
     # TTC decisions: γ at the quantile of the best RCS of these contexts
     contexts = [_context(vam_cfg, jax.random.key(100 + i), *canvas) for i in range(decisions)]
     ttc_cfg = ttc.TTCConfig(num_candidates=N, rcs_times=K, num_steps=num_steps, acvs_num_steps=num_steps)
     best = []
     for i, c in enumerate(contexts):
-        _, rec = ttc.select_action(vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg)
+        _, rec = ttc.select_action(vam_model, c, jax.random.key(i), ttc=ttc_cfg)
         best.append(rec.scores.max())
     ttc_cfg = dataclasses.replace(ttc_cfg, gamma=ttc.calibrate_gamma(np.array(best), quantile))
     ttc.select_action(
-        vam_cfg,
-        vam_params,
-        contexts[int(np.argmin(best))],
-        jax.random.key(0),
-        ttc=ttc_cfg,
-        acvs_cfg=acvs_cfg,
-        acvs_params=acvs_params,
+        vam_model, contexts[int(np.argmin(best))], jax.random.key(0), ttc=ttc_cfg, acvs=acvs_model
     )  # compile the ACVS + LAR branch
     total = branch = 0.0
     lar = 0
     for i, c in enumerate(contexts):
-        _, rec = ttc.select_action(
-            vam_cfg, vam_params, c, jax.random.key(i), ttc=ttc_cfg, acvs_cfg=acvs_cfg, acvs_params=acvs_params
-        )
+        _, rec = ttc.select_action(vam_model, c, jax.random.key(i), ttc=ttc_cfg, acvs=acvs_model)
         total += rec.timings["total"]
         branch += rec.timings.get("acvs", 0.0) + rec.timings.get("lar", 0.0)
         lar += rec.branch == "lar"

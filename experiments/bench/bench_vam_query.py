@@ -25,9 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.bench.timing import best_of
+from tau0_jax.base.context import Context
 from tau0_jax.configs import VAMConfig
 from tau0_jax.inference import vam as iv
 from tau0_jax.models import vam
+from tau0_jax.models.vam import VAM
 
 
 def main(
@@ -42,21 +44,22 @@ def main(
 
     rng = np.random.default_rng(0)
     c = cfg.video.in_channels
-    query = {
-        "context_latents": jnp.asarray(rng.standard_normal((1, cfg.n_context, height, width, c)), jnp.float32),
-        "text": jnp.asarray(rng.standard_normal((1, text_tokens, cfg.video.text_dim)), jnp.float32),
-        "state": jnp.asarray(rng.standard_normal((1, a.state_dim)), jnp.float32),
-        "state_mask": jnp.ones((1, a.state_dim), jnp.float32),
-        "action_noise": jnp.asarray(rng.standard_normal((1, candidates, a.horizon, a.action_dim)), jnp.float32),
-        "future_noise": jnp.asarray(rng.standard_normal((1, cfg.future_frames, height, width, c)), jnp.float32),
-    }
-    cached_fn = jax.jit(functools.partial(iv.sample_actions, cfg, num_steps=num_steps))
-    uncached_fn = jax.jit(functools.partial(iv.sample_actions_uncached, cfg, num_steps=num_steps))
-    out_cached = cached_fn(params, **query)
-    out_uncached = uncached_fn(params, **query)
+    ctx = Context(
+        context_latents=jnp.asarray(rng.standard_normal((1, cfg.n_context, height, width, c)), jnp.float32),
+        text=jnp.asarray(rng.standard_normal((1, text_tokens, cfg.video.text_dim)), jnp.float32),
+        state=jnp.asarray(rng.standard_normal((1, a.state_dim)), jnp.float32),
+        state_mask=jnp.ones((1, a.state_dim), jnp.float32),
+    )
+    action_noise = jnp.asarray(rng.standard_normal((1, candidates, a.horizon, a.action_dim)), jnp.float32)
+    future_noise = jnp.asarray(rng.standard_normal((1, cfg.future_frames, height, width, c)), jnp.float32)
+    model = VAM(cfg, params)
+    cached_fn = jax.jit(functools.partial(iv.sample_actions, num_steps=num_steps))
+    uncached_fn = jax.jit(functools.partial(iv.sample_actions_uncached, num_steps=num_steps))
+    out_cached = cached_fn(model, ctx, action_noise, future_noise)
+    out_uncached = uncached_fn(model, ctx, action_noise, future_noise)
     max_diff = float(jnp.max(jnp.abs(out_cached - out_uncached)))
-    t_cached = best_of(lambda: jax.block_until_ready(cached_fn(params, **query)), repeats)
-    t_uncached = best_of(lambda: jax.block_until_ready(uncached_fn(params, **query)), repeats)
+    t_cached = best_of(lambda: jax.block_until_ready(cached_fn(model, ctx, action_noise, future_noise)), repeats)
+    t_uncached = best_of(lambda: jax.block_until_ready(uncached_fn(model, ctx, action_noise, future_noise)), repeats)
 
     frames = cfg.num_frames
     tokens = frames * (height // cfg.video.patch_size[1]) * (width // cfg.video.patch_size[2])

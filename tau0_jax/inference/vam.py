@@ -102,7 +102,7 @@ def _joint_latents(cfg: VAMConfig, context_latents, future, u_future):
 def _action_mask(ctx: Context, actions):
     """ctx.action_mask [B, H_a, A] laid out like `actions` ([B, N, H_a, A] or [B, H_a, A])."""
     m = ctx.action_mask
-    return None if m is None or m.ndim == actions.ndim else jnp.expand_dims(m, 1)
+    return m if m is None or m.ndim == actions.ndim else jnp.expand_dims(m, 1)
 
 
 def _mask_actions(x, action_mask):

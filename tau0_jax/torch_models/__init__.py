@@ -1,5 +1,6 @@
 """Self-contained PyTorch inference for τ0 exports (`tau0 export-torch`): torch, diffusers,
-safetensors and json only, no JAX, so it runs on a robot's GPU box.
+safetensors, json and the standard-library `tau0_jax.base.context` only, no JAX, so it runs on a
+robot's GPU box.
 
     from tau0_jax.torch_models import from_pretrained
     model = from_pretrained("export_dir", device="cuda")     # Tau0VAM or Tau0ACVS, from tau0_config.json
