@@ -228,14 +228,7 @@ def sample_from_cache(
 
 
 def sample_proposals(
-    model: VAM,
-    ctx: Context,
-    action_noise,
-    future,
-    *,
-    num_steps: int = 10,
-    shift: float = 1.0,
-    guidance: GuidanceConfig | None = None,
+    model: VAM, ctx: Context, action_noise, future, *, num_steps=10, shift=1.0, guidance: GuidanceConfig | None = None
 ) -> tuple[jax.Array, ActionKV]:
     """(a) keeping the cache: (actions [B, N, H_a, A], the plain conditional cache they were
     sampled against, what RCS scores with). With text CFG a second video pass is batched in;
@@ -246,14 +239,7 @@ def sample_proposals(
 
 
 def sample_actions(
-    model: VAM,
-    ctx: Context,
-    action_noise,
-    future,
-    *,
-    num_steps: int = 10,
-    shift: float = 1.0,
-    guidance: GuidanceConfig | None = None,
+    model: VAM, ctx: Context, action_noise, future, *, num_steps=10, shift=1.0, guidance: GuidanceConfig | None = None
 ):
     """(a) Action-only: one video pass (clean context + pure-noise future), then `num_steps`
     action steps from the cache. action_noise [B, N, H_a, A] -> actions [B, N, H_a, A]."""
@@ -261,14 +247,7 @@ def sample_actions(
 
 
 def sample_actions_future_conditioned(
-    model: VAM,
-    ctx: Context,
-    action_noise,
-    future,
-    *,
-    num_steps: int = 10,
-    shift: float = 1.0,
-    guidance: GuidanceConfig | None = None,
+    model: VAM, ctx: Context, action_noise, future, *, num_steps=10, shift=1.0, guidance: GuidanceConfig | None = None
 ):
     """(c) Future-conditioned (LAR re-query): the clean future [B, H_v, H, W, C] enters at
     u_z = 0 (the regime VAM is trained on); returns refined actions [B, N, H_a, A]."""
@@ -278,14 +257,7 @@ def sample_actions_future_conditioned(
 
 
 def sample_actions_uncached(
-    model: VAM,
-    ctx: Context,
-    action_noise,
-    future,
-    *,
-    num_steps: int = 10,
-    shift: float = 1.0,
-    guidance: GuidanceConfig | None = None,
+    model: VAM, ctx: Context, action_noise, future, *, num_steps=10, shift=1.0, guidance: GuidanceConfig | None = None
 ):
     """(a) without the cache: the full joint model (`vam.forward_candidates`) at every step,
     the future held at pure noise. Same result as `sample_actions`; the benchmark's baseline.
@@ -318,14 +290,7 @@ def sample_actions_uncached(
 
 
 def sample_rollout(
-    model: VAM,
-    ctx: Context,
-    action_noise,
-    future,
-    *,
-    num_steps: int = 10,
-    shift: float = 1.0,
-    guidance: GuidanceConfig | None = None,
+    model: VAM, ctx: Context, action_noise, future, *, num_steps=10, shift=1.0, guidance: GuidanceConfig | None = None
 ):
     """(b) Rollout-enabled: future latents and actions denoised jointly, u_z = u_a = u on the
     shared grid, context frames clean at u = 0 and rewritten clean every step.

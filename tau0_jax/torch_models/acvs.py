@@ -61,8 +61,10 @@ def action_blocks(actions, action_mask, future_frames: int) -> torch.Tensor:
     return torch.cat([per_frame(values), per_frame(mask)], dim=-1)
 
 
-class Tau0ACVS(nn.Module):
+class Tau0ACVS(nn.Module, layout.Exported):
     """ACVS for inference. `config` is the export's tau0_config.json dict."""
+
+    kind = "acvs"
 
     def __init__(self, config: dict, transformer, action_cond: ActionConditioning, reward_head):
         super().__init__()
@@ -79,16 +81,10 @@ class Tau0ACVS(nn.Module):
         self.reward_head = reward_head
 
     @classmethod
-    def from_pretrained(
-        cls, path: str | Path, *, dtype: str | torch.dtype | None = None, device: str | torch.device = "cpu"
-    ) -> Tau0ACVS:
-        """Load an export directory of kind "acvs" (strict key checks on every component)."""
-        path = Path(path)
-        config = layout.read_config(path, expected_kind="acvs")
-        dtype = layout.torch_dtype(config["dtype"] if dtype is None else dtype)
+    def _from_parts(cls, path: Path, config: dict, dtype, transformer) -> Tau0ACVS:
+        """The reward head and action conditioning of an export directory of kind "acvs"."""
         model, comps = config["model_config"], config["components"]
         video = model["video"]
-        transformer = layout.load_transformer(path / comps["transformer"], video, dtype)
         reward_dir = path / comps["reward_head"]
         reward_head = layout.load_transformer(reward_dir, config["wan_configs"]["reward_head"], dtype)
         dim = video["num_attention_heads"] * video["attention_head_dim"]
@@ -107,7 +103,7 @@ class Tau0ACVS(nn.Module):
                 f"{reward_dir}/config.json has num_layers={reward_head.config['num_layers']}, but "
                 f"reward.read_blocks={model['reward']['read_blocks']} in {layout.CONFIG_FILE} needs one per read block"
             )
-        return cls(config, transformer, action_cond.eval(), reward_head).to(device)
+        return cls(config, transformer, action_cond.eval(), reward_head)
 
     def save_pretrained(self, path: str | Path) -> Path:
         path = Path(path)

@@ -234,3 +234,26 @@ def load_transformer(directory: str | Path, expected: dict[str, Any], dtype):
         if not keep_in_fp32(model, name):
             param.data = param.data.to(dtype)
     return model.eval()
+
+
+class Exported:
+    """`from_pretrained` of an exported model class: it reads the config of an export
+    directory of the class's `kind`, loads the video transformer and hands both to the class's
+    `_from_parts(path, config, dtype, transformer)`, which loads the rest (strictly)."""
+
+    kind = ""
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, *, dtype=None, device="cpu"):
+        """Load an export directory of this kind; `dtype` overrides the stored one (strict: every
+        tensor present, none unexpected)."""
+        path = Path(path)
+        config = read_config(path, expected_kind=cls.kind)
+        torch_type = torch_dtype(config["dtype"] if dtype is None else dtype)
+        video = config["model_config"]["video"]
+        transformer = load_transformer(path / config["components"]["transformer"], video, torch_type)
+        return cls._from_parts(path, config, torch_type, transformer).to(device)
+
+    @classmethod
+    def _from_parts(cls, path: Path, config: dict, dtype, transformer):
+        raise NotImplementedError(f"{cls.__name__} does not say how to load its parts")

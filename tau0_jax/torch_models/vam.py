@@ -64,8 +64,10 @@ def _mask_actions(x, action_mask):
     return x if action_mask is None else torch.where(action_mask > 0, x, 0.0)
 
 
-class Tau0VAM(nn.Module):
+class Tau0VAM(nn.Module, layout.Exported):
     """VAM for inference. `config` is the export's tau0_config.json dict."""
+
+    kind = "vam"
 
     def __init__(self, config: dict, transformer, action: ActionBranch):
         super().__init__()
@@ -79,23 +81,16 @@ class Tau0VAM(nn.Module):
     # ------------------------------------------------------------------ loading / saving
 
     @classmethod
-    def from_pretrained(
-        cls, path: str | Path, *, dtype: str | torch.dtype | None = None, device: str | torch.device = "cpu"
-    ) -> Tau0VAM:
-        """Load an export directory of kind "vam" (strict: every tensor present, none unexpected)."""
-        path = Path(path)
-        config = layout.read_config(path, expected_kind="vam")
-        dtype = layout.torch_dtype(config["dtype"] if dtype is None else dtype)
-        model = config["model_config"]
-        video = model["video"]
-        transformer = layout.load_transformer(path / config["components"]["transformer"], video, dtype)
+    def _from_parts(cls, path: Path, config: dict, dtype, transformer) -> Tau0VAM:
+        """The action branch of an export directory of kind "vam" beside its transformer."""
+        video = config["model_config"]["video"]
         action = ActionBranch(
-            model["action"],
+            config["model_config"]["action"],
             num_layers=video["num_layers"],
             context_dim=video["num_attention_heads"] * video["attention_head_dim"],
         ).to(dtype)
         layout.load_strict(action, path / config["components"]["action_branch"])
-        return cls(config, transformer, action.eval()).to(device)
+        return cls(config, transformer, action.eval())
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Write the same layout (e.g. after fine-tuning in PyTorch; tau0_jax.export.torch_export
