@@ -171,19 +171,9 @@ def tree_from_torch(state_dict: Mapping[str, Any], abstract, where: str):
 
 
 def _check_names(state_dict: Mapping[str, Any], expected: dict[str, tuple[int, ...]], where: str) -> None:
-    missing = sorted(set(expected) - set(state_dict))
-    unexpected = sorted(set(state_dict) - set(expected))
-    misshaped = [
-        f"{k}: {tuple(state_dict[k].shape)} (config {expected[k]})"
-        for k in sorted(set(expected) & set(state_dict))
-        if tuple(state_dict[k].shape) != expected[k]
-    ]
-    if missing or unexpected or misshaped:
-        parts = [f"{where}: tensors do not fit the model config:"]
-        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
-            if items:
-                parts.append(f"  {len(items)} {title}: " + ", ".join(items))
-        raise ExportError("\n".join(parts))
+    mismatch = layout.tensor_mismatch({k: tuple(v.shape) for k, v in state_dict.items()}, expected, "config")
+    if mismatch:
+        raise ExportError(f"{where}: tensors do not fit the model config:\n{mismatch}")
 
 
 def _wan_configs(kind: str, cfg) -> dict[str, WanConfig]:

@@ -148,24 +148,32 @@ def write_tensors(tensors: dict, directory: str | Path) -> Path:
     return path
 
 
+def tensor_mismatch(got: dict[str, tuple[int, ...]], expected: dict[str, tuple[int, ...]], expected_name: str) -> str:
+    """The missing / unexpected / mis-shaped tensor names of `got` against `expected` (name ->
+    shape), one indented line per kind; "" when they fit."""
+    missing = sorted(set(expected) - set(got))
+    unexpected = sorted(set(got) - set(expected))
+    misshaped = [
+        f"{k}: {got[k]} ({expected_name} {expected[k]})"
+        for k in sorted(set(expected) & set(got))
+        if got[k] != expected[k]
+    ]
+    lines = [
+        f"  {len(items)} {title}: " + ", ".join(items)
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
+        if items
+    ]
+    return "\n".join(lines)
+
+
 def load_strict(module, directory: str | Path) -> None:
     """module.load_state_dict(tensors of `directory`, strict=True), with an error that names
     the directory and every missing / unexpected / mis-shaped key."""
     tensors = read_tensors(directory)
-    expected = module.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    misshaped = [
-        f"{k}: {tuple(tensors[k].shape)} (model {tuple(expected[k].shape)})"
-        for k in sorted(set(expected) & set(tensors))
-        if tensors[k].shape != expected[k].shape
-    ]
-    if missing or unexpected or misshaped:
-        parts = [f"{directory}: tensors do not fit {type(module).__name__}:"]
-        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
-            if items:
-                parts.append(f"  {len(items)} {title}: " + ", ".join(items))
-        raise ExportFormatError("\n".join(parts))
+    expected = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    mismatch = tensor_mismatch({k: tuple(v.shape) for k, v in tensors.items()}, expected, "model")
+    if mismatch:
+        raise ExportFormatError(f"{directory}: tensors do not fit {type(module).__name__}:\n{mismatch}")
     module.load_state_dict(tensors, strict=True)
 
 
