@@ -234,6 +234,9 @@ class VAEConfig:
     latents_std: tuple[float, ...] = WAN22_LATENTS_STD
     # ours
     dtype: str = "float32"  # compute dtype of the convolutions; norms and attention softmax stay fp32
+    # kernel of the mid blocks' single-head attention (tau0_jax.models.attention); that head is
+    # C = 640 wide at Wan2.2's widths, more than cuDNN's flash kernel (and so `auto` on a GPU) takes
+    attention: Literal["xla", "blockwise", "cudnn", "pallas", "auto"] = "xla"
     max_abs_input: float = 1.5  # encode rejects (concrete) pixels with |x| above this
 
     def __post_init__(self):

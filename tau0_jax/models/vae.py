@@ -44,6 +44,7 @@ from flax import linen as nn
 
 from tau0_jax.configs import VAEConfig
 from tau0_jax.models import params as P
+from tau0_jax.models.attention import attention
 from tau0_jax.models.layers import dtype_of
 from tau0_jax.models.sharding import constrain
 
@@ -233,17 +234,19 @@ class ResidualBlock(nn.Module):
 
 
 class AttentionBlock(nn.Module):
-    """Single-head self-attention over the H·W positions of each frame (softmax in fp32)."""
+    """Single-head self-attention over the H·W positions of each frame, one head of width C
+    through `tau0_jax.models.attention` with kernel `attention` (fp32 logits and softmax)."""
+
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x):  # [B, T, H, W, C]
         b, t, h, w, c = x.shape
         y = RMSNorm(name="norm")(x).reshape(b * t, h * w, c)
         qkv = Dense(3 * c, name="to_qkv")(y)
-        q, k, v = jnp.split(qkv, 3, axis=-1)  # [BT, HW, C] each
-        logits = jnp.einsum("nqc,nkc->nqk", q, k).astype(jnp.float32) / np.sqrt(c)
-        attn = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        y = Dense(c, name="proj")(jnp.einsum("nqk,nkc->nqc", attn, v))
+        q, k, v = (z[:, :, None, :] for z in jnp.split(qkv, 3, axis=-1))  # [BT, HW, 1, C] each
+        y = attention(q, k, v, impl=self.attention).reshape(b * t, h * w, c)
+        y = Dense(c, name="proj")(y)
         return y.reshape(b, t, h, w, c) + x
 
 
@@ -251,12 +254,13 @@ class MidBlock(nn.Module):
     """resnet -> attention -> resnet at constant width."""
 
     dtype: Any = jnp.float32
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x):
         dim = x.shape[-1]
         x = ResidualBlock(dim, self.dtype, name="resnets_0")(x)
-        x = AttentionBlock(name="attentions_0")(x)
+        x = AttentionBlock(self.attention, name="attentions_0")(x)
         return ResidualBlock(dim, self.dtype, name="resnets_1")(x)
 
 
@@ -389,7 +393,7 @@ class Encoder(nn.Module):
                 dtype=dt,
                 name=f"down_blocks_{i}",
             )(x, first)
-        x = MidBlock(dt, name="mid_block")(x)
+        x = MidBlock(dt, cfg.attention, name="mid_block")(x)
         x = nn.silu(RMSNorm(name="norm_out")(x))
         return CausalConv3d(2 * cfg.z_dim, dtype=dt, name="conv_out")(x)
 
@@ -406,7 +410,7 @@ class Decoder(nn.Module):
         temporal_up = cfg.temperal_downsample[::-1]
         n = len(cfg.dim_mult)
         x = CausalConv3d(dims[0], dtype=dt, name="conv_in")(x)
-        x = MidBlock(dt, name="mid_block")(x)
+        x = MidBlock(dt, cfg.attention, name="mid_block")(x)
         for i in range(n):
             up = i < n - 1
             x = ResidualUpBlock(
