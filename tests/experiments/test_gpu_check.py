@@ -1,32 +1,168 @@
-"""experiments/bench/gpu_check.py at its --tiny sizes on CPU: every section runs and records
-its numbers, the blockwise attention agrees with the einsum reference (fp32: to 1e-5 in the
-output and in the gradients), cuDNN is reported as skipped, the MFU is a positive number,
-and the script imports nothing but jax, flax, optax, numpy, einops and the standard library
-(it must start on a bare GPU machine)."""
+"""experiments/bench/gpu_check.py runs the real models and nothing of its own.
+
+Its source imports tau0_jax.models and defines no model block, attention kernel or encoder:
+no function or class named like one, none that computes the model maths itself (softmax,
+einsum, convolutions, norms); the checker is shown to catch a planted copy. A fresh
+interpreter importing the script loads, of the project, only the models, their configs and
+contracts, and none of the heavy packages, so it starts on a bare GPU machine with jax,
+flax, optax, numpy and einops; without flax it says how to carry it. At its --tiny sizes on
+CPU every section runs and records its numbers, the blockwise kernel agrees with the xla
+one (fp32: to 1e-5 in the output and in the gradients), cuDNN is reported as skipped and
+the MFU is a positive number.
+"""
 
 from __future__ import annotations
 
 import ast
-import dataclasses
 import json
 import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 import pytest
+from import_surface import NOT_LOADED, REPO, loaded_after, project_module_allowed, run_fresh
 
-from experiments.bench import gpu_check as g
-from tau0_jax.configs import ActionConfig, VAEConfig, WanConfig
-from tau0_jax.models import action_dit, vae, wan
-
-SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "bench" / "gpu_check.py"
-ALLOWED = {"jax", "flax", "optax", "numpy", "einops"}
+SCRIPT = REPO / "experiments" / "bench" / "gpu_check.py"
+THIRD_PARTY = {"jax", "flax", "optax", "numpy", "einops"}
 SECTIONS = ("matmul_peak", "train_step", "attention", "vam_query", "vae_encode")
+MODELS_TIMED = {"wan", "action_dit", "vam", "vae", "attention"}
+
+# A def or class so named is a model piece (the section runners `section_<name>` excepted).
+MODEL_WORDS = ("block", "attention", "attend", "encode", "decode", "softmax", "rope", "norm", "conv", "flash")
+# Calls that compute model maths: a script that only drives the models has no use for them.
+MODEL_MATH = frozenset(
+    {
+        "softmax",
+        "log_softmax",
+        "einsum",
+        "dot",
+        "dot_product_attention",
+        "conv_general_dilated",
+        "rsqrt",
+        "gelu",
+        "silu",
+        "custom_vjp",
+        "flash_attention",
+    }
+)
+
+
+def _called_name(call: ast.Call) -> str:
+    f = call.func
+    return f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else ""
+
+
+def model_code(source: str) -> list[str]:
+    """The model pieces `source` defines itself: 'line: name (why)' for each function or class
+    named like a block/attention/encoder, and each function that calls model maths."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            continue
+        lowered = node.name.lower()
+        if node.name not in {f"section_{s}" for s in SECTIONS} and any(w in lowered for w in MODEL_WORDS):
+            found.append(f"{node.lineno}: {node.name} (named like a model piece)")
+        if isinstance(node, ast.ClassDef):
+            continue
+        calls = {_called_name(c) for c in ast.walk(node) if isinstance(c, ast.Call)} & MODEL_MATH
+        if calls:
+            found.append(f"{node.lineno}: {node.name} (calls {', '.join(sorted(calls))})")
+    return found
+
+
+def imports(source: str) -> list[str]:
+    """Every imported module (`from a import b` as a.b for the project's modules)."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, f"relative import at line {node.lineno}"
+            base = node.module or ""
+            out += [f"{base}.{a.name}" for a in node.names] if base.startswith("tau0_jax") else [base]
+    return out
+
+
+def test_the_script_imports_the_real_models_and_nothing_heavy():
+    names = imports(SCRIPT.read_text())
+    roots = {n.split(".")[0] for n in names}
+    outside = sorted(roots - THIRD_PARTY - set(sys.stdlib_module_names) - {"__future__", "tau0_jax"})
+    assert not outside, f"gpu_check imports {outside}: a bare GPU machine has only {sorted(THIRD_PARTY)}"
+    project = [n for n in names if n.startswith("tau0_jax")]
+    assert all(n.startswith(("tau0_jax.models.", "tau0_jax.configs.")) for n in project), project
+    assert MODELS_TIMED <= {n.split(".")[2] for n in project if n.startswith("tau0_jax.models.")}
+
+
+def test_the_script_defines_no_model_piece_of_its_own():
+    assert model_code(SCRIPT.read_text()) == []
+
+
+def test_the_checker_finds_planted_copies():
+    planted = """
+import jax, jax.numpy as jnp
+
+def einsum_attention(q, k, v):
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k)
+    return jnp.einsum("bhqk,bkhd->bqhd", jax.nn.softmax(logits, axis=-1), v)
+
+def helper(x, p):
+    return x * jax.lax.rsqrt(jnp.mean(x * x, -1, keepdims=True)) * p
+
+class WanBlock:
+    pass
+
+def section_attention(plan):
+    return plan
+"""
+    assert model_code(planted) == [
+        "4: einsum_attention (named like a model piece)",
+        "4: einsum_attention (calls einsum, softmax)",
+        "8: helper (calls rsqrt)",
+        "11: WanBlock (named like a model piece)",
+    ]
+
+
+def test_a_fresh_import_of_the_script_loads_only_the_models_and_their_contracts():
+    modules = loaded_after("import experiments.bench.gpu_check\nRESULT = {}")["modules"]
+    project = [m for m in modules if m.split(".")[0] == "tau0_jax"]
+    assert [m for m in project if not project_module_allowed(m)] == []
+    assert {f"tau0_jax.models.{m}" for m in MODELS_TIMED} <= set(project)
+    assert {m for m in modules if m.split(".")[0] == "experiments"} == {
+        "experiments",
+        "experiments.bench",
+        "experiments.bench.gpu_check",
+    }
+    assert sorted({m.split(".")[0] for m in modules} & set(NOT_LOADED) - {"optax"}) == []  # optax: the train step
+
+
+BLOCK_FLAX = """
+import runpy, sys
+
+class NoFlax:  # a machine without flax: its import fails as it would there
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "flax":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+sys.meta_path.insert(0, NoFlax())
+sys.argv = [sys.argv[1], "--help"]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def test_without_flax_the_script_says_how_to_carry_it():
+    proc = run_fresh(BLOCK_FLAX, str(SCRIPT))
+    lock = (REPO / "requirements.lock").read_text()
+    version = next(line.split("==")[1] for line in lock.splitlines() if line.startswith("flax=="))
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"pip download flax=={version} --no-deps -d wheels/" in proc.stderr
+    assert "pip install --no-deps wheels/*.whl" in proc.stderr
+
+
+# ----------------------------------------------------------------------------------------
+# The --tiny run on CPU
+# ----------------------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +173,7 @@ def report(tmp_path_factory) -> dict:
         [sys.executable, str(SCRIPT), "--tiny", "--out", str(out)],
         check=False,  # a failure is reported below with the script's output
         env=env,
-        cwd=out.parent,
+        cwd=out.parent,  # not the repository root: the script finds it itself
         capture_output=True,
         text=True,
         timeout=900,
@@ -61,9 +197,10 @@ def test_every_section_runs(report):
         assert "sizes" in section and section["wall_s"] >= 0 and section["budget_s"] > 0
     s = report["sections"]
     assert _finite_positive(s["matmul_peak"]["peak_flops"])
-    assert _finite_positive(s["vam_query"]["video_pass_ms"])
+    assert _finite_positive(s["vam_query"]["video_pass_ms"]) and _finite_positive(s["vam_query"]["text_cache_ms"])
+    assert _finite_positive(s["vam_query"]["video_pass"]["matmul_flops"])
     assert all(_finite_positive(q["query_ms"]) and q["finite"] for q in s["vam_query"]["by_candidates"].values())
-    assert _finite_positive(s["vae_encode"]["frames_per_s"])
+    assert _finite_positive(s["vae_encode"]["frames_per_s"]) and _finite_positive(s["vae_encode"]["encoder_params"])
     assert all(_finite_positive(h) for h in s["vae_encode"]["shard_build"]["gpu_hours"])
 
 
@@ -73,6 +210,7 @@ def test_train_step_mfu_is_positive(report):
     (xla,) = train["by_attention"].values()
     assert _finite_positive(xla["mfu"]) and _finite_positive(xla["median_ms"]) and math.isfinite(xla["loss"])
     assert train["mfu"] == xla["mfu"] and "NOT counted" in train["flops_note"]
+    assert _finite_positive(train["model_flops_per_step"]) and train["param_count"] > 0
 
 
 @pytest.mark.slow
@@ -80,7 +218,7 @@ def test_blockwise_attention_agrees_with_the_reference(report):
     cases = report["sections"]["attention"]["cases"]
     for case in ("self_key_mask", "cross_text_pad"):
         fp32 = cases["float32"][case]
-        for impl in ("einsum", "blockwise"):
+        for impl in ("xla", "blockwise"):
             row = fp32[impl]
             for key in ("out_rel_err", "grad_q_rel_err", "grad_k_rel_err", "grad_v_rel_err"):
                 assert row[key] <= 1e-5, (case, impl, key, row[key])
@@ -89,140 +227,7 @@ def test_blockwise_attention_agrees_with_the_reference(report):
         for key in ("out_rel_err", "grad_q_rel_err", "grad_k_rel_err", "grad_v_rel_err"):
             assert bf16[key] <= 5e-2, (case, key, bf16[key])  # bf16 inputs: rounding, not a bug
         for dtype in ("float32", "bfloat16"):
-            for impl in ("cudnn", "cudnn_pad_even"):
-                assert cases[dtype][case][impl] == {"skipped": "no GPU"}
-
-
-def test_the_script_imports_only_jax_and_the_standard_library():
-    tree = ast.parse(SCRIPT.read_text())
-    roots = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            roots |= {alias.name.split(".")[0] for alias in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            assert node.level == 0, f"relative import at line {node.lineno}"
-            roots.add((node.module or "").split(".")[0])
-    outside = sorted(roots - ALLOWED - set(sys.stdlib_module_names) - {"__future__"})
-    assert not outside, f"experiments/bench/gpu_check.py imports {outside}: it must run without this repository"
-    assert {"jax", "numpy", "optax"} <= roots
-
-
-# ----------------------------------------------------------------------------------------
-# The script's compact model pieces compute what tau0_jax's models compute
-# ----------------------------------------------------------------------------------------
-
-
-def _rand(rng, *shape, scale: float = 1.0):
-    return jnp.asarray(scale * rng.standard_normal(shape), jnp.float32)
-
-
-def test_the_wan_block_matches_tau0_jax():
-    """Same params (the script keeps Wan's names) -> the same block as wan.block: 2 latent
-    frames of 3 x 4 tokens, per-frame AdaLN, text of 4 tokens + 1 pad key, bf16 matmuls."""
-    rng = np.random.default_rng(0)
-    s = g.WanSizes(heads=2, head_dim=16, ffn=64, text_dim=32, in_features=16, freq_dim=16)
-    cfg = dataclasses.replace(WanConfig.tiny(), attention_head_dim=16, ffn_dim=64, dtype="bfloat16")
-    grid = (2, 3, 4)
-    p = g.init_params(g.wan_block_spec(s), jnp.float32)
-    x, e0, context = _rand(rng, 2, 24, s.dim), _rand(rng, 2, 2, 6, s.dim, scale=0.1), _rand(rng, 2, 5, s.dim)
-    text_bias = jnp.asarray([0.0, 0.0, 0.0, 0.0, 1.5])
-    rope = g.rope_3d(24, grid[1:], s.head_dim)
-    np.testing.assert_array_equal(np.asarray(rope[0]), np.asarray(wan.rope_tables(cfg, grid)[0]))
-
-    @jax.jit
-    def ours(p, x, e0, context):
-        kv = g.kv_of(p["cross_attn"], context)
-        return g.wan_block(p, x, e0, kv, rope, s, "xla", text_bias=text_bias[None, None, None])
-
-    ref = jax.jit(
-        lambda p, x, e0, c: wan.block(cfg, p, x, e0, c, wan.rope_tables(cfg, grid), grid, text_bias=text_bias)
-    )
-    np.testing.assert_allclose(np.asarray(ours(p, x, e0, context)), np.asarray(ref(p, x, e0, context)), atol=1e-5)
-
-
-def test_the_action_block_matches_tau0_jax():
-    """3 candidates of 1 state + 6 action tokens against 24 video keys (4 masked), as action_dit.block."""
-    rng = np.random.default_rng(1)
-    a = g.ActionSizes(heads=2, head_dim=8, ffn=32, horizon=6, action_dim=5, state_dim=4, freq_dim=16)
-    cfg = dataclasses.replace(ActionConfig.tiny(), horizon=6, dtype="bfloat16")
-    video_dim = 32
-    p = g.init_params(g.action_block_spec(a, video_dim), jnp.float32, 1)
-    hidden, y, e0 = _rand(rng, 2, 24, video_dim), _rand(rng, 2, 3, 7, a.dim), _rand(rng, 2, 3, 2, 6, a.dim, scale=0.1)
-    key_bias = jnp.asarray(np.where(np.arange(24) < 20, 0.0, -1e9)[None].repeat(2, 0), jnp.float32)  # [B, N]
-
-    @jax.jit
-    def ours(p, y, e0, hidden):
-        k, v = g.kv_of(p["cross_attn"], hidden)
-        return g.action_block(p, y, e0, g.rope_1d(7, a.head_dim), k, v, key_bias[:, None, None], a, "xla")
-
-    @jax.jit
-    def ref(p, y, e0, hidden):
-        k, v = action_dit.block_kv(cfg, p, hidden)
-        return action_dit.block(cfg, p, y, e0, action_dit.rope_table(cfg), k, v, key_bias)
-
-    np.testing.assert_allclose(np.asarray(ours(p, y, e0, hidden)), np.asarray(ref(p, y, e0, hidden)), atol=1e-5)
-
-
-def test_the_vae_stream_matches_tau0_jax():
-    """The script's encoder on the first frame, then two 4-frame chunks (carrying its cache) =
-    vae.encode of the 9-frame clip (fp32; stats 0/1 since the script returns the raw mean)."""
-    z = 4
-    vs = g.VAESizes(base_dim=8, dim_mult=(1, 2, 2), z_dim=z, temporal_down=(True, True), height=32, width=32)
-    cfg = VAEConfig(
-        base_dim=8,
-        dim_mult=(1, 2, 2),
-        temperal_downsample=(True, True),
-        z_dim=z,
-        latents_mean=(0.0,) * z,
-        latents_std=(1.0,) * z,
-    )
-    rp = _random_like(jax.eval_shape(lambda key: vae.init_params(cfg, key), jax.random.key(0)))
-    params = _vae_params_for_script(rp)
-    video = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (1, 9, 32, 32, 3)), jnp.float32)
-    first = jax.jit(lambda p, x: g.vae_encode_segment(p, None, x, vs, True, jnp.float32))
-    chunk = jax.jit(lambda p, c, x: g.vae_encode_segment(p, c, x, vs, False, jnp.float32))
-    l0, cache = first(params, video[:, :1])
-    l1, cache = chunk(params, cache, video[:, 1:5])
-    l2, _ = chunk(params, cache, video[:, 5:9])
-    ours = np.concatenate([np.asarray(l0), np.asarray(l1), np.asarray(l2)], axis=1)
-    np.testing.assert_allclose(ours, np.asarray(vae.encode(cfg, rp, video)), atol=1e-4)
-
-
-def _random_like(shapes):
-    """Random numpy-drawn arrays with the shapes of a params tree (vae.init_params itself takes
-    a minute to compile on CPU): kernels N(0, 1/fan_in), 1-D params (biases, gammas) 1 ± 0.1."""
-    rng = np.random.default_rng(3)
-
-    def draw(x):
-        if len(x.shape) == 1:
-            return jnp.asarray(1.0 + 0.1 * rng.standard_normal(x.shape), x.dtype)
-        return jnp.asarray(rng.standard_normal(x.shape) / np.sqrt(np.prod(x.shape[:-1])), x.dtype)
-
-    return jax.tree.map(draw, shapes)
-
-
-def _vae_params_for_script(rp: dict) -> dict:
-    """tau0_jax.models.vae params -> the script's layout (the same arrays, flatter names)."""
-    enc = rp["encoder"]
-
-    def res(r):
-        out = {"norm1": r["norm1"]["gamma"], "conv1": r["conv1"], "norm2": r["norm2"]["gamma"], "conv2": r["conv2"]}
-        return {**out, "conv_shortcut": r["conv_shortcut"]} if "conv_shortcut" in r else out
-
-    params = {"conv_in": enc["conv_in"], "norm_out": enc["norm_out"]["gamma"], "conv_out": enc["conv_out"]}
-    params["quant_conv"] = rp["quant_conv"]
-    i = 0
-    while f"down_blocks_{i}" in enc:
-        block = enc[f"down_blocks_{i}"]
-        ours = {name: res(r) for name, r in block.items() if name.startswith("resnets_")}
-        ours.update(block.get("downsampler", {}))  # resample (+ time_conv)
-        params[f"down_blocks_{i}"] = ours
-        i += 1
-    mid = enc["mid_block"]
-    attn = mid["attentions_0"]
-    params["mid"] = {
-        "resnets_0": res(mid["resnets_0"]),
-        "resnets_1": res(mid["resnets_1"]),
-        "attention": {"norm": attn["norm"]["gamma"], "to_qkv": attn["to_qkv"], "proj": attn["proj"]},
-    }
-    return params
+            rows = cases[dtype][case]
+            assert rows["cudnn"] == {"skipped": "no GPU"}
+            assert rows["pallas"] == {"runs_as": "blockwise"}  # a biased call never runs pallas
+            assert rows["auto"] == {"runs_as": "xla"}  # CPU, small logits

@@ -12,45 +12,13 @@ the project pull in).
 from __future__ import annotations
 
 import ast
-import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
+from import_surface import NOT_LOADED, REPO, loaded_after, project_module_allowed
+
 MODELS = REPO / "tau0_jax" / "models"
 THIRD_PARTY = frozenset({"jax", "flax", "numpy", "einops"})
-PROJECT = ("tau0_jax.base", "tau0_jax.configs", "tau0_jax.models")
-# Packages the models must never load, directly or through the project modules they import
-# (flax's own dependencies such as msgpack, yaml and rich are flax's business, not listed).
-NOT_LOADED = (
-    "optax",
-    "orbax",
-    "grain",
-    "torch",
-    "diffusers",
-    "transformers",
-    "safetensors",
-    "array_record",
-    "mcap",
-    "av",
-    "PIL",
-    "cv2",
-    "pyarrow",
-    "pandas",
-    "matplotlib",
-    "mujoco",
-    "metaworld",
-    "gymnasium",
-    "websockets",
-    "tensorflow",
-    "scipy",
-)
-
-
-def project_module_allowed(name: str) -> bool:
-    return name == "tau0_jax" or any(name == p or name.startswith(p + ".") for p in PROJECT)
 
 
 def module_name(path: Path) -> str:
@@ -141,22 +109,17 @@ def test_relative_imports_resolve_against_the_package():
 
 
 FRESH = """
-import importlib, json, pkgutil, sys
+import importlib, pkgutil
 import tau0_jax.models as models
 names = sorted(f"tau0_jax.models.{m.name}" for m in pkgutil.iter_modules(models.__path__))
 for name in names:
     importlib.import_module(name)
-print(json.dumps({"imported": names, "modules": sorted(sys.modules), "file": models.__file__}))
+RESULT = {"imported": names, "file": models.__file__}
 """
 
 
 def test_a_fresh_interpreter_importing_every_model_loads_nothing_else():
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}  # PYTHONPATH inherited: this checkout's code
-    proc = subprocess.run(
-        [sys.executable, "-c", FRESH], check=False, env=env, capture_output=True, text=True, timeout=300
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    report = loaded_after(FRESH)
     assert Path(report["file"]).resolve() == (MODELS / "__init__.py").resolve()
     on_disk = sorted(f"tau0_jax.models.{p.stem}" for p in MODELS.glob("*.py") if p.stem != "__init__")
     assert report["imported"] == on_disk
