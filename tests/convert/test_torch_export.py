@@ -20,6 +20,7 @@ from numerics import assert_fp32_close
 from safetensors.torch import load_file, save_file
 from tiny_models import nonzero_params
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import ACVSConfig, VAMConfig, to_dict
 from tau0_jax.convert import safetensors_io as st
 from tau0_jax.convert import wan as wan_convert
@@ -43,7 +44,7 @@ torch.set_num_threads(1)
 vam_forward = jax.jit(vam.forward, static_argnums=0)
 acvs_forward = jax.jit(acvs.forward, static_argnums=0)
 wan_forward = jax.jit(wan.forward, static_argnums=0)
-sample_actions = jax.jit(vam_inference.sample_actions, static_argnums=0, static_argnames=("num_steps", "shift"))
+sample_actions = jax.jit(vam_inference.sample_actions, static_argnames=("num_steps", "shift"))
 
 
 def close(torch_out, jax_out, tol=1e-4):
@@ -160,34 +161,21 @@ def test_vam_action_only_sampling_matches_jax(vam_export, inputs):
     a = _vam_action_inputs(rng, candidates=3)
     action_noise = rng.standard_normal(a["actions"].shape).astype(np.float32)
     future_noise = rng.standard_normal((B, 2, H, W, VAM_CFG.video.in_channels)).astype(np.float32)
-    action_mask = np.ones_like(action_noise)
+    action_mask = np.ones(action_noise.shape[:1] + action_noise.shape[2:], np.float32)  # [B, H_a, A]
     action_mask[..., -1] = 0  # a dim the embodiment lacks stays 0
-    ctx = x["latents"][:, : VAM_CFG.n_context]
+    context_latents = x["latents"][:, : VAM_CFG.n_context]
+    ctx = Context(context_latents, x["text"], a["state"], a["state_mask"], x["view_mask"], action_mask)
     kw = {"num_steps": 4, "shift": 5.0}
-    ref = sample_actions(
-        VAM_CFG,
-        params,
-        ctx,
-        x["text"],
-        a["state"],
-        a["state_mask"],
-        action_noise,
-        future_noise,
-        view_mask=x["view_mask"],
-        action_mask=action_mask,
-        **kw,
-    )
-    out = model.sample_actions(
-        to_torch_latents(ctx),
+    ref = sample_actions(vam.VAM(VAM_CFG, params), ctx, action_noise, future_noise, **kw)
+    torch_ctx = Context(
+        to_torch_latents(context_latents),
         t(x["text"]),
         t(a["state"]),
         t(a["state_mask"]),
-        t(action_noise),
-        to_torch_latents(future_noise),
-        view_mask=t(x["view_mask"]),
-        action_mask=t(action_mask),
-        **kw,
+        t(x["view_mask"]),
+        t(action_mask),
     )
+    out = model.sample_actions(torch_ctx, t(action_noise), to_torch_latents(future_noise), **kw)
     assert out.shape == action_noise.shape and np.all(out.numpy()[..., -1] == 0)
     close(out.numpy(), ref)
     assert np.abs(np.asarray(ref) - action_noise).max() > 0.1  # the sampler really moved
@@ -265,9 +253,11 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
     script = (
         "import sys; sys.modules['jax'] = None; sys.modules['flax'] = None\n"
         "import torch; from safetensors.torch import load_file, save_file\n"
+        "from tau0_jax.base.context import Context\n"
         "from tau0_jax.torch_models import from_pretrained\n"
         f"m = from_pretrained({str(out)!r}); i = load_file({str(tmp_path / 'inputs.safetensors')!r})\n"
-        "a = m.sample_actions(i['ctx'], i['text'], i['state'], i['state_mask'], i['noise'], i['future'], num_steps=3)\n"
+        "ctx = Context(i['ctx'], i['text'], i['state'], i['state_mask'])\n"
+        "a = m.sample_actions(ctx, i['noise'], i['future'], num_steps=3)\n"
         f"save_file({{'a': a}}, {str(tmp_path / 'out.safetensors')!r})\n"
         "assert not [k for k in sys.modules if k.split('.')[0] in ('jax', 'flax', 'orbax') and sys.modules[k]]\n"
     )
@@ -283,9 +273,8 @@ def test_robot_box_needs_no_jax(vam_export, inputs, tmp_path):
     )
     assert res.returncode == 0, res.stderr[-3000:]
     got = load_file(str(tmp_path / "out.safetensors"))["a"]
-    want = model.sample_actions(
-        args["ctx"], args["text"], args["state"], args["state_mask"], args["noise"], args["future"], num_steps=3
-    )
+    ctx = Context(args["ctx"], args["text"], args["state"], args["state_mask"])
+    want = model.sample_actions(ctx, args["noise"], args["future"], num_steps=3)
     # another interpreter may pick other thread counts and kernels, so torch's CPU reductions
     # associate differently: depth = the widest contraction (64) x 2 layers x 3 sampler steps
     assert_fp32_close(got.numpy(), want.numpy(), depth=64 * 2 * 3)

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 from inference_helpers import make_context
 
+from tau0_jax.base.context import Context
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
 from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
+from tau0_jax.models.vam import VAM
 from tau0_jax.tasks import flow
 
 B, N, K = 2, 3, 4
@@ -20,17 +22,13 @@ def setup(tiny_vam):
     cfg, params = tiny_vam
     context = make_context(cfg, jax.random.key(1))
     candidates = jax.random.normal(jax.random.key(2), (B, N, cfg.action.horizon, cfg.action.action_dim))
-    return cfg, params, context, candidates
+    return VAM(cfg, params), context, candidates
 
 
-def loop_scores(cfg, params, context, candidates, u, eps, cache, weights=None):
+def loop_scores(model, context, candidates, u, eps, cache, weights=None):
     """Reference: one candidate and one time per action-branch call, error in float64 NumPy;
     time k's error times weights[k] (None: ones)."""
-    eval_one = jax.jit(
-        lambda x, uk: vam_inference.action_velocity_from_cache(
-            cfg, params, cache, x, uk, context.state, context.state_mask
-        )
-    )
+    eval_one = jax.jit(lambda x, uk: vam_inference.action_velocity_from_cache(model, cache, context, x, uk))
     mask = np.asarray(context.action_mask, np.float64)  # [B, H, A]
     out = np.zeros(candidates.shape[:2])
     for n in range(candidates.shape[1]):
@@ -47,44 +45,36 @@ def loop_scores(cfg, params, context, candidates, u, eps, cache, weights=None):
 
 
 def test_vectorised_equals_per_candidate_loop(setup):
-    cfg, params, context, candidates = setup
+    model, context, candidates = setup
+    cfg = model.cfg
     rng = jax.random.key(3)
-    got = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng))
+    got = np.asarray(rcs.rcs_scores(model, context, candidates, K=K, rng=rng))
     assert got.shape == (B, N) and np.all(np.isfinite(got))
     # the same times, noises and future the jitted call draws from rng
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = np.asarray(rcs.rcs_times(cfg, r_time, K))
     eps = rcs.rcs_noise(cfg, r_eps, K)
     cache = jax.jit(
-        lambda c: vam_inference.build_cache(
-            cfg,
-            params,
-            c.context_latents,
-            c.text,
-            future_noise=rcs.future_noise(cfg, r_future, c.context_latents),
-            view_mask=c.view_mask,
-        )
-    )(context)
-    want = loop_scores(cfg, params, context, candidates, u, eps, cache)
+        lambda m, c: vam_inference.build_cache(m, c, future_noise=rcs.future_noise(cfg, r_future, c.context_latents))
+    )(model, context)
+    want = loop_scores(model, context, candidates, u, eps, cache)
     np.testing.assert_allclose(got, want, atol=1e-6, rtol=0)
     # the score differs between candidates (it is not a constant of the context)
     assert np.ptp(got, axis=1).min() > 1e-4
     # a prebuilt cache gives the same scores
-    again = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng, cache=cache)
+    again = rcs.rcs_scores(model, context, candidates, K=K, rng=rng, cache=cache)
     np.testing.assert_allclose(np.asarray(again), got, atol=1e-6, rtol=0)
     # the x0 weighting: time k's error times u_k² (the error of the implied clean chunk)
-    x0 = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng, cache=cache, weighting="x0"))
-    np.testing.assert_allclose(x0, loop_scores(cfg, params, context, candidates, u, eps, cache, u**2), atol=1e-6)
+    x0 = np.asarray(rcs.rcs_scores(model, context, candidates, K=K, rng=rng, cache=cache, weighting="x0"))
+    np.testing.assert_allclose(x0, loop_scores(model, context, candidates, u, eps, cache, u**2), atol=1e-6)
     assert np.abs(x0 - got).max() > 1e-4
     # the per-time errors are what both weightings average
-    err = np.asarray(
-        rcs.time_errors_from_cache(
-            cfg, params, cache, candidates, jnp.asarray(u), eps, context.state, context.state_mask, context.action_mask
-        )
-    )
+    err = np.asarray(rcs.time_errors_from_cache(model, cache, context, candidates, jnp.asarray(u), eps))
     assert err.shape == (B, N, K)
     np.testing.assert_allclose(-err.mean(-1), got, atol=1e-6, rtol=0)
     np.testing.assert_allclose(-(err * u**2).mean(-1), x0, atol=1e-6, rtol=0)
+    weighted = rcs.scores_from_cache(model, cache, context, candidates, jnp.asarray(u), eps, weights=u**2)
+    np.testing.assert_allclose(np.asarray(weighted), x0, atol=1e-6, rtol=0)
 
 
 def test_time_weights():
@@ -96,42 +86,42 @@ def test_time_weights():
 
 
 def test_permuting_candidates_permutes_scores(setup):
-    cfg, params, context, candidates = setup
+    model, context, candidates = setup
     rng = jax.random.key(4)
-    base = np.asarray(rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng))
+    base = np.asarray(rcs.rcs_scores(model, context, candidates, K=K, rng=rng))
     perm = np.array([2, 0, 1])
-    permuted = np.asarray(rcs.rcs_scores(cfg, params, context, candidates[:, perm], K=K, rng=rng))
+    permuted = np.asarray(rcs.rcs_scores(model, context, candidates[:, perm], K=K, rng=rng))
     np.testing.assert_allclose(permuted, base[:, perm], atol=1e-6, rtol=0)
     # one context without a batch dim
-    one = rcs.Context(*(None if x is None else x[:1] for x in context))
-    single = np.asarray(rcs.rcs_scores(cfg, params, one, candidates[0], K=K, rng=rng))
+    one = Context(*(None if x is None else x[:1] for x in context))
+    single = np.asarray(rcs.rcs_scores(model, one, candidates[0], K=K, rng=rng))
     np.testing.assert_allclose(single, base[0], atol=1e-6, rtol=0)
 
 
 def test_masked_dims_do_not_count(setup):
-    cfg, params, context, candidates = setup
+    model, context, candidates = setup
     rng = jax.random.key(5)
-    base = rcs.rcs_scores(cfg, params, context, candidates, K=K, rng=rng)
+    base = rcs.rcs_scores(model, context, candidates, K=K, rng=rng)
     changed = candidates.at[..., -1].add(100.0)  # action_mask is 0 on the last dim
     np.testing.assert_allclose(
-        np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)), np.asarray(base), atol=1e-6, rtol=0
+        np.asarray(rcs.rcs_scores(model, context, changed, K=K, rng=rng)), np.asarray(base), atol=1e-6, rtol=0
     )
     changed = candidates.at[..., 0].add(1.0)
-    assert np.abs(np.asarray(rcs.rcs_scores(cfg, params, context, changed, K=K, rng=rng)) - base).max() > 1e-4
+    assert np.abs(np.asarray(rcs.rcs_scores(model, context, changed, K=K, rng=rng)) - base).max() > 1e-4
 
 
 def test_explicit_times_and_bad_shapes(setup):
-    cfg, params, context, candidates = setup
+    model, context, candidates = setup
     times = jnp.array([0.1, 0.4, 0.7, 0.9])
-    a = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), times=times)
-    b = rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), times=times.at[0].set(0.5))
+    a = rcs.rcs_scores(model, context, candidates, K=4, rng=jax.random.key(6), times=times)
+    b = rcs.rcs_scores(model, context, candidates, K=4, rng=jax.random.key(6), times=times.at[0].set(0.5))
     assert np.abs(np.asarray(a) - np.asarray(b)).max() > 1e-5
     with pytest.raises(ValueError, match="candidates must be"):
-        rcs.rcs_scores(cfg, params, context, candidates[..., :-1], K=4, rng=jax.random.key(6))
+        rcs.rcs_scores(model, context, candidates[..., :-1], K=4, rng=jax.random.key(6))
     with pytest.raises(ValueError, match="times must be"):
-        rcs.rcs_scores(cfg, params, context, candidates, K=3, rng=jax.random.key(6), times=times)
+        rcs.rcs_scores(model, context, candidates, K=3, rng=jax.random.key(6), times=times)
     with pytest.raises(ValueError, match="grid"):
-        rcs.rcs_scores(cfg, params, context, candidates, K=4, rng=jax.random.key(6), grid="sobol")
+        rcs.rcs_scores(model, context, candidates, K=4, rng=jax.random.key(6), grid="sobol")
 
 
 @pytest.mark.parametrize(

@@ -20,12 +20,15 @@ from tiny_models import nonzero_params
 from data_pipeline import synthetic
 from tau0_jax import configs
 from tau0_jax.base import stats
+from tau0_jax.base.context import Context
 from tau0_jax.commands import cli
 from tau0_jax.commands import score as score_command
 from tau0_jax.configs import WindowGeometry
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
 from tau0_jax.models import sharding, vam
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 from tau0_jax.train.checkpoint import Checkpointer
 from tau0_jax.train.experiment import load_experiment
 from tau0_jax.train.state import init_state, make_tx, replace_params
@@ -236,17 +239,17 @@ def test_cli_with_acvs_writes_rcs_and_rollout_values(tmp_path):
     got = score_output.read_table(out).to_pydict()
     assert list(got) == ["context_id", "candidate_id", "candidate_kind", "rcs_score", "acvs_value"]
     # the table holds RCS and ACVS values of the candidates, computed directly on the whole input
-    ctx = rcs.Context(
+    ctx = Context(
         *(
             jnp.asarray(b[k], jnp.float32)
             for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")
         )
     )
     cands = jnp.asarray(b["candidates"], jnp.float32)
-    want = rcs.rcs_scores(vam_cfg, vam_params, ctx, cands, K=3, rng=jax.random.key(0))
+    want = rcs.rcs_scores(VAM(vam_cfg, vam_params), ctx, cands, K=3, rng=jax.random.key(0))
     np.testing.assert_allclose(np.asarray(got["rcs_score"]).reshape(C, N), np.asarray(want), atol=1e-6, rtol=0)
     _, _, values = ttc.rollout_values(
-        acvs_cfg, acvs_params, ctx, cands, jax.random.fold_in(jax.random.key(0), 1), vam_cfg=vam_cfg, num_steps=2
+        ACVS(acvs_cfg, acvs_params), ctx, cands, jax.random.fold_in(jax.random.key(0), 1), vam_cfg=vam_cfg, num_steps=2
     )
     got_values = np.asarray(got["acvs_value"]).reshape(C, N)
     np.testing.assert_allclose(got_values, np.asarray(values), atol=1e-6, rtol=0)

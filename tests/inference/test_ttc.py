@@ -12,22 +12,25 @@ from inference_helpers import make_context
 
 from tau0_jax.configs import ACVSConfig
 from tau0_jax.inference import rcs, ttc
+from tau0_jax.models.acvs import ACVS
+from tau0_jax.models.vam import VAM
 
 
 @pytest.fixture(scope="module")
 def models(tiny_vam, tiny_acvs):
     (vam_cfg, vam_params), (acvs_cfg, acvs_params) = tiny_vam, tiny_acvs
     context = make_context(vam_cfg, jax.random.key(2), batch=1)
-    return vam_cfg, vam_params, acvs_cfg, acvs_params, context
+    return VAM(vam_cfg, vam_params), ACVS(acvs_cfg, acvs_params), context
 
 
 TTC = ttc.TTCConfig(num_candidates=3, rcs_times=2, num_steps=2, acvs_num_steps=2)
 
 
 def test_rcs_branch_returns_the_best_candidate(models):
-    vam_cfg, vam_params, _acvs_cfg, _acvs_params, context = models
+    vam, _acvs, context = models
+    vam_cfg = vam.cfg
     rng = jax.random.key(7)
-    action, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)  # γ = −inf, no ACVS needed
+    action, rec = ttc.select_action(vam, context, rng, ttc=TTC)  # γ = −inf, no ACVS needed
     assert rec.branch == "rcs" and rec.J is None and rec.chosen_rollout is None
     assert rec.scores.shape == (3,) and rec.best == int(np.argmax(rec.scores))
     np.testing.assert_array_equal(action, rec.candidates[rec.best])
@@ -35,28 +38,27 @@ def test_rcs_branch_returns_the_best_candidate(models):
     assert {"propose", "rcs", "total"} <= set(rec.timings)
     # the record's scores are RCS of the proposals against the cache they were sampled from
     r_propose, r_rcs, _, _ = jax.random.split(rng, 4)
-    cands, cache = ttc.propose(vam_cfg, vam_params, context, r_propose, num_candidates=3, num_steps=2)
+    cands, cache = ttc.propose(vam, context, r_propose, num_candidates=3, num_steps=2)
     np.testing.assert_array_equal(np.asarray(cands[0]), rec.candidates)
-    want = rcs.rcs_scores(vam_cfg, vam_params, context, cands, K=2, rng=r_rcs, cache=cache)
+    want = rcs.rcs_scores(vam, context, cands, K=2, rng=r_rcs, cache=cache)
     np.testing.assert_allclose(rec.scores, np.asarray(want[0]), atol=1e-6)
     # masked action dims of the proposals stay exactly 0
     assert np.all(rec.candidates[..., -1] == 0.0)
 
 
 def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
-    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
+    vam, acvs, context = models
+    vam_cfg = vam.cfg
     rng = jax.random.key(8)
-    _, first = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)
+    _, first = ttc.select_action(vam, context, rng, ttc=TTC)
     best = float(first.scores[first.best])
     at = dataclasses.replace(TTC, gamma=best)  # best ≥ γ: no ACVS
-    _, rec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=at, acvs_cfg=acvs_cfg, acvs_params=acvs_params)
+    _, rec = ttc.select_action(vam, context, rng, ttc=at, acvs=acvs)
     assert rec.branch == "rcs"
     above = dataclasses.replace(TTC, gamma=math.nextafter(best, math.inf))  # best < γ: ACVS + LAR
-    with pytest.raises(ValueError, match="needs acvs_cfg"):
-        ttc.select_action(vam_cfg, vam_params, context, rng, ttc=above)
-    action, rec = ttc.select_action(
-        vam_cfg, vam_params, context, rng, ttc=above, acvs_cfg=acvs_cfg, acvs_params=acvs_params
-    )
+    with pytest.raises(ValueError, match=r"needs an ACVS \(acvs=\)"):
+        ttc.select_action(vam, context, rng, ttc=above)
+    action, rec = ttc.select_action(vam, context, rng, ttc=above, acvs=acvs)
     assert rec.branch == "lar"
     np.testing.assert_array_equal(rec.scores, first.scores)
     assert rec.J.shape == (3,) and rec.rewards.shape == (3, vam_cfg.action.horizon)
@@ -67,38 +69,37 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
     # the LAR action is the future-conditioned VAM query on rollout j*
     r_lar = jax.random.split(rng, 4)[3]
     j = rec.chosen_rollout
-    again = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[j][None], r_lar, num_steps=2)
+    again = ttc.rectify(vam, context, rec.rollouts[j][None], r_lar, num_steps=2)
     np.testing.assert_allclose(action, np.asarray(again[0]), atol=1e-6)
     # ... and depends on that rollout: another candidate's rollout or a changed one changes it
-    other = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[(j + 1) % 3][None], r_lar, num_steps=2)
-    changed = ttc.rectify(vam_cfg, vam_params, context, rec.rollouts[j][None] + 1.0, r_lar, num_steps=2)
+    other = ttc.rectify(vam, context, rec.rollouts[(j + 1) % 3][None], r_lar, num_steps=2)
+    changed = ttc.rectify(vam, context, rec.rollouts[j][None] + 1.0, r_lar, num_steps=2)
     for alt in (other, changed):
         assert np.abs(np.asarray(alt[0]) - action).max() > 1e-4
     # rollout values agree with the ACVS rollout of the proposals
     _, _, values = ttc.rollout_values(
-        acvs_cfg, acvs_params, context, rec.candidates[None], jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2
+        acvs, context, rec.candidates[None], jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2
     )
     np.testing.assert_allclose(np.asarray(values[0]), rec.J, atol=1e-6)
     # rectify "select": the same rollouts, and candidate j* itself is returned (no LAR query)
     select = dataclasses.replace(above, rectify="select")
-    picked, srec = ttc.select_action(
-        vam_cfg, vam_params, context, rng, ttc=select, acvs_cfg=acvs_cfg, acvs_params=acvs_params
-    )
+    picked, srec = ttc.select_action(vam, context, rng, ttc=select, acvs=acvs)
     assert srec.branch == "acvs-select" and "lar" not in srec.timings
     np.testing.assert_array_equal(srec.J, rec.J)
     np.testing.assert_array_equal(picked, srec.candidates[srec.chosen_rollout])
     # the margin gate compares best − mean(others) with γ
     margin = ttc.gate_value(first.scores, "margin")
     m_at = dataclasses.replace(TTC, gate="margin", gamma=margin)
-    _, mrec = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=m_at)
+    _, mrec = ttc.select_action(vam, context, rng, ttc=m_at)
     assert mrec.branch == "rcs" and mrec.gate_value == margin
 
 
 def test_select_action_rejects_batches_and_mismatched_acvs(models):
-    vam_cfg, vam_params, _acvs_cfg, _acvs_params, context = models
+    vam, _acvs, context = models
+    vam_cfg = vam.cfg
     two = make_context(vam_cfg, jax.random.key(3), batch=2)
     with pytest.raises(ValueError, match="one context"):
-        ttc.select_action(vam_cfg, vam_params, two, jax.random.key(0), ttc=TTC)
+        ttc.select_action(vam, two, jax.random.key(0), ttc=TTC)
     with pytest.raises(ValueError, match="action_dim"):
         ttc.acvs_context(vam_cfg, ACVSConfig.tiny(), context)
 
@@ -137,25 +138,24 @@ def test_gate_values_and_their_calibration():
 def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):
     """The paper's pairing: VAM conditions on the current observation, ACVS on its memory too;
     one decision context holds ACVS's frames and VAM takes the last of them."""
-    vam_cfg, vam_params, acvs_cfg, acvs_params, context = models
-    long_acvs = dataclasses.replace(acvs_cfg, memory_frames=vam_cfg.n_context)  # one frame more than VAM
+    vam, acvs, context = models
+    vam_cfg = vam.cfg
+    long_acvs = ACVS(dataclasses.replace(acvs.cfg, memory_frames=vam_cfg.n_context), acvs.params)  # 1 frame > VAM
     older = context.context_latents[:, :1] + 0.5
     longer = context._replace(context_latents=jnp.concatenate([older, context.context_latents], axis=1))
     rng = jax.random.key(8)
-    _, plain = ttc.select_action(vam_cfg, vam_params, context, rng, ttc=TTC)
-    _, rec = ttc.select_action(vam_cfg, vam_params, longer, rng, ttc=TTC)
+    _, plain = ttc.select_action(vam, context, rng, ttc=TTC)
+    _, rec = ttc.select_action(vam, longer, rng, ttc=TTC)
     np.testing.assert_array_equal(rec.candidates, plain.candidates)  # VAM never saw the older frame
     np.testing.assert_array_equal(rec.scores, plain.scores)
     lar = dataclasses.replace(TTC, gamma=math.inf)
-    _, rec = ttc.select_action(vam_cfg, vam_params, longer, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params)
+    _, rec = ttc.select_action(vam, longer, rng, ttc=lar, acvs=long_acvs)
     assert rec.branch == "lar" and rec.J.shape == (3,)
     # ACVS did read the older frame: its rollouts change with it
     changed = longer._replace(context_latents=longer.context_latents.at[:, 0].add(1.0))
-    _, other = ttc.select_action(
-        vam_cfg, vam_params, changed, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params
-    )
+    _, other = ttc.select_action(vam, changed, rng, ttc=lar, acvs=long_acvs)
     assert np.abs(other.rollouts - rec.rollouts).max() > 1e-5
     with pytest.raises(ValueError, match="ACVS needs 3 context frames"):
-        ttc.select_action(vam_cfg, vam_params, context, rng, ttc=lar, acvs_cfg=long_acvs, acvs_params=acvs_params)
+        ttc.select_action(vam, context, rng, ttc=lar, acvs=long_acvs)
     with pytest.raises(ValueError, match="VAM needs 2 context frames"):
         ttc.vam_context(vam_cfg, context._replace(context_latents=context.context_latents[:, 1:]))

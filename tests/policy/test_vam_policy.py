@@ -63,7 +63,7 @@ def test_infer_on_the_mesh(jax_policy, jax_chunks, episode):
     p = jax_policy
     assert p.spec.views == ("head", "left_wrist") and p.spec.image_size == (64, 64)
     assert p.spec.encoder == "pixel-pool:8" and p.spec.text_encoder == "hash"
-    leaf = jax.tree.leaves(p.backend.params)[0]
+    leaf = jax.tree.leaves(p.backend.vam.params)[0]
     assert p.backend.mesh.devices.size == 2 and len(leaf.sharding.device_set) == 2
     for i, c in enumerate(jax_chunks):
         r = c.record
