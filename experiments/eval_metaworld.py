@@ -91,7 +91,7 @@ import experiments
 from experiments import vam_metaworld
 from tau0_jax.base.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 from tau0_jax.commands.options import add_set_option
-from tau0_jax.configs import ConfigError, apply_overrides
+from tau0_jax.configs import ConfigError, EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
 
@@ -860,21 +860,25 @@ def decision_scalars(record: dict) -> dict:
     return out
 
 
-def _policy_args(
-    out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam", acvs: str = "acvs"
-) -> argparse.Namespace:
-    """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings);
-    `vam`, `acvs`: the runs under `out` (or absolute paths)."""
-    return argparse.Namespace(
+def _policy_config(
+    name: str, out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam", acvs: str = "acvs"
+) -> EvalConfig:
+    """What `make_policy(name, config)` builds variant `name` from (tau0 eval's config, plus the
+    ACVS/TTC settings); `scale`: the guidance scale of vam-cfg / vam-acg; `vam`, `acvs`: the
+    runs under `out` (or absolute paths)."""
+    guidance = GuidanceConfig()
+    if scale is not None and name == "vam-cfg":
+        guidance = GuidanceConfig.cfg(scale, "state")
+    elif scale is not None and name == "vam-acg":
+        guidance = GuidanceConfig.acg(scale)
+    return EvalConfig(
         horizon=cfg.horizon,
         seed=0,
         vam_checkpoint=str(out / vam),
         acvs_checkpoint=str(out / acvs),
-        num_candidates=cfg.candidates,
+        heldout_shards=(str(out / "shards" / "heldout"),),
         gamma_quantile=cfg.gamma_quantile,
-        heldout_shards=[str(out / "shards" / "heldout")],
-        guidance_scale=scale,
-        cfg_condition="state",
+        ttc=TTCConfig(num_candidates=cfg.candidates, guidance=guidance),
     )
 
 
@@ -887,7 +891,7 @@ def build_variant(
     from tau0_jax.sim.policies import make_policy
 
     acvs = cfg.select_acvs if name == "vam-acvs-select" else "acvs"
-    policy = make_policy(name, _policy_args(out, cfg, scale, vam, acvs))
+    policy = make_policy(name, _policy_config(name, out, cfg, scale, vam, acvs))
     ttc = getattr(policy, "ttc", None)  # a VAMPolicy's TTC settings (γ calibrated on held-out windows)
     info: dict[str, Any] = {"built_by": "tau0_jax.sim.policies.make_policy"}
     if ttc is not None:

@@ -13,6 +13,11 @@ is parsed by the field's declared type (`base.apply_overrides`).
                 (the ranking critic, tau0_jax.inference.critic)
     serve       ServeConfig (`tau0 serve`: the policy server and its request mapping),
                 RemotePolicyConfig (its client: `tau0 eval --variants remote`)
+    commands    the root configs of `tau0 score` (ScoreConfig), `tau0 eval` (EvalConfig),
+                `tau0 sim-demos` (SimDemosConfig) and `python -m data_pipeline` (IngestConfig,
+                BuildConfig, InspectConfig, SyntheticConfig)
+    cli         ConfigSurface: `--set`, the `--help` list of fields, old flags as warning
+                aliases, the resolved config printed (what every command line uses)
 
 Turning a config into parameters, shardings and abstract shapes happens in one place,
 `tau0_jax.models.params` (openpi's config-as-factory pattern). This package imports nothing else
@@ -20,6 +25,17 @@ of the project.
 """
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse_override, register, to_dict
+from tau0_jax.configs.commands import (
+    BuildConfig,
+    EvalConfig,
+    IngestConfig,
+    InspectConfig,
+    ScoreConfig,
+    SimDemosConfig,
+    SimSceneConfig,
+    SliceConfig,
+    SyntheticConfig,
+)
 from tau0_jax.configs.data import LoaderConfig, RewardLabelConfig, WindowGeometry
 from tau0_jax.configs.inference import CriticConfig, GuidanceConfig, ScoreInputConfig, TTCConfig
 from tau0_jax.configs.models import (
@@ -53,10 +69,14 @@ __all__ = [
     "ACVSConfig",
     "ActionConfig",
     "BatchConfig",
+    "BuildConfig",
     "ConfigError",
     "CriticConfig",
+    "EvalConfig",
     "ExperimentConfig",
     "GuidanceConfig",
+    "IngestConfig",
+    "InspectConfig",
     "LoaderConfig",
     "MLPConfig",
     "MeshConfig",
@@ -65,8 +85,13 @@ __all__ = [
     "RemotePolicyConfig",
     "RewardHeadConfig",
     "RewardLabelConfig",
+    "ScoreConfig",
     "ScoreInputConfig",
     "ServeConfig",
+    "SimDemosConfig",
+    "SimSceneConfig",
+    "SliceConfig",
+    "SyntheticConfig",
     "SyntheticDataConfig",
     "TTCConfig",
     "TimeSamplerConfig",

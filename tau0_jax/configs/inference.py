@@ -26,7 +26,7 @@ class GuidanceConfig:
     RCS always scores with the plain field.
     """
 
-    kind: Literal["none", "cfg", "acg"] = "none"
+    kind: Literal["none", "cfg", "acg"] = "none"  # none: the plain field; cfg or acg (the class docstring)
     scale: float = 1.0  # cfg: w (1 = plain); acg: λ (0 = plain)
     condition: Literal["text", "state", "both"] = "state"  # cfg: what the unconditional field drops
     layers: tuple[int, ...] = ()  # acg: blocks with identity self-attention; () = the middle third
@@ -59,9 +59,9 @@ class GuidanceConfig:
 class TTCConfig:
     """Knobs of one TTC decision. The paper uses N = 4 proposals (§7, TTC ablation)."""
 
-    num_candidates: int = 4  # N
-    rcs_times: int = 4  # K, the flow times each candidate is re-noised at (`tau0 score --rcs-times`)
-    rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"
+    num_candidates: int = 4  # N, the proposals sampled per decision
+    rcs_times: int = 4  # K, the flow times each candidate is re-noised at (as `tau0 score --set rcs_times=`)
+    rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"  # the RCS time grid
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     gate: Literal["best", "margin"] = "best"  # what γ is compared with (tau0_jax.inference.ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS

@@ -33,7 +33,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from tau0_jax.configs import ACVSConfig, VAMConfig
+from tau0_jax.configs import ACVSConfig, ScoreConfig, VAMConfig, register
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference.checkpoints import load_model, params_on_mesh
 from tau0_jax.inference.rcs import TimeGrid, Weighting
@@ -72,12 +72,15 @@ __all__ = [
 ]
 
 
-@dataclasses.dataclass(frozen=True)
+@register
 class ScoreSpec:
-    """What determines the table (stored in `_score.json`; a resumed run must match it).
+    """What determines the table (stored in `_score.json`; a resumed run must match it): the
+    part of `tau0 score`'s ScoreConfig that the scores depend on, under the record's own keys
+    (`ScoreSpec.of` maps them; the table format keeps them so that every table resumes).
 
-    rcs_times: the K flow times each candidate is re-noised at (TTCConfig.rcs_times);
-    weighting: how the K errors are averaged (rcs.WEIGHTINGS, TTCConfig.rcs_weighting).
+    rcs_times: the K flow times each candidate is re-noised at (TTCConfig.rcs_times); grid:
+    the RCS time grid (TTCConfig.rcs_grid); weighting: how the K errors are averaged
+    (rcs.WEIGHTINGS, TTCConfig.rcs_weighting).
     `K=` is the deprecated name of rcs_times in the constructor (DeprecationWarning;
     removed in the next release); read `spec.rcs_times` (`spec.K` is the InitVar's None)."""
 
@@ -99,6 +102,18 @@ class ScoreSpec:
             object.__setattr__(self, "rcs_times", K)
         if self.weighting not in rcs.WEIGHTINGS:
             raise ValueError(f"ScoreSpec: RCS weighting {self.weighting!r} is not one of {rcs.WEIGHTINGS}")
+
+    @classmethod
+    def of(cls, cfg: ScoreConfig) -> ScoreSpec:
+        """The spec of a `tau0 score` config."""
+        return cls(
+            rcs_times=cfg.rcs_times,
+            seed=cfg.seed,
+            grid=cfg.rcs_grid,
+            part_size=cfg.part_size,
+            acvs_num_steps=cfg.acvs_num_steps,
+            weighting=cfg.rcs_weighting,
+        )
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)  # the fields (rcs_times, ...); the InitVar K is not one
@@ -160,7 +175,7 @@ def score(
     vam_params,
     acvs_cfg: ACVSConfig | None = None,
     acvs_params=None,
-    spec: ScoreSpec = ScoreSpec(),
+    spec: ScoreSpec | None = None,
     batch_size: int = 8,
     mesh=None,
     process_index: int | None = None,
@@ -173,7 +188,7 @@ def score(
 ) -> dict:
     """Score every candidate of `input_path` into the Parquet dataset `output`.
 
-    mesh: default every local device on the batch axes. batch_size is rounded up to a
+    spec: default `ScoreSpec()`. mesh: default every local device on the batch axes. batch_size is rounded up to a
     multiple of the mesh's batch shards. max_parts: stop after writing that many parts
     (a time-boxed job; rerun to continue). Returns {"parts", "written", "skipped", "rows"},
     and when the input carries outcomes also "rank_correlation": score_output.rank_correlation
@@ -185,6 +200,7 @@ def score(
     checkpoint paths); a rerun into the same output resumes only when all of them match
     (ValueError naming what changed), or starts a new table with `overwrite`.
     """
+    spec = ScoreSpec() if spec is None else spec
     output = Path(output)
     inp = ScoreInput(input_path)
     process_index = jax.process_index() if process_index is None else process_index

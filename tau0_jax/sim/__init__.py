@@ -13,15 +13,16 @@ them; pyproject.toml lists them as the `sim` extra); this package imports them, 
 outside it does. Rendering is headless: `MUJOCO_GL` defaults to `egl` here
 (docs/inference.md, "Simulation").
 
-`EXECUTE` and `HORIZON` are the receding-horizon defaults of `tau0 eval` and the baseline
-policies: the simulation benchmark's (experiments/eval_metaworld.py: chunks of 16 actions,
-two latents, 8 of them executed before each replan).
+`EXECUTE` and `HORIZON` are the receding-horizon defaults of `tau0 eval` (EvalConfig) and the
+baseline policies: the simulation benchmark's (experiments/eval_metaworld.py: chunks of 16
+actions, two latents, 8 of them executed before each replan).
 """
 
 import os
 
-EXECUTE = 8  # actions executed per decision before the policy replans
-HORIZON = 16  # actions per chunk of the baseline policies
+from tau0_jax.configs.commands import EXECUTE, HORIZON
+
+__all__ = ["EXECUTE", "HORIZON"]
 
 # Headless rendering, set before any module of this package imports MuJoCo (it reads
 # MUJOCO_GL at its first import): egl works on these CPUs through Mesa's llvmpipe; osmesa

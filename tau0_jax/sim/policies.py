@@ -6,11 +6,14 @@ the one factory `tau0 eval` builds its variants with.
 | `expert` | `ScriptedExpert`: the task's scripted policy (`metaworld.policies`) | no | privileged; replans every step |
 | `random` | `RandomPolicy`: uniform Meta-World actions in [-1, 1]^4, seeded | no | |
 | `perturbed` | `PerturbedExpert`: the expert, perturbed from an early step | no | failures; replans every step |
-| `vam` | `VAMPolicy`: plain action-only sampling (N = 1) | yes | `--vam-checkpoint` |
-| `vam-rcs` | best of N by RCS | yes | `--num-candidates` |
-| `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `--acvs-checkpoint`, `--heldout-shards`, `--gamma-quantile` |
-| `vam-oracle` | `OracleChoice`: the best of N proposals by true outcome | yes | `--oracle` (sim.oracle); privileged |
-| `vam-critic-select` | the ranking critic's pick of N (tau0_jax.inference.critic) | yes | `--critic-checkpoint` |
+| `vam` | `VAMPolicy`: plain action-only sampling (N = 1) | yes | `vam_checkpoint` |
+| `vam-rcs` | best of N by RCS | yes | `ttc.num_candidates` |
+| `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `acvs_checkpoint`, `heldout_shards`, `gamma_quantile` |
+| `vam-oracle` | `OracleChoice`: the best of N proposals by true outcome | yes | `oracle` (sim.oracle); privileged |
+| `vam-critic-select` | the ranking critic's pick of N (tau0_jax.inference.critic) | yes | `critic_checkpoint` |
+
+The names in the last column are fields of `EvalConfig` (tau0_jax.configs), which
+`make_policy` builds a variant from.
 
 "Privileged state": the expert reads the simulator's full observation (object and goal
 positions), not the `Observation` it is handed.
@@ -53,6 +56,7 @@ from typing import Any
 import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 
+from tau0_jax.configs import EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
 from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.sim import HORIZON
 from tau0_jax.sim.metaworld_env import ACTION_SCALE, MetaWorldSim, env_to_robot_action
@@ -240,76 +244,71 @@ class OracleChoice:
 
 
 BASELINES = ("expert", "random", "perturbed")
-# the trained-VAM variants: name -> (candidates N or None for --num-candidates, ACVS + LAR)
+# the trained-VAM variants: name -> (candidates N or None for ttc.num_candidates, ACVS + LAR)
 VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
     "vam": (1, False),  # plain action-only sampling
     "vam-cfg": (1, False),  # one sample, classifier-free guidance
     "vam-acg": (1, False),  # one sample, action coherence guidance
     "vam-rcs": (None, False),  # best of N proposals by RCS
     "vam-rcs-acvs-lar": (None, True),  # RCS; below γ, ACVS rollouts + LAR
-    "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, --oracle)
+    "vam-oracle": (None, False),  # the best of N proposals by true outcome (OracleChoice, oracle=true)
     "vam-acvs-select": (None, True),  # ACVS at every decision, argmax J executed (VARIANT_TTC)
-    "vam-critic-select": (None, False),  # the ranking critic's pick of N proposals (--critic-checkpoint)
+    "vam-critic-select": (None, False),  # the ranking critic's pick of N proposals (critic_checkpoint)
 }
-# the TTC settings a variant implies, applied before `overrides`: vam-acvs-select invokes ACVS
-# at every decision (γ = +∞) and executes the proposal of highest J, no LAR re-query
+# the TTC settings a variant implies on the fields the eval's ttc leaves at their defaults:
+# vam-acvs-select invokes ACVS at every decision (γ = +∞) and executes the proposal of
+# highest J, no LAR re-query
 VARIANT_TTC: dict[str, tuple[str, ...]] = {"vam-acvs-select": ("rectify=select", "gamma=inf")}
-DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # --guidance-scale when not given
+DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # the scale of vam-cfg / vam-acg when ttc.guidance is of another kind
 
 
-def guidance_of(name: str, args: Any):
-    """The GuidanceConfig of a VAM variant: vam-cfg / vam-acg imply their kind; otherwise
-    `--guidance` (default none). Scale, CFG condition and ACG layers from the flags."""
-    # imported here, not at the top: the baselines run without loading the JAX side
-    from tau0_jax.configs import GuidanceConfig
-
-    kind = {"vam-cfg": "cfg", "vam-acg": "acg"}.get(name) or getattr(args, "guidance", None) or "none"
-    if kind == "none":
-        return GuidanceConfig()
-    scale = getattr(args, "guidance_scale", None)
-    scale = DEFAULT_SCALES[kind] if scale is None else float(scale)
+def guidance_of(name: str, guidance: GuidanceConfig) -> GuidanceConfig:
+    """The GuidanceConfig of VAM variant `name` given the eval's `ttc.guidance`: vam-cfg /
+    vam-acg imply their kind (the given guidance when it is of that kind, else that kind at
+    its default scale, `DEFAULT_SCALES`, with the given condition / layers); the others use
+    the given guidance."""
+    kind = {"vam-cfg": "cfg", "vam-acg": "acg"}.get(name)
+    if kind is None or guidance.kind == kind:
+        return guidance
     if kind == "cfg":
-        return GuidanceConfig.cfg(scale, getattr(args, "cfg_condition", None) or "state")
-    layers = tuple(int(x) for x in str(getattr(args, "acg_layers", "") or "").split(",") if x.strip())
-    return GuidanceConfig.acg(scale, layers)
+        return GuidanceConfig.cfg(DEFAULT_SCALES["cfg"], guidance.condition)
+    return GuidanceConfig.acg(DEFAULT_SCALES["acg"], guidance.layers)
 
 
-def make_policy(name: str, args: Any = None):
-    """The policy of one `tau0 eval` variant. `args` (an argparse namespace or None) supplies
-    `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as they need them,
-    `num_candidates`, `acvs_checkpoint`, `heldout_shards` and `gamma_quantile` (γ is
-    calibrated on the held-out shards: `VAMPolicy.calibrate_gamma`, unless `overrides` sets
-    it), the guidance flags (`guidance_of`) and `overrides` (`--set` of TTCConfig fields:
-    `rcs_times=16`, `rcs_weighting=x0`, `gate=margin`, `gamma=...`). `vam-oracle` is the
-    `vam-rcs` policy in an `OracleChoice`; a variant's `VARIANT_TTC` settings come before `overrides`."""
-    horizon = int(getattr(args, "horizon", HORIZON) or HORIZON)
-    seed = int(getattr(args, "seed", 0) or 0)
+def make_policy(name: str, cfg: EvalConfig | None = None):
+    """The policy of one `tau0 eval` variant, built from the eval's config (default
+    `EvalConfig()`): `horizon` and `seed`; the VAM variants read `vam_checkpoint` and, as
+    they need them, `acvs_checkpoint`, `critic_checkpoint`, `heldout_shards` and
+    `gamma_quantile` (γ is calibrated on the held-out shards, `VAMPolicy.calibrate_gamma`,
+    unless `ttc.gamma` is given) and `ttc` (`variant_ttc`). `vam-oracle` is the `vam-rcs`
+    policy in an `OracleChoice`."""
+    cfg = EvalConfig() if cfg is None else cfg
     if name == "expert":
-        return ScriptedExpert(horizon)
+        return ScriptedExpert(cfg.horizon)
     if name == "random":
-        return RandomPolicy(horizon, seed)
+        return RandomPolicy(cfg.horizon, cfg.seed)
     if name == "perturbed":
-        return PerturbedExpert(horizon, seed=seed)
+        return PerturbedExpert(cfg.horizon, seed=cfg.seed)
     if name in VAM_VARIANTS:
-        return _vam_policy(name, args, seed)
+        return _vam_policy(name, cfg)
     raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES + tuple(VAM_VARIANTS))}")
 
 
-def variant_ttc(name: str, args: Any = None):
-    """The TTCConfig of VAM variant `name`: N (its own, else `num_candidates`, else 4), its
-    guidance, the settings it implies (`VARIANT_TTC`), then `args.overrides` (`--set`). Rows
-    without ACVS keep γ = −∞ whatever was set."""
-    # Imported here, not at the top: the baselines run without loading the configs
-    from tau0_jax.configs import TTCConfig, apply_overrides
-
+def variant_ttc(name: str, cfg: EvalConfig | None = None) -> TTCConfig:
+    """The TTCConfig of VAM variant `name`: the eval's `ttc` with the variant's own N (vam,
+    vam-cfg, vam-acg: 1), its guidance (`guidance_of`) and the settings it implies
+    (`VARIANT_TTC`) on the fields `ttc` leaves at their defaults. Rows without ACVS keep
+    γ = −∞ whatever was set."""
+    ttc = (EvalConfig() if cfg is None else cfg).ttc
     n, lar = VAM_VARIANTS[name]
-    n = int(n or getattr(args, "num_candidates", 0) or 4)
-    ttc = TTCConfig(num_candidates=n, guidance=guidance_of(name, args))
-    overrides = list(VARIANT_TTC.get(name, ())) + list(getattr(args, "overrides", None) or [])
-    if overrides:
-        ttc = apply_overrides(ttc, overrides)
-        if not lar:  # only the ACVS rows have a gate: the others keep −∞ whatever was set
-            ttc = dataclasses.replace(ttc, gamma=float("-inf"))
+    ttc = dataclasses.replace(ttc, num_candidates=n or ttc.num_candidates, guidance=guidance_of(name, ttc.guidance))
+    default = TTCConfig()
+    implied = [
+        o for o in VARIANT_TTC.get(name, ()) if getattr(ttc, o.split("=")[0]) == getattr(default, o.split("=")[0])
+    ]
+    ttc = apply_overrides(ttc, implied)
+    if not lar:  # only the ACVS rows have a gate: the others keep −∞ whatever was set
+        ttc = dataclasses.replace(ttc, gamma=float("-inf"))
     return ttc
 
 
@@ -319,11 +318,11 @@ def calibrates_gamma(name: str, ttc: Any) -> bool:
     return VAM_VARIANTS[name][1] and ttc.gamma == float("-inf")
 
 
-def _vam_policy(name: str, args: Any, seed: int):
-    def need(flag: str) -> Any:
-        value = getattr(args, flag, None)
+def _vam_policy(name: str, cfg: EvalConfig):
+    def need(key: str) -> Any:
+        value = getattr(cfg, key)
         if not value:
-            raise ValueError(f"variant {name!r} needs --{flag.replace('_', '-')}")
+            raise ValueError(f"variant {name!r} needs {key} (--set {key}=...)")
         return value
 
     checkpoint = need("vam_checkpoint")
@@ -333,9 +332,8 @@ def _vam_policy(name: str, args: Any, seed: int):
 
     acvs = need("acvs_checkpoint") if lar else None
     critic = need("critic_checkpoint") if name == "vam-critic-select" else None
-    ttc = variant_ttc(name, args)
-    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=seed, critic=critic)
+    ttc = variant_ttc(name, cfg)
+    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=cfg.seed, critic=critic)
     if calibrates_gamma(name, ttc):
-        quantile = float(getattr(args, "gamma_quantile", None) or 0.5)
-        pol.calibrate_gamma(list(need("heldout_shards")), quantile=quantile)
+        pol.calibrate_gamma(list(need("heldout_shards")), quantile=cfg.gamma_quantile)
     return OracleChoice(pol) if name == "vam-oracle" else pol

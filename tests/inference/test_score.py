@@ -22,7 +22,7 @@ from tau0_jax import configs
 from tau0_jax.base import stats
 from tau0_jax.commands import cli
 from tau0_jax.commands import score as score_command
-from tau0_jax.configs import WindowGeometry
+from tau0_jax.configs import ConfigError, WindowGeometry
 from tau0_jax.inference import acvs as acvs_inference
 from tau0_jax.inference import plots, rcs, score, score_input, score_output, score_shards, ttc
 from tau0_jax.models import sharding, vam
@@ -389,15 +389,22 @@ def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
     p = argparse.ArgumentParser()
     score_command.add_arguments(p)
     base = ["--checkpoint", "c", "--input", "i", "--output", "o"]
-    assert score_command.rcs_times_of(p.parse_args(base)) == 4
-    assert score_command.rcs_times_of(p.parse_args(base + ["--rcs-times", "6"])) == 6
+    resolve = lambda *argv: score_command.SURFACE.resolve(p.parse_args([*base, *argv]), "tau0 score")
+    assert resolve().rcs_times == 4
+    assert resolve("--set", "rcs_times=6").rcs_times == 6
     assert capsys.readouterr().err == ""
-    assert score_command.rcs_times_of(p.parse_args(base + ["--K", "6"])) == 6
-    assert capsys.readouterr().err == "tau0 score: --K is deprecated, use --rcs-times (--K goes in the next release)\n"
-    with pytest.raises(SystemExit, match="--K 6 and --rcs-times 5 disagree"):
-        score_command.rcs_times_of(p.parse_args(base + ["--K", "6", "--rcs-times", "5"]))
-    assert p.parse_args(base).rcs_weighting == "velocity"
-    assert p.parse_args(base + ["--rcs-weighting", "x0"]).rcs_weighting == "x0"
+    assert resolve("--K", "6").rcs_times == 6
+    assert capsys.readouterr().err == (
+        "tau0 score: --K is deprecated, use --set rcs_times=6 (--K goes in the next release)\n"
+    )
+    with pytest.raises(ConfigError, match=r"--K 6 and --set rcs_times=5 disagree \(--K is the old name of rcs_times"):
+        resolve("--K", "6", "--set", "rcs_times=5")
+    assert resolve("--K", "6", "--set", "rcs_times=6").rcs_times == 6  # agreeing: fine
+    assert resolve().rcs_weighting == "velocity"
+    assert resolve("--rcs-weighting", "x0").rcs_weighting == "x0"
+    assert score.ScoreSpec.of(resolve("--set", "rcs_grid=iid", "--set", "rcs_weighting=x0")) == score.ScoreSpec(
+        grid="iid", weighting="x0"
+    )
 
 
 def test_a_record_of_the_old_release_resumes(setup, tmp_path):

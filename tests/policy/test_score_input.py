@@ -37,7 +37,7 @@ def test_score_input_builds_what_tau0_score_scores(vam_run, shard_dir, tmp_path,
     # the deprecated --K still works (the same settings: the table resumes, nothing to write) and says so
     assert cli.main(score + ["--K", "2", "--batch-size", "2", "--part-size", "2", "--no-progress"]) == 0
     resumed = capsys.readouterr()
-    assert resumed.err.count("--K is deprecated, use --rcs-times") == 1
+    assert resumed.err.count("--K is deprecated, use --set rcs_times=2") == 1
     assert 'score: {"parts": 2, "written": 0, "skipped": 2, "rows": 0}' in resumed.out
     rows = score_output.read_table(table).to_pydict()
     assert len(rows["rcs_score"]) == 3 * 4 and np.all(np.isfinite(rows["rcs_score"]))

@@ -3,6 +3,7 @@ ordering on reach (expert > random), no rendering for policies that never look; 
 privileged rows replanning every step at the defaults; warm latency apart from compilation;
 γ and the LAR rate."""
 
+import dataclasses
 import json
 import time
 
@@ -14,6 +15,7 @@ pytest.importorskip("metaworld", reason="the `sim` extra (metaworld, mujoco) is 
 
 from experiments.eval_metaworld import FULL
 from tau0_jax.commands import cli
+from tau0_jax.configs import EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw
@@ -100,37 +102,40 @@ def test_perturbed_expert_chunks_are_consistent_with_replanning():
 
 
 def test_make_policy_factory():
-    class Args:
-        horizon, seed, vam_checkpoint = 5, 3, None
-
-    assert isinstance(make_policy("expert", Args), ScriptedExpert) and make_policy("expert", Args).horizon == 5
-    assert isinstance(make_policy("random", Args), RandomPolicy)
-    with pytest.raises(ValueError, match="--vam-checkpoint"):
-        make_policy("vam", Args)
-    Args.vam_checkpoint = "/ckpt"
-    with pytest.raises(ValueError, match="needs --acvs-checkpoint"):  # named before any checkpoint is read
-        make_policy("vam-rcs-acvs-lar", Args)
-    with pytest.raises(ValueError, match="needs --acvs-checkpoint"):
-        make_policy("vam-acvs-select", Args)
+    cfg = EvalConfig(horizon=5, seed=3)
+    assert isinstance(make_policy("expert", cfg), ScriptedExpert) and make_policy("expert", cfg).horizon == 5
+    assert isinstance(make_policy("random", cfg), RandomPolicy)
+    with pytest.raises(ValueError, match=r"needs vam_checkpoint \(--set vam_checkpoint="):
+        make_policy("vam", cfg)
+    cfg = dataclasses.replace(cfg, vam_checkpoint="/ckpt")
+    with pytest.raises(ValueError, match="needs acvs_checkpoint"):  # named before any checkpoint is read
+        make_policy("vam-rcs-acvs-lar", cfg)
+    with pytest.raises(ValueError, match="needs acvs_checkpoint"):
+        make_policy("vam-acvs-select", cfg)
     with pytest.raises(ValueError, match="unknown variant 'vam-ttc'"):
-        make_policy("vam-ttc", Args)
+        make_policy("vam-ttc", cfg)
     with pytest.raises(ValueError, match="unknown variant 'expret'"):
-        make_policy("expret", Args)
+        make_policy("expret", cfg)
 
 
 def test_variant_ttc_settings():
-    class Args:
-        num_candidates, overrides = 3, []
-
-    select = variant_ttc("vam-acvs-select", Args)
+    cfg = EvalConfig(ttc=TTCConfig(num_candidates=3))
+    select = variant_ttc("vam-acvs-select", cfg)
     assert (select.num_candidates, select.rectify, select.gamma) == (3, "select", float("inf"))
-    Args.overrides = ["gamma=0.25", "rcs_times=8"]  # the user's --set comes after what the variant implies
-    select = variant_ttc("vam-acvs-select", Args)
+    # what the user sets wins over what the variant implies
+    cfg = apply_overrides(cfg, ["ttc.gamma=0.25", "ttc.rcs_times=8"])
+    select = variant_ttc("vam-acvs-select", cfg)
     assert (select.rectify, select.gamma, select.rcs_times) == ("select", 0.25, 8)
-    lar = variant_ttc("vam-rcs-acvs-lar", Args)
+    lar = variant_ttc("vam-rcs-acvs-lar", cfg)
     assert (lar.rectify, lar.gamma) == ("lar", 0.25)
-    assert variant_ttc("vam-rcs", Args).gamma == float("-inf")  # no ACVS: no gate, whatever was set
-    assert variant_ttc("vam", Args).num_candidates == 1
+    assert variant_ttc("vam-rcs", cfg).gamma == float("-inf")  # no ACVS: no gate, whatever was set
+    assert variant_ttc("vam", cfg).num_candidates == 1
+    # vam-cfg / vam-acg imply their kind: at its default scale, or at the scale given with that kind
+    assert variant_ttc("vam-cfg", cfg).guidance == GuidanceConfig.cfg(1.5, "state")
+    acg = apply_overrides(cfg, ["ttc.guidance.kind=acg", "ttc.guidance.scale=3", "ttc.guidance.layers=1,2"])
+    assert variant_ttc("vam-acg", acg).guidance == GuidanceConfig.acg(3.0, (1, 2))
+    assert variant_ttc("vam-rcs", acg).guidance == acg.ttc.guidance  # the other rows: the guidance given
+    assert variant_ttc("vam-cfg", acg).guidance == GuidanceConfig.cfg(1.5, "state")
 
 
 def test_evaluate_smoke_expert_beats_random(tmp_path):
