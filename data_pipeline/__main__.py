@@ -1,11 +1,15 @@
 """`python -m data_pipeline ingest|build|finalize|inspect|synthetic` (see data_pipeline.pipeline).
 
-python -m data_pipeline synthetic --out raw/ --robot 8 --failure 2 --umi 2 --ego 2
-python -m data_pipeline ingest raw/ --out episodes/ --topic-map franka_dual --workers 2
-python -m data_pipeline build episodes/ --out shards/ --encoder vae-tiny --text-encoder hash
-python -m data_pipeline build episodes/ --out shards/ --num-shards 4 --shard-index 2   # one of 4 jobs
+python -m data_pipeline synthetic --out raw/ --set robot=8 --set failure=2
+python -m data_pipeline ingest raw/ --out episodes/ --set topic_map=franka_dual --set workers=2
+python -m data_pipeline build episodes/ --out shards/ --set encoder=vae-tiny --set text_encoder=hash
+python -m data_pipeline build episodes/ --out shards/ --set num_shards=4 --set shard_index=2   # one of 4 jobs
 python -m data_pipeline finalize shards/        # after all slices: index.json + stats.json
 python -m data_pipeline inspect shards/
+
+Every knob is a field of the subcommand's config (tau0_jax.configs: IngestConfig, BuildConfig,
+InspectConfig, SyntheticConfig), a `--set key=value`; `python -m data_pipeline build --help`
+lists them with their defaults.
 """
 
 from __future__ import annotations
@@ -20,22 +24,53 @@ import jax
 
 from data_pipeline import pipeline, shards, synthetic
 from tau0_jax.base.errors import add_debug_flag, report_errors
+from tau0_jax.configs import BuildConfig, IngestConfig, InspectConfig, SyntheticConfig
+from tau0_jax.configs.cli import Alias, ConfigSurface
 from tau0_jax.models import sharding
 
+# the flags every sliced job took (ingest, build): now --set num_shards= / shard_index= / progress=
+_SLICE = (
+    Alias("--num-shards", "num_shards"),
+    Alias("--shard-index", "shard_index"),
+    Alias("--no-progress", "progress", value="false"),
+)
 
-def _slice_args(p):
-    p.add_argument("--num-shards", type=int, default=1, help="number of parallel jobs (disjoint slices)")
-    p.add_argument("--shard-index", type=int, default=0, help="this job's slice, in [0, num-shards)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def _view_sizes(items):
-    out = {}
-    for item in items or []:
-        view, _, size = item.partition("=")
-        h, _, w = size.partition("x")
-        out[view] = (int(h), int(w))
-    return out
+# subcommand -> its config surface (None: a subcommand without knobs)
+SURFACES: dict[str, ConfigSurface | None] = {
+    "ingest": ConfigSurface(
+        IngestConfig,
+        aliases=(
+            Alias("--topic-map", "topic_map"),
+            Alias("--workers", "workers"),
+            Alias("--video-fps", "video_fps"),
+            Alias("--control-hz", "control_hz"),
+            Alias("--nonfinite", "nonfinite"),
+            Alias("--strict", "strict", value="true"),
+            *_SLICE,
+        ),
+    ),
+    "build": ConfigSurface(
+        BuildConfig,
+        aliases=(
+            Alias("--encoder", "encoder"),
+            Alias("--text-encoder", "text_encoder"),
+            Alias("--episodes-per-shard", "episodes_per_shard"),
+            Alias("--latents-per-record", "latents_per_record"),
+            Alias("--encode-batch", "encode_batch"),
+            Alias("--view-size", "view_sizes", append=True),
+            Alias("--jax-distributed", "jax_distributed", value="true"),
+            Alias("--no-finalize", "finalize", value="false"),
+            Alias("--compile-cache", "compile_cache"),
+            *_SLICE,
+        ),
+    ),
+    "finalize": None,
+    "inspect": ConfigSurface(InspectConfig, aliases=(Alias("--json", "json", value="true"),)),
+    "synthetic": ConfigSurface(
+        SyntheticConfig,
+        aliases=tuple(Alias(f"--{name}", name) for name in ("robot", "failure", "umi", "ego", "seed")),
+    ),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,68 +82,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ingest", help="raw MCAP/MP4 files -> episode files")
     p.add_argument("inputs", nargs="+", help="files or directories (searched for .mcap and .mp4)")
     p.add_argument("--out", required=True, help="episodes directory")
-    p.add_argument(
-        "--topic-map", default=None, help="topic map YAML or example name (a topic_map.yaml next to a log wins)"
-    )
-    p.add_argument(
-        "--workers", type=int, default=1, help="parallel worker processes (they exit when this command dies)"
-    )
-    p.add_argument("--video-fps", type=float, default=20.0, help="video clock for MP4 clips")
-    p.add_argument("--control-hz", type=float, default=30.0, help="control clock for MP4 clips")
-    p.add_argument(
-        "--nonfinite",
-        choices=("mask", "split", "skip"),
-        default="mask",
-        help="NaN/inf state or action samples: mask those steps (default), split the episode around them, "
-        "or skip the episode; each case is named in the summary",
-    )
-    p.add_argument(
-        "--strict",
-        action="store_true",
-        help="exit with code 1 when any input is skipped (a truncated or corrupt file, a missing topic, bad "
-        "labels, ...); by default only a run whose every input is skipped exits 1",
-    )
-    _slice_args(p)
 
     p = sub.add_parser("build", help="episode files -> encoded, labelled ArrayRecord shards")
     p.add_argument("episodes", help="episodes directory written by ingest")
     p.add_argument("--out", required=True, help="shard set directory")
-    p.add_argument(
-        "--encoder",
-        default="vae-tiny",
-        help="vae-tiny[:seed] | pixel-pool[:z] | vae:<dir> (a `tau0 convert-vae` output, e.g. Wan2.2)",
-    )
-    p.add_argument("--text-encoder", default="hash", help="hash[:dim] | umt5-tiny[:dim] | umt5:<dir>")
-    p.add_argument("--episodes-per-shard", type=int, default=64)
-    p.add_argument("--latents-per-record", type=int, default=64, help="latent frames per record of long episodes")
-    p.add_argument("--encode-batch", type=int, default=8, help="clips per VAE call (padded to the device count)")
-    p.add_argument("--view-size", action="append", metavar="VIEW=HxW", help="resize a view before encoding")
-    p.add_argument(
-        "--jax-distributed",
-        action="store_true",
-        help="initialise jax.distributed and use process index/count as shard index/count",
-    )
-    p.add_argument("--no-finalize", action="store_true", help="do not merge index/stats at the end")
-    p.add_argument(
-        "--compile-cache",
-        default=None,
-        help="persistent XLA compilation cache directory (default: <out>/_xla_cache; 'none' to disable)",
-    )
-    _slice_args(p)
 
     p = sub.add_parser("finalize", help="merge shard manifests into index.json and compute stats.json")
     p.add_argument("directory")
 
     p = sub.add_parser("inspect", help="summary of a shard set")
     p.add_argument("directory")
-    p.add_argument("--json", action="store_true", help="print JSON")
 
     p = sub.add_parser("synthetic", help="write SYNTHETIC raw logs (MCAP: ROS 2 + Foxglove; MP4 ego clips)")
     p.add_argument("--out", required=True)
-    for name, default in (("robot", 4), ("failure", 2), ("umi", 2), ("ego", 2)):
-        p.add_argument(f"--{name}", type=int, default=default, help=f"number of {name} episodes")
-    p.add_argument("--seed", type=int, default=0)
-    for subparser in sub.choices.values():
+    for name, subparser in sub.choices.items():
+        surface = SURFACES[name]
+        if surface is not None:
+            surface.add_arguments(subparser)
         add_debug_flag(subparser)
     return parser
 
@@ -119,65 +109,68 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    prog = f"python -m data_pipeline {args.command}"
+    surface = SURFACES[args.command]
+    cfg = None if surface is None else surface.resolve(args, prog)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("jax").setLevel(logging.WARNING)
-    if args.command == "ingest":
+    if isinstance(cfg, IngestConfig):
         s = pipeline.run_ingest(
             args.inputs,
             args.out,
-            topic_map=args.topic_map,
-            workers=args.workers,
-            num_shards=args.num_shards,
-            shard_index=args.shard_index,
-            video_fps=args.video_fps,
-            control_hz=args.control_hz,
-            nonfinite=args.nonfinite,
-            progress=not args.no_progress,
+            topic_map=cfg.topic_map,
+            workers=cfg.workers,
+            num_shards=cfg.num_shards,
+            shard_index=cfg.shard_index,
+            video_fps=cfg.video_fps,
+            control_hz=cfg.control_hz,
+            nonfinite=cfg.nonfinite,
+            progress=cfg.progress,
         )
         print(s.text())
         if s.files_read and len(s.files_skipped) == s.files_read:
             print(f"every one of the {s.files_read} inputs read was skipped (reasons above)", file=sys.stderr)
             return 1
-        if args.strict and s.files_skipped:
+        if cfg.strict and s.files_skipped:
             n, verb = len(s.files_skipped), "was" if len(s.files_skipped) == 1 else "were"
             print(f"--strict: {n} of the {s.files_read} inputs read {verb} skipped (reasons above)", file=sys.stderr)
             return 1
-    elif args.command == "build":
-        num, idx = args.num_shards, args.shard_index
+    elif isinstance(cfg, BuildConfig):
+        num, idx = cfg.num_shards, cfg.shard_index
         # JAX is configured here, before the build compiles anything (and before the
         # distributed runtime starts, which must precede any computation)
-        if args.encoder.startswith("vae") and (args.compile_cache or "").lower() != "none":
+        if cfg.encoder.startswith("vae") and (cfg.compile_cache or "").lower() != "none":
             # a resumed or repeated build reuses the VAE programs instead of recompiling them
-            jax.config.update("jax_compilation_cache_dir", args.compile_cache or os.path.join(args.out, "_xla_cache"))
-        if args.jax_distributed:
+            jax.config.update("jax_compilation_cache_dir", cfg.compile_cache or os.path.join(args.out, "_xla_cache"))
+        if cfg.jax_distributed:
             sharding.initialize_distributed()
             num, idx = jax.process_count(), jax.process_index()
         s = pipeline.run_build(
             args.episodes,
             args.out,
-            encoder=args.encoder,
-            text_encoder=args.text_encoder,
-            episodes_per_shard=args.episodes_per_shard,
-            latents_per_record=args.latents_per_record,
+            encoder=cfg.encoder,
+            text_encoder=cfg.text_encoder,
+            episodes_per_shard=cfg.episodes_per_shard,
+            latents_per_record=cfg.latents_per_record,
             num_shards=num,
             shard_index=idx,
-            view_sizes=_view_sizes(args.view_size),
-            encode_batch=args.encode_batch,
-            finalize=False if args.no_finalize else None,
-            progress=not args.no_progress,
+            view_sizes=cfg.view_size_map(),
+            encode_batch=cfg.encode_batch,
+            finalize=cfg.finalize,
+            progress=cfg.progress,
         )
         print(s.text())
-        if num > 1 and not args.no_finalize:
+        if num > 1 and cfg.finalize is not False:
             print(f"slice {idx} of {num} done; after all slices run: python -m data_pipeline finalize {args.out}")
     elif args.command == "finalize":
         index = shards.finalize(args.directory)
         print(f"{args.directory}: index.json with {len(index['episodes'])} episodes, stats.json written")
-    elif args.command == "inspect":
+    elif isinstance(cfg, InspectConfig):
         info = pipeline.inspect(args.directory)
-        print(json.dumps(info, indent=1) if args.json else pipeline.format_inspect(info))
-    elif args.command == "synthetic":
+        print(json.dumps(info, indent=1) if cfg.json else pipeline.format_inspect(info))
+    elif isinstance(cfg, SyntheticConfig):
         paths = synthetic.write_raw_corpus(
-            args.out, n_robot=args.robot, n_failure=args.failure, n_umi=args.umi, n_ego=args.ego, seed=args.seed
+            args.out, n_robot=cfg.robot, n_failure=cfg.failure, n_umi=cfg.umi, n_ego=cfg.ego, seed=cfg.seed
         )
         print(f"wrote {len(paths)} SYNTHETIC raw files under {args.out}")
     return 0

@@ -56,6 +56,7 @@ import numpy as np
 
 import experiments
 from tau0_jax.configs import ConfigError, apply_overrides, register, to_dict
+from tau0_jax.configs.cli import set_args
 from tau0_jax.demo import stage_runner
 
 
@@ -325,12 +326,12 @@ def cf_shards(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         raise SystemExit(f"decision_bank: no branch logs under {logs} (collect with branches=true)")
     py = [sys.executable, "-m", "data_pipeline"]
     _sh(
-        py + ["ingest", *raws, "--out", str(out / "cf_episodes"), "--workers", "2", "--no-progress"],
+        py + ["ingest", *raws, "--out", str(out / "cf_episodes"), *set_args("workers=2", "progress=false")],
         out / "logs" / "ingest.log",
     )
     _sh(
-        py + ["build", str(out / "cf_episodes"), "--out", str(out / "cf_shards"), "--encoder", "vae-tiny:0"]
-        + ["--text-encoder", "hash", "--compile-cache", str(run / "_xla_cache"), "--no-progress"],
+        py + ["build", str(out / "cf_episodes"), "--out", str(out / "cf_shards")]
+        + set_args("encoder=vae-tiny:0", "text_encoder=hash", f"compile_cache={run / '_xla_cache'}", "progress=false"),
         out / "logs" / "build.log",
     )  # fmt: skip
     return json.loads((out / "cf_shards" / "index.json").read_text()).get("build", {})

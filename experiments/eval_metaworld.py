@@ -92,6 +92,7 @@ from experiments import vam_metaworld
 from tau0_jax.base.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 from tau0_jax.commands.options import add_set_option
 from tau0_jax.configs import ConfigError, EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
+from tau0_jax.configs.cli import set_args
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
 
@@ -576,7 +577,7 @@ def _timed(fn: Callable[..., Any], *args: Any) -> dict:
 
 def stage_demos(b: Bench) -> None:
     cfg = b.cfg
-    marker = [] if cfg.goal_marker_size is None else ["--goal-marker-size", repr(cfg.goal_marker_size)]
+    marker = [] if cfg.goal_marker_size is None else set_args(f"goal_marker_size={cfg.goal_marker_size!r}")
 
     def one(task: str) -> dict:
         got = {}
@@ -587,9 +588,9 @@ def stage_demos(b: Bench) -> None:
         for split, n, perturbed, seed, who in splits:
             lines = b.sh(
                 b.tau0()
-                + ["sim-demos", "--tasks", task, "--episodes", str(n), "--perturbed", str(perturbed)]
-                + ["--seed", str(seed), "--demonstrators", who, "--max-steps", str(DEMO_MAX_STEPS), *marker]
-                + ["--out", str(b.path("raw", split, task)), "--no-progress"],
+                + ["sim-demos", "--out", str(b.path("raw", split, task)), *marker]
+                + set_args(f"tasks={task}", f"episodes={n}", f"perturbed={perturbed}", f"seed={seed}")
+                + set_args(f"demonstrators={who}", f"max_steps={DEMO_MAX_STEPS}", "progress=false"),
                 tag=f"{task}-{split}",
             )
             got[split] = json.loads(next(ln for ln in reversed(lines) if ln.startswith("{")))
@@ -604,14 +605,16 @@ def stage_shards(b: Bench) -> None:
         raws = [str(b.path("raw", split, t)) for t in b.cfg.tasks]
         b.sh(
             [sys.executable, "-m", "data_pipeline", "ingest", *raws, "--out", str(b.path("episodes", split))]
-            + ["--workers", "2", "--no-progress"]
+            + set_args("workers=2", "progress=false")
         )
         b.sh(
             [sys.executable, "-m", "data_pipeline", "build", str(b.path("episodes", split))]
-            + ["--out", str(b.path("shards", split)), "--encoder", "vae-tiny:0", "--text-encoder", "hash"]
-            + ["--compile-cache", str(b.path("_xla_cache")), "--no-progress"]
+            + ["--out", str(b.path("shards", split))]
+            + set_args("encoder=vae-tiny:0", "text_encoder=hash", f"compile_cache={b.path('_xla_cache')}")
+            + set_args("progress=false")
         )
-        lines = b.sh([sys.executable, "-m", "data_pipeline", "inspect", str(b.path("shards", split)), "--json"])
+        inspect = [sys.executable, "-m", "data_pipeline", "inspect", str(b.path("shards", split))]
+        lines = b.sh(inspect + set_args("json=true"))
         info = json.loads("\n".join(lines[lines.index("{") :]) if "{" in lines else lines[-1])
         index = json.loads(b.path("shards", split, "index.json").read_text())
         b.info[split] = {"build": index.get("build"), "inspect": _small(info)}

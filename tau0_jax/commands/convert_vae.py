@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from tau0_jax.commands.options import add_set_option
+from tau0_jax.configs.cli import resolved
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,16 +37,16 @@ def run(args: argparse.Namespace) -> int:
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
-    from tau0_jax.configs import apply_overrides
     from tau0_jax.convert import vae as convert
     from tau0_jax.models import params as P
     from tau0_jax.models import vae
     from tau0_jax.tasks import registry
 
     if args.preset is not None:
-        cfg = registry.config("vae", args.preset, tuple(args.overrides))
+        cfg, base_is = registry.config("vae", args.preset, ()), f"the {args.preset!r} preset"
     else:
-        cfg = apply_overrides(convert.config_for_checkpoint(args.src), args.overrides)
+        cfg, base_is = convert.config_for_checkpoint(args.src), "the checkpoint's config"
+    cfg = resolved(cfg, args.overrides, "tau0 convert-vae", base_is)
     total = len(P.flatten(P.abstract_params(vae.init_boxed, cfg)))
     with tqdm(total=total, desc="convert-vae", unit="tensor") as bar:
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 
 from tau0_jax.commands.options import add_set_option
+from tau0_jax.configs.cli import resolved
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,16 +41,16 @@ def run(args: argparse.Namespace) -> int:
     import jax
     from tqdm import tqdm
 
-    from tau0_jax.configs import WanConfig, apply_overrides
+    from tau0_jax.configs import WanConfig
     from tau0_jax.convert import wan as convert
     from tau0_jax.models import params as P
     from tau0_jax.models import sharding, wan
 
     if args.preset is not None:
-        cfg = getattr(WanConfig, args.preset)()
+        cfg, base_is = getattr(WanConfig, args.preset)(), f"the {args.preset!r} preset"
     else:
-        cfg = convert.config_from_checkpoint_dir(args.in_dir, args.fmt)
-    cfg = apply_overrides(cfg, args.overrides)
+        cfg, base_is = convert.config_from_checkpoint_dir(args.in_dir, args.fmt), "the checkpoint's config.json"
+    cfg = resolved(cfg, args.overrides, "tau0 convert-wan", base_is)
     sizes = (args.data, args.fsdp, args.tensor)
     # a fixed mesh uses the first data·fsdp·tensor devices; one -1 axis takes them all
     devices = None if -1 in sizes else jax.devices()[: args.data * args.fsdp * args.tensor]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from tau0_jax.commands.options import add_set_option
+from tau0_jax.configs.cli import resolved
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.tasks import registry
 
     kind = registry.get(args.model)
-    cfg = kind.preset(args.preset, tuple(args.overrides))
+    cfg = resolved(kind.preset(args.preset, ()), args.overrides, "tau0 mesh", f"the {args.preset!r} preset")
     mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor))
     print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}")
     print(f"mesh:    {sharding.describe(mesh)}")

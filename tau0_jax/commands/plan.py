@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from tau0_jax.commands.options import add_set_option
+from tau0_jax.configs.cli import resolved
 
 _CHILD_ENV = "TAU0_PLAN_CHILD"
 
@@ -79,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.plan import format_report, format_split, memory_split, plan
 
-    cfg = load_experiment(args.config, args.overrides)
+    cfg = resolved(load_experiment(args.config), args.overrides, "tau0 plan", f"{args.config}'s config()")
     mesh = sharding.make_mesh(cfg.mesh, jax.devices()[: args.devices])
     print(f"plan: {cfg.name} (kind={cfg.kind}) on {args.devices} x {jax.devices()[0].platform}", flush=True)
     print(f"plan: {check_views(cfg)}", flush=True)

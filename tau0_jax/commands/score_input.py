@@ -46,12 +46,13 @@ def run(args: argparse.Namespace) -> int:
     # Imported here, not at the top: `tau0 score-input --help` should not wait for JAX and the models
     import jax
 
-    from tau0_jax.configs import ScoreInputConfig, apply_overrides
+    from tau0_jax.configs import ScoreInputConfig
+    from tau0_jax.configs.cli import resolved
     from tau0_jax.inference import checkpoints, score_shards
     from tau0_jax.models import sharding
     from tau0_jax.policy.spec import heldout_loader_config, spec_from_checkpoint
 
-    cfg = apply_overrides(ScoreInputConfig(), args.overrides)
+    cfg = resolved(ScoreInputConfig(), args.overrides, "tau0 score-input")
     spec = spec_from_checkpoint(args.checkpoint)
     mesh = sharding.make_mesh(cfg.mesh, devices=jax.local_devices())
     kind, vam_cfg, vam_params = checkpoints.load_model(args.checkpoint, mesh)

@@ -1,6 +1,8 @@
 """`tau0 train --config experiments/<name>.py [--set key=value ...]`: run (or resume) an
-experiment. Multi-host: set TAU0_COORDINATOR / TAU0_NUM_PROCESSES / TAU0_PROCESS_ID (or run
-under SLURM / on a TPU pod slice) and start the same command on every host."""
+experiment. The command prints (on stderr) the fields the `--set` overrides changed from the
+experiment's config; the run directory's checkpoints record the whole config. Multi-host:
+set TAU0_COORDINATOR / TAU0_NUM_PROCESSES / TAU0_PROCESS_ID (or run under SLURM / on a TPU
+pod slice) and start the same command on every host."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import argparse
 import json
 
 from tau0_jax.commands.options import add_set_option
+from tau0_jax.configs.cli import resolved
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.train.experiment import load_experiment
     from tau0_jax.train.loop import train
 
-    cfg = load_experiment(args.config, args.overrides)
+    cfg = resolved(load_experiment(args.config), args.overrides, "tau0 train", f"{args.config}'s config()")
     summary = train(cfg, allow_config_change=args.allow_config_change)
     if jax.process_index() == 0:
         print("summary: " + json.dumps(summary), flush=True)

@@ -13,9 +13,11 @@ Field help comes from `dataclasses.field(metadata={"help": ...})` or, without on
 prints one line on stderr naming its `--set key=` spelling, and an old flag and a `--set` of
 the same key that disagree are refused, naming both.
 
-The resolved config is printed compactly: one `key=value` line per field that differs from
-the command's defaults (the defaults themselves are what `--help` lists), so a log says
-exactly what was changed. Nothing here imports JAX: `--help` stays fast.
+The resolved config is printed compactly on stderr: one `key=value` line per field that
+differs from the command's defaults (the defaults themselves are what `--help` lists;
+nothing is printed when the config is the defaults), so a log says exactly what was
+changed, while stdout keeps only the command's results (tables and JSON lines that scripts
+parse) and an error stays the one line on stderr. Nothing here imports JAX: `--help` stays fast.
 """
 
 from __future__ import annotations
@@ -31,7 +33,12 @@ from typing import Any
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, parse_override, to_dict
 
-__all__ = ["Alias", "ConfigSurface", "describe_fields", "field_help"]
+__all__ = ["Alias", "ConfigSurface", "describe_fields", "field_help", "format_config", "resolved", "set_args"]
+
+
+def set_args(*overrides: str) -> list[str]:
+    """`("a=1", "b=2")` -> `["--set", "a=1", "--set", "b=2"]`: a command line for a subprocess."""
+    return [x for text in overrides for x in ("--set", text)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +47,9 @@ class Alias:
     `--K 8` mean `--set rcs_times=8` (and warn).
 
     value: for a switch (a flag without an argument), the value it sets (`"false"` for
-    `--no-progress`). nargs: argparse's, for a flag taking several values (joined with commas).
+    `--no-progress`). nargs: argparse's, for a flag taking several values; append: a flag
+    given once per value (`--view-size a=1x1 --view-size b=2x2`); several values are joined
+    with commas.
     implies: per value of the flag, {key: value} set too unless the command line sets that key
     (`--guidance cfg` gives CFG its default scale unless a scale is given)."""
 
@@ -48,6 +57,7 @@ class Alias:
     key: str
     value: str | None = None
     nargs: str | None = None
+    append: bool = False
     implies: Mapping[str, Mapping[str, str]] = dataclasses.field(default_factory=dict)
 
     @property
@@ -90,14 +100,17 @@ class ConfigSurface:
                         a.flag, dest=a.dest, action="store_const", const=a.value, help=f"--set {a.key}={a.value}"
                     )
                 else:
-                    old.add_argument(a.flag, dest=a.dest, nargs=a.nargs, metavar="V", help=f"--set {a.key}=V")
+                    action = "append" if a.append else "store"
+                    old.add_argument(
+                        a.flag, dest=a.dest, nargs=a.nargs, action=action, metavar="V", help=f"--set {a.key}=V"
+                    )
         p.formatter_class = argparse.RawDescriptionHelpFormatter
         header = f"{self.root.__name__} fields (--set key=value), with their defaults:"
         p.epilog = "\n".join([*([note, ""] if note else []), header, *describe_fields(self.defaults())])
 
     def resolve(self, args: argparse.Namespace, prog: str, base: Any = None) -> Any:
         """The command's config: `base` (default: the command's defaults), then the old
-        flags, then `--set`; printed (module docstring) before it is returned."""
+        flags, then `--set`; printed on stderr (module docstring) before it is returned."""
         start = self.defaults() if base is None else base
         sets = [self._prefixed(text, start, prog) for text in getattr(args, "overrides", [])]
         set_by_key = {".".join(parse_override(text)[0]): text for text in sets}
@@ -120,9 +133,7 @@ class ConfigSurface:
                 implied.setdefault(key, f"{key}={v}")
         explicit = set(set_by_key) | {".".join(parse_override(t)[0]) for t in from_aliases}
         soft = [text for key, text in implied.items() if key not in explicit]
-        cfg = apply_overrides(start, [*soft, *from_aliases, *sets])
-        print(format_config(cfg, start, prog), flush=True)
-        return cfg
+        return resolved(start, [*soft, *from_aliases, *sets], prog)
 
     def _prefixed(self, text: str, start: Any, prog: str) -> str:
         """`--set rcs_times=8` on a command whose legacy_prefix is `ttc`: `ttc.rcs_times=8` (warns)."""
@@ -158,14 +169,26 @@ def _leaves(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def format_config(cfg: Any, defaults: Any, prog: str) -> str:
-    """What `resolve` prints: the root class and one `key=value` line per changed field."""
-    now, before = _leaves(to_dict(cfg)), _leaves(to_dict(defaults))
-    changed = [f"  {k}={json.dumps(v)}" for k, v in now.items() if before.get(k, object()) != v]
+def resolved(base: Any, overrides: list[str] | tuple[str, ...], prog: str, base_is: str = "") -> Any:
+    """`base` with `key=value` overrides, printed on stderr as `format_config` writes it.
+    base_is: what `base` is, for a command whose config comes from elsewhere (an experiment
+    file, a checkpoint); default: the command's defaults, which `--help` lists."""
+    cfg = apply_overrides(base, overrides)
+    text = format_config(cfg, base, prog, base_is)
+    if text:
+        print(text, file=sys.stderr, flush=True)
+    return cfg
+
+
+def format_config(cfg: Any, base: Any, prog: str, base_is: str = "") -> str:
+    """What `resolve` prints: the root class and one `key=value` line per field that differs
+    from `base` (described by `base_is`); "" when none does."""
+    base_is = base_is or f"the defaults `{prog} --help` lists"
+    now, before = _leaves(to_dict(cfg)), _leaves(to_dict(base))
+    changed = [f"  {k}={json.dumps(v, default=str)}" for k, v in now.items() if before.get(k, object()) != v]
     if not changed:
-        return f"{prog}: config {type(cfg).__name__}: the defaults (`{prog} --help` lists them)"
-    head = f"{prog}: config {type(cfg).__name__}, the fields set (the others are the defaults `{prog} --help` lists):"
-    return "\n".join([head, *changed])
+        return ""
+    return "\n".join([f"{prog}: config {type(cfg).__name__}, the fields set (the others are {base_is}):", *changed])
 
 
 def field_help(cls: type) -> dict[str, str]:

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from tau0_jax.configs.cli import set_args
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.records import RECORD_DIR, STAGE_NAMES, Sizes
 from tau0_jax.demo.stage_runner import Context, Stage
@@ -88,11 +89,11 @@ def _short(text: str, cwd: Path) -> str:
 # The stages
 # ----------------------------------------------------------------------------------------
 
-SOURCES_ARGS = ("--robot", "--failure", "--umi", "--ego")
+SOURCES = ("robot", "failure", "umi", "ego")
 
 
 def _counts(counts: tuple[int, ...]) -> list[str]:
-    return [x for flag, n in zip(SOURCES_ARGS, counts) for x in (flag, str(n))]
+    return set_args(*(f"{name}={n}" for name, n in zip(SOURCES, counts)))
 
 
 def stage_corpus(d: Demo) -> None:
@@ -104,8 +105,7 @@ def stage_corpus(d: Demo) -> None:
             "synthetic",
             "--out",
             str(d.path("raw", "train")),
-            "--seed",
-            "0",
+            *set_args("seed=0"),
             *_counts(s.train_corpus),
         )
     )
@@ -117,8 +117,7 @@ def stage_corpus(d: Demo) -> None:
             "synthetic",
             "--out",
             str(d.path("raw", "heldout")),
-            "--seed",
-            "100",
+            *set_args("seed=100"),
             *_counts(s.heldout_corpus),
         )
     )
@@ -141,9 +140,7 @@ def stage_ingest(d: Demo) -> None:
                 str(d.path("raw", split)),
                 "--out",
                 str(d.path("episodes", split)),
-                "--workers",
-                "2",
-                "--no-progress",
+                *set_args("workers=2", "progress=false"),
             )
         )
 
@@ -158,13 +155,8 @@ def stage_shards(d: Demo) -> None:
                 str(d.path("episodes", split)),
                 "--out",
                 str(d.path("shards", split)),
-                "--encoder",
-                "vae-tiny:0",
-                "--text-encoder",
-                "hash",
-                "--compile-cache",
-                str(d.path("_xla_cache")),
-                "--no-progress",
+                *set_args("encoder=vae-tiny:0", "text_encoder=hash", f"compile_cache={d.path('_xla_cache')}"),
+                *set_args("progress=false"),
             )
         )
         d.sh(d.python("-m", "data_pipeline", "inspect", str(d.path("shards", split))))
@@ -298,13 +290,7 @@ def stage_score(d: Demo) -> None:
             str(d.path("score_input.array_record")),
             "--output",
             str(d.path("scores.parquet")),
-            "--rcs-times",
-            "4",
-            "--part-size",
-            "8",
-            "--batch-size",
-            "4",
-            "--no-progress",
+            *set_args("rcs_times=4", "part_size=8", "batch_size=4", "progress=false"),
         ]
     )
 

@@ -392,9 +392,9 @@ def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
     resolve = lambda *argv: score_command.SURFACE.resolve(p.parse_args([*base, *argv]), "tau0 score")
     assert resolve().rcs_times == 4
     assert resolve("--set", "rcs_times=6").rcs_times == 6
-    assert capsys.readouterr().err == ""
+    assert "deprecated" not in capsys.readouterr().err
     assert resolve("--K", "6").rcs_times == 6
-    assert capsys.readouterr().err == (
+    assert capsys.readouterr().err.startswith(
         "tau0 score: --K is deprecated, use --set rcs_times=6 (--K goes in the next release)\n"
     )
     with pytest.raises(ConfigError, match=r"--K 6 and --set rcs_times=5 disagree \(--K is the old name of rcs_times"):

@@ -4,6 +4,8 @@ into a table; bad settings are named before anything is loaded."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from tau0_jax.commands import cli
@@ -42,6 +44,18 @@ def test_score_input_builds_what_tau0_score_scores(vam_run, shard_dir, tmp_path,
     rows = score_output.read_table(table).to_pydict()
     assert len(rows["rcs_score"]) == 3 * 4 and np.all(np.isfinite(rows["rcs_score"]))
     assert rows["candidate_kind"][:4] == ["logged", "sampled", "perturbed", "perturbed"]
+
+    # the same knobs spelled --set: printed before the run, recorded with the table
+    other = tmp_path / "scores-set.parquet"
+    sets = ["rcs_times=3", "rcs_weighting=x0", "batch_size=2", "part_size=3", "progress=false"]
+    score_set = ["score", "--checkpoint", vam_run, "--input", str(contexts), "--output", str(other)]
+    assert cli.main(score_set + [x for k in sets for x in ("--set", k)]) == 0
+    printed = capsys.readouterr()
+    assert "tau0 score: config ScoreConfig, the fields set" in printed.err and "deprecated" not in printed.err
+    assert all(f"  {k.split('=')[0]}=" in printed.err for k in sets)
+    assert 'score: {"parts": 1, "written": 1, "skipped": 0, "rows": 12}' in printed.out
+    record = json.loads((other / score_output.META_FILE).read_text())
+    assert (record["rcs_times"], record["weighting"], record["part_size"]) == (3, "x0", 3)
 
     # more windows than the shards hold: named, nothing written
     assert cli.main(build[:-1] + [str(tmp_path / "x.npz"), "--set", "num_contexts=100000"]) == 2
