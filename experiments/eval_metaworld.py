@@ -113,7 +113,7 @@ PILOT_CANDIDATES = (
     "reach-v3",
 )
 # The candidates whose goal marker or target object covers a whole 16x16-px latent cell of a
-# view (the wrist camera) with a 0.08 m marker, measured by `tau0 sim-demos --check-visibility`
+# view (the wrist camera) with a 0.08 m marker, measured by `tau0 sim-demos --set check=visibility`
 # (3 layouts: drawer-open 3/3, door-open's door 3/3, push 2/3, pick-place 1/3, reach 1/3;
 # button-press-topdown and window-open 0/3 in either view): docs/inference.md.
 VISIBLE_CANDIDATES = ("door-open-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "reach-v3")
@@ -203,11 +203,11 @@ class BenchConfig:
     name: str  # the preset it came from
     tasks: tuple[str, ...]  # demonstrated and trained on; the table's unless the pilot picks
     # demonstrations (tau0 sim-demos)
-    demonstrators: str  # --demonstrators: "expert" or "mix" (the six of tau0_jax.sim.demonstrators in turn)
+    demonstrators: str  # sim-demos demonstrators: "expert" or "mix" (the six of tau0_jax.sim.demonstrators in turn)
     demos: int  # demonstrations per task (layout seeds 0..)
     perturbed: int  # perturbed-expert rollouts per task (seeds 1000..): the failures
     heldout: int  # held-out expert episodes per task (seeds 500..): γ calibration
-    goal_marker_size: float | None  # --goal-marker-size [m] of demonstrations and evaluation (None: Meta-World's)
+    goal_marker_size: float | None  # goal_marker_size [m] of demonstrations and evaluation (None: Meta-World's)
     # training (tau0 train)
     vam_steps: int
     acvs_steps: int
@@ -227,7 +227,7 @@ class BenchConfig:
     execute: int  # actions executed per decision
     candidates: int  # N of the RCS and oracle rows
     gamma_quantile: float  # γ = this quantile of held-out best S_RCS
-    oracle: bool  # every row under the per-decision oracle (tau0 eval --oracle); vam-oracle needs it
+    oracle: bool  # every row under the per-decision oracle (tau0 eval --set oracle=true); vam-oracle needs it
     eval_workers: int  # variants evaluated side by side (1: latencies not skewed by a neighbour)
     sweep_episodes: int  # per task and scale of the guidance sweeps (development layouts)
     cfg_scales: tuple[float, ...]  # CFG w tried (one: fixed, no sweep)

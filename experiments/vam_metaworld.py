@@ -9,7 +9,7 @@ left_wrist = gripperPOV) of 4x4 latents (64x64 images, the tiny VAE's 16x compre
 Deployment samples proposals action-only (u_z = 1, paper §4.3) and the LAR re-query uses a
 clean future (u_z = 0), so those two regimes get more weight than vam_tiny's default.
 Condition dropout (text 0.1, state 0.1 per sample) trains the unconditional field that
-classifier-free guidance (`--guidance cfg`) needs.
+classifier-free guidance (`--set ttc.guidance.kind=cfg`) needs.
 """
 
 import dataclasses

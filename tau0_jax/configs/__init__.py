@@ -12,7 +12,7 @@ is parsed by the field's declared type (`base.apply_overrides`).
     inference   GuidanceConfig, TTCConfig, ScoreInputConfig (`tau0 score-input`), CriticConfig
                 (the ranking critic, tau0_jax.inference.critic)
     serve       ServeConfig (`tau0 serve`: the policy server and its request mapping),
-                RemotePolicyConfig (its client: `tau0 eval --variants remote`)
+                RemotePolicyConfig (its client: `tau0 eval --set variants=remote`)
     commands    the root configs of `tau0 score` (ScoreConfig), `tau0 eval` (EvalConfig),
                 `tau0 sim-demos` (SimDemosConfig) and `python -m data_pipeline` (IngestConfig,
                 BuildConfig, InspectConfig, SyntheticConfig)

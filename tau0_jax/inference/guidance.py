@@ -81,7 +81,7 @@ def check(cfg: VAMConfig, g: GuidanceConfig | None) -> None:
             raise GuidanceError(
                 f"CFG on {g.condition!r} needs a model trained with condition dropout; this checkpoint was "
                 f"trained without dropping {', '.join(missing)}, so its unconditional field was never "
-                f"learned: retrain with VAMConfig.text_dropout / state_dropout > 0, or use --guidance acg"
+                f"learned: retrain with VAMConfig.text_dropout / state_dropout > 0, or use ACG (ttc.guidance.kind=acg)"
             )
     if g.kind == "acg":
         bad = [i for i in g.layers if i >= cfg.video.num_layers]

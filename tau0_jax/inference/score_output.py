@@ -70,7 +70,8 @@ def check_record(
         if diff and not overwrite:
             raise ValueError(
                 f"{output} was written with other settings, checkpoints or input; changed (old, new): {diff}. "
-                "Resume with the same ones, use a new output path, or --overwrite to start a new table"
+                "Resume with the same ones, use a new output path, or overwrite (tau0 score --set overwrite=true) to "
+                "start a new table"
             )
         if not diff:
             return

@@ -2,7 +2,7 @@
 
     protocol   the msgpack-numpy wire format; the request mapping (ServeConfig) and its checks
     server     PolicyServer: asyncio websockets server, one policy per connection, one lock
-    client     RemotePolicy: the policy interface over the wire (`tau0 eval --variants remote`)
+    client     RemotePolicy: the policy interface over the wire (`tau0 eval --set variants=remote`)
 
 docs/deployment.md describes the protocol and how a robot client connects.
 """

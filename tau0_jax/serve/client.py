@@ -1,6 +1,6 @@
 """`RemotePolicy`: a policy that lives behind a policy server (`tau0 serve`, or any server of
 openpi's websocket protocol), driven over the wire through the policy interface
-(`tau0_jax.policy.api`), so `tau0 eval --variants remote` reproduces a closed loop over the
+(`tau0_jax.policy.api`), so `tau0 eval --set variants=remote` reproduces a closed loop over the
 network that an in-process `vam` row runs locally.
 
 Each episode's first request carries the reset flag, so the server starts a new episode

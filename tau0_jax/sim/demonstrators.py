@@ -110,9 +110,9 @@ def parse_demonstrators(spec: str | Sequence[str]) -> tuple[str, ...]:
             out.append(name)
         else:
             known = ", ".join([*DEMONSTRATORS, *MIXES])
-            raise ValueError(f"--demonstrators: unknown demonstrator {name!r} (known: {known})")
+            raise ValueError(f"demonstrators: unknown demonstrator {name!r} (known: {known})")
     if not out:
-        raise ValueError(f"--demonstrators {spec!r}: name at least one of {', '.join([*DEMONSTRATORS, *MIXES])}")
+        raise ValueError(f"demonstrators {spec!r}: name at least one of {', '.join([*DEMONSTRATORS, *MIXES])}")
     return tuple(out)
 
 

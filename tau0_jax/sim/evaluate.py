@@ -20,7 +20,7 @@ compiling variant's first decision and one for every decision that compiled, wit
 For policies whose decisions record a TTC branch (`VAMPolicy`): γ, how it was set
 (`gamma_calibration`) and the fraction of decisions that took the LAR branch.
 
-`oracle=True` (`tau0 eval --oracle`, tau0_jax.sim.oracle): at every decision of a policy
+`oracle=True` (`tau0 eval --set oracle=true`, tau0_jax.sim.oracle): at every decision of a policy
 that records its candidates (the VAM variants), before it executes, every candidate chunk is
 tried from a snapshot of the simulator for the same `execute` steps without rendering, its
 true outcome recorded, and the simulator restored; the `vam-oracle` row then executes the
@@ -228,7 +228,9 @@ def evaluate(
     check_tasks(tasks)
     choosing = [n for n, p in policies.items() if getattr(p, "choose_by_oracle", False)]
     if choosing and not oracle:
-        raise ValueError(f"variants {choosing} execute the oracle's choice: evaluate with oracle=True (--oracle)")
+        raise ValueError(
+            f"variants {choosing} execute the oracle's choice: evaluate with oracle=True (--oracle)"
+        )
     cams = parse_cameras(cameras)
     can_render, render_note = rendering_available()
     sheets = sheets and can_render

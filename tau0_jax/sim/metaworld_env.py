@@ -59,7 +59,7 @@ in one segmentation render per camera, the pixels of the marker and of the task'
 (`object_body`); the target is the marker, or the object where a task has no goal site.
 `Region` says how those pixels fall on the latent grid (the rule: a latent cell at least
 half covered), `visibility_table` measures it over layouts and marker sizes (`tau0
-sim-demos --check-visibility`). `goal_marker_size` enlarges the marker (a site: no physics)
+sim-demos --set check=visibility`). `goal_marker_size` enlarges the marker (a site: no physics)
 for policies that must see it.
 """
 

@@ -1,4 +1,4 @@
-"""The per-decision oracle of `tau0 eval --oracle`: the true outcome of every candidate chunk.
+"""The per-decision oracle of `tau0 eval --set oracle=true`: the true outcome of every candidate chunk.
 
 At each decision of a policy whose record lists its candidates (`VAMPolicy`:
 `candidate_actions`, and `lar_actions` when LAR ran), before any action runs:

@@ -229,7 +229,7 @@ class PerturbedExpert(ScriptedExpert):
 
 class OracleChoice:
     """`vam-oracle`: a VAM policy whose chunk the evaluation's oracle replaces by the best of its
-    N proposals by true outcome (`tau0_jax.sim.oracle`, `tau0 eval --oracle`): the ceiling of
+    N proposals by true outcome (`tau0_jax.sim.oracle`, `tau0 eval --set oracle=true`): the ceiling of
     any selection rule among the proposals. Everything else is the wrapped policy's."""
 
     choose_by_oracle = True  # tau0_jax.sim.evaluate runs its decisions through Oracle(choose=True)
