@@ -25,26 +25,18 @@ import jax
 from data_pipeline import pipeline, shards, synthetic
 from tau0_jax.base.errors import add_debug_flag, report_errors
 from tau0_jax.configs import BuildConfig, IngestConfig, InspectConfig, SyntheticConfig
-from tau0_jax.configs.cli import Alias, ConfigSurface
+from tau0_jax.configs.cli import Alias, ConfigSurface, same_name
 from tau0_jax.models import sharding
 
 # the flags every sliced job took (ingest, build): now --set num_shards= / shard_index= / progress=
-_SLICE = (
-    Alias("--num-shards", "num_shards"),
-    Alias("--shard-index", "shard_index"),
-    Alias("--no-progress", "progress", value="false"),
-)
+_SLICE = (*same_name("--num-shards", "--shard-index"), Alias("--no-progress", "progress", value="false"))
 
 # subcommand -> its config surface (None: a subcommand without knobs)
 SURFACES: dict[str, ConfigSurface | None] = {
     "ingest": ConfigSurface(
         IngestConfig,
         aliases=(
-            Alias("--topic-map", "topic_map"),
-            Alias("--workers", "workers"),
-            Alias("--video-fps", "video_fps"),
-            Alias("--control-hz", "control_hz"),
-            Alias("--nonfinite", "nonfinite"),
+            *same_name("--topic-map", "--workers", "--video-fps", "--control-hz", "--nonfinite"),
             Alias("--strict", "strict", value="true"),
             *_SLICE,
         ),
@@ -52,15 +44,11 @@ SURFACES: dict[str, ConfigSurface | None] = {
     "build": ConfigSurface(
         BuildConfig,
         aliases=(
-            Alias("--encoder", "encoder"),
-            Alias("--text-encoder", "text_encoder"),
-            Alias("--episodes-per-shard", "episodes_per_shard"),
-            Alias("--latents-per-record", "latents_per_record"),
-            Alias("--encode-batch", "encode_batch"),
+            *same_name("--encoder", "--text-encoder", "--episodes-per-shard", "--latents-per-record"),
+            *same_name("--encode-batch", "--compile-cache"),
             Alias("--view-size", "view_sizes", append=True),
             Alias("--jax-distributed", "jax_distributed", value="true"),
             Alias("--no-finalize", "finalize", value="false"),
-            Alias("--compile-cache", "compile_cache"),
             *_SLICE,
         ),
     ),
@@ -68,7 +56,7 @@ SURFACES: dict[str, ConfigSurface | None] = {
     "inspect": ConfigSurface(InspectConfig, aliases=(Alias("--json", "json", value="true"),)),
     "synthetic": ConfigSurface(
         SyntheticConfig,
-        aliases=tuple(Alias(f"--{name}", name) for name in ("robot", "failure", "umi", "ego", "seed")),
+        aliases=same_name("--robot", "--failure", "--umi", "--ego", "--seed"),
     ),
 }
 

@@ -28,7 +28,7 @@ import time
 # the config modules are light (dataclasses only): `tau0 eval --help` lists the fields without
 # loading MuJoCo or JAX
 from tau0_jax.configs import EvalConfig
-from tau0_jax.configs.cli import Alias, ConfigSurface
+from tau0_jax.configs.cli import Alias, ConfigSurface, same_name
 
 VARIANTS_HELP = """variants (--set variants=a,b,...): random, expert, perturbed (baselines); vam (one sample),
 vam-cfg / vam-acg (vam with ttc.guidance.kind cfg / acg), vam-rcs (best of ttc.num_candidates
@@ -43,24 +43,11 @@ _GUIDANCE_SCALES = {"cfg": {"ttc.guidance.scale": "1.5"}, "acg": {"ttc.guidance.
 SURFACE = ConfigSurface(
     EvalConfig,
     aliases=(
-        Alias("--tasks", "tasks"),
-        Alias("--variants", "variants"),
-        Alias("--episodes", "episodes"),
-        Alias("--seed", "seed"),
-        Alias("--execute", "execute"),
-        Alias("--horizon", "horizon"),
-        Alias("--max-steps", "max_steps"),
-        Alias("--cameras", "cameras"),
-        Alias("--image-size", "image_size"),
-        Alias("--control-hz", "control_hz"),
-        Alias("--render-every", "render_every"),
-        Alias("--goal-marker-size", "goal_marker_size"),
-        Alias("--vam-checkpoint", "vam_checkpoint"),
-        Alias("--acvs-checkpoint", "acvs_checkpoint"),
-        Alias("--critic-checkpoint", "critic_checkpoint"),
-        Alias("--num-candidates", "ttc.num_candidates"),
+        *same_name("--tasks", "--variants", "--episodes", "--seed", "--execute", "--horizon", "--max-steps"),
+        *same_name("--cameras", "--image-size", "--control-hz", "--render-every", "--goal-marker-size"),
+        *same_name("--vam-checkpoint", "--acvs-checkpoint", "--critic-checkpoint", "--gamma-quantile"),
         Alias("--heldout-shards", "heldout_shards", nargs="+"),
-        Alias("--gamma-quantile", "gamma_quantile"),
+        Alias("--num-candidates", "ttc.num_candidates"),
         Alias("--guidance", "ttc.guidance.kind", implies=_GUIDANCE_SCALES),
         Alias("--guidance-scale", "ttc.guidance.scale"),
         Alias("--cfg-condition", "ttc.guidance.condition"),

@@ -17,23 +17,18 @@ from pathlib import Path
 
 # the config modules are light (dataclasses only): `tau0 score --help` lists the fields without loading JAX
 from tau0_jax.configs import ScoreConfig
-from tau0_jax.configs.cli import Alias, ConfigSurface
+from tau0_jax.configs.cli import Alias, ConfigSurface, same_name
 
 SURFACE = ConfigSurface(
     ScoreConfig,
     aliases=(
-        Alias("--rcs-times", "rcs_times"),
+        *same_name("--rcs-times", "--rcs-weighting", "--seed", "--part-size", "--batch-size", "--max-parts"),
         Alias("--K", "rcs_times"),
-        Alias("--rcs-weighting", "rcs_weighting"),
         Alias("--grid", "rcs_grid"),
-        Alias("--seed", "seed"),
-        Alias("--part-size", "part_size"),
-        Alias("--batch-size", "batch_size"),
         Alias("--acvs-steps", "acvs_num_steps"),
         Alias("--data", "mesh.data"),
         Alias("--fsdp", "mesh.fsdp"),
         Alias("--tensor", "mesh.tensor"),
-        Alias("--max-parts", "max_parts"),
         Alias("--no-progress", "progress", value="false"),
         Alias("--overwrite", "overwrite", value="true"),
     ),

@@ -19,7 +19,7 @@ import sys
 # the config modules are light (dataclasses only): `tau0 sim-demos --help` lists the fields
 # without loading MuJoCo
 from tau0_jax.configs import SimDemosConfig
-from tau0_jax.configs.cli import Alias, ConfigSurface
+from tau0_jax.configs.cli import Alias, ConfigSurface, same_name
 
 # The demonstrators' names, repeated here so that `--help` does not load MuJoCo
 # (tests/sim/test_sim_demos.py checks them against tau0_jax.sim.demonstrators)
@@ -34,20 +34,9 @@ cover a latent cell (at least half of one 4×4 / 16×16 px cell)."""
 SURFACE = ConfigSurface(
     SimDemosConfig,
     aliases=(
-        Alias("--tasks", "tasks"),
-        Alias("--episodes", "episodes"),
-        Alias("--perturbed", "perturbed"),
-        Alias("--seed", "seed"),
-        Alias("--demonstrators", "demonstrators"),
-        Alias("--perturbation", "perturbation"),
-        Alias("--cameras", "cameras"),
-        Alias("--goal-marker-size", "goal_marker_size"),
-        Alias("--image-size", "image_size"),
-        Alias("--control-hz", "control_hz"),
-        Alias("--render-every", "render_every"),
-        Alias("--max-steps", "max_steps"),
-        Alias("--hold-steps", "hold_steps"),
-        Alias("--image-format", "image_format"),
+        *same_name("--tasks", "--episodes", "--perturbed", "--seed", "--demonstrators", "--perturbation"),
+        *same_name("--cameras", "--goal-marker-size", "--image-size", "--control-hz", "--render-every"),
+        *same_name("--max-steps", "--hold-steps", "--image-format"),
         Alias("--no-progress", "progress", value="false"),
         Alias("--check-demonstrators", "check", value="demonstrators"),
         Alias("--check-visibility", "check", value="visibility"),

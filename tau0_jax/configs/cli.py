@@ -33,7 +33,16 @@ from typing import Any
 
 from tau0_jax.configs.base import ConfigError, apply_overrides, parse_override, to_dict
 
-__all__ = ["Alias", "ConfigSurface", "describe_fields", "field_help", "format_config", "resolved", "set_args"]
+__all__ = [
+    "Alias",
+    "ConfigSurface",
+    "describe_fields",
+    "field_help",
+    "format_config",
+    "resolved",
+    "same_name",
+    "set_args",
+]
 
 
 def set_args(*overrides: str) -> list[str]:
@@ -63,6 +72,11 @@ class Alias:
     @property
     def dest(self) -> str:
         return "alias" + self.flag.replace("-", "_")
+
+
+def same_name(*flags: str) -> tuple[Alias, ...]:
+    """Old flags whose config key is the flag's own name: `--max-steps` -> `max_steps`."""
+    return tuple(Alias(flag, flag.removeprefix("--").replace("-", "_")) for flag in flags)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -228,9 +228,7 @@ def evaluate(
     check_tasks(tasks)
     choosing = [n for n, p in policies.items() if getattr(p, "choose_by_oracle", False)]
     if choosing and not oracle:
-        raise ValueError(
-            f"variants {choosing} execute the oracle's choice: evaluate with oracle=True (--oracle)"
-        )
+        raise ValueError(f"variants {choosing} execute the oracle's choice: evaluate with oracle=True (--oracle)")
     cams = parse_cameras(cameras)
     can_render, render_note = rendering_available()
     sheets = sheets and can_render
