@@ -69,15 +69,16 @@ def test_a_bad_topic_map_is_one_error_before_any_input_is_read(log, tmp_path, ca
     out = tmp_path / "episodes"
     assert main(["ingest", str(raw), "--out", str(out), "--topic-map", str(bad_map), "--no-progress"]) == 2
     captured = capsys.readouterr()
-    (line,) = captured.err.strip().splitlines()
+    # one error line (besides the old flags' warnings and the config they set)
+    (line,) = [x for x in captured.err.splitlines() if ": error: " in x]
     assert line.startswith("python -m data_pipeline ingest: error: TopicMapError: ")
     assert f"{bad_map}: cameras: 'haed' is not a view slot" in line
     assert captured.out == "" and not out.exists()
     # a map beside the logs is checked the same way, the wrong value echoed
     local = raw / "topic_map.yaml"
     local.write_text((MAP_DIR / "synthetic_ros2.yaml").read_text().replace("slot: left_gripper,", "slot: gripper,"))
-    assert main(["ingest", str(raw), "--out", str(out), "--no-progress"]) == 2
-    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert main(["ingest", str(raw), "--out", str(out), "--set", "progress=false"]) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if ": error: " in x]
     assert f"{local}: state: joint_state stream /synthetic/gripper_state: slot 'gripper' is not one of" in line
 
 
