@@ -91,7 +91,8 @@ import experiments
 from experiments import vam_metaworld
 from tau0_jax.base.stats import holm, mcnemar_exact, paired_difference_interval, wilson_interval
 from tau0_jax.commands.options import add_set_option
-from tau0_jax.configs import ConfigError, apply_overrides
+from tau0_jax.configs import ConfigError, EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
+from tau0_jax.configs.cli import set_args
 from tau0_jax.demo import stage_runner
 from tau0_jax.demo.stage_runner import Context, Stage
 
@@ -112,7 +113,7 @@ PILOT_CANDIDATES = (
     "reach-v3",
 )
 # The candidates whose goal marker or target object covers a whole 16x16-px latent cell of a
-# view (the wrist camera) with a 0.08 m marker, measured by `tau0 sim-demos --check-visibility`
+# view (the wrist camera) with a 0.08 m marker, measured by `tau0 sim-demos --set check=visibility`
 # (3 layouts: drawer-open 3/3, door-open's door 3/3, push 2/3, pick-place 1/3, reach 1/3;
 # button-press-topdown and window-open 0/3 in either view): docs/inference.md.
 VISIBLE_CANDIDATES = ("door-open-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "reach-v3")
@@ -202,11 +203,11 @@ class BenchConfig:
     name: str  # the preset it came from
     tasks: tuple[str, ...]  # demonstrated and trained on; the table's unless the pilot picks
     # demonstrations (tau0 sim-demos)
-    demonstrators: str  # --demonstrators: "expert" or "mix" (the six of tau0_jax.sim.demonstrators in turn)
+    demonstrators: str  # sim-demos demonstrators: "expert" or "mix" (the six of tau0_jax.sim.demonstrators in turn)
     demos: int  # demonstrations per task (layout seeds 0..)
     perturbed: int  # perturbed-expert rollouts per task (seeds 1000..): the failures
     heldout: int  # held-out expert episodes per task (seeds 500..): γ calibration
-    goal_marker_size: float | None  # --goal-marker-size [m] of demonstrations and evaluation (None: Meta-World's)
+    goal_marker_size: float | None  # goal_marker_size [m] of demonstrations and evaluation (None: Meta-World's)
     # training (tau0 train)
     vam_steps: int
     acvs_steps: int
@@ -226,7 +227,7 @@ class BenchConfig:
     execute: int  # actions executed per decision
     candidates: int  # N of the RCS and oracle rows
     gamma_quantile: float  # γ = this quantile of held-out best S_RCS
-    oracle: bool  # every row under the per-decision oracle (tau0 eval --oracle); vam-oracle needs it
+    oracle: bool  # every row under the per-decision oracle (tau0 eval --set oracle=true); vam-oracle needs it
     eval_workers: int  # variants evaluated side by side (1: latencies not skewed by a neighbour)
     sweep_episodes: int  # per task and scale of the guidance sweeps (development layouts)
     cfg_scales: tuple[float, ...]  # CFG w tried (one: fixed, no sweep)
@@ -576,7 +577,7 @@ def _timed(fn: Callable[..., Any], *args: Any) -> dict:
 
 def stage_demos(b: Bench) -> None:
     cfg = b.cfg
-    marker = [] if cfg.goal_marker_size is None else ["--goal-marker-size", repr(cfg.goal_marker_size)]
+    marker = [] if cfg.goal_marker_size is None else set_args(f"goal_marker_size={cfg.goal_marker_size!r}")
 
     def one(task: str) -> dict:
         got = {}
@@ -587,9 +588,9 @@ def stage_demos(b: Bench) -> None:
         for split, n, perturbed, seed, who in splits:
             lines = b.sh(
                 b.tau0()
-                + ["sim-demos", "--tasks", task, "--episodes", str(n), "--perturbed", str(perturbed)]
-                + ["--seed", str(seed), "--demonstrators", who, "--max-steps", str(DEMO_MAX_STEPS), *marker]
-                + ["--out", str(b.path("raw", split, task)), "--no-progress"],
+                + ["sim-demos", "--out", str(b.path("raw", split, task)), *marker]
+                + set_args(f"tasks={task}", f"episodes={n}", f"perturbed={perturbed}", f"seed={seed}")
+                + set_args(f"demonstrators={who}", f"max_steps={DEMO_MAX_STEPS}", "progress=false"),
                 tag=f"{task}-{split}",
             )
             got[split] = json.loads(next(ln for ln in reversed(lines) if ln.startswith("{")))
@@ -604,14 +605,16 @@ def stage_shards(b: Bench) -> None:
         raws = [str(b.path("raw", split, t)) for t in b.cfg.tasks]
         b.sh(
             [sys.executable, "-m", "data_pipeline", "ingest", *raws, "--out", str(b.path("episodes", split))]
-            + ["--workers", "2", "--no-progress"]
+            + set_args("workers=2", "progress=false")
         )
         b.sh(
             [sys.executable, "-m", "data_pipeline", "build", str(b.path("episodes", split))]
-            + ["--out", str(b.path("shards", split)), "--encoder", "vae-tiny:0", "--text-encoder", "hash"]
-            + ["--compile-cache", str(b.path("_xla_cache")), "--no-progress"]
+            + ["--out", str(b.path("shards", split))]
+            + set_args("encoder=vae-tiny:0", "text_encoder=hash", f"compile_cache={b.path('_xla_cache')}")
+            + set_args("progress=false")
         )
-        lines = b.sh([sys.executable, "-m", "data_pipeline", "inspect", str(b.path("shards", split)), "--json"])
+        inspect = [sys.executable, "-m", "data_pipeline", "inspect", str(b.path("shards", split))]
+        lines = b.sh(inspect + set_args("json=true"))
         info = json.loads("\n".join(lines[lines.index("{") :]) if "{" in lines else lines[-1])
         index = json.loads(b.path("shards", split, "index.json").read_text())
         b.info[split] = {"build": index.get("build"), "inspect": _small(info)}
@@ -860,21 +863,25 @@ def decision_scalars(record: dict) -> dict:
     return out
 
 
-def _policy_args(
-    out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam", acvs: str = "acvs"
-) -> argparse.Namespace:
-    """What `make_policy(name, args)` reads (tau0 eval's flags, plus the ACVS/TTC settings);
-    `vam`, `acvs`: the runs under `out` (or absolute paths)."""
-    return argparse.Namespace(
+def _policy_config(
+    name: str, out: Path, cfg: BenchConfig, scale: float | None = None, vam: str = "vam", acvs: str = "acvs"
+) -> EvalConfig:
+    """What `make_policy(name, config)` builds variant `name` from (tau0 eval's config, plus the
+    ACVS/TTC settings); `scale`: the guidance scale of vam-cfg / vam-acg; `vam`, `acvs`: the
+    runs under `out` (or absolute paths)."""
+    guidance = GuidanceConfig()
+    if scale is not None and name == "vam-cfg":
+        guidance = GuidanceConfig.cfg(scale, "state")
+    elif scale is not None and name == "vam-acg":
+        guidance = GuidanceConfig.acg(scale)
+    return EvalConfig(
         horizon=cfg.horizon,
         seed=0,
         vam_checkpoint=str(out / vam),
         acvs_checkpoint=str(out / acvs),
-        num_candidates=cfg.candidates,
+        heldout_shards=(str(out / "shards" / "heldout"),),
         gamma_quantile=cfg.gamma_quantile,
-        heldout_shards=[str(out / "shards" / "heldout")],
-        guidance_scale=scale,
-        cfg_condition="state",
+        ttc=TTCConfig(num_candidates=cfg.candidates, guidance=guidance),
     )
 
 
@@ -887,7 +894,7 @@ def build_variant(
     from tau0_jax.sim.policies import make_policy
 
     acvs = cfg.select_acvs if name == "vam-acvs-select" else "acvs"
-    policy = make_policy(name, _policy_args(out, cfg, scale, vam, acvs))
+    policy = make_policy(name, _policy_config(name, out, cfg, scale, vam, acvs))
     ttc = getattr(policy, "ttc", None)  # a VAMPolicy's TTC settings (γ calibrated on held-out windows)
     info: dict[str, Any] = {"built_by": "tau0_jax.sim.policies.make_policy"}
     if ttc is not None:
