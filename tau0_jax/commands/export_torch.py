@@ -1,12 +1,13 @@
 """`tau0 export-torch`: a VAM or ACVS training checkpoint -> a PyTorch export directory.
 
-    tau0 export-torch --checkpoint runs/vam_posttrain --out export/vam --dtype bfloat16
+    tau0 export-torch --checkpoint runs/vam_posttrain --out export/vam --set dtype=bfloat16
 
 `--checkpoint` is a run dir, its checkpoints/ dir or one step dir (latest step unless
-`--step`). The output (layout: tau0_jax.torch_models.layout) holds `transformer/`, a
-diffusers `WanTransformer3DModel` directory, the action branch (VAM) or ψ_D/ψ_6D and the
-reward head (ACVS) as safetensors, and `tau0_config.json` with the model config, the
-action/state schema and the normalisation statistics. Load it in PyTorch with
+`--set step=N`); the other knobs are the fields of `ExportConfig` (`--help` lists them).
+The output (layout: tau0_jax.torch_models.layout) holds `transformer/`, a diffusers
+`WanTransformer3DModel` directory, the action branch (VAM) or ψ_D/ψ_6D and the reward
+head (ACVS) as safetensors, and `tau0_config.json` with the model config, the action/state
+schema and the normalisation statistics. Load it in PyTorch with
 `tau0_jax.torch_models.from_pretrained(OUT)`; back to JAX with
 `tau0_jax.export.torch_export.load_export(OUT)` / `import_to_orbax(OUT, DIR)`.
 """
@@ -14,43 +15,33 @@ action/state schema and the normalisation statistics. Load it in PyTorch with
 from __future__ import annotations
 
 import argparse
-import re
 
+# the config modules are light (dataclasses only): `--help` lists the fields without loading JAX
+from tau0_jax.configs import ExportConfig
+from tau0_jax.configs.cli import ConfigSurface, same_name
 
-def _size(text: str) -> int:
-    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([KMG]?B?)\s*", text.upper())
-    if not m:
-        raise argparse.ArgumentTypeError(f"size {text!r} is not like 5GB, 500MB or 1000000")
-    unit = {"": 1, "B": 1, "K": 2**10, "KB": 2**10, "M": 2**20, "MB": 2**20, "G": 2**30, "GB": 2**30}[m.group(2)]
-    return int(float(m.group(1)) * unit)
+SURFACE = ConfigSurface(ExportConfig, aliases=same_name("--dtype", "--step", "--kind", "--max-shard-size"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="training run dir, its checkpoints/ dir, or one step dir")
     p.add_argument("--out", required=True, help="output directory (created; its components are replaced)")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32", help="dtype of the exported tensors")
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
-    p.add_argument("--kind", choices=("vam", "acvs"), default=None, help="fail unless the checkpoint is of this kind")
-    p.add_argument(
-        "--max-shard-size",
-        type=_size,
-        default=_size("5GB"),
-        help="shard a component's safetensors above this size (e.g. 5GB, 200MB)",
-    )
+    SURFACE.add_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    export = SURFACE.resolve(args, "tau0 export-torch")  # before JAX loads: a bad setting is named at once
     # loaded when the command runs: --help stays fast and JAX starts after the CLI set its environment
     from tqdm import tqdm
 
     from tau0_jax.export import torch_export
     from tau0_jax.models import params as P
 
-    ckpt = torch_export.load_checkpoint(args.checkpoint, step=args.step, kind=args.kind)
+    ckpt = torch_export.load_checkpoint(args.checkpoint, step=export.step, kind=export.kind)
     cfg = ckpt.model_config
     print(
         f"exporting {ckpt.kind} checkpoint {ckpt.path} (step {ckpt.step}, {P.count(ckpt.params):,} parameters) "
-        f"as {args.dtype}"
+        f"as {export.dtype}"
     )
     with tqdm(total=torch_export.num_tensors(ckpt.kind, cfg), unit="tensor", desc="export-torch") as bar:
 
@@ -59,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(1)
 
         out = torch_export.export_checkpoint(
-            ckpt, args.out, dtype=args.dtype, max_shard_bytes=args.max_shard_size, progress=exported
+            ckpt, args.out, dtype=export.dtype, max_shard_bytes=export.max_shard_bytes, progress=exported
         )
     print(f"wrote {out} (load with tau0_jax.torch_models.from_pretrained)")
     return 0

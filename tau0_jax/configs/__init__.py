@@ -14,7 +14,8 @@ is parsed by the field's declared type (`base.apply_overrides`).
     serve       ServeConfig (`tau0 serve`: the policy server and its request mapping),
                 RemotePolicyConfig (its client: `tau0 eval --set variants=remote`)
     commands    the root configs of `tau0 score` (ScoreConfig), `tau0 eval` (EvalConfig),
-                `tau0 sim-demos` (SimDemosConfig) and `python -m data_pipeline` (IngestConfig,
+                `tau0 sim-demos` (SimDemosConfig), `tau0 export-torch` (ExportConfig) and
+                `python -m data_pipeline` (IngestConfig,
                 BuildConfig, InspectConfig, SyntheticConfig)
     cli         ConfigSurface: `--set`, the `--help` list of fields, old flags as warning
                 aliases, the resolved config printed (what every command line uses)
@@ -28,6 +29,7 @@ from tau0_jax.configs.base import ConfigError, apply_overrides, from_dict, parse
 from tau0_jax.configs.commands import (
     BuildConfig,
     EvalConfig,
+    ExportConfig,
     IngestConfig,
     InspectConfig,
     ScoreConfig,
@@ -74,6 +76,7 @@ __all__ = [
     "CriticConfig",
     "EvalConfig",
     "ExperimentConfig",
+    "ExportConfig",
     "GuidanceConfig",
     "IngestConfig",
     "InspectConfig",

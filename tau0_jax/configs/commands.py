@@ -1,5 +1,5 @@
 """The root configs of the command lines that are not training: `tau0 score`, `tau0 eval`,
-`tau0 sim-demos` and `python -m data_pipeline ingest|build|inspect|synthetic`.
+`tau0 sim-demos`, `tau0 export-torch` and `python -m data_pipeline ingest|build|inspect|synthetic`.
 
 Every field is a `--set key=value` of its command (tau0_jax.configs.cli), and `--help` lists
 them with the `# comment` after each field. A knob has one name everywhere: the RCS knobs
@@ -10,6 +10,7 @@ of `tau0 score` are named as in TTCConfig (`rcs_times`, `rcs_grid`, `rcs_weighti
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import Literal
 
 from tau0_jax.configs.base import ConfigError, register
@@ -53,6 +54,38 @@ class ScoreConfig:
 
     def __post_init__(self):
         _at_least(self, 1, "rcs_times", "acvs_num_steps", "part_size", "batch_size")
+
+
+# ----------------------------------------------------------------------------------------
+# tau0 export-torch
+# ----------------------------------------------------------------------------------------
+
+_SIZE_UNITS = {"": 1, "B": 1, "K": 2**10, "KB": 2**10, "M": 2**20, "MB": 2**20, "G": 2**30, "GB": 2**30}
+
+
+def byte_size(text: str) -> int:
+    """ "5GB", "500MB", "1000000" -> bytes (powers of 1024)."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([KMG]?B?)\s*", str(text).upper())
+    if not m:
+        raise ConfigError(f"size {text!r} is not like 5GB, 500MB or 1000000")
+    return int(float(m.group(1)) * _SIZE_UNITS[m.group(2)])
+
+
+@register
+class ExportConfig:
+    """`tau0 export-torch`: which checkpoint step, and how the PyTorch export is written."""
+
+    dtype: Literal["float32", "bfloat16"] = "float32"  # dtype of the exported tensors
+    step: int | None = None  # checkpoint step (None: the latest)
+    kind: Literal["vam", "acvs"] | None = None  # fail unless the checkpoint is of this kind
+    max_shard_size: str = "5GB"  # shard a component's safetensors above this size (e.g. 5GB, 200MB)
+
+    def __post_init__(self):
+        byte_size(self.max_shard_size)  # a bad size is named when the config is made
+
+    @property
+    def max_shard_bytes(self) -> int:
+        return byte_size(self.max_shard_size)
 
 
 # ----------------------------------------------------------------------------------------

@@ -309,8 +309,7 @@ def stage_export(d: Demo) -> None:
                 str(d.path(model)),
                 "--out",
                 str(d.path("torch", model)),
-                "--kind",
-                model,
+                *set_args(f"kind={model}"),
             ]
         )
 

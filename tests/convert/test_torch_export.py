@@ -515,7 +515,7 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     params, _, _ = vam_export
     config, state = _train_state("vam", VAM_CFG, params, data=LoaderConfig(normalization="quantile"))
     run = _save(tmp_path / "run", config, state, stats=_stats())
-    assert main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "out"), "--kind", "vam"]) == 0
+    assert main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "out"), "--set", "kind=vam"]) == 0
     assert "export-torch" in capsys.readouterr().err  # the progress bar
     cfg = layout.read_config(tmp_path / "out", expected_kind="vam")
     assert cfg["source"]["step"] == 7 and cfg["model_config"] == to_dict(VAM_CFG)
@@ -530,10 +530,12 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
     # wrong kinds and mismatched configs, each named: one line by default, the exception with --debug
     capsys.readouterr()
     assert main(["export-torch", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"]) == 2
-    (line,) = capsys.readouterr().err.strip().splitlines()
+    *before, line = capsys.readouterr().err.strip().splitlines()  # the old flag warns, the config is printed
+    assert any("--kind is deprecated, use --set kind=acvs" in b for b in before), before
+    assert any(b.strip() == 'kind="acvs"' for b in before), before
     assert line.startswith("tau0 export-torch: error: ExportError: ") and "not the requested 'acvs'" in line
     with pytest.raises(te.ExportError, match="kind 'vam', not the requested 'acvs'"):
-        main(["export-torch", "--debug", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--kind", "acvs"])
+        main(["export-torch", "--debug", "--checkpoint", str(run), "--out", str(tmp_path / "x"), "--set", "kind=acvs"])
     from tau0_jax.configs import MLPConfig
 
     mlp_run = _save(tmp_path / "mlp", *_train_state("mlp", MLPConfig(features=4, hidden=8)))
