@@ -2,7 +2,7 @@
 layout, single file or shards + index) -> an orbax checkpoint of our params.
 
     tau0 convert-wan --from diffusers --in Wan2.2-TI2V-5B-Diffusers/transformer --out ckpt/wan_5b
-    tau0 convert-wan --from wan --in Wan2.2-TI2V-5B --out ckpt/wan_5b --fsdp -1
+    tau0 convert-wan --from wan --in Wan2.2-TI2V-5B --out ckpt/wan_5b --set mesh.fsdp=-1
 
 The config comes from the input's config.json (or `--preset`), plus `--set` overrides.
 Tensors are read one at a time from memory maps and placed straight into their shardings
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from tau0_jax.commands.options import add_set_option
+from tau0_jax.commands.options import add_mesh_aliases, add_set_option, split_mesh
 from tau0_jax.configs.cli import resolved
 
 
@@ -30,10 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset", default=None, help="WanConfig preset to use instead of the input's config.json (e.g. ti2v_5b)"
     )
-    add_set_option(p, "WanConfig override, repeatable (e.g. --set param_dtype=bfloat16)")
-    p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size")
-    p.add_argument("--fsdp", type=int, default=1, help="mesh 'fsdp' axis size (-1: all devices)")
-    p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size")
+    add_set_option(
+        p,
+        "WanConfig override, repeatable (e.g. --set param_dtype=bfloat16); mesh.<axis>=N sizes the mesh (1 each)",
+    )
+    add_mesh_aliases(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,11 +51,12 @@ def run(args: argparse.Namespace) -> int:
         cfg, base_is = getattr(WanConfig, args.preset)(), f"the {args.preset!r} preset"
     else:
         cfg, base_is = convert.config_from_checkpoint_dir(args.in_dir, args.fmt), "the checkpoint's config.json"
-    cfg = resolved(cfg, args.overrides, "tau0 convert-wan", base_is)
-    sizes = (args.data, args.fsdp, args.tensor)
+    mesh_cfg, overrides = split_mesh(args, sharding.MeshConfig(data=1, fsdp=1, tensor=1), "tau0 convert-wan")
+    cfg = resolved(cfg, overrides, "tau0 convert-wan", base_is)
+    sizes = (mesh_cfg.data, mesh_cfg.fsdp, mesh_cfg.tensor)
     # a fixed mesh uses the first data·fsdp·tensor devices; one -1 axis takes them all
-    devices = None if -1 in sizes else jax.devices()[: args.data * args.fsdp * args.tensor]
-    mesh = sharding.make_mesh(sharding.MeshConfig(*sizes), devices)
+    devices = None if -1 in sizes else jax.devices()[: sizes[0] * sizes[1] * sizes[2]]
+    mesh = sharding.make_mesh(mesh_cfg, devices)
     shardings = P.shardings(wan.init_boxed, cfg, mesh)
     leaves = len(jax.tree.leaves(P.abstract_params(wan.init_boxed, cfg)))
     print(

@@ -5,17 +5,15 @@ from __future__ import annotations
 
 import argparse
 
-from tau0_jax.commands.options import add_set_option
+from tau0_jax.commands.options import add_mesh_aliases, add_set_option, split_mesh
 from tau0_jax.configs.cli import resolved
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="mlp", help="registered model name (tau0_jax.tasks.registry)")
     p.add_argument("--preset", default="tiny", help="config preset (classmethod of the config)")
-    p.add_argument("--data", type=int, default=1, help="mesh 'data' axis size (-1: fill)")
-    p.add_argument("--fsdp", type=int, default=-1, help="mesh 'fsdp' axis size (-1: fill)")
-    p.add_argument("--tensor", type=int, default=1, help="mesh 'tensor' axis size (-1: fill)")
-    add_set_option(p, "config override, repeatable (e.g. --set num_layers=2)")
+    add_mesh_aliases(p)
+    add_set_option(p, "model config override, repeatable (e.g. --set num_layers=2); mesh.<axis>=N sizes the mesh")
     p.add_argument(
         "--abstract", action="store_true", help="only trace shapes (jax.eval_shape): for configs too big to allocate"
     )
@@ -31,8 +29,9 @@ def run(args: argparse.Namespace) -> int:
     from tau0_jax.tasks import registry
 
     kind = registry.get(args.model)
-    cfg = resolved(kind.preset(args.preset, ()), args.overrides, "tau0 mesh", f"the {args.preset!r} preset")
-    mesh = sharding.make_mesh(sharding.MeshConfig(args.data, args.fsdp, args.tensor))
+    mesh_cfg, overrides = split_mesh(args, sharding.MeshConfig(data=1, fsdp=-1, tensor=1), "tau0 mesh")
+    cfg = resolved(kind.preset(args.preset, ()), overrides, "tau0 mesh", f"the {args.preset!r} preset")
+    mesh = sharding.make_mesh(mesh_cfg)
     print(f"devices: {jax.device_count()} x {jax.devices()[0].platform}")
     print(f"mesh:    {sharding.describe(mesh)}")
     print(f"model:   {args.model} ({type(cfg).__name__}.{args.preset})")

@@ -130,3 +130,23 @@ def test_eval_config_rejects_bad_values():
         EvalConfig(gamma_quantile=2.0)
     with pytest.raises(ConfigError, match="EvalConfig.episodes must be >= 1, got 0"):
         EvalConfig(episodes=0)
+
+
+def test_mesh_commands_size_the_mesh_with_set_and_keep_the_old_axis_flags(capsys):
+    from tau0_jax.commands.options import add_mesh_aliases, add_set_option, split_mesh
+    from tau0_jax.configs import MeshConfig
+
+    p = argparse.ArgumentParser()
+    add_set_option(p, "")
+    add_mesh_aliases(p)
+    default = MeshConfig(data=1, fsdp=1, tensor=1)
+    mesh, rest = split_mesh(p.parse_args(["--set", "mesh.fsdp=2", "--set", "num_layers=3"]), default, "tau0 x")
+    assert mesh == MeshConfig(data=1, fsdp=2, tensor=1) and rest == ["num_layers=3"]
+    assert capsys.readouterr().err == ""
+    mesh, rest = split_mesh(p.parse_args(["--tensor", "2", "--set", "mesh.tensor=2"]), default, "tau0 x")
+    assert mesh.tensor == 2 and rest == []
+    assert "--tensor is deprecated, use --set mesh.tensor=2" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match=r"--data 2 and --set mesh.data=4 disagree"):
+        split_mesh(p.parse_args(["--data", "2", "--set", "mesh.data=4"]), default, "tau0 x")
+    with pytest.raises(ConfigError, match="pipeline"):  # an unknown mesh axis is named
+        split_mesh(p.parse_args(["--set", "mesh.pipeline=2"]), default, "tau0 x")

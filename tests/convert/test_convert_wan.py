@@ -166,7 +166,7 @@ def test_cli_converts_wan_checkpoint_into_fsdp_shardings(tmp_path, model):
         )
     )
     out = tmp_path / "orbax"
-    assert cli.main(["convert-wan", "--from", "wan", "--in", str(src), "--out", str(out), "--fsdp", "2"]) == 0
+    assert cli.main(["convert-wan", "--from", "wan", "--in", str(src), "--out", str(out), "--set", "mesh.fsdp=2"]) == 0
     mesh = sharding.make_mesh(sharding.MeshConfig(data=1, fsdp=2, tensor=1))
     params = convert.load_params(out, mesh=mesh)
     kernel = params["blocks"]["ffn_0"]["kernel"]
