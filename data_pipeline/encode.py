@@ -193,7 +193,7 @@ def encode_episodes(
                 [np.concatenate([f, np.zeros((t_max - f.shape[0],) + f.shape[1:], f.dtype)]) for _, _, f in chunk]
             )
             z = encoder(video)
-            for (target, v, f), zi in zip(chunk, z):
+            for (target, v, f), zi in zip(chunk, z, strict=True):
                 target[v] = np.asarray(zi[: 1 + (f.shape[0] - 1) // TEMPORAL], np.float32)
                 ep, left = views_left[id(target)]
                 left.remove(v)

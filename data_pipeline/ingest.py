@@ -268,9 +268,7 @@ def _gap_free_intervals(series: list[np.ndarray], tol_ns: int) -> tuple[list[tup
         return [], ["streams do not overlap in time"]
     gaps = []
     for s in series:
-        d = np.diff(s)
-        for i in np.nonzero(d > tol_ns)[0]:
-            gaps.append((int(s[i]), int(s[i + 1])))
+        gaps.extend((int(s[i]), int(s[i + 1])) for i in np.nonzero(np.diff(s) > tol_ns)[0])
     gaps.sort()
     intervals, cur = [], a
     for g0, g1 in gaps:

@@ -526,7 +526,7 @@ class Loader:
     def _index(self, sets: list[ShardSet]) -> tuple[dict[int, WindowIndex], dict[str, float]]:
         g = self.cfg.geometry
         per_source: dict[str, list[tuple[int, int, int]]] = {s: [] for s in SOURCES}
-        hours = {s: 0.0 for s in SOURCES}
+        hours = dict.fromkeys(SOURCES, 0.0)
         for set_id, ss in enumerate(sets):
             for e, ep in enumerate(ss.episodes):
                 if ep.source not in per_source:
@@ -560,7 +560,7 @@ class Loader:
         if not self.cfg.weights:
             w = {sid: self.hours[SOURCES[sid]] for sid in self.indexes}
             if not any(v > 0 for v in w.values()):
-                w = {sid: 1.0 for sid in self.indexes}
+                w = dict.fromkeys(self.indexes, 1.0)
             return {sid: v for sid, v in w.items() if v > 0}
         out = {}
         for sid, wt in enumerate(self.cfg.weights):
@@ -651,7 +651,7 @@ class LoaderIterator(grain.DatasetIterator):
         super().__init__([inner])
         self._inner = inner
         self.weights = {SOURCES[sid]: wt for sid, wt in sorted(weights.items())}
-        self.source_counts = {name: 0 for name in SOURCES}
+        self.source_counts = dict.fromkeys(SOURCES, 0)
         self.bad_records_skipped = 0
         self.batches = 0
 
@@ -659,7 +659,7 @@ class LoaderIterator(grain.DatasetIterator):
         batch = next(self._inner)
         self.bad_records_skipped += int(np.sum(batch.pop("_skipped")))
         ids, counts = np.unique(batch["source"], return_counts=True)
-        for sid, n in zip(ids.tolist(), counts.tolist()):
+        for sid, n in zip(ids.tolist(), counts.tolist(), strict=True):
             self.source_counts[SOURCES[sid]] += n
         self.batches += 1
         return batch

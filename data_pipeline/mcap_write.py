@@ -204,7 +204,10 @@ class McapLogWriter:
                 "geometry_msgs/msg/PoseStamped",
                 {
                     "header": {"stamp": _stamp(t_ns), "frame_id": "base"},
-                    "pose": {"position": dict(zip("xyz", p)), "orientation": dict(zip("xyzw", q))},
+                    "pose": {
+                        "position": dict(zip("xyz", p, strict=True)),
+                        "orientation": dict(zip("xyzw", q, strict=True)),
+                    },
                 },
                 t_ns,
             )

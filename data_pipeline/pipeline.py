@@ -334,16 +334,11 @@ def plan_shards(
     by_source: dict[str, list[Path]] = {}
     for f in mine:
         by_source.setdefault(f.parent.name, []).append(f)
-    plan = []
-    for source, files in sorted(by_source.items()):
-        for k in range(0, len(files), episodes_per_shard):
-            plan.append(
-                (
-                    shard_name(source, shard_index, num_shards, k // episodes_per_shard),
-                    files[k : k + episodes_per_shard],
-                )
-            )
-    return plan
+    return [
+        (shard_name(source, shard_index, num_shards, k // episodes_per_shard), files[k : k + episodes_per_shard])
+        for source, files in sorted(by_source.items())
+        for k in range(0, len(files), episodes_per_shard)
+    ]
 
 
 def build_record(encoder: str, text_encoder: str, view_sizes: dict[str, tuple[int, int]] | None) -> dict:

@@ -213,7 +213,7 @@ def write_shard(
                 )
             latent_shape = shape
             refs = []
-            for rec, (a, b) in zip(recs, ranges):
+            for rec, (a, b) in zip(recs, ranges, strict=True):
                 writer.write(rec)
                 refs.append([record, a, b])
                 record += 1

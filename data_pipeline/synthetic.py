@@ -189,7 +189,7 @@ def scripted_rollout(rng: np.random.Generator, fail: bool = False):
 
 def _segments(phase_ends: list[int], num_steps: int, fail: bool) -> list[Segment]:
     segs, start = [], 0
-    for i, ((name, progress), end) in enumerate(zip(PHASES, phase_ends)):
+    for i, ((name, progress), end) in enumerate(zip(PHASES, phase_ends, strict=True)):
         end = num_steps if i == len(PHASES) - 1 else end
         segs.append(Segment(name, start, end, progress, success=not fail))
         start = end

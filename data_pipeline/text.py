@@ -152,11 +152,11 @@ class TextCache:
     def get(self, texts: Iterable[str]) -> dict[str, tuple[str, np.ndarray]]:
         texts = list(dict.fromkeys(texts))
         ids = [text_id(self.encoder.name, t) for t in texts]
-        todo = [(i, t) for i, t in zip(ids, texts) if i not in self.table and not self._load(i)]
+        todo = [(i, t) for i, t in zip(ids, texts, strict=True) if i not in self.table and not self._load(i)]
         if todo:
             embs = self.encoder.encode([t for _, t in todo])
             self.calls += len(todo)
-            for (i, t), e in zip(todo, embs):
+            for (i, t), e in zip(todo, embs, strict=True):
                 self.table[i] = (t, np.asarray(e, np.float32))
                 if self.cache_dir is not None:
                     self.cache_dir.mkdir(parents=True, exist_ok=True)

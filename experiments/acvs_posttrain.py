@@ -21,6 +21,7 @@ from tau0_jax.configs import ExperimentConfig, OptimizerConfig
 
 def config() -> ExperimentConfig:
     pre = pretrain_config()
+    assert pre.data is not None  # the pretraining experiment reads shards
     return dataclasses.replace(
         pre,
         name="acvs_posttrain",

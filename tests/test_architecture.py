@@ -81,9 +81,11 @@ def imports_of(name: str, path: Path, modules: dict[str, Path]) -> list[Import]:
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name.split(".")[0] in roots:
-                    out.append(Import(name, alias.name, "", node.lineno, id(node) in in_function))
+            out.extend(
+                Import(name, alias.name, "", node.lineno, id(node) in in_function)
+                for alias in node.names
+                if alias.name.split(".")[0] in roots
+            )
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[: len(package.split(".")) - node.level + 1]
@@ -328,7 +330,8 @@ def test_a_planted_upward_import_and_private_name_are_found(tmp_path):
     _, imports = graph(tmp_path, ("pkg",))
     (imp,) = imports
     assert (imp.source, imp.target, imp.name) == ("pkg.low", "pkg.high", "_helper")
-    assert layer_of(imp.target, layers) > layer_of(imp.source, layers)
+    low, high = layer_of(imp.source, layers), layer_of(imp.target, layers)
+    assert low is not None and high is not None and high > low
     assert layer_of("pkg.other", layers) is None  # unplaced modules are reported
 
 
@@ -371,4 +374,5 @@ def test_the_real_graph_is_not_empty():
     ],
 )
 def test_layer_examples(module, layer):
-    assert LAYERS[layer_of(module)][0] == layer
+    index = layer_of(module)
+    assert index is not None and LAYERS[index][0] == layer

@@ -38,14 +38,14 @@ def test_nested_override_parses_by_type():
 
 
 def test_unknown_key_names_the_key():
-    with pytest.raises(ConfigError, match="video.num_layerz"):
+    with pytest.raises(ConfigError, match=r"video\.num_layerz"):
         apply_overrides(_Outer(), ["video.num_layerz=2"])
     with pytest.raises(ConfigError, match="nope"):
         apply_overrides(_Outer(), ["nope=1"])
 
 
 def test_bad_values_raise():
-    with pytest.raises(ConfigError, match="video.num_layers"):
+    with pytest.raises(ConfigError, match=r"video\.num_layers"):
         apply_overrides(_Outer(), ["video.num_layers=two"])
     with pytest.raises(ConfigError, match="key=value"):
         apply_overrides(_Outer(), ["video.num_layers"])

@@ -60,7 +60,7 @@ def test_overrides_and_the_command_that_gives_them():
     )
     sets = [a.removeprefix("set ") for a in command.split(" --") if a.startswith("set ")]
     assert em.config_from("headroom", sets) == cfg  # the command gives the config back
-    with pytest.raises(SystemExit, match="layout seeds overlap: table .* development"):
+    with pytest.raises(SystemExit, match=r"layout seeds overlap: table .* development"):
         em.config_from("headroom", ["dev_seed=10040"])
     with pytest.raises(SystemExit, match="secondary_episodes"):
         em.config_from("full", ["secondary_episodes=30"])

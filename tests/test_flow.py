@@ -30,7 +30,7 @@ def test_time_shape_mismatch_raises():
 
 
 def test_shift_and_schedule():
-    u = np.linspace(0, 1, 11)
+    u = jnp.linspace(0, 1, 11)
     np.testing.assert_allclose(flow.shift_time(u, 5.0), 5 * u / (1 + 4 * u), rtol=1e-6)
     np.testing.assert_allclose(flow.shift_time(u, 1.0), u)
     s = flow.sampling_schedule(4, 5.0)

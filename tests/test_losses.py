@@ -101,7 +101,7 @@ def make_batch(sources, seed=0):
         action_dim=a.action_dim,
     )
     rng = np.random.default_rng(seed)
-    batch = {k: rng.normal(size=v).astype(np.float32) for k, v in shapes.items()}
+    batch: dict[str, np.ndarray] = {k: rng.normal(size=v).astype(np.float32) for k, v in shapes.items()}
     n = len(sources)
     batch["view_mask"] = np.ones((n, V), np.float32)
     batch["video_mask"] = np.ones((n, T, V), np.float32)
@@ -228,7 +228,7 @@ def test_draws_follow_the_sample_id_not_the_array_position():
     full = [np.asarray(x) for x in draws(ids)]
     perm = np.array([5, 0, 7, 2, 1, 6, 3, 4])
     for part in (perm, perm[:3], np.arange(1, 8, 2)):  # a permutation, a process's share, micro-batch 1 of 2
-        for a, b in zip(draws(ids[part]), full):
+        for a, b in zip(draws(ids[part]), full, strict=True):
             np.testing.assert_array_equal(np.asarray(a), b[part])
     other = sample_ids(8, np.arange(8))
     assert not np.array_equal(np.asarray(draws(other)[2]), full[2])
@@ -263,7 +263,7 @@ def test_action_loss_per_regime_recombines_into_the_action_term():
     per = [m[f"action_loss/{r}"] for r in losses.REGIMES]
     assert np.isclose(sum(weights), m["action/weight"])
     np.testing.assert_allclose(np.dot(weights, per) / sum(weights), m["action"], rtol=1e-5)
-    for r, w, x in zip(losses.REGIMES, weights, per):
+    for r, w, x in zip(losses.REGIMES, weights, per, strict=True):
         assert (w == 0) == (x == 0), r  # a regime without samples reports 0, not NaN
     assert sum(m[f"regime/{r}"] for r in losses.REGIMES) == pytest.approx(1.0)
 

@@ -34,7 +34,9 @@ def _batch(seed=0):
         action_horizon=CFG.action_horizon,
         action_dim=CFG.action_dim,
     )
-    out = {k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items() if k not in fields.INT_FIELDS}
+    out: dict[str, np.ndarray] = {
+        k: rng.standard_normal(s).astype(np.float32) for k, s in shapes.items() if k not in fields.INT_FIELDS
+    }
     for k in ("view_mask", "text_mask", "state_mask", "action_mask", "action_loss_mask"):
         out[k] = np.ones(shapes[k], np.float32)
     out["video_mask"] = np.ones(shapes["video_mask"], np.float32)

@@ -48,7 +48,11 @@ def main(n_robot: int = 8, n_failure: int = 2, n_umi: int = 2, n_ego: int = 2, e
 
         # steady-state tiny-VAE encode of 64x64 clips (compile excluded)
         enc = encode.VAEEncoder.tiny(batch_size=min(encode_clips, 8))
-        clips = np.stack([e.frames[e.views[0]][:61] for e in eps[:encode_clips]])
+        clips = []
+        for e in eps[:encode_clips]:
+            assert e.frames is not None  # ingested episodes hold their video
+            clips.append(e.frames[e.views[0]][:61])
+        clips = np.stack(clips)
         t0 = time.perf_counter()
         enc(clips[:1])
         t_compile = time.perf_counter() - t0

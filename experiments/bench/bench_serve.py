@@ -67,9 +67,10 @@ def tiny_run(directory: Path) -> str:
     cfg = vam_tiny_demo()
     assert isinstance(cfg.data, LoaderConfig)
     run_dir = directory / "vam"
+    data = dataclasses.replace(cfg.data, shard_dirs=(str(shard_dir),), num_workers=0)
     cfg = dataclasses.replace(
         cfg,
-        data=dataclasses.replace(cfg.data, shard_dirs=(str(shard_dir),), num_workers=0),
+        data=data,
         batch=dataclasses.replace(cfg.batch, views=2),
         train=dataclasses.replace(cfg.train, run_dir=str(run_dir)),
     )
@@ -87,7 +88,7 @@ def tiny_run(directory: Path) -> str:
         rng=jax.random.key_data(jax.random.key(0)),
         skipped=jnp.int32(0),
     )
-    stats = Loader(cfg.data, process_index=0, process_count=1).stats
+    stats = Loader(data, process_index=0, process_count=1).stats
     ckpt = Checkpointer(str(run_dir / "checkpoints"), async_checkpointing=False)
     ckpt.save(state, data_state={}, config=configs.to_dict(cfg), stats={"shard_sets": [str(shard_dir)], "stats": stats})
     ckpt.close()
@@ -261,7 +262,7 @@ def main(checkpoint: str | None = None, requests: int = 100, max_seconds: float 
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     parser.add_argument("--checkpoint", default=None, help="VAM run to serve (default: build the tiny one)")
     parser.add_argument("--requests", type=int, default=100, help="decisions per phase, over all clients")
     parser.add_argument("--max-seconds", type=float, default=60.0, help="time limit of each phase")

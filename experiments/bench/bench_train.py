@@ -54,6 +54,8 @@ def step_rate(cfg, steps: int) -> dict:
     step = make_train_step(cfg, mesh)
     state = S.init_state(cfg, mesh, step.tx)
     task = registry.trainable(cfg.kind)
+    # every trainable kind in tau0_jax.tasks.registry.KINDS defines all three
+    assert task.synthetic_batch and task.tokens_per_sample and task.train_flops_per_sample
     batch = sharding.global_batch(
         task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch), mesh
     )
@@ -117,7 +119,7 @@ def demo_loss_curve(shard_dirs: str, run_dir: str, steps: int, png: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3, help="timed steps per config (after compilation)")
     p.add_argument(
         "--loss-curve-shards",

@@ -51,7 +51,7 @@ def attention_fwd_bwd_s(cfg: WanConfig, tokens: int, impl: str, repeats: int) ->
 def main(repeats: int = 3, frames: int = 6, height: int = 16, width: int = 64, text_tokens: int = 64) -> dict:
     # torch and diffusers (the `torch` extra) load only when this benchmark runs
     import torch
-    from diffusers import WanTransformer3DModel
+    from diffusers.models.transformers.transformer_wan import WanTransformer3DModel
 
     cfg = dataclasses.replace(WanConfig.bench(), remat="none", text_len=text_tokens)
     torch.manual_seed(0)

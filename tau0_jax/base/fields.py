@@ -75,7 +75,7 @@ LOADER_EXTRA_FIELDS = ("window",)
 def sample_ids(batch_index: int, positions) -> np.ndarray:
     """[n, 2] int32 sample ids (batch_index, position) for positions [n] of global batch `batch_index`."""
     positions = np.asarray(positions, np.int64)
-    if not 0 <= batch_index < 2**31 or positions.size and not (0 <= positions.min() and positions.max() < 2**31):
+    if not 0 <= batch_index < 2**31 or (positions.size and not (0 <= positions.min() and positions.max() < 2**31)):
         raise ValueError(f"sample id ({batch_index}, {positions}) does not fit two int32 words")
     return np.stack([np.full(positions.shape, batch_index, np.int64), positions], axis=-1).astype(np.int32)
 

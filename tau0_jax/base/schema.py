@@ -444,7 +444,7 @@ class Episode:
             shapes = {v: l.shape for v, l in self.latents.items()}
             if set(self.latents) != set(self.views):
                 raise SchemaError(f"episode {eid}: latents views {sorted(self.latents)} != views {self.views}")
-            if len({s for s in shapes.values()}) > 1:
+            if len(set(shapes.values())) > 1:
                 raise SchemaError(f"episode {eid}: latent shapes differ across views: {shapes}")
         for s in self.segments:
             if not (0 <= s.start < s.end <= T):

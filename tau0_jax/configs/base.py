@@ -86,7 +86,7 @@ def _coerce(value: str, annotation: Any, key: str) -> Any:
         if not isinstance(parsed, (tuple, list)):
             parsed = [parsed]
         if args and args[-1] is not Ellipsis and len(args) == len(parsed):
-            items = [_coerce(str(p), a, key) for p, a in zip(parsed, args)]
+            items = [_coerce(str(p), a, key) for p, a in zip(parsed, args, strict=True)]
         elif args:
             items = [_coerce(str(p), args[0], key) for p in parsed]
         else:
@@ -172,7 +172,7 @@ def from_dict(d: dict) -> Any:
     A derived key (see `to_dict`) that disagrees with the value the loaded config derives
     is an error naming both."""
     d = dict(d)
-    cls = _REGISTRY.get(d.pop("__class__", ""), None)
+    cls = _REGISTRY.get(d.pop("__class__", ""))
     if cls is None:
         raise ConfigError(f"unknown config class in dict: {d!r:.200}")
     derived = {name: d.pop(name) for name in getattr(cls, "__derived__", ()) if name in d}

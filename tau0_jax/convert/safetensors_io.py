@@ -226,7 +226,7 @@ def place(
     def block(index):
         index = tuple(index) + (slice(None),) * (len(shape) - len(index))
         out = np.asarray(read(index), dtype=dtype)
-        expected = tuple(len(range(*s.indices(n))) for s, n in zip(index, shape))
+        expected = tuple(len(range(*s.indices(n))) for s, n in zip(index, shape, strict=True))
         if out.shape != expected:
             raise ValueError(f"place: read{index} returned shape {out.shape}, expected {expected}")
         return out
@@ -297,7 +297,7 @@ def write_dir(
     for i, names in enumerate(shards):
         path = out / f"{basename}-{i + 1:05d}-of-{len(shards):05d}.safetensors"
         total += write_file({n: tensors[n] for n in names}, path)
-        weight_map.update({n: path.name for n in names})
+        weight_map.update(dict.fromkeys(names, path.name))
         files.append(path)
     index = out / f"{basename}.safetensors.index.json"
     index.write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))

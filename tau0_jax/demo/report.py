@@ -103,7 +103,7 @@ def plot_losses(rows: list[dict], path: str | Path, title: str) -> Path:
     terms = loss_terms(rows)
     fig, axes = plt.subplots(1, len(terms), figsize=(3.6 * len(terms), 3.0), squeeze=False)
     steps = np.array([r["step"] for r in rows])
-    for ax, (term, sources) in zip(axes[0], terms.items()):
+    for ax, (term, sources) in zip(axes[0], terms.items(), strict=True):
         ax.plot(steps, [r.get(term, np.nan) for r in rows], color="black", lw=1.8, label="all")
         for s in sources:
             vals = np.array([r.get(f"{term}/{s}", np.nan) for r in rows], np.float64)

@@ -92,7 +92,7 @@ SOURCES_ARGS = ("--robot", "--failure", "--umi", "--ego")
 
 
 def _counts(counts: tuple[int, ...]) -> list[str]:
-    return [x for flag, n in zip(SOURCES_ARGS, counts) for x in (flag, str(n))]
+    return [x for flag, n in zip(SOURCES_ARGS, counts, strict=True) for x in (flag, str(n))]
 
 
 def stage_corpus(d: Demo) -> None:

@@ -73,7 +73,7 @@ def features(
 def mean_spearman(scores: np.ndarray, value: np.ndarray) -> float:
     """Mean within-decision Spearman of scores [D, N] against value [D, N] over the decisions
     whose values differ (a constant score counts 0)."""
-    rho = [spearman(s, v) for s, v in zip(scores, value) if np.ptp(v) > 0]
+    rho = [spearman(s, v) for s, v in zip(scores, value, strict=True) if np.ptp(v) > 0]
     rho = [0.0 if np.isnan(r) else r for r in rho]
     return float(np.mean(rho)) if rho else 0.0
 

@@ -42,7 +42,7 @@ def plot_scores(table, path: str | os.PathLike, *, column: str = "rcs_score", ma
     cols_n = min(4, len(ids))
     rows_n = -(-len(ids) // cols_n)
     fig, axes = plt.subplots(rows_n, cols_n, figsize=(3.2 * cols_n, 2.6 * rows_n), squeeze=False)
-    for ax, cid in zip(axes.flat, ids):
+    for ax, cid in zip(axes.flat, ids, strict=False):  # the grid may have more cells than contexts
         sel = np.flatnonzero(ctx == cid)
         sel = sel[np.argsort(cand[sel])]
         bars = ax.bar(cand[sel], vals[sel], color=[KIND_COLORS.get(k, "#59a14f") for k in kinds[sel]])

@@ -155,7 +155,7 @@ def constrain(x: jax.Array, names: Sequence[str | None]) -> jax.Array:
     spec = logical_to_spec(names, rules, mesh)
     # Only shard dims that divide; anything else stays replicated on that dim.
     fixed = []
-    for dim, axes in zip(x.shape, spec):
+    for dim, axes in zip(x.shape, spec, strict=True):
         if axes is None:
             fixed.append(None)
             continue

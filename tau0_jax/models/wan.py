@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Literal, overload
 
 import jax
 import jax.core
@@ -363,7 +364,7 @@ def rope_tables(cfg: WanConfig, grid: Grid, theta: float = 10000.0) -> Rope:
     the grid is static) like diffusers, then cast.
     """
     angles = []
-    for size, d, axis in zip(grid, rope_split(cfg.attention_head_dim), range(3)):
+    for size, d, axis in zip(grid, rope_split(cfg.attention_head_dim), range(3), strict=True):
         ang = rope_angles(size, d, theta)  # [size, d/2]
         shape = [1, 1, 1, d // 2]
         shape[axis] = size
@@ -463,6 +464,12 @@ def check_inputs(cfg: WanConfig, latents, u, text) -> None:
         raise ValueError(f"text must be [B={b}, L, text_dim={cfg.text_dim}], got shape {tuple(text.shape)}")
 
 
+@overload
+def forward(cfg: WanConfig, params, latents, u, text, *, return_block_hidden: Literal[False] = False) -> jax.Array: ...
+@overload
+def forward(
+    cfg: WanConfig, params, latents, u, text, *, return_block_hidden: Literal[True]
+) -> tuple[jax.Array, jax.Array]: ...
 def forward(cfg: WanConfig, params, latents, u, text, *, return_block_hidden: bool = False):
     """Velocity v̂ [B, T, H, W, C] (fp32) of latents [B, T, H, W, C] at flow times u [B, T]
     (u = 0 frames are clean context) given text [B, L, text_dim].

@@ -107,7 +107,7 @@ def _build_record(sets: Sequence[ShardSet]) -> dict:
                 "existed): pass encoder= and text_encoder= (the specs the shards were built with)"
             )
         records.append(rec)
-    for s, rec in zip(sets[1:], records[1:]):
+    for s, rec in zip(sets[1:], records[1:], strict=True):
         if (rec["encoder"], rec["text_encoder"]) != (records[0]["encoder"], records[0]["text_encoder"]):
             raise SpecError(
                 f"shard sets {sets[0].directory} and {s.directory} were encoded differently "

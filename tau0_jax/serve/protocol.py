@@ -215,7 +215,7 @@ class RequestMapping:
             parts.append(x)
         state = np.concatenate(parts)
         if self.state_dim is not None and state.shape[0] != self.state_dim:
-            sizes = ", ".join(f"{k!r}: {p.shape[0]}" for k, p in zip(self.cfg.state_keys, parts))
+            sizes = ", ".join(f"{k!r}: {p.shape[0]}" for k, p in zip(self.cfg.state_keys, parts, strict=True))
             raise RequestError(
                 f"the state has {state.shape[0]} values ({sizes}); the policy's embodiment takes {self.state_dim}",
                 self.cfg.state_keys[0],

@@ -196,7 +196,7 @@ def branch_episode(
     s = np.concatenate([rec.states[t0:t], branch.states])  # [T, 4]
     a = np.concatenate([rec.actions[t0:t], branch.actions, branch.actions[-1:]])  # [T, 4]
     step_of = {st: i for i, st in enumerate(rec.frame_steps)}
-    before = [st for st in range(t0, t + 1, sim.render_every)]
+    before = list(range(t0, t + 1, sim.render_every))
     missing = [st for st in before if st not in step_of]
     if missing:
         raise ValueError(f"{episode_id}: the parent episode has no video frame at steps {missing[:4]} (video_views)")

@@ -107,9 +107,7 @@ class StreamingVAEEncoder:
             x = x[:, :, 1:]
             self.started = True
         chunks += [x[:, :, a : a + TEMPORAL] for a in range(0, x.shape[2], TEMPORAL)]
-        outs = []
-        for chunk in chunks:
-            outs.append(m.encoder(chunk, feat_cache=self._feat_map, feat_idx=[0]))
+        outs = [m.encoder(chunk, feat_cache=self._feat_map, feat_idx=[0]) for chunk in chunks]
         enc = m.quant_conv(torch.cat(outs, 2))
         mu = enc[:, : self.z_dim].float()
         return (mu - self.mean.to(mu.device)) / self.std.to(mu.device)

@@ -179,7 +179,7 @@ def check_array_shapes(saved: SavedStep, abstract_state: TrainState, log: Callab
     elif not problems:
         problems += [
             f"optimiser state array {i}: {old[0]} in the checkpoint, {new[0]} now"
-            for i, (old, new) in enumerate(zip(saved.opt_state, opt_now))
+            for i, (old, new) in enumerate(zip(saved.opt_state, opt_now, strict=True))
             if old[0] != new[0]
         ]
     if problems:

@@ -52,11 +52,13 @@ def sum_over_processes(counters: dict[str, int]) -> dict[str, int]:
     keys = sorted(counters)
     values = np.asarray([int(counters[k]) for k in keys], np.int64)
     if (values < 0).any():
-        raise ValueError(f"sum_over_processes takes non-negative counters, got {dict(zip(keys, values.tolist()))}")
+        raise ValueError(
+            f"sum_over_processes takes non-negative counters, got {dict(zip(keys, values.tolist(), strict=True))}"
+        )
     digits = np.stack([values // _DIGIT, values % _DIGIT]).astype(np.int32)
     gathered = np.asarray(multihost_utils.process_allgather(digits)).astype(np.int64)  # [P, 2, K]
     total = gathered[:, 0].sum(0) * _DIGIT + gathered[:, 1].sum(0)
-    return {k: int(v) for k, v in zip(keys, total)}
+    return {k: int(v) for k, v in zip(keys, total, strict=True)}
 
 
 class MetricsFileError(ValueError):

@@ -50,7 +50,7 @@ def _assert_same(a, b):
 
 
 def test_jax_diffusers_jax_bit_exact(params):
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     sd = convert.to_diffusers(params, CFG)
     model = AutoencoderKLWan(**_diffusers_kwargs(CFG))
@@ -70,7 +70,7 @@ def test_jax_wan_jax_bit_exact(params):
 
 def test_wan22_names_and_shapes_match_diffusers_meta():
     """Full-size check without allocating: every diffusers tensor has exactly our shape."""
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     cfg = VAEConfig.wan22()
     with torch.device("meta"):
@@ -121,7 +121,7 @@ def test_unmapped_params_path_raises():
 
 
 def test_from_diffusers_config_roundtrip():
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     with torch.device("meta"):
         model = AutoencoderKLWan(**_diffusers_kwargs(VAEConfig.wan22()))
@@ -135,7 +135,7 @@ def test_from_diffusers_config_roundtrip():
 
 
 def test_cli_converts_diffusers_dir_and_wan_pth(params, tmp_path):
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     model = AutoencoderKLWan(**_diffusers_kwargs(CFG))
     model.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in convert.to_diffusers(params, CFG).items()})

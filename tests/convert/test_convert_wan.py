@@ -105,7 +105,7 @@ def test_bad_keys_listed_in_one_error(model):
 
 def test_safetensors_dir_roundtrip_bf16_and_shards(tmp_path):
     rng = np.random.default_rng(0)
-    tensors = {f"t{i}": rng.standard_normal((8, 5 + i)).astype(np.float32) for i in range(6)}
+    tensors: dict[str, np.ndarray] = {f"t{i}": rng.standard_normal((8, 5 + i)).astype(np.float32) for i in range(6)}
     tensors["half"] = tensors["t0"].astype(ml_dtypes.bfloat16)
     tensors["ints"] = np.arange(7, dtype=np.int64)
     files = st.write_dir(tensors, tmp_path, basename="m", max_shard_bytes=400)
@@ -227,7 +227,7 @@ def test_non_finite_weights_are_refused_with_file_tensor_and_count(tmp_path, cap
     assert "'blocks.1.ffn.net.0.proj.weight' holds 3 NaN/inf" in line and "'proj_out.bias' holds 1" in line
     # bf16 weights are scanned too
     half = {k: v.astype(ml_dtypes.bfloat16) for k, v in state.items()}
-    with pytest.raises(convert.ConversionError, match="'proj_out.bias' holds 1 NaN/inf"):
+    with pytest.raises(convert.ConversionError, match=r"'proj_out\.bias' holds 1 NaN/inf"):
         convert.from_diffusers(half, CFG)
 
 

@@ -5,21 +5,25 @@ Every parameter of the tiny models is randomised (the zero-initialised ψ_D/ψ_6
 reward-head output layers included), so no term can hide behind a zero.
 """
 
+import dataclasses
 import json
 import os
 import shutil
 import subprocess
 import sys
+from typing import cast
 
 import jax
 import ml_dtypes
 import numpy as np
 import pytest
 import torch
+from diffusers.models.transformers.transformer_wan import WanTransformer3DModel
 from numerics import assert_fp32_close
 from safetensors.torch import load_file, save_file
 from tiny_models import nonzero_params
 
+from tau0_jax.base.canvas import norm_table
 from tau0_jax.configs import ACVSConfig, VAMConfig, to_dict
 from tau0_jax.convert import safetensors_io as st
 from tau0_jax.convert import wan as wan_convert
@@ -51,6 +55,15 @@ def close(torch_out, jax_out, tol=1e-4):
     err = np.abs(np.asarray(torch_out, np.float32) - ref).max()
     assert err <= tol * np.abs(ref).max(), f"max error {err:.3g} vs output magnitude {np.abs(ref).max():.3g}"
     return err / np.abs(ref).max()
+
+
+def wan_from_config(config) -> WanTransformer3DModel:
+    """`WanTransformer3DModel.from_config`, the model alone. diffusers annotates `load_config`
+    and `from_config` as returning (result, unused kwargs) pairs, which they return only with
+    `return_unused_kwargs=True`."""
+    model = WanTransformer3DModel.from_config(cast(dict, config))
+    assert isinstance(model, WanTransformer3DModel)
+    return model
 
 
 def t(x):
@@ -232,8 +245,6 @@ def test_acvs_velocities_match_jax(acvs_export, inputs):
 def test_transformer_dir_is_a_plain_diffusers_model(vam_export, inputs, tmp_path):
     """OUT/transformer loads with WanTransformer3DModel.from_pretrained (also sharded) and its
     own forward equals wan.forward of params["video"]."""
-    from diffusers import WanTransformer3DModel
-
     params, _, _ = vam_export
     out = te.export_params(tmp_path / "sharded", "vam", VAM_CFG, params, max_shard_bytes=20_000)
     files = sorted(p.name for p in (out / "transformer").iterdir())
@@ -315,16 +326,12 @@ def test_jax_torch_jax_is_bit_exact(kind, vam_export, acvs_export, tmp_path):
 
 
 def test_torch_loading_is_strict(vam_export, acvs_export, tmp_path):
-    from diffusers import WanTransformer3DModel
-
     _, vout, _ = vam_export
     _, aout, _ = acvs_export
     v, a = layout.read_config(vout)["model_config"], layout.read_config(aout)["model_config"]
     d = VAM_CFG.video.dim
     modules = {
-        vout / "transformer": WanTransformer3DModel.from_config(
-            WanTransformer3DModel.load_config(vout / "transformer")
-        ),
+        vout / "transformer": wan_from_config(WanTransformer3DModel.load_config(vout / "transformer")),
         vout / "action_branch": ActionBranch(v["action"], num_layers=VAM_CFG.video.num_layers, context_dim=d),
         aout / "action_conditioning": ActionConditioning(
             2 * ACVS_CFG.actions_per_frame * ACVS_CFG.action_dim,
@@ -332,9 +339,7 @@ def test_torch_loading_is_strict(vam_export, acvs_export, tmp_path):
             a["psi_d_hidden"],
             a["psi_6d_hidden"],
         ),
-        aout / "reward_head": WanTransformer3DModel.from_config(
-            WanTransformer3DModel.load_config(aout / "reward_head")
-        ),
+        aout / "reward_head": wan_from_config(WanTransformer3DModel.load_config(aout / "reward_head")),
     }
     for directory, module in modules.items():
         tensors = layout.read_tensors(directory)
@@ -430,7 +435,7 @@ def test_wrong_kind_and_mismatched_config_are_named(vam_export, acvs_export, tmp
         r"config.json 2 vs tau0_config.json 3",
     ):
         from_pretrained(layers)
-    with pytest.raises(layout.ExportFormatError, match="num_layers: config.json 2 vs tau0_config.json 3"):
+    with pytest.raises(layout.ExportFormatError, match=r"num_layers: config\.json 2 vs tau0_config\.json 3"):
         te.load_export(layers)
     ffn = edited("ffn", lambda m: m["action"].update(ffn_dim=48))
     with pytest.raises(
@@ -462,7 +467,7 @@ def _train_state(kind, model_cfg, params=None, data=None):
     state = S.init_state(cfg, mesh)
     if params is not None:
         state = S.replace_params(state, jax.device_put(params, jax.tree.map(lambda x: x.sharding, state.params)))
-    return to_dict(cfg), state.replace(step=state.step + 7)
+    return to_dict(cfg), dataclasses.replace(state, step=state.step + 7)
 
 
 def _save(run_dir, config: dict, state, stats=None):
@@ -497,15 +502,11 @@ def _stats():
 
 @pytest.mark.parametrize("mode", ["mean_std", "quantile"])
 def test_robot_side_normalisation_matches_the_loader(vam_export, tmp_path, mode):
-    from types import SimpleNamespace
-
-    from data_pipeline.loader import Loader, LoaderConfig
-
     params, _, _ = vam_export
     out = te.export_params(tmp_path / "n", "vam", VAM_CFG, params, stats=_stats(), normalization=mode)
     norm = Normalizer.from_export(out, "franka_dual")
-    # the loader's own table for these statistics (what training normalised with)
-    table = Loader._norm_table(SimpleNamespace(stats=_stats()["stats"], cfg=LoaderConfig(normalization=mode)))
+    # the table the loader normalises these statistics with (what training saw)
+    table = norm_table(_stats()["stats"], mode)
     x = np.random.default_rng(7).standard_normal((3, 37)).astype(np.float32)
     for kind in ("action", "state"):
         shift, scale = table["franka_dual"][kind]
@@ -567,8 +568,6 @@ def test_cli_exports_a_training_checkpoint(vam_export, inputs, tmp_path, capsys)
 def test_5b_export_names_and_shapes_fit_the_torch_modules(kind):
     """At the real sizes (abstract JAX params, PyTorch modules on the meta device: nothing
     allocated) every exported name and shape is exactly what the PyTorch side loads."""
-    from diffusers import WanTransformer3DModel
-
     cfg = VAMConfig.tau0_5p5b() if kind == "vam" else ACVSConfig.tau0_5b()
     abstract = P.abstract_params((vam if kind == "vam" else acvs).init_boxed, cfg)
     assert P.count(abstract["video"]) == 4_999_787_712
@@ -583,13 +582,13 @@ def test_5b_export_names_and_shapes_fit_the_torch_modules(kind):
         }
 
     with torch.device("meta"):
-        wan_models = {"transformer": (cfg.video, WanTransformer3DModel.from_config(te.diffusers_config(cfg.video)))}
-        if kind == "vam":
+        wan_models = {"transformer": (cfg.video, wan_from_config(te.diffusers_config(cfg.video)))}
+        if isinstance(cfg, VAMConfig):
             a = to_dict(cfg.action)
             own = {"action": ActionBranch(a, num_layers=cfg.video.num_layers, context_dim=cfg.video.dim)}
         else:
             rcfg = reward_head.dit_config(cfg)
-            wan_models["reward_head"] = (rcfg, WanTransformer3DModel.from_config(te.diffusers_config(rcfg)))
+            wan_models["reward_head"] = (rcfg, wan_from_config(te.diffusers_config(rcfg)))
             own = {
                 "action_cond": ActionConditioning(
                     2 * cfg.actions_per_frame * cfg.action_dim, cfg.video.dim, cfg.psi_d_hidden, cfg.psi_6d_hidden

@@ -104,6 +104,7 @@ def test_stats_match_numpy(episodes, tmp_path):
     out = tmp_path / "s"
     pipeline.run_build(episodes, out, encoder="pixel-pool", progress=False)
     ss = ShardSet.open(out)
+    assert ss.stats is not None
     for emb, table in ss.stats["embodiments"].items():
         eps = [ss.read_episode(r) for r in ss.episodes if r.embodiment == emb]
         for kind, vals, masks in (("action", "actions", "action_mask"), ("state", "state", "state_mask")):
@@ -157,8 +158,10 @@ def test_sliced_builds_merge_to_the_full_index(episodes, tmp_path, capsys):
         "robot-00001-of-00002-0000.array_record",
     }
     assert json.loads((full / "stats.json").read_text()) == json.loads((sliced / "stats.json").read_text())
-    for ra, rb in zip(a.episodes, b.episodes):
-        np.testing.assert_array_equal(a.read_episode(ra).latents[ra.views[0]], b.read_episode(rb).latents[rb.views[0]])
+    for ra, rb in zip(a.episodes, b.episodes, strict=True):
+        la, lb = a.read_episode(ra).latents, b.read_episode(rb).latents
+        assert la is not None and lb is not None
+        np.testing.assert_array_equal(la[ra.views[0]], lb[rb.views[0]])
     capsys.readouterr()
     assert main(["inspect", str(sliced)]) == 0
     text = capsys.readouterr().out

@@ -16,7 +16,7 @@ def test_mp4_round_trip_with_sidecar(tmp_path):
     path.with_suffix(".json").write_text(json.dumps(sidecar))
     ep = ego.ingest_mp4(path)
     assert (ep.source, ep.embodiment, ep.views) == ("ego", "human", ("ego",))
-    assert ep.num_frames == frames.shape[0] and (ep.num_frames - 1) % 4 == 0
+    assert ep.num_frames == frames.shape[0] and (ep.num_frames - 1) % 4 == 0 and ep.frames is not None
     # lossy H.264 at crf 10: close to the source frames, not equal
     err = np.abs(ep.frames["ego"].astype(int) - frames.astype(int)).mean()
     assert err < 4.0, err
@@ -42,11 +42,11 @@ def test_truncated_and_missing_video_are_reported(tmp_path):
     ego.write_mp4(tmp_path / "ok.mp4", frames, 20.0)
     data = (tmp_path / "ok.mp4").read_bytes()
     (tmp_path / "trunc.mp4").write_bytes(data[: len(data) // 3])
-    with pytest.raises(IngestError, match="trunc.mp4"):
+    with pytest.raises(IngestError, match=r"trunc\.mp4"):
         ego.ingest_mp4(tmp_path / "trunc.mp4")
     (tmp_path / "empty.mp4").write_bytes(b"")
-    with pytest.raises(IngestError, match="empty.mp4"):
+    with pytest.raises(IngestError, match=r"empty\.mp4"):
         ego.ingest_mp4(tmp_path / "empty.mp4")
     (tmp_path / "ok.json").write_text("{broken")
-    with pytest.raises(IngestError, match="ok.json: invalid JSON"):
+    with pytest.raises(IngestError, match=r"ok\.json: invalid JSON"):
         ego.ingest_mp4(tmp_path / "ok.mp4")

@@ -37,9 +37,9 @@ def test_declarations_that_conflict_are_refused_naming_the_problem():
         topic_map_from_dict(_map({"name": "test_arm_b", "slots": {"left_gripper": 1}, "action_kind": "delta"}), "c")
     with pytest.raises(TopicMapError, match="unknown slot 'left_hand'"):
         topic_map_from_dict(_map({"name": "test_arm_c", "slots": {"left_hand": 1}}), "d.yaml")
-    with pytest.raises(TopicMapError, match="takes 1..3 dims"):
+    with pytest.raises(TopicMapError, match=r"takes 1\.\.3 dims"):
         topic_map_from_dict(_map({"name": "test_arm_c", "slots": {"left_ee_pos": 4}}), "d.yaml")
-    with pytest.raises(TopicMapError, match="id .* is already 'test_arm_b'"):
+    with pytest.raises(TopicMapError, match=r"id .* is already 'test_arm_b'"):
         topic_map_from_dict(
             _map({"name": "test_arm_d", "slots": {"left_gripper": 1}, "id": schema.embodiment_id("test_arm_b")}), "e"
         )
@@ -63,5 +63,5 @@ def test_label_segments_in_control_steps_or_seconds_not_both():
     assert ingest.segment_problem({"start_step": 3, "end_step": 9}) is None
     assert ingest.segment_bounds({"start_step": 3, "end_step": 9}, 30.0) == (3.0, 9.0)
     assert ingest.segment_bounds({"start_s": 0.1, "end_s": 0.3}, 30.0) == pytest.approx((3.0, 9.0))
-    assert "one of the two" in ingest.segment_problem({"start_s": 0, "end_step": 9})
-    assert "end_step=2.0 is before start_step=5.0" in ingest.segment_problem({"start_step": 5, "end_step": 2})
+    assert "one of the two" in str(ingest.segment_problem({"start_s": 0, "end_step": 9}))
+    assert "end_step=2.0 is before start_step=5.0" in str(ingest.segment_problem({"start_step": 5, "end_step": 2}))

@@ -1,6 +1,7 @@
 """Encoding: the streamed, batch-padded, mesh-sharded VAE path equals whole-clip `vae.encode`."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -21,14 +22,18 @@ def test_pixel_pool_encoder_is_causal_with_the_vae_grouping():
 
 def test_encode_episodes_resizes_views_and_pads_lengths():
     eps = [synthetic.robot_episode(0), synthetic.umi_episode(1)]
-    eps[1].frames["left_wrist"] = eps[1].frames["left_wrist"][:41]  # a shorter clip in the same bucket
+    frames = eps[1].frames
+    assert frames is not None and eps[1].latent_step is not None
+    frames["left_wrist"] = frames["left_wrist"][:41]  # a shorter clip in the same bucket
     eps[1].latent_step = eps[1].latent_step[:11]
     encode.encode_episodes(eps, encode.PixelPoolEncoder(8), view_sizes={"head": (32, 32)}, keep_frames=True)
     n = 1 + (eps[0].num_frames - 1) // 4
-    assert eps[0].latents["head"].shape == (n, 2, 2, 8) and eps[0].latents["left_wrist"].shape == (n, 4, 4, 8)
-    assert eps[1].latents["left_wrist"].shape == (11, 4, 4, 8)
-    alone = encode.PixelPoolEncoder(8)(eps[1].frames["left_wrist"][None])[0]
-    np.testing.assert_allclose(eps[1].latents["left_wrist"], alone)
+    z0, z1 = eps[0].latents, eps[1].latents
+    assert z0 is not None and z1 is not None
+    assert z0["head"].shape == (n, 2, 2, 8) and z0["left_wrist"].shape == (n, 4, 4, 8)
+    assert z1["left_wrist"].shape == (11, 4, 4, 8)
+    alone = encode.PixelPoolEncoder(8)(frames["left_wrist"][None])[0]
+    np.testing.assert_allclose(z1["left_wrist"], alone)
 
 
 @pytest.mark.slow
@@ -42,11 +47,11 @@ def test_vae_encoder_streams_exactly_like_whole_clip_encode():
     rng = np.random.default_rng(1)
     video = rng.integers(0, 256, (3, 9, 32, 32, 3), dtype=np.uint8)  # 3 clips: batch padded to 4
     z = enc(video)
-    ref = np.asarray(vae.encode(cfg, params, encode.to_unit(video)))
+    ref = np.asarray(vae.encode(cfg, params, jnp.asarray(encode.to_unit(video))))
     assert z.shape == ref.shape == (3, 3, 2, 2, 8)
     np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-5)
     # the first latent is the first frame encoded alone, as at deployment
-    first = np.asarray(vae.encode(cfg, params, encode.to_unit(video[:, :1])))
+    first = np.asarray(vae.encode(cfg, params, jnp.asarray(encode.to_unit(video[:, :1]))))
     np.testing.assert_allclose(z[:, :1], first, rtol=1e-5, atol=1e-5)
 
 
@@ -62,7 +67,7 @@ def test_make_encoder_loads_a_converted_vae_directory(tmp_path):
     vae_convert.save_params(tmp_path / "vae", params, cfg)
     enc = make_encoder(f"vae:{tmp_path / 'vae'}")
     video = np.random.default_rng(0).integers(0, 256, (1, 5, 32, 32, 3), dtype=np.uint8)
-    ref = np.asarray(vae.encode(cfg, params, encode.to_unit(video)))
+    ref = np.asarray(vae.encode(cfg, params, jnp.asarray(encode.to_unit(video))))
     np.testing.assert_allclose(enc(video), ref, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="convert-vae"):
         make_encoder(f"vae:{tmp_path / 'missing'}")

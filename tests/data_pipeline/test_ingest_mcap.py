@@ -80,6 +80,7 @@ def test_real_embodiment_maps_round_trip(tmp_path, map_name):
     np.testing.assert_allclose(got.state, ep.state, atol=1e-6)
     np.testing.assert_allclose(got.actions, ep.actions, atol=1e-6)
     np.testing.assert_array_equal(got.action_mask, ep.action_mask)
+    assert got.frames is not None and ep.frames is not None
     for v in ep.views:
         np.testing.assert_array_equal(got.frames[v], ep.frames[v])
     assert got.instruction == "fold the towel"
@@ -105,6 +106,7 @@ def test_gap_splits_the_log(tmp_path):
     assert any("gap of 0.500 s at 1.500 s" in n for n in res.notes)
     first, second = res.episodes
     assert first.num_frames == 29 and second.num_frames == 21  # 4n+1 frames in [0, 1.45] and [2.0, 3.0]
+    assert second.frames is not None and ep.frames is not None
     np.testing.assert_array_equal(second.frames["head"], ep.frames["head"][40:61])
     np.testing.assert_array_equal(second.actions, ep.actions[60:91])
     # segments are re-based onto the piece's clock and clipped
@@ -145,10 +147,10 @@ def test_missing_topic_and_corrupt_file_are_reported(tmp_path):
     bad = tmp_path / "corrupt.mcap"
     data = good.read_bytes()
     bad.write_bytes(data[: len(data) // 2])
-    with pytest.raises(IngestError, match="corrupt.mcap"):
+    with pytest.raises(IngestError, match=r"corrupt\.mcap"):
         ingest.ingest_mcap(bad, tm)
     (tmp_path / "garbage.mcap").write_bytes(b"not an mcap file at all" * 10)
-    with pytest.raises(IngestError, match="garbage.mcap"):
+    with pytest.raises(IngestError, match=r"garbage\.mcap"):
         ingest.ingest_mcap(tmp_path / "garbage.mcap", tm)
 
 
@@ -193,7 +195,9 @@ def test_labels_are_validated(tmp_path):
     assert [s.name for s in result.episodes[0].segments] == ["reach", "place"]  # nothing coerced
     skipped = result.segments_skipped
     assert len(skipped) == 4 and all("episode s: labels segment" in s for s in skipped)
-    for s, why in zip(skipped, ["end_s=0.8 is before start_s=1.0", "progress=1.5", "success='yes'", "overlaps"]):
+    for s, why in zip(
+        skipped, ["end_s=0.8 is before start_s=1.0", "progress=1.5", "success='yes'", "overlaps"], strict=True
+    ):
         assert why in s, s
 
 

@@ -73,7 +73,7 @@ def test_ingest_reads_what_the_writer_wrote(version, tmp_path):
         assert ep.state_mask.sum(1).tolist() == [6.0] * n and ep.action_mask.sum(1).tolist() == [6.0] * n
         assert [(seg.start, seg.end) for seg in ep.segments] == [(t, t + 1) for t in range(n)]
         np.testing.assert_array_equal(
-            np.float32([seg.progress for seg in ep.segments]), [pattern.reward(i, t) for t in range(n)]
+            np.array([seg.progress for seg in ep.segments], np.float32), [pattern.reward(i, t) for t in range(n)]
         )
     again = ingest(dataset, tmp_path / "ep")
     assert (again.files_already_done, again.files_read) == (3, 0)

@@ -11,6 +11,7 @@ import functools
 import json
 import operator
 from pathlib import Path
+from typing import cast
 
 import grain
 import numpy as np
@@ -132,6 +133,14 @@ def config(shard_dir, **kw):
     return LoaderConfig(shard_dirs=(str(shard_dir),), **kw)
 
 
+def at(ds: grain.MapDataset, i: int):
+    """Element i of a loader dataset (grain types `ds[i]` as optional, None for a filtered
+    element; the loader's datasets filter nothing)."""
+    x = ds[i]
+    assert x is not None, i
+    return x
+
+
 def take(it, n):
     return [next(it) for _ in range(n)]
 
@@ -157,7 +166,7 @@ def _samples_by_source(shard_dir, n=40, **kw):
     loader = Loader(config(shard_dir, **kw))
     out = {s: [] for s in fields.SOURCES}
     for i in range(n):
-        s = loader.samples()[i]
+        s = at(loader.samples(), i)
         out[fields.SOURCES[int(s["source"])]].append(s)
     assert all(out.values()), {k: len(v) for k, v in out.items()}
     return out
@@ -219,7 +228,7 @@ def test_window_alignment_on_a_hand_made_episode(shard_dir):
     ids = [e.episode_id for e in ShardSet.open(shard_dir).episodes]
     seen = set()
     for i in range(len(loader.indexes[0])):
-        s = loader.samples()[i]
+        s = at(loader.samples(), i)
         _, _, episode, c = s["window"].tolist()
         seen.add((ids[episode], c))
         n_lat = 8 + int(ids[episode][-1])  # robot{k} has 8 + k latents
@@ -247,7 +256,7 @@ def test_window_alignment_on_a_hand_made_episode(shard_dir):
 def test_mixture_proportions_over_10000_samples(long_dir):
     weights = (0.5, 0.2, 0.25, 0.05)
     refs = Loader(config(long_dir, weights=weights)).window_refs()
-    sources = np.array([refs[i][0] for i in range(10_000)])
+    sources = np.array([at(refs, i)[0] for i in range(10_000)])
     share = np.bincount(sources, minlength=4) / 10_000
     np.testing.assert_allclose(share, weights, atol=0.02)
     # the decoded batches carry the same sources, and the iterator counts them
@@ -260,26 +269,26 @@ def test_mixture_proportions_over_10000_samples(long_dir):
 def test_shuffle_is_reseeded_per_epoch(shard_dir):
     refs = Loader(config(shard_dir, weights=(1, 0, 0, 0))).window_refs()
     n = len(Loader(config(shard_dir)).indexes[0])
-    first, second = [refs[i] for i in range(n)], [refs[i] for i in range(n, 2 * n)]
+    first, second = [at(refs, i) for i in range(n)], [at(refs, i) for i in range(n, 2 * n)]
     assert sorted(first) == sorted(second) and first != second
     other = Loader(config(shard_dir, weights=(1, 0, 0, 0), seed=1)).window_refs()
-    assert [other[i] for i in range(n)] != first
+    assert [at(other, i) for i in range(n)] != first
 
 
 def test_orbax_save_restore_gives_identical_batches(long_dir, tmp_path):
     cfg = config(long_dir)
     it = Loader(cfg).iterator()
     take(it, 7)
-    with ocp.CheckpointManager(
-        tmp_path / "ckpt", item_handlers={ITERATOR_ITEM: grain.checkpoint.CheckpointHandler()}
-    ) as mngr:
+    # grain's handler follows orbax's CheckpointHandler protocol without subclassing it
+    handler = cast(ocp.CheckpointHandler, grain.checkpoint.CheckpointHandler())
+    with ocp.CheckpointManager(tmp_path / "ckpt", item_handlers={ITERATOR_ITEM: handler}) as mngr:
         mngr.save(7, args=ocp.args.Composite(**{ITERATOR_ITEM: save_args(it)}))
         after = take(it, 100)  # grain's handler is blocking: the state was taken in save()
         mngr.wait_until_finished()
         resumed = Loader(cfg).iterator()
         mngr.restore(7, args=ocp.args.Composite(**{ITERATOR_ITEM: restore_args(resumed)}))
     again = take(resumed, 100)
-    for a, b in zip(after, again):
+    for a, b in zip(after, again, strict=True):
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -306,8 +315,8 @@ def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
     assert len(two[0]) == len(two[1]) == len(one) > 0
     all_one, all_two = [], [[], []]
     for b in range(len(one)):
-        g = [tuple(w) for w in one[b]["window"].tolist()]
-        parts = [[tuple(w) for w in two[p][b]["window"].tolist()] for p in range(2)]
+        g = [tuple(w) for w in at(one, b)["window"].tolist()]
+        parts = [[tuple(w) for w in at(two[p], b)["window"].tolist()] for p in range(2)]
         assert sorted(parts[0] + parts[1]) == sorted(g)  # step b: local batches = the global batch
         all_one += g
         for p in range(2):
@@ -316,10 +325,13 @@ def test_two_processes_draw_disjoint_samples_covering_one(shard_dir):
     assert len(set(all_one)) == len(all_one)  # one epoch: every window at most once
     # sample_id: (global batch, position in it), the same for a sample whatever the process count
     for b in range(len(one)):
-        ids = {tuple(w): tuple(i) for w, i in zip(one[b]["window"].tolist(), one[b]["sample_id"].tolist())}
+        ids = {
+            tuple(w): tuple(i)
+            for w, i in zip(at(one, b)["window"].tolist(), at(one, b)["sample_id"].tolist(), strict=True)
+        }
         assert sorted(ids.values()) == [(b, i) for i in range(4)]
         for p in range(2):
-            for w, i in zip(two[p][b]["window"].tolist(), two[p][b]["sample_id"].tolist()):
+            for w, i in zip(at(two[p], b)["window"].tolist(), at(two[p], b)["sample_id"].tolist(), strict=True):
                 assert ids[tuple(w)] == tuple(i)
                 assert i[1] % 2 == p  # position i·n + p
     with pytest.raises(ConfigError, match="not divisible"):
@@ -393,7 +405,7 @@ def test_config_errors_name_the_problem(shard_dir, tmp_path):
     ego_only = tmp_path / "ego_only"
     eps, texts = corpus()
     write_shard_set(ego_only, [e for e in eps if e.source == "ego"], texts)
-    with pytest.raises(ConfigError, match="source 'robot' weight 0.4 but"):
+    with pytest.raises(ConfigError, match=r"source 'robot' weight 0\.4 but"):
         Loader(config(ego_only))
     assert Loader(config(ego_only, weights=())).weights == {fields.SOURCE_ID["ego"]: pytest.approx(2 * 33 / 20 / 3600)}
 
@@ -408,13 +420,13 @@ def test_mp_prefetch_workers_match_in_process_and_resume(shard_dir):
     state = it.get_state()
     got += take(it, 7)
     it.close()
-    for a, b in zip(expected, got):
+    for a, b in zip(expected, got, strict=True):
         np.testing.assert_array_equal(a["window"], b["window"])
         np.testing.assert_array_equal(a["sample_id"], b["sample_id"])
         np.testing.assert_array_equal(a["latents"], b["latents"])
     resumed = Loader(cfg).iterator()
     resumed.set_state(json.loads(json.dumps(state)))
-    for a, b in zip(expected[5:], take(resumed, 7)):
+    for a, b in zip(expected[5:], take(resumed, 7), strict=True):
         np.testing.assert_array_equal(a["window"], b["window"])
     resumed.close()
 
@@ -494,7 +506,7 @@ def test_several_shard_sets_share_one_normalisation(tmp_path):
         Loader(cfg)
     loader = Loader(LoaderConfig(**{**cfg.__dict__, "stats_path": str(a / "stats.json")}))
     assert loader.stats == json.loads((a / "stats.json").read_text())
-    sets = {int(loader.samples()[i]["window"][1]) for i in range(len(loader.indexes[0]))}
+    sets = {int(at(loader.samples(), i)["window"][1]) for i in range(len(loader.indexes[0]))}
     assert sets == {0, 1}
 
 
@@ -556,7 +568,7 @@ def test_two_label_shapes_give_two_reward_curves_from_the_same_shards(shard_dir)
         ("short", RewardLabelConfig(discount_per_second=0.05, failure_value=2.0, baseline=0.2)),
     ):
         loader = Loader(config(shard_dir, weights=(1, 0, 0, 0), rewards=shape))
-        samples = [loader.samples()[i] for i in range(len(loader.indexes[0]))]
+        samples = [at(loader.samples(), i) for i in range(len(loader.indexes[0]))]
         curve = {}
         for s in samples:
             _, _, episode, c = s["window"].tolist()
@@ -609,7 +621,7 @@ def test_pod_like_mixture_fills_three_slots_with_ego_in_the_head_slot(tmp_path):
     assert loader.layout.views == ("head", "left_wrist", "right_wrist")
     by = {s: [] for s in fields.SOURCES}
     for i in range(30):
-        x = loader.samples()[i]
+        x = at(loader.samples(), i)
         by[fields.SOURCES[int(x["source"])]].append(x)
     w = LAT[1]
     for x in by["robot"]:

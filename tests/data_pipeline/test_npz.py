@@ -53,7 +53,7 @@ def test_compressed_archives_and_header_versions_2_and_3():
 
 
 def test_faults_are_named():
-    with pytest.raises(NpzError, match="not an .npz archive"):
+    with pytest.raises(NpzError, match=r"not an \.npz archive"):
         read_npz(b"plain text, not a zip")
     with pytest.raises(NpzError, match="object arrays are refused"):
         read_npz(_npz(o=np.array([{"a": 1}], dtype=object)))
@@ -61,7 +61,7 @@ def test_faults_are_named():
     np.lib.format.write_array(b, ARRAYS["f32"])
     with pytest.raises(NpzError, match="truncated array data"):
         read_npy(b.getvalue()[:-8], "x")
-    with pytest.raises(NpzError, match="x: not a .npy array"):
+    with pytest.raises(NpzError, match=r"x: not a \.npy array"):
         read_npy(b"\x00" * 20, "x")
 
 

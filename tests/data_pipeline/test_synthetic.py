@@ -13,12 +13,18 @@ def dark_centroid(img):
     return np.array([xs.mean() + 0.5, ys.mean() + 0.5]) / img.shape[0]
 
 
+def frames(ep) -> dict[str, np.ndarray]:
+    """The episode's video (every synthetic episode is made with it)."""
+    assert ep.frames is not None, ep.episode_id
+    return ep.frames
+
+
 def test_gripper_position_is_visible_and_moves_by_the_action():
     ep = synthetic.robot_episode(3)
     pos = slot_slice("left_ee_pos", 2)
     for k in (0, 10, 20, 40):  # video frame k is control step 1.5 k
         j = int(1.5 * k)
-        seen = dark_centroid(ep.frames["head"][k])
+        seen = dark_centroid(frames(ep)["head"][k])
         assert np.abs(seen - ep.state[j, pos]).max() < 0.04, (k, seen, ep.state[j, pos])
     # the action is the commanded delta: the next state is state + action
     np.testing.assert_allclose(ep.state[1:, pos], np.clip(ep.state[:-1, pos] + ep.actions[:-1, pos], 0, 1), atol=1e-6)
@@ -30,7 +36,7 @@ def test_reach_actions_point_at_the_named_block():
     ep = synthetic.robot_episode(5)
     color = next(c for c in synthetic.COLORS if c in ep.instruction)
     rgb = np.array(synthetic.COLORS[color])
-    img = ep.frames["head"][0]
+    img = frames(ep)["head"][0]
     ys, xs = np.nonzero(np.abs(img.astype(int) - rgb).sum(-1) < 10)
     block = np.array([xs.mean() + 0.5, ys.mean() + 0.5]) / 64
     pos = slot_slice("left_ee_pos", 2)
@@ -43,7 +49,7 @@ def test_failure_misses_and_success_places():
     ok, bad = synthetic.robot_episode(9), synthetic.robot_episode(9, fail=True)
     assert ok.outcome == "success" and all(s.success for s in ok.segments)
     assert bad.outcome == "failure" and bad.source == "failure" and not any(s.success for s in bad.segments)
-    assert not np.array_equal(ok.frames["head"][-1], bad.frames["head"][-1])
+    assert not np.array_equal(frames(ok)["head"][-1], frames(bad)["head"][-1])
 
 
 def test_sources_views_and_lengths():
@@ -53,6 +59,6 @@ def test_sources_views_and_lengths():
     for e in eps:
         e.validate()
         assert e.num_frames in (61, 81) and e.num_steps in (91, 121) and e.meta["synthetic"]
-        assert e.frames[e.views[0]].shape[1:] == (64, 64, 3)
+        assert frames(e)[e.views[0]].shape[1:] == (64, 64, 3)
     umi = eps[2]
     assert umi.action_mask[0].sum() == 8 and umi.embodiment == "umi"

@@ -73,7 +73,7 @@ def test_rollout_deterministic_and_batched_equals_single(params, query):
     rng = jax.random.key(12)
     out = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS, rng=rng)
     again = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS, rng=rng)
-    for a, b in zip(out, again):
+    for a, b in zip(out, again, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other = acvs_inference.rollout(CFG, params, context, text, candidates, mask, steps=STEPS, rng=jax.random.key(13))
     assert float(jnp.abs(other[0] - out[0]).max()) > 1e-3  # the rng is really used
@@ -87,7 +87,9 @@ def test_rollout_deterministic_and_batched_equals_single(params, query):
 
 def test_rollout_value_is_max_over_horizon():
     rewards = np.array([[0.1, 0.7, -0.2, 0.3], [-1.0, -0.5, -0.9, -0.6]], np.float32)
-    np.testing.assert_array_equal(np.asarray(acvs_inference.rollout_value(rewards)), rewards[[0, 1], [1, 1]])
+    np.testing.assert_array_equal(
+        np.asarray(acvs_inference.rollout_value(jnp.asarray(rewards))), rewards[[0, 1], [1, 1]]
+    )
 
 
 def test_rollout_bad_inputs(params, query):

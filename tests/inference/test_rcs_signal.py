@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import synthetic
-from tau0_jax.configs import WindowGeometry
+from tau0_jax.configs import VAMConfig, WindowGeometry
 from tau0_jax.inference import checkpoints, score, score_output, score_shards
 from tau0_jax.models import sharding
 from tau0_jax.train.experiment import load_experiment
@@ -35,6 +35,7 @@ def test_rcs_prefers_the_logged_chunk_on_held_out_contexts(tmp_path):
             "model.action.horizon=12",
         ],
     )
+    assert isinstance(exp.model, VAMConfig) and exp.data is not None
     # the demo data's clocks: 30 Hz control, 20 fps video -> 6 steps per latent, H_a = 2 x 6
     geometry = WindowGeometry(
         memory_frames=exp.model.n_context - 1,
@@ -42,19 +43,17 @@ def test_rcs_prefers_the_logged_chunk_on_held_out_contexts(tmp_path):
         action_horizon=12,
         control_steps_per_frame=1.5,
     )
-    exp = dataclasses.replace(
-        exp,
-        data=dataclasses.replace(
-            exp.data, shard_dirs=(str(tmp_path / "train"),), weights=(1.0, 0.0, 0.0, 0.0), geometry=geometry
-        ),
+    data = dataclasses.replace(
+        exp.data, shard_dirs=(str(tmp_path / "train"),), weights=(1.0, 0.0, 0.0, 0.0), geometry=geometry
     )
+    exp = dataclasses.replace(exp, data=data)
     summary = train(exp)
     assert summary["step"] == STEPS and np.isfinite(summary["metrics"]["loss"])
 
     mesh = sharding.make_mesh(sharding.MeshConfig(data=-1, fsdp=1, tensor=1))
     kind, vam_cfg, params = checkpoints.load_model(tmp_path / "run", mesh)
     assert kind == "vam"
-    loader_cfg = dataclasses.replace(exp.data, shard_dirs=(str(tmp_path / "held_out"),))
+    loader_cfg = dataclasses.replace(data, shard_dirs=(str(tmp_path / "held_out"),))
     path = score_shards.build_input_from_shards(
         tmp_path / "held_out.npz",
         loader_cfg,

@@ -191,9 +191,9 @@ def test_bad_inputs_raise_named_errors(params):
     hidden, actions, u_a, state, state_mask = inputs(6)
     kv = kv_of(params, hidden)
     call = lambda *a: AD.forward_from_kv(CFG, params, kv, None, *a)
-    with pytest.raises(AD.ActionInputError, match="action dim 4 != ActionConfig.action_dim=5"):
+    with pytest.raises(AD.ActionInputError, match=r"action dim 4 != ActionConfig\.action_dim=5"):
         call(actions[..., :4], u_a, state, state_mask)
-    with pytest.raises(AD.ActionInputError, match="horizon 7 != ActionConfig.horizon=8"):
+    with pytest.raises(AD.ActionInputError, match=r"horizon 7 != ActionConfig\.horizon=8"):
         call(actions[:, :, :7], u_a, state, state_mask)
     with pytest.raises(AD.ActionInputError, match="without state_mask"):
         call(actions, u_a, state, None)

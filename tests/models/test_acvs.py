@@ -126,7 +126,7 @@ def test_masked_action_dims_are_not_zero_actions(random_params):
     zeros = jnp.where(mask > 0, actions, 0.0)
     out_a = forward(random_params, latents, u_z, text, garbage, mask, rewards, u_r)
     out_b = forward(random_params, latents, u_z, text, zeros, mask, rewards, u_r)
-    for x, y in zip(out_a, out_b):  # values under a zero mask never reach the model
+    for x, y in zip(out_a, out_b, strict=True):  # values under a zero mask never reach the model
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # the same zeros observed (mask 1) are a different condition from missing dims (mask 0)
     out_c = forward(random_params, latents, u_z, text, zeros, jnp.ones_like(mask), rewards, u_r)
@@ -137,7 +137,7 @@ def test_action_blocks_layout():
     rng = np.random.default_rng(0)
     actions = rng.standard_normal((2, CFG.action_horizon, CFG.action_dim)).astype(np.float32)
     mask = (rng.random(actions.shape) > 0.3).astype(np.float32)
-    blocks = np.asarray(acvs.action_blocks(CFG, actions, mask))
+    blocks = np.asarray(acvs.action_blocks(CFG, jnp.asarray(actions), jnp.asarray(mask)))
     k, a = CFG.actions_per_frame, CFG.action_dim
     assert blocks.shape == (2, CFG.future_frames, 2 * k * a)
     for ell in range(CFG.future_frames):

@@ -74,7 +74,7 @@ def test_blockwise_equals_einsum_values_and_grads(bias_name, blocks):
     out, grads = _values_and_grads(blockwise, q, k, v, w, bias)
     ref_out, ref_grads = _values_and_grads(jax.jit(A.einsum_attention), q, k, v, w, bias)
     assert _rel(out, ref_out) <= RTOL
-    for name, g, r in zip(("q", "k", "v", "bias"), grads, ref_grads):
+    for name, g, r in zip(("q", "k", "v", "bias"), grads, ref_grads, strict=True):
         assert g.shape == r.shape, name
         assert _rel(g, r) <= RTOL, f"d{name}: {_rel(g, r):.3g}"
 
@@ -103,10 +103,10 @@ def test_blockwise_sharded_equals_unsharded(spec):
     with sharding.use_mesh(mesh):
         args = [put(x) for x in (q, k, v, w)] + [put(bias)]
         assert len({str(s.index) for s in args[0].addressable_shards}) == 2, "q is not really split"
-        out, grads = _values_and_grads(jax.jit(fn), *args[:3], args[3], args[4])
+        out, grads = _values_and_grads(jax.jit(fn), *args)
     ref_out, ref_grads = _values_and_grads(jax.jit(A.einsum_attention), q, k, v, w, bias)
     assert _rel(out, ref_out) <= RTOL
-    for g, r in zip(grads, ref_grads):
+    for g, r in zip(grads, ref_grads, strict=True):
         assert _rel(g, r) <= RTOL
 
 
@@ -123,7 +123,8 @@ def test_bf16_blockwise_close_to_fp32_reference():
     q, k, v, _ = _qkv(3)
     bias = _biases()["missing_views"]
     ref = A.einsum_attention(q, k, v, bias)
-    lo = A.blockwise_attention(*(x.astype(jnp.bfloat16) for x in (q, k, v)), bias, block_q=16, block_k=16)
+    qb, kb, vb = (x.astype(jnp.bfloat16) for x in (q, k, v))
+    lo = A.blockwise_attention(qb, kb, vb, bias, block_q=16, block_k=16)
     assert lo.dtype == jnp.bfloat16
     assert _rel(lo.astype(jnp.float32), ref) < 2e-2
 
@@ -155,7 +156,7 @@ def test_cudnn_padding_to_even_lengths_changes_nothing(bias_name):
 
 def test_cudnn_needs_half_precision():
     q, k, v, _ = _qkv()
-    with pytest.raises(ValueError, match="needs bf16/fp16 inputs.*float32"):
+    with pytest.raises(ValueError, match=r"needs bf16/fp16 inputs.*float32"):
         A.attention(q, k, v, impl="cudnn")
 
 

@@ -23,8 +23,8 @@ def test_token_view_mask_matches_per_token_loop():
     expected = np.zeros((2, 24), np.float32)
     for b in range(2):
         n = 0
-        for t in range(2):
-            for h in range(2):
+        for _t in range(2):
+            for _h in range(2):
                 for w in range(6):
                     expected[b, n] = view_mask[b, w // 2]
                     n += 1

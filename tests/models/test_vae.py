@@ -16,7 +16,7 @@ CFG = VAEConfig.tiny()
 
 def diffusers_vae(cfg: VAEConfig, seed: int = 0):
     """diffusers' AutoencoderKLWan for `cfg`, random weights, norm gammas and biases randomised too."""
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     torch.manual_seed(seed)
     model = AutoencoderKLWan(
@@ -144,7 +144,7 @@ def test_bad_latents_are_rejected(reference):
 
 
 def test_wan22_param_count_matches_diffusers_meta():
-    from diffusers import AutoencoderKLWan
+    from diffusers.models.autoencoders.autoencoder_kl_wan import AutoencoderKLWan
 
     cfg = VAEConfig.wan22()
     with torch.device("meta"):

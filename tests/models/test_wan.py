@@ -84,6 +84,7 @@ def test_short_text_pads_like_wan(reference):
     _assert_close(one_key, ref)
     _assert_close(full, ref)
     context, bias = wan.text_context(CFG, params, text)
+    assert bias is not None  # CFG.text_pad == "one_key": one padding key, with a bias
     assert context.shape == (2, 6, CFG.dim) and float(bias[-1]) == pytest.approx(np.log(CFG.text_len - 5))
 
 
@@ -108,7 +109,7 @@ def test_pieces_compose_to_forward(reference):
         return x, x
 
     x, hs = wan.scan_blocks(CFG, body, x, (params["blocks"], k, v))
-    np.testing.assert_allclose(hs, hidden, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(hs), hidden, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(wan.head(CFG, params, x, e, grid), velocity, rtol=1e-5, atol=1e-5)
     assert hidden.shape == (CFG.num_layers, 2, 18, CFG.dim)
 
@@ -172,7 +173,7 @@ def test_grad_same_under_remat_policies(reference, remat, group):
 
     g_ref = grad("none")
     assert float(jnp.max(jnp.abs(g_ref["blocks"]["self_attn"]["q"]["kernel"]))) > 0
-    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat, group))):
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(grad(remat, group)), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
@@ -234,6 +235,7 @@ def test_flops_count_matches_xla_cost_analysis():
     compiled = jax.jit(lambda p, x, u, t: wan.forward(cfg, p, x, u, t)).lower(params, x, u, t).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
+    assert cost is not None
     analytic = wan.forward_flops(cfg, num_tokens=48, text_tokens=cfg.text_len)
     assert 0.9 < analytic / cost["flops"] < 1.1, (analytic, cost["flops"])
 
@@ -253,6 +255,7 @@ def test_5b_grad_aot_compiles_sharded_over_fsdp():
     with sharding.use_mesh(mesh):
         compiled = jax.jit(jax.grad(loss), out_shardings=shardings).lower(*args).compile()
     memory = compiled.memory_analysis()
+    assert memory is not None
     half = 4 * 4_999_787_712 / 2
     assert abs(memory.argument_size_in_bytes - half) / half < 0.01
     assert abs(memory.output_size_in_bytes - half) / half < 0.01

@@ -30,7 +30,7 @@ def diffusers_config(cfg: WanConfig) -> dict:
 def random_diffusers_model(cfg: WanConfig, seed: int = 0):
     """fp32 eval-mode model; weights ~ N(0, 1/fan_in), norm scales 1 + N(0, 0.2), biases and
     modulation tables ~ N(0, 0.2): nothing is left at its (often zero) init."""
-    from diffusers import WanTransformer3DModel
+    from diffusers.models.transformers.transformer_wan import WanTransformer3DModel
 
     torch.manual_seed(seed)
     model = WanTransformer3DModel(**diffusers_config(cfg)).float().eval()

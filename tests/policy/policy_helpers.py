@@ -141,16 +141,16 @@ def assert_forks_keep_their_own_cache(base, episodes, robot: RobotInterface, ste
         return [(FrameClock(ep.video_fps), LatentStream(base.fork(), keep=1000)) for ep in episodes]
 
     alone = streams()
-    for (clock, stream), feed in zip(alone, feeds):
+    for (clock, stream), feed in zip(alone, feeds, strict=True):
         for obs in feed:
             stream.add(clock.push(obs.timestamp, obs.images))
     together = streams()
-    for pair in zip(*feeds):
-        for (clock, stream), obs in zip(together, pair):
+    for pair in zip(*feeds, strict=True):
+        for (clock, stream), obs in zip(together, pair, strict=True):
             stream.add(clock.push(obs.timestamp, obs.images))
-    for (_, a), (_, b) in zip(alone, together):
+    for (_, a), (_, b) in zip(alone, together, strict=True):
         assert len(a.latents) == len(b.latents) == 6
-        for la, lb in zip(a.latents, b.latents):
+        for la, lb in zip(a.latents, b.latents, strict=True):
             for v in la:
                 np.testing.assert_allclose(lb[v], la[v], rtol=1e-6, atol=1e-6 * float(np.abs(la[v]).max()))
     assert not np.allclose(alone[0][1].latents[-1]["head"], alone[1][1].latents[-1]["head"])

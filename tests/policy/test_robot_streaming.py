@@ -51,7 +51,7 @@ def test_robot_order_scale_and_errors():
     assert robot.action_kind == "delta" and RobotInterface("franka_dual").action_kind == "absolute"
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
         robot.pack_state(np.zeros(4))
-    with pytest.raises(UnknownEmbodimentError, match="unknown embodiment 'spot'.*franka_dual"):
+    with pytest.raises(UnknownEmbodimentError, match=r"unknown embodiment 'spot'.*franka_dual"):
         RobotInterface("spot")
     with pytest.raises(ValueError, match="right_gripper"):
         RobotInterface("synthetic", scale={"right_gripper": 2.0})

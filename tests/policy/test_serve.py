@@ -54,6 +54,13 @@ def request(obs: Observation, prompt: str, **extra) -> dict:
     return {**images, **state, "prompt": prompt, **extra}
 
 
+def client_pack(obj) -> bytes:
+    """`obj` as openpi-client's packer writes it."""
+    data = msgpack_numpy.packb(obj)
+    assert data is not None  # packb returns the bytes (None only for a Packer with autoreset=False)
+    return data
+
+
 def steps(episode, decisions: int, every: int = H_A) -> Iterator[tuple[bool, Observation]]:
     """(decide?, observation) of every control step: a decision every `every` steps."""
     for j, obs in enumerate(observations(episode, range(every * decisions), ROBOT)):
@@ -231,13 +238,13 @@ def test_garbage_on_a_raw_websocket(server, episode):
         assert meta["protocol"] == "openpi-websocket"
         for junk, says in (
             (b"\xc1\xc1 not msgpack", "not msgpack-numpy"),
-            (msgpack_numpy.packb([1, 2, 3]), "not a map"),
+            (client_pack([1, 2, 3]), "not a map"),
             ("a text frame", "text frame"),
         ):
             ws.send(junk)
             reply = msgpack_numpy.unpackb(ws.recv(timeout=CALL_TIMEOUT))
             assert reply["error_kind"] == "request" and says in reply["error"], reply
-        ws.send(msgpack_numpy.packb(request(obs, episode.instruction)))
+        ws.send(client_pack(request(obs, episode.instruction)))
         reply = msgpack_numpy.unpackb(ws.recv(timeout=CALL_TIMEOUT))
         assert "error" not in reply and reply["actions"].shape == (H_A, ROBOT.dim)
 
@@ -261,7 +268,7 @@ def test_sigterm_drains_and_exits_0(server, episode):
     connection, SIGTERM once the first reply is in: the second (running by then) is answered
     with its chunk, the third with a chunk or a shutdown error, then the server exits 0."""
     obs = next(o for decide, o in steps(episode, 1) if decide)
-    data = msgpack_numpy.packb(request(obs, episode.instruction, reset=True))
+    data = client_pack(request(obs, episode.instruction, reset=True))
     with connect(f"ws://{server.host}:{server.port}", open_timeout=30, compression=None, max_size=None) as ws:
         msgpack_numpy.unpackb(ws.recv(timeout=30))  # metadata
         for _ in range(3):

@@ -42,7 +42,7 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
         else:
             observe(policy, obs)
     assert compiled[0] >= 2 and compiled[1:] == [0, 0]  # the ACVS rollouts and the LAR query, counted once
-    for i, c in enumerate(chunks):
+    for c in chunks:
         r = c.record
         assert r["branch"] == "lar" and r["J"].shape == (2,) and r["rewards"].shape == (2, 12)
         assert r["chosen_rollout"] == int(np.argmax(r["J"]))

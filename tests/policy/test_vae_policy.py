@@ -81,7 +81,7 @@ def test_jax_and_torch_policies_agree_from_pixels(vae_setup, episode):
             else:
                 policy.observe(obs)
         chunks[name] = out
-    for a, b in zip(chunks["jax"], chunks["torch"]):
+    for a, b in zip(chunks["jax"], chunks["torch"], strict=True):
         assert a.record["best"] == b.record["best"]
         assert np.abs(a.actions - b.actions).max() <= 1e-4 * np.abs(a.actions).max()
 
@@ -120,7 +120,7 @@ def test_serve_an_export_over_the_wire(vae_setup, episode):
                 policy_or_client.observe(obs)
         return out
 
-    want = [drive(reference.clone(), ep, feed, wire=False) for ep, feed in zip(episodes, feeds)]
+    want = [drive(reference.clone(), ep, feed, wire=False) for ep, feed in zip(episodes, feeds, strict=True)]
     server = Server(
         ["--export", str(export), "--port", "0", "--set", "seed=5", "--set", "ttc.num_candidates=2"]
         + ["--set", "ttc.rcs_times=2", "--set", "ttc.num_steps=4"]

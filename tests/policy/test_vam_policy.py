@@ -125,7 +125,7 @@ def test_candidate_0_is_the_plain_sample(jax_policy, jax_chunks, episode):
         a, b = plain.noises(key), four.noises(key)
         assert a.action.shape == (1, H_A, 37) and b.action.shape == (4, H_A, 37)
         np.testing.assert_array_equal(b.action[0], a.action[0])
-        for got, want in zip(b[1:4], a[1:4]):  # future, RCS times and noise
+        for got, want in zip(b[1:4], a[1:4], strict=True):  # future, RCS times and noise
             np.testing.assert_array_equal(got, want)
         assert b.seed == a.seed
     assert not np.array_equal(plain.noises((3, 0, 1)).action, plain.noises((3, 0, 0)).action)
@@ -144,7 +144,7 @@ def test_export_policy_matches_jax(jax_chunks, export_dir, episode):
     assert config["policy"]["assets"] == {"vae": None, "text_embeddings": "text_embeddings"}  # pixel-pool: no VAE
     torch_policy = VAMPolicy.from_export(export_dir, ttc=TTC, seed=3)
     torch_chunks = run_episode(torch_policy, episode)
-    for a, b in zip(jax_chunks, torch_chunks):
+    for a, b in zip(jax_chunks, torch_chunks, strict=True):
         assert b.record["backend"] == "torch" and b.record["text_source"] == "export"
         ref = np.abs(a.record["candidates"]).max()
         assert np.abs(a.record["candidates"] - b.record["candidates"]).max() <= 1e-4 * ref
@@ -160,7 +160,7 @@ def test_x0_weighting_and_margin_gate_agree_across_backends(jax_policy, jax_chun
     ttc = dataclasses.replace(TTC, rcs_weighting="x0", gate="margin")
     x0 = run_episode(_twin(jax_policy, ttc), episode)
     torch_x0 = run_episode(VAMPolicy.from_export(export_dir, ttc=ttc, seed=3), episode)
-    for plain, a, b in zip(jax_chunks, x0, torch_x0):
+    for plain, a, b in zip(jax_chunks, x0, torch_x0, strict=True):
         np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
         assert np.abs(a.record["scores"] - plain.record["scores"]).max() > 1e-6
         np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4)
@@ -197,7 +197,7 @@ def test_refusals(vam_run, jax_policy, export_dir, episode):
         p.infer(
             Observation(images={v: x.astype(np.float32) for v, x in obs.images.items()}, state=obs.state, timestamp=0)
         )
-    with pytest.raises(PolicyError, match="gamma=0.0 needs an ACVS run"):
+    with pytest.raises(PolicyError, match=r"gamma=0\.0 needs an ACVS run"):
         VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(gamma=0.0))
     with pytest.raises(PolicyError, match="ACVS \\+ LAR is not available from a PyTorch export"):
         VAMPolicy.from_export(export_dir, acvs="runs/acvs")

@@ -64,7 +64,7 @@ def test_demonstrators_solve_one_layout_differently():
             policy = DemonstratorPolicy("detour")
             policy.attach(sim)
             policy.reset(sim.instruction)
-            assert policy.via is not None
+            assert policy.via is not None and sim.last is not None
             heading, off = target_of(sim.task, sim.last.obs)[:2] - hand[:2], policy.via[:2] - hand[:2]
             sides.add(bool(heading[0] * off[1] - heading[1] * off[0] > 0))  # left or right of the straight line
         assert sides == {True, False}

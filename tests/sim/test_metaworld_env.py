@@ -154,11 +154,11 @@ def test_the_goal_is_the_marker_or_else_the_object():
         model.site_rgba[site, 3] = alpha
         assert head.marker_pixels == int((np.abs(shown - hidden).max(-1) > 8).sum()) > 0
     with mw.MetaWorldSim("button-press-topdown-v3") as sim:
-        sim.reset(1)
+        first = sim.reset(1)
         head = mw.goal_visibility(sim, cell=4)["head"]
         assert head.marker is None and head.target is head.object and head.target_name == "object button"
         assert head.visible and head.target.pixels > 5 and head.target.centroid is not None
-        px, _ = mw.project(sim.env.model, sim.env.data, "corner", sim.last.obs[4:7], 64, 64)
+        px, _ = mw.project(sim.env.model, sim.env.data, "corner", first.obs[4:7], 64, 64)
         assert np.hypot(*np.subtract(head.target.centroid, px[0])) < 3.0, (head.target, px)
     rows = mw.visibility_table(["reach-v3", "button-press-topdown-v3"], marker_sizes=(None, 0.08), layouts=1)
     assert [(r["task"], r["view"], r["marker_size"]) for r in rows] == [

@@ -230,7 +230,9 @@ def test_eval_oracle_writes_the_diagnostics_and_mcnemar(metaworld_vam, tmp_path,
                 assert all({"success", "max_reward", "value", "long_run"} <= set(x) for x in d["outcomes"])
     # the first decision of each episode sees the same observation in both rows: vam-oracle's
     # proposal 0 is vam's plain sample (the noise order), to float32 and the physics it drives
-    for a, b in zip(vam["tasks"]["reach-v3"]["episodes_detail"], best["tasks"]["reach-v3"]["episodes_detail"]):
+    for a, b in zip(
+        vam["tasks"]["reach-v3"]["episodes_detail"], best["tasks"]["reach-v3"]["episodes_detail"], strict=True
+    ):
         assert b["oracle"][0]["outcomes"][0]["max_reward"] == pytest.approx(
             a["oracle"][0]["outcomes"][0]["max_reward"], abs=1e-3
         )

@@ -76,7 +76,9 @@ def test_eval_remote_row_matches_the_vam_row(vam, server, tmp_path, capsys):
     results = json.loads((out / "results.json").read_text())
     rows = results["variants"]
     for a, b in zip(
-        rows["vam"]["tasks"]["reach-v3"]["episodes_detail"], rows["remote"]["tasks"]["reach-v3"]["episodes_detail"]
+        rows["vam"]["tasks"]["reach-v3"]["episodes_detail"],
+        rows["remote"]["tasks"]["reach-v3"]["episodes_detail"],
+        strict=False,
     ):
         assert (a["seed"], a["success"], a["steps"], a["decisions"]) == (
             b["seed"],

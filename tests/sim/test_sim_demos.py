@@ -147,8 +147,8 @@ def test_ingest_and_build_read_them_like_robot_logs(demos, tmp_path):
     built = {r.episode_id: ss.read_episode(r) for r in ss.episodes}
     assert {e.embodiment for e in built.values()} == {"metaworld_sawyer"}
     bex, bfail = built[ex.episode_id], built[fail.episode_id]
-    assert bex.rewards is not None and bfail.rewards is not None
+    assert bex.rewards is not None and bfail.rewards is not None and bex.reward_mask is not None
     assert bex.rewards[s] == pytest.approx(1.0) and bex.rewards[0] < 1.0 and bex.reward_mask.all()
     np.testing.assert_array_equal(bfail.rewards[:onset], 0.0)  # the expert's own steps: no progress
     np.testing.assert_array_equal(bfail.rewards[onset:], -1.0)  # failed from the onset
-    assert "metaworld_sawyer" in ss.stats["embodiments"]
+    assert ss.stats is not None and "metaworld_sawyer" in ss.stats["embodiments"]

@@ -20,6 +20,7 @@ from train_helpers import (
     tau0,
 )
 
+from tau0_jax.configs import VAMConfig
 from tau0_jax.train import state as S
 from tau0_jax.train.checkpoint import Checkpointer, restore_params
 from tau0_jax.train.loop import train
@@ -52,9 +53,9 @@ def test_sharded_round_trip_keeps_values_and_shardings(tmp_path):
 def cfg_batch(cfg):
     from tau0_jax.tasks import registry
 
-    return registry.trainable(cfg.kind).synthetic_batch(
-        cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch
-    )
+    make = registry.trainable(cfg.kind).synthetic_batch
+    assert make is not None  # every trainable kind has one
+    return make(cfg.model, cfg.batch, np.random.default_rng(0), cfg.train.global_batch)
 
 
 def _train_args(run_dir, steps):
@@ -87,6 +88,7 @@ def _run(args, timeout=120):
 def test_kill_9_then_resume_is_bit_exact(tmp_path):
     killed, ref = tmp_path / "killed", tmp_path / "ref"
     p = tau0(_train_args(killed, 100_000), env=subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest"))
+    assert p.stdout is not None
     try:
         deadline = time.time() + 90
         while len(read_jsonl(str(killed / "metrics.jsonl"))) < 17:
@@ -126,6 +128,7 @@ def test_kill_9_then_resume_is_bit_exact(tmp_path):
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     run = tmp_path / "run"
     p = tau0(_train_args(run, 100_000), env=subprocess_env(1))
+    assert p.stdout is not None
     try:
         deadline = time.time() + 90
         while len(read_jsonl(str(run / "metrics.jsonl"))) < 7:
@@ -180,6 +183,7 @@ def test_vam_video_branch_from_a_converted_wan_checkpoint(tmp_path):
     from tau0_jax.train.loop import initial_state
 
     cfg = load_experiment(os.path.join(REPO, "experiments", "vam_tiny.py"))
+    assert isinstance(cfg.model, VAMConfig)
     wan_params = P.init_params(wan.init_boxed, cfg.model.video, jax.random.key(7))
     convert.save_params(tmp_path / "wan", wan_params, cfg.model.video)
     cfg = replace_train(cfg, run_dir=str(tmp_path / "run"), init_video_from=str(tmp_path / "wan"))
@@ -231,6 +235,7 @@ def test_vam_on_real_shards_kill_9_then_resume_is_bit_exact(tmp_path):
     env = subprocess_env(2, JAX_DEFAULT_MATMUL_PRECISION="highest")
     killed, ref = tmp_path / "killed", tmp_path / "ref"
     p = tau0(args(killed, 10_000), env=env)
+    assert p.stdout is not None
     try:
         deadline = time.time() + 400
         while len(read_jsonl(str(killed / "metrics.jsonl"))) < 8:

@@ -46,9 +46,10 @@ def test_tau0_train_refuses_a_batch_views_count_the_shards_do_not_fill(tmp_path)
     # tau0 plan runs the same check when the shards are here, and skips it (saying so) when not
     from tau0_jax.commands.plan import check_views
 
-    with pytest.raises(ConfigError, match="batch.views = 3"):
+    with pytest.raises(ConfigError, match=r"batch\.views = 3"):
         check_views(cfg)
     ok = dataclasses.replace(cfg, batch=dataclasses.replace(cfg.batch, views=2))
     assert check_views(ok).startswith("canvas: ['head', 'left_wrist'] from ")
+    assert ok.data is not None
     absent = dataclasses.replace(ok, data=dataclasses.replace(ok.data, shard_dirs=(str(tmp_path / "nowhere"),)))
     assert check_views(absent).startswith("canvas check skipped: shard sets not here")

@@ -50,15 +50,13 @@ def test_two_processes_train_and_one_process_restores(tmp_path):
         )
         for i in range(2)
     ]
-    outs = []
     try:
-        for p in procs:
-            outs.append(p.communicate(timeout=180)[0])
+        outs = [p.communicate(timeout=180)[0] for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    for i, (p, out) in enumerate(zip(procs, outs)):
+    for i, (p, out) in enumerate(zip(procs, outs, strict=True)):
         assert p.returncode == 0, f"process {i}:\n{out}"
     assert "Mesh(data=1, fsdp=2, tensor=1; 2 devices)" in outs[0]
     steps = sorted(int(d) for d in os.listdir(run_dir / "checkpoints") if d.isdigit())
@@ -130,15 +128,13 @@ def test_two_process_vam_on_the_grain_loader_equals_one_process(tmp_path):
         for i in range(2)
     ]
     procs.append(tau0(_vam_loader_args(shards, one, steps), env=subprocess_env(2, **precision)))
-    outs = []
     try:
-        for p in procs:
-            outs.append(p.communicate(timeout=900)[0])
+        outs = [p.communicate(timeout=900)[0] for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    for i, (p, out) in enumerate(zip(procs, outs)):
+    for i, (p, out) in enumerate(zip(procs, outs, strict=True)):
         assert p.returncode == 0, f"process {i}:\n{out}"
     a, b = read_jsonl(str(two / "metrics.jsonl")), read_jsonl(str(one / "metrics.jsonl"))
     assert sorted(a) == sorted(b) == list(range(1, steps + 1))

@@ -41,13 +41,20 @@ def _params():
     return P.init_params(mlp.init_boxed, mlp.MLPConfig(), jax.random.key(0))
 
 
-def _update(cfg: OptimizerConfig, params, grads, steps=1):
+def _tree(x) -> dict[str, jax.Array]:
+    """The MLP's params (or updates) as the dict they are: optax types them as ArrayTree, a
+    union that admits scalars."""
+    assert isinstance(x, dict), type(x)
+    return x
+
+
+def _update(cfg: OptimizerConfig, params, grads, steps=1) -> tuple[dict[str, jax.Array], optax.OptState]:
     tx = make_optimizer(cfg, params, total_steps=100)
     opt = tx.init(params)
     for _ in range(steps):
         updates, opt = tx.update(grads, opt, params)
         params = optax.apply_updates(params, updates)
-    return params, opt
+    return _tree(params), opt
 
 
 def test_weight_decay_follows_the_mask():
@@ -90,11 +97,11 @@ def test_nothing_trainable_is_an_error():
 def test_warmup_then_cosine_and_constant():
     cfg = OptimizerConfig(learning_rate=1.0, warmup_steps=10, schedule="cosine", end_lr_fraction=0.1)
     lr = schedule(cfg, total_steps=110)
-    np.testing.assert_allclose([lr(0), lr(5), lr(10)], [0.0, 0.5, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.array([lr(0), lr(5), lr(10)]), [0.0, 0.5, 1.0], atol=1e-6)
     np.testing.assert_allclose(lr(60), 0.1 + 0.9 * 0.5, atol=1e-6)  # half-way down the cosine
     np.testing.assert_allclose(lr(110), 0.1, atol=1e-6)
     const = schedule(dataclasses.replace(cfg, schedule="constant"), total_steps=110)
-    np.testing.assert_allclose([const(5), const(10), const(1000)], [0.5, 1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.array([const(5), const(10), const(1000)]), [0.5, 1.0, 1.0], atol=1e-6)
 
 
 def test_global_norm_clipping():
@@ -106,9 +113,9 @@ def test_global_norm_clipping():
         learning_rate=1.0, warmup_steps=0, schedule="constant", clip_norm=1.0, weight_decay=0.0, eps=1e3
     )
     tx = make_optimizer(cfg, params, 10)
-    updates, _ = tx.update(grads, tx.init(params), params)
+    updates = _tree(tx.update(grads, tx.init(params), params)[0])
     g = 100.0 / (100.0 * np.sqrt(n))  # each element after clipping the global norm to 1
     np.testing.assert_allclose(updates["w1"], -g / (g + 1e3), rtol=1e-5)
     unclipped = make_optimizer(dataclasses.replace(cfg, clip_norm=0.0), params, 10)
-    updates, _ = unclipped.update(grads, unclipped.init(params), params)
+    updates = _tree(unclipped.update(grads, unclipped.init(params), params)[0])
     np.testing.assert_allclose(updates["w1"], -100.0 / (100.0 + 1e3), rtol=1e-5)

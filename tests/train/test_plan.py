@@ -20,6 +20,13 @@ def _plan(experiment: str, devices: int, *overrides: str, timeout: int = 120, sp
     return out
 
 
+def number(pattern: str | re.Pattern, out: str) -> float:
+    """The number the first group of `pattern` captures in the output."""
+    m = re.search(pattern, out)
+    assert m, out
+    return float(m.group(1))
+
+
 def test_plan_mlp_on_4_simulated_devices():
     out = _plan("mlp_tiny.py", 4, "model.hidden=64", "train.global_batch=16")
     assert "mesh: {'data': 1, 'fsdp': 4, 'tensor': 1} (4 devices)" in out
@@ -27,7 +34,7 @@ def test_plan_mlp_on_4_simulated_devices():
     assert "parameters per device:        0.002197 MiB" in out, out
     assert "optimizer state per device:   0.004402 MiB" in out, out  # Adam mu+nu + 2 int32 counts
     assert "memory split: skipped (MLPConfig has no video DiT layers to split)" in out
-    assert float(PEAK.search(out).group(1)) > 0
+    assert number(PEAK, out) > 0
 
 
 def test_plan_help_says_cpu_figure_is_an_estimate():
@@ -42,10 +49,10 @@ def test_plan_vam_pretrain_5p5b_on_64_devices():
     out = _plan("vam_pretrain_5p5b.py", 64, "train.micro_batches=48", timeout=3600, split=False)
     assert "mesh: {'data': 1, 'fsdp': 64, 'tensor': 1} (64 devices)" in out
     assert "per-device micro-batch 4 samples x 1471 tokens" in out  # 6 latent frames x 240 + 31 (paper Eq. 1)
-    params = float(re.search(r"parameters per device: +([0-9.]+) GiB", out).group(1))
+    params = number(r"parameters per device: +([0-9.]+) GiB", out)
     # 5.5 B fp32 parameters split 64 ways ≈ 0.37 GiB (a few small replicated tables on top)
     assert 0.3 < params < 0.45, out
-    assert float(PEAK.search(out).group(1)) > 3 * params
+    assert number(PEAK, out) > 3 * params
 
 
 def test_plan_splits_the_activation_memory_of_a_vam():
@@ -55,5 +62,5 @@ def test_plan_splits_the_activation_memory_of_a_vam():
     assert split, out
     stored = re.search(r"stored for the backward pass, 2 layers x ([0-9.e+-]+) MiB", out)
     assert stored and float(stored.group(1)) > 0, out
-    headline = float(PEAK.search(out).group(1))
+    headline = number(PEAK, out)
     assert headline > 0

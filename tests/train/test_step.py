@@ -34,8 +34,9 @@ def experiment(kind: str, **train):
 
 
 def synthetic(cfg, seed=0, batch=None):
-    task = registry.trainable(cfg.kind)
-    return task.synthetic_batch(cfg.model, cfg.batch, np.random.default_rng(seed), batch or cfg.train.global_batch)
+    make = registry.trainable(cfg.kind).synthetic_batch
+    assert make is not None  # every trainable kind has one
+    return make(cfg.model, cfg.batch, np.random.default_rng(seed), batch or cfg.train.global_batch)
 
 
 def one_step(cfg, mesh, batch):
