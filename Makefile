@@ -32,7 +32,10 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS) -m "not slow"
 
-# ruff (format check + lint, rules in pyproject.toml) and pyright (basic mode) on the sources.
+# ruff: the format check, then the lint rules of pyproject.toml (pyflakes, pycodestyle, import
+# order, bugbear, pyupgrade, simplify, comprehensions, performance, ruff's own rules, no blanket
+# noqa / type: ignore, blind excepts named); pyright in basic mode on tau0_jax, data_pipeline,
+# experiments and tests. Each must report nothing.
 lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .

@@ -68,7 +68,7 @@ from data_pipeline import labels
 from data_pipeline.processes import exit_with_parent
 from data_pipeline.shards import EpisodeRef, ShardSet
 from tau0_jax.base import fields
-from tau0_jax.base.canvas import NORM_EPS, assemble_canvas, norm_table, normalize, pad_text
+from tau0_jax.base.canvas import assemble_canvas, norm_table, normalize, pad_text
 from tau0_jax.base.fields import SOURCE_ID, SOURCES
 from tau0_jax.base.masks import SOURCE_RULES, supervision_masks, zero_unmasked
 from tau0_jax.base.schema import (
@@ -104,7 +104,6 @@ log = logging.getLogger(__name__)
 _DATA_ERRORS = (RuntimeError, ValueError, KeyError, IndexError, OSError, EOFError)
 
 ITERATOR_ITEM = "loader"  # the item name of the iterator state in an orbax CheckpointManager
-_NORM_EPS = NORM_EPS  # tau0_jax.base.canvas owns normalisation (shared with tau0_jax.policy)
 
 
 class BadRecordError(RuntimeError):

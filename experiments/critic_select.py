@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from experiments import bank_probe
+from tau0_jax.base.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
 
 CANDIDATES = 4
 
@@ -158,8 +159,6 @@ def table_stage(bench: Path, out: Path, workers: int) -> None:
 
 
 def report_stage(bench: Path, out: Path) -> dict[str, Any]:
-    # loaded after main() set the CPU environment
-    from tau0_jax.base.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
 
     tasks = json.loads((out / "fit.json").read_text())["tasks"]
     rows = {}

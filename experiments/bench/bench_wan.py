@@ -28,6 +28,7 @@ from experiments.bench.timing import best_of, jax_matmul_peak
 from tau0_jax.configs import WanConfig
 from tau0_jax.convert import wan as convert
 from tau0_jax.models import wan
+from tau0_jax.models.attention import attention
 
 
 def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
@@ -40,7 +41,6 @@ def matmul_peaks(n: int = 2048, repeats: int = 3) -> dict:
 
 def attention_fwd_bwd_s(cfg: WanConfig, tokens: int, impl: str, repeats: int) -> float:
     """Best time of one self-attention's forward + backward at the step's shape [1, N, H, Dh]."""
-    from tau0_jax.models.attention import attention  # the kernel alone, as the DiT calls it
 
     r = jax.random.split(jax.random.key(0), 3)
     q, k, v = (jax.random.normal(x, (1, tokens, cfg.num_attention_heads, cfg.attention_head_dim)) for x in r)

@@ -69,7 +69,6 @@ FLOAT_FIELDS = (
 INT_FIELDS = ("source", "embodiment", "sample_id")
 ALL_FIELDS = FLOAT_FIELDS + INT_FIELDS
 OPTIONAL_FIELDS = ("sample_id",)  # only training needs it (see the module docstring)
-LOADER_EXTRA_FIELDS = ("window",)
 
 
 def sample_ids(batch_index: int, positions) -> np.ndarray:

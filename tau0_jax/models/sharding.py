@@ -119,10 +119,6 @@ def param_shardings(boxed_tree: Any, mesh: Mesh, rules=LOGICAL_RULES) -> Any:
     return jax.tree.map(lambda s: NamedSharding(mesh, logical_to_spec(tuple(s), rules, mesh)), specs, is_leaf=_is_spec)
 
 
-def named_sharding(mesh: Mesh, names: Sequence[str | None], rules=LOGICAL_RULES) -> NamedSharding:
-    return NamedSharding(mesh, logical_to_spec(names, rules, mesh))
-
-
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 
@@ -244,7 +240,6 @@ __all__ = [
     "logical_specs",
     "logical_to_spec",
     "make_mesh",
-    "named_sharding",
     "param_shardings",
     "replicated",
     "use_mesh",

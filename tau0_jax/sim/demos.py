@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from tqdm.auto import tqdm
 
 from data_pipeline import mcap_write
 from data_pipeline.topic_maps import topic_map_from_dict
@@ -224,9 +225,6 @@ def write_demos(
     `mix`, tau0_jax.sim.demonstrators) and `perturbed` perturbed-expert episodes per task and
     write them as logs under `out` (module docstring). Returns the summary (also written as
     JSON)."""
-    # tqdm draws the progress bar only; loaded with the command that shows it
-    from tqdm.auto import tqdm
-
     if episodes < 0 or perturbed < 0 or episodes + perturbed == 0:
         raise ValueError(f"--episodes {episodes} and --perturbed {perturbed}: need >= 0 each, > 0 in all")
     if max(episodes, perturbed) > PERTURBED_SEED_OFFSET:

@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from tau0_jax.base import video_io
 from tau0_jax.base.stats import mcnemar_exact, wilson_interval
@@ -131,10 +132,7 @@ def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
 
 def _say(line: str) -> None:
     """A log line above the progress bar."""
-    # tqdm's write keeps an active progress bar below the line
-    from tqdm.auto import tqdm
-
-    tqdm.write(line)
+    tqdm.write(line)  # keeps an active progress bar below the line
 
 
 def _compile_notes(log: Callable[[str], None], name: str, where: str, first_episode: bool):
@@ -218,9 +216,6 @@ def evaluate(
     `log` receives the progress lines (default: printed above the progress bar). `oracle`:
     try every candidate of every decision first (tau0_jax.sim.oracle). `goal_marker_size`:
     the goal marker's radius [m] (None: Meta-World's), as the demonstrations were rendered."""
-    # tqdm draws the progress bar only; loaded with the command that shows it
-    from tqdm.auto import tqdm
-
     if not policies or not tasks or episodes < 1:
         raise ValueError(
             f"evaluate needs variants, tasks and episodes >= 1 (got {list(policies)}, {tasks}, {episodes})"

@@ -9,6 +9,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 import torch
+from jax.sharding import NamedSharding
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models"))
 from wan_reference import random_diffusers_model, run_diffusers
@@ -130,7 +131,7 @@ def test_place_reads_only_each_devices_slice():
         seen.append(index)
         return full[index]
 
-    arr = st.place((4, 6), np.float32, sharding.named_sharding(mesh, ("embed", None)), read)
+    arr = st.place((4, 6), np.float32, NamedSharding(mesh, sharding.logical_to_spec(("embed", None), mesh=mesh)), read)
     assert np.array_equal(np.asarray(arr), full)
     assert sorted((s[0].start, s[0].stop) for s in seen) == [(0, 2), (2, 4)]
 
