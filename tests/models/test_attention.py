@@ -74,7 +74,7 @@ def test_blockwise_equals_einsum_values_and_grads(bias_name, blocks):
     out, grads = _values_and_grads(blockwise, q, k, v, w, bias)
     ref_out, ref_grads = _values_and_grads(jax.jit(A.einsum_attention), q, k, v, w, bias)
     assert _rel(out, ref_out) <= RTOL
-    for name, g, r in zip(("q", "k", "v", "bias"), grads, ref_grads, strict=True):
+    for name, g, r in zip(("q", "k", "v", "bias")[: len(grads)], grads, ref_grads, strict=True):  # no bias: 3
         assert g.shape == r.shape, name
         assert _rel(g, r) <= RTOL, f"d{name}: {_rel(g, r):.3g}"
 
