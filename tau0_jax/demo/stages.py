@@ -93,7 +93,7 @@ SOURCES = ("robot", "failure", "umi", "ego")
 
 
 def _counts(counts: tuple[int, ...]) -> list[str]:
-    return set_args(*(f"{name}={n}" for name, n in zip(SOURCES, counts)))
+    return set_args(*(f"{name}={n}" for name, n in zip(SOURCES, counts, strict=True)))
 
 
 def stage_corpus(d: Demo) -> None:

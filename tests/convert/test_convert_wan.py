@@ -9,6 +9,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 import torch
+from jax.sharding import NamedSharding
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "models"))
 from wan_reference import random_diffusers_model, run_diffusers
@@ -105,7 +106,7 @@ def test_bad_keys_listed_in_one_error(model):
 
 def test_safetensors_dir_roundtrip_bf16_and_shards(tmp_path):
     rng = np.random.default_rng(0)
-    tensors = {f"t{i}": rng.standard_normal((8, 5 + i)).astype(np.float32) for i in range(6)}
+    tensors: dict[str, np.ndarray] = {f"t{i}": rng.standard_normal((8, 5 + i)).astype(np.float32) for i in range(6)}
     tensors["half"] = tensors["t0"].astype(ml_dtypes.bfloat16)
     tensors["ints"] = np.arange(7, dtype=np.int64)
     files = st.write_dir(tensors, tmp_path, basename="m", max_shard_bytes=400)
@@ -130,7 +131,7 @@ def test_place_reads_only_each_devices_slice():
         seen.append(index)
         return full[index]
 
-    arr = st.place((4, 6), np.float32, sharding.named_sharding(mesh, ("embed", None)), read)
+    arr = st.place((4, 6), np.float32, NamedSharding(mesh, sharding.logical_to_spec(("embed", None), mesh=mesh)), read)
     assert np.array_equal(np.asarray(arr), full)
     assert sorted((s[0].start, s[0].stop) for s in seen) == [(0, 2), (2, 4)]
 
@@ -227,7 +228,7 @@ def test_non_finite_weights_are_refused_with_file_tensor_and_count(tmp_path, cap
     assert "'blocks.1.ffn.net.0.proj.weight' holds 3 NaN/inf" in line and "'proj_out.bias' holds 1" in line
     # bf16 weights are scanned too
     half = {k: v.astype(ml_dtypes.bfloat16) for k, v in state.items()}
-    with pytest.raises(convert.ConversionError, match="'proj_out.bias' holds 1 NaN/inf"):
+    with pytest.raises(convert.ConversionError, match=r"'proj_out\.bias' holds 1 NaN/inf"):
         convert.from_diffusers(half, CFG)
 
 
