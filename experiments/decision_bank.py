@@ -493,7 +493,7 @@ def rank_summary(scores: np.ndarray, value: np.ndarray) -> dict[str, Any]:
     from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
 
     distinct = np.ptp(value, axis=1) > 0
-    top = [top1_agreement(s, v) for s, v in zip(scores[distinct], value[distinct])]
+    top = [top1_agreement(s, v) for s, v in zip(scores[distinct], value[distinct], strict=True)]
     pick = np.argmax(scores, axis=1)
     regret = value.max(axis=1) - value[np.arange(len(value)), pick]
     return {
@@ -642,7 +642,7 @@ def counterfactual_diagnostics(
 
     def mean_rho(a: np.ndarray, b: np.ndarray) -> float | None:
         keep = (np.ptp(a, axis=1) > 0) & (np.ptp(b, axis=1) > 0)
-        return float(np.mean([spearman(x, y) for x, y in zip(a[keep], b[keep])])) if keep.any() else None
+        return float(np.mean([spearman(x, y) for x, y in zip(a[keep], b[keep], strict=True)])) if keep.any() else None
 
     ceiling = None
     if idx:

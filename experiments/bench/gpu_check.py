@@ -506,7 +506,7 @@ def _compare(fwd, grads, qkv, ref_out, ref_grads, budget: Budget, repeats: int) 
         return error_record(e)
     try:
         t = time_calls(lambda: grads(*qkv), budget, repeats)
-        for which, gx, gr in zip("qkv", t["value"], ref_grads):
+        for which, gx, gr in zip("qkv", t["value"], ref_grads, strict=True):
             rec[f"grad_{which}_max_abs_err"], rec[f"grad_{which}_rel_err"] = _errors(gx, gr)
         rec["fwd_bwd_ms"] = round(t["median_ms"], 4)
         rec["fwd_bwd_first_call_s"] = t["first_call_s"]

@@ -125,7 +125,9 @@ class Tau0VAM(nn.Module, layout.Exported):
         y, e_a, e0_a = self.action.embed(actions_noisy, u_a, state, state_mask)
         rope_a = self.action.rope(y.device)
         h = x  # the last video block's output hidden states
-        for h, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
+        for h, block in zip(
+            bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks, strict=True
+        ):
             assert isinstance(block, ActionBlock)  # an nn.ModuleList yields its items as plain nn.Module
             k, v = block.kv(h)
             y = block(y, e0_a, rope_a, k, v, key_bias)
@@ -160,7 +162,9 @@ class Tau0VAM(nn.Module, layout.Exported):
         u_z = torch.cat([torch.zeros(b, self.n_context), torch.full((b, hv), u_future)], dim=1).to(latents.device)
         x, _e, e0, context, grid, rope = self._video_stem(latents, u_z, ctx.text, ctx.view_mask)
         kv = []
-        for h, block in zip(bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks):
+        for h, block in zip(
+            bb.run_blocks(self.transformer, x, context, e0, rope, grid), self.action.blocks, strict=True
+        ):
             assert isinstance(block, ActionBlock)  # an nn.ModuleList yields its items as plain nn.Module
             kv.append(block.kv(h))
         return ActionKV(kv, bb.key_bias_of_views(ctx.view_mask, grid))

@@ -128,7 +128,7 @@ def test_an_eval_run_takes_its_settings_from_set(tmp_path, capsys):
 def test_eval_config_rejects_bad_values():
     with pytest.raises(ConfigError, match=r"EvalConfig.gamma_quantile must be in \[0, 1\], got 2"):
         EvalConfig(gamma_quantile=2.0)
-    with pytest.raises(ConfigError, match="EvalConfig.episodes must be >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"EvalConfig\.episodes must be >= 1, got 0"):
         EvalConfig(episodes=0)
 
 
