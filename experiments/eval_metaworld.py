@@ -383,9 +383,9 @@ def load_config(out: Path) -> BenchConfig:
     f = out / RECORD_DIR / "sizes.json"
     if not f.exists():
         raise SystemExit(f"eval_metaworld: {f} is missing: start the run with --out {out} first")
-    d = json.loads(f.read_text())
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(f.read_text()).items()}
     try:
-        return BenchConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return BenchConfig(**fields)
     except TypeError as e:
         raise SystemExit(
             f"eval_metaworld: {f} is not a config of this version ({e}): --force or another --out"
@@ -597,7 +597,7 @@ def stage_demos(b: Bench) -> None:
         return got
 
     with ThreadPoolExecutor(len(cfg.tasks)) as pool:
-        b.info["tasks"] = dict(zip(cfg.tasks, pool.map(lambda t: _timed(one, t), cfg.tasks)))
+        b.info["tasks"] = dict(zip(cfg.tasks, pool.map(lambda t: _timed(one, t), cfg.tasks), strict=True))
 
 
 def stage_shards(b: Bench) -> None:
@@ -748,7 +748,7 @@ def stage_table(b: Bench) -> None:
         return json.loads(b.path("table", v.name, "status.json").read_text())
 
     with ThreadPoolExecutor(max(1, cfg.eval_workers)) as pool:
-        b.info["variants"] = dict(zip([v.name for v in todo], pool.map(lambda v: _timed(one, v), todo)))
+        b.info["variants"] = dict(zip([v.name for v in todo], pool.map(lambda v: _timed(one, v), todo), strict=True))
     b.info["pending"] = {v.name: pending_reason(v, cfg) for v in VARIANTS if pending_reason(v, cfg)}
     table = table_json(b.out, cfg)
     text = json.dumps(table, indent=1)
@@ -940,7 +940,7 @@ def step_eval(
     )
     info["eval_s"] = round(time.perf_counter() - t1, 1)
     per_task = [rec.episodes[i * plan.episodes : (i + 1) * plan.episodes] for i in range(len(plan.tasks))]
-    (d / "decisions.json").write_text(json.dumps(dict(zip(plan.tasks, per_task))))
+    (d / "decisions.json").write_text(json.dumps(dict(zip(plan.tasks, per_task, strict=True))))
     (d / "status.json").write_text(json.dumps(info, indent=1))
     shutil.copy(d / "report" / "results.json", d / "results.json")  # last: marks the variant done
     v = results["variants"][name]
@@ -1055,9 +1055,8 @@ def table_json(out: Path, cfg: BenchConfig) -> dict:
             row["overall"]["mcnemar"] = paired_test(r, base, tasks)
         row["latency"] = {**r["latency"], **warm_latency(r, tasks)}
         ttc = r.get("ttc")
-        row["ttc"] = None if not ttc else {k: ttc[k] for k in ("gamma", "gamma_source", "decisions", "lar_decisions")}
-        if ttc:
-            row["ttc"]["lar_rate"] = ttc["lar_rate"]
+        ttc_keys = ("gamma", "gamma_source", "decisions", "lar_decisions", "lar_rate")
+        row["ttc"] = None if not ttc else {k: ttc[k] for k in ttc_keys}
         row["oracle"] = r.get("oracle")
         row["built"] = built[v.name]
     family = [v.name for v in VARIANTS if v.compared and "mcnemar" in rows[v.name].get("overall", {})]
@@ -1139,7 +1138,7 @@ def diagnostics_of(decisions: dict[str, list[list[dict]]], results: dict, bins: 
         chosen = [d["scores"][d.get("best", 0)] for d in scored]
         others = [[s for j, s in enumerate(d["scores"]) if j != d.get("best", 0)] for d in scored]
         rejected = [s for o in others for s in o]
-        gaps = [c - sum(o) / len(o) for c, o in zip(chosen, others)]
+        gaps = [c - sum(o) / len(o) for c, o in zip(chosen, others, strict=True)]
         out["rcs"] = {
             "decisions": len(scored),
             "chosen_mean": _mean(chosen),
@@ -1161,7 +1160,7 @@ def diagnostics_of(decisions: dict[str, list[list[dict]]], results: dict, bins: 
     eps = []
     for task, per_ep in decisions.items():
         detail = variant["tasks"][task]["episodes_detail"]
-        for ep, row in zip(per_ep, detail):
+        for ep, row in zip(per_ep, detail, strict=True):
             best = [max(d["scores"]) for d in ep if d.get("scores")]
             if best:
                 eps.append((sum(best) / len(best), bool(row["success"])))
@@ -1230,7 +1229,9 @@ def stage_regimes(b: Bench) -> None:
         return train_run(b, "vam_metaworld.py", f"regimes/{arm.name}", cfg.regime_steps, f"model.regime_probs={probs}")
 
     with ThreadPoolExecutor(2) as pool:
-        trained = dict(zip([a.name for a in REGIME_ARMS], pool.map(lambda a: _timed(train, a), REGIME_ARMS)))
+        trained = dict(
+            zip([a.name for a in REGIME_ARMS], pool.map(lambda a: _timed(train, a), REGIME_ARMS), strict=True)
+        )
     b.info["train"] = {k: {x: v[x] for x in ("steps", "resumed_from", "seconds")} for k, v in trained.items()}
     for arm in REGIME_ARMS:  # one at a time, as the table's variants (latencies not skewed)
         if not b.path("regimes", "eval", arm.name, "results.json").exists():

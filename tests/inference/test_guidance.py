@@ -125,7 +125,7 @@ def _reference_action_field(cfg, params, cache, a, u, state, state_mask, layers,
     real = action_dit.attention
     s = cfg.action.horizon + 1
 
-    def identity_map_attention(q, k, v, impl=None, bias=None):
+    def identity_map_attention(q, k, v, *, impl: str = "xla", bias=None):  # attention's signature
         if bias is None and q.shape[1] == k.shape[1] == s:  # the self-attention (cross has N keys)
             probs = jnp.broadcast_to(jnp.eye(s), (q.shape[0], q.shape[2], s, s))  # [B, H, S, S]
             return jnp.einsum("bhqk,bkhd->bqhd", probs, v.astype(jnp.float32)).astype(v.dtype)

@@ -1,6 +1,8 @@
 """RCS: the vectorised scorer equals a per-candidate loop, is permutation-equivariant, and
 its time grid follows the training time distribution."""
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -121,7 +123,8 @@ def test_explicit_times_and_bad_shapes(setup):
     with pytest.raises(ValueError, match="times must be"):
         rcs.rcs_scores(model, context, candidates, K=3, rng=jax.random.key(6), times=times)
     with pytest.raises(ValueError, match="grid"):
-        rcs.rcs_scores(model, context, candidates, K=4, rng=jax.random.key(6), grid="sobol")
+        not_a_grid: Any = "sobol"  # outside TimeGrid on purpose: the runtime check is under test
+        rcs.rcs_scores(model, context, candidates, K=4, rng=jax.random.key(6), grid=not_a_grid)
 
 
 @pytest.mark.parametrize(

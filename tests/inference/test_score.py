@@ -9,6 +9,7 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -121,7 +122,10 @@ def test_malformed_inputs_get_one_named_error(setup, tmp_path):
 
 def test_duplicate_ids_and_non_finite_values_are_named(setup, tmp_path):
     batch = {k: np.asarray(v) for k, v in setup["batch"].items()}
-    dup = dict(batch, context_id=np.where(np.arange(C) == 3, batch["context_id"][1], batch["context_id"]))
+    # Any: pyright would match a dict of arrays against savez's `allow_pickle: bool` too
+    dup: dict[str, Any] = dict(
+        batch, context_id=np.where(np.arange(C) == 3, batch["context_id"][1], batch["context_id"])
+    )
     np.savez(tmp_path / "dup.npz", **dup)  # another tool's file: write_input itself refuses duplicates
     with pytest.raises(ValueError, match=rf"duplicate context_id {int(batch['context_id'][1])} \(contexts 1 and 3\)"):
         score_input.ScoreInput(tmp_path / "dup.npz")
@@ -268,7 +272,7 @@ def test_interrupted_and_restarted_writes_each_candidate_once(setup, tmp_path):
     second = score.score(setup["input"], out, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
     assert second == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
     table = score_output.read_table(out).to_pydict()
-    pairs = list(zip(table["context_id"], table["candidate_id"]))
+    pairs = list(zip(table["context_id"], table["candidate_id"], strict=True))
     assert len(pairs) == len(set(pairs)) == C * N
     full = tmp_path / "full.parquet"
     score.score(setup["input"], full, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
@@ -296,6 +300,7 @@ def test_build_input_from_shards(tmp_path):
     synthetic.tiny_shard_set(tmp_path / "shards", n_robot=1, n_failure=0, n_umi=0, n_ego=0)
     exp = load_experiment("experiments/vam_tiny.py", [f"model.action.horizon={H}"])
     vam_cfg = exp.model
+    assert isinstance(vam_cfg, configs.VAMConfig) and exp.data is not None
     vam_params = nonzero_params(jax.jit(vam.init_params, static_argnums=0)(vam_cfg, jax.random.key(0)), 1)
     geometry = WindowGeometry(
         memory_frames=vam_cfg.n_context - 1,

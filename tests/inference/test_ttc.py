@@ -60,6 +60,9 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
         ttc.select_action(vam, context, rng, ttc=above)
     action, rec = ttc.select_action(vam, context, rng, ttc=above, acvs=acvs)
     assert rec.branch == "lar"
+    # the LAR branch fills the rollout fields
+    assert rec.J is not None and rec.rewards is not None and rec.rollouts is not None
+    assert rec.chosen_rollout is not None
     np.testing.assert_array_equal(rec.scores, first.scores)
     assert rec.J.shape == (3,) and rec.rewards.shape == (3, vam_cfg.action.horizon)
     np.testing.assert_allclose(rec.J, rec.rewards.max(axis=1))
@@ -150,10 +153,12 @@ def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):
     np.testing.assert_array_equal(rec.scores, plain.scores)
     lar = dataclasses.replace(TTC, gamma=math.inf)
     _, rec = ttc.select_action(vam, longer, rng, ttc=lar, acvs=long_acvs)
-    assert rec.branch == "lar" and rec.J.shape == (3,)
+    assert rec.branch == "lar" and rec.J is not None and rec.J.shape == (3,)
+    assert rec.rollouts is not None
     # ACVS did read the older frame: its rollouts change with it
     changed = longer._replace(context_latents=longer.context_latents.at[:, 0].add(1.0))
     _, other = ttc.select_action(vam, changed, rng, ttc=lar, acvs=long_acvs)
+    assert other.rollouts is not None
     assert np.abs(other.rollouts - rec.rollouts).max() > 1e-5
     with pytest.raises(ValueError, match="ACVS needs 3 context frames"):
         ttc.select_action(vam, context, rng, ttc=lar, acvs=long_acvs)

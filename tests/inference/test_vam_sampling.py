@@ -77,6 +77,7 @@ def test_cache_is_shared_not_repeated(model, query):
     cache = iv.build_cache(model, query["ctx"], future_noise=query["future_noise"])
     tokens = CFG.num_frames * (H // 2) * (V * W // 2)
     assert cache.k.shape == (CFG.video.num_layers, B, tokens, CFG.action.dim)  # batch B, not B·N
+    assert cache.key_bias is not None  # sample 1 misses a view: its keys are masked
     assert cache.key_bias.shape == (B, tokens) and float(cache.key_bias[1].min()) < -1e8
 
 
