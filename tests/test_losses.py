@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tau0_jax.base.context import Context
 from tau0_jax.base.fields import SOURCE_ID, batch_shapes, sample_ids
 from tau0_jax.configs import VAMConfig
 from tau0_jax.models import params as P
@@ -320,13 +321,14 @@ def test_condition_dropout_frequencies_match_p_and_leave_the_other_draws_alone()
         "sample_id": jnp.asarray(sample_ids(5, np.arange(n))),
     }
     keys = losses.sample_keys(jax.random.key(0), batch)
-    text, state_mask, td, sd = (np.asarray(x) for x in losses.drop_conditions(cfg, keys, batch))
+    cond = Context(context_latents=None, text=batch["text"], state=None, state_mask=batch["state_mask"])
+    text, state_mask, td, sd = (np.asarray(x) for x in losses.drop_conditions(cfg, keys, cond))
     for dropped, p in ((td, 0.2), (sd, 0.35)):
         assert abs(dropped.mean() - p) < 4 * np.sqrt(p * (1 - p) / n), (dropped.mean(), p)  # 4 σ binomial
     assert abs(np.mean(td & sd) - 0.2 * 0.35) < 4 * np.sqrt(0.07 * 0.93 / n)  # independent
     assert np.all(text[td] == 0) and np.all(text[~td] == 1)
     assert np.all(state_mask[sd] == 0) and np.all(state_mask[~sd] == 1)
-    off = losses.drop_conditions(CFG, keys, batch)  # both 0: untouched
+    off = losses.drop_conditions(CFG, keys, cond)  # both 0: untouched
     assert off[0] is batch["text"] and not np.any(np.asarray(off[2]))
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from tau0_jax.base.context import Context
 from tau0_jax.base.fields import SOURCES, check_batch
 from tau0_jax.configs import ACVSConfig, MLPConfig, VAMConfig
 from tau0_jax.models import acvs as acvs_model
@@ -190,7 +191,9 @@ def sample_vam_times(cfg: VAMConfig, keys: jax.Array, num_frames: int):
 DROPOUT_STREAM = 7  # fold_in constant of the condition-dropout draws (apart from split(key, 3))
 
 
-def drop_conditions(cfg: VAMConfig, keys: jax.Array, batch: dict) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+def drop_conditions(
+    cfg: VAMConfig, keys: jax.Array, cond: Context
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Condition dropout for CFG (VAMConfig.text_dropout / state_dropout).
 
     keys: [B] per-sample keys (`sample_keys`); the draws use fold_in(key, DROPOUT_STREAM), so
@@ -198,7 +201,7 @@ def drop_conditions(cfg: VAMConfig, keys: jax.Array, batch: dict) -> tuple[jax.A
     state_mask, text_dropped [B] bool, state_dropped [B] bool): a dropped text is all zeros
     (the zero-length text), a dropped state has state_mask = 0.
     """
-    text, state_mask = batch["text"], batch["state_mask"]
+    text, state_mask = cond.text, cond.state_mask
     b = text.shape[0]
     if cfg.text_dropout == 0.0 and cfg.state_dropout == 0.0:
         no = jnp.zeros((b,), bool)
@@ -241,9 +244,10 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     per_sample = sample_keys(rng, batch)
     keys = jax.vmap(lambda k: jax.random.split(k, 3))(per_sample)  # [B, 3]
     regime, u_z, u_a = sample_vam_times(cfg, keys[:, 0], t)
-    text, state_mask, text_dropped, state_dropped = drop_conditions(cfg, per_sample, batch)
+    cond = Context.from_batch(batch, cfg.n_context)  # what VAM conditions on, as at sampling time
+    text, state_mask, text_dropped, state_dropped = drop_conditions(cfg, per_sample, cond)
 
-    view_mask = batch["view_mask"]
+    view_mask = cond.view_mask
     z0 = vam_model.mask_missing_views(latents, view_mask)
     eps_z = _normal_per_sample(keys[:, 1], z0.shape[1:]).astype(z0.dtype)
     z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
@@ -253,9 +257,7 @@ def vam_loss(cfg: VAMConfig, params: Any, batch: dict, rng: jax.Array) -> tuple[
     eps_a = _normal_per_sample(keys[:, 2], a0.shape[1:])
     a_in = jnp.where(a_mask > 0, flow.noise(a0, eps_a, u_a), 0.0)
 
-    v_z, v_a = vam_model.forward(
-        cfg, params, z_in, u_z, text, a_in, u_a, batch["state"], state_mask, view_mask=view_mask
-    )
+    v_z, v_a = vam_model.forward(cfg, params, z_in, u_z, text, a_in, u_a, cond.state, state_mask, view_mask=view_mask)
 
     is_future = (jnp.arange(t) >= cfg.n_context).astype(jnp.float32)
     video_mask = (
@@ -313,7 +315,8 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     u_z = jnp.where(is_future[None, :], draw_time(keys[:, 0], cfg.video_time)[:, None], 0.0)
     u_r = draw_time(keys[:, 1], cfg.reward_time)
 
-    view_mask = batch["view_mask"]
+    cond = Context.from_batch(batch, cfg.n_context)  # the context side ACVS conditions on
+    view_mask = cond.view_mask
     z0 = vam_model.mask_missing_views(latents, view_mask)
     eps_z = _normal_per_sample(keys[:, 2], z0.shape[1:]).astype(z0.dtype)
     z_in = flow.noise(z0, eps_z, u_z)  # context frames (u = 0) stay clean
@@ -324,7 +327,7 @@ def acvs_loss(cfg: ACVSConfig, params: Any, batch: dict, rng: jax.Array) -> tupl
     r_in = flow.noise(r0, eps_r, u_r)
 
     v_z, v_r = acvs_model.forward(
-        cfg, params, z_in, u_z, batch["text"], batch["actions"], batch["action_mask"], r_in, u_r, view_mask=view_mask
+        cfg, params, z_in, u_z, cond.text, batch["actions"], cond.action_mask, r_in, u_r, view_mask=view_mask
     )
 
     video_mask = batch["video_mask"] * is_future.astype(jnp.float32)[None, :, None] * view_mask[:, None, :]
