@@ -7,6 +7,7 @@ the experiment files of the same names in `experiments/`, which re-export them.
     acvs_tiny()       ACVS at CPU size: the tiny Wan backbone + action conditioning + reward head
     vam_tiny_demo()   vam_tiny on the demo shards: 30 Hz control over 20 fps video
     acvs_tiny_demo()  acvs_tiny with the same window geometry and canvas as vam_tiny_demo
+    acvs_beside(vam)  acvs_tiny with the geometry, canvas and shards of any VAM experiment
 
 Both tiny models run on 2 views of 4x4 latents with 16 text tokens. The demo shards come
 from `python -m data_pipeline synthetic|ingest|build`: 30 Hz control and 20 fps video, so a
@@ -32,7 +33,7 @@ from tau0_jax.configs import (
     WindowGeometry,
 )
 
-__all__ = ["acvs_tiny", "acvs_tiny_demo", "vam_tiny", "vam_tiny_demo"]
+__all__ = ["acvs_beside", "acvs_tiny", "acvs_tiny_demo", "vam_tiny", "vam_tiny_demo"]
 
 
 def _tiny_experiment(name: str, model, geometry: WindowGeometry) -> ExperimentConfig:
@@ -95,10 +96,13 @@ def vam_tiny_demo() -> ExperimentConfig:
     )
 
 
-def acvs_tiny_demo() -> ExperimentConfig:
-    cfg, vam = acvs_tiny(), vam_tiny_demo()
+def acvs_beside(vam: ExperimentConfig, name: str, **train) -> ExperimentConfig:
+    """acvs_tiny with the window geometry, canvas and shards of the VAM experiment `vam` (test-time
+    computation needs the two models to agree on them); `train` replaces TrainConfig fields,
+    and the run directory is `runs/<name>`."""
+    cfg = acvs_tiny()
     assert cfg.data is not None and vam.data is not None
-    geometry = vam.data.geometry  # one geometry for both demo models (TTC needs them to agree)
+    geometry = vam.data.geometry
     model = dataclasses.replace(
         cfg.model,
         memory_frames=geometry.memory_frames,
@@ -107,10 +111,14 @@ def acvs_tiny_demo() -> ExperimentConfig:
     )
     return dataclasses.replace(
         cfg,
-        name="acvs_tiny_demo",
+        name=name,
         model=model,
         data_source="loader",
         data=dataclasses.replace(cfg.data, geometry=geometry, shard_dirs=vam.data.shard_dirs),
         batch=vam.batch,
-        train=dataclasses.replace(cfg.train, run_dir="runs/acvs_tiny_demo", log_every=1),
+        train=dataclasses.replace(cfg.train, run_dir=f"runs/{name}", **train),
     )
+
+
+def acvs_tiny_demo() -> ExperimentConfig:
+    return acvs_beside(vam_tiny_demo(), "acvs_tiny_demo", log_every=1)
