@@ -82,6 +82,11 @@ class BankConfig:
     # relative to the decision's, 0.5 + g * (p_t - p_decision) clipped to [0, 1] (`relative_labels`)
     cf_label_gain: float = 0.0
     cf_draws: int = 1  # its J drawn this many times per decision (rollout seeds seed, seed + 1, …)
+    # LAR variants (collect; experiments/bank_lar.py reports them): at every decision, ACVS rolls
+    # out the proposals with each of `lar_rollout_steps`, and for each the LAR query at each u_z
+    # of `lar_future_times` conditions on the best rollout; the oracle judges every such chunk
+    lar_future_times: tuple[float, ...] = ()  # () = no LAR variants; 0.0 is the paper's clean future
+    lar_rollout_steps: tuple[int, ...] = (10,)
 
     def __post_init__(self):
         if self.episodes < 2:
@@ -92,6 +97,20 @@ class BankConfig:
             raise ConfigError(f"cf_draws: {self.cf_draws} < 1")
         if self.cf_label_gain < 0:
             raise ConfigError(f"cf_label_gain: {self.cf_label_gain} < 0 (0 keeps the absolute labels)")
+        if any(not 0.0 <= u < 1.0 for u in self.lar_future_times):
+            raise ConfigError(f"lar_future_times: each u_z in [0, 1), got {self.lar_future_times}")
+        if not self.lar_rollout_steps or any(k < 1 for k in self.lar_rollout_steps):
+            raise ConfigError(f"lar_rollout_steps: at least one count, each >= 1, got {self.lar_rollout_steps}")
+
+
+def lar_label(steps: int, future_time: float) -> str:
+    """The oracle label of a LAR variant's chunk: its rollout steps and the u_z of its future."""
+    return f"lar steps={steps} u_z={future_time:g}"
+
+
+def lar_labels(bank: BankConfig) -> list[str]:
+    """Every LAR variant's label, in the order of the bank's `lar_value` columns."""
+    return [lar_label(k, u) for k in bank.lar_rollout_steps for u in bank.lar_future_times]
 
 
 # ----------------------------------------------------------------------------------------
@@ -126,7 +145,26 @@ def _policy(run: Path, bench: dict, bank: BankConfig, acvs: Path | None = None):
         def infer(self, obs):
             chunk = super().infer(obs)
             chunk.record["bank"] = self.banked
+            if bank.lar_future_times:
+                chunk.record["extra_actions"], chunk.record["lar_J"] = self.lar_variants(chunk.record)
             return chunk
+
+        def lar_variants(self, record) -> tuple[dict[str, np.ndarray], np.ndarray]:
+            """The LAR chunks of BankConfig.lar_* (robot units, by `lar_label`) and J [S, N]."""
+            inp, noises = self.banked
+            backend, acvs_steps = self.backend, self.backend.acvs_num_steps
+            chunks, values = {}, []
+            try:
+                for steps in bank.lar_rollout_steps:
+                    backend.acvs_num_steps = steps
+                    futures, _, j_values = backend.rollouts(inp, record["candidates"], noises.seed)
+                    values.append(j_values)
+                    for u in bank.lar_future_times:
+                        lar = backend.rectify(inp, futures[int(np.argmax(j_values))], noises.seed + 1, future_time=u)
+                        chunks[lar_label(steps, u)] = self._to_robot(lar)[1]
+            finally:
+                backend.acvs_num_steps = acvs_steps
+            return chunks, np.stack(values)
 
     ttc = TTCConfig(num_candidates=bank.num_candidates)
     acvs = run / bank.acvs if acvs is None else acvs
@@ -144,7 +182,7 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     bench, tasks = _bench_settings(run)
     policy = _policy(run, bench, bank)
     first = int(bench["dev_seed"]) + bank.layout_offset
-    rows: dict[str, list] = {k: [] for k in FIELDS}
+    rows: dict[str, list] = {k: [] for k in FIELDS + (LAR_FIELDS if bank.lar_future_times else ())}
     episodes, branch_rows = [], []
     t0 = time.perf_counter()
     for ti, task in enumerate(tasks):
@@ -190,6 +228,9 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                     rows["task"].append(ti)
                     rows["episode"].append(i)
                     rows["t"].append(d["t"])
+                    if bank.lar_future_times:  # each variant's outcome value [E] and J [S, N]
+                        rows["lar_value"].append([o.outcomes[o.labels.index(k)].value for k in lar_labels(bank)])
+                        rows["lar_J"].append(d["record"]["lar_J"])
                     assert n == bank.num_candidates
                 episodes.append(
                     {"task": task, "seed": first + i, "success": rec.success, "decisions": len(rec.decisions)}
@@ -209,6 +250,7 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         "decisions": len(arrays["t"]),
         "successes": sum(e["success"] for e in episodes),
         "branches": _branch_summary(branch_rows),
+        "lar_variants": lar_labels(bank) if bank.lar_future_times else [],
         "seconds": round(time.perf_counter() - t0, 1),
         "config": to_dict(bank),
     }
@@ -250,6 +292,9 @@ FIELDS = (
     "episode",
     "t",
 )
+
+
+LAR_FIELDS = ("lar_value", "lar_J")  # with BankConfig.lar_future_times: [D, E] and [D, S, N]
 
 
 def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:

@@ -66,12 +66,15 @@ class TTCConfig:
     gate: Literal["best", "margin"] = "best"  # what γ is compared with (tau0_jax.inference.ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
     rectify: Literal["lar", "select"] = "lar"  # below γ: LAR re-query (the paper's) or execute argmax J ("select")
+    lar_future_time: float = 0.0  # u_z of the imagined future in the LAR query: 0 = clean (the paper's), u > 0 noised
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
     guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)  # of the proposals (not RCS)
 
     def __post_init__(self):
+        if not 0.0 <= self.lar_future_time < 1.0:
+            raise ConfigError(f"TTCConfig.lar_future_time must be in [0, 1), got {self.lar_future_time}")
         if self.gate == "margin" and self.num_candidates < 2:
             raise ConfigError(
                 "TTCConfig.gate='margin' compares the best candidate with the others: num_candidates >= 2"

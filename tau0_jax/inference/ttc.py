@@ -45,6 +45,7 @@ from tau0_jax.inference import rcs
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.acvs import ACVS
 from tau0_jax.models.vam import VAM
+from tau0_jax.tasks import flow
 
 __all__ = [
     "TTCConfig",
@@ -168,15 +169,30 @@ def rollout_values(acvs: ACVS, context: Context, candidates, rng, *, vam_cfg: VA
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "shift"))
-def rectify(vam: VAM, context: Context, future_latents, rng, *, num_steps: int = 10, shift: float = 1.0):
-    """LAR (Alg. 2): the refined chunk [B, H_a, A] from a VAM query whose future frames are the
-    given clean latents future_latents [B, H_v, H, W, C] (u_z = 0)."""
+def rectify(
+    vam: VAM,
+    context: Context,
+    future_latents,
+    rng,
+    *,
+    num_steps: int = 10,
+    shift: float = 1.0,
+    future_time: float | jax.Array = 0.0,
+):
+    """LAR (Alg. 2): the refined chunk [B, H_a, A] from a VAM query conditioned on the imagined
+    future future_latents [B, H_v, H, W, C].
+
+    future_time = 0 is the paper's: the future enters clean (u_z = 0), a regime VAM trained on
+    real encoded futures only. u > 0 re-noises it to (1 − u)·z + u·ε and tells VAM so (u_z = u),
+    a regime of the independent-time training mix: the query trusts the imagination less
+    (docs/inference.md, "LAR variants"). At u = 0 the future is exactly the given one."""
     cfg = vam.cfg
     noise = jax.random.normal(rng, (context.batch_size, 1, cfg.action.horizon, cfg.action.action_dim))
-    out = vam_inference.sample_actions_future_conditioned(
-        vam, context, noise, future_latents, num_steps=num_steps, shift=shift
-    )
-    return out[:, 0]
+    eps = jax.random.normal(jax.random.fold_in(rng, 1), future_latents.shape, future_latents.dtype)
+    u = jnp.asarray(future_time, jnp.float32)
+    future = flow.noise(future_latents, eps, jnp.broadcast_to(u, future_latents.shape[:1]))
+    cache = vam_inference.build_cache(vam, context, future_latents=future, future_time=u)
+    return vam_inference.sample_from_cache(vam, cache, context, noise, num_steps=num_steps, shift=shift)[:, 0]
 
 
 # ----------------------------------------------------------------------------------------
@@ -279,6 +295,7 @@ def select_action(
         r_lar,
         num_steps=ttc.num_steps,
         shift=ttc.shift,
+        future_time=ttc.lar_future_time,
     )
     timings["total"] = time.perf_counter() - t0
     record.branch = "lar"

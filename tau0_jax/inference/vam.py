@@ -125,19 +125,22 @@ def _refuse_guidance(guidance: GuidanceConfig | None, sampler: str) -> None:
         raise GuidanceError(f"{sampler} takes no guidance (got {guidance_lib.describe(guidance)})")
 
 
-def build_cache(model: VAM, ctx: Context, *, future_noise=None, future_latents=None) -> ActionKV:
+def build_cache(
+    model: VAM, ctx: Context, *, future_noise=None, future_latents=None, future_time: float | jax.Array = 0.0
+) -> ActionKV:
     """One video pass -> the action branch's per-block cross-attention K/V for the query.
 
     Exactly one of
       future_noise   [B, H_v, H, W, C]: pure-noise future at u_z = 1 (action-only, mode a),
-      future_latents [B, H_v, H, W, C]: a clean future condition at u_z = 0 (LAR, mode c).
+      future_latents [B, H_v, H, W, C]: a future condition at u_z = future_time (mode c; 0, a
+                     clean future, by default; the caller has noised it to that time).
     Returns ActionKV (k, v [L, B, N, D_a], key_bias [B, N] or None).
     """
     if (future_noise is None) == (future_latents is None):
         raise ValueError(
             "build_cache needs exactly one of future_noise (action-only) or future_latents (future-conditioned)"
         )
-    future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, 0.0)
+    future, u_future = (future_noise, 1.0) if future_latents is None else (future_latents, future_time)
     cfg = model.cfg
     _check_context(cfg, ctx.context_latents, future, "future_noise" if future_latents is None else "future_latents")
     latents, u_z = _joint_latents(cfg, ctx.context_latents, future, u_future)

@@ -83,6 +83,7 @@ class JaxBackend:
         num_steps: int = 10,
         shift: float = 1.0,
         acvs_num_steps: int = 10,
+        lar_future_time: float = 0.0,
         guidance: GuidanceConfig | None = None,
     ):
         guidance_lib.check(vam_cfg, guidance)
@@ -91,6 +92,7 @@ class JaxBackend:
         self.vam = VAM(vam_cfg, vam_params)
         self.acvs = None if acvs_cfg is None else ACVS(acvs_cfg, acvs_params)
         self.num_steps, self.shift, self.acvs_num_steps = num_steps, shift, acvs_num_steps
+        self.lar_future_time = lar_future_time
         self._rep = sharding.replicated(mesh)
 
     def _put(self, x) -> jax.Array:
@@ -144,8 +146,9 @@ class JaxBackend:
             )
         return np.asarray(futures[0]), np.asarray(rewards[0]), np.asarray(values[0], np.float64)
 
-    def rectify(self, inp: Context, future: np.ndarray, seed: int) -> np.ndarray:
-        """LAR: the chunk [H_a, A] re-sampled with `future` [H_v, h, V·w, z] as a clean condition."""
+    def rectify(self, inp: Context, future: np.ndarray, seed: int, future_time: float | None = None) -> np.ndarray:
+        """LAR: the chunk [H_a, A] re-sampled with `future` [H_v, h, V·w, z] as its condition at
+        u_z = future_time (None: this backend's `lar_future_time`; 0: clean, the paper's)."""
         ctx = self._context(inp, self.cfg.n_context)
         with sharding.use_mesh(self.mesh):
             out = ttc.rectify(
@@ -155,6 +158,7 @@ class JaxBackend:
                 jax.random.key(seed),
                 num_steps=self.num_steps,
                 shift=self.shift,
+                future_time=self.lar_future_time if future_time is None else future_time,
             )
         return np.asarray(out[0])
 

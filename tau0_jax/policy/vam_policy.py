@@ -308,6 +308,7 @@ class VAMPolicy:
             num_steps=cfg_ttc.num_steps,
             shift=cfg_ttc.shift,
             acvs_num_steps=cfg_ttc.acvs_num_steps,
+            lar_future_time=cfg_ttc.lar_future_time,
             guidance=cfg_ttc.guidance,
         )
         sets = [ShardSet.open(d) for d in (shard_dirs or _shard_dirs(vam))]

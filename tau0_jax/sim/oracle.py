@@ -8,8 +8,10 @@ At each decision of a policy whose record lists its candidates (`VAMPolicy`:
         long-run measure from where they left the simulator; sim.restore(snap)
 
 The candidates are the N proposals (proposal 0 is the plain sample: its noises are those of
-N = 1, `VAMPolicy.noises`), the LAR chunk when LAR ran, and the chunk the policy returned
-(one of those; tried apart only when it equals none of them). `MetaWorldSim.restore` is
+N = 1, `VAMPolicy.noises`), the LAR chunk when LAR ran, any chunks of the record's
+`extra_actions` {label: chunk} (chunks a study wants judged beside the proposals, e.g. the
+decision bank's LAR variants; never executed), and the chunk the policy returned (one of
+those; tried apart only when it equals none of them). `MetaWorldSim.restore` is
 exact, so the episode goes on as if the oracle had not looked. A chunk's trial stops where
 the episode would: after `execute` actions, at its first success, or at `max_steps`.
 
@@ -98,7 +100,7 @@ class DecisionOutcomes:
     task: str
     seed: int  # the episode's layout seed
     t: int  # the decision's control step
-    labels: list[str]  # per outcome: "proposal i", then "lar", then "chosen" (only when it is neither)
+    labels: list[str]  # per outcome: "proposal i", "lar", the extras' labels, "chosen" (only when it is none)
     outcomes: list[Outcome]
     num_proposals: int  # N: outcomes[:N] are the proposals
     chosen: int  # index into outcomes: the chunk the policy returned
@@ -165,6 +167,11 @@ class Oracle:
             lar = len(chunks)
             chunks.append(np.asarray(record["lar_actions"], np.float32))
             labels.append("lar")
+        for label, chunk in (record.get("extra_actions") or {}).items():
+            if label in labels or label == "chosen":
+                raise ValueError(f"record['extra_actions'] label {label!r} clashes with the oracle's own labels")
+            chunks.append(np.asarray(chunk, np.float32))
+            labels.append(label)
         chosen = next((i for i, c in enumerate(chunks) if np.array_equal(c, actions)), None)
         if chosen is None:
             chosen = len(chunks)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from inference_helpers import make_context
 
-from tau0_jax.configs import ACVSConfig
+from tau0_jax.configs import ACVSConfig, ConfigError
 from tau0_jax.inference import rcs, ttc
+from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.acvs import ACVS
 from tau0_jax.models.vam import VAM
 
@@ -79,6 +80,22 @@ def test_lar_branch_exactly_below_gamma_and_conditioned_on_the_rollout(models):
     changed = ttc.rectify(vam, context, rec.rollouts[j][None] + 1.0, r_lar, num_steps=2)
     for alt in (other, changed):
         assert np.abs(np.asarray(alt[0]) - action).max() > 1e-4
+    # the clean query is the future-conditioned sampler's (jit's fusion changes the last bits); a
+    # noised future (u_z > 0) is another query, and the closer u_z is to 1 the less the future matters
+    noise = jax.random.normal(r_lar, (1, 1, vam_cfg.action.horizon, vam_cfg.action.action_dim))
+    clean = vam_inference.sample_actions_future_conditioned(vam, context, noise, rec.rollouts[j][None], num_steps=2)
+    np.testing.assert_allclose(np.asarray(again[0]), np.asarray(clean[0, 0]), atol=1e-5)
+    at_zero = ttc.rectify(vam, context, rec.rollouts[j][None], r_lar, num_steps=2, future_time=0.0)
+    np.testing.assert_array_equal(np.asarray(at_zero), np.asarray(again))
+    gap = {}
+    for u in (0.5, 0.95):
+        a = ttc.rectify(vam, context, rec.rollouts[j][None], r_lar, num_steps=2, future_time=u)
+        b = ttc.rectify(vam, context, rec.rollouts[j][None] + 1.0, r_lar, num_steps=2, future_time=u)
+        assert np.abs(np.asarray(a) - np.asarray(again)).max() > 1e-4
+        gap[u] = float(np.abs(np.asarray(a) - np.asarray(b)).max())
+    assert gap[0.95] < gap[0.5]
+    with pytest.raises(ConfigError, match="lar_future_time"):
+        dataclasses.replace(TTC, lar_future_time=1.0)
     # rollout values agree with the ACVS rollout of the proposals
     _, _, values = ttc.rollout_values(
         acvs, context, rec.candidates[None], jax.random.split(rng, 4)[2], vam_cfg=vam_cfg, num_steps=2
