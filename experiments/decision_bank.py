@@ -814,6 +814,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"decision_bank: {name} …", flush=True)
         fn(run, out, bank)
+    if not (out / "bank_scores.npz").exists():
+        print(f"decision_bank: no report: {out / 'bank_scores.npz'} is missing (stage score)", flush=True)
+        return 0
     report(out, bank)
     print((out / "BANK.md").read_text(), flush=True)
     return 0

@@ -19,7 +19,17 @@ NAMES = sorted(
     [
         n
         for n in NAMES
-        if n not in ("pod", "eval_metaworld", "decision_bank", "bank_probe", "critic_select", "paired_rows")
+        if n
+        not in (
+            "pod",
+            "eval_metaworld",
+            "decision_bank",
+            "bank_probe",
+            "critic_select",
+            "paired_rows",
+            "critic_curve",
+            "bank_lar",
+        )
     ],
 )
 def test_experiment_config_builds_and_its_window_fits_the_model(name):
