@@ -97,6 +97,38 @@ def test_the_oracle_leaves_the_episode_as_it_was():
         assert o.outcomes[o.best].max_reward == chosen.rewards[d["t"] : d["t"] + 8].max()
 
 
+class WithExtras(Proposer):
+    """A Proposer whose records also ask the oracle to judge two chunks it never executes."""
+
+    def infer(self, obs):
+        chunk = super().infer(obs)
+        cands = chunk.record["candidate_actions"]
+        other = mw.env_to_robot_action(np.full((self.horizon, 4), 0.5))
+        chunk.record["extra_actions"] = {"same as proposal 1": cands[1], "constant": other}
+        return chunk
+
+
+@needs_render
+def test_the_oracle_judges_extra_chunks_without_executing_them():
+    runs = {}
+    with mw.MetaWorldSim("reach-v3", max_steps=24) as sim:
+        for name, policy in (("plain", Proposer()), ("extras", WithExtras())):
+            runs[name] = run_episode(sim, policy, 3, execute=8, oracle=Oracle())
+        plain, extras = runs["plain"], runs["extras"]
+        np.testing.assert_array_equal(extras.actions, plain.actions)  # the extras never ran
+        for d, p in zip(extras.decisions, plain.decisions, strict=True):
+            o: DecisionOutcomes = d["oracle"]
+            i, j = o.labels.index("same as proposal 1"), o.labels.index("constant")
+            assert o.labels[: o.num_proposals] == p["oracle"].labels[: o.num_proposals] and o.lar == p["oracle"].lar
+            assert o.outcomes[i] == o.outcomes[1]  # the same chunk from the same state: the same outcome
+            assert o.outcomes[j].steps == 8 and o.chosen == p["oracle"].chosen
+        sim.reset(3)
+        cands = mw.env_to_robot_action(np.zeros((3, 8, 4)))
+        record = {"candidate_actions": cands, "scores": np.zeros(3), "best": 0, "branch": "rcs"}
+        with pytest.raises(ValueError, match="'proposal 0' clashes"):
+            Oracle()(sim, {"record": record | {"extra_actions": {"proposal 0": cands[1]}}, "t": 0}, cands[0], 8)
+
+
 def test_mcnemar_against_the_vam_row_and_the_oracle_row_needs_the_oracle(tmp_path):
     """Any row named `vam` is the McNemar baseline (here a blind stand-in): the expert succeeds
     on both layouts it fails on, b10 = 2, p = 2 · P[X ≤ 0] = 0.5 with X ~ Bin(2, 1/2)."""
