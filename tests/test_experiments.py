@@ -29,6 +29,7 @@ NAMES = sorted(
             "paired_rows",
             "critic_curve",
             "bank_lar",
+            "bank_gate",
         )
     ],
 )

@@ -1,0 +1,127 @@
+"""Which gate value flags the decisions where the RCS pick loses much? Measured on a bank.
+
+The paper invokes ACVS "only when the sampled candidates appear unreliable" (Alg. 1: best
+S_RCS < γ). A gate is worth its threshold when its value separates the decisions whose RCS
+pick has a large regret (`oracle.LARGE_REGRET`, fixed before any result) from the others.
+Per candidate gate value g (low g = unreliable = take the ACVS branch), this reports the
+AUROC of −g for a large regret on the held-out decisions (odd episodes), and the LAR rate
+and the share of large regrets caught when γ is the q-quantile of g on the calibration
+decisions (even episodes):
+
+- `best S_RCS` (the paper's) and `margin S_RCS` (best minus the others' mean; `ttc.gate_value`);
+- `proposal agreement`: minus the RMS distance between a decision's proposals (model units,
+  the embodiment's dims): when VAM's own samples disagree, which one runs matters; needs
+  nothing but the proposals;
+- with `--critic DIR`, `critic margin`: minus the spread (max − min) of the critic's scores.
+
+    python -m experiments.bank_gate --bank runs/critic_curve --critic runs/critic_curve/critic \\
+        --json experiments/results/bank_gate.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+QUANTILES = (0.1, 0.25, 0.5)
+
+
+def proposal_spread(candidates: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+    """RMS distance [D] between the N proposals of each decision, over the embodiment's dims."""
+    m = action_mask[:, None] > 0  # [D, 1, H, A]
+    c = np.where(m, candidates, 0.0)
+    diff = c[:, :, None] - c[:, None, :]  # [D, N, N, H, A]
+    n = candidates.shape[1]
+    per_pair = np.sqrt((diff**2).sum((-1, -2)) / np.maximum(m.sum((-1, -2))[:, :, None], 1))
+    return per_pair.sum((1, 2)) / (n * (n - 1))
+
+
+def gate_values(z: dict[str, np.ndarray], critic_scores: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Each gate's value g [D] (higher = more reliable)."""
+    s = z["policy_scores"].astype(np.float64)
+    best = s.max(1)
+    others = (s.sum(1) - best) / (s.shape[1] - 1)
+    gates = {
+        "best S_RCS (the paper's)": best,
+        "margin S_RCS": best - others,
+        "proposal agreement": -proposal_spread(z["candidates"], z["action_mask"]),
+    }
+    if critic_scores is not None:
+        gates["critic margin"] = -np.ptp(critic_scores, axis=1)
+    return gates
+
+
+def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
+    from tau0_jax.base.stats import auroc  # loaded after main() set the CPU environment
+    from tau0_jax.sim.oracle import LARGE_REGRET  # loaded after main() set the CPU environment
+
+    z = dict(np.load(bank / "bank.npz"))
+    value = z["value"]
+    pick = np.argmax(z["policy_scores"], 1)
+    regret = value.max(1) - value[np.arange(len(value)), pick]
+    large = regret >= LARGE_REGRET
+    held = z["episode"] % 2 == 1
+    critic_scores = None
+    if critic_dir is not None:
+        from tau0_jax.inference.critic import Critic  # loaded after main() set the CPU environment
+
+        critic = Critic.load(critic_dir)
+        x = critic.features(z["state"], z["task"], z["candidates"], z["context_latents"])
+        critic_scores = critic.ensemble_scores(x)
+    rows = {}
+    for name, g in gate_values(z, critic_scores).items():
+        row: dict[str, Any] = {"auroc": float(auroc(list(-g[held]), list(large[held])))}
+        for q in QUANTILES:
+            gamma = float(np.quantile(g[~held], q))
+            below = g[held] < gamma
+            row[f"q={q}"] = {
+                "lar_rate": float(below.mean()),
+                "caught": float(below[large[held]].mean()) if large[held].any() else None,
+            }
+        rows[name] = row
+    return {
+        "bank": str(bank),
+        "critic": None if critic_dir is None else str(critic_dir),
+        "held_out_decisions": int(held.sum()),
+        "large_regret_threshold": LARGE_REGRET,
+        "large_regrets_held_out": int(large[held].sum()),
+        "large_regrets_calibration": int(large[~held].sum()),
+        "gates": rows,
+    }
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    head = " | ".join(f"LAR rate / caught at q={q}" for q in QUANTILES)
+    lines = [f"| gate value | AUROC (large regret of the RCS pick) | {head} |", "|---|---|" + "---|" * len(QUANTILES)]
+    for name, r in rep["gates"].items():
+        cells = []
+        for q in QUANTILES:
+            c = r[f"q={q}"]
+            caught = "—" if c["caught"] is None else f"{c['caught']:.2f}"
+            cells.append(f"{c['lar_rate']:.2f} / {caught}")
+        lines.append(f"| {name} | {r['auroc']:.2f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bank", required=True, help="a decision bank (bank.npz)")
+    p.add_argument("--critic", default=None, help="a critic directory for the critic-margin gate")
+    p.add_argument("--json", default=None, help="write the report here")
+    args = p.parse_args(argv)
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    rep = report(Path(args.bank), Path(args.critic) if args.critic else None)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rep, indent=1))
+    print(f"{rep['large_regrets_held_out']} large regrets among {rep['held_out_decisions']} held-out decisions")
+    print(markdown(rep))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
