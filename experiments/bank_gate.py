@@ -12,7 +12,11 @@ decisions (even episodes):
 - `proposal agreement`: minus the RMS distance between a decision's proposals (model units,
   the embodiment's dims): when VAM's own samples disagree, which one runs matters; needs
   nothing but the proposals;
-- with `--critic DIR`, `critic margin`: minus the spread (max − min) of the critic's scores.
+- with `--critic DIR`, `critic margin`: minus the spread (max − min) of the critic's scores;
+- each of those reversed (`−g`): a gate may flag the opposite of what its name suggests.
+
+The gate to use is the one with the highest AUROC on the *calibration* decisions; the held-out
+AUROC (with a 95 % bootstrap interval over episodes) is the measurement.
 
     python -m experiments.bank_gate --bank runs/critic_curve --critic runs/critic_curve/critic \\
         --json experiments/results/bank_gate.json
@@ -53,7 +57,22 @@ def gate_values(z: dict[str, np.ndarray], critic_scores: np.ndarray | None) -> d
     }
     if critic_scores is not None:
         gates["critic margin"] = -np.ptp(critic_scores, axis=1)
-    return gates
+    return gates | {f"{name}, reversed": -g for name, g in gates.items()}
+
+
+def auroc_interval(score: np.ndarray, label: np.ndarray, cluster: np.ndarray, draws: int = 1000) -> list[float]:
+    """95 % bootstrap interval of the AUROC of score for label, resampling episodes."""
+    from tau0_jax.base.stats import auroc  # loaded after main() set the CPU environment
+
+    ids = np.unique(cluster)
+    rows = [np.nonzero(cluster == c)[0] for c in ids]
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(draws):
+        idx = np.concatenate([rows[i] for i in rng.integers(0, len(ids), len(ids))])
+        if 0 < label[idx].sum() < len(idx):
+            out.append(auroc(list(score[idx]), list(label[idx])))
+    return [float(np.quantile(out, 0.025)), float(np.quantile(out, 0.975))]
 
 
 def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
@@ -74,8 +93,13 @@ def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
         x = critic.features(z["state"], z["task"], z["candidates"], z["context_latents"])
         critic_scores = critic.ensemble_scores(x)
     rows = {}
+    cluster = z["episode"] * 100 + z["task"]
     for name, g in gate_values(z, critic_scores).items():
-        row: dict[str, Any] = {"auroc": float(auroc(list(-g[held]), list(large[held])))}
+        row: dict[str, Any] = {
+            "auroc_calibration": float(auroc(list(-g[~held]), list(large[~held]))),
+            "auroc": float(auroc(list(-g[held]), list(large[held]))),
+            "auroc_ci95": auroc_interval(-g[held], large[held], cluster[held]),
+        }
         for q in QUANTILES:
             gamma = float(np.quantile(g[~held], q))
             below = g[held] < gamma
@@ -84,7 +108,9 @@ def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
                 "caught": float(below[large[held]].mean()) if large[held].any() else None,
             }
         rows[name] = row
+    chosen = max(rows, key=lambda k: rows[k]["auroc_calibration"])
     return {
+        "chosen_by_calibration": chosen,
         "bank": str(bank),
         "critic": None if critic_dir is None else str(critic_dir),
         "held_out_decisions": int(held.sum()),
@@ -97,14 +123,23 @@ def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
 
 def markdown(rep: dict[str, Any]) -> str:
     head = " | ".join(f"LAR rate / caught at q={q}" for q in QUANTILES)
-    lines = [f"| gate value | AUROC (large regret of the RCS pick) | {head} |", "|---|---|" + "---|" * len(QUANTILES)]
+    lines = [
+        f"| gate value | AUROC calibration | AUROC held out [95 %] | {head} |",
+        "|---|---|---|" + "---|" * len(QUANTILES),
+    ]
     for name, r in rep["gates"].items():
         cells = []
         for q in QUANTILES:
             c = r[f"q={q}"]
             caught = "—" if c["caught"] is None else f"{c['caught']:.2f}"
             cells.append(f"{c['lar_rate']:.2f} / {caught}")
-        lines.append(f"| {name} | {r['auroc']:.2f} | " + " | ".join(cells) + " |")
+        lo, hi = r["auroc_ci95"]
+        mark = " (chosen)" if name == rep["chosen_by_calibration"] else ""
+        lines.append(
+            f"| {name}{mark} | {r['auroc_calibration']:.2f} | {r['auroc']:.2f} [{lo:.2f}, {hi:.2f}] | "
+            + " | ".join(cells)
+            + " |"
+        )
     return "\n".join(lines)
 
 
