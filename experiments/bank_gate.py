@@ -9,9 +9,9 @@ and the share of large regrets caught when γ is the q-quantile of g on the cali
 decisions (even episodes):
 
 - `best S_RCS` (the paper's) and `margin S_RCS` (best minus the others' mean; `ttc.gate_value`);
-- `proposal agreement`: minus the RMS distance between a decision's proposals (model units,
-  the embodiment's dims): when VAM's own samples disagree, which one runs matters; needs
-  nothing but the proposals;
+- `proposal agreement` (`TTCConfig.gate = "agreement"`): minus the mean RMS distance between
+  a decision's proposals (`ttc.proposal_disagreement`, model units, the embodiment's dims):
+  when VAM's own samples disagree, which one runs matters; needs nothing but the proposals;
 - with `--critic DIR`, `critic margin`: minus the spread (max − min) of the critic's scores;
 - each of those reversed (`−g`): a gate may flag the opposite of what its name suggests.
 
@@ -35,25 +35,17 @@ import numpy as np
 QUANTILES = (0.1, 0.25, 0.5)
 
 
-def proposal_spread(candidates: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
-    """RMS distance [D] between the N proposals of each decision, over the embodiment's dims."""
-    m = action_mask[:, None] > 0  # [D, 1, H, A]
-    c = np.where(m, candidates, 0.0)
-    diff = c[:, :, None] - c[:, None, :]  # [D, N, N, H, A]
-    n = candidates.shape[1]
-    per_pair = np.sqrt((diff**2).sum((-1, -2)) / np.maximum(m.sum((-1, -2))[:, :, None], 1))
-    return per_pair.sum((1, 2)) / (n * (n - 1))
-
-
 def gate_values(z: dict[str, np.ndarray], critic_scores: np.ndarray | None) -> dict[str, np.ndarray]:
     """Each gate's value g [D] (higher = more reliable)."""
+    from tau0_jax.inference.ttc import proposal_disagreement  # loaded after main() set the CPU environment
+
     s = z["policy_scores"].astype(np.float64)
     best = s.max(1)
     others = (s.sum(1) - best) / (s.shape[1] - 1)
     gates = {
         "best S_RCS (the paper's)": best,
         "margin S_RCS": best - others,
-        "proposal agreement": -proposal_spread(z["candidates"], z["action_mask"]),
+        "proposal agreement": -proposal_disagreement(z["candidates"], z["action_mask"]),
     }
     if critic_scores is not None:
         gates["critic margin"] = -np.ptp(critic_scores, axis=1)

@@ -63,7 +63,7 @@ class TTCConfig:
     rcs_times: int = 4  # K, the flow times each candidate is re-noised at (as `tau0 score --set rcs_times=`)
     rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"  # the RCS time grid
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
-    gate: Literal["best", "margin"] = "best"  # what γ is compared with (tau0_jax.inference.ttc.gate_value)
+    gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
     rectify: Literal["lar", "select"] = "lar"  # below γ: LAR re-query (the paper's) or execute argmax J ("select")
     lar_future_time: float = 0.0  # u_z of the imagined future in the LAR query: 0 = clean (the paper's), u > 0 noised
@@ -75,9 +75,9 @@ class TTCConfig:
     def __post_init__(self):
         if not 0.0 <= self.lar_future_time < 1.0:
             raise ConfigError(f"TTCConfig.lar_future_time must be in [0, 1), got {self.lar_future_time}")
-        if self.gate == "margin" and self.num_candidates < 2:
+        if self.gate in ("margin", "agreement") and self.num_candidates < 2:
             raise ConfigError(
-                "TTCConfig.gate='margin' compares the best candidate with the others: num_candidates >= 2"
+                f"TTCConfig.gate={self.gate!r} compares a decision's candidates with each other: num_candidates >= 2"
             )
 
 

@@ -4,8 +4,9 @@ User documentation: docs/inference.md ("Test-time computation: Alg. 1 and 2 (pap
 
     propose  N action chunks from VAM's action-only sampler (one video pass, cached K/V)
     RCS      score them against that same cache (tau0_jax.inference.rcs)
-    gate     g = gate_value(S_RCS): the best score ("best", the paper's) or its margin
-             over the other candidates of the decision ("margin")
+    gate     g = gate_value(S_RCS): the best score ("best", the paper's), its margin
+             over the other candidates of the decision ("margin"), or how much the
+             proposals agree ("agreement", minus their mean RMS distance)
     if g ≥ γ: return the best candidate                                 (branch "rcs")
     else:
       ACVS   roll out every candidate: (ẑ⁽ⁱ⁾, r̂⁽ⁱ⁾) = G_φ(o_{t−M:t}, p, ā⁽ⁱ⁾),
@@ -24,8 +25,8 @@ call, so the record can time them and the ACVS branch costs nothing when it is n
 
 `vam` and `acvs` are the models with their params (`tau0_jax.models.vam.VAM`,
 `tau0_jax.models.acvs.ACVS`); `context` is a `tau0_jax.base.Context`.
-    gate_value(scores, gate) -> g
-    calibrate_gamma(scores, quantile, gate="best") -> γ
+    gate_value(scores, gate, candidates=None, action_mask=None) -> g
+    calibrate_gamma(scores, quantile, gate="best", candidates=None, action_mask=None) -> γ
 """
 
 from __future__ import annotations
@@ -251,7 +252,8 @@ def select_action(
     )
     scores = np.asarray(scores[0])
     best = int(np.argmax(scores))
-    gate = gate_value(scores, ttc.gate)
+    mask = None if context.action_mask is None else np.asarray(context.action_mask[0])
+    gate = gate_value(scores, ttc.gate, np.asarray(candidates[0]), mask)
     record = TTCRecord(
         branch="rcs",
         gamma=float(ttc.gamma),
@@ -302,17 +304,38 @@ def select_action(
     return np.asarray(action[0]), record
 
 
-def gate_value(scores, gate: str = "best") -> float:
+def proposal_disagreement(candidates, action_mask=None) -> np.ndarray:
+    """The mean RMS distance between a decision's proposals: candidates [..., N, H_a, A] ->
+    [...], over the dims action_mask [..., H_a, A] marks (every dim when None), in float64."""
+    c = np.asarray(candidates, np.float64)
+    if c.ndim < 3 or c.shape[-3] < 2:
+        raise ValueError(f"candidates must be [..., N >= 2, H_a, A], got shape {c.shape}")
+    m = np.ones(c.shape[:-3] + c.shape[-2:]) if action_mask is None else np.asarray(action_mask, np.float64)
+    m = np.broadcast_to(np.expand_dims(m, -3) > 0, c.shape)
+    c = np.where(m, c, 0.0)
+    diff = np.expand_dims(c, -3) - np.expand_dims(c, -4)  # [..., N, N, H_a, A]
+    dims = np.maximum(m.sum((-1, -2))[..., 0], 1)[..., None, None]
+    n = c.shape[-3]
+    return np.sqrt((diff**2).sum((-1, -2)) / dims).sum((-1, -2)) / (n * (n - 1))
+
+
+GATES = ("best", "margin", "agreement")
+
+
+def gate_value(scores, gate: str = "best", candidates=None, action_mask=None) -> float:
     """What TTC compares with γ for one decision's S_RCS [N] (paper §6.2: ACVS runs "only
-    when the sampled candidates appear unreliable").
+    when the sampled candidates appear unreliable"); low = unreliable.
 
     "best": max S_RCS, the paper's. Its level is mostly a property of the context (how
     typical the state is of the training data, the task, the phase), so one global γ on it
     separates contexts more than reliable from unreliable decisions.
     "margin": max S_RCS minus the mean of the other candidates' scores, in float64. The
-    context's level cancels; a small margin means RCS cannot tell the candidates apart,
-    which is when a second opinion (ACVS) can change the choice (docs/inference.md,
-    "The gate")."""
+    context's level cancels; a small margin means RCS cannot tell the candidates apart.
+    "agreement": minus `proposal_disagreement` of the decision's candidates [N, H_a, A]
+    (action_mask [H_a, A]): when VAM's own proposals disagree, which one runs matters. It
+    reads no score. On the benchmark's decision bank it is the gate whose AUROC for a large
+    regret of the RCS pick is highest on the calibration decisions (docs/inference.md, "The
+    gate")."""
     s = np.asarray(scores, np.float64)
     if s.ndim != 1 or s.size == 0:
         raise ValueError(f"scores must be one decision's [N], got shape {np.shape(scores)}")
@@ -323,17 +346,26 @@ def gate_value(scores, gate: str = "best") -> float:
         if s.size < 2:
             raise ValueError("gate 'margin' needs at least 2 candidates")
         return float(s[best] - (s.sum() - s[best]) / (s.size - 1))
-    raise ValueError(f"gate {gate!r} is not one of best, margin")
+    if gate == "agreement":
+        if candidates is None or np.shape(candidates)[0] != s.size:
+            raise ValueError(f"gate 'agreement' needs the decision's {s.size} candidates [N, H_a, A]")
+        return float(-proposal_disagreement(candidates, action_mask))
+    raise ValueError(f"gate {gate!r} is not one of {', '.join(GATES)}")
 
 
-def calibrate_gamma(scores, quantile: float, gate: str = "best") -> float:
+def calibrate_gamma(scores, quantile: float, gate: str = "best", candidates=None, action_mask=None) -> float:
     """γ from calibration decisions: the `quantile` of their gate values (`gate_value`).
 
     scores [C, N] (C decisions, N candidates each) or, for gate "best" only, [C] (already
-    the best per decision). With γ = calibrate_gamma(s, q, gate), about a fraction q of
-    such decisions take the ACVS + LAR branch."""
+    the gate values); gate "agreement" also needs candidates [C, N, H_a, A] (action_mask
+    [C, H_a, A] or None). With γ = calibrate_gamma(s, q, gate), about a fraction q of such
+    decisions take the ACVS + LAR branch."""
     s = np.asarray(scores, np.float64)
-    if s.ndim == 2:
+    if gate == "agreement" and s.ndim == 2:
+        if candidates is None or np.shape(candidates)[:2] != s.shape:
+            raise ValueError(f"gate 'agreement' needs candidates [C, N, H_a, A] for scores {s.shape}")
+        s = -proposal_disagreement(candidates, action_mask)
+    elif s.ndim == 2:
         s = np.array([gate_value(row, gate) for row in s])
     elif gate != "best":
         raise ValueError(f"gate {gate!r} needs every candidate's score: scores [contexts, candidates]")

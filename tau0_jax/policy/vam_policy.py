@@ -537,7 +537,7 @@ class VAMPolicy:
         noises = self.noises((self.seed, self.episode, self.decision))
         candidates, scores = self._propose_and_score(inp, noises, timings)
         best = 0 if scores is None else int(np.argmax(scores))
-        gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate)
+        gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate, candidates, inp.action_mask)
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}
         if self.critic is not None:
@@ -632,8 +632,8 @@ class VAMPolicy:
                     view_mask=s["view_mask"],
                     action_mask=action_mask,
                 )
-                _, scores = self._propose_and_score_always(inp, self.noises((seed, i)))
-                best.append(ttc_lib.gate_value(scores, self.ttc.gate))
+                candidates, scores = self._propose_and_score_always(inp, self.noises((seed, i)))
+                best.append(ttc_lib.gate_value(scores, self.ttc.gate, candidates, action_mask))
         if not best:
             raise PolicyError(f"{list(shard_dirs)}: no action-supervised window of {self.embodiment} to calibrate on")
         gamma = ttc_lib.calibrate_gamma(np.array(best), quantile)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from inference_helpers import make_context
 
-from tau0_jax.configs import ACVSConfig, ConfigError
+from tau0_jax.configs import ACVSConfig, ConfigError, TTCConfig
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.acvs import ACVS
@@ -153,6 +153,31 @@ def test_gate_values_and_their_calibration():
         ttc.gate_value(s, "worst")
     with pytest.raises(ValueError, match="2 candidates"):
         ttc.gate_value(s[:1], "margin")
+
+
+def test_the_agreement_gate_reads_how_far_apart_the_proposals_are():
+    rng = np.random.default_rng(0)
+    one = rng.normal(size=(5, 3))
+    same = np.stack([one] * 4)  # four equal proposals agree perfectly
+    assert ttc.proposal_disagreement(same) == 0.0
+    two = np.stack([np.zeros((5, 3)), np.ones((5, 3))])  # RMS distance 1 between the two
+    assert ttc.proposal_disagreement(two) == pytest.approx(1.0)
+    mask = np.zeros((5, 3))
+    mask[:, 0] = 1
+    apart = two.copy()
+    apart[1, :, 1:] = 100.0  # dims the embodiment lacks do not count
+    assert ttc.proposal_disagreement(apart, mask) == pytest.approx(1.0)
+    scores = rng.normal(size=2)
+    assert ttc.gate_value(scores, "agreement", two) == pytest.approx(-1.0)  # the scores are not read
+    batch = np.stack([two, 3 * two, same[:2]])  # [C=3, N=2, H, A]: disagreement 1, 3, 0
+    assert ttc.proposal_disagreement(batch) == pytest.approx([1.0, 3.0, 0.0])
+    assert ttc.calibrate_gamma(rng.normal(size=(3, 2)), 0.5, "agreement", batch) == pytest.approx(-1.0)
+    with pytest.raises(ValueError, match="needs the decision's 2 candidates"):
+        ttc.gate_value(scores, "agreement")
+    with pytest.raises(ValueError, match=r"needs candidates \[C, N, H_a, A\]"):
+        ttc.calibrate_gamma(rng.normal(size=(3, 2)), 0.5, "agreement", batch[:2])
+    with pytest.raises(ConfigError, match="num_candidates >= 2"):
+        TTCConfig(num_candidates=1, gate="agreement")
 
 
 def test_vam_takes_the_last_frames_of_a_longer_acvs_memory(models):

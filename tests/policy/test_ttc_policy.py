@@ -11,6 +11,7 @@ import pytest
 from policy_helpers import observations
 
 from tau0_jax.configs import CriticConfig, TTCConfig
+from tau0_jax.inference import ttc as ttc_lib
 from tau0_jax.inference.critic import fit_critic
 from tau0_jax.policy import RobotInterface, VAMPolicy, observe
 from tau0_jax.policy.vam_policy import PolicyError
@@ -68,6 +69,14 @@ def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run,
     gamma_m, margins = policy.calibrate_gamma([shard_dir], quantile=0.5, num_windows=6, seed=0)
     assert gamma_m == pytest.approx(float(np.quantile(margins, 0.5))) and (margins >= 0).all()
     assert policy.gamma_calibration is not None and policy.gamma_calibration["gate"] == "margin"
+    # ... and the agreement gate on minus the proposals' disagreement, which the record carries
+    policy.ttc = dataclasses.replace(policy.ttc, gate="agreement")
+    gamma_a, agreements = policy.calibrate_gamma([shard_dir], quantile=0.5, num_windows=6, seed=0)
+    assert gamma_a == pytest.approx(float(np.quantile(agreements, 0.5))) and (agreements < 0).all()
+    policy.reset(episode.instruction)
+    r = policy.infer(next(observations(episode, range(1), ROBOT))).record
+    mask = np.broadcast_to(ROBOT.mask, r["candidates"].shape[1:])
+    assert r["gate_value"] == pytest.approx(-ttc_lib.proposal_disagreement(r["candidates"], mask))
 
     policy.ttc = dataclasses.replace(policy.ttc, gamma=float("-inf"))  # never below γ: RCS selection only
     policy.reset(episode.instruction)
