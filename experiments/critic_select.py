@@ -96,8 +96,13 @@ def table_task(bench: Path, out: Path, task: str) -> None:
     cfg = json.loads((bench / ".bench" / "sizes.json").read_text())
     # the RCS policy's N = 4 proposals with seed 0, as the benchmark builds its test-time rows;
     # the critic picks (VAMPolicy with critic=)
+    from tau0_jax.inference.critic import Critic  # loaded after main() set the CPU environment
+
+    # a critic of ACVS's imagined futures names the ACVS run it was fitted on
+    critic = Critic.load(out / "critic")
+    acvs = critic.fit_info["acvs"] if critic.needs_rollouts else None
     policy = VAMPolicy.from_checkpoint(
-        str(bench / "vam"), ttc=TTCConfig(num_candidates=CANDIDATES), seed=0, critic=out / "critic"
+        str(bench / "vam"), acvs=acvs, ttc=TTCConfig(num_candidates=CANDIDATES), seed=0, critic=out / "critic"
     )
     d = out / "table" / task
     d.mkdir(parents=True, exist_ok=True)

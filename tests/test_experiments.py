@@ -30,6 +30,7 @@ NAMES = sorted(
             "critic_curve",
             "bank_lar",
             "bank_gate",
+            "imagined_probe",
         )
     ],
 )

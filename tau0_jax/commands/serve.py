@@ -44,8 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--acvs",
         default=None,
-        help="ACVS training run: test-time computation (RCS among ttc.num_candidates proposals, ACVS rollouts + "
-        "LAR below γ; calibrate γ with --set gamma_shards=DIR,...); the default ttc becomes TTCConfig()",
+        help="ACVS training run: test-time computation (RCS among ttc.num_candidates proposals; below γ ACVS "
+        "rollouts and ttc.rectify: select, or lar the paper's re-query; calibrate γ with --set gamma_shards=DIR,...); "
+        "the default ttc becomes TTCConfig()",
     )
     p.add_argument("--host", default=None, help="address to listen on (shorthand for --set host=; default 127.0.0.1)")
     p.add_argument(

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 from tau0_jax.configs.base import ConfigError, register
 from tau0_jax.configs.train import MeshConfig
@@ -65,12 +65,19 @@ class TTCConfig:
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
-    rectify: Literal["lar", "select"] = "lar"  # below γ: LAR re-query (the paper's) or execute argmax J ("select")
+    # below γ: execute argmax J ("select", the default: it beats the paper's LAR re-query, "lar",
+    # on the decision bank and in closed loop; docs/inference.md, "LAR variants")
+    rectify: Literal["lar", "select"] = "select"
     lar_future_time: float = 0.0  # u_z of the imagined future in the LAR query: 0 = clean (the paper's), u > 0 noised
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
     acvs_num_steps: int = 10  # ACVS rollout steps (schedule shift: ACVSConfig.sampling_shift)
     guidance: GuidanceConfig = dataclasses.field(default_factory=GuidanceConfig)  # of the proposals (not RCS)
+
+    @classmethod
+    def paper(cls, **kw: Any) -> TTCConfig:
+        """The paper's Alg. 1 and 2 as written: N = 4, RCS, the LAR re-query below γ."""
+        return dataclasses.replace(cls(rectify="lar"), **kw)
 
     def __post_init__(self):
         if not 0.0 <= self.lar_future_time < 1.0:
@@ -86,7 +93,8 @@ class CriticConfig:
     """How a ranking critic is fitted (tau0_jax.inference.critic): an MLP on per-candidate
     features, a pairwise ranking loss over each decision's candidates."""
 
-    inputs: Literal["state+action", "+context"] = "state+action"  # +context: also the clean context latents
+    # +context: also the clean context latents; imagined: state, task and ACVS's imagined future (no chunk)
+    inputs: Literal["state+action", "+context", "imagined"] = "state+action"
     loss: Literal["pairwise", "regression"] = "pairwise"  # regression: the outcome itself (for comparison)
     hidden: int = 32  # hidden units
     steps: int = 1500  # Adam steps (full batch); the step kept is chosen on the early-stopping decisions

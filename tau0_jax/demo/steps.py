@@ -78,7 +78,7 @@ def ttc(out: Path, sizes: Sizes) -> None:
 
     def decide(c: int, g: float, label: str) -> float:
         batch = inp.read(c, c + 1)
-        cfg = TTCConfig(num_candidates=sizes.ttc_candidates, gamma=g)
+        cfg = TTCConfig.paper(num_candidates=sizes.ttc_candidates, gamma=g)  # the demo shows Alg. 1 and 2
         action, rec = ttc_lib.select_action(
             VAM(vam_cfg, vam_params),
             batch_context(batch),

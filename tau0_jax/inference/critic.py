@@ -13,7 +13,11 @@ The critic is an MLP with one hidden layer, s(x) = w₂ · tanh(W₁ (x − μ)/
 per-candidate features x (`features`): the robot state (the embodiment's dims), a one-hot of
 the task (its instruction), the candidate chunk in model units (the normalised unified
 vectors the VAM samples) and its difference from the decision's mean chunk, and, with
-`CriticConfig.inputs = "+context"`, the flattened clean context latents. For decision d with
+`CriticConfig.inputs = "+context"`, the flattened clean context latents. With `inputs =
+"imagined"` the features are instead the state, the task and ACVS's imagined future of each
+candidate (`imagined_features`): a ranking value head on ACVS's rollouts, the role the
+paper gives J, which on the decision bank ranks at 0.38 where J itself ranks at 0.12
+(experiments/README.md, "ACVS's imagination, ranked"). For decision d with
 outcomes v_d, the loss is
 
     L = Σ_d Σ_{i,j: v_di > v_dj} (v_di − v_dj) · softplus(s_dj − s_di) / Σ (v_di − v_dj)  +  λ ‖W‖²
@@ -39,7 +43,7 @@ import numpy as np
 from tau0_jax.base.stats import spearman
 from tau0_jax.configs import CriticConfig, from_dict, to_dict
 
-__all__ = ["Critic", "CriticError", "features", "fit_critic", "mean_spearman", "pairwise_fit"]
+__all__ = ["Critic", "CriticError", "features", "fit_critic", "imagined_features", "mean_spearman", "pairwise_fit"]
 
 CONFIG_FILE, ARRAYS_FILE = "critic.json", "critic.npz"
 MEMBER_KEYS = ("mu", "sd", "w1", "b1", "w2")
@@ -68,6 +72,19 @@ def features(
         shared.append(context_latents.reshape(d, -1))
     shared_f = np.concatenate(shared, 1)[:, None].repeat(n, 1)
     return np.concatenate([shared_f, chunk, chunk - chunk.mean(1, keepdims=True)], 2).astype(np.float32)
+
+
+def imagined_features(
+    state: np.ndarray, task: np.ndarray, rollouts: np.ndarray, *, state_dims: np.ndarray, num_tasks: int
+) -> np.ndarray:
+    """Per-candidate features [D, N, F] of ACVS's imagination: state [D, 37], task [D], and each
+    candidate's imagined future rollouts [D, N, H_v, h, V·w, z] (ACVS's rollout latents,
+    `ttc.rollout_values`) flattened, with its difference from the decision's mean rollout.
+    No chunk: what the candidate does reaches the critic only through what ACVS imagines."""
+    d, n = rollouts.shape[:2]
+    f = np.asarray(rollouts, np.float32).reshape(d, n, -1)
+    shared = np.concatenate([state[:, state_dims], np.eye(num_tasks)[task]], 1)[:, None].repeat(n, 1)
+    return np.concatenate([shared, f, f - f.mean(1, keepdims=True)], 2).astype(np.float32)
 
 
 def mean_spearman(scores: np.ndarray, value: np.ndarray) -> float:
@@ -152,7 +169,18 @@ class Critic:
     members: list[dict[str, np.ndarray]]
     fit_info: dict[str, Any] = dataclasses.field(default_factory=dict)
 
-    def features(self, state, task, candidates, context_latents) -> np.ndarray:
+    @property
+    def needs_rollouts(self) -> bool:
+        """The critic reads ACVS's imagined futures (`CriticConfig.inputs = "imagined"`)."""
+        return self.cfg.inputs == "imagined"
+
+    def features(self, state, task, candidates, context_latents, rollouts=None) -> np.ndarray:
+        if self.needs_rollouts:
+            if rollouts is None:
+                raise CriticError("this critic ranks ACVS's imagined futures: pass the candidates' rollouts")
+            return imagined_features(
+                state, task, rollouts, state_dims=self.state_dims, num_tasks=len(self.instructions)
+            )
         return features(
             state,
             task,
@@ -171,9 +199,10 @@ class Critic:
             out.append((s - s.mean(-1, keepdims=True)) / (s.std(-1, keepdims=True) + 1e-9))
         return np.mean(out, 0)
 
-    def scores(self, instruction: str, state, context_latents, candidates) -> np.ndarray:
+    def scores(self, instruction: str, state, context_latents, candidates, rollouts=None) -> np.ndarray:
         """[N] scores of one decision: state [37], context_latents [n_context, h, w, z],
-        candidates [N, H, 37] in model units; higher is better."""
+        candidates [N, H, 37] in model units, rollouts [N, H_v, h, V·w, z] (ACVS's imagined
+        futures of the candidates; only for a critic that `needs_rollouts`); higher is better."""
         if instruction not in self.instructions:
             raise CriticError(f"the critic was fitted on instructions {list(self.instructions)}, not {instruction!r}")
         x = self.features(
@@ -181,6 +210,7 @@ class Critic:
             np.array([self.instructions.index(instruction)]),
             np.asarray(candidates)[None],
             np.asarray(context_latents)[None],
+            None if rollouts is None else np.asarray(rollouts)[None],
         )
         if x.shape[-1] != self.members[0]["mu"].shape[0]:
             raise CriticError(
@@ -237,10 +267,12 @@ def fit_critic(
     instructions: tuple[str, ...],
     train: np.ndarray,
     val: np.ndarray,
+    rollouts: np.ndarray | None = None,
 ) -> Critic:
     """Fit `cfg.seeds` members on decisions `train`, each early-stopped on `val` (module
     docstring). state [D, 37], task [D] (indices into `instructions`), candidates [D, N, H, 37],
-    context_latents [D, ...], state_mask [D, 37], action_mask [D, H, 37], value [D, N]."""
+    context_latents [D, ...], state_mask [D, 37], action_mask [D, H, 37], value [D, N];
+    rollouts [D, N, H_v, h, V·w, z] for `inputs = "imagined"`."""
     if len(instructions) <= int(task.max()):
         raise CriticError(f"task index {int(task.max())} has no instruction (instructions: {list(instructions)})")
     if len(train) == 0 or len(val) == 0:
@@ -248,7 +280,7 @@ def fit_critic(
     state_dims = np.nonzero(state_mask.max(0) > 0)[0]
     action_dims = np.nonzero(action_mask.max((0, 1)) > 0)[0]
     critic = Critic(cfg, tuple(instructions), state_dims, action_dims, [])
-    x = critic.features(state, task, candidates, context_latents)
+    x = critic.features(state, task, candidates, context_latents, rollouts)
     steps, rhos = [], []
     for seed in range(cfg.seeds):
         member, step, rho = pairwise_fit(cfg, x, value, train, val, seed)

@@ -20,7 +20,8 @@ One decision (`infer`):
    reward, LAR re-query with the best rollout as a clean future (paper §6, Alg. 1 and 2), or
    with TTCConfig.rectify = "select" the argmax-J candidate itself; or, with a ranking
    critic attached (`critic=`, tau0_jax.inference.critic; not in the paper), the candidate
-   the critic ranks first;
+   the critic ranks first (a critic of ACVS's imagined futures, `CriticConfig.inputs =
+   "imagined"`, needs the ACVS run: ACVS rolls out every candidate, the critic ranks the rollouts);
 6. the chosen chunk un-normalised and unpacked into the robot's own action vector.
 
 `ActionChunk.actions[i]` is the action of the control step at `record["chunk_start_s"] +
@@ -46,7 +47,7 @@ The record of a decision (`ActionChunk.record`), besides timings and clocks:
 | `gate_value` | what γ was compared with (`ttc.gate_value` of TTCConfig.gate; None without RCS) |
 | `J`, `rewards`, `chosen_rollout` | on "lar": ACVS J [N], predicted rewards [N, H_a], argmax J |
 | `lar_actions` | on "lar": the LAR chunk [H_a, D_robot] in robot units (the chunk returned) |
-| `critic_scores`, `critic_best` | on "critic": the critic's scores [N] and its pick |
+| `critic_scores`, `critic_best` | on "critic": its scores [N] and pick (an imagined-future critic: `J`, `rewards`) |
 | `unified_actions` | [H_a, 37] the returned chunk, un-normalised unified vector |
 
 γ: `calibrate_gamma(heldout_shards, quantile)` runs steps 3–4 on held-out windows (normalised
@@ -179,11 +180,15 @@ class VAMPolicy:
         if self.ttc.num_candidates < 1 or self.ttc.rcs_times < 1:
             raise PolicyError(f"TTCConfig needs num_candidates >= 1 and rcs_times >= 1, got {self.ttc}")
         self.critic = critic
-        if critic is not None and (self.has_acvs or self.ttc.num_candidates < 2):
-            raise PolicyError(
-                "a ranking critic picks among the proposals: it needs num_candidates >= 2 and no ACVS run "
-                f"(got N = {self.ttc.num_candidates}, ACVS {'attached' if self.has_acvs else 'none'})"
-            )
+        if critic is not None:
+            acvs_needed = critic.needs_rollouts  # it ranks ACVS's imagined futures of the proposals
+            if self.has_acvs != acvs_needed or self.ttc.num_candidates < 2 or self.ttc.gamma > float("-inf"):
+                raise PolicyError(
+                    "a ranking critic picks among the proposals: it needs num_candidates >= 2, no γ, and "
+                    + ("an ACVS run (it ranks ACVS's rollouts)" if acvs_needed else "no ACVS run")
+                    + f" (got N = {self.ttc.num_candidates}, γ = {self.ttc.gamma}, "
+                    f"ACVS {'attached' if self.has_acvs else 'none'})"
+                )
         self.vam_n_context, self.n_keep = vam_n_context, max(vam_n_context, acvs_n_context)
         self.action_horizon, self.action_dim, self.time_cfg = action_horizon, action_dim, time_cfg
         if (action_horizon, action_dim) != (spec.geometry.action_horizon, len(self.robot.mask)):
@@ -275,7 +280,7 @@ class VAMPolicy:
         optionally an ACVS run (then TTC; default `TTCConfig()` with γ = −inf until
         `calibrate_gamma`; without ACVS the default is plain sampling, N = 1) or a ranking
         critic directory (`Critic.save`; then the critic's pick among N proposals, default
-        N = 4).
+        N = 4; a critic of ACVS's imagined futures also needs `acvs`).
 
         mesh: default all devices on the fsdp axis (params sharded, batch 1 replicated).
         shard_dirs / encoder / text_encoder: see `spec_from_checkpoint`. strict_cameras:
@@ -542,8 +547,20 @@ class VAMPolicy:
         record: dict[str, Any] = {}
         if self.critic is not None:
             assert self.instruction is not None  # reset() came first (_inputs checks it)
+            futures = None
+            if self.critic.needs_rollouts:
+                assert isinstance(self.backend, JaxBackend)
+                futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)
+                record.update(J=values, rewards=rewards)
             ranked = _timed(
-                timings, "critic", self.critic.scores, self.instruction, inp.state, inp.context_latents, candidates
+                timings,
+                "critic",
+                self.critic.scores,
+                self.instruction,
+                inp.state,
+                inp.context_latents,
+                candidates,
+                futures,
             )
             pick = int(np.argmax(ranked))
             chosen, branch = candidates[pick], "critic"

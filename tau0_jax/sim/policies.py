@@ -10,7 +10,7 @@ the one factory `tau0 eval` builds its variants with.
 | `vam-rcs` | best of N by RCS | yes | `ttc.num_candidates` |
 | `vam-rcs-acvs-lar` | RCS; below γ ACVS + LAR | yes | `acvs_checkpoint`, `heldout_shards`, `gamma_quantile` |
 | `vam-oracle` | `OracleChoice`: the best of N proposals by true outcome | yes | `oracle` (sim.oracle); privileged |
-| `vam-critic-select` | the ranking critic's pick of N (tau0_jax.inference.critic) | yes | `critic_checkpoint` |
+| `vam-critic-select` | a ranking critic's pick of N | yes | `critic_checkpoint` (+ `acvs_checkpoint`: imagined) |
 
 The names in the last column are fields of `EvalConfig` (tau0_jax.configs), which
 `make_policy` builds a variant from.
@@ -57,6 +57,7 @@ import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 
 from tau0_jax.configs import EvalConfig, GuidanceConfig, TTCConfig, apply_overrides
+from tau0_jax.inference.critic import Critic
 from tau0_jax.policy.api import ActionChunk, Observation
 from tau0_jax.sim import HORIZON
 from tau0_jax.sim.metaworld_env import ACTION_SCALE, MetaWorldSim, env_to_robot_action
@@ -257,8 +258,11 @@ VAM_VARIANTS: dict[str, tuple[int | None, bool]] = {
 }
 # the TTC settings a variant implies on the fields the eval's ttc leaves at their defaults:
 # vam-acvs-select invokes ACVS at every decision (γ = +∞) and executes the proposal of
-# highest J, no LAR re-query
-VARIANT_TTC: dict[str, tuple[str, ...]] = {"vam-acvs-select": ("rectify=select", "gamma=inf")}
+# highest J, no LAR re-query; vam-rcs-acvs-lar is the paper's Alg. 1 and 2, LAR re-query included
+VARIANT_TTC: dict[str, tuple[str, ...]] = {
+    "vam-acvs-select": ("rectify=select", "gamma=inf"),
+    "vam-rcs-acvs-lar": ("rectify=lar",),
+}
 DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # the scale of vam-cfg / vam-acg when ttc.guidance is of another kind
 
 
@@ -332,6 +336,8 @@ def _vam_policy(name: str, cfg: EvalConfig):
 
     acvs = need("acvs_checkpoint") if lar else None
     critic = need("critic_checkpoint") if name == "vam-critic-select" else None
+    if critic is not None and Critic.load(critic).needs_rollouts:
+        acvs = need("acvs_checkpoint")  # the critic ranks ACVS's imagined futures of the proposals
     ttc = variant_ttc(name, cfg)
     pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=cfg.seed, critic=critic)
     if calibrates_gamma(name, ttc):

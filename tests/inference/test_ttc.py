@@ -24,7 +24,7 @@ def models(tiny_vam, tiny_acvs):
     return VAM(vam_cfg, vam_params), ACVS(acvs_cfg, acvs_params), context
 
 
-TTC = ttc.TTCConfig(num_candidates=3, rcs_times=2, num_steps=2, acvs_num_steps=2)
+TTC = ttc.TTCConfig.paper(num_candidates=3, rcs_times=2, num_steps=2, acvs_num_steps=2)
 
 
 def test_rcs_branch_returns_the_best_candidate(models):

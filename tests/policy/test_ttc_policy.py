@@ -12,7 +12,7 @@ from policy_helpers import observations
 
 from tau0_jax.configs import CriticConfig, TTCConfig
 from tau0_jax.inference import ttc as ttc_lib
-from tau0_jax.inference.critic import fit_critic
+from tau0_jax.inference.critic import CriticError, fit_critic
 from tau0_jax.policy import RobotInterface, VAMPolicy, observe
 from tau0_jax.policy.vam_policy import PolicyError
 
@@ -22,7 +22,7 @@ TTC_CRITIC = TTCConfig(num_candidates=2, rcs_times=2, num_steps=2)
 
 @pytest.mark.slow
 def test_ttc_policy_calibrates_gamma_and_takes_the_lar_branch(vam_run, acvs_run, shard_dir, episode):
-    ttc = TTCConfig(num_candidates=2, rcs_times=2, num_steps=2, acvs_num_steps=2)
+    ttc = TTCConfig.paper(num_candidates=2, rcs_times=2, num_steps=2, acvs_num_steps=2)
     policy = VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=ttc, seed=0)
     assert policy.n_keep == 3 and policy.vam_n_context == 2  # ACVS memory 2 + current
     gamma, best = policy.calibrate_gamma([shard_dir], quantile=0.5, num_windows=6, seed=0)
@@ -123,3 +123,48 @@ def test_a_ranking_critic_picks_among_the_proposals(vam_run, acvs_run, episode, 
         VAMPolicy.from_checkpoint(vam_run, ttc=TTCConfig(num_candidates=1), critic=tmp_path / "critic")
     with pytest.raises(PolicyError, match="and no ACVS run"):
         VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=TTC_CRITIC, critic=tmp_path / "critic")
+
+
+def test_a_critic_of_acvs_rollouts_ranks_what_acvs_imagines(vam_run, acvs_run, episode, tmp_path):
+    """`CriticConfig(inputs="imagined")`: ACVS rolls out every proposal and the critic ranks the
+    imagined futures; it needs the ACVS run, and refuses a γ (it is not the gated branch)."""
+    plain = VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=TTC_CRITIC, seed=0)
+    h, w, z = plain.spec.latent_shape
+    future = (plain.spec.geometry.future_frames, h, len(plain.spec.views) * w, z)
+    dims = np.nonzero(ROBOT.mask > 0)[0]
+    rng = np.random.default_rng(1)
+    d = 24
+    rollouts = rng.normal(size=(d, 2, *future)).astype(np.float32)
+    mask = np.zeros((d, 37), np.float32)
+    mask[:, dims] = 1
+    critic = fit_critic(
+        CriticConfig(inputs="imagined", steps=20, eval_every=10, seeds=1),
+        state=np.zeros((d, 37), np.float32),
+        task=np.zeros(d, np.int64),
+        candidates=np.zeros((d, 2, 12, 37), np.float32),
+        context_latents=np.zeros((d, 1)),
+        state_mask=mask,
+        action_mask=np.broadcast_to(mask[:, None], (d, 12, 37)),
+        value=rollouts.reshape(d, 2, -1).mean(-1),
+        instructions=(episode.instruction,),
+        train=np.arange(16),
+        val=np.arange(16, d),
+        rollouts=rollouts,
+    )
+    assert critic.needs_rollouts
+    critic.save(tmp_path / "imagined")
+    policy = VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=TTC_CRITIC, seed=0, critic=tmp_path / "imagined")
+    policy.reset(episode.instruction)
+    c = policy.infer(next(observations(episode, range(1), ROBOT)))
+    r = c.record
+    assert r["branch"] == "critic" and r["J"].shape == (2,) and r["timings"]["acvs"] > 0
+    assert r["critic_best"] == int(np.argmax(r["critic_scores"]))
+    np.testing.assert_array_equal(c.actions, r["candidate_actions"][r["critic_best"]])
+    with pytest.raises(PolicyError, match=r"an ACVS run \(it ranks ACVS's rollouts\)"):
+        VAMPolicy.from_checkpoint(vam_run, ttc=TTC_CRITIC, critic=tmp_path / "imagined")
+    with pytest.raises(PolicyError, match="no γ"):
+        VAMPolicy.from_checkpoint(
+            vam_run, acvs=acvs_run, ttc=dataclasses.replace(TTC_CRITIC, gamma=0.0), critic=tmp_path / "imagined"
+        )
+    with pytest.raises(CriticError, match="pass the candidates' rollouts"):
+        critic.scores(episode.instruction, np.zeros(37), np.zeros(1), np.zeros((2, 12, 37)))
