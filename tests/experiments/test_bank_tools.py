@@ -1,0 +1,122 @@
+"""The decision-bank tools on small hand-built banks: merging keeps each bank's held-out
+episodes held out, the gate report finds a gate that predicts large regrets, the LAR report's
+differences are the hand-computed ones, and faults name the file."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import bank_gate, bank_lar, critic_curve, rcs_typicality
+from experiments.decision_bank import FIELDS, _save
+
+TASKS = ["push-v3", "reach-v3"]
+
+
+def write_bank(path, *, episodes=6, per_episode=5, n=4, seed=0, tasks=TASKS, lar=False):
+    """A bank in collect's layout: FIELDS (and the LAR fields) for episodes x tasks decisions."""
+    rng = np.random.default_rng(seed)
+    d = episodes * per_episode * len(tasks)
+    z = {
+        "context_latents": rng.normal(size=(d, 2, 2, 4, 3)).astype(np.float32),
+        "text": rng.normal(size=(d, 3, 4)).astype(np.float32),
+        "state": rng.normal(size=(d, 37)).astype(np.float32),
+        "state_mask": np.ones((d, 37), np.float32),
+        "view_mask": np.ones((d, 2), np.float32),
+        "action_mask": np.ones((d, 6, 37), np.float32),
+        "action_noise": rng.normal(size=(d, n, 6, 37)).astype(np.float32),
+        "future_noise": rng.normal(size=(d, 1, 2, 4, 3)).astype(np.float32),
+        "rollout_seed": rng.integers(0, 1000, d),
+        "candidates": rng.normal(size=(d, n, 6, 37)).astype(np.float32),
+        "value": rng.uniform(size=(d, n)),
+        "success": np.zeros((d, n), bool),
+        "long_run": np.zeros((d, n), bool),
+        "policy_scores": rng.normal(size=(d, n)),
+        "task": np.repeat(np.arange(len(tasks)), episodes * per_episode),
+        "episode": np.tile(np.repeat(np.arange(episodes), per_episode), len(tasks)),
+        "t": np.tile(np.arange(per_episode) * 8, episodes * len(tasks)),
+    }
+    info = {"tasks": tasks, "layouts": [0, episodes - 1], "decisions": d, "run": "r", "successes": 0}
+    if lar:
+        z["lar_value"] = rng.uniform(size=(d, 2))
+        z["lar_J"] = rng.normal(size=(d, 1, n))
+        info |= {"lar_variants": ["lar steps=10 u_z=0", "lar steps=10 u_z=0.5"]}
+        info["config"] = {"lar_rollout_steps": [10], "acvs": "a"}
+    path.mkdir(parents=True, exist_ok=True)
+    _save(path / "bank.npz", z)
+    (path / "collect.json").write_text(json.dumps(info))
+    return z
+
+
+def test_merged_banks_keep_every_bank_s_held_out_episodes_held_out(tmp_path):
+    a = write_bank(tmp_path / "a", episodes=5)  # episodes 0..4: the next bank starts at an even number
+    b = write_bank(tmp_path / "b", episodes=4, seed=1)
+    critic_curve.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m")
+    m = dict(np.load(tmp_path / "m" / "bank.npz"))
+    assert len(m["t"]) == len(a["t"]) + len(b["t"]) and set(m) == {*FIELDS, "bank"}
+    np.testing.assert_array_equal(m["episode"] % 2, np.concatenate([a["episode"], b["episode"]]) % 2)
+    first, second = m["bank"] == 0, m["bank"] == 1
+    assert m["episode"][second].min() > m["episode"][first].max()  # no episode number is shared
+    np.testing.assert_array_equal(m["value"][second], b["value"])
+    info = json.loads((tmp_path / "m" / "collect.json").read_text())
+    assert info["decisions"] == [len(a["t"]), len(b["t"])] and info["tasks"] == TASKS
+
+    write_bank(tmp_path / "c", tasks=["push-v3", "drawer-open-v3"])
+    with pytest.raises(SystemExit, match=r"c/collect.json has tasks"):
+        critic_curve.merge([tmp_path / "a", tmp_path / "c"], tmp_path / "m2")
+    z = dict(np.load(tmp_path / "b" / "bank.npz"))
+    del z["policy_scores"]
+    _save(tmp_path / "b" / "bank.npz", z)
+    with pytest.raises(SystemExit, match=r"b/bank.npz lacks \['policy_scores'\]"):
+        critic_curve.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m3")
+
+
+def test_the_gate_report_finds_the_gate_that_flags_large_regrets(tmp_path):
+    z = write_bank(tmp_path / "g", episodes=20)
+    rng = np.random.default_rng(3)
+    d = len(z["t"])
+    spread = rng.uniform(0.01, 1.0, d)  # how far apart the decision's proposals are
+    z["candidates"] = (z["candidates"] * spread[:, None, None, None]).astype(np.float32)
+    # a large regret of the RCS pick happens only where the proposals disagree
+    z["value"] = np.zeros((d, 4))
+    pick = np.argmax(z["policy_scores"], 1)
+    large = spread > 0.8
+    z["value"][large, (pick[large] + 1) % 4] = 1.0
+    _save(tmp_path / "g" / "bank.npz", z)
+    rep = bank_gate.report(tmp_path / "g", None)
+    gates = rep["gates"]
+    assert rep["chosen_by_calibration"] == "proposal agreement"
+    assert gates["proposal agreement"]["auroc"] > 0.95 and gates["proposal agreement, reversed"]["auroc"] < 0.05
+    lo, hi = gates["proposal agreement"]["auroc_ci95"]
+    assert lo <= gates["proposal agreement"]["auroc"] <= hi
+    assert rep["large_regrets_held_out"] == int(large[z["episode"] % 2 == 1].sum())
+    q = gates["proposal agreement"]["q=0.25"]  # γ at the calibration quarter sends ~25 % to ACVS
+    assert 0.1 < q["lar_rate"] < 0.4 and q["caught"] == 1.0
+
+
+def test_the_lar_report_pairs_every_chunk_with_the_rcs_pick(tmp_path):
+    z = write_bank(tmp_path / "l", lar=True)
+    rep = bank_lar.report(tmp_path / "l", None)
+    d = np.arange(len(z["t"]))
+    rcs = z["value"][d, np.argmax(z["policy_scores"], 1)]
+    lar = rep["rows"]["lar steps=10 u_z=0.5"]
+    assert lar["minus_rcs"] == pytest.approx(np.mean(z["lar_value"][:, 1] - rcs))
+    assert lar["minus_best"] == pytest.approx(np.mean(z["lar_value"][:, 1] - z["value"].max(1)))
+    lo, hi = lar["minus_rcs_ci95"]
+    assert lo < lar["minus_rcs"] < hi
+    select = rep["rows"]["ACVS select, 10 rollout steps"]
+    assert select["minus_plain"] == pytest.approx(
+        np.mean(z["value"][d, np.argmax(z["lar_J"][:, 0], 1)] - z["value"][:, 0])
+    )
+    assert rep["rows"]["oracle (best proposal)"]["at_least_best"] == 1.0
+    write_bank(tmp_path / "plain")
+    with pytest.raises(SystemExit, match=r"plain/bank.npz has no lar_value"):
+        bank_lar.report(tmp_path / "plain", None)
+
+
+def test_rcs_typicality_ranks_within_decisions():
+    a = np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0], [1.0, 1.0, 1.0]])
+    b = np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
+    # the constant third row is left out; the others rank +1 and -1
+    assert rcs_typicality.within(a, b) == {"spearman": 0.0, "decisions": 2}
+    assert rcs_typicality.within(a[:1], b[:1])["spearman"] == pytest.approx(1.0)
