@@ -32,6 +32,7 @@ NAMES = sorted(
             "bank_gate",
             "imagined_probe",
             "rcs_typicality",
+            "ttc_summary",
         )
     ],
 )

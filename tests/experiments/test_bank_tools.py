@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import bank_gate, bank_lar, critic_curve, rcs_typicality
+from experiments import bank_gate, bank_lar, critic_curve, rcs_typicality, ttc_summary
 from experiments.decision_bank import FIELDS, _save
 
 TASKS = ["push-v3", "reach-v3"]
@@ -120,3 +120,14 @@ def test_rcs_typicality_ranks_within_decisions():
     # the constant third row is left out; the others rank +1 and -1
     assert rcs_typicality.within(a, b) == {"spearman": 0.0, "decisions": 2}
     assert rcs_typicality.within(a[:1], b[:1])["spearman"] == pytest.approx(1.0)
+
+
+def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
+    s = ttc_summary.summary()
+    ps = [r["p_value"] for r in s["rows"]]
+    assert len(s["rows"]) >= 4 and s["plain"]["episodes"] == 300
+    for r in s["rows"]:
+        assert r["episodes"] == 300 and r["p_value"] <= r["p_holm"] <= min(1.0, len(ps) * r["p_value"]) + 1e-12
+    smallest = min(ps)
+    assert min(r["p_holm"] for r in s["rows"]) == pytest.approx(len(ps) * smallest)
+    assert s["goals"]["RCS alone at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])

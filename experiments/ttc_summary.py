@@ -1,0 +1,172 @@
+"""The test-time computation table on the frozen layouts, gathered from the committed results.
+
+Every closed-loop row below ran once on the headroom benchmark's table layouts (10000–10099
+of push-v3, drawer-open-v3 and reach-v3: 300 episodes, paired by layout with plain VAM). This
+reads their committed JSON under experiments/results/, adjusts the rows' exact McNemar
+p-values against plain VAM by Holm over every test-time row compared, states the paper's
+ordering (plain < RCS < RCS + rectification) as it falls, and gathers the per-decision
+diagnostics of each step, offline (held-out bank decisions) and closed loop. It computes
+nothing new from the simulator.
+
+    python -m experiments.ttc_summary --json experiments/results/ttc_summary.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from tau0_jax.base.stats import holm
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _load(name: str) -> dict[str, Any] | None:
+    path = RESULTS / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _critic_row(report: dict[str, Any], label: str) -> dict[str, Any]:
+    r = report["rows"]["vam-critic-select"]
+    return {
+        "row": label,
+        "successes": r["successes"],
+        "episodes": r["episodes"],
+        "per_task": r["per_task"],
+        "difference": r["difference_vs_vam"]["difference"],
+        "difference_ci95": r["difference_vs_vam"]["ci95"],
+        "b10": r["mcnemar_vs_vam"]["b10"],
+        "b01": r["mcnemar_vs_vam"]["b01"],
+        "p_value": r["mcnemar_vs_vam"]["p_value"],
+        "closed_loop": report["closed_loop_diagnostics"]["critic"],
+        "bank_held_out": report["fit"]["held_out"],
+    }
+
+
+def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(plain VAM's row, the test-time rows) from the committed reports."""
+    small = _load("metaworld_critic_select.json")
+    assert small is not None, "experiments/results/metaworld_critic_select.json is committed"
+    plain = small["rows"]["vam"]
+    acvs = small["rows"]["vam-acvs-select"]
+    rcs = _load("metaworld_rcs_300.json")
+    assert rcs is not None, "experiments/results/metaworld_rcs_300.json is committed"
+    r = rcs["rows"]["vam-rcs"]["overall"]
+    out = [
+        {
+            "row": "VAM + RCS (the paper's; N = 4, K = 4)",
+            "successes": r["successes"],
+            "episodes": r["episodes"],
+            "per_task": {t: v["successes"] for t, v in rcs["rows"]["vam-rcs"]["tasks"].items()},
+            "difference": r["difference"],
+            "difference_ci95": r["difference_ci95"],
+            "b10": r["b10"],
+            "b01": r["b01"],
+            "p_value": r["p_value"],
+        },
+        {
+            "row": "VAM + ACVS select (counterfactual ACVS, argmax J)",
+            "successes": acvs["successes"],
+            "episodes": acvs["episodes"],
+            "per_task": acvs["per_task"],
+            "difference": acvs["difference_vs_vam"]["difference"],
+            "difference_ci95": acvs["difference_vs_vam"]["ci95"],
+            "b10": acvs["mcnemar_vs_vam"]["b10"],
+            "b01": acvs["mcnemar_vs_vam"]["b01"],
+            "p_value": acvs["mcnemar_vs_vam"]["p_value"],
+        },
+        _critic_row(small, "VAM + critic select (363 bank decisions)"),
+    ]
+    for name, label in (
+        ("metaworld_critic_select_big.json", "VAM + critic select (1,053 bank decisions)"),
+        ("metaworld_critic_select_imagined.json", "VAM + ACVS rollouts ranked by the imagined-future critic"),
+    ):
+        report = _load(name)
+        if report is not None:
+            out.append(_critic_row(report, label))
+    for row, p in zip(out, holm([x["p_value"] for x in out]), strict=True):
+        row["p_holm"] = float(p)
+    return {"successes": plain["successes"], "episodes": plain["episodes"], "per_task": plain["per_task"]}, out
+
+
+def summary() -> dict[str, Any]:
+    plain, test_time = rows()
+    rcs, best = test_time[0], max(test_time[1:], key=lambda x: x["successes"])
+    ordering = [("plain VAM", plain["successes"]), ("RCS", rcs["successes"]), (best["row"], best["successes"])]
+    goals = {
+        "final row >= plain + 10 points, Holm p < 0.05": best["difference"] >= 0.10 and best["p_holm"] < 0.05,
+        "RCS alone at or above plain": rcs["successes"] >= plain["successes"],
+        "paper's ordering plain < RCS < RCS + rectification": plain["successes"] < rcs["successes"] < best["successes"],
+    }
+    return {
+        "layouts": "headroom benchmark table, 10000-10099 per task",
+        "tasks": ["push-v3", "drawer-open-v3", "reach-v3"],
+        "plain": plain,
+        "rows": test_time,
+        "final_row": best["row"],
+        "ordering": ordering,
+        "goals": goals,
+        "bank_diagnostics": bank_diagnostics(),
+    }
+
+
+def bank_diagnostics() -> dict[str, Any]:
+    """Per-decision rank statistics on held-out bank decisions, per step."""
+    out: dict[str, Any] = {}
+    bank = _load("decision_bank_counterfactual.json")
+    if bank is not None:
+        base = bank["baselines"]
+        out["S_RCS (policy's, K = 4)"] = base["policy's RCS (K=4, velocity, its own draw)"]
+        out["ACVS J (counterfactual ACVS)"] = base["acvs J (acvs_counterfactual: counterfactual branches)"]
+    curve = _load("critic_curve.json")
+    if curve is not None:
+        full = [r for r in curve["rows"] if r["inputs"] == "+context" and r["fraction"] == 1.0]
+        out["critic (+context, 1,053 decisions)"] = full[0]["held_out"] if full else None
+    probe = _load("imagined_probe.json")
+    if probe is not None:
+        out["imagined-future critic (ACVS rollouts)"] = probe["rows"]["imagined"]
+    gate = _load("bank_gate.json")
+    if gate is not None:
+        out["gate AUROC (held out)"] = {k: v["auroc"] for k, v in gate["gates"].items()}
+    return out
+
+
+def markdown(s: dict[str, Any]) -> str:
+    p = s["plain"]
+    lines = [
+        "| row | push | drawer-open | reach | all | Δ vs plain [95 %] | McNemar p (b10:b01) | Holm p |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    t = p["per_task"]
+    lines.append(
+        f"| plain VAM | {t['push-v3']} | {t['drawer-open-v3']} | {t['reach-v3']} | {p['successes']}/{p['episodes']} "
+        "| – | – | – |"
+    )
+    for r in s["rows"]:
+        lo, hi = r["difference_ci95"]
+        t = r["per_task"]
+        lines.append(
+            f"| {r['row']} | {t['push-v3']} | {t['drawer-open-v3']} | {t['reach-v3']} | "
+            f"{r['successes']}/{r['episodes']} | {100 * r['difference']:+.1f} pt [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
+            f"{r['p_value']:.2g} ({r['b10']}:{r['b01']}) | {r['p_holm']:.2g} |"
+        )
+    lines.append("")
+    lines += [f"- {k}: {'met' if v else 'not met'}" for k, v in s["goals"].items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", default=None, help="write the summary here")
+    args = p.parse_args(argv)
+    s = summary()
+    if args.json:
+        Path(args.json).write_text(json.dumps(s, indent=1))
+    print(markdown(s))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
