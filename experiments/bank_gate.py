@@ -24,13 +24,12 @@ AUROC (with a 95 % bootstrap interval over episodes) is the measurement.
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from experiments import bank_cli
 
 QUANTILES = (0.1, 0.25, 0.5)
 
@@ -114,6 +113,7 @@ def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
 
 
 def markdown(rep: dict[str, Any]) -> str:
+    count = f"{rep['large_regrets_held_out']} large regrets among {rep['held_out_decisions']} held-out decisions"
     head = " | ".join(f"LAR rate / caught at q={q}" for q in QUANTILES)
     lines = [
         f"| gate value | AUROC calibration | AUROC held out [95 %] | {head} |",
@@ -132,22 +132,18 @@ def markdown(rep: dict[str, Any]) -> str:
             + " | ".join(cells)
             + " |"
         )
-    return "\n".join(lines)
+    return count + "\n\n" + "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bank", required=True, help="a decision bank (bank.npz)")
-    p.add_argument("--critic", default=None, help="a critic directory for the critic-margin gate")
-    p.add_argument("--json", default=None, help="write the report here")
-    args = p.parse_args(argv)
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    rep = report(Path(args.bank), Path(args.critic) if args.critic else None)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=1))
-    print(f"{rep['large_regrets_held_out']} large regrets among {rep['held_out_decisions']} held-out decisions")
-    print(markdown(rep))
-    return 0
+    return bank_cli.report_main(
+        argv,
+        __doc__,
+        report,
+        markdown,
+        bank_help="a decision bank (bank.npz)",
+        critic_help="a critic directory for the critic-margin gate",
+    )
 
 
 if __name__ == "__main__":

@@ -25,13 +25,13 @@ that does not beat the RCS pick here is not worth a closed-loop row.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from experiments import bank_cli
 
 BOOTSTRAP = 2000
 
@@ -127,17 +127,14 @@ def markdown(rep: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bank", required=True, help="a decision bank collected with lar_future_times")
-    p.add_argument("--critic", default=None, help="a critic directory (tau0_jax.inference.critic) to compare")
-    p.add_argument("--json", default=None, help="write the report here")
-    args = p.parse_args(argv)
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    rep = report(Path(args.bank), Path(args.critic) if args.critic else None)
-    if args.json:
-        Path(args.json).write_text(json.dumps(rep, indent=1))
-    print(markdown(rep))
-    return 0
+    return bank_cli.report_main(
+        argv,
+        __doc__,
+        report,
+        markdown,
+        bank_help="a decision bank collected with lar_future_times",
+        critic_help="a critic directory (tau0_jax.inference.critic) to compare",
+    )
 
 
 if __name__ == "__main__":

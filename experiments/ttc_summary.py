@@ -28,66 +28,59 @@ def _load(name: str) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _critic_row(report: dict[str, Any], label: str) -> dict[str, Any]:
-    r = report["rows"]["vam-critic-select"]
+def _row(label: str, successes: int, episodes: int, per_task: dict, difference: dict, mcnemar: dict) -> dict[str, Any]:
+    """One test-time row: `difference` {difference, ci95}, `mcnemar` {b10, b01, p_value}."""
     return {
         "row": label,
-        "successes": r["successes"],
-        "episodes": r["episodes"],
-        "per_task": r["per_task"],
-        "difference": r["difference_vs_vam"]["difference"],
-        "difference_ci95": r["difference_vs_vam"]["ci95"],
-        "b10": r["mcnemar_vs_vam"]["b10"],
-        "b01": r["mcnemar_vs_vam"]["b01"],
-        "p_value": r["mcnemar_vs_vam"]["p_value"],
-        "closed_loop": report["closed_loop_diagnostics"]["critic"],
-        "bank_held_out": report["fit"]["held_out"],
+        "successes": successes,
+        "episodes": episodes,
+        "per_task": per_task,
+        "difference": difference["difference"],
+        "difference_ci95": difference["ci95"],
+        **{k: mcnemar[k] for k in ("b10", "b01", "p_value")},
     }
+
+
+def _report_row(report: dict[str, Any], name: str, label: str) -> dict[str, Any]:
+    """Row `name` of a critic_select report (its per-task successes and paired statistics)."""
+    r = report["rows"][name]
+    return _row(label, r["successes"], r["episodes"], r["per_task"], r["difference_vs_vam"], r["mcnemar_vs_vam"])
 
 
 def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """(plain VAM's row, the test-time rows) from the committed reports."""
     small = _load("metaworld_critic_select.json")
     assert small is not None, "experiments/results/metaworld_critic_select.json is committed"
-    plain = small["rows"]["vam"]
-    acvs = small["rows"]["vam-acvs-select"]
     rcs = _load("metaworld_rcs_300.json")
     assert rcs is not None, "experiments/results/metaworld_rcs_300.json is committed"
-    r = rcs["rows"]["vam-rcs"]["overall"]
+    r = rcs["rows"]["vam-rcs"]
+    o = r["overall"]
     out = [
-        {
-            "row": "VAM + RCS (the paper's; N = 4, K = 4)",
-            "successes": r["successes"],
-            "episodes": r["episodes"],
-            "per_task": {t: v["successes"] for t, v in rcs["rows"]["vam-rcs"]["tasks"].items()},
-            "difference": r["difference"],
-            "difference_ci95": r["difference_ci95"],
-            "b10": r["b10"],
-            "b01": r["b01"],
-            "p_value": r["p_value"],
-        },
-        {
-            "row": "VAM + ACVS select (counterfactual ACVS, argmax J)",
-            "successes": acvs["successes"],
-            "episodes": acvs["episodes"],
-            "per_task": acvs["per_task"],
-            "difference": acvs["difference_vs_vam"]["difference"],
-            "difference_ci95": acvs["difference_vs_vam"]["ci95"],
-            "b10": acvs["mcnemar_vs_vam"]["b10"],
-            "b01": acvs["mcnemar_vs_vam"]["b01"],
-            "p_value": acvs["mcnemar_vs_vam"]["p_value"],
-        },
-        _critic_row(small, "VAM + critic select (363 bank decisions)"),
+        _row(
+            "VAM + RCS (the paper's; N = 4, K = 4)",
+            o["successes"],
+            o["episodes"],
+            {t: v["successes"] for t, v in r["tasks"].items()},
+            {"difference": o["difference"], "ci95": o["difference_ci95"]},
+            o,
+        ),
+        _report_row(small, "vam-acvs-select", "VAM + ACVS select (counterfactual ACVS, argmax J)"),
     ]
+    critics = [(small, "VAM + critic select (363 bank decisions)")]
     for name, label in (
         ("metaworld_critic_select_big.json", "VAM + critic select (1,053 bank decisions)"),
         ("metaworld_critic_select_imagined.json", "VAM + ACVS rollouts ranked by the imagined-future critic"),
     ):
         report = _load(name)
         if report is not None:
-            out.append(_critic_row(report, label))
+            critics.append((report, label))
+    for report, label in critics:
+        row = _report_row(report, "vam-critic-select", label)
+        row |= {"closed_loop": report["closed_loop_diagnostics"]["critic"], "bank_held_out": report["fit"]["held_out"]}
+        out.append(row)
     for row, p in zip(out, holm([x["p_value"] for x in out]), strict=True):
         row["p_holm"] = float(p)
+    plain = small["rows"]["vam"]
     return {"successes": plain["successes"], "episodes": plain["episodes"], "per_task": plain["per_task"]}, out
 
 
