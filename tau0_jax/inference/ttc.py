@@ -11,10 +11,10 @@ User documentation: docs/inference.md ("Test-time computation: Alg. 1 and 2 (pap
     else:
       ACVS   roll out every candidate: (ẑ⁽ⁱ⁾, r̂⁽ⁱ⁾) = G_φ(o_{t−M:t}, p, ā⁽ⁱ⁾),
              J⁽ⁱ⁾ = max_{0≤q<H_a} r̂⁽ⁱ⁾_{t+q}, j* = argmax J
-      LAR    re-query VAM with ẑ^{(j*)} as a clean future condition (u_z = 0, the regime
-             VAM trains on, tau0_jax.inference.vam.sample_actions_future_conditioned) and
+      select return candidate j* (TTCConfig.rectify = "select", the default)  (branch "acvs-select")
+      LAR    or (rectify = "lar", the paper's Alg. 2) re-query VAM with ẑ^{(j*)} as its future
+             condition (clean, u_z = 0, or re-noised to TTCConfig.lar_future_time) and
              return the refined chunk                                     (branch "lar")
-             or, with TTCConfig.rectify = "select", return candidate j*  (branch "acvs-select")
 
 One decision is one context (batch 1), as on the robot. Each stage is its own jit-compiled
 call, so the record can time them and the ACVS branch costs nothing when it is not taken.
