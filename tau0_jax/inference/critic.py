@@ -128,8 +128,8 @@ def pairwise_fit(
     def score(p, xb):
         return jnp.tanh(xb @ p["w1"] + p["b1"]) @ p["w2"]
 
-    def objective(p):
-        s, v = score(p, xs[idx]), vt[idx]
+    def objective(p, x_train, v):  # the data are arguments, not constants XLA would fold
+        s = score(p, x_train)
         if cfg.loss == "pairwise":
             ds = s[:, :, None] - s[:, None, :]
             dv = v[:, :, None] - v[:, None, :]
@@ -142,14 +142,15 @@ def pairwise_fit(
     opt = optax.adam(cfg.lr)
 
     @jax.jit
-    def step(p, state):
-        updates, state = opt.update(jax.grad(objective)(p), state)
+    def step(p, state, x_train, v):
+        updates, state = opt.update(jax.grad(objective)(p, x_train, v), state)
         return optax.apply_updates(p, updates), state
 
     state = opt.init(params)
     best, best_rho, best_step = params, -np.inf, 0
+    x_train, v_t = xs[idx], vt[idx]
     for t in range(1, cfg.steps + 1):
-        params, state = step(params, state)
+        params, state = step(params, state, x_train, v_t)
         if t % cfg.eval_every == 0 or t == cfg.steps:
             rho = mean_spearman(np.asarray(score(params, xs[val])), value[val])
             if rho > best_rho:
