@@ -39,7 +39,7 @@ INPUTS = ("state+action", "+context")
 
 def merge(banks: list[Path], out: Path) -> dict[str, Any]:
     """Stage 1 (module docstring): `<out>/bank.npz` and `<out>/collect.json`."""
-    from experiments.decision_bank import FIELDS, _save  # loaded after main() set the CPU environment
+    from experiments.decision_bank import FIELDS, save_arrays  # loaded after main() set the CPU environment
 
     parts, infos, offset = [], [], 0
     for b in banks:
@@ -59,7 +59,7 @@ def merge(banks: list[Path], out: Path) -> dict[str, Any]:
         infos.append(info)
     merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out.mkdir(parents=True, exist_ok=True)
-    _save(out / "bank.npz", merged)
+    save_arrays(out / "bank.npz", merged)
     info = {
         "tasks": infos[0]["tasks"],
         "banks": [str(b) for b in banks],

@@ -118,7 +118,7 @@ def lar_labels(bank: BankConfig) -> list[str]:
 # ----------------------------------------------------------------------------------------
 
 
-def _bench_settings(run: Path) -> tuple[dict, list[str]]:
+def bench_settings(run: Path) -> tuple[dict, list[str]]:
     """The benchmark run's config (its sizes.json) and the tasks its pilot chose."""
     sizes = run / ".bench" / "sizes.json"
     choice = run / "pilot" / "choice.json"
@@ -129,7 +129,7 @@ def _bench_settings(run: Path) -> tuple[dict, list[str]]:
     return cfg, list(json.loads(choice.read_text())["chosen"])
 
 
-def _policy(run: Path, bench: dict, bank: BankConfig, acvs: Path | None = None):
+def banking_policy(run: Path, bench: dict, bank: BankConfig, acvs: Path | None = None):
     """The RCS policy with ACVS attached (for J; `acvs`, else `bank.acvs` under `run`),
     stashing each decision's inputs and noises."""
     from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
@@ -179,8 +179,8 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     from tau0_jax.sim.policies import ScriptedExpert  # loaded after main() set the CPU environment
     from tau0_jax.sim.rollout import run_episode  # loaded after main() set the CPU environment
 
-    bench, tasks = _bench_settings(run)
-    policy = _policy(run, bench, bank)
+    bench, tasks = bench_settings(run)
+    policy = banking_policy(run, bench, bank)
     first = int(bench["dev_seed"]) + bank.layout_offset
     rows: dict[str, list] = {k: [] for k in FIELDS + (LAR_FIELDS if bank.lar_future_times else ())}
     episodes, branch_rows = [], []
@@ -241,7 +241,7 @@ def collect(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
                     flush=True,
                 )
     arrays = {k: np.asarray(v) for k, v in rows.items()}
-    _save(out / "bank.npz", arrays)
+    save_arrays(out / "bank.npz", arrays)
     info = {
         "run": str(run),
         "tasks": tasks,
@@ -297,7 +297,7 @@ FIELDS = (
 LAR_FIELDS = ("lar_value", "lar_J")  # with BankConfig.lar_future_times: [D, E] and [D, S, N]
 
 
-def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     with open(tmp, "wb") as f:
         np.savez(f, allow_pickle=False, **arrays)
@@ -422,8 +422,8 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     from tau0_jax.models import sharding  # loaded after main() set the CPU environment
     from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
-    bench, _ = _bench_settings(run)
-    policy = _policy(run, bench, bank)
+    bench, _ = bench_settings(run)
+    policy = banking_policy(run, bench, bank)
     backend = policy.backend
     z = dict(np.load(out / "bank.npz"))
     d_count = len(z["t"])
@@ -471,7 +471,7 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
         result[f"errors_K{k}"] = errs[k]
         result[f"times_K{k}"] = times[k]
     result["J"] = J
-    _save(out / "bank_scores.npz", result)
+    save_arrays(out / "bank_scores.npz", result)
     cost = {key: round(1000 * s / max(d_count - 1, 1), 2) for key, s in seconds.items()}  # ms per warm decision
     (out / "score.json").write_text(json.dumps({"ms_per_decision": cost, "decisions": d_count}, indent=1))
     return {"ms_per_decision": cost}
@@ -485,8 +485,8 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
 
     from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
-    bench, _ = _bench_settings(run)
-    backend = _policy(run, bench, bank, acvs=out / CF_RUN).backend
+    bench, _ = bench_settings(run)
+    backend = banking_policy(run, bench, bank, acvs=out / CF_RUN).backend
     z = dict(np.load(out / "bank.npz"))
     d_count, n = z["value"].shape
     J = np.zeros((d_count, bank.cf_draws, n))
@@ -499,7 +499,7 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
             _, _, J[i, r] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]) + r)
         if i % 100 == 0:
             print(f"score-cf: decision {i + 1}/{d_count} ({time.perf_counter() - t_start:.0f} s)", flush=True)
-    _save(out / "bank_cf.npz", {"J": J[:, 0], "J_draws": J})
+    save_arrays(out / "bank_cf.npz", {"J": J[:, 0], "J_draws": J})
     return {"seconds": round(time.perf_counter() - t_start, 1)}
 
 
@@ -683,7 +683,7 @@ def counterfactual_diagnostics(
         if all(f.exists() for f in files):
             labels.append([[seg["progress"] for seg in json.loads(f.read_text())["segments"]] for f in files])
             idx.append(i)
-    execute = int(_bench_settings(Path(collected["run"]))[0]["execute"])  # the steps the oracle's value covers
+    execute = int(bench_settings(Path(collected["run"]))[0]["execute"])  # the steps the oracle's value covers
 
     def mean_rho(a: np.ndarray, b: np.ndarray) -> float | None:
         keep = (np.ptp(a, axis=1) > 0) & (np.ptp(b, axis=1) > 0)

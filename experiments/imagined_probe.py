@@ -46,11 +46,11 @@ SETS = ("+context", "+context+imagined", "imagined")
 
 def rollouts(run: Path, bank: Path, acvs: Path, out: Path) -> None:
     """Stage 1 (module docstring)."""
-    from experiments.decision_bank import BankConfig, _bench_settings, _policy, _save  # after the CPU environment
+    from experiments.decision_bank import BankConfig, banking_policy, bench_settings, save_arrays  # after CPU env
     from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
-    bench, _ = _bench_settings(run)
-    backend = _policy(run, bench, BankConfig(), acvs=acvs).backend
+    bench, _ = bench_settings(run)
+    backend = banking_policy(run, bench, BankConfig(), acvs=acvs).backend
     z = dict(np.load(bank / "bank.npz"))
     futures, values = [], []
     t0 = time.perf_counter()
@@ -64,7 +64,7 @@ def rollouts(run: Path, bank: Path, acvs: Path, out: Path) -> None:
         if i % 200 == 0:
             print(f"rollouts: decision {i + 1}/{len(z['value'])} ({time.perf_counter() - t0:.0f} s)", flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    _save(out / "rollouts.npz", {"futures": np.stack(futures), "J": np.stack(values)})
+    save_arrays(out / "rollouts.npz", {"futures": np.stack(futures), "J": np.stack(values)})
 
 
 def feature_sets(z: dict[str, np.ndarray], futures: np.ndarray, tasks: int) -> dict[str, np.ndarray]:

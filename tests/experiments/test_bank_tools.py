@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import bank_gate, bank_lar, critic_curve, rcs_typicality, ttc_summary
-from experiments.decision_bank import FIELDS, _save
+from experiments.decision_bank import FIELDS, save_arrays
 
 TASKS = ["push-v3", "reach-v3"]
 
@@ -43,7 +43,7 @@ def write_bank(path, *, episodes=6, per_episode=5, n=4, seed=0, tasks=TASKS, lar
         info |= {"lar_variants": ["lar steps=10 u_z=0", "lar steps=10 u_z=0.5"]}
         info["config"] = {"lar_rollout_steps": [10], "acvs": "a"}
     path.mkdir(parents=True, exist_ok=True)
-    _save(path / "bank.npz", z)
+    save_arrays(path / "bank.npz", z)
     (path / "collect.json").write_text(json.dumps(info))
     return z
 
@@ -66,7 +66,7 @@ def test_merged_banks_keep_every_bank_s_held_out_episodes_held_out(tmp_path):
         critic_curve.merge([tmp_path / "a", tmp_path / "c"], tmp_path / "m2")
     z = dict(np.load(tmp_path / "b" / "bank.npz"))
     del z["policy_scores"]
-    _save(tmp_path / "b" / "bank.npz", z)
+    save_arrays(tmp_path / "b" / "bank.npz", z)
     with pytest.raises(SystemExit, match=r"b/bank.npz lacks \['policy_scores'\]"):
         critic_curve.merge([tmp_path / "a", tmp_path / "b"], tmp_path / "m3")
 
@@ -82,7 +82,7 @@ def test_the_gate_report_finds_the_gate_that_flags_large_regrets(tmp_path):
     pick = np.argmax(z["policy_scores"], 1)
     large = spread > 0.8
     z["value"][large, (pick[large] + 1) % 4] = 1.0
-    _save(tmp_path / "g" / "bank.npz", z)
+    save_arrays(tmp_path / "g" / "bank.npz", z)
     rep = bank_gate.report(tmp_path / "g", None)
     gates = rep["gates"]
     assert rep["chosen_by_calibration"] == "proposal agreement"
