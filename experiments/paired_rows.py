@@ -6,8 +6,9 @@ task and overall, and each row's closed-loop oracle diagnostics when its run had
         --row vam-rcs=runs/rcs_row/push-v3/results.json,runs/rcs_row/drawer-open-v3/results.json \\
         --out experiments/results/metaworld_rcs_300.json
 
-A row may come from several results files (tasks run in separate processes); only the
-(task, seed) pairs present in both the row and the baseline count.
+A row may come from several results files (tasks run in separate processes, or layouts in
+batches); only the (task, seed) pairs present in both the row and the baseline count.
+`LABEL:NAME=...` names a row LABEL in the output (two runs of one variant).
 """
 
 from __future__ import annotations
@@ -21,10 +22,14 @@ from tau0_jax.base.stats import mcnemar_exact, wilson_interval
 
 
 def load_row(spec: str) -> tuple[str, dict[tuple[str, int], bool], list[dict[str, Any]]]:
-    """`NAME=FILE[,FILE...]` -> (name, {(task, seed): success}, the files' oracle diagnostics)."""
-    name, sep, files = spec.partition("=")
+    """`[LABEL:]NAME=FILE[,FILE...]` -> (LABEL or NAME, {(task, seed): success}, the files'
+    oracle diagnostics). NAME is the row in the files; LABEL tells apart two runs of one row
+    (e.g. the same variant with another setting); neither holds "=" or ":"."""
+    head, sep, files = spec.partition("=")
     if not sep or not files:
-        raise SystemExit(f"paired_rows: {spec!r} is not NAME=FILE[,FILE...]")
+        raise SystemExit(f"paired_rows: {spec!r} is not [LABEL:]NAME=FILE[,FILE...]")
+    label, _, name = head.rpartition(":")
+    label = label or name
     outcomes: dict[tuple[str, int], bool] = {}
     oracle = []
     for file in files.split(","):
@@ -37,13 +42,13 @@ def load_row(spec: str) -> tuple[str, dict[tuple[str, int], bool], list[dict[str
                 outcomes[(task, int(e["seed"]))] = bool(e["success"])
         if row.get("oracle"):
             oracle.append({"file": file, **row["oracle"]})
-    return name, outcomes, oracle
+    return label, outcomes, oracle
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", required=True, help="NAME=FILE[,FILE...]: the row the others are paired with")
-    p.add_argument("--row", action="append", required=True, help="NAME=FILE[,FILE...], repeatable")
+    p.add_argument("--row", action="append", required=True, help="[LABEL:]NAME=FILE[,FILE...], repeatable")
     p.add_argument("--out", default=None, help="write the JSON here")
     args = p.parse_args(argv)
     base_name, base, _ = load_row(args.baseline)

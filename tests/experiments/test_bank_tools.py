@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import bank_gate, bank_lar, critic_curve, rcs_typicality, ttc_summary
+from experiments import bank_gate, bank_lar, critic_curve, paired_rows, rcs_typicality, ttc_summary
 from experiments.decision_bank import FIELDS, save_arrays
 
 TASKS = ["push-v3", "reach-v3"]
@@ -131,3 +131,25 @@ def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
     smallest = min(ps)
     assert min(r["p_holm"] for r in s["rows"]) == pytest.approx(len(ps) * smallest)
     assert s["goals"]["RCS alone at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])
+
+
+def test_paired_rows_labels_two_runs_of_one_variant(tmp_path, capsys):
+    def results(path, name, successes):
+        detail = [{"seed": 100 + i, "success": s} for i, s in enumerate(successes)]
+        variants = {name: {"tasks": {"reach-v3": {"episodes_detail": detail}}}}
+        path.write_text(json.dumps({"variants": variants}))
+        return path
+
+    base = results(tmp_path / "base.json", "vam-acvs-select", [True, False, False, True])
+    a = results(tmp_path / "a.json", "vam-rcs-acvs-lar", [True, True, True, True])
+    b = results(tmp_path / "b.json", "vam-rcs-acvs-lar", [False, False, False, False])
+    out = tmp_path / "paired.json"
+    paired_rows.main(
+        ["--baseline", f"vam-acvs-select={base}", "--row", f"lar:vam-rcs-acvs-lar={a}"]
+        + ["--row", f"lar u_z 0.3:vam-rcs-acvs-lar={b}", "--out", str(out)]
+    )
+    rows = json.loads(out.read_text())["rows"]
+    assert rows["lar"]["overall"]["successes"] == 4 and rows["lar"]["overall"]["b10"] == 2
+    assert rows["lar u_z 0.3"]["overall"]["successes"] == 0 and rows["lar u_z 0.3"]["overall"]["b01"] == 2
+    with pytest.raises(SystemExit, match="has no row 'vam'"):
+        paired_rows.main(["--baseline", f"vam={base}", "--row", f"x:vam-rcs-acvs-lar={a}"])
