@@ -53,7 +53,7 @@ def merge(banks: list[Path], out: Path) -> dict[str, Any]:
         z = {k: z[k] for k in FIELDS}
         z["episode"] = z["episode"] + offset
         z["bank"] = np.full(len(z["t"]), len(parts))
-        offset += int(z["episode"].max() - offset + 1)
+        offset = int(z["episode"].max()) + 1
         offset += offset % 2  # even: each bank's parity (held-out = odd) is kept
         parts.append(z)
         infos.append(info)

@@ -152,18 +152,14 @@ def banking_policy(run: Path, bench: dict, bank: BankConfig, acvs: Path | None =
         def lar_variants(self, record) -> tuple[dict[str, np.ndarray], np.ndarray]:
             """The LAR chunks of BankConfig.lar_* (robot units, by `lar_label`) and J [S, N]."""
             inp, noises = self.banked
-            backend, acvs_steps = self.backend, self.backend.acvs_num_steps
             chunks, values = {}, []
-            try:
-                for steps in bank.lar_rollout_steps:
-                    backend.acvs_num_steps = steps
-                    futures, _, j_values = backend.rollouts(inp, record["candidates"], noises.seed)
-                    values.append(j_values)
-                    for u in bank.lar_future_times:
-                        lar = backend.rectify(inp, futures[int(np.argmax(j_values))], noises.seed + 1, future_time=u)
-                        chunks[lar_label(steps, u)] = self._to_robot(lar)[1]
-            finally:
-                backend.acvs_num_steps = acvs_steps
+            for steps in bank.lar_rollout_steps:
+                futures, _, j_values = self.backend.rollouts(inp, record["candidates"], noises.seed, num_steps=steps)
+                values.append(j_values)
+                best = futures[int(np.argmax(j_values))]
+                for u in bank.lar_future_times:
+                    lar = self.backend.rectify(inp, best, noises.seed + 1, future_time=u)
+                    chunks[lar_label(steps, u)] = self._to_robot(lar)[1]
             return chunks, np.stack(values)
 
     ttc = TTCConfig(num_candidates=bank.num_candidates)

@@ -131,8 +131,9 @@ class JaxBackend:
             s = _score(self.vam, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights))
         return np.asarray(s[0], np.float64)
 
-    def rollouts(self, inp: Context, candidates: np.ndarray, seed: int):
-        """(futures [N, H_v, h, V·w, z], rewards [N, H_a], J [N]) of ACVS on the candidates."""
+    def rollouts(self, inp: Context, candidates: np.ndarray, seed: int, num_steps: int | None = None):
+        """(futures [N, H_v, h, V·w, z], rewards [N, H_a], J [N]) of ACVS on the candidates, with
+        `num_steps` Euler steps (None: this backend's `acvs_num_steps`)."""
         assert self.acvs is not None
         ctx = self._context(inp, inp.context_latents.shape[0])
         with sharding.use_mesh(self.mesh):
@@ -142,7 +143,7 @@ class JaxBackend:
                 self._put(candidates[None]),
                 jax.random.key(seed),
                 vam_cfg=self.cfg,
-                num_steps=self.acvs_num_steps,
+                num_steps=self.acvs_num_steps if num_steps is None else num_steps,
             )
         return np.asarray(futures[0]), np.asarray(rewards[0]), np.asarray(values[0], np.float64)
 
