@@ -63,6 +63,7 @@ class TTCConfig:
     rcs_times: int = 4  # K, the flow times each candidate is re-noised at (as `tau0 score --set rcs_times=`)
     rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"  # the RCS time grid
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
+    rcs_contrast: Literal["none", "state"] = "none"  # state: S_RCS minus S_RCS without the state (rcs)
     gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
     gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
     # below γ: execute argmax J ("select", the default: it beats the paper's LAR re-query, "lar",

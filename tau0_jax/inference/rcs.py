@@ -30,12 +30,20 @@ error in action space. The velocity error of a candidate at small u is ≈ ‖a 
 with "velocity" the smallest sampled time dominates the mean and the draw of that time
 dominates the ranking; "x0" removes the 1/u² (docs/inference.md, "RCS estimator").
 
+Contrast (`contrast`, TTCConfig.rcs_contrast): "none" is the paper's score. "state" scores how
+much the robot state explains the candidate, S⁽ⁱ⁾(C) − S⁽ⁱ⁾(C without the state): the
+difference of two re-denoising estimates of log p(a | C) and log p(a | C∖state), with the
+state dropped as condition dropout trains it (state_mask = 0; VAMConfig.state_dropout > 0).
+A chunk that is easy to denoise whatever the state (a pause, a slow hand) gains nothing
+from it (docs/inference.md, "Contrastive RCS"). Both terms share the times and noises.
+
     rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
     rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
     time_weights(u, weighting) -> w [K]
     time_errors_from_cache(model, cache, ctx, candidates, u, eps) -> e [B, N, K]
-    scores_from_cache(..., weights=None) -> −mean_k w_k·e_k [B, N]
-    rcs_scores(model, context, candidates, *, K, rng, weighting, ...) -> [B, N]    (jit-compiled)
+    without_state(ctx) -> ctx with state_mask = 0 (the state dropped)
+    scores_from_cache(..., weights=None, contrast="none") -> −mean_k w_k·e_k [B, N]
+    rcs_scores(model, context, candidates, *, K, rng, weighting, contrast, ...) -> [B, N]    (jit-compiled)
 """
 
 from __future__ import annotations
@@ -53,10 +61,13 @@ from tau0_jax.models.vam import VAM, ActionKV
 from tau0_jax.tasks import flow
 
 __all__ = [
+    "CONTRASTS",
     "GRIDS",
     "WEIGHTINGS",
+    "Contrast",
     "TimeGrid",
     "Weighting",
+    "check_contrast",
     "future_noise",
     "rcs_noise",
     "rcs_scores",
@@ -65,12 +76,15 @@ __all__ = [
     "time_errors_from_cache",
     "time_quantile",
     "time_weights",
+    "without_state",
 ]
 
 TimeGrid = Literal["stratified", "midpoint", "iid"]
 GRIDS: tuple[TimeGrid, ...] = get_args(TimeGrid)
 Weighting = Literal["velocity", "x0"]
 WEIGHTINGS: tuple[Weighting, ...] = get_args(Weighting)
+Contrast = Literal["none", "state"]
+CONTRASTS: tuple[Contrast, ...] = get_args(Contrast)
 
 
 # ----------------------------------------------------------------------------------------
@@ -195,17 +209,46 @@ def time_errors_from_cache(model: VAM, cache: ActionKV, ctx: Context, candidates
     return jnp.sum(sq, axis=(-2, -1)) / jnp.maximum(jnp.sum(mask, axis=(-2, -1)), 1.0)[:, None, None]
 
 
-def scores_from_cache(model: VAM, cache: ActionKV, ctx: Context, candidates, u, eps, weights=None) -> jax.Array:
+def without_state(ctx: Context) -> Context:
+    """ctx with the state dropped (state_mask = 0), as condition dropout trains VAM's
+    state-free field (tau0_jax.tasks.losses.drop_conditions)."""
+    return ctx._replace(state_mask=jnp.zeros_like(ctx.state_mask))
+
+
+def check_contrast(cfg: VAMConfig, contrast: str) -> None:
+    """Refuses a contrast the model cannot give: "state" needs the state-free field, which only
+    training with VAMConfig.state_dropout > 0 teaches."""
+    if contrast not in CONTRASTS:
+        raise ValueError(f"RCS contrast {contrast!r} is not one of {CONTRASTS}")
+    if contrast == "state" and cfg.state_dropout <= 0.0:
+        raise ValueError(
+            "RCS contrast 'state' needs VAM's field without the state, which this model never trained "
+            f"(VAMConfig.state_dropout = {cfg.state_dropout}); use contrast 'none'"
+        )
+
+
+def scores_from_cache(
+    model: VAM, cache: ActionKV, ctx: Context, candidates, u, eps, weights=None, contrast: Contrast = "none"
+) -> jax.Array:
     """S_RCS [B, N] = −mean_k w_k·e_k of `time_errors_from_cache` (weights [K]: `time_weights`;
-    None: the paper's plain mean)."""
-    err = time_errors_from_cache(model, cache, ctx, candidates, u, eps)
-    if weights is not None:
-        err = err * jnp.asarray(weights, jnp.float32)
-    return -jnp.mean(err, axis=-1)
+    None: the paper's plain mean); with contrast "state", minus the same score without the
+    state (module docstring), on the same times and noises."""
+
+    def score(c: Context) -> jax.Array:
+        err = time_errors_from_cache(model, cache, c, candidates, u, eps)
+        if weights is not None:
+            err = err * jnp.asarray(weights, jnp.float32)
+        return -jnp.mean(err, axis=-1)
+
+    if contrast == "none":
+        return score(ctx)
+    if contrast == "state":
+        return score(ctx) - score(without_state(ctx))
+    raise ValueError(f"RCS contrast {contrast!r} is not one of {CONTRASTS}")
 
 
-@functools.partial(jax.jit, static_argnames=("K", "grid", "time_cfg", "weighting"))
-def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting):
+@functools.partial(jax.jit, static_argnames=("K", "grid", "time_cfg", "weighting", "contrast"))
+def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting, contrast):
     cfg = model.cfg
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else jnp.asarray(times, jnp.float32)
@@ -214,7 +257,9 @@ def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, 
         cache = vam_inference.build_cache(
             model, context, future_noise=future_noise(cfg, r_future, context.context_latents)
         )
-    return scores_from_cache(model, cache, context, candidates, u, eps, weights=time_weights(u, weighting))
+    return scores_from_cache(
+        model, cache, context, candidates, u, eps, weights=time_weights(u, weighting), contrast=contrast
+    )
 
 
 def rcs_scores(
@@ -229,6 +274,7 @@ def rcs_scores(
     time_cfg: TimeSamplerConfig | None = None,
     cache: ActionKV | None = None,
     weighting: Weighting = "velocity",
+    contrast: Contrast = "none",
 ) -> jax.Array:
     """S_RCS of every candidate, in ONE jit-compiled call (paper §6.1).
 
@@ -237,7 +283,8 @@ def rcs_scores(
     the grid); rng draws the times, the K noises and the pure-noise future of the video
     pass. `cache`: an action-only cache of this context already built (e.g. the one the
     candidates were sampled from), which skips the video pass. `weighting`: "velocity"
-    (the paper's) or "x0" (module docstring). Returns [B, N] (higher is more consistent).
+    (the paper's) or "x0"; `contrast`: "none" (the paper's) or "state" (module docstring).
+    Returns [B, N] (higher is more consistent).
     """
     squeeze = candidates.ndim == 3
     if squeeze:
@@ -254,7 +301,18 @@ def rcs_scores(
         raise ValueError(f"RCS time grid {grid!r} is not one of {GRIDS}")
     if weighting not in WEIGHTINGS:
         raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
+    check_contrast(model.cfg, contrast)
     out = _rcs_scores(
-        model, context, candidates, rng, times, cache, K=K, grid=grid, time_cfg=time_cfg, weighting=weighting
+        model,
+        context,
+        candidates,
+        rng,
+        times,
+        cache,
+        K=K,
+        grid=grid,
+        time_cfg=time_cfg,
+        weighting=weighting,
+        contrast=contrast,
     )
     return out[0] if squeeze else out

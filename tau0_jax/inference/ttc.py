@@ -249,6 +249,7 @@ def select_action(
         grid=ttc.rcs_grid,
         cache=cache,
         weighting=ttc.rcs_weighting,
+        contrast=ttc.rcs_contrast,
     )
     scores = np.asarray(scores[0])
     best = int(np.argmax(scores))

@@ -62,9 +62,9 @@ def _propose(
     )
 
 
-@jax.jit
-def _score(vam: VAM, cache, ctx: Context, candidates, u, eps, weights):
-    return rcs.scores_from_cache(vam, cache, ctx, candidates, u, eps, weights=weights)
+@functools.partial(jax.jit, static_argnames=("contrast",))
+def _score(vam: VAM, cache, ctx: Context, candidates, u, eps, weights, *, contrast: rcs.Contrast):
+    return rcs.scores_from_cache(vam, cache, ctx, candidates, u, eps, weights=weights, contrast=contrast)
 
 
 class JaxBackend:
@@ -123,12 +123,20 @@ class JaxBackend:
         return np.asarray(candidates[0]), (cache, ctx)
 
     def score(
-        self, handle, inp: Context, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+        self,
+        handle,
+        inp: Context,
+        candidates: np.ndarray,
+        u: np.ndarray,
+        eps: np.ndarray,
+        weights: np.ndarray,
+        contrast: rcs.Contrast = "none",
     ) -> np.ndarray:
+        rcs.check_contrast(self.cfg, contrast)
         cache, ctx = handle
         put = self._put
         with sharding.use_mesh(self.mesh):
-            s = _score(self.vam, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights))
+            s = _score(self.vam, cache, ctx, put(candidates[None]), put(u), put(eps), put(weights), contrast=contrast)
         return np.asarray(s[0], np.float64)
 
     def rollouts(self, inp: Context, candidates: np.ndarray, seed: int, num_steps: int | None = None):
@@ -212,12 +220,25 @@ class TorchBackend:
         return out[0].float().cpu().numpy(), (cache, ctx)
 
     def score(
-        self, handle, inp: Context, candidates: np.ndarray, u: np.ndarray, eps: np.ndarray, weights: np.ndarray
+        self,
+        handle,
+        inp: Context,
+        candidates: np.ndarray,
+        u: np.ndarray,
+        eps: np.ndarray,
+        weights: np.ndarray,
+        contrast: rcs.Contrast = "none",
     ) -> np.ndarray:
+        import torch  # see _t
+
         cache, ctx = handle
-        s = self.model.rcs_scores_from_cache(
-            cache, ctx, self._t(candidates[None]), self._t(u), self._t(eps), self._t(weights)
-        )
+        args = (self._t(candidates[None]), self._t(u), self._t(eps), self._t(weights))
+        with torch.no_grad():
+            s = self.model.rcs_scores_from_cache(cache, ctx, *args)
+            if contrast == "state":  # the contrast rule of tau0_jax.inference.rcs.scores_from_cache
+                s = s - self.model.rcs_scores_from_cache(cache, ctx._replace(state_mask=ctx.state_mask * 0), *args)
+            elif contrast != "none":
+                raise ValueError(f"RCS contrast {contrast!r} is not one of {rcs.CONTRASTS}")
         return s[0].double().cpu().numpy()
 
     def compiled_programs(self) -> int:

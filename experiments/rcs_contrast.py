@@ -1,0 +1,175 @@
+"""Does a contrastive RCS rank a decision's candidates by outcome? A probe on a decision bank.
+
+S_RCS (paper §6.1) is minus the re-denoising error of a candidate under the full condition C.
+It measures how probable the candidate is under VAM's learned p(a | C), and the bank shows
+it ranks by typicality: closeness to the decision's mean proposal and small, still chunks
+(experiments/results/rcs_typicality.json). The demonstrations mix six habits, and pauses
+and slow hands are sharp modes: easy to denoise under any condition.
+
+A contrastive score asks how much the condition explains the candidate instead:
+
+    S_c⁽ⁱ⁾ = E⁽ⁱ⁾(C without c) − E⁽ⁱ⁾(C),    c = the state, the text, or both,
+
+the re-denoising estimate of log p(a | C) − log p(a | C∖c) (Diffusion Classifier's
+difference of ELBOs). A pause is as easy to denoise without the state as with it, so it
+gains nothing; a chunk that heads for this layout's target gains. VAM trained the fields
+without text and without state by condition dropout (experiments/vam_metaworld.py).
+
+Per bank decision, with K shared stratified times and noises (as RCS), the velocity errors
+of the N candidates under four conditions (full, no state, no text, neither) -> the
+within-decision Spearman and top-1 agreement of every score with the oracle's value, over
+all decisions and over the bank's held-out (odd) episodes.
+
+    python -m experiments.rcs_contrast --bank runs/critic_curve \
+        --run runs/eval_metaworld_headroom --json experiments/results/rcs_contrast.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONDITIONS = ("full", "no_state", "no_text", "neither")
+
+
+def scores(errors: dict[str, np.ndarray], times: np.ndarray, weighting: str) -> dict[str, np.ndarray]:
+    """Every score [D, N] from the errors [D, N, K] under each condition and the times [D, K]."""
+    from experiments.decision_bank import weighted_scores  # loads tau0_jax: after main() set the CPU environment
+
+    s = {c: weighted_scores(e, times, weighting) for c, e in errors.items()}
+    return {
+        "S_RCS (the paper's)": s["full"],
+        "contrast: state": s["full"] - s["no_state"],
+        "contrast: text": s["full"] - s["no_text"],
+        "contrast: both": s["full"] - s["neither"],
+    }
+
+
+def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int = 0) -> dict[str, np.ndarray]:
+    import jax  # loaded after main() set the CPU environment
+    import jax.numpy as jnp  # loaded after main() set the CPU environment
+
+    from experiments.decision_bank import BankConfig, banking_policy, bench_settings  # after the CPU environment
+    from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
+    from tau0_jax.inference import vam as vam_inference  # loaded after main() set the CPU environment
+    from tau0_jax.models import sharding  # loaded after main() set the CPU environment
+    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
+
+    bench, _ = bench_settings(run)
+    policy = banking_policy(run, bench, BankConfig())
+    backend = policy.backend
+    z = dict(np.load(bank / "bank.npz"))
+    d_count = len(z["t"]) if limit is None else min(limit, len(z["t"]))
+    h, a = policy.action_horizon, policy.action_dim
+    errors_fn = jax.jit(rcs.time_errors_from_cache)
+
+    def replicated(x):
+        return jax.device_put(np.asarray(x, np.float32), sharding.replicated(backend.mesh))
+
+    cache_fn = jax.jit(lambda vam, ctx, fn: vam_inference.build_cache(vam, ctx, future_noise=fn))
+    out = {c: np.zeros((d_count, z["candidates"].shape[1], K)) for c in CONDITIONS}
+    times = np.zeros((d_count, K))
+    t_start = time.perf_counter()
+    for i in range(d_count):
+        inp = decision_context(
+            context_latents=z["context_latents"][i],
+            text=z["text"][i],
+            state=z["state"][i],
+            state_mask=z["state_mask"][i],
+            view_mask=z["view_mask"][i],
+            action_mask=z["action_mask"][i],
+        )
+        candidates, (cache, ctx) = backend.propose(inp, z["action_noise"][i], z["future_noise"][i])
+        if np.abs(candidates - z["candidates"][i]).max() > 1e-4 * max(1.0, np.abs(candidates).max()):
+            raise RuntimeError(f"{bank}: decision {i}: re-proposing from the banked noises gave other candidates")
+        rng = np.random.default_rng([seed, i])
+        q = (np.arange(K) + rng.uniform(size=K)) / K  # the stratified grid, as RCS draws it
+        u = np.asarray(rcs.time_quantile(q.astype(np.float32), policy.time_cfg), np.float32)
+        eps = rng.standard_normal((K, h, a)).astype(np.float32)
+        no_state = ctx._replace(state_mask=jnp.zeros_like(ctx.state_mask))
+        no_text_ctx = ctx._replace(text=jnp.zeros_like(ctx.text))
+        with sharding.use_mesh(backend.mesh):
+            no_text_cache = cache_fn(backend.vam, no_text_ctx, replicated(z["future_noise"][i][None]))
+            pairs = {
+                "full": (cache, ctx),
+                "no_state": (cache, no_state),
+                "no_text": (no_text_cache, no_text_ctx),
+                "neither": (no_text_cache, no_text_ctx._replace(state_mask=no_state.state_mask)),
+            }
+            for c, (cc, cx) in pairs.items():
+                out[c][i] = np.asarray(errors_fn(backend.vam, cc, cx, z["candidates"][i][None], u, eps))[0]
+        times[i] = u
+        if i % 100 == 0:
+            print(f"rcs_contrast: decision {i + 1}/{d_count} ({time.perf_counter() - t_start:.0f} s)", flush=True)
+    return {**out, "times": times}
+
+
+def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    from experiments.decision_bank import rank_summary  # loads tau0_jax: after main() set the CPU environment
+
+    z = dict(np.load(bank / "bank.npz"))
+    d = len(arrays["times"])
+    value = z["value"][:d]
+    held_out = (z["episode"][:d] % 2) == 1
+    errors = {c: arrays[c] for c in CONDITIONS}
+    rows: dict[str, Any] = {}
+    for weighting in ("velocity", "x0"):
+        for name, s in scores(errors, arrays["times"], weighting).items():
+            rows[f"{name}, {weighting}"] = {
+                "all": rank_summary(s, value),
+                "held_out": rank_summary(s[held_out], value[held_out]),
+                "per_task": {
+                    str(int(t)): rank_summary(s[z["task"][:d] == t], value[z["task"][:d] == t])
+                    for t in np.unique(z["task"][:d])
+                },
+            }
+    return {"bank": str(bank), "decisions": d, "K": int(arrays["times"].shape[1]), "rows": rows}
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    lines = [
+        f"{rep['decisions']} decisions, K = {rep['K']}",
+        "",
+        "| score | ρ all | top-1 all | ρ held out | top-1 held out | regret |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in rep["rows"].items():
+        a, h = r["all"], r["held_out"]
+        lines.append(
+            f"| {name} | {a['spearman']:.3f} | {a['top1']:.3f} ({a['top1_chance']:.2f}) | {h['spearman']:.3f} "
+            f"| {h['top1']:.3f} | {a['regret']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bank", required=True, help="a decision bank (bank.npz)")
+    p.add_argument("--run", required=True, help="the benchmark run whose VAM the bank was collected with")
+    p.add_argument("--K", type=int, default=16, help="flow times per candidate")
+    p.add_argument("--limit", type=int, default=None, help="only the first decisions")
+    p.add_argument("--json", default=None, help="write the report here")
+    args = p.parse_args(argv)
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    bank = Path(args.bank)
+    cache = bank / f"contrast_errors_K{args.K}.npz"
+    if cache.exists() and (args.limit is None or len(np.load(cache)["times"]) >= args.limit):
+        arrays = dict(np.load(cache))
+    else:
+        arrays = errors_on_bank(bank, Path(args.run), args.K, args.limit)
+        np.savez(cache, **arrays)
+    rep = report(bank, arrays)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rep, indent=1))
+    print(markdown(rep))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
