@@ -132,7 +132,6 @@ class JaxBackend:
         weights: np.ndarray,
         contrast: rcs.Contrast = "none",
     ) -> np.ndarray:
-        rcs.check_contrast(self.cfg, contrast)
         cache, ctx = handle
         put = self._put
         with sharding.use_mesh(self.mesh):

@@ -134,6 +134,14 @@ def _timed(timings: dict, name: str, fn, *args, **kwargs):
     return out
 
 
+def _check_contrast(ttc: TTCConfig, vam_cfg, source) -> None:
+    """TTCConfig.rcs_contrast needs a field the model trained (tau0_jax.inference.rcs.check_contrast)."""
+    try:
+        rcs.check_contrast(vam_cfg, ttc.rcs_contrast)
+    except ValueError as e:
+        raise PolicyError(f"{source}: TTCConfig.rcs_contrast={ttc.rcs_contrast!r}: {e}") from e
+
+
 class VAMPolicy:
     """See the module docstring. Build with `from_checkpoint` or `from_export`."""
 
@@ -304,6 +312,7 @@ class VAMPolicy:
         if critic is not None and ttc is None:
             ttc = TTCConfig()
         cfg_ttc = ttc if ttc is not None else TTCConfig(num_candidates=1)
+        _check_contrast(cfg_ttc, vam_cfg, vam)
         backend = JaxBackend(
             vam_cfg,
             vam_params,
@@ -389,6 +398,7 @@ class VAMPolicy:
             spec = dataclasses.replace(spec, text_encoder=text_encoder)
         model_cfg = from_dict(config["model_config"])
         cfg_ttc = ttc if ttc is not None else TTCConfig(num_candidates=1)
+        _check_contrast(cfg_ttc, model_cfg, directory)
         model = Tau0VAM.from_pretrained(directory, device=device)
         backend = TorchBackend(model, num_steps=cfg_ttc.num_steps, shift=cfg_ttc.shift, device=device)
         if assets.get("vae"):

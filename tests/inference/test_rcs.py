@@ -150,3 +150,32 @@ def test_stratified_grid_has_one_time_per_stratum():
         assert np.all(u >= edges[:-1] - 1e-6) and np.all(u <= edges[1:] + 1e-6)
     mid = np.asarray(rcs.rcs_times(cfg, jax.random.key(0), K, grid="midpoint"))
     np.testing.assert_allclose(mid, np.asarray(rcs.time_quantile((np.arange(K) + 0.5) / K, cfg.action.time)))
+
+
+def test_state_contrast_is_the_score_minus_the_score_without_the_state(setup):
+    """contrast "state" = S(C) − S(C without the state) on the same times and noises; the
+    model it needs trained the state-free field, else a clear refusal."""
+    import dataclasses
+
+    model, context, candidates = setup
+    cfg = model.cfg
+    u = jnp.asarray([0.2, 0.5, 0.8], jnp.float32)
+    eps = jax.random.normal(jax.random.key(4), (3, cfg.action.horizon, cfg.action.action_dim))
+    future = rcs.future_noise(cfg, jax.random.key(5), context.context_latents)
+    cache = jax.jit(lambda m, c: vam_inference.build_cache(m, c, future_noise=future))(model, context)
+    full = rcs.scores_from_cache(model, cache, context, candidates, u, eps)
+    stateless = rcs.scores_from_cache(model, cache, rcs.without_state(context), candidates, u, eps)
+    got = rcs.scores_from_cache(model, cache, context, candidates, u, eps, contrast="state")
+    np.testing.assert_allclose(np.asarray(got), np.asarray(full - stateless), atol=1e-6, rtol=0)
+    assert np.abs(np.asarray(stateless - full)).max() > 1e-5  # the state does enter the field
+    assert np.asarray(rcs.without_state(context).state_mask).max() == 0.0
+    # rcs_scores: refused for a model without state dropout, computed for one with it
+    with pytest.raises(ValueError, match=r"contrast 'state' needs.*VAMConfig.state_dropout = 0"):
+        rcs.rcs_scores(model, context, candidates, K=K, rng=jax.random.key(3), cache=cache, contrast="state")
+    with pytest.raises(ValueError, match=r"contrast 'pmi' is not one of \('none', 'state'\)"):
+        rcs.check_contrast(cfg, "pmi")
+    dropped = VAM(dataclasses.replace(cfg, state_dropout=0.1), model.params)
+    rng = jax.random.key(3)
+    both = rcs.rcs_scores(dropped, context, candidates, K=K, rng=rng, cache=cache, contrast="state")
+    plain = rcs.rcs_scores(dropped, context, candidates, K=K, rng=rng, cache=cache)
+    assert both.shape == (B, N) and np.abs(np.asarray(both - plain)).max() > 1e-5

@@ -391,6 +391,18 @@ def test_the_K_alias_warns_and_gives_the_same_table(setup, tmp_path):
         score.ScoreSpec(K=3, rcs_times=5)
     with pytest.raises(ValueError, match="RCS weighting 'u2' is not one of"):
         score.ScoreSpec(weighting="u2")  # pyright: ignore[reportArgumentType]
+    with pytest.raises(ValueError, match="RCS contrast 'pmi' is not one of"):
+        score.ScoreSpec(contrast="pmi")  # pyright: ignore[reportArgumentType]
+    # the score's VAM trained no state-free field (state_dropout 0): contrast "state" is refused
+    with pytest.raises(ValueError, match=r"contrast 'state' needs.*VAMConfig.state_dropout = 0"):
+        score.score(
+            setup["input"],
+            tmp_path / "contrast",
+            vam_cfg=vam_cfg,
+            vam_params=vam_params,
+            spec=score.ScoreSpec(rcs_times=3, part_size=2, contrast="state"),
+            batch_size=2,
+        )
 
 
 def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
@@ -413,6 +425,7 @@ def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
     assert score.ScoreSpec.of(resolve("--set", "rcs_grid=iid", "--set", "rcs_weighting=x0")) == score.ScoreSpec(
         grid="iid", weighting="x0"
     )
+    assert score.ScoreSpec.of(resolve("--set", "rcs_contrast=state")) == score.ScoreSpec(contrast="state")
 
 
 def test_a_record_of_the_old_release_resumes(setup, tmp_path):
@@ -435,8 +448,12 @@ def test_a_record_of_the_old_release_resumes(setup, tmp_path):
     with pytest.raises(ValueError, match=r"changed \(old, new\): \{'weighting': \('velocity', 'x0'\)\}"):
         run(dataclasses.replace(spec, weighting="x0"))
     assert run(spec) == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
-    assert score.upgrade_record({"K": 3}) == {"rcs_times": 3, "weighting": "velocity"}
-    assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {"rcs_times": 3, "weighting": "x0"}
+    assert score.upgrade_record({"K": 3}) == {"rcs_times": 3, "weighting": "velocity", "contrast": "none"}
+    assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {
+        "rcs_times": 3,
+        "weighting": "x0",
+        "contrast": "none",
+    }
 
 
 def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):

@@ -169,6 +169,22 @@ def test_x0_weighting_and_margin_gate_agree_across_backends(jax_policy, jax_chun
         assert plain.record["gate_value"] == pytest.approx(plain.record["scores"].max())
 
 
+def test_state_contrast_agrees_across_backends(jax_policy, jax_chunks, export_dir, episode):
+    """TTCConfig.rcs_contrast="state" scores the same candidates by S_RCS minus S_RCS without
+    the state, the same in both backends; a model that never trained the state-free field
+    (this one: state_dropout 0) is refused when the policy is built."""
+    ttc = dataclasses.replace(TTC, rcs_contrast="state")
+    with pytest.raises(PolicyError, match=r"rcs_contrast='state'.*VAMConfig.state_dropout = 0"):
+        VAMPolicy.from_export(export_dir, ttc=ttc, seed=3)
+    torch_plain = VAMPolicy.from_export(export_dir, ttc=TTC, seed=3)
+    contrast = run_episode(_twin(jax_policy, ttc), episode)
+    torch_contrast = run_episode(_twin(torch_plain, ttc), episode)
+    for plain, a, b in zip(jax_chunks, contrast, torch_contrast, strict=True):
+        np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
+        assert np.abs(a.record["scores"] - plain.record["scores"]).max() > 1e-6
+        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4, atol=1e-6)
+
+
 def test_refusals(vam_run, jax_policy, export_dir, episode):
     p = jax_policy
     obs = next(observations(episode, range(1), ROBOT))
