@@ -31,6 +31,7 @@ NAMES = sorted(
             "bank_lar",
             "bank_gate",
             "imagined_probe",
+            "rcs_contrast",
             "rcs_typicality",
             "ttc_summary",
             "bank_cli",

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments import bank_gate, bank_lar, critic_curve, paired_rows, rcs_typicality, ttc_summary
+from experiments import bank_gate, bank_lar, critic_curve, paired_rows, rcs_contrast, rcs_typicality, ttc_summary
 from experiments.decision_bank import FIELDS, save_arrays
 
 TASKS = ["push-v3", "reach-v3"]
@@ -120,6 +120,19 @@ def test_rcs_typicality_ranks_within_decisions():
     # the constant third row is left out; the others rank +1 and -1
     assert rcs_typicality.within(a, b) == {"spearman": 0.0, "decisions": 2}
     assert rcs_typicality.within(a[:1], b[:1])["spearman"] == pytest.approx(1.0)
+
+
+def test_rcs_contrast_scores_are_differences_of_the_conditions():
+    rng = np.random.default_rng(0)
+    errors = {c: rng.uniform(size=(5, 4, 3)) for c in rcs_contrast.CONDITIONS}
+    times = rng.uniform(size=(5, 3))
+    s = rcs_contrast.scores(errors, times, "velocity")
+    np.testing.assert_allclose(s["S_RCS (the paper's)"], -errors["full"].mean(-1))
+    np.testing.assert_allclose(s["contrast: state"], errors["no_state"].mean(-1) - errors["full"].mean(-1))
+    np.testing.assert_allclose(s["contrast: both"], errors["neither"].mean(-1) - errors["full"].mean(-1))
+    x0 = rcs_contrast.scores(errors, times, "x0")["contrast: text"]
+    w = times[:, None, :] ** 2
+    np.testing.assert_allclose(x0, ((errors["no_text"] - errors["full"]) * w).mean(-1))
 
 
 def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
