@@ -129,12 +129,44 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
                     for t in np.unique(z["task"][:d])
                 },
             }
-    return {"bank": str(bank), "decisions": d, "K": int(arrays["times"].shape[1]), "rows": rows}
+    # what the outcome favours, for reference (not scores a policy would run)
+    c, m = z["candidates"][:d], z["action_mask"][:d, None]
+    references = {
+        "reference: the least consistent (minus S_RCS)": -scores(errors, arrays["times"], "velocity")[
+            "S_RCS (the paper's)"
+        ],
+        "reference: the largest chunk (its norm)": np.sqrt((c**2 * m).sum(axis=(2, 3))),
+    }
+    for name, s in references.items():
+        rows[name] = {"all": rank_summary(s, value), "held_out": rank_summary(s[held_out], value[held_out])}
+    # the size bias: within-decision Spearman of each velocity score with smallness (minus the norm)
+    from tau0_jax.inference.critic import mean_spearman  # loads jax: after main() set the CPU environment
+
+    smallness = -references["reference: the largest chunk (its norm)"]
+    velocity = scores(errors, arrays["times"], "velocity")
+    size_bias = {name: mean_spearman(s, smallness) for name, s in velocity.items()}
+    size_bias["S_RCS without the state"] = mean_spearman(-errors["no_state"].mean(-1), smallness)
+    size_bias["the outcome"] = mean_spearman(value, smallness)
+    random_regret = (value.max(axis=1, keepdims=True) - value).mean(axis=1)
+    return {
+        "bank": str(bank),
+        "decisions": d,
+        "K": int(arrays["times"].shape[1]),
+        "random_proposal_regret": {
+            "all": float(random_regret.mean()),
+            "held_out": float(random_regret[held_out].mean()),
+        },
+        "spearman_with_smallness": size_bias,
+        "rows": rows,
+    }
 
 
 def markdown(rep: dict[str, Any]) -> str:
     lines = [
-        f"{rep['decisions']} decisions, K = {rep['K']}",
+        (
+            f"{rep['decisions']} decisions, K = {rep['K']}; a random proposal's regret "
+            f"{rep['random_proposal_regret']['all']:.3f}"
+        ),
         "",
         "| score | ρ all | top-1 all | ρ held out | top-1 held out | regret |",
         "|---|---|---|---|---|---|",
@@ -145,6 +177,8 @@ def markdown(rep: dict[str, Any]) -> str:
             f"| {name} | {a['spearman']:.3f} | {a['top1']:.3f} ({a['top1_chance']:.2f}) | {h['spearman']:.3f} "
             f"| {h['top1']:.3f} | {a['regret']:.3f} |"
         )
+    lines += ["", "Within-decision Spearman with smallness (minus the chunk's norm):", ""]
+    lines += [f"- {name}: {rho:.3f}" for name, rho in rep["spearman_with_smallness"].items()]
     return "\n".join(lines)
 
 
