@@ -47,25 +47,28 @@ def _report_row(report: dict[str, Any], name: str, label: str) -> dict[str, Any]
     return _row(label, r["successes"], r["episodes"], r["per_task"], r["difference_vs_vam"], r["mcnemar_vs_vam"])
 
 
+def _paired_row(report: dict[str, Any], name: str, label: str) -> dict[str, Any]:
+    """Row `name` of an experiments/paired_rows.py report, marked as RCS alone (no rectification)."""
+    r = report["rows"][name]
+    o = r["overall"]
+    per_task = {t: v["successes"] for t, v in r["tasks"].items()}
+    row = _row(
+        label, o["successes"], o["episodes"], per_task, {"difference": o["difference"], "ci95": o["difference_ci95"]}, o
+    )
+    return row | {"rcs_alone": True}
+
+
 def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """(plain VAM's row, the test-time rows) from the committed reports."""
     small = _load("metaworld_critic_select.json")
     assert small is not None, "experiments/results/metaworld_critic_select.json is committed"
     rcs = _load("metaworld_rcs_300.json")
     assert rcs is not None, "experiments/results/metaworld_rcs_300.json is committed"
-    r = rcs["rows"]["vam-rcs"]
-    o = r["overall"]
-    out = [
-        _row(
-            "VAM + RCS (the paper's; N = 4, K = 4)",
-            o["successes"],
-            o["episodes"],
-            {t: v["successes"] for t, v in r["tasks"].items()},
-            {"difference": o["difference"], "ci95": o["difference_ci95"]},
-            o,
-        ),
-        _report_row(small, "vam-acvs-select", "VAM + ACVS select (counterfactual ACVS, argmax J)"),
-    ]
+    out = [_paired_row(rcs, "vam-rcs", "VAM + RCS (the paper's; N = 4, K = 4)")]
+    contrast = _load("metaworld_rcs_contrast_300.json")
+    if contrast is not None:
+        out.append(_paired_row(contrast, "vam-rcs", "VAM + contrastive RCS (state; N = 4, K = 4)"))
+    out.append(_report_row(small, "vam-acvs-select", "VAM + ACVS select (counterfactual ACVS, argmax J)"))
     critics = [(small, "VAM + critic select (363 bank decisions)")]
     for name, label in (
         ("metaworld_critic_select_big.json", "VAM + critic select (1,053 bank decisions)"),
@@ -86,11 +89,14 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
 
 def summary() -> dict[str, Any]:
     plain, test_time = rows()
-    rcs, best = test_time[0], max(test_time[1:], key=lambda x: x["successes"])
-    ordering = [("plain VAM", plain["successes"]), ("RCS", rcs["successes"]), (best["row"], best["successes"])]
+    rcs_rows = [r for r in test_time if r.get("rcs_alone")]
+    best = max((r for r in test_time if not r.get("rcs_alone")), key=lambda x: x["successes"])
+    paper, rcs = rcs_rows[0], max(rcs_rows, key=lambda x: x["successes"])
+    ordering = [("plain VAM", plain["successes"]), (rcs["row"], rcs["successes"]), (best["row"], best["successes"])]
     goals = {
         "final row >= plain + 10 points, Holm p < 0.05": best["difference"] >= 0.10 and best["p_holm"] < 0.05,
         "RCS alone at or above plain": rcs["successes"] >= plain["successes"],
+        "the paper's RCS at or above plain": paper["successes"] >= plain["successes"],
         "paper's ordering plain < RCS < RCS + rectification": plain["successes"] < rcs["successes"] < best["successes"],
     }
     return {
@@ -99,6 +105,7 @@ def summary() -> dict[str, Any]:
         "plain": plain,
         "rows": test_time,
         "final_row": best["row"],
+        "rcs_row": rcs["row"],
         "ordering": ordering,
         "goals": goals,
         "bank_diagnostics": bank_diagnostics(),
@@ -113,6 +120,10 @@ def bank_diagnostics() -> dict[str, Any]:
         base = bank["baselines"]
         out["S_RCS (policy's, K = 4)"] = base["policy's RCS (K=4, velocity, its own draw)"]
         out["ACVS J (counterfactual ACVS)"] = base["acvs J (acvs_counterfactual: counterfactual branches)"]
+    contrast = _load("rcs_contrast.json")
+    if contrast is not None:
+        for name in ("S_RCS (the paper's), velocity", "contrast: state, velocity"):
+            out[f"{name} (K = {contrast['K']}, merged bank)"] = contrast["rows"][name]["held_out"]
     curve = _load("critic_curve.json")
     if curve is not None:
         full = [r for r in curve["rows"] if r["inputs"] == "+context" and r["fraction"] == 1.0]

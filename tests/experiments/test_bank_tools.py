@@ -143,7 +143,10 @@ def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
         assert r["episodes"] == 300 and r["p_value"] <= r["p_holm"] <= min(1.0, len(ps) * r["p_value"]) + 1e-12
     smallest = min(ps)
     assert min(r["p_holm"] for r in s["rows"]) == pytest.approx(len(ps) * smallest)
-    assert s["goals"]["RCS alone at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])
+    rcs_alone = [r["successes"] for r in s["rows"] if r.get("rcs_alone")]
+    assert s["rows"][0]["rcs_alone"] and s["rows"][0]["row"].startswith("VAM + RCS (the paper's")
+    assert s["goals"]["RCS alone at or above plain"] == (max(rcs_alone) >= s["plain"]["successes"])
+    assert s["goals"]["the paper's RCS at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])
 
 
 def test_paired_rows_labels_two_runs_of_one_variant(tmp_path, capsys):
