@@ -192,12 +192,15 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     bank = Path(args.bank)
-    cache = bank / f"contrast_errors_K{args.K}.npz"
-    if cache.exists() and (args.limit is None or len(np.load(cache)["times"]) >= args.limit):
-        arrays = dict(np.load(cache))
-    else:
+    from experiments.decision_bank import save_arrays  # loads tau0_jax: after the CPU environment is set
+
+    cache = bank / f"contrast_errors_K{args.K}.npz"  # the errors of an earlier run on as many decisions
+    total = len(np.load(bank / "bank.npz")["t"])
+    wanted = total if args.limit is None else min(args.limit, total)
+    arrays = dict(np.load(cache)) if cache.exists() else {}
+    if len(arrays.get("times", ())) != wanted:
         arrays = errors_on_bank(bank, Path(args.run), args.K, args.limit)
-        np.savez(cache, **arrays)
+        save_arrays(cache, arrays)
     rep = report(bank, arrays)
     if args.json:
         Path(args.json).write_text(json.dumps(rep, indent=1))
