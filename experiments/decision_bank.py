@@ -103,6 +103,9 @@ class BankConfig:
             raise ConfigError(f"lar_rollout_steps: at least one count, each >= 1, got {self.lar_rollout_steps}")
 
 
+BANKED_INPUTS = ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")
+
+
 def lar_label(steps: int, future_time: float) -> str:
     """The oracle label of a LAR variant's chunk: its rollout steps and the u_z of its future."""
     return f"lar steps={steps} u_z={future_time:g}"
@@ -408,6 +411,23 @@ def estimators(bank: BankConfig) -> list[tuple[int, str]]:
     return [(k, w) for k in bank.rcs_times for w in bank.weightings]
 
 
+def banked_inputs(z: dict[str, np.ndarray], i: int):
+    """Decision i's model inputs (a `Context`, NumPy) from a bank's arrays."""
+    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
+
+    return decision_context(**{k: z[k][i] for k in BANKED_INPUTS})
+
+
+def reproposed(backend, z: dict[str, np.ndarray], i: int):
+    """(inputs, the backend's handle (cache, ctx)) of decision i, re-proposed from its banked
+    inputs and noises; refused if the proposals are not the banked candidates."""
+    inp = banked_inputs(z, i)
+    candidates, handle = backend.propose(inp, z["action_noise"][i], z["future_noise"][i])
+    if np.abs(candidates - z["candidates"][i]).max() > 1e-4 * max(1.0, np.abs(candidates).max()):
+        raise RuntimeError(f"decision {i}: re-proposing from the banked inputs and noises gave other candidates")
+    return inp, handle
+
+
 def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     """Stage 2 (module docstring): per decision, per K and draw, the per-time velocity errors
     [D, draws, N, K] and times [D, draws, K] (both weightings are computed from them), and
@@ -416,7 +436,6 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
 
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
     from tau0_jax.models import sharding  # loaded after main() set the CPU environment
-    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
     bench, _ = bench_settings(run)
     policy = banking_policy(run, bench, bank)
@@ -432,18 +451,7 @@ def score(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     times = {k: np.zeros((d_count, bank.draws, k)) for k in bank.rcs_times}
     t_start = time.perf_counter()
     for i in range(d_count):
-        inp = decision_context(
-            context_latents=z["context_latents"][i],
-            text=z["text"][i],
-            state=z["state"][i],
-            state_mask=z["state_mask"][i],
-            view_mask=z["view_mask"][i],
-            action_mask=z["action_mask"][i],
-        )
-        candidates, handle = backend.propose(inp, z["action_noise"][i], z["future_noise"][i])
-        if np.abs(candidates - z["candidates"][i]).max() > 1e-4 * max(1.0, np.abs(candidates).max()):
-            raise RuntimeError(f"decision {i}: re-proposing from the banked inputs and noises gave other candidates")
-        cache, ctx = handle
+        inp, (cache, ctx) = reproposed(backend, z, i)
         rng = np.random.default_rng([bank.seed, i])
         for k in bank.rcs_times:
             for r in range(bank.draws):
@@ -478,9 +486,6 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     own rollout seed (as `score` scores the benchmark's ACVS), and `cf_draws` − 1 more draws
     with the next seeds. -> `<out>/bank_cf.npz` (`J` [D, N]: the first draw; `J_draws`
     [D, draws, N])."""
-
-    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
-
     bench, _ = bench_settings(run)
     backend = banking_policy(run, bench, bank, acvs=out / CF_RUN).backend
     z = dict(np.load(out / "bank.npz"))
@@ -488,9 +493,7 @@ def score_cf(run: Path, out: Path, bank: BankConfig) -> dict[str, Any]:
     J = np.zeros((d_count, bank.cf_draws, n))
     t_start = time.perf_counter()
     for i in range(d_count):
-        inp = decision_context(
-            **{k: z[k][i] for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")}
-        )
+        inp = banked_inputs(z, i)
         for r in range(bank.cf_draws):
             _, _, J[i, r] = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]) + r)
         if i % 100 == 0:

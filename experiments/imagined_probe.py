@@ -46,8 +46,13 @@ SETS = ("+context", "+context+imagined", "imagined")
 
 def rollouts(run: Path, bank: Path, acvs: Path, out: Path) -> None:
     """Stage 1 (module docstring)."""
-    from experiments.decision_bank import BankConfig, banking_policy, bench_settings, save_arrays  # after CPU env
-    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
+    from experiments.decision_bank import (  # after CPU env
+        BankConfig,
+        banked_inputs,
+        banking_policy,
+        bench_settings,
+        save_arrays,
+    )
 
     bench, _ = bench_settings(run)
     backend = banking_policy(run, bench, BankConfig(), acvs=acvs).backend
@@ -55,9 +60,7 @@ def rollouts(run: Path, bank: Path, acvs: Path, out: Path) -> None:
     futures, values = [], []
     t0 = time.perf_counter()
     for i in range(len(z["value"])):
-        inp = decision_context(
-            **{k: z[k][i] for k in ("context_latents", "text", "state", "state_mask", "view_mask", "action_mask")}
-        )
+        inp = banked_inputs(z, i)
         f, _, j = backend.rollouts(inp, z["candidates"][i], int(z["rollout_seed"][i]))
         futures.append(f.astype(np.float16))
         values.append(j)

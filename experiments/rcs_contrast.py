@@ -55,11 +55,10 @@ def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int =
     import jax  # loaded after main() set the CPU environment
     import jax.numpy as jnp  # loaded after main() set the CPU environment
 
-    from experiments.decision_bank import BankConfig, banking_policy, bench_settings  # after the CPU environment
+    from experiments.decision_bank import BankConfig, banking_policy, bench_settings, reproposed  # after CPU env
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
     from tau0_jax.inference import vam as vam_inference  # loaded after main() set the CPU environment
     from tau0_jax.models import sharding  # loaded after main() set the CPU environment
-    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
 
     bench, _ = bench_settings(run)
     policy = banking_policy(run, bench, BankConfig())
@@ -77,17 +76,7 @@ def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int =
     times = np.zeros((d_count, K))
     t_start = time.perf_counter()
     for i in range(d_count):
-        inp = decision_context(
-            context_latents=z["context_latents"][i],
-            text=z["text"][i],
-            state=z["state"][i],
-            state_mask=z["state_mask"][i],
-            view_mask=z["view_mask"][i],
-            action_mask=z["action_mask"][i],
-        )
-        candidates, (cache, ctx) = backend.propose(inp, z["action_noise"][i], z["future_noise"][i])
-        if np.abs(candidates - z["candidates"][i]).max() > 1e-4 * max(1.0, np.abs(candidates).max()):
-            raise RuntimeError(f"{bank}: decision {i}: re-proposing from the banked noises gave other candidates")
+        _, (cache, ctx) = reproposed(backend, z, i)
         rng = np.random.default_rng([seed, i])
         q = (np.arange(K) + rng.uniform(size=K)) / K  # the stratified grid, as RCS draws it
         u = np.asarray(rcs.time_quantile(q.astype(np.float32), policy.time_cfg), np.float32)
