@@ -32,6 +32,7 @@ NAMES = sorted(
             "bank_gate",
             "imagined_probe",
             "rcs_contrast",
+            "rcs_habits",
             "rcs_typicality",
             "ttc_summary",
             "bank_cli",

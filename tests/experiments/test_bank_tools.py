@@ -7,7 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from experiments import bank_gate, bank_lar, critic_curve, paired_rows, rcs_contrast, rcs_typicality, ttc_summary
+from experiments import (
+    bank_gate,
+    bank_lar,
+    critic_curve,
+    paired_rows,
+    rcs_contrast,
+    rcs_habits,
+    rcs_typicality,
+    ttc_summary,
+)
 from experiments.decision_bank import FIELDS, save_arrays
 
 TASKS = ["push-v3", "reach-v3"]
@@ -133,6 +142,22 @@ def test_rcs_contrast_scores_are_differences_of_the_conditions():
     x0 = rcs_contrast.scores(errors, times, "x0")["contrast: text"]
     w = times[:, None, :] ** 2
     np.testing.assert_allclose(x0, ((errors["no_text"] - errors["full"]) * w).mean(-1))
+
+
+def test_rcs_habits_reads_the_habit_and_summarises_within_context():
+    assert rcs_habits.habit_of("metaworld-door-open-hesitant-s00012-a1b2c3") == "hesitant"
+    assert rcs_habits.habit_of("metaworld-drawer-open-perturbed-s00003-ffff") == "perturbed"
+    assert rcs_habits.habit_of("some-other-log") is None
+    rows = [
+        {"minus_proposals": d, "above_every_proposal": float(d > 0.5), "norm": 2.0, "proposal_norm": 3.0}
+        for d in (0.2, 0.4, 0.9)
+    ]
+    s = rcs_habits.summarise({"rows": {"slow": rows, "expert": []}})
+    assert list(s) == ["slow"]  # a habit without windows is left out, not reported as 0
+    r = s["slow"]
+    assert r["windows"] == 3 and r["S_RCS demonstrated minus proposals"] == pytest.approx(0.5)
+    assert r["demonstrated above every proposal"] == pytest.approx(1 / 3)
+    assert 0.2 <= r["ci95"][0] <= 0.5 <= r["ci95"][1] <= 0.9
 
 
 def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
