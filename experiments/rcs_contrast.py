@@ -2,17 +2,16 @@
 
 S_RCS (paper §6.1) is minus the re-denoising error of a candidate under the full condition C.
 It measures how probable the candidate is under VAM's learned p(a | C), and the bank shows
-it ranks by typicality: closeness to the decision's mean proposal and small, still chunks
-(experiments/results/rcs_typicality.json). The demonstrations mix six habits, and pauses
-and slow hands are sharp modes: easy to denoise under any condition.
+it ranks by typicality: closeness to the decision's mean proposal, and small, still chunks
+(experiments/results/rcs_typicality.json), while the outcome favours large ones.
 
 A contrastive score asks how much the condition explains the candidate instead:
 
     S_c⁽ⁱ⁾ = E⁽ⁱ⁾(C without c) − E⁽ⁱ⁾(C),    c = the state, the text, or both,
 
 the re-denoising estimate of log p(a | C) − log p(a | C∖c) (Diffusion Classifier's
-difference of ELBOs). A pause is as easy to denoise without the state as with it, so it
-gains nothing; a chunk that heads for this layout's target gains. VAM trained the fields
+difference of ELBOs). A chunk VAM would make whatever the state gains nothing; a chunk that
+heads for this layout's target gains. VAM trained the fields
 without text and without state by condition dropout (experiments/vam_metaworld.py).
 
 Per bank decision, with K shared stratified times and noises (as RCS), the velocity errors

@@ -34,8 +34,8 @@ Contrast (`contrast`, TTCConfig.rcs_contrast): "none" is the paper's score. "sta
 much the robot state explains the candidate, S⁽ⁱ⁾(C) − S⁽ⁱ⁾(C without the state): the
 difference of two re-denoising estimates of log p(a | C) and log p(a | C∖state), with the
 state dropped as condition dropout trains it (state_mask = 0; VAMConfig.state_dropout > 0).
-A chunk that is easy to denoise whatever the state (a pause, a slow hand) gains nothing
-from it (docs/inference.md, "Contrastive RCS"). Both terms share the times and noises.
+A chunk VAM would make whatever the state gains nothing from it (docs/inference.md,
+"Contrastive RCS"). Both terms share the times and noises.
 
     rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
     rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
