@@ -95,6 +95,7 @@ def report(bank: Path, critic_dir: Path | None) -> dict[str, Any]:
             gamma = float(np.quantile(g[~held], q))
             below = g[held] < gamma
             row[f"q={q}"] = {
+                "gamma": gamma,  # what TTCConfig.gamma would be for this gate (TTCConfig.gate)
                 "lar_rate": float(below.mean()),
                 "caught": float(below[large[held]].mean()) if large[held].any() else None,
             }

@@ -183,16 +183,16 @@ class VAMPolicy:
             raise PolicyError(f"robot interface is for {self.robot.embodiment!r}, the policy for {embodiment!r}")
         self.ttc = ttc if ttc is not None else TTCConfig(num_candidates=1)
         self.has_acvs = acvs_n_context > 0
-        if self.ttc.gamma > float("-inf") and not self.has_acvs:
+        if self.ttc.gamma > float("-inf") and not self.has_acvs and critic is None:
             raise PolicyError(f"gamma={self.ttc.gamma} needs an ACVS run (the branch taken below γ rolls out ACVS)")
         if self.ttc.num_candidates < 1 or self.ttc.rcs_times < 1:
             raise PolicyError(f"TTCConfig needs num_candidates >= 1 and rcs_times >= 1, got {self.ttc}")
         self.critic = critic
         if critic is not None:
             acvs_needed = critic.needs_rollouts  # it ranks ACVS's imagined futures of the proposals
-            if self.has_acvs != acvs_needed or self.ttc.num_candidates < 2 or self.ttc.gamma > float("-inf"):
+            if self.has_acvs != acvs_needed or self.ttc.num_candidates < 2:
                 raise PolicyError(
-                    "a ranking critic picks among the proposals: it needs num_candidates >= 2, no γ, and "
+                    "a ranking critic picks among the proposals: it needs num_candidates >= 2 and "
                     + ("an ACVS run (it ranks ACVS's rollouts)" if acvs_needed else "no ACVS run")
                     + f" (got N = {self.ttc.num_candidates}, γ = {self.ttc.gamma}, "
                     f"ACVS {'attached' if self.has_acvs else 'none'})"
@@ -556,7 +556,11 @@ class VAMPolicy:
         gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate, candidates, inp.action_mask)
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}
-        if self.critic is not None:
+        # a critic decides every time with γ = −inf, only below γ otherwise (the gate, as ACVS's)
+        gated_out = gate is not None and self.ttc.gamma > float("-inf") and gate >= float(self.ttc.gamma)
+        critic_turn = self.critic is not None and not gated_out
+        if critic_turn:
+            assert self.critic is not None
             assert self.instruction is not None  # reset() came first (_inputs checks it)
             futures = None
             if self.critic.needs_rollouts:
@@ -576,7 +580,7 @@ class VAMPolicy:
             pick = int(np.argmax(ranked))
             chosen, branch = candidates[pick], "critic"
             record.update(critic_scores=ranked, critic_best=pick)
-        if self.has_acvs and gate is not None and gate < float(self.ttc.gamma):
+        if self.critic is None and self.has_acvs and gate is not None and gate < float(self.ttc.gamma):
             assert isinstance(self.backend, JaxBackend)
             futures, rewards, values = _timed(timings, "acvs", self.backend.rollouts, inp, candidates, noises.seed)
             j = int(np.argmax(values))

@@ -127,7 +127,7 @@ def test_a_ranking_critic_picks_among_the_proposals(vam_run, acvs_run, episode, 
 
 def test_a_critic_of_acvs_rollouts_ranks_what_acvs_imagines(vam_run, acvs_run, episode, tmp_path):
     """`CriticConfig(inputs="imagined")`: ACVS rolls out every proposal and the critic ranks the
-    imagined futures; it needs the ACVS run, and refuses a γ (it is not the gated branch)."""
+    imagined futures; it needs the ACVS run, and a finite γ gates it as it gates ACVS."""
     plain = VAMPolicy.from_checkpoint(vam_run, acvs=acvs_run, ttc=TTC_CRITIC, seed=0)
     h, w, z = plain.spec.latent_shape
     future = (plain.spec.geometry.future_frames, h, len(plain.spec.views) * w, z)
@@ -162,9 +162,24 @@ def test_a_critic_of_acvs_rollouts_ranks_what_acvs_imagines(vam_run, acvs_run, e
     np.testing.assert_array_equal(c.actions, r["candidate_actions"][r["critic_best"]])
     with pytest.raises(PolicyError, match=r"an ACVS run \(it ranks ACVS's rollouts\)"):
         VAMPolicy.from_checkpoint(vam_run, ttc=TTC_CRITIC, critic=tmp_path / "imagined")
-    with pytest.raises(PolicyError, match="no γ"):
-        VAMPolicy.from_checkpoint(
-            vam_run, acvs=acvs_run, ttc=dataclasses.replace(TTC_CRITIC, gamma=0.0), critic=tmp_path / "imagined"
+    # a finite γ gates the critic as it gates ACVS: it (and its rollouts) runs only below γ
+    obs = next(observations(episode, range(1), ROBOT))
+    for gamma, branch in ((1e9, "critic"), (-1e9, "rcs")):
+        gated = VAMPolicy.from_checkpoint(
+            vam_run,
+            acvs=acvs_run,
+            ttc=dataclasses.replace(TTC_CRITIC, gate="agreement", gamma=gamma),
+            seed=0,
+            critic=tmp_path / "imagined",
         )
+        gated.reset(episode.instruction)
+        g = gated.infer(obs)
+        assert g.record["branch"] == branch and g.record["gamma"] == gamma
+        assert ("critic_scores" in g.record) == (branch == "critic") and ("acvs" in g.record["timings"]) == (
+            branch == "critic"
+        )
+        np.testing.assert_array_equal(g.record["candidates"], r["candidates"])  # the gate only decides who picks
+        best = r["critic_best"] if branch == "critic" else g.record["best"]
+        np.testing.assert_array_equal(g.actions, g.record["candidate_actions"][best])
     with pytest.raises(CriticError, match="pass the candidates' rollouts"):
         critic.scores(episode.instruction, np.zeros(37), np.zeros(1), np.zeros((2, 12, 37)))
