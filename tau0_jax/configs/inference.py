@@ -65,7 +65,9 @@ class TTCConfig:
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     rcs_contrast: Literal["none", "state"] = "none"  # state: S_RCS minus S_RCS without the state (rcs)
     gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
-    gamma: float = float("-inf")  # reliability threshold on the gate value (calibrate_gamma); −inf: never ACVS
+    # reliability threshold on the gate value (calibrate_gamma): ACVS (or a critic) runs below it;
+    # −inf: never ACVS, and a critic at every decision
+    gamma: float = float("-inf")
     # below γ: execute argmax J ("select", the default: it beats the paper's LAR re-query, "lar",
     # on the decision bank and in closed loop; docs/inference.md, "LAR variants")
     rectify: Literal["lar", "select"] = "select"
