@@ -65,12 +65,9 @@ class TTCConfig:
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     rcs_contrast: Literal["none", "state"] = "none"  # state: S_RCS minus S_RCS without the state (rcs)
     gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
-    # reliability threshold on the gate value (calibrate_gamma): ACVS (or a critic) runs below it;
-    # −inf: never ACVS, and a critic at every decision
-    gamma: float = float("-inf")
-    # below γ: execute argmax J ("select", the default: it beats the paper's LAR re-query, "lar",
-    # on the decision bank and in closed loop; docs/inference.md, "LAR variants")
-    rectify: Literal["lar", "select"] = "select"
+    gamma: float = float("-inf")  # ACVS (or a critic) runs below this gate value; −inf: never ACVS, a critic always
+    # select beats the paper's lar on the decision bank and in closed loop (docs/inference.md, "LAR variants")
+    rectify: Literal["lar", "select"] = "select"  # below γ: select executes argmax J, lar re-queries VAM (Alg. 2)
     lar_future_time: float = 0.0  # u_z of the imagined future in the LAR query: 0 = clean (the paper's), u > 0 noised
     num_steps: int = 10  # VAM action sampling steps (proposals and the LAR query)
     shift: float = 1.0  # VAM sampling schedule shift
