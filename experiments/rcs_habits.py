@@ -57,7 +57,9 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
         for i in range(len(refs)):
             if all(len(r) >= windows for r in rows.values()):
                 break
-            _, set_id, episode, _ = (int(x) for x in refs[i])
+            ref = refs[i]
+            assert ref is not None  # a MapDataset of refs has no holes
+            _, set_id, episode, _ = (int(x) for x in ref)
             habit = habit_of(sets[set_id].episodes[episode].episode_id)
             if habit is None or len(rows[habit]) >= windows:
                 continue
