@@ -48,7 +48,8 @@ def _report_row(report: dict[str, Any], name: str, label: str) -> dict[str, Any]
 
 
 def _paired_row(report: dict[str, Any], name: str, label: str) -> dict[str, Any]:
-    """Row `name` of an experiments/paired_rows.py report, marked as RCS alone (no rectification)."""
+    """Row `name` of an experiments/paired_rows.py report, marked as RCS alone (a caller with a
+    rectification row overrides the mark)."""
     r = report["rows"][name]
     o = r["overall"]
     per_task = {t: v["successes"] for t, v in r["tasks"].items()}
@@ -81,6 +82,11 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
         row = _report_row(report, "vam-critic-select", label)
         row |= {"closed_loop": report["closed_loop_diagnostics"]["critic"], "bank_held_out": report["fit"]["held_out"]}
         out.append(row)
+    gated = _load("metaworld_gated_critic_300.json")
+    if gated is not None:
+        label = "VAM + RCS, the imagined-future critic below the agreement gate (γ: the bank's quarter)"
+        row = _paired_row(gated, "vam-critic-select", label)
+        out.append(row | {"rcs_alone": False})
     for row, p in zip(out, holm([x["p_value"] for x in out]), strict=True):
         row["p_holm"] = float(p)
     plain = small["rows"]["vam"]
