@@ -40,7 +40,7 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
     from data_pipeline.shards import ShardSet  # loads jax: after main() set the CPU environment
     from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
-    from tau0_jax.policy.backends import decision_context  # loaded after main() set the CPU environment
+    from tau0_jax.policy.backends import window_context  # loaded after main() set the CPU environment
     from tau0_jax.policy.spec import heldout_loader_config  # loaded after main() set the CPU environment
     from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
 
@@ -66,14 +66,7 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
             s = samples[i]
             if s is None or float(np.asarray(s["action_mask"]).max()) == 0.0:
                 continue
-            inp = decision_context(
-                context_latents=s["latents"][: policy.n_keep],
-                text=s["text"],
-                state=s["state"],
-                state_mask=s["state_mask"],
-                view_mask=s["view_mask"],
-                action_mask=action_mask,
-            )
+            inp = window_context(s, policy.n_keep, action_mask)
             noises = policy.noises((seed, i))
             proposals, handle = policy.backend.propose(inp, noises.action, noises.future)
             demonstrated = np.where(action_mask > 0, np.asarray(s["actions"], np.float32), 0.0)

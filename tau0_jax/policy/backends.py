@@ -35,7 +35,7 @@ from tau0_jax.models import sharding
 from tau0_jax.models.acvs import ACVS
 from tau0_jax.models.vam import VAM
 
-__all__ = ["JaxBackend", "TorchBackend", "decision_context"]
+__all__ = ["JaxBackend", "TorchBackend", "decision_context", "window_context"]
 
 
 def decision_context(
@@ -50,6 +50,19 @@ def decision_context(
     current, n = the longest context a model needs), text [L, D] padded, state and state_mask
     [37] (normalised), view_mask [V], action_mask [H_a, 37]."""
     return Context(context_latents, text, state, state_mask, view_mask, action_mask)
+
+
+def window_context(sample: dict[str, np.ndarray], n_context: int, action_mask: np.ndarray) -> Context:
+    """`decision_context` of a training-loader window (tau0_jax.base.fields, no batch dim): its
+    first `n_context` latents, text, state and views, with the embodiment's `action_mask`."""
+    return decision_context(
+        context_latents=sample["latents"][:n_context],
+        text=sample["text"],
+        state=sample["state"],
+        state_mask=sample["state_mask"],
+        view_mask=sample["view_mask"],
+        action_mask=action_mask,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "shift", "guidance"))

@@ -86,7 +86,7 @@ from tau0_jax.inference.checkpoints import load_model
 from tau0_jax.inference.critic import Critic
 from tau0_jax.models import sharding
 from tau0_jax.policy.api import ActionChunk, Observation
-from tau0_jax.policy.backends import JaxBackend, TorchBackend, decision_context
+from tau0_jax.policy.backends import JaxBackend, TorchBackend, decision_context, window_context
 from tau0_jax.policy.encoders import TorchVAEStream, make_stream_encoder
 from tau0_jax.policy.robot import RobotInterface, UnknownEmbodimentError
 from tau0_jax.policy.spec import (
@@ -656,14 +656,7 @@ class VAMPolicy:
                     or not SOURCE_RULES[SOURCES[int(s["source"])]].action_target
                 ):
                     continue
-                inp = decision_context(
-                    context_latents=s["latents"][: self.n_keep],
-                    text=s["text"],
-                    state=s["state"],
-                    state_mask=s["state_mask"],
-                    view_mask=s["view_mask"],
-                    action_mask=action_mask,
-                )
+                inp = window_context(s, self.n_keep, action_mask)
                 candidates, scores = self._propose_and_score_always(inp, self.noises((seed, i)))
                 best.append(ttc_lib.gate_value(scores, self.ttc.gate, candidates, action_mask))
         if not best:
