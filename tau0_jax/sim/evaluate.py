@@ -103,8 +103,9 @@ def _compile(decisions: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
     """γ and the branches taken, for a policy whose decision records name a TTC branch
-    (`VAMPolicy`: "sample", "rcs", "lar" or "acvs-select"); None for the others. The LAR
-    rate counts every decision below γ (ACVS ran: "lar" or "acvs-select")."""
+    (`VAMPolicy`: "sample", "rcs", "lar", "acvs-select" or "critic"); None for the others.
+    The LAR rate counts every decision below γ: "lar" or "acvs-select", and "critic" when a
+    finite γ gates the critic."""
     branches = Counter(str(r["branch"]) for r in records if r.get("branch") is not None)
     if not branches:
         return None
@@ -119,11 +120,16 @@ def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
         gamma, source = gammas[0], "calibrated"
     else:
         gamma, source, calibration = gammas[0], "given (not calibrated here)", None
+    below = (
+        branches.get("lar", 0)
+        + branches.get("acvs-select", 0)
+        + (branches.get("critic", 0) if gamma is not None else 0)
+    )
     return {
         "decisions": n,
         "branches": dict(sorted(branches.items())),
-        "lar_decisions": branches.get("lar", 0) + branches.get("acvs-select", 0),
-        "lar_rate": (branches.get("lar", 0) + branches.get("acvs-select", 0)) / n,
+        "lar_decisions": below,
+        "lar_rate": below / n,
         "gamma": gamma,
         "gamma_source": source,
         "gamma_calibration": calibration,

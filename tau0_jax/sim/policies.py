@@ -263,6 +263,7 @@ VARIANT_TTC: dict[str, tuple[str, ...]] = {
     "vam-acvs-select": ("rectify=select", "gamma=inf"),
     "vam-rcs-acvs-lar": ("rectify=lar",),
 }
+GATED_WITHOUT_ACVS = ("vam-critic-select",)  # γ gates the critic (VAMPolicy: the RCS pick above γ)
 DEFAULT_SCALES = {"cfg": 1.5, "acg": 1.0}  # the scale of vam-cfg / vam-acg when ttc.guidance is of another kind
 
 
@@ -301,8 +302,8 @@ def make_policy(name: str, cfg: EvalConfig | None = None):
 def variant_ttc(name: str, cfg: EvalConfig | None = None) -> TTCConfig:
     """The TTCConfig of VAM variant `name`: the eval's `ttc` with the variant's own N (vam,
     vam-cfg, vam-acg: 1), its guidance (`guidance_of`) and the settings it implies
-    (`VARIANT_TTC`) on the fields `ttc` leaves at their defaults. Rows without ACVS keep
-    γ = −∞ whatever was set."""
+    (`VARIANT_TTC`) on the fields `ttc` leaves at their defaults. Rows without ACVS or a
+    critic keep γ = −∞ whatever was set (a critic row's γ gates the critic)."""
     ttc = (EvalConfig() if cfg is None else cfg).ttc
     n, lar = VAM_VARIANTS[name]
     ttc = dataclasses.replace(ttc, num_candidates=n or ttc.num_candidates, guidance=guidance_of(name, ttc.guidance))
@@ -311,7 +312,7 @@ def variant_ttc(name: str, cfg: EvalConfig | None = None) -> TTCConfig:
         o for o in VARIANT_TTC.get(name, ()) if getattr(ttc, o.split("=")[0]) == getattr(default, o.split("=")[0])
     ]
     ttc = apply_overrides(ttc, implied)
-    if not lar:  # only the ACVS rows have a gate: the others keep −∞ whatever was set
+    if not lar and name not in GATED_WITHOUT_ACVS:  # no gate: −∞ whatever was set
         ttc = dataclasses.replace(ttc, gamma=float("-inf"))
     return ttc
 

@@ -129,6 +129,8 @@ def test_variant_ttc_settings():
     lar = variant_ttc("vam-rcs-acvs-lar", cfg)
     assert (lar.rectify, lar.gamma) == ("lar", 0.25)
     assert variant_ttc("vam-rcs", cfg).gamma == float("-inf")  # no ACVS: no gate, whatever was set
+    assert variant_ttc("vam-critic-select", cfg).gamma == 0.25  # γ gates the critic
+    assert variant_ttc("vam-critic-select", EvalConfig()).gamma == float("-inf")  # the critic at every decision
     assert variant_ttc("vam", cfg).num_candidates == 1
     # vam-cfg / vam-acg imply their kind: at its default scale, or at the scale given with that kind
     assert variant_ttc("vam-cfg", cfg).guidance == GuidanceConfig.cfg(1.5, "state")
@@ -267,6 +269,38 @@ class CompilingTTC:
         self.decisions += 1
         actions = np.tile([0.0, 0.0, 0.0, 0.5], (self.horizon, 1)).astype(np.float32)
         return ActionChunk(actions, {"branch": branch, "gamma": -0.5, "timings": {"total": 0.001}})
+
+
+class GatedCritic(CompilingTTC):
+    """A CompilingTTC whose branch below γ is a gated critic ("critic"), γ given, not calibrated."""
+
+    compile_s = 0.0
+
+    def __init__(self, gamma):
+        super().__init__()
+        self.gamma_calibration, self.gamma = None, gamma
+
+    def infer(self, obs):
+        chunk = super().infer(obs)
+        below = chunk.record["branch"] == "lar"
+        chunk.record.update(branch="critic" if below or self.gamma == float("-inf") else "rcs", gamma=self.gamma)
+        return chunk
+
+
+@pytest.mark.parametrize(("gamma", "rate"), [(0.25, 4 / 12), (float("-inf"), 0.0)])
+def test_a_gated_critic_counts_as_the_branch_below_gamma(tmp_path, gamma, rate):
+    res = ev.evaluate(
+        {"ttc": GatedCritic(gamma)},
+        ["reach-v3"],
+        episodes=2,
+        execute=2,
+        max_steps=12,
+        out=tmp_path,
+        sheets=False,
+        progress=False,
+    )
+    ttc = res["variants"]["ttc"]["ttc"]
+    assert ttc["lar_rate"] == pytest.approx(rate) and ttc["gamma_source"] != "calibrated"
 
 
 def test_warm_latency_compile_gamma_and_lar_rate(tmp_path):
