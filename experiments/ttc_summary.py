@@ -82,6 +82,10 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
         row = _report_row(report, "vam-critic-select", label)
         row |= {"closed_loop": report["closed_loop_diagnostics"]["critic"], "bank_held_out": report["fit"]["held_out"]}
         out.append(row)
+    replicate = _load("metaworld_critic_select_imagined_seed10000.json")
+    if replicate is not None:
+        label = "VAM + ACVS rollouts ranked by the imagined-future critic, second run (noise seed 10000)"
+        out.append(_paired_row(replicate, "vam-critic-select", label) | {"rcs_alone": False})
     gated = _load("metaworld_gated_critic_300.json")
     if gated is not None:
         label = "VAM + RCS, the imagined-future critic below the agreement gate (γ: the bank's quarter)"
