@@ -182,7 +182,9 @@ def test_state_contrast_agrees_across_backends(jax_policy, jax_chunks, export_di
     for plain, a, b in zip(jax_chunks, contrast, torch_contrast, strict=True):
         np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
         assert np.abs(a.record["scores"] - plain.record["scores"]).max() > 1e-6
-        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4, atol=1e-6)
+        # a difference of two scores: the tolerance is relative to the scores it subtracts
+        scale = np.abs(plain.record["scores"]).max()
+        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4, atol=1e-4 * scale)
 
 
 def test_refusals(vam_run, jax_policy, export_dir, episode):

@@ -287,35 +287,28 @@ class GatedCritic(CompilingTTC):
         return chunk
 
 
-@pytest.mark.parametrize(("gamma", "rate"), [(0.25, 4 / 12), (float("-inf"), 0.0)])
-def test_a_gated_critic_counts_as_the_branch_below_gamma(tmp_path, gamma, rate):
-    res = ev.evaluate(
-        {"ttc": GatedCritic(gamma)},
-        ["reach-v3"],
-        episodes=2,
-        execute=2,
-        max_steps=12,
-        out=tmp_path,
-        sheets=False,
-        progress=False,
+def two_reach_episodes(policy, out, **kw):
+    """`evaluate` of one TTC stand-in on 2 short reach-v3 episodes (6 decisions each)."""
+    return ev.evaluate(
+        {"ttc": policy}, ["reach-v3"], episodes=2, execute=2, max_steps=12, out=out, sheets=False, progress=False, **kw
     )
-    ttc = res["variants"]["ttc"]["ttc"]
-    assert ttc["lar_rate"] == pytest.approx(rate) and ttc["gamma_source"] != "calibrated"
+
+
+@pytest.mark.parametrize(
+    ("gamma", "branches", "rate", "source"),
+    [
+        (0.25, {"critic": 4, "rcs": 8}, 4 / 12, "given (not calibrated here)"),
+        (float("-inf"), {"critic": 12}, 0.0, "−inf: the ACVS + LAR branch is never taken"),
+    ],
+)
+def test_a_gated_critic_counts_as_the_branch_below_gamma(tmp_path, gamma, branches, rate, source):
+    ttc = two_reach_episodes(GatedCritic(gamma), tmp_path)["variants"]["ttc"]["ttc"]
+    assert ttc["branches"] == branches and ttc["lar_rate"] == pytest.approx(rate) and ttc["gamma_source"] == source
 
 
 def test_warm_latency_compile_gamma_and_lar_rate(tmp_path):
     lines = []
-    res = ev.evaluate(
-        {"ttc": CompilingTTC()},
-        ["reach-v3"],
-        episodes=2,
-        execute=2,
-        max_steps=12,
-        out=tmp_path,
-        sheets=False,
-        progress=False,
-        log=lines.append,
-    )
+    res = two_reach_episodes(CompilingTTC(), tmp_path, log=lines.append)
     v = res["variants"]["ttc"]
     assert [e["compiled"] for e in v["tasks"]["reach-v3"]["episodes_detail"]] == [[2, 0, 2, 0, 0, 0], [0] * 6]
     # the two decisions that compiled are left out of the latency summary and reported apart
