@@ -100,6 +100,7 @@ def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int =
 
 def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     from experiments.decision_bank import rank_summary  # loads tau0_jax: after main() set the CPU environment
+    from tau0_jax.inference.critic import mean_spearman  # loads jax: after main() set the CPU environment
 
     z = dict(np.load(bank / "bank.npz"))
     d = len(arrays["times"])
@@ -107,8 +108,9 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     held_out = (z["episode"][:d] % 2) == 1
     errors = {c: arrays[c] for c in CONDITIONS}
     rows: dict[str, Any] = {}
-    for weighting in ("velocity", "x0"):
-        for name, s in scores(errors, arrays["times"], weighting).items():
+    by_weighting = {w: scores(errors, arrays["times"], w) for w in ("velocity", "x0")}
+    for weighting, scored in by_weighting.items():
+        for name, s in scored.items():
             rows[f"{name}, {weighting}"] = {
                 "all": rank_summary(s, value),
                 "held_out": rank_summary(s[held_out], value[held_out]),
@@ -120,19 +122,14 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     # what the outcome favours, for reference (not scores a policy would run)
     c, m = z["candidates"][:d], z["action_mask"][:d, None]
     references = {
-        "reference: the least consistent (minus S_RCS)": -scores(errors, arrays["times"], "velocity")[
-            "S_RCS (the paper's)"
-        ],
+        "reference: the least consistent (minus S_RCS)": -by_weighting["velocity"]["S_RCS (the paper's)"],
         "reference: the largest chunk (its norm)": np.sqrt((c**2 * m).sum(axis=(2, 3))),
     }
     for name, s in references.items():
         rows[name] = {"all": rank_summary(s, value), "held_out": rank_summary(s[held_out], value[held_out])}
     # the size bias: within-decision Spearman of each velocity score with smallness (minus the norm)
-    from tau0_jax.inference.critic import mean_spearman  # loads jax: after main() set the CPU environment
-
     smallness = -references["reference: the largest chunk (its norm)"]
-    velocity = scores(errors, arrays["times"], "velocity")
-    size_bias = {name: mean_spearman(s, smallness) for name, s in velocity.items()}
+    size_bias = {name: mean_spearman(s, smallness) for name, s in by_weighting["velocity"].items()}
     size_bias["S_RCS without the state"] = mean_spearman(-errors["no_state"].mean(-1), smallness)
     size_bias["the outcome"] = mean_spearman(value, smallness)
     random_regret = (value.max(axis=1, keepdims=True) - value).mean(axis=1)
