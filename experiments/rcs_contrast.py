@@ -14,6 +14,10 @@ difference of ELBOs). A chunk VAM would make whatever the state gains nothing; a
 heads for this layout's target gains. VAM trained the fields
 without text and without state by condition dropout (experiments/vam_metaworld.py).
 
+Every score is also reported on the relative scale (TTCConfig.rcs_scale = "relative": divided
+by the chunk's energy masked_mean(ā²)), which removes S_RCS's preference for small chunks
+another way.
+
 Per bank decision, with K shared stratified times and noises (as RCS), the velocity errors
 of the N candidates under four conditions (full, no state, no text, neither) -> the
 within-decision Spearman and top-1 agreement of every score with the oracle's value, over
@@ -100,6 +104,7 @@ def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int =
 
 def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     from experiments.decision_bank import rank_summary  # loads tau0_jax: after main() set the CPU environment
+    from tau0_jax.inference import rcs  # loads jax: after main() set the CPU environment
     from tau0_jax.inference.critic import mean_spearman  # loads jax: after main() set the CPU environment
 
     z = dict(np.load(bank / "bank.npz"))
@@ -108,7 +113,11 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     held_out = (z["episode"][:d] % 2) == 1
     errors = {c: arrays[c] for c in CONDITIONS}
     rows: dict[str, Any] = {}
+    c, m = z["candidates"][:d], z["action_mask"][:d]
     by_weighting = {w: scores(errors, arrays["times"], w) for w in ("velocity", "x0")}
+    by_weighting["velocity, relative"] = {
+        name: rcs.rescaled(s, c, m, "relative") for name, s in by_weighting["velocity"].items()
+    }
     for weighting, scored in by_weighting.items():
         for name, s in scored.items():
             rows[f"{name}, {weighting}"] = {
@@ -120,7 +129,7 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
                 },
             }
     # what the outcome favours, for reference (not scores a policy would run)
-    c, m = z["candidates"][:d], z["action_mask"][:d, None]
+    m = m[:, None]
     references = {
         "reference: the least consistent (minus S_RCS)": -by_weighting["velocity"]["S_RCS (the paper's)"],
         "reference: the largest chunk (its norm)": np.sqrt((c**2 * m).sum(axis=(2, 3))),
@@ -130,6 +139,7 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     # the size bias: within-decision Spearman of each velocity score with smallness (minus the norm)
     smallness = -references["reference: the largest chunk (its norm)"]
     size_bias = {name: mean_spearman(s, smallness) for name, s in by_weighting["velocity"].items()}
+    size_bias |= {f"{n}, relative": mean_spearman(s, smallness) for n, s in by_weighting["velocity, relative"].items()}
     size_bias["S_RCS without the state"] = mean_spearman(-errors["no_state"].mean(-1), smallness)
     size_bias["the outcome"] = mean_spearman(value, smallness)
     random_regret = (value.max(axis=1, keepdims=True) - value).mean(axis=1)

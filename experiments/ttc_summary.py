@@ -69,6 +69,9 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
     contrast = _load("metaworld_rcs_contrast_300.json")
     if contrast is not None:
         out.append(_paired_row(contrast, "vam-rcs", "VAM + contrastive RCS (state; N = 4, K = 4)"))
+    relative = _load("metaworld_rcs_relative_300.json")
+    if relative is not None:
+        out.append(_paired_row(relative, "vam-rcs", "VAM + relative RCS (over the chunk's energy; N = 4, K = 4)"))
     out.append(_report_row(small, "vam-acvs-select", "VAM + ACVS select (counterfactual ACVS, argmax J)"))
     critics = [(small, "VAM + critic select (363 bank decisions)")]
     for name, label in (
@@ -132,7 +135,11 @@ def bank_diagnostics() -> dict[str, Any]:
         out["ACVS J (counterfactual ACVS)"] = base["acvs J (acvs_counterfactual: counterfactual branches)"]
     contrast = _load("rcs_contrast.json")
     if contrast is not None:
-        for name in ("S_RCS (the paper's), velocity", "contrast: state, velocity"):
+        for name in (
+            "S_RCS (the paper's), velocity",
+            "contrast: state, velocity",
+            "S_RCS (the paper's), velocity, relative",
+        ):
             out[f"{name} (K = {contrast['K']}, merged bank)"] = contrast["rows"][name]["held_out"]
     curve = _load("critic_curve.json")
     if curve is not None:

@@ -3,8 +3,8 @@
 
 Every field is a `--set key=value` of its command (tau0_jax.configs.cli), and `--help` lists
 them with the `# comment` after each field. A knob has one name everywhere: the RCS knobs
-of `tau0 score` are named as in TTCConfig (`rcs_times`, `rcs_grid`, `rcs_weighting`, `rcs_contrast`,
-`acvs_num_steps`), and `tau0 eval`'s test-time computation is a TTCConfig (`ttc.*`).
+of `tau0 score` are named as in TTCConfig (`rcs_times`, `rcs_grid`, `rcs_weighting`,
+`rcs_contrast`, `rcs_scale`, `acvs_num_steps`), and `tau0 eval`'s test-time computation is a TTCConfig (`ttc.*`).
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ class ScoreConfig:
     rcs_grid: Literal["stratified", "midpoint", "iid"] = "stratified"  # the RCS time grid
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # how the K errors are averaged (x0: u²-weighted)
     rcs_contrast: Literal["none", "state"] = "none"  # state: minus the score without the state (TTCConfig)
+    rcs_scale: Literal["absolute", "relative"] = "absolute"  # relative: over the chunk's energy (TTCConfig)
     acvs_num_steps: int = 10  # ACVS rollout sampling steps (with --acvs)
     seed: int = 0  # seed of the shared RCS times and noises and of the ACVS noise
     part_size: int = 64  # contexts per output part (the unit of resumption)

@@ -37,13 +37,20 @@ state dropped as condition dropout trains it (state_mask = 0; VAMConfig.state_dr
 A chunk VAM would make whatever the state gains nothing from it (docs/inference.md,
 "Contrastive RCS"). Both terms share the times and noises.
 
+Scale (`scale`, TTCConfig.rcs_scale): "absolute" is the paper's score. "relative" divides a
+candidate's score by its energy n⁽ⁱ⁾ = max(masked_mean_{h,a} (ā⁽ⁱ⁾)², ENERGY_FLOOR): the error per
+unit of the chunk's own size. At large u the error is ≈ ‖ā − E[a | C]‖², the distance to VAM's
+mean chunk, so the absolute score prefers small, still chunks whatever their direction; the
+relative one compares a chunk's error with its size (docs/inference.md, "Relative RCS").
+
     rcs_times(cfg, rng, K, *, grid, time_cfg) -> u [K]
     rcs_noise(cfg, rng, K) -> ε [K, H_a, A]
     time_weights(u, weighting) -> w [K]
     time_errors_from_cache(model, cache, ctx, candidates, u, eps) -> e [B, N, K]
     without_state(ctx) -> ctx with state_mask = 0 (the state dropped)
     scores_from_cache(..., weights=None, contrast="none") -> −mean_k w_k·e_k [B, N]
-    rcs_scores(model, context, candidates, *, K, rng, weighting, contrast, ...) -> [B, N]    (jit-compiled)
+    rescaled(scores, candidates, action_mask, scale) -> scores [..., N] / n⁽ⁱ⁾ with "relative"
+    rcs_scores(model, context, candidates, *, K, rng, weighting, contrast, scale, ...) -> [B, N]    (jit-compiled)
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tau0_jax.base.context import Context
 from tau0_jax.configs import TimeSamplerConfig, VAMConfig
@@ -62,9 +70,12 @@ from tau0_jax.tasks import flow
 
 __all__ = [
     "CONTRASTS",
+    "ENERGY_FLOOR",
     "GRIDS",
+    "SCALES",
     "WEIGHTINGS",
     "Contrast",
+    "Scale",
     "TimeGrid",
     "Weighting",
     "check_contrast",
@@ -72,6 +83,7 @@ __all__ = [
     "rcs_noise",
     "rcs_scores",
     "rcs_times",
+    "rescaled",
     "scores_from_cache",
     "time_errors_from_cache",
     "time_quantile",
@@ -85,6 +97,11 @@ Weighting = Literal["velocity", "x0"]
 WEIGHTINGS: tuple[Weighting, ...] = get_args(Weighting)
 Contrast = Literal["none", "state"]
 CONTRASTS: tuple[Contrast, ...] = get_args(Contrast)
+Scale = Literal["absolute", "relative"]
+SCALES: tuple[Scale, ...] = get_args(Scale)
+# Actions are normalised to unit scale (tau0_jax.data.canvas); a chunk that moves has an
+# energy far above this (decision bank: 1st percentile 0.026), an all-zero one does not divide by 0.
+ENERGY_FLOOR = 1e-3
 
 
 # ----------------------------------------------------------------------------------------
@@ -247,8 +264,26 @@ def scores_from_cache(
     raise ValueError(f"RCS contrast {contrast!r} is not one of {CONTRASTS}")
 
 
-@functools.partial(jax.jit, static_argnames=("K", "grid", "time_cfg", "weighting", "contrast"))
-def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting, contrast):
+def rescaled(scores, candidates, action_mask, scale: Scale):
+    """scores [..., N] of candidates [..., N, H_a, A] on `scale` (module docstring): unchanged for
+    "absolute", divided by each candidate's energy for "relative". action_mask broadcastable to
+    [..., H_a, A] (None: every dim counts). NumPy in, NumPy out; JAX in, JAX out."""
+    if scale == "absolute":
+        return scores
+    if scale != "relative":
+        raise ValueError(f"RCS scale {scale!r} is not one of {SCALES}")
+    xp = jnp if isinstance(candidates, jax.Array) else np
+    c = xp.asarray(candidates, xp.float32)
+    m = xp.ones(c.shape[-2:], xp.float32) if action_mask is None else xp.asarray(action_mask, xp.float32)
+    m = xp.broadcast_to(m[..., None, :, :] if m.ndim == c.ndim - 1 else m, c.shape)
+    energy = (c * c * m).sum(axis=(-2, -1)) / xp.maximum(m.sum(axis=(-2, -1)), 1.0)
+    return scores / xp.maximum(energy, ENERGY_FLOOR)
+
+
+@functools.partial(jax.jit, static_argnames=("K", "grid", "time_cfg", "weighting", "contrast", "scale"))
+def _rcs_scores(
+    model: VAM, context: Context, candidates, rng, times, cache, *, K, grid, time_cfg, weighting, contrast, scale
+):
     cfg = model.cfg
     r_future, r_time, r_eps = jax.random.split(rng, 3)
     u = rcs_times(cfg, r_time, K, grid=grid, time_cfg=time_cfg) if times is None else jnp.asarray(times, jnp.float32)
@@ -257,9 +292,10 @@ def _rcs_scores(model: VAM, context: Context, candidates, rng, times, cache, *, 
         cache = vam_inference.build_cache(
             model, context, future_noise=future_noise(cfg, r_future, context.context_latents)
         )
-    return scores_from_cache(
+    s = scores_from_cache(
         model, cache, context, candidates, u, eps, weights=time_weights(u, weighting), contrast=contrast
     )
+    return rescaled(s, candidates, context.action_mask, scale)
 
 
 def rcs_scores(
@@ -275,6 +311,7 @@ def rcs_scores(
     cache: ActionKV | None = None,
     weighting: Weighting = "velocity",
     contrast: Contrast = "none",
+    scale: Scale = "absolute",
 ) -> jax.Array:
     """S_RCS of every candidate, in ONE jit-compiled call (paper §6.1).
 
@@ -283,7 +320,8 @@ def rcs_scores(
     the grid); rng draws the times, the K noises and the pure-noise future of the video
     pass. `cache`: an action-only cache of this context already built (e.g. the one the
     candidates were sampled from), which skips the video pass. `weighting`: "velocity"
-    (the paper's) or "x0"; `contrast`: "none" (the paper's) or "state" (module docstring).
+    (the paper's) or "x0"; `contrast`: "none" (the paper's) or "state"; `scale`: "absolute"
+    (the paper's) or "relative" (module docstring).
     Returns [B, N] (higher is more consistent).
     """
     squeeze = candidates.ndim == 3
@@ -302,6 +340,8 @@ def rcs_scores(
     if weighting not in WEIGHTINGS:
         raise ValueError(f"RCS weighting {weighting!r} is not one of {WEIGHTINGS}")
     check_contrast(model.cfg, contrast)
+    if scale not in SCALES:
+        raise ValueError(f"RCS scale {scale!r} is not one of {SCALES}")
     out = _rcs_scores(
         model,
         context,
@@ -314,5 +354,6 @@ def rcs_scores(
         time_cfg=time_cfg,
         weighting=weighting,
         contrast=contrast,
+        scale=scale,
     )
     return out[0] if squeeze else out

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from tau0_jax.configs import ACVSConfig, ScoreConfig, VAMConfig, register
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference.checkpoints import load_model, params_on_mesh
-from tau0_jax.inference.rcs import Contrast, TimeGrid, Weighting
+from tau0_jax.inference.rcs import Contrast, Scale, TimeGrid, Weighting
 from tau0_jax.inference.score_input import FIELDS, KINDS, SCHEMA_VERSION, ScoreInput, batch_context, write_input
 from tau0_jax.inference.score_output import (
     RANK_FILE,
@@ -83,7 +83,8 @@ class ScoreSpec:
     rcs_times: the K flow times each candidate is re-noised at (TTCConfig.rcs_times); grid:
     the RCS time grid (TTCConfig.rcs_grid); weighting: how the K errors are averaged
     (rcs.WEIGHTINGS, TTCConfig.rcs_weighting); contrast: the paper's score or minus the score
-    without the state (rcs.CONTRASTS, TTCConfig.rcs_contrast).
+    without the state (rcs.CONTRASTS, TTCConfig.rcs_contrast); scale: the paper's score or the
+    score over the chunk's energy (rcs.SCALES, TTCConfig.rcs_scale).
     `K=` is the deprecated name of rcs_times in the constructor (DeprecationWarning;
     removed in the next release); read `spec.rcs_times` (`spec.K` is the InitVar's None)."""
 
@@ -94,6 +95,7 @@ class ScoreSpec:
     acvs_num_steps: int = 10
     weighting: Weighting = "velocity"
     contrast: Contrast = "none"
+    scale: Scale = "absolute"
     K: dataclasses.InitVar[int | None] = None  # deprecated alias of rcs_times
 
     def __post_init__(self, K: int | None) -> None:
@@ -108,6 +110,8 @@ class ScoreSpec:
             raise ValueError(f"ScoreSpec: RCS weighting {self.weighting!r} is not one of {rcs.WEIGHTINGS}")
         if self.contrast not in rcs.CONTRASTS:
             raise ValueError(f"ScoreSpec: RCS contrast {self.contrast!r} is not one of {rcs.CONTRASTS}")
+        if self.scale not in rcs.SCALES:
+            raise ValueError(f"ScoreSpec: RCS scale {self.scale!r} is not one of {rcs.SCALES}")
 
     @classmethod
     def of(cls, cfg: ScoreConfig) -> ScoreSpec:
@@ -120,6 +124,7 @@ class ScoreSpec:
             acvs_num_steps=cfg.acvs_num_steps,
             weighting=cfg.rcs_weighting,
             contrast=cfg.rcs_contrast,
+            scale=cfg.rcs_scale,
         )
 
     def to_json(self) -> dict:
@@ -128,13 +133,14 @@ class ScoreSpec:
 
 def upgrade_record(record: dict) -> dict:
     """A `_score.json` record of an older release in the current names: "K" is "rcs_times",
-    and a record without "weighting" or "contrast" was scored with the paper's estimator
-    ("velocity", "none")."""
+    and a record without "weighting", "contrast" or "scale" was scored with the paper's estimator
+    ("velocity", "none", "absolute")."""
     record = dict(record)
     if "K" in record and "rcs_times" not in record:
         record["rcs_times"] = record.pop("K")
     record.setdefault("weighting", "velocity")
     record.setdefault("contrast", "none")
+    record.setdefault("scale", "absolute")
     return record
 
 
@@ -161,6 +167,7 @@ def _score_batch(vam_cfg, vam_params, acvs_cfg, acvs_params, batch: dict, mesh, 
             grid=spec.grid,
             weighting=spec.weighting,
             contrast=spec.contrast,
+            scale=spec.scale,
         )
         values = None
         if acvs_cfg is not None:

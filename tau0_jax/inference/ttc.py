@@ -250,6 +250,7 @@ def select_action(
         cache=cache,
         weighting=ttc.rcs_weighting,
         contrast=ttc.rcs_contrast,
+        scale=ttc.rcs_scale,
     )
     scores = np.asarray(scores[0])
     best = int(np.argmax(scores))

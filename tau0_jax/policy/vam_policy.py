@@ -532,10 +532,12 @@ class VAMPolicy:
         return candidates, scores
 
     def _score(self, cache, inp: Context, candidates: np.ndarray, noises: Noises) -> np.ndarray:
-        """S_RCS [N] with this policy's estimator (TTCConfig.rcs_weighting and rcs_contrast,
-        tau0_jax.inference.rcs)."""
+        """S_RCS [N] with this policy's estimator (TTCConfig.rcs_weighting, rcs_contrast and
+        rcs_scale, tau0_jax.inference.rcs)."""
         weights = np.asarray(rcs.time_weights(noises.u, self.ttc.rcs_weighting), np.float32)
-        return self.backend.score(cache, inp, candidates, noises.u, noises.eps, weights, self.ttc.rcs_contrast)
+        s = self.backend.score(cache, inp, candidates, noises.u, noises.eps, weights, self.ttc.rcs_contrast)
+        mask = None if inp.action_mask is None else np.asarray(inp.action_mask)
+        return rcs.rescaled(s, np.asarray(candidates), mask, self.ttc.rcs_scale)
 
     def _to_robot(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Model-unit chunks [..., H_a, 37] -> (un-normalised unified [..., H_a, 37] float32, zero off

@@ -179,3 +179,27 @@ def test_state_contrast_is_the_score_minus_the_score_without_the_state(setup):
     both = rcs.rcs_scores(dropped, context, candidates, K=K, rng=rng, cache=cache, contrast="state")
     plain = rcs.rcs_scores(dropped, context, candidates, K=K, rng=rng, cache=cache)
     assert both.shape == (B, N) and np.abs(np.asarray(both - plain)).max() > 1e-5
+
+
+def test_relative_scale_divides_each_score_by_its_chunks_energy(setup):
+    """scale "relative" = the score over masked_mean(ā²) (floored), computed the same in NumPy and
+    JAX and inside rcs_scores; "absolute" is the paper's score unchanged; a typo is refused."""
+    model, context, candidates = setup
+    mask = np.asarray(context.action_mask, np.float64)  # [B, H, A]
+    c = np.asarray(candidates, np.float64)
+    energy = np.sum(c**2 * mask[:, None], axis=(2, 3)) / mask.sum(axis=(1, 2))[:, None]  # [B, N]
+    rng = jax.random.key(3)
+    plain = np.asarray(rcs.rcs_scores(model, context, candidates, K=K, rng=rng))
+    relative = np.asarray(rcs.rcs_scores(model, context, candidates, K=K, rng=rng, scale="relative"))
+    np.testing.assert_allclose(relative, plain / energy, rtol=1e-5)
+    in_numpy = rcs.rescaled(plain, c, mask, "relative")
+    assert isinstance(in_numpy, np.ndarray)
+    np.testing.assert_allclose(in_numpy, plain / energy, rtol=1e-6)
+    assert rcs.rescaled(plain, c, mask, "absolute") is plain
+    # one context's N candidates against a [1, H, A] mask (the policy's shapes), and a still chunk
+    still = c[0].copy()
+    still[1] = 0.0
+    one = rcs.rescaled(np.array([-1.0, -1.0, -1.0]), still, mask[:1], "relative")
+    assert one[1] == pytest.approx(-1.0 / rcs.ENERGY_FLOOR) and np.all(np.isfinite(one))
+    with pytest.raises(ValueError, match=r"RCS scale 'rel' is not one of \('absolute', 'relative'\)"):
+        rcs.rcs_scores(model, context, candidates, K=K, rng=rng, scale="rel")  # pyright: ignore[reportArgumentType]

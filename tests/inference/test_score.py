@@ -426,6 +426,7 @@ def test_the_cli_K_alias_resolves_to_rcs_times(capsys):
         grid="iid", weighting="x0"
     )
     assert score.ScoreSpec.of(resolve("--set", "rcs_contrast=state")) == score.ScoreSpec(contrast="state")
+    assert score.ScoreSpec.of(resolve("--set", "rcs_scale=relative")) == score.ScoreSpec(scale="relative")
 
 
 def test_a_record_of_the_old_release_resumes(setup, tmp_path):
@@ -448,12 +449,9 @@ def test_a_record_of_the_old_release_resumes(setup, tmp_path):
     with pytest.raises(ValueError, match=r"changed \(old, new\): \{'weighting': \('velocity', 'x0'\)\}"):
         run(dataclasses.replace(spec, weighting="x0"))
     assert run(spec) == {"parts": 3, "written": 2, "skipped": 1, "rows": (C - 2) * N}
-    assert score.upgrade_record({"K": 3}) == {"rcs_times": 3, "weighting": "velocity", "contrast": "none"}
-    assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {
-        "rcs_times": 3,
-        "weighting": "x0",
-        "contrast": "none",
-    }
+    paper = {"weighting": "velocity", "contrast": "none", "scale": "absolute"}
+    assert score.upgrade_record({"K": 3}) == {"rcs_times": 3, **paper}
+    assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {"rcs_times": 3, **paper, "weighting": "x0"}
 
 
 def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):
@@ -467,6 +465,21 @@ def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):
     # the same K errors, weighted by u² ≤ 1 instead of 1: smaller in magnitude, and another column
     assert np.all(np.abs(tables["x0"]) < np.abs(tables["velocity"]))
     assert not np.allclose(tables["x0"], tables["velocity"], rtol=1e-3)
+
+
+def test_the_relative_scale_divides_by_the_chunks_energy_and_is_recorded(setup, tmp_path):
+    vam_cfg, vam_params = setup["vam"]
+    tables = {}
+    for scale in ("absolute", "relative"):
+        spec = score.ScoreSpec(rcs_times=3, part_size=2, scale=scale)
+        score.score(setup["input"], tmp_path / scale, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
+        assert json.loads((tmp_path / scale / score_output.META_FILE).read_text())["scale"] == scale
+        tables[scale] = np.asarray(score_output.read_table(tmp_path / scale)["rcs_score"]).reshape(C, N)
+    c, m = setup["batch"]["candidates"].astype(np.float64), setup["batch"]["action_mask"][:, None]
+    energy = (c**2 * m).sum(axis=(2, 3)) / m.sum(axis=(2, 3))
+    np.testing.assert_allclose(tables["relative"], tables["absolute"] / energy, rtol=1e-5)
+    with pytest.raises(ValueError, match="RCS scale 'rel' is not one of"):
+        score.ScoreSpec(scale="rel")  # pyright: ignore[reportArgumentType]
 
 
 def _with_outcome(batch: dict) -> dict:

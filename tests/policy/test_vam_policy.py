@@ -187,6 +187,20 @@ def test_state_contrast_agrees_across_backends(jax_policy, jax_chunks, export_di
         np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4, atol=1e-4 * scale)
 
 
+def test_relative_scale_agrees_across_backends(jax_policy, jax_chunks, export_dir, episode):
+    """TTCConfig.rcs_scale="relative" divides each candidate's score by its chunk's energy, the
+    same in both backends, on the same candidates."""
+    ttc = dataclasses.replace(TTC, rcs_scale="relative")
+    relative = run_episode(_twin(jax_policy, ttc), episode)
+    torch_relative = run_episode(VAMPolicy.from_export(export_dir, ttc=ttc, seed=3), episode)
+    for plain, a, b in zip(jax_chunks, relative, torch_relative, strict=True):
+        np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
+        c = plain.record["candidates"].astype(np.float64)
+        energy = np.mean(c[..., ROBOT.mask > 0] ** 2, axis=(1, 2))  # masked_mean over [H_a, the robot's dims]
+        np.testing.assert_allclose(a.record["scores"], plain.record["scores"] / energy, rtol=1e-4)
+        np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4)
+
+
 def test_refusals(vam_run, jax_policy, export_dir, episode):
     p = jax_policy
     obs = next(observations(episode, range(1), ROBOT))
