@@ -454,27 +454,28 @@ def test_a_record_of_the_old_release_resumes(setup, tmp_path):
     assert score.upgrade_record({"rcs_times": 3, "weighting": "x0"}) == {"rcs_times": 3, **paper, "weighting": "x0"}
 
 
-def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):
+def _tables_by(setup, tmp_path, field: str, values: tuple[str, str]) -> dict[str, np.ndarray]:
+    """The rcs_score table [C, N] of a `tau0 score` run per value of ScoreSpec field `field`, each
+    run's record checked to carry it."""
     vam_cfg, vam_params = setup["vam"]
     tables = {}
-    for w in ("velocity", "x0"):
-        spec = score.ScoreSpec(rcs_times=3, part_size=2, weighting=w)
-        score.score(setup["input"], tmp_path / w, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
-        assert json.loads((tmp_path / w / score_output.META_FILE).read_text())["weighting"] == w
-        tables[w] = np.asarray(score_output.read_table(tmp_path / w)["rcs_score"]).reshape(C, N)
+    for v in values:
+        spec = score.ScoreSpec(rcs_times=3, part_size=2, **{field: v})
+        score.score(setup["input"], tmp_path / v, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
+        assert json.loads((tmp_path / v / score_output.META_FILE).read_text())[field] == v
+        tables[v] = np.asarray(score_output.read_table(tmp_path / v)["rcs_score"]).reshape(C, N)
+    return tables
+
+
+def test_the_x0_weighting_gives_other_scores_and_is_recorded(setup, tmp_path):
+    tables = _tables_by(setup, tmp_path, "weighting", ("velocity", "x0"))
     # the same K errors, weighted by u² ≤ 1 instead of 1: smaller in magnitude, and another column
     assert np.all(np.abs(tables["x0"]) < np.abs(tables["velocity"]))
     assert not np.allclose(tables["x0"], tables["velocity"], rtol=1e-3)
 
 
 def test_the_relative_scale_divides_by_the_chunks_energy_and_is_recorded(setup, tmp_path):
-    vam_cfg, vam_params = setup["vam"]
-    tables = {}
-    for scale in ("absolute", "relative"):
-        spec = score.ScoreSpec(rcs_times=3, part_size=2, scale=scale)
-        score.score(setup["input"], tmp_path / scale, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
-        assert json.loads((tmp_path / scale / score_output.META_FILE).read_text())["scale"] == scale
-        tables[scale] = np.asarray(score_output.read_table(tmp_path / scale)["rcs_score"]).reshape(C, N)
+    tables = _tables_by(setup, tmp_path, "scale", ("absolute", "relative"))
     c, m = setup["batch"]["candidates"].astype(np.float64), setup["batch"]["action_mask"][:, None]
     energy = (c**2 * m).sum(axis=(2, 3)) / m.sum(axis=(2, 3))
     np.testing.assert_allclose(tables["relative"], tables["absolute"] / energy, rtol=1e-5)
