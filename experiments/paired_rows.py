@@ -1,4 +1,4 @@
-"""Pair rows of several `tau0 eval` / benchmark runs by (task, layout seed) against a baseline
+"""Pair rows of several `tau0 eval` / benchmark runs by (task, layout seed, policy seed) against a baseline
 row: successes with Wilson intervals, the exact McNemar test and the paired difference, per
 task and overall, and each row's closed-loop oracle diagnostics when its run had `--oracle`.
 
@@ -6,8 +6,10 @@ task and overall, and each row's closed-loop oracle diagnostics when its run had
         --row vam-rcs=runs/rcs_row/push-v3/results.json,runs/rcs_row/drawer-open-v3/results.json \\
         --out experiments/results/metaworld_rcs_300.json
 
-A row may come from several results files (tasks run in separate processes, or layouts in
-batches); only the (task, seed) pairs present in both the row and the baseline count.
+A row may come from several results files (tasks run in separate processes, layouts in
+batches, or replicates with another `--set policy_seed=`); only the (task, layout seed,
+policy seed) triples present in both the row and the baseline count. A file without a policy
+seed was run when the policies' seed was the first layout seed.
 `LABEL:NAME=...` names a row LABEL in the output (two runs of one variant).
 """
 
@@ -20,26 +22,33 @@ from typing import Any
 
 from tau0_jax.base.stats import mcnemar_exact, wilson_interval
 
+Key = tuple[str, int, int]  # (task, layout seed, policy seed)
 
-def load_row(spec: str) -> tuple[str, dict[tuple[str, int], bool], list[dict[str, Any]]]:
-    """`[LABEL:]NAME=FILE[,FILE...]` -> (LABEL or NAME, {(task, seed): success}, the files'
-    oracle diagnostics). NAME is the row in the files; LABEL tells apart two runs of one row
+
+def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
+    """`[LABEL:]NAME=FILE[,FILE...]` -> (LABEL or NAME, {(task, layout seed, policy seed):
+    success}, the files' oracle diagnostics). NAME is the row in the files; LABEL tells apart two runs of one row
     (e.g. the same variant with another setting); neither holds "=" or ":"."""
     head, sep, files = spec.partition("=")
     if not sep or not files:
         raise SystemExit(f"paired_rows: {spec!r} is not [LABEL:]NAME=FILE[,FILE...]")
     label, _, name = head.rpartition(":")
     label = label or name
-    outcomes: dict[tuple[str, int], bool] = {}
+    outcomes: dict[Key, bool] = {}
     oracle = []
     for file in files.split(","):
-        variants = json.loads(Path(file).read_text())["variants"]
+        results = json.loads(Path(file).read_text())
+        settings, variants = results["settings"], results["variants"]
+        policy_seed = int(settings.get("policy_seed", settings["seeds"][0]))
         if name not in variants:
             raise SystemExit(f"paired_rows: {file} has no row {name!r} (rows: {sorted(variants)})")
         row = variants[name]
         for task, t in row["tasks"].items():
             for e in t["episodes_detail"]:
-                outcomes[(task, int(e["seed"]))] = bool(e["success"])
+                key = (task, int(e["seed"]), policy_seed)
+                if key in outcomes:
+                    raise SystemExit(f"paired_rows: {file} repeats {name} on {key} (task, layout, policy seed)")
+                outcomes[key] = bool(e["success"])
         if row.get("oracle"):
             oracle.append({"file": file, **row["oracle"]})
     return label, outcomes, oracle
@@ -57,10 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         name, row, oracle = load_row(spec)
         keys = sorted(row.keys() & base.keys())
         if not keys:
-            raise SystemExit(f"paired_rows: {name} and {base_name} share no (task, seed)")
+            raise SystemExit(f"paired_rows: {name} and {base_name} share no (task, layout seed, policy seed)")
         tasks = sorted({k[0] for k in keys})
 
-        def cell(ks: list[tuple[str, int]], r: dict = row) -> dict[str, Any]:
+        def cell(ks: list[Key], r: dict = row) -> dict[str, Any]:
             a, b = [r[k] for k in ks], [base[k] for k in ks]
             test = mcnemar_exact(a, b)
             lo, hi = wilson_interval(sum(a), len(a))
@@ -79,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         out["rows"][name] = {
             "overall": cell(keys),
             "tasks": {t: cell([k for k in keys if k[0] == t]) for t in tasks},
+            "policy_seeds": {str(s): cell([k for k in keys if k[2] == s]) for s in sorted({k[2] for k in keys})},
             "oracle_diagnostics": oracle,
         }
         o = out["rows"][name]["overall"]

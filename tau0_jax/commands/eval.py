@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         list(tasks),
         episodes=cfg.episodes,
         seed=cfg.seed,
+        policy_seed=policies.policy_seed(cfg),
         execute=cfg.execute,
         max_steps=cfg.max_steps,
         cameras=cfg.cameras,

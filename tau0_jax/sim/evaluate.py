@@ -205,6 +205,7 @@ def evaluate(
     *,
     episodes: int = 10,
     seed: int = EVAL_SEED,
+    policy_seed: int | None = None,
     execute: int = EXECUTE,
     max_steps: int = MAX_STEPS,
     cameras: dict[str, str] | str | None = None,
@@ -221,7 +222,8 @@ def evaluate(
     """Run every variant on every task (module docstring); write the report when `out` is set.
     `log` receives the progress lines (default: printed above the progress bar). `oracle`:
     try every candidate of every decision first (tau0_jax.sim.oracle). `goal_marker_size`:
-    the goal marker's radius [m] (None: Meta-World's), as the demonstrations were rendered."""
+    the goal marker's radius [m] (None: Meta-World's), as the demonstrations were rendered.
+    `policy_seed`: the seed the policies were built with, recorded in the settings (None: `seed`)."""
     if not policies or not tasks or episodes < 1:
         raise ValueError(
             f"evaluate needs variants, tasks and episodes >= 1 (got {list(policies)}, {tasks}, {episodes})"
@@ -303,6 +305,7 @@ def evaluate(
             "tasks": list(tasks),
             "episodes": episodes,
             "seeds": [seed, seed + episodes - 1],
+            "policy_seed": seed if policy_seed is None else policy_seed,
             "execute": execute,
             "horizon": horizons,
             "max_steps": max_steps,
@@ -449,7 +452,8 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         (
             f"Tasks {', '.join(s['tasks'])}; {s['episodes']} episodes per task (layout seeds"
-            f" {s['seeds'][0]}..{s['seeds'][1]}, shared by every variant); execute {s['execute']} actions per"
+            f" {s['seeds'][0]}..{s['seeds'][1]}, shared by every variant;"
+            f" policy seed {s.get('policy_seed', s['seeds'][0])}); execute {s['execute']} actions per"
             f" decision{replan_note}; at most {s['max_steps']} steps at {s['control_hz']:g} Hz; cameras"
             f" {s['cameras']} at {s['image_size']}×{s['image_size']}."
         ),

@@ -74,6 +74,7 @@ __all__ = [
     "calibrates_gamma",
     "guidance_of",
     "make_policy",
+    "policy_seed",
     "variant_ttc",
 ]
 
@@ -291,9 +292,9 @@ def make_policy(name: str, cfg: EvalConfig | None = None):
     if name == "expert":
         return ScriptedExpert(cfg.horizon)
     if name == "random":
-        return RandomPolicy(cfg.horizon, cfg.seed)
+        return RandomPolicy(cfg.horizon, policy_seed(cfg))
     if name == "perturbed":
-        return PerturbedExpert(cfg.horizon, seed=cfg.seed)
+        return PerturbedExpert(cfg.horizon, seed=policy_seed(cfg))
     if name in VAM_VARIANTS:
         return _vam_policy(name, cfg)
     raise ValueError(f"unknown variant {name!r}; known: {', '.join(BASELINES + tuple(VAM_VARIANTS))}")
@@ -315,6 +316,12 @@ def variant_ttc(name: str, cfg: EvalConfig | None = None) -> TTCConfig:
     if not lar and name not in GATED_WITHOUT_ACVS:  # no gate: −∞ whatever was set
         ttc = dataclasses.replace(ttc, gamma=float("-inf"))
     return ttc
+
+
+def policy_seed(cfg: EvalConfig) -> int:
+    """The seed of the policies' own noise: EvalConfig.policy_seed, or the first layout seed when
+    it is None (a run with another policy seed replicates a row on the same layouts)."""
+    return cfg.seed if cfg.policy_seed is None else cfg.policy_seed
 
 
 def calibrates_gamma(name: str, ttc: Any) -> bool:
@@ -340,7 +347,7 @@ def _vam_policy(name: str, cfg: EvalConfig):
     if critic is not None and Critic.load(critic).needs_rollouts:
         acvs = need("acvs_checkpoint")  # the critic ranks ACVS's imagined futures of the proposals
     ttc = variant_ttc(name, cfg)
-    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=cfg.seed, critic=critic)
+    pol = policy_api.from_checkpoint(checkpoint, acvs=acvs, ttc=ttc, seed=policy_seed(cfg), critic=critic)
     if calibrates_gamma(name, ttc):
         pol.calibrate_gamma(list(need("heldout_shards")), quantile=cfg.gamma_quantile)
     return OracleChoice(pol) if name == "vam-oracle" else pol
