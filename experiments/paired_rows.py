@@ -38,8 +38,12 @@ def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
     oracle = []
     for file in files.split(","):
         results = json.loads(Path(file).read_text())
-        settings, variants = results["settings"], results["variants"]
-        policy_seed = int(settings.get("policy_seed", settings["seeds"][0]))
+        settings, variants = results.get("settings", {}), results["variants"]
+        if "policy_seed" not in settings and "seeds" not in settings:
+            raise SystemExit(
+                f"paired_rows: {file} has neither settings.policy_seed nor settings.seeds (a tau0 eval file?)"
+            )
+        policy_seed = int(settings.get("policy_seed", settings["seeds"][0] if "seeds" in settings else 0))
         if name not in variants:
             raise SystemExit(f"paired_rows: {file} has no row {name!r} (rows: {sorted(variants)})")
         row = variants[name]

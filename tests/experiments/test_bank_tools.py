@@ -174,12 +174,20 @@ def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
     assert s["goals"]["the paper's RCS at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])
 
 
+def _eval_results(path, name, successes, policy_seed=None):
+    """A tau0 eval results file of row `name` on reach-v3 layouts 100.. (no policy seed: an
+    older file, whose policies' seed was the first layout seed)."""
+    detail = [{"seed": 100 + i, "success": s} for i, s in enumerate(successes)]
+    variants = {name: {"tasks": {"reach-v3": {"episodes_detail": detail}}}}
+    settings = {"seeds": [100, 100 + len(successes) - 1]}
+    if policy_seed is not None:
+        settings["policy_seed"] = policy_seed
+    path.write_text(json.dumps({"settings": settings, "variants": variants}))
+    return path
+
+
 def test_paired_rows_labels_two_runs_of_one_variant(tmp_path, capsys):
-    def results(path, name, successes):
-        detail = [{"seed": 100 + i, "success": s} for i, s in enumerate(successes)]
-        variants = {name: {"tasks": {"reach-v3": {"episodes_detail": detail}}}}
-        path.write_text(json.dumps({"variants": variants}))
-        return path
+    results = _eval_results
 
     base = results(tmp_path / "base.json", "vam-acvs-select", [True, False, False, True])
     a = results(tmp_path / "a.json", "vam-rcs-acvs-lar", [True, True, True, True])
@@ -194,3 +202,36 @@ def test_paired_rows_labels_two_runs_of_one_variant(tmp_path, capsys):
     assert rows["lar u_z 0.3"]["overall"]["successes"] == 0 and rows["lar u_z 0.3"]["overall"]["b01"] == 2
     with pytest.raises(SystemExit, match="has no row 'vam'"):
         paired_rows.main(["--baseline", f"vam={base}", "--row", f"x:vam-rcs-acvs-lar={a}"])
+
+
+def test_paired_rows_pairs_replicates_by_policy_seed(tmp_path, capsys):
+    """Two policy seeds on the same layouts pool into one paired row, each pair within its own
+    seed; an older file's policy seed is its first layout seed; a repeated pair is refused."""
+    base = [
+        _eval_results(tmp_path / "b100.json", "vam", [True, False, False]),  # policy seed 100
+        _eval_results(tmp_path / "b0.json", "vam", [False, False, False], policy_seed=0),
+    ]
+    row = [
+        _eval_results(tmp_path / "r100.json", "vam-rcs", [True, True, False], policy_seed=100),
+        _eval_results(tmp_path / "r0.json", "vam-rcs", [True, False, False], policy_seed=0),
+    ]
+    out = tmp_path / "paired.json"
+    paired_rows.main(
+        [
+            "--baseline",
+            "vam=" + ",".join(map(str, base)),
+            "--row",
+            "vam-rcs=" + ",".join(map(str, row)),
+            "--out",
+            str(out),
+        ]
+    )
+    r = json.loads(out.read_text())["rows"]["vam-rcs"]
+    assert r["overall"]["episodes"] == 6 and r["overall"]["successes"] == 3 and r["overall"]["baseline_successes"] == 1
+    assert (r["overall"]["b10"], r["overall"]["b01"]) == (2, 0)
+    assert r["policy_seeds"]["100"]["b10"] == 1 and r["policy_seeds"]["0"]["b10"] == 1
+    # only the seed both share pairs
+    paired_rows.main(["--baseline", f"vam={base[1]}", "--row", "vam-rcs=" + ",".join(map(str, row)), "--out", str(out)])
+    assert json.loads(out.read_text())["rows"]["vam-rcs"]["overall"]["episodes"] == 3
+    with pytest.raises(SystemExit, match=r"repeats vam on \('reach-v3', 100, 100\)"):
+        paired_rows.main(["--baseline", f"vam={base[0]},{base[0]}", "--row", f"vam-rcs={row[0]}"])

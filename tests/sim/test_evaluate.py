@@ -19,7 +19,7 @@ from tau0_jax.configs import EvalConfig, GuidanceConfig, TTCConfig, apply_overri
 from tau0_jax.policy.api import ActionChunk
 from tau0_jax.sim import evaluate as ev
 from tau0_jax.sim import metaworld_env as mw
-from tau0_jax.sim.policies import PerturbedExpert, RandomPolicy, ScriptedExpert, make_policy, variant_ttc
+from tau0_jax.sim.policies import PerturbedExpert, RandomPolicy, ScriptedExpert, make_policy, policy_seed, variant_ttc
 from tau0_jax.sim.rollout import run_episode
 
 CAN_RENDER, RENDER_NOTE = mw.rendering_available()
@@ -116,6 +116,10 @@ def test_make_policy_factory():
         make_policy("vam-ttc", cfg)
     with pytest.raises(ValueError, match="unknown variant 'expret'"):
         make_policy("expret", cfg)
+    # the policies' noise seed: the first layout seed unless policy_seed is set
+    assert policy_seed(EvalConfig(seed=3)) == 3 and policy_seed(EvalConfig(seed=3, policy_seed=0)) == 0
+    draws = {s: make_policy("random", EvalConfig(seed=3, policy_seed=s)).rng.uniform() for s in (None, 0)}
+    assert draws[None] == RandomPolicy(seed=3).rng.uniform() and draws[0] == RandomPolicy(seed=0).rng.uniform()
 
 
 def test_variant_ttc_settings():
@@ -150,7 +154,9 @@ def test_evaluate_smoke_expert_beats_random(tmp_path):
         max_steps=60,
         out=out,
         progress=False,
+        policy_seed=0,
     )
+    assert res["settings"]["policy_seed"] == 0
     reach = {v: res["variants"][v]["tasks"]["reach-v3"] for v in ("expert", "random")}
     assert reach["expert"]["successes"] > reach["random"]["successes"]
     assert reach["expert"]["mean_time_to_success_s"] < 3.0
