@@ -460,7 +460,7 @@ def _tables_by(setup, tmp_path, field: str, values: tuple[str, str]) -> dict[str
     vam_cfg, vam_params = setup["vam"]
     tables = {}
     for v in values:
-        spec = score.ScoreSpec(rcs_times=3, part_size=2, **{field: v})
+        spec = dataclasses.replace(score.ScoreSpec(rcs_times=3, part_size=2), **{field: v})
         score.score(setup["input"], tmp_path / v, vam_cfg=vam_cfg, vam_params=vam_params, spec=spec, batch_size=2)
         assert json.loads((tmp_path / v / score_output.META_FILE).read_text())[field] == v
         tables[v] = np.asarray(score_output.read_table(tmp_path / v)["rcs_score"]).reshape(C, N)

@@ -118,8 +118,9 @@ def test_make_policy_factory():
         make_policy("expret", cfg)
     # the policies' noise seed: the first layout seed unless policy_seed is set
     assert policy_seed(EvalConfig(seed=3)) == 3 and policy_seed(EvalConfig(seed=3, policy_seed=0)) == 0
-    draws = {s: make_policy("random", EvalConfig(seed=3, policy_seed=s)).rng.uniform() for s in (None, 0)}
-    assert draws[None] == RandomPolicy(seed=3).rng.uniform() and draws[0] == RandomPolicy(seed=0).rng.uniform()
+    for s, want in ((None, 3), (0, 0)):
+        random = make_policy("random", EvalConfig(seed=3, policy_seed=s))
+        assert isinstance(random, RandomPolicy) and random.rng.uniform() == RandomPolicy(seed=want).rng.uniform()
 
 
 def test_variant_ttc_settings():
