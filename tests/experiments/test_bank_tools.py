@@ -14,6 +14,7 @@ from experiments import (
     paired_rows,
     rcs_contrast,
     rcs_habits,
+    rcs_phase,
     rcs_typicality,
     ttc_summary,
 )
@@ -240,3 +241,29 @@ def test_paired_rows_pairs_replicates_by_policy_seed(tmp_path, capsys):
     assert json.loads(out.read_text())["rows"]["vam-rcs"]["overall"]["episodes"] == 3
     with pytest.raises(SystemExit, match=r"repeats vam on \('reach-v3', 100, 100\)"):
         paired_rows.main(["--baseline", f"vam={base[0]},{base[0]}", "--row", f"vam-rcs={row[0]}"])
+
+
+def test_rcs_phase_means_by_decision_index(tmp_path, capsys):
+    """Per decision index over the episodes still running: the executed chunk's value and long
+    run, and the regrets of the pick and of proposal 0; a file without oracle records is refused."""
+
+    def decision(values, chosen, long_run):
+        outcomes = [{"value": v, "long_run": lr} for v, lr in zip(values, long_run, strict=True)]
+        return {"outcomes": outcomes, "chosen": chosen}
+
+    episodes = [
+        {"success": True, "oracle": [decision([1.0, 3.0], 1, [True, False]), decision([2.0, 2.5], 0, [True, True])]},
+        {"success": False, "oracle": [decision([2.0, 1.0], 0, [False, True])]},
+    ]
+    results = {"variants": {"vam-rcs": {"tasks": {"reach-v3": {"episodes_detail": episodes}}}}}
+    (tmp_path / "r.json").write_text(json.dumps(results))
+    out = tmp_path / "phase.json"
+    rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}", "--json", str(out)])
+    r = json.loads(out.read_text())["rows"]["rcs"]
+    assert r["successes"] == 1 and r["episodes"] == [2, 1]
+    assert r["value"] == [2.5, 2.0] and r["long_run"] == [0.0, 1.0]
+    assert r["pick_regret"] == [0.0, 0.5] and r["proposal0_regret"] == [1.0, 0.5]
+    del episodes[1]["oracle"]
+    (tmp_path / "r.json").write_text(json.dumps(results))
+    with pytest.raises(SystemExit, match="no oracle records"):
+        rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}"])

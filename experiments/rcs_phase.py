@@ -1,0 +1,99 @@
+"""Where in an episode does an RCS row fall behind plain VAM? Closed-loop oracle records by
+decision index.
+
+Each `tau0 eval --set oracle=true` results file holds, for every decision of every episode,
+the outcome of each proposal tried from that state (tau0_jax.sim.oracle). This reads one
+task's episodes of several rows and reports, per decision index t (t·execute control steps
+into the episode), over the episodes still running at t:
+
+- `value`: the 8-step value of the executed chunk (max shaped reward + 10·success);
+- `long_run`: the share of decisions after which the scripted expert can still finish;
+- `pick_regret` and `proposal0_regret`: the 8-step regret of the executed chunk and of
+  proposal 0 (the chunk plain VAM would run in that state), where a row has N > 1.
+
+A row whose picks are no worse than proposal 0 at every t, and whose long run still falls
+behind plain VAM's from some t on, loses across decisions, not at any one of them.
+
+    python -m experiments.rcs_phase --task drawer-open-v3 \
+        --row plain=runs/plain_oracle/drawer-open-v3/results.json \
+        --row relative=runs/rcs_relative_row/drawer-open-v3/results.json \
+        --json experiments/results/rcs_phase.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def decisions_by_index(results: dict[str, Any], task: str) -> tuple[int, list[list[dict[str, Any]]]]:
+    """(successes, [per episode: its oracle records in decision order]) of the one row of a
+    results file on `task`."""
+    if len(results["variants"]) != 1:
+        raise SystemExit(f"rcs_phase: one row per results file, got {sorted(results['variants'])}")
+    row = next(iter(results["variants"].values()))
+    if task not in row["tasks"]:
+        raise SystemExit(f"rcs_phase: no {task} in the file (tasks: {sorted(row['tasks'])})")
+    episodes = row["tasks"][task]["episodes_detail"]
+    if any("oracle" not in e for e in episodes):
+        raise SystemExit("rcs_phase: the file has no oracle records (run tau0 eval with --set oracle=true)")
+    return sum(bool(e["success"]) for e in episodes), [e["oracle"] for e in episodes]
+
+
+def by_index(episodes: list[list[dict[str, Any]]]) -> dict[str, list[float | None]]:
+    """Per decision index: the means listed in the module docstring (None where no episode
+    reached that index, or no proposal but the executed one exists)."""
+    T = max(len(e) for e in episodes)
+    out: dict[str, list[float | None]] = {
+        k: [] for k in ("episodes", "value", "long_run", "pick_regret", "proposal0_regret")
+    }
+    for t in range(T):
+        at = [e[t] for e in episodes if len(e) > t]
+        values = [np.array([o["value"] for o in d["outcomes"]]) for d in at]
+        chosen = [d["chosen"] for d in at]
+        out["episodes"].append(len(at))
+        out["value"].append(float(np.mean([v[c] for v, c in zip(values, chosen, strict=True)])))
+        out["long_run"].append(float(np.mean([d["outcomes"][d["chosen"]]["long_run"] for d in at])))
+        several = [(v, c) for v, c in zip(values, chosen, strict=True) if len(v) > 1]
+        out["pick_regret"].append(float(np.mean([v.max() - v[c] for v, c in several])) if several else None)
+        out["proposal0_regret"].append(float(np.mean([v.max() - v[0] for v, _ in several])) if several else None)
+    return out
+
+
+def markdown(report: dict[str, Any]) -> str:
+    rows = report["rows"]
+    T = max(len(r["long_run"]) for r in rows.values())
+    lines = [f"{report['task']}: the expert's long run after the executed chunk, by decision index", ""]
+    lines += ["| row (successes) | " + " | ".join(str(t) for t in range(T)) + " |", "|---|" + "---|" * T]
+    for name, r in rows.items():
+        cells = [f"{x:.2f}" for x in r["long_run"]] + [""] * (T - len(r["long_run"]))
+        lines.append(f"| {name} ({r['successes']}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True, help="the task whose episodes are read")
+    p.add_argument("--row", action="append", required=True, help="NAME=FILE: a tau0 eval results.json, repeatable")
+    p.add_argument("--json", default=None, help="write the report here")
+    args = p.parse_args(argv)
+    rows: dict[str, Any] = {}
+    for spec in args.row:
+        name, sep, file = spec.partition("=")
+        if not sep or not file:
+            raise SystemExit(f"rcs_phase: {spec!r} is not NAME=FILE")
+        successes, episodes = decisions_by_index(json.loads(Path(file).read_text()), args.task)
+        rows[name] = {"file": file, "successes": successes, **by_index(episodes)}
+    report = {"task": args.task, "rows": rows}
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    print(markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
