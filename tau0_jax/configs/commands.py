@@ -124,7 +124,7 @@ class EvalConfig(SimSceneConfig):
     built from (tau0_jax.sim.policies.make_policy)."""
 
     seed: int = 10_000  # first layout seed (episode i: seed + i); the seed of the random and VAM policies
-    policy_seed: int | None = None  # the random and VAM policies' noise seed instead (a replicate on the same layouts)
+    policy_seed: int | None = None  # the policies' noise seed (None: seed); others replicate a row's layouts
     variants: tuple[str, ...] = ("random", "expert")  # policy variants (tau0 eval --help lists them)
     execute: int = EXECUTE  # actions executed per decision before replanning (privileged rows: every step)
     horizon: int = HORIZON  # chunk length H of the baseline policies (a VAM's is its model's)
