@@ -4,7 +4,8 @@
 Every field is a `--set key=value` of its command (tau0_jax.configs.cli), and `--help` lists
 them with the `# comment` after each field. A knob has one name everywhere: the RCS knobs
 of `tau0 score` are named as in TTCConfig (`rcs_times`, `rcs_grid`, `rcs_weighting`,
-`rcs_contrast`, `rcs_scale`, `acvs_num_steps`), and `tau0 eval`'s test-time computation is a TTCConfig (`ttc.*`).
+`rcs_contrast`, `rcs_scale`, `acvs_num_steps`), and `tau0 eval`'s test-time computation is a
+TTCConfig (`ttc.*`).
 """
 
 from __future__ import annotations

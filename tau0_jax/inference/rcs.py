@@ -99,8 +99,8 @@ Contrast = Literal["none", "state"]
 CONTRASTS: tuple[Contrast, ...] = get_args(Contrast)
 Scale = Literal["absolute", "relative"]
 SCALES: tuple[Scale, ...] = get_args(Scale)
-# Actions are normalised to unit scale (tau0_jax.data.canvas); a chunk that moves has an
-# energy far above this (decision bank: 1st percentile 0.026), an all-zero one does not divide by 0.
+# Candidates are in model units (tau0_jax.base.canvas.normalize: about unit scale). A chunk that
+# moves has an energy far above this (decision bank: 1st percentile 0.026); an all-zero one stays finite.
 ENERGY_FLOOR = 1e-3
 
 
