@@ -14,10 +14,14 @@ into the episode), over the episodes still running at t:
 A row whose picks are no worse than proposal 0 at every t, and whose long run still falls
 behind plain VAM's from some t on, loses across decisions, not at any one of them.
 
+Per window of decision indices (`--windows`, e.g. 0-2,3-8,9-), the pick's regret minus
+proposal 0's, pooled over the window's decisions, with a 95 % bootstrap interval over episodes
+(the unit that is independent).
+
     python -m experiments.rcs_phase --task drawer-open-v3 \
         --row plain=runs/plain_oracle/drawer-open-v3/results.json \
         --row relative=runs/rcs_relative_row/drawer-open-v3/results.json \
-        --json experiments/results/rcs_phase.json
+        --windows 0-2,3-8,9- --json experiments/results/rcs_phase.json
 """
 
 from __future__ import annotations
@@ -64,6 +68,39 @@ def by_index(episodes: list[list[dict[str, Any]]]) -> dict[str, list[float | Non
     return out
 
 
+def window_difference(episodes: list[list[dict[str, Any]]], lo: int, hi: int | None, draws: int = 2000) -> dict:
+    """Mean over the decisions with index in [lo, hi] (hi None: to the end) of the pick's regret
+    minus proposal 0's (= value of proposal 0 − value of the pick), and its 95 % bootstrap
+    interval over episodes; None without decisions of N > 1 there."""
+    sums = np.zeros(len(episodes))
+    counts = np.zeros(len(episodes))
+    for i, e in enumerate(episodes):
+        for t, d in enumerate(e):
+            if t < lo or (hi is not None and t > hi) or len(d["outcomes"]) < 2:
+                continue
+            sums[i] += d["outcomes"][0]["value"] - d["outcomes"][d["chosen"]]["value"]
+            counts[i] += 1
+    if counts.sum() == 0:
+        return {"decisions": 0, "difference": None, "ci95": None}
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(episodes), size=(draws, len(episodes)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        boots = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    lo95, hi95 = np.nanpercentile(boots, [2.5, 97.5])
+    return {"decisions": int(counts.sum()), "difference": float(sums.sum() / counts.sum()), "ci95": [lo95, hi95]}
+
+
+def parse_windows(text: str) -> list[tuple[int, int | None]]:
+    """ "0-2,3-8,9-" -> [(0, 2), (3, 8), (9, None)]."""
+    out = []
+    for part in text.split(","):
+        a, sep, b = part.partition("-")
+        if not sep or not a.isdigit() or (b and not b.isdigit()):
+            raise SystemExit(f"rcs_phase: window {part!r} is not LO-HI or LO- (decision indices)")
+        out.append((int(a), int(b) if b else None))
+    return out
+
+
 def markdown(report: dict[str, Any]) -> str:
     rows = report["rows"]
     T = max(len(r["long_run"]) for r in rows.values())
@@ -72,6 +109,13 @@ def markdown(report: dict[str, Any]) -> str:
     for name, r in rows.items():
         cells = [f"{x:.2f}" for x in r["long_run"]] + [""] * (T - len(r["long_run"]))
         lines.append(f"| {name} ({r['successes']}) | " + " | ".join(cells) + " |")
+    for name, r in rows.items():
+        for w, d in r.get("windows", {}).items():
+            if d["difference"] is not None:
+                lines.append(
+                    f"- {name}, decisions {w}: pick's regret − proposal 0's {d['difference']:+.4f} "
+                    f"[{d['ci95'][0]:+.4f}, {d['ci95'][1]:+.4f}] over {d['decisions']} decisions"
+                )
     return "\n".join(lines)
 
 
@@ -79,8 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, help="the task whose episodes are read")
     p.add_argument("--row", action="append", required=True, help="NAME=FILE: a tau0 eval results.json, repeatable")
+    p.add_argument("--windows", default="0-2,3-8,9-", help="windows of decision indices, LO-HI or LO-")
     p.add_argument("--json", default=None, help="write the report here")
     args = p.parse_args(argv)
+    windows = parse_windows(args.windows)
     rows: dict[str, Any] = {}
     for spec in args.row:
         name, sep, file = spec.partition("=")
@@ -88,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"rcs_phase: {spec!r} is not NAME=FILE")
         successes, episodes = decisions_by_index(json.loads(Path(file).read_text()), args.task)
         rows[name] = {"file": file, "successes": successes, **by_index(episodes)}
+        rows[name]["windows"] = {
+            f"{lo}-{'' if hi is None else hi}": window_difference(episodes, lo, hi) for lo, hi in windows
+        }
     report = {"task": args.task, "rows": rows}
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))

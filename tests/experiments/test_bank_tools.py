@@ -263,6 +263,11 @@ def test_rcs_phase_means_by_decision_index(tmp_path, capsys):
     assert r["successes"] == 1 and r["episodes"] == [2, 1]
     assert r["value"] == [2.5, 2.0] and r["long_run"] == [0.0, 1.0]
     assert r["pick_regret"] == [0.0, 0.5] and r["proposal0_regret"] == [1.0, 0.5]
+    # windows (default 0-2,3-8,9-): value of proposal 0 − value of the pick, over the decisions there
+    assert r["windows"]["0-2"]["decisions"] == 3 and r["windows"]["0-2"]["difference"] == pytest.approx(-2.0 / 3)
+    assert r["windows"]["3-8"] == {"decisions": 0, "difference": None, "ci95": None}
+    with pytest.raises(SystemExit, match="window '3' is not LO-HI"):
+        rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}", "--windows", "3"])
     del episodes[1]["oracle"]
     (tmp_path / "r.json").write_text(json.dumps(results))
     with pytest.raises(SystemExit, match="no oracle records"):
