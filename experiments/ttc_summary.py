@@ -11,7 +11,7 @@ nothing new from the simulator.
 A row replicated at a second policy noise seed (`replicated`: plain VAM and that row on the
 same layouts with `tau0 eval --set policy_seed=`) is judged on both seeds pooled, 600 pairs:
 that was fixed before the second seed ran (experiments/README.md, "RCS alone: a relative
-score").
+score"). The relative RCS row and the paper's RCS row are replicated.
 
     python -m experiments.ttc_summary --json experiments/results/ttc_summary.json
 """
@@ -105,16 +105,22 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
     return {"successes": plain["successes"], "episodes": plain["episodes"], "per_task": plain["per_task"]}, out
 
 
-def replicated() -> dict[str, Any] | None:
-    """The relative RCS row and plain VAM pooled over two policy seeds (600 pairs), or None
+REPLICATED = {  # paired_rows report -> its row's label
+    "metaworld_rcs_relative_600.json": "VAM + relative RCS, policy seeds 10000 and 0 pooled",
+    "metaworld_rcs_600.json": "VAM + RCS (the paper's), policy seeds 10000 and 0 pooled",
+}
+
+
+def replicated(name: str) -> dict[str, Any] | None:
+    """A row of REPLICATED and plain VAM pooled over two policy seeds (600 pairs), or None
     before the second seed is committed."""
-    report = _load("metaworld_rcs_relative_600.json")
+    report = _load(name)
     if report is None:
         return None
     r = report["rows"]["vam-rcs"]
     o = r["overall"]
     row = _row(
-        "VAM + relative RCS, policy seeds 10000 and 0 pooled",
+        REPLICATED[name],
         o["successes"],
         o["episodes"],
         {t: v["successes"] for t, v in r["tasks"].items()},
@@ -131,16 +137,17 @@ def summary() -> dict[str, Any]:
     best = max((r for r in test_time if not r.get("rcs_alone")), key=lambda x: x["successes"])
     paper, rcs = rcs_rows[0], max(rcs_rows, key=lambda x: x["successes"])
     ordering = [("plain VAM", plain["successes"]), (rcs["row"], rcs["successes"]), (best["row"], best["successes"])]
-    pooled = replicated()
-    rcs_at_plain = (
-        rcs["successes"] >= plain["successes"]
-        if pooled is None
-        else pooled["successes"] >= pooled["plain"]["successes"]
-    )
+    pooled = {name: replicated(name) for name in REPLICATED}
+
+    def at_plain(row: dict[str, Any], replicate: dict[str, Any] | None) -> bool:
+        if replicate is None:
+            return row["successes"] >= plain["successes"]
+        return replicate["successes"] >= replicate["plain"]["successes"]
+
     goals = {
         "final row >= plain + 10 points, Holm p < 0.05": best["difference"] >= 0.10 and best["p_holm"] < 0.05,
-        "RCS alone at or above plain": rcs_at_plain,
-        "the paper's RCS at or above plain": paper["successes"] >= plain["successes"],
+        "RCS alone at or above plain": at_plain(rcs, pooled["metaworld_rcs_relative_600.json"]),
+        "the paper's RCS at or above plain": at_plain(paper, pooled["metaworld_rcs_600.json"]),
         "paper's ordering plain < RCS < RCS + rectification": plain["successes"] < rcs["successes"] < best["successes"],
     }
     return {
@@ -151,7 +158,7 @@ def summary() -> dict[str, Any]:
         "final_row": best["row"],
         "rcs_row": rcs["row"],
         "ordering": ordering,
-        "replicated": pooled,
+        "replicated": [r for r in pooled.values() if r is not None],
         "goals": goals,
         "bank_diagnostics": bank_diagnostics(),
     }
@@ -205,11 +212,11 @@ def markdown(s: dict[str, Any]) -> str:
             f"{r['successes']}/{r['episodes']} | {100 * r['difference']:+.1f} pt [{100 * lo:+.1f}, {100 * hi:+.1f}] | "
             f"{r['p_value']:.2g} ({r['b10']}:{r['b01']}) | {r['p_holm']:.2g} |"
         )
-    r = s["replicated"]
-    if r is not None:
+    if s["replicated"]:
+        lines.append("")
+    for r in s["replicated"]:
         lo, hi = r["difference_ci95"]
         lines += [
-            "",
             (
                 f"Two policy seeds pooled: {r['row']} {r['successes']}/{r['episodes']} against plain VAM "
                 f"{r['plain']['successes']}/{r['plain']['episodes']}, {100 * r['difference']:+.1f} pt "

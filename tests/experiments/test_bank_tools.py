@@ -171,13 +171,16 @@ def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
     assert min(r["p_holm"] for r in s["rows"]) == pytest.approx(len(ps) * smallest)
     rcs_alone = [r["successes"] for r in s["rows"] if r.get("rcs_alone")]
     assert s["rows"][0]["rcs_alone"] and s["rows"][0]["row"].startswith("VAM + RCS (the paper's")
-    pooled = s["replicated"]  # judged on two policy seeds once the second is committed
+    pooled = {r["row"]: r for r in s["replicated"]}  # judged on two policy seeds once the second is committed
     at_plain = max(rcs_alone) >= s["plain"]["successes"]
-    if pooled is not None:
-        assert pooled["episodes"] == 600 and set(pooled["policy_seeds"]) == {"0", "10000"}
-        at_plain = pooled["successes"] >= pooled["plain"]["successes"]
+    for r in pooled.values():
+        assert r["episodes"] == 600 and set(r["policy_seeds"]) == {"0", "10000"}
+    relative = pooled.get(ttc_summary.REPLICATED["metaworld_rcs_relative_600.json"])
+    if relative is not None:
+        at_plain = relative["successes"] >= relative["plain"]["successes"]
     assert s["goals"]["RCS alone at or above plain"] == at_plain
-    assert s["goals"]["the paper's RCS at or above plain"] == (s["rows"][0]["successes"] >= s["plain"]["successes"])
+    paper = pooled.get(ttc_summary.REPLICATED["metaworld_rcs_600.json"], s["rows"][0] | {"plain": s["plain"]})
+    assert s["goals"]["the paper's RCS at or above plain"] == (paper["successes"] >= paper["plain"]["successes"])
 
 
 def _eval_results(path, name, successes, policy_seed=None):
