@@ -43,7 +43,7 @@ def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
             raise SystemExit(
                 f"paired_rows: {file} has neither settings.policy_seed nor settings.seeds (a tau0 eval file?)"
             )
-        policy_seed = int(settings.get("policy_seed", settings["seeds"][0] if "seeds" in settings else 0))
+        policy_seed = int(settings["policy_seed"] if "policy_seed" in settings else settings["seeds"][0])
         if name not in variants:
             raise SystemExit(f"paired_rows: {file} has no row {name!r} (rows: {sorted(variants)})")
         row = variants[name]

@@ -129,10 +129,10 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
                 },
             }
     # what the outcome favours, for reference (not scores a policy would run)
-    m = m[:, None]
+    per_candidate_mask = m[:, None]
     references = {
         "reference: the least consistent (minus S_RCS)": -by_weighting["velocity"]["S_RCS (the paper's)"],
-        "reference: the largest chunk (its norm)": np.sqrt((c**2 * m).sum(axis=(2, 3))),
+        "reference: the largest chunk (its norm)": np.sqrt((c**2 * per_candidate_mask).sum(axis=(2, 3))),
     }
     for name, s in references.items():
         rows[name] = {"all": rank_summary(s, value), "held_out": rank_summary(s[held_out], value[held_out])}
