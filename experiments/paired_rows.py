@@ -25,6 +25,14 @@ from tau0_jax.base.stats import mcnemar_exact, wilson_interval
 Key = tuple[str, int, int]  # (task, layout seed, policy seed)
 
 
+def read_results(file: str) -> dict[str, Any]:
+    """A `tau0 eval` results.json, or a refusal that names the file (missing, truncated, not JSON)."""
+    try:
+        return json.loads(Path(file).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"cannot read the results file {file}: {e}") from e
+
+
 def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
     """`[LABEL:]NAME=FILE[,FILE...]` -> (LABEL or NAME, {(task, layout seed, policy seed):
     success}, the files' oracle diagnostics). NAME is the row in the files; LABEL tells apart two runs of one row
@@ -37,7 +45,7 @@ def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
     outcomes: dict[Key, bool] = {}
     oracle = []
     for file in files.split(","):
-        results = json.loads(Path(file).read_text())
+        results = read_results(file)
         settings, variants = results.get("settings", {}), results["variants"]
         if "policy_seed" not in settings and "seeds" not in settings:
             raise SystemExit(

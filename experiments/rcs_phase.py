@@ -33,18 +33,21 @@ from typing import Any
 
 import numpy as np
 
+from experiments.paired_rows import read_results
 
-def decisions_by_index(results: dict[str, Any], task: str) -> tuple[int, list[list[dict[str, Any]]]]:
-    """(successes, [per episode: its oracle records in decision order]) of the one row of a
-    results file on `task`."""
+
+def decisions_by_index(file: str, task: str) -> tuple[int, list[list[dict[str, Any]]]]:
+    """(successes, [per episode: its oracle records in decision order]) of the one row of the
+    results file `file` on `task`."""
+    results = read_results(file)
     if len(results["variants"]) != 1:
-        raise SystemExit(f"rcs_phase: one row per results file, got {sorted(results['variants'])}")
+        raise SystemExit(f"rcs_phase: one row per results file, {file} has {sorted(results['variants'])}")
     row = next(iter(results["variants"].values()))
     if task not in row["tasks"]:
-        raise SystemExit(f"rcs_phase: no {task} in the file (tasks: {sorted(row['tasks'])})")
+        raise SystemExit(f"rcs_phase: no {task} in {file} (tasks: {sorted(row['tasks'])})")
     episodes = row["tasks"][task]["episodes_detail"]
     if any("oracle" not in e for e in episodes):
-        raise SystemExit("rcs_phase: the file has no oracle records (run tau0 eval with --set oracle=true)")
+        raise SystemExit(f"rcs_phase: {file} has no oracle records (run tau0 eval with --set oracle=true)")
     return sum(bool(e["success"]) for e in episodes), [e["oracle"] for e in episodes]
 
 
@@ -132,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         name, sep, file = spec.partition("=")
         if not sep or not file:
             raise SystemExit(f"rcs_phase: {spec!r} is not NAME=FILE")
-        successes, episodes = decisions_by_index(json.loads(Path(file).read_text()), args.task)
+        successes, episodes = decisions_by_index(file, args.task)
         rows[name] = {"file": file, "successes": successes, **by_index(episodes)}
         rows[name]["windows"] = {
             f"{lo}-{'' if hi is None else hi}": window_difference(episodes, lo, hi) for lo, hi in windows

@@ -273,5 +273,15 @@ def test_rcs_phase_means_by_decision_index(tmp_path, capsys):
         rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}", "--windows", "3"])
     del episodes[1]["oracle"]
     (tmp_path / "r.json").write_text(json.dumps(results))
-    with pytest.raises(SystemExit, match="no oracle records"):
+    with pytest.raises(SystemExit, match=r"r\.json has no oracle records"):
+        rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}"])
+    # a truncated results file is refused by name, in both readers; the rerun after the fix reads it
+    text = (tmp_path / "r.json").read_text()
+    (tmp_path / "r.json").write_text(text[: len(text) // 2])
+    with pytest.raises(SystemExit, match=r"cannot read the results file .*r\.json"):
+        rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}"])
+    with pytest.raises(SystemExit, match=r"cannot read the results file .*r\.json"):
+        paired_rows.main(["--baseline", f"vam-rcs={tmp_path / 'r.json'}", "--row", f"vam-rcs={tmp_path / 'r.json'}"])
+    (tmp_path / "r.json").write_text(text)
+    with pytest.raises(SystemExit, match="no oracle records"):  # readable again: the next fault is named
         rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}"])
