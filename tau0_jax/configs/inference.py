@@ -65,6 +65,7 @@ class TTCConfig:
     rcs_weighting: Literal["velocity", "x0"] = "velocity"  # velocity: the paper's mean; x0: u²-weighted (rcs)
     rcs_contrast: Literal["none", "state"] = "none"  # state: S_RCS minus S_RCS without the state (rcs)
     rcs_scale: Literal["absolute", "relative"] = "absolute"  # relative: S_RCS over the chunk's energy (rcs)
+    rcs_pick: Literal["best", "filter"] = "best"  # filter: proposal 0 runs unless RCS ranks it last (ttc.rcs_pick)
     gate: Literal["best", "margin", "agreement"] = "best"  # what γ is compared with (ttc.gate_value)
     gamma: float = float("-inf")  # ACVS (or a critic) runs below this gate value; −inf: never ACVS, a critic always
     # select beats the paper's lar on the decision bank and in closed loop (docs/inference.md, "LAR variants")

@@ -4,10 +4,12 @@ User documentation: docs/inference.md ("Test-time computation: Alg. 1 and 2 (pap
 
     propose  N action chunks from VAM's action-only sampler (one video pass, cached K/V)
     RCS      score them against that same cache (tau0_jax.inference.rcs)
+    pick     i* = rcs_pick(S_RCS): the best candidate (the paper's), or with "filter" proposal 0
+             unless RCS ranks it last of the N (then the best)
     gate     g = gate_value(S_RCS): the best score ("best", the paper's), its margin
              over the other candidates of the decision ("margin"), or how much the
              proposals agree ("agreement", minus their mean RMS distance)
-    if g ≥ γ: return the best candidate                                 (branch "rcs")
+    if g ≥ γ: return candidate i*                                       (branch "rcs")
     else:
       ACVS   roll out every candidate: (ẑ⁽ⁱ⁾, r̂⁽ⁱ⁾) = G_φ(o_{t−M:t}, p, ā⁽ⁱ⁾),
              J⁽ⁱ⁾ = max_{0≤q<H_a} r̂⁽ⁱ⁾_{t+q}, j* = argmax J
@@ -25,6 +27,7 @@ call, so the record can time them and the ACVS branch costs nothing when it is n
 
 `vam` and `acvs` are the models with their params (`tau0_jax.models.vam.VAM`,
 `tau0_jax.models.acvs.ACVS`); `context` is a `tau0_jax.base.Context`.
+    rcs_pick(scores, pick) -> i*
     gate_value(scores, gate, candidates=None, action_mask=None) -> g
     calibrate_gamma(scores, quantile, gate="best", candidates=None, action_mask=None) -> γ
 """
@@ -55,6 +58,7 @@ __all__ = [
     "calibrate_gamma",
     "gate_value",
     "propose",
+    "rcs_pick",
     "rectify",
     "rollout_values",
     "select_action",
@@ -70,7 +74,7 @@ class TTCRecord:
     gamma: float
     candidates: np.ndarray  # [N, H_a, A] the proposals
     scores: np.ndarray  # [N] RCS
-    best: int  # argmax RCS
+    best: int  # the RCS pick i* (rcs_pick: argmax RCS, the paper's)
     gate_value: float = float("nan")  # what was compared with γ (gate_value)
     J: np.ndarray | None = None  # [N] rollout values
     rewards: np.ndarray | None = None  # [N, H_a] predicted dense rewards
@@ -253,7 +257,7 @@ def select_action(
         scale=ttc.rcs_scale,
     )
     scores = np.asarray(scores[0])
-    best = int(np.argmax(scores))
+    best = rcs_pick(scores, ttc.rcs_pick)
     mask = None if context.action_mask is None else np.asarray(context.action_mask[0])
     gate = gate_value(scores, ttc.gate, np.asarray(candidates[0]), mask)
     record = TTCRecord(
@@ -319,6 +323,28 @@ def proposal_disagreement(candidates, action_mask=None) -> np.ndarray:
     dims = np.maximum(m.sum((-1, -2))[..., 0], 1)[..., None, None]
     n = c.shape[-3]
     return np.sqrt((diff**2).sum((-1, -2)) / dims).sum((-1, -2)) / (n * (n - 1))
+
+
+PICKS = ("best", "filter")
+
+
+def rcs_pick(scores, pick: str = "best") -> int:
+    """The candidate RCS picks from one decision's S_RCS [N] (TTCConfig.rcs_pick).
+
+    "best": argmax S_RCS (paper Alg. 1), the lowest index among ties.
+    "filter": proposal 0, the plain sample, unless it has the lowest score of the N (the
+    lowest index among ties); then the best. RCS as the paper's "distributional filter"
+    (§6.1): it only overrules the plain sample that it finds least consistent with VAM's
+    learned p(a | C), not the ranking among samples it finds equally typical
+    (docs/inference.md, "RCS as a filter")."""
+    s = np.asarray(scores, np.float64)
+    if s.ndim != 1 or s.size == 0:
+        raise ValueError(f"scores must be one decision's [N], got shape {np.shape(scores)}")
+    if pick == "best":
+        return int(np.argmax(s))
+    if pick == "filter":
+        return int(np.argmax(s)) if int(np.argmin(s)) == 0 else 0
+    raise ValueError(f"RCS pick {pick!r} is not one of {', '.join(PICKS)}")
 
 
 GATES = ("best", "margin", "agreement")

@@ -554,7 +554,7 @@ class VAMPolicy:
         inp, idx = _timed(timings, "context", self._inputs, obs)
         noises = self.noises((self.seed, self.episode, self.decision))
         candidates, scores = self._propose_and_score(inp, noises, timings)
-        best = 0 if scores is None else int(np.argmax(scores))
+        best = 0 if scores is None else ttc_lib.rcs_pick(scores, self.ttc.rcs_pick)
         gate = None if scores is None else ttc_lib.gate_value(scores, self.ttc.gate, candidates, inp.action_mask)
         chosen, branch = candidates[best], ("sample" if scores is None else "rcs")
         record: dict[str, Any] = {}

@@ -101,9 +101,26 @@ def _compile(decisions: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+# the TTCConfig fields a row's results record (what tells two RCS rows apart)
+_TTC_SETTINGS = (
+    "num_candidates",
+    "rcs_times",
+    "rcs_grid",
+    "rcs_weighting",
+    "rcs_contrast",
+    "rcs_scale",
+    "rcs_pick",
+    "gate",
+    "rectify",
+    "num_steps",
+    "shift",
+)
+
+
 def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """γ and the branches taken, for a policy whose decision records name a TTC branch
-    (`VAMPolicy`: "sample", "rcs", "lar", "acvs-select" or "critic"); None for the others.
+    """γ, the branches taken, the policy's TTC settings and which proposal each "rcs" decision
+    executed, for a policy whose decision records name a TTC branch (`VAMPolicy`: "sample",
+    "rcs", "lar", "acvs-select" or "critic"); None for the others.
     The LAR rate counts every decision below γ: "lar" or "acvs-select", and "critic" when a
     finite γ gates the critic."""
     branches = Counter(str(r["branch"]) for r in records if r.get("branch") is not None)
@@ -125,9 +142,14 @@ def _ttc(policy: Any, records: list[dict[str, Any]]) -> dict[str, Any] | None:
         + branches.get("acvs-select", 0)
         + (branches.get("critic", 0) if gamma is not None else 0)
     )
+    picks = Counter(int(r["best"]) for r in records if r.get("branch") == "rcs" and r.get("best") is not None)
+    ttc = getattr(policy, "ttc", None)
     return {
         "decisions": n,
         "branches": dict(sorted(branches.items())),
+        "settings": None if ttc is None else {k: getattr(ttc, k) for k in _TTC_SETTINGS},
+        "rcs_picks": {str(i): picks[i] for i in sorted(picks)},  # the executed proposal of each "rcs" decision
+        "rcs_picks_proposal_0": picks[0] / sum(picks.values()) if picks else None,
         "lar_decisions": below,
         "lar_rate": below / n,
         "gamma": gamma,

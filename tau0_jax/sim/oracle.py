@@ -105,7 +105,7 @@ class DecisionOutcomes:
     num_proposals: int  # N: outcomes[:N] are the proposals
     chosen: int  # index into outcomes: the chunk the policy returned
     executed: int  # index into outcomes: the chunk that ran (vam-oracle: the oracle's choice)
-    rcs_pick: int | None  # argmax S_RCS before LAR (None without RCS scores)
+    rcs_pick: int | None  # the RCS pick (the record's "best", ttc.rcs_pick) before LAR (None without RCS scores)
     lar: int | None  # index into outcomes of the LAR chunk (None when LAR did not run)
     branch: str | None  # the policy's record["branch"]
     scores: list[float] | None  # S_RCS per proposal
