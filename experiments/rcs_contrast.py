@@ -14,6 +14,10 @@ difference of ELBOs). A chunk VAM would make whatever the state gains nothing; a
 heads for this layout's target gains. VAM trained the fields
 without text and without state by condition dropout (experiments/vam_metaworld.py).
 
+The pick rules (`ttc.PICKS`: the argmax, and the filter that keeps proposal 0 unless it scores
+lowest) are reported on the paper's and the relative S_RCS, with all K times and with a
+K = 4 grid taken from them.
+
 Every score is also reported on the relative scale (TTCConfig.rcs_scale = "relative": divided
 by the chunk's energy masked_mean(ā²)), which removes S_RCS's preference for small chunks
 another way.
@@ -102,6 +106,42 @@ def errors_on_bank(bank: Path, run: Path, K: int, limit: int | None, seed: int =
     return {**out, "times": times}
 
 
+def pick_summary(scores: np.ndarray, value: np.ndarray, task: np.ndarray) -> dict[str, Any]:
+    """Per pick rule (ttc.PICKS): the regret of the candidate it runs from `scores` [D, N], the
+    share of decisions where that is not proposal 0, and the regret per task."""
+    from tau0_jax.inference import ttc  # loads jax: after main() set the CPU environment
+
+    out: dict[str, Any] = {}
+    for rule in ttc.PICKS:
+        chosen = np.array([ttc.rcs_pick(row, rule) for row in scores])
+        regret = value.max(axis=1) - value[np.arange(len(value)), chosen]
+        out[rule] = {
+            "regret": float(regret.mean()),
+            "overrules_proposal_0": float(np.mean(chosen != 0)),
+            "per_task": {str(int(t)): float(regret[task == t].mean()) for t in np.unique(task)},
+        }
+    return out
+
+
+def picks(errors: np.ndarray, times: np.ndarray, c, m, value, task) -> dict[str, Any]:
+    """The pick rules on the paper's and the relative S_RCS (velocity weighting), with all K
+    times and, for K = 16, with one time of each quarter (a K = 4 stratified grid, as the
+    policy draws it; four ways to take them)."""
+    from experiments.decision_bank import weighted_scores  # loads tau0_jax: after main() set the CPU environment
+    from tau0_jax.inference import rcs  # loads jax: after main() set the CPU environment
+
+    K = times.shape[1]
+    subsets = {f"K={K}": slice(None)}
+    if K == 16:
+        subsets |= {f"K=4, times {j}::4": slice(j, None, 4) for j in range(4)}
+    out: dict[str, Any] = {}
+    for name, sl in subsets.items():
+        s = weighted_scores(errors[..., sl], times[:, sl], "velocity")
+        for scale in rcs.SCALES:
+            out[f"{scale}, {name}"] = pick_summary(np.asarray(rcs.rescaled(s, c, m, scale)), value, task)
+    return out
+
+
 def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     from experiments.decision_bank import rank_summary  # loads tau0_jax: after main() set the CPU environment
     from tau0_jax.inference import rcs  # loads jax: after main() set the CPU environment
@@ -153,6 +193,7 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
         },
         "spearman_with_smallness": size_bias,
         "rows": rows,
+        "picks": picks(arrays["full"], arrays["times"], c, m, value, z["task"][:d]),
     }
 
 
@@ -174,6 +215,11 @@ def markdown(rep: dict[str, Any]) -> str:
         )
     lines += ["", "Within-decision Spearman with smallness (minus the chunk's norm):", ""]
     lines += [f"- {name}: {rho:.3f}" for name, rho in rep["spearman_with_smallness"].items()]
+    lines += ["", "| S_RCS, times | pick | regret | overrules proposal 0 | regret per task |", "|---|---|---|---|---|"]
+    for name, rules in rep["picks"].items():
+        for rule, r in rules.items():
+            per_task = " / ".join(f"{x:.4f}" for x in r["per_task"].values())
+            lines.append(f"| {name} | {rule} | {r['regret']:.4f} | {r['overrules_proposal_0']:.2f} | {per_task} |")
     return "\n".join(lines)
 
 

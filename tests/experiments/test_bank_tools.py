@@ -145,6 +145,29 @@ def test_rcs_contrast_scores_are_differences_of_the_conditions():
     np.testing.assert_allclose(x0, ((errors["no_text"] - errors["full"]) * w).mean(-1))
 
 
+def test_rcs_contrast_picks_report_the_regret_and_overrules_of_each_rule():
+    # decision 0: proposal 0 scores lowest, the filter runs the best (2); decision 1: it keeps 0
+    scores = np.array([[-3.0, -2.0, -1.0], [-2.0, -3.0, -1.0]])
+    value = np.array([[0.0, 1.0, 0.5], [0.2, 0.0, 1.0]])
+    rules = rcs_contrast.pick_summary(scores, value, np.array([0, 1]))
+    assert rules["best"] == {"regret": 0.5 * (0.5 + 0.0), "overrules_proposal_0": 1.0, "per_task": {"0": 0.5, "1": 0.0}}
+    assert rules["filter"] == {
+        "regret": 0.5 * (0.5 + 0.8),
+        "overrules_proposal_0": 0.5,
+        "per_task": {"0": 0.5, "1": 0.8},
+    }
+    # from K = 16 errors: all times, and the four K = 4 grids of one time per quarter
+    rng = np.random.default_rng(1)
+    errors, times = rng.uniform(size=(6, 3, 16)), rng.uniform(size=(6, 16))
+    c, m = rng.normal(size=(6, 3, 2, 2)), np.ones((6, 2, 2))
+    value, task = rng.uniform(size=(6, 3)), np.zeros(6, int)
+    rows = rcs_contrast.picks(errors, times, c, m, value, task)
+    grids = ["K=16"] + [f"K=4, times {j}::4" for j in range(4)]
+    assert set(rows) == {f"{scale}, {grid}" for scale in ("absolute", "relative") for grid in grids}
+    # the paper's velocity score with times 1, 5, 9, 13 is minus their mean error
+    assert rows["absolute, K=4, times 1::4"] == rcs_contrast.pick_summary(-errors[..., 1::4].mean(-1), value, task)
+
+
 def test_rcs_habits_reads_the_habit_and_summarises_within_context():
     assert rcs_habits.habit_of("metaworld-door-open-hesitant-s00012-a1b2c3") == "hesitant"
     assert rcs_habits.habit_of("metaworld-drawer-open-perturbed-s00003-ffff") == "perturbed"

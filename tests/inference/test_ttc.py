@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from inference_helpers import make_context
 
-from tau0_jax.configs import ACVSConfig, ConfigError, TTCConfig
+from tau0_jax.configs import ACVSConfig, ConfigError, EvalConfig, TTCConfig, apply_overrides
 from tau0_jax.inference import rcs, ttc
 from tau0_jax.inference import vam as vam_inference
 from tau0_jax.models.acvs import ACVS
@@ -136,6 +136,33 @@ def test_calibrate_gamma():
         ttc.calibrate_gamma(scores, 1.5)
     with pytest.raises(ValueError, match="non-finite"):
         ttc.calibrate_gamma(np.array([0.0, np.nan]), 0.5)
+
+
+def test_the_filter_pick_keeps_proposal_0_unless_rcs_ranks_it_last():
+    s = np.array([-0.5, -0.4, -0.9, -0.1])
+    assert ttc.rcs_pick(s, "best") == 3
+    assert ttc.rcs_pick(s, "filter") == 0  # proposal 0 is not the lowest: it runs
+    last = np.array([-1.0, -0.4, -0.9, -0.1])
+    assert ttc.rcs_pick(last, "filter") == ttc.rcs_pick(last, "best") == 3
+    # ties: proposal 0 tied for the lowest counts as the lowest; the best is the lowest index among ties
+    assert ttc.rcs_pick(np.array([-1.0, -1.0, -0.2, -0.2]), "filter") == 2
+    assert ttc.rcs_pick(np.zeros(4), "filter") == 0
+    with pytest.raises(ValueError, match="RCS pick 'worst' is not one of best, filter"):
+        ttc.rcs_pick(s, "worst")
+    with pytest.raises(ValueError, match=r"one decision's \[N\], got shape \(2, 2\)"):
+        ttc.rcs_pick(np.zeros((2, 2)), "filter")
+
+
+def test_select_action_runs_the_filter_pick(models):
+    vam, _acvs, context = models
+    rng = jax.random.key(7)
+    _, paper = ttc.select_action(vam, context, rng, ttc=TTC)
+    action, rec = ttc.select_action(vam, context, rng, ttc=dataclasses.replace(TTC, rcs_pick="filter"))
+    np.testing.assert_array_equal(rec.scores, paper.scores)  # the pick rule only picks
+    assert rec.best == ttc.rcs_pick(rec.scores, "filter")
+    np.testing.assert_array_equal(action, rec.candidates[rec.best])
+    with pytest.raises(ConfigError, match=r"ttc.rcs_pick: 'worst' is not one of \['best', 'filter'\]"):
+        apply_overrides(EvalConfig(), ["ttc.rcs_pick=worst"])
 
 
 def test_gate_values_and_their_calibration():

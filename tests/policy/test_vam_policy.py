@@ -201,6 +201,22 @@ def test_relative_scale_agrees_across_backends(jax_policy, jax_chunks, export_di
         np.testing.assert_allclose(b.record["scores"], a.record["scores"], rtol=1e-4)
 
 
+def test_the_filter_pick_runs_proposal_0_unless_rcs_ranks_it_last(jax_policy, jax_chunks, episode):
+    """TTCConfig.rcs_pick="filter" scores the same candidates the same way and executes
+    `ttc.rcs_pick(scores, "filter")`: proposal 0 unless it scores lowest, then the best."""
+    filtered = run_episode(_twin(jax_policy, dataclasses.replace(TTC, rcs_pick="filter")), episode)
+    overruled = 0
+    for plain, a in zip(jax_chunks, filtered, strict=True):
+        np.testing.assert_array_equal(a.record["candidates"], plain.record["candidates"])
+        np.testing.assert_array_equal(a.record["scores"], plain.record["scores"])
+        s = a.record["scores"]
+        want = int(np.argmax(s)) if int(np.argmin(s)) == 0 else 0
+        assert a.record["best"] == want and plain.record["best"] == int(np.argmax(s))
+        np.testing.assert_array_equal(a.actions, a.record["candidate_actions"][want])
+        overruled += want != 0
+    assert overruled  # this episode has a decision whose proposal 0 scores lowest
+
+
 def test_refusals(vam_run, jax_policy, export_dir, episode):
     p = jax_policy
     obs = next(observations(episode, range(1), ROBOT))

@@ -248,6 +248,7 @@ class CompilingTTC:
     first that takes the LAR branch (every third), which are slow; records γ and the branch."""
 
     needs_images, horizon, compile_s = False, 4, 0.2
+    ttc = TTCConfig(rcs_pick="filter")
 
     def __init__(self):
         self.programs, self.decisions, self.took_lar = 0, 0, False
@@ -273,9 +274,10 @@ class CompilingTTC:
             self.programs += 2
             time.sleep(self.compile_s)
         self.took_lar |= branch == "lar"
+        best = self.decisions % 2  # the proposal an "rcs" decision ran
         self.decisions += 1
         actions = np.tile([0.0, 0.0, 0.0, 0.5], (self.horizon, 1)).astype(np.float32)
-        return ActionChunk(actions, {"branch": branch, "gamma": -0.5, "timings": {"total": 0.001}})
+        return ActionChunk(actions, {"branch": branch, "best": best, "gamma": -0.5, "timings": {"total": 0.001}})
 
 
 class GatedCritic(CompilingTTC):
@@ -325,6 +327,9 @@ def test_warm_latency_compile_gamma_and_lar_rate(tmp_path):
     ttc = v["ttc"]
     assert ttc["branches"] == {"lar": 4, "rcs": 8} and ttc["lar_rate"] == pytest.approx(4 / 12)
     assert ttc["gamma"] == -0.5 and ttc["gamma_source"] == "calibrated" and ttc["gamma_calibration"]["windows"] == 6
+    # the row says which TTC it ran, and which proposal each "rcs" decision executed (decisions 0, 1, 3, 4, …)
+    assert ttc["settings"]["rcs_pick"] == "filter" and ttc["settings"]["num_candidates"] == 4
+    assert ttc["rcs_picks"] == {"0": 4, "1": 4} and ttc["rcs_picks_proposal_0"] == 0.5
     assert json.loads((tmp_path / "results.json").read_text())["variants"]["ttc"]["ttc"] == ttc
 
     # the log: "compiling …" before the first decision, then each compiling decision and its time
