@@ -74,9 +74,13 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
     contrast = _load("metaworld_rcs_contrast_300.json")
     if contrast is not None:
         out.append(_paired_row(contrast, "vam-rcs", "VAM + contrastive RCS (state; N = 4, K = 4)"))
-    relative = _load("metaworld_rcs_relative_300.json")
-    if relative is not None:
-        out.append(_paired_row(relative, "vam-rcs", "VAM + relative RCS (over the chunk's energy; N = 4, K = 4)"))
+    for name, label in (
+        ("metaworld_rcs_relative_300.json", "VAM + relative RCS (over the chunk's energy; N = 4, K = 4)"),
+        ("metaworld_rcs_filter_300.json", "VAM + relative RCS as a filter (proposal 0 unless ranked last)"),
+    ):
+        report = _load(name)
+        if report is not None:
+            out.append(_paired_row(report, "vam-rcs", label))
     out.append(_report_row(small, "vam-acvs-select", "VAM + ACVS select (counterfactual ACVS, argmax J)"))
     critics = [(small, "VAM + critic select (363 bank decisions)")]
     for name, label in (
@@ -108,7 +112,11 @@ def rows() -> tuple[dict[str, Any], list[dict[str, Any]]]:
 REPLICATED = {  # paired_rows report -> its row's label
     "metaworld_rcs_relative_600.json": "VAM + relative RCS, policy seeds 10000 and 0 pooled",
     "metaworld_rcs_600.json": "VAM + RCS (the paper's), policy seeds 10000 and 0 pooled",
+    "metaworld_rcs_filter_600.json": "VAM + relative RCS as a filter, policy seeds 10000 and 0 pooled",
 }
+# the RCS-alone rows whose judgement on both seeds pooled was fixed before their second seed
+# ran (experiments/README.md): "RCS alone at or above plain" holds if one of them is
+RCS_ALONE_JUDGED = ("metaworld_rcs_relative_600.json", "metaworld_rcs_filter_600.json")
 
 
 def replicated(name: str) -> dict[str, Any] | None:
@@ -138,6 +146,7 @@ def summary() -> dict[str, Any]:
     paper, rcs = rcs_rows[0], max(rcs_rows, key=lambda x: x["successes"])
     ordering = [("plain VAM", plain["successes"]), (rcs["row"], rcs["successes"]), (best["row"], best["successes"])]
     pooled = {name: replicated(name) for name in REPLICATED}
+    judged = [pooled[name] for name in RCS_ALONE_JUDGED if pooled[name] is not None]
 
     def at_plain(row: dict[str, Any], replicate: dict[str, Any] | None) -> bool:
         if replicate is None:
@@ -146,7 +155,7 @@ def summary() -> dict[str, Any]:
 
     goals = {
         "final row >= plain + 10 points, Holm p < 0.05": best["difference"] >= 0.10 and best["p_holm"] < 0.05,
-        "RCS alone at or above plain": at_plain(rcs, pooled["metaworld_rcs_relative_600.json"]),
+        "RCS alone at or above plain": any(at_plain(rcs, r) for r in judged) if judged else at_plain(rcs, None),
         "the paper's RCS at or above plain": at_plain(paper, pooled["metaworld_rcs_600.json"]),
         "paper's ordering plain < RCS < RCS + rectification": plain["successes"] < rcs["successes"] < best["successes"],
     }

@@ -198,9 +198,9 @@ def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
     at_plain = max(rcs_alone) >= s["plain"]["successes"]
     for r in pooled.values():
         assert r["episodes"] == 600 and set(r["policy_seeds"]) == {"0", "10000"}
-    relative = pooled.get(ttc_summary.REPLICATED["metaworld_rcs_relative_600.json"])
-    if relative is not None:
-        at_plain = relative["successes"] >= relative["plain"]["successes"]
+    judged = [pooled[label] for n in ttc_summary.RCS_ALONE_JUDGED if (label := ttc_summary.REPLICATED[n]) in pooled]
+    if judged:
+        at_plain = any(r["successes"] >= r["plain"]["successes"] for r in judged)
     assert s["goals"]["RCS alone at or above plain"] == at_plain
     paper = pooled.get(ttc_summary.REPLICATED["metaworld_rcs_600.json"], s["rows"][0] | {"plain": s["plain"]})
     assert s["goals"]["the paper's RCS at or above plain"] == (paper["successes"] >= paper["plain"]["successes"])
