@@ -123,6 +123,17 @@ def pick_summary(scores: np.ndarray, value: np.ndarray, task: np.ndarray) -> dic
     return out
 
 
+def spread(scores: np.ndarray) -> dict[str, float]:
+    """How far apart a decision's candidates score [D, N], against how far apart decisions do:
+    the mean within-decision range and standard deviation, and the standard deviation of the
+    decisions' mean scores."""
+    return {
+        "within_decision_range": float(np.ptp(scores, axis=1).mean()),
+        "within_decision_std": float(scores.std(axis=1, ddof=1).mean()),
+        "across_decisions_std": float(scores.mean(axis=1).std()),
+    }
+
+
 def picks(errors: np.ndarray, times: np.ndarray, c, m, value, task) -> dict[str, Any]:
     """The pick rules on the paper's and the relative S_RCS (velocity weighting), with all K
     times and, for K = 16, with one time of each quarter (a K = 4 stratified grid, as the
@@ -194,6 +205,7 @@ def report(bank: Path, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
         "spearman_with_smallness": size_bias,
         "rows": rows,
         "picks": picks(arrays["full"], arrays["times"], c, m, value, z["task"][:d]),
+        "spread_of_S_RCS": spread(by_weighting["velocity"]["S_RCS (the paper's)"]),
     }
 
 
@@ -215,6 +227,12 @@ def markdown(rep: dict[str, Any]) -> str:
         )
     lines += ["", "Within-decision Spearman with smallness (minus the chunk's norm):", ""]
     lines += [f"- {name}: {rho:.3f}" for name, rho in rep["spearman_with_smallness"].items()]
+    sp = rep["spread_of_S_RCS"]
+    spread_line = (
+        f"The paper's S_RCS: a decision's proposals span {sp['within_decision_range']:.3f} on average "
+        f"(std {sp['within_decision_std']:.3f}); decisions' means spread {sp['across_decisions_std']:.3f} (std)."
+    )
+    lines += ["", spread_line]
     lines += ["", "| S_RCS, times | pick | regret | overrules proposal 0 | regret per task |", "|---|---|---|---|---|"]
     for name, rules in rep["picks"].items():
         for rule, r in rules.items():

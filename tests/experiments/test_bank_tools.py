@@ -168,6 +168,14 @@ def test_rcs_contrast_picks_report_the_regret_and_overrules_of_each_rule():
     assert rows["absolute, K=4, times 1::4"] == rcs_contrast.pick_summary(-errors[..., 1::4].mean(-1), value, task)
 
 
+def test_rcs_contrast_spread_is_within_and_across_decisions():
+    scores = np.array([[0.0, 1.0, 3.0], [10.0, 10.0, 10.0]])
+    s = rcs_contrast.spread(scores)
+    assert s["within_decision_range"] == pytest.approx(1.5)  # (3 + 0) / 2
+    assert s["within_decision_std"] == pytest.approx(np.std([0.0, 1.0, 3.0], ddof=1) / 2)
+    assert s["across_decisions_std"] == pytest.approx(np.std([4 / 3, 10.0]))
+
+
 def test_rcs_habits_reads_the_habit_and_summarises_within_context():
     assert rcs_habits.habit_of("metaworld-door-open-hesitant-s00012-a1b2c3") == "hesitant"
     assert rcs_habits.habit_of("metaworld-drawer-open-perturbed-s00003-ffff") == "perturbed"
