@@ -155,7 +155,8 @@ def summary() -> dict[str, Any]:
 
     goals = {
         "final row >= plain + 10 points, Holm p < 0.05": best["difference"] >= 0.10 and best["p_holm"] < 0.05,
-        "RCS alone at or above plain": any(at_plain(rcs, r) for r in judged) if judged else at_plain(rcs, None),
+        # on each pooled row judged so; before any is committed, on the best one-seed row
+        "RCS alone at or above plain": any(at_plain(rcs, r) for r in judged or [None]),
         "the paper's RCS at or above plain": at_plain(paper, pooled["metaworld_rcs_600.json"]),
         "paper's ordering plain < RCS < RCS + rectification": plain["successes"] < rcs["successes"] < best["successes"],
     }
