@@ -8,7 +8,9 @@ scores each window's demonstrated chunk beside VAM's own N proposals for the sam
 with the policy's estimator and shared times and noises. Per habit it reports the mean S_RCS
 of the demonstrated chunk minus the mean of the proposals' (a within-context comparison:
 S_RCS's level is mostly the context's), the share of windows where the demonstrated chunk
-out-scores every proposal, and the chunk's norm.
+out-scores every proposal, the chunk's norm, and how rough the demonstrated chunk and VAM's
+proposals are (the RMS second difference over time): if VAM reproduced a habit from its
+context, its proposals in a shaky hand's windows would be as rough as the hand.
 
     python -m experiments.rcs_habits --run runs/eval_metaworld_headroom --windows 40 \
         --json experiments/results/rcs_habits.json
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+RANGE = "proposals' S_RCS range"  # the spread of S_RCS among VAM's own proposals for the context
 HABITS = ("expert", "detour", "overshoot", "slow", "hesitant", "noisy", "perturbed")
 
 
@@ -33,6 +36,13 @@ def habit_of(episode_id: str) -> str | None:
     parts = episode_id.split("-")
     found = [h for h in HABITS if h in parts]
     return found[0] if len(found) == 1 else None
+
+
+def roughness(chunk: np.ndarray, action_mask: np.ndarray) -> float:
+    """RMS of the second difference over time of a chunk [H_a, A] on the embodiment's dims
+    (model units): ≈ 0 for a smooth motion, large for a shaky hand's."""
+    second = np.diff(chunk, n=2, axis=0) * action_mask[2:]
+    return float(np.sqrt((second**2).sum() / action_mask[2:].sum()))
 
 
 def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: int) -> dict[str, Any]:
@@ -79,6 +89,9 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
                     "above_every_proposal": float(scores[-1] > scores[:-1].max()),
                     "norm": float(np.sqrt((demonstrated**2).sum())),
                     "proposal_norm": float(np.sqrt((proposals**2 * action_mask).sum(axis=(1, 2))).mean()),
+                    "roughness": roughness(demonstrated, action_mask),
+                    "proposal_roughness": float(np.mean([roughness(c, action_mask) for c in proposals])),
+                    "proposal_range": float(np.ptp(scores[:-1])),
                 }
             )
             if sum(len(r) for r in rows.values()) % 50 == 0:
@@ -102,21 +115,28 @@ def summarise(raw: dict[str, Any]) -> dict[str, Any]:
             "demonstrated above every proposal": float(col["above_every_proposal"].mean()),
             "demonstrated chunk norm": float(col["norm"].mean()),
             "proposal norm": float(col["proposal_norm"].mean()),
+            "demonstrated chunk roughness": float(col["roughness"].mean()),
+            "proposal roughness": float(col["proposal_roughness"].mean()),
+            RANGE: float(col["proposal_range"].mean()),
         }
     return out
 
 
 def markdown(summary: dict[str, Any]) -> str:
     lines = [
-        "| habit | windows | S_RCS: demonstrated − proposals [95 %] | above all N | chunk norm | proposals' norm |",
-        "|---|---|---|---|---|---|",
+        (
+            "| habit | windows | S_RCS: demonstrated − proposals [95 %] | above all N | chunk norm | proposals' norm "
+            "| chunk roughness | proposals' roughness | proposals' S_RCS range |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for habit, r in summary.items():
         lo, hi = r["ci95"]
         lines.append(
             f"| {habit} | {r['windows']} | {r['S_RCS demonstrated minus proposals']:+.4f} [{lo:+.4f}, {hi:+.4f}] "
             f"| {r['demonstrated above every proposal']:.2f} | {r['demonstrated chunk norm']:.2f} "
-            f"| {r['proposal norm']:.2f} |"
+            f"| {r['proposal norm']:.2f} | {r['demonstrated chunk roughness']:.3f} | {r['proposal roughness']:.3f} "
+            f"| {r[RANGE]:.3f} |"
         )
     return "\n".join(lines)
 

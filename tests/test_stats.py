@@ -148,3 +148,21 @@ def test_against_scipy_on_random_data():
         if test.b10 + test.b01:
             ref = sp.binomtest(test.b10, test.b10 + test.b01, 0.5).pvalue
             assert test.p_value == pytest.approx(ref, abs=1e-12)
+
+
+def test_mean_interval_bootstraps_whole_groups():
+    # four groups whose values are constant within a group: the interval is over the groups'
+    # means, so it is as wide as their spread, not shrunk by the many values per group
+    values = np.repeat([0.0, 1.0, 2.0, 3.0], 50)
+    groups = np.repeat([0, 1, 2, 3], 50)
+    mean, (lo, hi) = stats.mean_interval(values, groups, draws=4000)
+    assert mean == pytest.approx(1.5)
+    assert lo < 0.8 and hi > 2.2
+    _, (lo_flat, hi_flat) = stats.mean_interval(values, draws=4000)  # each value its own group
+    assert hi_flat - lo_flat < 0.5 * (hi - lo)
+    assert stats.mean_interval(values, groups) == stats.mean_interval(values, groups)  # seeded
+    assert stats.mean_interval([2.0, 2.0, 2.0]) == (2.0, (2.0, 2.0))
+    with pytest.raises(ValueError, match="groups"):
+        stats.mean_interval([1.0, 2.0], [0])
+    with pytest.raises(ValueError, match="at least one"):
+        stats.mean_interval([])

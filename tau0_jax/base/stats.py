@@ -10,9 +10,10 @@ layer may use it.
     rho = spearman(scores, outcomes)                 # do the scores rank like the outcomes?
     top = top1_agreement(scores, outcomes)           # one decision: does argmax pick a best candidate?
     auc = auroc(scores, labels)                      # do the scores separate successes from failures?
+    mean, (lo, hi) = mean_interval(values, groups)   # a mean and its bootstrap interval over groups
 
-Every function is exact (integer binomial sums, average ranks) and needs only numpy. Ties
-are exact equality of the given values.
+Every function but `mean_interval` (a seeded bootstrap) is exact (integer binomial sums,
+average ranks) and needs only numpy. Ties are exact equality of the given values.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "auroc",
     "holm",
     "mcnemar_exact",
+    "mean_interval",
     "paired_difference_interval",
     "spearman",
     "top1_agreement",
@@ -248,3 +250,27 @@ def auroc(scores, labels) -> float:
         return math.nan
     r1 = float(_average_ranks(s)[y].sum())
     return (r1 - n1 * (n1 + 1) / 2) / (n1 * n0)
+
+
+def mean_interval(
+    values, groups=None, *, draws: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, tuple[float, float]]:
+    """The mean of `values` and its percentile bootstrap interval (Efron & Tibshirani 1993,
+    ch. 13). With `groups` (one label per value, e.g. the episode of each decision) the
+    bootstrap resamples whole groups and the mean is taken over their pooled values: decisions
+    of one episode are not independent, so the interval is over episodes. Seeded: the same
+    inputs give the same interval."""
+    v = _finite_vector("values", values)
+    if v.size == 0:
+        raise ValueError("mean_interval needs at least one value")
+    g = np.arange(v.size) if groups is None else np.asarray(groups)
+    if g.shape != v.shape:
+        raise ValueError(f"groups {g.shape} and values {v.shape} differ in length")
+    _, inverse = np.unique(g, return_inverse=True)
+    sums = np.bincount(inverse, weights=v)
+    counts = np.bincount(inverse).astype(np.float64)
+    idx = np.random.default_rng(seed).integers(0, sums.size, size=(draws, sums.size))
+    boots = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    tail = 100 * (1 - level) / 2
+    lo, hi = np.percentile(boots, [tail, 100 - tail])
+    return float(v.mean()), (float(lo), float(hi))
