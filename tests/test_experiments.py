@@ -33,6 +33,7 @@ NAMES = sorted(
             "imagined_probe",
             "rcs_contrast",
             "rcs_habits",
+            "rcs_joint_proposals",
             "rcs_phase",
             "rcs_typicality",
             "ttc_summary",

@@ -14,6 +14,7 @@ from experiments import (
     paired_rows,
     rcs_contrast,
     rcs_habits,
+    rcs_joint_proposals,
     rcs_phase,
     rcs_typicality,
     ttc_summary,
@@ -181,7 +182,15 @@ def test_rcs_habits_reads_the_habit_and_summarises_within_context():
     assert rcs_habits.habit_of("metaworld-drawer-open-perturbed-s00003-ffff") == "perturbed"
     assert rcs_habits.habit_of("some-other-log") is None
     rows = [
-        {"minus_proposals": d, "above_every_proposal": float(d > 0.5), "norm": 2.0, "proposal_norm": 3.0}
+        {
+            "minus_proposals": d,
+            "above_every_proposal": float(d > 0.5),
+            "norm": 2.0,
+            "proposal_norm": 3.0,
+            "roughness": 0.3,
+            "proposal_roughness": 0.1,
+            "proposal_range": 0.05,
+        }
         for d in (0.2, 0.4, 0.9)
     ]
     s = rcs_habits.summarise({"rows": {"slow": rows, "expert": []}})
@@ -190,6 +199,43 @@ def test_rcs_habits_reads_the_habit_and_summarises_within_context():
     assert r["windows"] == 3 and r["S_RCS demonstrated minus proposals"] == pytest.approx(0.5)
     assert r["demonstrated above every proposal"] == pytest.approx(1 / 3)
     assert 0.2 <= r["ci95"][0] <= 0.5 <= r["ci95"][1] <= 0.9
+    assert r["demonstrated chunk roughness"] == pytest.approx(0.3) and r["proposal roughness"] == pytest.approx(0.1)
+    assert "| slow | 3 |" in rcs_habits.markdown(s)
+
+
+def test_rcs_habits_roughness_is_zero_for_a_straight_motion_and_skips_masked_dims():
+    mask = np.zeros((6, 4), np.float32)
+    mask[:, :2] = 1.0
+    straight = np.zeros((6, 4), np.float32)
+    straight[:, 0] = np.arange(6) * 0.5  # constant velocity: no second difference
+    straight[:, 3] = np.array([0, 5, 0, 5, 0, 5])  # a masked dim's jitter is not the robot's
+    assert rcs_habits.roughness(straight, mask) == pytest.approx(0.0)
+    shaky = straight.copy()
+    shaky[:, 1] = np.array([0, 1, 0, 1, 0, 1])  # second differences ±2 on one of two dims
+    assert rcs_habits.roughness(shaky, mask) == pytest.approx(np.sqrt(0.5 * 4.0))
+
+
+def test_rcs_joint_proposals_summarises_by_task_with_episode_intervals():
+    d, n = 12, 4
+    rng = np.random.default_rng(0)
+    s_action = rng.normal(size=(d, n))
+    arrays = {
+        "S_action": s_action,
+        "S_joint": s_action - 0.5,  # every joint proposal 0.5 lower: the lowest of the 8 is always joint
+        "moved": np.full((d, n), 0.1),
+        "between": np.full((d, n * (n - 1) // 2), 1.0),
+        "task": np.repeat([0, 1], d // 2),
+        "episode": np.tile(np.repeat([0, 1, 2], 2), 2),
+        "seconds_per_decision": np.float64(0.25),
+    }
+    s = rcs_joint_proposals.summarise(arrays, ["push-v3", "reach-v3"])
+    assert s["all"]["decisions"] == d and set(s["per_task"]) == {"push-v3", "reach-v3"}
+    assert s["all"]["joint minus action-only S_RCS"]["mean"] == pytest.approx(-0.5)
+    assert s["all"]["lowest of the 8 is joint (chance 0.5)"]["mean"] == pytest.approx(1.0)
+    assert s["per_task"]["reach-v3"]["RMS joint vs action-only, same noise"]["mean"] == pytest.approx(0.1)
+    assert s["all"]["S_RCS range, joint"]["mean"] == pytest.approx(s["all"]["S_RCS range, action-only"]["mean"])
+    table = rcs_joint_proposals.markdown(s)
+    assert "| decisions | 12 | 6 | 6 |" in table and "-0.5000 [-0.5000, -0.5000]" in table
 
 
 def test_the_ttc_summary_reads_the_committed_rows_and_holm_adjusts_them():
