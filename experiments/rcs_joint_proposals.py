@@ -92,12 +92,12 @@ def measure(bank: Path, run: Path, decisions: int, K: int, seed: int) -> dict[st
         if count % 50 == 0:
             took = time.perf_counter() - t0
             print(f"rcs_joint_proposals: decision {count + 1}/{len(picked)} ({took:.0f} s)", flush=True)
-    arrays = {k: np.asarray(v, np.float64) for k, v in out.items()}
+    arrays: dict[str, np.ndarray] = {k: np.asarray(v, np.float64) for k, v in out.items()}
     arrays.update(
         decision=picked,
         task=z["task"][picked],
         episode=z["episode"][picked],
-        seconds_per_decision=np.float64((time.perf_counter() - t0) / len(picked)),
+        seconds_per_decision=np.asarray((time.perf_counter() - t0) / len(picked)),
     )
     return arrays
 
