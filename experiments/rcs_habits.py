@@ -45,7 +45,9 @@ def roughness(chunk: np.ndarray, action_mask: np.ndarray) -> float:
     return float(np.sqrt((second**2).sum() / action_mask[2:].sum()))
 
 
-def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: int) -> dict[str, Any]:
+def measure(
+    run: Path, windows: int, num_candidates: int, rcs_times: int, seed: int, vam: Path | None = None
+) -> dict[str, Any]:
     from data_pipeline.loader import Loader  # loads jax: after main() set the CPU environment
     from data_pipeline.shards import ShardSet  # loads jax: after main() set the CPU environment
     from tau0_jax.configs import TTCConfig  # loaded after main() set the CPU environment
@@ -55,7 +57,8 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
     from tau0_jax.policy.vam_policy import VAMPolicy  # loaded after main() set the CPU environment
 
     ttc = TTCConfig(num_candidates=num_candidates, rcs_times=rcs_times)
-    policy = VAMPolicy.from_checkpoint(str(run / "vam"), ttc=ttc, seed=seed)
+    vam = run / "vam" if vam is None else vam
+    policy = VAMPolicy.from_checkpoint(str(vam), ttc=ttc, seed=seed)
     shard_dirs = [str(run / "shards" / "train")]
     sets = [ShardSet.open(d) for d in shard_dirs]
     action_mask = np.broadcast_to(policy.robot.mask, (policy.action_horizon, policy.action_dim)).astype(np.float32)
@@ -96,7 +99,14 @@ def measure(run: Path, windows: int, num_candidates: int, rcs_times: int, seed: 
             )
             if sum(len(r) for r in rows.values()) % 50 == 0:
                 print(f"rcs_habits: {sum(len(r) for r in rows.values())} windows ({time.perf_counter() - t0:.0f} s)")
-    return {"run": str(run), "windows_per_habit": windows, "N": num_candidates, "K": rcs_times, "rows": rows}
+    return {
+        "run": str(run),
+        "vam": str(vam),
+        "windows_per_habit": windows,
+        "N": num_candidates,
+        "K": rcs_times,
+        "rows": rows,
+    }
 
 
 def summarise(raw: dict[str, Any]) -> dict[str, Any]:
@@ -144,6 +154,11 @@ def markdown(summary: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, help="the benchmark run (its vam/ checkpoint and shards/train)")
+    p.add_argument(
+        "--vam",
+        default=None,
+        help="another VAM (run, checkpoints/ or step dir) trained on the run's shards; default <run>/vam",
+    )
     p.add_argument("--windows", type=int, default=40, help="training windows per habit")
     p.add_argument("--N", type=int, default=4, help="VAM proposals per window")
     p.add_argument("--K", type=int, default=4, help="RCS flow times")
@@ -151,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="write the summary (and every window's numbers) here")
     args = p.parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    raw = measure(Path(args.run), args.windows, args.N, args.K, args.seed)
+    raw = measure(Path(args.run), args.windows, args.N, args.K, args.seed, None if args.vam is None else Path(args.vam))
     summary = summarise(raw)
     if args.json:
         Path(args.json).write_text(
