@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--vam",
         default=None,
-        help="another VAM (run, checkpoints/ or step dir) trained on the run's shards; default <run>/vam",
+        help="other VAMs (run, checkpoints/ or step dirs, comma-separated) trained on the run's shards; "
+        "default <run>/vam. With several, the JSON holds one report per VAM under `by_vam`",
     )
     p.add_argument("--windows", type=int, default=40, help="training windows per habit")
     p.add_argument("--N", type=int, default=4, help="VAM proposals per window")
@@ -166,13 +167,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="write the summary (and every window's numbers) here")
     args = p.parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    raw = measure(Path(args.run), args.windows, args.N, args.K, args.seed, None if args.vam is None else Path(args.vam))
-    summary = summarise(raw)
+    vams = [None] if args.vam is None else [Path(v) for v in args.vam.split(",") if v]
+    reports = []
+    for vam in vams:
+        raw = measure(Path(args.run), args.windows, args.N, args.K, args.seed, vam)
+        summary = summarise(raw)
+        reports.append({**{k: v for k, v in raw.items() if k != "rows"}, "habits": summary})
+        print(f"rcs_habits: {raw['vam']}")
+        print(markdown(summary))
     if args.json:
-        Path(args.json).write_text(
-            json.dumps({**{k: v for k, v in raw.items() if k != "rows"}, "habits": summary}, indent=1)
-        )
-    print(markdown(summary))
+        out = reports[0] if len(reports) == 1 else {"by_vam": {r["vam"]: r for r in reports}}
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 
