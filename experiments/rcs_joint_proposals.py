@@ -41,15 +41,16 @@ def _rms(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return float(np.sqrt(((a - b) ** 2 * mask).sum() / mask.sum()))
 
 
-def measure(bank: Path, run: Path, decisions: int, K: int, seed: int) -> dict[str, np.ndarray]:
+def measure(bank: Path, run: Path, bench: dict, decisions: int, K: int, seed: int) -> dict[str, np.ndarray]:
+    """The arrays of the module docstring for `decisions` random bank decisions; `bench`: the
+    run's settings (decision_bank.bench_settings)."""
     import jax  # loaded after main() set the CPU environment
 
-    from experiments.decision_bank import BankConfig, banking_policy, bench_settings, reproposed  # after CPU env
+    from experiments.decision_bank import BankConfig, banking_policy, reproposed  # after CPU env
     from tau0_jax.inference import rcs  # loaded after main() set the CPU environment
     from tau0_jax.inference import vam as vam_inference  # loaded after main() set the CPU environment
     from tau0_jax.models import sharding  # loaded after main() set the CPU environment
 
-    bench, _ = bench_settings(run)
     policy = banking_policy(run, bench, BankConfig())
     backend, n_steps = policy.backend, policy.ttc.num_steps
     z = dict(np.load(bank / "bank.npz"))
@@ -160,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.decision_bank import bench_settings  # loads tau0_jax: after the CPU environment is set
 
     run, bank = Path(args.run), Path(args.bank)
-    _, tasks = bench_settings(run)
-    arrays = measure(bank, run, args.decisions, args.K, args.seed)
+    bench, tasks = bench_settings(run)
+    arrays = measure(bank, run, bench, args.decisions, args.K, args.seed)
     summary = {"bank": str(bank), "run": str(run), "K": args.K, "seed": args.seed, **summarise(arrays, tasks)}
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
