@@ -43,6 +43,7 @@ from experiments import bank_probe
 from tau0_jax.base.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
 
 CANDIDATES = 4
+POLICY_SEED = 0  # the proposals' noise seed, as the benchmark's test-time rows (recorded in results.json)
 
 
 def fit_stage(bank: Path, out: Path, seeds: int, args) -> dict[str, Any]:
@@ -102,7 +103,7 @@ def table_task(bench: Path, out: Path, task: str) -> None:
     critic = Critic.load(out / "critic")
     acvs = critic.fit_info["acvs"] if critic.needs_rollouts else None
     policy = VAMPolicy.from_checkpoint(
-        str(bench / "vam"), acvs=acvs, ttc=TTCConfig(num_candidates=CANDIDATES), seed=0, critic=out / "critic"
+        str(bench / "vam"), acvs=acvs, ttc=TTCConfig(num_candidates=CANDIDATES), seed=POLICY_SEED, critic=out / "critic"
     )
     d = out / "table" / task
     d.mkdir(parents=True, exist_ok=True)
@@ -131,6 +132,7 @@ def table_task(bench: Path, out: Path, task: str) -> None:
         [task],
         episodes=int(cfg["episodes"]),
         seed=int(cfg["table_seed"]),
+        policy_seed=POLICY_SEED,
         execute=int(cfg["execute"]),
         max_steps=int(cfg["max_steps"]),
         out=d / "report",
