@@ -11,6 +11,8 @@ batches, or replicates with another `--set policy_seed=`); only the (task, layou
 policy seed) triples present in both the row and the baseline count. A file without a policy
 seed was run when the policies' seed was the first layout seed.
 `LABEL:NAME=...` names a row LABEL in the output (two runs of one variant).
+With two rows or more, `holm` holds each row's overall McNemar p adjusted over the rows
+compared with the baseline (Holm 1979), the family the done-when of a table row names.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from tau0_jax.base.stats import mcnemar_exact, wilson_interval
+from tau0_jax.base.stats import holm, mcnemar_exact, wilson_interval
 
 Key = tuple[str, int, int]  # (task, layout seed, policy seed)
 
@@ -111,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         for t in tasks:
             c = out["rows"][name]["tasks"][t]
             print(f"  {t}: {c['successes']} vs {c['baseline_successes']} of {c['episodes']}, p = {c['p_value']:.3g}")
+    names = list(out["rows"])
+    if len(names) > 1:
+        adjusted = holm([out["rows"][n]["overall"]["p_value"] for n in names])
+        out["holm"] = {n: float(p) for n, p in zip(names, adjusted, strict=True)}
+        print("Holm over the rows: " + ", ".join(f"{n} {p:.3g}" for n, p in out["holm"].items()))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1))
     return 0

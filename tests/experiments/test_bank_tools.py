@@ -283,8 +283,12 @@ def test_paired_rows_labels_two_runs_of_one_variant(tmp_path, capsys):
         ["--baseline", f"vam-acvs-select={base}", "--row", f"lar:vam-rcs-acvs-lar={a}"]
         + ["--row", f"lar u_z 0.3:vam-rcs-acvs-lar={b}", "--out", str(out)]
     )
-    rows = json.loads(out.read_text())["rows"]
+    paired = json.loads(out.read_text())
+    rows = paired["rows"]
     assert rows["lar"]["overall"]["successes"] == 4 and rows["lar"]["overall"]["b10"] == 2
+    # Holm over the two rows: each p is 0.5 (2:0 or 0:2), both adjust to min(1, 2 x 0.5)
+    assert rows["lar"]["overall"]["p_value"] == pytest.approx(0.5)
+    assert paired["holm"] == {"lar": pytest.approx(1.0), "lar u_z 0.3": pytest.approx(1.0)}
     assert rows["lar u_z 0.3"]["overall"]["successes"] == 0 and rows["lar u_z 0.3"]["overall"]["b01"] == 2
     with pytest.raises(SystemExit, match="has no row 'vam'"):
         paired_rows.main(["--baseline", f"vam={base}", "--row", f"x:vam-rcs-acvs-lar={a}"])
