@@ -238,6 +238,8 @@ class BenchConfig:
     # the ACVS-select row and the rows run (defaults: runs recorded without them still load)
     select_acvs: str = ""  # the ACVS run of vam-acvs-select (a path; "" leaves the row pending)
     rows: tuple[str, ...] = ()  # the variants the table runs (() = every runnable one)
+    # the VAM's experiment file in experiments/ (vam_metaworld_wide.py: twice the widths)
+    vam_experiment: str = "vam_metaworld.py"
 
     def __post_init__(self):
         if not self.tasks:
@@ -259,6 +261,8 @@ class BenchConfig:
         unknown = [r for r in self.rows if r not in VARIANT]
         if unknown:
             raise ConfigError(f"rows: unknown variants {unknown}; known: {', '.join(VARIANT)}")
+        if not (experiments.FOLDER / self.vam_experiment).is_file():
+            raise ConfigError(f"vam_experiment: no experiments/{self.vam_experiment}")
         if not self.cfg_scales or not self.acg_scales:
             raise ConfigError("cfg_scales / acg_scales: at least one scale each")
         ranges = sorted((first, first + n, name) for name, (first, n) in self.layouts().items() if n > 0)
@@ -660,7 +664,7 @@ def stage_train(b: Bench) -> None:
     """VAM and ACVS side by side (two processes on the two cores)."""
     cfg = b.cfg
     with ThreadPoolExecutor(2) as pool:
-        vam = pool.submit(_timed, train_run, b, "vam_metaworld.py", "vam", cfg.vam_steps)
+        vam = pool.submit(_timed, train_run, b, cfg.vam_experiment, "vam", cfg.vam_steps)
         acvs = pool.submit(_timed, train_run, b, "acvs_metaworld.py", "acvs", cfg.acvs_steps)
         b.info["vam"], b.info["acvs"] = vam.result(), acvs.result()
 

@@ -1,6 +1,7 @@
 """Every launch config in experiments/ builds, and its loader window matches its model
 (VAM: the current latent only, paper Eq. 1; ACVS: its memory, Eq. 3)."""
 
+import dataclasses
 import importlib
 import json
 from pathlib import Path
@@ -91,3 +92,21 @@ def test_decision_bank_refuses_a_broken_labels_file(tmp_path):
     (logs / "b.labels.json").write_text(json.dumps({"segments": segs}))  # fixed: the rerun goes through
     out = relabelled_logs(tmp_path, gain=2.5) / "reach-v3"
     assert [s["progress"] for s in json.loads((out / "b.labels.json").read_text())["segments"]] == [0.5] * 32
+
+
+def test_the_wide_metaworld_vam_is_the_table_vam_at_twice_the_widths():
+    """experiments/vam_metaworld_wide.py is the override set the capacity axis trained with
+    (experiments/README.md), nothing else changed; the benchmark refuses an unknown VAM file."""
+    from experiments import eval_metaworld, vam_metaworld, vam_metaworld_wide
+    from tau0_jax.configs import ConfigError, apply_overrides
+
+    widths = ["num_attention_heads=8", "attention_head_dim=32", "ffn_dim=1024"]
+    sets = [f"model.video.{w}" for w in widths]
+    sets += [f"model.action.{w}" for w in ("num_attention_heads=8", "attention_head_dim=16", "ffn_dim=512")]
+    narrow, wide = vam_metaworld.config(), vam_metaworld_wide.config()
+    assert wide.model == apply_overrides(narrow, sets).model != narrow.model
+    assert (wide.data, wide.batch, wide.train.steps) == (narrow.data, narrow.batch, narrow.train.steps)
+    bench = eval_metaworld.HEADROOM
+    assert dataclasses.replace(bench, vam_experiment="vam_metaworld_wide.py").vam_experiment == "vam_metaworld_wide.py"
+    with pytest.raises(ConfigError, match=r"vam_experiment: no experiments/vam_huge\.py"):
+        dataclasses.replace(bench, vam_experiment="vam_huge.py")
