@@ -17,8 +17,8 @@ This script takes the probe closed loop:
    benchmark's settings and the oracle on
    (every proposal also tried from a snapshot, for the per-decision diagnostics); the tasks
    run in `--workers` processes. -> `<out>/table/<task>/results.json`, `decisions.json`.
-3. **report**: paired with the benchmark's `vam` (plain) and `vam-acvs-select` rows on the
-   same layouts: success, Wilson intervals, the exact McNemar test, the paired difference's
+3. **report**: paired with the benchmark's `vam` (plain; or the files `--plain` names) and
+   `vam-acvs-select` rows (when it ran) on the same layouts and policy seed: success, Wilson intervals, the exact McNemar test, the paired difference's
    interval; closed-loop Spearman / top-1 of the critic's and RCS's scores against the
    oracle's outcomes. -> `<out>/report.json`, printed as Markdown.
 
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments import bank_probe
+from experiments import bank_probe, paired_rows
 from tau0_jax.base.stats import mcnemar_exact, spearman, top1_agreement, wilson_interval
 
 CANDIDATES = 4
@@ -165,24 +165,29 @@ def table_stage(bench: Path, out: Path, workers: int) -> None:
         time.sleep(5)
 
 
-def report_stage(bench: Path, out: Path) -> dict[str, Any]:
-
+def report_stage(bench: Path, out: Path, plain: str | None = None) -> dict[str, Any]:
+    """Stage 3 (module docstring). `plain`: the plain row's results files, comma-separated
+    (default: the benchmark's table/vam/results.json); the benchmark's vam-acvs-select row
+    joins when it ran. Rows pair by (task, layout seed, policy seed), as experiments/paired_rows.py."""
     tasks = json.loads((out / "fit.json").read_text())["tasks"]
-    rows = {}
-    for name, path in (
-        ("vam", bench / "table" / "vam" / "results.json"),
-        ("vam-acvs-select", bench / "table" / "vam-acvs-select" / "results.json"),
+    rows: dict[str, dict] = {}
+    acvs_select = bench / "table" / "vam-acvs-select" / "results.json"
+    for name, files in (
+        ("vam", plain or str(bench / "table" / "vam" / "results.json")),
+        ("vam-acvs-select", str(acvs_select) if acvs_select.exists() else None),
     ):
-        r = json.loads(path.read_text())["variants"][name]
-        rows[name] = {(t, e["seed"]): bool(e["success"]) for t in tasks for e in r["tasks"][t]["episodes_detail"]}
+        if files is not None:
+            rows[name] = paired_rows.load_row(f"{name}={files}")[1]
     critic_row: dict = {}
     rho = {"critic": [], "rcs": []}
     top = {"critic": [], "rcs": []}
     for t in tasks:
-        r = json.loads((out / "table" / t / "results.json").read_text())["variants"]["vam-critic-select"]
+        results = json.loads((out / "table" / t / "results.json").read_text())
+        r = results["variants"]["vam-critic-select"]
+        policy_seed = int(results["settings"]["policy_seed"])
         decisions = json.loads((out / "table" / t / "decisions.json").read_text())
         for e, decs in zip(r["tasks"][t]["episodes_detail"], decisions, strict=True):
-            critic_row[(t, e["seed"])] = bool(e["success"])
+            critic_row[(t, int(e["seed"]), policy_seed)] = bool(e["success"])
             for o, d in zip(e.get("oracle") or [], decs, strict=False):
                 value = np.array([x["value"] for x in o["outcomes"][: o["num_proposals"]]], float)
                 if np.ptp(value) == 0:
@@ -193,7 +198,9 @@ def report_stage(bench: Path, out: Path) -> dict[str, Any]:
                     rho[key].append(0.0 if np.isnan(x) else x)
                     top[key].append(top1_agreement(s, value).agreement)
     rows["vam-critic-select"] = critic_row
-    keys = sorted(rows["vam"].keys() & critic_row.keys())
+    keys = sorted(set.intersection(*(set(r) for r in rows.values())))
+    if not keys:
+        raise SystemExit(f"critic_select: the rows {sorted(rows)} share no (task, layout seed, policy seed)")
     out_rows: dict[str, Any] = {}
     for name, r in rows.items():
         k = sum(r[x] for x in keys)
@@ -235,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--stages", default="fit,table,report")
     p.add_argument("--seeds", type=int, default=3, help="probes in the critic's ensemble")
+    p.add_argument(
+        "--plain", default=None, help="report: the plain row's results files, comma-separated (default: the bench's)"
+    )
     p.add_argument("--workers", type=int, default=2, help="table: tasks run at once")
     p.add_argument("--task", default=None, help=argparse.SUPPRESS)  # a table child
     p.add_argument("--hidden", type=int, default=32)
@@ -257,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         elif stage == "table":
             table_stage(bench, out, args.workers)
         elif stage == "report":
-            report_stage(bench, out)
+            report_stage(bench, out, args.plain)
         else:
             raise SystemExit(f"critic_select: unknown stage {stage!r} (fit, table, report)")
     return 0

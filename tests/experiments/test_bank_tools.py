@@ -11,6 +11,7 @@ from experiments import (
     bank_gate,
     bank_lar,
     critic_curve,
+    critic_select,
     paired_rows,
     rcs_contrast,
     rcs_habits,
@@ -366,3 +367,36 @@ def test_rcs_phase_means_by_decision_index(tmp_path, capsys):
     (tmp_path / "r.json").write_text(text)
     with pytest.raises(SystemExit, match="no oracle records"):  # readable again: the next fault is named
         rcs_phase.main(["--task", "reach-v3", "--row", f"rcs={tmp_path / 'r.json'}"])
+
+
+def test_critic_select_report_pairs_with_given_plain_files_by_policy_seed(tmp_path, capsys):
+    """The report pairs the critic row with plain-row files named by --plain, by (task, layout,
+    policy seed): a plain file of another policy seed shares nothing and is refused."""
+    out = tmp_path / "critic"
+    (out / "table" / "reach-v3").mkdir(parents=True)
+    (out / "fit.json").write_text(json.dumps({"tasks": ["reach-v3"]}))
+    success = [True, True, False, True]
+    # each decision: the critic's scores rank the proposals as their oracle values, RCS's reversed
+    oracle = [{"num_proposals": 3, "outcomes": [{"value": v} for v in (0.0, 1.0, 2.0)]}]
+    decisions = [[{"critic": [0.0, 1.0, 2.0], "rcs": [2.0, 1.0, 0.0]}] for _ in success]
+    detail = [{"seed": 100 + i, "success": s, "oracle": oracle} for i, s in enumerate(success)]
+    results = {
+        "settings": {"seeds": [100, 103], "policy_seed": 0},
+        "variants": {"vam-critic-select": {"tasks": {"reach-v3": {"episodes_detail": detail}}}},
+    }
+    (out / "table" / "reach-v3" / "results.json").write_text(json.dumps(results))
+    (out / "table" / "reach-v3" / "decisions.json").write_text(json.dumps(decisions))
+    plain = _eval_results(tmp_path / "plain.json", "vam", [False, True, False, False], policy_seed=0)
+    critic_select.main(["--bench", str(tmp_path), "--out", str(out), "--stages", "report", "--plain", str(plain)])
+    rep = json.loads((out / "report.json").read_text())
+    row = rep["rows"]["vam-critic-select"]
+    assert (row["successes"], rep["rows"]["vam"]["successes"], row["episodes"]) == (3, 1, 4)
+    assert row["mcnemar_vs_vam"]["b10"] == 2 and row["mcnemar_vs_vam"]["b01"] == 0
+    diag = rep["closed_loop_diagnostics"]
+    assert diag["critic"]["spearman"] == pytest.approx(1.0) and diag["rcs"]["spearman"] == pytest.approx(-1.0)
+    assert diag["critic"]["top1"] == pytest.approx(1.0) and diag["critic"]["decisions"] == 4
+    other_seed = _eval_results(tmp_path / "plain_s1.json", "vam", [False] * 4, policy_seed=1)
+    with pytest.raises(SystemExit, match="share no"):
+        critic_select.main(
+            ["--bench", str(tmp_path), "--out", str(out), "--stages", "report", "--plain", str(other_seed)]
+        )
