@@ -18,9 +18,10 @@ This script takes the probe closed loop:
    (every proposal also tried from a snapshot, for the per-decision diagnostics); the tasks
    run in `--workers` processes. -> `<out>/table/<task>/results.json`, `decisions.json`.
 3. **report**: paired with the benchmark's `vam` (plain; or the files `--plain` names) and
-   `vam-acvs-select` rows (when it ran) on the same layouts and policy seed: success, Wilson intervals, the exact McNemar test, the paired difference's
-   interval; closed-loop Spearman / top-1 of the critic's and RCS's scores against the
-   oracle's outcomes. -> `<out>/report.json`, printed as Markdown.
+   `vam-acvs-select` rows (when it ran) on the same layouts and policy seed: success, Wilson
+   intervals, the exact McNemar test, the paired difference's interval; closed-loop
+   Spearman / top-1 of the critic's and RCS's scores against the oracle's outcomes.
+   -> `<out>/report.json`, printed as Markdown.
 
     python -m experiments.critic_select --bench runs/eval_metaworld_headroom --bank runs/bank_cf_rel \\
         --out runs/critic_select --stages fit,table,report
