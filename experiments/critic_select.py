@@ -183,9 +183,10 @@ def report_stage(bench: Path, out: Path, plain: str | None = None) -> dict[str, 
     rho = {"critic": [], "rcs": []}
     top = {"critic": [], "rcs": []}
     for t in tasks:
-        results = json.loads((out / "table" / t / "results.json").read_text())
+        file = str(out / "table" / t / "results.json")
+        results = paired_rows.read_results(file)
         r = results["variants"]["vam-critic-select"]
-        policy_seed = int(results["settings"]["policy_seed"])
+        policy_seed = paired_rows.policy_seed_of(file, results)
         decisions = json.loads((out / "table" / t / "decisions.json").read_text())
         for e, decs in zip(r["tasks"][t]["episodes_detail"], decisions, strict=True):
             critic_row[(t, int(e["seed"]), policy_seed)] = bool(e["success"])

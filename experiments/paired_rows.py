@@ -35,6 +35,15 @@ def read_results(file: str) -> dict[str, Any]:
         raise SystemExit(f"cannot read the results file {file}: {e}") from e
 
 
+def policy_seed_of(file: str, results: dict[str, Any]) -> int:
+    """The policies' seed a results file ran with; a file without one ran when it was the first
+    layout seed. Refuses, naming the file, a file that records neither."""
+    settings = results.get("settings", {})
+    if "policy_seed" not in settings and "seeds" not in settings:
+        raise SystemExit(f"paired_rows: {file} has neither settings.policy_seed nor settings.seeds (a tau0 eval file?)")
+    return int(settings["policy_seed"] if "policy_seed" in settings else settings["seeds"][0])
+
+
 def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
     """`[LABEL:]NAME=FILE[,FILE...]` -> (LABEL or NAME, {(task, layout seed, policy seed):
     success}, the files' oracle diagnostics). NAME is the row in the files; LABEL tells apart two runs of one row
@@ -48,12 +57,8 @@ def load_row(spec: str) -> tuple[str, dict[Key, bool], list[dict[str, Any]]]:
     oracle = []
     for file in files.split(","):
         results = read_results(file)
-        settings, variants = results.get("settings", {}), results["variants"]
-        if "policy_seed" not in settings and "seeds" not in settings:
-            raise SystemExit(
-                f"paired_rows: {file} has neither settings.policy_seed nor settings.seeds (a tau0 eval file?)"
-            )
-        policy_seed = int(settings["policy_seed"] if "policy_seed" in settings else settings["seeds"][0])
+        variants = results["variants"]
+        policy_seed = policy_seed_of(file, results)
         if name not in variants:
             raise SystemExit(f"paired_rows: {file} has no row {name!r} (rows: {sorted(variants)})")
         row = variants[name]

@@ -400,3 +400,13 @@ def test_critic_select_report_pairs_with_given_plain_files_by_policy_seed(tmp_pa
         critic_select.main(
             ["--bench", str(tmp_path), "--out", str(out), "--stages", "report", "--plain", str(other_seed)]
         )
+    # a critic results file that records no seeds is refused, naming it; fixed, the rerun goes through
+    del results["settings"]
+    (out / "table" / "reach-v3" / "results.json").write_text(json.dumps(results))
+    report = ["--bench", str(tmp_path), "--out", str(out), "--stages", "report", "--plain", str(plain)]
+    with pytest.raises(SystemExit, match=r"reach-v3/results\.json has neither settings\.policy_seed"):
+        critic_select.main(report)
+    results["settings"] = {"seeds": [0, 3]}  # recorded before policy seeds: the first layout seed, 0
+    (out / "table" / "reach-v3" / "results.json").write_text(json.dumps(results))
+    critic_select.main(report)
+    assert json.loads((out / "report.json").read_text())["rows"]["vam-critic-select"]["successes"] == 3
